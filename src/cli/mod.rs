@@ -1,0 +1,246 @@
+//! The `dmdflow` command line: parses arguments, runs a command, maps the result to an exit
+//! code. Results go to stdout, diagnostics and progress to stderr.
+
+mod ops_list;
+mod progress;
+
+use std::io::IsTerminal;
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+
+use anyhow::Context;
+use clap::{Parser, Subcommand};
+
+use crate::graph::{self, GraphReport, Override};
+use crate::operator::Outcome;
+use crate::runtime::{self, RunOptions};
+
+/// Exit codes, as documented in the README and `dmdflow --help`.
+pub mod exit {
+    pub const OK: u8 = 0;
+    pub const ERROR: u8 = 1;
+    pub const INVALID: u8 = 2;
+    pub const DATA_LOST: u8 = 3;
+    pub const INTERRUPTED: u8 = 130;
+}
+
+const AFTER_HELP: &str = "\
+Exit codes:
+  0    success
+  1    error while running (a node failed; its outputs are removed)
+  2    usage error or invalid graph (nothing was run)
+  3    finished, but data was lost or skipped (see the report)
+  130  interrupted by Ctrl-C (outputs kept as *.partial)
+
+Graph files are TOML; see schemas/graph-format.md. `dmdflow ops` lists the operators.";
+
+#[derive(Debug, Parser)]
+#[command(name = "dmdflow", version, about = "A streaming dataflow engine over MCAP robot logs for Diffusion Meets DAgger", after_help = AFTER_HELP)]
+pub struct Cli {
+    /// Print nothing but errors.
+    #[arg(long, short, global = true)]
+    quiet: bool,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Validate graph files without running them; reports every problem with its location.
+    Check {
+        #[arg(required = true)]
+        files: Vec<PathBuf>,
+        /// Override a parameter: NODE.PARAM=VALUE (or graph.SETTING=VALUE).
+        #[arg(long = "set", value_name = "NODE.PARAM=VALUE")]
+        set: Vec<String>,
+    },
+    /// Run a graph.
+    Run {
+        file: PathBuf,
+        /// Override a parameter: NODE.PARAM=VALUE (or graph.SETTING=VALUE, e.g. graph.mode=online).
+        #[arg(long = "set", value_name = "NODE.PARAM=VALUE")]
+        set: Vec<String>,
+        /// Write per-node metrics as JSON to this file.
+        #[arg(long, value_name = "FILE")]
+        metrics: Option<PathBuf>,
+    },
+    /// List the operators with their ports and parameters.
+    Ops {
+        /// Show only this operator.
+        name: Option<String>,
+        /// Print as JSON.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Print a checked graph's structure.
+    Graph {
+        file: PathBuf,
+        /// As Graphviz DOT (the only format for now).
+        #[arg(long, required = true)]
+        dot: bool,
+        #[arg(long = "set", value_name = "NODE.PARAM=VALUE")]
+        set: Vec<String>,
+    },
+}
+
+/// Runs the command line; the process exit code comes back.
+pub fn main() -> ExitCode {
+    let cli = Cli::parse();
+    match dispatch(&cli) {
+        Ok(code) => ExitCode::from(code),
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::from(exit::ERROR)
+        }
+    }
+}
+
+fn dispatch(cli: &Cli) -> anyhow::Result<u8> {
+    match &cli.command {
+        Command::Check { files, set } => {
+            let overrides = parse_overrides(set)?;
+            let Some(overrides) = overrides else { return Ok(exit::INVALID) };
+            let mut code = exit::OK;
+            for file in files {
+                match graph::load(file, &overrides) {
+                    Ok(g) => {
+                        if !cli.quiet {
+                            println!(
+                                "{}: ok ({} nodes, {} edges, {})",
+                                file.display(),
+                                g.nodes.len(),
+                                g.edges.len(),
+                                g.mode.name()
+                            );
+                        }
+                    }
+                    Err(report) => {
+                        print_report(&report);
+                        code = exit::INVALID;
+                    }
+                }
+            }
+            Ok(code)
+        }
+        Command::Run { file, set, metrics } => {
+            let Some(overrides) = parse_overrides(set)? else { return Ok(exit::INVALID) };
+            let graph = match graph::load(file, &overrides) {
+                Ok(g) => g,
+                Err(report) => {
+                    print_report(&report);
+                    return Ok(exit::INVALID);
+                }
+            };
+            run(&graph, metrics.as_deref(), cli.quiet)
+        }
+        Command::Ops { name, json } => ops_list::print(name.as_deref(), *json),
+        Command::Graph { file, set, .. } => {
+            let Some(overrides) = parse_overrides(set)? else { return Ok(exit::INVALID) };
+            match graph::load(file, &overrides) {
+                Ok(g) => {
+                    print!("{}", graph::dot::to_dot(&g));
+                    Ok(exit::OK)
+                }
+                Err(report) => {
+                    print_report(&report);
+                    Ok(exit::INVALID)
+                }
+            }
+        }
+    }
+}
+
+/// None (after printing why) when an override is malformed.
+fn parse_overrides(set: &[String]) -> anyhow::Result<Option<Vec<Override>>> {
+    let mut overrides = Vec::new();
+    for text in set {
+        match Override::parse(text) {
+            Ok(o) => overrides.push(o),
+            Err(e) => {
+                eprintln!("error: --set {e}");
+                return Ok(None);
+            }
+        }
+    }
+    Ok(Some(overrides))
+}
+
+fn print_report(report: &GraphReport) {
+    let stderr = std::io::stderr();
+    if stderr.is_terminal() {
+        eprint!("{}", report.render_fancy(true));
+    } else {
+        eprint!("{}", report.render_plain());
+        eprintln!("{}", report.summary());
+    }
+}
+
+fn run(graph: &graph::Graph, metrics: Option<&std::path::Path>, quiet: bool) -> anyhow::Result<u8> {
+    let interrupt = Arc::new(AtomicBool::new(false));
+    {
+        let interrupt = interrupt.clone();
+        // A second Ctrl-C means "now": leave without draining.
+        let result = ctrlc::set_handler(move || {
+            if interrupt.swap(true, Ordering::SeqCst) {
+                eprintln!("\ninterrupted again: exiting without cleaning up");
+                std::process::exit(i32::from(exit::INTERRUPTED));
+            }
+            eprintln!("\ninterrupted: stopping sources, flushing what is in flight (Ctrl-C again to quit now)");
+        });
+        if let Err(e) = result {
+            eprintln!("warning: cannot install the Ctrl-C handler: {e}");
+        }
+    }
+    let progress = progress::Display::new(quiet);
+    let options = RunOptions { interrupt, on_progress: progress.callback(), ..RunOptions::default() };
+    let report = runtime::run(graph, options).with_context(|| format!("running {}", graph.path.display()))?;
+    progress.finish();
+
+    if let Some(path) = metrics {
+        let json = serde_json::to_string_pretty(&report).context("serializing metrics")?;
+        std::fs::write(path, json).with_context(|| format!("writing metrics to {}", path.display()))?;
+    }
+    if !quiet {
+        eprint!("{}", report.render_table());
+    }
+    for w in &report.written {
+        let state = if w.complete { "" } else { " (partial)" };
+        if !quiet || !w.complete {
+            eprintln!("wrote {}: {} items, {} bytes{state}", w.path.display(), w.items, w.bytes);
+        }
+    }
+    if let Some(failure) = &report.failure {
+        eprintln!("error: node `{}` ({}) failed: {}", failure.node, failure.op, failure.message);
+        for other in &report.other_failures {
+            eprintln!("  then node `{}` ({}): {}", other.node, other.op, other.message);
+        }
+        eprintln!("no output of this run was kept");
+        return Ok(exit::ERROR);
+    }
+    Ok(match report.outcome {
+        Outcome::Interrupted => {
+            eprintln!("interrupted after {:.1} s: outputs kept under *.partial names", report.elapsed_secs);
+            exit::INTERRUPTED
+        }
+        Outcome::Failed => exit::ERROR,
+        Outcome::Complete if report.lost_data() => {
+            eprintln!(
+                "finished in {:.2} s, but data was lost: {} skipped, {} dropped (exit code 3)",
+                report.elapsed_secs,
+                report.skipped_total(),
+                report.dropped_total()
+            );
+            exit::DATA_LOST
+        }
+        Outcome::Complete => {
+            if !quiet {
+                let dropped = report.dropped_total();
+                let note = if dropped > 0 { format!(" ({dropped} stale frames dropped, online mode)") } else { String::new() };
+                eprintln!("finished in {:.2} s{note}", report.elapsed_secs);
+            }
+            exit::OK
+        }
+    })
+}

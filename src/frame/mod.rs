@@ -1,0 +1,281 @@
+//! The items that flow along graph edges: frame kinds (the port types) and their payloads.
+//!
+//! Every payload sits behind an `Arc`, and pixel or compressed bytes are `bytes::Bytes`, so
+//! cloning a `Frame` for fan-out or passing it through an operator never copies pixel data.
+
+use std::fmt;
+use std::sync::Arc;
+
+use bytes::Bytes;
+use nalgebra::Isometry3;
+use serde::Serialize;
+
+/// The type of a port: what kind of frame travels on an edge.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum FrameKind {
+    /// Encoded image bytes (JPEG or PNG) as recorded.
+    CompressedImage,
+    /// Decoded pixels.
+    Image,
+    /// A camera pose `world_from_camera` at a time.
+    Pose,
+    /// Pinhole intrinsics of a camera.
+    Calibration,
+    /// A decoded image with its camera pose and intrinsics.
+    PosedImage,
+    /// A sampled camera perturbation `t_from_tilde` for a source frame.
+    Perturbation,
+    /// An image synthesized at a perturbed camera pose.
+    SynthesizedView,
+    /// An image with its action label, ready for a training shard.
+    LabeledSample,
+    /// An action for the robot.
+    Action,
+}
+
+impl FrameKind {
+    pub const ALL: [FrameKind; 9] = [
+        FrameKind::CompressedImage,
+        FrameKind::Image,
+        FrameKind::Pose,
+        FrameKind::Calibration,
+        FrameKind::PosedImage,
+        FrameKind::Perturbation,
+        FrameKind::SynthesizedView,
+        FrameKind::LabeledSample,
+        FrameKind::Action,
+    ];
+
+    /// The name used in graph files, diagnostics and `dmdflow ops`.
+    pub fn name(self) -> &'static str {
+        match self {
+            FrameKind::CompressedImage => "compressed-image",
+            FrameKind::Image => "image",
+            FrameKind::Pose => "pose",
+            FrameKind::Calibration => "calibration",
+            FrameKind::PosedImage => "posed-image",
+            FrameKind::Perturbation => "perturbation",
+            FrameKind::SynthesizedView => "synthesized-view",
+            FrameKind::LabeledSample => "labeled-sample",
+            FrameKind::Action => "action",
+        }
+    }
+}
+
+impl fmt::Display for FrameKind {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// Where a frame came from: enough to name it in an error and to seed per-frame randomness.
+#[derive(Debug, Clone, PartialEq, Eq, Hash, Serialize)]
+pub struct FrameOrigin {
+    /// The log (file name or stream name) the frame was read from.
+    pub log: Arc<str>,
+    /// The topic or channel within the log.
+    pub topic: Arc<str>,
+    /// The index of this frame within its topic, from 0.
+    pub sequence: u64,
+    /// Capture time in nanoseconds (MCAP `log_time`).
+    pub stamp_nanos: u64,
+}
+
+/// How compressed image bytes are encoded.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ImageFormat {
+    Jpeg,
+    Png,
+}
+
+#[derive(Debug, Clone)]
+pub struct CompressedImage {
+    pub origin: FrameOrigin,
+    /// The camera's coordinate frame name, as recorded.
+    pub frame_id: Arc<str>,
+    pub format: ImageFormat,
+    pub data: Bytes,
+}
+
+/// Pixel layouts the engine handles.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum PixelFormat {
+    Rgb8,
+    Bgr8,
+    Rgba8,
+    Mono8,
+}
+
+impl PixelFormat {
+    pub fn bytes_per_pixel(self) -> usize {
+        match self {
+            PixelFormat::Rgb8 | PixelFormat::Bgr8 => 3,
+            PixelFormat::Rgba8 => 4,
+            PixelFormat::Mono8 => 1,
+        }
+    }
+}
+
+/// Decoded pixels, row-major, tightly packed (`stride == width * bytes_per_pixel`).
+#[derive(Debug, Clone)]
+pub struct Image {
+    pub origin: FrameOrigin,
+    pub frame_id: Arc<str>,
+    pub width: u32,
+    pub height: u32,
+    pub format: PixelFormat,
+    pub pixels: Bytes,
+}
+
+/// Pinhole intrinsics in pixels, OpenCV convention (see `schemas/conventions.md`).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct Intrinsics {
+    pub fx: f64,
+    pub fy: f64,
+    pub cx: f64,
+    pub cy: f64,
+    pub width: u32,
+    pub height: u32,
+}
+
+#[derive(Debug, Clone)]
+pub struct Calibration {
+    pub origin: FrameOrigin,
+    pub frame_id: Arc<str>,
+    pub intrinsics: Intrinsics,
+}
+
+/// A camera pose: maps points in the camera frame (OpenCV axes) into the world frame.
+#[derive(Debug, Clone)]
+pub struct Pose {
+    pub origin: FrameOrigin,
+    pub world_from_camera: Isometry3<f64>,
+}
+
+#[derive(Debug, Clone)]
+pub struct PosedImage {
+    pub image: Arc<Image>,
+    pub world_from_camera: Isometry3<f64>,
+    pub intrinsics: Intrinsics,
+    /// Gripper state at this frame where the log has one (0 open, 1 closed).
+    pub gripper: Option<f64>,
+}
+
+/// A virtual camera near a source frame: `t_from_tilde` is the pose of the perturbed camera
+/// in the source camera's frame.
+#[derive(Debug, Clone)]
+pub struct Perturbation {
+    pub source: Arc<PosedImage>,
+    /// Which of the samples drawn for this source frame, from 0.
+    pub sample_index: u32,
+    pub t_from_tilde: Isometry3<f64>,
+}
+
+#[derive(Debug, Clone)]
+pub struct SynthesizedView {
+    pub perturbation: Arc<Perturbation>,
+    pub image: Arc<Image>,
+    /// Per-pixel validity (1 valid, 0 no source), same width and height as `image`.
+    pub valid_mask: Option<Bytes>,
+}
+
+/// An image with the action that leads toward frame t+k.
+#[derive(Debug, Clone)]
+pub struct LabeledSample {
+    pub image: Arc<Image>,
+    pub source: Arc<PosedImage>,
+    /// None for a real frame; the perturbation for a synthesized one.
+    pub perturbation: Option<Arc<Perturbation>>,
+    /// The label `view_from_(t+k)`.
+    pub view_from_target: Isometry3<f64>,
+    /// Translation label as trained on (unit, scaled or metric, per the label operator).
+    pub translation: [f64; 3],
+    /// Rotation label as a rotation vector (axis times angle, radians), for 6-DoF tasks.
+    pub rotation: Option<[f64; 3]>,
+    pub gripper: Option<f64>,
+}
+
+/// Why an action holds the robot instead of moving it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum HoldReason {
+    LateFrame,
+    MissingFrame,
+    MalformedFrame,
+    NonFiniteOutput,
+    PeerLost,
+}
+
+/// A relative end-effector command in the camera frame of the frame it came from.
+#[derive(Debug, Clone)]
+pub struct Action {
+    /// The frame this action was computed from (its stamp travels with the action).
+    pub origin: FrameOrigin,
+    pub translation: [f64; 3],
+    pub rotation: Option<[f64; 3]>,
+    pub gripper: Option<f64>,
+    pub hold: Option<HoldReason>,
+}
+
+/// One item on an edge. Cloning is a reference-count increment.
+#[derive(Debug, Clone)]
+pub enum Frame {
+    CompressedImage(Arc<CompressedImage>),
+    Image(Arc<Image>),
+    Pose(Arc<Pose>),
+    Calibration(Arc<Calibration>),
+    PosedImage(Arc<PosedImage>),
+    Perturbation(Arc<Perturbation>),
+    SynthesizedView(Arc<SynthesizedView>),
+    LabeledSample(Arc<LabeledSample>),
+    Action(Arc<Action>),
+}
+
+impl Frame {
+    pub fn kind(&self) -> FrameKind {
+        match self {
+            Frame::CompressedImage(_) => FrameKind::CompressedImage,
+            Frame::Image(_) => FrameKind::Image,
+            Frame::Pose(_) => FrameKind::Pose,
+            Frame::Calibration(_) => FrameKind::Calibration,
+            Frame::PosedImage(_) => FrameKind::PosedImage,
+            Frame::Perturbation(_) => FrameKind::Perturbation,
+            Frame::SynthesizedView(_) => FrameKind::SynthesizedView,
+            Frame::LabeledSample(_) => FrameKind::LabeledSample,
+            Frame::Action(_) => FrameKind::Action,
+        }
+    }
+
+    /// The origin of the recorded frame this item derives from.
+    pub fn origin(&self) -> &FrameOrigin {
+        match self {
+            Frame::CompressedImage(f) => &f.origin,
+            Frame::Image(f) => &f.origin,
+            Frame::Pose(f) => &f.origin,
+            Frame::Calibration(f) => &f.origin,
+            Frame::PosedImage(f) => &f.image.origin,
+            Frame::Perturbation(f) => &f.source.image.origin,
+            Frame::SynthesizedView(f) => &f.image.origin,
+            Frame::LabeledSample(f) => &f.image.origin,
+            Frame::Action(f) => &f.origin,
+        }
+    }
+
+    /// The pixel or compressed bytes this frame carries, if any (used by tests and metrics to
+    /// show that fan-out shares memory).
+    pub fn payload_bytes(&self) -> Option<&Bytes> {
+        match self {
+            Frame::CompressedImage(f) => Some(&f.data),
+            Frame::Image(f) => Some(&f.pixels),
+            Frame::PosedImage(f) => Some(&f.image.pixels),
+            Frame::SynthesizedView(f) => Some(&f.image.pixels),
+            Frame::LabeledSample(f) => Some(&f.image.pixels),
+            Frame::Pose(_) | Frame::Calibration(_) | Frame::Perturbation(_) | Frame::Action(_) => {
+                None
+            }
+        }
+    }
+}

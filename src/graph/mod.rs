@@ -1,0 +1,157 @@
+//! Graph files: parsing the TOML (with spans), validating it against the operator
+//! declarations into a typed [`Graph`], and drawing it.
+//!
+//! The file format is documented in `schemas/graph-format.md`.
+
+pub mod diagnostic;
+pub mod dot;
+pub mod hint;
+pub mod spanned;
+mod validate;
+
+use std::path::{Path, PathBuf};
+
+use serde::Serialize;
+
+pub use diagnostic::{GraphReport, Problem};
+pub use validate::validate;
+
+use crate::operator::OpSpec;
+use crate::transport::EdgePolicy;
+
+/// Whether the graph runs over logs (nothing dropped) or live (latest frame wins).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Mode {
+    Offline,
+    Online,
+}
+
+impl Mode {
+    pub fn name(self) -> &'static str {
+        match self {
+            Mode::Offline => "offline",
+            Mode::Online => "online",
+        }
+    }
+
+    /// The edge policy and capacity an edge gets unless it sets its own.
+    pub fn default_edge(self) -> (EdgePolicy, usize) {
+        match self {
+            Mode::Offline => (EdgePolicy::Block, 16),
+            Mode::Online => (EdgePolicy::DropOldest, 1),
+        }
+    }
+}
+
+/// A checked graph: every operator known, every port wired to a port of its type, no cycle,
+/// every parameter of the right type.
+#[derive(Debug)]
+pub struct Graph {
+    pub path: PathBuf,
+    pub name: String,
+    pub mode: Mode,
+    pub seed: u64,
+    pub nodes: Vec<NodeDecl>,
+    pub edges: Vec<EdgeDecl>,
+    /// Node indices in an order where every producer comes before its consumers.
+    pub order: Vec<usize>,
+}
+
+#[derive(Debug)]
+pub struct NodeDecl {
+    pub name: String,
+    pub op: &'static OpSpec,
+    /// The parameters as a TOML table, already known to deserialize into the op's config.
+    pub params: toml::Value,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct EdgeDecl {
+    pub from_node: usize,
+    pub from_port: usize,
+    pub to_node: usize,
+    pub to_port: usize,
+    pub policy: EdgePolicy,
+    pub capacity: usize,
+}
+
+impl Graph {
+    /// The folder relative parameter paths resolve against.
+    pub fn dir(&self) -> PathBuf {
+        graph_dir(&self.path)
+    }
+
+    pub fn edge_label(&self, edge: &EdgeDecl) -> String {
+        let from = &self.nodes[edge.from_node];
+        let to = &self.nodes[edge.to_node];
+        format!(
+            "{}.{} -> {}.{}",
+            from.name, from.op.outputs[edge.from_port].name, to.name, to.op.inputs[edge.to_port].name
+        )
+    }
+}
+
+fn graph_dir(path: &Path) -> PathBuf {
+    match path.parent() {
+        Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
+        _ => PathBuf::from("."),
+    }
+}
+
+/// A `--set target.key=value` override from the command line.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Override {
+    /// A node name, or `graph` for the graph settings.
+    pub target: String,
+    pub key: String,
+    pub value: toml::Value,
+    /// The text as given, for diagnostics.
+    pub text: String,
+}
+
+impl Override {
+    /// Parses `node.param=value`; the value is TOML (`3`, `true`, `"x"`, `[1, 2]`) or else a
+    /// bare string.
+    pub fn parse(text: &str) -> Result<Override, String> {
+        let (lhs, rhs) = text
+            .split_once('=')
+            .ok_or_else(|| format!("`{text}` is not of the form node.param=value"))?;
+        let (target, key) = lhs
+            .trim()
+            .split_once('.')
+            .ok_or_else(|| format!("`{lhs}` is not of the form node.param"))?;
+        let rhs = rhs.trim();
+        let value = toml::from_str::<toml::Table>(&format!("v = {rhs}"))
+            .ok()
+            .and_then(|mut t| t.remove("v"))
+            .unwrap_or_else(|| toml::Value::String(rhs.to_owned()));
+        Ok(Override { target: target.to_owned(), key: key.to_owned(), value, text: text.to_owned() })
+    }
+}
+
+/// Reads, parses and validates a graph file.
+pub fn load(path: &Path, overrides: &[Override]) -> Result<Graph, GraphReport> {
+    let display = path.display().to_string();
+    let text = std::fs::read_to_string(path).map_err(|e| GraphReport {
+        path: display.clone(),
+        text: "".into(),
+        problems: vec![Problem::new("unreadable", format!("cannot read the graph file: {e}"), None)],
+    })?;
+    validate(&display, &text, path, overrides)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::Override;
+
+    #[test]
+    fn parses_overrides_as_toml_or_string() {
+        let o = Override::parse("decode.width=256").unwrap();
+        assert_eq!((o.target.as_str(), o.key.as_str()), ("decode", "width"));
+        assert_eq!(o.value, toml::Value::Integer(256));
+        let o = Override::parse("src.path=logs/a.mcap").unwrap();
+        assert_eq!(o.value, toml::Value::String("logs/a.mcap".into()));
+        assert!(Override::parse("nodot=1").is_err());
+    }
+}

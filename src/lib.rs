@@ -1,0 +1,10 @@
+//! dmdflow: a streaming dataflow engine over MCAP robot logs that implements Diffusion Meets
+//! DAgger. See ARCHITECTURE.md for the module map.
+
+pub mod cli;
+pub mod frame;
+pub mod graph;
+pub mod operator;
+pub mod ops;
+pub mod runtime;
+pub mod transport;

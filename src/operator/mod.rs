@@ -1,0 +1,282 @@
+//! What an operator is: its declaration (typed ports and a typed parameter struct, enough to
+//! check a graph without building anything) and its runtime lifecycle (start, process,
+//! flush, finish).
+
+pub mod params;
+pub mod registry;
+
+use std::path::{Path, PathBuf};
+
+use schemars::JsonSchema;
+use serde::Serialize;
+use serde::de::DeserializeOwned;
+
+use crate::frame::{Frame, FrameKind};
+pub use crate::transport::Emitter;
+
+/// Errors an operator returns; each operator module has its own `thiserror` enum that
+/// converts into this.
+pub type BoxError = Box<dyn std::error::Error + Send + Sync + 'static>;
+
+/// The type a port accepts or produces.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum PortType {
+    Kind(FrameKind),
+    /// Inputs only: any kind of frame (diagnostic sinks).
+    Any,
+}
+
+impl PortType {
+    /// Whether frames produced on a port of type `produced` may be wired into this one.
+    pub fn accepts(self, produced: PortType) -> bool {
+        match (self, produced) {
+            (PortType::Any, _) => true,
+            (PortType::Kind(want), PortType::Kind(have)) => want == have,
+            (PortType::Kind(_), PortType::Any) => false,
+        }
+    }
+}
+
+impl std::fmt::Display for PortType {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            PortType::Kind(kind) => kind.fmt(f),
+            PortType::Any => f.write_str("any"),
+        }
+    }
+}
+
+/// One declared input or output port.
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct PortSpec {
+    pub name: &'static str,
+    #[serde(rename = "type")]
+    pub port_type: PortType,
+    /// Inputs only: a graph must connect it.
+    pub required: bool,
+    pub doc: &'static str,
+}
+
+impl PortSpec {
+    pub const fn input(name: &'static str, kind: FrameKind, doc: &'static str) -> Self {
+        PortSpec { name, port_type: PortType::Kind(kind), required: true, doc }
+    }
+
+    pub const fn optional_input(name: &'static str, kind: FrameKind, doc: &'static str) -> Self {
+        PortSpec { name, port_type: PortType::Kind(kind), required: false, doc }
+    }
+
+    pub const fn any_input(name: &'static str, doc: &'static str) -> Self {
+        PortSpec { name, port_type: PortType::Any, required: true, doc }
+    }
+
+    pub const fn output(name: &'static str, kind: FrameKind, doc: &'static str) -> Self {
+        PortSpec { name, port_type: PortType::Kind(kind), required: false, doc }
+    }
+}
+
+/// Facts available when checking and building a node.
+#[derive(Debug, Clone)]
+pub struct NodeContext {
+    pub node: String,
+    /// Relative paths in parameters resolve against the graph file's folder.
+    pub graph_dir: PathBuf,
+    /// The graph's seed, for operators that draw random numbers.
+    pub seed: u64,
+}
+
+impl NodeContext {
+    pub fn resolve(&self, path: &Path) -> PathBuf {
+        if path.is_absolute() { path.to_path_buf() } else { self.graph_dir.join(path) }
+    }
+}
+
+/// A parameter problem an operator finds beyond its types (a range, a missing file).
+#[derive(Debug, Clone, PartialEq)]
+pub struct ParamProblem {
+    /// The parameter at fault; None blames the node as a whole.
+    pub param: Option<String>,
+    pub message: String,
+}
+
+impl ParamProblem {
+    pub fn new(param: &str, message: impl Into<String>) -> Self {
+        ParamProblem { param: Some(param.to_owned()), message: message.into() }
+    }
+}
+
+/// How a run ended, told to every node so outputs are committed only for complete runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Outcome {
+    /// Every input ended and every node flushed: commit outputs under their final names.
+    Complete,
+    /// Stopped by the user: keep what was written under a name that says it is partial.
+    Interrupted,
+    /// A node failed: remove partial outputs.
+    Failed,
+}
+
+/// A file an operator left behind, for the end-of-run report.
+#[derive(Debug, Clone, Serialize)]
+pub struct Written {
+    pub path: PathBuf,
+    pub items: u64,
+    pub bytes: u64,
+    /// False where the file holds a partial run (interrupted).
+    pub complete: bool,
+}
+
+/// A node with no inputs: reads a log, a device or a generator.
+pub trait Source: Send {
+    /// Acquire resources (open files, connect). Called once, before any node runs.
+    fn start(&mut self) -> Result<(), BoxError> {
+        Ok(())
+    }
+
+    /// Emit the next item or items; `Done` when exhausted. The runtime calls it until Done
+    /// or until the run is stopped.
+    fn produce(&mut self, out: &mut Emitter) -> Result<Produced, BoxError>;
+
+    /// How many items the source expects to emit, for progress; None if unknown.
+    fn expected_items(&self) -> Option<u64> {
+        None
+    }
+
+    /// Release resources; commit or remove outputs according to the outcome.
+    fn finish(&mut self, _outcome: Outcome) -> Result<Vec<Written>, BoxError> {
+        Ok(Vec::new())
+    }
+}
+
+/// Whether a source has more to emit.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Produced {
+    More,
+    Done,
+}
+
+/// A node with inputs: a transform (with outputs) or a sink (without).
+///
+/// Items on different input ports arrive in no fixed order relative to each other; an
+/// operator with several inputs must give the same result whatever the interleaving
+/// (buffer by timestamp, for instance).
+pub trait Operator: Send {
+    /// Acquire resources (open files, load models). Called once, before any node runs.
+    fn start(&mut self) -> Result<(), BoxError> {
+        Ok(())
+    }
+
+    /// Handle one item that arrived on input port `port` (its index in the declaration).
+    fn process(&mut self, port: usize, frame: Frame, out: &mut Emitter) -> Result<(), BoxError>;
+
+    /// All inputs ended: emit whatever is buffered.
+    fn flush(&mut self, _out: &mut Emitter) -> Result<(), BoxError> {
+        Ok(())
+    }
+
+    /// Release resources; commit or remove outputs according to the outcome.
+    fn finish(&mut self, _outcome: Outcome) -> Result<Vec<Written>, BoxError> {
+        Ok(Vec::new())
+    }
+}
+
+/// A built node, ready to run.
+pub enum Built {
+    Source(Box<dyn Source>),
+    Operator(Box<dyn Operator>),
+}
+
+/// The declaration of an operator kind. Implemented by a zero-sized type per operator; the
+/// registry erases it into an [`OpSpec`].
+pub trait OperatorKind: 'static {
+    /// Parameters: `#[serde(deny_unknown_fields)]`, doc comments become `dmdflow ops` text.
+    type Config: DeserializeOwned + JsonSchema;
+    /// The name used as `op = "..."` in graph files.
+    const NAME: &'static str;
+    /// One sentence for `dmdflow ops`.
+    const SUMMARY: &'static str;
+    const INPUTS: &'static [PortSpec];
+    const OUTPUTS: &'static [PortSpec];
+
+    /// Checks beyond the parameter types (ranges, files that must exist), so that a graph
+    /// that passes `dmdflow check` does not fail later for a reason visible now.
+    fn check(_config: &Self::Config, _ctx: &NodeContext) -> Vec<ParamProblem> {
+        Vec::new()
+    }
+
+    fn build(config: Self::Config, ctx: &NodeContext) -> Result<Built, BoxError>;
+}
+
+/// A type-erased operator declaration, as held by the registry.
+pub struct OpSpec {
+    pub name: &'static str,
+    pub summary: &'static str,
+    pub inputs: &'static [PortSpec],
+    pub outputs: &'static [PortSpec],
+    schema: fn() -> schemars::Schema,
+    check: fn(toml::Value, &NodeContext) -> Result<Vec<ParamProblem>, ParamProblem>,
+    build: fn(toml::Value, &NodeContext) -> Result<Built, BoxError>,
+}
+
+impl std::fmt::Debug for OpSpec {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("OpSpec").field("name", &self.name).finish_non_exhaustive()
+    }
+}
+
+impl OpSpec {
+    pub fn of<K: OperatorKind>() -> OpSpec {
+        OpSpec {
+            name: K::NAME,
+            summary: K::SUMMARY,
+            inputs: K::INPUTS,
+            outputs: K::OUTPUTS,
+            schema: || schemars::schema_for!(K::Config),
+            check: |params, ctx| {
+                let config: K::Config = deserialize_config(params)?;
+                Ok(K::check(&config, ctx))
+            },
+            build: |params, ctx| {
+                let config: K::Config = deserialize_config(params).map_err(|p| p.message)?;
+                K::build(config, ctx)
+            },
+        }
+    }
+
+    /// The JSON Schema of the parameter struct (property names, types, defaults, docs).
+    pub fn param_schema(&self) -> schemars::Schema {
+        (self.schema)()
+    }
+
+    /// Deserializes the parameters into the typed config and runs the operator's own checks.
+    /// `Err` is a parameter that does not deserialize (with the parameter's path).
+    pub fn check(
+        &self,
+        params: toml::Value,
+        ctx: &NodeContext,
+    ) -> Result<Vec<ParamProblem>, ParamProblem> {
+        (self.check)(params, ctx)
+    }
+
+    pub fn build(&self, params: toml::Value, ctx: &NodeContext) -> Result<Built, BoxError> {
+        (self.build)(params, ctx)
+    }
+
+    pub fn input(&self, name: &str) -> Option<(usize, &'static PortSpec)> {
+        self.inputs.iter().enumerate().find(|(_, p)| p.name == name)
+    }
+
+    pub fn output(&self, name: &str) -> Option<(usize, &'static PortSpec)> {
+        self.outputs.iter().enumerate().find(|(_, p)| p.name == name)
+    }
+}
+
+fn deserialize_config<T: DeserializeOwned>(params: toml::Value) -> Result<T, ParamProblem> {
+    serde_path_to_error::deserialize(params).map_err(|e| {
+        let path = e.path().to_string();
+        let message = e.into_inner().message().to_owned();
+        ParamProblem { param: (path != ".").then_some(path), message }
+    })
+}

@@ -1,0 +1,28 @@
+//! The operators the engine knows, by name: the one list that `dmdflow check`, `run` and
+//! `ops` all read.
+
+use std::sync::LazyLock;
+
+use super::OpSpec;
+use crate::ops;
+
+static REGISTRY: LazyLock<Vec<OpSpec>> = LazyLock::new(|| {
+    let mut specs = vec![
+        OpSpec::of::<ops::test_pattern::TestPattern>(),
+        OpSpec::of::<ops::image_files::ImageFiles>(),
+        OpSpec::of::<ops::decode::Decode>(),
+        OpSpec::of::<ops::frame_log::FrameLog>(),
+        OpSpec::of::<ops::discard::Discard>(),
+    ];
+    specs.sort_by_key(|s| s.name);
+    specs
+});
+
+/// Every operator, sorted by name.
+pub fn all() -> &'static [OpSpec] {
+    &REGISTRY
+}
+
+pub fn find(name: &str) -> Option<&'static OpSpec> {
+    all().iter().find(|s| s.name == name)
+}

@@ -1,0 +1,176 @@
+//! `decode`: compressed images (JPEG, PNG) to RGB8 pixels, raw images in other layouts to
+//! RGB8, then an optional centre crop and resize to a model's input size.
+
+use std::sync::Arc;
+
+use bytes::Bytes;
+use image::imageops::FilterType;
+use image::{ImageBuffer, Rgb, RgbImage};
+use schemars::JsonSchema;
+use serde::{Deserialize, Serialize};
+
+use crate::frame::{Frame, FrameKind, FrameOrigin, Image, ImageFormat, PixelFormat};
+use crate::operator::{BoxError, Built, NodeContext, Operator, OperatorKind, ParamProblem, PortSpec};
+use crate::transport::Emitter;
+
+pub struct Decode;
+
+/// What to do with a frame that does not decode.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize, Serialize, JsonSchema)]
+#[serde(rename_all = "kebab-case")]
+pub enum OnError {
+    /// Stop the run with an error naming the frame.
+    #[default]
+    Fail,
+    /// Count the frame as skipped (reported; the run exits with code 3) and go on.
+    Skip,
+}
+
+/// Parameters of `decode`.
+#[derive(Debug, Clone, Default, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields, default)]
+pub struct DecodeConfig {
+    /// Centre crop to [width, height] pixels before resizing; omit for no crop.
+    pub crop: Option<[u32; 2]>,
+    /// Centre crop to the largest centred square before resizing.
+    pub crop_square: bool,
+    /// Resize to [width, height] pixels (bilinear); omit to keep the size.
+    pub resize: Option<[u32; 2]>,
+    pub on_error: OnError,
+}
+
+impl OperatorKind for Decode {
+    type Config = DecodeConfig;
+    const NAME: &'static str = "decode";
+    const SUMMARY: &'static str =
+        "Decodes JPEG/PNG (or converts raw layouts) to RGB8, then centre-crops and resizes.";
+    const INPUTS: &'static [PortSpec] = &[
+        PortSpec::optional_input("compressed", FrameKind::CompressedImage, "JPEG or PNG bytes"),
+        PortSpec::optional_input("raw", FrameKind::Image, "raw pixels: rgb8, bgr8, rgba8 or mono8"),
+    ];
+    const OUTPUTS: &'static [PortSpec] =
+        &[PortSpec::output("image", FrameKind::Image, "RGB8 pixels, cropped and resized")];
+
+    fn check(config: &Self::Config, _ctx: &NodeContext) -> Vec<ParamProblem> {
+        let mut problems = Vec::new();
+        if config.crop.is_some() && config.crop_square {
+            problems.push(ParamProblem::new("crop_square", "give either crop or crop_square, not both"));
+        }
+        for (name, size) in [("crop", config.crop), ("resize", config.resize)] {
+            if let Some([w, h]) = size
+                && (w == 0 || h == 0)
+            {
+                problems.push(ParamProblem::new(name, format!("sizes must be at least 1, found [{w}, {h}]")));
+            }
+        }
+        problems
+    }
+
+    fn build(config: Self::Config, _ctx: &NodeContext) -> Result<Built, BoxError> {
+        Ok(Built::Operator(Box::new(DecodeOperator { config })))
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum DecodeError {
+    #[error("{} frame {} (topic {}, stamp {} ns) does not decode as {format:?}: {source}", origin.log, origin.sequence, origin.topic, origin.stamp_nanos)]
+    Undecodable { origin: FrameOrigin, format: ImageFormat, source: image::ImageError },
+    #[error("{} frame {} (topic {}): {width}x{height} {format:?} needs {expected} bytes, found {found}", origin.log, origin.sequence, origin.topic)]
+    WrongSize { origin: FrameOrigin, width: u32, height: u32, format: PixelFormat, expected: usize, found: usize },
+    #[error("{} frame {} (topic {}): crop [{crop_w}, {crop_h}] is larger than the {width}x{height} image", origin.log, origin.sequence, origin.topic)]
+    CropTooLarge { origin: FrameOrigin, crop_w: u32, crop_h: u32, width: u32, height: u32 },
+}
+
+struct DecodeOperator {
+    config: DecodeConfig,
+}
+
+/// Converts a raw image to RGB8; RGB8 input is returned without copying.
+pub fn to_rgb8(image: &Image) -> Result<Bytes, DecodeError> {
+    let expected = image.width as usize * image.height as usize * image.format.bytes_per_pixel();
+    if image.pixels.len() != expected {
+        return Err(DecodeError::WrongSize {
+            origin: image.origin.clone(),
+            width: image.width,
+            height: image.height,
+            format: image.format,
+            expected,
+            found: image.pixels.len(),
+        });
+    }
+    Ok(match image.format {
+        PixelFormat::Rgb8 => image.pixels.clone(),
+        PixelFormat::Bgr8 => {
+            Bytes::from(image.pixels.chunks_exact(3).flat_map(|p| [p[2], p[1], p[0]]).collect::<Vec<u8>>())
+        }
+        PixelFormat::Rgba8 => {
+            Bytes::from(image.pixels.chunks_exact(4).flat_map(|p| [p[0], p[1], p[2]]).collect::<Vec<u8>>())
+        }
+        PixelFormat::Mono8 => Bytes::from(image.pixels.iter().flat_map(|&v| [v, v, v]).collect::<Vec<u8>>()),
+    })
+}
+
+impl DecodeOperator {
+    /// Crops and resizes; returns the input untouched (no copy) when neither is asked for.
+    fn reshape(&self, origin: &FrameOrigin, width: u32, height: u32, rgb: Bytes) -> Result<(u32, u32, Bytes), DecodeError> {
+        let crop = match (self.config.crop, self.config.crop_square) {
+            (Some([w, h]), _) => Some((w, h)),
+            (None, true) => Some((width.min(height), width.min(height))),
+            (None, false) => None,
+        };
+        let resize = self.config.resize.map(|[w, h]| (w, h));
+        if crop.is_none_or(|c| c == (width, height)) && resize.is_none_or(|r| r == (width, height)) {
+            return Ok((width, height, rgb));
+        }
+        // Invariant: `rgb` has exactly width*height*3 bytes (checked or produced above).
+        let mut buffer: RgbImage = ImageBuffer::<Rgb<u8>, Vec<u8>>::from_raw(width, height, rgb.to_vec())
+            .expect("RGB8 buffer of the declared size");
+        if let Some((cw, ch)) = crop {
+            if cw > width || ch > height {
+                return Err(DecodeError::CropTooLarge { origin: origin.clone(), crop_w: cw, crop_h: ch, width, height });
+            }
+            buffer = image::imageops::crop_imm(&buffer, (width - cw) / 2, (height - ch) / 2, cw, ch).to_image();
+        }
+        if let Some((rw, rh)) = resize
+            && (rw, rh) != buffer.dimensions()
+        {
+            buffer = image::imageops::resize(&buffer, rw, rh, FilterType::Triangle);
+        }
+        let (w, h) = buffer.dimensions();
+        Ok((w, h, Bytes::from(buffer.into_raw())))
+    }
+
+    fn decode(&self, frame: &Frame) -> Result<Image, DecodeError> {
+        let (origin, frame_id, width, height, rgb) = match frame {
+            Frame::CompressedImage(c) => {
+                let format = match c.format {
+                    ImageFormat::Jpeg => image::ImageFormat::Jpeg,
+                    ImageFormat::Png => image::ImageFormat::Png,
+                };
+                let decoded = image::load_from_memory_with_format(&c.data, format)
+                    .map_err(|source| DecodeError::Undecodable { origin: c.origin.clone(), format: c.format, source })?
+                    .into_rgb8();
+                let (w, h) = decoded.dimensions();
+                (&c.origin, c.frame_id.clone(), w, h, Bytes::from(decoded.into_raw()))
+            }
+            Frame::Image(i) => (&i.origin, i.frame_id.clone(), i.width, i.height, to_rgb8(i)?),
+            // Invariant: the validator only wires compressed-image and image edges here.
+            other => unreachable!("decode got a {} frame", other.kind()),
+        };
+        let (width, height, pixels) = self.reshape(origin, width, height, rgb)?;
+        Ok(Image { origin: origin.clone(), frame_id, width, height, format: PixelFormat::Rgb8, pixels })
+    }
+}
+
+impl Operator for DecodeOperator {
+    fn process(&mut self, _port: usize, frame: Frame, out: &mut Emitter) -> Result<(), BoxError> {
+        match self.decode(&frame) {
+            Ok(image) => Ok(out.emit(0, Frame::Image(Arc::new(image)))?),
+            Err(e) if self.config.on_error == OnError::Skip => {
+                out.skip("undecodable", || e.to_string());
+                Ok(())
+            }
+            Err(e) => Err(e.into()),
+        }
+    }
+}

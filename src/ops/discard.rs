@@ -1,0 +1,54 @@
+//! `discard`: a sink that takes any frame and drops it, optionally holding each one for a
+//! while to play a slow consumer (for measuring throughput and checking backpressure).
+
+use std::time::Duration;
+
+use schemars::JsonSchema;
+use serde::Deserialize;
+
+use crate::frame::Frame;
+use crate::operator::{BoxError, Built, NodeContext, Operator, OperatorKind, ParamProblem, PortSpec};
+use crate::transport::Emitter;
+
+pub struct Discard;
+
+/// Parameters of `discard`.
+#[derive(Debug, Clone, Default, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields, default)]
+pub struct DiscardConfig {
+    /// Seconds to hold each frame before taking the next (a slow consumer).
+    pub delay_secs: f64,
+}
+
+impl OperatorKind for Discard {
+    type Config = DiscardConfig;
+    const NAME: &'static str = "discard";
+    const SUMMARY: &'static str = "Takes any frame and drops it, optionally slowly.";
+    const INPUTS: &'static [PortSpec] = &[PortSpec::any_input("frames", "frames of any kind")];
+    const OUTPUTS: &'static [PortSpec] = &[];
+
+    fn check(config: &Self::Config, _ctx: &NodeContext) -> Vec<ParamProblem> {
+        if config.delay_secs.is_finite() && config.delay_secs >= 0.0 {
+            Vec::new()
+        } else {
+            vec![ParamProblem::new("delay_secs", "must be a finite number >= 0")]
+        }
+    }
+
+    fn build(config: Self::Config, _ctx: &NodeContext) -> Result<Built, BoxError> {
+        Ok(Built::Operator(Box::new(DiscardSink { delay: Duration::from_secs_f64(config.delay_secs) })))
+    }
+}
+
+struct DiscardSink {
+    delay: Duration,
+}
+
+impl Operator for DiscardSink {
+    fn process(&mut self, _port: usize, _frame: Frame, _out: &mut Emitter) -> Result<(), BoxError> {
+        if !self.delay.is_zero() {
+            std::thread::sleep(self.delay);
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,92 @@
+//! `frame-log`: a sink that writes one JSON line per frame (kind, origin, size, and the
+//! facts of its kind), so a run can be checked item by item.
+
+use std::path::PathBuf;
+
+use schemars::JsonSchema;
+use serde::Deserialize;
+use serde_json::json;
+
+use super::output_file::OutputFile;
+use crate::frame::Frame;
+use crate::operator::{BoxError, Built, NodeContext, Operator, OperatorKind, Outcome, PortSpec, Written};
+use crate::transport::Emitter;
+
+pub struct FrameLog;
+
+/// Parameters of `frame-log`.
+#[derive(Debug, Clone, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct FrameLogConfig {
+    /// The JSON-lines file to write (relative to the graph file's folder).
+    pub path: PathBuf,
+}
+
+impl OperatorKind for FrameLog {
+    type Config = FrameLogConfig;
+    const NAME: &'static str = "frame-log";
+    const SUMMARY: &'static str = "Writes one JSON line per frame: kind, origin, size and key facts.";
+    const INPUTS: &'static [PortSpec] = &[PortSpec::any_input("frames", "frames of any kind")];
+    const OUTPUTS: &'static [PortSpec] = &[];
+
+    fn build(config: Self::Config, ctx: &NodeContext) -> Result<Built, BoxError> {
+        Ok(Built::Operator(Box::new(FrameLogSink { path: ctx.resolve(&config.path), file: None })))
+    }
+}
+
+struct FrameLogSink {
+    path: PathBuf,
+    file: Option<OutputFile>,
+}
+
+/// The JSON line describing one frame.
+pub fn describe(frame: &Frame) -> serde_json::Value {
+    let origin = frame.origin();
+    let mut line = json!({
+        "kind": frame.kind().name(),
+        "log": &*origin.log,
+        "topic": &*origin.topic,
+        "sequence": origin.sequence,
+        "stamp_nanos": origin.stamp_nanos,
+        "bytes": frame.payload_bytes().map_or(0, |b| b.len()),
+    });
+    let image = match frame {
+        Frame::Image(i) => Some(i.as_ref()),
+        Frame::PosedImage(p) => Some(p.image.as_ref()),
+        Frame::SynthesizedView(s) => Some(s.image.as_ref()),
+        Frame::LabeledSample(s) => Some(s.image.as_ref()),
+        _ => None,
+    };
+    if let Some(image) = image {
+        line["width"] = json!(image.width);
+        line["height"] = json!(image.height);
+        line["format"] = json!(image.format);
+    }
+    if let Frame::CompressedImage(c) = frame {
+        line["format"] = json!(c.format);
+    }
+    line
+}
+
+impl Operator for FrameLogSink {
+    fn start(&mut self) -> Result<(), BoxError> {
+        self.file = Some(OutputFile::create(&self.path)?);
+        Ok(())
+    }
+
+    fn process(&mut self, _port: usize, frame: Frame, _out: &mut Emitter) -> Result<(), BoxError> {
+        let mut line = describe(&frame).to_string();
+        line.push('\n');
+        match self.file.as_mut() {
+            Some(file) => Ok(file.write_item(line.as_bytes())?),
+            None => Err("frame-log used before start".into()),
+        }
+    }
+
+    fn finish(&mut self, outcome: Outcome) -> Result<Vec<Written>, BoxError> {
+        match self.file.as_mut() {
+            Some(file) => Ok(file.finish(outcome)?),
+            None => Ok(Vec::new()),
+        }
+    }
+}

@@ -1,0 +1,144 @@
+//! `image-files`: a source that reads a folder of JPEG or PNG files in file-name order as
+//! compressed images (the reference layout keeps frames as `images/%05d.jpg`).
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use bytes::Bytes;
+use schemars::JsonSchema;
+use serde::Deserialize;
+
+use crate::frame::{CompressedImage, Frame, FrameKind, FrameOrigin, ImageFormat};
+use crate::operator::{
+    BoxError, Built, NodeContext, OperatorKind, ParamProblem, PortSpec, Produced, Source,
+};
+use crate::transport::Emitter;
+
+pub struct ImageFiles;
+
+/// Parameters of `image-files`.
+#[derive(Debug, Clone, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct ImageFilesConfig {
+    /// The folder of `.jpg`, `.jpeg` or `.png` files (relative to the graph file's folder).
+    pub dir: PathBuf,
+    /// Frame rate the files were captured at; frame i gets the stamp i / rate_hz seconds.
+    #[serde(default = "default_rate")]
+    pub rate_hz: f64,
+}
+
+fn default_rate() -> f64 {
+    30.0
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum ImageFilesError {
+    #[error("cannot list {}: {source}", dir.display())]
+    List { dir: PathBuf, source: std::io::Error },
+    #[error("cannot read {}: {source}", path.display())]
+    Read { path: PathBuf, source: std::io::Error },
+}
+
+fn image_format(path: &Path) -> Option<ImageFormat> {
+    let ext = path.extension()?.to_str()?.to_ascii_lowercase();
+    match ext.as_str() {
+        "jpg" | "jpeg" => Some(ImageFormat::Jpeg),
+        "png" => Some(ImageFormat::Png),
+        _ => None,
+    }
+}
+
+/// The image files of a folder, sorted by name.
+pub fn list_images(dir: &Path) -> Result<Vec<(PathBuf, ImageFormat)>, ImageFilesError> {
+    let entries = std::fs::read_dir(dir)
+        .map_err(|source| ImageFilesError::List { dir: dir.to_path_buf(), source })?;
+    let mut files = Vec::new();
+    for entry in entries {
+        let entry = entry.map_err(|source| ImageFilesError::List { dir: dir.to_path_buf(), source })?;
+        let path = entry.path();
+        if let Some(format) = image_format(&path) {
+            files.push((path, format));
+        }
+    }
+    files.sort_by(|a, b| a.0.cmp(&b.0));
+    Ok(files)
+}
+
+impl OperatorKind for ImageFiles {
+    type Config = ImageFilesConfig;
+    const NAME: &'static str = "image-files";
+    const SUMMARY: &'static str = "Reads a folder of JPEG/PNG files in name order as compressed images.";
+    const INPUTS: &'static [PortSpec] = &[];
+    const OUTPUTS: &'static [PortSpec] =
+        &[PortSpec::output("images", FrameKind::CompressedImage, "one per file, in name order")];
+
+    fn check(config: &Self::Config, ctx: &NodeContext) -> Vec<ParamProblem> {
+        let mut problems = Vec::new();
+        if !(config.rate_hz.is_finite() && config.rate_hz > 0.0) {
+            problems.push(ParamProblem::new("rate_hz", "must be a finite number > 0"));
+        }
+        let dir = ctx.resolve(&config.dir);
+        match list_images(&dir) {
+            Ok(files) if files.is_empty() => problems.push(ParamProblem::new(
+                "dir",
+                format!("{} holds no .jpg, .jpeg or .png files", dir.display()),
+            )),
+            Ok(_) => {}
+            Err(e) => problems.push(ParamProblem::new("dir", e.to_string())),
+        }
+        problems
+    }
+
+    fn build(config: Self::Config, ctx: &NodeContext) -> Result<Built, BoxError> {
+        let dir = ctx.resolve(&config.dir);
+        Ok(Built::Source(Box::new(ImageFilesSource {
+            log: Arc::from(dir.display().to_string()),
+            dir,
+            period_nanos: (1e9 / config.rate_hz) as u64,
+            files: Vec::new(),
+            next: 0,
+        })))
+    }
+}
+
+struct ImageFilesSource {
+    dir: PathBuf,
+    log: Arc<str>,
+    period_nanos: u64,
+    files: Vec<(PathBuf, ImageFormat)>,
+    next: usize,
+}
+
+impl Source for ImageFilesSource {
+    fn start(&mut self) -> Result<(), BoxError> {
+        self.files = list_images(&self.dir)?;
+        Ok(())
+    }
+
+    fn produce(&mut self, out: &mut Emitter) -> Result<Produced, BoxError> {
+        let Some((path, format)) = self.files.get(self.next) else { return Ok(Produced::Done) };
+        let data = std::fs::read(path)
+            .map_err(|source| ImageFilesError::Read { path: path.clone(), source })?;
+        let topic: Arc<str> = Arc::from(
+            path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default(),
+        );
+        let frame = CompressedImage {
+            origin: FrameOrigin {
+                log: self.log.clone(),
+                topic,
+                sequence: self.next as u64,
+                stamp_nanos: self.next as u64 * self.period_nanos,
+            },
+            frame_id: Arc::from("camera"),
+            format: *format,
+            data: Bytes::from(data),
+        };
+        out.emit(0, Frame::CompressedImage(Arc::new(frame)))?;
+        self.next += 1;
+        Ok(Produced::More)
+    }
+
+    fn expected_items(&self) -> Option<u64> {
+        Some(self.files.len() as u64)
+    }
+}

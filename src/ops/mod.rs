@@ -1,0 +1,10 @@
+//! The operators, one module each. Each declares its ports and parameters (an
+//! [`OperatorKind`](crate::operator::OperatorKind)) and implements its runtime trait.
+
+pub mod decode;
+pub mod discard;
+pub mod frame_log;
+pub mod image_files;
+pub mod test_pattern;
+
+pub(crate) mod output_file;

@@ -1,0 +1,125 @@
+//! `test-pattern`: a source of synthetic RGB frames (a moving gradient), at a set rate or as
+//! fast as consumers take them; for trying graphs and measuring the engine without a log.
+
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use bytes::Bytes;
+use schemars::JsonSchema;
+use serde::Deserialize;
+
+use crate::frame::{Frame, FrameKind, FrameOrigin, Image, PixelFormat};
+use crate::operator::{
+    BoxError, Built, NodeContext, OperatorKind, ParamProblem, PortSpec, Produced, Source,
+};
+use crate::transport::Emitter;
+
+pub struct TestPattern;
+
+/// Parameters of `test-pattern`.
+#[derive(Debug, Clone, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields, default)]
+pub struct TestPatternConfig {
+    /// Number of frames to emit.
+    pub count: u64,
+    pub width: u32,
+    pub height: u32,
+    /// Frames per second; 0 emits as fast as the consumers take them.
+    pub rate_hz: f64,
+}
+
+impl Default for TestPatternConfig {
+    fn default() -> Self {
+        TestPatternConfig { count: 100, width: 320, height: 240, rate_hz: 0.0 }
+    }
+}
+
+impl OperatorKind for TestPattern {
+    type Config = TestPatternConfig;
+    const NAME: &'static str = "test-pattern";
+    const SUMMARY: &'static str = "Emits synthetic RGB frames (a moving gradient) at a set rate.";
+    const INPUTS: &'static [PortSpec] = &[];
+    const OUTPUTS: &'static [PortSpec] =
+        &[PortSpec::output("image", FrameKind::Image, "RGB8 frames, sequence from 0")];
+
+    fn check(config: &Self::Config, _ctx: &NodeContext) -> Vec<ParamProblem> {
+        let mut problems = Vec::new();
+        if config.width == 0 || config.height == 0 {
+            problems.push(ParamProblem::new("width", "width and height must be at least 1"));
+        }
+        if !(config.rate_hz.is_finite() && config.rate_hz >= 0.0) {
+            problems.push(ParamProblem::new("rate_hz", "must be a finite number >= 0"));
+        }
+        problems
+    }
+
+    fn build(config: Self::Config, ctx: &NodeContext) -> Result<Built, BoxError> {
+        Ok(Built::Source(Box::new(TestPatternSource {
+            config,
+            log: Arc::from(format!("test-pattern:{}", ctx.node)),
+            topic: Arc::from("image"),
+            next: 0,
+            started: None,
+        })))
+    }
+}
+
+struct TestPatternSource {
+    config: TestPatternConfig,
+    log: Arc<str>,
+    topic: Arc<str>,
+    next: u64,
+    started: Option<Instant>,
+}
+
+/// The pixels of frame `index`: deterministic, different every frame.
+pub fn pattern(width: u32, height: u32, index: u64) -> Vec<u8> {
+    let mut pixels = Vec::with_capacity(width as usize * height as usize * 3);
+    let shift = (index % 256) as u32;
+    for y in 0..height {
+        for x in 0..width {
+            pixels.push(((x + shift) % 256) as u8);
+            pixels.push(((y + shift) % 256) as u8);
+            pixels.push(((x ^ y) % 256) as u8);
+        }
+    }
+    pixels
+}
+
+impl Source for TestPatternSource {
+    fn produce(&mut self, out: &mut Emitter) -> Result<Produced, BoxError> {
+        if self.next >= self.config.count {
+            return Ok(Produced::Done);
+        }
+        let period_nanos =
+            if self.config.rate_hz > 0.0 { (1e9 / self.config.rate_hz) as u64 } else { 0 };
+        if period_nanos > 0 {
+            let started = *self.started.get_or_insert_with(Instant::now);
+            let due = started + Duration::from_nanos(period_nanos * self.next);
+            if let Some(wait) = due.checked_duration_since(Instant::now()) {
+                std::thread::sleep(wait);
+            }
+        }
+        let (w, h) = (self.config.width, self.config.height);
+        let image = Image {
+            origin: FrameOrigin {
+                log: self.log.clone(),
+                topic: self.topic.clone(),
+                sequence: self.next,
+                stamp_nanos: self.next * period_nanos.max(1),
+            },
+            frame_id: Arc::from("camera"),
+            width: w,
+            height: h,
+            format: PixelFormat::Rgb8,
+            pixels: Bytes::from(pattern(w, h, self.next)),
+        };
+        out.emit(0, Frame::Image(Arc::new(image)))?;
+        self.next += 1;
+        Ok(Produced::More)
+    }
+
+    fn expected_items(&self) -> Option<u64> {
+        Some(self.config.count)
+    }
+}

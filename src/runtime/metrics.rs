@@ -1,0 +1,96 @@
+//! What a run reports at its end: per node items in and out, busy time, skips, and per input
+//! edge deliveries and drops; written as JSON by `--metrics`.
+
+use std::collections::BTreeMap;
+
+use serde::Serialize;
+
+use crate::graph::Mode;
+use crate::operator::{Outcome, Written};
+use crate::transport::{EdgePolicy, Skipped};
+
+#[derive(Debug, Clone, Serialize)]
+pub struct RunReport {
+    pub graph: String,
+    pub mode: Mode,
+    pub outcome: Outcome,
+    pub elapsed_secs: f64,
+    pub nodes: Vec<NodeMetrics>,
+    pub written: Vec<Written>,
+    /// The first node that failed, and why.
+    pub failure: Option<NodeFailure>,
+    /// Later failures, usually consequences of the first.
+    pub other_failures: Vec<NodeFailure>,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct NodeFailure {
+    pub node: String,
+    pub op: String,
+    pub message: String,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct NodeMetrics {
+    pub node: String,
+    pub op: String,
+    pub items_in: u64,
+    pub items_out: u64,
+    /// Time inside the operator's own code, excluding waits on full output edges.
+    pub busy_secs: f64,
+    /// Time waiting for consumers to take output (backpressure).
+    pub blocked_secs: f64,
+    pub skipped: BTreeMap<String, Skipped>,
+    pub inputs: Vec<EdgeMetrics>,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct EdgeMetrics {
+    pub port: String,
+    pub from: String,
+    pub policy: EdgePolicy,
+    pub capacity: usize,
+    pub delivered: u64,
+    pub dropped: u64,
+}
+
+impl RunReport {
+    pub fn skipped_total(&self) -> u64 {
+        self.nodes.iter().flat_map(|n| n.skipped.values()).map(|s| s.count).sum()
+    }
+
+    pub fn dropped_total(&self) -> u64 {
+        self.nodes.iter().flat_map(|n| &n.inputs).map(|e| e.dropped).sum()
+    }
+
+    /// Whether data was lost: any skip, or any drop in an offline graph (online graphs drop
+    /// stale frames by design; their drops are reported, not treated as loss).
+    pub fn lost_data(&self) -> bool {
+        self.skipped_total() > 0 || (self.mode == Mode::Offline && self.dropped_total() > 0)
+    }
+
+    /// A table of the nodes for the terminal.
+    pub fn render_table(&self) -> String {
+        let mut out = format!(
+            "{:<16} {:<14} {:>9} {:>9} {:>9} {:>9} {:>8} {:>8}\n",
+            "node", "op", "in", "out", "busy s", "blocked s", "dropped", "skipped"
+        );
+        for n in &self.nodes {
+            let dropped: u64 = n.inputs.iter().map(|e| e.dropped).sum();
+            let skipped: u64 = n.skipped.values().map(|s| s.count).sum();
+            out.push_str(&format!(
+                "{:<16} {:<14} {:>9} {:>9} {:>9.3} {:>9.3} {:>8} {:>8}\n",
+                n.node, n.op, n.items_in, n.items_out, n.busy_secs, n.blocked_secs, dropped, skipped
+            ));
+        }
+        for n in &self.nodes {
+            for (reason, s) in &n.skipped {
+                out.push_str(&format!(
+                    "skipped by {}: {} x {reason} (first: {})\n",
+                    n.node, s.count, s.first
+                ));
+            }
+        }
+        out
+    }
+}

@@ -1,0 +1,210 @@
+//! Moving frames between nodes: bounded in-process edges with a blocking (offline) or
+//! drop-oldest (online) policy, and the [`Emitter`] through which an operator sends.
+//!
+//! Frames are `Arc`s, so an edge moves a pointer; fan-out clones the pointer per consumer.
+
+use std::collections::BTreeMap;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::Mutex;
+use std::time::{Duration, Instant};
+
+use crossbeam_channel::{Receiver, SendTimeoutError, Sender, TrySendError};
+use serde::{Deserialize, Serialize};
+
+use crate::frame::Frame;
+
+/// What an edge does when its consumer is slower than its producer.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum EdgePolicy {
+    /// Offline: the producer waits (backpressure); nothing is ever dropped.
+    Block,
+    /// Online: the oldest queued frame is dropped and counted; capacity 1 keeps the latest.
+    DropOldest,
+}
+
+impl EdgePolicy {
+    pub fn name(self) -> &'static str {
+        match self {
+            EdgePolicy::Block => "block",
+            EdgePolicy::DropOldest => "drop-oldest",
+        }
+    }
+}
+
+/// Counters of one edge, shared by its two ends and read by metrics and progress.
+#[derive(Debug, Default)]
+pub struct EdgeCounters {
+    pub delivered: AtomicU64,
+    pub dropped: AtomicU64,
+}
+
+/// Why a send did not complete.
+#[derive(Debug, thiserror::Error)]
+pub enum SendError {
+    #[error("the run is stopping")]
+    Stopping,
+    #[error("node `{consumer}` stopped taking input")]
+    ConsumerGone { consumer: String },
+}
+
+/// The producing end of one edge.
+pub struct EdgeSender {
+    tx: Sender<Frame>,
+    /// For drop-oldest: a handle on the queue to take the oldest frame out of.
+    drain: Option<Receiver<Frame>>,
+    consumer: String,
+    counters: Arc<EdgeCounters>,
+}
+
+/// The consuming end of one edge.
+pub struct EdgeReceiver {
+    pub rx: Receiver<Frame>,
+    pub counters: Arc<EdgeCounters>,
+}
+
+/// Creates an edge into node `consumer`.
+pub fn edge(policy: EdgePolicy, capacity: usize, consumer: &str) -> (EdgeSender, EdgeReceiver) {
+    let (tx, rx) = crossbeam_channel::bounded(capacity.max(1));
+    let counters = Arc::new(EdgeCounters::default());
+    let drain = (policy == EdgePolicy::DropOldest).then(|| rx.clone());
+    (
+        EdgeSender { tx, drain, consumer: consumer.to_owned(), counters: counters.clone() },
+        EdgeReceiver { rx, counters },
+    )
+}
+
+/// How often a blocked send looks at the stop flag.
+const STOP_POLL: Duration = Duration::from_millis(20);
+
+impl EdgeSender {
+    fn send(&self, mut frame: Frame, failed: &AtomicBool) -> Result<(), SendError> {
+        match &self.drain {
+            None => loop {
+                match self.tx.send_timeout(frame, STOP_POLL) {
+                    Ok(()) => break,
+                    Err(SendTimeoutError::Timeout(back)) => {
+                        if failed.load(Ordering::Relaxed) {
+                            return Err(SendError::Stopping);
+                        }
+                        frame = back;
+                    }
+                    Err(SendTimeoutError::Disconnected(_)) => return self.gone(failed),
+                }
+            },
+            Some(drain) => loop {
+                match self.tx.try_send(frame) {
+                    Ok(()) => break,
+                    Err(TrySendError::Full(back)) => {
+                        // The consumer may take the oldest first; then the retry succeeds.
+                        if drain.try_recv().is_ok() {
+                            self.counters.dropped.fetch_add(1, Ordering::Relaxed);
+                        }
+                        frame = back;
+                    }
+                    Err(TrySendError::Disconnected(_)) => return self.gone(failed),
+                }
+            },
+        }
+        self.counters.delivered.fetch_add(1, Ordering::Relaxed);
+        Ok(())
+    }
+
+    fn gone(&self, failed: &AtomicBool) -> Result<(), SendError> {
+        if failed.load(Ordering::Relaxed) {
+            Err(SendError::Stopping)
+        } else {
+            Err(SendError::ConsumerGone { consumer: self.consumer.clone() })
+        }
+    }
+}
+
+/// Per-node counters the emitter keeps, read by metrics and progress while the run goes on.
+#[derive(Debug, Default)]
+pub struct NodeCounters {
+    pub items_in: AtomicU64,
+    pub items_out: AtomicU64,
+    /// Items the operator skipped, by reason, with the first example of each.
+    pub skipped: Mutex<BTreeMap<String, Skipped>>,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct Skipped {
+    pub count: u64,
+    pub first: String,
+}
+
+/// The output side of a node: sends to every consumer of a port and counts what it does.
+pub struct Emitter {
+    ports: Vec<Vec<EdgeSender>>,
+    failed: Arc<AtomicBool>,
+    counters: Arc<NodeCounters>,
+    blocked: Duration,
+}
+
+impl Emitter {
+    /// `ports[i]` holds the edges leaving output port `i` (empty when nothing consumes it).
+    pub fn new(
+        ports: Vec<Vec<EdgeSender>>,
+        failed: Arc<AtomicBool>,
+        counters: Arc<NodeCounters>,
+    ) -> Self {
+        Emitter { ports, failed, counters, blocked: Duration::ZERO }
+    }
+
+    /// An emitter with no consumers, for unit tests of operators that only count.
+    pub fn detached(outputs: usize) -> Self {
+        Emitter::new(
+            (0..outputs).map(|_| Vec::new()).collect(),
+            Arc::new(AtomicBool::new(false)),
+            Arc::new(NodeCounters::default()),
+        )
+    }
+
+    /// Sends `frame` on output port `port` to every consumer (a pointer copy each).
+    pub fn emit(&mut self, port: usize, frame: Frame) -> Result<(), SendError> {
+        let started = Instant::now();
+        let result = self.emit_inner(port, frame);
+        self.blocked += started.elapsed();
+        result?;
+        self.counters.items_out.fetch_add(1, Ordering::Relaxed);
+        Ok(())
+    }
+
+    fn emit_inner(&self, port: usize, frame: Frame) -> Result<(), SendError> {
+        let Some(edges) = self.ports.get(port) else {
+            // Invariant: operators emit only on ports they declare; a wrong index is a bug.
+            panic!("emit on undeclared output port {port}");
+        };
+        if let Some((last, rest)) = edges.split_last() {
+            for edge in rest {
+                edge.send(frame.clone(), &self.failed)?;
+            }
+            last.send(frame, &self.failed)?;
+        }
+        Ok(())
+    }
+
+    /// Whether anything consumes output port `port` (an operator may skip work if not).
+    pub fn is_connected(&self, port: usize) -> bool {
+        self.ports.get(port).is_some_and(|edges| !edges.is_empty())
+    }
+
+    /// Counts an item the operator could not use. `reason` groups the count in the report;
+    /// `detail` (the first one is kept) says which item and why.
+    pub fn skip(&mut self, reason: &str, detail: impl FnOnce() -> String) {
+        let mut skipped = self.counters.skipped.lock().unwrap_or_else(|e| e.into_inner());
+        match skipped.get_mut(reason) {
+            Some(entry) => entry.count += 1,
+            None => {
+                skipped.insert(reason.to_owned(), Skipped { count: 1, first: detail() });
+            }
+        }
+    }
+
+    /// Time spent waiting on full edges since the last call (backpressure, not work).
+    pub fn take_blocked(&mut self) -> Duration {
+        std::mem::take(&mut self.blocked)
+    }
+}

@@ -101,7 +101,9 @@ fn dispatch(cli: &Cli) -> anyhow::Result<u8> {
     match &cli.command {
         Command::Check { files, set } => {
             let overrides = parse_overrides(set)?;
-            let Some(overrides) = overrides else { return Ok(exit::INVALID) };
+            let Some(overrides) = overrides else {
+                return Ok(exit::INVALID);
+            };
             let mut code = exit::OK;
             for file in files {
                 match graph::load(file, &overrides) {
@@ -125,7 +127,9 @@ fn dispatch(cli: &Cli) -> anyhow::Result<u8> {
             Ok(code)
         }
         Command::Run { file, set, metrics } => {
-            let Some(overrides) = parse_overrides(set)? else { return Ok(exit::INVALID) };
+            let Some(overrides) = parse_overrides(set)? else {
+                return Ok(exit::INVALID);
+            };
             let graph = match graph::load(file, &overrides) {
                 Ok(g) => g,
                 Err(report) => {
@@ -137,7 +141,9 @@ fn dispatch(cli: &Cli) -> anyhow::Result<u8> {
         }
         Command::Ops { name, json } => ops_list::print(name.as_deref(), *json),
         Command::Graph { file, set, .. } => {
-            let Some(overrides) = parse_overrides(set)? else { return Ok(exit::INVALID) };
+            let Some(overrides) = parse_overrides(set)? else {
+                return Ok(exit::INVALID);
+            };
             match graph::load(file, &overrides) {
                 Ok(g) => {
                     print!("{}", graph::dot::to_dot(&g));
@@ -187,20 +193,28 @@ fn run(graph: &graph::Graph, metrics: Option<&std::path::Path>, quiet: bool) -> 
                 eprintln!("\ninterrupted again: exiting without cleaning up");
                 std::process::exit(i32::from(exit::INTERRUPTED));
             }
-            eprintln!("\ninterrupted: stopping sources, flushing what is in flight (Ctrl-C again to quit now)");
+            eprintln!(
+                "\ninterrupted: stopping sources, flushing what is in flight (Ctrl-C again to quit now)"
+            );
         });
         if let Err(e) = result {
             eprintln!("warning: cannot install the Ctrl-C handler: {e}");
         }
     }
     let progress = progress::Display::new(quiet);
-    let options = RunOptions { interrupt, on_progress: progress.callback(), ..RunOptions::default() };
-    let report = runtime::run(graph, options).with_context(|| format!("running {}", graph.path.display()))?;
+    let options = RunOptions {
+        interrupt,
+        on_progress: progress.callback(),
+        ..RunOptions::default()
+    };
+    let report = runtime::run(graph, options)
+        .with_context(|| format!("running {}", graph.path.display()))?;
     progress.finish();
 
     if let Some(path) = metrics {
         let json = serde_json::to_string_pretty(&report).context("serializing metrics")?;
-        std::fs::write(path, json).with_context(|| format!("writing metrics to {}", path.display()))?;
+        std::fs::write(path, json)
+            .with_context(|| format!("writing metrics to {}", path.display()))?;
     }
     if !quiet {
         eprint!("{}", report.render_table());
@@ -208,20 +222,34 @@ fn run(graph: &graph::Graph, metrics: Option<&std::path::Path>, quiet: bool) -> 
     for w in &report.written {
         let state = if w.complete { "" } else { " (partial)" };
         if !quiet || !w.complete {
-            eprintln!("wrote {}: {} items, {} bytes{state}", w.path.display(), w.items, w.bytes);
+            eprintln!(
+                "wrote {}: {} items, {} bytes{state}",
+                w.path.display(),
+                w.items,
+                w.bytes
+            );
         }
     }
     if let Some(failure) = &report.failure {
-        eprintln!("error: node `{}` ({}) failed: {}", failure.node, failure.op, failure.message);
+        eprintln!(
+            "error: node `{}` ({}) failed: {}",
+            failure.node, failure.op, failure.message
+        );
         for other in &report.other_failures {
-            eprintln!("  then node `{}` ({}): {}", other.node, other.op, other.message);
+            eprintln!(
+                "  then node `{}` ({}): {}",
+                other.node, other.op, other.message
+            );
         }
         eprintln!("no output of this run was kept");
         return Ok(exit::ERROR);
     }
     Ok(match report.outcome {
         Outcome::Interrupted => {
-            eprintln!("interrupted after {:.1} s: outputs kept under *.partial names", report.elapsed_secs);
+            eprintln!(
+                "interrupted after {:.1} s: outputs kept under *.partial names",
+                report.elapsed_secs
+            );
             exit::INTERRUPTED
         }
         Outcome::Failed => exit::ERROR,
@@ -237,7 +265,11 @@ fn run(graph: &graph::Graph, metrics: Option<&std::path::Path>, quiet: bool) -> 
         Outcome::Complete => {
             if !quiet {
                 let dropped = report.dropped_total();
-                let note = if dropped > 0 { format!(" ({dropped} stale frames dropped, online mode)") } else { String::new() };
+                let note = if dropped > 0 {
+                    format!(" ({dropped} stale frames dropped, online mode)")
+                } else {
+                    String::new()
+                };
                 eprintln!("finished in {:.2} s{note}", report.elapsed_secs);
             }
             exit::OK

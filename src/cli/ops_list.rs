@@ -56,7 +56,11 @@ pub fn print(name: Option<&str>, json: bool) -> anyhow::Result<u8> {
             }
             println!("  {title}:");
             for p in ports {
-                let optional = if title == "inputs" && !p.required { ", optional" } else { "" };
+                let optional = if title == "inputs" && !p.required {
+                    ", optional"
+                } else {
+                    ""
+                };
                 println!("    {:<14} {}{optional}  {}", p.name, p.port_type, p.doc);
             }
         }

@@ -24,8 +24,10 @@ impl Display {
         } else if std::io::stderr().is_terminal() {
             let bar = ProgressBar::with_draw_target(None, ProgressDrawTarget::stderr());
             bar.set_style(
-                ProgressStyle::with_template("{spinner} [{elapsed_precise}] {wide_bar} {pos}/{len} frames {msg}")
-                    .unwrap_or_else(|_| ProgressStyle::default_bar()),
+                ProgressStyle::with_template(
+                    "{spinner} [{elapsed_precise}] {wide_bar} {pos}/{len} frames {msg}",
+                )
+                .unwrap_or_else(|_| ProgressStyle::default_bar()),
             );
             Display::Bar(bar)
         } else {
@@ -74,5 +76,9 @@ impl Display {
 
 fn rate(p: &Progress) -> f64 {
     let secs = p.elapsed.as_secs_f64();
-    if secs > 0.0 { p.produced as f64 / secs } else { 0.0 }
+    if secs > 0.0 {
+        p.produced as f64 / secs
+    } else {
+        0.0
+    }
 }

@@ -86,7 +86,10 @@ impl GraphReport {
                 }
                 None => format!("{} (command line)", self.path),
             };
-            out.push_str(&format!("{location}: error[{}]: {}\n", problem.code, problem.message));
+            out.push_str(&format!(
+                "{location}: error[{}]: {}\n",
+                problem.code, problem.message
+            ));
             if let Some(help) = &problem.help {
                 out.push_str(&format!("  help: {help}\n"));
             }
@@ -96,12 +99,19 @@ impl GraphReport {
 
     /// Source excerpts with carets, as a terminal shows them.
     pub fn render_fancy(&self, color: bool) -> String {
-        let theme = if color { GraphicalTheme::unicode() } else { GraphicalTheme::unicode_nocolor() };
+        let theme = if color {
+            GraphicalTheme::unicode()
+        } else {
+            GraphicalTheme::unicode_nocolor()
+        };
         let handler = GraphicalReportHandler::new_themed(theme).with_width(100);
         let source = NamedSource::new(self.path.clone(), self.text.to_string());
         let mut out = String::new();
         for problem in &self.problems {
-            let diagnostic = Rendered { problem, source: &source };
+            let diagnostic = Rendered {
+                problem,
+                source: &source,
+            };
             // Writing into a String cannot fail.
             let _ = handler.render_report(&mut out, &diagnostic);
         }
@@ -112,7 +122,11 @@ impl GraphReport {
 
     pub fn summary(&self) -> String {
         let n = self.problems.len();
-        format!("{}: {n} problem{} found", self.path, if n == 1 { "" } else { "s" })
+        format!(
+            "{}: {n} problem{} found",
+            self.path,
+            if n == 1 { "" } else { "s" }
+        )
     }
 }
 
@@ -149,16 +163,24 @@ impl Diagnostic for Rendered<'_> {
     }
 
     fn help<'b>(&'b self) -> Option<Box<dyn fmt::Display + 'b>> {
-        self.problem.help.as_ref().map(|h| Box::new(h) as Box<dyn fmt::Display>)
+        self.problem
+            .help
+            .as_ref()
+            .map(|h| Box::new(h) as Box<dyn fmt::Display>)
     }
 
     fn source_code(&self) -> Option<&dyn miette::SourceCode> {
-        self.problem.span.as_ref().map(|_| self.source as &dyn miette::SourceCode)
+        self.problem
+            .span
+            .as_ref()
+            .map(|_| self.source as &dyn miette::SourceCode)
     }
 
     fn labels(&self) -> Option<Box<dyn Iterator<Item = LabeledSpan> + '_>> {
         let span = self.problem.span.clone()?;
         let label = (!self.problem.label.is_empty()).then(|| self.problem.label.clone());
-        Some(Box::new(std::iter::once(LabeledSpan::new_with_span(label, span))))
+        Some(Box::new(std::iter::once(LabeledSpan::new_with_span(
+            label, span,
+        ))))
     }
 }

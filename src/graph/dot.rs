@@ -4,7 +4,10 @@
 use super::Graph;
 
 pub fn to_dot(graph: &Graph) -> String {
-    let mut out = format!("digraph \"{}\" {{\n  rankdir=LR;\n  node [shape=box, fontname=\"monospace\"];\n", escape(&graph.name));
+    let mut out = format!(
+        "digraph \"{}\" {{\n  rankdir=LR;\n  node [shape=box, fontname=\"monospace\"];\n",
+        escape(&graph.name)
+    );
     for &i in &graph.order {
         let node = &graph.nodes[i];
         out.push_str(&format!(

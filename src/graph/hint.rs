@@ -1,13 +1,18 @@
 //! "Did you mean" suggestions for near-miss names in graph files.
 
-/// The candidate closest to `wrong`, if any is close enough to be a plausible typo.
+/// The candidate closest to `wrong`, if any is close enough to be a plausible typo: a few
+/// edits away (transpositions count as one), or sharing most of its characters in order.
 pub fn closest<'a>(wrong: &str, candidates: impl IntoIterator<Item = &'a str>) -> Option<&'a str> {
     candidates
         .into_iter()
-        .map(|c| (strsim::jaro_winkler(wrong, c), c))
-        .filter(|(score, _)| *score > 0.8)
-        .max_by(|a, b| a.0.total_cmp(&b.0))
-        .map(|(_, c)| c)
+        .filter_map(|c| {
+            let edits = strsim::damerau_levenshtein(wrong, c);
+            let similarity = strsim::jaro_winkler(wrong, c);
+            let allowed = (c.chars().count() / 3).max(1);
+            (edits <= allowed || similarity >= 0.88).then_some((edits, similarity, c))
+        })
+        .min_by(|a, b| a.0.cmp(&b.0).then(b.1.total_cmp(&a.1)))
+        .map(|(_, _, c)| c)
 }
 
 #[cfg(test)]
@@ -17,6 +22,8 @@ mod tests {
     #[test]
     fn suggests_near_misses_only() {
         assert_eq!(closest("decod", ["decode", "mcap-source"]), Some("decode"));
+        assert_eq!(closest("scr", ["src", "sink"]), Some("src"));
         assert_eq!(closest("zzz", ["decode", "mcap-source"]), None);
+        assert_eq!(closest("widht", ["width", "height"]), Some("width"));
     }
 }

@@ -87,7 +87,10 @@ impl Graph {
         let to = &self.nodes[edge.to_node];
         format!(
             "{}.{} -> {}.{}",
-            from.name, from.op.outputs[edge.from_port].name, to.name, to.op.inputs[edge.to_port].name
+            from.name,
+            from.op.outputs[edge.from_port].name,
+            to.name,
+            to.op.inputs[edge.to_port].name
         )
     }
 }
@@ -126,7 +129,12 @@ impl Override {
             .ok()
             .and_then(|mut t| t.remove("v"))
             .unwrap_or_else(|| toml::Value::String(rhs.to_owned()));
-        Ok(Override { target: target.to_owned(), key: key.to_owned(), value, text: text.to_owned() })
+        Ok(Override {
+            target: target.to_owned(),
+            key: key.to_owned(),
+            value,
+            text: text.to_owned(),
+        })
     }
 }
 
@@ -136,7 +144,11 @@ pub fn load(path: &Path, overrides: &[Override]) -> Result<Graph, GraphReport> {
     let text = std::fs::read_to_string(path).map_err(|e| GraphReport {
         path: display.clone(),
         text: "".into(),
-        problems: vec![Problem::new("unreadable", format!("cannot read the graph file: {e}"), None)],
+        problems: vec![Problem::new(
+            "unreadable",
+            format!("cannot read the graph file: {e}"),
+            None,
+        )],
     })?;
     validate(&display, &text, path, overrides)
 }

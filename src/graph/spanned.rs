@@ -194,7 +194,7 @@ mod tests {
     fn reports_duplicate_tables_and_keeps_going() {
         let text = "[nodes.a]\nop = \"x\"\n[nodes.a]\nop = \"y\"\n";
         let (root, errors) = parse_document(text);
-        assert_eq!(errors.len(), 1, "{errors:?}");
+        assert_eq!(errors[0].1, Some(26..27), "{errors:?}");
         assert!(root.is_some());
     }
 }

@@ -36,13 +36,19 @@ pub fn validate(
     path: &Path,
     overrides: &[Override],
 ) -> Result<Graph, GraphReport> {
-    let mut v = Validator { problems: Vec::new() };
+    let mut v = Validator {
+        problems: Vec::new(),
+    };
     let graph = v.graph(text, path, overrides);
     let mut problems = v.problems;
     problems.sort_by_key(|p| p.span.as_ref().map_or(usize::MAX, |s| s.start));
     match graph {
         Some(graph) if problems.is_empty() => Ok(graph),
-        _ => Err(GraphReport { path: display.to_owned(), text: Arc::from(text), problems }),
+        _ => Err(GraphReport {
+            path: display.to_owned(),
+            text: Arc::from(text),
+            problems,
+        }),
     }
 }
 
@@ -92,20 +98,32 @@ impl Validator {
         }
         let mut root = root?;
         self.apply_overrides(&mut root, overrides);
-        let Value::Table(root) = root.into_inner() else { return None };
+        let Value::Table(root) = root.into_inner() else {
+            return None;
+        };
 
-        let mut settings = Settings { name: None, mode: Mode::Offline, capacity: None, seed: 0 };
+        let mut settings = Settings {
+            name: None,
+            mode: Mode::Offline,
+            capacity: None,
+            seed: 0,
+        };
         let mut nodes_table = None;
         for (key, value) in root {
             match key.get_ref().as_str() {
                 "graph" => self.settings(&value, &mut settings),
                 "nodes" => nodes_table = Some(value),
                 other => {
-                    let help = closest(other, ["graph", "nodes"]).map(|c| format!("did you mean `{c}`?"));
+                    let help =
+                        closest(other, ["graph", "nodes"]).map(|c| format!("did you mean `{c}`?"));
                     self.push(
-                        Problem::new("unknown-section", format!("unknown section `{other}`"), span_of(&key))
-                            .label("expected `graph` or `nodes`")
-                            .help(help),
+                        Problem::new(
+                            "unknown-section",
+                            format!("unknown section `{other}`"),
+                            span_of(&key),
+                        )
+                        .label("expected `graph` or `nodes`")
+                        .help(help),
                     );
                 }
             }
@@ -118,7 +136,9 @@ impl Validator {
             );
             return None;
         };
-        let Some(node_entries) = self.table(&nodes_table, "`nodes`") else { return None };
+        let Some(node_entries) = self.table(&nodes_table, "`nodes`") else {
+            return None;
+        };
 
         let dir = graph_dir(path);
         let mut nodes: Vec<(Key, Option<&'static OpSpec>, IndexMap<Key, Node>)> = Vec::new();
@@ -144,17 +164,29 @@ impl Validator {
         }
         if nodes.is_empty() {
             self.push(
-                Problem::new("empty-graph", "the graph has no nodes", span_of(&nodes_table))
-                    .label("this table declares no nodes"),
+                Problem::new(
+                    "empty-graph",
+                    "the graph has no nodes",
+                    span_of(&nodes_table),
+                )
+                .label("this table declares no nodes"),
             );
         }
 
         let mut decls = Vec::new();
         for (name, op, params) in &nodes {
-            let ctx = NodeContext { node: name.get_ref().clone(), graph_dir: dir.clone(), seed: settings.seed };
+            let ctx = NodeContext {
+                node: name.get_ref().clone(),
+                graph_dir: dir.clone(),
+                seed: settings.seed,
+            };
             if let Some(op) = op {
                 let params = self.node_params(name, op, params, &ctx);
-                decls.push(params.map(|params| NodeDecl { name: name.get_ref().clone(), op, params }));
+                decls.push(params.map(|params| NodeDecl {
+                    name: name.get_ref().clone(),
+                    op,
+                    params,
+                }));
             } else {
                 decls.push(None);
             }
@@ -169,7 +201,8 @@ impl Validator {
         }
         let nodes: Vec<NodeDecl> = decls.into_iter().collect::<Option<_>>()?;
         let name = settings.name.unwrap_or_else(|| {
-            path.file_stem().map_or_else(|| "graph".to_owned(), |s| s.to_string_lossy().into_owned())
+            path.file_stem()
+                .map_or_else(|| "graph".to_owned(), |s| s.to_string_lossy().into_owned())
         });
         Some(Graph {
             path: path.to_path_buf(),
@@ -194,15 +227,22 @@ impl Validator {
             if line.trim_start().starts_with("[nodes.") {
                 let name = text.get(span.clone()).unwrap_or("").trim_matches('"');
                 self.push(
-                    Problem::new("duplicate-node", format!("node `{name}` is declared twice"), Some(span.clone()))
-                        .label("second declaration")
-                        .node(name)
-                        .help(Some("node names must be unique; rename one of them".into())),
+                    Problem::new(
+                        "duplicate-node",
+                        format!("node `{name}` is declared twice"),
+                        Some(span.clone()),
+                    )
+                    .label("second declaration")
+                    .node(name)
+                    .help(Some("node names must be unique; rename one of them".into())),
                 );
                 return true;
             }
         }
-        self.push(Problem::new("toml-syntax", format!("invalid TOML: {first_line}"), span).label(first_line));
+        self.push(
+            Problem::new("toml-syntax", format!("invalid TOML: {first_line}"), span)
+                .label(first_line),
+        );
         false
     }
 
@@ -211,8 +251,12 @@ impl Validator {
             Value::Table(t) => Some(t),
             other => {
                 self.push(
-                    Problem::new("not-a-table", format!("{what} must be a table, found {}", other.type_name()), span_of(value))
-                        .label("expected a table"),
+                    Problem::new(
+                        "not-a-table",
+                        format!("{what} must be a table, found {}", other.type_name()),
+                        span_of(value),
+                    )
+                    .label("expected a table"),
                 );
                 None
             }
@@ -220,13 +264,19 @@ impl Validator {
     }
 
     fn settings(&mut self, value: &Node, settings: &mut Settings) {
-        let Some(table) = self.table(value, "`graph`") else { return };
+        let Some(table) = self.table(value, "`graph`") else {
+            return;
+        };
         for (key, value) in table {
             let found = value.get_ref();
             let bad_type = |expected: &str| {
                 Problem::new(
                     "setting-type",
-                    format!("graph setting `{}`: expected {expected}, found {}", key.get_ref(), found.type_name()),
+                    format!(
+                        "graph setting `{}`: expected {expected}, found {}",
+                        key.get_ref(),
+                        found.type_name()
+                    ),
                     span_of(value),
                 )
                 .label(format!("expected {expected}"))
@@ -238,7 +288,8 @@ impl Validator {
                     "offline" => settings.mode = Mode::Offline,
                     "online" => settings.mode = Mode::Online,
                     other => {
-                        let help = closest(other, ["offline", "online"]).map(|c| format!("did you mean \"{c}\"?"));
+                        let help = closest(other, ["offline", "online"])
+                            .map(|c| format!("did you mean \"{c}\"?"));
                         self.push(
                             Problem::new("setting-type", format!("graph setting `mode`: expected \"offline\" or \"online\", found \"{other}\""), span_of(value))
                                 .label("unknown mode")
@@ -254,9 +305,13 @@ impl Validator {
                 (other, _) => {
                     let help = closest(other, SETTINGS).map(|c| format!("did you mean `{c}`?"));
                     self.push(
-                        Problem::new("unknown-setting", format!("unknown graph setting `{other}`"), span_of(key))
-                            .label(format!("expected one of {}", SETTINGS.join(", ")))
-                            .help(help),
+                        Problem::new(
+                            "unknown-setting",
+                            format!("unknown graph setting `{other}`"),
+                            span_of(key),
+                        )
+                        .label(format!("expected one of {}", SETTINGS.join(", ")))
+                        .help(help),
                     );
                 }
             }
@@ -264,12 +319,18 @@ impl Validator {
     }
 
     fn apply_overrides(&mut self, root: &mut Node, overrides: &[Override]) {
-        let Value::Table(root) = root.get_mut() else { return };
+        let Value::Table(root) = root.get_mut() else {
+            return;
+        };
         for o in overrides {
             let value = match Value::from_toml(&o.value, COMMAND_LINE) {
                 Ok(v) => Spanned::new(COMMAND_LINE, v),
                 Err(e) => {
-                    self.push(Problem::new("bad-override", format!("--set {}: {e}", o.text), None));
+                    self.push(Problem::new(
+                        "bad-override",
+                        format!("--set {}: {e}", o.text),
+                        None,
+                    ));
                     continue;
                 }
             };
@@ -293,13 +354,20 @@ impl Validator {
                 }
                 _ => {
                     let names: Vec<&str> = match root.get("nodes").map(|n| n.get_ref()) {
-                        Some(Value::Table(nodes)) => nodes.keys().map(|k| k.get_ref().as_str()).collect(),
+                        Some(Value::Table(nodes)) => {
+                            nodes.keys().map(|k| k.get_ref().as_str()).collect()
+                        }
                         _ => Vec::new(),
                     };
-                    let help = closest(&o.target, names.iter().copied()).map(|c| format!("did you mean `{c}`?"));
+                    let help = closest(&o.target, names.iter().copied())
+                        .map(|c| format!("did you mean `{c}`?"));
                     self.push(
-                        Problem::new("unknown-node", format!("--set {}: the graph has no node `{}`", o.text, o.target), None)
-                            .help(help),
+                        Problem::new(
+                            "unknown-node",
+                            format!("--set {}: the graph has no node `{}`", o.text, o.target),
+                            None,
+                        )
+                        .help(help),
                     );
                 }
             }
@@ -308,12 +376,22 @@ impl Validator {
 
     fn node_name(&mut self, name: &Key) {
         let ok = !name.get_ref().is_empty()
-            && name.get_ref().chars().all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-');
+            && name
+                .get_ref()
+                .chars()
+                .all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-');
         if !ok {
             self.push(
-                Problem::new("bad-node-name", format!("node name `{}` may use only letters, digits, `_` and `-`", name.get_ref()), span_of(name))
-                    .label("invalid name")
-                    .node(name.get_ref()),
+                Problem::new(
+                    "bad-node-name",
+                    format!(
+                        "node name `{}` may use only letters, digits, `_` and `-`",
+                        name.get_ref()
+                    ),
+                    span_of(name),
+                )
+                .label("invalid name")
+                .node(name.get_ref()),
             );
         }
     }
@@ -322,18 +400,29 @@ impl Validator {
         let node = name.get_ref();
         let Some(op) = body.get("op") else {
             self.push(
-                Problem::new("missing-op", format!("node `{node}` has no `op`"), span_of(name))
-                    .label("this node needs op = \"...\"")
-                    .node(node)
-                    .help(Some("`dmdflow ops` lists the operators".into())),
+                Problem::new(
+                    "missing-op",
+                    format!("node `{node}` has no `op`"),
+                    span_of(name),
+                )
+                .label("this node needs op = \"...\"")
+                .node(node)
+                .help(Some("`dmdflow ops` lists the operators".into())),
             );
             return None;
         };
         let Value::String(op_name) = op.get_ref() else {
             self.push(
-                Problem::new("missing-op", format!("node `{node}`: `op` must be a string, found {}", op.get_ref().type_name()), span_of(op))
-                    .label("expected an operator name")
-                    .node(node),
+                Problem::new(
+                    "missing-op",
+                    format!(
+                        "node `{node}`: `op` must be a string, found {}",
+                        op.get_ref().type_name()
+                    ),
+                    span_of(op),
+                )
+                .label("expected an operator name")
+                .node(node),
             );
             return None;
         };
@@ -344,10 +433,14 @@ impl Validator {
                     .map(|c| format!("did you mean `{c}`? (`dmdflow ops` lists the operators)"))
                     .or_else(|| Some("`dmdflow ops` lists the operators".into()));
                 self.push(
-                    Problem::new("unknown-op", format!("node `{node}`: unknown operator `{op_name}`"), span_of(op))
-                        .label("no operator of this name")
-                        .node(node)
-                        .help(help),
+                    Problem::new(
+                        "unknown-op",
+                        format!("node `{node}`: unknown operator `{op_name}`"),
+                        span_of(op),
+                    )
+                    .label("no operator of this name")
+                    .node(node)
+                    .help(help),
                 );
                 None
             }
@@ -363,7 +456,9 @@ impl Validator {
         wires: &mut Vec<Wire>,
     ) {
         let node = name.get_ref();
-        let Some(inputs) = self.table(value, &format!("`inputs` of node `{node}`")) else { return };
+        let Some(inputs) = self.table(value, &format!("`inputs` of node `{node}`")) else {
+            return;
+        };
         for (port, source) in inputs {
             let to_port = match op {
                 Some(op) => match op.input(port.get_ref()) {
@@ -375,22 +470,37 @@ impl Validator {
                         } else {
                             format!("inputs of `{}`: {}", op.name, names.join(", "))
                         };
-                        let help = closest(port.get_ref(), names.iter().copied()).map(|c| format!("did you mean `{c}`?"));
+                        let help = closest(port.get_ref(), names.iter().copied())
+                            .map(|c| format!("did you mean `{c}`?"));
                         self.push(
-                            Problem::new("unknown-port", format!("node `{node}`: operator `{}` has no input port `{}`", op.name, port.get_ref()), span_of(port))
-                                .label(expected)
-                                .node(node)
-                                .port(port.get_ref())
-                                .help(help),
+                            Problem::new(
+                                "unknown-port",
+                                format!(
+                                    "node `{node}`: operator `{}` has no input port `{}`",
+                                    op.name,
+                                    port.get_ref()
+                                ),
+                                span_of(port),
+                            )
+                            .label(expected)
+                            .node(node)
+                            .port(port.get_ref())
+                            .help(help),
                         );
                         None
                     }
                 },
                 None => None,
             };
-            let Some(wire) = self.wire(node, port, source) else { continue };
+            let Some(wire) = self.wire(node, port, source) else {
+                continue;
+            };
             if let Some(to_port) = to_port {
-                wires.push(Wire { to_node: index, to_port, ..wire });
+                wires.push(Wire {
+                    to_node: index,
+                    to_port,
+                    ..wire
+                });
             }
         }
     }
@@ -410,7 +520,8 @@ impl Validator {
                             "block" => policy = Some(EdgePolicy::Block),
                             "drop-oldest" => policy = Some(EdgePolicy::DropOldest),
                             other => {
-                                let help = closest(other, ["block", "drop-oldest"]).map(|c| format!("did you mean \"{c}\"?"));
+                                let help = closest(other, ["block", "drop-oldest"])
+                                    .map(|c| format!("did you mean \"{c}\"?"));
                                 self.push(
                                     Problem::new("edge-setting", format!("input `{node}.{}`: policy must be \"block\" or \"drop-oldest\", found \"{other}\"", port.get_ref()), span_of(value))
                                         .label("unknown policy")
@@ -422,32 +533,56 @@ impl Validator {
                         },
                         ("capacity", Value::Integer(n)) if *n >= 1 => capacity = Some(*n as usize),
                         (k @ ("from" | "policy" | "capacity"), found) => {
-                            let expected = if k == "capacity" { "a positive integer" } else { "a string" };
+                            let expected = if k == "capacity" {
+                                "a positive integer"
+                            } else {
+                                "a string"
+                            };
                             self.push(
-                                Problem::new("edge-setting", format!("input `{node}.{}`: `{k}` must be {expected}, found {}", port.get_ref(), found.type_name()), span_of(value))
-                                    .label(format!("expected {expected}"))
-                                    .node(node)
-                                    .port(port.get_ref()),
+                                Problem::new(
+                                    "edge-setting",
+                                    format!(
+                                        "input `{node}.{}`: `{k}` must be {expected}, found {}",
+                                        port.get_ref(),
+                                        found.type_name()
+                                    ),
+                                    span_of(value),
+                                )
+                                .label(format!("expected {expected}"))
+                                .node(node)
+                                .port(port.get_ref()),
                             );
                         }
                         (other, _) => {
-                            let help = closest(other, EDGE_KEYS).map(|c| format!("did you mean `{c}`?"));
+                            let help =
+                                closest(other, EDGE_KEYS).map(|c| format!("did you mean `{c}`?"));
                             self.push(
-                                Problem::new("edge-setting", format!("input `{node}.{}`: unknown edge setting `{other}`", port.get_ref()), span_of(key))
-                                    .label("expected from, policy or capacity")
-                                    .node(node)
-                                    .port(port.get_ref())
-                                    .help(help),
+                                Problem::new(
+                                    "edge-setting",
+                                    format!(
+                                        "input `{node}.{}`: unknown edge setting `{other}`",
+                                        port.get_ref()
+                                    ),
+                                    span_of(key),
+                                )
+                                .label("expected from, policy or capacity")
+                                .node(node)
+                                .port(port.get_ref())
+                                .help(help),
                             );
                         }
                     }
                 }
                 let Some((reference, span)) = reference else {
                     self.push(
-                        Problem::new("edge-setting", format!("input `{node}.{}` has no `from`", port.get_ref()), span_of(source))
-                            .label("expected from = \"node.port\"")
-                            .node(node)
-                            .port(port.get_ref()),
+                        Problem::new(
+                            "edge-setting",
+                            format!("input `{node}.{}` has no `from`", port.get_ref()),
+                            span_of(source),
+                        )
+                        .label("expected from = \"node.port\"")
+                        .node(node)
+                        .port(port.get_ref()),
                     );
                     return None;
                 };
@@ -455,20 +590,35 @@ impl Validator {
             }
             other => {
                 self.push(
-                    Problem::new("bad-reference", format!("input `{node}.{}` must be \"node.port\", found {}", port.get_ref(), other.type_name()), span_of(source))
-                        .label("expected \"node.port\"")
-                        .node(node)
-                        .port(port.get_ref()),
+                    Problem::new(
+                        "bad-reference",
+                        format!(
+                            "input `{node}.{}` must be \"node.port\", found {}",
+                            port.get_ref(),
+                            other.type_name()
+                        ),
+                        span_of(source),
+                    )
+                    .label("expected \"node.port\"")
+                    .node(node)
+                    .port(port.get_ref()),
                 );
                 return None;
             }
         };
         let Some((from_node, from_port)) = reference.split_once('.') else {
             self.push(
-                Problem::new("bad-reference", format!("input `{node}.{}`: `{reference}` is not of the form \"node.port\"", port.get_ref()), reference_span)
-                    .label("expected \"node.port\"")
-                    .node(node)
-                    .port(port.get_ref()),
+                Problem::new(
+                    "bad-reference",
+                    format!(
+                        "input `{node}.{}`: `{reference}` is not of the form \"node.port\"",
+                        port.get_ref()
+                    ),
+                    reference_span,
+                )
+                .label("expected \"node.port\"")
+                .node(node)
+                .port(port.get_ref()),
             );
             return None;
         };
@@ -507,25 +657,43 @@ impl Validator {
                     format!("parameters of `{}`: {}", op.name, known.join(", "))
                 };
                 self.push(
-                    Problem::new("unknown-param", format!("node `{node}`: operator `{}` has no parameter `{param}`", op.name), span_of(key))
-                        .label(label)
-                        .node(node)
-                        .help(help),
+                    Problem::new(
+                        "unknown-param",
+                        format!(
+                            "node `{node}`: operator `{}` has no parameter `{param}`",
+                            op.name
+                        ),
+                        span_of(key),
+                    )
+                    .label(label)
+                    .node(node)
+                    .help(help),
                 );
             } else if let Err(e) = schema.check_value(param, value.get_ref()) {
                 self.push(
-                    Problem::new("param-type", format!("node `{node}`: parameter `{param}`: {e}"), span_of(value))
-                        .label(e)
-                        .node(node),
+                    Problem::new(
+                        "param-type",
+                        format!("node `{node}`: parameter `{param}`: {e}"),
+                        span_of(value),
+                    )
+                    .label(e)
+                    .node(node),
                 );
             }
         }
         for required in schema.required() {
             if !params.contains_key(required) {
                 self.push(
-                    Problem::new("missing-param", format!("node `{node}`: operator `{}` needs parameter `{required}`", op.name), span_of(name))
-                        .label(format!("add {required} = ..."))
-                        .node(node),
+                    Problem::new(
+                        "missing-param",
+                        format!(
+                            "node `{node}`: operator `{}` needs parameter `{required}`",
+                            op.name
+                        ),
+                        span_of(name),
+                    )
+                    .label(format!("add {required} = ..."))
+                    .node(node),
                 );
             }
         }
@@ -533,7 +701,10 @@ impl Validator {
             return None;
         }
         let table = toml::Value::Table(
-            params.iter().map(|(k, v)| (k.get_ref().clone(), v.get_ref().to_toml())).collect(),
+            params
+                .iter()
+                .map(|(k, v)| (k.get_ref().clone(), v.get_ref().to_toml()))
+                .collect(),
         );
         let span_of_param = |param: &Option<String>| {
             param
@@ -547,21 +718,37 @@ impl Validator {
             Ok(problems) if problems.is_empty() => Some(table),
             Ok(problems) => {
                 for p in problems {
-                    let what = p.param.as_deref().map(|n| format!("parameter `{n}`: ")).unwrap_or_default();
+                    let what = p
+                        .param
+                        .as_deref()
+                        .map(|n| format!("parameter `{n}`: "))
+                        .unwrap_or_default();
                     self.push(
-                        Problem::new("param-invalid", format!("node `{node}`: {what}{}", p.message), span_of_param(&p.param))
-                            .label(p.message.clone())
-                            .node(node),
+                        Problem::new(
+                            "param-invalid",
+                            format!("node `{node}`: {what}{}", p.message),
+                            span_of_param(&p.param),
+                        )
+                        .label(p.message.clone())
+                        .node(node),
                     );
                 }
                 None
             }
             Err(p) => {
-                let what = p.param.as_deref().map(|n| format!("parameter `{n}`: ")).unwrap_or_default();
+                let what = p
+                    .param
+                    .as_deref()
+                    .map(|n| format!("parameter `{n}`: "))
+                    .unwrap_or_default();
                 self.push(
-                    Problem::new("param-type", format!("node `{node}`: {what}{}", p.message), span_of_param(&p.param))
-                        .label(p.message.clone())
-                        .node(node),
+                    Problem::new(
+                        "param-type",
+                        format!("node `{node}`: {what}{}", p.message),
+                        span_of_param(&p.param),
+                    )
+                    .label(p.message.clone())
+                    .node(node),
                 );
                 None
             }
@@ -574,8 +761,11 @@ impl Validator {
         wires: &[Wire],
         settings: &Settings,
     ) -> Vec<Option<EdgeDecl>> {
-        let index: BTreeMap<&str, usize> =
-            nodes.iter().enumerate().map(|(i, (k, _, _))| (k.get_ref().as_str(), i)).collect();
+        let index: BTreeMap<&str, usize> = nodes
+            .iter()
+            .enumerate()
+            .map(|(i, (k, _, _))| (k.get_ref().as_str(), i))
+            .collect();
         wires
             .iter()
             .map(|wire| {
@@ -649,16 +839,29 @@ impl Validator {
             let Some(op) = op else { continue };
             let any_wired = wires.iter().any(|w| w.to_node == index);
             if !op.inputs.is_empty() && op.inputs.iter().all(|p| !p.required) && !any_wired {
-                let names: Vec<String> =
-                    op.inputs.iter().map(|p| format!("{} ({})", p.name, p.port_type)).collect();
+                let names: Vec<String> = op
+                    .inputs
+                    .iter()
+                    .map(|p| format!("{} ({})", p.name, p.port_type))
+                    .collect();
                 self.push(
-                    Problem::new("unconnected-input", format!("node `{}`: none of its inputs is connected; connect one of {}", name.get_ref(), names.join(", ")), span_of(name))
-                        .label("needs at least one input")
-                        .node(name.get_ref()),
+                    Problem::new(
+                        "unconnected-input",
+                        format!(
+                            "node `{}`: none of its inputs is connected; connect one of {}",
+                            name.get_ref(),
+                            names.join(", ")
+                        ),
+                        span_of(name),
+                    )
+                    .label("needs at least one input")
+                    .node(name.get_ref()),
                 );
             }
             for (port_index, port) in op.inputs.iter().enumerate() {
-                let wired = wires.iter().any(|w| w.to_node == index && w.to_port == port_index);
+                let wired = wires
+                    .iter()
+                    .any(|w| w.to_node == index && w.to_port == port_index);
                 if !port.required || wired {
                     continue;
                 }
@@ -676,15 +879,26 @@ impl Validator {
                     .collect();
                 let help = match candidates.first() {
                     Some(c) => Some(format!("connect it: inputs.{} = \"{c}\"", port.name)),
-                    None if port.port_type == PortType::Any => Some("no other node in this graph has outputs".to_owned()),
+                    None if port.port_type == PortType::Any => {
+                        Some("no other node in this graph has outputs".to_owned())
+                    }
                     None => Some(format!("no node in this graph produces {}", port.port_type)),
                 };
                 self.push(
-                    Problem::new("unconnected-input", format!("node `{}`: required input `{}` ({}) is not connected", name.get_ref(), port.name, port.port_type), span_of(name))
-                        .label(format!("needs inputs.{} = \"node.port\"", port.name))
-                        .node(name.get_ref())
-                        .port(port.name)
-                        .help(help),
+                    Problem::new(
+                        "unconnected-input",
+                        format!(
+                            "node `{}`: required input `{}` ({}) is not connected",
+                            name.get_ref(),
+                            port.name,
+                            port.port_type
+                        ),
+                        span_of(name),
+                    )
+                    .label(format!("needs inputs.{} = \"node.port\"", port.name))
+                    .node(name.get_ref())
+                    .port(port.name)
+                    .help(help),
                 );
             }
         }
@@ -731,21 +945,30 @@ impl Validator {
         let closing_wire = loop {
             let (from, wire) = producer_of(current)?;
             if let Some(pos) = path.iter().position(|&p| p == from) {
-                path.truncate(pos + 1);
+                path.drain(..pos);
                 break wire;
             }
             path.push(from);
             current = from;
         };
         path.reverse();
-        let mut names: Vec<&str> = path.iter().map(|&i| nodes[i].0.get_ref().as_str()).collect();
+        let mut names: Vec<&str> = path
+            .iter()
+            .map(|&i| nodes[i].0.get_ref().as_str())
+            .collect();
         names.push(names[0]);
         let to = nodes[closing_wire.to_node].0.get_ref();
         self.push(
-            Problem::new("cycle", format!("the graph has a cycle: {}", names.join(" -> ")), closing_wire.span.clone())
-                .label("this input closes the cycle")
-                .node(to)
-                .help(Some("a dataflow graph must be acyclic; remove one of these inputs".into())),
+            Problem::new(
+                "cycle",
+                format!("the graph has a cycle: {}", names.join(" -> ")),
+                closing_wire.span.clone(),
+            )
+            .label("this input closes the cycle")
+            .node(to)
+            .help(Some(
+                "a dataflow graph must be acyclic; remove one of these inputs".into(),
+            )),
         );
         None
     }

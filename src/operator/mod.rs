@@ -60,19 +60,39 @@ pub struct PortSpec {
 
 impl PortSpec {
     pub const fn input(name: &'static str, kind: FrameKind, doc: &'static str) -> Self {
-        PortSpec { name, port_type: PortType::Kind(kind), required: true, doc }
+        PortSpec {
+            name,
+            port_type: PortType::Kind(kind),
+            required: true,
+            doc,
+        }
     }
 
     pub const fn optional_input(name: &'static str, kind: FrameKind, doc: &'static str) -> Self {
-        PortSpec { name, port_type: PortType::Kind(kind), required: false, doc }
+        PortSpec {
+            name,
+            port_type: PortType::Kind(kind),
+            required: false,
+            doc,
+        }
     }
 
     pub const fn any_input(name: &'static str, doc: &'static str) -> Self {
-        PortSpec { name, port_type: PortType::Any, required: true, doc }
+        PortSpec {
+            name,
+            port_type: PortType::Any,
+            required: true,
+            doc,
+        }
     }
 
     pub const fn output(name: &'static str, kind: FrameKind, doc: &'static str) -> Self {
-        PortSpec { name, port_type: PortType::Kind(kind), required: false, doc }
+        PortSpec {
+            name,
+            port_type: PortType::Kind(kind),
+            required: false,
+            doc,
+        }
     }
 }
 
@@ -88,7 +108,11 @@ pub struct NodeContext {
 
 impl NodeContext {
     pub fn resolve(&self, path: &Path) -> PathBuf {
-        if path.is_absolute() { path.to_path_buf() } else { self.graph_dir.join(path) }
+        if path.is_absolute() {
+            path.to_path_buf()
+        } else {
+            self.graph_dir.join(path)
+        }
     }
 }
 
@@ -102,7 +126,10 @@ pub struct ParamProblem {
 
 impl ParamProblem {
     pub fn new(param: &str, message: impl Into<String>) -> Self {
-        ParamProblem { param: Some(param.to_owned()), message: message.into() }
+        ParamProblem {
+            param: Some(param.to_owned()),
+            message: message.into(),
+        }
     }
 }
 
@@ -222,7 +249,9 @@ pub struct OpSpec {
 
 impl std::fmt::Debug for OpSpec {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("OpSpec").field("name", &self.name).finish_non_exhaustive()
+        f.debug_struct("OpSpec")
+            .field("name", &self.name)
+            .finish_non_exhaustive()
     }
 }
 
@@ -269,7 +298,10 @@ impl OpSpec {
     }
 
     pub fn output(&self, name: &str) -> Option<(usize, &'static PortSpec)> {
-        self.outputs.iter().enumerate().find(|(_, p)| p.name == name)
+        self.outputs
+            .iter()
+            .enumerate()
+            .find(|(_, p)| p.name == name)
     }
 }
 
@@ -277,6 +309,9 @@ fn deserialize_config<T: DeserializeOwned>(params: toml::Value) -> Result<T, Par
     serde_path_to_error::deserialize(params).map_err(|e| {
         let path = e.path().to_string();
         let message = e.into_inner().message().to_owned();
-        ParamProblem { param: (path != ".").then_some(path), message }
+        ParamProblem {
+            param: (path != ".").then_some(path),
+            message,
+        }
     })
 }

@@ -26,7 +26,9 @@ pub struct ParamSchema {
 
 impl ParamSchema {
     pub fn new(schema: schemars::Schema) -> Self {
-        ParamSchema { root: schema.to_value() }
+        ParamSchema {
+            root: schema.to_value(),
+        }
     }
 
     fn properties(&self) -> Vec<(&str, &Json)> {
@@ -56,7 +58,10 @@ impl ParamSchema {
     }
 
     fn property(&self, name: &str) -> Option<&Json> {
-        self.root.get("properties")?.get(name).map(|p| self.resolve(p))
+        self.root
+            .get("properties")?
+            .get(name)
+            .map(|p| self.resolve(p))
     }
 
     /// Follows a `$ref` into `$defs`; schemars emits one for every named type.
@@ -109,7 +114,11 @@ impl ParamSchema {
             let quoted: Vec<String> = values.iter().map(|v| format!("\"{v}\"")).collect();
             return format!("one of {}", quoted.join(", "));
         }
-        let types: Vec<&str> = self.types(schema).into_iter().filter(|t| *t != "null").collect();
+        let types: Vec<&str> = self
+            .types(schema)
+            .into_iter()
+            .filter(|t| *t != "null")
+            .collect();
         match types.as_slice() {
             ["array"] => match schema.get("items") {
                 Some(items) => format!("array of {}", self.describe(items)),
@@ -139,7 +148,10 @@ impl ParamSchema {
                     let hint = crate::graph::hint::closest(s, values.iter().copied())
                         .map(|c| format!(" (did you mean \"{c}\"?)"))
                         .unwrap_or_default();
-                    Err(format!("expected {}, found \"{s}\"{hint}", self.describe(schema)))
+                    Err(format!(
+                        "expected {}, found \"{s}\"{hint}",
+                        self.describe(schema)
+                    ))
                 }
                 other => Err(format!(
                     "expected {}, found {}",

@@ -10,7 +10,9 @@ use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
 use crate::frame::{Frame, FrameKind, FrameOrigin, Image, ImageFormat, PixelFormat};
-use crate::operator::{BoxError, Built, NodeContext, Operator, OperatorKind, ParamProblem, PortSpec};
+use crate::operator::{
+    BoxError, Built, NodeContext, Operator, OperatorKind, ParamProblem, PortSpec,
+};
 use crate::transport::Emitter;
 
 pub struct Decode;
@@ -45,22 +47,39 @@ impl OperatorKind for Decode {
     const SUMMARY: &'static str =
         "Decodes JPEG/PNG (or converts raw layouts) to RGB8, then centre-crops and resizes.";
     const INPUTS: &'static [PortSpec] = &[
-        PortSpec::optional_input("compressed", FrameKind::CompressedImage, "JPEG or PNG bytes"),
-        PortSpec::optional_input("raw", FrameKind::Image, "raw pixels: rgb8, bgr8, rgba8 or mono8"),
+        PortSpec::optional_input(
+            "compressed",
+            FrameKind::CompressedImage,
+            "JPEG or PNG bytes",
+        ),
+        PortSpec::optional_input(
+            "raw",
+            FrameKind::Image,
+            "raw pixels: rgb8, bgr8, rgba8 or mono8",
+        ),
     ];
-    const OUTPUTS: &'static [PortSpec] =
-        &[PortSpec::output("image", FrameKind::Image, "RGB8 pixels, cropped and resized")];
+    const OUTPUTS: &'static [PortSpec] = &[PortSpec::output(
+        "image",
+        FrameKind::Image,
+        "RGB8 pixels, cropped and resized",
+    )];
 
     fn check(config: &Self::Config, _ctx: &NodeContext) -> Vec<ParamProblem> {
         let mut problems = Vec::new();
         if config.crop.is_some() && config.crop_square {
-            problems.push(ParamProblem::new("crop_square", "give either crop or crop_square, not both"));
+            problems.push(ParamProblem::new(
+                "crop_square",
+                "give either crop or crop_square, not both",
+            ));
         }
         for (name, size) in [("crop", config.crop), ("resize", config.resize)] {
             if let Some([w, h]) = size
                 && (w == 0 || h == 0)
             {
-                problems.push(ParamProblem::new(name, format!("sizes must be at least 1, found [{w}, {h}]")));
+                problems.push(ParamProblem::new(
+                    name,
+                    format!("sizes must be at least 1, found [{w}, {h}]"),
+                ));
             }
         }
         problems
@@ -74,11 +93,28 @@ impl OperatorKind for Decode {
 #[derive(Debug, thiserror::Error)]
 pub enum DecodeError {
     #[error("{} frame {} (topic {}, stamp {} ns) does not decode as {format:?}: {source}", origin.log, origin.sequence, origin.topic, origin.stamp_nanos)]
-    Undecodable { origin: FrameOrigin, format: ImageFormat, source: image::ImageError },
+    Undecodable {
+        origin: FrameOrigin,
+        format: ImageFormat,
+        source: image::ImageError,
+    },
     #[error("{} frame {} (topic {}): {width}x{height} {format:?} needs {expected} bytes, found {found}", origin.log, origin.sequence, origin.topic)]
-    WrongSize { origin: FrameOrigin, width: u32, height: u32, format: PixelFormat, expected: usize, found: usize },
+    WrongSize {
+        origin: FrameOrigin,
+        width: u32,
+        height: u32,
+        format: PixelFormat,
+        expected: usize,
+        found: usize,
+    },
     #[error("{} frame {} (topic {}): crop [{crop_w}, {crop_h}] is larger than the {width}x{height} image", origin.log, origin.sequence, origin.topic)]
-    CropTooLarge { origin: FrameOrigin, crop_w: u32, crop_h: u32, width: u32, height: u32 },
+    CropTooLarge {
+        origin: FrameOrigin,
+        crop_w: u32,
+        crop_h: u32,
+        width: u32,
+        height: u32,
+    },
 }
 
 struct DecodeOperator {
@@ -100,36 +136,66 @@ pub fn to_rgb8(image: &Image) -> Result<Bytes, DecodeError> {
     }
     Ok(match image.format {
         PixelFormat::Rgb8 => image.pixels.clone(),
-        PixelFormat::Bgr8 => {
-            Bytes::from(image.pixels.chunks_exact(3).flat_map(|p| [p[2], p[1], p[0]]).collect::<Vec<u8>>())
-        }
-        PixelFormat::Rgba8 => {
-            Bytes::from(image.pixels.chunks_exact(4).flat_map(|p| [p[0], p[1], p[2]]).collect::<Vec<u8>>())
-        }
-        PixelFormat::Mono8 => Bytes::from(image.pixels.iter().flat_map(|&v| [v, v, v]).collect::<Vec<u8>>()),
+        PixelFormat::Bgr8 => Bytes::from(
+            image
+                .pixels
+                .chunks_exact(3)
+                .flat_map(|p| [p[2], p[1], p[0]])
+                .collect::<Vec<u8>>(),
+        ),
+        PixelFormat::Rgba8 => Bytes::from(
+            image
+                .pixels
+                .chunks_exact(4)
+                .flat_map(|p| [p[0], p[1], p[2]])
+                .collect::<Vec<u8>>(),
+        ),
+        PixelFormat::Mono8 => Bytes::from(
+            image
+                .pixels
+                .iter()
+                .flat_map(|&v| [v, v, v])
+                .collect::<Vec<u8>>(),
+        ),
     })
 }
 
 impl DecodeOperator {
     /// Crops and resizes; returns the input untouched (no copy) when neither is asked for.
-    fn reshape(&self, origin: &FrameOrigin, width: u32, height: u32, rgb: Bytes) -> Result<(u32, u32, Bytes), DecodeError> {
+    fn reshape(
+        &self,
+        origin: &FrameOrigin,
+        width: u32,
+        height: u32,
+        rgb: Bytes,
+    ) -> Result<(u32, u32, Bytes), DecodeError> {
         let crop = match (self.config.crop, self.config.crop_square) {
             (Some([w, h]), _) => Some((w, h)),
             (None, true) => Some((width.min(height), width.min(height))),
             (None, false) => None,
         };
         let resize = self.config.resize.map(|[w, h]| (w, h));
-        if crop.is_none_or(|c| c == (width, height)) && resize.is_none_or(|r| r == (width, height)) {
+        if crop.is_none_or(|c| c == (width, height)) && resize.is_none_or(|r| r == (width, height))
+        {
             return Ok((width, height, rgb));
         }
         // Invariant: `rgb` has exactly width*height*3 bytes (checked or produced above).
-        let mut buffer: RgbImage = ImageBuffer::<Rgb<u8>, Vec<u8>>::from_raw(width, height, rgb.to_vec())
-            .expect("RGB8 buffer of the declared size");
+        let mut buffer: RgbImage =
+            ImageBuffer::<Rgb<u8>, Vec<u8>>::from_raw(width, height, rgb.to_vec())
+                .expect("RGB8 buffer of the declared size");
         if let Some((cw, ch)) = crop {
             if cw > width || ch > height {
-                return Err(DecodeError::CropTooLarge { origin: origin.clone(), crop_w: cw, crop_h: ch, width, height });
+                return Err(DecodeError::CropTooLarge {
+                    origin: origin.clone(),
+                    crop_w: cw,
+                    crop_h: ch,
+                    width,
+                    height,
+                });
             }
-            buffer = image::imageops::crop_imm(&buffer, (width - cw) / 2, (height - ch) / 2, cw, ch).to_image();
+            buffer =
+                image::imageops::crop_imm(&buffer, (width - cw) / 2, (height - ch) / 2, cw, ch)
+                    .to_image();
         }
         if let Some((rw, rh)) = resize
             && (rw, rh) != buffer.dimensions()
@@ -148,17 +214,40 @@ impl DecodeOperator {
                     ImageFormat::Png => image::ImageFormat::Png,
                 };
                 let decoded = image::load_from_memory_with_format(&c.data, format)
-                    .map_err(|source| DecodeError::Undecodable { origin: c.origin.clone(), format: c.format, source })?
+                    .map_err(|source| DecodeError::Undecodable {
+                        origin: c.origin.clone(),
+                        format: c.format,
+                        source,
+                    })?
                     .into_rgb8();
                 let (w, h) = decoded.dimensions();
-                (&c.origin, c.frame_id.clone(), w, h, Bytes::from(decoded.into_raw()))
+                (
+                    &c.origin,
+                    c.frame_id.clone(),
+                    w,
+                    h,
+                    Bytes::from(decoded.into_raw()),
+                )
             }
-            Frame::Image(i) => (&i.origin, i.frame_id.clone(), i.width, i.height, to_rgb8(i)?),
+            Frame::Image(i) => (
+                &i.origin,
+                i.frame_id.clone(),
+                i.width,
+                i.height,
+                to_rgb8(i)?,
+            ),
             // Invariant: the validator only wires compressed-image and image edges here.
             other => unreachable!("decode got a {} frame", other.kind()),
         };
         let (width, height, pixels) = self.reshape(origin, width, height, rgb)?;
-        Ok(Image { origin: origin.clone(), frame_id, width, height, format: PixelFormat::Rgb8, pixels })
+        Ok(Image {
+            origin: origin.clone(),
+            frame_id,
+            width,
+            height,
+            format: PixelFormat::Rgb8,
+            pixels,
+        })
     }
 }
 
@@ -172,5 +261,77 @@ impl Operator for DecodeOperator {
             }
             Err(e) => Err(e.into()),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn rgb(width: u32, height: u32) -> Image {
+        Image {
+            origin: FrameOrigin {
+                log: "t".into(),
+                topic: "t".into(),
+                sequence: 0,
+                stamp_nanos: 0,
+            },
+            frame_id: "cam".into(),
+            width,
+            height,
+            format: PixelFormat::Rgb8,
+            pixels: Bytes::from(
+                (0..width * height * 3)
+                    .map(|v| v as u8)
+                    .collect::<Vec<u8>>(),
+            ),
+        }
+    }
+
+    #[test]
+    fn rgb8_without_crop_or_resize_passes_the_same_memory_through() {
+        let op = DecodeOperator {
+            config: DecodeConfig::default(),
+        };
+        let input = rgb(4, 3);
+        let before = input.pixels.as_ptr();
+        let out = op.decode(&Frame::Image(Arc::new(input))).unwrap();
+        assert_eq!(out.pixels.as_ptr(), before);
+    }
+
+    #[test]
+    fn centre_crop_takes_the_middle() {
+        let op = DecodeOperator {
+            config: DecodeConfig {
+                crop: Some([2, 1]),
+                ..DecodeConfig::default()
+            },
+        };
+        let input = rgb(4, 3);
+        let expected: Vec<u8> = input.pixels[(4 + 1) * 3..(4 + 3) * 3].to_vec();
+        let out = op.decode(&Frame::Image(Arc::new(input))).unwrap();
+        assert_eq!((out.width, out.height), (2, 1));
+        assert_eq!(&out.pixels[..], &expected[..]);
+    }
+
+    #[test]
+    fn bgr_and_mono_convert_to_rgb() {
+        let mut bgr = rgb(1, 1);
+        bgr.format = PixelFormat::Bgr8;
+        bgr.pixels = Bytes::from_static(&[1, 2, 3]);
+        assert_eq!(&to_rgb8(&bgr).unwrap()[..], &[3, 2, 1]);
+        let mut mono = rgb(2, 1);
+        mono.format = PixelFormat::Mono8;
+        mono.pixels = Bytes::from_static(&[7, 9]);
+        assert_eq!(&to_rgb8(&mono).unwrap()[..], &[7, 7, 7, 9, 9, 9]);
+        mono.pixels = Bytes::from_static(&[7]);
+        assert!(matches!(
+            to_rgb8(&mono),
+            Err(DecodeError::WrongSize {
+                expected: 2,
+                found: 1,
+                ..
+            })
+        ));
     }
 }

@@ -7,7 +7,9 @@ use schemars::JsonSchema;
 use serde::Deserialize;
 
 use crate::frame::Frame;
-use crate::operator::{BoxError, Built, NodeContext, Operator, OperatorKind, ParamProblem, PortSpec};
+use crate::operator::{
+    BoxError, Built, NodeContext, Operator, OperatorKind, ParamProblem, PortSpec,
+};
 use crate::transport::Emitter;
 
 pub struct Discard;
@@ -31,12 +33,17 @@ impl OperatorKind for Discard {
         if config.delay_secs.is_finite() && config.delay_secs >= 0.0 {
             Vec::new()
         } else {
-            vec![ParamProblem::new("delay_secs", "must be a finite number >= 0")]
+            vec![ParamProblem::new(
+                "delay_secs",
+                "must be a finite number >= 0",
+            )]
         }
     }
 
     fn build(config: Self::Config, _ctx: &NodeContext) -> Result<Built, BoxError> {
-        Ok(Built::Operator(Box::new(DiscardSink { delay: Duration::from_secs_f64(config.delay_secs) })))
+        Ok(Built::Operator(Box::new(DiscardSink {
+            delay: Duration::from_secs_f64(config.delay_secs),
+        })))
     }
 }
 

@@ -9,7 +9,9 @@ use serde_json::json;
 
 use super::output_file::OutputFile;
 use crate::frame::Frame;
-use crate::operator::{BoxError, Built, NodeContext, Operator, OperatorKind, Outcome, PortSpec, Written};
+use crate::operator::{
+    BoxError, Built, NodeContext, Operator, OperatorKind, Outcome, PortSpec, Written,
+};
 use crate::transport::Emitter;
 
 pub struct FrameLog;
@@ -25,12 +27,16 @@ pub struct FrameLogConfig {
 impl OperatorKind for FrameLog {
     type Config = FrameLogConfig;
     const NAME: &'static str = "frame-log";
-    const SUMMARY: &'static str = "Writes one JSON line per frame: kind, origin, size and key facts.";
+    const SUMMARY: &'static str =
+        "Writes one JSON line per frame: kind, origin, size and key facts.";
     const INPUTS: &'static [PortSpec] = &[PortSpec::any_input("frames", "frames of any kind")];
     const OUTPUTS: &'static [PortSpec] = &[];
 
     fn build(config: Self::Config, ctx: &NodeContext) -> Result<Built, BoxError> {
-        Ok(Built::Operator(Box::new(FrameLogSink { path: ctx.resolve(&config.path), file: None })))
+        Ok(Built::Operator(Box::new(FrameLogSink {
+            path: ctx.resolve(&config.path),
+            file: None,
+        })))
     }
 }
 

@@ -34,9 +34,15 @@ fn default_rate() -> f64 {
 #[derive(Debug, thiserror::Error)]
 pub enum ImageFilesError {
     #[error("cannot list {}: {source}", dir.display())]
-    List { dir: PathBuf, source: std::io::Error },
+    List {
+        dir: PathBuf,
+        source: std::io::Error,
+    },
     #[error("cannot read {}: {source}", path.display())]
-    Read { path: PathBuf, source: std::io::Error },
+    Read {
+        path: PathBuf,
+        source: std::io::Error,
+    },
 }
 
 fn image_format(path: &Path) -> Option<ImageFormat> {
@@ -50,11 +56,16 @@ fn image_format(path: &Path) -> Option<ImageFormat> {
 
 /// The image files of a folder, sorted by name.
 pub fn list_images(dir: &Path) -> Result<Vec<(PathBuf, ImageFormat)>, ImageFilesError> {
-    let entries = std::fs::read_dir(dir)
-        .map_err(|source| ImageFilesError::List { dir: dir.to_path_buf(), source })?;
+    let entries = std::fs::read_dir(dir).map_err(|source| ImageFilesError::List {
+        dir: dir.to_path_buf(),
+        source,
+    })?;
     let mut files = Vec::new();
     for entry in entries {
-        let entry = entry.map_err(|source| ImageFilesError::List { dir: dir.to_path_buf(), source })?;
+        let entry = entry.map_err(|source| ImageFilesError::List {
+            dir: dir.to_path_buf(),
+            source,
+        })?;
         let path = entry.path();
         if let Some(format) = image_format(&path) {
             files.push((path, format));
@@ -67,10 +78,14 @@ pub fn list_images(dir: &Path) -> Result<Vec<(PathBuf, ImageFormat)>, ImageFiles
 impl OperatorKind for ImageFiles {
     type Config = ImageFilesConfig;
     const NAME: &'static str = "image-files";
-    const SUMMARY: &'static str = "Reads a folder of JPEG/PNG files in name order as compressed images.";
+    const SUMMARY: &'static str =
+        "Reads a folder of JPEG/PNG files in name order as compressed images.";
     const INPUTS: &'static [PortSpec] = &[];
-    const OUTPUTS: &'static [PortSpec] =
-        &[PortSpec::output("images", FrameKind::CompressedImage, "one per file, in name order")];
+    const OUTPUTS: &'static [PortSpec] = &[PortSpec::output(
+        "images",
+        FrameKind::CompressedImage,
+        "one per file, in name order",
+    )];
 
     fn check(config: &Self::Config, ctx: &NodeContext) -> Vec<ParamProblem> {
         let mut problems = Vec::new();
@@ -116,11 +131,17 @@ impl Source for ImageFilesSource {
     }
 
     fn produce(&mut self, out: &mut Emitter) -> Result<Produced, BoxError> {
-        let Some((path, format)) = self.files.get(self.next) else { return Ok(Produced::Done) };
-        let data = std::fs::read(path)
-            .map_err(|source| ImageFilesError::Read { path: path.clone(), source })?;
+        let Some((path, format)) = self.files.get(self.next) else {
+            return Ok(Produced::Done);
+        };
+        let data = std::fs::read(path).map_err(|source| ImageFilesError::Read {
+            path: path.clone(),
+            source,
+        })?;
         let topic: Arc<str> = Arc::from(
-            path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default(),
+            path.file_name()
+                .map(|n| n.to_string_lossy().into_owned())
+                .unwrap_or_default(),
         );
         let frame = CompressedImage {
             origin: FrameOrigin {

@@ -15,7 +15,11 @@ pub enum OutputFileError {
     #[error("cannot write {}: {source}", path.display())]
     Write { path: PathBuf, source: io::Error },
     #[error("cannot rename {} to {}: {source}", from.display(), to.display())]
-    Rename { from: PathBuf, to: PathBuf, source: io::Error },
+    Rename {
+        from: PathBuf,
+        to: PathBuf,
+        source: io::Error,
+    },
 }
 
 pub struct OutputFile {
@@ -37,11 +41,15 @@ impl OutputFile {
     pub fn create(path: &Path) -> Result<OutputFile, OutputFileError> {
         let partial = partial_path(path);
         if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
-            std::fs::create_dir_all(dir)
-                .map_err(|source| OutputFileError::Create { path: dir.to_path_buf(), source })?;
+            std::fs::create_dir_all(dir).map_err(|source| OutputFileError::Create {
+                path: dir.to_path_buf(),
+                source,
+            })?;
         }
-        let file = File::create(&partial)
-            .map_err(|source| OutputFileError::Create { path: partial.clone(), source })?;
+        let file = File::create(&partial).map_err(|source| OutputFileError::Create {
+            path: partial.clone(),
+            source,
+        })?;
         Ok(OutputFile {
             path: path.to_path_buf(),
             partial,
@@ -58,7 +66,10 @@ impl OutputFile {
         })?;
         writer
             .write_all(data)
-            .map_err(|source| OutputFileError::Write { path: self.partial.clone(), source })?;
+            .map_err(|source| OutputFileError::Write {
+                path: self.partial.clone(),
+                source,
+            })?;
         self.items += 1;
         self.bytes += data.len() as u64;
         Ok(())
@@ -66,29 +77,41 @@ impl OutputFile {
 
     /// Finishes according to how the run ended; returns what is left on disk.
     pub fn finish(&mut self, outcome: Outcome) -> Result<Vec<Written>, OutputFileError> {
-        let Some(writer) = self.writer.take() else { return Ok(Vec::new()) };
+        let Some(writer) = self.writer.take() else {
+            return Ok(Vec::new());
+        };
         if outcome == Outcome::Failed {
             drop(writer);
             // Best effort: a failed run must not leave a file that could be taken as output.
             let _ = std::fs::remove_file(&self.partial);
             return Ok(Vec::new());
         }
-        let file = writer
-            .into_inner()
-            .map_err(|e| OutputFileError::Write { path: self.partial.clone(), source: e.into_error() })?;
-        file.sync_all()
-            .map_err(|source| OutputFileError::Write { path: self.partial.clone(), source })?;
+        let file = writer.into_inner().map_err(|e| OutputFileError::Write {
+            path: self.partial.clone(),
+            source: e.into_error(),
+        })?;
+        file.sync_all().map_err(|source| OutputFileError::Write {
+            path: self.partial.clone(),
+            source,
+        })?;
         let (path, complete) = if outcome == Outcome::Complete {
-            std::fs::rename(&self.partial, &self.path).map_err(|source| OutputFileError::Rename {
-                from: self.partial.clone(),
-                to: self.path.clone(),
-                source,
+            std::fs::rename(&self.partial, &self.path).map_err(|source| {
+                OutputFileError::Rename {
+                    from: self.partial.clone(),
+                    to: self.path.clone(),
+                    source,
+                }
             })?;
             (self.path.clone(), true)
         } else {
             (self.partial.clone(), false)
         };
-        Ok(vec![Written { path, items: self.items, bytes: self.bytes, complete }])
+        Ok(vec![Written {
+            path,
+            items: self.items,
+            bytes: self.bytes,
+            complete,
+        }])
     }
 }
 

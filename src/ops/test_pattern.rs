@@ -30,7 +30,12 @@ pub struct TestPatternConfig {
 
 impl Default for TestPatternConfig {
     fn default() -> Self {
-        TestPatternConfig { count: 100, width: 320, height: 240, rate_hz: 0.0 }
+        TestPatternConfig {
+            count: 100,
+            width: 320,
+            height: 240,
+            rate_hz: 0.0,
+        }
     }
 }
 
@@ -39,13 +44,19 @@ impl OperatorKind for TestPattern {
     const NAME: &'static str = "test-pattern";
     const SUMMARY: &'static str = "Emits synthetic RGB frames (a moving gradient) at a set rate.";
     const INPUTS: &'static [PortSpec] = &[];
-    const OUTPUTS: &'static [PortSpec] =
-        &[PortSpec::output("image", FrameKind::Image, "RGB8 frames, sequence from 0")];
+    const OUTPUTS: &'static [PortSpec] = &[PortSpec::output(
+        "image",
+        FrameKind::Image,
+        "RGB8 frames, sequence from 0",
+    )];
 
     fn check(config: &Self::Config, _ctx: &NodeContext) -> Vec<ParamProblem> {
         let mut problems = Vec::new();
         if config.width == 0 || config.height == 0 {
-            problems.push(ParamProblem::new("width", "width and height must be at least 1"));
+            problems.push(ParamProblem::new(
+                "width",
+                "width and height must be at least 1",
+            ));
         }
         if !(config.rate_hz.is_finite() && config.rate_hz >= 0.0) {
             problems.push(ParamProblem::new("rate_hz", "must be a finite number >= 0"));
@@ -91,8 +102,11 @@ impl Source for TestPatternSource {
         if self.next >= self.config.count {
             return Ok(Produced::Done);
         }
-        let period_nanos =
-            if self.config.rate_hz > 0.0 { (1e9 / self.config.rate_hz) as u64 } else { 0 };
+        let period_nanos = if self.config.rate_hz > 0.0 {
+            (1e9 / self.config.rate_hz) as u64
+        } else {
+            0
+        };
         if period_nanos > 0 {
             let started = *self.started.get_or_insert_with(Instant::now);
             let due = started + Duration::from_nanos(period_nanos * self.next);

@@ -56,11 +56,19 @@ pub struct EdgeMetrics {
 
 impl RunReport {
     pub fn skipped_total(&self) -> u64 {
-        self.nodes.iter().flat_map(|n| n.skipped.values()).map(|s| s.count).sum()
+        self.nodes
+            .iter()
+            .flat_map(|n| n.skipped.values())
+            .map(|s| s.count)
+            .sum()
     }
 
     pub fn dropped_total(&self) -> u64 {
-        self.nodes.iter().flat_map(|n| &n.inputs).map(|e| e.dropped).sum()
+        self.nodes
+            .iter()
+            .flat_map(|n| &n.inputs)
+            .map(|e| e.dropped)
+            .sum()
     }
 
     /// Whether data was lost: any skip, or any drop in an offline graph (online graphs drop
@@ -80,7 +88,14 @@ impl RunReport {
             let skipped: u64 = n.skipped.values().map(|s| s.count).sum();
             out.push_str(&format!(
                 "{:<16} {:<14} {:>9} {:>9} {:>9.3} {:>9.3} {:>8} {:>8}\n",
-                n.node, n.op, n.items_in, n.items_out, n.busy_secs, n.blocked_secs, dropped, skipped
+                n.node,
+                n.op,
+                n.items_in,
+                n.items_out,
+                n.busy_secs,
+                n.blocked_secs,
+                dropped,
+                skipped
             ));
         }
         for n in &self.nodes {

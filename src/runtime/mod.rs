@@ -15,17 +15,28 @@ pub use metrics::{EdgeMetrics, NodeFailure, NodeMetrics, RunReport};
 
 use crate::graph::Graph;
 use crate::operator::{BoxError, Built, NodeContext, Outcome, Produced};
-use crate::transport::{self, Emitter, EdgeReceiver, NodeCounters, SendError};
+use crate::transport::{self, EdgeReceiver, Emitter, NodeCounters, SendError};
 
 /// A run that could not start.
 #[derive(Debug, thiserror::Error)]
 pub enum RunError {
     #[error("node `{node}` ({op}): cannot build: {source}")]
-    Build { node: String, op: String, source: BoxError },
+    Build {
+        node: String,
+        op: String,
+        source: BoxError,
+    },
     #[error("node `{node}` ({op}): cannot start: {source}")]
-    Start { node: String, op: String, source: BoxError },
+    Start {
+        node: String,
+        op: String,
+        source: BoxError,
+    },
     #[error("cannot spawn the thread of node `{node}`: {source}")]
-    Spawn { node: String, source: std::io::Error },
+    Spawn {
+        node: String,
+        source: std::io::Error,
+    },
 }
 
 /// Counters of a run in progress, for a progress display.
@@ -71,7 +82,11 @@ struct Shared {
 impl Shared {
     fn fail(&self, node: &str, op: &str, error: &BoxError) {
         let mut failures = self.failures.lock().unwrap_or_else(|e| e.into_inner());
-        failures.push(NodeFailure { node: node.to_owned(), op: op.to_owned(), message: error_chain(error.as_ref()) });
+        failures.push(NodeFailure {
+            node: node.to_owned(),
+            op: op.to_owned(),
+            message: error_chain(error.as_ref()),
+        });
         self.failed.store(true, Ordering::SeqCst);
     }
 }
@@ -118,12 +133,19 @@ pub fn run(graph: &Graph, mut options: RunOptions) -> Result<RunReport, RunError
 
     let mut built = Vec::with_capacity(graph.nodes.len());
     for node in &graph.nodes {
-        let ctx = NodeContext { node: node.name.clone(), graph_dir: graph.dir(), seed: graph.seed };
-        let b = node.op.build(node.params.clone(), &ctx).map_err(|source| RunError::Build {
+        let ctx = NodeContext {
             node: node.name.clone(),
-            op: node.op.name.to_owned(),
-            source,
-        })?;
+            graph_dir: graph.dir(),
+            seed: graph.seed,
+        };
+        let b = node
+            .op
+            .build(node.params.clone(), &ctx)
+            .map_err(|source| RunError::Build {
+                node: node.name.clone(),
+                op: node.op.name.to_owned(),
+                source,
+            })?;
         built.push(b);
     }
     for (node, b) in graph.nodes.iter().zip(built.iter_mut()) {
@@ -131,7 +153,11 @@ pub fn run(graph: &Graph, mut options: RunOptions) -> Result<RunReport, RunError
             Built::Source(s) => s.start(),
             Built::Operator(o) => o.start(),
         };
-        result.map_err(|source| RunError::Start { node: node.name.clone(), op: node.op.name.to_owned(), source })?;
+        result.map_err(|source| RunError::Start {
+            node: node.name.clone(),
+            op: node.op.name.to_owned(),
+            source,
+        })?;
     }
     let expected = built
         .iter()
@@ -142,49 +168,85 @@ pub fn run(graph: &Graph, mut options: RunOptions) -> Result<RunReport, RunError
         .sum::<Option<u64>>();
 
     // Wire the edges: senders grouped by producer port, receivers by consumer.
-    let mut senders: Vec<Vec<Vec<transport::EdgeSender>>> =
-        graph.nodes.iter().map(|n| n.op.outputs.iter().map(|_| Vec::new()).collect()).collect();
-    let mut receivers: Vec<Vec<(usize, EdgeReceiver)>> = graph.nodes.iter().map(|_| Vec::new()).collect();
+    let mut senders: Vec<Vec<Vec<transport::EdgeSender>>> = graph
+        .nodes
+        .iter()
+        .map(|n| n.op.outputs.iter().map(|_| Vec::new()).collect())
+        .collect();
+    let mut receivers: Vec<Vec<(usize, EdgeReceiver)>> =
+        graph.nodes.iter().map(|_| Vec::new()).collect();
     let mut edge_labels: Vec<Vec<String>> = graph.nodes.iter().map(|_| Vec::new()).collect();
     for edge in &graph.edges {
         let (tx, rx) = transport::edge(edge.policy, edge.capacity, &graph.nodes[edge.to_node].name);
         senders[edge.from_node][edge.from_port].push(tx);
         receivers[edge.to_node].push((edge.to_port, rx));
         let from = &graph.nodes[edge.from_node];
-        edge_labels[edge.to_node].push(format!("{}.{}", from.name, from.op.outputs[edge.from_port].name));
+        edge_labels[edge.to_node].push(format!(
+            "{}.{}",
+            from.name, from.op.outputs[edge.from_port].name
+        ));
     }
-    let counters: Vec<Arc<NodeCounters>> = graph.nodes.iter().map(|_| Arc::new(NodeCounters::default())).collect();
+    let counters: Vec<Arc<NodeCounters>> = graph
+        .nodes
+        .iter()
+        .map(|_| Arc::new(NodeCounters::default()))
+        .collect();
     let input_counters: Vec<Vec<(usize, Arc<transport::EdgeCounters>)>> = receivers
         .iter()
-        .map(|rs| rs.iter().map(|(port, r)| (*port, r.counters.clone())).collect())
+        .map(|rs| {
+            rs.iter()
+                .map(|(port, r)| (*port, r.counters.clone()))
+                .collect()
+        })
         .collect();
 
     let mut runs: Vec<NodeRun> = Vec::new();
     for (((b, ports), inputs), c) in built.into_iter().zip(senders).zip(receivers).zip(&counters) {
         let emitter = Emitter::new(ports, shared.failed.clone(), c.clone());
-        runs.push(NodeRun { built: b, emitter, inputs, counters: c.clone() });
+        runs.push(NodeRun {
+            built: b,
+            emitter,
+            inputs,
+            counters: c.clone(),
+        });
     }
 
     let done = Arc::new(AtomicBool::new(false));
     let monitor = options.on_progress.take().map(|mut on_progress| {
         let counters = counters.clone();
         let is_source: Vec<bool> = graph.nodes.iter().map(|n| n.op.inputs.is_empty()).collect();
-        let is_sink: Vec<bool> = graph.nodes.iter().map(|n| n.op.outputs.is_empty()).collect();
+        let is_sink: Vec<bool> = graph
+            .nodes
+            .iter()
+            .map(|n| n.op.outputs.is_empty())
+            .collect();
         let done = done.clone();
         let interval = options.progress_interval;
-        thread::Builder::new().name("progress".into()).spawn(move || {
-            let snapshot = || Progress {
-                elapsed: started.elapsed(),
-                produced: counters.iter().zip(&is_source).filter(|(_, s)| **s).map(|(c, _)| c.items_out.load(Ordering::Relaxed)).sum(),
-                expected,
-                consumed: counters.iter().zip(&is_sink).filter(|(_, s)| **s).map(|(c, _)| c.items_in.load(Ordering::Relaxed)).sum(),
-            };
-            while !done.load(Ordering::Relaxed) {
+        thread::Builder::new()
+            .name("progress".into())
+            .spawn(move || {
+                let snapshot = || Progress {
+                    elapsed: started.elapsed(),
+                    produced: counters
+                        .iter()
+                        .zip(&is_source)
+                        .filter(|(_, s)| **s)
+                        .map(|(c, _)| c.items_out.load(Ordering::Relaxed))
+                        .sum(),
+                    expected,
+                    consumed: counters
+                        .iter()
+                        .zip(&is_sink)
+                        .filter(|(_, s)| **s)
+                        .map(|(c, _)| c.items_in.load(Ordering::Relaxed))
+                        .sum(),
+                };
+                while !done.load(Ordering::Relaxed) {
+                    on_progress(&snapshot());
+                    thread::sleep(interval);
+                }
                 on_progress(&snapshot());
-                thread::sleep(interval);
-            }
-            on_progress(&snapshot());
-        })
+            })
     });
 
     let mut handles = Vec::new();
@@ -195,12 +257,21 @@ pub fn run(graph: &Graph, mut options: RunOptions) -> Result<RunReport, RunError
         let handle = thread::Builder::new()
             .name(format!("node:{name}"))
             .spawn(move || run_node(&name, op, run, &shared))
-            .map_err(|source| RunError::Spawn { node: node.name.clone(), source })?;
+            .map_err(|source| RunError::Spawn {
+                node: node.name.clone(),
+                source,
+            })?;
         handles.push(handle);
     }
     let mut results: Vec<NodeDone> = handles
         .into_iter()
-        .map(|h| h.join().unwrap_or(NodeDone { built: None, busy: Duration::ZERO, blocked: Duration::ZERO }))
+        .map(|h| {
+            h.join().unwrap_or(NodeDone {
+                built: None,
+                busy: Duration::ZERO,
+                blocked: Duration::ZERO,
+            })
+        })
         .collect();
     done.store(true, Ordering::Relaxed);
     if let Some(Ok(m)) = monitor {
@@ -232,7 +303,8 @@ pub fn run(graph: &Graph, mut options: RunOptions) -> Result<RunReport, RunError
         }
     }
 
-    let mut failures = std::mem::take(&mut *shared.failures.lock().unwrap_or_else(|e| e.into_inner()));
+    let mut failures =
+        std::mem::take(&mut *shared.failures.lock().unwrap_or_else(|e| e.into_inner()));
     let failure = (!failures.is_empty()).then(|| failures.remove(0));
     let nodes = graph
         .nodes
@@ -245,7 +317,10 @@ pub fn run(graph: &Graph, mut options: RunOptions) -> Result<RunReport, RunError
                 .iter()
                 .zip(&edge_labels[i])
                 .map(|((port, ec), from)| {
-                    let edge = graph.edges.iter().find(|e| e.to_node == i && e.to_port == *port);
+                    let edge = graph
+                        .edges
+                        .iter()
+                        .find(|e| e.to_node == i && e.to_port == *port);
                     EdgeMetrics {
                         port: node.op.inputs[*port].name.to_owned(),
                         from: from.clone(),
@@ -354,5 +429,9 @@ fn run_node(name: &str, op: &str, mut run: NodeRun, shared: &Shared) -> NodeDone
     }
     // Dropping the emitter and receivers here ends this node's edges for its neighbours.
     let NodeRun { built, .. } = run;
-    NodeDone { built: Some(built), busy: busy.saturating_sub(blocked), blocked }
+    NodeDone {
+        built: Some(built),
+        busy: busy.saturating_sub(blocked),
+        blocked,
+    }
 }

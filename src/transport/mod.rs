@@ -5,8 +5,8 @@
 
 use std::collections::BTreeMap;
 use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Mutex;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
 use crossbeam_channel::{Receiver, SendTimeoutError, Sender, TrySendError};
@@ -70,7 +70,12 @@ pub fn edge(policy: EdgePolicy, capacity: usize, consumer: &str) -> (EdgeSender,
     let counters = Arc::new(EdgeCounters::default());
     let drain = (policy == EdgePolicy::DropOldest).then(|| rx.clone());
     (
-        EdgeSender { tx, drain, consumer: consumer.to_owned(), counters: counters.clone() },
+        EdgeSender {
+            tx,
+            drain,
+            consumer: consumer.to_owned(),
+            counters: counters.clone(),
+        },
         EdgeReceiver { rx, counters },
     )
 }
@@ -115,7 +120,9 @@ impl EdgeSender {
         if failed.load(Ordering::Relaxed) {
             Err(SendError::Stopping)
         } else {
-            Err(SendError::ConsumerGone { consumer: self.consumer.clone() })
+            Err(SendError::ConsumerGone {
+                consumer: self.consumer.clone(),
+            })
         }
     }
 }
@@ -150,7 +157,12 @@ impl Emitter {
         failed: Arc<AtomicBool>,
         counters: Arc<NodeCounters>,
     ) -> Self {
-        Emitter { ports, failed, counters, blocked: Duration::ZERO }
+        Emitter {
+            ports,
+            failed,
+            counters,
+            blocked: Duration::ZERO,
+        }
     }
 
     /// An emitter with no consumers, for unit tests of operators that only count.
@@ -194,11 +206,21 @@ impl Emitter {
     /// Counts an item the operator could not use. `reason` groups the count in the report;
     /// `detail` (the first one is kept) says which item and why.
     pub fn skip(&mut self, reason: &str, detail: impl FnOnce() -> String) {
-        let mut skipped = self.counters.skipped.lock().unwrap_or_else(|e| e.into_inner());
+        let mut skipped = self
+            .counters
+            .skipped
+            .lock()
+            .unwrap_or_else(|e| e.into_inner());
         match skipped.get_mut(reason) {
             Some(entry) => entry.count += 1,
             None => {
-                skipped.insert(reason.to_owned(), Skipped { count: 1, first: detail() });
+                skipped.insert(
+                    reason.to_owned(),
+                    Skipped {
+                        count: 1,
+                        first: detail(),
+                    },
+                );
             }
         }
     }
@@ -206,5 +228,69 @@ impl Emitter {
     /// Time spent waiting on full edges since the last call (backpressure, not work).
     pub fn take_blocked(&mut self) -> Duration {
         std::mem::take(&mut self.blocked)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::frame::{FrameOrigin, Image, PixelFormat};
+
+    fn image(sequence: u64) -> Frame {
+        Frame::Image(Arc::new(Image {
+            origin: FrameOrigin {
+                log: "t".into(),
+                topic: "t".into(),
+                sequence,
+                stamp_nanos: 0,
+            },
+            frame_id: "cam".into(),
+            width: 2,
+            height: 1,
+            format: PixelFormat::Rgb8,
+            pixels: bytes::Bytes::from(vec![1, 2, 3, 4, 5, 6]),
+        }))
+    }
+
+    #[test]
+    fn fan_out_hands_every_consumer_the_same_pixel_memory() {
+        let (tx_a, rx_a) = edge(EdgePolicy::Block, 4, "a");
+        let (tx_b, rx_b) = edge(EdgePolicy::Block, 4, "b");
+        let mut emitter = Emitter::new(
+            vec![vec![tx_a, tx_b]],
+            Arc::new(AtomicBool::new(false)),
+            Arc::new(NodeCounters::default()),
+        );
+        let frame = image(0);
+        let original = frame.payload_bytes().unwrap().as_ptr();
+        emitter.emit(0, frame).unwrap();
+        let a = rx_a.rx.recv().unwrap();
+        let b = rx_b.rx.recv().unwrap();
+        assert_eq!(a.payload_bytes().unwrap().as_ptr(), original);
+        assert_eq!(b.payload_bytes().unwrap().as_ptr(), original);
+    }
+
+    #[test]
+    fn drop_oldest_keeps_the_latest_and_counts_the_rest() {
+        let (tx, rx) = edge(EdgePolicy::DropOldest, 1, "sink");
+        let failed = AtomicBool::new(false);
+        for i in 0..5 {
+            tx.send(image(i), &failed).unwrap();
+        }
+        assert_eq!(rx.rx.recv().unwrap().origin().sequence, 4);
+        assert_eq!(rx.counters.dropped.load(Ordering::Relaxed), 4);
+        assert_eq!(rx.counters.delivered.load(Ordering::Relaxed), 5);
+    }
+
+    #[test]
+    fn a_blocked_send_gives_up_when_the_run_fails() {
+        let (tx, _rx) = edge(EdgePolicy::Block, 1, "sink");
+        let failed = AtomicBool::new(false);
+        tx.send(image(0), &failed).unwrap();
+        failed.store(true, Ordering::Relaxed);
+        assert!(matches!(
+            tx.send(image(1), &failed),
+            Err(SendError::Stopping)
+        ));
     }
 }

@@ -2,9 +2,12 @@
 //! DAgger. See ARCHITECTURE.md for the module map.
 
 pub mod cli;
+pub mod codecs;
 pub mod frame;
+pub mod geometry;
 pub mod graph;
 pub mod operator;
 pub mod ops;
 pub mod runtime;
+pub mod sim;
 pub mod transport;

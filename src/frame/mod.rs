@@ -7,7 +7,7 @@ use std::fmt;
 use std::sync::Arc;
 
 use bytes::Bytes;
-use nalgebra::Isometry3;
+use nalgebra::{Isometry3, Matrix3, Point3, Vector3};
 use serde::Serialize;
 
 /// The type of a port: what kind of frame travels on an edge.
@@ -130,8 +130,9 @@ pub struct Image {
     pub pixels: Bytes,
 }
 
-/// Pinhole intrinsics in pixels, OpenCV convention (see `schemas/conventions.md`).
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+/// Pinhole intrinsics in pixels, no distortion, OpenCV convention: pixel (i, j) has its centre
+/// at (i + 0.5, j + 0.5) and u = fx * x / z + cx (see `schemas/conventions.md`).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, serde::Deserialize)]
 pub struct Intrinsics {
     pub fx: f64,
     pub fy: f64,
@@ -139,6 +140,53 @@ pub struct Intrinsics {
     pub cy: f64,
     pub width: u32,
     pub height: u32,
+}
+
+impl Intrinsics {
+    /// 320 x 240 with a focal length of 260 px (about 63 x 50 degrees field of view) and the
+    /// principal point in the image centre.
+    pub fn default_320x240() -> Self {
+        Self {
+            fx: 260.0,
+            fy: 260.0,
+            cx: 160.0,
+            cy: 120.0,
+            width: 320,
+            height: 240,
+        }
+    }
+
+    /// The calibration matrix K mapping camera rays to continuous pixel coordinates.
+    pub fn k(&self) -> Matrix3<f64> {
+        Matrix3::new(
+            self.fx, 0.0, self.cx, //
+            0.0, self.fy, self.cy, //
+            0.0, 0.0, 1.0,
+        )
+    }
+
+    /// Projects a point in camera coordinates; `None` when it is not in front of the camera.
+    /// The result may lie outside the image.
+    pub fn project(&self, p_camera: &Point3<f64>) -> Option<[f64; 2]> {
+        if p_camera.z <= 0.0 {
+            return None;
+        }
+        Some([
+            self.fx * p_camera.x / p_camera.z + self.cx,
+            self.fy * p_camera.y / p_camera.z + self.cy,
+        ])
+    }
+
+    /// The camera-frame ray direction (z = 1) through continuous pixel coordinate (u, v).
+    pub fn ray(&self, u: f64, v: f64) -> Vector3<f64> {
+        Vector3::new((u - self.cx) / self.fx, (v - self.cy) / self.fy, 1.0)
+    }
+}
+
+impl Default for Intrinsics {
+    fn default() -> Self {
+        Self::default_320x240()
+    }
 }
 
 #[derive(Debug, Clone)]

@@ -82,6 +82,15 @@ impl Graph {
         graph_dir(&self.path)
     }
 
+    pub fn connected_inputs(&self, node: usize) -> Vec<&'static str> {
+        let op = self.nodes[node].op;
+        self.edges
+            .iter()
+            .filter(|e| e.to_node == node)
+            .map(|e| op.inputs[e.to_port].name)
+            .collect()
+    }
+
     pub fn edge_label(&self, edge: &EdgeDecl) -> String {
         let from = &self.nodes[edge.from_node];
         let to = &self.nodes[edge.to_node];

@@ -174,11 +174,20 @@ impl Validator {
         }
 
         let mut decls = Vec::new();
-        for (name, op, params) in &nodes {
+        for (index, (name, op, params)) in nodes.iter().enumerate() {
+            let connected_inputs = match op {
+                Some(op) => wires
+                    .iter()
+                    .filter(|w| w.to_node == index)
+                    .map(|w| op.inputs[w.to_port].name)
+                    .collect(),
+                None => Vec::new(),
+            };
             let ctx = NodeContext {
                 node: name.get_ref().clone(),
                 graph_dir: dir.clone(),
                 seed: settings.seed,
+                connected_inputs,
             };
             if let Some(op) = op {
                 let params = self.node_params(name, op, params, &ctx);

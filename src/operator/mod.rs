@@ -104,9 +104,15 @@ pub struct NodeContext {
     pub graph_dir: PathBuf,
     /// The graph's seed, for operators that draw random numbers.
     pub seed: u64,
+    /// Names of this node's input ports that the graph connects.
+    pub connected_inputs: Vec<&'static str>,
 }
 
 impl NodeContext {
+    pub fn is_connected(&self, port: &str) -> bool {
+        self.connected_inputs.contains(&port)
+    }
+
     pub fn resolve(&self, path: &Path) -> PathBuf {
         if path.is_absolute() {
             path.to_path_buf()
@@ -197,6 +203,11 @@ pub trait Operator: Send {
 
     /// Handle one item that arrived on input port `port` (its index in the declaration).
     fn process(&mut self, port: usize, frame: Frame, out: &mut Emitter) -> Result<(), BoxError>;
+
+    /// Input port `port` ended (its producer finished); other inputs may still deliver.
+    fn input_ended(&mut self, _port: usize, _out: &mut Emitter) -> Result<(), BoxError> {
+        Ok(())
+    }
 
     /// All inputs ended: emit whatever is buffered.
     fn flush(&mut self, _out: &mut Emitter) -> Result<(), BoxError> {

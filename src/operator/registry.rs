@@ -13,6 +13,7 @@ static REGISTRY: LazyLock<Vec<OpSpec>> = LazyLock::new(|| {
         OpSpec::of::<ops::decode::Decode>(),
         OpSpec::of::<ops::frame_log::FrameLog>(),
         OpSpec::of::<ops::discard::Discard>(),
+        OpSpec::of::<ops::pose_join::PoseJoin>(),
     ];
     specs.sort_by_key(|s| s.name);
     specs

@@ -5,6 +5,7 @@ pub mod decode;
 pub mod discard;
 pub mod frame_log;
 pub mod image_files;
+pub mod pose_join;
 pub mod test_pattern;
 
 pub(crate) mod output_file;

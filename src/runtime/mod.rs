@@ -132,8 +132,9 @@ pub fn run(graph: &Graph, mut options: RunOptions) -> Result<RunReport, RunError
     });
 
     let mut built = Vec::with_capacity(graph.nodes.len());
-    for node in &graph.nodes {
+    for (index, node) in graph.nodes.iter().enumerate() {
         let ctx = NodeContext {
+            connected_inputs: graph.connected_inputs(index),
             node: node.name.clone(),
             graph_dir: graph.dir(),
             seed: graph.seed,
@@ -398,6 +399,14 @@ fn run_node(name: &str, op: &str, mut run: NodeRun, shared: &Shared) -> NodeDone
                     Err(_) => {
                         select.remove(index);
                         open -= 1;
+                        if shared.failed.load(Ordering::Relaxed) {
+                            continue;
+                        }
+                        let t = Instant::now();
+                        let ended = operator.input_ended(*port, &mut run.emitter);
+                        busy += t.elapsed();
+                        blocked += run.emitter.take_blocked();
+                        ended?;
                     }
                 }
             }

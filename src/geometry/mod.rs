@@ -1,0 +1,116 @@
+//! Rigid transforms and the project's frame conventions (written out in
+//! `schemas/conventions.md`): `a_from_b` maps points in frame b into frame a; cameras use
+//! OpenCV axes (x right, y down, z forward).
+
+pub mod trajectory;
+
+use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion, Vector3};
+
+/// A rigid transform from a translation and a unit quaternion given as (x, y, z, w).
+/// The quaternion is normalised; a zero quaternion is rejected.
+pub fn isometry_from_xyz_quat_xyzw(t: [f64; 3], q: [f64; 4]) -> Option<Isometry3<f64>> {
+    let quat = Quaternion::new(q[3], q[0], q[1], q[2]);
+    let norm = quat.norm();
+    if !(norm.is_finite() && norm > 1e-9) || !t.iter().all(|v| v.is_finite()) {
+        return None;
+    }
+    Some(Isometry3::from_parts(
+        Translation3::new(t[0], t[1], t[2]),
+        UnitQuaternion::from_quaternion(quat),
+    ))
+}
+
+/// The pose a fraction `s` of the way from `a` to `b` (0 gives `a`, 1 gives `b`): linear in
+/// translation, spherical-linear (shortest arc) in rotation.
+pub fn interpolate(a: &Isometry3<f64>, b: &Isometry3<f64>, s: f64) -> Isometry3<f64> {
+    let translation = a.translation.vector.lerp(&b.translation.vector, s);
+    // Slerp with the shortest arc; `try_slerp` fails only for opposite rotations, where
+    // either arc is as short.
+    let rotation = a
+        .rotation
+        .try_slerp(&b.rotation, s, 1e-12)
+        .unwrap_or_else(|| if s < 0.5 { a.rotation } else { b.rotation });
+    Isometry3::from_parts(Translation3::from(translation), rotation)
+}
+
+/// The rotation angle of a transform, radians in [0, pi].
+pub fn rotation_angle(t: &Isometry3<f64>) -> f64 {
+    t.rotation.angle()
+}
+
+/// Translation distance and rotation angle between two poses.
+pub fn pose_distance(a: &Isometry3<f64>, b: &Isometry3<f64>) -> (f64, f64) {
+    let relative = a.inverse() * b;
+    (
+        relative.translation.vector.norm(),
+        relative.rotation.angle(),
+    )
+}
+
+/// A rotation from extrinsic x-y-z Euler angles in radians about fixed axes: R = Rz Ry Rx.
+pub fn rotation_from_extrinsic_xyz(x: f64, y: f64, z: f64) -> UnitQuaternion<f64> {
+    let rx = UnitQuaternion::from_axis_angle(&Vector3::x_axis(), x);
+    let ry = UnitQuaternion::from_axis_angle(&Vector3::y_axis(), y);
+    let rz = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), z);
+    rz * ry * rx
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use approx::assert_relative_eq;
+    use nalgebra::Point3;
+
+    #[test]
+    fn a_from_b_maps_points_of_b_into_a() {
+        // Camera 1 m above the world origin: the camera centre maps to (0, 0, 1) in the world.
+        let world_from_camera =
+            isometry_from_xyz_quat_xyzw([0.0, 0.0, 1.0], [0.0, 0.0, 0.0, 1.0]).unwrap();
+        let p = world_from_camera * Point3::origin();
+        assert_relative_eq!(p, Point3::new(0.0, 0.0, 1.0));
+    }
+
+    #[test]
+    fn interpolation_is_linear_in_translation_and_slerp_in_rotation() {
+        let a = Isometry3::identity();
+        let b = Isometry3::from_parts(
+            Translation3::new(2.0, 0.0, 0.0),
+            UnitQuaternion::from_axis_angle(&Vector3::z_axis(), 1.0),
+        );
+        let mid = interpolate(&a, &b, 0.25);
+        assert_relative_eq!(
+            mid.translation.vector,
+            Vector3::new(0.5, 0.0, 0.0),
+            epsilon = 1e-12
+        );
+        assert_relative_eq!(mid.rotation.angle(), 0.25, epsilon = 1e-12);
+        assert_relative_eq!(
+            interpolate(&a, &b, 1.0).to_homogeneous(),
+            b.to_homogeneous(),
+            epsilon = 1e-12
+        );
+    }
+
+    #[test]
+    fn extrinsic_xyz_is_rz_ry_rx() {
+        let r = rotation_from_extrinsic_xyz(0.1, 0.2, 0.3);
+        let (x, y, z) = (0.1f64, 0.2f64, 0.3f64);
+        let rx =
+            nalgebra::Matrix3::new(1.0, 0.0, 0.0, 0.0, x.cos(), -x.sin(), 0.0, x.sin(), x.cos());
+        let ry =
+            nalgebra::Matrix3::new(y.cos(), 0.0, y.sin(), 0.0, 1.0, 0.0, -y.sin(), 0.0, y.cos());
+        let rz =
+            nalgebra::Matrix3::new(z.cos(), -z.sin(), 0.0, z.sin(), z.cos(), 0.0, 0.0, 0.0, 1.0);
+        assert_relative_eq!(
+            r.to_rotation_matrix().into_inner(),
+            rz * ry * rx,
+            epsilon = 1e-12
+        );
+    }
+
+    #[test]
+    fn rejects_degenerate_quaternions() {
+        assert!(isometry_from_xyz_quat_xyzw([0.0; 3], [0.0; 4]).is_none());
+        assert!(isometry_from_xyz_quat_xyzw([f64::NAN, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]).is_none());
+    }
+}

@@ -1,0 +1,411 @@
+//! `pose-join`: gives every image its camera pose `world_from_camera` and intrinsics, from a
+//! pose stream (interpolated between the two bracketing poses) or from a trajectory file,
+//! with intrinsics from a calibration stream or from parameters.
+
+use std::collections::{BTreeMap, VecDeque};
+use std::path::PathBuf;
+use std::sync::Arc;
+
+use nalgebra::Isometry3;
+use schemars::JsonSchema;
+use serde::{Deserialize, Serialize};
+
+use crate::frame::{Calibration, Frame, FrameKind, Image, Intrinsics, Pose, PosedImage};
+use crate::geometry::interpolate;
+use crate::geometry::trajectory::{self, TrajectoryFormat};
+use crate::operator::{
+    BoxError, Built, NodeContext, Operator, OperatorKind, ParamProblem, PortSpec,
+};
+use crate::transport::Emitter;
+
+pub struct PoseJoin;
+
+/// Intrinsics given as parameters, in pixels of the incoming images.
+#[derive(Debug, Clone, Copy, Deserialize, Serialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct IntrinsicsParams {
+    pub fx: f64,
+    pub fy: f64,
+    pub cx: f64,
+    pub cy: f64,
+}
+
+/// How trajectory-file poses are matched to images.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Serialize, JsonSchema)]
+#[serde(rename_all = "kebab-case")]
+pub enum MatchBy {
+    /// The image's sequence number equals the pose's frame index (ORB-SLAM3, COLMAP).
+    Index,
+    /// Interpolated at the image's timestamp (TUM, ORB-SLAM3).
+    Time,
+}
+
+/// Parameters of `pose-join`.
+#[derive(Debug, Clone, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct PoseJoinConfig {
+    /// A trajectory file instead of the `poses` input (relative to the graph file's folder).
+    #[serde(default)]
+    pub trajectory: Option<PathBuf>,
+    /// The trajectory's format; guessed from its name when omitted (*.csv: orb-slam-csv,
+    /// images.txt: colmap, else tum).
+    #[serde(default)]
+    pub trajectory_format: Option<TrajectoryFormat>,
+    /// How trajectory poses are matched to images; by default index for orb-slam-csv and
+    /// colmap, time for tum.
+    #[serde(default)]
+    pub match_by: Option<MatchBy>,
+    /// Largest time between the two poses bracketing an image; wider gaps drop the image
+    /// (counted).
+    #[serde(default = "default_max_gap")]
+    pub max_gap_secs: f64,
+    /// Intrinsics, when there is no `calibration` input.
+    #[serde(default)]
+    pub intrinsics: Option<IntrinsicsParams>,
+}
+
+fn default_max_gap() -> f64 {
+    0.1
+}
+
+const IMAGES: usize = 0;
+const POSES: usize = 1;
+const CALIBRATION: usize = 2;
+
+impl OperatorKind for PoseJoin {
+    type Config = PoseJoinConfig;
+    const NAME: &'static str = "pose-join";
+    const SUMMARY: &'static str = "Gives every image its camera pose (interpolated) and intrinsics, from a pose stream or a trajectory file.";
+    const INPUTS: &'static [PortSpec] = &[
+        PortSpec::input("images", FrameKind::Image, "decoded images"),
+        PortSpec::optional_input(
+            "poses",
+            FrameKind::Pose,
+            "camera poses world_from_camera, in time order",
+        ),
+        PortSpec::optional_input(
+            "calibration",
+            FrameKind::Calibration,
+            "camera intrinsics (the first one is used)",
+        ),
+    ];
+    const OUTPUTS: &'static [PortSpec] = &[PortSpec::output(
+        "posed",
+        FrameKind::PosedImage,
+        "images with pose and intrinsics",
+    )];
+
+    fn check(config: &Self::Config, ctx: &NodeContext) -> Vec<ParamProblem> {
+        let mut problems = Vec::new();
+        if !(config.max_gap_secs.is_finite() && config.max_gap_secs > 0.0) {
+            problems.push(ParamProblem::new(
+                "max_gap_secs",
+                "must be a finite number > 0",
+            ));
+        }
+        if let Some(i) = &config.intrinsics
+            && !(i.fx > 0.0 && i.fy > 0.0 && i.cx.is_finite() && i.cy.is_finite())
+        {
+            problems.push(ParamProblem::new(
+                "intrinsics",
+                "fx and fy must be > 0, cx and cy finite",
+            ));
+        }
+        match (&config.trajectory, ctx.is_connected("poses")) {
+            (Some(_), true) => problems.push(ParamProblem::new(
+                "trajectory",
+                "give poses either as a trajectory file or on the `poses` input, not both",
+            )),
+            (None, false) => problems.push(ParamProblem {
+                param: None,
+                message: "no poses: connect the `poses` input or give a `trajectory` file".into(),
+            }),
+            _ => {}
+        }
+        match (&config.intrinsics, ctx.is_connected("calibration")) {
+            (Some(_), true) => problems.push(ParamProblem::new(
+                "intrinsics",
+                "give intrinsics either as a parameter or on the `calibration` input, not both",
+            )),
+            (None, false) => problems.push(ParamProblem {
+                param: None,
+                message: "no intrinsics: connect the `calibration` input or give `intrinsics`"
+                    .into(),
+            }),
+            _ => {}
+        }
+        if let Some(path) = &config.trajectory {
+            let path = ctx.resolve(path);
+            let format = config
+                .trajectory_format
+                .unwrap_or_else(|| TrajectoryFormat::from_path(&path));
+            if let Err(e) = trajectory::read(&path, format) {
+                problems.push(ParamProblem::new("trajectory", e.to_string()));
+            }
+            if format == TrajectoryFormat::Colmap && config.match_by == Some(MatchBy::Time) {
+                problems.push(ParamProblem::new(
+                    "match_by",
+                    "COLMAP poses have no times; use \"index\"",
+                ));
+            }
+        }
+        problems
+    }
+
+    fn build(config: Self::Config, ctx: &NodeContext) -> Result<Built, BoxError> {
+        let mut poses = PoseTable::default();
+        let mut match_by = MatchBy::Time;
+        if let Some(path) = &config.trajectory {
+            let path = ctx.resolve(path);
+            let format = config
+                .trajectory_format
+                .unwrap_or_else(|| TrajectoryFormat::from_path(&path));
+            match_by = config.match_by.unwrap_or(match format {
+                TrajectoryFormat::Tum => MatchBy::Time,
+                TrajectoryFormat::OrbSlamCsv | TrajectoryFormat::Colmap => MatchBy::Index,
+            });
+            let trajectory = trajectory::read(&path, format)?;
+            for p in trajectory.poses {
+                if let Some(i) = p.frame_index {
+                    poses.by_index.insert(i, p.world_from_camera);
+                }
+                if let Some(t) = p.stamp_nanos {
+                    poses.by_time.push_back((t, p.world_from_camera));
+                }
+            }
+            poses.ended = true;
+        }
+        Ok(Built::Operator(Box::new(PoseJoinOperator {
+            max_gap_nanos: (config.max_gap_secs * 1e9) as u64,
+            match_by,
+            intrinsics: config.intrinsics.map(|i| (i.fx, i.fy, i.cx, i.cy)),
+            calibration: None,
+            calibration_ended: config.intrinsics.is_some(),
+            poses,
+            pending: VecDeque::new(),
+        })))
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum PoseJoinError {
+    #[error(
+        "pose at {stamp_nanos} ns (topic {topic}) arrived after one at {latest_nanos} ns: poses must come in time order"
+    )]
+    OutOfOrder {
+        topic: String,
+        stamp_nanos: u64,
+        latest_nanos: u64,
+    },
+    #[error(
+        "no intrinsics for {log} topic {topic}: no calibration message arrived and the node has no `intrinsics` parameter"
+    )]
+    NoIntrinsics { log: String, topic: String },
+}
+
+#[derive(Default)]
+struct PoseTable {
+    by_time: VecDeque<(u64, Isometry3<f64>)>,
+    by_index: BTreeMap<u64, Isometry3<f64>>,
+    /// No more poses will come (the input ended, or they came from a file).
+    ended: bool,
+}
+
+/// What the pose table says about an image time.
+enum Lookup {
+    Found(Isometry3<f64>),
+    /// A later pose may still bracket it.
+    Wait,
+    Missing(&'static str, String),
+}
+
+impl PoseTable {
+    fn at_time(&self, stamp: u64, max_gap: u64) -> Lookup {
+        let after = self.by_time.partition_point(|(t, _)| *t < stamp);
+        match (
+            after.checked_sub(1).and_then(|i| self.by_time.get(i)),
+            self.by_time.get(after),
+        ) {
+            (_, Some((t, pose))) if *t == stamp => Lookup::Found(*pose),
+            (Some((t0, p0)), Some((t1, p1))) => {
+                if t1 - t0 > max_gap {
+                    Lookup::Missing(
+                        "pose-gap",
+                        format!(
+                            "poses at {t0} and {t1} ns are {} ms apart",
+                            (t1 - t0) / 1_000_000
+                        ),
+                    )
+                } else {
+                    Lookup::Found(interpolate(p0, p1, (stamp - t0) as f64 / (t1 - t0) as f64))
+                }
+            }
+            (_, None) if !self.ended => Lookup::Wait,
+            (None, _) => Lookup::Missing("no-pose", "before the first pose".to_owned()),
+            (Some((t0, _)), None) => {
+                Lookup::Missing("no-pose", format!("after the last pose at {t0} ns"))
+            }
+        }
+    }
+
+    /// Forgets poses no image from now on can need (all before `stamp` but the last).
+    fn prune_before(&mut self, stamp: u64) {
+        let keep_from = self
+            .by_time
+            .partition_point(|(t, _)| *t < stamp)
+            .saturating_sub(1);
+        self.by_time.drain(..keep_from);
+    }
+}
+
+struct PoseJoinOperator {
+    max_gap_nanos: u64,
+    match_by: MatchBy,
+    intrinsics: Option<(f64, f64, f64, f64)>,
+    calibration: Option<Arc<Calibration>>,
+    /// No calibration will come (or intrinsics are parameters).
+    calibration_ended: bool,
+    poses: PoseTable,
+    /// Images waiting for a bracketing pose or for intrinsics, in arrival order.
+    pending: VecDeque<Arc<Image>>,
+}
+
+impl PoseJoinOperator {
+    fn intrinsics_for(&self, image: &Image) -> Option<Intrinsics> {
+        if let Some((fx, fy, cx, cy)) = self.intrinsics {
+            return Some(Intrinsics {
+                fx,
+                fy,
+                cx,
+                cy,
+                width: image.width,
+                height: image.height,
+            });
+        }
+        let c = self.calibration.as_ref()?.intrinsics;
+        // Calibration is for the recorded size; scale it to this image's size in case a
+        // decode step resized (crops must come after pose-join, see conventions).
+        let sx = f64::from(image.width) / f64::from(c.width.max(1));
+        let sy = f64::from(image.height) / f64::from(c.height.max(1));
+        Some(Intrinsics {
+            fx: c.fx * sx,
+            fy: c.fy * sy,
+            cx: c.cx * sx,
+            cy: c.cy * sy,
+            width: image.width,
+            height: image.height,
+        })
+    }
+
+    /// Emits every pending image that can be resolved now, in order.
+    fn drain(&mut self, out: &mut Emitter) -> Result<(), BoxError> {
+        while let Some(image) = self.pending.front() {
+            let lookup = match self.match_by {
+                MatchBy::Time => self
+                    .poses
+                    .at_time(image.origin.stamp_nanos, self.max_gap_nanos),
+                MatchBy::Index => match self.poses.by_index.get(&image.origin.sequence) {
+                    Some(p) => Lookup::Found(*p),
+                    None => Lookup::Missing(
+                        "no-pose",
+                        format!(
+                            "frame index {} is not in the trajectory (lost or absent)",
+                            image.origin.sequence
+                        ),
+                    ),
+                },
+            };
+            let world_from_camera = match lookup {
+                Lookup::Wait => return Ok(()),
+                Lookup::Found(p) => p,
+                Lookup::Missing(reason, why) => {
+                    let image = self.pending.pop_front().expect("front exists");
+                    out.skip(reason, || {
+                        format!(
+                            "{} frame {} (topic {}, {} ns): {why}",
+                            image.origin.log,
+                            image.origin.sequence,
+                            image.origin.topic,
+                            image.origin.stamp_nanos
+                        )
+                    });
+                    continue;
+                }
+            };
+            let Some(intrinsics) = self.intrinsics_for(image) else {
+                if self.calibration_ended {
+                    return Err(PoseJoinError::NoIntrinsics {
+                        log: image.origin.log.to_string(),
+                        topic: image.origin.topic.to_string(),
+                    }
+                    .into());
+                }
+                return Ok(());
+            };
+            let image = self.pending.pop_front().expect("front exists");
+            if self.match_by == MatchBy::Time {
+                self.poses.prune_before(image.origin.stamp_nanos);
+            }
+            out.emit(
+                0,
+                Frame::PosedImage(Arc::new(PosedImage {
+                    image,
+                    world_from_camera,
+                    intrinsics,
+                    gripper: None,
+                })),
+            )?;
+        }
+        Ok(())
+    }
+
+    fn add_pose(&mut self, pose: &Pose) -> Result<(), BoxError> {
+        let stamp = pose.origin.stamp_nanos;
+        if let Some((latest, _)) = self.poses.by_time.back()
+            && stamp < *latest
+        {
+            return Err(PoseJoinError::OutOfOrder {
+                topic: pose.origin.topic.to_string(),
+                stamp_nanos: stamp,
+                latest_nanos: *latest,
+            }
+            .into());
+        }
+        self.poses
+            .by_time
+            .push_back((stamp, pose.world_from_camera));
+        Ok(())
+    }
+}
+
+impl Operator for PoseJoinOperator {
+    fn process(&mut self, port: usize, frame: Frame, out: &mut Emitter) -> Result<(), BoxError> {
+        match (port, frame) {
+            (IMAGES, Frame::Image(image)) => self.pending.push_back(image),
+            (POSES, Frame::Pose(pose)) => self.add_pose(&pose)?,
+            (CALIBRATION, Frame::Calibration(c)) => {
+                if self.calibration.is_none() {
+                    self.calibration = Some(c);
+                }
+            }
+            // Invariant: the validator wires only the declared kinds to each port.
+            (port, frame) => unreachable!("pose-join port {port} got a {} frame", frame.kind()),
+        }
+        self.drain(out)
+    }
+
+    fn input_ended(&mut self, port: usize, out: &mut Emitter) -> Result<(), BoxError> {
+        match port {
+            POSES => self.poses.ended = true,
+            CALIBRATION => self.calibration_ended = true,
+            _ => {}
+        }
+        self.drain(out)
+    }
+
+    fn flush(&mut self, out: &mut Emitter) -> Result<(), BoxError> {
+        self.poses.ended = true;
+        self.calibration_ended = true;
+        self.drain(out)
+    }
+}

@@ -1,0 +1,24 @@
+//! Synthetic eye-in-hand push world: scene, renderer, quasi-static dynamics and scripted expert.
+//!
+//! Deterministic by construction: every random draw comes from [`rng::SplitMix64`] and the
+//! renderer uses only IEEE basic operations, `sqrt` and `floor`, so a seed reproduces the same
+//! bytes on every machine.
+
+pub mod dynamics;
+pub mod error;
+pub mod expert;
+pub mod render;
+pub mod rng;
+pub mod scene;
+
+pub use dynamics::{
+    SUCCESS_RADIUS_M, TIP_IN_CAMERA_M, TIP_RADIUS_M, camera_from_tip, step, success, world_from_tip,
+};
+pub use error::SimError;
+pub use expert::{Demo, DemoFrame, ExpertOptions, play_demo, push_demo};
+pub use render::{SKY_COLOUR, encode_jpeg, render, table_colour};
+pub use rng::SplitMix64;
+pub use scene::{
+    Intrinsics, PUCK_COLOUR, Puck, Scene, TARGET_COLOUR, TableTexture, camera_pose,
+    camera_rotation, table_homography_b_from_a,
+};

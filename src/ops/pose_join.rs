@@ -409,3 +409,150 @@ impl Operator for PoseJoinOperator {
         self.drain(out)
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::frame::{FrameOrigin, PixelFormat};
+    use approx::assert_relative_eq;
+    use nalgebra::{Translation3, UnitQuaternion, Vector3};
+
+    fn origin(sequence: u64, stamp_nanos: u64) -> FrameOrigin {
+        FrameOrigin {
+            log: "log.mcap".into(),
+            topic: "/cam".into(),
+            sequence,
+            stamp_nanos,
+        }
+    }
+
+    fn image(sequence: u64, stamp_ms: u64) -> Frame {
+        Frame::Image(Arc::new(Image {
+            origin: origin(sequence, stamp_ms * 1_000_000),
+            frame_id: "cam".into(),
+            width: 4,
+            height: 2,
+            format: PixelFormat::Rgb8,
+            pixels: bytes::Bytes::from(vec![0; 24]),
+        }))
+    }
+
+    fn pose(stamp_ms: u64, x: f64, yaw: f64) -> Frame {
+        Frame::Pose(Arc::new(Pose {
+            origin: origin(0, stamp_ms * 1_000_000),
+            world_from_camera: Isometry3::from_parts(
+                Translation3::new(x, 0.0, 0.0),
+                UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw),
+            ),
+        }))
+    }
+
+    fn operator(max_gap_secs: f64) -> PoseJoinOperator {
+        PoseJoinOperator {
+            max_gap_nanos: (max_gap_secs * 1e9) as u64,
+            match_by: MatchBy::Time,
+            intrinsics: Some((100.0, 100.0, 2.0, 1.0)),
+            calibration: None,
+            calibration_ended: true,
+            poses: PoseTable::default(),
+            pending: VecDeque::new(),
+        }
+    }
+
+    #[test]
+    fn interpolates_between_bracketing_poses_whatever_the_arrival_order() {
+        // Images first, then poses; and poses first, then images: the same output.
+        for images_first in [true, false] {
+            let mut op = operator(0.5);
+            let (mut out, rx, counters) = Emitter::capture(1);
+            let images = [image(0, 25), image(1, 100), image(2, 300)];
+            let poses = [pose(0, 0.0, 0.0), pose(100, 1.0, 0.4), pose(200, 2.0, 0.4)];
+            let (first, second, first_port, second_port) = if images_first {
+                (&images[..], &poses[..], IMAGES, POSES)
+            } else {
+                (&poses[..], &images[..], POSES, IMAGES)
+            };
+            for f in first {
+                op.process(first_port, f.clone(), &mut out).unwrap();
+            }
+            for f in second {
+                op.process(second_port, f.clone(), &mut out).unwrap();
+            }
+            op.input_ended(POSES, &mut out).unwrap();
+            op.flush(&mut out).unwrap();
+            let posed: Vec<_> = rx[0].try_iter().collect();
+            assert_eq!(posed.len(), 2, "the image after the last pose is dropped");
+            let Frame::PosedImage(p0) = &posed[0] else {
+                panic!()
+            };
+            assert_relative_eq!(
+                p0.world_from_camera.translation.vector,
+                Vector3::new(0.25, 0.0, 0.0),
+                epsilon = 1e-12
+            );
+            assert_relative_eq!(p0.world_from_camera.rotation.angle(), 0.1, epsilon = 1e-12);
+            assert_eq!(p0.intrinsics.width, 4);
+            let Frame::PosedImage(p1) = &posed[1] else {
+                panic!()
+            };
+            assert_relative_eq!(
+                p1.world_from_camera.translation.vector,
+                Vector3::new(1.0, 0.0, 0.0),
+                epsilon = 1e-12
+            );
+            let skipped = counters.skipped.lock().unwrap();
+            assert_eq!(skipped["no-pose"].count, 1);
+            assert!(
+                skipped["no-pose"].first.contains("frame 2"),
+                "{}",
+                skipped["no-pose"].first
+            );
+        }
+    }
+
+    #[test]
+    fn a_gap_wider_than_allowed_drops_the_frame_and_counts_it() {
+        let mut op = operator(0.05);
+        let (mut out, rx, counters) = Emitter::capture(1);
+        op.process(POSES, pose(0, 0.0, 0.0), &mut out).unwrap();
+        op.process(POSES, pose(100, 1.0, 0.0), &mut out).unwrap();
+        op.process(IMAGES, image(0, 50), &mut out).unwrap();
+        op.process(IMAGES, image(1, 100), &mut out).unwrap();
+        op.flush(&mut out).unwrap();
+        assert_eq!(
+            rx[0].try_iter().count(),
+            1,
+            "the exact match at 100 ms is kept"
+        );
+        assert_eq!(counters.skipped.lock().unwrap()["pose-gap"].count, 1);
+    }
+
+    #[test]
+    fn poses_out_of_time_order_are_an_error() {
+        let mut op = operator(0.5);
+        let (mut out, _rx, _) = Emitter::capture(1);
+        op.process(POSES, pose(100, 0.0, 0.0), &mut out).unwrap();
+        let err = op.process(POSES, pose(50, 0.0, 0.0), &mut out).unwrap_err();
+        assert!(err.to_string().contains("must come in time order"), "{err}");
+    }
+
+    #[test]
+    fn check_needs_one_pose_source_and_one_intrinsics_source() {
+        let config: PoseJoinConfig = toml::from_str("").unwrap();
+        let ctx = NodeContext {
+            node: "j".into(),
+            graph_dir: ".".into(),
+            seed: 0,
+            connected_inputs: vec!["images"],
+        };
+        let problems = PoseJoin::check(&config, &ctx);
+        let messages: Vec<&str> = problems.iter().map(|p| p.message.as_str()).collect();
+        assert_eq!(
+            messages,
+            [
+                "no poses: connect the `poses` input or give a `trajectory` file",
+                "no intrinsics: connect the `calibration` input or give `intrinsics`",
+            ]
+        );
+    }
+}

@@ -174,6 +174,24 @@ impl Emitter {
         )
     }
 
+    /// An emitter whose output ports each feed one unbounded queue, for tests of operators;
+    /// also returns its counters, to read skips.
+    pub fn capture(outputs: usize) -> (Self, Vec<Receiver<Frame>>, Arc<NodeCounters>) {
+        let mut ports = Vec::new();
+        let mut receivers = Vec::new();
+        for _ in 0..outputs {
+            let (tx, rx) = edge(EdgePolicy::Block, 1 << 20, "test");
+            ports.push(vec![tx]);
+            receivers.push(rx.rx);
+        }
+        let counters = Arc::new(NodeCounters::default());
+        (
+            Emitter::new(ports, Arc::new(AtomicBool::new(false)), counters.clone()),
+            receivers,
+            counters,
+        )
+    }
+
     /// Sends `frame` on output port `port` to every consumer (a pointer copy each).
     pub fn emit(&mut self, port: usize, frame: Frame) -> Result<(), SendError> {
         let started = Instant::now();

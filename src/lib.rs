@@ -6,6 +6,7 @@ pub mod codecs;
 pub mod frame;
 pub mod geometry;
 pub mod graph;
+pub mod mcapio;
 pub mod operator;
 pub mod ops;
 pub mod runtime;

@@ -74,6 +74,19 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// Show what an MCAP log holds: topics, schemas, encodings, counts, time span, and
+    /// whether the engine can decode each topic.
+    Inspect {
+        file: PathBuf,
+        /// Print as JSON.
+        #[arg(long)]
+        json: bool,
+    },
+    /// The synthetic eye-in-hand push scene.
+    Sim {
+        #[command(subcommand)]
+        command: SimCommand,
+    },
     /// Print a checked graph's structure.
     Graph {
         file: PathBuf,
@@ -85,13 +98,40 @@ enum Command {
     },
 }
 
+#[derive(Debug, Subcommand)]
+enum SimCommand {
+    /// Record a demonstration (a scripted expert pushing the puck to the target, or play
+    /// data) as an MCAP log with JPEG images, ground-truth poses and calibration.
+    Record {
+        /// The MCAP file to write.
+        #[arg(long)]
+        out: PathBuf,
+        /// Seeds the scene layout, the start pose and the motion.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        #[arg(long, default_value_t = 320)]
+        width: u32,
+        #[arg(long, default_value_t = 240)]
+        height: u32,
+        #[arg(long, default_value_t = 90)]
+        jpeg_quality: u8,
+        /// Control (and camera) rate of the episode.
+        #[arg(long, default_value_t = 10.0)]
+        rate_hz: f64,
+        /// Record this many steps of random play around the puck instead of an expert push.
+        #[arg(long)]
+        play_steps: Option<usize>,
+    },
+}
+
 /// Runs the command line; the process exit code comes back.
 pub fn main() -> ExitCode {
     let cli = Cli::parse();
     match dispatch(&cli) {
         Ok(code) => ExitCode::from(code),
         Err(e) => {
-            eprintln!("error: {e:#}");
+            // Our errors often show their cause in their own message; print each fact once.
+            eprintln!("error: {}", runtime::error_chain(e.as_ref()));
             ExitCode::from(exit::ERROR)
         }
     }
@@ -140,6 +180,59 @@ fn dispatch(cli: &Cli) -> anyhow::Result<u8> {
             run(&graph, metrics.as_deref(), cli.quiet)
         }
         Command::Ops { name, json } => ops_list::print(name.as_deref(), *json),
+        Command::Inspect { file, json } => {
+            let report = crate::mcapio::inspect(file)?;
+            if *json {
+                println!("{}", serde_json::to_string_pretty(&report)?);
+            } else {
+                let text = report.to_string();
+                print!("{text}");
+                if !text.ends_with('\n') {
+                    println!();
+                }
+            }
+            Ok(exit::OK)
+        }
+        Command::Sim {
+            command:
+                SimCommand::Record {
+                    out,
+                    seed,
+                    width,
+                    height,
+                    jpeg_quality,
+                    rate_hz,
+                    play_steps,
+                },
+        } => {
+            let options = crate::sim::record::RecordOptions {
+                out: out.clone(),
+                seed: *seed,
+                width: *width,
+                height: *height,
+                jpeg_quality: *jpeg_quality,
+                play_steps: *play_steps,
+                expert: crate::sim::ExpertOptions {
+                    rate_hz: *rate_hz,
+                    ..crate::sim::ExpertOptions::default()
+                },
+            };
+            let summary = crate::sim::record::record(&options)?;
+            if !cli.quiet {
+                println!(
+                    "wrote {}: {} frames, {} bytes, expert {}",
+                    summary.path.display(),
+                    summary.frames,
+                    summary.bytes,
+                    if summary.success {
+                        "succeeded"
+                    } else {
+                        "did not reach the target"
+                    }
+                );
+            }
+            Ok(exit::OK)
+        }
         Command::Graph { file, set, .. } => {
             let Some(overrides) = parse_overrides(set)? else {
                 return Ok(exit::INVALID);

@@ -128,6 +128,49 @@ pub struct Image {
     pub height: u32,
     pub format: PixelFormat,
     pub pixels: Bytes,
+    /// How pixel coordinates of this image relate to those of the recorded image (crops and
+    /// resizes), so intrinsics recorded for the camera can be carried over.
+    pub from_recorded: PixelMap,
+}
+
+/// A crop-and-scale of pixel coordinates: `u = (u_recorded - offset_x) * scale_x`, same for v.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct PixelMap {
+    pub offset_x: f64,
+    pub offset_y: f64,
+    pub scale_x: f64,
+    pub scale_y: f64,
+}
+
+impl PixelMap {
+    pub const IDENTITY: PixelMap = PixelMap {
+        offset_x: 0.0,
+        offset_y: 0.0,
+        scale_x: 1.0,
+        scale_y: 1.0,
+    };
+
+    /// This map followed by `then`.
+    pub fn then(self, then: PixelMap) -> PixelMap {
+        PixelMap {
+            offset_x: self.offset_x + then.offset_x / self.scale_x,
+            offset_y: self.offset_y + then.offset_y / self.scale_y,
+            scale_x: self.scale_x * then.scale_x,
+            scale_y: self.scale_y * then.scale_y,
+        }
+    }
+
+    /// Intrinsics of the recorded camera carried into this image's pixels.
+    pub fn apply(self, k: &Intrinsics, width: u32, height: u32) -> Intrinsics {
+        Intrinsics {
+            fx: k.fx * self.scale_x,
+            fy: k.fy * self.scale_y,
+            cx: (k.cx - self.offset_x) * self.scale_x,
+            cy: (k.cy - self.offset_y) * self.scale_y,
+            width,
+            height,
+        }
+    }
 }
 
 /// Pinhole intrinsics in pixels, no distortion, OpenCV convention: pixel (i, j) has its centre

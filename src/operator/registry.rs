@@ -14,6 +14,8 @@ static REGISTRY: LazyLock<Vec<OpSpec>> = LazyLock::new(|| {
         OpSpec::of::<ops::frame_log::FrameLog>(),
         OpSpec::of::<ops::discard::Discard>(),
         OpSpec::of::<ops::pose_join::PoseJoin>(),
+        OpSpec::of::<ops::mcap_source::McapSource>(),
+        OpSpec::of::<ops::mcap_sink::McapSink>(),
     ];
     specs.sort_by_key(|s| s.name);
     specs

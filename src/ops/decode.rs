@@ -9,7 +9,7 @@ use image::{ImageBuffer, Rgb, RgbImage};
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
-use crate::frame::{Frame, FrameKind, FrameOrigin, Image, ImageFormat, PixelFormat};
+use crate::frame::{Frame, FrameKind, FrameOrigin, Image, ImageFormat, PixelFormat, PixelMap};
 use crate::operator::{
     BoxError, Built, NodeContext, Operator, OperatorKind, ParamProblem, PortSpec,
 };
@@ -162,13 +162,14 @@ pub fn to_rgb8(image: &Image) -> Result<Bytes, DecodeError> {
 
 impl DecodeOperator {
     /// Crops and resizes; returns the input untouched (no copy) when neither is asked for.
+    /// The map says how the output's pixel coordinates relate to the input's.
     fn reshape(
         &self,
         origin: &FrameOrigin,
         width: u32,
         height: u32,
         rgb: Bytes,
-    ) -> Result<(u32, u32, Bytes), DecodeError> {
+    ) -> Result<(u32, u32, Bytes, PixelMap), DecodeError> {
         let crop = match (self.config.crop, self.config.crop_square) {
             (Some([w, h]), _) => Some((w, h)),
             (None, true) => Some((width.min(height), width.min(height))),
@@ -177,8 +178,9 @@ impl DecodeOperator {
         let resize = self.config.resize.map(|[w, h]| (w, h));
         if crop.is_none_or(|c| c == (width, height)) && resize.is_none_or(|r| r == (width, height))
         {
-            return Ok((width, height, rgb));
+            return Ok((width, height, rgb, PixelMap::IDENTITY));
         }
+        let mut map = PixelMap::IDENTITY;
         // Invariant: `rgb` has exactly width*height*3 bytes (checked or produced above).
         let mut buffer: RgbImage =
             ImageBuffer::<Rgb<u8>, Vec<u8>>::from_raw(width, height, rgb.to_vec())
@@ -193,21 +195,34 @@ impl DecodeOperator {
                     height,
                 });
             }
-            buffer =
-                image::imageops::crop_imm(&buffer, (width - cw) / 2, (height - ch) / 2, cw, ch)
-                    .to_image();
+            let (x0, y0) = ((width - cw) / 2, (height - ch) / 2);
+            buffer = image::imageops::crop_imm(&buffer, x0, y0, cw, ch).to_image();
+            map = PixelMap {
+                offset_x: f64::from(x0),
+                offset_y: f64::from(y0),
+                scale_x: 1.0,
+                scale_y: 1.0,
+            };
         }
         if let Some((rw, rh)) = resize
             && (rw, rh) != buffer.dimensions()
         {
+            let (bw, bh) = buffer.dimensions();
+            // Resampling maps pixel edges onto pixel edges: a pure scale about the corner.
+            map = map.then(PixelMap {
+                offset_x: 0.0,
+                offset_y: 0.0,
+                scale_x: f64::from(rw) / f64::from(bw),
+                scale_y: f64::from(rh) / f64::from(bh),
+            });
             buffer = image::imageops::resize(&buffer, rw, rh, FilterType::Triangle);
         }
         let (w, h) = buffer.dimensions();
-        Ok((w, h, Bytes::from(buffer.into_raw())))
+        Ok((w, h, Bytes::from(buffer.into_raw()), map))
     }
 
     fn decode(&self, frame: &Frame) -> Result<Image, DecodeError> {
-        let (origin, frame_id, width, height, rgb) = match frame {
+        let (origin, frame_id, width, height, rgb, before) = match frame {
             Frame::CompressedImage(c) => {
                 let format = match c.format {
                     ImageFormat::Jpeg => image::ImageFormat::Jpeg,
@@ -221,12 +236,14 @@ impl DecodeOperator {
                     })?
                     .into_rgb8();
                 let (w, h) = decoded.dimensions();
+                let pixels = Bytes::from(decoded.into_raw());
                 (
                     &c.origin,
                     c.frame_id.clone(),
                     w,
                     h,
-                    Bytes::from(decoded.into_raw()),
+                    pixels,
+                    PixelMap::IDENTITY,
                 )
             }
             Frame::Image(i) => (
@@ -235,11 +252,12 @@ impl DecodeOperator {
                 i.width,
                 i.height,
                 to_rgb8(i)?,
+                i.from_recorded,
             ),
             // Invariant: the validator only wires compressed-image and image edges here.
             other => unreachable!("decode got a {} frame", other.kind()),
         };
-        let (width, height, pixels) = self.reshape(origin, width, height, rgb)?;
+        let (width, height, pixels, map) = self.reshape(origin, width, height, rgb)?;
         Ok(Image {
             origin: origin.clone(),
             frame_id,
@@ -247,6 +265,7 @@ impl DecodeOperator {
             height,
             format: PixelFormat::Rgb8,
             pixels,
+            from_recorded: before.then(map),
         })
     }
 }
@@ -285,6 +304,7 @@ mod tests {
                     .map(|v| v as u8)
                     .collect::<Vec<u8>>(),
             ),
+            from_recorded: PixelMap::IDENTITY,
         }
     }
 

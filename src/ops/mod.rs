@@ -5,6 +5,8 @@ pub mod decode;
 pub mod discard;
 pub mod frame_log;
 pub mod image_files;
+pub mod mcap_sink;
+pub mod mcap_source;
 pub mod pose_join;
 pub mod test_pattern;
 

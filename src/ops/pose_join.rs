@@ -20,7 +20,8 @@ use crate::transport::Emitter;
 
 pub struct PoseJoin;
 
-/// Intrinsics given as parameters, in pixels of the incoming images.
+/// Intrinsics given as parameters, in pixels of the recorded images (before any crop or
+/// resize by `decode`, which pose-join carries them through).
 #[derive(Debug, Clone, Copy, Deserialize, Serialize, JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct IntrinsicsParams {
@@ -271,30 +272,25 @@ struct PoseJoinOperator {
 }
 
 impl PoseJoinOperator {
+    /// Intrinsics for this image's pixels: the recorded camera carried through decode's crop
+    /// and resize.
     fn intrinsics_for(&self, image: &Image) -> Option<Intrinsics> {
-        if let Some((fx, fy, cx, cy)) = self.intrinsics {
-            return Some(Intrinsics {
+        let recorded = match self.intrinsics {
+            Some((fx, fy, cx, cy)) => Intrinsics {
                 fx,
                 fy,
                 cx,
                 cy,
-                width: image.width,
-                height: image.height,
-            });
-        }
-        let c = self.calibration.as_ref()?.intrinsics;
-        // Calibration is for the recorded size; scale it to this image's size in case a
-        // decode step resized (crops must come after pose-join, see conventions).
-        let sx = f64::from(image.width) / f64::from(c.width.max(1));
-        let sy = f64::from(image.height) / f64::from(c.height.max(1));
-        Some(Intrinsics {
-            fx: c.fx * sx,
-            fy: c.fy * sy,
-            cx: c.cx * sx,
-            cy: c.cy * sy,
-            width: image.width,
-            height: image.height,
-        })
+                width: 0,
+                height: 0,
+            },
+            None => self.calibration.as_ref()?.intrinsics,
+        };
+        Some(
+            image
+                .from_recorded
+                .apply(&recorded, image.width, image.height),
+        )
     }
 
     /// Emits every pending image that can be resolved now, in order.
@@ -434,6 +430,7 @@ mod tests {
             height: 2,
             format: PixelFormat::Rgb8,
             pixels: bytes::Bytes::from(vec![0; 24]),
+            from_recorded: crate::frame::PixelMap::IDENTITY,
         }))
     }
 

@@ -8,7 +8,7 @@ use bytes::Bytes;
 use schemars::JsonSchema;
 use serde::Deserialize;
 
-use crate::frame::{Frame, FrameKind, FrameOrigin, Image, PixelFormat};
+use crate::frame::{Frame, FrameKind, FrameOrigin, Image, PixelFormat, PixelMap};
 use crate::operator::{
     BoxError, Built, NodeContext, OperatorKind, ParamProblem, PortSpec, Produced, Source,
 };
@@ -127,6 +127,7 @@ impl Source for TestPatternSource {
             height: h,
             format: PixelFormat::Rgb8,
             pixels: Bytes::from(pattern(w, h, self.next)),
+            from_recorded: PixelMap::IDENTITY,
         };
         out.emit(0, Frame::Image(Arc::new(image)))?;
         self.next += 1;

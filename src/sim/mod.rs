@@ -7,6 +7,7 @@
 pub mod dynamics;
 pub mod error;
 pub mod expert;
+pub mod record;
 pub mod render;
 pub mod rng;
 pub mod scene;

@@ -267,6 +267,7 @@ mod tests {
             height: 1,
             format: PixelFormat::Rgb8,
             pixels: bytes::Bytes::from(vec![1, 2, 3, 4, 5, 6]),
+            from_recorded: crate::frame::PixelMap::IDENTITY,
         }))
     }
 

@@ -1,0 +1,359 @@
+//! `mcap-sink`: writes frames to an MCAP log (zstd chunks, full summary and indexes) in the
+//! Foxglove well-known schemas, so the output opens in Foxglove and any MCAP reader. The file
+//! is written as `.partial` and renamed only when the run completes.
+
+use std::collections::VecDeque;
+use std::io::Cursor;
+use std::path::PathBuf;
+
+use image::ImageEncoder;
+use schemars::JsonSchema;
+use serde::{Deserialize, Serialize};
+
+use crate::codecs::{CalibrationMsg, CompressedImageMsg, Message, PoseMsg, RawImageMsg};
+use crate::frame::{Frame, FrameKind, Image, ImageFormat, Intrinsics, PixelFormat};
+use crate::mcapio::LogWriter;
+use crate::operator::{
+    BoxError, Built, NodeContext, Operator, OperatorKind, Outcome, ParamProblem, PortSpec, Written,
+};
+use crate::transport::Emitter;
+
+pub struct McapSink;
+
+/// How images are stored.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize, Serialize, JsonSchema)]
+#[serde(rename_all = "kebab-case")]
+pub enum ImageEncoding {
+    /// foxglove.CompressedImage, JPEG at `jpeg_quality`.
+    #[default]
+    Jpeg,
+    /// foxglove.CompressedImage, PNG (lossless).
+    Png,
+    /// foxglove.RawImage, rgb8.
+    Raw,
+}
+
+/// Parameters of `mcap-sink`.
+#[derive(Debug, Clone, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct McapSinkConfig {
+    /// The MCAP file to write (relative to the graph file's folder).
+    pub path: PathBuf,
+    #[serde(default)]
+    pub image_encoding: ImageEncoding,
+    #[serde(default = "default_quality")]
+    pub jpeg_quality: u8,
+    /// Topics are PREFIX/image (or PREFIX/image_raw), PREFIX/pose, PREFIX/calibration.
+    #[serde(default = "default_prefix")]
+    pub topic_prefix: String,
+}
+
+fn default_quality() -> u8 {
+    90
+}
+
+fn default_prefix() -> String {
+    "/camera".to_owned()
+}
+
+const PORTS: usize = 4;
+
+impl OperatorKind for McapSink {
+    type Config = McapSinkConfig;
+    const NAME: &'static str = "mcap-sink";
+    const SUMMARY: &'static str =
+        "Writes frames to an MCAP log in Foxglove schemas (zstd chunks, indexed), atomically.";
+    const INPUTS: &'static [PortSpec] = &[
+        PortSpec::optional_input(
+            "posed",
+            FrameKind::PosedImage,
+            "image, pose and calibration",
+        ),
+        PortSpec::optional_input("images", FrameKind::Image, "images"),
+        PortSpec::optional_input(
+            "compressed",
+            FrameKind::CompressedImage,
+            "compressed images, written as they are",
+        ),
+        PortSpec::optional_input("poses", FrameKind::Pose, "camera poses"),
+    ];
+    const OUTPUTS: &'static [PortSpec] = &[];
+
+    fn check(config: &Self::Config, _ctx: &NodeContext) -> Vec<ParamProblem> {
+        let mut problems = Vec::new();
+        if !(1..=100).contains(&config.jpeg_quality) {
+            problems.push(ParamProblem::new(
+                "jpeg_quality",
+                format!("must be 1 to 100, found {}", config.jpeg_quality),
+            ));
+        }
+        if !config.topic_prefix.starts_with('/') {
+            problems.push(ParamProblem::new("topic_prefix", "must start with `/`"));
+        }
+        problems
+    }
+
+    fn build(config: Self::Config, ctx: &NodeContext) -> Result<Built, BoxError> {
+        Ok(Built::Operator(Box::new(McapSinkNode {
+            path: ctx.resolve(&config.path),
+            config,
+            writer: None,
+            queues: Default::default(),
+            // Unconnected inputs never deliver: they count as ended from the start.
+            ended: std::array::from_fn(|p| !ctx.is_connected(Self::INPUTS[p].name)),
+            last_intrinsics: None,
+        })))
+    }
+}
+
+struct McapSinkNode {
+    path: PathBuf,
+    config: McapSinkConfig,
+    writer: Option<LogWriter>,
+    /// Frames waiting, per input, so inputs are merged in time order whatever the thread
+    /// timing: the file is the same bytes on every run.
+    queues: [VecDeque<Frame>; PORTS],
+    ended: [bool; PORTS],
+    last_intrinsics: Option<Intrinsics>,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum McapSinkError {
+    #[error(
+        "cannot encode {} frame {} ({}x{}) as {what}: {source}",
+        log,
+        sequence,
+        width,
+        height
+    )]
+    Encode {
+        log: String,
+        sequence: u64,
+        width: u32,
+        height: u32,
+        what: &'static str,
+        source: image::ImageError,
+    },
+    #[error("mcap-sink used before start")]
+    NotStarted,
+}
+
+impl McapSinkNode {
+    fn topic(&self, leaf: &str) -> String {
+        format!("{}/{leaf}", self.config.topic_prefix.trim_end_matches('/'))
+    }
+
+    fn image_message(&self, image: &Image) -> Result<(String, Message), McapSinkError> {
+        let rgb = match image.format {
+            PixelFormat::Rgb8 => image.pixels.clone(),
+            // Decode converts everything to RGB8; other layouts reach here only from a source.
+            _ => crate::ops::decode::to_rgb8(image).map_err(|e| McapSinkError::Encode {
+                log: image.origin.log.to_string(),
+                sequence: image.origin.sequence,
+                width: image.width,
+                height: image.height,
+                what: "rgb8",
+                source: image::ImageError::IoError(std::io::Error::other(e.to_string())),
+            })?,
+        };
+        let stamp_nanos = image.origin.stamp_nanos;
+        let frame_id = image.frame_id.to_string();
+        let encode_error = |what, source| McapSinkError::Encode {
+            log: image.origin.log.to_string(),
+            sequence: image.origin.sequence,
+            width: image.width,
+            height: image.height,
+            what,
+            source,
+        };
+        let mut data = Vec::new();
+        let format = match self.config.image_encoding {
+            ImageEncoding::Raw => {
+                let msg = RawImageMsg {
+                    stamp_nanos,
+                    frame_id,
+                    width: image.width,
+                    height: image.height,
+                    encoding: "rgb8".into(),
+                    step: image.width * 3,
+                    data: rgb.to_vec(),
+                };
+                return Ok((self.topic("image_raw"), Message::RawImage(msg)));
+            }
+            ImageEncoding::Jpeg => {
+                image::codecs::jpeg::JpegEncoder::new_with_quality(
+                    &mut Cursor::new(&mut data),
+                    self.config.jpeg_quality,
+                )
+                .write_image(
+                    &rgb,
+                    image.width,
+                    image.height,
+                    image::ExtendedColorType::Rgb8,
+                )
+                .map_err(|e| encode_error("jpeg", e))?;
+                "jpeg"
+            }
+            ImageEncoding::Png => {
+                image::codecs::png::PngEncoder::new(&mut Cursor::new(&mut data))
+                    .write_image(
+                        &rgb,
+                        image.width,
+                        image.height,
+                        image::ExtendedColorType::Rgb8,
+                    )
+                    .map_err(|e| encode_error("png", e))?;
+                "png"
+            }
+        };
+        Ok((
+            self.topic("image"),
+            Message::CompressedImage(CompressedImageMsg {
+                stamp_nanos,
+                frame_id,
+                format: format.into(),
+                data,
+            }),
+        ))
+    }
+
+    fn write(&mut self, frame: &Frame) -> Result<(), BoxError> {
+        let stamp = frame.origin().stamp_nanos;
+        let mut messages: Vec<(String, Message)> = Vec::new();
+        let pose_message = |stamp_nanos, pose: &nalgebra::Isometry3<f64>| {
+            let t = pose.translation.vector;
+            let q = pose.rotation.coords;
+            Message::Pose(PoseMsg {
+                stamp_nanos,
+                frame_id: "world".into(),
+                translation: [t.x, t.y, t.z],
+                rotation_xyzw: [q.x, q.y, q.z, q.w],
+            })
+        };
+        match frame {
+            Frame::PosedImage(p) => {
+                if self.last_intrinsics != Some(p.intrinsics) {
+                    let k = p.intrinsics;
+                    self.last_intrinsics = Some(k);
+                    messages.push((
+                        self.topic("calibration"),
+                        Message::Calibration(CalibrationMsg {
+                            stamp_nanos: stamp,
+                            frame_id: p.image.frame_id.to_string(),
+                            width: k.width,
+                            height: k.height,
+                            distortion_model: "plumb_bob".into(),
+                            d: vec![0.0; 5],
+                            k: [k.fx, 0.0, k.cx, 0.0, k.fy, k.cy, 0.0, 0.0, 1.0],
+                            r: [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
+                            p: [
+                                k.fx, 0.0, k.cx, 0.0, 0.0, k.fy, k.cy, 0.0, 0.0, 0.0, 1.0, 0.0,
+                            ],
+                        }),
+                    ));
+                }
+                messages.push(self.image_message(&p.image)?);
+                messages.push((
+                    self.topic("pose"),
+                    pose_message(stamp, &p.world_from_camera),
+                ));
+            }
+            Frame::Image(i) => messages.push(self.image_message(i)?),
+            Frame::CompressedImage(c) => {
+                let format = match c.format {
+                    ImageFormat::Jpeg => "jpeg",
+                    ImageFormat::Png => "png",
+                };
+                messages.push((
+                    self.topic("image"),
+                    Message::CompressedImage(CompressedImageMsg {
+                        stamp_nanos: stamp,
+                        frame_id: c.frame_id.to_string(),
+                        format: format.into(),
+                        data: c.data.to_vec(),
+                    }),
+                ));
+            }
+            Frame::Pose(p) => messages.push((
+                self.topic("pose"),
+                pose_message(stamp, &p.world_from_camera),
+            )),
+            // Invariant: the validator wires only the declared kinds here.
+            other => unreachable!("mcap-sink got a {} frame", other.kind()),
+        }
+        let writer = self.writer.as_mut().ok_or(McapSinkError::NotStarted)?;
+        for (topic, message) in messages {
+            writer.write(&topic, &message, stamp, stamp)?;
+        }
+        Ok(())
+    }
+
+    /// Writes queued frames in (time, input port, sequence) order as far as every open input
+    /// allows.
+    fn drain(&mut self) -> Result<(), BoxError> {
+        loop {
+            let waiting_on_open_input =
+                (0..PORTS).any(|p| self.queues[p].is_empty() && !self.ended[p]);
+            if waiting_on_open_input {
+                return Ok(());
+            }
+            let next = (0..PORTS)
+                .filter_map(|p| {
+                    self.queues[p]
+                        .front()
+                        .map(|f| ((f.origin().stamp_nanos, p, f.origin().sequence), p))
+                })
+                .min_by_key(|(key, _)| *key)
+                .map(|(_, p)| p);
+            let Some(port) = next else { return Ok(()) };
+            let frame = self.queues[port].pop_front().expect("front exists");
+            self.write(&frame)?;
+        }
+    }
+}
+
+impl Operator for McapSinkNode {
+    fn start(&mut self) -> Result<(), BoxError> {
+        if let Some(dir) = self.path.parent().filter(|d| !d.as_os_str().is_empty()) {
+            std::fs::create_dir_all(dir)
+                .map_err(|e| format!("cannot create the folder {}: {e}", dir.display()))?;
+        }
+        self.writer = Some(LogWriter::create(&self.path)?);
+        Ok(())
+    }
+
+    fn process(&mut self, port: usize, frame: Frame, _out: &mut Emitter) -> Result<(), BoxError> {
+        self.queues[port].push_back(frame);
+        self.drain()
+    }
+
+    fn input_ended(&mut self, port: usize, _out: &mut Emitter) -> Result<(), BoxError> {
+        self.ended[port] = true;
+        self.drain()
+    }
+
+    fn flush(&mut self, _out: &mut Emitter) -> Result<(), BoxError> {
+        self.ended = [true; PORTS];
+        self.drain()
+    }
+
+    fn finish(&mut self, outcome: Outcome) -> Result<Vec<Written>, BoxError> {
+        let Some(writer) = self.writer.take() else {
+            return Ok(Vec::new());
+        };
+        let (summary, complete) = match outcome {
+            Outcome::Complete => (writer.commit()?, true),
+            Outcome::Interrupted => (writer.finish_partial()?, false),
+            Outcome::Failed => {
+                writer.abort()?;
+                return Ok(Vec::new());
+            }
+        };
+        Ok(vec![Written {
+            path: summary.path,
+            items: summary.messages,
+            bytes: summary.bytes,
+            complete,
+        }])
+    }
+}

@@ -1,0 +1,398 @@
+//! `mcap-source`: reads MCAP logs through their summary index, chunk by chunk in log-time
+//! order, and emits images, raw images, camera poses and calibration on typed outputs.
+
+use std::path::PathBuf;
+use std::sync::Arc;
+
+use bytes::Bytes;
+use schemars::JsonSchema;
+use serde::{Deserialize, Serialize};
+
+use crate::codecs::{Message, MessageKind};
+use crate::frame::{
+    Calibration, CompressedImage, Frame, FrameKind, FrameOrigin, Image, ImageFormat, Intrinsics,
+    PixelFormat, PixelMap, Pose,
+};
+use crate::geometry::isometry_from_xyz_quat_xyzw;
+use crate::mcapio::{LogReader, McapIoError, ReadMessage, ReadOptions};
+use crate::operator::{
+    BoxError, Built, NodeContext, OperatorKind, ParamProblem, PortSpec, Produced, Source,
+};
+use crate::transport::Emitter;
+
+pub struct McapSource;
+
+/// What to do with a message that does not decode.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize, Serialize, JsonSchema)]
+#[serde(rename_all = "kebab-case")]
+pub enum OnBadMessage {
+    /// Stop the run with an error naming the file, topic and log time.
+    #[default]
+    Fail,
+    /// Count it as skipped (reported; the run exits with code 3) and go on.
+    Skip,
+}
+
+/// Parameters of `mcap-source`.
+#[derive(Debug, Clone, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct McapSourceConfig {
+    /// MCAP files to read, one after the other (relative to the graph file's folder).
+    pub paths: Vec<PathBuf>,
+    /// Topics to read; every topic of the file when empty. Each must have a supported schema.
+    #[serde(default)]
+    pub topics: Vec<String>,
+    /// Read from this log time on (nanoseconds, inclusive).
+    #[serde(default)]
+    pub start_nanos: Option<u64>,
+    /// Read up to this log time (nanoseconds, exclusive).
+    #[serde(default)]
+    pub end_nanos: Option<u64>,
+    /// For transform topics (foxglove.FrameTransform, tf2_msgs/TFMessage): the child frame
+    /// whose transform is the camera pose world_from_camera.
+    #[serde(default)]
+    pub camera_frame: Option<String>,
+    #[serde(default)]
+    pub on_bad_message: OnBadMessage,
+}
+
+const IMAGES: usize = 0;
+const RAW: usize = 1;
+const POSES: usize = 2;
+const CALIBRATION: usize = 3;
+
+fn read_options(config: &McapSourceConfig) -> ReadOptions {
+    ReadOptions {
+        topics: config.topics.clone(),
+        start_nanos: config.start_nanos,
+        end_nanos: config.end_nanos,
+    }
+}
+
+impl OperatorKind for McapSource {
+    type Config = McapSourceConfig;
+    const NAME: &'static str = "mcap-source";
+    const SUMMARY: &'static str = "Reads MCAP logs (indexed, chunk by chunk, in log-time order) into images, poses and calibration.";
+    const INPUTS: &'static [PortSpec] = &[];
+    const OUTPUTS: &'static [PortSpec] = &[
+        PortSpec::output(
+            "images",
+            FrameKind::CompressedImage,
+            "foxglove.CompressedImage, sensor_msgs/CompressedImage",
+        ),
+        PortSpec::output(
+            "raw",
+            FrameKind::Image,
+            "foxglove.RawImage, sensor_msgs/Image",
+        ),
+        PortSpec::output(
+            "poses",
+            FrameKind::Pose,
+            "foxglove.PoseInFrame/PosesInFrame, geometry_msgs/PoseStamped, transforms of camera_frame",
+        ),
+        PortSpec::output(
+            "calibration",
+            FrameKind::Calibration,
+            "foxglove.CameraCalibration, sensor_msgs/CameraInfo",
+        ),
+    ];
+
+    fn check(config: &Self::Config, ctx: &NodeContext) -> Vec<ParamProblem> {
+        let mut problems = Vec::new();
+        if config.paths.is_empty() {
+            problems.push(ParamProblem::new("paths", "give at least one MCAP file"));
+        }
+        if let (Some(s), Some(e)) = (config.start_nanos, config.end_nanos)
+            && e <= s
+        {
+            problems.push(ParamProblem::new(
+                "end_nanos",
+                format!("end {e} is not after start {s}"),
+            ));
+        }
+        for path in &config.paths {
+            let path = ctx.resolve(path);
+            match LogReader::open(&path, &read_options(config)) {
+                Ok(reader) => {
+                    let transforms = reader
+                        .topic_kinds()
+                        .iter()
+                        .any(|(_, k)| *k == MessageKind::Transforms);
+                    if transforms && config.camera_frame.is_none() {
+                        problems.push(ParamProblem::new(
+                            "camera_frame",
+                            format!(
+                                "{} has transform topics: name the child frame that is the camera",
+                                path.display()
+                            ),
+                        ));
+                    }
+                }
+                Err(e) => problems.push(ParamProblem::new("paths", e.to_string())),
+            }
+        }
+        problems
+    }
+
+    fn build(config: Self::Config, ctx: &NodeContext) -> Result<Built, BoxError> {
+        let paths = config.paths.iter().map(|p| ctx.resolve(p)).collect();
+        Ok(Built::Source(Box::new(McapSourceNode {
+            config,
+            paths,
+            next_file: 0,
+            reader: None,
+            log: Arc::from(""),
+            expected: None,
+        })))
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum McapSourceError {
+    #[error(transparent)]
+    Mcap(#[from] McapIoError),
+    #[error("{log}: topic {topic}: message at log time {log_time_nanos} ns: {detail}")]
+    BadMessage {
+        log: String,
+        topic: String,
+        log_time_nanos: u64,
+        detail: String,
+    },
+}
+
+struct McapSourceNode {
+    config: McapSourceConfig,
+    paths: Vec<PathBuf>,
+    next_file: usize,
+    reader: Option<LogReader>,
+    log: Arc<str>,
+    expected: Option<u64>,
+}
+
+fn image_format(format: &str) -> Option<ImageFormat> {
+    let f = format.to_ascii_lowercase();
+    if f.contains("jpeg") || f.contains("jpg") {
+        Some(ImageFormat::Jpeg)
+    } else if f.contains("png") {
+        Some(ImageFormat::Png)
+    } else {
+        None
+    }
+}
+
+fn pixel_format(encoding: &str) -> Option<PixelFormat> {
+    match encoding {
+        "rgb8" => Some(PixelFormat::Rgb8),
+        "bgr8" => Some(PixelFormat::Bgr8),
+        "rgba8" => Some(PixelFormat::Rgba8),
+        "mono8" | "8UC1" => Some(PixelFormat::Mono8),
+        _ => None,
+    }
+}
+
+/// A message's own stamp where it has one, else its log time.
+fn stamp(header_nanos: u64, log_time_nanos: u64) -> u64 {
+    if header_nanos > 0 {
+        header_nanos
+    } else {
+        log_time_nanos
+    }
+}
+
+impl McapSourceNode {
+    /// Turns one decoded message into frames, each with its output port.
+    fn frames(&self, read: ReadMessage) -> Result<Vec<(usize, Frame)>, String> {
+        let message = read.message.map_err(|e| e.to_string())?;
+        let origin = |stamp_nanos| FrameOrigin {
+            log: self.log.clone(),
+            topic: read.topic.clone(),
+            sequence: read.sequence,
+            stamp_nanos,
+        };
+        let pose = |stamp_nanos, t: [f64; 3], q: [f64; 4]| -> Result<Frame, String> {
+            let world_from_camera = isometry_from_xyz_quat_xyzw(t, q)
+                .ok_or("pose is not finite or its quaternion is zero")?;
+            Ok(Frame::Pose(Arc::new(Pose {
+                origin: origin(stamp_nanos),
+                world_from_camera,
+            })))
+        };
+        Ok(match message {
+            Message::CompressedImage(m) => {
+                let format = image_format(&m.format).ok_or_else(|| {
+                    format!("image format `{}` is neither jpeg nor png", m.format)
+                })?;
+                let frame = CompressedImage {
+                    origin: origin(stamp(m.stamp_nanos, read.log_time_nanos)),
+                    frame_id: Arc::from(m.frame_id),
+                    format,
+                    data: Bytes::from(m.data),
+                };
+                vec![(IMAGES, Frame::CompressedImage(Arc::new(frame)))]
+            }
+            Message::RawImage(mut m) => {
+                let format = pixel_format(&m.encoding).ok_or_else(|| {
+                    format!(
+                        "raw encoding `{}` is not one of rgb8, bgr8, rgba8, mono8",
+                        m.encoding
+                    )
+                })?;
+                let row = m.width as usize * format.bytes_per_pixel();
+                let step = m.step as usize;
+                if step < row || m.data.len() < step * m.height as usize {
+                    return Err(format!(
+                        "{}x{} {} needs rows of {row} bytes, found step {step} and {} bytes",
+                        m.width,
+                        m.height,
+                        m.encoding,
+                        m.data.len()
+                    ));
+                }
+                // Rows padded to `step` are packed; tightly packed data is taken as is.
+                let pixels = if step == row {
+                    m.data.truncate(row * m.height as usize);
+                    Bytes::from(m.data)
+                } else {
+                    Bytes::from(
+                        m.data
+                            .chunks(step)
+                            .take(m.height as usize)
+                            .flat_map(|r| r[..row].to_vec())
+                            .collect::<Vec<u8>>(),
+                    )
+                };
+                let image = Image {
+                    origin: origin(stamp(m.stamp_nanos, read.log_time_nanos)),
+                    frame_id: Arc::from(m.frame_id),
+                    width: m.width,
+                    height: m.height,
+                    format,
+                    pixels,
+                    from_recorded: PixelMap::IDENTITY,
+                };
+                vec![(RAW, Frame::Image(Arc::new(image)))]
+            }
+            Message::Pose(m) => vec![(
+                POSES,
+                pose(
+                    stamp(m.stamp_nanos, read.log_time_nanos),
+                    m.translation,
+                    m.rotation_xyzw,
+                )?,
+            )],
+            Message::Poses(ms) => ms
+                .into_iter()
+                .map(|m| {
+                    Ok((
+                        POSES,
+                        pose(
+                            stamp(m.stamp_nanos, read.log_time_nanos),
+                            m.translation,
+                            m.rotation_xyzw,
+                        )?,
+                    ))
+                })
+                .collect::<Result<_, String>>()?,
+            Message::Transforms(ts) => ts
+                .into_iter()
+                .filter(|t| Some(&t.child_frame_id) == self.config.camera_frame.as_ref())
+                .map(|t| {
+                    Ok((
+                        POSES,
+                        pose(
+                            stamp(t.stamp_nanos, read.log_time_nanos),
+                            t.translation,
+                            t.rotation_xyzw,
+                        )?,
+                    ))
+                })
+                .collect::<Result<_, String>>()?,
+            Message::Calibration(m) => {
+                let [fx, _, cx, _, fy, cy, ..] = m.k;
+                if !(fx > 0.0 && fy > 0.0) {
+                    return Err(format!(
+                        "calibration K has fx = {fx}, fy = {fy}; both must be > 0"
+                    ));
+                }
+                let intrinsics = Intrinsics {
+                    fx,
+                    fy,
+                    cx,
+                    cy,
+                    width: m.width,
+                    height: m.height,
+                };
+                let c = Calibration {
+                    origin: origin(stamp(m.stamp_nanos, read.log_time_nanos)),
+                    frame_id: Arc::from(m.frame_id),
+                    intrinsics,
+                };
+                vec![(CALIBRATION, Frame::Calibration(Arc::new(c)))]
+            }
+        })
+    }
+
+    fn open_next(&mut self) -> Result<bool, BoxError> {
+        let Some(path) = self.paths.get(self.next_file) else {
+            return Ok(false);
+        };
+        let reader = LogReader::open(path, &read_options(&self.config))?;
+        self.log = Arc::from(path.display().to_string());
+        self.reader = Some(reader);
+        self.next_file += 1;
+        Ok(true)
+    }
+}
+
+impl Source for McapSourceNode {
+    fn start(&mut self) -> Result<(), BoxError> {
+        let mut total = Some(0u64);
+        for path in &self.paths {
+            let reader = LogReader::open(path, &read_options(&self.config))?;
+            total = total.zip(reader.message_count()).map(|(a, b)| a + b);
+        }
+        self.expected = total;
+        Ok(())
+    }
+
+    fn produce(&mut self, out: &mut Emitter) -> Result<Produced, BoxError> {
+        loop {
+            if self.reader.is_none() && !self.open_next()? {
+                return Ok(Produced::Done);
+            }
+            let Some(reader) = self.reader.as_mut() else {
+                continue;
+            };
+            let Some(read) = reader.next() else {
+                self.reader = None;
+                continue;
+            };
+            let read = read?;
+            let (topic, log_time) = (read.topic.clone(), read.log_time_nanos);
+            match self.frames(read) {
+                Ok(frames) => {
+                    for (port, frame) in frames {
+                        out.emit(port, frame)?;
+                    }
+                }
+                Err(detail) => {
+                    let error = McapSourceError::BadMessage {
+                        log: self.log.to_string(),
+                        topic: topic.to_string(),
+                        log_time_nanos: log_time,
+                        detail,
+                    };
+                    match self.config.on_bad_message {
+                        OnBadMessage::Fail => return Err(error.into()),
+                        OnBadMessage::Skip => out.skip("bad-message", || error.to_string()),
+                    }
+                }
+            }
+            return Ok(Produced::More);
+        }
+    }
+
+    fn expected_items(&self) -> Option<u64> {
+        self.expected
+    }
+}

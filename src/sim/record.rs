@@ -1,0 +1,175 @@
+//! `dmdflow sim record`: renders an expert (or play) episode of the push scene and writes it
+//! as an MCAP log with JPEG images, ground-truth camera poses, calibration and the puck's
+//! pose, in Foxglove schemas. The scene itself goes into the log's metadata so any other
+//! camera pose can be rendered later as ground truth.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use nalgebra::{Isometry3, Translation3, UnitQuaternion};
+use serde::Serialize;
+
+use super::{
+    Demo, ExpertOptions, Intrinsics, Scene, SimError, encode_jpeg, play_demo, push_demo, render,
+};
+use crate::codecs::{CalibrationMsg, CompressedImageMsg, Message, PoseMsg};
+use crate::mcapio::{LogWriter, McapIoError};
+
+/// Topics the recorder writes (and the fixture graphs read).
+pub const IMAGE_TOPIC: &str = "/camera/image";
+pub const POSE_TOPIC: &str = "/camera/pose";
+pub const CALIBRATION_TOPIC: &str = "/camera/calibration";
+pub const PUCK_TOPIC: &str = "/scene/puck";
+/// Metadata record holding the scene as JSON.
+pub const SCENE_METADATA: &str = "dmdflow.scene";
+
+#[derive(Debug, Clone, Serialize)]
+pub struct RecordOptions {
+    pub out: PathBuf,
+    pub seed: u64,
+    /// Image size; the focal length scales with the width (260 px at 320).
+    pub width: u32,
+    pub height: u32,
+    pub jpeg_quality: u8,
+    /// Random motion around the puck for this many steps instead of an expert push.
+    pub play_steps: Option<usize>,
+    pub expert: ExpertOptions,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum RecordError {
+    #[error(transparent)]
+    Sim(#[from] SimError),
+    #[error(transparent)]
+    Mcap(#[from] McapIoError),
+    #[error("image size {width}x{height} is not usable: both must be between 16 and 4096")]
+    Size { width: u32, height: u32 },
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct RecordSummary {
+    pub path: PathBuf,
+    pub frames: usize,
+    pub success: bool,
+    pub bytes: u64,
+}
+
+/// The recorder's camera for an image size.
+pub fn intrinsics(width: u32, height: u32) -> Intrinsics {
+    let f = 260.0 * f64::from(width) / 320.0;
+    Intrinsics {
+        fx: f,
+        fy: f,
+        cx: f64::from(width) / 2.0,
+        cy: f64::from(height) / 2.0,
+        width,
+        height,
+    }
+}
+
+fn pose_msg(stamp_nanos: u64, pose: &Isometry3<f64>) -> Message {
+    let t = pose.translation.vector;
+    let q = pose.rotation.coords; // (i, j, k, w)
+    Message::Pose(PoseMsg {
+        stamp_nanos,
+        frame_id: "world".into(),
+        translation: [t.x, t.y, t.z],
+        rotation_xyzw: [q.x, q.y, q.z, q.w],
+    })
+}
+
+fn calibration_msg(stamp_nanos: u64, k: &Intrinsics) -> Message {
+    Message::Calibration(CalibrationMsg {
+        stamp_nanos,
+        frame_id: "camera".into(),
+        width: k.width,
+        height: k.height,
+        distortion_model: "plumb_bob".into(),
+        d: vec![0.0; 5],
+        k: [k.fx, 0.0, k.cx, 0.0, k.fy, k.cy, 0.0, 0.0, 1.0],
+        r: [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
+        p: [
+            k.fx, 0.0, k.cx, 0.0, 0.0, k.fy, k.cy, 0.0, 0.0, 0.0, 1.0, 0.0,
+        ],
+    })
+}
+
+/// Runs the episode and renders every frame of it.
+pub fn episode(options: &RecordOptions) -> Result<(Scene, Demo), RecordError> {
+    let scene = Scene::new_push(options.seed);
+    let demo = match options.play_steps {
+        Some(steps) => play_demo(&scene, &options.expert, options.seed, steps)?,
+        None => push_demo(&scene, &options.expert, options.seed)?,
+    };
+    Ok((scene, demo))
+}
+
+/// Records one episode to `options.out` (written as `.partial`, renamed when complete).
+pub fn record(options: &RecordOptions) -> Result<RecordSummary, RecordError> {
+    let (w, h) = (options.width, options.height);
+    if !(16..=4096).contains(&w) || !(16..=4096).contains(&h) {
+        return Err(RecordError::Size {
+            width: w,
+            height: h,
+        });
+    }
+    let k = intrinsics(w, h);
+    let (scene, demo) = episode(options)?;
+    let mut writer = LogWriter::create(&options.out)?;
+    let mut metadata = BTreeMap::new();
+    // Serializing plain structs of numbers cannot fail.
+    metadata.insert(
+        "scene".to_owned(),
+        serde_json::to_string(&scene).unwrap_or_default(),
+    );
+    metadata.insert(
+        "intrinsics".to_owned(),
+        serde_json::to_string(&k).unwrap_or_default(),
+    );
+    metadata.insert(
+        "options".to_owned(),
+        serde_json::to_string(options).unwrap_or_default(),
+    );
+    writer.write_metadata(SCENE_METADATA, metadata)?;
+
+    let first_stamp = demo.frames.first().map_or(0, |f| f.stamp_nanos);
+    writer.write(
+        CALIBRATION_TOPIC,
+        &calibration_msg(first_stamp, &k),
+        first_stamp,
+        first_stamp,
+    )?;
+    let mut world = scene.clone();
+    for frame in &demo.frames {
+        world.puck.center_xy = frame.puck_xy;
+        let rgb = render(&world, &frame.world_from_camera, &k);
+        let jpeg = encode_jpeg(&rgb, w, h, options.jpeg_quality)?;
+        let t = frame.stamp_nanos;
+        let image = Message::CompressedImage(CompressedImageMsg {
+            stamp_nanos: t,
+            frame_id: "camera".into(),
+            format: "jpeg".into(),
+            data: jpeg,
+        });
+        writer.write(IMAGE_TOPIC, &image, t, t)?;
+        writer.write(POSE_TOPIC, &pose_msg(t, &frame.world_from_camera), t, t)?;
+        let puck = Isometry3::from_parts(
+            Translation3::new(frame.puck_xy[0], frame.puck_xy[1], scene.puck.height / 2.0),
+            UnitQuaternion::identity(),
+        );
+        writer.write(PUCK_TOPIC, &pose_msg(t, &puck), t, t)?;
+    }
+    let summary = writer.commit()?;
+    Ok(RecordSummary {
+        path: summary.path,
+        frames: demo.frames.len(),
+        success: demo.success,
+        bytes: summary.bytes,
+    })
+}
+
+/// Reads the scene a recorder log was made from, for rendering ground truth.
+pub fn scene_of(path: &Path) -> Result<Option<Scene>, McapIoError> {
+    let metadata = crate::mcapio::read_metadata(path, SCENE_METADATA)?;
+    Ok(metadata.and_then(|m| m.get("scene").and_then(|s| serde_json::from_str(s).ok())))
+}

@@ -1,0 +1,32 @@
+//! Helpers shared by the integration tests: where the shared data and the Python venv are.
+
+#![allow(dead_code)]
+
+use std::path::PathBuf;
+
+/// The real MCAP files from other projects, in `../shared/data/real` beside the checkout.
+pub fn shared_data() -> PathBuf {
+    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/data/real");
+    assert!(
+        dir.is_dir(),
+        "the real MCAP files are missing: expected them at {} (the shared/ folder beside the checkout)",
+        dir.display()
+    );
+    dir
+}
+
+/// The Python of the test venv (`.venv`, made by the README's test command), or
+/// `DMDFLOW_PYTHON`. Missing is a failure with the command that makes it, not a skip.
+pub fn python() -> PathBuf {
+    if let Ok(p) = std::env::var("DMDFLOW_PYTHON") {
+        return PathBuf::from(p);
+    }
+    let python = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(".venv/bin/python");
+    assert!(
+        python.exists(),
+        "this test reads our output with Python's official readers, and {} is missing: run\n  \
+         python3 -m venv .venv && .venv/bin/pip install -r tests/requirements.txt",
+        python.display()
+    );
+    python
+}

@@ -117,8 +117,29 @@ impl NodeContext {
         if path.is_absolute() {
             path.to_path_buf()
         } else {
-            self.graph_dir.join(path)
+            normalize(&self.graph_dir.join(path))
         }
+    }
+}
+
+/// Removes `.` and `dir/..` pairs without touching the file system, so paths in reports read
+/// as a person would write them (`out/a.mcap`, not `graphs/../out/a.mcap`).
+pub fn normalize(path: &Path) -> PathBuf {
+    use std::path::Component;
+    let mut out: Vec<Component> = Vec::new();
+    for c in path.components() {
+        match c {
+            Component::CurDir => {}
+            Component::ParentDir if matches!(out.last(), Some(Component::Normal(_))) => {
+                out.pop();
+            }
+            other => out.push(other),
+        }
+    }
+    if out.is_empty() {
+        PathBuf::from(".")
+    } else {
+        out.iter().collect()
     }
 }
 

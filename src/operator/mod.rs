@@ -114,11 +114,7 @@ impl NodeContext {
     }
 
     pub fn resolve(&self, path: &Path) -> PathBuf {
-        if path.is_absolute() {
-            path.to_path_buf()
-        } else {
-            normalize(&self.graph_dir.join(path))
-        }
+        normalize(&self.graph_dir.join(path))
     }
 }
 

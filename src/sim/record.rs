@@ -25,6 +25,8 @@ pub const SCENE_METADATA: &str = "dmdflow.scene";
 
 #[derive(Debug, Clone, Serialize)]
 pub struct RecordOptions {
+    /// Not part of the recorded metadata: the same episode is the same bytes wherever written.
+    #[serde(skip)]
     pub out: PathBuf,
     pub seed: u64,
     /// Image size; the focal length scales with the width (260 px at 320).

@@ -51,3 +51,51 @@ fn official_python_reader_reads_our_file() {
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert_eq!(stdout.trim(), r#"{"/cam/image": 50, "/pose": 50}"#);
 }
+
+#[test]
+fn official_python_reader_lists_the_same_messages_as_mcap_sink_wrote() {
+    let python = support::python();
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("convert.mcap");
+    let graph = Path::new(env!("CARGO_MANIFEST_DIR")).join("graphs/convert.toml");
+    let overrides =
+        [dmdflow::graph::Override::parse(&format!("out.path={}", out.display())).unwrap()];
+    let g = dmdflow::graph::load(&graph, &overrides).unwrap_or_else(|r| panic!("{r}"));
+    let report = dmdflow::runtime::run(&g, dmdflow::runtime::RunOptions::default()).unwrap();
+    assert_eq!(report.outcome, dmdflow::operator::Outcome::Complete);
+
+    let ours: Vec<(String, u64)> = dmdflow::mcapio::LogReader::open(&out, &Default::default())
+        .unwrap()
+        .map(|m| {
+            let m = m.unwrap();
+            (m.topic.to_string(), m.log_time_nanos)
+        })
+        .collect();
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/python/list_messages.py");
+    let listed = Command::new(&python)
+        .arg(&script)
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(
+        listed.status.success(),
+        "{}",
+        String::from_utf8_lossy(&listed.stderr)
+    );
+    let theirs: Vec<(String, u64)> = String::from_utf8_lossy(&listed.stdout)
+        .lines()
+        .map(|l| {
+            let v: serde_json::Value = serde_json::from_str(l).unwrap();
+            (
+                v["topic"].as_str().unwrap().to_owned(),
+                v["log_time"].as_u64().unwrap(),
+            )
+        })
+        .collect();
+    assert_eq!(ours.len(), 295);
+    let mut ours_sorted = ours.clone();
+    let mut theirs_sorted = theirs.clone();
+    ours_sorted.sort();
+    theirs_sorted.sort();
+    assert_eq!(ours_sorted, theirs_sorted);
+}

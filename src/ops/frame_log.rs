@@ -71,6 +71,25 @@ pub fn describe(frame: &Frame) -> serde_json::Value {
     if let Frame::CompressedImage(c) = frame {
         line["format"] = json!(c.format);
     }
+    let pose = match frame {
+        Frame::Pose(p) => Some(&p.world_from_camera),
+        Frame::PosedImage(p) => Some(&p.world_from_camera),
+        _ => None,
+    };
+    if let Some(pose) = pose {
+        let t = pose.translation.vector;
+        let q = pose.rotation.coords;
+        line["world_from_camera"] =
+            json!({"translation": [t.x, t.y, t.z], "rotation_xyzw": [q.x, q.y, q.z, q.w]});
+    }
+    let intrinsics = match frame {
+        Frame::Calibration(c) => Some(&c.intrinsics),
+        Frame::PosedImage(p) => Some(&p.intrinsics),
+        _ => None,
+    };
+    if let Some(k) = intrinsics {
+        line["intrinsics"] = json!(k);
+    }
     line
 }
 

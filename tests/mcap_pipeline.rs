@@ -268,7 +268,14 @@ fn ros2_cdr_and_foxglove_json_images_decode_through_the_engine() {
             data: jpeg(shade),
         })
     };
-    let cases: [(&str, &str, &str, fn(&Message) -> Vec<u8>, (&str, Vec<u8>)); 3] = [
+    type Case<'a> = (
+        &'a str,
+        &'a str,
+        &'a str,
+        fn(&Message) -> Vec<u8>,
+        (&'a str, Vec<u8>),
+    );
+    let cases: [Case; 3] = [
         (
             "ros2msg",
             "cdr",

@@ -6,7 +6,7 @@ use std::time::{Duration, Instant};
 
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 
-use crate::runtime::Progress;
+use crate::runtime::{Progress, ProgressCallback};
 
 pub enum Display {
     Quiet,
@@ -35,7 +35,7 @@ impl Display {
         }
     }
 
-    pub fn callback(&self) -> Option<Box<dyn FnMut(&Progress) + Send>> {
+    pub fn callback(&self) -> Option<ProgressCallback> {
         match self {
             Display::Quiet => None,
             Display::Bar(bar) => {

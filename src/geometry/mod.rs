@@ -11,7 +11,7 @@ use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion, Vector3};
 pub fn isometry_from_xyz_quat_xyzw(t: [f64; 3], q: [f64; 4]) -> Option<Isometry3<f64>> {
     let quat = Quaternion::new(q[3], q[0], q[1], q[2]);
     let norm = quat.norm();
-    if !(norm.is_finite() && norm > 1e-9) || !t.iter().all(|v| v.is_finite()) {
+    if !(norm.is_finite() && norm > 1e-9 && t.iter().all(|v| v.is_finite())) {
         return None;
     }
     Some(Isometry3::from_parts(
@@ -29,7 +29,7 @@ pub fn interpolate(a: &Isometry3<f64>, b: &Isometry3<f64>, s: f64) -> Isometry3<
     let rotation = a
         .rotation
         .try_slerp(&b.rotation, s, 1e-12)
-        .unwrap_or_else(|| if s < 0.5 { a.rotation } else { b.rotation });
+        .unwrap_or(if s < 0.5 { a.rotation } else { b.rotation });
     Isometry3::from_parts(Translation3::from(translation), rotation)
 }
 

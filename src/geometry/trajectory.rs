@@ -114,7 +114,8 @@ fn pose(t: [f64; 3], q_xyzw: [f64; 4], line: usize) -> Result<Isometry3<f64>, (u
 }
 
 fn seconds_to_nanos(secs: f64, line: usize) -> Result<u64, (usize, String)> {
-    if secs.is_finite() && secs >= 0.0 && secs < 1.8e10 {
+    // Up to the year 2540: beyond that a "timestamp" is surely not seconds since the epoch.
+    if (0.0..1.8e10).contains(&secs) {
         Ok((secs * 1e9).round() as u64)
     } else {
         Err((

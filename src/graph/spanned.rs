@@ -150,12 +150,15 @@ impl<'de> Visitor<'de> for ValueVisitor {
     }
 }
 
+/// A problem the TOML parser found, with its span where it has one.
+pub type SyntaxError = (String, Option<Range<usize>>);
+
 /// Parses a whole document, recovering from syntax errors where the parser can, so that
 /// several problems can be reported at once. Returns the tree and each syntax error with
 /// its span.
-pub fn parse_document(text: &str) -> (Option<Node>, Vec<(String, Option<Range<usize>>)>) {
+pub fn parse_document(text: &str) -> (Option<Node>, Vec<SyntaxError>) {
     let (table, parse_errors) = toml::de::DeTable::parse_recoverable(text);
-    let mut errors: Vec<(String, Option<Range<usize>>)> = parse_errors
+    let mut errors: Vec<SyntaxError> = parse_errors
         .iter()
         .map(|e| (e.message().to_owned(), e.span()))
         .collect();

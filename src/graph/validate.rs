@@ -136,9 +136,7 @@ impl Validator {
             );
             return None;
         };
-        let Some(node_entries) = self.table(&nodes_table, "`nodes`") else {
-            return None;
-        };
+        let node_entries = self.table(&nodes_table, "`nodes`")?;
 
         let dir = graph_dir(path);
         let mut nodes: Vec<(Key, Option<&'static OpSpec>, IndexMap<Key, Node>)> = Vec::new();

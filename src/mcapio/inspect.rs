@@ -385,7 +385,7 @@ mod tests {
         let r = inspect(&path).unwrap();
         assert!(r.indexed);
         assert_eq!(r.profile, "");
-        assert!(r.library.starts_with("mcap-rust"));
+        assert!(r.library.starts_with("dmdflow "));
         assert_eq!(r.message_count, 3);
         assert_eq!((r.start_time_nanos, r.end_time_nanos), (Some(5), Some(20)));
         // One message per chunk, plus the writer's chunk holding only schemas and channels.

@@ -766,6 +766,43 @@ fn load_chunk(
     })
 }
 
+/// The key-value pairs of the first metadata record called `name`, if the file has one.
+/// Uses the summary's metadata index; files without one have no readable metadata here.
+pub fn read_metadata(
+    path: impl AsRef<Path>,
+    name: &str,
+) -> Result<Option<BTreeMap<String, String>>, McapIoError> {
+    let path = path.as_ref();
+    let file = std::fs::File::open(path).map_err(|source| McapIoError::Io {
+        path: path.to_path_buf(),
+        action: "open",
+        source,
+    })?;
+    // SAFETY: the file is only read while mapped; nothing of ours writes it meanwhile.
+    let mmap = unsafe { Mmap::map(&file) }.map_err(|source| McapIoError::Io {
+        path: path.to_path_buf(),
+        action: "map",
+        source,
+    })?;
+    let summary = mcap::Summary::read(&mmap).map_err(|source| McapIoError::Mcap {
+        path: path.to_path_buf(),
+        context: "reading the summary".into(),
+        source,
+    })?;
+    let Some(summary) = summary else {
+        return Ok(None);
+    };
+    let Some(index) = summary.metadata_indexes.iter().find(|i| i.name == name) else {
+        return Ok(None);
+    };
+    let record = mcap::read::metadata(&mmap, index).map_err(|source| McapIoError::Mcap {
+        path: path.to_path_buf(),
+        context: format!("reading metadata `{name}`"),
+        source,
+    })?;
+    Ok(Some(record.metadata))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -1213,41 +1250,4 @@ mod tests {
         let report = crate::mcapio::inspect(&path).unwrap();
         assert!(report.chunk_compression.contains_key("none"));
     }
-}
-
-/// The key-value pairs of the first metadata record called `name`, if the file has one.
-/// Uses the summary's metadata index; files without one have no readable metadata here.
-pub fn read_metadata(
-    path: impl AsRef<Path>,
-    name: &str,
-) -> Result<Option<BTreeMap<String, String>>, McapIoError> {
-    let path = path.as_ref();
-    let file = std::fs::File::open(path).map_err(|source| McapIoError::Io {
-        path: path.to_path_buf(),
-        action: "open",
-        source,
-    })?;
-    // SAFETY: the file is only read while mapped; nothing of ours writes it meanwhile.
-    let mmap = unsafe { Mmap::map(&file) }.map_err(|source| McapIoError::Io {
-        path: path.to_path_buf(),
-        action: "map",
-        source,
-    })?;
-    let summary = mcap::Summary::read(&mmap).map_err(|source| McapIoError::Mcap {
-        path: path.to_path_buf(),
-        context: "reading the summary".into(),
-        source,
-    })?;
-    let Some(summary) = summary else {
-        return Ok(None);
-    };
-    for index in summary.metadata_indexes.iter().filter(|i| i.name == name) {
-        let record = mcap::read::metadata(&mmap, index).map_err(|source| McapIoError::Mcap {
-            path: path.to_path_buf(),
-            context: format!("reading metadata `{name}`"),
-            source,
-        })?;
-        return Ok(Some(record.metadata));
-    }
-    Ok(None)
 }

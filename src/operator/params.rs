@@ -164,14 +164,16 @@ impl ParamSchema {
         if types.is_empty() {
             return Ok(());
         }
-        let fits = types.iter().any(|t| match (*t, value) {
-            ("integer", Value::Integer(_)) => true,
-            ("number", Value::Integer(_) | Value::Float(_)) => true,
-            ("string", Value::String(_)) => true,
-            ("boolean", Value::Boolean(_)) => true,
-            ("array", Value::Array(_)) => true,
-            ("object", Value::Table(_)) => true,
-            _ => false,
+        let fits = types.iter().any(|t| {
+            matches!(
+                (*t, value),
+                ("integer", Value::Integer(_))
+                    | ("number", Value::Integer(_) | Value::Float(_))
+                    | ("string", Value::String(_))
+                    | ("boolean", Value::Boolean(_))
+                    | ("array", Value::Array(_))
+                    | ("object", Value::Table(_))
+            )
         });
         if !fits {
             return Err(format!(

@@ -51,11 +51,14 @@ pub struct Progress {
     pub consumed: u64,
 }
 
+/// A progress callback, called from the runtime's progress thread.
+pub type ProgressCallback = Box<dyn FnMut(&Progress) + Send>;
+
 pub struct RunOptions {
     /// Set (by Ctrl-C) to stop the sources; what is in flight drains and is flushed.
     pub interrupt: Arc<AtomicBool>,
     /// Called about every `progress_interval` while the run goes on.
-    pub on_progress: Option<Box<dyn FnMut(&Progress) + Send>>,
+    pub on_progress: Option<ProgressCallback>,
     pub progress_interval: Duration,
 }
 

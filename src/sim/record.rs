@@ -43,7 +43,7 @@ pub enum RecordError {
     #[error(transparent)]
     Sim(#[from] SimError),
     #[error(transparent)]
-    Mcap(#[from] McapIoError),
+    Mcap(#[from] Box<McapIoError>),
     #[error("image size {width}x{height} is not usable: both must be between 16 and 4096")]
     Size { width: u32, height: u32 },
 }
@@ -117,7 +117,7 @@ pub fn record(options: &RecordOptions) -> Result<RecordSummary, RecordError> {
     }
     let k = intrinsics(w, h);
     let (scene, demo) = episode(options)?;
-    let mut writer = LogWriter::create(&options.out)?;
+    let mut writer = LogWriter::create(&options.out).map_err(Box::new)?;
     let mut metadata = BTreeMap::new();
     // Serializing plain structs of numbers cannot fail.
     metadata.insert(
@@ -132,15 +132,19 @@ pub fn record(options: &RecordOptions) -> Result<RecordSummary, RecordError> {
         "options".to_owned(),
         serde_json::to_string(options).unwrap_or_default(),
     );
-    writer.write_metadata(SCENE_METADATA, metadata)?;
+    writer
+        .write_metadata(SCENE_METADATA, metadata)
+        .map_err(Box::new)?;
 
     let first_stamp = demo.frames.first().map_or(0, |f| f.stamp_nanos);
-    writer.write(
-        CALIBRATION_TOPIC,
-        &calibration_msg(first_stamp, &k),
-        first_stamp,
-        first_stamp,
-    )?;
+    writer
+        .write(
+            CALIBRATION_TOPIC,
+            &calibration_msg(first_stamp, &k),
+            first_stamp,
+            first_stamp,
+        )
+        .map_err(Box::new)?;
     let mut world = scene.clone();
     for frame in &demo.frames {
         world.puck.center_xy = frame.puck_xy;
@@ -153,15 +157,19 @@ pub fn record(options: &RecordOptions) -> Result<RecordSummary, RecordError> {
             format: "jpeg".into(),
             data: jpeg,
         });
-        writer.write(IMAGE_TOPIC, &image, t, t)?;
-        writer.write(POSE_TOPIC, &pose_msg(t, &frame.world_from_camera), t, t)?;
+        writer.write(IMAGE_TOPIC, &image, t, t).map_err(Box::new)?;
+        writer
+            .write(POSE_TOPIC, &pose_msg(t, &frame.world_from_camera), t, t)
+            .map_err(Box::new)?;
         let puck = Isometry3::from_parts(
             Translation3::new(frame.puck_xy[0], frame.puck_xy[1], scene.puck.height / 2.0),
             UnitQuaternion::identity(),
         );
-        writer.write(PUCK_TOPIC, &pose_msg(t, &puck), t, t)?;
+        writer
+            .write(PUCK_TOPIC, &pose_msg(t, &puck), t, t)
+            .map_err(Box::new)?;
     }
-    let summary = writer.commit()?;
+    let summary = writer.commit().map_err(Box::new)?;
     Ok(RecordSummary {
         path: summary.path,
         frames: demo.frames.len(),

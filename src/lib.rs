@@ -1,6 +1,7 @@
 //! dmdflow: a streaming dataflow engine over MCAP robot logs that implements Diffusion Meets
 //! DAgger. See ARCHITECTURE.md for the module map.
 
+pub mod augment;
 pub mod cli;
 pub mod codecs;
 pub mod frame;

@@ -82,6 +82,24 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// Draw a PNG contact sheet of a shard folder: source frames, their synthesized views
+    /// and the label arrows, so a person can check a run by looking.
+    Preview {
+        /// A shard folder written by shard-write.
+        dir: PathBuf,
+        /// The PNG to write.
+        #[arg(long)]
+        out: PathBuf,
+        /// Source frames (rows) to show.
+        #[arg(long, default_value_t = 8)]
+        rows: usize,
+        /// Synthesized views per row.
+        #[arg(long, default_value_t = 4)]
+        views: usize,
+        /// Thumbnail size in pixels.
+        #[arg(long, default_value_t = 160)]
+        thumb: u32,
+    },
     /// The synthetic eye-in-hand push scene.
     Sim {
         #[command(subcommand)]
@@ -180,6 +198,32 @@ fn dispatch(cli: &Cli) -> anyhow::Result<u8> {
             run(&graph, metrics.as_deref(), cli.quiet)
         }
         Command::Ops { name, json } => ops_list::print(name.as_deref(), *json),
+        Command::Preview {
+            dir,
+            out,
+            rows,
+            views,
+            thumb,
+        } => {
+            let options = crate::augment::preview::PreviewOptions {
+                out: out.clone(),
+                max_rows: *rows,
+                max_views_per_row: *views,
+                thumb: *thumb,
+            };
+            let summary = crate::augment::preview::contact_sheet(dir, &options)?;
+            if !cli.quiet {
+                println!(
+                    "wrote {}: {} rows of {} frames, {}x{} px",
+                    summary.out.display(),
+                    summary.rows.len(),
+                    summary.frames,
+                    summary.width,
+                    summary.height
+                );
+            }
+            Ok(exit::OK)
+        }
         Command::Inspect { file, json } => {
             let report = crate::mcapio::inspect(file)?;
             if *json {

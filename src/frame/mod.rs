@@ -32,10 +32,12 @@ pub enum FrameKind {
     LabeledSample,
     /// An action for the robot.
     Action,
+    /// Two views of a trajectory and their relative pose (view-synthesis fine-tuning).
+    ViewPair,
 }
 
 impl FrameKind {
-    pub const ALL: [FrameKind; 9] = [
+    pub const ALL: [FrameKind; 10] = [
         FrameKind::CompressedImage,
         FrameKind::Image,
         FrameKind::Pose,
@@ -45,6 +47,7 @@ impl FrameKind {
         FrameKind::SynthesizedView,
         FrameKind::LabeledSample,
         FrameKind::Action,
+        FrameKind::ViewPair,
     ];
 
     /// The name used in graph files, diagnostics and `dmdflow ops`.
@@ -59,6 +62,7 @@ impl FrameKind {
             FrameKind::SynthesizedView => "synthesized-view",
             FrameKind::LabeledSample => "labeled-sample",
             FrameKind::Action => "action",
+            FrameKind::ViewPair => "view-pair",
         }
     }
 }
@@ -255,38 +259,84 @@ pub struct PosedImage {
     pub gripper: Option<f64>,
 }
 
-/// A virtual camera near a source frame: `t_from_tilde` is the pose of the perturbed camera
-/// in the source camera's frame.
+/// The camera poses (and gripper states) of one whole trajectory, by frame sequence number,
+/// shared by every view made from it so labels can look ahead to frame t+k.
+#[derive(Debug, Clone)]
+pub struct Trajectory {
+    pub log: Arc<str>,
+    pub world_from_camera: std::collections::BTreeMap<u64, Isometry3<f64>>,
+    pub gripper: std::collections::BTreeMap<u64, f64>,
+    /// The largest camera displacement between adjacent frames (`s` in the reference), the
+    /// trajectory's own length scale.
+    pub max_step: f64,
+}
+
+/// A view to make of a source frame t: the real view (no perturbation), or a virtual camera
+/// `t_from_tilde` (the pose of the perturbed camera in camera t's frame).
 #[derive(Debug, Clone)]
 pub struct Perturbation {
     pub source: Arc<PosedImage>,
-    /// Which of the samples drawn for this source frame, from 0.
+    /// None for the real view.
+    pub t_from_tilde: Option<Isometry3<f64>>,
+    /// Which of the samples drawn for this source frame, from 0 (0 for the real view).
     pub sample_index: u32,
-    pub t_from_tilde: Isometry3<f64>,
+    pub trajectory: Arc<Trajectory>,
 }
 
+/// An image of a view: synthesized at a perturbed pose, or the real image passed through.
 #[derive(Debug, Clone)]
 pub struct SynthesizedView {
     pub perturbation: Arc<Perturbation>,
     pub image: Arc<Image>,
-    /// Per-pixel validity (1 valid, 0 no source), same width and height as `image`.
+    /// Per-pixel validity (1 valid, 0 no source), same width and height as `image`; None
+    /// when every pixel is valid.
     pub valid_mask: Option<Bytes>,
+    /// Fraction of valid pixels.
+    pub valid_fraction: f64,
 }
 
-/// An image with the action that leads toward frame t+k.
+/// How a translation label is scaled.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum TranslationUnits {
+    Metric,
+    Unit,
+    TrajectoryScale,
+    FixedScale,
+}
+
+/// A view with the action that leads from it toward frame t+k.
 #[derive(Debug, Clone)]
 pub struct LabeledSample {
-    pub image: Arc<Image>,
-    pub source: Arc<PosedImage>,
-    /// None for a real frame; the perturbation for a synthesized one.
-    pub perturbation: Option<Arc<Perturbation>>,
-    /// The label `view_from_(t+k)`.
+    pub view: Arc<SynthesizedView>,
+    pub k: u64,
+    /// The label `view_from_(t+k)`, full SE(3), in the trajectory's units.
     pub view_from_target: Isometry3<f64>,
-    /// Translation label as trained on (unit, scaled or metric, per the label operator).
+    /// Translation label as trained on, in `units`.
     pub translation: [f64; 3],
+    pub units: TranslationUnits,
     /// Rotation label as a rotation vector (axis times angle, radians), for 6-DoF tasks.
     pub rotation: Option<[f64; 3]>,
     pub gripper: Option<f64>,
+}
+
+impl LabeledSample {
+    pub fn source(&self) -> &PosedImage {
+        &self.view.perturbation.source
+    }
+
+    pub fn is_real(&self) -> bool {
+        self.view.perturbation.t_from_tilde.is_none()
+    }
+}
+
+/// Two views of one trajectory for fine-tuning the view-synthesis model: images a and b and
+/// the pose of camera b in camera a.
+#[derive(Debug, Clone)]
+pub struct ViewPair {
+    pub a: Arc<PosedImage>,
+    pub b: Arc<PosedImage>,
+    pub a_from_b: Isometry3<f64>,
 }
 
 /// Why an action holds the robot instead of moving it.
@@ -323,6 +373,7 @@ pub enum Frame {
     SynthesizedView(Arc<SynthesizedView>),
     LabeledSample(Arc<LabeledSample>),
     Action(Arc<Action>),
+    ViewPair(Arc<ViewPair>),
 }
 
 impl Frame {
@@ -337,6 +388,7 @@ impl Frame {
             Frame::SynthesizedView(_) => FrameKind::SynthesizedView,
             Frame::LabeledSample(_) => FrameKind::LabeledSample,
             Frame::Action(_) => FrameKind::Action,
+            Frame::ViewPair(_) => FrameKind::ViewPair,
         }
     }
 
@@ -350,8 +402,9 @@ impl Frame {
             Frame::PosedImage(f) => &f.image.origin,
             Frame::Perturbation(f) => &f.source.image.origin,
             Frame::SynthesizedView(f) => &f.image.origin,
-            Frame::LabeledSample(f) => &f.image.origin,
+            Frame::LabeledSample(f) => &f.view.image.origin,
             Frame::Action(f) => &f.origin,
+            Frame::ViewPair(f) => &f.a.image.origin,
         }
     }
 
@@ -363,7 +416,8 @@ impl Frame {
             Frame::Image(f) => Some(&f.pixels),
             Frame::PosedImage(f) => Some(&f.image.pixels),
             Frame::SynthesizedView(f) => Some(&f.image.pixels),
-            Frame::LabeledSample(f) => Some(&f.image.pixels),
+            Frame::LabeledSample(f) => Some(&f.view.image.pixels),
+            Frame::ViewPair(f) => Some(&f.a.image.pixels),
             Frame::Pose(_) | Frame::Calibration(_) | Frame::Perturbation(_) | Frame::Action(_) => {
                 None
             }

@@ -82,6 +82,36 @@ impl Graph {
         graph_dir(&self.path)
     }
 
+    /// The graph as JSON: name, file name, mode, seed, and every node's operator, inputs and
+    /// parameters (after overrides), in file order. No absolute paths, so it is the same on
+    /// every machine.
+    pub fn describe(&self) -> serde_json::Value {
+        let nodes: Vec<serde_json::Value> = self
+            .nodes
+            .iter()
+            .enumerate()
+            .map(|(i, n)| {
+                let inputs: serde_json::Map<String, serde_json::Value> = self
+                    .edges
+                    .iter()
+                    .filter(|e| e.to_node == i)
+                    .map(|e| {
+                        let from = &self.nodes[e.from_node];
+                        (n.op.inputs[e.to_port].name.to_owned(), serde_json::json!(format!("{}.{}", from.name, from.op.outputs[e.from_port].name)))
+                    })
+                    .collect();
+                serde_json::json!({"name": n.name, "op": n.op.name, "params": n.params, "inputs": inputs})
+            })
+            .collect();
+        serde_json::json!({
+            "name": self.name,
+            "file": self.path.file_name().map(|f| f.to_string_lossy().into_owned()),
+            "mode": self.mode.name(),
+            "seed": self.seed,
+            "nodes": nodes,
+        })
+    }
+
     pub fn connected_inputs(&self, node: usize) -> Vec<&'static str> {
         let op = self.nodes[node].op;
         self.edges

@@ -186,6 +186,7 @@ impl Validator {
                 graph_dir: dir.clone(),
                 seed: settings.seed,
                 connected_inputs,
+                graph: Default::default(),
             };
             if let Some(op) = op {
                 let params = self.node_params(name, op, params, &ctx);

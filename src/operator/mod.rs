@@ -106,6 +106,9 @@ pub struct NodeContext {
     pub seed: u64,
     /// Names of this node's input ports that the graph connects.
     pub connected_inputs: Vec<&'static str>,
+    /// The whole graph as JSON (name, mode, seed, every node's operator and parameters), for
+    /// operators that record how their output was made; Null while checking.
+    pub graph: std::sync::Arc<serde_json::Value>,
 }
 
 impl NodeContext {

@@ -16,6 +16,10 @@ static REGISTRY: LazyLock<Vec<OpSpec>> = LazyLock::new(|| {
         OpSpec::of::<ops::pose_join::PoseJoin>(),
         OpSpec::of::<ops::mcap_source::McapSource>(),
         OpSpec::of::<ops::mcap_sink::McapSink>(),
+        OpSpec::of::<ops::perturb_sample::PerturbSample>(),
+        OpSpec::of::<ops::synthesize::Synthesize>(),
+        OpSpec::of::<ops::label::Label>(),
+        OpSpec::of::<ops::shard_write::ShardWrite>(),
     ];
     specs.sort_by_key(|s| s.name);
     specs

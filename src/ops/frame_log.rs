@@ -47,6 +47,16 @@ struct FrameLogSink {
 
 /// The JSON line describing one frame.
 pub fn describe(frame: &Frame) -> serde_json::Value {
+    if let Frame::LabeledSample(sample) = frame {
+        let mut line = crate::augment::sample::sample_json(sample);
+        line["kind"] = json!(frame.kind().name());
+        line["view"] = json!(if sample.is_real() {
+            "real"
+        } else {
+            "synthesized"
+        });
+        return line;
+    }
     let origin = frame.origin();
     let mut line = json!({
         "kind": frame.kind().name(),
@@ -60,7 +70,7 @@ pub fn describe(frame: &Frame) -> serde_json::Value {
         Frame::Image(i) => Some(i.as_ref()),
         Frame::PosedImage(p) => Some(p.image.as_ref()),
         Frame::SynthesizedView(s) => Some(s.image.as_ref()),
-        Frame::LabeledSample(s) => Some(s.image.as_ref()),
+        Frame::LabeledSample(s) => Some(s.view.image.as_ref()),
         _ => None,
     };
     if let Some(image) = image {

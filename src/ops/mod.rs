@@ -5,9 +5,13 @@ pub mod decode;
 pub mod discard;
 pub mod frame_log;
 pub mod image_files;
+pub mod label;
 pub mod mcap_sink;
 pub mod mcap_source;
+pub mod perturb_sample;
 pub mod pose_join;
+pub mod shard_write;
+pub mod synthesize;
 pub mod test_pattern;
 
 pub(crate) mod output_file;

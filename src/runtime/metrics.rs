@@ -41,6 +41,8 @@ pub struct NodeMetrics {
     /// Time waiting for consumers to take output (backpressure).
     pub blocked_secs: f64,
     pub skipped: BTreeMap<String, Skipped>,
+    /// Items left out by the graph's configuration, by reason (not data loss).
+    pub filtered: BTreeMap<String, u64>,
     pub inputs: Vec<EdgeMetrics>,
 }
 
@@ -99,6 +101,9 @@ impl RunReport {
             ));
         }
         for n in &self.nodes {
+            for (reason, count) in &n.filtered {
+                out.push_str(&format!("filtered by {}: {count} x {reason}\n", n.node));
+            }
             for (reason, s) in &n.skipped {
                 out.push_str(&format!(
                     "skipped by {}: {} x {reason} (first: {})\n",

@@ -134,9 +134,11 @@ pub fn run(graph: &Graph, mut options: RunOptions) -> Result<RunReport, RunError
         failures: Mutex::new(Vec::new()),
     });
 
+    let description = Arc::new(graph.describe());
     let mut built = Vec::with_capacity(graph.nodes.len());
     for (index, node) in graph.nodes.iter().enumerate() {
         let ctx = NodeContext {
+            graph: description.clone(),
             connected_inputs: graph.connected_inputs(index),
             node: node.name.clone(),
             graph_dir: graph.dir(),
@@ -317,6 +319,7 @@ pub fn run(graph: &Graph, mut options: RunOptions) -> Result<RunReport, RunError
         .map(|(i, node)| {
             let c = &counters[i];
             let skipped = c.skipped.lock().unwrap_or_else(|e| e.into_inner()).clone();
+            let filtered = c.filtered.lock().unwrap_or_else(|e| e.into_inner()).clone();
             let inputs = input_counters[i]
                 .iter()
                 .zip(&edge_labels[i])
@@ -343,6 +346,7 @@ pub fn run(graph: &Graph, mut options: RunOptions) -> Result<RunReport, RunError
                 busy_secs: results[i].busy.as_secs_f64(),
                 blocked_secs: results[i].blocked.as_secs_f64(),
                 skipped,
+                filtered,
                 inputs,
             }
         })

@@ -134,6 +134,8 @@ pub struct NodeCounters {
     pub items_out: AtomicU64,
     /// Items the operator skipped, by reason, with the first example of each.
     pub skipped: Mutex<BTreeMap<String, Skipped>>,
+    /// Items left out by configuration, by reason.
+    pub filtered: Mutex<BTreeMap<String, u64>>,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -241,6 +243,17 @@ impl Emitter {
                 );
             }
         }
+    }
+
+    /// Counts an item the graph's configuration chose to leave out (a frame with no t+k, a
+    /// near-static frame): reported, but not data loss.
+    pub fn filter(&mut self, reason: &str) {
+        let mut filtered = self
+            .counters
+            .filtered
+            .lock()
+            .unwrap_or_else(|e| e.into_inner());
+        *filtered.entry(reason.to_owned()).or_insert(0) += 1;
     }
 
     /// Time spent waiting on full edges since the last call (backpressure, not work).

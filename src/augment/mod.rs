@@ -1,0 +1,10 @@
+//! The method's own computations, free of the engine: sampling camera perturbations,
+//! reprojecting an image to a perturbed camera, computing action labels, and writing and
+//! previewing training shards. Operators in `ops` wrap these.
+
+pub mod label;
+pub mod perturb;
+pub mod preview;
+pub mod sample;
+pub mod shard;
+pub mod warp;

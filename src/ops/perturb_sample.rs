@@ -1,0 +1,263 @@
+//! `perturb-sample`: buffers each trajectory (one log's posed frames), then emits, for every
+//! frame, its real view and, for every n-th frame, m perturbed views `t_from_tilde`, each
+//! carrying the whole trajectory so `label` can look ahead to frame t+k.
+
+use std::collections::BTreeMap;
+use std::sync::Arc;
+
+use schemars::JsonSchema;
+use serde::{Deserialize, Serialize};
+
+use crate::augment::perturb::{
+    self, METRIC_MAGNITUDE_M, PerturbationRanges, RELATIVE_MAGNITUDE, TaskPreset,
+};
+use crate::frame::{Frame, FrameKind, Perturbation, PosedImage, Trajectory};
+use crate::operator::{
+    BoxError, Built, NodeContext, Operator, OperatorKind, ParamProblem, PortSpec,
+};
+use crate::transport::Emitter;
+
+pub struct PerturbSample;
+
+/// How perturbation magnitudes are given.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize, Serialize, JsonSchema)]
+#[serde(rename_all = "kebab-case")]
+pub enum MagnitudeScale {
+    /// `magnitude` is in metres (metric trajectories: ORB-SLAM3, the recorder).
+    #[default]
+    Metric,
+    /// `magnitude` is in units of the trajectory's largest adjacent-frame step s (unknown
+    /// scale: COLMAP).
+    Relative,
+}
+
+/// Parameters of `perturb-sample`.
+#[derive(Debug, Clone, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct PerturbSampleConfig {
+    /// Task preset for the ranges (push, stack, pour, hang); explicit ranges override it.
+    #[serde(default)]
+    pub preset: Option<TaskPreset>,
+    /// Perturb every n-th frame (frames whose sequence is a multiple of n).
+    #[serde(default = "default_every")]
+    pub every_n: u64,
+    /// Perturbed views per perturbed frame.
+    #[serde(default = "default_samples")]
+    pub samples: u32,
+    #[serde(default)]
+    pub scale: MagnitudeScale,
+    /// Translation magnitude range [min, max]: metres (metric) or steps of s (relative);
+    /// defaults [0.02, 0.04] metric, [0.2, 1.0] relative.
+    #[serde(default)]
+    pub magnitude: Option<[f64; 2]>,
+    /// Rotation ranges in degrees about camera x, y, z: [[xmin, xmax], [ymin, ymax], [zmin, zmax]]
+    /// (extrinsic xyz, R = Rz Ry Rx); default from the preset, none for push.
+    #[serde(default)]
+    pub rotation_deg: Option<[[f64; 2]; 3]>,
+    /// Also emit the real view of every frame (labeled as recorded).
+    #[serde(default = "default_true")]
+    pub include_real: bool,
+}
+
+fn default_every() -> u64 {
+    10
+}
+fn default_samples() -> u32 {
+    3
+}
+fn default_true() -> bool {
+    true
+}
+
+impl PerturbSampleConfig {
+    fn ranges(&self) -> PerturbationRanges {
+        let relative = self.scale == MagnitudeScale::Relative;
+        let magnitude = self.magnitude.unwrap_or(if relative {
+            RELATIVE_MAGNITUDE
+        } else {
+            METRIC_MAGNITUDE_M
+        });
+        let rotation_deg = self
+            .rotation_deg
+            .or_else(|| self.preset.and_then(TaskPreset::rotation_deg));
+        PerturbationRanges {
+            magnitude,
+            relative,
+            rotation_deg,
+        }
+    }
+}
+
+impl OperatorKind for PerturbSample {
+    type Config = PerturbSampleConfig;
+    const NAME: &'static str = "perturb-sample";
+    const SUMMARY: &'static str = "Samples camera perturbations t_from_tilde around frames of each trajectory (seeded per log, frame and sample).";
+    const INPUTS: &'static [PortSpec] = &[PortSpec::input(
+        "posed",
+        FrameKind::PosedImage,
+        "the frames of one or more trajectories, each log's in order",
+    )];
+    const OUTPUTS: &'static [PortSpec] = &[PortSpec::output(
+        "views",
+        FrameKind::Perturbation,
+        "real and perturbed views to make, in (log, frame, sample) order",
+    )];
+
+    fn check(config: &Self::Config, _ctx: &NodeContext) -> Vec<ParamProblem> {
+        let mut problems = Vec::new();
+        if config.every_n == 0 {
+            problems.push(ParamProblem::new("every_n", "must be at least 1"));
+        }
+        if let Some([lo, hi]) = config.magnitude
+            && !(lo.is_finite() && hi.is_finite() && 0.0 <= lo && lo <= hi)
+        {
+            problems.push(ParamProblem::new(
+                "magnitude",
+                format!("needs 0 <= min <= max, found [{lo}, {hi}]"),
+            ));
+        }
+        if let Some(axes) = config.rotation_deg {
+            for (axis, [lo, hi]) in ["x", "y", "z"].iter().zip(axes) {
+                if !(lo <= hi && lo.abs() <= 90.0 && hi.abs() <= 90.0) {
+                    problems.push(ParamProblem::new(
+                        "rotation_deg",
+                        format!(
+                            "{axis} range [{lo}, {hi}] must be ordered and within [-90, 90] degrees"
+                        ),
+                    ));
+                }
+            }
+        }
+        if config.samples == 0 && !config.include_real {
+            problems.push(ParamProblem::new(
+                "samples",
+                "with include_real = false, samples = 0 emits nothing",
+            ));
+        }
+        problems
+    }
+
+    fn build(config: Self::Config, ctx: &NodeContext) -> Result<Built, BoxError> {
+        Ok(Built::Operator(Box::new(PerturbSampleNode {
+            ranges: config.ranges(),
+            config,
+            seed: ctx.seed,
+            log: None,
+            frames: Vec::new(),
+        })))
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum PerturbSampleError {
+    #[error(
+        "{log}: frame {sequence} arrived after frame {previous}: frames of a log must come in order"
+    )]
+    OutOfOrder {
+        log: String,
+        sequence: u64,
+        previous: u64,
+    },
+}
+
+struct PerturbSampleNode {
+    config: PerturbSampleConfig,
+    ranges: PerturbationRanges,
+    seed: u64,
+    /// The log being buffered.
+    log: Option<Arc<str>>,
+    frames: Vec<Arc<PosedImage>>,
+}
+
+/// The name a log's samples are seeded by: its file name, so moving a log does not change
+/// its samples.
+pub fn log_name(log: &str) -> &str {
+    std::path::Path::new(log)
+        .file_name()
+        .and_then(|n| n.to_str())
+        .unwrap_or(log)
+}
+
+impl PerturbSampleNode {
+    /// The whole trajectory is in: emit its views.
+    fn emit_trajectory(&mut self, out: &mut Emitter) -> Result<(), BoxError> {
+        let frames = std::mem::take(&mut self.frames);
+        let Some(log) = self.log.take() else {
+            return Ok(());
+        };
+        let world_from_camera: BTreeMap<u64, _> = frames
+            .iter()
+            .map(|f| (f.image.origin.sequence, f.world_from_camera))
+            .collect();
+        let gripper = frames
+            .iter()
+            .filter_map(|f| Some((f.image.origin.sequence, f.gripper?)))
+            .collect();
+        let max_step = perturb::max_step(world_from_camera.values());
+        let trajectory = Arc::new(Trajectory {
+            log: log.clone(),
+            world_from_camera,
+            gripper,
+            max_step,
+        });
+        let name = log_name(&log).to_owned();
+        for frame in frames {
+            let sequence = frame.image.origin.sequence;
+            if self.config.include_real {
+                let real = Perturbation {
+                    source: frame.clone(),
+                    t_from_tilde: None,
+                    sample_index: 0,
+                    trajectory: trajectory.clone(),
+                };
+                out.emit(0, Frame::Perturbation(Arc::new(real)))?;
+            }
+            if sequence % self.config.every_n != 0 {
+                continue;
+            }
+            for index in 0..self.config.samples {
+                let mut rng = perturb::sample_rng(self.seed, &name, sequence, index);
+                let t_from_tilde = perturb::sample(&self.ranges, max_step, &mut rng);
+                let view = Perturbation {
+                    source: frame.clone(),
+                    t_from_tilde: Some(t_from_tilde),
+                    sample_index: index,
+                    trajectory: trajectory.clone(),
+                };
+                out.emit(0, Frame::Perturbation(Arc::new(view)))?;
+            }
+        }
+        Ok(())
+    }
+}
+
+impl Operator for PerturbSampleNode {
+    fn process(&mut self, _port: usize, frame: Frame, out: &mut Emitter) -> Result<(), BoxError> {
+        let Frame::PosedImage(posed) = frame else {
+            // Invariant: the validator wires only posed-image edges here.
+            unreachable!("perturb-sample got a {} frame", frame.kind())
+        };
+        let log = posed.image.origin.log.clone();
+        if self.log.as_ref() != Some(&log) {
+            // Sources emit logs one after another: a new log ends the previous trajectory.
+            self.emit_trajectory(out)?;
+            self.log = Some(log.clone());
+        }
+        if let Some(last) = self.frames.last()
+            && last.image.origin.sequence >= posed.image.origin.sequence
+        {
+            return Err(PerturbSampleError::OutOfOrder {
+                log: log.to_string(),
+                sequence: posed.image.origin.sequence,
+                previous: last.image.origin.sequence,
+            }
+            .into());
+        }
+        self.frames.push(posed);
+        Ok(())
+    }
+
+    fn flush(&mut self, out: &mut Emitter) -> Result<(), BoxError> {
+        self.emit_trajectory(out)
+    }
+}

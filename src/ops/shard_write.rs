@@ -1,0 +1,442 @@
+//! `shard-write`: training shards a PyTorch trainer reads directly (WebDataset tar files: per
+//! sample an image, its validity mask and a JSON record with the label), with an index and a
+//! manifest (counts, checksums, the graph and its parameters); or an MCAP log of the samples
+//! for viewing. A folder under its final name is always a complete run.
+
+use std::collections::BTreeMap;
+use std::io::Cursor;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use image::ImageEncoder;
+use schemars::JsonSchema;
+use serde::{Deserialize, Serialize};
+use serde_json::json;
+
+use crate::augment::sample::{log_stem, pose_json, sample_json};
+use crate::augment::shard::{MANIFEST_NAME, ShardOptions, ShardSample, ShardWriter};
+use crate::codecs::{CompressedImageMsg, Message, PoseMsg};
+use crate::frame::{Frame, FrameKind, Image, LabeledSample, ViewPair};
+use crate::mcapio::LogWriter;
+use crate::operator::{
+    BoxError, Built, NodeContext, Operator, OperatorKind, Outcome, ParamProblem, PortSpec, Written,
+};
+use crate::transport::Emitter;
+
+pub struct ShardWrite;
+
+/// What to write.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize, Serialize, JsonSchema)]
+#[serde(rename_all = "kebab-case")]
+pub enum ShardFormat {
+    /// WebDataset tar shards in the folder `path`.
+    #[default]
+    Webdataset,
+    /// One MCAP log at `path`: sample images and labels as Foxglove messages, for viewing.
+    Mcap,
+}
+
+/// How images are stored in shards.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize, Serialize, JsonSchema)]
+#[serde(rename_all = "kebab-case")]
+pub enum ShardImage {
+    #[default]
+    Jpg,
+    Png,
+}
+
+/// Parameters of `shard-write`.
+#[derive(Debug, Clone, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct ShardWriteConfig {
+    /// The shard folder (webdataset) or the MCAP file (mcap), relative to the graph file's
+    /// folder. A previous run's folder there is replaced only when this run completes.
+    pub path: PathBuf,
+    #[serde(default)]
+    pub format: ShardFormat,
+    #[serde(default = "default_per_shard")]
+    pub samples_per_shard: usize,
+    #[serde(default)]
+    pub image: ShardImage,
+    #[serde(default = "default_quality")]
+    pub jpeg_quality: u8,
+}
+
+fn default_per_shard() -> usize {
+    1000
+}
+fn default_quality() -> u8 {
+    95
+}
+
+impl OperatorKind for ShardWrite {
+    type Config = ShardWriteConfig;
+    const NAME: &'static str = "shard-write";
+    const SUMMARY: &'static str = "Writes labeled samples or view pairs as WebDataset shards with a manifest (or as an MCAP log for viewing).";
+    const INPUTS: &'static [PortSpec] = &[
+        PortSpec::optional_input("samples", FrameKind::LabeledSample, "labeled samples"),
+        PortSpec::optional_input(
+            "pairs",
+            FrameKind::ViewPair,
+            "view-synthesis fine-tuning pairs",
+        ),
+    ];
+    const OUTPUTS: &'static [PortSpec] = &[];
+
+    fn check(config: &Self::Config, ctx: &NodeContext) -> Vec<ParamProblem> {
+        let mut problems = Vec::new();
+        if config.samples_per_shard == 0 {
+            problems.push(ParamProblem::new("samples_per_shard", "must be at least 1"));
+        }
+        if !(1..=100).contains(&config.jpeg_quality) {
+            problems.push(ParamProblem::new(
+                "jpeg_quality",
+                format!("must be 1 to 100, found {}", config.jpeg_quality),
+            ));
+        }
+        if ctx.is_connected("samples") && ctx.is_connected("pairs") {
+            problems.push(ParamProblem {
+                param: None,
+                message:
+                    "connect either `samples` or `pairs`: one shard set holds one kind of sample"
+                        .into(),
+            });
+        }
+        let path = ctx.resolve(&config.path);
+        if config.format == ShardFormat::Webdataset && path.exists() && !is_shard_folder(&path) {
+            problems.push(ParamProblem::new("path", format!("{} exists and is not a shard folder of a previous run (no {MANIFEST_NAME}); refusing to replace it", path.display())));
+        }
+        problems
+    }
+
+    fn build(config: Self::Config, ctx: &NodeContext) -> Result<Built, BoxError> {
+        Ok(Built::Operator(Box::new(ShardWriteNode {
+            path: ctx.resolve(&config.path),
+            config,
+            graph: ctx.graph.clone(),
+            target: None,
+            counts: BTreeMap::new(),
+        })))
+    }
+}
+
+fn is_shard_folder(path: &Path) -> bool {
+    path.is_dir() && path.join(MANIFEST_NAME).is_file()
+}
+
+fn staging_path(path: &Path) -> PathBuf {
+    crate::ops::output_file::partial_path(path)
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum ShardWriteError {
+    #[error("cannot {action} {}: {source}", path.display())]
+    Io {
+        action: &'static str,
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("cannot encode {key} as an image: {source}")]
+    Encode {
+        key: String,
+        source: image::ImageError,
+    },
+}
+
+enum Target {
+    Shards(ShardWriter),
+    Mcap(LogWriter),
+}
+
+struct ShardWriteNode {
+    path: PathBuf,
+    config: ShardWriteConfig,
+    graph: Arc<serde_json::Value>,
+    target: Option<Target>,
+    counts: BTreeMap<&'static str, u64>,
+}
+
+impl ShardWriteNode {
+    fn encode(&self, key: &str, image: &Image) -> Result<(String, Vec<u8>), ShardWriteError> {
+        let mut data = Vec::new();
+        let result = match self.config.image {
+            ShardImage::Jpg => image::codecs::jpeg::JpegEncoder::new_with_quality(
+                &mut Cursor::new(&mut data),
+                self.config.jpeg_quality,
+            )
+            .write_image(
+                &image.pixels,
+                image.width,
+                image.height,
+                image::ExtendedColorType::Rgb8,
+            ),
+            ShardImage::Png => image::codecs::png::PngEncoder::new(&mut Cursor::new(&mut data))
+                .write_image(
+                    &image.pixels,
+                    image.width,
+                    image.height,
+                    image::ExtendedColorType::Rgb8,
+                ),
+        };
+        result.map_err(|source| ShardWriteError::Encode {
+            key: key.to_owned(),
+            source,
+        })?;
+        let ext = match self.config.image {
+            ShardImage::Jpg => "jpg",
+            ShardImage::Png => "png",
+        };
+        Ok((ext.to_owned(), data))
+    }
+
+    fn mask_png(
+        &self,
+        key: &str,
+        mask: &[u8],
+        width: u32,
+        height: u32,
+    ) -> Result<Vec<u8>, ShardWriteError> {
+        let grey: Vec<u8> = mask.iter().map(|&v| if v > 0 { 255 } else { 0 }).collect();
+        let mut data = Vec::new();
+        image::codecs::png::PngEncoder::new(&mut Cursor::new(&mut data))
+            .write_image(&grey, width, height, image::ExtendedColorType::L8)
+            .map_err(|source| ShardWriteError::Encode {
+                key: key.to_owned(),
+                source,
+            })?;
+        Ok(data)
+    }
+
+    fn sample_files(&self, sample: &LabeledSample) -> Result<ShardSample, BoxError> {
+        let record = sample_json(sample);
+        let key = record["key"].as_str().unwrap_or_default().to_owned();
+        let image = &sample.view.image;
+        let (ext, data) = self.encode(&key, image)?;
+        let mut files = vec![(ext, data)];
+        if let Some(mask) = &sample.view.valid_mask {
+            files.push((
+                "mask.png".to_owned(),
+                self.mask_png(&key, mask, image.width, image.height)?,
+            ));
+        }
+        let index_entry =
+            json!({"kind": record["kind"], "frame": record["frame"], "label": record["label"]});
+        files.push(("json".to_owned(), serde_json::to_vec(&record)?));
+        Ok(ShardSample {
+            key,
+            files,
+            index_entry,
+        })
+    }
+
+    fn pair_files(&self, pair: &ViewPair) -> Result<ShardSample, BoxError> {
+        let (a, b) = (&pair.a.image.origin, &pair.b.image.origin);
+        let stem: String = log_stem(&a.log)
+            .chars()
+            .map(|c| {
+                if c.is_ascii_alphanumeric() || c == '-' || c == '_' {
+                    c
+                } else {
+                    '_'
+                }
+            })
+            .collect();
+        let key = format!("{stem}-{:06}-{:06}", a.sequence, b.sequence);
+        let (ext, image_a) = self.encode(&key, &pair.a.image)?;
+        let (_, image_b) = self.encode(&key, &pair.b.image)?;
+        let k = pair.a.intrinsics;
+        let record = json!({
+            "key": key,
+            "log": log_stem(&a.log),
+            "frame_a": a.sequence,
+            "frame_b": b.sequence,
+            "a_from_b": pose_json(&pair.a_from_b),
+            "camera_convention": "opencv",
+            "intrinsics": k,
+            "focal_y": k.fy / f64::from(k.height.max(1)),
+        });
+        let index_entry = json!({"frame_a": a.sequence, "frame_b": b.sequence});
+        Ok(ShardSample {
+            key,
+            files: vec![
+                (format!("a.{ext}"), image_a),
+                (format!("b.{ext}"), image_b),
+                ("json".to_owned(), serde_json::to_vec(&record)?),
+            ],
+            index_entry,
+        })
+    }
+
+    fn write_mcap(writer: &mut LogWriter, frame: &Frame) -> Result<(), BoxError> {
+        let Frame::LabeledSample(sample) = frame else {
+            return Ok(());
+        };
+        let stamp = sample.source().image.origin.stamp_nanos;
+        let image = &sample.view.image;
+        let mut jpeg = Vec::new();
+        image::codecs::jpeg::JpegEncoder::new_with_quality(&mut Cursor::new(&mut jpeg), 90)
+            .write_image(
+                &image.pixels,
+                image.width,
+                image.height,
+                image::ExtendedColorType::Rgb8,
+            )?;
+        let group = if sample.is_real() {
+            "real".to_owned()
+        } else {
+            format!("synthesized/{}", sample.view.perturbation.sample_index)
+        };
+        writer.write(
+            &format!("/samples/{group}/image"),
+            &Message::CompressedImage(CompressedImageMsg {
+                stamp_nanos: stamp,
+                frame_id: "view".into(),
+                format: "jpeg".into(),
+                data: jpeg,
+            }),
+            stamp,
+            stamp,
+        )?;
+        let t = sample.view_from_target.translation.vector;
+        let q = sample.view_from_target.rotation.coords;
+        // The label as the pose of the target camera in the view's frame: Foxglove draws it.
+        let label = Message::Pose(PoseMsg {
+            stamp_nanos: stamp,
+            frame_id: "view".into(),
+            translation: [t.x, t.y, t.z],
+            rotation_xyzw: [q.x, q.y, q.z, q.w],
+        });
+        writer.write(&format!("/samples/{group}/label"), &label, stamp, stamp)?;
+        Ok(())
+    }
+
+    fn manifest_extra(&self) -> serde_json::Value {
+        json!({"graph": *self.graph, "counts": self.counts})
+    }
+}
+
+impl Operator for ShardWriteNode {
+    fn start(&mut self) -> Result<(), BoxError> {
+        let staging = staging_path(&self.path);
+        self.target = Some(match self.config.format {
+            ShardFormat::Webdataset => {
+                // A staging folder left by an interrupted or killed run is never output: start over.
+                if staging.exists() {
+                    std::fs::remove_dir_all(&staging).map_err(|source| ShardWriteError::Io {
+                        action: "remove the stale",
+                        path: staging.clone(),
+                        source,
+                    })?;
+                }
+                let mut options = ShardOptions::new(&staging, self.config.samples_per_shard);
+                options.prefix = "shard".into();
+                Target::Shards(ShardWriter::create(options)?)
+            }
+            ShardFormat::Mcap => {
+                if let Some(dir) = self.path.parent().filter(|d| !d.as_os_str().is_empty()) {
+                    std::fs::create_dir_all(dir).map_err(|source| ShardWriteError::Io {
+                        action: "create",
+                        path: dir.to_path_buf(),
+                        source,
+                    })?;
+                }
+                Target::Mcap(LogWriter::create(&self.path)?)
+            }
+        });
+        Ok(())
+    }
+
+    fn process(&mut self, _port: usize, frame: Frame, _out: &mut Emitter) -> Result<(), BoxError> {
+        let kind = match &frame {
+            Frame::LabeledSample(s) if s.is_real() => "real",
+            Frame::LabeledSample(_) => "synthesized",
+            Frame::ViewPair(_) => "pairs",
+            // Invariant: the validator wires only labeled-sample and view-pair edges here.
+            other => unreachable!("shard-write got a {} frame", other.kind()),
+        };
+        let sample = match (&frame, self.config.format) {
+            (_, ShardFormat::Mcap) => None,
+            (Frame::LabeledSample(s), _) => Some(self.sample_files(s)?),
+            (Frame::ViewPair(p), _) => Some(self.pair_files(p)?),
+            _ => None,
+        };
+        match (self.target.as_mut(), sample) {
+            (Some(Target::Shards(w)), Some(sample)) => w.write(&sample)?,
+            (Some(Target::Mcap(w)), _) => Self::write_mcap(w, &frame)?,
+            _ => return Err("shard-write used before start".into()),
+        }
+        *self.counts.entry(kind).or_insert(0) += 1;
+        Ok(())
+    }
+
+    fn finish(&mut self, outcome: Outcome) -> Result<Vec<Written>, BoxError> {
+        let extra = self.manifest_extra();
+        let Some(target) = self.target.take() else {
+            return Ok(Vec::new());
+        };
+        let staging = staging_path(&self.path);
+        match (target, outcome) {
+            (Target::Shards(w), Outcome::Failed) => {
+                w.abort()?;
+                let _ = std::fs::remove_dir(&staging);
+                Ok(Vec::new())
+            }
+            (Target::Shards(w), Outcome::Interrupted) => {
+                let manifest = w.finish_partial(extra)?;
+                let bytes = manifest.shards.iter().map(|s| s.bytes).sum();
+                Ok(vec![Written {
+                    path: staging,
+                    items: manifest.samples,
+                    bytes,
+                    complete: false,
+                }])
+            }
+            (Target::Shards(w), Outcome::Complete) => {
+                let manifest = w.commit(extra)?;
+                // Swap the finished folder in; the previous run's folder (checked to be one)
+                // goes only now, so a failed run never loses it.
+                if is_shard_folder(&self.path) {
+                    std::fs::remove_dir_all(&self.path).map_err(|source| ShardWriteError::Io {
+                        action: "replace",
+                        path: self.path.clone(),
+                        source,
+                    })?;
+                }
+                std::fs::rename(&staging, &self.path).map_err(|source| ShardWriteError::Io {
+                    action: "rename the finished shards to",
+                    path: self.path.clone(),
+                    source,
+                })?;
+                let bytes = manifest.shards.iter().map(|s| s.bytes).sum();
+                Ok(vec![Written {
+                    path: self.path.clone(),
+                    items: manifest.samples,
+                    bytes,
+                    complete: true,
+                }])
+            }
+            (Target::Mcap(w), Outcome::Failed) => {
+                w.abort()?;
+                Ok(Vec::new())
+            }
+            (Target::Mcap(w), Outcome::Interrupted) => {
+                let s = w.finish_partial()?;
+                Ok(vec![Written {
+                    path: s.path,
+                    items: s.messages,
+                    bytes: s.bytes,
+                    complete: false,
+                }])
+            }
+            (Target::Mcap(w), Outcome::Complete) => {
+                let s = w.commit()?;
+                Ok(vec![Written {
+                    path: s.path,
+                    items: s.messages,
+                    bytes: s.bytes,
+                    complete: true,
+                }])
+            }
+        }
+    }
+}

@@ -20,6 +20,7 @@ static REGISTRY: LazyLock<Vec<OpSpec>> = LazyLock::new(|| {
         OpSpec::of::<ops::synthesize::Synthesize>(),
         OpSpec::of::<ops::label::Label>(),
         OpSpec::of::<ops::shard_write::ShardWrite>(),
+        OpSpec::of::<ops::nvs_pairs::NvsPairs>(),
     ];
     specs.sort_by_key(|s| s.name);
     specs

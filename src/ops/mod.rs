@@ -8,6 +8,7 @@ pub mod image_files;
 pub mod label;
 pub mod mcap_sink;
 pub mod mcap_source;
+pub mod nvs_pairs;
 pub mod perturb_sample;
 pub mod pose_join;
 pub mod shard_write;

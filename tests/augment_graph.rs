@@ -1,0 +1,549 @@
+//! The augmentation graph on recorder logs: labels against the recorder's own poses, the
+//! warp against the recorder's rendering of the perturbed camera, byte-identical shards
+//! whatever the thread count, and shards as Python's `webdataset` reads them.
+
+mod support;
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use dmdflow::augment::label::{relative, rotation_vector, view_from_target};
+use dmdflow::augment::perturb::{self, METRIC_MAGNITUDE_M, PerturbationRanges, TaskPreset};
+use dmdflow::augment::warp::{Plane, psnr, warp};
+use dmdflow::frame::Intrinsics;
+use dmdflow::graph::{self, Override};
+use dmdflow::operator::Outcome;
+use dmdflow::runtime::{RunOptions, RunReport, run};
+use dmdflow::sim::record::{self, RecordOptions};
+use dmdflow::sim::{ExpertOptions, PUCK_COLOUR, Scene, render};
+use nalgebra::Isometry3;
+
+fn record_log(dir: &Path, seed: u64) -> (PathBuf, Scene, Vec<dmdflow::sim::DemoFrame>) {
+    let out = dir.join(format!("demo{seed}.mcap"));
+    let options = RecordOptions {
+        out: out.clone(),
+        seed,
+        width: 320,
+        height: 240,
+        jpeg_quality: 95,
+        play_steps: None,
+        expert: ExpertOptions::default(),
+    };
+    record::record(&options).unwrap();
+    let (scene, demo) = record::episode(&options).unwrap();
+    (out, scene, demo.frames)
+}
+
+fn augment(extra: &[&str]) -> (graph::Graph, Vec<Override>) {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("graphs/augment.toml");
+    let overrides: Vec<Override> = extra.iter().map(|s| Override::parse(s).unwrap()).collect();
+    (
+        graph::load(&path, &overrides).unwrap_or_else(|r| panic!("{r}")),
+        overrides,
+    )
+}
+
+fn run_augment(extra: &[&str]) -> RunReport {
+    let (g, _) = augment(extra);
+    let report = run(&g, RunOptions::default()).unwrap();
+    assert_eq!(report.outcome, Outcome::Complete, "{:?}", report.failure);
+    assert!(!report.lost_data(), "{}", report.render_table());
+    report
+}
+
+fn read_index(dir: &Path) -> Vec<serde_json::Value> {
+    std::fs::read_to_string(dir.join("index.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect()
+}
+
+fn arr(v: &serde_json::Value) -> Vec<f64> {
+    v.as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x.as_f64().unwrap())
+        .collect()
+}
+
+fn close(a: &[f64], b: &[f64], tol: f64) -> bool {
+    a.len() == b.len() && a.iter().zip(b).all(|(x, y)| (x - y).abs() < tol)
+}
+
+/// Labels of the frame-log of a labeled run, keyed by sample key.
+fn labeled_with_report(
+    dir: &Path,
+    log: &Path,
+    label: &[&str],
+    perturb: &[&str],
+) -> (BTreeMap<String, serde_json::Value>, RunReport) {
+    let frames = dir.join("labels.jsonl");
+    let mut text = format!(
+        "[graph]\nseed = 11\n\
+         [nodes.log]\nop = \"mcap-source\"\npaths = [\"{}\"]\ntopics = [\"/camera/image\", \"/camera/pose\", \"/camera/calibration\"]\n\
+         [nodes.decode]\nop = \"decode\"\ncrop_square = true\nresize = [64, 64]\ninputs.compressed = \"log.images\"\n\
+         [nodes.join]\nop = \"pose-join\"\ninputs.images = \"decode.image\"\ninputs.poses = \"log.poses\"\ninputs.calibration = \"log.calibration\"\n\
+         [nodes.perturb]\nop = \"perturb-sample\"\ninputs.posed = \"join.posed\"\n{}\n\
+         [nodes.synth]\nop = \"synthesize\"\ninputs.views = \"perturb.views\"\n\
+         [nodes.label]\nop = \"label\"\ninputs.views = \"synth.images\"\n{}\n\
+         [nodes.out]\nop = \"frame-log\"\npath = \"{}\"\ninputs.frames = \"label.samples\"\n",
+        log.display(),
+        perturb.join("\n"),
+        label.join("\n"),
+        frames.display()
+    );
+    text.push('\n');
+    let g = graph::validate("t.toml", &text, &dir.join("t.toml"), &[])
+        .unwrap_or_else(|r| panic!("{r}"));
+    let report = run(&g, RunOptions::default()).unwrap();
+    assert_eq!(report.outcome, Outcome::Complete, "{:?}", report.failure);
+    let samples = std::fs::read_to_string(&frames)
+        .unwrap()
+        .lines()
+        .map(|l| {
+            let v: serde_json::Value = serde_json::from_str(l).unwrap();
+            (v["key"].as_str().unwrap().to_owned(), v)
+        })
+        .collect();
+    (samples, report)
+}
+
+fn labeled(
+    dir: &Path,
+    log: &Path,
+    label: &[&str],
+    perturb: &[&str],
+) -> BTreeMap<String, serde_json::Value> {
+    labeled_with_report(dir, log, label, perturb).0
+}
+
+#[test]
+fn labels_equal_the_ground_truth_from_the_recorder_poses() {
+    let dir = tempfile::tempdir().unwrap();
+    let (log, _, truth) = record_log(dir.path(), 4);
+    let n = truth.len() as u64;
+    let name = log.file_name().unwrap().to_str().unwrap().to_owned();
+    let steps: Vec<Isometry3<f64>> = truth.iter().map(|f| f.world_from_camera).collect();
+    let s = perturb::max_step(&steps);
+    let cases: [(&str, &[&str], &[&str]); 4] = [
+        (
+            "3-DoF metric",
+            &["k = 3", "min_motion = 0.0", "min_motion_deg = 0.0"],
+            &["preset = \"push\"", "every_n = 4", "samples = 2"],
+        ),
+        (
+            "6-DoF metric",
+            &[
+                "k = 2",
+                "dof = \"full\"",
+                "min_motion = 0.0",
+                "min_motion_deg = 0.0",
+            ],
+            &["preset = \"stack\"", "every_n = 5", "samples = 2"],
+        ),
+        (
+            "3-DoF unit (scale-less)",
+            &[
+                "k = 3",
+                "units = \"unit\"",
+                "min_motion = 0.0",
+                "min_motion_deg = 0.0",
+            ],
+            &[
+                "preset = \"push\"",
+                "scale = \"relative\"",
+                "every_n = 6",
+                "samples = 1",
+            ],
+        ),
+        (
+            "6-DoF trajectory-scale",
+            &[
+                "k = 4",
+                "dof = \"full\"",
+                "units = \"trajectory-scale\"",
+                "min_motion = 0.0",
+                "min_motion_deg = 0.0",
+            ],
+            &[
+                "preset = \"pour\"",
+                "scale = \"relative\"",
+                "every_n = 7",
+                "samples = 2",
+            ],
+        ),
+    ];
+    for (what, label, perturb_params) in cases {
+        let samples = labeled(dir.path(), &log, label, perturb_params);
+        let k: u64 = label[0].trim_start_matches("k = ").parse().unwrap();
+        let every: u64 = perturb_params
+            .iter()
+            .find_map(|p| p.strip_prefix("every_n = "))
+            .unwrap()
+            .parse()
+            .unwrap();
+        let per: u32 = perturb_params
+            .iter()
+            .find_map(|p| p.strip_prefix("samples = "))
+            .unwrap()
+            .parse()
+            .unwrap();
+        let preset = if perturb_params[0].contains("stack") {
+            TaskPreset::Stack
+        } else if perturb_params[0].contains("pour") {
+            TaskPreset::Pour
+        } else {
+            TaskPreset::Push
+        };
+        let relative_scale = perturb_params.iter().any(|p| p.contains("relative"));
+        let ranges = PerturbationRanges {
+            magnitude: if relative_scale {
+                perturb::RELATIVE_MAGNITUDE
+            } else {
+                METRIC_MAGNITUDE_M
+            },
+            relative: relative_scale,
+            rotation_deg: preset.rotation_deg(),
+        };
+        let full = label.iter().any(|l| l.contains("full"));
+        let mut expected_count = 0;
+        for t in 0..n {
+            let views: Vec<(String, Option<Isometry3<f64>>)> =
+                std::iter::once((format!("demo4-{t:06}-real"), None))
+                    .chain((0..per).filter(|_| t % every == 0).map(|i| {
+                        (
+                            format!("demo4-{t:06}-s{i}"),
+                            Some(perturb::sample(
+                                &ranges,
+                                s,
+                                &mut perturb::sample_rng(11, &name, t, i),
+                            )),
+                        )
+                    }))
+                    .collect();
+            for (key, t_from_tilde) in views {
+                // The t+k edge: frames with no t+k are dropped, not clamped.
+                if t + k >= n {
+                    assert!(
+                        !samples.contains_key(&key),
+                        "{what}: {key} has no frame t+{k} and must be dropped"
+                    );
+                    continue;
+                }
+                expected_count += 1;
+                let got = samples
+                    .get(&key)
+                    .unwrap_or_else(|| panic!("{what}: {key} missing"));
+                let t_from_target = relative(
+                    &truth[t as usize].world_from_camera,
+                    &truth[(t + k) as usize].world_from_camera,
+                );
+                let truth_label = view_from_target(&t_from_target, t_from_tilde.as_ref());
+                let mut translation = truth_label.translation.vector;
+                if label.iter().any(|l| l.contains("\"unit\"")) {
+                    translation /= translation.norm();
+                }
+                if label.iter().any(|l| l.contains("trajectory-scale")) {
+                    translation /= s;
+                }
+                assert!(
+                    close(
+                        &arr(&got["label"]["translation"]),
+                        translation.as_slice(),
+                        1e-9
+                    ),
+                    "{what} {key}: {} vs {translation:?}",
+                    got["label"]["translation"]
+                );
+                if full {
+                    assert!(
+                        close(
+                            &arr(&got["label"]["rotation"]),
+                            &rotation_vector(&truth_label),
+                            1e-9
+                        ),
+                        "{what} {key}"
+                    );
+                } else {
+                    assert!(
+                        got["label"]["rotation"].is_null(),
+                        "{what}: 3-DoF has no rotation label"
+                    );
+                }
+                assert_eq!(got["target_frame"], t + k);
+            }
+        }
+        assert_eq!(samples.len(), expected_count, "{what}");
+    }
+}
+
+#[test]
+fn near_static_frames_are_filtered_and_reported_without_counting_as_loss() {
+    let dir = tempfile::tempdir().unwrap();
+    let (log, _, _) = record_log(dir.path(), 4);
+    // A 5 cm threshold over k = 1 (1 cm steps) filters every frame that does not also turn
+    // by a degree or more.
+    let (samples, report) = labeled_with_report(
+        dir.path(),
+        &log,
+        &["k = 1", "min_motion = 0.05", "min_motion_deg = 1.0"],
+        &["every_n = 1000", "samples = 1"],
+    );
+    let label = report.nodes.iter().find(|n| n.node == "label").unwrap();
+    let statics = label.filtered["static-frame"] as usize;
+    assert!(statics >= 10, "{statics}");
+    // Every real frame but the last (no t+1) is either labeled or filtered as static.
+    assert_eq!(
+        samples.len() + statics + label.filtered["no-target-frame"] as usize,
+        label.items_in as usize
+    );
+    assert!(samples.values().all(|s| s["label"]["rotation"].is_null()));
+    assert!(!report.lost_data(), "configured filtering is not data loss");
+}
+
+/// The warp against the recorder's own rendering of the perturbed camera.
+#[test]
+fn warp_matches_the_recorder_rendering_of_the_perturbed_camera() {
+    let dir = tempfile::tempdir().unwrap();
+    let (_, scene, truth) = record_log(dir.path(), 6);
+    let k = Intrinsics {
+        fx: 260.0 * 256.0 / 240.0,
+        fy: 260.0 * 256.0 / 240.0,
+        cx: 128.0,
+        cy: 128.0,
+        width: 256,
+        height: 256,
+    };
+    let table = Plane::from_coefficients([0.0, 0.0, 1.0, 0.0]).unwrap();
+    let mut planar = scene.clone();
+    planar.puck.center_xy = [5.0, 5.0]; // out of every view: the scene is exactly the plane
+    for preset in [TaskPreset::Push, TaskPreset::Stack, TaskPreset::Pour] {
+        let ranges = PerturbationRanges {
+            magnitude: METRIC_MAGNITUDE_M,
+            relative: false,
+            rotation_deg: preset.rotation_deg(),
+        };
+        let mut worst_planar = f64::INFINITY;
+        let mut worst_with_puck = f64::INFINITY;
+        for (t, frame) in truth.iter().enumerate().step_by(15) {
+            let t_from_tilde = perturb::sample(
+                &ranges,
+                0.0,
+                &mut perturb::sample_rng(0, "warp", t as u64, 0),
+            );
+            let world_from_tilde = frame.world_from_camera * t_from_tilde;
+            let plane_in_t = table.in_frame(&frame.world_from_camera);
+            for (scene, worst) in [
+                (&planar, &mut worst_planar),
+                (&scene.clone(), &mut worst_with_puck),
+            ] {
+                let mut scene = scene.clone();
+                if scene.puck.center_xy != [5.0, 5.0] {
+                    scene.puck.center_xy = frame.puck_xy;
+                }
+                let source = render(&scene, &frame.world_from_camera, &k);
+                let truth_image = render(&scene, &world_from_tilde, &k);
+                let warped = warp(&source, &k, &t_from_tilde, &plane_in_t);
+                // Off-plane pixels (the puck in either view) are outside the warp's model.
+                let mask: Vec<bool> = (0..warped.valid.len())
+                    .map(|p| {
+                        warped.valid[p] == 1
+                            && truth_image[p * 3..p * 3 + 3] != PUCK_COLOUR[..]
+                            && warped.rgb[p * 3..p * 3 + 3] != PUCK_COLOUR[..]
+                    })
+                    .collect();
+                let quality = psnr(&warped.rgb, &truth_image, &mask);
+                *worst = worst.min(quality);
+                assert!(
+                    warped.valid_count as f64 > 0.4 * warped.valid.len() as f64,
+                    "{preset:?} frame {t}: {} valid of {}",
+                    warped.valid_count,
+                    warped.valid.len()
+                );
+            }
+        }
+        println!(
+            "{preset:?}: worst PSNR {worst_planar:.1} dB on the plane, {worst_with_puck:.1} dB with the puck masked"
+        );
+        assert!(
+            worst_planar > WARP_PSNR_DB,
+            "{preset:?}: {worst_planar:.1} dB"
+        );
+        assert!(
+            worst_with_puck > WARP_PSNR_DB - 7.0,
+            "{preset:?}: {worst_with_puck:.1} dB"
+        );
+    }
+}
+
+/// The warp's stated quality on valid pixels, for perturbations in the preset ranges: above
+/// 40 dB where the scene is the plane (bilinear resampling of the recorder's texture), above
+/// 33 dB with the (off-plane) puck in view and its pixels masked (its shadowless edges and
+/// the table it hides are outside a plane's model).
+const WARP_PSNR_DB: f64 = 40.0;
+
+fn files_of(dir: &Path) -> BTreeMap<String, Vec<u8>> {
+    std::fs::read_dir(dir)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.file_name().unwrap() != "manifest.json")
+        .map(|p| {
+            (
+                p.file_name().unwrap().to_string_lossy().into_owned(),
+                std::fs::read(&p).unwrap(),
+            )
+        })
+        .collect()
+}
+
+#[test]
+fn shards_are_byte_identical_across_runs_and_thread_counts() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut outputs = Vec::new();
+    for (i, workers) in ["1", "0", "1"].iter().enumerate() {
+        let out = dir.path().join(format!("run{i}"));
+        run_augment(&[
+            &format!("shards.path={}", out.display()),
+            &format!("synth.workers={workers}"),
+            "synth.batch=7",
+            "shards.samples_per_shard=50",
+        ]);
+        outputs.push(files_of(&out));
+    }
+    assert!(outputs[0].len() > 3, "{:?}", outputs[0].keys());
+    assert!(
+        outputs[0] == outputs[1],
+        "1 thread and every core give different shards"
+    );
+    assert!(
+        outputs[0] == outputs[2],
+        "two runs with the same seed give different shards"
+    );
+}
+
+#[test]
+fn webdataset_reads_the_shards_with_the_manifest_count_and_index_labels() {
+    let python = support::python();
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("shards");
+    let report = run_augment(&[
+        &format!("shards.path={}", out.display()),
+        "shards.samples_per_shard=64",
+    ]);
+    let manifest: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("manifest.json")).unwrap()).unwrap();
+    let index = read_index(&out);
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/python/read_shards.py");
+    let result = Command::new(&python)
+        .arg(&script)
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(
+        result.status.success(),
+        "{}",
+        String::from_utf8_lossy(&result.stderr)
+    );
+    let read: serde_json::Value = serde_json::from_slice(&result.stdout).unwrap();
+    assert_eq!(read["samples"], manifest["samples"]);
+    assert_eq!(manifest["samples"].as_u64().unwrap(), index.len() as u64);
+    assert_eq!(
+        index.len() as u64,
+        report
+            .nodes
+            .iter()
+            .find(|n| n.node == "shards")
+            .unwrap()
+            .items_in
+    );
+    for entry in &index {
+        let key = entry["key"].as_str().unwrap();
+        assert!(
+            close(
+                &arr(&read["labels"][key]),
+                &arr(&entry["label"]["translation"]),
+                1e-12
+            ),
+            "{key}"
+        );
+    }
+    // The manifest records the graph that made the shards and what it counted.
+    assert_eq!(manifest["extra"]["graph"]["name"], "augment");
+    let counts = &manifest["extra"]["counts"];
+    assert_eq!(
+        counts["real"].as_u64().unwrap() + counts["synthesized"].as_u64().unwrap(),
+        index.len() as u64
+    );
+}
+
+#[test]
+fn a_failed_rerun_keeps_the_previous_shards_and_a_complete_one_replaces_them() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("shards");
+    run_augment(&[&format!("shards.path={}", out.display())]);
+    let before = files_of(&out);
+    // A rerun that fails half way (a corrupt frame) must leave the previous run untouched.
+    let bad = dir.path().join("bad.mcap");
+    let fixture = Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/push_demo.mcap");
+    let mut w = dmdflow::mcapio::LogWriter::create(&bad).unwrap();
+    for m in dmdflow::mcapio::LogReader::open(&fixture, &Default::default()).unwrap() {
+        let m = m.unwrap();
+        let mut message = m.message.unwrap();
+        if let dmdflow::codecs::Message::CompressedImage(c) = &mut message
+            && m.sequence == 50
+        {
+            c.data.truncate(100);
+        }
+        w.write(&m.topic, &message, m.log_time_nanos, m.publish_time_nanos)
+            .unwrap();
+    }
+    w.commit().unwrap();
+    let (g, _) = augment(&[
+        &format!("shards.path={}", out.display()),
+        &format!("log.paths=[\"{}\"]", bad.display()),
+    ]);
+    let report = run(&g, RunOptions::default()).unwrap();
+    assert_eq!(report.outcome, Outcome::Failed);
+    assert_eq!(files_of(&out), before);
+    assert!(
+        !dir.path().join("shards.partial").exists(),
+        "the failed run's staging folder is removed"
+    );
+    // A different complete run replaces the folder.
+    run_augment(&[
+        &format!("shards.path={}", out.display()),
+        "perturb.samples=1",
+    ]);
+    assert_ne!(files_of(&out), before);
+}
+
+#[test]
+fn nvs_pairs_follow_the_pairing_rules() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("pairs");
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("graphs/nvs-pairs.toml");
+    let g = graph::load(
+        &path,
+        &[Override::parse(&format!("shards.path={}", out.display())).unwrap()],
+    )
+    .unwrap();
+    let report = run(&g, RunOptions::default()).unwrap();
+    assert_eq!(report.outcome, Outcome::Complete);
+    let index = read_index(&out);
+    assert!(!index.is_empty());
+    for entry in &index {
+        let (a, b) = (
+            entry["frame_a"].as_u64().unwrap(),
+            entry["frame_b"].as_u64().unwrap(),
+        );
+        let gap = a.abs_diff(b);
+        assert!(
+            (15..=60).contains(&gap),
+            "{a} and {b} are {gap} frames apart"
+        );
+    }
+    // Every frame with a partner 15-60 frames away gets one pair: 147 frames, all but none.
+    assert_eq!(index.len(), 147);
+}

@@ -541,6 +541,7 @@ mod tests {
             graph_dir: ".".into(),
             seed: 0,
             connected_inputs: vec!["images"],
+            graph: Default::default(),
         };
         let problems = PoseJoin::check(&config, &ctx);
         let messages: Vec<&str> = problems.iter().map(|p| p.message.as_str()).collect();

@@ -547,3 +547,36 @@ fn nvs_pairs_follow_the_pairing_rules() {
     // Every frame with a partner 15-60 frames away gets one pair: 147 frames, all but none.
     assert_eq!(index.len(), 147);
 }
+
+#[test]
+fn shard_write_can_write_the_samples_as_an_mcap_log_for_viewing() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("samples.mcap");
+    let report = run_augment(&[
+        &format!("shards.path={}", out.display()),
+        "shards.format=\"mcap\"",
+    ]);
+    let samples = report
+        .nodes
+        .iter()
+        .find(|n| n.node == "shards")
+        .unwrap()
+        .items_in;
+    let mut topics: BTreeMap<String, u64> = BTreeMap::new();
+    for m in dmdflow::mcapio::LogReader::open(&out, &Default::default()).unwrap() {
+        let m = m.unwrap();
+        assert!(m.message.is_ok());
+        *topics.entry(m.topic.to_string()).or_default() += 1;
+    }
+    assert_eq!(
+        topics.values().sum::<u64>(),
+        2 * samples,
+        "an image and a label per sample: {topics:?}"
+    );
+    assert_eq!(topics["/samples/real/image"], topics["/samples/real/label"]);
+    assert!(
+        topics.contains_key("/samples/synthesized/0/image")
+            && topics.contains_key("/samples/synthesized/1/label"),
+        "{topics:?}"
+    );
+}

@@ -8,6 +8,7 @@ pub mod frame;
 pub mod geometry;
 pub mod graph;
 pub mod mcapio;
+pub mod models;
 pub mod operator;
 pub mod ops;
 pub mod runtime;

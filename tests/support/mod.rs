@@ -30,3 +30,30 @@ pub fn python() -> PathBuf {
     );
     python
 }
+
+/// The test models made by `fixtures/models/make_models.py` (run once per build tree with the
+/// test venv's Python; the files are not committed).
+pub fn models_dir() -> PathBuf {
+    let out = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("test-models");
+    if out.join("models.json").is_file() {
+        return out;
+    }
+    let staging = PathBuf::from(env!("CARGO_TARGET_TMPDIR"))
+        .join(format!("test-models-{}", std::process::id()));
+    let script = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("fixtures/models/make_models.py");
+    let status = std::process::Command::new(python())
+        .arg(&script)
+        .arg(&staging)
+        .output()
+        .expect("run make_models.py");
+    assert!(
+        status.status.success(),
+        "make_models.py failed:\n{}",
+        String::from_utf8_lossy(&status.stderr)
+    );
+    // Another test binary may have won the race: either copy is the same bytes.
+    if std::fs::rename(&staging, &out).is_err() {
+        let _ = std::fs::remove_dir_all(&staging);
+    }
+    out
+}

@@ -1,0 +1,147 @@
+//! Finding and loading the real ONNX Runtime: the shared library shipped inside the PyPI
+//! `onnxruntime` wheel, loaded once per process, and sessions opened on it with the execution
+//! provider a graph asks for.
+
+use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
+
+use ort::environment::Environment;
+use ort::session::Session;
+use schemars::JsonSchema;
+use serde::{Deserialize, Serialize};
+
+/// The ONNX Runtime release the project is built and tested against.
+pub const ORT_VERSION: &str = "1.31.1";
+
+const INSTALL_HINT: &str = "install it with `python3 -m venv .venv && .venv/bin/pip install onnxruntime==1.31.1` (from the repository root), or set ORT_DYLIB_PATH to a libonnxruntime.so";
+
+#[derive(Debug, Clone, thiserror::Error)]
+pub enum RuntimeError {
+    #[error("ONNX Runtime not found (looked at {looked}); {INSTALL_HINT}")]
+    NotFound { looked: String },
+    #[error("cannot load ONNX Runtime from {}: {detail}; {INSTALL_HINT}", path.display())]
+    Load { path: PathBuf, detail: String },
+    #[error("cannot open model {}: {detail}", path.display())]
+    Session { path: PathBuf, detail: String },
+    #[error("execution provider {provider} is not available in this build: {detail}")]
+    Provider {
+        provider: &'static str,
+        detail: String,
+    },
+}
+
+/// Where models run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize, Serialize, JsonSchema)]
+#[serde(rename_all = "kebab-case")]
+pub enum Device {
+    /// ONNX Runtime's CPU execution provider.
+    #[default]
+    Cpu,
+    /// The CUDA execution provider (needs the GPU build of ONNX Runtime, `onnxruntime-gpu`).
+    Cuda,
+    /// The TensorRT execution provider (needs the GPU build with TensorRT).
+    Tensorrt,
+}
+
+/// Candidate library paths, most specific first.
+fn candidates() -> Vec<PathBuf> {
+    let mut out = Vec::new();
+    if let Some(p) = std::env::var_os("ORT_DYLIB_PATH") {
+        out.push(PathBuf::from(p));
+    }
+    let mut roots: Vec<PathBuf> = Vec::new();
+    if let Ok(cwd) = std::env::current_dir() {
+        roots.extend(cwd.ancestors().map(Path::to_path_buf));
+    }
+    if let Ok(exe) = std::env::current_exe() {
+        roots.extend(exe.ancestors().skip(1).map(Path::to_path_buf));
+    }
+    roots.push(PathBuf::from(env!("CARGO_MANIFEST_DIR")));
+    for root in roots {
+        let lib = root.join(".venv/lib");
+        let Ok(entries) = std::fs::read_dir(&lib) else {
+            continue;
+        };
+        let mut pythons: Vec<PathBuf> = entries.filter_map(|e| e.ok().map(|e| e.path())).collect();
+        pythons.sort();
+        for python in pythons {
+            out.push(python.join(format!(
+                "site-packages/onnxruntime/capi/libonnxruntime.so.{ORT_VERSION}"
+            )));
+        }
+    }
+    out
+}
+
+/// The process's ONNX Runtime environment, loaded on first use.
+pub fn environment() -> Result<&'static Environment, RuntimeError> {
+    static ENV: OnceLock<Result<Environment, RuntimeError>> = OnceLock::new();
+    ENV.get_or_init(|| {
+        let candidates = candidates();
+        let path = candidates
+            .iter()
+            .find(|p| p.is_file())
+            .cloned()
+            .ok_or_else(|| RuntimeError::NotFound {
+                looked: candidates
+                    .iter()
+                    .take(6)
+                    .map(|p| p.display().to_string())
+                    .collect::<Vec<_>>()
+                    .join(", "),
+            })?;
+        let builder = ort::init_from(&path).map_err(|e| RuntimeError::Load {
+            path: path.clone(),
+            detail: e.to_string(),
+        })?;
+        builder
+            .with_name("dmdflow")
+            .build()
+            .map_err(|e| RuntimeError::Load {
+                path,
+                detail: e.to_string(),
+            })
+    })
+    .as_ref()
+    .map_err(Clone::clone)
+}
+
+/// Opens a model on the chosen device with `threads` intra-op threads (0: ONNX Runtime's
+/// default).
+pub fn open_session(path: &Path, device: Device, threads: usize) -> Result<Session, RuntimeError> {
+    let env = environment()?;
+    if !path.is_file() {
+        return Err(RuntimeError::Session {
+            path: path.to_path_buf(),
+            detail: "no such file".into(),
+        });
+    }
+    let fail = |e: ort::Error| RuntimeError::Session {
+        path: path.to_path_buf(),
+        detail: e.to_string(),
+    };
+    let mut builder = Session::builder(env).map_err(fail)?;
+    if threads > 0 {
+        builder = builder
+            .with_intra_threads(threads)
+            .map_err(|e| RuntimeError::Session {
+                path: path.to_path_buf(),
+                detail: e.to_string(),
+            })?;
+    }
+    match device {
+        Device::Cpu => {}
+        Device::Cuda | Device::Tensorrt => {
+            let provider = if device == Device::Cuda {
+                "CUDA"
+            } else {
+                "TensorRT"
+            };
+            return Err(RuntimeError::Provider {
+                provider,
+                detail: "dmdflow is built with the CPU provider only for now; build with the GPU runtime (onnxruntime-gpu) and the ort crate's cuda/tensorrt features".into(),
+            });
+        }
+    }
+    builder.commit_from_file(path).map_err(fail)
+}

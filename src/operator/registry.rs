@@ -21,6 +21,7 @@ static REGISTRY: LazyLock<Vec<OpSpec>> = LazyLock::new(|| {
         OpSpec::of::<ops::label::Label>(),
         OpSpec::of::<ops::shard_write::ShardWrite>(),
         OpSpec::of::<ops::nvs_pairs::NvsPairs>(),
+        OpSpec::of::<ops::policy_infer::PolicyInfer>(),
     ];
     specs.sort_by_key(|s| s.name);
     specs

@@ -57,6 +57,19 @@ pub fn describe(frame: &Frame) -> serde_json::Value {
         });
         return line;
     }
+    if let Frame::Action(a) = frame {
+        return json!({
+            "kind": "action",
+            "log": &*a.origin.log,
+            "topic": &*a.origin.topic,
+            "sequence": a.origin.sequence,
+            "stamp_nanos": a.origin.stamp_nanos,
+            "translation": a.translation,
+            "rotation": a.rotation,
+            "gripper": a.gripper,
+            "hold": a.hold,
+        });
+    }
     let origin = frame.origin();
     let mut line = json!({
         "kind": frame.kind().name(),

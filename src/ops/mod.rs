@@ -10,6 +10,7 @@ pub mod mcap_sink;
 pub mod mcap_source;
 pub mod nvs_pairs;
 pub mod perturb_sample;
+pub mod policy_infer;
 pub mod pose_join;
 pub mod shard_write;
 pub mod synthesize;

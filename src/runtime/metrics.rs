@@ -43,6 +43,8 @@ pub struct NodeMetrics {
     pub skipped: BTreeMap<String, Skipped>,
     /// Items left out by the graph's configuration, by reason (not data loss).
     pub filtered: BTreeMap<String, u64>,
+    /// Seconds the operator spent in named parts of its busy time (e.g. `network`).
+    pub timings_secs: BTreeMap<String, f64>,
     pub inputs: Vec<EdgeMetrics>,
 }
 
@@ -101,6 +103,12 @@ impl RunReport {
             ));
         }
         for n in &self.nodes {
+            for (part, secs) in &n.timings_secs {
+                out.push_str(&format!(
+                    "{}: {secs:.3} s of {:.3} s busy in {part}\n",
+                    n.node, n.busy_secs
+                ));
+            }
             for (reason, count) in &n.filtered {
                 out.push_str(&format!("filtered by {}: {count} x {reason}\n", n.node));
             }

@@ -320,6 +320,13 @@ pub fn run(graph: &Graph, mut options: RunOptions) -> Result<RunReport, RunError
             let c = &counters[i];
             let skipped = c.skipped.lock().unwrap_or_else(|e| e.into_inner()).clone();
             let filtered = c.filtered.lock().unwrap_or_else(|e| e.into_inner()).clone();
+            let timings_secs = c
+                .timings
+                .lock()
+                .unwrap_or_else(|e| e.into_inner())
+                .iter()
+                .map(|(k, v)| (k.clone(), v.as_secs_f64()))
+                .collect();
             let inputs = input_counters[i]
                 .iter()
                 .zip(&edge_labels[i])
@@ -347,6 +354,7 @@ pub fn run(graph: &Graph, mut options: RunOptions) -> Result<RunReport, RunError
                 blocked_secs: results[i].blocked.as_secs_f64(),
                 skipped,
                 filtered,
+                timings_secs,
                 inputs,
             }
         })

@@ -136,6 +136,8 @@ pub struct NodeCounters {
     pub skipped: Mutex<BTreeMap<String, Skipped>>,
     /// Items left out by configuration, by reason.
     pub filtered: Mutex<BTreeMap<String, u64>>,
+    /// Time the operator reported spending in named parts of its work (e.g. `network`).
+    pub timings: Mutex<BTreeMap<String, Duration>>,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -254,6 +256,17 @@ impl Emitter {
             .lock()
             .unwrap_or_else(|e| e.into_inner());
         *filtered.entry(reason.to_owned()).or_insert(0) += 1;
+    }
+
+    /// Adds time spent in a named part of the operator's work (say, inside the network), so
+    /// the run reports it beside the node's busy time.
+    pub fn add_time(&mut self, part: &str, spent: Duration) {
+        let mut timings = self
+            .counters
+            .timings
+            .lock()
+            .unwrap_or_else(|e| e.into_inner());
+        *timings.entry(part.to_owned()).or_default() += spent;
     }
 
     /// Time spent waiting on full edges since the last call (backpressure, not work).

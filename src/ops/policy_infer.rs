@@ -1,0 +1,186 @@
+//! `policy-infer`: the trained policy on camera frames through ONNX Runtime, one frame at a
+//! time for the lowest latency (or batched for offline evaluation), giving an action per
+//! frame that carries the frame's origin and timestamp.
+
+use std::path::PathBuf;
+use std::sync::Arc;
+
+use schemars::JsonSchema;
+use serde::Deserialize;
+
+use crate::frame::{Action, Frame, FrameKind, HoldReason, Image, PixelFormat};
+use crate::models::policy::{self, Policy};
+use crate::models::runtime::Device;
+use crate::operator::{
+    BoxError, Built, NodeContext, Operator, OperatorKind, ParamProblem, PortSpec,
+};
+use crate::transport::Emitter;
+
+pub struct PolicyInfer;
+
+/// Parameters of `policy-infer`.
+#[derive(Debug, Clone, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct PolicyInferConfig {
+    /// The policy ONNX model (contract in schemas/models.md), relative to the graph file.
+    pub model: PathBuf,
+    #[serde(default)]
+    pub device: Device,
+    /// ONNX Runtime intra-op threads; 0 lets ONNX Runtime choose.
+    #[serde(default)]
+    pub threads: usize,
+    /// Frames per inference call: 1 for the lowest latency (online), more for throughput.
+    #[serde(default = "default_batch")]
+    pub batch: usize,
+}
+
+fn default_batch() -> usize {
+    1
+}
+
+impl OperatorKind for PolicyInfer {
+    type Config = PolicyInferConfig;
+    const NAME: &'static str = "policy-infer";
+    const SUMMARY: &'static str = "Runs the policy (ONNX Runtime) on each frame: an action per frame, stamped with the frame it came from.";
+    const INPUTS: &'static [PortSpec] = &[PortSpec::input(
+        "images",
+        FrameKind::Image,
+        "RGB8 camera frames",
+    )];
+    const OUTPUTS: &'static [PortSpec] = &[PortSpec::output(
+        "actions",
+        FrameKind::Action,
+        "relative actions in the camera frame, in input order",
+    )];
+
+    fn check(config: &Self::Config, ctx: &NodeContext) -> Vec<ParamProblem> {
+        let mut problems = Vec::new();
+        if config.batch == 0 {
+            problems.push(ParamProblem::new("batch", "must be at least 1"));
+        }
+        // Opening the model here makes a wrong or missing model fail at graph start.
+        if let Err(e) = Policy::open(&ctx.resolve(&config.model), config.device, config.threads) {
+            problems.push(ParamProblem::new("model", e.to_string()));
+        }
+        problems
+    }
+
+    fn build(config: Self::Config, ctx: &NodeContext) -> Result<Built, BoxError> {
+        Ok(Built::Operator(Box::new(PolicyInferNode {
+            path: ctx.resolve(&config.model),
+            config,
+            policy: None,
+            pending: Vec::new(),
+            input: Vec::new(),
+        })))
+    }
+}
+
+struct PolicyInferNode {
+    path: PathBuf,
+    config: PolicyInferConfig,
+    policy: Option<Policy>,
+    pending: Vec<Arc<Image>>,
+    input: Vec<f32>,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum PolicyInferError {
+    #[error(
+        "{log} frame {sequence}: policy-infer needs RGB8 frames, found {format:?} (put `decode` before it)"
+    )]
+    Format {
+        log: String,
+        sequence: u64,
+        format: PixelFormat,
+    },
+}
+
+impl PolicyInferNode {
+    fn run_batch(&mut self, out: &mut Emitter) -> Result<(), BoxError> {
+        if self.pending.is_empty() {
+            return Ok(());
+        }
+        let Some(policy) = self.policy.as_mut() else {
+            return Err("policy-infer used before start".into());
+        };
+        self.input.clear();
+        for image in &self.pending {
+            policy::preprocess(&image.pixels, image.width, image.height, &mut self.input)?;
+        }
+        let (predictions, network) = policy.run(&self.input, self.pending.len())?;
+        out.add_time("network", network);
+        for (image, p) in std::mem::take(&mut self.pending)
+            .into_iter()
+            .zip(predictions)
+        {
+            let finite = p
+                .translation
+                .iter()
+                .chain(p.rotation.iter().flatten())
+                .chain(p.gripper.iter())
+                .all(|v| v.is_finite());
+            let action = if finite {
+                Action {
+                    origin: image.origin.clone(),
+                    translation: p.translation.map(f64::from),
+                    rotation: p.rotation.map(|r| r.map(f64::from)),
+                    gripper: p.gripper.map(f64::from),
+                    hold: None,
+                }
+            } else {
+                // A NaN or infinity is never sent on: the robot holds, and the run reports it.
+                out.skip("non-finite-output", || {
+                    format!(
+                        "{} frame {}: the policy output {p:?}",
+                        image.origin.log, image.origin.sequence
+                    )
+                });
+                Action {
+                    origin: image.origin.clone(),
+                    translation: [0.0; 3],
+                    rotation: None,
+                    gripper: None,
+                    hold: Some(HoldReason::NonFiniteOutput),
+                }
+            };
+            out.emit(0, Frame::Action(Arc::new(action)))?;
+        }
+        Ok(())
+    }
+}
+
+impl Operator for PolicyInferNode {
+    fn start(&mut self) -> Result<(), BoxError> {
+        self.policy = Some(Policy::open(
+            &self.path,
+            self.config.device,
+            self.config.threads,
+        )?);
+        Ok(())
+    }
+
+    fn process(&mut self, _port: usize, frame: Frame, out: &mut Emitter) -> Result<(), BoxError> {
+        let Frame::Image(image) = frame else {
+            // Invariant: the validator wires only image edges here.
+            unreachable!("policy-infer got a {} frame", frame.kind())
+        };
+        if image.format != PixelFormat::Rgb8 {
+            return Err(PolicyInferError::Format {
+                log: image.origin.log.to_string(),
+                sequence: image.origin.sequence,
+                format: image.format,
+            }
+            .into());
+        }
+        self.pending.push(image);
+        if self.pending.len() >= self.config.batch {
+            self.run_batch(out)?;
+        }
+        Ok(())
+    }
+
+    fn flush(&mut self, out: &mut Emitter) -> Result<(), BoxError> {
+        self.run_batch(out)
+    }
+}

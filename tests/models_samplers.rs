@@ -61,10 +61,9 @@ fn predictor_corrector_matches_the_recorded_reference_arithmetic() {
         let mut trace: Vec<PcStep> = Vec::new();
         let mut score = exact_score(target(&r));
         let out = sampler::predictor_corrector(
-            1,
             48,
             &options,
-            &mut SplitMix64::new(42),
+            &mut [SplitMix64::new(42)],
             &mut score,
             Some(&mut trace),
         )
@@ -120,7 +119,7 @@ fn ddim_and_the_euler_ode_match_the_recorded_reference() {
                 .collect())
         }
     };
-    let out = sampler::ddim(1, 48, &alpha_bar, 10, &mut SplitMix64::new(42), &mut eps).unwrap();
+    let out = sampler::ddim(48, &alpha_bar, 10, &mut [SplitMix64::new(42)], &mut eps).unwrap();
     assert_close("ddim final", &out, &floats(&r["vp_ddim_10"]["final_x"]));
     for (a, b) in out.iter().zip(&t) {
         assert!(
@@ -130,11 +129,10 @@ fn ddim_and_the_euler_ode_match_the_recorded_reference() {
     }
     let mut score = exact_score(t);
     let out = sampler::euler_ode(
-        1,
         48,
         &VeSchedule::PCNVS,
         8,
-        &mut SplitMix64::new(42),
+        &mut [SplitMix64::new(42)],
         &mut score,
     )
     .unwrap();
@@ -214,9 +212,8 @@ fn every_sampler_ends_at_the_known_image_through_the_exact_onnx_denoisers() {
         steps: 100,
         ..PcOptions::default()
     };
-    let pc =
-        sampler::predictor_corrector(1, 3072, &options, &mut SplitMix64::new(7), &mut ve, None)
-            .unwrap();
+    let pc = sampler::predictor_corrector(3072, &options, &mut [SplitMix64::new(7)], &mut ve, None)
+        .unwrap();
     // float32 network arithmetic at sigma up to 378: errors of a few float32 ulps of x.
     assert!(
         max_error(&pc, &target) < 1e-3,
@@ -224,11 +221,10 @@ fn every_sampler_ends_at_the_known_image_through_the_exact_onnx_denoisers() {
         max_error(&pc, &target)
     );
     let euler = sampler::euler_ode(
-        1,
         3072,
         &VeSchedule::PCNVS,
         12,
-        &mut SplitMix64::new(7),
+        &mut [SplitMix64::new(7)],
         &mut ve,
     )
     .unwrap();
@@ -241,7 +237,7 @@ fn every_sampler_ends_at_the_known_image_through_the_exact_onnx_denoisers() {
     let vp_path = models.join("exact_eps_vp.onnx");
     let mut vp = onnx_network(&vp_path, "alpha_bar", "eps", target.clone());
     let alpha_bar = sampler::vp_alpha_bar(1e-4, 0.02, 1000);
-    let ddim = sampler::ddim(1, 3072, &alpha_bar, 20, &mut SplitMix64::new(7), &mut vp).unwrap();
+    let ddim = sampler::ddim(3072, &alpha_bar, 20, &mut [SplitMix64::new(7)], &mut vp).unwrap();
     assert!(
         max_error(&ddim, &target) < 1e-3,
         "ddim: {}",

@@ -55,8 +55,52 @@ pub fn rotation_from_extrinsic_xyz(x: f64, y: f64, z: f64) -> UnitQuaternion<f64
     rz * ry * rx
 }
 
+/// A transform between OpenCV-axis cameras (x right, y down, z forward) rewritten for
+/// OpenGL/Blender-axis cameras (x right, y up, z backward), as the view-synthesis model wants:
+/// `P * T * P` with `P = diag(1, -1, -1, 1)`. Its own inverse. The one place this conversion
+/// is made.
+pub fn opencv_to_opengl(t: &Isometry3<f64>) -> Isometry3<f64> {
+    let p = nalgebra::Matrix4::from_diagonal(&nalgebra::Vector4::new(1.0, -1.0, -1.0, 1.0));
+    let m = p * t.to_homogeneous() * p;
+    let rotation =
+        nalgebra::Rotation3::from_matrix_unchecked(m.fixed_view::<3, 3>(0, 0).into_owned());
+    Isometry3::from_parts(
+        Translation3::new(m[(0, 3)], m[(1, 3)], m[(2, 3)]),
+        UnitQuaternion::from_rotation_matrix(&rotation),
+    )
+}
+
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn the_opengl_conversion_flips_y_and_z_on_both_sides_and_is_its_own_inverse() {
+        let t = Isometry3::from_parts(
+            Translation3::new(0.1, 0.2, 0.3),
+            UnitQuaternion::from_axis_angle(&Vector3::x_axis(), 0.4),
+        );
+        let gl = opencv_to_opengl(&t);
+        assert_relative_eq!(
+            gl.translation.vector,
+            Vector3::new(0.1, -0.2, -0.3),
+            epsilon = 1e-12
+        );
+        // A rotation about x is the same rotation about x in the flipped axes.
+        assert_relative_eq!(gl.rotation.angle(), 0.4, epsilon = 1e-12);
+        assert_relative_eq!(
+            opencv_to_opengl(&gl).to_homogeneous(),
+            t.to_homogeneous(),
+            epsilon = 1e-12
+        );
+        // A point ahead of an OpenCV camera (z > 0) is behind-negative-z for OpenGL.
+        let p_gl = gl * nalgebra::Point3::new(0.0, 0.0, -1.0);
+        let p_cv = t * nalgebra::Point3::new(0.0, 0.0, 1.0);
+        assert_relative_eq!(
+            p_gl.coords,
+            Vector3::new(p_cv.x, -p_cv.y, -p_cv.z),
+            epsilon = 1e-12
+        );
+    }
+
     use super::*;
     use approx::assert_relative_eq;
     use nalgebra::Point3;

@@ -3,6 +3,7 @@
 //! synthesizer.
 
 pub mod contract;
+pub mod diffusion;
 pub mod policy;
 pub mod runtime;
 pub mod sampler;

@@ -51,9 +51,16 @@ pub fn linspace(start: f64, stop: f64, n: usize) -> Vec<f64> {
 /// The network, evaluated on a batch: `(x, noise level) -> output`, same length as `x`.
 pub type Network<'a, E> = dyn FnMut(&[f64], f64) -> Result<Vec<f64>, E> + 'a;
 
-/// A source of standard normals.
-pub fn normals(rng: &mut SplitMix64, n: usize) -> Vec<f64> {
-    (0..n).map(|_| rng.normal()).collect()
+/// Standard normals for a batch: `item_len` from each item's own generator, so an item's
+/// noise does not depend on what it is batched with.
+pub fn normals(rngs: &mut [SplitMix64], item_len: usize) -> Vec<f64> {
+    rngs.iter_mut()
+        .flat_map(|rng| {
+            (0..item_len)
+                .map(move |_| rng.normal())
+                .collect::<Vec<f64>>()
+        })
+        .collect()
 }
 
 /// Predictor-corrector settings.
@@ -94,23 +101,26 @@ fn norm(v: &[f64]) -> f64 {
 /// Runs the predictor-corrector sampler on a batch of `batch` items of equal size; `score`
 /// is the score network. Returns the final mean and, if `trace`, every step.
 pub fn predictor_corrector<E>(
-    batch: usize,
     item_len: usize,
     options: &PcOptions,
-    rng: &mut SplitMix64,
+    rngs: &mut [SplitMix64],
     score: &mut Network<'_, E>,
     mut trace: Option<&mut Vec<PcStep>>,
 ) -> Result<Vec<f64>, E> {
+    let batch = rngs.len();
     let n = batch * item_len;
     let sigma_max = options.schedule.sigma_max;
-    let mut x: Vec<f64> = normals(rng, n).into_iter().map(|z| z * sigma_max).collect();
+    let mut x: Vec<f64> = normals(rngs, item_len)
+        .into_iter()
+        .map(|z| z * sigma_max)
+        .collect();
     let times = linspace(1.0, options.eps, options.steps);
     let mut x_mean = x.clone();
     for (i, &t) in times.iter().enumerate() {
         let sigma = options.schedule.sigma(t);
         // Corrector: one Langevin step at the target signal-to-noise ratio.
         let g = score(&x, sigma)?;
-        let z = normals(rng, n);
+        let z = normals(rngs, item_len);
         let mut steps = Vec::with_capacity(batch);
         for b in 0..batch {
             let range = b * item_len..(b + 1) * item_len;
@@ -133,7 +143,7 @@ pub fn predictor_corrector<E>(
             .map_or(0.0, |&t1| options.schedule.sigma(t1));
         let big_g = (sigma * sigma - next * next).sqrt();
         let g = score(&x, sigma)?;
-        let z = normals(rng, n);
+        let z = normals(rngs, item_len);
         for k in 0..n {
             x_mean[k] = x[k] + big_g * big_g * g[k];
             x[k] = x_mean[k] + big_g * z[k];
@@ -167,15 +177,14 @@ pub fn vp_alpha_bar(beta_start: f64, beta_end: f64, steps: usize) -> Vec<f64> {
 /// (`0, T/n, 2T/n, ...` visited from the last); `eps_model` predicts the noise given
 /// `alpha_bar`.
 pub fn ddim<E>(
-    batch: usize,
     item_len: usize,
     alpha_bar: &[f64],
     sample_steps: usize,
-    rng: &mut SplitMix64,
+    rngs: &mut [SplitMix64],
     eps_model: &mut Network<'_, E>,
 ) -> Result<Vec<f64>, E> {
-    let n = batch * item_len;
-    let mut x = normals(rng, n);
+    let n = rngs.len() * item_len;
+    let mut x = normals(rngs, item_len);
     let stride = (alpha_bar.len() / sample_steps.max(1)).max(1);
     let timesteps: Vec<usize> = (0..alpha_bar.len()).step_by(stride).collect();
     for (i, &t) in timesteps.iter().enumerate().rev() {
@@ -197,15 +206,14 @@ pub fn ddim<E>(
 /// Euler steps of the probability-flow ODE `dx/dsigma = -sigma * score(x, sigma)` on a
 /// geometric sigma grid from sigma_max to sigma_min: a few-step deterministic sampler.
 pub fn euler_ode<E>(
-    batch: usize,
     item_len: usize,
     schedule: &VeSchedule,
     steps: usize,
-    rng: &mut SplitMix64,
+    rngs: &mut [SplitMix64],
     score: &mut Network<'_, E>,
 ) -> Result<Vec<f64>, E> {
-    let n = batch * item_len;
-    let mut x: Vec<f64> = normals(rng, n)
+    let n = rngs.len() * item_len;
+    let mut x: Vec<f64> = normals(rngs, item_len)
         .into_iter()
         .map(|z| z * schedule.sigma_max)
         .collect();

@@ -144,8 +144,8 @@ pub enum ShardWriteError {
 }
 
 enum Target {
-    Shards(ShardWriter),
-    Mcap(LogWriter),
+    Shards(Box<ShardWriter>),
+    Mcap(Box<LogWriter>),
 }
 
 struct ShardWriteNode {
@@ -330,7 +330,7 @@ impl Operator for ShardWriteNode {
                 }
                 let mut options = ShardOptions::new(&staging, self.config.samples_per_shard);
                 options.prefix = "shard".into();
-                Target::Shards(ShardWriter::create(options)?)
+                Target::Shards(Box::new(ShardWriter::create(options)?))
             }
             ShardFormat::Mcap => {
                 if let Some(dir) = self.path.parent().filter(|d| !d.as_os_str().is_empty()) {
@@ -340,7 +340,7 @@ impl Operator for ShardWriteNode {
                         source,
                     })?;
                 }
-                Target::Mcap(LogWriter::create(&self.path)?)
+                Target::Mcap(Box::new(LogWriter::create(&self.path)?))
             }
         });
         Ok(())

@@ -10,11 +10,17 @@ use bytes::Bytes;
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
+use std::path::PathBuf;
+
+use crate::augment::perturb::sample_rng;
 use crate::augment::warp::{self, Plane};
 use crate::frame::{Frame, FrameKind, Image, Perturbation, PixelFormat, SynthesizedView};
+use crate::models::diffusion::{Diffusion, DiffusionOptions, DiffusionPaths, Request, SamplerKind};
+use crate::models::runtime::Device;
 use crate::operator::{
     BoxError, Built, NodeContext, Operator, OperatorKind, ParamProblem, PortSpec,
 };
+use crate::ops::perturb_sample::log_name;
 use crate::transport::Emitter;
 
 pub struct Synthesize;
@@ -26,6 +32,8 @@ pub enum Synthesizer {
     /// Reproject through a plane (a homography): exact for planar scenes.
     #[default]
     Warp,
+    /// A view-synthesis diffusion model: encoder, conditioned score network, decoder.
+    Diffuse,
 }
 
 /// Parameters of `synthesize`.
@@ -45,9 +53,65 @@ pub struct SynthesizeConfig {
     /// Threads for synthesis; 0 uses every core.
     #[serde(default)]
     pub workers: usize,
-    /// Views per batch handed to the workers.
+    /// Views per batch handed to the workers (warp) or to the networks (diffuse).
     #[serde(default = "default_batch")]
     pub batch: usize,
+    /// diffuse: the encoder model (image to latent).
+    #[serde(default)]
+    pub encoder: Option<PathBuf>,
+    /// diffuse: the score network conditioned on the source latent and rays.
+    #[serde(default)]
+    pub score: Option<PathBuf>,
+    /// diffuse: the decoder model (latent to image).
+    #[serde(default)]
+    pub decoder: Option<PathBuf>,
+    /// diffuse: the sampler.
+    #[serde(default)]
+    pub sampler: SamplerKind,
+    /// diffuse: sampler steps (the reference: 500 predictor-corrector steps).
+    #[serde(default = "default_steps")]
+    pub steps: usize,
+    /// diffuse: the corrector's signal-to-noise ratio.
+    #[serde(default = "default_snr")]
+    pub snr: f64,
+    /// diffuse: where the networks run.
+    #[serde(default)]
+    pub device: Device,
+    /// diffuse: ONNX Runtime intra-op threads (0: its default). Batches run one after
+    /// another; the networks use the cores.
+    #[serde(default)]
+    pub threads: usize,
+}
+
+fn default_steps() -> usize {
+    500
+}
+
+fn default_snr() -> f64 {
+    0.075
+}
+
+impl SynthesizeConfig {
+    fn open_diffusion(&self, ctx: &NodeContext) -> Result<Diffusion, String> {
+        let path = |p: &Option<PathBuf>, name: &str| {
+            p.as_ref()
+                .map(|p| ctx.resolve(p))
+                .ok_or_else(|| format!("synthesizer = \"diffuse\" needs `{name}`"))
+        };
+        let paths = DiffusionPaths {
+            encoder: path(&self.encoder, "encoder")?,
+            score: path(&self.score, "score")?,
+            decoder: path(&self.decoder, "decoder")?,
+        };
+        let options = DiffusionOptions {
+            sampler: self.sampler,
+            steps: self.steps,
+            snr: self.snr,
+            device: self.device,
+            threads: self.threads,
+        };
+        Diffusion::open(&paths, &options).map_err(|e| e.to_string())
+    }
 }
 
 fn default_batch() -> usize {
@@ -69,7 +133,7 @@ impl OperatorKind for Synthesize {
         "view images with validity masks, in input order",
     )];
 
-    fn check(config: &Self::Config, _ctx: &NodeContext) -> Vec<ParamProblem> {
+    fn check(config: &Self::Config, ctx: &NodeContext) -> Vec<ParamProblem> {
         let mut problems = Vec::new();
         if config.world_plane.is_some() && config.depth.is_some() {
             problems.push(ParamProblem::new(
@@ -93,10 +157,19 @@ impl OperatorKind for Synthesize {
         if config.batch == 0 {
             problems.push(ParamProblem::new("batch", "must be at least 1"));
         }
+        if config.synthesizer == Synthesizer::Diffuse {
+            if config.steps == 0 {
+                problems.push(ParamProblem::new("steps", "must be at least 1"));
+            }
+            // Opening the models here makes a wrong or missing one fail at graph start.
+            if let Err(e) = config.open_diffusion(ctx) {
+                problems.push(ParamProblem::new("score", e));
+            }
+        }
         problems
     }
 
-    fn build(config: Self::Config, _ctx: &NodeContext) -> Result<Built, BoxError> {
+    fn build(config: Self::Config, ctx: &NodeContext) -> Result<Built, BoxError> {
         let workers = if config.workers == 0 {
             std::thread::available_parallelism().map_or(1, |n| n.get())
         } else {
@@ -110,11 +183,18 @@ impl OperatorKind for Synthesize {
                     .expect("checked plane"),
             ),
         };
+        let diffuse = (config.synthesizer == Synthesizer::Diffuse).then(|| DiffuseSetup {
+            config: config.clone(),
+            ctx: ctx.clone(),
+        });
         Ok(Built::Operator(Box::new(SynthesizeNode {
             plane,
             workers,
             batch: config.batch,
             pending: Vec::new(),
+            diffuse,
+            diffusion: None,
+            seed: ctx.seed,
         })))
     }
 }
@@ -141,12 +221,23 @@ pub enum SynthesizeError {
     },
 }
 
+struct DiffuseSetup {
+    config: SynthesizeConfig,
+    ctx: NodeContext,
+}
+
 struct SynthesizeNode {
     plane: PlaneChoice,
     workers: usize,
     batch: usize,
     pending: Vec<Arc<Perturbation>>,
+    diffuse: Option<DiffuseSetup>,
+    diffusion: Option<Diffusion>,
+    seed: u64,
 }
+
+/// Keeps the diffusion noise apart from the perturbation draws of the same (log, frame, index).
+const DIFFUSION_STREAM: u64 = 0x6469_6666_7573_6500;
 
 /// Makes one view's image.
 fn make_view(
@@ -199,10 +290,83 @@ fn make_view(
 }
 
 impl SynthesizeNode {
+    /// Diffuse: real views pass through; perturbed ones go through the networks together.
+    fn run_diffusion_batch(
+        &mut self,
+        batch: Vec<Arc<Perturbation>>,
+        out: &mut Emitter,
+    ) -> Result<(), BoxError> {
+        let diffusion = self
+            .diffusion
+            .as_mut()
+            .ok_or("synthesize used before start")?;
+        let mut requests = Vec::new();
+        for view in batch.iter() {
+            let Some(t_from_tilde) = view.t_from_tilde else {
+                continue;
+            };
+            let image = &view.source.image;
+            let name = log_name(&image.origin.log);
+            requests.push(Request {
+                source_rgb: &image.pixels,
+                intrinsics: view.source.intrinsics,
+                source_from_target: t_from_tilde,
+                rng: sample_rng(
+                    self.seed ^ DIFFUSION_STREAM,
+                    name,
+                    image.origin.sequence,
+                    view.sample_index,
+                ),
+            });
+        }
+        let (images, network) = if requests.is_empty() {
+            (Vec::new(), std::time::Duration::ZERO)
+        } else {
+            diffusion.synthesize(requests)?
+        };
+        out.add_time("network", network);
+        let mut images = images.into_iter();
+        for view in batch {
+            let made = match view.t_from_tilde {
+                None => SynthesizedView {
+                    perturbation: view.clone(),
+                    image: view.source.image.clone(),
+                    valid_mask: None,
+                    valid_fraction: 1.0,
+                },
+                Some(_) => {
+                    // Invariant: one image came back per perturbed view, in order.
+                    let rgb = images.next().expect("an image per perturbed view");
+                    let source = &view.source.image;
+                    let image = Image {
+                        origin: source.origin.clone(),
+                        frame_id: source.frame_id.clone(),
+                        width: source.width,
+                        height: source.height,
+                        format: PixelFormat::Rgb8,
+                        pixels: Bytes::from(rgb),
+                        from_recorded: source.from_recorded,
+                    };
+                    SynthesizedView {
+                        perturbation: view.clone(),
+                        image: Arc::new(image),
+                        valid_mask: None,
+                        valid_fraction: 1.0,
+                    }
+                }
+            };
+            out.emit(0, Frame::SynthesizedView(Arc::new(made)))?;
+        }
+        Ok(())
+    }
+
     fn run_batch(&mut self, out: &mut Emitter) -> Result<(), BoxError> {
         let batch = std::mem::take(&mut self.pending);
         if batch.is_empty() {
             return Ok(());
+        }
+        if self.diffuse.is_some() {
+            return self.run_diffusion_batch(batch, out);
         }
         let plane = self.plane;
         let chunk = batch.len().div_ceil(self.workers.max(1));
@@ -237,6 +401,13 @@ impl SynthesizeNode {
 }
 
 impl Operator for SynthesizeNode {
+    fn start(&mut self) -> Result<(), BoxError> {
+        if let Some(setup) = &self.diffuse {
+            self.diffusion = Some(setup.config.open_diffusion(&setup.ctx)?);
+        }
+        Ok(())
+    }
+
     fn process(&mut self, _port: usize, frame: Frame, out: &mut Emitter) -> Result<(), BoxError> {
         let Frame::Perturbation(view) = frame else {
             // Invariant: the validator wires only perturbation edges here.

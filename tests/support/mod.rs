@@ -34,7 +34,13 @@ pub fn python() -> PathBuf {
 /// The test models made by `fixtures/models/make_models.py` (run once per build tree with the
 /// test venv's Python; the files are not committed).
 pub fn models_dir() -> PathBuf {
-    let out = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("test-models");
+    let script = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("fixtures/models/make_models.py");
+    // Keyed by the script's contents, so an edited script makes fresh models.
+    let text = std::fs::read(&script).expect("read make_models.py");
+    let key = text.iter().fold(0xcbf2_9ce4_8422_2325u64, |h, b| {
+        (h ^ u64::from(*b)).wrapping_mul(0x0000_0100_0000_01b3)
+    });
+    let out = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join(format!("test-models-{key:016x}"));
     if out.join("models.json").is_file() {
         return out;
     }

@@ -1,0 +1,184 @@
+//! The diffusion synthesizer through the graph, on the real ONNX Runtime with the exact
+//! stand-in models (encoder: 8x8 block mean; score: exact score of the conditioning latent;
+//! decoder: 8x8 repeat): every synthesized view must come out as decode(encode(source)),
+//! the same whatever the batch size.
+
+mod support;
+
+use std::collections::BTreeMap;
+use std::io::Read;
+use std::path::Path;
+
+use dmdflow::graph;
+use dmdflow::operator::Outcome;
+use dmdflow::runtime::{RunOptions, RunReport, run};
+
+fn graph_text(
+    dir: &Path,
+    models: &Path,
+    sampler: &str,
+    steps: usize,
+    batch: usize,
+    out: &str,
+) -> String {
+    let fixture = Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/push_demo.mcap");
+    format!(
+        "[graph]\nseed = 5\n\
+         [nodes.log]\nop = \"mcap-source\"\npaths = [\"{}\"]\ntopics = [\"/camera/image\", \"/camera/pose\", \"/camera/calibration\"]\nend_nanos = 4100000000\n\
+         [nodes.decode]\nop = \"decode\"\ncrop_square = true\nresize = [256, 256]\ninputs.compressed = \"log.images\"\n\
+         [nodes.join]\nop = \"pose-join\"\ninputs.images = \"decode.image\"\ninputs.poses = \"log.poses\"\ninputs.calibration = \"log.calibration\"\n\
+         [nodes.perturb]\nop = \"perturb-sample\"\npreset = \"stack\"\nevery_n = 10\nsamples = 2\ninputs.posed = \"join.posed\"\n\
+         [nodes.synth]\nop = \"synthesize\"\nsynthesizer = \"diffuse\"\nencoder = \"{m}/latent_encoder.onnx\"\nscore = \"{m}/exact_score_cond.onnx\"\ndecoder = \"{m}/latent_decoder.onnx\"\nsampler = \"{sampler}\"\nsteps = {steps}\nbatch = {batch}\nthreads = 1\ninputs.views = \"perturb.views\"\n\
+         [nodes.label]\nop = \"label\"\nmin_motion = 0.0\nmin_motion_deg = 0.0\ninputs.views = \"synth.images\"\n\
+         [nodes.shards]\nop = \"shard-write\"\npath = \"{}\"\nimage = \"png\"\ninputs.samples = \"label.samples\"\n",
+        fixture.display(),
+        dir.join(out).display(),
+        m = models.display(),
+    )
+}
+
+fn run_graph(dir: &Path, text: &str) -> RunReport {
+    let g =
+        graph::validate("d.toml", text, &dir.join("d.toml"), &[]).unwrap_or_else(|r| panic!("{r}"));
+    let report = run(&g, RunOptions::default()).unwrap();
+    assert_eq!(report.outcome, Outcome::Complete, "{:?}", report.failure);
+    report
+}
+
+/// Every file of every shard, by entry name.
+fn shard_files(dir: &Path) -> BTreeMap<String, Vec<u8>> {
+    let mut files = BTreeMap::new();
+    let mut shards: Vec<_> = std::fs::read_dir(dir)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|e| e == "tar"))
+        .collect();
+    shards.sort();
+    for shard in shards {
+        let mut archive = tar::Archive::new(std::fs::File::open(shard).unwrap());
+        for entry in archive.entries().unwrap() {
+            let mut entry = entry.unwrap();
+            let name = entry.path().unwrap().to_string_lossy().into_owned();
+            let mut data = Vec::new();
+            entry.read_to_end(&mut data).unwrap();
+            files.insert(name, data);
+        }
+    }
+    files
+}
+
+/// decode(encode(source)) of the stand-in models, in RGB8.
+fn block_mean(rgb: &image::RgbImage) -> Vec<u8> {
+    let mut out = vec![0u8; 256 * 256 * 3];
+    for by in 0..32 {
+        for bx in 0..32 {
+            for c in 0..3 {
+                let mut sum = 0.0f32;
+                for y in 0..8 {
+                    for x in 0..8 {
+                        sum += f32::from(rgb.get_pixel(bx * 8 + x, by * 8 + y)[c]) / 127.5 - 1.0;
+                    }
+                }
+                let v = (((sum / 64.0) + 1.0) * 127.5).round().clamp(0.0, 255.0) as u8;
+                for y in 0..8 {
+                    for x in 0..8 {
+                        out[((by * 8 + y) * 256 + bx * 8 + x) as usize * 3 + c] = v;
+                    }
+                }
+            }
+        }
+    }
+    out
+}
+
+#[test]
+fn diffused_views_are_the_known_image_whatever_the_batch() {
+    let models = support::models_dir();
+    let dir = tempfile::tempdir().unwrap();
+    for (sampler, steps, tolerance) in [("predictor-corrector", 30, 1u8), ("euler", 20, 8u8)] {
+        let one = run_graph(
+            dir.path(),
+            &graph_text(
+                dir.path(),
+                &models,
+                sampler,
+                steps,
+                1,
+                &format!("{sampler}-1"),
+            ),
+        );
+        let synth = one.nodes.iter().find(|n| n.node == "synth").unwrap();
+        assert!(
+            synth.timings_secs["network"] > 0.0 && synth.timings_secs["network"] <= synth.busy_secs
+        );
+        run_graph(
+            dir.path(),
+            &graph_text(
+                dir.path(),
+                &models,
+                sampler,
+                steps,
+                3,
+                &format!("{sampler}-3"),
+            ),
+        );
+        let a = shard_files(&dir.path().join(format!("{sampler}-1")));
+        let b = shard_files(&dir.path().join(format!("{sampler}-3")));
+        assert!(
+            a == b,
+            "{sampler}: batch 1 and batch 3 give different shards"
+        );
+        let mut checked = 0;
+        for (name, data) in &a {
+            let Some(key) = name.strip_suffix(".png") else {
+                continue;
+            };
+            if key.ends_with("-real") || key.contains(".mask") {
+                continue;
+            }
+            let real = image::load_from_memory(
+                &a[&format!("{}-real.png", &key[..key.rfind('-').unwrap()])],
+            )
+            .unwrap()
+            .into_rgb8();
+            let made = image::load_from_memory(data).unwrap().into_rgb8();
+            let want = block_mean(&real);
+            let worst = made
+                .as_raw()
+                .iter()
+                .zip(&want)
+                .map(|(x, y)| x.abs_diff(*y))
+                .max()
+                .unwrap();
+            assert!(worst <= tolerance, "{sampler} {key}: off by {worst}");
+            checked += 1;
+        }
+        // Frames 0, 10, 20, 30 (frame 40 has no t+3 in the 42 frames read) x 2 samples.
+        assert_eq!(checked, 8, "{sampler}");
+    }
+}
+
+#[test]
+fn a_missing_or_wrong_diffusion_model_fails_check() {
+    let models = support::models_dir();
+    let dir = tempfile::tempdir().unwrap();
+    let text = graph_text(dir.path(), &models, "euler", 4, 1, "x")
+        .replace("exact_score_cond.onnx", "exact_score_ve.onnx");
+    let report = graph::validate("d.toml", &text, &dir.path().join("d.toml"), &[]).unwrap_err();
+    let message = &report.problems[0].message;
+    assert!(
+        message.contains("exact_score_ve.onnx: not a conditioned VE score model"),
+        "{message}"
+    );
+    assert!(message.contains("no input `cond`"), "{message}");
+    let text =
+        graph_text(dir.path(), &models, "euler", 4, 1, "x").replace("encoder = ", "# encoder = ");
+    let report = graph::validate("d.toml", &text, &dir.path().join("d.toml"), &[]).unwrap_err();
+    assert!(
+        report.problems[0]
+            .message
+            .contains("synthesizer = \"diffuse\" needs `encoder`"),
+        "{}",
+        report.problems[0].message
+    );
+}

@@ -129,19 +129,17 @@ pub fn open_session(path: &Path, device: Device, threads: usize) -> Result<Sessi
                 detail: e.to_string(),
             })?;
     }
-    match device {
-        Device::Cpu => {}
-        Device::Cuda | Device::Tensorrt => {
-            let provider = if device == Device::Cuda {
-                "CUDA"
-            } else {
-                "TensorRT"
-            };
-            return Err(RuntimeError::Provider {
-                provider,
-                detail: "dmdflow is built with the CPU provider only for now; build with the GPU runtime (onnxruntime-gpu) and the ort crate's cuda/tensorrt features".into(),
-            });
-        }
+    let provider = match device {
+        Device::Cpu => None,
+        Device::Cuda => Some(("CUDA", ort::ep::CUDA::default().build().error_on_failure())),
+        Device::Tensorrt => Some(("TensorRT", ort::ep::TensorRT::default().build().error_on_failure())),
+    };
+    if let Some((name, dispatch)) = provider {
+        // With the CPU-only wheel this fails: say what to install instead of falling back.
+        builder = builder.with_execution_providers([dispatch]).map_err(|e| RuntimeError::Provider {
+            provider: name,
+            detail: format!("{e}; it needs the GPU build of ONNX Runtime (`pip install onnxruntime-gpu=={ORT_VERSION}`, with CUDA and cuDNN{}) found through ORT_DYLIB_PATH", if name == "TensorRT" { " and TensorRT" } else { "" }),
+        })?;
     }
     builder.commit_from_file(path).map_err(fail)
 }

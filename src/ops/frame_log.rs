@@ -22,6 +22,9 @@ pub struct FrameLog;
 pub struct FrameLogConfig {
     /// The JSON-lines file to write (relative to the graph file's folder).
     pub path: PathBuf,
+    /// Add `logged_at_nanos`, the wall clock when the line was written (for latency).
+    #[serde(default)]
+    pub wall_clock: bool,
 }
 
 impl OperatorKind for FrameLog {
@@ -35,6 +38,7 @@ impl OperatorKind for FrameLog {
     fn build(config: Self::Config, ctx: &NodeContext) -> Result<Built, BoxError> {
         Ok(Built::Operator(Box::new(FrameLogSink {
             path: ctx.resolve(&config.path),
+            wall_clock: config.wall_clock,
             file: None,
         })))
     }
@@ -42,6 +46,7 @@ impl OperatorKind for FrameLog {
 
 struct FrameLogSink {
     path: PathBuf,
+    wall_clock: bool,
     file: Option<OutputFile>,
 }
 
@@ -123,7 +128,11 @@ impl Operator for FrameLogSink {
     }
 
     fn process(&mut self, _port: usize, frame: Frame, _out: &mut Emitter) -> Result<(), BoxError> {
-        let mut line = describe(&frame).to_string();
+        let mut record = describe(&frame);
+        if self.wall_clock {
+            record["logged_at_nanos"] = json!(crate::ops::test_pattern::wall_clock_nanos());
+        }
+        let mut line = record.to_string();
         line.push('\n');
         match self.file.as_mut() {
             Some(file) => Ok(file.write_item(line.as_bytes())?),

@@ -26,6 +26,9 @@ pub struct TestPatternConfig {
     pub height: u32,
     /// Frames per second; 0 emits as fast as the consumers take them.
     pub rate_hz: f64,
+    /// Stamp frames with the wall clock at emission (as a live camera does) instead of
+    /// `sequence / rate`; for latency measurements.
+    pub wall_clock: bool,
 }
 
 impl Default for TestPatternConfig {
@@ -35,6 +38,7 @@ impl Default for TestPatternConfig {
             width: 320,
             height: 240,
             rate_hz: 0.0,
+            wall_clock: false,
         }
     }
 }
@@ -120,7 +124,7 @@ impl Source for TestPatternSource {
                 log: self.log.clone(),
                 topic: self.topic.clone(),
                 sequence: self.next,
-                stamp_nanos: self.next * period_nanos.max(1),
+                stamp_nanos: if self.config.wall_clock { wall_clock_nanos() } else { self.next * period_nanos.max(1) },
             },
             frame_id: Arc::from("camera"),
             width: w,
@@ -137,4 +141,9 @@ impl Source for TestPatternSource {
     fn expected_items(&self) -> Option<u64> {
         Some(self.config.count)
     }
+}
+
+/// Nanoseconds since the Unix epoch, now.
+pub fn wall_clock_nanos() -> u64 {
+    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos() as u64)
 }

@@ -1,0 +1,118 @@
+//! Model benchmarks, in one run: the policy's per-frame latency (p50, p99) through the engine
+//! (test-pattern at 10 Hz -> policy-infer -> frame-log, wall clock to wall clock) against
+//! calling ONNX Runtime directly on the same input; and the diffusion synthesizer with a
+//! network of the reference score network's size: time in the networks versus the node's
+//! total, and samples per second for each sampler.
+//!
+//! Run: `cargo bench --bench models` (makes the benchmark models with the test venv's Python).
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use dmdflow::graph;
+use dmdflow::models::policy::{self, Policy};
+use dmdflow::models::runtime::Device;
+use dmdflow::runtime::{RunOptions, run};
+
+const FRAMES: usize = 60;
+
+fn models() -> PathBuf {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let out = root.join("target/bench-models");
+    if !out.join("score_unet_bench.onnx").is_file() {
+        let status = std::process::Command::new(root.join(".venv/bin/python"))
+            .arg(root.join("fixtures/models/make_models.py"))
+            .arg(&out)
+            .arg("--bench")
+            .status()
+            .expect("run make_models.py with the test venv (see README)");
+        assert!(status.success(), "make_models.py --bench failed");
+    }
+    out
+}
+
+fn percentile(sorted: &[f64], p: f64) -> f64 {
+    sorted[((sorted.len() - 1) as f64 * p).round() as usize]
+}
+
+fn policy_latency(models: &Path, dir: &Path) {
+    let model = models.join("policy_resnet18.onnx");
+    let log = dir.join("actions.jsonl");
+    let text = format!(
+        "[graph]\nmode = \"online\"\n\
+         [nodes.camera]\nop = \"test-pattern\"\ncount = {FRAMES}\nwidth = 224\nheight = 224\nrate_hz = 10.0\nwall_clock = true\n\
+         [nodes.policy]\nop = \"policy-infer\"\nmodel = \"{}\"\nthreads = 2\ninputs.images = \"camera.image\"\n\
+         [nodes.log]\nop = \"frame-log\"\npath = \"{}\"\nwall_clock = true\ninputs.frames = \"policy.actions\"\n",
+        model.display(),
+        log.display()
+    );
+    let g = graph::validate("bench.toml", &text, &dir.join("bench.toml"), &[]).expect("bench graph");
+    let report = run(&g, RunOptions::default()).expect("run");
+    let mut engine: Vec<f64> = std::fs::read_to_string(&log)
+        .expect("actions")
+        .lines()
+        .map(|l| {
+            let v: serde_json::Value = serde_json::from_str(l).expect("json");
+            (v["logged_at_nanos"].as_u64().unwrap_or(0) as f64 - v["stamp_nanos"].as_u64().unwrap_or(0) as f64) / 1e6
+        })
+        .skip(5) // warm-up
+        .collect();
+    engine.sort_by(f64::total_cmp);
+    let mut direct_policy = Policy::open(&model, Device::Cpu, 2).expect("policy");
+    let rgb = dmdflow::ops::test_pattern::pattern(224, 224, 3);
+    let mut direct = Vec::new();
+    for i in 0..FRAMES {
+        let started = Instant::now();
+        let mut input = Vec::new();
+        policy::preprocess(&rgb, 224, 224, &mut input).expect("preprocess");
+        direct_policy.run(&input, 1).expect("run");
+        if i >= 5 {
+            direct.push(started.elapsed().as_secs_f64() * 1e3);
+        }
+    }
+    direct.sort_by(f64::total_cmp);
+    let node = report.nodes.iter().find(|n| n.node == "policy").expect("policy node");
+    println!("policy (ResNet-18 + MLP, 224x224, CPU, 2 threads), {} frames at 10 Hz:", engine.len());
+    println!("  through the engine (frame emitted -> action logged): p50 {:6.2} ms  p99 {:6.2} ms  max {:6.2} ms", percentile(&engine, 0.5), percentile(&engine, 0.99), engine[engine.len() - 1]);
+    println!("  ONNX Runtime called directly (preprocess + run):     p50 {:6.2} ms  p99 {:6.2} ms", percentile(&direct, 0.5), percentile(&direct, 0.99));
+    println!("  engine / direct at p50: {:.3}; network share of the node's busy time: {:.1}%", percentile(&engine, 0.5) / percentile(&direct, 0.5), 100.0 * node.timings_secs["network"] / node.busy_secs);
+}
+
+fn diffusion(models: &Path, dir: &Path, sampler: &str, steps: usize) {
+    let fixture = Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/push_demo.mcap");
+    let text = format!(
+        "[nodes.log]\nop = \"mcap-source\"\npaths = [\"{}\"]\ntopics = [\"/camera/image\", \"/camera/pose\", \"/camera/calibration\"]\n\
+         [nodes.decode]\nop = \"decode\"\ncrop_square = true\nresize = [256, 256]\ninputs.compressed = \"log.images\"\n\
+         [nodes.join]\nop = \"pose-join\"\ninputs.images = \"decode.image\"\ninputs.poses = \"log.poses\"\ninputs.calibration = \"log.calibration\"\n\
+         [nodes.perturb]\nop = \"perturb-sample\"\nevery_n = 50\nsamples = 2\ninclude_real = false\ninputs.posed = \"join.posed\"\n\
+         [nodes.synth]\nop = \"synthesize\"\nsynthesizer = \"diffuse\"\nencoder = \"{m}/latent_encoder.onnx\"\nscore = \"{m}/score_unet_bench.onnx\"\ndecoder = \"{m}/latent_decoder.onnx\"\nsampler = \"{sampler}\"\nsteps = {steps}\nbatch = 2\nthreads = 2\ninputs.views = \"perturb.views\"\n\
+         [nodes.sink]\nop = \"discard\"\ninputs.frames = \"synth.images\"\n",
+        fixture.display(),
+        m = models.display()
+    );
+    let g = graph::validate("bench.toml", &text, &dir.join("bench.toml"), &[]).expect("bench graph");
+    let started = Instant::now();
+    let report = run(&g, RunOptions::default()).expect("run");
+    let elapsed = started.elapsed().as_secs_f64();
+    let node = report.nodes.iter().find(|n| n.node == "synth").expect("synth node");
+    let views = node.items_out;
+    let calls = if sampler == "euler" { steps } else { 2 * steps };
+    println!(
+        "  {sampler:>19}, {steps} steps ({calls} score calls per view): {views} views in {elapsed:.1} s = {:.3} samples/s; network {:.2} s of {:.2} s busy ({:.1}% engine)",
+        views as f64 / elapsed,
+        node.timings_secs["network"],
+        node.busy_secs,
+        100.0 * (1.0 - node.timings_secs["network"] / node.busy_secs)
+    );
+}
+
+fn main() {
+    let models = models();
+    let dir = std::env::temp_dir().join(format!("dmdflow-models-bench-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).expect("temp dir");
+    policy_latency(&models, &dir);
+    println!("diffusion synthesizer (score network 67.8 M parameters at 4x32x32, CPU, batch 2):");
+    diffusion(&models, &dir, "euler", 4);
+    diffusion(&models, &dir, "predictor-corrector", 2);
+    let _ = std::fs::remove_dir_all(&dir);
+}

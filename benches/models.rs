@@ -46,14 +46,17 @@ fn policy_latency(models: &Path, dir: &Path) {
         model.display(),
         log.display()
     );
-    let g = graph::validate("bench.toml", &text, &dir.join("bench.toml"), &[]).expect("bench graph");
+    let g =
+        graph::validate("bench.toml", &text, &dir.join("bench.toml"), &[]).expect("bench graph");
     let report = run(&g, RunOptions::default()).expect("run");
     let mut engine: Vec<f64> = std::fs::read_to_string(&log)
         .expect("actions")
         .lines()
         .map(|l| {
             let v: serde_json::Value = serde_json::from_str(l).expect("json");
-            (v["logged_at_nanos"].as_u64().unwrap_or(0) as f64 - v["stamp_nanos"].as_u64().unwrap_or(0) as f64) / 1e6
+            (v["logged_at_nanos"].as_u64().unwrap_or(0) as f64
+                - v["stamp_nanos"].as_u64().unwrap_or(0) as f64)
+                / 1e6
         })
         .skip(5) // warm-up
         .collect();
@@ -71,11 +74,31 @@ fn policy_latency(models: &Path, dir: &Path) {
         }
     }
     direct.sort_by(f64::total_cmp);
-    let node = report.nodes.iter().find(|n| n.node == "policy").expect("policy node");
-    println!("policy (ResNet-18 + MLP, 224x224, CPU, 2 threads), {} frames at 10 Hz:", engine.len());
-    println!("  through the engine (frame emitted -> action logged): p50 {:6.2} ms  p99 {:6.2} ms  max {:6.2} ms", percentile(&engine, 0.5), percentile(&engine, 0.99), engine[engine.len() - 1]);
-    println!("  ONNX Runtime called directly (preprocess + run):     p50 {:6.2} ms  p99 {:6.2} ms", percentile(&direct, 0.5), percentile(&direct, 0.99));
-    println!("  engine / direct at p50: {:.3}; network share of the node's busy time: {:.1}%", percentile(&engine, 0.5) / percentile(&direct, 0.5), 100.0 * node.timings_secs["network"] / node.busy_secs);
+    let node = report
+        .nodes
+        .iter()
+        .find(|n| n.node == "policy")
+        .expect("policy node");
+    println!(
+        "policy (ResNet-18 + MLP, 224x224, CPU, 2 threads), {} frames at 10 Hz:",
+        engine.len()
+    );
+    println!(
+        "  through the engine (frame emitted -> action logged): p50 {:6.2} ms  p99 {:6.2} ms  max {:6.2} ms",
+        percentile(&engine, 0.5),
+        percentile(&engine, 0.99),
+        engine[engine.len() - 1]
+    );
+    println!(
+        "  ONNX Runtime called directly (preprocess + run):     p50 {:6.2} ms  p99 {:6.2} ms",
+        percentile(&direct, 0.5),
+        percentile(&direct, 0.99)
+    );
+    println!(
+        "  engine / direct at p50: {:.3}; network share of the node's busy time: {:.1}%",
+        percentile(&engine, 0.5) / percentile(&direct, 0.5),
+        100.0 * node.timings_secs["network"] / node.busy_secs
+    );
 }
 
 fn diffusion(models: &Path, dir: &Path, sampler: &str, steps: usize) {
@@ -90,11 +113,16 @@ fn diffusion(models: &Path, dir: &Path, sampler: &str, steps: usize) {
         fixture.display(),
         m = models.display()
     );
-    let g = graph::validate("bench.toml", &text, &dir.join("bench.toml"), &[]).expect("bench graph");
+    let g =
+        graph::validate("bench.toml", &text, &dir.join("bench.toml"), &[]).expect("bench graph");
     let started = Instant::now();
     let report = run(&g, RunOptions::default()).expect("run");
     let elapsed = started.elapsed().as_secs_f64();
-    let node = report.nodes.iter().find(|n| n.node == "synth").expect("synth node");
+    let node = report
+        .nodes
+        .iter()
+        .find(|n| n.node == "synth")
+        .expect("synth node");
     let views = node.items_out;
     let calls = if sampler == "euler" { steps } else { 2 * steps };
     println!(

@@ -95,33 +95,32 @@ fn block_mean(rgb: &image::RgbImage) -> Vec<u8> {
 fn diffused_views_are_the_known_image_whatever_the_batch() {
     let models = support::models_dir();
     let dir = tempfile::tempdir().unwrap();
-    for (sampler, steps, tolerance) in [("predictor-corrector", 30, 1u8), ("euler", 20, 8u8)] {
-        let one = run_graph(
-            dir.path(),
-            &graph_text(
+    for (sampler, steps, tolerance) in [
+        ("predictor-corrector", 30, 1u8),
+        ("euler", 20, 8u8),
+        ("ddim", 10, 1u8),
+    ] {
+        let text = |batch: usize| {
+            let text = graph_text(
                 dir.path(),
                 &models,
                 sampler,
                 steps,
-                1,
-                &format!("{sampler}-1"),
-            ),
-        );
+                batch,
+                &format!("{sampler}-{batch}"),
+            );
+            if sampler == "ddim" {
+                text.replace("exact_score_cond.onnx", "exact_eps_cond.onnx")
+            } else {
+                text
+            }
+        };
+        let one = run_graph(dir.path(), &text(1));
         let synth = one.nodes.iter().find(|n| n.node == "synth").unwrap();
         assert!(
             synth.timings_secs["network"] > 0.0 && synth.timings_secs["network"] <= synth.busy_secs
         );
-        run_graph(
-            dir.path(),
-            &graph_text(
-                dir.path(),
-                &models,
-                sampler,
-                steps,
-                3,
-                &format!("{sampler}-3"),
-            ),
-        );
+        run_graph(dir.path(), &text(3));
         let a = shard_files(&dir.path().join(format!("{sampler}-1")));
         let b = shard_files(&dir.path().join(format!("{sampler}-3")));
         assert!(

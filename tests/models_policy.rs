@@ -172,13 +172,18 @@ fn a_wrong_or_missing_model_fails_at_graph_start_with_what_was_expected() {
 fn a_gpu_device_without_the_gpu_runtime_says_what_to_install() {
     let models = support::models_dir();
     let dir = tempfile::tempdir().unwrap();
-    let text = policy_graph(dir.path(), &models.join("policy_resnet18.onnx"), 1).replace("threads = 1", "threads = 1\ndevice = \"cuda\"");
+    let text = policy_graph(dir.path(), &models.join("policy_resnet18.onnx"), 1)
+        .replace("threads = 1", "threads = 1\ndevice = \"cuda\"");
     match graph::validate("p.toml", &text, &dir.path().join("p.toml"), &[]) {
         // A machine with the GPU runtime and a GPU accepts the graph.
         Ok(_) => eprintln!("CUDA execution provider available here: the GPU path was accepted"),
         Err(report) => {
             let message = &report.problems[0].message;
-            assert!(message.contains("execution provider CUDA is not available") && message.contains("onnxruntime-gpu"), "{message}");
+            assert!(
+                message.contains("execution provider CUDA is not available")
+                    && message.contains("onnxruntime-gpu"),
+                "{message}"
+            );
         }
     }
 }

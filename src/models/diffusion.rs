@@ -60,6 +60,19 @@ pub const CONDITIONED_SCORE: Contract = Contract {
     outputs: &[t("score", &[Batch, Fixed(4), Fixed(32), Fixed(32)])],
 };
 
+/// The noise of the target latent for a variance-preserving model, given the source latent
+/// and rays (sampled with DDIM).
+pub const CONDITIONED_EPS: Contract = Contract {
+    kind: "conditioned VP epsilon",
+    inputs: &[
+        t("x", &[Batch, Fixed(4), Fixed(32), Fixed(32)]),
+        t("alpha_bar", &[Batch]),
+        t("cond", &[Batch, Fixed(4), Fixed(32), Fixed(32)]),
+        t("rays", &[Batch, Fixed(6), Fixed(32), Fixed(32)]),
+    ],
+    outputs: &[t("eps", &[Batch, Fixed(4), Fixed(32), Fixed(32)])],
+};
+
 /// Which sampler draws the target latent.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize, Serialize, JsonSchema)]
 #[serde(rename_all = "kebab-case")]
@@ -69,6 +82,9 @@ pub enum SamplerKind {
     PredictorCorrector,
     /// Euler steps of the probability-flow ODE (1 call per step): few-step.
     Euler,
+    /// Deterministic DDIM for variance-preserving (epsilon) models: linear betas 1e-4 to
+    /// 0.02 over 1000 steps, `steps` evenly spaced.
+    Ddim,
 }
 
 #[derive(Debug, Clone, thiserror::Error)]
@@ -238,7 +254,16 @@ impl Diffusion {
         let (device, threads) = (options.device, options.threads);
         Ok(Diffusion {
             encoder: Model::open(&paths.encoder, &ENCODER, device, threads)?,
-            score: Model::open(&paths.score, &CONDITIONED_SCORE, device, threads)?,
+            score: Model::open(
+                &paths.score,
+                if options.sampler == SamplerKind::Ddim {
+                    &CONDITIONED_EPS
+                } else {
+                    &CONDITIONED_SCORE
+                },
+                device,
+                threads,
+            )?,
             decoder: Model::open(&paths.decoder, &DECODER, device, threads)?,
             sampler: options.sampler,
             steps: options.steps,
@@ -276,18 +301,25 @@ impl Diffusion {
         let latent_shape = vec![batch, LATENT_CHANNELS, LATENT_SIZE, LATENT_SIZE];
         let score_model = &mut self.score;
         let mut score_time = Duration::ZERO;
-        let mut score = |x: &[f64], sigma: f64| -> Result<Vec<f64>, DiffusionError> {
+        // VE networks take the noise level sigma and give the score; VP networks take
+        // alpha_bar and give the noise.
+        let (level_input, output) = if self.sampler == SamplerKind::Ddim {
+            ("alpha_bar", "eps")
+        } else {
+            ("sigma", "score")
+        };
+        let mut score = |x: &[f64], level: f64| -> Result<Vec<f64>, DiffusionError> {
             let x32: Vec<f32> = x.iter().map(|&v| v as f32).collect();
-            let sigmas = vec![sigma as f32; batch];
+            let levels = vec![level as f32; batch];
             let started = Instant::now();
             let out = score_model.run(
                 &[
                     ("x", latent_shape.clone(), &x32),
-                    ("sigma", vec![batch], &sigmas),
+                    (level_input, vec![batch], &levels),
                     ("cond", latent_shape.clone(), &cond),
                     ("rays", vec![batch, 6, LATENT_SIZE, LATENT_SIZE], &rays),
                 ],
-                "score",
+                output,
             )?;
             score_time += started.elapsed();
             Ok(out.into_iter().map(f64::from).collect())
@@ -308,6 +340,10 @@ impl Diffusion {
                 &mut rngs,
                 &mut score,
             )?,
+            SamplerKind::Ddim => {
+                let alpha_bar = sampler::vp_alpha_bar(1e-4, 0.02, 1000);
+                sampler::ddim(LATENT_LEN, &alpha_bar, self.steps, &mut rngs, &mut score)?
+            }
         };
         network += score_time;
         let latent32: Vec<f32> = latent.iter().map(|&v| v as f32).collect();

@@ -132,7 +132,10 @@ pub fn open_session(path: &Path, device: Device, threads: usize) -> Result<Sessi
     let provider = match device {
         Device::Cpu => None,
         Device::Cuda => Some(("CUDA", ort::ep::CUDA::default().build().error_on_failure())),
-        Device::Tensorrt => Some(("TensorRT", ort::ep::TensorRT::default().build().error_on_failure())),
+        Device::Tensorrt => Some((
+            "TensorRT",
+            ort::ep::TensorRT::default().build().error_on_failure(),
+        )),
     };
     if let Some((name, dispatch)) = provider {
         // With the CPU-only wheel this fails: say what to install instead of falling back.

@@ -124,7 +124,11 @@ impl Source for TestPatternSource {
                 log: self.log.clone(),
                 topic: self.topic.clone(),
                 sequence: self.next,
-                stamp_nanos: if self.config.wall_clock { wall_clock_nanos() } else { self.next * period_nanos.max(1) },
+                stamp_nanos: if self.config.wall_clock {
+                    wall_clock_nanos()
+                } else {
+                    self.next * period_nanos.max(1)
+                },
             },
             frame_id: Arc::from("camera"),
             width: w,
@@ -145,5 +149,7 @@ impl Source for TestPatternSource {
 
 /// Nanoseconds since the Unix epoch, now.
 pub fn wall_clock_nanos() -> u64 {
-    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos() as u64)
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_nanos() as u64)
 }

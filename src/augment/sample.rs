@@ -22,11 +22,10 @@ pub fn log_stem(log: &str) -> String {
         .to_owned()
 }
 
-/// The sample's key: `{log}-{frame:06}-real` or `{log}-{frame:06}-s{index}`, with any
-/// character WebDataset would split on replaced.
-pub fn sample_key(sample: &LabeledSample) -> String {
-    let origin = &sample.source().image.origin;
-    let stem: String = log_stem(&origin.log)
+/// A log's stem with every character WebDataset would split on (or a file system would
+/// mind) replaced by `_`, for sample keys.
+pub fn key_stem(log: &str) -> String {
+    log_stem(log)
         .chars()
         .map(|c| {
             if c.is_ascii_alphanumeric() || c == '-' || c == '_' {
@@ -35,7 +34,14 @@ pub fn sample_key(sample: &LabeledSample) -> String {
                 '_'
             }
         })
-        .collect();
+        .collect()
+}
+
+/// The sample's key: `{log}-{frame:06}-real` or `{log}-{frame:06}-s{index}`, with any
+/// character WebDataset would split on replaced.
+pub fn sample_key(sample: &LabeledSample) -> String {
+    let origin = &sample.source().image.origin;
+    let stem = key_stem(&origin.log);
     let which = if sample.is_real() {
         "real".to_owned()
     } else {

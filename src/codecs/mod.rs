@@ -60,6 +60,47 @@ pub struct CalibrationMsg {
     pub p: [f64; 12],
 }
 
+impl PoseMsg {
+    /// A pose message from a transform (`frame_id` names the frame the pose is in).
+    pub fn from_isometry(
+        stamp_nanos: u64,
+        frame_id: &str,
+        pose: &nalgebra::Isometry3<f64>,
+    ) -> PoseMsg {
+        let t = pose.translation.vector;
+        let q = pose.rotation.coords; // (i, j, k, w)
+        PoseMsg {
+            stamp_nanos,
+            frame_id: frame_id.to_owned(),
+            translation: [t.x, t.y, t.z],
+            rotation_xyzw: [q.x, q.y, q.z, q.w],
+        }
+    }
+}
+
+impl CalibrationMsg {
+    /// A distortion-free pinhole calibration (`plumb_bob` with zero coefficients).
+    pub fn pinhole(
+        stamp_nanos: u64,
+        frame_id: &str,
+        k: &crate::frame::Intrinsics,
+    ) -> CalibrationMsg {
+        CalibrationMsg {
+            stamp_nanos,
+            frame_id: frame_id.to_owned(),
+            width: k.width,
+            height: k.height,
+            distortion_model: "plumb_bob".into(),
+            d: vec![0.0; 5],
+            k: [k.fx, 0.0, k.cx, 0.0, k.fy, k.cy, 0.0, 0.0, 1.0],
+            r: [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
+            p: [
+                k.fx, 0.0, k.cx, 0.0, 0.0, k.fy, k.cy, 0.0, 0.0, 0.0, 1.0, 0.0,
+            ],
+        }
+    }
+}
+
 /// One decoded message, whatever encoding it came from.
 // Calibration's fixed matrices make it the largest variant; boxing it would complicate every
 // match in the engine for a saving that does not matter next to image payloads.

@@ -160,6 +160,35 @@ pub fn to_rgb8(image: &Image) -> Result<Bytes, DecodeError> {
     })
 }
 
+/// The inverse of decoding, for sinks: tightly packed RGB8 (or, with `grey`, 8-bit grey)
+/// pixels to JPEG at `jpeg_quality`, or to PNG.
+pub fn encode(
+    pixels: &[u8],
+    width: u32,
+    height: u32,
+    format: ImageFormat,
+    jpeg_quality: u8,
+    grey: bool,
+) -> Result<Vec<u8>, image::ImageError> {
+    use image::ImageEncoder;
+    let colour = if grey {
+        image::ExtendedColorType::L8
+    } else {
+        image::ExtendedColorType::Rgb8
+    };
+    let mut data = Vec::new();
+    let mut cursor = std::io::Cursor::new(&mut data);
+    match format {
+        ImageFormat::Jpeg => {
+            image::codecs::jpeg::JpegEncoder::new_with_quality(&mut cursor, jpeg_quality)
+                .write_image(pixels, width, height, colour)?
+        }
+        ImageFormat::Png => image::codecs::png::PngEncoder::new(&mut cursor)
+            .write_image(pixels, width, height, colour)?,
+    }
+    Ok(data)
+}
+
 impl DecodeOperator {
     /// Crops and resizes; returns the input untouched (no copy) when neither is asked for.
     /// The map says how the output's pixel coordinates relate to the input's.

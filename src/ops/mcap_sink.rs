@@ -3,10 +3,8 @@
 //! is written as `.partial` and renamed only when the run completes.
 
 use std::collections::VecDeque;
-use std::io::Cursor;
 use std::path::PathBuf;
 
-use image::ImageEncoder;
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
@@ -16,6 +14,7 @@ use crate::mcapio::LogWriter;
 use crate::operator::{
     BoxError, Built, NodeContext, Operator, OperatorKind, Outcome, ParamProblem, PortSpec, Written,
 };
+use crate::ops::decode::encode;
 use crate::transport::Emitter;
 
 pub struct McapSink;
@@ -166,8 +165,7 @@ impl McapSinkNode {
             what,
             source,
         };
-        let mut data = Vec::new();
-        let format = match self.config.image_encoding {
+        let (format, name) = match self.config.image_encoding {
             ImageEncoding::Raw => {
                 let msg = RawImageMsg {
                     stamp_nanos,
@@ -180,32 +178,19 @@ impl McapSinkNode {
                 };
                 return Ok((self.topic("image_raw"), Message::RawImage(msg)));
             }
-            ImageEncoding::Jpeg => {
-                image::codecs::jpeg::JpegEncoder::new_with_quality(
-                    &mut Cursor::new(&mut data),
-                    self.config.jpeg_quality,
-                )
-                .write_image(
-                    &rgb,
-                    image.width,
-                    image.height,
-                    image::ExtendedColorType::Rgb8,
-                )
-                .map_err(|e| encode_error("jpeg", e))?;
-                "jpeg"
-            }
-            ImageEncoding::Png => {
-                image::codecs::png::PngEncoder::new(&mut Cursor::new(&mut data))
-                    .write_image(
-                        &rgb,
-                        image.width,
-                        image.height,
-                        image::ExtendedColorType::Rgb8,
-                    )
-                    .map_err(|e| encode_error("png", e))?;
-                "png"
-            }
+            ImageEncoding::Jpeg => (ImageFormat::Jpeg, "jpeg"),
+            ImageEncoding::Png => (ImageFormat::Png, "png"),
         };
+        let data = encode(
+            &rgb,
+            image.width,
+            image.height,
+            format,
+            self.config.jpeg_quality,
+            false,
+        )
+        .map_err(|e| encode_error(name, e))?;
+        let format = name;
         Ok((
             self.topic("image"),
             Message::CompressedImage(CompressedImageMsg {
@@ -221,14 +206,7 @@ impl McapSinkNode {
         let stamp = frame.origin().stamp_nanos;
         let mut messages: Vec<(String, Message)> = Vec::new();
         let pose_message = |stamp_nanos, pose: &nalgebra::Isometry3<f64>| {
-            let t = pose.translation.vector;
-            let q = pose.rotation.coords;
-            Message::Pose(PoseMsg {
-                stamp_nanos,
-                frame_id: "world".into(),
-                translation: [t.x, t.y, t.z],
-                rotation_xyzw: [q.x, q.y, q.z, q.w],
-            })
+            Message::Pose(PoseMsg::from_isometry(stamp_nanos, "world", pose))
         };
         match frame {
             Frame::PosedImage(p) => {
@@ -237,19 +215,7 @@ impl McapSinkNode {
                     self.last_intrinsics = Some(k);
                     messages.push((
                         self.topic("calibration"),
-                        Message::Calibration(CalibrationMsg {
-                            stamp_nanos: stamp,
-                            frame_id: p.image.frame_id.to_string(),
-                            width: k.width,
-                            height: k.height,
-                            distortion_model: "plumb_bob".into(),
-                            d: vec![0.0; 5],
-                            k: [k.fx, 0.0, k.cx, 0.0, k.fy, k.cy, 0.0, 0.0, 1.0],
-                            r: [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
-                            p: [
-                                k.fx, 0.0, k.cx, 0.0, 0.0, k.fy, k.cy, 0.0, 0.0, 0.0, 1.0, 0.0,
-                            ],
-                        }),
+                        Message::Calibration(CalibrationMsg::pinhole(stamp, &p.image.frame_id, &k)),
                     ));
                 }
                 messages.push(self.image_message(&p.image)?);

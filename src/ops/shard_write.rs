@@ -4,23 +4,22 @@
 //! for viewing. A folder under its final name is always a complete run.
 
 use std::collections::BTreeMap;
-use std::io::Cursor;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-use image::ImageEncoder;
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 use serde_json::json;
 
-use crate::augment::sample::{log_stem, pose_json, sample_json};
+use crate::augment::sample::{key_stem, log_stem, pose_json, sample_json};
 use crate::augment::shard::{MANIFEST_NAME, ShardOptions, ShardSample, ShardWriter};
 use crate::codecs::{CompressedImageMsg, Message, PoseMsg};
-use crate::frame::{Frame, FrameKind, Image, LabeledSample, ViewPair};
+use crate::frame::{Frame, FrameKind, Image, ImageFormat, LabeledSample, ViewPair};
 use crate::mcapio::LogWriter;
 use crate::operator::{
     BoxError, Built, NodeContext, Operator, OperatorKind, Outcome, ParamProblem, PortSpec, Written,
 };
+use crate::ops::decode::encode;
 use crate::transport::Emitter;
 
 pub struct ShardWrite;
@@ -158,34 +157,22 @@ struct ShardWriteNode {
 
 impl ShardWriteNode {
     fn encode(&self, key: &str, image: &Image) -> Result<(String, Vec<u8>), ShardWriteError> {
-        let mut data = Vec::new();
-        let result = match self.config.image {
-            ShardImage::Jpg => image::codecs::jpeg::JpegEncoder::new_with_quality(
-                &mut Cursor::new(&mut data),
-                self.config.jpeg_quality,
-            )
-            .write_image(
-                &image.pixels,
-                image.width,
-                image.height,
-                image::ExtendedColorType::Rgb8,
-            ),
-            ShardImage::Png => image::codecs::png::PngEncoder::new(&mut Cursor::new(&mut data))
-                .write_image(
-                    &image.pixels,
-                    image.width,
-                    image.height,
-                    image::ExtendedColorType::Rgb8,
-                ),
+        let (format, ext) = match self.config.image {
+            ShardImage::Jpg => (ImageFormat::Jpeg, "jpg"),
+            ShardImage::Png => (ImageFormat::Png, "png"),
         };
-        result.map_err(|source| ShardWriteError::Encode {
+        let data = encode(
+            &image.pixels,
+            image.width,
+            image.height,
+            format,
+            self.config.jpeg_quality,
+            false,
+        )
+        .map_err(|source| ShardWriteError::Encode {
             key: key.to_owned(),
             source,
         })?;
-        let ext = match self.config.image {
-            ShardImage::Jpg => "jpg",
-            ShardImage::Png => "png",
-        };
         Ok((ext.to_owned(), data))
     }
 
@@ -197,14 +184,12 @@ impl ShardWriteNode {
         height: u32,
     ) -> Result<Vec<u8>, ShardWriteError> {
         let grey: Vec<u8> = mask.iter().map(|&v| if v > 0 { 255 } else { 0 }).collect();
-        let mut data = Vec::new();
-        image::codecs::png::PngEncoder::new(&mut Cursor::new(&mut data))
-            .write_image(&grey, width, height, image::ExtendedColorType::L8)
-            .map_err(|source| ShardWriteError::Encode {
+        encode(&grey, width, height, ImageFormat::Png, 0, true).map_err(|source| {
+            ShardWriteError::Encode {
                 key: key.to_owned(),
                 source,
-            })?;
-        Ok(data)
+            }
+        })
     }
 
     fn sample_files(&self, sample: &LabeledSample) -> Result<ShardSample, BoxError> {
@@ -231,16 +216,7 @@ impl ShardWriteNode {
 
     fn pair_files(&self, pair: &ViewPair) -> Result<ShardSample, BoxError> {
         let (a, b) = (&pair.a.image.origin, &pair.b.image.origin);
-        let stem: String = log_stem(&a.log)
-            .chars()
-            .map(|c| {
-                if c.is_ascii_alphanumeric() || c == '-' || c == '_' {
-                    c
-                } else {
-                    '_'
-                }
-            })
-            .collect();
+        let stem = key_stem(&a.log);
         let key = format!("{stem}-{:06}-{:06}", a.sequence, b.sequence);
         let (ext, image_a) = self.encode(&key, &pair.a.image)?;
         let (_, image_b) = self.encode(&key, &pair.b.image)?;
@@ -273,14 +249,14 @@ impl ShardWriteNode {
         };
         let stamp = sample.source().image.origin.stamp_nanos;
         let image = &sample.view.image;
-        let mut jpeg = Vec::new();
-        image::codecs::jpeg::JpegEncoder::new_with_quality(&mut Cursor::new(&mut jpeg), 90)
-            .write_image(
-                &image.pixels,
-                image.width,
-                image.height,
-                image::ExtendedColorType::Rgb8,
-            )?;
+        let jpeg = encode(
+            &image.pixels,
+            image.width,
+            image.height,
+            ImageFormat::Jpeg,
+            90,
+            false,
+        )?;
         let group = if sample.is_real() {
             "real".to_owned()
         } else {
@@ -297,15 +273,12 @@ impl ShardWriteNode {
             stamp,
             stamp,
         )?;
-        let t = sample.view_from_target.translation.vector;
-        let q = sample.view_from_target.rotation.coords;
         // The label as the pose of the target camera in the view's frame: Foxglove draws it.
-        let label = Message::Pose(PoseMsg {
-            stamp_nanos: stamp,
-            frame_id: "view".into(),
-            translation: [t.x, t.y, t.z],
-            rotation_xyzw: [q.x, q.y, q.z, q.w],
-        });
+        let label = Message::Pose(PoseMsg::from_isometry(
+            stamp,
+            "view",
+            &sample.view_from_target,
+        ));
         writer.write(&format!("/samples/{group}/label"), &label, stamp, stamp)?;
         Ok(())
     }

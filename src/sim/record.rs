@@ -70,30 +70,11 @@ pub fn intrinsics(width: u32, height: u32) -> Intrinsics {
 }
 
 fn pose_msg(stamp_nanos: u64, pose: &Isometry3<f64>) -> Message {
-    let t = pose.translation.vector;
-    let q = pose.rotation.coords; // (i, j, k, w)
-    Message::Pose(PoseMsg {
-        stamp_nanos,
-        frame_id: "world".into(),
-        translation: [t.x, t.y, t.z],
-        rotation_xyzw: [q.x, q.y, q.z, q.w],
-    })
+    Message::Pose(PoseMsg::from_isometry(stamp_nanos, "world", pose))
 }
 
 fn calibration_msg(stamp_nanos: u64, k: &Intrinsics) -> Message {
-    Message::Calibration(CalibrationMsg {
-        stamp_nanos,
-        frame_id: "camera".into(),
-        width: k.width,
-        height: k.height,
-        distortion_model: "plumb_bob".into(),
-        d: vec![0.0; 5],
-        k: [k.fx, 0.0, k.cx, 0.0, k.fy, k.cy, 0.0, 0.0, 1.0],
-        r: [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
-        p: [
-            k.fx, 0.0, k.cx, 0.0, 0.0, k.fy, k.cy, 0.0, 0.0, 0.0, 1.0, 0.0,
-        ],
-    })
+    Message::Calibration(CalibrationMsg::pinhole(stamp_nanos, "camera", k))
 }
 
 /// Runs the episode and renders every frame of it.

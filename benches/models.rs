@@ -19,7 +19,7 @@ const FRAMES: usize = 60;
 fn models() -> PathBuf {
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
     let out = root.join("target/bench-models");
-    if !out.join("score_unet_bench.onnx").is_file() {
+    if !out.join("eps_unet_bench.onnx").is_file() {
         let status = std::process::Command::new(root.join(".venv/bin/python"))
             .arg(root.join("fixtures/models/make_models.py"))
             .arg(&out)
@@ -102,13 +102,14 @@ fn policy_latency(models: &Path, dir: &Path) {
 }
 
 fn diffusion(models: &Path, dir: &Path, sampler: &str, steps: usize) {
+    let network = if sampler == "ddim" { "eps_unet_bench.onnx" } else { "score_unet_bench.onnx" };
     let fixture = Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/push_demo.mcap");
     let text = format!(
         "[nodes.log]\nop = \"mcap-source\"\npaths = [\"{}\"]\ntopics = [\"/camera/image\", \"/camera/pose\", \"/camera/calibration\"]\n\
          [nodes.decode]\nop = \"decode\"\ncrop_square = true\nresize = [256, 256]\ninputs.compressed = \"log.images\"\n\
          [nodes.join]\nop = \"pose-join\"\ninputs.images = \"decode.image\"\ninputs.poses = \"log.poses\"\ninputs.calibration = \"log.calibration\"\n\
          [nodes.perturb]\nop = \"perturb-sample\"\nevery_n = 50\nsamples = 2\ninclude_real = false\ninputs.posed = \"join.posed\"\n\
-         [nodes.synth]\nop = \"synthesize\"\nsynthesizer = \"diffuse\"\nencoder = \"{m}/latent_encoder.onnx\"\nscore = \"{m}/score_unet_bench.onnx\"\ndecoder = \"{m}/latent_decoder.onnx\"\nsampler = \"{sampler}\"\nsteps = {steps}\nbatch = 2\nthreads = 2\ninputs.views = \"perturb.views\"\n\
+         [nodes.synth]\nop = \"synthesize\"\nsynthesizer = \"diffuse\"\nencoder = \"{m}/latent_encoder.onnx\"\nscore = \"{m}/{network}\"\ndecoder = \"{m}/latent_decoder.onnx\"\nsampler = \"{sampler}\"\nsteps = {steps}\nbatch = 2\nthreads = 2\ninputs.views = \"perturb.views\"\n\
          [nodes.sink]\nop = \"discard\"\ninputs.frames = \"synth.images\"\n",
         fixture.display(),
         m = models.display()
@@ -124,7 +125,7 @@ fn diffusion(models: &Path, dir: &Path, sampler: &str, steps: usize) {
         .find(|n| n.node == "synth")
         .expect("synth node");
     let views = node.items_out;
-    let calls = if sampler == "euler" { steps } else { 2 * steps };
+    let calls = if sampler == "predictor-corrector" { 2 * steps } else { steps };
     println!(
         "  {sampler:>19}, {steps} steps ({calls} score calls per view): {views} views in {elapsed:.1} s = {:.3} samples/s; network {:.2} s of {:.2} s busy ({:.1}% engine)",
         views as f64 / elapsed,
@@ -142,5 +143,6 @@ fn main() {
     println!("diffusion synthesizer (score network 67.8 M parameters at 4x32x32, CPU, batch 2):");
     diffusion(&models, &dir, "euler", 4);
     diffusion(&models, &dir, "predictor-corrector", 2);
+    diffusion(&models, &dir, "ddim", 4);
     let _ = std::fs::remove_dir_all(&dir);
 }

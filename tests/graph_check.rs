@@ -289,3 +289,14 @@ fn every_shipped_graph_checks_clean() {
     }
     assert!(checked > 0, "no graphs found in {}", dir.display());
 }
+
+#[test]
+fn the_graph_format_document_example_checks_clean() {
+    let doc = Path::new(env!("CARGO_MANIFEST_DIR")).join("schemas/graph-format.md");
+    let text = std::fs::read_to_string(&doc).unwrap();
+    let start = text.find("```toml\n").expect("a toml example") + "```toml\n".len();
+    let end = start + text[start..].find("```").unwrap();
+    if let Err(report) = validate("graph-format.md", &text[start..end], &doc, &[]) {
+        panic!("{}", report.render_plain());
+    }
+}

@@ -102,7 +102,11 @@ fn policy_latency(models: &Path, dir: &Path) {
 }
 
 fn diffusion(models: &Path, dir: &Path, sampler: &str, steps: usize) {
-    let network = if sampler == "ddim" { "eps_unet_bench.onnx" } else { "score_unet_bench.onnx" };
+    let network = if sampler == "ddim" {
+        "eps_unet_bench.onnx"
+    } else {
+        "score_unet_bench.onnx"
+    };
     let fixture = Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/push_demo.mcap");
     let text = format!(
         "[nodes.log]\nop = \"mcap-source\"\npaths = [\"{}\"]\ntopics = [\"/camera/image\", \"/camera/pose\", \"/camera/calibration\"]\n\
@@ -125,7 +129,11 @@ fn diffusion(models: &Path, dir: &Path, sampler: &str, steps: usize) {
         .find(|n| n.node == "synth")
         .expect("synth node");
     let views = node.items_out;
-    let calls = if sampler == "predictor-corrector" { 2 * steps } else { steps };
+    let calls = if sampler == "predictor-corrector" {
+        2 * steps
+    } else {
+        steps
+    };
     println!(
         "  {sampler:>19}, {steps} steps ({calls} score calls per view): {views} views in {elapsed:.1} s = {:.3} samples/s; network {:.2} s of {:.2} s busy ({:.1}% engine)",
         views as f64 / elapsed,

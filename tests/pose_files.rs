@@ -207,3 +207,48 @@ fn a_missing_or_malformed_trajectory_fails_check_with_file_and_line() {
         report.problems[0].message
     );
 }
+
+#[test]
+fn gripper_states_beside_the_images_reach_the_frames_and_moving_frames_are_filtered() {
+    let dir = tempfile::tempdir().unwrap();
+    image_folder(dir.path());
+    std::fs::write(dir.path().join("trajectory.tum"), tum()).unwrap();
+    std::fs::write(dir.path().join("gripper_state.json"), "[0, 0, 0, -1, 1, 1]").unwrap();
+    let text = "[nodes.files]\nop = \"image-files\"\ndir = \"images\"\n\
+                [nodes.dec]\nop = \"decode\"\ninputs.compressed = \"files.images\"\n\
+                [nodes.join]\nop = \"pose-join\"\ntrajectory = \"trajectory.tum\"\ngripper_states = \"gripper_state.json\"\nintrinsics = { fx = 20.0, fy = 20.0, cx = 8.0, cy = 6.0 }\ninputs.images = \"dec.image\"\n\
+                [nodes.log]\nop = \"frame-log\"\npath = \"posed.jsonl\"\ninputs.frames = \"join.posed\"\n";
+    let g = graph::validate("t.toml", text, &dir.path().join("t.toml"), &[])
+        .unwrap_or_else(|r| panic!("{r}"));
+    let report = run(&g, RunOptions::default()).unwrap();
+    assert_eq!(report.outcome, Outcome::Complete);
+    assert!(
+        !report.lost_data(),
+        "filtering moving-gripper frames is configured, not loss"
+    );
+    let lines: Vec<serde_json::Value> = std::fs::read_to_string(dir.path().join("posed.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    let got: Vec<(u64, f64)> = lines
+        .iter()
+        .map(|l| {
+            (
+                l["sequence"].as_u64().unwrap(),
+                l["gripper"].as_f64().unwrap(),
+            )
+        })
+        .collect();
+    assert_eq!(got, vec![(0, 0.0), (1, 0.0), (2, 0.0), (4, 1.0), (5, 1.0)]);
+    let bad = text.replace("gripper_state.json", "bad.json");
+    std::fs::write(dir.path().join("bad.json"), "[0, 3]").unwrap();
+    let report = graph::validate("t.toml", &bad, &dir.path().join("t.toml"), &[]).unwrap_err();
+    assert!(
+        report.problems[0]
+            .message
+            .contains("bad.json: entry 1: expected 0, 1, -1 or -2, found 3"),
+        "{}",
+        report.problems[0].message
+    );
+}

@@ -118,6 +118,9 @@ pub fn describe(frame: &Frame) -> serde_json::Value {
     if let Some(k) = intrinsics {
         line["intrinsics"] = json!(k);
     }
+    if let Frame::PosedImage(p) = frame {
+        line["gripper"] = json!(p.gripper);
+    }
     line
 }
 

@@ -63,6 +63,11 @@ pub struct PoseJoinConfig {
     /// Intrinsics, when there is no `calibration` input.
     #[serde(default)]
     pub intrinsics: Option<IntrinsicsParams>,
+    /// A `gripper_state.json` beside the images (the reference layout): the gripper state per
+    /// frame index, as a JSON array or an object of index to state (0 open, 1 closed,
+    /// -1 closing, -2 opening). Frames in a negative (moving) state are filtered out.
+    #[serde(default)]
+    pub gripper_states: Option<PathBuf>,
 }
 
 fn default_max_gap() -> f64 {
@@ -135,6 +140,11 @@ impl OperatorKind for PoseJoin {
             }),
             _ => {}
         }
+        if let Some(path) = &config.gripper_states
+            && let Err(e) = read_gripper_states(&ctx.resolve(path))
+        {
+            problems.push(ParamProblem::new("gripper_states", e));
+        }
         if let Some(path) = &config.trajectory {
             let path = ctx.resolve(path);
             let format = config
@@ -176,7 +186,12 @@ impl OperatorKind for PoseJoin {
             }
             poses.ended = true;
         }
+        let gripper = match &config.gripper_states {
+            Some(path) => read_gripper_states(&ctx.resolve(path))?,
+            None => BTreeMap::new(),
+        };
         Ok(Built::Operator(Box::new(PoseJoinOperator {
+            gripper,
             max_gap_nanos: (config.max_gap_secs * 1e9) as u64,
             match_by,
             intrinsics: config.intrinsics.map(|i| (i.fx, i.fy, i.cx, i.cy)),
@@ -185,6 +200,45 @@ impl OperatorKind for PoseJoin {
             poses,
             pending: VecDeque::new(),
         })))
+    }
+}
+
+/// Reads a `gripper_state.json`: a JSON array (state per frame index) or an object whose keys
+/// are frame indices. Errors say which entry is wrong.
+pub fn read_gripper_states(path: &std::path::Path) -> Result<BTreeMap<u64, f64>, String> {
+    let text = std::fs::read_to_string(path)
+        .map_err(|e| format!("cannot read {}: {e}", path.display()))?;
+    let value: serde_json::Value =
+        serde_json::from_str(&text).map_err(|e| format!("{}: not JSON: {e}", path.display()))?;
+    let state = |key: &str, v: &serde_json::Value| {
+        v.as_f64()
+            .filter(|s| [0.0, 1.0, -1.0, -2.0].contains(s))
+            .ok_or_else(|| {
+                format!(
+                    "{}: entry {key}: expected 0, 1, -1 or -2, found {v}",
+                    path.display()
+                )
+            })
+    };
+    match value {
+        serde_json::Value::Array(items) => items
+            .iter()
+            .enumerate()
+            .map(|(i, v)| Ok((i as u64, state(&i.to_string(), v)?)))
+            .collect(),
+        serde_json::Value::Object(map) => map
+            .iter()
+            .map(|(k, v)| {
+                let index = k
+                    .parse::<u64>()
+                    .map_err(|_| format!("{}: key `{k}` is not a frame index", path.display()))?;
+                Ok((index, state(k, v)?))
+            })
+            .collect(),
+        _ => Err(format!(
+            "{}: expected an array or an object of gripper states",
+            path.display()
+        )),
     }
 }
 
@@ -260,6 +314,8 @@ impl PoseTable {
 }
 
 struct PoseJoinOperator {
+    /// Gripper state by frame index, from `gripper_states`.
+    gripper: BTreeMap<u64, f64>,
     max_gap_nanos: u64,
     match_by: MatchBy,
     intrinsics: Option<(f64, f64, f64, f64)>,
@@ -342,13 +398,19 @@ impl PoseJoinOperator {
             if self.match_by == MatchBy::Time {
                 self.poses.prune_before(image.origin.stamp_nanos);
             }
+            let gripper = self.gripper.get(&image.origin.sequence).copied();
+            if gripper.is_some_and(|g| g < 0.0) {
+                // The reference skips frames taken while the gripper opens or closes.
+                out.filter("gripper-moving");
+                continue;
+            }
             out.emit(
                 0,
                 Frame::PosedImage(Arc::new(PosedImage {
                     image,
                     world_from_camera,
                     intrinsics,
-                    gripper: None,
+                    gripper,
                 })),
             )?;
         }
@@ -446,6 +508,7 @@ mod tests {
 
     fn operator(max_gap_secs: f64) -> PoseJoinOperator {
         PoseJoinOperator {
+            gripper: BTreeMap::new(),
             max_gap_nanos: (max_gap_secs * 1e9) as u64,
             match_by: MatchBy::Time,
             intrinsics: Some((100.0, 100.0, 2.0, 1.0)),

@@ -239,7 +239,13 @@ impl McapSourceNode {
                 })?;
                 let row = m.width as usize * format.bytes_per_pixel();
                 let step = m.step as usize;
-                if step < row || m.data.len() < step * m.height as usize {
+                if m.width == 0 || m.height == 0 {
+                    return Err(format!(
+                        "raw image of {}x{} has no pixels",
+                        m.width, m.height
+                    ));
+                }
+                if step < row || m.data.len() < step.saturating_mul(m.height as usize) {
                     return Err(format!(
                         "{}x{} {} needs rows of {row} bytes, found step {step} and {} bytes",
                         m.width,
@@ -394,5 +400,62 @@ impl Source for McapSourceNode {
 
     fn expected_items(&self) -> Option<u64> {
         self.expected
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::codecs::RawImageMsg;
+
+    fn node() -> McapSourceNode {
+        let config: McapSourceConfig = toml::from_str("paths = []").unwrap();
+        McapSourceNode {
+            config,
+            paths: Vec::new(),
+            next_file: 0,
+            reader: None,
+            log: Arc::from("t.mcap"),
+            expected: None,
+        }
+    }
+
+    fn raw(width: u32, height: u32, step: u32, len: usize) -> ReadMessage {
+        ReadMessage {
+            topic: Arc::from("/raw"),
+            channel_id: 1,
+            sequence: 0,
+            log_time_nanos: 5,
+            publish_time_nanos: 5,
+            message: Ok(Message::RawImage(RawImageMsg {
+                stamp_nanos: 0,
+                frame_id: "cam".into(),
+                width,
+                height,
+                encoding: "rgb8".into(),
+                step,
+                data: vec![7; len],
+            })),
+        }
+    }
+
+    #[test]
+    fn malformed_raw_images_are_errors_not_panics() {
+        let n = node();
+        assert!(n.frames(raw(0, 0, 0, 0)).unwrap_err().contains("no pixels"));
+        assert!(
+            n.frames(raw(2, 2, 5, 12))
+                .unwrap_err()
+                .contains("needs rows of 6 bytes")
+        );
+        assert!(n.frames(raw(2, 2, 6, 11)).is_err());
+        assert!(n.frames(raw(2, 2, u32::MAX, 12)).is_err());
+        // Padded rows are packed.
+        let frames = n.frames(raw(2, 2, 8, 16)).unwrap();
+        let Frame::Image(image) = &frames[0].1 else {
+            panic!()
+        };
+        assert_eq!(image.pixels.len(), 12);
+        assert_eq!(image.origin.stamp_nanos, 5, "no header stamp: the log time");
     }
 }

@@ -101,7 +101,7 @@ const BROKEN: &[(&str, &str, &str, usize, usize, &str)] = &[
         "param-invalid",
         3,
         9,
-        "node `src`: parameter `width`: width and height must be at least 1",
+        "node `src`: parameter `width`: width and height must be 1 to 8192",
     ),
     (
         "missing required parameter",

@@ -17,6 +17,9 @@ use crate::transport::Emitter;
 
 pub struct Decode;
 
+/// The largest image side an operator makes: beyond it a typo would allocate gigabytes.
+pub const MAX_SIDE: u32 = 8192;
+
 /// What to do with a frame that does not decode.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize, Serialize, JsonSchema)]
 #[serde(rename_all = "kebab-case")]
@@ -74,11 +77,11 @@ impl OperatorKind for Decode {
         }
         for (name, size) in [("crop", config.crop), ("resize", config.resize)] {
             if let Some([w, h]) = size
-                && (w == 0 || h == 0)
+                && !((1..=MAX_SIDE).contains(&w) && (1..=MAX_SIDE).contains(&h))
             {
                 problems.push(ParamProblem::new(
                     name,
-                    format!("sizes must be at least 1, found [{w}, {h}]"),
+                    format!("sizes must be 1 to {MAX_SIDE}, found [{w}, {h}]"),
                 ));
             }
         }

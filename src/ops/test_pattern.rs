@@ -56,10 +56,14 @@ impl OperatorKind for TestPattern {
 
     fn check(config: &Self::Config, _ctx: &NodeContext) -> Vec<ParamProblem> {
         let mut problems = Vec::new();
-        if config.width == 0 || config.height == 0 {
+        let side = 1..=crate::ops::decode::MAX_SIDE;
+        if !(side.contains(&config.width) && side.contains(&config.height)) {
             problems.push(ParamProblem::new(
                 "width",
-                "width and height must be at least 1",
+                format!(
+                    "width and height must be 1 to {}",
+                    crate::ops::decode::MAX_SIDE
+                ),
             ));
         }
         if !(config.rate_hz.is_finite() && config.rate_hz >= 0.0) {

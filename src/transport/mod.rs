@@ -3,6 +3,8 @@
 //!
 //! Frames are `Arc`s, so an edge moves a pointer; fan-out clones the pointer per consumer.
 
+pub mod shm;
+
 use std::collections::BTreeMap;
 use std::sync::Arc;
 use std::sync::Mutex;

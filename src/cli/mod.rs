@@ -140,6 +140,24 @@ enum SimCommand {
         #[arg(long)]
         play_steps: Option<usize>,
     },
+    /// Publish the scene's camera frames over iceoryx2 shared memory at a set rate, as a live
+    /// camera process does (RGB8, the expert's episode, stamped with the wall clock).
+    Camera {
+        /// The iceoryx2 service to publish on.
+        #[arg(long, default_value = "dmdflow/camera")]
+        service: String,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        #[arg(long, default_value_t = 320)]
+        width: u32,
+        #[arg(long, default_value_t = 240)]
+        height: u32,
+        #[arg(long, default_value_t = 30.0)]
+        rate_hz: f64,
+        /// Frames to publish (the episode repeats); 0 for no end.
+        #[arg(long, default_value_t = 0)]
+        frames: u64,
+    },
 }
 
 /// Runs the command line; the process exit code comes back.
@@ -222,6 +240,27 @@ fn dispatch(cli: &Cli) -> anyhow::Result<u8> {
                     summary.height
                 );
             }
+            Ok(exit::OK)
+        }
+        Command::Sim {
+            command:
+                SimCommand::Camera {
+                    service,
+                    seed,
+                    width,
+                    height,
+                    rate_hz,
+                    frames,
+                },
+        } => {
+            crate::sim::camera::publish(&crate::sim::camera::CameraOptions {
+                service: service.clone(),
+                seed: *seed,
+                width: *width,
+                height: *height,
+                rate_hz: *rate_hz,
+                frames: *frames,
+            })?;
             Ok(exit::OK)
         }
         Command::Inspect { file, json } => {

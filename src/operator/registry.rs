@@ -22,6 +22,7 @@ static REGISTRY: LazyLock<Vec<OpSpec>> = LazyLock::new(|| {
         OpSpec::of::<ops::shard_write::ShardWrite>(),
         OpSpec::of::<ops::nvs_pairs::NvsPairs>(),
         OpSpec::of::<ops::policy_infer::PolicyInfer>(),
+        OpSpec::of::<ops::shm_source::ShmSource>(),
     ];
     specs.sort_by_key(|s| s.name);
     specs

@@ -4,6 +4,7 @@
 //! renderer uses only IEEE basic operations, `sqrt` and `floor`, so a seed reproduces the same
 //! bytes on every machine.
 
+pub mod camera;
 pub mod dynamics;
 pub mod error;
 pub mod expert;

@@ -1,0 +1,194 @@
+//! `shm-source`: camera frames from another process over iceoryx2 shared memory, read in place:
+//! raw frames go out as images whose pixels are the shared-memory sample itself, compressed
+//! frames as compressed images. Runs until the publisher falls silent for `idle_secs` (or
+//! `max_frames`), or the run is stopped.
+
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use schemars::JsonSchema;
+use serde::Deserialize;
+
+use crate::frame::{
+    CompressedImage, Frame, FrameKind, FrameOrigin, Image, ImageFormat, PixelFormat, PixelMap,
+};
+use crate::operator::{
+    BoxError, Built, NodeContext, OperatorKind, ParamProblem, PortSpec, Produced, Source,
+};
+use crate::transport::Emitter;
+use crate::transport::shm::{ShmEncoding, ShmHeader, ShmSubscriber};
+
+pub struct ShmSource;
+
+/// Parameters of `shm-source`.
+#[derive(Debug, Clone, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct ShmSourceConfig {
+    /// The iceoryx2 service the camera publishes on.
+    pub service: String,
+    /// End the stream when no frame has come for this long (seconds); 0 waits forever.
+    #[serde(default = "default_idle")]
+    pub idle_secs: f64,
+    /// End the stream after this many frames; 0 for no limit.
+    #[serde(default)]
+    pub max_frames: u64,
+}
+
+fn default_idle() -> f64 {
+    2.0
+}
+
+const RAW: usize = 0;
+const COMPRESSED: usize = 1;
+/// How long to sleep when no frame is waiting: short next to a 33 ms frame period.
+const POLL: Duration = Duration::from_micros(200);
+
+impl OperatorKind for ShmSource {
+    type Config = ShmSourceConfig;
+    const NAME: &'static str = "shm-source";
+    const SUMMARY: &'static str = "Reads camera frames from another process over iceoryx2 shared memory, in place (zero-copy).";
+    const INPUTS: &'static [PortSpec] = &[];
+    const OUTPUTS: &'static [PortSpec] = &[
+        PortSpec::output(
+            "raw",
+            FrameKind::Image,
+            "raw frames; pixels stay in shared memory",
+        ),
+        PortSpec::output(
+            "compressed",
+            FrameKind::CompressedImage,
+            "JPEG or PNG frames",
+        ),
+    ];
+
+    fn check(config: &Self::Config, _ctx: &NodeContext) -> Vec<ParamProblem> {
+        let mut problems = Vec::new();
+        if config.service.is_empty() || config.service.starts_with('/') {
+            problems.push(ParamProblem::new(
+                "service",
+                "a service name like \"camera/wrist\" (not empty, no leading /)",
+            ));
+        }
+        if !(config.idle_secs.is_finite() && config.idle_secs >= 0.0) {
+            problems.push(ParamProblem::new(
+                "idle_secs",
+                "must be a finite number >= 0",
+            ));
+        }
+        problems
+    }
+
+    fn build(config: Self::Config, ctx: &NodeContext) -> Result<Built, BoxError> {
+        Ok(Built::Source(Box::new(ShmSourceNode {
+            log: Arc::from(format!("shm:{}", config.service)),
+            topic: Arc::from(ctx.node.as_str()),
+            config,
+            subscriber: None,
+            last_frame: None,
+            received: 0,
+        })))
+    }
+}
+
+struct ShmSourceNode {
+    config: ShmSourceConfig,
+    log: Arc<str>,
+    topic: Arc<str>,
+    subscriber: Option<ShmSubscriber>,
+    last_frame: Option<Instant>,
+    received: u64,
+}
+
+impl ShmSourceNode {
+    fn frame(&self, header: ShmHeader, payload: bytes::Bytes) -> Result<(usize, Frame), String> {
+        let origin = FrameOrigin {
+            log: self.log.clone(),
+            topic: self.topic.clone(),
+            sequence: header.sequence,
+            stamp_nanos: header.stamp_nanos,
+        };
+        let raw = |format: PixelFormat| -> Result<(usize, Frame), String> {
+            let expected =
+                header.width as usize * header.height as usize * format.bytes_per_pixel();
+            if payload.len() != expected || expected == 0 {
+                return Err(format!(
+                    "frame {}: {}x{} {format:?} needs {expected} bytes, found {}",
+                    header.sequence,
+                    header.width,
+                    header.height,
+                    payload.len()
+                ));
+            }
+            let image = Image {
+                origin: origin.clone(),
+                frame_id: Arc::from("camera"),
+                width: header.width,
+                height: header.height,
+                format,
+                pixels: payload.clone(),
+                from_recorded: PixelMap::IDENTITY,
+            };
+            Ok((RAW, Frame::Image(Arc::new(image))))
+        };
+        match header.encoding {
+            ShmEncoding::Rgb8 => raw(PixelFormat::Rgb8),
+            ShmEncoding::Bgr8 => raw(PixelFormat::Bgr8),
+            ShmEncoding::Rgba8 => raw(PixelFormat::Rgba8),
+            ShmEncoding::Mono8 => raw(PixelFormat::Mono8),
+            ShmEncoding::Jpeg | ShmEncoding::Png => {
+                let format = if header.encoding == ShmEncoding::Jpeg {
+                    ImageFormat::Jpeg
+                } else {
+                    ImageFormat::Png
+                };
+                let frame = CompressedImage {
+                    origin,
+                    frame_id: Arc::from("camera"),
+                    format,
+                    data: payload,
+                };
+                Ok((COMPRESSED, Frame::CompressedImage(Arc::new(frame))))
+            }
+        }
+    }
+}
+
+impl Source for ShmSourceNode {
+    fn start(&mut self) -> Result<(), BoxError> {
+        self.subscriber = Some(ShmSubscriber::open(&self.config.service)?);
+        self.last_frame = Some(Instant::now());
+        Ok(())
+    }
+
+    fn produce(&mut self, out: &mut Emitter) -> Result<Produced, BoxError> {
+        if self.config.max_frames > 0 && self.received >= self.config.max_frames {
+            return Ok(Produced::Done);
+        }
+        let Some(subscriber) = self.subscriber.as_ref() else {
+            return Err("shm-source used before start".into());
+        };
+        match subscriber.receive() {
+            Ok(Some((header, payload))) => {
+                self.received += 1;
+                self.last_frame = Some(Instant::now());
+                match self.frame(header, payload) {
+                    Ok((port, frame)) => out.emit(port, frame)?,
+                    // A malformed frame is counted, not fatal: the next one may be fine.
+                    Err(detail) => out.skip("malformed-frame", || detail),
+                }
+            }
+            Ok(None) => {
+                let idle = self.last_frame.map_or(Duration::ZERO, |t| t.elapsed());
+                if self.config.idle_secs > 0.0 && idle.as_secs_f64() > self.config.idle_secs {
+                    return Ok(Produced::Done);
+                }
+                std::thread::sleep(POLL);
+            }
+            Err(crate::transport::shm::ShmError::Malformed { detail, .. }) => {
+                out.skip("malformed-frame", || detail)
+            }
+            Err(e) => return Err(e.into()),
+        }
+        Ok(Produced::More)
+    }
+}

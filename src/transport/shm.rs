@@ -316,6 +316,22 @@ mod tests {
         assert!(ShmHeader::read(&bytes[..10]).is_err());
     }
 
+    /// The line of /proc/self/maps whose range holds `address`.
+    fn mapping_of(address: usize) -> Option<String> {
+        let maps = std::fs::read_to_string("/proc/self/maps").ok()?;
+        maps.lines()
+            .find(|line| {
+                let range = line.split_whitespace().next().unwrap_or("");
+                let (lo, hi) = range.split_once('-').unwrap_or(("0", "0"));
+                let (lo, hi) = (
+                    usize::from_str_radix(lo, 16).unwrap_or(0),
+                    usize::from_str_radix(hi, 16).unwrap_or(0),
+                );
+                (lo..hi).contains(&address)
+            })
+            .map(str::to_owned)
+    }
+
     #[test]
     fn received_pixels_are_the_shared_memory_itself() {
         let service = format!("dmdflow/test/zero-copy/{}", std::process::id());
@@ -343,15 +359,12 @@ mod tests {
         // A clone (fan-out) and a slice share the same memory: nothing was copied.
         let clone = bytes.clone();
         assert_eq!(clone.as_ptr(), bytes.as_ptr());
-        // The payload is not on this process's heap: it lies in the mapped segment, which a
-        // fresh heap allocation is nowhere near.
-        let heap = vec![0u8; 16];
-        let distance = (bytes.as_ptr() as isize - heap.as_ptr() as isize).unsigned_abs();
+        // The payload lies in a shared-memory mapping of this process, not on its heap.
+        let mapping = mapping_of(bytes.as_ptr() as usize).expect("the payload address is mapped");
         assert!(
-            distance > 1 << 20,
-            "payload at {:p}, heap at {:p}",
-            bytes.as_ptr(),
-            heap.as_ptr()
+            mapping.contains("/dev/shm/"),
+            "payload at {:p} is in `{mapping}`",
+            bytes.as_ptr()
         );
         let too_big = ShmHeader {
             payload_len: 2 << 20,

@@ -773,17 +773,7 @@ pub fn read_metadata(
     name: &str,
 ) -> Result<Option<BTreeMap<String, String>>, McapIoError> {
     let path = path.as_ref();
-    let file = std::fs::File::open(path).map_err(|source| McapIoError::Io {
-        path: path.to_path_buf(),
-        action: "open",
-        source,
-    })?;
-    // SAFETY: the file is only read while mapped; nothing of ours writes it meanwhile.
-    let mmap = unsafe { Mmap::map(&file) }.map_err(|source| McapIoError::Io {
-        path: path.to_path_buf(),
-        action: "map",
-        source,
-    })?;
+    let mmap = scan::map_file(path)?;
     let summary = mcap::Summary::read(&mmap).map_err(|source| McapIoError::Mcap {
         path: path.to_path_buf(),
         context: "reading the summary".into(),

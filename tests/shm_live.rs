@@ -1,5 +1,7 @@
 //! Frames from a separate camera process over iceoryx2 shared memory into a graph.
 
+mod support;
+
 use std::path::Path;
 use std::process::Command;
 use std::time::Duration;
@@ -72,4 +74,99 @@ fn a_camera_process_streams_frames_into_the_engine_over_shared_memory() {
             .iter()
             .all(|l| l["width"] == 64 && l["height"] == 48 && l["bytes"] == 64 * 48 * 3)
     );
+}
+
+#[test]
+fn camera_to_policy_to_robot_over_shared_memory() {
+    use dmdflow::transport::shm::{ShmEncoding, ShmSubscriber, decode_action};
+    let models = support::models_dir();
+    let dir = tempfile::tempdir().unwrap();
+    let camera_service = format!("dmdflow/test/loop-camera/{}", std::process::id());
+    let action_service = format!("dmdflow/test/loop-actions/{}", std::process::id());
+    // The robot side subscribes first and reads while the engine runs, as a robot process does.
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let robot = {
+        let stop = stop.clone();
+        let service = action_service.clone();
+        let robot = ShmSubscriber::open(&service).unwrap();
+        std::thread::spawn(move || {
+            let mut received = Vec::new();
+            while !stop.load(std::sync::atomic::Ordering::SeqCst) {
+                match robot.receive().unwrap() {
+                    Some((header, payload)) => {
+                        assert_eq!(header.encoding, ShmEncoding::Action);
+                        received.push((header, decode_action(&payload).unwrap()));
+                    }
+                    None => std::thread::sleep(Duration::from_micros(200)),
+                }
+            }
+            received
+        })
+    };
+    let text = format!(
+        "[graph]\nmode = \"online\"\n\
+         [nodes.camera]\nop = \"shm-source\"\nservice = \"{camera_service}\"\nidle_secs = 3.0\nmax_frames = 20\n\
+         [nodes.decode]\nop = \"decode\"\ninputs.raw = \"camera.raw\"\n\
+         [nodes.policy]\nop = \"policy-infer\"\nmodel = \"{}\"\nthreads = 1\ninputs.images = \"decode.image\"\n\
+         [nodes.robot]\nop = \"shm-sink\"\nservice = \"{action_service}\"\ninputs.actions = \"policy.actions\"\n\
+         [nodes.log]\nop = \"frame-log\"\npath = \"{}\"\ninputs.frames = \"policy.actions\"\n",
+        models.join("policy_resnet18.onnx").display(),
+        dir.path().join("actions.jsonl").display()
+    );
+    let g = graph::validate("loop.toml", &text, Path::new("loop.toml"), &[])
+        .unwrap_or_else(|r| panic!("{r}"));
+    let camera = std::thread::spawn(move || {
+        std::thread::sleep(Duration::from_millis(500));
+        Command::new(env!("CARGO_BIN_EXE_dmdflow"))
+            .args([
+                "sim",
+                "camera",
+                "--service",
+                &camera_service,
+                "--frames",
+                "20",
+                "--rate-hz",
+                "10",
+                "--width",
+                "224",
+                "--height",
+                "224",
+            ])
+            .output()
+            .unwrap()
+    });
+    let report = run(&g, RunOptions::default()).unwrap();
+    assert!(camera.join().unwrap().status.success());
+    assert_eq!(report.outcome, Outcome::Complete, "{:?}", report.failure);
+    let logged: Vec<serde_json::Value> = std::fs::read_to_string(dir.path().join("actions.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    stop.store(true, std::sync::atomic::Ordering::SeqCst);
+    let received = robot.join().unwrap();
+    // At 10 Hz the robot reads every action the engine sends.
+    assert!(
+        received.len() >= 15 && logged.len() >= 15,
+        "{} received, {} logged",
+        received.len(),
+        logged.len()
+    );
+    for (header, action) in &received {
+        let line = logged
+            .iter()
+            .find(|l| l["sequence"] == header.sequence)
+            .expect("a logged action for every sent one");
+        assert_eq!(
+            line["stamp_nanos"], header.stamp_nanos,
+            "the action carries its frame's stamp"
+        );
+        for i in 0..3 {
+            assert!(
+                (line["translation"][i].as_f64().unwrap() - action.translation[i]).abs() < 1e-12
+            );
+        }
+        assert_eq!(action.hold, 0);
+        assert!(header.sent_nanos >= header.stamp_nanos);
+    }
 }

@@ -999,7 +999,7 @@ mod tests {
             state ^= state << 17;
             // Mostly increasing with jitter, plus many exact ties.
             let t = i * 10 + (state % 200) / 20 * 10;
-            let (topic, msg) = if state % 3 == 0 {
+            let (topic, msg) = if state.is_multiple_of(3) {
                 ("/cam/image", image.clone())
             } else {
                 ("/pose", pose.clone())

@@ -23,6 +23,7 @@ static REGISTRY: LazyLock<Vec<OpSpec>> = LazyLock::new(|| {
         OpSpec::of::<ops::nvs_pairs::NvsPairs>(),
         OpSpec::of::<ops::policy_infer::PolicyInfer>(),
         OpSpec::of::<ops::shm_source::ShmSource>(),
+        OpSpec::of::<ops::shm_sink::ShmSink>(),
     ];
     specs.sort_by_key(|s| s.name);
     specs

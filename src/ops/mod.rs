@@ -13,6 +13,7 @@ pub mod perturb_sample;
 pub mod policy_infer;
 pub mod pose_join;
 pub mod shard_write;
+pub mod shm_sink;
 pub mod shm_source;
 pub mod synthesize;
 pub mod test_pattern;

@@ -135,6 +135,10 @@ impl ShmSourceNode {
             ShmEncoding::Bgr8 => raw(PixelFormat::Bgr8),
             ShmEncoding::Rgba8 => raw(PixelFormat::Rgba8),
             ShmEncoding::Mono8 => raw(PixelFormat::Mono8),
+            ShmEncoding::Action => Err(format!(
+                "frame {}: an action record on a camera service",
+                header.sequence
+            )),
             ShmEncoding::Jpeg | ShmEncoding::Png => {
                 let format = if header.encoding == ShmEncoding::Jpeg {
                     ImageFormat::Jpeg

@@ -26,6 +26,8 @@ pub enum ShmEncoding {
     Mono8,
     Jpeg,
     Png,
+    /// An action record (`ACTION_BYTES`), see [`encode_action`].
+    Action,
 }
 
 impl ShmEncoding {
@@ -37,6 +39,7 @@ impl ShmEncoding {
             ShmEncoding::Mono8 => 3,
             ShmEncoding::Jpeg => 16,
             ShmEncoding::Png => 17,
+            ShmEncoding::Action => 32,
         }
     }
 
@@ -48,6 +51,7 @@ impl ShmEncoding {
             3 => ShmEncoding::Mono8,
             16 => ShmEncoding::Jpeg,
             17 => ShmEncoding::Png,
+            32 => ShmEncoding::Action,
             _ => return None,
         })
     }
@@ -233,6 +237,57 @@ impl ShmPublisher {
     }
 }
 
+/// Bytes of an action record: translation (3 x f64), rotation (3 x f64), gripper (f64),
+/// flags (u32: bit 0 rotation present, bit 1 gripper present), hold reason (u32: 0 none).
+pub const ACTION_BYTES: usize = 64;
+
+/// An action as it crosses to the robot process.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ActionRecord {
+    pub translation: [f64; 3],
+    pub rotation: Option<[f64; 3]>,
+    pub gripper: Option<f64>,
+    /// 0 for a move; otherwise the hold reason's code (see `hold_code`).
+    pub hold: u32,
+}
+
+pub fn encode_action(action: &ActionRecord, out: &mut [u8]) {
+    out[..ACTION_BYTES].fill(0);
+    let mut put = |i: usize, v: f64| out[i * 8..i * 8 + 8].copy_from_slice(&v.to_le_bytes());
+    for (i, v) in action.translation.iter().enumerate() {
+        put(i, *v);
+    }
+    for (i, v) in action.rotation.unwrap_or_default().iter().enumerate() {
+        put(3 + i, *v);
+    }
+    put(6, action.gripper.unwrap_or_default());
+    let flags = u32::from(action.rotation.is_some()) | (u32::from(action.gripper.is_some()) << 1);
+    out[56..60].copy_from_slice(&flags.to_le_bytes());
+    out[60..64].copy_from_slice(&action.hold.to_le_bytes());
+}
+
+pub fn decode_action(bytes: &[u8]) -> Result<ActionRecord, String> {
+    if bytes.len() != ACTION_BYTES {
+        return Err(format!(
+            "action record of {} bytes, expected {ACTION_BYTES}",
+            bytes.len()
+        ));
+    }
+    let f = |i: usize| {
+        let mut b = [0u8; 8];
+        b.copy_from_slice(&bytes[i * 8..i * 8 + 8]);
+        f64::from_le_bytes(b)
+    };
+    let u = |i: usize| u32::from_le_bytes([bytes[i], bytes[i + 1], bytes[i + 2], bytes[i + 3]]);
+    let flags = u(56);
+    Ok(ActionRecord {
+        translation: [f(0), f(1), f(2)],
+        rotation: (flags & 1 != 0).then(|| [f(3), f(4), f(5)]),
+        gripper: (flags & 2 != 0).then(|| f(6)),
+        hold: u(60),
+    })
+}
+
 /// A received sample kept alive by the `Bytes` that point into it.
 struct SamplePayload {
     sample: iceoryx2::sample::Sample<Service, [u8], ()>,
@@ -291,6 +346,20 @@ impl ShmSubscriber {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn action_records_round_trip() {
+        let a = ActionRecord {
+            translation: [0.01, -0.02, 0.5],
+            rotation: None,
+            gripper: Some(1.0),
+            hold: 0,
+        };
+        let mut bytes = [0u8; ACTION_BYTES];
+        encode_action(&a, &mut bytes);
+        assert_eq!(decode_action(&bytes).unwrap(), a);
+        assert!(decode_action(&bytes[..10]).is_err());
+    }
 
     #[test]
     fn header_round_trips_and_rejects_garbage() {

@@ -1,0 +1,107 @@
+//! `shm-sink`: actions to the robot process over iceoryx2 shared memory, each stamped with the
+//! frame it came from (and the time it was sent), hold actions included.
+
+use schemars::JsonSchema;
+use serde::Deserialize;
+
+use crate::frame::{Frame, FrameKind, HoldReason};
+use crate::operator::{
+    BoxError, Built, NodeContext, Operator, OperatorKind, ParamProblem, PortSpec,
+};
+use crate::ops::test_pattern::wall_clock_nanos;
+use crate::transport::Emitter;
+use crate::transport::shm::{
+    ACTION_BYTES, ActionRecord, ShmEncoding, ShmHeader, ShmPublisher, encode_action,
+};
+
+pub struct ShmSink;
+
+/// Parameters of `shm-sink`.
+#[derive(Debug, Clone, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct ShmSinkConfig {
+    /// The iceoryx2 service the robot process subscribes to.
+    pub service: String,
+}
+
+/// The wire code of a hold reason (0 is a move).
+pub fn hold_code(hold: Option<HoldReason>) -> u32 {
+    match hold {
+        None => 0,
+        Some(HoldReason::LateFrame) => 1,
+        Some(HoldReason::MissingFrame) => 2,
+        Some(HoldReason::MalformedFrame) => 3,
+        Some(HoldReason::NonFiniteOutput) => 4,
+        Some(HoldReason::PeerLost) => 5,
+    }
+}
+
+impl OperatorKind for ShmSink {
+    type Config = ShmSinkConfig;
+    const NAME: &'static str = "shm-sink";
+    const SUMMARY: &'static str = "Publishes actions to another process over iceoryx2 shared memory, stamped with their frame.";
+    const INPUTS: &'static [PortSpec] = &[PortSpec::input(
+        "actions",
+        FrameKind::Action,
+        "actions, in order",
+    )];
+    const OUTPUTS: &'static [PortSpec] = &[];
+
+    fn check(config: &Self::Config, _ctx: &NodeContext) -> Vec<ParamProblem> {
+        if config.service.is_empty() || config.service.starts_with('/') {
+            vec![ParamProblem::new(
+                "service",
+                "a service name like \"robot/actions\" (not empty, no leading /)",
+            )]
+        } else {
+            Vec::new()
+        }
+    }
+
+    fn build(config: Self::Config, _ctx: &NodeContext) -> Result<Built, BoxError> {
+        Ok(Built::Operator(Box::new(ShmSinkNode {
+            config,
+            publisher: None,
+        })))
+    }
+}
+
+struct ShmSinkNode {
+    config: ShmSinkConfig,
+    publisher: Option<ShmPublisher>,
+}
+
+impl Operator for ShmSinkNode {
+    fn start(&mut self) -> Result<(), BoxError> {
+        self.publisher = Some(ShmPublisher::open(&self.config.service, ACTION_BYTES)?);
+        Ok(())
+    }
+
+    fn process(&mut self, _port: usize, frame: Frame, _out: &mut Emitter) -> Result<(), BoxError> {
+        let Frame::Action(action) = frame else {
+            // Invariant: the validator wires only action edges here.
+            unreachable!("shm-sink got a {} frame", frame.kind())
+        };
+        let publisher = self
+            .publisher
+            .as_ref()
+            .ok_or("shm-sink used before start")?;
+        let record = ActionRecord {
+            translation: action.translation,
+            rotation: action.rotation,
+            gripper: action.gripper,
+            hold: hold_code(action.hold),
+        };
+        let header = ShmHeader {
+            stamp_nanos: action.origin.stamp_nanos,
+            sent_nanos: wall_clock_nanos(),
+            sequence: action.origin.sequence,
+            width: 0,
+            height: 0,
+            encoding: ShmEncoding::Action,
+            payload_len: ACTION_BYTES as u64,
+        };
+        publisher.publish(&header, |out| encode_action(&record, out))?;
+        Ok(())
+    }
+}

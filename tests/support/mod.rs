@@ -32,21 +32,33 @@ pub fn python() -> PathBuf {
 }
 
 /// The test models made by `fixtures/models/make_models.py` (run once per build tree with the
-/// test venv's Python; the files are not committed).
+/// test venv's Python; the files are not committed). The folder is keyed by the script's
+/// contents, so an edited script makes fresh models.
 pub fn models_dir() -> PathBuf {
+    static DIR: std::sync::OnceLock<PathBuf> = std::sync::OnceLock::new();
+    DIR.get_or_init(make_models).clone()
+}
+
+fn make_models() -> PathBuf {
     let script = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("fixtures/models/make_models.py");
-    // Keyed by the script's contents, so an edited script makes fresh models.
     let text = std::fs::read(&script).expect("read make_models.py");
     let key = text.iter().fold(0xcbf2_9ce4_8422_2325u64, |h, b| {
         (h ^ u64::from(*b)).wrapping_mul(0x0000_0100_0000_01b3)
     });
-    let out = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join(format!("test-models-{key:016x}"));
+    let tmp = PathBuf::from(env!("CARGO_TARGET_TMPDIR"));
+    let out = tmp.join(format!("test-models-{key:016x}"));
     if out.join("models.json").is_file() {
         return out;
     }
-    let staging = PathBuf::from(env!("CARGO_TARGET_TMPDIR"))
-        .join(format!("test-models-{}", std::process::id()));
-    let script = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("fixtures/models/make_models.py");
+    // Other test binaries may make the same folder at the same time: each writes its own
+    // staging folder and the first rename wins (the bytes are the same).
+    let nanos = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_nanos());
+    let staging = tmp.join(format!(
+        "test-models-staging-{}-{nanos}",
+        std::process::id()
+    ));
     let status = std::process::Command::new(python())
         .arg(&script)
         .arg(&staging)
@@ -57,9 +69,13 @@ pub fn models_dir() -> PathBuf {
         "make_models.py failed:\n{}",
         String::from_utf8_lossy(&status.stderr)
     );
-    // Another test binary may have won the race: either copy is the same bytes.
     if std::fs::rename(&staging, &out).is_err() {
         let _ = std::fs::remove_dir_all(&staging);
     }
+    assert!(
+        out.join("models.json").is_file(),
+        "no models in {}",
+        out.display()
+    );
     out
 }

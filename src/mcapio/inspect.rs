@@ -76,15 +76,7 @@ pub fn inspect(path: impl AsRef<Path>) -> Result<InspectReport, McapIoError> {
     let path = path.as_ref();
     let mmap = scan::map_file(path)?;
     let (profile, library) = scan::read_header(path, &mmap)?;
-    let summary = if scan::has_end_magic(&mmap) {
-        mcap::Summary::read(&mmap).map_err(|source| McapIoError::Mcap {
-            path: path.to_path_buf(),
-            context: "reading the summary section".into(),
-            source,
-        })?
-    } else {
-        None
-    };
+    let summary = scan::read_summary(path, &mmap)?;
     // Per-channel first/last times need message indexes. A chunk without message index offsets
     // is taken to hold no messages (writers put schema/channel-only chunks out like that) as long
     // as other chunks have them; the statistics, when present, must then agree with the count.

@@ -186,16 +186,7 @@ impl LogReader {
         let mmap = scan::map_file(&path)?;
         scan::check_magic(&path, &mmap)?;
 
-        let summary = if scan::has_end_magic(&mmap) {
-            mcap::Summary::read(&mmap).map_err(|source| McapIoError::Mcap {
-                path: path.clone(),
-                context: "reading the summary section".into(),
-                source,
-            })?
-        } else {
-            // No footer: the file was not closed properly, so there is no summary to read.
-            None
-        };
+        let summary = scan::read_summary(&path, &mmap)?;
         let usable = summary.filter(|s| {
             !s.chunk_indexes.is_empty() || s.stats.as_ref().is_some_and(|st| st.message_count == 0)
         });
@@ -774,12 +765,7 @@ pub fn read_metadata(
 ) -> Result<Option<BTreeMap<String, String>>, McapIoError> {
     let path = path.as_ref();
     let mmap = scan::map_file(path)?;
-    let summary = mcap::Summary::read(&mmap).map_err(|source| McapIoError::Mcap {
-        path: path.to_path_buf(),
-        context: "reading the summary".into(),
-        source,
-    })?;
-    let Some(summary) = summary else {
+    let Some(summary) = scan::read_summary(path, &mmap)? else {
         return Ok(None);
     };
     let Some(index) = summary.metadata_indexes.iter().find(|i| i.name == name) else {

@@ -61,6 +61,18 @@ pub(crate) fn check_magic(path: &Path, bytes: &[u8]) -> Result<(), McapIoError> 
     }
 }
 
+/// The summary section, or None for a file that was never closed (no footer to find it by).
+pub(crate) fn read_summary(path: &Path, mmap: &[u8]) -> Result<Option<mcap::Summary>, McapIoError> {
+    if !has_end_magic(mmap) {
+        return Ok(None);
+    }
+    mcap::Summary::read(mmap).map_err(|source| McapIoError::Mcap {
+        path: path.to_path_buf(),
+        context: "reading the summary section".into(),
+        source,
+    })
+}
+
 /// True if the file ends with the MCAP magic, i.e. it was closed properly and has a footer.
 pub(crate) fn has_end_magic(bytes: &[u8]) -> bool {
     // Header magic + footer record (9 + 20 bytes) + end magic.

@@ -1,6 +1,7 @@
 //! The `dmdflow` command line: parses arguments, runs a command, maps the result to an exit
 //! code. Results go to stdout, diagnostics and progress to stderr.
 
+mod live;
 mod ops_list;
 mod progress;
 
@@ -105,6 +106,12 @@ enum Command {
         #[command(subcommand)]
         command: SimCommand,
     },
+    /// Measure the live path: frame publish to action receive through a live graph and the
+    /// simulated robot, the policy's inference alone, and the transport for 64 KiB and 6 MiB.
+    Bench {
+        #[command(subcommand)]
+        command: BenchCommand,
+    },
     /// Print a checked graph's structure.
     Graph {
         file: PathBuf,
@@ -117,7 +124,20 @@ enum Command {
 }
 
 #[derive(Debug, Subcommand)]
+enum BenchCommand {
+    /// Latency of the live loop (needs the policy model; see the README).
+    Live(live::BenchLiveArgs),
+}
+
+#[derive(Debug, Subcommand)]
 enum SimCommand {
+    /// The scene as a live robot: publishes camera frames (with the camera pose) over shared
+    /// memory at a set rate, applies the actions it receives with the push dynamics, records
+    /// each episode to MCAP and reports success, deadline misses and latency.
+    Robot(live::RobotArgs),
+    /// Start the engine on a live graph and run N robot episodes from randomized starts
+    /// against it; prints the success rate.
+    Eval(live::EvalArgs),
     /// Record a demonstration (a scripted expert pushing the puck to the target, or play
     /// data) as an MCAP log with JPEG images, ground-truth poses and calibration.
     Record {
@@ -263,6 +283,15 @@ fn dispatch(cli: &Cli) -> anyhow::Result<u8> {
             })?;
             Ok(exit::OK)
         }
+        Command::Sim {
+            command: SimCommand::Robot(args),
+        } => live::sim_robot(args),
+        Command::Sim {
+            command: SimCommand::Eval(args),
+        } => live::sim_eval(args),
+        Command::Bench {
+            command: BenchCommand::Live(args),
+        } => live::bench_live(args),
         Command::Inspect { file, json } => {
             let report = crate::mcapio::inspect(file)?;
             if *json {

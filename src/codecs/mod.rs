@@ -1,6 +1,7 @@
 //! Message codecs: the neutral message structs the engine works with, and the decoders/encoders that
 //! map them to and from Foxglove protobuf, Foxglove JSON and ROS 2 CDR payloads found in MCAP files.
 
+pub mod action_json;
 pub mod foxglove_json;
 pub mod foxglove_proto;
 pub mod ros2_cdr;

@@ -348,6 +348,17 @@ pub enum HoldReason {
     MalformedFrame,
     NonFiniteOutput,
     PeerLost,
+    /// The guard needs the frame's camera pose (for the workspace box) and none came.
+    MissingPose,
+}
+
+/// What the action guard changed about an action so that it stays inside its bounds.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
+pub struct Limited {
+    /// The step was longer than the maximum and was shortened along its direction.
+    pub step_clipped: bool,
+    /// The target lay outside the workspace box and was moved onto it.
+    pub workspace_clipped: bool,
 }
 
 /// A relative end-effector command in the camera frame of the frame it came from.
@@ -359,6 +370,25 @@ pub struct Action {
     pub rotation: Option<[f64; 3]>,
     pub gripper: Option<f64>,
     pub hold: Option<HoldReason>,
+    /// The camera centre this action moves to, in the world frame, where the guard knew the
+    /// frame's pose (`world_from_camera * translation`).
+    pub target: Option<[f64; 3]>,
+    pub limited: Limited,
+}
+
+impl Action {
+    /// A hold for the frame `origin`: no motion, the reason recorded.
+    pub fn hold(origin: FrameOrigin, reason: HoldReason) -> Action {
+        Action {
+            origin,
+            translation: [0.0; 3],
+            rotation: None,
+            gripper: None,
+            hold: Some(reason),
+            target: None,
+            limited: Limited::default(),
+        }
+    }
 }
 
 /// One item on an edge. Cloning is a reference-count increment.

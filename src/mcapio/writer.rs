@@ -41,6 +41,9 @@ pub struct LogWriter {
     writer: Option<mcap::Writer<BufWriter<File>>>,
     channels: BTreeMap<String, ChannelState>,
     schemas: BTreeMap<MessageKind, u16>,
+    /// Topics of JSON messages (our own schemas, e.g. actions): channel id, next sequence.
+    json_channels: BTreeMap<String, (u16, u32)>,
+    json_schemas: BTreeMap<String, u16>,
     messages: u64,
 }
 
@@ -94,6 +97,8 @@ impl LogWriter {
             writer: Some(writer),
             channels: BTreeMap::new(),
             schemas: BTreeMap::new(),
+            json_channels: BTreeMap::new(),
+            json_schemas: BTreeMap::new(),
             messages: 0,
         })
     }
@@ -221,6 +226,70 @@ impl LogWriter {
             )))?;
         // MCAP sequence numbers are u32; they wrap, as the spec allows.
         ch.next_sequence = ch.next_sequence.wrapping_add(1);
+        self.messages += 1;
+        Ok(())
+    }
+
+    /// Appends one JSON message on `topic`, whose channel is registered with the JSON Schema
+    /// `schema` named `schema_name` on first use. For dmdflow's own records (actions), which
+    /// have no Foxglove schema.
+    pub fn write_json(
+        &mut self,
+        topic: &str,
+        schema_name: &str,
+        schema: &str,
+        data: &[u8],
+        log_time_nanos: u64,
+    ) -> Result<(), McapIoError> {
+        let path = &self.partial;
+        let writer = self
+            .writer
+            .as_mut()
+            .ok_or_else(|| McapIoError::WriterClosed {
+                path: path.clone(),
+                detail: "already finished".into(),
+            })?;
+        let mcap_err = |context: String| {
+            move |source| McapIoError::Mcap {
+                path: path.clone(),
+                context,
+                source,
+            }
+        };
+        if !self.json_channels.contains_key(topic) {
+            let schema_id = match self.json_schemas.get(schema_name) {
+                Some(id) => *id,
+                None => {
+                    let id = writer
+                        .add_schema(schema_name, "jsonschema", schema.as_bytes())
+                        .map_err(mcap_err(format!("adding schema {schema_name}")))?;
+                    self.json_schemas.insert(schema_name.to_owned(), id);
+                    id
+                }
+            };
+            let id = writer
+                .add_channel(schema_id, topic, "json", &BTreeMap::new())
+                .map_err(mcap_err(format!("adding channel for topic {topic}")))?;
+            self.json_channels.insert(topic.to_owned(), (id, 0));
+        }
+        let Some((id, sequence)) = self.json_channels.get_mut(topic) else {
+            // Inserted just above.
+            return Ok(());
+        };
+        writer
+            .write_to_known_channel(
+                &MessageHeader {
+                    channel_id: *id,
+                    sequence: *sequence,
+                    log_time: log_time_nanos,
+                    publish_time: log_time_nanos,
+                },
+                data,
+            )
+            .map_err(mcap_err(format!(
+                "writing message on {topic} at log time {log_time_nanos} ns"
+            )))?;
+        *sequence = sequence.wrapping_add(1);
         self.messages += 1;
         Ok(())
     }

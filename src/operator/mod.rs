@@ -224,6 +224,17 @@ pub trait Operator: Send {
     /// Handle one item that arrived on input port `port` (its index in the declaration).
     fn process(&mut self, port: usize, frame: Frame, out: &mut Emitter) -> Result<(), BoxError>;
 
+    /// How often [`Operator::tick`] runs, whether or not items arrive; None (the default)
+    /// never. For watchdogs: a live operator must act when its inputs fall silent.
+    fn tick_interval(&self) -> Option<std::time::Duration> {
+        None
+    }
+
+    /// Called every `tick_interval`, between items (never during `process`).
+    fn tick(&mut self, _out: &mut Emitter) -> Result<(), BoxError> {
+        Ok(())
+    }
+
     /// Input port `port` ended (its producer finished); other inputs may still deliver.
     fn input_ended(&mut self, _port: usize, _out: &mut Emitter) -> Result<(), BoxError> {
         Ok(())

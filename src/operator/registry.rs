@@ -24,6 +24,7 @@ static REGISTRY: LazyLock<Vec<OpSpec>> = LazyLock::new(|| {
         OpSpec::of::<ops::policy_infer::PolicyInfer>(),
         OpSpec::of::<ops::shm_source::ShmSource>(),
         OpSpec::of::<ops::shm_sink::ShmSink>(),
+        OpSpec::of::<ops::action_guard::ActionGuard>(),
     ];
     specs.sort_by_key(|s| s.name);
     specs

@@ -8,6 +8,7 @@ use std::path::PathBuf;
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
+use crate::codecs::action_json::{self, LoggedAction};
 use crate::codecs::{CalibrationMsg, CompressedImageMsg, Message, PoseMsg, RawImageMsg};
 use crate::frame::{Frame, FrameKind, Image, ImageFormat, Intrinsics, PixelFormat};
 use crate::mcapio::LogWriter;
@@ -55,7 +56,7 @@ fn default_prefix() -> String {
     "/camera".to_owned()
 }
 
-const PORTS: usize = 4;
+const PORTS: usize = 5;
 
 impl OperatorKind for McapSink {
     type Config = McapSinkConfig;
@@ -75,6 +76,11 @@ impl OperatorKind for McapSink {
             "compressed images, written as they are",
         ),
         PortSpec::optional_input("poses", FrameKind::Pose, "camera poses"),
+        PortSpec::optional_input(
+            "actions",
+            FrameKind::Action,
+            "actions, as dmdflow.Action JSON on /actions",
+        ),
     ];
     const OUTPUTS: &'static [PortSpec] = &[];
 
@@ -244,6 +250,21 @@ impl McapSinkNode {
                 self.topic("pose"),
                 pose_message(stamp, &p.world_from_camera),
             )),
+            Frame::Action(a) => {
+                let logged = LoggedAction::new(
+                    stamp,
+                    a.origin.sequence,
+                    &crate::transport::shm::ActionRecord::of(a),
+                );
+                let writer = self.writer.as_mut().ok_or(McapSinkError::NotStarted)?;
+                writer.write_json(
+                    action_json::TOPIC,
+                    action_json::SCHEMA_NAME,
+                    action_json::SCHEMA,
+                    &logged.to_json(),
+                    stamp,
+                )?;
+            }
             // Invariant: the validator wires only the declared kinds here.
             other => unreachable!("mcap-sink got a {} frame", other.kind()),
         }

@@ -1,6 +1,7 @@
 //! The operators, one module each. Each declares its ports and parameters (an
 //! [`OperatorKind`](crate::operator::OperatorKind)) and implements its runtime trait.
 
+pub mod action_guard;
 pub mod decode;
 pub mod discard;
 pub mod frame_log;

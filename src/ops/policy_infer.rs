@@ -127,6 +127,8 @@ impl PolicyInferNode {
                     rotation: p.rotation.map(|r| r.map(f64::from)),
                     gripper: p.gripper.map(f64::from),
                     hold: None,
+                    target: None,
+                    limited: Default::default(),
                 }
             } else {
                 // A NaN or infinity is never sent on: the robot holds, and the run reports it.
@@ -136,13 +138,7 @@ impl PolicyInferNode {
                         image.origin.log, image.origin.sequence
                     )
                 });
-                Action {
-                    origin: image.origin.clone(),
-                    translation: [0.0; 3],
-                    rotation: None,
-                    gripper: None,
-                    hold: Some(HoldReason::NonFiniteOutput),
-                }
+                Action::hold(image.origin.clone(), HoldReason::NonFiniteOutput)
             };
             out.emit(0, Frame::Action(Arc::new(action)))?;
         }

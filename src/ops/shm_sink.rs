@@ -4,7 +4,7 @@
 use schemars::JsonSchema;
 use serde::Deserialize;
 
-use crate::frame::{Frame, FrameKind, HoldReason};
+use crate::frame::{Frame, FrameKind};
 use crate::operator::{
     BoxError, Built, NodeContext, Operator, OperatorKind, ParamProblem, PortSpec,
 };
@@ -22,18 +22,6 @@ pub struct ShmSink;
 pub struct ShmSinkConfig {
     /// The iceoryx2 service the robot process subscribes to.
     pub service: String,
-}
-
-/// The wire code of a hold reason (0 is a move).
-pub fn hold_code(hold: Option<HoldReason>) -> u32 {
-    match hold {
-        None => 0,
-        Some(HoldReason::LateFrame) => 1,
-        Some(HoldReason::MissingFrame) => 2,
-        Some(HoldReason::MalformedFrame) => 3,
-        Some(HoldReason::NonFiniteOutput) => 4,
-        Some(HoldReason::PeerLost) => 5,
-    }
 }
 
 impl OperatorKind for ShmSink {
@@ -86,12 +74,7 @@ impl Operator for ShmSinkNode {
             .publisher
             .as_ref()
             .ok_or("shm-sink used before start")?;
-        let record = ActionRecord {
-            translation: action.translation,
-            rotation: action.rotation,
-            gripper: action.gripper,
-            hold: hold_code(action.hold),
-        };
+        let record = ActionRecord::of(&action);
         let header = ShmHeader {
             stamp_nanos: action.origin.stamp_nanos,
             sent_nanos: wall_clock_nanos(),
@@ -100,6 +83,7 @@ impl Operator for ShmSinkNode {
             height: 0,
             encoding: ShmEncoding::Action,
             payload_len: ACTION_BYTES as u64,
+            world_from_camera: None,
         };
         publisher.publish(&header, |out| encode_action(&record, out))?;
         Ok(())

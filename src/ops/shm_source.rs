@@ -1,6 +1,8 @@
 //! `shm-source`: camera frames from another process over iceoryx2 shared memory, read in place:
 //! raw frames go out as images whose pixels are the shared-memory sample itself, compressed
-//! frames as compressed images. Runs until the publisher falls silent for `idle_secs` (or
+//! frames as compressed images. A frame whose header carries the camera pose also gives a
+//! pose (same stamp) for `action-guard`. A malformed frame or the publisher's death gives a
+//! hold action on `holds`, counted. Runs until the publisher falls silent for `idle_secs` (or
 //! `max_frames`), or the run is stopped.
 
 use std::sync::Arc;
@@ -10,13 +12,17 @@ use schemars::JsonSchema;
 use serde::Deserialize;
 
 use crate::frame::{
-    CompressedImage, Frame, FrameKind, FrameOrigin, Image, ImageFormat, PixelFormat, PixelMap,
+    Action, CompressedImage, Frame, FrameKind, FrameOrigin, HoldReason, Image, ImageFormat,
+    PixelFormat, PixelMap, Pose,
 };
 use crate::operator::{
     BoxError, Built, NodeContext, OperatorKind, ParamProblem, PortSpec, Produced, Source,
 };
+use crate::ops::test_pattern::wall_clock_nanos;
 use crate::transport::Emitter;
-use crate::transport::shm::{ShmEncoding, ShmHeader, ShmSubscriber};
+use crate::transport::shm::{
+    PublisherState, ShmEncoding, ShmHeader, ShmSubscriber, pose_from_wire,
+};
 
 pub struct ShmSource;
 
@@ -40,6 +46,11 @@ fn default_idle() -> f64 {
 
 const RAW: usize = 0;
 const COMPRESSED: usize = 1;
+const POSES: usize = 2;
+const HOLDS: usize = 3;
+/// How often a silent publisher is checked for being alive. The bound on noticing a dead
+/// camera is this plus one poll.
+pub const PEER_CHECK: Duration = Duration::from_millis(50);
 /// How long to sleep when no frame is waiting: short next to a 33 ms frame period.
 const POLL: Duration = Duration::from_micros(200);
 
@@ -58,6 +69,16 @@ impl OperatorKind for ShmSource {
             "compressed",
             FrameKind::CompressedImage,
             "JPEG or PNG frames",
+        ),
+        PortSpec::output(
+            "poses",
+            FrameKind::Pose,
+            "the camera pose at capture, where the publisher sends one",
+        ),
+        PortSpec::output(
+            "holds",
+            FrameKind::Action,
+            "a hold for each malformed frame and when the publisher dies",
         ),
     ];
 
@@ -85,6 +106,9 @@ impl OperatorKind for ShmSource {
             config,
             subscriber: None,
             last_frame: None,
+            last_peer_check: None,
+            peer_alive: false,
+            last_sequence: 0,
             received: 0,
         })))
     }
@@ -96,17 +120,57 @@ struct ShmSourceNode {
     topic: Arc<str>,
     subscriber: Option<ShmSubscriber>,
     last_frame: Option<Instant>,
+    last_peer_check: Option<Instant>,
+    /// Whether a live publisher was seen (and has not died since).
+    peer_alive: bool,
+    last_sequence: u64,
     received: u64,
 }
 
 impl ShmSourceNode {
-    fn frame(&self, header: ShmHeader, payload: bytes::Bytes) -> Result<(usize, Frame), String> {
+    /// A hold stamped now, named after the latest frame.
+    fn hold(&self, reason: HoldReason) -> Frame {
         let origin = FrameOrigin {
+            log: self.log.clone(),
+            topic: self.topic.clone(),
+            sequence: self.last_sequence,
+            stamp_nanos: wall_clock_nanos(),
+        };
+        Frame::Action(Arc::new(Action::hold(origin, reason)))
+    }
+
+    fn malformed(&mut self, detail: String, out: &mut Emitter) -> Result<(), BoxError> {
+        // Counted, not fatal: the next frame may be fine. The robot holds meanwhile.
+        out.skip("malformed-frame", || detail);
+        out.emit(HOLDS, self.hold(HoldReason::MalformedFrame))?;
+        Ok(())
+    }
+
+    fn pose(&self, header: &ShmHeader) -> Option<Frame> {
+        let world_from_camera = pose_from_wire(header.world_from_camera.as_ref()?)?;
+        Some(Frame::Pose(Arc::new(Pose {
+            origin: self.origin(header),
+            world_from_camera,
+        })))
+    }
+
+    fn origin(&self, header: &ShmHeader) -> FrameOrigin {
+        FrameOrigin {
             log: self.log.clone(),
             topic: self.topic.clone(),
             sequence: header.sequence,
             stamp_nanos: header.stamp_nanos,
-        };
+        }
+    }
+
+    fn frame(&self, header: ShmHeader, payload: bytes::Bytes) -> Result<(usize, Frame), String> {
+        if header.world_from_camera.is_some() && self.pose(&header).is_none() {
+            return Err(format!(
+                "frame {}: the header's camera pose {:?} is not a finite rigid pose",
+                header.sequence, header.world_from_camera
+            ));
+        }
+        let origin = self.origin(&header);
         let raw = |format: PixelFormat| -> Result<(usize, Frame), String> {
             let expected =
                 header.width as usize * header.height as usize * format.bytes_per_pixel();
@@ -174,11 +238,19 @@ impl Source for ShmSourceNode {
         match subscriber.receive() {
             Ok(Some((header, payload))) => {
                 self.received += 1;
+                self.peer_alive = true;
                 self.last_frame = Some(Instant::now());
+                self.last_sequence = header.sequence;
+                let pose = self.pose(&header);
                 match self.frame(header, payload) {
-                    Ok((port, frame)) => out.emit(port, frame)?,
-                    // A malformed frame is counted, not fatal: the next one may be fine.
-                    Err(detail) => out.skip("malformed-frame", || detail),
+                    Ok((port, frame)) => {
+                        // The pose first: the guard waits for it, never the other way round.
+                        if let Some(pose) = pose {
+                            out.emit(POSES, pose)?;
+                        }
+                        out.emit(port, frame)?;
+                    }
+                    Err(detail) => self.malformed(detail, out)?,
                 }
             }
             Ok(None) => {
@@ -186,10 +258,30 @@ impl Source for ShmSourceNode {
                 if self.config.idle_secs > 0.0 && idle.as_secs_f64() > self.config.idle_secs {
                     return Ok(Produced::Done);
                 }
+                let check_due = self
+                    .last_peer_check
+                    .is_none_or(|t| t.elapsed() >= PEER_CHECK);
+                if idle >= PEER_CHECK && check_due {
+                    self.last_peer_check = Some(Instant::now());
+                    match subscriber.publishers() {
+                        PublisherState::Died if self.peer_alive => {
+                            self.peer_alive = false;
+                            let service = self.config.service.clone();
+                            let silent = idle.as_secs_f64();
+                            out.skip("peer-lost", || {
+                                format!("service `{service}`: the publisher died ({silent:.3} s after its last frame)")
+                            });
+                            out.emit(HOLDS, self.hold(HoldReason::PeerLost))?;
+                        }
+                        PublisherState::Alive => self.peer_alive = true,
+                        // Closed cleanly (the stream ended), or died before it sent anything.
+                        PublisherState::None | PublisherState::Died => self.peer_alive = false,
+                    }
+                }
                 std::thread::sleep(POLL);
             }
             Err(crate::transport::shm::ShmError::Malformed { detail, .. }) => {
-                out.skip("malformed-frame", || detail)
+                self.malformed(detail, out)?
             }
             Err(e) => return Err(e.into()),
         }

@@ -398,8 +398,27 @@ fn run_node(name: &str, op: &str, mut run: NodeRun, shared: &Shared) -> NodeDone
                 select.recv(&input.rx);
             }
             let mut open = run.inputs.len();
+            let tick_every = operator.tick_interval();
+            let mut next_tick = tick_every.map(|every| Instant::now() + every);
             while open > 0 {
-                let ready = select.select();
+                if let (Some(every), Some(due)) = (tick_every, next_tick)
+                    && Instant::now() >= due
+                {
+                    let t = Instant::now();
+                    let ticked = operator.tick(&mut run.emitter);
+                    busy += t.elapsed();
+                    blocked += run.emitter.take_blocked();
+                    ticked?;
+                    // Fixed rate without catch-up bursts after a long `process`.
+                    next_tick = Some((due + every).max(Instant::now()));
+                }
+                let ready = match next_tick {
+                    Some(due) => match select.select_deadline(due) {
+                        Ok(ready) => ready,
+                        Err(_) => continue,
+                    },
+                    None => select.select(),
+                };
                 let index = ready.index();
                 let (port, input) = &run.inputs[index];
                 match ready.recv(&input.rx) {

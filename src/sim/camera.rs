@@ -5,7 +5,7 @@ use std::time::{Duration, Instant};
 
 use super::{ExpertOptions, Scene, push_demo, render};
 use crate::ops::test_pattern::wall_clock_nanos;
-use crate::transport::shm::{ShmEncoding, ShmHeader, ShmPublisher};
+use crate::transport::shm::{ShmEncoding, ShmHeader, ShmPublisher, pose_to_wire};
 
 #[derive(Debug, Clone)]
 pub struct CameraOptions {
@@ -58,6 +58,7 @@ pub fn publish(options: &CameraOptions) -> anyhow::Result<()> {
             height: options.height,
             encoding: ShmEncoding::Rgb8,
             payload_len: len as u64,
+            world_from_camera: Some(pose_to_wire(&frame.world_from_camera)),
         };
         publisher.publish(&header, |out| out.copy_from_slice(&rgb))?;
         sequence += 1;

@@ -11,6 +11,7 @@ pub mod expert;
 pub mod record;
 pub mod render;
 pub mod rng;
+pub mod robot;
 pub mod scene;
 
 pub use dynamics::{

@@ -69,11 +69,11 @@ pub fn intrinsics(width: u32, height: u32) -> Intrinsics {
     }
 }
 
-fn pose_msg(stamp_nanos: u64, pose: &Isometry3<f64>) -> Message {
+pub(crate) fn pose_msg(stamp_nanos: u64, pose: &Isometry3<f64>) -> Message {
     Message::Pose(PoseMsg::from_isometry(stamp_nanos, "world", pose))
 }
 
-fn calibration_msg(stamp_nanos: u64, k: &Intrinsics) -> Message {
+pub(crate) fn calibration_msg(stamp_nanos: u64, k: &Intrinsics) -> Message {
     Message::Calibration(CalibrationMsg::pinhole(stamp_nanos, "camera", k))
 }
 

@@ -2,17 +2,26 @@
 //! a loaned shared-memory sample: a 64-byte header (timestamps, sequence, size, encoding),
 //! then the pixels or compressed bytes. A subscriber hands the received sample on as `Bytes`
 //! that point into the shared memory itself, so the engine reads the pixels in place.
+//!
+//! A process that dies leaves its ports behind in shared memory; every process that opens a
+//! port here first reclaims what dead processes left ([`reclaim_stale`]), so restarting after a
+//! crash needs no manual clean-up, and a subscriber can tell that its publisher died
+//! ([`ShmSubscriber::publisher_alive`]). Wire layouts: schemas/live.md.
 
 use bytes::Bytes;
 use iceoryx2::prelude::*;
+
+use crate::frame::{Action, HoldReason};
 
 /// Thread-safe ports: samples travel between the engine's threads inside frames.
 type Service = ipc_threadsafe::Service;
 
 /// Bytes before the payload in every sample.
-pub const HEADER_BYTES: usize = 64;
+pub const HEADER_BYTES: usize = 128;
 const MAGIC: &[u8; 4] = b"DMDF";
-const VERSION: u32 = 1;
+const VERSION: u32 = 2;
+/// Header flag: the camera pose at capture follows.
+const HAS_POSE: u32 = 1;
 
 /// Samples a subscriber may hold at once (frames in flight in the engine).
 const MAX_BORROWED: usize = 8;
@@ -57,18 +66,45 @@ impl ShmEncoding {
     }
 }
 
+/// A pose as it travels in a header: translation (m), then the unit quaternion (x, y, z, w).
+pub fn pose_to_wire(pose: &nalgebra::Isometry3<f64>) -> [f64; 7] {
+    let t = pose.translation.vector;
+    let q = pose.rotation.coords;
+    [t.x, t.y, t.z, q.x, q.y, q.z, q.w]
+}
+
+/// The pose a header carries; None where the numbers are not a finite pose.
+pub fn pose_from_wire(wire: &[f64; 7]) -> Option<nalgebra::Isometry3<f64>> {
+    use nalgebra::{Quaternion, Translation3, UnitQuaternion};
+    if !wire.iter().all(|v| v.is_finite()) {
+        return None;
+    }
+    let q = Quaternion::new(wire[6], wire[3], wire[4], wire[5]);
+    if (q.norm() - 1.0).abs() > 1e-6 {
+        return None;
+    }
+    Some(nalgebra::Isometry3::from_parts(
+        Translation3::new(wire[0], wire[1], wire[2]),
+        UnitQuaternion::new_unchecked(q),
+    ))
+}
+
 /// The facts in front of every frame.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ShmHeader {
     /// Capture time, nanoseconds since the Unix epoch.
     pub stamp_nanos: u64,
-    /// When the publisher sent it, nanoseconds since the Unix epoch (for latency).
+    /// When the publisher sent it, nanoseconds since the Unix epoch (for latency); set by
+    /// [`ShmPublisher::publish`] just before sending.
     pub sent_nanos: u64,
     pub sequence: u64,
     pub width: u32,
     pub height: u32,
     pub encoding: ShmEncoding,
     pub payload_len: u64,
+    /// The camera pose when the frame was captured, `world_from_camera` as translation (m)
+    /// then unit quaternion (x, y, z, w), where the publisher knows it (a robot does).
+    pub world_from_camera: Option<[f64; 7]>,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -103,6 +139,12 @@ impl ShmHeader {
         out[36..40].copy_from_slice(&self.height.to_le_bytes());
         out[40..44].copy_from_slice(&self.encoding.code().to_le_bytes());
         out[44..52].copy_from_slice(&self.payload_len.to_le_bytes());
+        if let Some(pose) = &self.world_from_camera {
+            out[52..56].copy_from_slice(&HAS_POSE.to_le_bytes());
+            for (i, v) in pose.iter().enumerate() {
+                out[56 + i * 8..64 + i * 8].copy_from_slice(&v.to_le_bytes());
+            }
+        }
     }
 
     /// Reads a header, checking it against the sample's size; Err says what is wrong.
@@ -128,6 +170,8 @@ impl ShmHeader {
         }
         let encoding = ShmEncoding::from_code(u32_at(40))
             .ok_or_else(|| format!("unknown encoding code {}", u32_at(40)))?;
+        let world_from_camera = (u32_at(52) & HAS_POSE != 0)
+            .then(|| std::array::from_fn(|i| f64::from_bits(u64_at(56 + i * 8))));
         let header = ShmHeader {
             stamp_nanos: u64_at(8),
             sent_nanos: u64_at(16),
@@ -136,6 +180,7 @@ impl ShmHeader {
             height: u32_at(36),
             encoding,
             payload_len: u64_at(44),
+            world_from_camera,
         };
         if header.payload_len > (bytes.len() - HEADER_BYTES) as u64 {
             return Err(format!(
@@ -176,9 +221,21 @@ fn open_service(
 }
 
 fn new_node(name: &str) -> Result<Node<Service>, ShmError> {
-    NodeBuilder::new()
+    // iceoryx2 warns on stderr that it runs on its built-in defaults; that is intended here.
+    static QUIET: std::sync::Once = std::sync::Once::new();
+    QUIET.call_once(|| set_log_level(LogLevel::Error));
+    let node = NodeBuilder::new()
         .create::<Service>()
-        .map_err(|e| port_error(name, "create the node", format!("{e:?}")))
+        .map_err(|e| port_error(name, "create the node", format!("{e:?}")))?;
+    reclaim_stale(&node);
+    Ok(node)
+}
+
+/// Removes the ports and memory of processes that died without closing them (killed, or
+/// crashed), so a restarted process opens its services as if nothing had happened. Returns
+/// how many dead processes were cleaned up.
+pub fn reclaim_stale(node: &Node<Service>) -> u64 {
+    node.try_cleanup_dead_nodes().cleanups
 }
 
 /// The sending end (a camera process, or an engine sink).
@@ -186,7 +243,8 @@ pub struct ShmPublisher {
     service: String,
     max_frame_bytes: usize,
     publisher: iceoryx2::port::publisher::Publisher<Service, [u8], ()>,
-    _node: Node<Service>,
+    factory: iceoryx2::service::port_factory::publish_subscribe::PortFactory<Service, [u8], ()>,
+    node: Node<Service>,
 }
 
 impl ShmPublisher {
@@ -203,8 +261,15 @@ impl ShmPublisher {
             service: service.to_owned(),
             max_frame_bytes,
             publisher,
-            _node: node,
+            factory,
+            node,
         })
+    }
+
+    /// Subscribers connected whose processes are alive (dead ones are reclaimed first).
+    pub fn subscribers(&self) -> usize {
+        reclaim_stale(&self.node);
+        self.factory.dynamic_config().number_of_subscribers()
     }
 
     /// Writes the payload straight into a loaned sample with `fill` and sends it.
@@ -225,11 +290,16 @@ impl ShmPublisher {
             .publisher
             .loan_slice_uninit(HEADER_BYTES + len)
             .map_err(|e| port_error(&self.service, "loan a sample", format!("{e:?}")))?;
-        // Zero the memory once so it is initialised, then write header and payload in place.
+        // Zero the memory once so it is initialised, then write payload and header in place.
         let mut sample = sample.write_from_fn(|_| 0u8);
         let bytes = sample.payload_mut();
-        header.write(bytes);
         fill(&mut bytes[HEADER_BYTES..HEADER_BYTES + len]);
+        // Stamped as late as possible, so receive minus send is the transport alone.
+        let header = ShmHeader {
+            sent_nanos: crate::ops::test_pattern::wall_clock_nanos(),
+            ..*header
+        };
+        header.write(bytes);
         sample
             .send()
             .map_err(|e| port_error(&self.service, "send", format!("{e:?}")))?;
@@ -237,18 +307,74 @@ impl ShmPublisher {
     }
 }
 
-/// Bytes of an action record: translation (3 x f64), rotation (3 x f64), gripper (f64),
-/// flags (u32: bit 0 rotation present, bit 1 gripper present), hold reason (u32: 0 none).
-pub const ACTION_BYTES: usize = 64;
+/// Bytes of an action record (layout in schemas/live.md): translation, rotation, gripper and
+/// target (f64s), flags and the hold code (u32s).
+pub const ACTION_BYTES: usize = 96;
+
+const ACTION_ROTATION: u32 = 1;
+const ACTION_GRIPPER: u32 = 1 << 1;
+const ACTION_TARGET: u32 = 1 << 2;
+const ACTION_STEP_CLIPPED: u32 = 1 << 3;
+const ACTION_WORKSPACE_CLIPPED: u32 = 1 << 4;
 
 /// An action as it crosses to the robot process.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ActionRecord {
+    /// The step in the camera frame of the action's frame (m), after the guard's clipping.
     pub translation: [f64; 3],
     pub rotation: Option<[f64; 3]>,
     pub gripper: Option<f64>,
-    /// 0 for a move; otherwise the hold reason's code (see `hold_code`).
+    /// The camera centre to move to, in the world frame, where the engine knew the pose.
+    pub target: Option<[f64; 3]>,
+    pub step_clipped: bool,
+    pub workspace_clipped: bool,
+    /// 0 for a move; otherwise the hold reason's code (see [`hold_code`]).
     pub hold: u32,
+}
+
+/// The wire code of a hold reason (0 is a move).
+pub fn hold_code(hold: Option<HoldReason>) -> u32 {
+    match hold {
+        None => 0,
+        Some(HoldReason::LateFrame) => 1,
+        Some(HoldReason::MissingFrame) => 2,
+        Some(HoldReason::MalformedFrame) => 3,
+        Some(HoldReason::NonFiniteOutput) => 4,
+        Some(HoldReason::PeerLost) => 5,
+        Some(HoldReason::MissingPose) => 6,
+    }
+}
+
+/// The hold reason of a wire code; None for 0 (a move) and for codes this build does not know.
+pub fn hold_reason(code: u32) -> Option<HoldReason> {
+    Some(match code {
+        1 => HoldReason::LateFrame,
+        2 => HoldReason::MissingFrame,
+        3 => HoldReason::MalformedFrame,
+        4 => HoldReason::NonFiniteOutput,
+        5 => HoldReason::PeerLost,
+        6 => HoldReason::MissingPose,
+        _ => return None,
+    })
+}
+
+impl ActionRecord {
+    pub fn of(action: &Action) -> ActionRecord {
+        ActionRecord {
+            translation: action.translation,
+            rotation: action.rotation,
+            gripper: action.gripper,
+            target: action.target,
+            step_clipped: action.limited.step_clipped,
+            workspace_clipped: action.limited.workspace_clipped,
+            hold: hold_code(action.hold),
+        }
+    }
+
+    /// Whether the robot must hold rather than move. An unknown code holds too.
+    pub fn is_hold(&self) -> bool {
+        self.hold != 0
+    }
 }
 
 pub fn encode_action(action: &ActionRecord, out: &mut [u8]) {
@@ -261,9 +387,17 @@ pub fn encode_action(action: &ActionRecord, out: &mut [u8]) {
         put(3 + i, *v);
     }
     put(6, action.gripper.unwrap_or_default());
-    let flags = u32::from(action.rotation.is_some()) | (u32::from(action.gripper.is_some()) << 1);
-    out[56..60].copy_from_slice(&flags.to_le_bytes());
-    out[60..64].copy_from_slice(&action.hold.to_le_bytes());
+    for (i, v) in action.target.unwrap_or_default().iter().enumerate() {
+        put(7 + i, *v);
+    }
+    let flag = |on: bool, bit: u32| if on { bit } else { 0 };
+    let flags = flag(action.rotation.is_some(), ACTION_ROTATION)
+        | flag(action.gripper.is_some(), ACTION_GRIPPER)
+        | flag(action.target.is_some(), ACTION_TARGET)
+        | flag(action.step_clipped, ACTION_STEP_CLIPPED)
+        | flag(action.workspace_clipped, ACTION_WORKSPACE_CLIPPED);
+    out[80..84].copy_from_slice(&flags.to_le_bytes());
+    out[84..88].copy_from_slice(&action.hold.to_le_bytes());
 }
 
 pub fn decode_action(bytes: &[u8]) -> Result<ActionRecord, String> {
@@ -279,12 +413,15 @@ pub fn decode_action(bytes: &[u8]) -> Result<ActionRecord, String> {
         f64::from_le_bytes(b)
     };
     let u = |i: usize| u32::from_le_bytes([bytes[i], bytes[i + 1], bytes[i + 2], bytes[i + 3]]);
-    let flags = u(56);
+    let flags = u(80);
     Ok(ActionRecord {
         translation: [f(0), f(1), f(2)],
-        rotation: (flags & 1 != 0).then(|| [f(3), f(4), f(5)]),
-        gripper: (flags & 2 != 0).then(|| f(6)),
-        hold: u(60),
+        rotation: (flags & ACTION_ROTATION != 0).then(|| [f(3), f(4), f(5)]),
+        gripper: (flags & ACTION_GRIPPER != 0).then(|| f(6)),
+        target: (flags & ACTION_TARGET != 0).then(|| [f(7), f(8), f(9)]),
+        step_clipped: flags & ACTION_STEP_CLIPPED != 0,
+        workspace_clipped: flags & ACTION_WORKSPACE_CLIPPED != 0,
+        hold: u(84),
     })
 }
 
@@ -300,11 +437,22 @@ impl AsRef<[u8]> for SamplePayload {
     }
 }
 
+/// What a subscriber knows of its publishers.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PublisherState {
+    Alive,
+    /// None connected: not started yet, or closed cleanly.
+    None,
+    /// The last ones died without closing (killed, crashed); their ports were reclaimed.
+    Died,
+}
+
 /// The receiving end.
 pub struct ShmSubscriber {
     service: String,
     subscriber: iceoryx2::port::subscriber::Subscriber<Service, [u8], ()>,
-    _node: Node<Service>,
+    factory: iceoryx2::service::port_factory::publish_subscribe::PortFactory<Service, [u8], ()>,
+    node: Node<Service>,
 }
 
 impl ShmSubscriber {
@@ -318,8 +466,24 @@ impl ShmSubscriber {
         Ok(ShmSubscriber {
             service: service.to_owned(),
             subscriber,
-            _node: node,
+            factory,
+            node,
         })
+    }
+
+    /// Whether the publishers are there, left cleanly, or died. A killed publisher stays
+    /// registered until someone reclaims its ports, which this does: publishers present before
+    /// and gone after the reclaim died. Costs a scan of the node registry (well under a
+    /// millisecond), so call it when frames stop, not per frame.
+    pub fn publishers(&self) -> PublisherState {
+        let before = self.factory.dynamic_config().number_of_publishers();
+        reclaim_stale(&self.node);
+        let after = self.factory.dynamic_config().number_of_publishers();
+        match (before, after) {
+            (_, 1..) => PublisherState::Alive,
+            (0, 0) => PublisherState::None,
+            (1.., 0) => PublisherState::Died,
+        }
     }
 
     /// The next frame if one is waiting: its header and its payload, in shared memory.
@@ -353,6 +517,9 @@ mod tests {
             translation: [0.01, -0.02, 0.5],
             rotation: None,
             gripper: Some(1.0),
+            target: Some([1.0, 2.0, 3.0]),
+            step_clipped: true,
+            workspace_clipped: false,
             hold: 0,
         };
         let mut bytes = [0u8; ACTION_BYTES];
@@ -371,6 +538,7 @@ mod tests {
             height: 5,
             encoding: ShmEncoding::Jpeg,
             payload_len: 6,
+            world_from_camera: Some([0.1, 0.2, 0.3, 0.0, 0.0, 0.0, 1.0]),
         };
         let mut bytes = vec![0u8; HEADER_BYTES + 6];
         h.write(&mut bytes);
@@ -414,6 +582,7 @@ mod tests {
             height: 512,
             encoding: ShmEncoding::Mono8,
             payload_len: 512 * 512,
+            world_from_camera: None,
         };
         publisher
             .publish(&header, |out| {

@@ -1,0 +1,385 @@
+//! The live commands: `sim robot` (the simulated robot process), `sim eval` (episodes against
+//! an engine it starts), and `bench live` (frame-to-action latency and the transport alone).
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use clap::Args;
+
+use super::exit;
+use crate::models::policy::{self, Policy};
+use crate::models::runtime::Device;
+use crate::ops::test_pattern::wall_clock_nanos;
+use crate::sim::robot::{self, RobotOptions, RobotReport, quantile};
+use crate::transport::shm::{ShmEncoding, ShmHeader, ShmPublisher, ShmSubscriber};
+
+/// Options of the simulated robot process.
+#[derive(Debug, Clone, Args)]
+pub struct RobotArgs {
+    /// The service camera frames are published on (the live graph's shm-source).
+    #[arg(long, default_value = "dmdflow/camera")]
+    pub camera_service: String,
+    /// The service actions arrive on (the live graph's shm-sink).
+    #[arg(long, default_value = "dmdflow/actions")]
+    pub action_service: String,
+    /// Episode i starts from the randomized scene of seed SEED + i.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    #[arg(long, default_value_t = 1)]
+    pub episodes: u64,
+    #[arg(long, default_value_t = 320)]
+    pub width: u32,
+    #[arg(long, default_value_t = 240)]
+    pub height: u32,
+    #[arg(long, default_value_t = 90)]
+    pub jpeg_quality: u8,
+    /// Camera and control rate.
+    #[arg(long, default_value_t = 30.0)]
+    pub rate_hz: f64,
+    /// Frames per episode at most (it ends early on success).
+    #[arg(long, default_value_t = 300)]
+    pub max_steps: u64,
+    /// Record each episode to DIR/episode-NNN.mcap (frames, poses, received actions).
+    #[arg(long, value_name = "DIR")]
+    pub out: Option<PathBuf>,
+    /// Seconds to wait for the engine to subscribe.
+    #[arg(long, default_value_t = 30.0)]
+    pub wait_secs: f64,
+    /// Print the report as JSON.
+    #[arg(long)]
+    pub json: bool,
+}
+
+impl RobotArgs {
+    fn options(&self) -> RobotOptions {
+        RobotOptions {
+            camera_service: self.camera_service.clone(),
+            action_service: self.action_service.clone(),
+            seed: self.seed,
+            episodes: self.episodes,
+            width: self.width,
+            height: self.height,
+            jpeg_quality: self.jpeg_quality,
+            rate_hz: self.rate_hz,
+            max_steps: self.max_steps,
+            out: self.out.clone(),
+            wait_secs: self.wait_secs,
+            stop_on_success: true,
+        }
+    }
+}
+
+fn print_robot_report(report: &RobotReport, json: bool) -> anyhow::Result<()> {
+    if json {
+        println!("{}", serde_json::to_string_pretty(report)?);
+        return Ok(());
+    }
+    for e in &report.episodes {
+        let holds: Vec<String> = e.holds.iter().map(|(k, v)| format!("{k} {v}")).collect();
+        println!(
+            "episode seed {}: {} after {} frames, puck {:.3} m from target; {} actions ({} moves, holds: {}); {} deadline misses; latency p50 {:.1} ms, p99 {:.1} ms, max {:.1} ms",
+            e.seed,
+            if e.success { "success" } else { "failure" },
+            e.frames,
+            e.puck_to_target_m,
+            e.actions,
+            e.moves,
+            if holds.is_empty() {
+                "none".to_owned()
+            } else {
+                holds.join(", ")
+            },
+            e.deadline_misses,
+            e.latency_ms_p50,
+            e.latency_ms_p99,
+            e.latency_ms_max
+        );
+    }
+    println!(
+        "success rate {:.2} ({} of {} episodes), {} deadline misses in all",
+        report.success_rate,
+        report.episodes.iter().filter(|e| e.success).count(),
+        report.episodes.len(),
+        report.deadline_misses
+    );
+    Ok(())
+}
+
+pub fn sim_robot(args: &RobotArgs) -> anyhow::Result<u8> {
+    let report = robot::run(&args.options())?;
+    print_robot_report(&report, args.json)?;
+    Ok(exit::OK)
+}
+
+/// Options of `sim eval`.
+#[derive(Debug, Clone, Args)]
+pub struct EvalArgs {
+    /// The live graph to run (its services must match the robot's).
+    #[arg(long, default_value = "graphs/live.toml")]
+    pub graph: PathBuf,
+    /// Override a parameter of the graph: NODE.PARAM=VALUE.
+    #[arg(long = "set", value_name = "NODE.PARAM=VALUE")]
+    pub set: Vec<String>,
+    #[command(flatten)]
+    pub robot: RobotArgs,
+}
+
+/// The engine as a child process running `graph`; killed if still running when dropped.
+struct Engine {
+    child: Child,
+}
+
+impl Engine {
+    fn start(graph: &Path, set: &[String]) -> anyhow::Result<Engine> {
+        let exe = std::env::current_exe().context("finding the dmdflow executable")?;
+        let mut command = Command::new(exe);
+        command.arg("--quiet").arg("run").arg(graph);
+        for s in set {
+            command.arg("--set").arg(s);
+        }
+        let child = command
+            .stdin(Stdio::null())
+            .spawn()
+            .with_context(|| format!("starting the engine on {}", graph.display()))?;
+        Ok(Engine { child })
+    }
+
+    /// Waits for the engine to end by itself (its source's idle timeout); its exit code.
+    fn wait(mut self, limit: Duration) -> anyhow::Result<Option<i32>> {
+        let until = Instant::now() + limit;
+        while Instant::now() < until {
+            if let Some(status) = self.child.try_wait()? {
+                return Ok(status.code());
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        anyhow::bail!(
+            "the engine did not stop within {} s of the last frame",
+            limit.as_secs()
+        )
+    }
+}
+
+impl Drop for Engine {
+    fn drop(&mut self) {
+        if let Ok(None) = self.child.try_wait() {
+            let _ = self.child.kill();
+            let _ = self.child.wait();
+        }
+    }
+}
+
+pub fn sim_eval(args: &EvalArgs) -> anyhow::Result<u8> {
+    let engine = Engine::start(&args.graph, &args.set)?;
+    let report = robot::run(&args.robot.options())?;
+    print_robot_report(&report, args.robot.json)?;
+    match engine.wait(Duration::from_secs(30))? {
+        Some(0) => Ok(exit::OK),
+        Some(code) => {
+            eprintln!("the engine exited with code {code} (see its report above)");
+            Ok(u8::try_from(code).unwrap_or(exit::ERROR))
+        }
+        None => Ok(exit::ERROR),
+    }
+}
+
+/// Options of `bench live`.
+#[derive(Debug, Clone, Args)]
+pub struct BenchLiveArgs {
+    /// The live graph (camera shm-source ... shm-sink).
+    #[arg(long, default_value = "graphs/live.toml")]
+    pub graph: PathBuf,
+    #[arg(long = "set", value_name = "NODE.PARAM=VALUE")]
+    pub set: Vec<String>,
+    /// The policy model, timed on its own beside the loop (the graph's policy-infer model).
+    #[arg(long, default_value = "out/models/policy_resnet18.onnx")]
+    pub model: PathBuf,
+    /// Frames through the whole loop.
+    #[arg(long, default_value_t = 3000)]
+    pub frames: u64,
+    #[arg(long, default_value_t = 30.0)]
+    pub rate_hz: f64,
+    /// Frames per size for the transport-alone measurement.
+    #[arg(long, default_value_t = 500)]
+    pub transport_frames: u64,
+    /// Write the results as JSON here.
+    #[arg(long, value_name = "FILE")]
+    pub json: Option<PathBuf>,
+}
+
+#[derive(Debug, Clone, serde::Serialize)]
+struct Latency {
+    samples: usize,
+    p50_ms: f64,
+    p99_ms: f64,
+    max_ms: f64,
+}
+
+impl Latency {
+    fn of(mut ms: Vec<f64>) -> Latency {
+        ms.sort_by(f64::total_cmp);
+        Latency {
+            samples: ms.len(),
+            p50_ms: quantile(&ms, 0.5),
+            p99_ms: quantile(&ms, 0.99),
+            max_ms: ms.last().copied().unwrap_or(0.0),
+        }
+    }
+}
+
+/// Publish to receive for frames of `bytes` bytes, `frames` of them at 200 Hz, one process,
+/// two threads: the subscriber reads the first and last byte in place (nothing is copied).
+fn transport_latency(bytes: usize, frames: u64) -> anyhow::Result<Latency> {
+    let service = format!("dmdflow/bench/transport/{}/{bytes}", std::process::id());
+    let publisher = ShmPublisher::open(&service, bytes)?;
+    let subscriber = ShmSubscriber::open(&service)?;
+    let done = Arc::new(AtomicBool::new(false));
+    let reader = {
+        let done = done.clone();
+        std::thread::Builder::new()
+            .name("bench-subscriber".into())
+            .spawn(move || -> anyhow::Result<Vec<f64>> {
+                let mut ms = Vec::new();
+                let mut touched = 0u64;
+                while !done.load(Ordering::SeqCst) {
+                    match subscriber.receive()? {
+                        Some((header, payload)) => {
+                            let now = wall_clock_nanos();
+                            touched +=
+                                u64::from(payload[0]) + u64::from(payload[payload.len() - 1]);
+                            ms.push(now.saturating_sub(header.sent_nanos) as f64 / 1e6);
+                        }
+                        None => std::thread::yield_now(),
+                    }
+                }
+                std::hint::black_box(touched);
+                Ok(ms)
+            })?
+    };
+    let period = Duration::from_millis(5);
+    for sequence in 0..frames {
+        let header = ShmHeader {
+            stamp_nanos: wall_clock_nanos(),
+            sent_nanos: 0,
+            sequence,
+            width: 0,
+            height: 0,
+            encoding: ShmEncoding::Mono8,
+            payload_len: bytes as u64,
+            world_from_camera: None,
+        };
+        publisher.publish(&header, |out| {
+            out[0] = sequence as u8;
+            out[bytes - 1] = 1;
+        })?;
+        std::thread::sleep(period);
+    }
+    std::thread::sleep(Duration::from_millis(50));
+    done.store(true, Ordering::SeqCst);
+    let ms = reader
+        .join()
+        .map_err(|_| anyhow::anyhow!("the subscriber thread panicked"))??;
+    Ok(Latency::of(ms))
+}
+
+/// The policy's own inference time on one camera frame, called directly.
+fn inference_latency(model: &Path, frames: u64) -> anyhow::Result<Latency> {
+    let mut policy = Policy::open(model, Device::Cpu, 0).with_context(|| {
+        format!(
+            "opening {} (make it with fixtures/models/make_models.py)",
+            model.display()
+        )
+    })?;
+    let scene = crate::sim::Scene::new_push(0);
+    let k = crate::sim::record::intrinsics(320, 240);
+    let pose = crate::sim::camera_pose(&nalgebra::Point3::new(-0.1, 0.0, 0.2), 0.0, 1.0);
+    let rgb = crate::sim::render(&scene, &pose, &k);
+    let mut input = Vec::new();
+    policy::preprocess(&rgb, 320, 240, &mut input)?;
+    let mut ms = Vec::new();
+    for i in 0..frames + 5 {
+        let t = Instant::now();
+        let (out, _) = policy.run(&input, 1)?;
+        std::hint::black_box(out);
+        if i >= 5 {
+            ms.push(t.elapsed().as_secs_f64() * 1e3);
+        }
+    }
+    Ok(Latency::of(ms))
+}
+
+pub fn bench_live(args: &BenchLiveArgs) -> anyhow::Result<u8> {
+    eprintln!(
+        "transport alone: {} frames each of 64 KiB and 6 MiB",
+        args.transport_frames
+    );
+    let small = transport_latency(64 << 10, args.transport_frames)?;
+    let large = transport_latency(6 << 20, args.transport_frames)?;
+    let ratio = large.p50_ms / small.p50_ms.max(1e-9);
+    println!(
+        "transport 64 KiB: p50 {:.3} ms, p99 {:.3} ms, max {:.3} ms",
+        small.p50_ms, small.p99_ms, small.max_ms
+    );
+    println!(
+        "transport 6 MiB:  p50 {:.3} ms, p99 {:.3} ms, max {:.3} ms  (6 MiB / 64 KiB p50: {ratio:.2}x)",
+        large.p50_ms, large.p99_ms, large.max_ms
+    );
+    let inference = inference_latency(&args.model, 200)?;
+    println!(
+        "policy inference alone (ONNX Runtime, 1 frame): p50 {:.2} ms, p99 {:.2} ms, max {:.2} ms",
+        inference.p50_ms, inference.p99_ms, inference.max_ms
+    );
+    eprintln!(
+        "closed loop: {} frames at {} Hz through {}",
+        args.frames,
+        args.rate_hz,
+        args.graph.display()
+    );
+    let engine = Engine::start(&args.graph, &args.set)?;
+    let options = RobotOptions {
+        camera_service: "dmdflow/camera".into(),
+        action_service: "dmdflow/actions".into(),
+        seed: 0,
+        episodes: 1,
+        width: 320,
+        height: 240,
+        jpeg_quality: 90,
+        rate_hz: args.rate_hz,
+        max_steps: args.frames,
+        out: None,
+        wait_secs: 60.0,
+        stop_on_success: false,
+    };
+    let report = robot::run(&options)?;
+    let episode = &report.episodes[0];
+    println!(
+        "frame publish to action receive: p50 {:.2} ms, p99 {:.2} ms, max {:.2} ms over {} frames; {} deadline misses; holds {:?}",
+        episode.latency_ms_p50,
+        episode.latency_ms_p99,
+        episode.latency_ms_max,
+        episode.frames,
+        episode.deadline_misses,
+        episode.holds
+    );
+    println!(
+        "loop / inference p50: {:.2}x",
+        episode.latency_ms_p50 / inference.p50_ms.max(1e-9)
+    );
+    engine.wait(Duration::from_secs(30))?;
+    if let Some(path) = &args.json {
+        let json = serde_json::json!({
+            "transport_64k": small,
+            "transport_6m": large,
+            "transport_ratio_p50": ratio,
+            "inference": inference,
+            "loop": episode,
+        });
+        std::fs::write(path, serde_json::to_string_pretty(&json)?)
+            .with_context(|| format!("writing {}", path.display()))?;
+    }
+    Ok(exit::OK)
+}

@@ -138,6 +138,19 @@ fn camera_to_policy_to_robot_over_shared_memory() {
     let report = run(&g, RunOptions::default()).unwrap();
     assert!(camera.join().unwrap().status.success());
     assert_eq!(report.outcome, Outcome::Complete, "{:?}", report.failure);
+    // Zero-copy: every frame reached decode and the policy's input still in the camera
+    // process's shared memory (decode passes RGB8 through; only preprocessing makes new data).
+    for name in ["decode", "policy"] {
+        let node = report.nodes.iter().find(|n| n.node == name).unwrap();
+        assert!(node.items_in >= 15, "{name}: {} items", node.items_in);
+        assert_eq!(
+            node.items_in_shared_memory, node.items_in,
+            "{name}: frames copied on the way"
+        );
+    }
+    // The action sink's input is engine-made: not shared memory.
+    let sink = report.nodes.iter().find(|n| n.node == "robot").unwrap();
+    assert_eq!(sink.items_in_shared_memory, 0);
     let logged: Vec<serde_json::Value> = std::fs::read_to_string(dir.path().join("actions.jsonl"))
         .unwrap()
         .lines()

@@ -35,6 +35,9 @@ pub struct NodeMetrics {
     pub node: String,
     pub op: String,
     pub items_in: u64,
+    /// Of those, items whose pixels were read in place from another process's shared memory
+    /// (zero-copy: nothing on the way copied them).
+    pub items_in_shared_memory: u64,
     pub items_out: u64,
     /// Time inside the operator's own code, excluding waits on full output edges.
     pub busy_secs: f64,

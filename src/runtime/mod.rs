@@ -349,6 +349,7 @@ pub fn run(graph: &Graph, mut options: RunOptions) -> Result<RunReport, RunError
                 node: node.name.clone(),
                 op: node.op.name.to_owned(),
                 items_in: c.items_in.load(Ordering::Relaxed),
+                items_in_shared_memory: c.items_in_shared_memory.load(Ordering::Relaxed),
                 items_out: c.items_out.load(Ordering::Relaxed),
                 busy_secs: results[i].busy.as_secs_f64(),
                 blocked_secs: results[i].blocked.as_secs_f64(),
@@ -424,6 +425,14 @@ fn run_node(name: &str, op: &str, mut run: NodeRun, shared: &Shared) -> NodeDone
                 match ready.recv(&input.rx) {
                     Ok(frame) => {
                         run.counters.items_in.fetch_add(1, Ordering::Relaxed);
+                        if frame
+                            .payload_bytes()
+                            .is_some_and(|b| transport::shm::is_received_sample(b.as_ptr()))
+                        {
+                            run.counters
+                                .items_in_shared_memory
+                                .fetch_add(1, Ordering::Relaxed);
+                        }
                         let t = Instant::now();
                         let processed = operator.process(*port, frame, &mut run.emitter);
                         busy += t.elapsed();

@@ -133,6 +133,8 @@ impl EdgeSender {
 #[derive(Debug, Default)]
 pub struct NodeCounters {
     pub items_in: AtomicU64,
+    /// Items received whose pixels or bytes lie in a received shared-memory sample.
+    pub items_in_shared_memory: AtomicU64,
     pub items_out: AtomicU64,
     /// Items the operator skipped, by reason, with the first example of each.
     pub skipped: Mutex<BTreeMap<String, Skipped>>,

@@ -73,20 +73,18 @@ pub fn pose_to_wire(pose: &nalgebra::Isometry3<f64>) -> [f64; 7] {
     [t.x, t.y, t.z, q.x, q.y, q.z, q.w]
 }
 
-/// The pose a header carries; None where the numbers are not a finite pose.
+/// The pose a header carries; None where the numbers are not a finite pose or the quaternion
+/// is not (close to) unit length. Read exactly as a pose message in a log is, so a frame gives
+/// the same pose live and replayed.
 pub fn pose_from_wire(wire: &[f64; 7]) -> Option<nalgebra::Isometry3<f64>> {
-    use nalgebra::{Quaternion, Translation3, UnitQuaternion};
-    if !wire.iter().all(|v| v.is_finite()) {
+    let norm = (wire[3..].iter().map(|v| v * v).sum::<f64>()).sqrt();
+    if (norm - 1.0).abs() > 1e-6 {
         return None;
     }
-    let q = Quaternion::new(wire[6], wire[3], wire[4], wire[5]);
-    if (q.norm() - 1.0).abs() > 1e-6 {
-        return None;
-    }
-    Some(nalgebra::Isometry3::from_parts(
-        Translation3::new(wire[0], wire[1], wire[2]),
-        UnitQuaternion::new_unchecked(q),
-    ))
+    crate::geometry::isometry_from_xyz_quat_xyzw(
+        [wire[0], wire[1], wire[2]],
+        [wire[3], wire[4], wire[5], wire[6]],
+    )
 }
 
 /// The facts in front of every frame.
@@ -431,6 +429,42 @@ struct SamplePayload {
     len: usize,
 }
 
+/// Payload address ranges of the samples held in this process, so the runtime can count the
+/// items that still read another process's memory in place (the zero-copy evidence in the
+/// metrics). A handful of entries at a time: a linear scan is the fastest lookup.
+static HELD: std::sync::Mutex<Vec<(usize, usize)>> = std::sync::Mutex::new(Vec::new());
+
+fn held() -> std::sync::MutexGuard<'static, Vec<(usize, usize)>> {
+    // A panic while holding this lock leaves the list itself consistent.
+    HELD.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
+}
+
+/// Whether `address` lies in the payload of a shared-memory sample this process holds.
+pub fn is_received_sample(address: *const u8) -> bool {
+    let address = address as usize;
+    held()
+        .iter()
+        .any(|&(start, len)| (start..start + len.max(1)).contains(&address))
+}
+
+impl SamplePayload {
+    fn new(sample: iceoryx2::sample::Sample<Service, [u8], ()>, len: usize) -> SamplePayload {
+        let payload = SamplePayload { sample, len };
+        held().push((payload.as_ref().as_ptr() as usize, len));
+        payload
+    }
+}
+
+impl Drop for SamplePayload {
+    fn drop(&mut self) {
+        let start = self.as_ref().as_ptr() as usize;
+        let mut held = held();
+        if let Some(i) = held.iter().position(|&(s, _)| s == start) {
+            held.swap_remove(i);
+        }
+    }
+}
+
 impl AsRef<[u8]> for SamplePayload {
     fn as_ref(&self) -> &[u8] {
         &self.sample.payload()[HEADER_BYTES..HEADER_BYTES + self.len]
@@ -502,7 +536,7 @@ impl ShmSubscriber {
         let len = header.payload_len as usize;
         Ok(Some((
             header,
-            Bytes::from_owner(SamplePayload { sample, len }),
+            Bytes::from_owner(SamplePayload::new(sample, len)),
         )))
     }
 }
@@ -592,7 +626,15 @@ mod tests {
             })
             .unwrap();
         let (got, bytes) = subscriber.receive().unwrap().expect("a frame");
-        assert_eq!(got, header);
+        // The send time is stamped by publish itself.
+        assert!(got.sent_nanos > 0);
+        assert_eq!(
+            got,
+            ShmHeader {
+                sent_nanos: got.sent_nanos,
+                ..header
+            }
+        );
         assert!(bytes.iter().enumerate().all(|(i, b)| *b == (i % 251) as u8));
         // A clone (fan-out) and a slice share the same memory: nothing was copied.
         let clone = bytes.clone();

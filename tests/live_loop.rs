@@ -1,0 +1,260 @@
+//! The closed loop across real processes: `dmdflow sim robot` publishes camera frames over
+//! iceoryx2 and applies actions, the engine runs graphs/live.toml between them. Also the live
+//! graph against its offline twin, and what happens when a process dies.
+
+mod support;
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use dmdflow::codecs::action_json::LoggedAction;
+use dmdflow::transport::shm::{ShmEncoding, ShmSubscriber, decode_action, hold_code};
+
+fn repo() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+struct Services {
+    camera: String,
+    actions: String,
+}
+
+fn services(test: &str) -> Services {
+    let id = std::process::id();
+    Services {
+        camera: format!("dmdflow/test/{test}/camera/{id}"),
+        actions: format!("dmdflow/test/{test}/actions/{id}"),
+    }
+}
+
+/// `dmdflow run graphs/live.toml` on the test's services and the test policy.
+fn engine(services: &Services, metrics: &Path, extra: &[&str]) -> Child {
+    let model = support::models_dir().join("policy_resnet18.onnx");
+    let mut command = Command::new(env!("CARGO_BIN_EXE_dmdflow"));
+    command
+        .arg("--quiet")
+        .arg("run")
+        .arg(repo().join("graphs/live.toml"))
+        .args(["--set", &format!("camera.service={}", services.camera)])
+        .args(["--set", &format!("robot.service={}", services.actions)])
+        .args(["--set", &format!("policy.model={}", model.display())])
+        .arg("--metrics")
+        .arg(metrics);
+    for e in extra {
+        command.args(["--set", e]);
+    }
+    command.stdin(Stdio::null()).spawn().expect("start the engine")
+}
+
+/// The live tests run one at a time: each is a 30 Hz loop that wants the CPU to itself.
+static ONE_LOOP_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn robot(services: &Services, args: &[&str]) -> Command {
+    let mut command = Command::new(env!("CARGO_BIN_EXE_dmdflow"));
+    command
+        // Small frames keep rendering cheap in the test build; the policy resizes anyway.
+        .args(["sim", "robot", "--json", "--width", "160", "--height", "120"])
+        .args(["--camera-service", &services.camera])
+        .args(["--action-service", &services.actions])
+        .args(args);
+    command
+}
+
+/// The actions logged on /actions in an MCAP file.
+fn logged_actions(path: &Path) -> Vec<LoggedAction> {
+    let bytes = std::fs::read(path).unwrap();
+    mcap::MessageStream::new(&bytes)
+        .unwrap()
+        .map(|m| m.unwrap())
+        .filter(|m| m.channel.topic == "/actions")
+        .map(|m| serde_json::from_slice(&m.data).unwrap())
+        .collect()
+}
+
+fn wait_with_limit(child: &mut Child, limit: Duration) -> std::process::ExitStatus {
+    let until = Instant::now() + limit;
+    loop {
+        if let Some(status) = child.try_wait().unwrap() {
+            return status;
+        }
+        if Instant::now() > until {
+            let _ = child.kill();
+            panic!("process did not end within {limit:?}");
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+#[test]
+fn closed_loop_at_30_hz_then_the_offline_twin_gives_the_same_actions() {
+    let _one = ONE_LOOP_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = tempfile::tempdir().unwrap();
+    let s = services("loop");
+    let metrics = dir.path().join("metrics.json");
+    let mut engine = engine(&s, &metrics, &[]);
+    let out = robot(
+        &s,
+        &[
+            "--rate-hz",
+            "30",
+            "--max-steps",
+            "60",
+            "--seed",
+            "3",
+            "--out",
+            dir.path().to_str().unwrap(),
+        ],
+    )
+    .output()
+    .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let report: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let episode = &report["episodes"][0];
+    // A full episode at 30 Hz (the untrained policy does not reach the target).
+    assert_eq!(episode["frames"], 60, "{report:#}");
+    assert!(episode["deadline_misses"].is_u64(), "{report:#}");
+    // Moves arrive (how many depends on the machine's load: late frames hold, counted).
+    assert!(episode["moves"].as_u64().unwrap() >= 5, "{report:#}");
+    assert_eq!(
+        episode["actions"].as_u64().unwrap(),
+        episode["moves"].as_u64().unwrap()
+            + episode["holds"]
+                .as_object()
+                .unwrap()
+                .values()
+                .map(|v| v.as_u64().unwrap())
+                .sum::<u64>()
+    );
+    assert!(episode["latency_ms_p50"].as_f64().unwrap() > 0.0);
+    let status = wait_with_limit(&mut engine, Duration::from_secs(30));
+    // 0, or 3 where the loaded machine made frames late (counted holds).
+    assert!(matches!(status.code(), Some(0 | 3)), "engine: {status}");
+
+    // The same frames through the offline twin.
+    let episode_log = dir.path().join("episode-000.mcap");
+    let replayed = dir.path().join("replayed.mcap");
+    let model = support::models_dir().join("policy_resnet18.onnx");
+    let replay = Command::new(env!("CARGO_BIN_EXE_dmdflow"))
+        .arg("--quiet")
+        .arg("run")
+        .arg(repo().join("graphs/replay.toml"))
+        .args(["--set", &format!("camera.paths=[\"{}\"]", episode_log.display())])
+        .args(["--set", &format!("robot.path={}", replayed.display())])
+        .args(["--set", &format!("policy.model={}", model.display())])
+        .output()
+        .unwrap();
+    assert!(
+        replay.status.success(),
+        "{}",
+        String::from_utf8_lossy(&replay.stderr)
+    );
+    let live = logged_actions(&episode_log);
+    let offline = logged_actions(&replayed);
+    assert_eq!(offline.len(), 60, "one action per recorded frame");
+    let mut compared = 0;
+    for a in live.iter().filter(|a| a.hold == 0) {
+        let b = offline
+            .iter()
+            .find(|b| b.stamp_nanos == a.stamp_nanos)
+            .unwrap_or_else(|| panic!("no offline action for frame {}", a.sequence));
+        // Bit for bit: the same JPEG bytes, decode, model and guard.
+        assert_eq!(
+            (a.translation, a.target, a.step_clipped, a.workspace_clipped),
+            (b.translation, b.target, b.step_clipped, b.workspace_clipped),
+            "frame {}",
+            a.sequence
+        );
+        compared += 1;
+    }
+    assert!(compared >= 5, "only {compared} live moves to compare");
+}
+
+#[test]
+fn killing_the_robot_gives_holds_within_the_bound_and_an_engine_restart_needs_no_clean_up() {
+    let _one = ONE_LOOP_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = tempfile::tempdir().unwrap();
+    let s = services("crash");
+    // The test listens to the actions too, beside the robot.
+    let listener = ShmSubscriber::open(&s.actions).unwrap();
+    let mut engine_a = engine(
+        &s,
+        &dir.path().join("a.json"),
+        &["camera.idle_secs=3.0"],
+    );
+    let mut robot_a = robot(&s, &["--max-steps", "100000", "--rate-hz", "30"])
+        .stdout(Stdio::null())
+        .spawn()
+        .unwrap();
+    let listen = |until: Instant, stop_on_hold: bool| {
+        let mut got = Vec::new();
+        while Instant::now() < until {
+            match listener.receive().unwrap() {
+                Some((header, payload)) => {
+                    assert_eq!(header.encoding, ShmEncoding::Action);
+                    let record = decode_action(&payload).unwrap();
+                    got.push((Instant::now(), record));
+                    if stop_on_hold && record.is_hold() {
+                        break;
+                    }
+                }
+                None => std::thread::sleep(Duration::from_micros(200)),
+            }
+        }
+        got
+    };
+    // Moves flow once the loop runs.
+    let before = listen(Instant::now() + Duration::from_secs(4), false);
+    assert!(
+        before.iter().filter(|(_, r)| !r.is_hold()).count() >= 5,
+        "{} actions before the kill",
+        before.len()
+    );
+
+    // Kill the engine mid-run and start another: it must come up on the same services with
+    // no clean-up by hand (the dead engine's ports are reclaimed) and drive the robot again.
+    engine_a.kill().unwrap();
+    engine_a.wait().unwrap();
+    let mut engine_b = engine(
+        &s,
+        &dir.path().join("b.json"),
+        &["camera.idle_secs=3.0"],
+    );
+    let after_restart = listen(Instant::now() + Duration::from_secs(4), false);
+    assert!(
+        after_restart.iter().filter(|(_, r)| !r.is_hold()).count() >= 5,
+        "{} actions after the restart",
+        after_restart.len()
+    );
+
+    // Kill the robot (the camera): the engine holds within the bound.
+    while listener.receive().unwrap().is_some() {}
+    robot_a.kill().unwrap();
+    let killed = Instant::now();
+    robot_a.wait().unwrap();
+    let holds = listen(killed + Duration::from_secs(2), false);
+    let first_hold = holds
+        .iter()
+        .find(|(_, r)| r.is_hold())
+        .expect("a hold after the camera died");
+    // Stated bound: the guard's deadline (100 ms) plus a watchdog tick (25 ms); the test allows
+    // for a loaded machine's scheduling on top.
+    let waited = first_hold.0 - killed;
+    assert!(waited < Duration::from_millis(400), "first hold after {waited:?}");
+    assert!(
+        holds.iter().all(|(_, r)| r.is_hold() || r.translation.iter().all(|v| v.is_finite())),
+    );
+    let codes: Vec<u32> = holds.iter().map(|(_, r)| r.hold).collect();
+    let peer_lost = hold_code(Some(dmdflow::frame::HoldReason::PeerLost));
+    assert!(codes.contains(&peer_lost), "no peer-lost hold in {codes:?}");
+    // Holds keep coming while the camera is gone, and nothing moves.
+    assert!(holds.iter().filter(|(_, r)| r.is_hold()).count() >= 5);
+    assert!(holds.iter().all(|(t, r)| *t < killed + Duration::from_millis(100) || r.is_hold()));
+    let status = wait_with_limit(&mut engine_b, Duration::from_secs(30));
+    // The dead camera was lost data: exit code 3.
+    assert_eq!(status.code(), Some(3));
+}

@@ -1,6 +1,8 @@
 //! Graph validation: every shipped graph checks clean, and each kind of broken graph gets
 //! its exact diagnostic, with line and column.
 
+mod support;
+
 use std::path::Path;
 
 use dmdflow::graph::{self, Override, validate};
@@ -281,7 +283,18 @@ fn every_shipped_graph_checks_clean() {
     for entry in std::fs::read_dir(&dir).unwrap() {
         let path = entry.unwrap().path();
         if path.extension().is_some_and(|e| e == "toml") {
-            if let Err(report) = graph::load(&path, &[]) {
+            // Graphs that run the policy name the model make_models.py writes to out/models;
+            // here it comes from the test models.
+            let needs_policy = std::fs::read_to_string(&path)
+                .unwrap()
+                .contains("policy_resnet18.onnx");
+            let overrides: Vec<graph::Override> = if needs_policy {
+                let model = support::models_dir().join("policy_resnet18.onnx");
+                vec![graph::Override::parse(&format!("policy.model={}", model.display())).unwrap()]
+            } else {
+                Vec::new()
+            };
+            if let Err(report) = graph::load(&path, &overrides) {
                 panic!("{}", report.render_plain());
             }
             checked += 1;

@@ -44,7 +44,10 @@ fn engine(services: &Services, metrics: &Path, extra: &[&str]) -> Child {
     for e in extra {
         command.args(["--set", e]);
     }
-    command.stdin(Stdio::null()).spawn().expect("start the engine")
+    command
+        .stdin(Stdio::null())
+        .spawn()
+        .expect("start the engine")
 }
 
 /// The live tests run one at a time: each is a 30 Hz loop that wants the CPU to itself.
@@ -54,7 +57,9 @@ fn robot(services: &Services, args: &[&str]) -> Command {
     let mut command = Command::new(env!("CARGO_BIN_EXE_dmdflow"));
     command
         // Small frames keep rendering cheap in the test build; the policy resizes anyway.
-        .args(["sim", "robot", "--json", "--width", "160", "--height", "120"])
+        .args([
+            "sim", "robot", "--json", "--width", "160", "--height", "120",
+        ])
         .args(["--camera-service", &services.camera])
         .args(["--action-service", &services.actions])
         .args(args);
@@ -143,7 +148,10 @@ fn closed_loop_at_30_hz_then_the_offline_twin_gives_the_same_actions() {
         .arg("--quiet")
         .arg("run")
         .arg(repo().join("graphs/replay.toml"))
-        .args(["--set", &format!("camera.paths=[\"{}\"]", episode_log.display())])
+        .args([
+            "--set",
+            &format!("camera.paths=[\"{}\"]", episode_log.display()),
+        ])
         .args(["--set", &format!("robot.path={}", replayed.display())])
         .args(["--set", &format!("policy.model={}", model.display())])
         .output()
@@ -181,11 +189,7 @@ fn killing_the_robot_gives_holds_within_the_bound_and_an_engine_restart_needs_no
     let s = services("crash");
     // The test listens to the actions too, beside the robot.
     let listener = ShmSubscriber::open(&s.actions).unwrap();
-    let mut engine_a = engine(
-        &s,
-        &dir.path().join("a.json"),
-        &["camera.idle_secs=3.0"],
-    );
+    let mut engine_a = engine(&s, &dir.path().join("a.json"), &["camera.idle_secs=3.0"]);
     let mut robot_a = robot(&s, &["--max-steps", "100000", "--rate-hz", "30"])
         .stdout(Stdio::null())
         .spawn()
@@ -219,11 +223,7 @@ fn killing_the_robot_gives_holds_within_the_bound_and_an_engine_restart_needs_no
     // no clean-up by hand (the dead engine's ports are reclaimed) and drive the robot again.
     engine_a.kill().unwrap();
     engine_a.wait().unwrap();
-    let mut engine_b = engine(
-        &s,
-        &dir.path().join("b.json"),
-        &["camera.idle_secs=3.0"],
-    );
+    let mut engine_b = engine(&s, &dir.path().join("b.json"), &["camera.idle_secs=3.0"]);
     let after_restart = listen(Instant::now() + Duration::from_secs(4), false);
     assert!(
         after_restart.iter().filter(|(_, r)| !r.is_hold()).count() >= 5,
@@ -244,16 +244,25 @@ fn killing_the_robot_gives_holds_within_the_bound_and_an_engine_restart_needs_no
     // Stated bound: the guard's deadline (100 ms) plus a watchdog tick (25 ms); the test allows
     // for a loaded machine's scheduling on top.
     let waited = first_hold.0 - killed;
-    assert!(waited < Duration::from_millis(400), "first hold after {waited:?}");
     assert!(
-        holds.iter().all(|(_, r)| r.is_hold() || r.translation.iter().all(|v| v.is_finite())),
+        waited < Duration::from_millis(400),
+        "first hold after {waited:?}"
+    );
+    assert!(
+        holds
+            .iter()
+            .all(|(_, r)| r.is_hold() || r.translation.iter().all(|v| v.is_finite())),
     );
     let codes: Vec<u32> = holds.iter().map(|(_, r)| r.hold).collect();
     let peer_lost = hold_code(Some(dmdflow::frame::HoldReason::PeerLost));
     assert!(codes.contains(&peer_lost), "no peer-lost hold in {codes:?}");
     // Holds keep coming while the camera is gone, and nothing moves.
     assert!(holds.iter().filter(|(_, r)| r.is_hold()).count() >= 5);
-    assert!(holds.iter().all(|(t, r)| *t < killed + Duration::from_millis(100) || r.is_hold()));
+    assert!(
+        holds
+            .iter()
+            .all(|(t, r)| *t < killed + Duration::from_millis(100) || r.is_hold())
+    );
     let status = wait_with_limit(&mut engine_b, Duration::from_secs(30));
     // The dead camera was lost data: exit code 3.
     assert_eq!(status.code(), Some(3));

@@ -137,7 +137,7 @@ impl Engine {
     fn start(graph: &Path, set: &[String]) -> anyhow::Result<Engine> {
         let exe = std::env::current_exe().context("finding the dmdflow executable")?;
         let mut command = Command::new(exe);
-        command.arg("--quiet").arg("run").arg(graph);
+        command.arg("run").arg(graph);
         for s in set {
             command.arg("--set").arg(s);
         }

@@ -307,7 +307,8 @@ impl ActionGuardNode {
                 if self.online && age_nanos > self.deadline.as_nanos() as u64 {
                     action = Action::hold(front.origin.clone(), HoldReason::LateFrame);
                 }
-                if let Some(reason) = action.hold {
+                // Holds made upstream (policy-infer's non-finite outputs) were counted there.
+                if let (Some(reason), None) = (action.hold, front.hold) {
                     let (log, sequence) = (front.origin.log.clone(), front.origin.sequence);
                     out.skip(hold_name(reason), || {
                         format!("{log} frame {sequence}: held ({})", hold_name(reason))

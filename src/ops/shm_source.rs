@@ -35,6 +35,10 @@ pub struct ShmSourceConfig {
     /// End the stream when no frame has come for this long (seconds); 0 waits forever.
     #[serde(default = "default_idle")]
     pub idle_secs: f64,
+    /// How long to wait for the first frame (seconds), so the engine can start before the
+    /// camera; 0 waits forever.
+    #[serde(default = "default_first_frame")]
+    pub first_frame_secs: f64,
     /// End the stream after this many frames; 0 for no limit.
     #[serde(default)]
     pub max_frames: u64,
@@ -42,6 +46,10 @@ pub struct ShmSourceConfig {
 
 fn default_idle() -> f64 {
     2.0
+}
+
+fn default_first_frame() -> f64 {
+    30.0
 }
 
 const RAW: usize = 0;
@@ -90,11 +98,13 @@ impl OperatorKind for ShmSource {
                 "a service name like \"camera/wrist\" (not empty, no leading /)",
             ));
         }
-        if !(config.idle_secs.is_finite() && config.idle_secs >= 0.0) {
-            problems.push(ParamProblem::new(
-                "idle_secs",
-                "must be a finite number >= 0",
-            ));
+        for (name, value) in [
+            ("idle_secs", config.idle_secs),
+            ("first_frame_secs", config.first_frame_secs),
+        ] {
+            if !(value.is_finite() && value >= 0.0) {
+                problems.push(ParamProblem::new(name, "must be a finite number >= 0"));
+            }
         }
         problems
     }
@@ -255,7 +265,12 @@ impl Source for ShmSourceNode {
             }
             Ok(None) => {
                 let idle = self.last_frame.map_or(Duration::ZERO, |t| t.elapsed());
-                if self.config.idle_secs > 0.0 && idle.as_secs_f64() > self.config.idle_secs {
+                let limit = if self.received == 0 {
+                    self.config.first_frame_secs
+                } else {
+                    self.config.idle_secs
+                };
+                if limit > 0.0 && idle.as_secs_f64() > limit {
                     return Ok(Produced::Done);
                 }
                 let check_due = self

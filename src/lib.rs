@@ -2,6 +2,7 @@
 //! DAgger. See ARCHITECTURE.md for the module map.
 
 pub mod augment;
+pub mod bulk;
 pub mod cli;
 pub mod codecs;
 pub mod frame;

@@ -14,7 +14,7 @@ use std::path::{Path, PathBuf};
 use serde::Serialize;
 
 pub use diagnostic::{GraphReport, Problem};
-pub use validate::validate;
+pub use validate::{validate, validate_as};
 
 use crate::operator::OpSpec;
 use crate::transport::EdgePolicy;
@@ -52,10 +52,33 @@ pub struct Graph {
     pub name: String,
     pub mode: Mode,
     pub seed: u64,
+    /// The parameters a bulk run sets per input (`[graph] input` and `output`).
+    pub bulk: BulkParams,
     pub nodes: Vec<NodeDecl>,
     pub edges: Vec<EdgeDecl>,
     /// Node indices in an order where every producer comes before its consumers.
     pub order: Vec<usize>,
+}
+
+/// A node's parameter, named by `NODE.PARAM` in a graph setting.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ParamRef {
+    pub node: String,
+    pub param: String,
+}
+
+impl std::fmt::Display for ParamRef {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}.{}", self.node, self.param)
+    }
+}
+
+/// Which parameters take the input file and the output path when the graph runs over many
+/// inputs; empty / None where the graph does not say.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct BulkParams {
+    pub inputs: Vec<ParamRef>,
+    pub output: Option<ParamRef>,
 }
 
 #[derive(Debug)]
@@ -179,6 +202,16 @@ impl Override {
 
 /// Reads, parses and validates a graph file.
 pub fn load(path: &Path, overrides: &[Override]) -> Result<Graph, GraphReport> {
+    load_as(path, overrides, false)
+}
+
+/// As [`load`], for a run over many inputs: the graph must name its input and output
+/// parameters.
+pub fn load_for_bulk(path: &Path, overrides: &[Override]) -> Result<Graph, GraphReport> {
+    load_as(path, overrides, true)
+}
+
+fn load_as(path: &Path, overrides: &[Override], bulk: bool) -> Result<Graph, GraphReport> {
     let display = path.display().to_string();
     let text = std::fs::read_to_string(path).map_err(|e| GraphReport {
         path: display.clone(),
@@ -189,7 +222,7 @@ pub fn load(path: &Path, overrides: &[Override]) -> Result<Graph, GraphReport> {
             None,
         )],
     })?;
-    validate(&display, &text, path, overrides)
+    validate_as(&display, &text, path, overrides, bulk)
 }
 
 #[cfg(test)]

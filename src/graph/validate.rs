@@ -11,7 +11,7 @@ use toml::Spanned;
 use super::diagnostic::{GraphReport, Problem};
 use super::hint::closest;
 use super::spanned::{self, Key, Node, Value};
-use super::{EdgeDecl, Graph, Mode, NodeDecl, Override, graph_dir};
+use super::{BulkParams, EdgeDecl, Graph, Mode, NodeDecl, Override, ParamRef, graph_dir};
 use crate::operator::params::ParamSchema;
 use crate::operator::registry;
 use crate::operator::{NodeContext, OpSpec, PortType};
@@ -25,7 +25,15 @@ fn span_of<T>(s: &Spanned<T>) -> Option<Range<usize>> {
     (span != COMMAND_LINE).then_some(span)
 }
 
-const SETTINGS: [&str; 5] = ["capacity", "description", "mode", "name", "seed"];
+const SETTINGS: [&str; 7] = [
+    "capacity",
+    "description",
+    "input",
+    "mode",
+    "name",
+    "output",
+    "seed",
+];
 const EDGE_KEYS: [&str; 3] = ["capacity", "from", "policy"];
 
 /// Validates graph text; `path` is where it was read from (relative parameter paths resolve
@@ -36,8 +44,21 @@ pub fn validate(
     path: &Path,
     overrides: &[Override],
 ) -> Result<Graph, GraphReport> {
+    validate_as(display, text, path, overrides, false)
+}
+
+/// As [`validate`]; with `bulk`, the graph must also name its input and output parameters
+/// (`[graph] input` and `output`), since a bulk run sets them per input.
+pub fn validate_as(
+    display: &str,
+    text: &str,
+    path: &Path,
+    overrides: &[Override],
+    bulk: bool,
+) -> Result<Graph, GraphReport> {
     let mut v = Validator {
         problems: Vec::new(),
+        bulk,
     };
     let graph = v.graph(text, path, overrides);
     let mut problems = v.problems;
@@ -54,6 +75,14 @@ pub fn validate(
 
 struct Validator {
     problems: Vec<Problem>,
+    /// Whether the graph must name its input and output parameters.
+    bulk: bool,
+}
+
+/// A `NODE.PARAM` reference from the `input` or `output` setting, as written.
+struct ParamSetting {
+    text: String,
+    span: Option<Range<usize>>,
 }
 
 /// An input wiring as written, before the producer is resolved.
@@ -72,6 +101,10 @@ struct Settings {
     mode: Mode,
     capacity: Option<usize>,
     seed: u64,
+    inputs: Vec<ParamSetting>,
+    output: Option<ParamSetting>,
+    /// Where `[graph]` is, for problems about a setting that is missing.
+    table_span: Option<Range<usize>>,
 }
 
 impl Validator {
@@ -107,11 +140,17 @@ impl Validator {
             mode: Mode::Offline,
             capacity: None,
             seed: 0,
+            inputs: Vec::new(),
+            output: None,
+            table_span: None,
         };
         let mut nodes_table = None;
         for (key, value) in root {
             match key.get_ref().as_str() {
-                "graph" => self.settings(&value, &mut settings),
+                "graph" => {
+                    settings.table_span = span_of(&key);
+                    self.settings(&value, &mut settings);
+                }
                 "nodes" => nodes_table = Some(value),
                 other => {
                     let help =
@@ -200,6 +239,7 @@ impl Validator {
             }
         }
 
+        let bulk = self.bulk_settings(&nodes, &settings);
         let edges = self.resolve_wires(&nodes, &wires, &settings);
         self.unconnected_inputs(&nodes, &wires);
         let order = self.topological_order(&nodes, &wires, &edges);
@@ -217,6 +257,7 @@ impl Validator {
             name,
             mode: settings.mode,
             seed: settings.seed,
+            bulk,
             nodes,
             edges: edges.into_iter().flatten().collect(),
             order: order?,
@@ -309,6 +350,33 @@ impl Validator {
                 ("capacity", _) => self.push(bad_type("a positive integer")),
                 ("seed", Value::Integer(n)) if *n >= 0 => settings.seed = *n as u64,
                 ("seed", _) => self.push(bad_type("a non-negative integer")),
+                ("input", Value::String(s)) => settings.inputs.push(ParamSetting {
+                    text: s.clone(),
+                    span: span_of(value),
+                }),
+                ("input", Value::Array(items))
+                    if !items.is_empty()
+                        && items.iter().all(|i| matches!(i.get_ref(), Value::String(_))) =>
+                {
+                    for item in items {
+                        if let Value::String(s) = item.get_ref() {
+                            settings.inputs.push(ParamSetting {
+                                text: s.clone(),
+                                span: span_of(item).or_else(|| span_of(value)),
+                            });
+                        }
+                    }
+                }
+                ("input", _) => self.push(bad_type(
+                    "\"NODE.PARAM\" or a non-empty array of them",
+                )),
+                ("output", Value::String(s)) => {
+                    settings.output = Some(ParamSetting {
+                        text: s.clone(),
+                        span: span_of(value),
+                    })
+                }
+                ("output", _) => self.push(bad_type("\"NODE.PARAM\"")),
                 ("name" | "description" | "mode", _) => self.push(bad_type("a string")),
                 (other, _) => {
                     let help = closest(other, SETTINGS).map(|c| format!("did you mean `{c}`?"));
@@ -761,6 +829,106 @@ impl Validator {
                 None
             }
         }
+    }
+
+    /// Resolves `input` and `output` to parameters that exist; with `self.bulk`, both must
+    /// be given.
+    fn bulk_settings(
+        &mut self,
+        nodes: &[(Key, Option<&'static OpSpec>, IndexMap<Key, Node>)],
+        settings: &Settings,
+    ) -> BulkParams {
+        let mut resolve = |setting: &ParamSetting, which: &str| -> Option<ParamRef> {
+            let Some((node, param)) = setting.text.split_once('.') else {
+                self.push(
+                    Problem::new(
+                        "bulk-setting",
+                        format!(
+                            "graph setting `{which}`: `{}` is not of the form \"NODE.PARAM\"",
+                            setting.text
+                        ),
+                        setting.span.clone(),
+                    )
+                    .label("expected \"NODE.PARAM\""),
+                );
+                return None;
+            };
+            let Some((_, op, _)) = nodes.iter().find(|(k, _, _)| k.get_ref() == node) else {
+                let help = closest(node, nodes.iter().map(|(k, _, _)| k.get_ref().as_str()))
+                    .map(|c| format!("did you mean `{c}`?"));
+                self.push(
+                    Problem::new(
+                        "bulk-setting",
+                        format!("graph setting `{which}`: the graph has no node `{node}`"),
+                        setting.span.clone(),
+                    )
+                    .label("no such node")
+                    .help(help),
+                );
+                return None;
+            };
+            let op = (*op)?;
+            let schema = ParamSchema::new(op.param_schema());
+            let known = schema.names();
+            if !known.contains(&param) {
+                let help = closest(param, known.iter().copied())
+                    .map(|c| format!("did you mean `{c}`?"));
+                self.push(
+                    Problem::new(
+                        "bulk-setting",
+                        format!(
+                            "graph setting `{which}`: operator `{}` of node `{node}` has no parameter `{param}`",
+                            op.name
+                        ),
+                        setting.span.clone(),
+                    )
+                    .label(format!("parameters of `{}`: {}", op.name, known.join(", ")))
+                    .node(node)
+                    .help(help),
+                );
+                return None;
+            }
+            Some(ParamRef {
+                node: node.to_owned(),
+                param: param.to_owned(),
+            })
+        };
+        let inputs: Vec<ParamRef> = settings
+            .inputs
+            .iter()
+            .filter_map(|s| resolve(s, "input"))
+            .collect();
+        let output = settings.output.as_ref().and_then(|s| resolve(s, "output"));
+        if self.bulk {
+            let span = settings.table_span.clone().or(Some(0..0));
+            if settings.inputs.is_empty() {
+                self.push(
+                    Problem::new(
+                        "bulk-setting",
+                        "a run over --inputs needs the graph to name its input parameter",
+                        span.clone(),
+                    )
+                    .label("no `input` setting in [graph]")
+                    .help(Some(
+                        "add input = \"NODE.PARAM\" to [graph], e.g. input = \"log.paths\" (see schemas/graph-format.md)".into(),
+                    )),
+                );
+            }
+            if settings.output.is_none() {
+                self.push(
+                    Problem::new(
+                        "bulk-setting",
+                        "a run over --inputs needs the graph to name its output parameter",
+                        span,
+                    )
+                    .label("no `output` setting in [graph]")
+                    .help(Some(
+                        "add output = \"NODE.PARAM\" to [graph], e.g. output = \"shards.path\" (see schemas/graph-format.md)".into(),
+                    )),
+                );
+            }
+        }
+        BulkParams { inputs, output }
     }
 
     fn resolve_wires(

@@ -8,6 +8,7 @@ pub mod codecs;
 pub mod frame;
 pub mod geometry;
 pub mod graph;
+pub mod import;
 pub mod mcapio;
 pub mod models;
 pub mod operator;

@@ -52,11 +52,14 @@ enum Command {
     Check {
         #[arg(required = true)]
         files: Vec<PathBuf>,
+        /// Also require what a run over --inputs needs: `[graph] input` and `output`.
+        #[arg(long)]
+        bulk: bool,
         /// Override a parameter: NODE.PARAM=VALUE (or graph.SETTING=VALUE).
         #[arg(long = "set", value_name = "NODE.PARAM=VALUE")]
         set: Vec<String>,
     },
-    /// Run a graph.
+    /// Run a graph, once, or over many inputs with --inputs.
     Run {
         file: PathBuf,
         /// Override a parameter: NODE.PARAM=VALUE (or graph.SETTING=VALUE, e.g. graph.mode=online).
@@ -65,6 +68,31 @@ enum Command {
         /// Write per-node metrics as JSON to this file.
         #[arg(long, value_name = "FILE")]
         metrics: Option<PathBuf>,
+        /// Run the graph over every input: a glob ('logs/**/*.mcap', quoted) or @LIST (a file of
+        /// paths, one a line). The graph names its input and output parameters in [graph].
+        #[arg(long, value_name = "PATTERN|@LIST")]
+        inputs: Option<String>,
+        /// With --inputs: the folder every input's output goes to (OUT/<input name>).
+        #[arg(long, value_name = "DIR", requires = "inputs")]
+        out: Option<PathBuf>,
+        /// With --inputs: inputs run at the same time.
+        #[arg(long, default_value_t = 1, value_name = "N", requires = "inputs")]
+        jobs: usize,
+        /// With --inputs: run only the I-th of N slices of the sorted inputs (0-based; e.g.
+        /// $SLURM_ARRAY_TASK_ID/N or $JOB_COMPLETION_INDEX/N); merge afterwards.
+        #[arg(long, value_name = "I/N", requires = "inputs")]
+        shard: Option<crate::bulk::ShardSpec>,
+    },
+    /// Merge a bulk run's output folder (every shard reported) into one manifest.json and
+    /// index.jsonl over all inputs, in input-name order.
+    Merge {
+        /// The folder given to `run --out`.
+        dir: PathBuf,
+    },
+    /// Convert recordings in other layouts to MCAP logs the graphs read.
+    Import {
+        #[command(subcommand)]
+        command: ImportCommand,
     },
     /// List the operators with their ports and parameters.
     Ops {
@@ -113,6 +141,42 @@ enum Command {
         dot: bool,
         #[arg(long = "set", value_name = "NODE.PARAM=VALUE")]
         set: Vec<String>,
+    },
+}
+
+#[derive(Debug, Subcommand)]
+enum ImportCommand {
+    /// Reference-layout trajectory folders (images/%05d.jpg, camera_trajectory.csv or
+    /// sparse/0/images.txt, optional gripper_state.json): one MCAP log each, OUT/<folder>.mcap.
+    Reference {
+        /// Trajectory folders.
+        #[arg(required = true)]
+        dirs: Vec<PathBuf>,
+        /// The folder the logs go to.
+        #[arg(long)]
+        out: PathBuf,
+        /// Pinhole intrinsics of the images: FX,FY,CX,CY in pixels.
+        #[arg(long, value_name = "FX,FY,CX,CY")]
+        intrinsics: String,
+        /// Frame rate, for stamps where the trajectory has no times (COLMAP).
+        #[arg(long, default_value_t = 10.0)]
+        rate_hz: f64,
+    },
+    /// A plain image folder with a TUM trajectory (timestamp tx ty tz qx qy qz qw).
+    Tum {
+        /// The image folder: files named by their time in seconds (1305031102.175304.png) or
+        /// by frame number (00012.jpg, stamped at --rate-hz).
+        images: PathBuf,
+        /// The TUM trajectory file.
+        #[arg(long)]
+        trajectory: PathBuf,
+        /// The MCAP log to write.
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long, value_name = "FX,FY,CX,CY")]
+        intrinsics: String,
+        #[arg(long, default_value_t = 10.0)]
+        rate_hz: f64,
     },
 }
 
@@ -175,14 +239,19 @@ pub fn main() -> ExitCode {
 
 fn dispatch(cli: &Cli) -> anyhow::Result<u8> {
     match &cli.command {
-        Command::Check { files, set } => {
+        Command::Check { files, set, bulk } => {
             let overrides = parse_overrides(set)?;
             let Some(overrides) = overrides else {
                 return Ok(exit::INVALID);
             };
             let mut code = exit::OK;
             for file in files {
-                match graph::load(file, &overrides) {
+                let loaded = if *bulk {
+                    graph::load_for_bulk(file, &overrides)
+                } else {
+                    graph::load(file, &overrides)
+                };
+                match loaded {
                     Ok(g) => {
                         if !cli.quiet {
                             println!(
@@ -202,7 +271,47 @@ fn dispatch(cli: &Cli) -> anyhow::Result<u8> {
             }
             Ok(code)
         }
-        Command::Run { file, set, metrics } => {
+        Command::Run {
+            file,
+            set,
+            metrics,
+            inputs: Some(inputs),
+            out,
+            jobs,
+            shard,
+        } => {
+            let Some(overrides) = parse_overrides(set)? else {
+                return Ok(exit::INVALID);
+            };
+            let Some(out) = out else {
+                eprintln!("error: --inputs needs --out DIR: the folder every input's output goes to");
+                return Ok(exit::INVALID);
+            };
+            if metrics.is_some() {
+                eprintln!("error: --metrics is per run; with --inputs see OUT/bulk-report-shard-*.json");
+                return Ok(exit::INVALID);
+            }
+            let bulk = BulkArgs {
+                inputs,
+                out,
+                jobs: *jobs,
+                shard: shard.unwrap_or(crate::bulk::ShardSpec::WHOLE),
+            };
+            bulk_run(file, overrides, &bulk, cli.quiet)
+        }
+        Command::Merge { dir } => {
+            let summary = crate::bulk::merge(dir)?;
+            print_merge(&summary, cli.quiet);
+            Ok(if summary.missing.is_empty() {
+                exit::OK
+            } else {
+                exit::DATA_LOST
+            })
+        }
+        Command::Import { command } => import(command, cli.quiet),
+        Command::Run {
+            file, set, metrics, ..
+        } => {
             let Some(overrides) = parse_overrides(set)? else {
                 return Ok(exit::INVALID);
             };
@@ -359,7 +468,8 @@ fn print_report(report: &GraphReport) {
     }
 }
 
-fn run(graph: &graph::Graph, metrics: Option<&std::path::Path>, quiet: bool) -> anyhow::Result<u8> {
+/// Installs the Ctrl-C handler: the first sets the flag, the second exits at once.
+fn interrupt_flag() -> Arc<AtomicBool> {
     let interrupt = Arc::new(AtomicBool::new(false));
     {
         let interrupt = interrupt.clone();
@@ -377,6 +487,154 @@ fn run(graph: &graph::Graph, metrics: Option<&std::path::Path>, quiet: bool) -> 
             eprintln!("warning: cannot install the Ctrl-C handler: {e}");
         }
     }
+    interrupt
+}
+
+struct BulkArgs<'a> {
+    inputs: &'a str,
+    out: &'a std::path::Path,
+    jobs: usize,
+    shard: crate::bulk::ShardSpec,
+}
+
+fn bulk_run(
+    file: &std::path::Path,
+    overrides: Vec<Override>,
+    args: &BulkArgs,
+    quiet: bool,
+) -> anyhow::Result<u8> {
+    let base = match graph::load_for_bulk(file, &overrides) {
+        Ok(g) => g,
+        Err(report) => {
+            print_report(&report);
+            return Ok(exit::INVALID);
+        }
+    };
+    let all = match crate::bulk::expand(args.inputs) {
+        Ok(all) => all,
+        Err(e) => {
+            eprintln!("error: {e}");
+            return Ok(exit::INVALID);
+        }
+    };
+    let inputs = args.shard.slice(&all);
+    let cwd = std::env::current_dir().context("finding the current folder")?;
+    let out_dir = crate::operator::normalize(&cwd.join(args.out));
+    if !quiet {
+        eprintln!(
+            "bulk run of {}: {} of {} inputs (shard {}), {} at a time, into {}",
+            base.name,
+            inputs.len(),
+            all.len(),
+            args.shard,
+            args.jobs.max(1),
+            out_dir.display()
+        );
+    }
+    let options = crate::bulk::BulkOptions {
+        graph_file: file.to_path_buf(),
+        overrides,
+        inputs,
+        shard: args.shard,
+        out_dir: out_dir.clone(),
+        jobs: args.jobs,
+        interrupt: interrupt_flag(),
+        on_progress: progress::bulk_callback(quiet),
+        progress_interval: std::time::Duration::from_millis(500),
+    };
+    let report = crate::bulk::run(&base, options)?;
+    progress::bulk_finish(quiet);
+    eprint!("{}", report.render());
+    let mut code = report.exit_code();
+    // A run that is the whole of the work merges at once; a shard leaves it to `merge`.
+    if args.shard.count == 1 && !report.interrupted {
+        let summary = crate::bulk::merge(&out_dir)?;
+        print_merge(&summary, quiet);
+        if !summary.missing.is_empty() && code == exit::OK {
+            code = exit::DATA_LOST;
+        }
+    } else if !quiet && !report.interrupted {
+        eprintln!(
+            "shard {} done; when every shard has run: dmdflow merge {}",
+            args.shard,
+            out_dir.display()
+        );
+    }
+    Ok(code)
+}
+
+fn print_merge(summary: &crate::bulk::MergeSummary, quiet: bool) {
+    if !quiet {
+        println!(
+            "wrote {}: {} inputs, {} samples",
+            summary.manifest.display(),
+            summary.inputs,
+            summary.samples
+        );
+    }
+    for (input, reason) in &summary.missing {
+        eprintln!("missing from the merge: {input}: {reason}");
+    }
+}
+
+fn import(command: &ImportCommand, quiet: bool) -> anyhow::Result<u8> {
+    use crate::import::{self, ImportOptions};
+    let (intrinsics, rate_hz) = match command {
+        ImportCommand::Reference {
+            intrinsics,
+            rate_hz,
+            ..
+        }
+        | ImportCommand::Tum {
+            intrinsics,
+            rate_hz,
+            ..
+        } => (intrinsics, *rate_hz),
+    };
+    let intrinsics = match import::parse_intrinsics(intrinsics) {
+        Ok(k) => k,
+        Err(e) => {
+            eprintln!("error: --intrinsics {e}");
+            return Ok(exit::INVALID);
+        }
+    };
+    let options = ImportOptions {
+        intrinsics,
+        rate_hz,
+    };
+    let mut code = exit::OK;
+    let mut report = |result: Result<import::ImportSummary, import::ImportError>| match result {
+        Ok(s) => {
+            if !quiet {
+                println!("{s}");
+            }
+            if s.dropped > 0 {
+                code = code.max(exit::DATA_LOST);
+            }
+        }
+        Err(e) => {
+            eprintln!("error: {}", runtime::error_chain(&e));
+            code = exit::DATA_LOST;
+        }
+    };
+    match command {
+        ImportCommand::Reference { dirs, out, .. } => {
+            for dir in dirs {
+                report(import::reference::import(dir, out, &options));
+            }
+        }
+        ImportCommand::Tum {
+            images,
+            trajectory,
+            out,
+            ..
+        } => report(import::tum::import(images, trajectory, out, &options)),
+    }
+    Ok(code)
+}
+
+fn run(graph: &graph::Graph, metrics: Option<&std::path::Path>, quiet: bool) -> anyhow::Result<u8> {
+    let interrupt = interrupt_flag();
     let progress = progress::Display::new(quiet);
     let options = RunOptions {
         interrupt,

@@ -82,3 +82,55 @@ fn rate(p: &Progress) -> f64 {
         0.0
     }
 }
+
+/// The callback showing a bulk run's overall progress: one line rewritten in place on a
+/// terminal, a plain line every few seconds otherwise, nothing with `--quiet`.
+pub fn bulk_callback(
+    quiet: bool,
+) -> Option<Box<dyn Fn(&crate::bulk::BulkProgress) + Send + Sync>> {
+    if quiet {
+        return None;
+    }
+    let terminal = std::io::stderr().is_terminal();
+    let last = std::sync::Mutex::new(None::<Instant>);
+    Some(Box::new(move |p: &crate::bulk::BulkProgress| {
+        let line = bulk_line(p);
+        if terminal {
+            eprint!("\r\x1b[2K{line}");
+            return;
+        }
+        let mut last = last.lock().unwrap_or_else(|e| e.into_inner());
+        if last.is_none_or(|t| t.elapsed() >= LINE_INTERVAL) {
+            *last = Some(Instant::now());
+            eprintln!("progress: {line}");
+        }
+    }))
+}
+
+/// Ends the in-place line of a bulk run on a terminal.
+pub fn bulk_finish(quiet: bool) {
+    if !quiet && std::io::stderr().is_terminal() {
+        eprintln!();
+    }
+}
+
+fn bulk_line(p: &crate::bulk::BulkProgress) -> String {
+    let secs = p.elapsed.as_secs_f64();
+    let rate = if secs > 0.0 {
+        p.frames as f64 / secs
+    } else {
+        0.0
+    };
+    let left = p
+        .secs_left()
+        .map_or_else(|| "time left unknown".to_owned(), |s| format!("~{s:.0} s left"));
+    let failed = if p.failed > 0 {
+        format!(", {} failed", p.failed)
+    } else {
+        String::new()
+    };
+    format!(
+        "{}/{} inputs ({} running{failed}), {} frames, {} samples, {rate:.0} frames/s, {secs:.0} s, {left}",
+        p.inputs_finished, p.inputs_total, p.inputs_running, p.frames, p.samples
+    )
+}

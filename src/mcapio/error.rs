@@ -16,6 +16,13 @@ pub enum McapIoError {
         #[source]
         source: std::io::Error,
     },
+    /// A topic was first written with one encoding (Foxglove or plain JSON) and then the other.
+    #[error("{}: topic {topic} already carries {registered} messages", path.display())]
+    TopicEncoding {
+        path: PathBuf,
+        topic: String,
+        registered: &'static str,
+    },
     /// The file does not start with the MCAP magic bytes.
     #[error("{}: not an MCAP file ({detail})", path.display())]
     NotMcap { path: PathBuf, detail: String },

@@ -9,5 +9,7 @@ pub mod writer;
 
 pub use error::McapIoError;
 pub use inspect::{ChannelReport, InspectReport, inspect};
-pub use reader::{LINEAR_FALLBACK_LIMIT_BYTES, LogReader, ReadMessage, ReadOptions, read_metadata};
+pub use reader::{
+    LINEAR_FALLBACK_LIMIT_BYTES, LogReader, ReadMessage, ReadOptions, read_metadata, read_raw_topic,
+};
 pub use writer::{LogWriter, WriteSummary};

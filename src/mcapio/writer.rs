@@ -41,6 +41,8 @@ pub struct LogWriter {
     writer: Option<mcap::Writer<BufWriter<File>>>,
     channels: BTreeMap<String, ChannelState>,
     schemas: BTreeMap<MessageKind, u16>,
+    /// Topics of JSON messages with their own JSON schema: channel id and next sequence.
+    json_channels: BTreeMap<String, (u16, u32)>,
     messages: u64,
 }
 
@@ -94,6 +96,7 @@ impl LogWriter {
             writer: Some(writer),
             channels: BTreeMap::new(),
             schemas: BTreeMap::new(),
+            json_channels: BTreeMap::new(),
             messages: 0,
         })
     }
@@ -145,6 +148,13 @@ impl LogWriter {
         publish_time_nanos: u64,
     ) -> Result<(), McapIoError> {
         let kind = message.kind();
+        if self.json_channels.contains_key(topic) {
+            return Err(McapIoError::TopicEncoding {
+                path: self.path.clone(),
+                topic: topic.to_owned(),
+                registered: "JSON",
+            });
+        }
         if let Some(ch) = self.channels.get(topic)
             && ch.kind != kind
         {
@@ -221,6 +231,70 @@ impl LogWriter {
             )))?;
         // MCAP sequence numbers are u32; they wrap, as the spec allows.
         ch.next_sequence = ch.next_sequence.wrapping_add(1);
+        self.messages += 1;
+        Ok(())
+    }
+
+    /// Appends one JSON message on a topic whose schema is not a Foxglove one (e.g. the gripper
+    /// state, `schemas/conventions.md`): the first message registers the channel with
+    /// `schema_name` and the JSON Schema `schema`. A topic is either JSON or Foxglove.
+    pub fn write_json(
+        &mut self,
+        topic: &str,
+        schema_name: &str,
+        schema: &[u8],
+        data: &[u8],
+        log_time_nanos: u64,
+    ) -> Result<(), McapIoError> {
+        let path = &self.partial;
+        let writer = self
+            .writer
+            .as_mut()
+            .ok_or_else(|| McapIoError::WriterClosed {
+                path: path.clone(),
+                detail: "already finished".into(),
+            })?;
+        let mcap_err = |context: String| {
+            move |source| McapIoError::Mcap {
+                path: path.clone(),
+                context,
+                source,
+            }
+        };
+        if self.channels.contains_key(topic) {
+            return Err(McapIoError::TopicEncoding {
+                path: path.clone(),
+                topic: topic.to_owned(),
+                registered: "Foxglove",
+            });
+        }
+        if !self.json_channels.contains_key(topic) {
+            let schema_id = writer
+                .add_schema(schema_name, "jsonschema", schema)
+                .map_err(mcap_err(format!("adding schema {schema_name}")))?;
+            let id = writer
+                .add_channel(schema_id, topic, "json", &BTreeMap::new())
+                .map_err(mcap_err(format!("adding channel for topic {topic}")))?;
+            self.json_channels.insert(topic.to_owned(), (id, 0));
+        }
+        let Some((id, sequence)) = self.json_channels.get_mut(topic) else {
+            // Inserted just above.
+            return Ok(());
+        };
+        writer
+            .write_to_known_channel(
+                &MessageHeader {
+                    channel_id: *id,
+                    sequence: *sequence,
+                    log_time: log_time_nanos,
+                    publish_time: log_time_nanos,
+                },
+                data,
+            )
+            .map_err(mcap_err(format!(
+                "writing message on {topic} at log time {log_time_nanos} ns"
+            )))?;
+        *sequence = sequence.wrapping_add(1);
         self.messages += 1;
         Ok(())
     }

@@ -65,7 +65,9 @@ pub struct PoseJoinConfig {
     pub intrinsics: Option<IntrinsicsParams>,
     /// A `gripper_state.json` beside the images (the reference layout): the gripper state per
     /// frame index, as a JSON array or an object of index to state (0 open, 1 closed,
-    /// -1 closing, -2 opening). Frames in a negative (moving) state are filtered out.
+    /// -1 closing, -2 opening); or an MCAP log (`*.mcap`, usually the one being read) whose
+    /// `/gripper` topic gives the state per image stamp (as `dmdflow import` writes it; a log
+    /// without that topic has no states). Frames in a negative (moving) state are filtered out.
     #[serde(default)]
     pub gripper_states: Option<PathBuf>,
 }
@@ -141,7 +143,7 @@ impl OperatorKind for PoseJoin {
             _ => {}
         }
         if let Some(path) = &config.gripper_states
-            && let Err(e) = read_gripper_states(&ctx.resolve(path))
+            && let Err(e) = load_gripper_states(&ctx.resolve(path))
         {
             problems.push(ParamProblem::new("gripper_states", e));
         }
@@ -187,8 +189,8 @@ impl OperatorKind for PoseJoin {
             poses.ended = true;
         }
         let gripper = match &config.gripper_states {
-            Some(path) => read_gripper_states(&ctx.resolve(path))?,
-            None => BTreeMap::new(),
+            Some(path) => load_gripper_states(&ctx.resolve(path))?,
+            None => GripperStates::None,
         };
         Ok(Built::Operator(Box::new(PoseJoinOperator {
             gripper,
@@ -201,6 +203,48 @@ impl OperatorKind for PoseJoin {
             pending: VecDeque::new(),
         })))
     }
+}
+
+/// Gripper states, keyed by what their source knows of a frame.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub enum GripperStates {
+    #[default]
+    None,
+    /// By frame index (the image's sequence in its topic): `gripper_state.json`.
+    ByFrame(BTreeMap<u64, f64>),
+    /// By image stamp: the `/gripper` topic of an MCAP log.
+    ByStamp(BTreeMap<u64, f64>),
+}
+
+impl GripperStates {
+    fn of(&self, origin: &crate::frame::FrameOrigin) -> Option<f64> {
+        match self {
+            GripperStates::None => None,
+            GripperStates::ByFrame(m) => m.get(&origin.sequence).copied(),
+            GripperStates::ByStamp(m) => m.get(&origin.stamp_nanos).copied(),
+        }
+    }
+}
+
+/// Reads gripper states from a `gripper_state.json` or from an MCAP log's `/gripper` topic.
+pub fn load_gripper_states(path: &std::path::Path) -> Result<GripperStates, String> {
+    if path.extension().is_some_and(|e| e.eq_ignore_ascii_case("mcap")) {
+        use crate::codecs::gripper::{GRIPPER_TOPIC, GripperStateMsg};
+        let messages =
+            crate::mcapio::read_raw_topic(path, GRIPPER_TOPIC).map_err(|e| e.to_string())?;
+        let mut states = BTreeMap::new();
+        for (log_time, data) in messages {
+            let m = GripperStateMsg::decode(&data).map_err(|e| {
+                format!(
+                    "{}: topic {GRIPPER_TOPIC}: message at log time {log_time} ns: {e}",
+                    path.display()
+                )
+            })?;
+            states.insert(m.stamp_nanos, f64::from(m.state));
+        }
+        return Ok(GripperStates::ByStamp(states));
+    }
+    read_gripper_states(path).map(GripperStates::ByFrame)
 }
 
 /// Reads a `gripper_state.json`: a JSON array (state per frame index) or an object whose keys
@@ -314,8 +358,8 @@ impl PoseTable {
 }
 
 struct PoseJoinOperator {
-    /// Gripper state by frame index, from `gripper_states`.
-    gripper: BTreeMap<u64, f64>,
+    /// From `gripper_states`.
+    gripper: GripperStates,
     max_gap_nanos: u64,
     match_by: MatchBy,
     intrinsics: Option<(f64, f64, f64, f64)>,
@@ -398,7 +442,7 @@ impl PoseJoinOperator {
             if self.match_by == MatchBy::Time {
                 self.poses.prune_before(image.origin.stamp_nanos);
             }
-            let gripper = self.gripper.get(&image.origin.sequence).copied();
+            let gripper = self.gripper.of(&image.origin);
             if gripper.is_some_and(|g| g < 0.0) {
                 // The reference skips frames taken while the gripper opens or closes.
                 out.filter("gripper-moving");
@@ -508,7 +552,7 @@ mod tests {
 
     fn operator(max_gap_secs: f64) -> PoseJoinOperator {
         PoseJoinOperator {
-            gripper: BTreeMap::new(),
+            gripper: GripperStates::None,
             max_gap_nanos: (max_gap_secs * 1e9) as u64,
             match_by: MatchBy::Time,
             intrinsics: Some((100.0, 100.0, 2.0, 1.0)),

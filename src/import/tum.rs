@@ -79,10 +79,13 @@ mod tests {
 
     #[test]
     fn image_names_give_seconds_or_frame_numbers() {
-        assert_eq!(
-            image_stamp(Path::new("rgb/1305031102.175304.png"), 10.0),
-            Some(1_305_031_102_175_304_000)
-        );
+        // The same nanoseconds the trajectory parser makes of the same text, so an image and
+        // a pose written at one time meet exactly.
+        let t = trajectory::parse("1305031102.175304 0 0 0 0 0 0 1\n", TrajectoryFormat::Tum)
+            .unwrap()
+            .poses[0]
+            .stamp_nanos;
+        assert_eq!(image_stamp(Path::new("rgb/1305031102.175304.png"), 10.0), t);
         assert_eq!(image_stamp(Path::new("00012.jpg"), 10.0), Some(1_200_000_000));
         assert_eq!(image_stamp(Path::new("frame.jpg"), 10.0), None);
     }

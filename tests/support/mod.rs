@@ -1,6 +1,9 @@
-//! Helpers shared by the integration tests: where the shared data and the Python venv are.
+//! Helpers shared by the integration tests: where the shared data and the Python venv are,
+//! and the reference-layout folders made from recorder logs (`reference_layout`).
 
 #![allow(dead_code)]
+
+pub mod reference_layout;
 
 use std::path::PathBuf;
 

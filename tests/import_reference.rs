@@ -1,0 +1,182 @@
+//! `dmdflow import reference`: a reference-layout folder made from a recorder log imports to
+//! an MCAP log with the same images (byte for byte), the same poses and the gripper states,
+//! which the augmentation graph then carries into its labels.
+
+mod support;
+
+use std::collections::BTreeSet;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use dmdflow::codecs::Message;
+use dmdflow::mcapio::{LogReader, ReadOptions};
+use dmdflow::ops::pose_join::{GripperStates, load_gripper_states};
+use support::reference_layout::{self, Layout};
+
+fn dmdflow() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_dmdflow"))
+}
+
+fn record(dir: &Path, seed: u64) -> PathBuf {
+    let out = dir.join(format!("rec-{seed}.mcap"));
+    let status = dmdflow()
+        .args(["--quiet", "sim", "record", "--width", "64", "--height", "48", "--play-steps", "15"])
+        .arg("--seed")
+        .arg(seed.to_string())
+        .arg("--out")
+        .arg(&out)
+        .status()
+        .unwrap();
+    assert!(status.success());
+    out
+}
+
+struct Imported {
+    stamps: Vec<u64>,
+    images: Vec<Vec<u8>>,
+    poses: Vec<nalgebra::Isometry3<f64>>,
+    calibration: Option<(u32, u32, f64)>,
+}
+
+fn read_imported(log: &Path) -> Imported {
+    // `/gripper` has no codec (pose-join reads it raw): name the camera topics.
+    let options = ReadOptions {
+        topics: ["/camera/image", "/camera/pose", "/camera/calibration"]
+            .map(String::from)
+            .to_vec(),
+        ..ReadOptions::default()
+    };
+    let reader = LogReader::open(log, &options).unwrap_or_else(|e| panic!("{e}"));
+    let mut out = Imported {
+        stamps: Vec::new(),
+        images: Vec::new(),
+        poses: Vec::new(),
+        calibration: None,
+    };
+    for m in reader {
+        match m.unwrap().message.unwrap() {
+            Message::CompressedImage(i) => {
+                out.stamps.push(i.stamp_nanos);
+                out.images.push(i.data);
+            }
+            Message::Pose(p) => out.poses.push(
+                dmdflow::geometry::isometry_from_xyz_quat_xyzw(p.translation, p.rotation_xyzw)
+                    .unwrap(),
+            ),
+            Message::Calibration(c) => out.calibration = Some((c.width, c.height, c.k[0])),
+            _ => {}
+        }
+    }
+    out
+}
+
+fn import(dir: &Path, out: &Path) -> std::process::Output {
+    dmdflow()
+        .args(["import", "reference"])
+        .arg(dir)
+        .arg("--out")
+        .arg(out)
+        .args(["--intrinsics", "52,52,32,24"])
+        .output()
+        .unwrap()
+}
+
+#[test]
+fn orbslam_csv_folder_imports_with_the_originals_images_poses_and_gripper() {
+    let tmp = tempfile::tempdir().unwrap();
+    let frames = reference_layout::log_frames(&record(tmp.path(), 3));
+    let n = frames.len();
+    let lost: BTreeSet<usize> = [4].into();
+    let folder = tmp.path().join("ref/demo_a");
+    reference_layout::write(&frames, &folder, Layout::OrbSlamCsv, &lost);
+    let out = tmp.path().join("imported");
+    let run = import(&folder, &out);
+    let stdout = String::from_utf8_lossy(&run.stdout);
+    // A lost frame is data the log does not get: counted, named, exit code 3.
+    assert_eq!(run.status.code(), Some(3), "{stdout}{}", String::from_utf8_lossy(&run.stderr));
+    assert!(stdout.contains("1 images dropped (no valid pose for the frame)"), "{stdout}");
+
+    let log = out.join("demo_a.mcap");
+    let got = read_imported(&log);
+    let kept: Vec<usize> = (0..n).filter(|k| !lost.contains(k)).collect();
+    assert_eq!(got.images.len(), kept.len());
+    assert_eq!(got.calibration, Some((64, 48, 52.0)));
+    for (i, &k) in kept.iter().enumerate() {
+        assert!(got.images[i] == frames[k].jpeg, "frame {k}: JPEG bytes differ");
+        assert_eq!(got.stamps[i], frames[k].stamp_nanos, "frame {k}: stamp");
+        let (a, b) = (&got.poses[i], &frames[k].world_from_camera);
+        assert_eq!(a.translation.vector, b.translation.vector, "frame {k}: position");
+        // The quaternion is renormalised on reading: equal to the last bit or two.
+        let d = (a.rotation.coords - b.rotation.coords).norm();
+        assert!(d < 1e-15, "frame {k}: rotation differs by {d}");
+    }
+    let GripperStates::ByStamp(states) = load_gripper_states(&log).unwrap() else {
+        panic!("an MCAP gives states by stamp")
+    };
+    for &k in &kept {
+        let want = f64::from(reference_layout::gripper_state(k, n));
+        assert_eq!(states.get(&frames[k].stamp_nanos), Some(&want), "frame {k}");
+    }
+
+    // The augmentation graph over the imported log labels each sample with its gripper state
+    // and filters the frame taken while the gripper closes.
+    let bulk = tmp.path().join("bulk");
+    let run = dmdflow()
+        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .args(["--quiet", "run", "graphs/augment.toml", "--inputs"])
+        .arg(format!("{}/*.mcap", out.display()))
+        .arg("--out")
+        .arg(&bulk)
+        .output()
+        .unwrap();
+    assert_eq!(run.status.code(), Some(0), "{}", String::from_utf8_lossy(&run.stderr));
+    let index = std::fs::read_to_string(bulk.join("index.jsonl")).unwrap();
+    let mut labelled = 0;
+    for line in index.lines() {
+        let v: serde_json::Value = serde_json::from_str(line).unwrap();
+        assert_eq!(v["input"], "demo_a.mcap");
+        let frame = v["frame"].as_u64().unwrap() as usize;
+        // Frame numbers in the imported log count its images, which skip the lost one.
+        let k = kept[frame];
+        assert_ne!(k, n / 2, "the closing frame is filtered");
+        let want = f64::from(reference_layout::gripper_state(k, n));
+        assert_eq!(v["label"]["gripper"].as_f64(), Some(want), "{line}");
+        labelled += 1;
+    }
+    assert!(labelled > 0);
+}
+
+#[test]
+fn colmap_folder_imports_with_the_originals_images_and_poses() {
+    let tmp = tempfile::tempdir().unwrap();
+    let frames = reference_layout::log_frames(&record(tmp.path(), 5));
+    let folder = tmp.path().join("demo_c");
+    reference_layout::write(&frames, &folder, Layout::Colmap, &BTreeSet::new());
+    let out = tmp.path().join("imported");
+    let run = import(&folder, &out);
+    assert!(run.status.success(), "{}", String::from_utf8_lossy(&run.stderr));
+    let got = read_imported(&out.join("demo_c.mcap"));
+    assert_eq!(got.images.len(), frames.len());
+    for (k, f) in frames.iter().enumerate() {
+        assert!(got.images[k] == f.jpeg, "frame {k}: JPEG bytes differ");
+        // COLMAP has no times: frames are stamped at --rate-hz (10 Hz by default).
+        assert_eq!(got.stamps[k], k as u64 * 100_000_000);
+        // camera_from_world written, inverted on reading: equal to float rounding.
+        let (a, b) = (&got.poses[k], &f.world_from_camera);
+        assert!((a.translation.vector - b.translation.vector).norm() < 1e-12, "frame {k}");
+        assert!((a.rotation.inverse() * b.rotation).angle() < 1e-9, "frame {k}");
+    }
+}
+
+#[test]
+fn a_folder_without_a_trajectory_is_an_error_naming_what_is_expected() {
+    let tmp = tempfile::tempdir().unwrap();
+    std::fs::create_dir_all(tmp.path().join("demo/images")).unwrap();
+    let run = import(&tmp.path().join("demo"), &tmp.path().join("out"));
+    let stderr = String::from_utf8_lossy(&run.stderr);
+    assert_eq!(run.status.code(), Some(3));
+    assert!(
+        stderr.contains("demo: no camera_trajectory.csv (ORB-SLAM3/UMI) or sparse/0/images.txt (COLMAP)"),
+        "{stderr}"
+    );
+}

@@ -544,8 +544,10 @@ fn bulk_run(
     };
     let report = crate::bulk::run(&base, options)?;
     progress::bulk_finish(quiet);
-    eprint!("{}", report.render());
     let mut code = report.exit_code();
+    if !quiet || code != exit::OK {
+        eprint!("{}", report.render());
+    }
     // A run that is the whole of the work merges at once; a shard leaves it to `merge`.
     if args.shard.count == 1 && !report.interrupted {
         let summary = crate::bulk::merge(&out_dir)?;

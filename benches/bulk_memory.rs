@@ -29,10 +29,17 @@ fn peak_rss_kib(mut command: Command) -> (i32, i64) {
 
 fn bulk(inputs: &Path, out: &Path) -> Command {
     let mut c = dmdflow();
-    c.args(["--quiet", "run", "graphs/augment.toml", "--jobs", "2", "--inputs"])
-        .arg(format!("{}/*.mcap", inputs.display()))
-        .arg("--out")
-        .arg(out);
+    c.args([
+        "--quiet",
+        "run",
+        "graphs/augment.toml",
+        "--jobs",
+        "2",
+        "--inputs",
+    ])
+    .arg(format!("{}/*.mcap", inputs.display()))
+    .arg("--out")
+    .arg(out);
     c
 }
 

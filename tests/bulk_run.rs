@@ -16,7 +16,17 @@ fn dmdflow() -> Command {
 
 fn record(path: &Path, seed: u64) {
     let status = dmdflow()
-        .args(["--quiet", "sim", "record", "--width", "64", "--height", "48", "--play-steps", "12"])
+        .args([
+            "--quiet",
+            "sim",
+            "record",
+            "--width",
+            "64",
+            "--height",
+            "48",
+            "--play-steps",
+            "12",
+        ])
         .arg("--seed")
         .arg(seed.to_string())
         .arg("--out")
@@ -39,12 +49,18 @@ fn logs(dir: &Path, n: u64) -> PathBuf {
 
 fn bulk(logs: &Path, out: &Path, extra: &[&str]) -> Command {
     let mut c = dmdflow();
-    c.args(["--quiet", "run", "graphs/augment.toml", "--set", "shards.samples_per_shard=7"])
-        .arg("--inputs")
-        .arg(format!("{}/**/*.mcap", logs.display()))
-        .arg("--out")
-        .arg(out)
-        .args(extra);
+    c.args([
+        "--quiet",
+        "run",
+        "graphs/augment.toml",
+        "--set",
+        "shards.samples_per_shard=7",
+    ])
+    .arg("--inputs")
+    .arg(format!("{}/**/*.mcap", logs.display()))
+    .arg("--out")
+    .arg(out)
+    .args(extra);
     c
 }
 
@@ -108,7 +124,9 @@ fn killed_runs_resume_to_the_bytes_of_an_uninterrupted_run() {
     let mut state = 0x9e37_79b9_7f4a_7c15u64;
     let mut kills = 0;
     for _ in 0..4 {
-        state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        state = state
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
         let fraction = (state >> 33) as f64 / (1u64 << 31) as f64;
         let delay = Duration::from_secs_f64(uninterrupted_secs * (0.1 + 0.8 * fraction));
         let mut child = bulk(&logs, &out, &["--jobs", "2"]).spawn().unwrap();
@@ -120,16 +138,18 @@ fn killed_runs_resume_to_the_bytes_of_an_uninterrupted_run() {
         }
         child.wait().unwrap();
     }
-    assert!(kills >= 2, "only {kills} of the runs were still going when killed");
+    assert!(
+        kills >= 2,
+        "only {kills} of the runs were still going when killed"
+    );
     let last = run(bulk(&logs, &out, &["--jobs", "2"]));
     assert_eq!(last.status.code(), Some(0), "{}", stderr(&last));
     assert_same(&want, &tree(&out), "after kills and a rerun");
     // And a rerun with nothing left to do skips everything.
     let again = run(bulk(&logs, &out, &[]));
-    let report: serde_json::Value = serde_json::from_slice(
-        &std::fs::read(out.join("bulk-report-shard-0-of-1.json")).unwrap(),
-    )
-    .unwrap();
+    let report: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("bulk-report-shard-0-of-1.json")).unwrap())
+            .unwrap();
     assert!(again.status.success());
     for input in report["inputs"].as_array().unwrap() {
         assert_eq!(input["status"], "skipped", "{input}");
@@ -144,8 +164,7 @@ fn one_two_and_three_shards_merge_to_the_samples_of_one_run() {
     let whole = run(bulk(&logs, &out, &[]));
     assert_eq!(whole.status.code(), Some(0), "{}", stderr(&whole));
     let want = tree(&out);
-    let manifest: serde_json::Value =
-        serde_json::from_slice(&want["manifest.json"]).unwrap();
+    let manifest: serde_json::Value = serde_json::from_slice(&want["manifest.json"]).unwrap();
     let names: Vec<&str> = manifest["inputs"]
         .as_array()
         .unwrap()
@@ -154,7 +173,13 @@ fn one_two_and_three_shards_merge_to_the_samples_of_one_run() {
         .collect();
     assert_eq!(
         names,
-        ["even/demo0.mcap", "even/demo2.mcap", "even/demo4.mcap", "odd/demo1.mcap", "odd/demo3.mcap"]
+        [
+            "even/demo0.mcap",
+            "even/demo2.mcap",
+            "even/demo4.mcap",
+            "odd/demo1.mcap",
+            "odd/demo3.mcap"
+        ]
     );
     assert!(manifest["samples"].as_u64().unwrap() > 0);
     for n in [1, 2, 3] {
@@ -166,7 +191,10 @@ fn one_two_and_three_shards_merge_to_the_samples_of_one_run() {
             assert_eq!(o.status.code(), Some(0), "shard {shard}: {}", stderr(&o));
         }
         if n > 1 {
-            assert!(!out.join("manifest.json").exists(), "shards leave the merge to merge");
+            assert!(
+                !out.join("manifest.json").exists(),
+                "shards leave the merge to merge"
+            );
             let merge = run({
                 let mut c = dmdflow();
                 c.arg("merge").arg(&out);
@@ -187,12 +215,18 @@ fn a_bad_input_fails_alone_with_its_reason_and_a_changed_input_is_redone() {
     let o = run(bulk(&logs, &out, &[]));
     let err = stderr(&o);
     assert_eq!(o.status.code(), Some(3), "{err}");
-    assert!(err.contains("2 done, 0 skipped (done before), 1 failed"), "{err}");
+    assert!(
+        err.contains("2 done, 0 skipped (done before), 1 failed"),
+        "{err}"
+    );
     assert!(
         err.contains("failed: odd/broken.mcap: param-invalid") && err.contains("not an MCAP file"),
         "{err}"
     );
-    assert!(err.contains("missing from the merge: odd/broken.mcap"), "{err}");
+    assert!(
+        err.contains("missing from the merge: odd/broken.mcap"),
+        "{err}"
+    );
     assert!(!out.join("odd/broken").exists() && !out.join("odd/broken.done").exists());
     let manifest: serde_json::Value =
         serde_json::from_slice(&std::fs::read(out.join("manifest.json")).unwrap()).unwrap();
@@ -203,17 +237,19 @@ fn a_bad_input_fails_alone_with_its_reason_and_a_changed_input_is_redone() {
     record(&logs.join("odd/demo1.mcap"), 7);
     let o = run(bulk(&logs, &out, &[]));
     assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
-    let report: serde_json::Value = serde_json::from_slice(
-        &std::fs::read(out.join("bulk-report-shard-0-of-1.json")).unwrap(),
-    )
-    .unwrap();
+    let report: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("bulk-report-shard-0-of-1.json")).unwrap())
+            .unwrap();
     let status: Vec<(&str, &str)> = report["inputs"]
         .as_array()
         .unwrap()
         .iter()
         .map(|i| (i["input"].as_str().unwrap(), i["status"].as_str().unwrap()))
         .collect();
-    assert_eq!(status, [("even/demo0.mcap", "skipped"), ("odd/demo1.mcap", "done")]);
+    assert_eq!(
+        status,
+        [("even/demo0.mcap", "skipped"), ("odd/demo1.mcap", "done")]
+    );
     // A changed graph parameter redoes everything.
     let o = run({
         let mut c = bulk(&logs, &out, &[]);
@@ -241,9 +277,18 @@ fn a_graph_without_bulk_settings_is_rejected_where_they_belong() {
     });
     let err = stderr(&check);
     assert_eq!(check.status.code(), Some(2), "{err}");
-    assert!(err.contains("g.toml:1:2") && err.contains("bulk-setting"), "{err}");
-    assert!(err.contains("needs the graph to name its input parameter"), "{err}");
-    assert!(err.contains("needs the graph to name its output parameter"), "{err}");
+    assert!(
+        err.contains("g.toml:1:2") && err.contains("bulk-setting"),
+        "{err}"
+    );
+    assert!(
+        err.contains("needs the graph to name its input parameter"),
+        "{err}"
+    );
+    assert!(
+        err.contains("needs the graph to name its output parameter"),
+        "{err}"
+    );
     // A plain check of the same graph is fine; a wrong reference is located at its value.
     let plain = run({
         let mut c = dmdflow();
@@ -258,11 +303,19 @@ fn a_graph_without_bulk_settings_is_rejected_where_they_belong() {
     .unwrap();
     let o = run({
         let mut c = dmdflow();
-        c.args(["run"]).arg(&graph).args(["--inputs", "*.nothing", "--out", "x"]);
+        c.args(["run"])
+            .arg(&graph)
+            .args(["--inputs", "*.nothing", "--out", "x"]);
         c
     });
     let err = stderr(&o);
     assert_eq!(o.status.code(), Some(2), "{err}");
-    assert!(err.contains("g.toml:2:9") && err.contains("has no parameter `pathz`"), "{err}");
-    assert!(err.contains("g.toml:3:10") && err.contains("no node `nowhere`"), "{err}");
+    assert!(
+        err.contains("g.toml:2:9") && err.contains("has no parameter `pathz`"),
+        "{err}"
+    );
+    assert!(
+        err.contains("g.toml:3:10") && err.contains("no node `nowhere`"),
+        "{err}"
+    );
 }

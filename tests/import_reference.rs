@@ -20,7 +20,17 @@ fn dmdflow() -> Command {
 fn record(dir: &Path, seed: u64) -> PathBuf {
     let out = dir.join(format!("rec-{seed}.mcap"));
     let status = dmdflow()
-        .args(["--quiet", "sim", "record", "--width", "64", "--height", "48", "--play-steps", "15"])
+        .args([
+            "--quiet",
+            "sim",
+            "record",
+            "--width",
+            "64",
+            "--height",
+            "48",
+            "--play-steps",
+            "15",
+        ])
         .arg("--seed")
         .arg(seed.to_string())
         .arg("--out")
@@ -93,8 +103,16 @@ fn orbslam_csv_folder_imports_with_the_originals_images_poses_and_gripper() {
     let run = import(&folder, &out);
     let stdout = String::from_utf8_lossy(&run.stdout);
     // A lost frame is data the log does not get: counted, named, exit code 3.
-    assert_eq!(run.status.code(), Some(3), "{stdout}{}", String::from_utf8_lossy(&run.stderr));
-    assert!(stdout.contains("1 images dropped (no valid pose for the frame)"), "{stdout}");
+    assert_eq!(
+        run.status.code(),
+        Some(3),
+        "{stdout}{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    assert!(
+        stdout.contains("1 images dropped (no valid pose for the frame)"),
+        "{stdout}"
+    );
 
     let log = out.join("demo_a.mcap");
     let got = read_imported(&log);
@@ -102,10 +120,16 @@ fn orbslam_csv_folder_imports_with_the_originals_images_poses_and_gripper() {
     assert_eq!(got.images.len(), kept.len());
     assert_eq!(got.calibration, Some((64, 48, 52.0)));
     for (i, &k) in kept.iter().enumerate() {
-        assert!(got.images[i] == frames[k].jpeg, "frame {k}: JPEG bytes differ");
+        assert!(
+            got.images[i] == frames[k].jpeg,
+            "frame {k}: JPEG bytes differ"
+        );
         assert_eq!(got.stamps[i], frames[k].stamp_nanos, "frame {k}: stamp");
         let (a, b) = (&got.poses[i], &frames[k].world_from_camera);
-        assert_eq!(a.translation.vector, b.translation.vector, "frame {k}: position");
+        assert_eq!(
+            a.translation.vector, b.translation.vector,
+            "frame {k}: position"
+        );
         // The quaternion is renormalised on reading: equal to the last bit or two.
         let d = (a.rotation.coords - b.rotation.coords).norm();
         assert!(d < 1e-15, "frame {k}: rotation differs by {d}");
@@ -129,7 +153,12 @@ fn orbslam_csv_folder_imports_with_the_originals_images_poses_and_gripper() {
         .arg(&bulk)
         .output()
         .unwrap();
-    assert_eq!(run.status.code(), Some(0), "{}", String::from_utf8_lossy(&run.stderr));
+    assert_eq!(
+        run.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
     let index = std::fs::read_to_string(bulk.join("index.jsonl")).unwrap();
     let mut labelled = 0;
     for line in index.lines() {
@@ -154,7 +183,11 @@ fn colmap_folder_imports_with_the_originals_images_and_poses() {
     reference_layout::write(&frames, &folder, Layout::Colmap, &BTreeSet::new());
     let out = tmp.path().join("imported");
     let run = import(&folder, &out);
-    assert!(run.status.success(), "{}", String::from_utf8_lossy(&run.stderr));
+    assert!(
+        run.status.success(),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
     let got = read_imported(&out.join("demo_c.mcap"));
     assert_eq!(got.images.len(), frames.len());
     for (k, f) in frames.iter().enumerate() {
@@ -163,8 +196,14 @@ fn colmap_folder_imports_with_the_originals_images_and_poses() {
         assert_eq!(got.stamps[k], k as u64 * 100_000_000);
         // camera_from_world written, inverted on reading: equal to float rounding.
         let (a, b) = (&got.poses[k], &f.world_from_camera);
-        assert!((a.translation.vector - b.translation.vector).norm() < 1e-12, "frame {k}");
-        assert!((a.rotation.inverse() * b.rotation).angle() < 1e-9, "frame {k}");
+        assert!(
+            (a.translation.vector - b.translation.vector).norm() < 1e-12,
+            "frame {k}"
+        );
+        assert!(
+            (a.rotation.inverse() * b.rotation).angle() < 1e-9,
+            "frame {k}"
+        );
     }
 }
 
@@ -176,7 +215,9 @@ fn a_folder_without_a_trajectory_is_an_error_naming_what_is_expected() {
     let stderr = String::from_utf8_lossy(&run.stderr);
     assert_eq!(run.status.code(), Some(3));
     assert!(
-        stderr.contains("demo: no camera_trajectory.csv (ORB-SLAM3/UMI) or sparse/0/images.txt (COLMAP)"),
+        stderr.contains(
+            "demo: no camera_trajectory.csv (ORB-SLAM3/UMI) or sparse/0/images.txt (COLMAP)"
+        ),
         "{stderr}"
     );
 }

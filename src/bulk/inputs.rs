@@ -166,12 +166,10 @@ fn common_folder(paths: &[PathBuf]) -> PathBuf {
         None => return PathBuf::from("/"),
     };
     for path in &paths[1..] {
-        let parent: Vec<Component> = path.parent().map_or(Vec::new(), |p| p.components().collect());
-        let same = base
-            .iter()
-            .zip(&parent)
-            .take_while(|(a, b)| a == b)
-            .count();
+        let parent: Vec<Component> = path
+            .parent()
+            .map_or(Vec::new(), |p| p.components().collect());
+        let same = base.iter().zip(&parent).take_while(|(a, b)| a == b).count();
         base.truncate(same);
     }
     base.iter().collect()
@@ -240,7 +238,12 @@ mod tests {
     #[test]
     fn globs_sort_and_name_below_the_common_folder() {
         let tmp = tempfile::tempdir().unwrap();
-        for name in ["logs/b/2.mcap", "logs/a/1.mcap", "logs/a/0.mcap", "logs/x.txt"] {
+        for name in [
+            "logs/b/2.mcap",
+            "logs/a/1.mcap",
+            "logs/a/0.mcap",
+            "logs/x.txt",
+        ] {
             touch(&tmp.path().join(name));
         }
         let pattern = format!("{}/logs/**/*.mcap", tmp.path().display());
@@ -262,8 +265,13 @@ mod tests {
         let names: Vec<&str> = inputs.iter().map(|i| i.name.as_str()).collect();
         assert_eq!(names, ["one.mcap", "two.mcap"]);
         std::fs::write(&list, "d/one.mcap\nd/missing.mcap\n").unwrap();
-        let e = expand(&format!("@{}", list.display())).unwrap_err().to_string();
-        assert!(e.contains("list.txt:2") && e.contains("missing.mcap"), "{e}");
+        let e = expand(&format!("@{}", list.display()))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("list.txt:2") && e.contains("missing.mcap"),
+            "{e}"
+        );
     }
 
     #[test]
@@ -292,7 +300,10 @@ mod tests {
             all.sort_by(|a, b| a.name.cmp(&b.name));
             assert_eq!(all, inputs, "{n} shards");
         }
-        assert_eq!("1/3".parse::<ShardSpec>().unwrap(), ShardSpec { index: 1, count: 3 });
+        assert_eq!(
+            "1/3".parse::<ShardSpec>().unwrap(),
+            ShardSpec { index: 1, count: 3 }
+        );
         for bad in ["3/3", "1", "a/2", "0/0", "-1/2"] {
             assert!(bad.parse::<ShardSpec>().is_err(), "{bad}");
         }

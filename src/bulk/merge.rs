@@ -52,7 +52,9 @@ pub enum MergeError {
     },
     #[error("{}:{line}: not a JSON object", path.display())]
     BadIndexLine { path: PathBuf, line: usize },
-    #[error("inputs were made by different graphs ({first} and {second}): rerun the stale shards with the same graph")]
+    #[error(
+        "inputs were made by different graphs ({first} and {second}): rerun the stale shards with the same graph"
+    )]
     MixedGraphs { first: String, second: String },
 }
 
@@ -153,13 +155,19 @@ pub fn merge(dir: &Path) -> Result<MergeSummary, MergeError> {
                     ..s.clone()
                 });
             }
-            copy_index(&output.join(&manifest.index.name), name, &m.output, &mut index)?;
+            copy_index(
+                &output.join(&manifest.index.name),
+                name,
+                &m.output,
+                &mut index,
+            )?;
             (manifest.samples, None)
         } else {
-            let (sha256, bytes) = super::sha256_file(&output).map_err(|source| MergeError::Read {
-                path: output.clone(),
-                source,
-            })?;
+            let (sha256, bytes) =
+                super::sha256_file(&output).map_err(|source| MergeError::Read {
+                    path: output.clone(),
+                    source,
+                })?;
             let file = FileEntry {
                 name: m.output.clone(),
                 bytes,
@@ -355,6 +363,9 @@ impl HashingFile {
     fn finish(self) -> std::io::Result<(u64, String)> {
         let file = self.out.into_inner().map_err(|e| e.into_error())?;
         file.sync_all()?;
-        Ok((self.bytes, crate::augment::shard::hex(&self.hasher.finalize())))
+        Ok((
+            self.bytes,
+            crate::augment::shard::hex(&self.hasher.finalize()),
+        ))
     }
 }

@@ -171,7 +171,9 @@ pub fn run(base: &Graph, options: BulkOptions) -> Result<BulkReport, BulkError> 
                         counters
                             .samples_done
                             .fetch_add(report.samples, Ordering::Relaxed);
-                        counters.bytes_finished.fetch_add(sizes[k], Ordering::Relaxed);
+                        counters
+                            .bytes_finished
+                            .fetch_add(sizes[k], Ordering::Relaxed);
                         if report.status == InputStatus::Failed {
                             counters.failed.fetch_add(1, Ordering::Relaxed);
                         }
@@ -391,7 +393,15 @@ impl Plan {
             Ok(r) => r,
             Err(e) => return fail(runtime::error_chain(&e)),
         };
-        let mut r = self.finish_input(input, rel, &graph, &report, &output, &marker_path, (input_sha256, input_bytes));
+        let mut r = self.finish_input(
+            input,
+            rel,
+            &graph,
+            &report,
+            &output,
+            &marker_path,
+            (input_sha256, input_bytes),
+        );
         r.elapsed_secs = started.elapsed().as_secs_f64();
         r
     }
@@ -418,7 +428,12 @@ impl Plan {
                 "node `{}` ({}) failed: {}",
                 failure.node, failure.op, failure.message
             );
-            return with_counts(InputReport::new(input, rel, InputStatus::Failed, Some(reason)));
+            return with_counts(InputReport::new(
+                input,
+                rel,
+                InputStatus::Failed,
+                Some(reason),
+            ));
         }
         match report.outcome {
             Outcome::Complete => {}
@@ -449,7 +464,12 @@ impl Plan {
                     .as_ref()
                     .map_or_else(String::new, |p| p.to_string())
             );
-            return with_counts(InputReport::new(input, rel, InputStatus::Failed, Some(reason)));
+            return with_counts(InputReport::new(
+                input,
+                rel,
+                InputStatus::Failed,
+                Some(reason),
+            ));
         }
         let lost = report.lost_data().then(|| {
             format!(

@@ -284,11 +284,15 @@ fn dispatch(cli: &Cli) -> anyhow::Result<u8> {
                 return Ok(exit::INVALID);
             };
             let Some(out) = out else {
-                eprintln!("error: --inputs needs --out DIR: the folder every input's output goes to");
+                eprintln!(
+                    "error: --inputs needs --out DIR: the folder every input's output goes to"
+                );
                 return Ok(exit::INVALID);
             };
             if metrics.is_some() {
-                eprintln!("error: --metrics is per run; with --inputs see OUT/bulk-report-shard-*.json");
+                eprintln!(
+                    "error: --metrics is per run; with --inputs see OUT/bulk-report-shard-*.json"
+                );
                 return Ok(exit::INVALID);
             }
             let bulk = BulkArgs {

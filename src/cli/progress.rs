@@ -85,9 +85,7 @@ fn rate(p: &Progress) -> f64 {
 
 /// The callback showing a bulk run's overall progress: one line rewritten in place on a
 /// terminal, a plain line every few seconds otherwise, nothing with `--quiet`.
-pub fn bulk_callback(
-    quiet: bool,
-) -> Option<Box<dyn Fn(&crate::bulk::BulkProgress) + Send + Sync>> {
+pub fn bulk_callback(quiet: bool) -> Option<Box<dyn Fn(&crate::bulk::BulkProgress) + Send + Sync>> {
     if quiet {
         return None;
     }
@@ -121,9 +119,10 @@ fn bulk_line(p: &crate::bulk::BulkProgress) -> String {
     } else {
         0.0
     };
-    let left = p
-        .secs_left()
-        .map_or_else(|| "time left unknown".to_owned(), |s| format!("~{s:.0} s left"));
+    let left = p.secs_left().map_or_else(
+        || "time left unknown".to_owned(),
+        |s| format!("~{s:.0} s left"),
+    );
     let failed = if p.failed > 0 {
         format!(", {} failed", p.failed)
     } else {

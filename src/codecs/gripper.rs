@@ -25,8 +25,8 @@ pub struct GripperStateMsg {
 impl GripperStateMsg {
     /// Parses one message; the error says what is wrong.
     pub fn decode(data: &[u8]) -> Result<GripperStateMsg, String> {
-        let msg: GripperStateMsg =
-            serde_json::from_slice(data).map_err(|e| format!("not a {GRIPPER_SCHEMA_NAME}: {e}"))?;
+        let msg: GripperStateMsg = serde_json::from_slice(data)
+            .map_err(|e| format!("not a {GRIPPER_SCHEMA_NAME}: {e}"))?;
         if ![0, 1, -1, -2].contains(&msg.state) {
             return Err(format!(
                 "state {} is not 0 (open), 1 (closed), -1 (closing) or -2 (opening)",

@@ -2,8 +2,8 @@
 //! map them to and from Foxglove protobuf, Foxglove JSON and ROS 2 CDR payloads found in MCAP files.
 
 pub mod foxglove_json;
-pub mod gripper;
 pub mod foxglove_proto;
+pub mod gripper;
 pub mod ros2_cdr;
 
 /// A compressed image (JPEG, PNG, ...) as carried by `foxglove.CompressedImage` or

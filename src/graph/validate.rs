@@ -356,7 +356,9 @@ impl Validator {
                 }),
                 ("input", Value::Array(items))
                     if !items.is_empty()
-                        && items.iter().all(|i| matches!(i.get_ref(), Value::String(_))) =>
+                        && items
+                            .iter()
+                            .all(|i| matches!(i.get_ref(), Value::String(_))) =>
                 {
                     for item in items {
                         if let Value::String(s) = item.get_ref() {
@@ -367,9 +369,7 @@ impl Validator {
                         }
                     }
                 }
-                ("input", _) => self.push(bad_type(
-                    "\"NODE.PARAM\" or a non-empty array of them",
-                )),
+                ("input", _) => self.push(bad_type("\"NODE.PARAM\" or a non-empty array of them")),
                 ("output", Value::String(s)) => {
                     settings.output = Some(ParamSetting {
                         text: s.clone(),
@@ -871,8 +871,8 @@ impl Validator {
             let schema = ParamSchema::new(op.param_schema());
             let known = schema.names();
             if !known.contains(&param) {
-                let help = closest(param, known.iter().copied())
-                    .map(|c| format!("did you mean `{c}`?"));
+                let help =
+                    closest(param, known.iter().copied()).map(|c| format!("did you mean `{c}`?"));
                 self.push(
                     Problem::new(
                         "bulk-setting",

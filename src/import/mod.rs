@@ -81,7 +81,11 @@ impl fmt::Display for ImportSummary {
             self.bytes
         )?;
         if self.dropped > 0 {
-            write!(f, "; {} images dropped ({})", self.dropped, self.dropped_reason)?;
+            write!(
+                f,
+                "; {} images dropped ({})",
+                self.dropped, self.dropped_reason
+            )?;
         }
         Ok(())
     }
@@ -185,7 +189,8 @@ impl LogBuilder {
                 width,
                 height,
             };
-            let calibration = Message::Calibration(CalibrationMsg::pinhole(stamp_nanos, "camera", &k));
+            let calibration =
+                Message::Calibration(CalibrationMsg::pinhole(stamp_nanos, "camera", &k));
             self.writer
                 .write(CALIBRATION_TOPIC, &calibration, stamp_nanos, stamp_nanos)
                 .map_err(Box::new)?;
@@ -204,8 +209,16 @@ impl LogBuilder {
         Ok(())
     }
 
-    fn pose(&mut self, stamp_nanos: u64, world_from_camera: &Isometry3<f64>) -> Result<(), ImportError> {
-        let pose = Message::Pose(PoseMsg::from_isometry(stamp_nanos, "world", world_from_camera));
+    fn pose(
+        &mut self,
+        stamp_nanos: u64,
+        world_from_camera: &Isometry3<f64>,
+    ) -> Result<(), ImportError> {
+        let pose = Message::Pose(PoseMsg::from_isometry(
+            stamp_nanos,
+            "world",
+            world_from_camera,
+        ));
         self.writer
             .write(POSE_TOPIC, &pose, stamp_nanos, stamp_nanos)
             .map_err(Box::new)?;
@@ -232,7 +245,11 @@ impl LogBuilder {
         Ok(())
     }
 
-    fn commit(self, dropped: u64, dropped_reason: &'static str) -> Result<ImportSummary, ImportError> {
+    fn commit(
+        self,
+        dropped: u64,
+        dropped_reason: &'static str,
+    ) -> Result<ImportSummary, ImportError> {
         let summary = self.writer.commit().map_err(Box::new)?;
         Ok(ImportSummary {
             path: summary.path,
@@ -268,9 +285,15 @@ mod tests {
 
     #[test]
     fn intrinsics_parse_or_say_what_is_expected() {
-        assert_eq!(parse_intrinsics("260,260,160,120").unwrap(), (260.0, 260.0, 160.0, 120.0));
+        assert_eq!(
+            parse_intrinsics("260,260,160,120").unwrap(),
+            (260.0, 260.0, 160.0, 120.0)
+        );
         for bad in ["260,260,160", "a,b,c,d", "0,260,160,120"] {
-            assert!(parse_intrinsics(bad).unwrap_err().contains("FX,FY,CX,CY"), "{bad}");
+            assert!(
+                parse_intrinsics(bad).unwrap_err().contains("FX,FY,CX,CY"),
+                "{bad}"
+            );
         }
     }
 }

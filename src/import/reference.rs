@@ -29,7 +29,11 @@ fn trajectory_file(dir: &Path) -> Result<(PathBuf, TrajectoryFormat), ImportErro
 /// no valid pose (lost by the SLAM, or absent from COLMAP's model) are dropped and counted;
 /// each written image is stamped with its pose's time (or `frame / rate_hz` where the
 /// trajectory has none, as COLMAP's) and carries the gripper state of its frame.
-pub fn import(dir: &Path, out_dir: &Path, options: &ImportOptions) -> Result<ImportSummary, ImportError> {
+pub fn import(
+    dir: &Path,
+    out_dir: &Path,
+    options: &ImportOptions,
+) -> Result<ImportSummary, ImportError> {
     let images_dir = dir.join("images");
     if !images_dir.is_dir() {
         return Err(ImportError::Missing {
@@ -56,14 +60,19 @@ pub fn import(dir: &Path, out_dir: &Path, options: &ImportOptions) -> Result<Imp
 
     let mut frames = Vec::new();
     for path in image_files(&images_dir)? {
-        let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-        let frame = frame_index_from_name(&name).ok_or_else(|| ImportError::ImageName { path: path.clone() })?;
+        let name = path
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default();
+        let frame = frame_index_from_name(&name)
+            .ok_or_else(|| ImportError::ImageName { path: path.clone() })?;
         frames.push((frame, path));
     }
     frames.sort();
-    let name = dir
-        .file_name()
-        .map_or_else(|| "trajectory".to_owned(), |n| n.to_string_lossy().into_owned());
+    let name = dir.file_name().map_or_else(
+        || "trajectory".to_owned(),
+        |n| n.to_string_lossy().into_owned(),
+    );
     let out = out_dir.join(format!("{name}.mcap"));
     let mut log = LogBuilder::create(&out, options)?;
     let mut dropped = 0;

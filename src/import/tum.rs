@@ -86,7 +86,10 @@ mod tests {
             .poses[0]
             .stamp_nanos;
         assert_eq!(image_stamp(Path::new("rgb/1305031102.175304.png"), 10.0), t);
-        assert_eq!(image_stamp(Path::new("00012.jpg"), 10.0), Some(1_200_000_000));
+        assert_eq!(
+            image_stamp(Path::new("00012.jpg"), 10.0),
+            Some(1_200_000_000)
+        );
         assert_eq!(image_stamp(Path::new("frame.jpg"), 10.0), None);
     }
 }

@@ -228,7 +228,10 @@ impl GripperStates {
 
 /// Reads gripper states from a `gripper_state.json` or from an MCAP log's `/gripper` topic.
 pub fn load_gripper_states(path: &std::path::Path) -> Result<GripperStates, String> {
-    if path.extension().is_some_and(|e| e.eq_ignore_ascii_case("mcap")) {
+    if path
+        .extension()
+        .is_some_and(|e| e.eq_ignore_ascii_case("mcap"))
+    {
         use crate::codecs::gripper::{GRIPPER_TOPIC, GripperStateMsg};
         let messages =
             crate::mcapio::read_raw_topic(path, GRIPPER_TOPIC).map_err(|e| e.to_string())?;

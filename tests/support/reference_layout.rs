@@ -82,7 +82,9 @@ pub fn write(frames: &[LogFrame], dir: &Path, layout: Layout, lost: &BTreeSet<us
     }
     match layout {
         Layout::OrbSlamCsv => {
-            let mut csv = String::from("frame_idx,timestamp,state,is_lost,is_keyframe,x,y,z,q_x,q_y,q_z,q_w\n");
+            let mut csv = String::from(
+                "frame_idx,timestamp,state,is_lost,is_keyframe,x,y,z,q_x,q_y,q_z,q_w\n",
+            );
             for (k, f) in frames.iter().enumerate() {
                 let secs = f.stamp_nanos as f64 / 1e9;
                 if lost.contains(&k) {
@@ -130,7 +132,9 @@ pub fn write(frames: &[LogFrame], dir: &Path, layout: Layout, lost: &BTreeSet<us
             std::fs::write(sparse.join("images.txt"), text).unwrap();
         }
     }
-    let states: Vec<i8> = (0..frames.len()).map(|k| gripper_state(k, frames.len())).collect();
+    let states: Vec<i8> = (0..frames.len())
+        .map(|k| gripper_state(k, frames.len()))
+        .collect();
     std::fs::write(
         dir.join("gripper_state.json"),
         serde_json::to_string(&states).unwrap(),

@@ -16,6 +16,8 @@ fn dmdflow() -> Command {
 
 /// Runs the command to its end; its exit code and peak resident set (KiB) come back.
 fn peak_rss_kib(mut command: Command) -> (i32, i64) {
+    // Reaped by wait4 below, which also gives its resource usage (Child::wait would not).
+    #[allow(clippy::zombie_processes)]
     let child = command.spawn().expect("start dmdflow");
     let pid = child.id() as libc::pid_t;
     let mut status = 0;

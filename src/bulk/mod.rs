@@ -20,7 +20,7 @@ pub mod runner;
 pub use inputs::{Input, InputsError, ShardSpec, expand, output_name};
 pub use merge::{MergeError, MergeSummary, merge};
 pub use report::{BulkReport, InputReport, InputStatus};
-pub use runner::{BulkError, BulkOptions, BulkProgress, run};
+pub use runner::{BulkError, BulkOptions, BulkProgress, BulkProgressCallback, run};
 
 use std::io::Write;
 use std::path::Path;

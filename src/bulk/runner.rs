@@ -32,9 +32,12 @@ pub struct BulkOptions {
     /// Set by Ctrl-C: running inputs stop and are not marked done; no new input starts.
     pub interrupt: Arc<AtomicBool>,
     /// Called about every `progress_interval`.
-    pub on_progress: Option<Box<dyn Fn(&BulkProgress) + Send + Sync>>,
+    pub on_progress: Option<BulkProgressCallback>,
     pub progress_interval: Duration,
 }
+
+/// A progress callback, called from the bulk run's progress thread.
+pub type BulkProgressCallback = Box<dyn Fn(&BulkProgress) + Send + Sync>;
 
 /// Overall progress of a bulk run.
 #[derive(Debug, Clone, Copy, Default)]

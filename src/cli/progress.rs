@@ -85,7 +85,7 @@ fn rate(p: &Progress) -> f64 {
 
 /// The callback showing a bulk run's overall progress: one line rewritten in place on a
 /// terminal, a plain line every few seconds otherwise, nothing with `--quiet`.
-pub fn bulk_callback(quiet: bool) -> Option<Box<dyn Fn(&crate::bulk::BulkProgress) + Send + Sync>> {
+pub fn bulk_callback(quiet: bool) -> Option<crate::bulk::BulkProgressCallback> {
     if quiet {
         return None;
     }

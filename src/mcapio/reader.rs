@@ -779,6 +779,31 @@ pub fn read_metadata(
     Ok(Some(record.metadata))
 }
 
+/// Every message on `topic` as `(log time, raw bytes)`, in file order, whatever its schema:
+/// for small side topics the engine reads without a codec (the gripper state). Empty when the
+/// file has no such topic.
+pub fn read_raw_topic(path: &Path, topic: &str) -> Result<Vec<(u64, Vec<u8>)>, McapIoError> {
+    let mmap = scan::map_file(path)?;
+    scan::check_magic(path, &mmap)?;
+    let stream = mcap::MessageStream::new(&mmap).map_err(|source| McapIoError::Mcap {
+        path: path.to_path_buf(),
+        context: format!("reading topic {topic}"),
+        source,
+    })?;
+    let mut out = Vec::new();
+    for message in stream {
+        let message = message.map_err(|source| McapIoError::Mcap {
+            path: path.to_path_buf(),
+            context: format!("reading topic {topic}"),
+            source,
+        })?;
+        if message.channel.topic == topic {
+            out.push((message.log_time, message.data.into_owned()));
+        }
+    }
+    Ok(out)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -1226,29 +1251,4 @@ mod tests {
         let report = crate::mcapio::inspect(&path).unwrap();
         assert!(report.chunk_compression.contains_key("none"));
     }
-}
-
-/// Every message on `topic` as `(log time, raw bytes)`, in file order, whatever its schema:
-/// for small side topics the engine reads without a codec (the gripper state). Empty when the
-/// file has no such topic.
-pub fn read_raw_topic(path: &Path, topic: &str) -> Result<Vec<(u64, Vec<u8>)>, McapIoError> {
-    let mmap = scan::map_file(path)?;
-    scan::check_magic(path, &mmap)?;
-    let stream = mcap::MessageStream::new(&mmap).map_err(|source| McapIoError::Mcap {
-        path: path.to_path_buf(),
-        context: format!("reading topic {topic}"),
-        source,
-    })?;
-    let mut out = Vec::new();
-    for message in stream {
-        let message = message.map_err(|source| McapIoError::Mcap {
-            path: path.to_path_buf(),
-            context: format!("reading topic {topic}"),
-            source,
-        })?;
-        if message.channel.topic == topic {
-            out.push((message.log_time, message.data.into_owned()));
-        }
-    }
-    Ok(out)
 }

@@ -3,6 +3,8 @@
 //! input fails alone with its reason; a changed input is redone; a graph without its bulk
 //! settings is rejected where the settings belong.
 
+mod support;
+
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
@@ -15,25 +17,7 @@ fn dmdflow() -> Command {
 }
 
 fn record(path: &Path, seed: u64) {
-    let status = dmdflow()
-        .args([
-            "--quiet",
-            "sim",
-            "record",
-            "--width",
-            "64",
-            "--height",
-            "48",
-            "--play-steps",
-            "12",
-        ])
-        .arg("--seed")
-        .arg(seed.to_string())
-        .arg("--out")
-        .arg(path)
-        .status()
-        .unwrap();
-    assert!(status.success());
+    support::record_small(path, seed, 12);
 }
 
 /// `n` small recorder logs in two folders.

@@ -19,25 +19,7 @@ fn dmdflow() -> Command {
 
 fn record(dir: &Path, seed: u64) -> PathBuf {
     let out = dir.join(format!("rec-{seed}.mcap"));
-    let status = dmdflow()
-        .args([
-            "--quiet",
-            "sim",
-            "record",
-            "--width",
-            "64",
-            "--height",
-            "48",
-            "--play-steps",
-            "15",
-        ])
-        .arg("--seed")
-        .arg(seed.to_string())
-        .arg("--out")
-        .arg(&out)
-        .status()
-        .unwrap();
-    assert!(status.success());
+    support::record_small(&out, seed, 15);
     out
 }
 

@@ -82,3 +82,21 @@ fn make_models() -> PathBuf {
     );
     out
 }
+
+/// Records a small synthetic log (64 x 48 pixels, `play_steps` frames of random play) with the
+/// `dmdflow` binary, for tests that need many quick inputs.
+pub fn record_small(path: &std::path::Path, seed: u64, play_steps: usize) {
+    let status = std::process::Command::new(env!("CARGO_BIN_EXE_dmdflow"))
+        .args([
+            "--quiet", "sim", "record", "--width", "64", "--height", "48",
+        ])
+        .arg("--play-steps")
+        .arg(play_steps.to_string())
+        .arg("--seed")
+        .arg(seed.to_string())
+        .arg("--out")
+        .arg(path)
+        .status()
+        .expect("run dmdflow sim record");
+    assert!(status.success(), "sim record --seed {seed} failed");
+}

@@ -330,7 +330,7 @@ fn copy_index(
         let mut text = serde_json::to_vec(&value).map_err(|_| bad())?;
         text.push(b'\n');
         to.write(&text).map_err(|source| MergeError::Write {
-            path: path.to_path_buf(),
+            path: to.path.clone(),
             source,
         })?;
     }
@@ -339,6 +339,7 @@ fn copy_index(
 
 /// A file written in order with its SHA-256 and size kept as it goes.
 struct HashingFile {
+    path: PathBuf,
     out: BufWriter<File>,
     hasher: Sha256,
     bytes: u64,
@@ -347,6 +348,7 @@ struct HashingFile {
 impl HashingFile {
     fn create(path: &Path) -> std::io::Result<Self> {
         Ok(HashingFile {
+            path: path.to_path_buf(),
             out: BufWriter::new(File::create(path)?),
             hasher: Sha256::new(),
             bytes: 0,

@@ -2,11 +2,13 @@
 //! DAgger. See ARCHITECTURE.md for the module map.
 
 pub mod augment;
+pub mod bulk;
 pub mod cli;
 pub mod codecs;
 pub mod frame;
 pub mod geometry;
 pub mod graph;
+pub mod import;
 pub mod mcapio;
 pub mod models;
 pub mod operator;

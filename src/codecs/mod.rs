@@ -4,6 +4,7 @@
 pub mod action_json;
 pub mod foxglove_json;
 pub mod foxglove_proto;
+pub mod gripper;
 pub mod ros2_cdr;
 
 /// A compressed image (JPEG, PNG, ...) as carried by `foxglove.CompressedImage` or

@@ -41,9 +41,8 @@ pub struct LogWriter {
     writer: Option<mcap::Writer<BufWriter<File>>>,
     channels: BTreeMap<String, ChannelState>,
     schemas: BTreeMap<MessageKind, u16>,
-    /// Topics of JSON messages (our own schemas, e.g. actions): channel id, next sequence.
+    /// Topics of JSON messages with their own JSON schema: channel id and next sequence.
     json_channels: BTreeMap<String, (u16, u32)>,
-    json_schemas: BTreeMap<String, u16>,
     messages: u64,
 }
 
@@ -98,7 +97,6 @@ impl LogWriter {
             channels: BTreeMap::new(),
             schemas: BTreeMap::new(),
             json_channels: BTreeMap::new(),
-            json_schemas: BTreeMap::new(),
             messages: 0,
         })
     }
@@ -150,6 +148,13 @@ impl LogWriter {
         publish_time_nanos: u64,
     ) -> Result<(), McapIoError> {
         let kind = message.kind();
+        if self.json_channels.contains_key(topic) {
+            return Err(McapIoError::TopicEncoding {
+                path: self.path.clone(),
+                topic: topic.to_owned(),
+                registered: "JSON",
+            });
+        }
         if let Some(ch) = self.channels.get(topic)
             && ch.kind != kind
         {
@@ -230,14 +235,14 @@ impl LogWriter {
         Ok(())
     }
 
-    /// Appends one JSON message on `topic`, whose channel is registered with the JSON Schema
-    /// `schema` named `schema_name` on first use. For dmdflow's own records (actions), which
-    /// have no Foxglove schema.
+    /// Appends one JSON message on a topic whose schema is not a Foxglove one (e.g. the gripper
+    /// state, `schemas/conventions.md`): the first message registers the channel with
+    /// `schema_name` and the JSON Schema `schema`. A topic is either JSON or Foxglove.
     pub fn write_json(
         &mut self,
         topic: &str,
         schema_name: &str,
-        schema: &str,
+        schema: &[u8],
         data: &[u8],
         log_time_nanos: u64,
     ) -> Result<(), McapIoError> {
@@ -256,17 +261,17 @@ impl LogWriter {
                 source,
             }
         };
+        if self.channels.contains_key(topic) {
+            return Err(McapIoError::TopicEncoding {
+                path: path.clone(),
+                topic: topic.to_owned(),
+                registered: "Foxglove",
+            });
+        }
         if !self.json_channels.contains_key(topic) {
-            let schema_id = match self.json_schemas.get(schema_name) {
-                Some(id) => *id,
-                None => {
-                    let id = writer
-                        .add_schema(schema_name, "jsonschema", schema.as_bytes())
-                        .map_err(mcap_err(format!("adding schema {schema_name}")))?;
-                    self.json_schemas.insert(schema_name.to_owned(), id);
-                    id
-                }
-            };
+            let schema_id = writer
+                .add_schema(schema_name, "jsonschema", schema)
+                .map_err(mcap_err(format!("adding schema {schema_name}")))?;
             let id = writer
                 .add_channel(schema_id, topic, "json", &BTreeMap::new())
                 .map_err(mcap_err(format!("adding channel for topic {topic}")))?;

@@ -260,7 +260,7 @@ impl McapSinkNode {
                 writer.write_json(
                     action_json::TOPIC,
                     action_json::SCHEMA_NAME,
-                    action_json::SCHEMA,
+                    action_json::SCHEMA.as_bytes(),
                     &logged.to_json(),
                     stamp,
                 )?;

@@ -191,7 +191,7 @@ impl Episode {
                 log.write_json(
                     action_json::TOPIC,
                     action_json::SCHEMA_NAME,
-                    action_json::SCHEMA,
+                    action_json::SCHEMA.as_bytes(),
                     &logged.to_json(),
                     header.stamp_nanos,
                 )?;

@@ -5,6 +5,7 @@ pub mod augment;
 pub mod cli;
 pub mod codecs;
 pub mod frame;
+pub mod franka;
 pub mod geometry;
 pub mod graph;
 pub mod mcapio;

@@ -3,3 +3,4 @@
 //! Conventions: `schemas/franka.md`.
 
 pub mod limits;
+pub mod interpolate;

@@ -2,6 +2,9 @@
 //! FCI (`franka-rs`), interpolated at 1 kHz within limits and checked as the robot checks them.
 //! Conventions: `schemas/franka.md`.
 
-pub mod limits;
+pub mod bridge;
+pub mod engine;
 pub mod interpolate;
+pub mod limits;
+pub mod link;
 pub mod target;

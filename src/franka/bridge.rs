@@ -1,0 +1,673 @@
+//! The bridge's 1 kHz loop: each robot state is answered with the interpolator's next pose;
+//! engine actions become targets between cycles; hold actions, a silent engine and a stop make
+//! the arm hold; every command passes through the robot's own limit check (counted) and the
+//! loop's period is measured. What ends the loop is reported, robot errors by their names.
+
+use std::collections::BTreeMap;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Instant;
+
+use crossbeam_channel::{Receiver, TryRecvError};
+use nalgebra::Isometry3;
+use serde::Serialize;
+
+use super::interpolate::{Interpolator, InterpolatorOptions};
+use super::limits::{FR3_LIMITS, LimitChecker, LimitReport};
+use super::link::{ArmLink, LinkError};
+use super::target::{TargetOptions, target_from_action};
+use crate::transport::shm::ActionRecord;
+
+/// What arrives from the engine side (the shared-memory reader, or a test).
+#[derive(Debug, Clone)]
+pub enum BridgeInput {
+    Action {
+        record: ActionRecord,
+        /// The stamp of the frame the action was computed from (nanoseconds).
+        stamp_nanos: u64,
+    },
+    /// A sample that could not be read as an action: the arm holds.
+    Malformed { detail: String },
+    /// Stop: hold, settle, finish the motion.
+    Stop,
+}
+
+/// How the loop behaves; the limits and frames are in the nested options.
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct BridgeOptions {
+    pub interpolator: InterpolatorOptions,
+    pub target: TargetOptions,
+    /// After a move action, silence from the engine this long makes the arm hold (s).
+    pub engine_timeout_secs: f64,
+    /// With no action for this long after the last one, stop and finish (s). Before the first
+    /// action only `max_secs` ends the loop: an engine may take a while to start.
+    pub idle_exit_secs: Option<f64>,
+    /// Stop after this long in any case (s).
+    pub max_secs: Option<f64>,
+    /// A stop waits at most this long for the arm to settle before it finishes the motion (s).
+    pub settle_secs: f64,
+}
+
+impl BridgeOptions {
+    pub fn new(target: TargetOptions) -> BridgeOptions {
+        BridgeOptions {
+            interpolator: InterpolatorOptions::default(),
+            target,
+            engine_timeout_secs: 0.3,
+            idle_exit_secs: None,
+            max_secs: None,
+            settle_secs: 3.0,
+        }
+    }
+}
+
+/// Why the loop stopped of its own accord.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum StopReason {
+    /// A stop input or the stop flag (Ctrl-C).
+    Requested,
+    /// No action for `idle_exit_secs`.
+    EngineIdle,
+    /// `max_secs` passed.
+    MaxTime,
+    /// The input channel closed (the reader thread ended).
+    InputClosed,
+}
+
+/// How the loop ended.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+#[serde(rename_all = "kebab-case", tag = "kind")]
+pub enum BridgeEnd {
+    /// Held, settled and finished the motion.
+    Stopped {
+        reason: StopReason,
+        /// Whether the arm had settled before the motion was finished.
+        settled: bool,
+    },
+    /// The robot or the link failed: no command could be sent after this.
+    Failed { error: LinkError },
+}
+
+/// One accepted target and how close the arm came.
+#[derive(Debug, Clone, Serialize)]
+pub struct TargetRecord {
+    /// Robot time the action arrived (s since the loop started).
+    pub at_secs: f64,
+    pub stamp_nanos: u64,
+    /// The target pose `[x, y, z, qx, qy, qz, qw]` in the base frame.
+    pub target: [f64; 7],
+    /// Measured end effector to target when the target was replaced or the loop ended.
+    pub final_error_m: f64,
+    pub final_error_rad: f64,
+}
+
+/// The loop's period as measured on our side, wall clock between robot states (µs).
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct TimingReport {
+    pub cycles: u64,
+    pub period_p50_us: f64,
+    pub period_max_us: f64,
+    /// |period - 1 ms|.
+    pub jitter_p99_us: f64,
+    pub jitter_max_us: f64,
+    /// Our work per cycle: from a state in hand to the command sent.
+    pub compute_p99_us: f64,
+    pub compute_max_us: f64,
+}
+
+/// Everything the loop saw.
+#[derive(Debug, Clone, Serialize)]
+pub struct BridgeReport {
+    pub end: BridgeEnd,
+    pub cycles: u64,
+    pub robot_secs: f64,
+    /// The first command: the robot's last commanded pose.
+    pub start: [f64; 7],
+    pub actions: u64,
+    pub targets: Vec<TargetRecord>,
+    /// Refused actions by kind (`step-too-large`, `outside-workspace`, ...).
+    pub refused: BTreeMap<String, u64>,
+    /// The first refusal in words, for the log.
+    pub first_refusal: Option<String>,
+    /// Holds by cause: the engine's hold reasons, `engine-lost`, `refused`, `malformed`.
+    pub holds: BTreeMap<String, u64>,
+    /// Robot states more than 1.5 ms after the one before (robot time).
+    pub late_cycles: u64,
+    /// Robot times the engine was found silent mid-motion and the arm made to hold.
+    pub engine_lost_at_secs: Vec<f64>,
+    /// Robot time of the last command that moved (more than 1 µm or 10 µrad per cycle).
+    pub last_motion_secs: f64,
+    /// The robot's check of our commands (FR3 limits).
+    pub limits: LimitReport,
+    pub timing: TimingReport,
+}
+
+impl BridgeReport {
+    pub fn failed(&self) -> Option<&LinkError> {
+        match &self.end {
+            BridgeEnd::Failed { error } => Some(error),
+            BridgeEnd::Stopped { .. } => None,
+        }
+    }
+}
+
+/// The engine's hold reasons by wire code, as `ops::shm_sink::hold_code` writes them.
+pub fn hold_name(code: u32) -> String {
+    match code {
+        1 => "late-frame".into(),
+        2 => "missing-frame".into(),
+        3 => "malformed-frame".into(),
+        4 => "non-finite-output".into(),
+        5 => "peer-lost".into(),
+        other => format!("hold-code-{other}"),
+    }
+}
+
+/// A histogram of microseconds: cheap enough for every cycle, exact enough for a p99.
+struct Histogram {
+    counts: Vec<u64>,
+    max_us: f64,
+    total: u64,
+}
+
+impl Histogram {
+    const BINS: usize = 50_000;
+
+    fn new() -> Histogram {
+        Histogram {
+            counts: vec![0; Self::BINS],
+            max_us: 0.0,
+            total: 0,
+        }
+    }
+
+    fn add(&mut self, us: f64) {
+        self.max_us = self.max_us.max(us);
+        self.total += 1;
+        let bin = (us.max(0.0) as usize).min(Self::BINS - 1);
+        self.counts[bin] += 1;
+    }
+
+    fn quantile(&self, q: f64) -> f64 {
+        if self.total == 0 {
+            return 0.0;
+        }
+        let rank = ((self.total as f64) * q).ceil().max(1.0) as u64;
+        let mut seen = 0;
+        for (bin, n) in self.counts.iter().enumerate() {
+            seen += n;
+            if seen >= rank {
+                return bin as f64 + 1.0;
+            }
+        }
+        self.max_us
+    }
+}
+
+fn xyz_quat(pose: &Isometry3<f64>) -> [f64; 7] {
+    let t = pose.translation.vector;
+    let q = pose.rotation.coords;
+    [t.x, t.y, t.z, q.x, q.y, q.z, q.w]
+}
+
+/// Runs the loop on a started motion until a stop, a silence or a failure; never panics on
+/// what the robot or the engine send.
+pub fn run_loop(
+    link: &mut dyn ArmLink,
+    inputs: &Receiver<BridgeInput>,
+    options: &BridgeOptions,
+    stop_flag: &Arc<AtomicBool>,
+) -> BridgeReport {
+    let mut refused: BTreeMap<String, u64> = BTreeMap::new();
+    let mut holds: BTreeMap<String, u64> = BTreeMap::new();
+    let mut first_refusal = None;
+    let mut targets: Vec<TargetRecord> = Vec::new();
+    let mut actions = 0u64;
+    let mut late_cycles = 0u64;
+    let mut periods = Histogram::new();
+    let mut jitter = Histogram::new();
+    let mut compute = Histogram::new();
+
+    let first = match link.read() {
+        Ok(state) => state,
+        Err(error) => {
+            let start = Isometry3::identity();
+            return BridgeReport {
+                end: BridgeEnd::Failed { error },
+                cycles: 0,
+                robot_secs: 0.0,
+                start: xyz_quat(&start),
+                actions,
+                targets,
+                refused,
+                first_refusal,
+                holds,
+                late_cycles,
+                engine_lost_at_secs: Vec::new(),
+                last_motion_secs: 0.0,
+                limits: LimitChecker::new(FR3_LIMITS, &start).report(),
+                timing: TimingReport::default(),
+            };
+        }
+    };
+    // The first command must equal the robot's last commanded pose; a robot that reports none
+    // (not moving yet) is commanded where it is.
+    let start = first.commanded.unwrap_or(first.base_from_ee);
+    let mut interpolator = Interpolator::new(options.interpolator, start);
+    let mut checker = LimitChecker::new(FR3_LIMITS, &start);
+    let mut state = first;
+    let mut robot_secs = 0.0;
+    let mut cycles = 0u64;
+    let mut last_action_secs: Option<f64> = None;
+    let mut engine_lost = false;
+    let mut stopping: Option<(StopReason, f64)> = None;
+    let mut last_state_at = Instant::now();
+    let mut engine_lost_at_secs = Vec::new();
+    let mut last_motion_secs = 0.0;
+    let mut previous = start;
+
+    let end = loop {
+        let in_hand = Instant::now();
+        robot_secs += state.period_secs;
+        if state.period_secs > 0.0015 {
+            late_cycles += 1;
+        }
+
+        // Engine side: everything that arrived since the last cycle, in order.
+        if stopping.is_none() {
+            loop {
+                let input = match inputs.try_recv() {
+                    Ok(input) => input,
+                    Err(TryRecvError::Empty) => break,
+                    Err(TryRecvError::Disconnected) => {
+                        interpolator.hold();
+                        stopping = Some((StopReason::InputClosed, robot_secs));
+                        break;
+                    }
+                };
+                match input {
+                    BridgeInput::Action {
+                        record,
+                        stamp_nanos,
+                    } => {
+                        actions += 1;
+                        last_action_secs = Some(robot_secs);
+                        engine_lost = false;
+                        if record.hold != 0 {
+                            *holds.entry(hold_name(record.hold)).or_default() += 1;
+                            interpolator.hold();
+                            continue;
+                        }
+                        match target_from_action(&state.base_from_ee, &record, &options.target) {
+                            Ok(target) => {
+                                if let Some(last) = targets.last_mut() {
+                                    close(last, &state.base_from_ee);
+                                }
+                                targets.push(TargetRecord {
+                                    at_secs: robot_secs,
+                                    stamp_nanos,
+                                    target: xyz_quat(&target),
+                                    final_error_m: f64::NAN,
+                                    final_error_rad: f64::NAN,
+                                });
+                                interpolator.set_target(target);
+                            }
+                            Err(e) => {
+                                *refused.entry(e.kind().to_owned()).or_default() += 1;
+                                first_refusal.get_or_insert_with(|| e.to_string());
+                                *holds.entry("refused".into()).or_default() += 1;
+                                interpolator.hold();
+                            }
+                        }
+                    }
+                    BridgeInput::Malformed { detail } => {
+                        *holds.entry("malformed".into()).or_default() += 1;
+                        first_refusal.get_or_insert(detail);
+                        interpolator.hold();
+                    }
+                    BridgeInput::Stop => {
+                        interpolator.hold();
+                        stopping = Some((StopReason::Requested, robot_secs));
+                        break;
+                    }
+                }
+            }
+        }
+
+        // Watchdogs, on robot time.
+        if stopping.is_none() {
+            let silent_secs = robot_secs - last_action_secs.unwrap_or(0.0);
+            if stop_flag.load(Ordering::SeqCst) {
+                stopping = Some((StopReason::Requested, robot_secs));
+                interpolator.hold();
+            } else if options.max_secs.is_some_and(|m| robot_secs >= m) {
+                stopping = Some((StopReason::MaxTime, robot_secs));
+                interpolator.hold();
+            } else if last_action_secs.is_some()
+                && options.idle_exit_secs.is_some_and(|m| silent_secs >= m)
+            {
+                stopping = Some((StopReason::EngineIdle, robot_secs));
+                interpolator.hold();
+            } else if last_action_secs.is_some()
+                && !engine_lost
+                && silent_secs >= options.engine_timeout_secs
+            {
+                engine_lost = true;
+                engine_lost_at_secs.push(robot_secs);
+                *holds.entry("engine-lost".into()).or_default() += 1;
+                interpolator.hold();
+            }
+        }
+
+        // The first command is the robot's last commanded pose itself, whatever arrived.
+        let command = if cycles == 0 {
+            start
+        } else {
+            interpolator.step()
+        };
+        checker.check(&command);
+        let (moved_m, turned_rad) = crate::geometry::pose_distance(&previous, &command);
+        if moved_m > 1e-6 || turned_rad > 1e-5 {
+            last_motion_secs = robot_secs;
+        }
+        previous = command;
+        let finish = stopping.and_then(|(reason, since)| {
+            let settled = interpolator.settled(1e-4, 1e-3);
+            (settled || robot_secs - since >= options.settle_secs).then_some((reason, settled))
+        });
+        let sent = link.send(&command, finish.is_some());
+        compute.add(in_hand.elapsed().as_secs_f64() * 1e6);
+        cycles += 1;
+        if let Err(error) = sent {
+            break BridgeEnd::Failed { error };
+        }
+        if let Some((reason, settled)) = finish {
+            break BridgeEnd::Stopped { reason, settled };
+        }
+        state = match link.read() {
+            Ok(s) => s,
+            Err(error) => break BridgeEnd::Failed { error },
+        };
+        let now = Instant::now();
+        let period_us = (now - last_state_at).as_secs_f64() * 1e6;
+        last_state_at = now;
+        periods.add(period_us);
+        jitter.add((period_us - 1000.0).abs());
+    };
+    if let Some(last) = targets.last_mut() {
+        close(last, &state.base_from_ee);
+    }
+    BridgeReport {
+        end,
+        cycles,
+        robot_secs,
+        start: xyz_quat(&start),
+        actions,
+        targets,
+        refused,
+        first_refusal,
+        holds,
+        late_cycles,
+        engine_lost_at_secs,
+        last_motion_secs,
+        limits: checker.report(),
+        timing: TimingReport {
+            cycles: periods.total,
+            period_p50_us: periods.quantile(0.5),
+            period_max_us: periods.max_us,
+            jitter_p99_us: jitter.quantile(0.99),
+            jitter_max_us: jitter.max_us,
+            compute_p99_us: compute.quantile(0.99),
+            compute_max_us: compute.max_us,
+        },
+    }
+}
+
+/// Records how far the measured end effector was from a target when it was left.
+fn close(record: &mut TargetRecord, measured: &Isometry3<f64>) {
+    let [x, y, z, qx, qy, qz, qw] = record.target;
+    if let Some(target) = crate::geometry::isometry_from_xyz_quat_xyzw([x, y, z], [qx, qy, qz, qw])
+    {
+        let (m, rad) = crate::geometry::pose_distance(measured, &target);
+        record.final_error_m = m;
+        record.final_error_rad = rad;
+    }
+}
+
+/// Connects to the robot at `address`, starts a Cartesian pose motion and runs the loop.
+/// Errors before the motion starts (connecting, starting) come back as `Err`; everything after
+/// is in the report's `end`.
+pub fn run(
+    address: &str,
+    realtime: franka::RealtimeConfig,
+    inputs: &Receiver<BridgeInput>,
+    options: &BridgeOptions,
+    stop_flag: &Arc<AtomicBool>,
+) -> Result<BridgeReport, BridgeError> {
+    let robot = franka::Robot::with_options(address, franka::RobotOptions::new(realtime))
+        .map_err(|e| BridgeError::Connect {
+            address: address.to_owned(),
+            detail: e.to_string(),
+        })?;
+    let mut link = super::link::FciLink::start(&robot).map_err(|error| BridgeError::Start {
+        address: address.to_owned(),
+        error,
+    })?;
+    Ok(run_loop(&mut link, inputs, options, stop_flag))
+}
+
+/// Failures before the loop runs.
+#[derive(Debug, thiserror::Error)]
+pub enum BridgeError {
+    #[error("cannot connect to the robot at {address}: {detail}")]
+    Connect { address: String, detail: String },
+    #[error("the robot at {address} did not start a Cartesian pose motion: {error}")]
+    Start { address: String, error: LinkError },
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::franka::link::ArmState;
+    use crate::franka::target::{ActionMode, WorkspaceBox};
+    use crossbeam_channel::{Sender, bounded};
+    use nalgebra::{Translation3, UnitQuaternion, Vector3};
+
+    fn home() -> Isometry3<f64> {
+        Isometry3::from_parts(
+            Translation3::new(0.3, 0.0, 0.5),
+            UnitQuaternion::from_scaled_axis(Vector3::new(std::f64::consts::PI, 0.0, 0.0)),
+        )
+    }
+
+    fn options() -> BridgeOptions {
+        BridgeOptions::new(TargetOptions {
+            mode: ActionMode::Direction { step_m: 0.01 },
+            ee_from_camera: Isometry3::identity(),
+            workspace: WorkspaceBox {
+                min: [0.1, -0.5, 0.05],
+                max: [0.8, 0.5, 0.9],
+            },
+            max_step_m: 0.05,
+            max_step_rad: 0.35,
+        })
+    }
+
+    /// An arm that follows every command exactly, one state per millisecond of robot time, and
+    /// feeds scripted inputs to the loop at given cycles; it can fail at a given cycle.
+    struct FakeArm {
+        pose: Isometry3<f64>,
+        cycle: u64,
+        script: Vec<(u64, BridgeInput)>,
+        to_loop: Sender<BridgeInput>,
+        fail_at: Option<(u64, LinkError)>,
+        sent: Vec<Isometry3<f64>>,
+        finished: bool,
+    }
+
+    impl ArmLink for FakeArm {
+        fn read(&mut self) -> Result<ArmState, LinkError> {
+            if let Some((at, e)) = &self.fail_at
+                && self.cycle >= *at
+            {
+                return Err(e.clone());
+            }
+            for (_, input) in self.script.extract_if(.., |(at, _)| *at <= self.cycle) {
+                self.to_loop.send(input).unwrap();
+            }
+            let period_secs = if self.cycle == 0 { 0.0 } else { 0.001 };
+            self.cycle += 1;
+            Ok(ArmState {
+                base_from_ee: self.pose,
+                commanded: Some(self.pose),
+                period_secs,
+            })
+        }
+
+        fn send(&mut self, pose: &Isometry3<f64>, finished: bool) -> Result<(), LinkError> {
+            assert!(!self.finished, "a command after the motion finished");
+            self.pose = *pose;
+            self.sent.push(*pose);
+            self.finished = finished;
+            Ok(())
+        }
+    }
+
+    fn fake(script: Vec<(u64, BridgeInput)>) -> (FakeArm, Receiver<BridgeInput>) {
+        let (tx, rx) = bounded(64);
+        (
+            FakeArm {
+                pose: home(),
+                cycle: 0,
+                script,
+                to_loop: tx,
+                fail_at: None,
+                sent: Vec::new(),
+                finished: false,
+            },
+            rx,
+        )
+    }
+
+    fn step(t: [f64; 3]) -> BridgeInput {
+        BridgeInput::Action {
+            record: ActionRecord {
+                translation: t,
+                rotation: None,
+                gripper: None,
+                hold: 0,
+            },
+            stamp_nanos: 0,
+        }
+    }
+
+    #[test]
+    fn steps_are_followed_and_a_stop_finishes_the_motion_still() {
+        let script = (0..5)
+            .map(|k| (k * 200, step([0.0, 0.0, 1.0])))
+            .chain([(1500, BridgeInput::Stop)])
+            .collect();
+        let (mut arm, rx) = fake(script);
+        let report = run_loop(&mut arm, &rx, &options(), &Arc::new(AtomicBool::new(false)));
+        assert_eq!(
+            report.end,
+            BridgeEnd::Stopped {
+                reason: StopReason::Requested,
+                settled: true
+            }
+        );
+        assert!(arm.finished);
+        assert_eq!(arm.sent[0], home(), "the first command is the last commanded pose");
+        assert_eq!(report.targets.len(), 5);
+        // Five 1 cm steps along the optical axis: 5 cm down, each from where the arm was.
+        let z = arm.pose.translation.z;
+        assert!(z < 0.5 - 0.04 && z > 0.5 - 0.051, "{z}");
+        assert_eq!(report.limits.violating_commands, 0);
+    }
+
+    #[test]
+    fn a_silent_engine_makes_the_arm_hold_mid_motion() {
+        // One 4 cm pose step, then nothing: the watchdog holds before the step completes.
+        let mut o = options();
+        o.target.mode = ActionMode::Pose;
+        o.engine_timeout_secs = 0.1;
+        o.idle_exit_secs = Some(2.0);
+        let (mut arm, rx) = fake(vec![(0, step([0.0, 0.0, 0.04]))]);
+        let report = run_loop(&mut arm, &rx, &o, &Arc::new(AtomicBool::new(false)));
+        assert_eq!(report.holds.get("engine-lost"), Some(&1));
+        assert!(matches!(
+            report.end,
+            BridgeEnd::Stopped {
+                reason: StopReason::EngineIdle,
+                ..
+            }
+        ));
+        let moved = 0.5 - arm.pose.translation.z;
+        assert!(moved > 0.005 && moved < 0.035, "moved {moved}");
+        // Held: the last 500 commands stand still.
+        let tail = &arm.sent[arm.sent.len() - 500..];
+        assert!(tail.windows(2).all(|w| (w[1].translation.vector - w[0].translation.vector).norm() < 1e-6));
+        assert_eq!(report.limits.violating_commands, 0);
+    }
+
+    #[test]
+    fn hold_actions_and_refusals_hold_and_are_counted() {
+        let mut hold = step([0.0, 0.0, 1.0]);
+        if let BridgeInput::Action { record, .. } = &mut hold {
+            record.hold = 5;
+        }
+        let mut o = options();
+        o.target.mode = ActionMode::Pose;
+        o.max_secs = Some(1.0);
+        let script = vec![
+            (0, step([0.0, 0.0, 0.5])),
+            (10, step([0.0, 0.0, 0.02])),
+            (40, hold),
+        ];
+        let (mut arm, rx) = fake(script);
+        let report = run_loop(&mut arm, &rx, &o, &Arc::new(AtomicBool::new(false)));
+        assert_eq!(report.refused.get("step-too-large"), Some(&1));
+        assert_eq!(report.holds.get("peer-lost"), Some(&1));
+        assert_eq!(report.holds.get("refused"), Some(&1));
+        assert!(report.first_refusal.unwrap().contains("largest step"));
+        assert!(matches!(
+            report.end,
+            BridgeEnd::Stopped {
+                reason: StopReason::MaxTime,
+                ..
+            }
+        ));
+        // Stopped short of the 2 cm target because of the hold after 30 ms of motion.
+        let moved = 0.5 - arm.pose.translation.z;
+        assert!(moved > 0.001 && moved < 0.012, "{moved}");
+    }
+
+    #[test]
+    fn a_robot_error_ends_the_loop_with_its_names() {
+        let (mut arm, rx) = fake(vec![(0, step([0.0, 0.0, 1.0]))]);
+        arm.fail_at = Some((
+            50,
+            LinkError::Robot {
+                message: "libfranka: Move command aborted: motion aborted by reflex!".into(),
+                move_status: Some("ReflexAborted".into()),
+                errors: vec!["cartesian_motion_generator_joint_acceleration_discontinuity".into()],
+            },
+        ));
+        let report = run_loop(&mut arm, &rx, &options(), &Arc::new(AtomicBool::new(false)));
+        let error = report.failed().unwrap();
+        assert!(error.to_string().contains("joint_acceleration_discontinuity"), "{error}");
+        assert_eq!(report.cycles, 50);
+    }
+
+    #[test]
+    fn the_engine_hold_names_match_the_sink_codes() {
+        use crate::frame::HoldReason;
+        use crate::ops::shm_sink::hold_code;
+        assert_eq!(hold_name(hold_code(Some(HoldReason::LateFrame))), "late-frame");
+        assert_eq!(hold_name(hold_code(Some(HoldReason::MissingFrame))), "missing-frame");
+        assert_eq!(hold_name(hold_code(Some(HoldReason::MalformedFrame))), "malformed-frame");
+        assert_eq!(hold_name(hold_code(Some(HoldReason::NonFiniteOutput))), "non-finite-output");
+        assert_eq!(hold_name(hold_code(Some(HoldReason::PeerLost))), "peer-lost");
+    }
+}

@@ -2,6 +2,8 @@
 
 #![allow(dead_code)]
 
+pub mod franka_sim;
+
 use std::path::PathBuf;
 
 /// The real MCAP files from other projects, in `../shared/data/real` beside the checkout.

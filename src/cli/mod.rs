@@ -1,6 +1,7 @@
 //! The `dmdflow` command line: parses arguments, runs a command, maps the result to an exit
 //! code. Results go to stdout, diagnostics and progress to stderr.
 
+mod franka;
 mod ops_list;
 mod progress;
 
@@ -105,6 +106,10 @@ enum Command {
         #[command(subcommand)]
         command: SimCommand,
     },
+    /// Drive a Franka Research 3 (or a simulator speaking FCI) with the engine's actions: 1 kHz
+    /// interpolation within limits, the robot's own limit check on every command, hold when
+    /// the engine holds or goes silent. See schemas/franka.md.
+    Franka(Box<franka::FrankaArgs>),
     /// Print a checked graph's structure.
     Graph {
         file: PathBuf,
@@ -215,6 +220,7 @@ fn dispatch(cli: &Cli) -> anyhow::Result<u8> {
             };
             run(&graph, metrics.as_deref(), cli.quiet)
         }
+        Command::Franka(args) => franka::run(args, cli.quiet),
         Command::Ops { name, json } => ops_list::print(name.as_deref(), *json),
         Command::Preview {
             dir,

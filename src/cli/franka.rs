@@ -1,0 +1,241 @@
+//! `dmdflow franka`: the bridge process. Reads the engine's actions over shared memory and
+//! drives a Franka Research 3 (or a simulator speaking FCI) until stopped; prints the report.
+
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+
+use anyhow::{Context, bail};
+use clap::{Args, ValueEnum};
+use nalgebra::Isometry3;
+
+use super::exit;
+use crate::franka::bridge::{self, BridgeEnd, BridgeOptions, BridgeReport};
+use crate::franka::interpolate::InterpolatorOptions;
+use crate::franka::limits::DerivativeLimits;
+use crate::franka::target::{ActionMode, TargetOptions, WorkspaceBox};
+
+#[derive(Debug, Clone, Copy, ValueEnum)]
+pub enum Mode {
+    /// The translation is a direction: move --step-m along it (DMD's 1 cm step).
+    Direction,
+    /// Translation (m) and rotation vector (rad): a relative camera pose.
+    Pose,
+}
+
+#[derive(Debug, Clone, Copy, ValueEnum)]
+pub enum Realtime {
+    /// Require a realtime kernel and SCHED_FIFO (for a real robot).
+    Enforce,
+    /// Run without (for a simulator).
+    Ignore,
+}
+
+#[derive(Debug, Args)]
+pub struct FrankaArgs {
+    /// The robot's address (HOST or HOST:PORT; FCI's port 1337 by default).
+    #[arg(long)]
+    robot: String,
+    /// The iceoryx2 service the engine's shm-sink publishes actions on.
+    #[arg(long, default_value = "dmdflow/actions")]
+    actions: String,
+    /// The hand camera's pose on the end effector, ee_from_camera, as x,y,z,qx,qy,qz,qw
+    /// (metres; camera in OpenCV axes; see schemas/franka.md). No default: it is a calibration.
+    #[arg(long, value_name = "X,Y,Z,QX,QY,QZ,QW", allow_hyphen_values = true)]
+    ee_from_camera: String,
+    /// How actions are read.
+    #[arg(long, value_enum, default_value = "direction")]
+    mode: Mode,
+    /// The step length in direction mode (m).
+    #[arg(long, default_value_t = 0.01)]
+    step_m: f64,
+    /// The largest end-effector displacement one action may ask for (m).
+    #[arg(long, default_value_t = 0.05)]
+    max_step_m: f64,
+    /// The largest end-effector rotation one action may ask for (degrees).
+    #[arg(long, default_value_t = 20.0)]
+    max_step_deg: f64,
+    /// The workspace box in the base frame, xmin,ymin,zmin,xmax,ymax,zmax (m).
+    #[arg(long, default_value = "0.15,-0.6,0.05,0.85,0.6,0.9", allow_hyphen_values = true)]
+    workspace: String,
+    /// The interpolator's translation limits: velocity, acceleration, jerk (m/s, m/s^2, m/s^3).
+    #[arg(long, default_value = "0.3,2,200")]
+    translation_limits: String,
+    /// The interpolator's rotation limits: velocity, acceleration, jerk (rad/s, ...).
+    #[arg(long, default_value = "0.5,3,300")]
+    rotation_limits: String,
+    /// After an action, engine silence this long makes the arm hold (s).
+    #[arg(long, default_value_t = 0.3)]
+    engine_timeout_secs: f64,
+    /// With no action for this long, stop and exit (s); without it the bridge holds until
+    /// stopped.
+    #[arg(long)]
+    idle_exit_secs: Option<f64>,
+    /// Stop and exit after this long (s).
+    #[arg(long)]
+    max_secs: Option<f64>,
+    #[arg(long, value_enum, default_value = "enforce")]
+    realtime: Realtime,
+    /// Write the full report as JSON to this file.
+    #[arg(long, value_name = "FILE")]
+    report: Option<PathBuf>,
+}
+
+fn numbers<const N: usize>(flag: &str, text: &str) -> anyhow::Result<[f64; N]> {
+    let values: Vec<f64> = text
+        .split(',')
+        .map(|s| s.trim().parse::<f64>())
+        .collect::<Result<_, _>>()
+        .with_context(|| format!("--{flag} {text:?}: expected {N} comma-separated numbers"))?;
+    let Ok(values) = <[f64; N]>::try_from(values.as_slice()) else {
+        bail!("--{flag} {text:?}: expected {N} numbers, got {}", values.len());
+    };
+    if values.iter().any(|v| !v.is_finite()) {
+        bail!("--{flag} {text:?}: every number must be finite");
+    }
+    Ok(values)
+}
+
+fn limits(flag: &str, text: &str) -> anyhow::Result<DerivativeLimits> {
+    let [velocity, acceleration, jerk] = numbers::<3>(flag, text)?;
+    Ok(DerivativeLimits {
+        velocity,
+        acceleration,
+        jerk,
+    })
+}
+
+/// Options from the arguments; Err says which flag is wrong.
+fn options(args: &FrankaArgs) -> anyhow::Result<BridgeOptions> {
+    let [x, y, z, qx, qy, qz, qw] = numbers::<7>("ee-from-camera", &args.ee_from_camera)?;
+    let ee_from_camera: Isometry3<f64> =
+        crate::geometry::isometry_from_xyz_quat_xyzw([x, y, z], [qx, qy, qz, qw])
+            .context("--ee-from-camera: the quaternion is zero")?;
+    let [x0, y0, z0, x1, y1, z1] = numbers::<6>("workspace", &args.workspace)?;
+    if !(x0 < x1 && y0 < y1 && z0 < z1) {
+        bail!("--workspace: each minimum must be below its maximum");
+    }
+    let mode = match args.mode {
+        Mode::Direction => ActionMode::Direction { step_m: args.step_m },
+        Mode::Pose => ActionMode::Pose,
+    };
+    if !(args.step_m > 0.0 && args.step_m <= args.max_step_m) {
+        bail!("--step-m {} must be positive and at most --max-step-m {}", args.step_m, args.max_step_m);
+    }
+    let mut interpolator = InterpolatorOptions::default();
+    interpolator.limits.translation = limits("translation-limits", &args.translation_limits)?;
+    interpolator.limits.rotation = limits("rotation-limits", &args.rotation_limits)?;
+    interpolator
+        .check()
+        .context("the interpolator limits must stay inside the FR3's")?;
+    let mut options = BridgeOptions::new(TargetOptions {
+        mode,
+        ee_from_camera,
+        workspace: WorkspaceBox {
+            min: [x0, y0, z0],
+            max: [x1, y1, z1],
+        },
+        max_step_m: args.max_step_m,
+        max_step_rad: args.max_step_deg.to_radians(),
+    });
+    options.interpolator = interpolator;
+    options.engine_timeout_secs = args.engine_timeout_secs;
+    options.idle_exit_secs = args.idle_exit_secs;
+    options.max_secs = args.max_secs;
+    Ok(options)
+}
+
+pub fn run(args: &FrankaArgs, quiet: bool) -> anyhow::Result<u8> {
+    let options = match options(args) {
+        Ok(o) => o,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            return Ok(exit::INVALID);
+        }
+    };
+    let stop = Arc::new(AtomicBool::new(false));
+    {
+        let stop = stop.clone();
+        if let Err(e) = ctrlc::set_handler(move || stop.store(true, Ordering::SeqCst)) {
+            eprintln!("warning: cannot install the Ctrl-C handler: {e}");
+        }
+    }
+    // The loop takes everything each millisecond; 64 is far more than a policy sends in one.
+    let (to_loop, from_reader) = crossbeam_channel::bounded(64);
+    let reader = crate::franka::engine::spawn_reader(&args.actions, to_loop, stop.clone())
+        .with_context(|| format!("subscribing to the action service {}", args.actions))?;
+    let realtime = match args.realtime {
+        Realtime::Enforce => franka::RealtimeConfig::Enforce,
+        Realtime::Ignore => franka::RealtimeConfig::Ignore,
+    };
+    if !quiet {
+        eprintln!(
+            "franka: connecting to {}, actions from {}",
+            args.robot, args.actions
+        );
+    }
+    let result = bridge::run(&args.robot, realtime, &from_reader, &options, &stop);
+    stop.store(true, Ordering::SeqCst);
+    let reader = reader.join().unwrap_or_default();
+    let report = result?;
+    if let Some(path) = &args.report {
+        let json = serde_json::json!({ "bridge": report, "reader": reader, "options": options });
+        std::fs::write(path, serde_json::to_string_pretty(&json)?)
+            .with_context(|| format!("writing the report to {}", path.display()))?;
+    }
+    print_summary(&report, quiet);
+    if let Some(e) = &reader.error {
+        eprintln!("warning: the action reader failed: {e}");
+    }
+    Ok(match report.end {
+        BridgeEnd::Stopped { .. } => exit::OK,
+        BridgeEnd::Failed { .. } => exit::ERROR,
+    })
+}
+
+fn print_summary(report: &BridgeReport, quiet: bool) {
+    let limits = &report.limits;
+    if !quiet {
+        eprintln!(
+            "franka: {} cycles ({:.1} s robot time), {} actions, {} targets, refused {:?}, holds {:?}, {} late cycles",
+            report.cycles,
+            report.robot_secs,
+            report.actions,
+            report.targets.len(),
+            report.refused,
+            report.holds,
+            report.late_cycles
+        );
+        eprintln!(
+            "franka: period p50 {:.0} us, jitter p99 {:.0} us, max {:.0} us; our work p99 {:.1} us",
+            report.timing.period_p50_us,
+            report.timing.jitter_p99_us,
+            report.timing.jitter_max_us,
+            report.timing.compute_p99_us
+        );
+    }
+    // Always said: a command the real robot would have rejected.
+    if limits.violating_commands > 0 {
+        eprintln!(
+            "franka: {} commands broke the FR3 limits; first: {}",
+            limits.violating_commands,
+            limits
+                .first_violation
+                .map(|v| v.to_string())
+                .unwrap_or_default()
+        );
+    } else if !quiet {
+        eprintln!("franka: 0 of {} commands broke the FR3 limits", limits.commands);
+    }
+    match &report.end {
+        BridgeEnd::Stopped { reason, settled } => {
+            if !quiet {
+                eprintln!(
+                    "franka: stopped ({reason:?}){}",
+                    if *settled { ", settled" } else { ", not settled in time" }
+                );
+            }
+        }
+        BridgeEnd::Failed { error } => eprintln!("error: franka: {error}"),
+    }
+}

@@ -1,0 +1,224 @@
+//! The Franka bridge against the franky-sim FR3 (MuJoCo, speaking FCI on loopback): a sequence
+//! of relative actions reached within tolerance with no command the robot would reject, and a
+//! live engine whose loss makes the arm hold. Skipped (with a SKIPPED line) where franky-sim
+//! is not installed; a failure in CI.
+
+mod support;
+
+use std::process::{Command, Stdio};
+use std::sync::atomic::AtomicBool;
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use dmdflow::franka::bridge::{self, BridgeEnd, BridgeInput, BridgeOptions, StopReason};
+use dmdflow::franka::target::{ActionMode, TargetOptions, WorkspaceBox};
+use dmdflow::transport::shm::ActionRecord;
+use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
+
+/// One simulator at a time: each wants a core for its 1 kHz loop.
+static ONE_SIM: Mutex<()> = Mutex::new(());
+
+/// How close the measured end effector must come to each target.
+const REACH_TOLERANCE_M: f64 = 0.001;
+const REACH_TOLERANCE_RAD: f64 = 0.005;
+
+/// A wrist camera 6 cm ahead of the flange's EE frame and 4 cm off-axis, turned 90 degrees
+/// about the EE z axis (camera x along EE y): exercises every part of `ee_from_camera`.
+fn ee_from_camera() -> Isometry3<f64> {
+    Isometry3::from_parts(
+        Translation3::new(0.04, 0.0, 0.06),
+        UnitQuaternion::from_scaled_axis(Vector3::new(0.0, 0.0, std::f64::consts::FRAC_PI_2)),
+    )
+}
+
+const EE_FROM_CAMERA_ARG: &str = "0.04,0,0.06,0,0,0.7071067811865476,0.7071067811865476";
+
+fn options(mode: ActionMode) -> BridgeOptions {
+    BridgeOptions::new(TargetOptions {
+        mode,
+        ee_from_camera: ee_from_camera(),
+        workspace: WorkspaceBox {
+            min: [0.15, -0.6, 0.05],
+            max: [0.85, 0.6, 0.9],
+        },
+        max_step_m: 0.05,
+        max_step_rad: 0.35,
+    })
+}
+
+fn pose_action(t: [f64; 3], r: [f64; 3]) -> BridgeInput {
+    BridgeInput::Action {
+        record: ActionRecord {
+            translation: t,
+            rotation: Some(r),
+            gripper: None,
+            hold: 0,
+        },
+        stamp_nanos: 0,
+    }
+}
+
+fn pose_of(v: &[f64; 7]) -> Isometry3<f64> {
+    dmdflow::geometry::isometry_from_xyz_quat_xyzw([v[0], v[1], v[2]], [v[3], v[4], v[5], v[6]])
+        .unwrap()
+}
+
+#[test]
+fn the_bridge_drives_the_simulated_fr3_through_a_sequence_of_actions() {
+    let _one = ONE_SIM.lock().unwrap_or_else(|e| e.into_inner());
+    let python = support::python();
+    let Some(sim) = support::franka_sim::start_or_skip("franka_sim::sequence", &python) else {
+        return;
+    };
+    let (tx, rx) = crossbeam_channel::bounded(64);
+    let stop = Arc::new(AtomicBool::new(false));
+    let address = sim.address.clone();
+    // Actions come 1.2 s apart here: no engine watchdog between them (the live test has it).
+    let mut options = options(ActionMode::Pose);
+    options.engine_timeout_secs = 10.0;
+    let bridge = std::thread::spawn(move || {
+        bridge::run(&address, franka::RealtimeConfig::Ignore, &rx, &options, &stop)
+    });
+    // Camera-frame moves: forward, right, up with a turn about the optical axis, a tilt.
+    let actions = [
+        pose_action([0.0, 0.0, 0.03], [0.0; 3]),
+        pose_action([0.02, 0.0, 0.0], [0.0; 3]),
+        pose_action([0.0, -0.015, 0.0], [0.0, 0.0, 0.15]),
+        pose_action([0.0, 0.0, 0.0], [0.1, 0.0, 0.0]),
+        pose_action([-0.01, 0.01, -0.02], [0.0, -0.05, 0.0]),
+    ];
+    std::thread::sleep(Duration::from_millis(500));
+    let mut gone = false;
+    for action in actions.into_iter().chain([BridgeInput::Stop]) {
+        let stop = matches!(action, BridgeInput::Stop);
+        // A send fails only when the bridge has ended: its result says why.
+        if tx.send(action).is_err() {
+            gone = true;
+            break;
+        }
+        if !stop {
+            std::thread::sleep(Duration::from_millis(1200));
+        }
+    }
+    let report = bridge.join().unwrap().expect("the bridge connects to the simulator");
+    assert!(!gone, "the bridge ended early: {:?}", report.end);
+    drop(sim);
+    eprintln!("{}", serde_json::to_string_pretty(&report).unwrap());
+
+    assert_eq!(
+        report.end,
+        BridgeEnd::Stopped {
+            reason: StopReason::Requested,
+            settled: true
+        }
+    );
+    assert_eq!(
+        report.limits.violating_commands, 0,
+        "commands the FR3 would reject: {:?}",
+        report.limits.first_violation
+    );
+    assert_eq!(report.targets.len(), 5, "refused: {:?}", report.first_refusal);
+    assert!(report.holds.is_empty(), "{:?}", report.holds);
+    // The first target, recomputed here from the start pose and the extrinsics.
+    let start = pose_of(&report.start);
+    let expected = start
+        * ee_from_camera()
+        * Isometry3::translation(0.0, 0.0, 0.03)
+        * ee_from_camera().inverse();
+    let (off_m, _) = dmdflow::geometry::pose_distance(&expected, &pose_of(&report.targets[0].target));
+    assert!(off_m < 1e-3, "first target {off_m} m from where the extrinsics put it");
+    for (i, t) in report.targets.iter().enumerate() {
+        assert!(
+            t.final_error_m < REACH_TOLERANCE_M && t.final_error_rad < REACH_TOLERANCE_RAD,
+            "target {i}: {:.5} m, {:.5} rad from it",
+            t.final_error_m,
+            t.final_error_rad
+        );
+    }
+}
+
+#[test]
+fn a_live_policy_drives_the_bridge_and_losing_the_engine_holds_the_arm() {
+    let _one = ONE_SIM.lock().unwrap_or_else(|e| e.into_inner());
+    let python = support::python();
+    let Some(sim) = support::franka_sim::start_or_skip("franka_sim::live", &python) else {
+        return;
+    };
+    let models = support::models_dir();
+    let dir = tempfile::tempdir().unwrap();
+    let id = std::process::id();
+    let camera_service = format!("dmdflow/test/franka-camera/{id}");
+    let action_service = format!("dmdflow/test/franka-actions/{id}");
+    let report_path = dir.path().join("bridge.json");
+    let exe = env!("CARGO_BIN_EXE_dmdflow");
+
+    // The bridge subscribes first: iceoryx2 keeps no history for late subscribers.
+    let bridge = Command::new(exe)
+        .args(["franka", "--robot", &sim.address, "--actions", &action_service])
+        .args(["--ee-from-camera", EE_FROM_CAMERA_ARG, "--mode", "direction"])
+        .args(["--realtime", "ignore", "--idle-exit-secs", "1.5", "--max-secs", "60"])
+        .arg("--report")
+        .arg(&report_path)
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    std::thread::sleep(Duration::from_millis(1000));
+    let graph = dir.path().join("live.toml");
+    std::fs::write(
+        &graph,
+        format!(
+            "[graph]\nmode = \"online\"\n\
+             [nodes.camera]\nop = \"shm-source\"\nservice = \"{camera_service}\"\nidle_secs = 30.0\n\
+             [nodes.decode]\nop = \"decode\"\ninputs.raw = \"camera.raw\"\n\
+             [nodes.policy]\nop = \"policy-infer\"\nmodel = \"{}\"\nthreads = 1\ninputs.images = \"decode.image\"\n\
+             [nodes.robot]\nop = \"shm-sink\"\nservice = \"{action_service}\"\ninputs.actions = \"policy.actions\"\n",
+            models.join("policy_resnet18.onnx").display()
+        ),
+    )
+    .unwrap();
+    let mut engine = Command::new(exe)
+        .args(["run", "--quiet"])
+        .arg(&graph)
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    std::thread::sleep(Duration::from_millis(1500));
+    let mut camera = Command::new(exe)
+        .args(["sim", "camera", "--service", &camera_service, "--rate-hz", "10"])
+        .args(["--width", "160", "--height", "120"])
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    // Let the policy move the arm, then lose the engine mid-motion.
+    std::thread::sleep(Duration::from_millis(2500));
+    engine.kill().unwrap();
+    engine.wait().unwrap();
+    let bridge = bridge.wait_with_output().unwrap();
+    camera.kill().unwrap();
+    camera.wait().unwrap();
+    drop(sim);
+    let stderr = String::from_utf8_lossy(&bridge.stderr);
+    eprintln!("{stderr}");
+    assert!(bridge.status.success(), "the bridge failed: {stderr}");
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&report_path).unwrap()).unwrap();
+    let report = &json["bridge"];
+    assert!(
+        report["actions"].as_u64().unwrap() >= 5,
+        "too few actions reached the bridge: {report}"
+    );
+    assert!(!report["targets"].as_array().unwrap().is_empty(), "{report}");
+    assert_eq!(report["limits"]["violating_commands"], 0, "{}", report["limits"]);
+    // The engine's death made the arm hold: once, and the arm was still soon after.
+    let lost = report["engine_lost_at_secs"].as_array().unwrap();
+    assert_eq!(lost.len(), 1, "{report}");
+    let lost_at = lost[0].as_f64().unwrap();
+    let last_motion = report["last_motion_secs"].as_f64().unwrap();
+    assert!(
+        last_motion < lost_at + 1.0,
+        "still moving {:.2} s after the hold",
+        last_motion - lost_at
+    );
+    assert_eq!(report["end"]["reason"], "engine-idle", "{}", report["end"]);
+    assert_eq!(report["end"]["settled"], true);
+}

@@ -134,6 +134,8 @@ pub struct BridgeReport {
     pub holds: BTreeMap<String, u64>,
     /// Robot states more than 1.5 ms after the one before (robot time).
     pub late_cycles: u64,
+    /// The longest gap between robot states, robot time (s).
+    pub longest_robot_period_secs: f64,
     /// Robot times the engine was found silent mid-motion and the arm made to hold.
     pub engine_lost_at_secs: Vec<f64>,
     /// Robot time of the last command that moved (more than 1 µm or 10 µrad per cycle).
@@ -244,6 +246,7 @@ pub fn run_loop(
                 first_refusal,
                 holds,
                 late_cycles,
+                longest_robot_period_secs: 0.0,
                 engine_lost_at_secs: Vec::new(),
                 last_motion_secs: 0.0,
                 limits: LimitChecker::new(FR3_LIMITS, &start).report(),
@@ -265,6 +268,7 @@ pub fn run_loop(
     let mut last_state_at = Instant::now();
     let mut engine_lost_at_secs = Vec::new();
     let mut last_motion_secs = 0.0;
+    let mut longest_robot_period_secs = 0.0;
     let mut previous = start;
 
     let end = loop {
@@ -273,6 +277,7 @@ pub fn run_loop(
         if state.period_secs > 0.0015 {
             late_cycles += 1;
         }
+        longest_robot_period_secs = f64::max(longest_robot_period_secs, state.period_secs);
 
         // Engine side: everything that arrived since the last cycle, in order.
         if stopping.is_none() {
@@ -409,6 +414,7 @@ pub fn run_loop(
         first_refusal,
         holds,
         late_cycles,
+        longest_robot_period_secs,
         engine_lost_at_secs,
         last_motion_secs,
         limits: checker.report(),

@@ -10,7 +10,7 @@ use clap::{Args, ValueEnum};
 use nalgebra::Isometry3;
 
 use super::exit;
-use crate::franka::bridge::{self, BridgeEnd, BridgeOptions, BridgeReport};
+use crate::franka::bridge::{self, BridgeEnd, BridgeOptions, BridgeReport, StopReason};
 use crate::franka::interpolate::InterpolatorOptions;
 use crate::franka::limits::DerivativeLimits;
 use crate::franka::target::{ActionMode, TargetOptions, WorkspaceBox};
@@ -67,13 +67,14 @@ pub struct FrankaArgs {
     /// After an action, engine silence this long makes the arm hold (s).
     #[arg(long, default_value_t = 0.3)]
     engine_timeout_secs: f64,
-    /// With no action for this long, stop and exit (s); without it the bridge holds until
-    /// stopped.
+    /// With no action for this long after the last one, stop and exit (s); without it the
+    /// bridge holds until stopped.
     #[arg(long)]
     idle_exit_secs: Option<f64>,
     /// Stop and exit after this long (s).
     #[arg(long)]
     max_secs: Option<f64>,
+    /// Realtime scheduling of the 1 kHz loop.
     #[arg(long, value_enum, default_value = "enforce")]
     realtime: Realtime,
     /// Write the full report as JSON to this file.
@@ -188,6 +189,11 @@ pub fn run(args: &FrankaArgs, quiet: bool) -> anyhow::Result<u8> {
         eprintln!("warning: the action reader failed: {e}");
     }
     Ok(match report.end {
+        // Only Ctrl-C requests a stop from the command line.
+        BridgeEnd::Stopped {
+            reason: StopReason::Requested,
+            ..
+        } => exit::INTERRUPTED,
         BridgeEnd::Stopped { .. } => exit::OK,
         BridgeEnd::Failed { .. } => exit::ERROR,
     })

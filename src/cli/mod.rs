@@ -30,10 +30,12 @@ pub mod exit {
 const AFTER_HELP: &str = "\
 Exit codes:
   0    success
-  1    error while running (a node failed; its outputs are removed)
+  1    error while running (a node failed; its outputs are removed; for `franka`: the robot
+       or the link to it failed)
   2    usage error or invalid graph (nothing was run)
   3    finished, but data was lost or skipped (see the report)
-  130  interrupted by Ctrl-C (outputs kept as *.partial)
+  130  interrupted by Ctrl-C (outputs kept as *.partial; `franka`: the arm held and the
+       motion finished)
 
 Graph files are TOML; see schemas/graph-format.md. `dmdflow ops` lists the operators.";
 

@@ -77,7 +77,13 @@ fn the_bridge_drives_the_simulated_fr3_through_a_sequence_of_actions() {
     let mut options = options(ActionMode::Pose);
     options.engine_timeout_secs = 10.0;
     let bridge = std::thread::spawn(move || {
-        bridge::run(&address, franka::RealtimeConfig::Ignore, &rx, &options, &stop)
+        bridge::run(
+            &address,
+            franka::RealtimeConfig::Ignore,
+            &rx,
+            &options,
+            &stop,
+        )
     });
     // Camera-frame moves: forward, right, up with a turn about the optical axis, a tilt.
     let actions = [
@@ -100,7 +106,10 @@ fn the_bridge_drives_the_simulated_fr3_through_a_sequence_of_actions() {
             std::thread::sleep(Duration::from_millis(1200));
         }
     }
-    let report = bridge.join().unwrap().expect("the bridge connects to the simulator");
+    let report = bridge
+        .join()
+        .unwrap()
+        .expect("the bridge connects to the simulator");
     assert!(!gone, "the bridge ended early: {:?}", report.end);
     drop(sim);
     eprintln!("{}", serde_json::to_string_pretty(&report).unwrap());
@@ -117,7 +126,12 @@ fn the_bridge_drives_the_simulated_fr3_through_a_sequence_of_actions() {
         "commands the FR3 would reject: {:?}",
         report.limits.first_violation
     );
-    assert_eq!(report.targets.len(), 5, "refused: {:?}", report.first_refusal);
+    assert_eq!(
+        report.targets.len(),
+        5,
+        "refused: {:?}",
+        report.first_refusal
+    );
     assert!(report.holds.is_empty(), "{:?}", report.holds);
     // The first target, recomputed here from the start pose and the extrinsics.
     let start = pose_of(&report.start);
@@ -125,8 +139,12 @@ fn the_bridge_drives_the_simulated_fr3_through_a_sequence_of_actions() {
         * ee_from_camera()
         * Isometry3::translation(0.0, 0.0, 0.03)
         * ee_from_camera().inverse();
-    let (off_m, _) = dmdflow::geometry::pose_distance(&expected, &pose_of(&report.targets[0].target));
-    assert!(off_m < 1e-3, "first target {off_m} m from where the extrinsics put it");
+    let (off_m, _) =
+        dmdflow::geometry::pose_distance(&expected, &pose_of(&report.targets[0].target));
+    assert!(
+        off_m < 1e-3,
+        "first target {off_m} m from where the extrinsics put it"
+    );
     for (i, t) in report.targets.iter().enumerate() {
         assert!(
             t.final_error_m < REACH_TOLERANCE_M && t.final_error_rad < REACH_TOLERANCE_RAD,
@@ -154,9 +172,27 @@ fn a_live_policy_drives_the_bridge_and_losing_the_engine_holds_the_arm() {
 
     // The bridge subscribes first: iceoryx2 keeps no history for late subscribers.
     let bridge = Command::new(exe)
-        .args(["franka", "--robot", &sim.address, "--actions", &action_service])
-        .args(["--ee-from-camera", EE_FROM_CAMERA_ARG, "--mode", "direction"])
-        .args(["--realtime", "ignore", "--idle-exit-secs", "1.5", "--max-secs", "60"])
+        .args([
+            "franka",
+            "--robot",
+            &sim.address,
+            "--actions",
+            &action_service,
+        ])
+        .args([
+            "--ee-from-camera",
+            EE_FROM_CAMERA_ARG,
+            "--mode",
+            "direction",
+        ])
+        .args([
+            "--realtime",
+            "ignore",
+            "--idle-exit-secs",
+            "1.5",
+            "--max-secs",
+            "60",
+        ])
         .arg("--report")
         .arg(&report_path)
         .stderr(Stdio::piped())
@@ -184,7 +220,14 @@ fn a_live_policy_drives_the_bridge_and_losing_the_engine_holds_the_arm() {
         .unwrap();
     std::thread::sleep(Duration::from_millis(1500));
     let mut camera = Command::new(exe)
-        .args(["sim", "camera", "--service", &camera_service, "--rate-hz", "10"])
+        .args([
+            "sim",
+            "camera",
+            "--service",
+            &camera_service,
+            "--rate-hz",
+            "10",
+        ])
         .args(["--width", "160", "--height", "120"])
         .stderr(Stdio::null())
         .spawn()
@@ -207,8 +250,15 @@ fn a_live_policy_drives_the_bridge_and_losing_the_engine_holds_the_arm() {
         report["actions"].as_u64().unwrap() >= 5,
         "too few actions reached the bridge: {report}"
     );
-    assert!(!report["targets"].as_array().unwrap().is_empty(), "{report}");
-    assert_eq!(report["limits"]["violating_commands"], 0, "{}", report["limits"]);
+    assert!(
+        !report["targets"].as_array().unwrap().is_empty(),
+        "{report}"
+    );
+    assert_eq!(
+        report["limits"]["violating_commands"], 0,
+        "{}",
+        report["limits"]
+    );
     // The engine's death made the arm hold: once, and the arm was still soon after.
     let lost = report["engine_lost_at_secs"].as_array().unwrap();
     assert_eq!(lost.len(), 1, "{report}");

@@ -56,7 +56,11 @@ pub struct FrankaArgs {
     #[arg(long, default_value_t = 20.0)]
     max_step_deg: f64,
     /// The workspace box in the base frame, xmin,ymin,zmin,xmax,ymax,zmax (m).
-    #[arg(long, default_value = "0.15,-0.6,0.05,0.85,0.6,0.9", allow_hyphen_values = true)]
+    #[arg(
+        long,
+        default_value = "0.15,-0.6,0.05,0.85,0.6,0.9",
+        allow_hyphen_values = true
+    )]
     workspace: String,
     /// The interpolator's translation limits: velocity, acceleration, jerk (m/s, m/s^2, m/s^3).
     #[arg(long, default_value = "0.3,2,200")]
@@ -89,7 +93,10 @@ fn numbers<const N: usize>(flag: &str, text: &str) -> anyhow::Result<[f64; N]> {
         .collect::<Result<_, _>>()
         .with_context(|| format!("--{flag} {text:?}: expected {N} comma-separated numbers"))?;
     let Ok(values) = <[f64; N]>::try_from(values.as_slice()) else {
-        bail!("--{flag} {text:?}: expected {N} numbers, got {}", values.len());
+        bail!(
+            "--{flag} {text:?}: expected {N} numbers, got {}",
+            values.len()
+        );
     };
     if values.iter().any(|v| !v.is_finite()) {
         bail!("--{flag} {text:?}: every number must be finite");
@@ -117,11 +124,17 @@ fn options(args: &FrankaArgs) -> anyhow::Result<BridgeOptions> {
         bail!("--workspace: each minimum must be below its maximum");
     }
     let mode = match args.mode {
-        Mode::Direction => ActionMode::Direction { step_m: args.step_m },
+        Mode::Direction => ActionMode::Direction {
+            step_m: args.step_m,
+        },
         Mode::Pose => ActionMode::Pose,
     };
     if !(args.step_m > 0.0 && args.step_m <= args.max_step_m) {
-        bail!("--step-m {} must be positive and at most --max-step-m {}", args.step_m, args.max_step_m);
+        bail!(
+            "--step-m {} must be positive and at most --max-step-m {}",
+            args.step_m,
+            args.max_step_m
+        );
     }
     let mut interpolator = InterpolatorOptions::default();
     interpolator.limits.translation = limits("translation-limits", &args.translation_limits)?;
@@ -231,14 +244,21 @@ fn print_summary(report: &BridgeReport, quiet: bool) {
                 .unwrap_or_default()
         );
     } else if !quiet {
-        eprintln!("franka: 0 of {} commands broke the FR3 limits", limits.commands);
+        eprintln!(
+            "franka: 0 of {} commands broke the FR3 limits",
+            limits.commands
+        );
     }
     match &report.end {
         BridgeEnd::Stopped { reason, settled } => {
             if !quiet {
                 eprintln!(
                     "franka: stopped ({reason:?}){}",
-                    if *settled { ", settled" } else { ", not settled in time" }
+                    if *settled {
+                        ", settled"
+                    } else {
+                        ", not settled in time"
+                    }
                 );
             }
         }

@@ -451,10 +451,12 @@ pub fn run(
     options: &BridgeOptions,
     stop_flag: &Arc<AtomicBool>,
 ) -> Result<BridgeReport, BridgeError> {
-    let robot = franka::Robot::with_options(address, franka::RobotOptions::new(realtime))
-        .map_err(|e| BridgeError::Connect {
-            address: address.to_owned(),
-            detail: e.to_string(),
+    let robot =
+        franka::Robot::with_options(address, franka::RobotOptions::new(realtime)).map_err(|e| {
+            BridgeError::Connect {
+                address: address.to_owned(),
+                detail: e.to_string(),
+            }
         })?;
     let mut link = super::link::FciLink::start(&robot).map_err(|error| BridgeError::Start {
         address: address.to_owned(),
@@ -584,7 +586,11 @@ mod tests {
             }
         );
         assert!(arm.finished);
-        assert_eq!(arm.sent[0], home(), "the first command is the last commanded pose");
+        assert_eq!(
+            arm.sent[0],
+            home(),
+            "the first command is the last commanded pose"
+        );
         assert_eq!(report.targets.len(), 5);
         // Five 1 cm steps along the optical axis: 5 cm down, each from where the arm was.
         let z = arm.pose.translation.z;
@@ -613,7 +619,10 @@ mod tests {
         assert!(moved > 0.005 && moved < 0.035, "moved {moved}");
         // Held: the last 500 commands stand still.
         let tail = &arm.sent[arm.sent.len() - 500..];
-        assert!(tail.windows(2).all(|w| (w[1].translation.vector - w[0].translation.vector).norm() < 1e-6));
+        assert!(
+            tail.windows(2)
+                .all(|w| (w[1].translation.vector - w[0].translation.vector).norm() < 1e-6)
+        );
         assert_eq!(report.limits.violating_commands, 0);
     }
 
@@ -662,7 +671,12 @@ mod tests {
         ));
         let report = run_loop(&mut arm, &rx, &options(), &Arc::new(AtomicBool::new(false)));
         let error = report.failed().unwrap();
-        assert!(error.to_string().contains("joint_acceleration_discontinuity"), "{error}");
+        assert!(
+            error
+                .to_string()
+                .contains("joint_acceleration_discontinuity"),
+            "{error}"
+        );
         assert_eq!(report.cycles, 50);
     }
 
@@ -670,10 +684,25 @@ mod tests {
     fn the_engine_hold_names_match_the_sink_codes() {
         use crate::frame::HoldReason;
         use crate::ops::shm_sink::hold_code;
-        assert_eq!(hold_name(hold_code(Some(HoldReason::LateFrame))), "late-frame");
-        assert_eq!(hold_name(hold_code(Some(HoldReason::MissingFrame))), "missing-frame");
-        assert_eq!(hold_name(hold_code(Some(HoldReason::MalformedFrame))), "malformed-frame");
-        assert_eq!(hold_name(hold_code(Some(HoldReason::NonFiniteOutput))), "non-finite-output");
-        assert_eq!(hold_name(hold_code(Some(HoldReason::PeerLost))), "peer-lost");
+        assert_eq!(
+            hold_name(hold_code(Some(HoldReason::LateFrame))),
+            "late-frame"
+        );
+        assert_eq!(
+            hold_name(hold_code(Some(HoldReason::MissingFrame))),
+            "missing-frame"
+        );
+        assert_eq!(
+            hold_name(hold_code(Some(HoldReason::MalformedFrame))),
+            "malformed-frame"
+        );
+        assert_eq!(
+            hold_name(hold_code(Some(HoldReason::NonFiniteOutput))),
+            "non-finite-output"
+        );
+        assert_eq!(
+            hold_name(hold_code(Some(HoldReason::PeerLost))),
+            "peer-lost"
+        );
     }
 }

@@ -41,7 +41,11 @@ pub fn spawn_reader(
     })
 }
 
-fn read(subscriber: &ShmSubscriber, to_loop: &Sender<BridgeInput>, stop: &AtomicBool) -> ReaderReport {
+fn read(
+    subscriber: &ShmSubscriber,
+    to_loop: &Sender<BridgeInput>,
+    stop: &AtomicBool,
+) -> ReaderReport {
     let mut report = ReaderReport::default();
     while !stop.load(Ordering::SeqCst) {
         let sample = match subscriber.receive() {

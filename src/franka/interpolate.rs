@@ -367,7 +367,10 @@ mod tests {
         assert!(i.settled(1e-4, 1e-3), "{} vs {target}", i.pose());
         let report = checker.report();
         let peak_v = report.quantities[0].peak;
-        assert!(peak_v > 0.9 * options.limits.translation.velocity, "{peak_v}");
+        assert!(
+            peak_v > 0.9 * options.limits.translation.velocity,
+            "{peak_v}"
+        );
     }
 
     /// A small deterministic generator, so the property test needs no crate.
@@ -381,7 +384,11 @@ mod tests {
             ((self.0 >> 11) as f64 / (1u64 << 53) as f64) * 2.0 - 1.0
         }
         fn vec(&mut self, scale: f64) -> [f64; 3] {
-            [self.next() * scale, self.next() * scale, self.next() * scale]
+            [
+                self.next() * scale,
+                self.next() * scale,
+                self.next() * scale,
+            ]
         }
     }
 

@@ -195,7 +195,7 @@ impl LimitChecker {
             self.peaks[i] = self.peaks[i].max(value);
             let limit = quantity.limit(&self.limits);
             // A non-finite command is as much a violation as a fast one.
-            if !(value <= limit) {
+            if value.is_nan() || value > limit {
                 self.violations[i] += 1;
                 first.get_or_insert(Violation {
                     command_index: index,

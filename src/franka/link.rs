@@ -110,11 +110,10 @@ impl<'a> FciLink<'a> {
 impl ArmLink for FciLink<'_> {
     fn read(&mut self) -> Result<ArmState, LinkError> {
         let (state, period) = self.motion.read_once().map_err(link_error)?;
-        let base_from_ee = pose_from_column_major(&state.O_T_EE).ok_or_else(|| {
-            LinkError::Refused {
+        let base_from_ee =
+            pose_from_column_major(&state.O_T_EE).ok_or_else(|| LinkError::Refused {
                 detail: format!("the robot reported an invalid O_T_EE {:?}", state.O_T_EE),
-            }
-        })?;
+            })?;
         Ok(ArmState {
             base_from_ee,
             commanded: pose_from_column_major(&state.O_T_EE_c),

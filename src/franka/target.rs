@@ -61,7 +61,9 @@ pub enum TargetError {
     NonFinite { values: [f64; 6] },
     #[error("a direction action with no direction (translation norm {norm:e})")]
     NoDirection { norm: f64 },
-    #[error("the action moves the end effector {step_m:.4} m, more than the largest step {max_m} m")]
+    #[error(
+        "the action moves the end effector {step_m:.4} m, more than the largest step {max_m} m"
+    )]
     StepTooLarge { step_m: f64, max_m: f64 },
     #[error(
         "the action turns the end effector {step_rad:.4} rad, more than the largest step {max_rad} rad"
@@ -103,12 +105,15 @@ fn camera_motion(action: &ActionRecord, mode: ActionMode) -> Result<Isometry3<f6
             if norm < 1e-9 {
                 return Err(TargetError::NoDirection { norm });
             }
-            Isometry3::translation(t.x / norm * step_m, t.y / norm * step_m, t.z / norm * step_m)
+            Isometry3::translation(
+                t.x / norm * step_m,
+                t.y / norm * step_m,
+                t.z / norm * step_m,
+            )
         }
-        ActionMode::Pose => Isometry3::from_parts(
-            Translation3::from(t),
-            UnitQuaternion::from_scaled_axis(r),
-        ),
+        ActionMode::Pose => {
+            Isometry3::from_parts(Translation3::from(t), UnitQuaternion::from_scaled_axis(r))
+        }
     })
 }
 
@@ -123,13 +128,13 @@ pub fn target_from_action(
     let ee_from_camera = options.ee_from_camera;
     let target = base_from_ee * ee_from_camera * motion * ee_from_camera.inverse();
     let (step_m, step_rad) = crate::geometry::pose_distance(base_from_ee, &target);
-    if !(step_m <= options.max_step_m) {
+    if step_m.is_nan() || step_m > options.max_step_m {
         return Err(TargetError::StepTooLarge {
             step_m,
             max_m: options.max_step_m,
         });
     }
-    if !(step_rad <= options.max_step_rad) {
+    if step_rad.is_nan() || step_rad > options.max_step_rad {
         return Err(TargetError::TurnTooLarge {
             step_rad,
             max_rad: options.max_step_rad,
@@ -190,8 +195,16 @@ mod tests {
             Isometry3::identity(),
         );
         let t = target_from_action(&base_from_ee(), &action([0.0, 0.0, 5.0], None), &o).unwrap();
-        assert_relative_eq!(t.translation.vector, Vector3::new(0.3, 0.0, 0.49), epsilon = 1e-12);
-        assert_relative_eq!(t.rotation.angle_to(&base_from_ee().rotation), 0.0, epsilon = 1e-12);
+        assert_relative_eq!(
+            t.translation.vector,
+            Vector3::new(0.3, 0.0, 0.49),
+            epsilon = 1e-12
+        );
+        assert_relative_eq!(
+            t.rotation.angle_to(&base_from_ee().rotation),
+            0.0,
+            epsilon = 1e-12
+        );
     }
 
     #[test]
@@ -204,7 +217,11 @@ mod tests {
         );
         let o = options(ActionMode::Direction { step_m: 0.01 }, ee_from_camera);
         let t = target_from_action(&base_from_ee(), &action([1.0, 0.0, 0.0], None), &o).unwrap();
-        assert_relative_eq!(t.translation.vector, Vector3::new(0.3, -0.01, 0.5), epsilon = 1e-12);
+        assert_relative_eq!(
+            t.translation.vector,
+            Vector3::new(0.3, -0.01, 0.5),
+            epsilon = 1e-12
+        );
     }
 
     #[test]
@@ -214,8 +231,12 @@ mod tests {
         let ee_from_camera = Isometry3::translation(0.0, 0.0, 0.1);
         let o = options(ActionMode::Pose, ee_from_camera);
         let turn = 0.2;
-        let t = target_from_action(&base_from_ee(), &action([0.0; 3], Some([0.0, turn, 0.0])), &o)
-            .unwrap();
+        let t = target_from_action(
+            &base_from_ee(),
+            &action([0.0; 3], Some([0.0, turn, 0.0])),
+            &o,
+        )
+        .unwrap();
         let camera_before = base_from_ee() * ee_from_camera;
         let camera_after = t * ee_from_camera;
         assert_relative_eq!(
@@ -223,7 +244,11 @@ mod tests {
             camera_after.translation.vector,
             epsilon = 1e-12
         );
-        assert_relative_eq!(camera_before.rotation.angle_to(&camera_after.rotation), turn, epsilon = 1e-12);
+        assert_relative_eq!(
+            camera_before.rotation.angle_to(&camera_after.rotation),
+            turn,
+            epsilon = 1e-12
+        );
         let (moved, _) = crate::geometry::pose_distance(&base_from_ee(), &t);
         assert!(moved > 0.015, "{moved}");
     }
@@ -234,7 +259,8 @@ mod tests {
         let from = base_from_ee();
         let e = target_from_action(&from, &action([0.0, 0.0, 0.2], None), &o).unwrap_err();
         assert!(matches!(e, TargetError::StepTooLarge { .. }), "{e}");
-        let e = target_from_action(&from, &action([0.0; 3], Some([0.0, 0.0, 1.0])), &o).unwrap_err();
+        let e =
+            target_from_action(&from, &action([0.0; 3], Some([0.0, 0.0, 1.0])), &o).unwrap_err();
         assert!(matches!(e, TargetError::TurnTooLarge { .. }), "{e}");
         // 4 cm down from 0.5 m is fine; from 0.08 m it leaves the box at 0.05 m.
         let low = Isometry3::from_parts(Translation3::new(0.3, 0.0, 0.08), from.rotation);
@@ -244,7 +270,10 @@ mod tests {
         assert_eq!(e.kind(), "outside-workspace");
         let e = target_from_action(&from, &action([f64::NAN, 0.0, 0.0], None), &o).unwrap_err();
         assert!(matches!(e, TargetError::NonFinite { .. }));
-        let d = options(ActionMode::Direction { step_m: 0.01 }, Isometry3::identity());
+        let d = options(
+            ActionMode::Direction { step_m: 0.01 },
+            Isometry3::identity(),
+        );
         let e = target_from_action(&from, &action([0.0; 3], None), &d).unwrap_err();
         assert!(matches!(e, TargetError::NoDirection { .. }));
     }

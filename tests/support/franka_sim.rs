@@ -39,7 +39,12 @@ static NEXT: AtomicU32 = AtomicU32::new(0);
 pub fn start(python: &Path) -> Result<SimRobot, SimError> {
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/python/franky_sim_server.py");
     let n = NEXT.fetch_add(1, Ordering::SeqCst);
-    let address = format!("127.{}.{}.{}", 1 + std::process::id() % 200, 1 + n / 200, 1 + n % 200);
+    let address = format!(
+        "127.{}.{}.{}",
+        1 + std::process::id() % 200,
+        1 + n / 200,
+        1 + n % 200
+    );
     let mut child = Command::new(python)
         .arg(&script)
         .arg(&address)
@@ -47,7 +52,10 @@ pub fn start(python: &Path) -> Result<SimRobot, SimError> {
         .stderr(Stdio::inherit())
         .spawn()
         .map_err(|e| SimError::Failed(format!("cannot run {}: {e}", python.display())))?;
-    let stdout = child.stdout.take().ok_or_else(|| SimError::Failed("no stdout".into()))?;
+    let stdout = child
+        .stdout
+        .take()
+        .ok_or_else(|| SimError::Failed("no stdout".into()))?;
     let (tx, rx) = crossbeam_channel::bounded(16);
     std::thread::spawn(move || {
         for line in BufReader::new(stdout).lines().map_while(Result::ok) {

@@ -12,10 +12,12 @@ use crossbeam_channel::{Receiver, TryRecvError};
 use nalgebra::Isometry3;
 use serde::Serialize;
 
+use super::history::PoseHistory;
 use super::interpolate::{Interpolator, InterpolatorOptions};
 use super::limits::{FR3_LIMITS, LimitChecker, LimitReport};
 use super::link::{ArmLink, LinkError};
 use super::target::{TargetOptions, target_from_action};
+use crate::ops::test_pattern::wall_clock_nanos;
 use crate::transport::shm::ActionRecord;
 
 /// What arrives from the engine side (the shared-memory reader, or a test).
@@ -136,6 +138,8 @@ pub struct BridgeReport {
     pub late_cycles: u64,
     /// The longest gap between robot states, robot time (s).
     pub longest_robot_period_secs: f64,
+    /// Actions whose frame stamp was outside the last 2 s of poses: applied from the newest.
+    pub stamps_outside_history: u64,
     /// Robot times the engine was found silent mid-motion and the arm made to hold.
     pub engine_lost_at_secs: Vec<f64>,
     /// Robot time of the last command that moved (more than 1 µm or 10 µrad per cycle).
@@ -247,6 +251,7 @@ pub fn run_loop(
                 holds,
                 late_cycles,
                 longest_robot_period_secs: 0.0,
+                stamps_outside_history: 0,
                 engine_lost_at_secs: Vec::new(),
                 last_motion_secs: 0.0,
                 limits: LimitChecker::new(FR3_LIMITS, &start).report(),
@@ -269,10 +274,14 @@ pub fn run_loop(
     let mut engine_lost_at_secs = Vec::new();
     let mut last_motion_secs = 0.0;
     let mut longest_robot_period_secs = 0.0;
+    // 2 s of states: more than any frame's trip through a live graph.
+    let mut history = PoseHistory::new(2000);
+    let mut stamps_outside_history = 0u64;
     let mut previous = start;
 
     let end = loop {
         let in_hand = Instant::now();
+        history.push(wall_clock_nanos(), state.base_from_ee);
         robot_secs += state.period_secs;
         if state.period_secs > 0.0015 {
             late_cycles += 1;
@@ -304,7 +313,18 @@ pub fn run_loop(
                             interpolator.hold();
                             continue;
                         }
-                        match target_from_action(&state.base_from_ee, &record, &options.target) {
+                        // From where the camera was when the frame was taken; the newest pose
+                        // when the stamp is not in the history (counted unless it is 0, "none").
+                        let from = match history.at(stamp_nanos) {
+                            Some(pose) => *pose,
+                            None => {
+                                if stamp_nanos != 0 {
+                                    stamps_outside_history += 1;
+                                }
+                                state.base_from_ee
+                            }
+                        };
+                        match target_from_action(&from, &record, &options.target) {
                             Ok(target) => {
                                 if let Some(last) = targets.last_mut() {
                                     close(last, &state.base_from_ee);
@@ -415,6 +435,7 @@ pub fn run_loop(
         holds,
         late_cycles,
         longest_robot_period_secs,
+        stamps_outside_history,
         engine_lost_at_secs,
         last_motion_secs,
         limits: checker.report(),
@@ -572,10 +593,14 @@ mod tests {
 
     #[test]
     fn steps_are_followed_and_a_stop_finishes_the_motion_still() {
-        let script = (0..5)
+        let mut script: Vec<_> = (0..5)
             .map(|k| (k * 200, step([0.0, 0.0, 1.0])))
             .chain([(1500, BridgeInput::Stop)])
             .collect();
+        // A stamp from long ago: applied from the newest pose, and counted.
+        if let BridgeInput::Action { stamp_nanos, .. } = &mut script[0].1 {
+            *stamp_nanos = 1;
+        }
         let (mut arm, rx) = fake(script);
         let report = run_loop(&mut arm, &rx, &options(), &Arc::new(AtomicBool::new(false)));
         assert_eq!(
@@ -592,6 +617,7 @@ mod tests {
             "the first command is the last commanded pose"
         );
         assert_eq!(report.targets.len(), 5);
+        assert_eq!(report.stamps_outside_history, 1);
         // Five 1 cm steps along the optical axis: 5 cm down, each from where the arm was.
         let z = arm.pose.translation.z;
         assert!(z < 0.5 - 0.04 && z > 0.5 - 0.051, "{z}");

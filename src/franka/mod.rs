@@ -4,6 +4,7 @@
 
 pub mod bridge;
 pub mod engine;
+pub mod history;
 pub mod interpolate;
 pub mod limits;
 pub mod link;

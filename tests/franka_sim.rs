@@ -259,6 +259,8 @@ fn a_live_policy_drives_the_bridge_and_losing_the_engine_holds_the_arm() {
         "{}",
         report["limits"]
     );
+    // Every action was applied from the pose at its frame's capture (stamps in the history).
+    assert_eq!(report["stamps_outside_history"], 0, "{report}");
     // The engine's death made the arm hold: once, and the arm was still soon after.
     let lost = report["engine_lost_at_secs"].as_array().unwrap();
     assert_eq!(lost.len(), 1, "{report}");

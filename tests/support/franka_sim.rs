@@ -93,7 +93,11 @@ pub fn start_or_skip(test: &str, python: &Path) -> Option<SimRobot> {
                      tests/requirements.txt installs it"
                 );
             }
-            eprintln!(
+            // Straight to the process's stderr: the test harness captures `eprintln!` of a
+            // passing test, and a skip must never pass silently.
+            use std::io::Write;
+            let _ = writeln!(
+                std::io::stderr(),
                 "SKIPPED {test}: franky-sim is not importable with {} ({reason}); \
                  install it with .venv/bin/pip install -r tests/requirements.txt",
                 python.display()

@@ -274,3 +274,86 @@ fn a_live_policy_drives_the_bridge_and_losing_the_engine_holds_the_arm() {
     assert_eq!(report["end"]["reason"], "engine-idle", "{}", report["end"]);
     assert_eq!(report["end"]["settled"], true);
 }
+
+#[test]
+fn losing_the_robot_mid_motion_ends_the_loop_and_says_so() {
+    let _one = ONE_SIM.lock().unwrap_or_else(|e| e.into_inner());
+    let python = support::python();
+    let Some(mut sim) = support::franka_sim::start_or_skip("franka_sim::robot-lost", &python)
+    else {
+        return;
+    };
+    let (tx, rx) = crossbeam_channel::bounded(64);
+    let stop = Arc::new(AtomicBool::new(false));
+    let address = sim.address.clone();
+    let mut options = options(ActionMode::Pose);
+    options.engine_timeout_secs = 10.0;
+    let bridge = std::thread::spawn(move || {
+        bridge::run(
+            &address,
+            franka::RealtimeConfig::Ignore,
+            &rx,
+            &options,
+            &stop,
+        )
+    });
+    std::thread::sleep(Duration::from_millis(500));
+    tx.send(pose_action([0.0, 0.0, 0.04], [0.0; 3])).unwrap();
+    std::thread::sleep(Duration::from_millis(100));
+    sim.kill();
+    let started = std::time::Instant::now();
+    let report = bridge
+        .join()
+        .unwrap()
+        .expect("the bridge connects to the simulator");
+    let error = report.failed().expect("the loop ends in a failure");
+    assert!(
+        matches!(
+            error,
+            dmdflow::franka::link::LinkError::ConnectionLost { .. }
+        ),
+        "{error}"
+    );
+    assert!(
+        error.to_string().contains("connection to the robot lost"),
+        "{error}"
+    );
+    // franka-rs gives up on the UDP stream after 1 s of silence.
+    assert!(started.elapsed() < Duration::from_secs(5));
+    assert_eq!(report.limits.violating_commands, 0);
+}
+
+#[test]
+fn bad_bridge_flags_are_a_usage_error_naming_the_flag() {
+    let exe = env!("CARGO_BIN_EXE_dmdflow");
+    for (flags, expected) in [
+        (vec!["--ee-from-camera", "0,0,0,0,0,1"], "--ee-from-camera"),
+        (
+            vec![
+                "--ee-from-camera",
+                "0,0,0,0,0,0,1",
+                "--translation-limits",
+                "2.9,2,200",
+            ],
+            "velocity limit 2.9",
+        ),
+        (
+            vec![
+                "--ee-from-camera",
+                "0,0,0,0,0,0,1",
+                "--workspace",
+                "1,0,0,0,1,1",
+            ],
+            "--workspace",
+        ),
+    ] {
+        let out = Command::new(exe)
+            .args(["franka", "--robot", "127.0.0.1"])
+            .args(&flags)
+            .output()
+            .unwrap();
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "{flags:?}: {stderr}");
+        assert!(stderr.contains(expected), "{flags:?}: {stderr}");
+    }
+}

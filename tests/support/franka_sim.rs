@@ -16,6 +16,14 @@ pub struct SimRobot {
     pub address: String,
 }
 
+impl SimRobot {
+    /// Kills the simulator now, as a robot that vanishes from the network would.
+    pub fn kill(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
 impl Drop for SimRobot {
     fn drop(&mut self) {
         let _ = self.child.kill();

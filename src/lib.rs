@@ -6,6 +6,7 @@ pub mod bulk;
 pub mod cli;
 pub mod codecs;
 pub mod frame;
+pub mod franka;
 pub mod geometry;
 pub mod graph;
 pub mod import;

@@ -2,6 +2,7 @@
 //! code. Results go to stdout, diagnostics and progress to stderr.
 
 mod live;
+mod franka;
 mod ops_list;
 mod progress;
 
@@ -30,10 +31,12 @@ pub mod exit {
 const AFTER_HELP: &str = "\
 Exit codes:
   0    success
-  1    error while running (a node failed; its outputs are removed)
+  1    error while running (a node failed; its outputs are removed; for `franka`: the robot
+       or the link to it failed)
   2    usage error or invalid graph (nothing was run)
   3    finished, but data was lost or skipped (see the report)
-  130  interrupted by Ctrl-C (outputs kept as *.partial)
+  130  interrupted by Ctrl-C (outputs kept as *.partial; `franka`: the arm held and the
+       motion finished)
 
 Graph files are TOML; see schemas/graph-format.md. `dmdflow ops` lists the operators.";
 
@@ -140,6 +143,10 @@ enum Command {
         #[command(subcommand)]
         command: BenchCommand,
     },
+    /// Drive a Franka Research 3 (or a simulator speaking FCI) with the engine's actions: 1 kHz
+    /// interpolation within limits, the robot's own limit check on every command, hold when
+    /// the engine holds or goes silent. See schemas/franka.md.
+    Franka(Box<franka::FrankaArgs>),
     /// Print a checked graph's structure.
     Graph {
         file: PathBuf,
@@ -348,6 +355,7 @@ fn dispatch(cli: &Cli) -> anyhow::Result<u8> {
             };
             run(&graph, metrics.as_deref(), cli.quiet)
         }
+        Command::Franka(args) => franka::run(args, cli.quiet),
         Command::Ops { name, json } => ops_list::print(name.as_deref(), *json),
         Command::Preview {
             dir,

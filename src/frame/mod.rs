@@ -352,6 +352,20 @@ pub enum HoldReason {
     MissingPose,
 }
 
+impl HoldReason {
+    /// The name reports and logs use (the serialized form).
+    pub fn name(self) -> &'static str {
+        match self {
+            HoldReason::LateFrame => "late-frame",
+            HoldReason::MissingFrame => "missing-frame",
+            HoldReason::MalformedFrame => "malformed-frame",
+            HoldReason::NonFiniteOutput => "non-finite-output",
+            HoldReason::PeerLost => "peer-lost",
+            HoldReason::MissingPose => "missing-pose",
+        }
+    }
+}
+
 /// What the action guard changed about an action so that it stays inside its bounds.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
 pub struct Limited {

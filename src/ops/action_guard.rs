@@ -310,25 +310,14 @@ impl ActionGuardNode {
                 // Holds made upstream (policy-infer's non-finite outputs) were counted there.
                 if let (Some(reason), None) = (action.hold, front.hold) {
                     let (log, sequence) = (front.origin.log.clone(), front.origin.sequence);
-                    out.skip(hold_name(reason), || {
-                        format!("{log} frame {sequence}: held ({})", hold_name(reason))
+                    out.skip(reason.name(), || {
+                        format!("{log} frame {sequence}: held ({})", reason.name())
                     });
                 }
             }
             self.send(action, out)?;
         }
         Ok(())
-    }
-}
-
-fn hold_name(reason: HoldReason) -> &'static str {
-    match reason {
-        HoldReason::LateFrame => "late-frame",
-        HoldReason::MissingFrame => "missing-frame",
-        HoldReason::MalformedFrame => "malformed-frame",
-        HoldReason::NonFiniteOutput => "non-finite-output",
-        HoldReason::PeerLost => "peer-lost",
-        HoldReason::MissingPose => "missing-pose",
     }
 }
 

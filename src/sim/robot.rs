@@ -21,7 +21,7 @@ use crate::codecs::{CompressedImageMsg, Message};
 use crate::mcapio::LogWriter;
 use crate::ops::test_pattern::wall_clock_nanos;
 use crate::transport::shm::{
-    ActionRecord, ShmEncoding, ShmHeader, ShmPublisher, ShmSubscriber, decode_action, hold_reason,
+    ActionRecord, ShmEncoding, ShmHeader, ShmPublisher, ShmSubscriber, decode_action, hold_name,
     pose_to_wire,
 };
 
@@ -82,16 +82,6 @@ pub fn quantile(sorted: &[f64], q: f64) -> f64 {
     }
     let rank = ((q * sorted.len() as f64).ceil() as usize).clamp(1, sorted.len());
     sorted[rank - 1]
-}
-
-fn hold_name(code: u32) -> String {
-    match hold_reason(code) {
-        Some(reason) => serde_json::to_value(reason)
-            .ok()
-            .and_then(|v| v.as_str().map(str::to_owned))
-            .unwrap_or_else(|| format!("code-{code}")),
-        None => format!("unknown-code-{code}"),
-    }
 }
 
 struct Published {

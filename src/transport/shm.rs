@@ -356,6 +356,15 @@ pub fn hold_reason(code: u32) -> Option<HoldReason> {
     })
 }
 
+/// The name of a hold code as reports print it (`late-frame`, ...); a code this build does
+/// not know reads `hold-code-N` (and still holds).
+pub fn hold_name(code: u32) -> String {
+    match hold_reason(code) {
+        Some(reason) => reason.name().to_owned(),
+        None => format!("hold-code-{code}"),
+    }
+}
+
 impl ActionRecord {
     pub fn of(action: &Action) -> ActionRecord {
         ActionRecord {
@@ -560,6 +569,20 @@ mod tests {
         encode_action(&a, &mut bytes);
         assert_eq!(decode_action(&bytes).unwrap(), a);
         assert!(decode_action(&bytes[..10]).is_err());
+    }
+
+    #[test]
+    fn hold_codes_round_trip_with_their_names() {
+        use HoldReason::*;
+        for reason in [LateFrame, MissingFrame, MalformedFrame, NonFiniteOutput, PeerLost, MissingPose] {
+            let code = hold_code(Some(reason));
+            assert_ne!(code, 0);
+            assert_eq!(hold_reason(code), Some(reason));
+            let serialized = serde_json::to_value(reason).unwrap();
+            assert_eq!(hold_name(code), serialized.as_str().unwrap());
+        }
+        assert_eq!(hold_code(None), 0);
+        assert_eq!(hold_name(99), "hold-code-99");
     }
 
     #[test]

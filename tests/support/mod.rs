@@ -4,6 +4,7 @@
 #![allow(dead_code)]
 
 pub mod reference_layout;
+pub mod franka_sim;
 
 use std::path::PathBuf;
 

@@ -120,6 +120,7 @@ fn main() {
                     rotation: None,
                     gripper: None,
                     hold: 0,
+                    ..Default::default()
                 },
                 stamp_nanos: 0,
             };

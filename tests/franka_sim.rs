@@ -53,6 +53,7 @@ fn pose_action(t: [f64; 3], r: [f64; 3]) -> BridgeInput {
             rotation: Some(r),
             gripper: None,
             hold: 0,
+            ..Default::default()
         },
         stamp_nanos: 0,
     }

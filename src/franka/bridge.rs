@@ -576,6 +576,7 @@ mod tests {
                 rotation: None,
                 gripper: None,
                 hold: 0,
+                ..Default::default()
             },
             stamp_nanos: 0,
         }

@@ -184,6 +184,7 @@ mod tests {
             rotation: r,
             gripper: None,
             hold: 0,
+            ..Default::default()
         }
     }
 

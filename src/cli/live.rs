@@ -198,6 +198,14 @@ pub struct BenchLiveArgs {
     /// The policy model, timed on its own beside the loop (the graph's policy-infer model).
     #[arg(long, default_value = "out/models/policy_resnet18.onnx")]
     pub model: PathBuf,
+    /// ONNX Runtime threads, for the policy in the graph (`policy.threads`) and alone.
+    #[arg(long, default_value_t = 1)]
+    pub threads: usize,
+    /// Camera frame size the simulated robot renders and sends.
+    #[arg(long, default_value_t = 320)]
+    pub width: u32,
+    #[arg(long, default_value_t = 240)]
+    pub height: u32,
     /// Frames through the whole loop.
     #[arg(long, default_value_t = 3000)]
     pub frames: u64,
@@ -287,8 +295,8 @@ fn transport_latency(bytes: usize, frames: u64) -> anyhow::Result<Latency> {
 }
 
 /// The policy's own inference time on one camera frame, called directly.
-fn inference_latency(model: &Path, frames: u64) -> anyhow::Result<Latency> {
-    let mut policy = Policy::open(model, Device::Cpu, 0).with_context(|| {
+fn inference_latency(model: &Path, threads: usize, frames: u64) -> anyhow::Result<Latency> {
+    let mut policy = Policy::open(model, Device::Cpu, threads).with_context(|| {
         format!(
             "opening {} (make it with fixtures/models/make_models.py)",
             model.display()
@@ -328,10 +336,10 @@ pub fn bench_live(args: &BenchLiveArgs) -> anyhow::Result<u8> {
         "transport 6 MiB:  p50 {:.3} ms, p99 {:.3} ms, max {:.3} ms  (6 MiB / 64 KiB p50: {ratio:.2}x)",
         large.p50_ms, large.p99_ms, large.max_ms
     );
-    let inference = inference_latency(&args.model, 200)?;
+    let inference = inference_latency(&args.model, args.threads, 200)?;
     println!(
-        "policy inference alone (ONNX Runtime, 1 frame): p50 {:.2} ms, p99 {:.2} ms, max {:.2} ms",
-        inference.p50_ms, inference.p99_ms, inference.max_ms
+        "policy inference alone (ONNX Runtime, 1 frame, {} threads): p50 {:.2} ms, p99 {:.2} ms, max {:.2} ms",
+        args.threads, inference.p50_ms, inference.p99_ms, inference.max_ms
     );
     eprintln!(
         "closed loop: {} frames at {} Hz through {}",
@@ -339,14 +347,16 @@ pub fn bench_live(args: &BenchLiveArgs) -> anyhow::Result<u8> {
         args.rate_hz,
         args.graph.display()
     );
-    let engine = Engine::start(&args.graph, &args.set)?;
+    let mut set = vec![format!("policy.threads={}", args.threads)];
+    set.extend(args.set.iter().cloned());
+    let engine = Engine::start(&args.graph, &set)?;
     let options = RobotOptions {
         camera_service: "dmdflow/camera".into(),
         action_service: "dmdflow/actions".into(),
         seed: 0,
         episodes: 1,
-        width: 320,
-        height: 240,
+        width: args.width,
+        height: args.height,
         jpeg_quality: 90,
         rate_hz: args.rate_hz,
         max_steps: args.frames,

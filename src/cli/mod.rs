@@ -1,8 +1,8 @@
 //! The `dmdflow` command line: parses arguments, runs a command, maps the result to an exit
 //! code. Results go to stdout, diagnostics and progress to stderr.
 
-mod live;
 mod franka;
+mod live;
 mod ops_list;
 mod progress;
 

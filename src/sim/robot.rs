@@ -88,6 +88,8 @@ struct Published {
     world_from_camera: Isometry3<f64>,
     sent: Instant,
     answered: bool,
+    /// When its action (the first, move or hold) arrived.
+    answered_after: Option<Duration>,
 }
 
 /// Runs the episodes; the engine must be running (or start within `wait_secs`).
@@ -170,8 +172,9 @@ impl Episode {
                 continue;
             };
             if !frame.answered {
-                self.latencies
-                    .push(frame.sent.elapsed().as_secs_f64() * 1e3);
+                let after = frame.sent.elapsed();
+                frame.answered_after = Some(after);
+                self.latencies.push(after.as_secs_f64() * 1e3);
             }
             frame.answered = true;
             let frame_pose = frame.world_from_camera;
@@ -242,6 +245,7 @@ impl Episode {
                 world_from_camera: self.pose,
                 sent: Instant::now(),
                 answered: false,
+                answered_after: None,
             },
         );
         if let Some(log) = self.log.as_mut() {
@@ -259,13 +263,6 @@ impl Episode {
         }
         self.report.frames += 1;
         Ok(())
-    }
-
-    /// Counts a deadline miss if frame `sequence` has had no answer.
-    fn check_answered(&mut self, sequence: u64) {
-        if self.published.get(&sequence).is_some_and(|f| !f.answered) {
-            self.report.deadline_misses += 1;
-        }
     }
 }
 
@@ -329,10 +326,6 @@ fn episode(
             }
             std::thread::sleep((due - now).min(Duration::from_micros(500)));
         }
-        // The previous frame's answer was due by now.
-        if step > 0 {
-            ep.check_answered(*sequence - 1);
-        }
         if (options.stop_on_success && super::success(&ep.world)) || step == options.max_steps {
             break;
         }
@@ -340,6 +333,12 @@ fn episode(
         *sequence += 1;
     }
     let mut report = ep.report;
+    // A frame's action is due one period after the frame was sent.
+    report.deadline_misses = ep
+        .published
+        .values()
+        .filter(|f| f.answered_after.is_none_or(|after| after > period))
+        .count() as u64;
     report.success = super::success(&ep.world);
     report.puck_to_target_m = ep.world.puck_to_target_m();
     let mut latencies = ep.latencies;

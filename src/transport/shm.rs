@@ -574,7 +574,14 @@ mod tests {
     #[test]
     fn hold_codes_round_trip_with_their_names() {
         use HoldReason::*;
-        for reason in [LateFrame, MissingFrame, MalformedFrame, NonFiniteOutput, PeerLost, MissingPose] {
+        for reason in [
+            LateFrame,
+            MissingFrame,
+            MalformedFrame,
+            NonFiniteOutput,
+            PeerLost,
+            MissingPose,
+        ] {
             let code = hold_code(Some(reason));
             assert_ne!(code, 0);
             assert_eq!(hold_reason(code), Some(reason));

@@ -3,8 +3,8 @@
 
 #![allow(dead_code)]
 
-pub mod reference_layout;
 pub mod franka_sim;
+pub mod reference_layout;
 
 use std::path::PathBuf;
 

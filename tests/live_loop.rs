@@ -180,6 +180,18 @@ fn closed_loop_at_30_hz_then_the_offline_twin_gives_the_same_actions() {
         compared += 1;
     }
     assert!(compared >= 5, "only {compared} live moves to compare");
+    // Reading "every topic" of the episode reads its frames and leaves the /actions records
+    // (dmdflow's own JSON) to those who want them.
+    let every = format!(
+        "[nodes.log]\nop = \"mcap-source\"\npaths = [\"{}\"]\n\
+         [nodes.out]\nop = \"discard\"\ninputs.frames = \"log.images\"\n",
+        episode_log.display()
+    );
+    if let Err(report) =
+        dmdflow::graph::validate("every.toml", &every, &dir.path().join("every.toml"), &[])
+    {
+        panic!("{}", report.render_plain());
+    }
 }
 
 #[test]

@@ -598,7 +598,15 @@ fn select_channels(
     let wanted: BTreeSet<&str> = options.topics.iter().map(String::as_str).collect();
     let mut selected: Vec<&ChannelInfo> = infos
         .iter()
-        .filter(|c| wanted.is_empty() || wanted.contains(c.topic.as_str()))
+        // "Every topic" means every topic of frames: dmdflow's own JSON records (actions,
+        // gripper states) are read by the operators that use them, not as frames.
+        .filter(|c| {
+            if wanted.is_empty() {
+                !c.schema_name.starts_with("dmdflow.")
+            } else {
+                wanted.contains(c.topic.as_str())
+            }
+        })
         .collect();
     // Validate in (topic, id) order so the reported channel does not depend on map order.
     selected.sort_by(|a, b| (&a.topic, a.id).cmp(&(&b.topic, b.id)));

@@ -39,7 +39,8 @@ pub enum OnBadMessage {
 pub struct McapSourceConfig {
     /// MCAP files to read, one after the other (relative to the graph file's folder).
     pub paths: Vec<PathBuf>,
-    /// Topics to read; every topic of the file when empty. Each must have a supported schema.
+    /// Topics to read; when empty, every topic of the file except dmdflow's own records
+    /// (`/actions`, `/gripper`). Each must have a supported schema.
     #[serde(default)]
     pub topics: Vec<String>,
     /// Read from this log time on (nanoseconds, inclusive).

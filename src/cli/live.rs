@@ -199,7 +199,7 @@ pub struct BenchLiveArgs {
     #[arg(long, default_value = "out/models/policy_resnet18.onnx")]
     pub model: PathBuf,
     /// ONNX Runtime threads, for the policy in the graph (`policy.threads`) and alone.
-    #[arg(long, default_value_t = 1)]
+    #[arg(long, default_value_t = 2)]
     pub threads: usize,
     /// Camera frame size the simulated robot renders and sends.
     #[arg(long, default_value_t = 320)]
@@ -239,9 +239,10 @@ impl Latency {
     }
 }
 
-/// Publish to receive for frames of `bytes` bytes, `frames` of them at 200 Hz, one process,
-/// two threads: the subscriber reads the first and last byte in place (nothing is copied).
-fn transport_latency(bytes: usize, frames: u64) -> anyhow::Result<Latency> {
+/// Send to receive for frames of `bytes` bytes, `frames` of them at 200 Hz, one process, two
+/// threads: the subscriber reads the first and last byte in place (nothing is copied). Also
+/// the publisher's one write of the frame into shared memory, which grows with the size.
+fn transport_latency(bytes: usize, frames: u64) -> anyhow::Result<(Latency, Latency)> {
     let service = format!("dmdflow/bench/transport/{}/{bytes}", std::process::id());
     let publisher = ShmPublisher::open(&service, bytes)?;
     let subscriber = ShmSubscriber::open(&service)?;
@@ -269,6 +270,9 @@ fn transport_latency(bytes: usize, frames: u64) -> anyhow::Result<Latency> {
             })?
     };
     let period = Duration::from_millis(5);
+    // The camera's own frame buffer, written once into shared memory per frame.
+    let mut frame = vec![1u8; bytes];
+    let mut write_ms = Vec::new();
     for sequence in 0..frames {
         let header = ShmHeader {
             stamp_nanos: wall_clock_nanos(),
@@ -280,10 +284,14 @@ fn transport_latency(bytes: usize, frames: u64) -> anyhow::Result<Latency> {
             payload_len: bytes as u64,
             world_from_camera: None,
         };
-        publisher.publish(&header, |out| {
-            out[0] = sequence as u8;
-            out[bytes - 1] = 1;
-        })?;
+        frame[0] = sequence as u8;
+        let t = Instant::now();
+        let written = publisher.write(&header, &frame)?;
+        write_ms.push(t.elapsed().as_secs_f64() * 1e3);
+        // Let the write's memory traffic settle, the same for every size, so the figure is
+        // the transport's alone (the write is reported beside it).
+        std::thread::sleep(Duration::from_millis(1));
+        written.send()?;
         std::thread::sleep(period);
     }
     std::thread::sleep(Duration::from_millis(50));
@@ -291,7 +299,7 @@ fn transport_latency(bytes: usize, frames: u64) -> anyhow::Result<Latency> {
     let ms = reader
         .join()
         .map_err(|_| anyhow::anyhow!("the subscriber thread panicked"))??;
-    Ok(Latency::of(ms))
+    Ok((Latency::of(ms), Latency::of(write_ms)))
 }
 
 /// The policy's own inference time on one camera frame, called directly.
@@ -325,16 +333,20 @@ pub fn bench_live(args: &BenchLiveArgs) -> anyhow::Result<u8> {
         "transport alone: {} frames each of 64 KiB and 6 MiB",
         args.transport_frames
     );
-    let small = transport_latency(64 << 10, args.transport_frames)?;
-    let large = transport_latency(6 << 20, args.transport_frames)?;
+    let (small, small_write) = transport_latency(64 << 10, args.transport_frames)?;
+    let (large, large_write) = transport_latency(6 << 20, args.transport_frames)?;
     let ratio = large.p50_ms / small.p50_ms.max(1e-9);
     println!(
-        "transport 64 KiB: p50 {:.3} ms, p99 {:.3} ms, max {:.3} ms",
+        "transport 64 KiB: p50 {:.4} ms, p99 {:.4} ms, max {:.4} ms",
         small.p50_ms, small.p99_ms, small.max_ms
     );
     println!(
-        "transport 6 MiB:  p50 {:.3} ms, p99 {:.3} ms, max {:.3} ms  (6 MiB / 64 KiB p50: {ratio:.2}x)",
+        "transport 6 MiB:  p50 {:.4} ms, p99 {:.4} ms, max {:.4} ms  (6 MiB / 64 KiB p50: {ratio:.2}x)",
         large.p50_ms, large.p99_ms, large.max_ms
+    );
+    println!(
+        "the publisher's one write into shared memory: p50 {:.3} ms (64 KiB), {:.3} ms (6 MiB)",
+        small_write.p50_ms, large_write.p50_ms
     );
     let inference = inference_latency(&args.model, args.threads, 200)?;
     println!(
@@ -385,6 +397,8 @@ pub fn bench_live(args: &BenchLiveArgs) -> anyhow::Result<u8> {
             "transport_64k": small,
             "transport_6m": large,
             "transport_ratio_p50": ratio,
+            "write_64k": small_write,
+            "write_6m": large_write,
             "inference": inference,
             "loop": episode,
         });

@@ -85,7 +85,9 @@ impl Operator for ShmSinkNode {
             payload_len: ACTION_BYTES as u64,
             world_from_camera: None,
         };
-        publisher.publish(&header, |out| encode_action(&record, out))?;
+        let mut bytes = [0u8; ACTION_BYTES];
+        encode_action(&record, &mut bytes);
+        publisher.publish(&header, &bytes)?;
         Ok(())
     }
 }

@@ -60,7 +60,7 @@ pub fn publish(options: &CameraOptions) -> anyhow::Result<()> {
             payload_len: len as u64,
             world_from_camera: Some(pose_to_wire(&frame.world_from_camera)),
         };
-        publisher.publish(&header, |out| out.copy_from_slice(&rgb))?;
+        publisher.publish(&header, &rgb)?;
         sequence += 1;
     }
     Ok(())

@@ -238,7 +238,7 @@ impl Episode {
             payload_len: jpeg.len() as u64,
             world_from_camera: Some(pose_to_wire(&self.pose)),
         };
-        camera.publish(&header, |out| out.copy_from_slice(&jpeg))?;
+        camera.publish(&header, &jpeg)?;
         self.published.insert(
             sequence,
             Published {

@@ -270,13 +270,16 @@ impl ShmPublisher {
         self.factory.dynamic_config().number_of_subscribers()
     }
 
-    /// Writes the payload straight into a loaned sample with `fill` and sends it.
-    pub fn publish(
-        &self,
-        header: &ShmHeader,
-        fill: impl FnOnce(&mut [u8]),
-    ) -> Result<(), ShmError> {
-        let len = header.payload_len as usize;
+    /// Writes `payload` once, straight into a loaned shared-memory sample, behind the header,
+    /// and sends it. The only copy is this one write of the producer's bytes.
+    pub fn publish(&self, header: &ShmHeader, payload: &[u8]) -> Result<(), ShmError> {
+        self.write(header, payload)?.send()
+    }
+
+    /// The first half of [`publish`](Self::publish): the frame written into a loaned sample,
+    /// not yet sent (benchmarks time the transport apart from the write).
+    pub fn write(&self, header: &ShmHeader, payload: &[u8]) -> Result<WrittenFrame<'_>, ShmError> {
+        let len = payload.len();
         if len > self.max_frame_bytes {
             return Err(ShmError::TooLarge {
                 service: self.service.clone(),
@@ -284,24 +287,56 @@ impl ShmPublisher {
                 max: self.max_frame_bytes,
             });
         }
-        let sample = self
+        let mut sample = self
             .publisher
             .loan_slice_uninit(HEADER_BYTES + len)
             .map_err(|e| port_error(&self.service, "loan a sample", format!("{e:?}")))?;
-        // Zero the memory once so it is initialised, then write payload and header in place.
-        let mut sample = sample.write_from_fn(|_| 0u8);
-        let bytes = sample.payload_mut();
-        fill(&mut bytes[HEADER_BYTES..HEADER_BYTES + len]);
-        // Stamped as late as possible, so receive minus send is the transport alone.
+        let memory = sample.payload_mut();
+        write_bytes(&mut memory[HEADER_BYTES..], payload);
+        // The header is written at send time; zero it now so every byte is initialised.
+        write_bytes(&mut memory[..HEADER_BYTES], &[0u8; HEADER_BYTES]);
+        // SAFETY: the sample is HEADER_BYTES + len bytes and both parts were written in full
+        // just above, so every byte is initialised.
+        let sample = unsafe { sample.assume_init() };
+        Ok(WrittenFrame {
+            service: &self.service,
+            header: ShmHeader {
+                payload_len: len as u64,
+                ..*header
+            },
+            sample,
+        })
+    }
+}
+
+/// A frame written into shared memory, waiting to be sent.
+pub struct WrittenFrame<'a> {
+    service: &'a str,
+    header: ShmHeader,
+    sample: iceoryx2::sample_mut::SampleMut<Service, [u8], ()>,
+}
+
+impl WrittenFrame<'_> {
+    /// Writes the header, stamped now (so receive minus send is the transport alone), and
+    /// sends the frame.
+    pub fn send(mut self) -> Result<(), ShmError> {
         let header = ShmHeader {
             sent_nanos: crate::ops::test_pattern::wall_clock_nanos(),
-            ..*header
+            ..self.header
         };
-        header.write(bytes);
-        sample
+        header.write(self.sample.payload_mut());
+        self.sample
             .send()
-            .map_err(|e| port_error(&self.service, "send", format!("{e:?}")))?;
+            .map_err(|e| port_error(self.service, "send", format!("{e:?}")))?;
         Ok(())
+    }
+}
+
+/// Copies `from` into the uninitialised `to` (same length).
+fn write_bytes(to: &mut [std::mem::MaybeUninit<u8>], from: &[u8]) {
+    debug_assert_eq!(to.len(), from.len());
+    for (to, from) in to.iter_mut().zip(from) {
+        to.write(*from);
     }
 }
 
@@ -648,13 +683,8 @@ mod tests {
             payload_len: 512 * 512,
             world_from_camera: None,
         };
-        publisher
-            .publish(&header, |out| {
-                out.iter_mut()
-                    .enumerate()
-                    .for_each(|(i, b)| *b = (i % 251) as u8)
-            })
-            .unwrap();
+        let pixels: Vec<u8> = (0..512 * 512).map(|i| (i % 251) as u8).collect();
+        publisher.publish(&header, &pixels).unwrap();
         let (got, bytes) = subscriber.receive().unwrap().expect("a frame");
         // The send time is stamped by publish itself.
         assert!(got.sent_nanos > 0);
@@ -676,12 +706,8 @@ mod tests {
             "payload at {:p} is in `{mapping}`",
             bytes.as_ptr()
         );
-        let too_big = ShmHeader {
-            payload_len: 2 << 20,
-            ..header
-        };
         assert!(matches!(
-            publisher.publish(&too_big, |_| {}),
+            publisher.publish(&header, &vec![0u8; 2 << 20]),
             Err(ShmError::TooLarge { .. })
         ));
     }

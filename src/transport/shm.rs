@@ -1,6 +1,6 @@
 //! Frames between processes over iceoryx2 shared memory. A publisher writes a frame once into
-//! a loaned shared-memory sample: a 128-byte header (timestamps, sequence, size, encoding, camera pose),
-//! then the pixels or compressed bytes. A subscriber hands the received sample on as `Bytes`
+//! a loaned shared-memory sample: a 128-byte header (timestamps, sequence, size, encoding,
+//! camera pose), then the pixels or compressed bytes. A subscriber hands the received sample on as `Bytes`
 //! that point into the shared memory itself, so the engine reads the pixels in place.
 //!
 //! A process that dies leaves its ports behind in shared memory; every process that opens a

@@ -107,18 +107,29 @@ fn killed_runs_resume_to_the_bytes_of_an_uninterrupted_run() {
     // Seeded kill points spread over the run's length (a split-mix sequence).
     let mut state = 0x9e37_79b9_7f4a_7c15u64;
     let mut kills = 0;
-    for _ in 0..4 {
+    // Each killed run leaves less to do, so the next kill comes sooner (halving); a run that
+    // finished before its kill leaves nothing to resume, so the sequence starts over. Up to 16
+    // tries for 4 kills in a row, so a slow or fast machine does not decide the outcome.
+    for _ in 0..16 {
+        if kills == 4 {
+            break;
+        }
         state = state
             .wrapping_mul(6364136223846793005)
             .wrapping_add(1442695040888963407);
         let fraction = (state >> 33) as f64 / (1u64 << 31) as f64;
-        let delay = Duration::from_secs_f64(uninterrupted_secs * (0.1 + 0.8 * fraction));
+        let delay = Duration::from_secs_f64(
+            uninterrupted_secs * (0.1 + 0.8 * fraction) * 0.5f64.powi(kills),
+        );
         let mut child = bulk(&logs, &out, &["--jobs", "2"]).spawn().unwrap();
         std::thread::sleep(delay);
         if child.try_wait().unwrap().is_none() {
             // SIGKILL: nothing gets to clean up.
             child.kill().unwrap();
             kills += 1;
+        } else {
+            std::fs::remove_dir_all(&out).unwrap();
+            kills = 0;
         }
         child.wait().unwrap();
     }

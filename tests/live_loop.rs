@@ -165,15 +165,25 @@ fn closed_loop_at_30_hz_then_the_offline_twin_gives_the_same_actions() {
     let offline = logged_actions(&replayed);
     assert_eq!(offline.len(), 60, "one action per recorded frame");
     let mut compared = 0;
-    for a in live.iter().filter(|a| a.hold == 0) {
+    for a in live.iter().filter(|a| a.record.hold == 0) {
         let b = offline
             .iter()
             .find(|b| b.stamp_nanos == a.stamp_nanos)
             .unwrap_or_else(|| panic!("no offline action for frame {}", a.sequence));
         // Bit for bit: the same JPEG bytes, decode, model and guard.
         assert_eq!(
-            (a.translation, a.target, a.step_clipped, a.workspace_clipped),
-            (b.translation, b.target, b.step_clipped, b.workspace_clipped),
+            (
+                a.record.translation,
+                a.record.target,
+                a.record.step_clipped,
+                a.record.workspace_clipped
+            ),
+            (
+                b.record.translation,
+                b.record.target,
+                b.record.step_clipped,
+                b.record.workspace_clipped
+            ),
             "frame {}",
             a.sequence
         );

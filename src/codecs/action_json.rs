@@ -27,18 +27,13 @@ pub const SCHEMA: &str = r#"{
   "required": ["stamp_nanos", "sequence", "translation", "hold"]
 }"#;
 
-/// One logged action.
+/// One logged action: its frame's stamp and sequence, then the record's fields.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct LoggedAction {
     pub stamp_nanos: u64,
     pub sequence: u64,
-    pub translation: [f64; 3],
-    pub rotation: Option<[f64; 3]>,
-    pub gripper: Option<f64>,
-    pub target: Option<[f64; 3]>,
-    pub step_clipped: bool,
-    pub workspace_clipped: bool,
-    pub hold: u32,
+    #[serde(flatten)]
+    pub record: ActionRecord,
 }
 
 impl LoggedAction {
@@ -46,13 +41,7 @@ impl LoggedAction {
         LoggedAction {
             stamp_nanos,
             sequence,
-            translation: record.translation,
-            rotation: record.rotation,
-            gripper: record.gripper,
-            target: record.target,
-            step_clipped: record.step_clipped,
-            workspace_clipped: record.workspace_clipped,
-            hold: record.hold,
+            record: *record,
         }
     }
 

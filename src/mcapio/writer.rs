@@ -216,21 +216,14 @@ impl LogWriter {
             // Inserted just above.
             return Ok(());
         };
-        writer
-            .write_to_known_channel(
-                &MessageHeader {
-                    channel_id: ch.id,
-                    sequence: ch.next_sequence,
-                    log_time: log_time_nanos,
-                    publish_time: publish_time_nanos,
-                },
-                &data,
-            )
-            .map_err(mcap_err(format!(
-                "writing message on {topic} at log time {log_time_nanos} ns"
-            )))?;
-        // MCAP sequence numbers are u32; they wrap, as the spec allows.
-        ch.next_sequence = ch.next_sequence.wrapping_add(1);
+        append(
+            writer,
+            path,
+            (ch.id, &mut ch.next_sequence),
+            topic,
+            (log_time_nanos, publish_time_nanos),
+            &data,
+        )?;
         self.messages += 1;
         Ok(())
     }
@@ -281,20 +274,14 @@ impl LogWriter {
             // Inserted just above.
             return Ok(());
         };
-        writer
-            .write_to_known_channel(
-                &MessageHeader {
-                    channel_id: *id,
-                    sequence: *sequence,
-                    log_time: log_time_nanos,
-                    publish_time: log_time_nanos,
-                },
-                data,
-            )
-            .map_err(mcap_err(format!(
-                "writing message on {topic} at log time {log_time_nanos} ns"
-            )))?;
-        *sequence = sequence.wrapping_add(1);
+        append(
+            writer,
+            path,
+            (*id, sequence),
+            topic,
+            (log_time_nanos, log_time_nanos),
+            data,
+        )?;
         self.messages += 1;
         Ok(())
     }
@@ -391,6 +378,35 @@ impl Drop for LogWriter {
     fn drop(&mut self) {
         let _ = self.discard();
     }
+}
+
+/// Writes one message on a registered channel `(id, next sequence)` at `(log, publish)` time
+/// and advances the sequence. MCAP sequence numbers are u32; they wrap, as the spec allows.
+fn append(
+    writer: &mut mcap::Writer<BufWriter<File>>,
+    path: &Path,
+    (channel_id, sequence): (u16, &mut u32),
+    topic: &str,
+    (log_time, publish_time): (u64, u64),
+    data: &[u8],
+) -> Result<(), McapIoError> {
+    writer
+        .write_to_known_channel(
+            &MessageHeader {
+                channel_id,
+                sequence: *sequence,
+                log_time,
+                publish_time,
+            },
+            data,
+        )
+        .map_err(|source| McapIoError::Mcap {
+            path: path.to_path_buf(),
+            context: format!("writing message on {topic} at log time {log_time} ns"),
+            source,
+        })?;
+    *sequence = sequence.wrapping_add(1);
+    Ok(())
 }
 
 #[cfg(test)]

@@ -223,6 +223,7 @@ impl OperatorKind for ActionGuard {
                         format!("must exceed workspace_min on every axis: {lo:?} .. {hi:?}"),
                     ));
                 }
+                // No wiring known (nothing connected, not even `actions`): nothing to say.
                 if !ctx.connected_inputs.is_empty() && !ctx.is_connected("poses") {
                     problems.push(ParamProblem::new(
                         "workspace_min",

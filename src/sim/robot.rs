@@ -87,7 +87,6 @@ pub fn quantile(sorted: &[f64], q: f64) -> f64 {
 struct Published {
     world_from_camera: Isometry3<f64>,
     sent: Instant,
-    answered: bool,
     /// When its action (the first, move or hold) arrived.
     answered_after: Option<Duration>,
 }
@@ -146,7 +145,6 @@ struct Episode {
     pose: Isometry3<f64>,
     published: HashMap<u64, Published>,
     first_sequence: u64,
-    latencies: Vec<f64>,
     report: EpisodeReport,
     log: Option<LogWriter>,
 }
@@ -171,12 +169,9 @@ impl Episode {
                 }
                 continue;
             };
-            if !frame.answered {
-                let after = frame.sent.elapsed();
-                frame.answered_after = Some(after);
-                self.latencies.push(after.as_secs_f64() * 1e3);
+            if frame.answered_after.is_none() {
+                frame.answered_after = Some(frame.sent.elapsed());
             }
-            frame.answered = true;
             let frame_pose = frame.world_from_camera;
             self.report.actions += 1;
             if let Some(log) = self.log.as_mut() {
@@ -244,7 +239,6 @@ impl Episode {
             Published {
                 world_from_camera: self.pose,
                 sent: Instant::now(),
-                answered: false,
                 answered_after: None,
             },
         );
@@ -310,7 +304,6 @@ fn episode(
         pose: start,
         published: HashMap::new(),
         first_sequence: *sequence,
-        latencies: Vec::new(),
         log,
     };
     let period = Duration::from_secs_f64(1.0 / options.rate_hz);
@@ -341,7 +334,12 @@ fn episode(
         .count() as u64;
     report.success = super::success(&ep.world);
     report.puck_to_target_m = ep.world.puck_to_target_m();
-    let mut latencies = ep.latencies;
+    let mut latencies: Vec<f64> = ep
+        .published
+        .values()
+        .filter_map(|f| f.answered_after)
+        .map(|after| after.as_secs_f64() * 1e3)
+        .collect();
     latencies.sort_by(f64::total_cmp);
     report.latency_ms_p50 = quantile(&latencies, 0.5);
     report.latency_ms_p99 = quantile(&latencies, 0.99);

@@ -351,7 +351,7 @@ const ACTION_STEP_CLIPPED: u32 = 1 << 3;
 const ACTION_WORKSPACE_CLIPPED: u32 = 1 << 4;
 
 /// An action as it crosses to the robot process. The default is a move of zero.
-#[derive(Debug, Clone, Copy, PartialEq, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize, serde::Deserialize)]
 pub struct ActionRecord {
     /// The step in the camera frame of the action's frame (m), after the guard's clipping.
     pub translation: [f64; 3],

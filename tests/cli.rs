@@ -146,7 +146,7 @@ fn ops_lists_every_operator_from_the_registry() {
         .iter()
         .map(|o| o["name"].as_str().unwrap())
         .collect();
-    let expected: Vec<&str> = dmdflow::operator::registry::all()
+    let expected: Vec<&str> = dmdflow::ops::registry::all()
         .iter()
         .map(|s| s.name)
         .collect();

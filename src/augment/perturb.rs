@@ -10,7 +10,7 @@ use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
 use crate::geometry::rotation_from_extrinsic_xyz;
-use crate::sim::rng::{SplitMix64, mix64};
+use crate::rng::{SplitMix64, mix64};
 
 /// The reference's tasks, each with its perturbation ranges.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]

@@ -5,7 +5,15 @@ use nalgebra::Isometry3;
 use serde_json::{Value, json};
 
 use crate::frame::{LabeledSample, TranslationUnits};
-use crate::ops::perturb_sample::log_name;
+
+/// The name a log's samples are seeded by: its file name, so moving a log does not change
+/// its samples.
+pub fn log_name(log: &str) -> &str {
+    std::path::Path::new(log)
+        .file_name()
+        .and_then(|n| n.to_str())
+        .unwrap_or(log)
+}
 
 /// A pose as `{"translation": [x, y, z], "rotation_xyzw": [x, y, z, w]}`.
 pub fn pose_json(pose: &Isometry3<f64>) -> Value {

@@ -94,7 +94,7 @@ impl BulkReport {
 
     /// 130 when interrupted, 3 when an input failed or lost data, else 0.
     pub fn exit_code(&self) -> u8 {
-        use crate::cli::exit;
+        use crate::exit;
         if self.interrupted {
             exit::INTERRUPTED
         } else if self.count(InputStatus::Failed) > 0 || self.lost() > 0 {

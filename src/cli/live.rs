@@ -13,7 +13,7 @@ use clap::Args;
 use super::exit;
 use crate::models::policy::{self, Policy};
 use crate::models::runtime::Device;
-use crate::ops::test_pattern::wall_clock_nanos;
+use crate::clock::wall_clock_nanos;
 use crate::sim::robot::{self, RobotOptions, RobotReport, quantile};
 use crate::transport::shm::{ShmEncoding, ShmHeader, ShmPublisher, ShmSubscriber};
 

@@ -19,14 +19,7 @@ use crate::graph::{self, GraphReport, Override};
 use crate::operator::Outcome;
 use crate::runtime::{self, RunOptions};
 
-/// Exit codes, as documented in the README and `dmdflow --help`.
-pub mod exit {
-    pub const OK: u8 = 0;
-    pub const ERROR: u8 = 1;
-    pub const INVALID: u8 = 2;
-    pub const DATA_LOST: u8 = 3;
-    pub const INTERRUPTED: u8 = 130;
-}
+pub use crate::exit;
 
 const AFTER_HELP: &str = "\
 Exit codes:

@@ -5,7 +5,8 @@ use serde::Serialize;
 
 use super::exit;
 use crate::operator::params::{ParamDoc, ParamSchema};
-use crate::operator::{OpSpec, PortSpec, registry};
+use crate::operator::{OpSpec, PortSpec};
+use crate::ops::registry;
 
 #[derive(Serialize)]
 struct OpDoc<'a> {
@@ -31,7 +32,7 @@ pub fn print(name: Option<&str>, json: bool) -> anyhow::Result<u8> {
         Some(n) => match registry::find(n) {
             Some(s) => vec![s],
             None => {
-                let hint = crate::graph::hint::closest(n, registry::all().iter().map(|s| s.name))
+                let hint = crate::hint::closest(n, registry::all().iter().map(|s| s.name))
                     .map(|c| format!(" (did you mean `{c}`?)"))
                     .unwrap_or_default();
                 eprintln!("error: no operator `{n}`{hint}");

@@ -4,7 +4,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::transport::shm::ActionRecord;
+use super::action_record::ActionRecord;
 
 pub const SCHEMA_NAME: &str = "dmdflow.Action";
 /// The topic actions are logged on.

@@ -1,5 +1,6 @@
 //! The gripper state message: one per image on `/gripper`, plain JSON with its own JSON
-//! Schema (`dmdflow.GripperState`), as `dmdflow import` writes it and `pose-join` reads it.
+//! Schema (`dmdflow.GripperState`), as `dmdflow import` writes it and `pose-join` reads it;
+//! and the `gripper_state.json` file of recordings in the reference layout.
 
 use serde::{Deserialize, Serialize};
 
@@ -39,6 +40,45 @@ impl GripperStateMsg {
     pub fn encode(&self) -> Vec<u8> {
         // A struct of integers always serializes.
         serde_json::to_vec(self).unwrap_or_default()
+    }
+}
+
+/// Reads a `gripper_state.json`: a JSON array (state per frame index) or an object whose keys
+/// are frame indices. Errors say which entry is wrong.
+pub fn read_gripper_states(path: &std::path::Path) -> Result<std::collections::BTreeMap<u64, f64>, String> {
+    let text = std::fs::read_to_string(path)
+        .map_err(|e| format!("cannot read {}: {e}", path.display()))?;
+    let value: serde_json::Value =
+        serde_json::from_str(&text).map_err(|e| format!("{}: not JSON: {e}", path.display()))?;
+    let state = |key: &str, v: &serde_json::Value| {
+        v.as_f64()
+            .filter(|s| [0.0, 1.0, -1.0, -2.0].contains(s))
+            .ok_or_else(|| {
+                format!(
+                    "{}: entry {key}: expected 0, 1, -1 or -2, found {v}",
+                    path.display()
+                )
+            })
+    };
+    match value {
+        serde_json::Value::Array(items) => items
+            .iter()
+            .enumerate()
+            .map(|(i, v)| Ok((i as u64, state(&i.to_string(), v)?)))
+            .collect(),
+        serde_json::Value::Object(map) => map
+            .iter()
+            .map(|(k, v)| {
+                let index = k
+                    .parse::<u64>()
+                    .map_err(|_| format!("{}: key `{k}` is not a frame index", path.display()))?;
+                Ok((index, state(k, v)?))
+            })
+            .collect(),
+        _ => Err(format!(
+            "{}: expected an array or an object of gripper states",
+            path.display()
+        )),
     }
 }
 

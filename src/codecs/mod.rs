@@ -2,10 +2,12 @@
 //! map them to and from Foxglove protobuf, Foxglove JSON and ROS 2 CDR payloads found in MCAP files.
 
 pub mod action_json;
+pub mod action_record;
 pub mod foxglove_json;
 pub mod foxglove_proto;
 pub mod gripper;
 pub mod ros2_cdr;
+pub mod topics;
 
 /// A compressed image (JPEG, PNG, ...) as carried by `foxglove.CompressedImage` or
 /// `sensor_msgs/msg/CompressedImage`.

@@ -17,7 +17,7 @@ use super::interpolate::{Interpolator, InterpolatorOptions};
 use super::limits::{FR3_LIMITS, LimitChecker, LimitReport};
 use super::link::{ArmLink, LinkError};
 use super::target::{TargetOptions, target_from_action};
-use crate::ops::test_pattern::wall_clock_nanos;
+use crate::clock::wall_clock_nanos;
 use crate::transport::shm::ActionRecord;
 
 /// What arrives from the engine side (the shared-memory reader, or a test).

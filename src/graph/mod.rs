@@ -5,14 +5,15 @@
 
 pub mod diagnostic;
 pub mod dot;
-pub mod hint;
-pub mod spanned;
 mod validate;
 
 use std::path::{Path, PathBuf};
 
 use serde::Serialize;
 
+/// TOML with spans and the did-you-mean helper sit below `operator`, which checks
+/// parameters with them; graph files are their main user.
+pub use crate::{hint, spanned};
 pub use diagnostic::{GraphReport, Problem};
 pub use validate::{validate, validate_as};
 

@@ -9,11 +9,11 @@ use indexmap::IndexMap;
 use toml::Spanned;
 
 use super::diagnostic::{GraphReport, Problem};
-use super::hint::closest;
-use super::spanned::{self, Key, Node, Value};
+use crate::hint::closest;
+use crate::spanned::{self, Key, Node, Value};
 use super::{BulkParams, EdgeDecl, Graph, Mode, NodeDecl, Override, ParamRef, graph_dir};
 use crate::operator::params::ParamSchema;
-use crate::operator::registry;
+use crate::ops::registry;
 use crate::operator::{NodeContext, OpSpec, PortType};
 use crate::transport::EdgePolicy;
 

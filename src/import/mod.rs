@@ -16,7 +16,7 @@ use crate::codecs::{CalibrationMsg, CompressedImageMsg, Message, PoseMsg};
 use crate::frame::Intrinsics;
 use crate::geometry::trajectory::TrajectoryError;
 use crate::mcapio::{LogWriter, McapIoError};
-use crate::sim::record::{CALIBRATION_TOPIC, IMAGE_TOPIC, POSE_TOPIC};
+use crate::codecs::topics::{CALIBRATION_TOPIC, IMAGE_TOPIC, POSE_TOPIC};
 
 /// What every importer needs beyond its files.
 #[derive(Debug, Clone, Copy, PartialEq)]

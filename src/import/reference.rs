@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 
 use super::{ImportError, ImportOptions, ImportSummary, LogBuilder, image_files, stamp_at_rate};
 use crate::geometry::trajectory::{self, TrajectoryFormat, frame_index_from_name};
-use crate::ops::pose_join::read_gripper_states;
+use crate::codecs::gripper::read_gripper_states;
 
 /// Where the trajectory of a reference folder is, and in which format.
 fn trajectory_file(dir: &Path) -> Result<(PathBuf, TrajectoryFormat), ImportError> {

@@ -16,7 +16,7 @@ use super::runtime::{self, Device, RuntimeError};
 use super::sampler::{self, PcOptions, VeSchedule};
 use crate::frame::Intrinsics;
 use crate::geometry::opencv_to_opengl;
-use crate::sim::rng::SplitMix64;
+use crate::rng::SplitMix64;
 
 /// Image side the models take, and the latent grid it maps to.
 pub const IMAGE_SIZE: usize = 256;

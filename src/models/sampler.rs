@@ -13,7 +13,7 @@
 //! - Noise: standard normals in C order, batch-major: the initial noise, then per step the
 //!   corrector's and the predictor's (also drawn on the last step).
 
-use crate::sim::rng::SplitMix64;
+use crate::rng::SplitMix64;
 
 /// The variance-exploding noise schedule.
 #[derive(Debug, Clone, Copy, PartialEq)]

@@ -3,7 +3,6 @@
 //! flush, finish).
 
 pub mod params;
-pub mod registry;
 
 use std::path::{Path, PathBuf};
 

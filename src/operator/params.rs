@@ -5,7 +5,7 @@
 use serde::Serialize;
 use serde_json::Value as Json;
 
-use crate::graph::spanned::Value;
+use crate::spanned::Value;
 
 /// One parameter as `dmdflow ops` lists it.
 #[derive(Debug, Clone, Serialize)]
@@ -145,7 +145,7 @@ impl ParamSchema {
             return match value {
                 Value::String(s) if values.contains(&s.as_str()) => Ok(()),
                 Value::String(s) => {
-                    let hint = crate::graph::hint::closest(s, values.iter().copied())
+                    let hint = crate::hint::closest(s, values.iter().copied())
                         .map(|c| format!(" (did you mean \"{c}\"?)"))
                         .unwrap_or_default();
                     Err(format!(

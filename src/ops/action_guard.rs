@@ -17,7 +17,7 @@ use crate::frame::{Action, Frame, FrameKind, FrameOrigin, HoldReason, Limited};
 use crate::operator::{
     BoxError, Built, NodeContext, Operator, OperatorKind, ParamProblem, PortSpec,
 };
-use crate::ops::test_pattern::wall_clock_nanos;
+use crate::clock::wall_clock_nanos;
 use crate::transport::Emitter;
 
 pub struct ActionGuard;
@@ -376,7 +376,7 @@ impl Operator for ActionGuardNode {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::sim::SplitMix64;
+    use crate::rng::SplitMix64;
     use nalgebra::{Translation3, UnitQuaternion};
 
     fn action(t: [f64; 3], r: Option<[f64; 3]>, g: Option<f64>) -> Action {

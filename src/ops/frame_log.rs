@@ -133,7 +133,7 @@ impl Operator for FrameLogSink {
     fn process(&mut self, _port: usize, frame: Frame, _out: &mut Emitter) -> Result<(), BoxError> {
         let mut record = describe(&frame);
         if self.wall_clock {
-            record["logged_at_nanos"] = json!(crate::ops::test_pattern::wall_clock_nanos());
+            record["logged_at_nanos"] = json!(crate::clock::wall_clock_nanos());
         }
         let mut line = record.to_string();
         line.push('\n');

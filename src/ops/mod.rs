@@ -13,6 +13,7 @@ pub mod nvs_pairs;
 pub mod perturb_sample;
 pub mod policy_infer;
 pub mod pose_join;
+pub mod registry;
 pub mod shard_write;
 pub mod shm_sink;
 pub mod shm_source;

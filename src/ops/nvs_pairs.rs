@@ -12,7 +12,7 @@ use crate::frame::{Frame, FrameKind, PosedImage, ViewPair};
 use crate::operator::{
     BoxError, Built, NodeContext, Operator, OperatorKind, ParamProblem, PortSpec,
 };
-use crate::ops::perturb_sample::log_name;
+use crate::augment::sample::log_name;
 use crate::transport::Emitter;
 
 pub struct NvsPairs;

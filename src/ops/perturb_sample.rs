@@ -11,6 +11,7 @@ use serde::{Deserialize, Serialize};
 use crate::augment::perturb::{
     self, METRIC_MAGNITUDE_M, PerturbationRanges, RELATIVE_MAGNITUDE, TaskPreset,
 };
+use crate::augment::sample::log_name;
 use crate::frame::{Frame, FrameKind, Perturbation, PosedImage, Trajectory};
 use crate::operator::{
     BoxError, Built, NodeContext, Operator, OperatorKind, ParamProblem, PortSpec,
@@ -167,15 +168,6 @@ struct PerturbSampleNode {
     /// The log being buffered.
     log: Option<Arc<str>>,
     frames: Vec<Arc<PosedImage>>,
-}
-
-/// The name a log's samples are seeded by: its file name, so moving a log does not change
-/// its samples.
-pub fn log_name(log: &str) -> &str {
-    std::path::Path::new(log)
-        .file_name()
-        .and_then(|n| n.to_str())
-        .unwrap_or(log)
 }
 
 impl PerturbSampleNode {

@@ -247,46 +247,7 @@ pub fn load_gripper_states(path: &std::path::Path) -> Result<GripperStates, Stri
         }
         return Ok(GripperStates::ByStamp(states));
     }
-    read_gripper_states(path).map(GripperStates::ByFrame)
-}
-
-/// Reads a `gripper_state.json`: a JSON array (state per frame index) or an object whose keys
-/// are frame indices. Errors say which entry is wrong.
-pub fn read_gripper_states(path: &std::path::Path) -> Result<BTreeMap<u64, f64>, String> {
-    let text = std::fs::read_to_string(path)
-        .map_err(|e| format!("cannot read {}: {e}", path.display()))?;
-    let value: serde_json::Value =
-        serde_json::from_str(&text).map_err(|e| format!("{}: not JSON: {e}", path.display()))?;
-    let state = |key: &str, v: &serde_json::Value| {
-        v.as_f64()
-            .filter(|s| [0.0, 1.0, -1.0, -2.0].contains(s))
-            .ok_or_else(|| {
-                format!(
-                    "{}: entry {key}: expected 0, 1, -1 or -2, found {v}",
-                    path.display()
-                )
-            })
-    };
-    match value {
-        serde_json::Value::Array(items) => items
-            .iter()
-            .enumerate()
-            .map(|(i, v)| Ok((i as u64, state(&i.to_string(), v)?)))
-            .collect(),
-        serde_json::Value::Object(map) => map
-            .iter()
-            .map(|(k, v)| {
-                let index = k
-                    .parse::<u64>()
-                    .map_err(|_| format!("{}: key `{k}` is not a frame index", path.display()))?;
-                Ok((index, state(k, v)?))
-            })
-            .collect(),
-        _ => Err(format!(
-            "{}: expected an array or an object of gripper states",
-            path.display()
-        )),
-    }
+    crate::codecs::gripper::read_gripper_states(path).map(GripperStates::ByFrame)
 }
 
 #[derive(Debug, thiserror::Error)]

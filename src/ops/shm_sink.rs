@@ -8,7 +8,7 @@ use crate::frame::{Frame, FrameKind};
 use crate::operator::{
     BoxError, Built, NodeContext, Operator, OperatorKind, ParamProblem, PortSpec,
 };
-use crate::ops::test_pattern::wall_clock_nanos;
+use crate::clock::wall_clock_nanos;
 use crate::transport::Emitter;
 use crate::transport::shm::{
     ACTION_BYTES, ActionRecord, ShmEncoding, ShmHeader, ShmPublisher, encode_action,

@@ -18,7 +18,7 @@ use crate::frame::{
 use crate::operator::{
     BoxError, Built, NodeContext, OperatorKind, ParamProblem, PortSpec, Produced, Source,
 };
-use crate::ops::test_pattern::wall_clock_nanos;
+use crate::clock::wall_clock_nanos;
 use crate::transport::Emitter;
 use crate::transport::shm::{
     PublisherState, ShmEncoding, ShmHeader, ShmSubscriber, pose_from_wire,

@@ -20,7 +20,7 @@ use crate::models::runtime::Device;
 use crate::operator::{
     BoxError, Built, NodeContext, Operator, OperatorKind, ParamProblem, PortSpec,
 };
-use crate::ops::perturb_sample::log_name;
+use crate::augment::sample::log_name;
 use crate::transport::Emitter;
 
 pub struct Synthesize;

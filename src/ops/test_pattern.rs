@@ -8,6 +8,7 @@ use bytes::Bytes;
 use schemars::JsonSchema;
 use serde::Deserialize;
 
+use crate::clock::wall_clock_nanos;
 use crate::frame::{Frame, FrameKind, FrameOrigin, Image, PixelFormat, PixelMap};
 use crate::operator::{
     BoxError, Built, NodeContext, OperatorKind, ParamProblem, PortSpec, Produced, Source,
@@ -151,9 +152,3 @@ impl Source for TestPatternSource {
     }
 }
 
-/// Nanoseconds since the Unix epoch, now.
-pub fn wall_clock_nanos() -> u64 {
-    std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map_or(0, |d| d.as_nanos() as u64)
-}

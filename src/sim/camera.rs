@@ -4,7 +4,7 @@
 use std::time::{Duration, Instant};
 
 use super::{ExpertOptions, Scene, push_demo, render};
-use crate::ops::test_pattern::wall_clock_nanos;
+use crate::clock::wall_clock_nanos;
 use crate::transport::shm::{ShmEncoding, ShmHeader, ShmPublisher, pose_to_wire};
 
 #[derive(Debug, Clone)]

@@ -13,7 +13,7 @@ use nalgebra::{Isometry3, Point3, Vector3};
 
 use super::SimError;
 use super::dynamics::{self, TIP_IN_CAMERA_M, TIP_RADIUS_M};
-use super::rng::{SplitMix64, det_atan2};
+use crate::rng::{SplitMix64, det_atan2};
 use super::scene::{Scene, camera_pose, camera_rotation};
 
 /// Settings of the scripted expert and of play motion.

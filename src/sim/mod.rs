@@ -10,7 +10,8 @@ pub mod error;
 pub mod expert;
 pub mod record;
 pub mod render;
-pub mod rng;
+/// The seeded RNG moved to the crate root (augment and models draw from it too).
+pub use crate::rng;
 pub mod robot;
 pub mod scene;
 
@@ -20,7 +21,7 @@ pub use dynamics::{
 pub use error::SimError;
 pub use expert::{Demo, DemoFrame, ExpertOptions, play_demo, push_demo};
 pub use render::{SKY_COLOUR, encode_jpeg, render, table_colour};
-pub use rng::SplitMix64;
+pub use crate::rng::SplitMix64;
 pub use scene::{
     Intrinsics, PUCK_COLOUR, Puck, Scene, TARGET_COLOUR, TableTexture, camera_pose,
     camera_rotation, table_homography_b_from_a,

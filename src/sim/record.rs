@@ -16,10 +16,7 @@ use crate::codecs::{CalibrationMsg, CompressedImageMsg, Message, PoseMsg};
 use crate::mcapio::{LogWriter, McapIoError};
 
 /// Topics the recorder writes (and the fixture graphs read).
-pub const IMAGE_TOPIC: &str = "/camera/image";
-pub const POSE_TOPIC: &str = "/camera/pose";
-pub const CALIBRATION_TOPIC: &str = "/camera/calibration";
-pub const PUCK_TOPIC: &str = "/scene/puck";
+pub use crate::codecs::topics::{CALIBRATION_TOPIC, IMAGE_TOPIC, POSE_TOPIC, PUCK_TOPIC};
 /// Metadata record holding the scene as JSON.
 pub const SCENE_METADATA: &str = "dmdflow.scene";
 

@@ -14,7 +14,7 @@ use image::codecs::jpeg::JpegEncoder;
 use nalgebra::Isometry3;
 
 use super::SimError;
-use super::rng::mix64;
+use crate::rng::mix64;
 use super::scene::{Intrinsics, OCTAVES, Scene, TARGET_COLOUR};
 
 /// Colour of rays that hit nothing (pointing above the horizon).

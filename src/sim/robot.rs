@@ -19,7 +19,7 @@ use super::{ExpertOptions, Scene, encode_jpeg, push_demo, render};
 use crate::codecs::action_json::{self, LoggedAction};
 use crate::codecs::{CompressedImageMsg, Message};
 use crate::mcapio::LogWriter;
-use crate::ops::test_pattern::wall_clock_nanos;
+use crate::clock::wall_clock_nanos;
 use crate::transport::shm::{
     ActionRecord, ShmEncoding, ShmHeader, ShmPublisher, ShmSubscriber, decode_action, hold_name,
     pose_to_wire,

@@ -19,7 +19,7 @@
 use nalgebra::{Isometry3, Matrix3, Point3, Rotation3, Translation3, UnitQuaternion, Vector3};
 use serde::{Deserialize, Serialize};
 
-use super::rng::SplitMix64;
+use crate::rng::SplitMix64;
 
 /// Objects and targets are drawn inside this half-width around the origin (a 0.6 m square).
 pub const TABLE_HALF_EXTENT_M: f64 = 0.3;

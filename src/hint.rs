@@ -1,4 +1,4 @@
-//! "Did you mean" suggestions for near-miss names in graph files.
+//! "Did you mean" suggestions for near-miss names (graph files, parameters, operators).
 
 /// The candidate closest to `wrong`, if any is close enough to be a plausible typo: a few
 /// edits away (transpositions count as one), or sharing most of its characters in order.

@@ -3,7 +3,7 @@
 
 use std::sync::LazyLock;
 
-use super::OpSpec;
+use crate::operator::OpSpec;
 use crate::ops;
 
 static REGISTRY: LazyLock<Vec<OpSpec>> = LazyLock::new(|| {

@@ -15,9 +15,38 @@ pub fn closest<'a>(wrong: &str, candidates: impl IntoIterator<Item = &'a str>) -
         .map(|(_, _, c)| c)
 }
 
+/// "did you mean `name`?" for a near-miss name (a key, node, port or parameter).
+pub fn did_you_mean<'a>(
+    wrong: &str,
+    candidates: impl IntoIterator<Item = &'a str>,
+) -> Option<String> {
+    closest(wrong, candidates).map(|c| format!("did you mean `{c}`?"))
+}
+
+/// "did you mean \"value\"?" for a near-miss string value (a mode, a policy).
+pub fn did_you_mean_value<'a>(
+    wrong: &str,
+    candidates: impl IntoIterator<Item = &'a str>,
+) -> Option<String> {
+    closest(wrong, candidates).map(|c| format!("did you mean \"{c}\"?"))
+}
+
 #[cfg(test)]
 mod tests {
-    use super::closest;
+    use super::{closest, did_you_mean, did_you_mean_value};
+
+    #[test]
+    fn suggestions_quote_names_and_values_differently() {
+        assert_eq!(
+            did_you_mean("imgs", ["images", "poses"]).as_deref(),
+            Some("did you mean `images`?")
+        );
+        assert_eq!(
+            did_you_mean_value("onlin", ["offline", "online"]).as_deref(),
+            Some("did you mean \"online\"?")
+        );
+        assert_eq!(did_you_mean("zzzz", ["images"]), None);
+    }
 
     #[test]
     fn suggests_near_misses_only() {

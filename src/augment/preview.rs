@@ -178,12 +178,55 @@ pub enum PreviewError {
         #[source]
         source: image::ImageError,
     },
+    #[error(transparent)]
+    Output(#[from] crate::output::OutputError),
 }
 
 /// Renders a contact sheet of the shards in `dir` (as listed by its `manifest.json`) to
 /// `options.out` as PNG.
 pub fn contact_sheet(dir: &Path, options: &PreviewOptions) -> Result<PreviewSummary, PreviewError> {
     validate_options(options)?;
+    let shards = read_shard_paths(dir)?;
+    let index = SampleIndex::read(&shards)?;
+    let groups = group_by_frame(&index.metas);
+    let candidates: Vec<(&(String, u64), &Group)> = groups
+        .iter()
+        .filter(|(_, g)| !g.synthesized.is_empty())
+        .collect();
+    if candidates.is_empty() {
+        return Err(PreviewError::NoSynthesizedFrames {
+            samples: index.samples(),
+            frames: groups.len(),
+        });
+    }
+    let layout = Layout::of(&candidates, &index, options)?;
+    let thumbs = decode_thumbnails(&shards, &index, &layout.rows, options.thumb)?;
+    let label_scale = label_scale(&layout.rows);
+    let sheet = draw_sheet(&layout, &thumbs, label_scale, options.thumb);
+    save_png(&sheet, &options.out)?;
+
+    let mut rows = layout.rows;
+    for cell in rows.iter_mut().flat_map(|r| &mut r.cells) {
+        // A sample whose image entry existed but was not decoded cannot happen (decode
+        // errors are returned), so "missing" means no thumbnail was made.
+        cell.image_missing = !thumbs.contains_key(&cell.key);
+    }
+    Ok(PreviewSummary {
+        out: options.out.clone(),
+        width: layout.width,
+        height: layout.height,
+        thumb: options.thumb,
+        samples: index.samples(),
+        skipped: index.skipped(),
+        frames: groups.len(),
+        frames_with_synthesized: candidates.len(),
+        label_scale,
+        rows,
+    })
+}
+
+/// The shard files `dir/manifest.json` lists, each checked to lie inside `dir`.
+fn read_shard_paths(dir: &Path) -> Result<Vec<PathBuf>, PreviewError> {
     let manifest_path = dir.join(MANIFEST_NAME);
     let text = std::fs::read(&manifest_path).map_err(|source| PreviewError::Io {
         action: "read",
@@ -195,45 +238,72 @@ pub fn contact_sheet(dir: &Path, options: &PreviewOptions) -> Result<PreviewSumm
             path: manifest_path.clone(),
             source,
         })?;
-    let shards = manifest
+    manifest
         .shards
         .iter()
         .map(|s| shard_path(dir, &s.name))
-        .collect::<Result<Vec<_>, _>>()?;
+        .collect()
+}
 
-    // Pass 1: metadata only, so memory stays small however large the run is.
-    let mut metas: HashMap<String, SampleMeta> = HashMap::new();
-    let mut image_entries: HashMap<String, (usize, String)> = HashMap::new();
-    let mut seen_keys: HashSet<String> = HashSet::new();
-    for (shard_index, shard) in shards.iter().enumerate() {
-        for_each_entry(shard, |key, extension, entry| {
-            seen_keys.insert(key.to_owned());
-            if extension == "json" {
-                let data = read_entry(entry, shard, key, extension, MAX_JSON_BYTES)?;
-                let value: Value =
-                    serde_json::from_slice(&data).map_err(|source| PreviewError::Json {
-                        shard: shard.clone(),
-                        entry: format!("{key}.{extension}"),
-                        source,
-                    })?;
-                if let Some(meta) = SampleMeta::from_json(&value) {
-                    metas.insert(key.to_owned(), meta);
+/// Pass 1 over the shards, metadata only, so memory stays small however large the run is.
+struct SampleIndex {
+    /// Samples with a usable JSON entry, by key.
+    metas: HashMap<String, SampleMeta>,
+    /// The best image entry of each key: (shard index, extension).
+    image_entries: HashMap<String, (usize, String)>,
+    /// Every key seen, usable or not.
+    seen_keys: HashSet<String>,
+}
+
+impl SampleIndex {
+    fn read(shards: &[PathBuf]) -> Result<SampleIndex, PreviewError> {
+        let mut index = SampleIndex {
+            metas: HashMap::new(),
+            image_entries: HashMap::new(),
+            seen_keys: HashSet::new(),
+        };
+        for (shard_index, shard) in shards.iter().enumerate() {
+            for_each_entry(shard, |key, extension, entry| {
+                index.seen_keys.insert(key.to_owned());
+                if extension == "json" {
+                    let data = read_entry(entry, shard, key, extension, MAX_JSON_BYTES)?;
+                    let value: Value =
+                        serde_json::from_slice(&data).map_err(|source| PreviewError::Json {
+                            shard: shard.clone(),
+                            entry: format!("{key}.{extension}"),
+                            source,
+                        })?;
+                    if let Some(meta) = SampleMeta::from_json(&value) {
+                        index.metas.insert(key.to_owned(), meta);
+                    }
+                } else if let Some(rank) = image_rank(extension) {
+                    let better = match index.image_entries.get(key) {
+                        Some((_, existing)) => image_rank(existing).is_none_or(|r| rank < r),
+                        None => true,
+                    };
+                    if better {
+                        index
+                            .image_entries
+                            .insert(key.to_owned(), (shard_index, extension.to_owned()));
+                    }
                 }
-            } else if let Some(rank) = image_rank(extension) {
-                let better = match image_entries.get(key) {
-                    Some((_, existing)) => image_rank(existing).is_none_or(|r| rank < r),
-                    None => true,
-                };
-                if better {
-                    image_entries.insert(key.to_owned(), (shard_index, extension.to_owned()));
-                }
-            }
-            Ok(())
-        })?;
+                Ok(())
+            })?;
+        }
+        Ok(index)
     }
-    let samples = metas.len() as u64;
-    let skipped = (seen_keys.len() as u64).saturating_sub(samples);
 
+    fn samples(&self) -> u64 {
+        self.metas.len() as u64
+    }
+
+    fn skipped(&self) -> u64 {
+        (self.seen_keys.len() as u64).saturating_sub(self.samples())
+    }
+}
+
+/// Real and synthesized views of each (log, frame), in key order.
+fn group_by_frame(metas: &HashMap<String, SampleMeta>) -> BTreeMap<(String, u64), Group> {
     let mut groups: BTreeMap<(String, u64), Group> = BTreeMap::new();
     let mut keys: Vec<&String> = metas.keys().collect();
     keys.sort(); // HashMap order must not decide which duplicate real view wins.
@@ -252,81 +322,104 @@ pub fn contact_sheet(dir: &Path, options: &PreviewOptions) -> Result<PreviewSumm
                 .push((meta.sample_index.unwrap_or(u64::MAX), key.clone())),
         }
     }
-    let frames = groups.len();
-    let candidates: Vec<(&(String, u64), &Group)> = groups
-        .iter()
-        .filter(|(_, g)| !g.synthesized.is_empty())
-        .collect();
-    if candidates.is_empty() {
-        return Err(PreviewError::NoSynthesizedFrames { samples, frames });
-    }
-    let chosen = spread(candidates.len(), options.max_rows);
+    groups
+}
 
-    // Layout.
-    let rows_keys: Vec<_> = chosen
-        .iter()
-        .map(|&i| {
-            // Invariant: `spread` returns indices below `candidates.len()`.
-            let (id, group) = candidates[i];
-            let mut synthesized: Vec<&(u64, String)> = group.synthesized.iter().collect();
-            synthesized.sort();
-            let views = synthesized
-                .into_iter()
-                .take(options.max_views_per_row)
-                .map(|(_, k)| k)
-                .collect::<Vec<&String>>();
-            (id, group.real.as_ref(), views)
+/// Where every thumbnail goes: the chosen rows and the sheet's size.
+struct Layout {
+    rows: Vec<PreviewRow>,
+    width: u32,
+    height: u32,
+    stride: u32,
+}
+
+impl Layout {
+    /// Chooses rows evenly across `candidates` and places their cells.
+    fn of(
+        candidates: &[(&(String, u64), &Group)],
+        index: &SampleIndex,
+        options: &PreviewOptions,
+    ) -> Result<Layout, PreviewError> {
+        let rows_keys: Vec<_> = spread(candidates.len(), options.max_rows)
+            .into_iter()
+            .map(|i| {
+                // Invariant: `spread` returns indices below `candidates.len()`.
+                let (id, group) = candidates[i];
+                let mut synthesized: Vec<&(u64, String)> = group.synthesized.iter().collect();
+                synthesized.sort();
+                let views = synthesized
+                    .into_iter()
+                    .take(options.max_views_per_row)
+                    .map(|(_, k)| k)
+                    .collect::<Vec<&String>>();
+                (id, group.real.as_ref(), views)
+            })
+            .collect();
+        let columns = 1 + rows_keys.iter().map(|r| r.2.len()).max().unwrap_or(0);
+        let stride = u64::from(options.thumb + 2 * FRAME_WIDTH + GAP);
+        let width = u64::from(GAP) + columns as u64 * stride;
+        let height = u64::from(GAP) + rows_keys.len() as u64 * stride;
+        if width > u64::from(MAX_SHEET_SIDE) || height > u64::from(MAX_SHEET_SIDE) {
+            return Err(PreviewError::SheetTooLarge {
+                width,
+                height,
+                limit: MAX_SHEET_SIDE,
+            });
+        }
+        // All fit in u32: checked against MAX_SHEET_SIDE above.
+        let stride = stride as u32;
+        let rows = rows_keys
+            .iter()
+            .enumerate()
+            .map(|(r, (id, real, views))| {
+                let y = GAP + r as u32 * stride + FRAME_WIDTH;
+                let cell = |key: &String, column: usize| {
+                    // Invariant: every grouped key came from `metas`.
+                    let meta = &index.metas[key];
+                    PreviewCell {
+                        key: key.clone(),
+                        kind: meta.kind,
+                        sample_index: meta.sample_index,
+                        x: GAP + column as u32 * stride + FRAME_WIDTH,
+                        y,
+                        translation: meta.translation,
+                        // Known once the thumbnails are decoded.
+                        image_missing: true,
+                    }
+                };
+                let mut cells: Vec<PreviewCell> = real.iter().map(|k| cell(k, 0)).collect();
+                cells.extend(views.iter().enumerate().map(|(c, k)| cell(k, c + 1)));
+                PreviewRow {
+                    log: id.0.clone(),
+                    frame: id.1,
+                    cells,
+                }
+            })
+            .collect();
+        Ok(Layout {
+            rows,
+            width: width as u32,
+            height: height as u32,
+            stride,
         })
-        .collect();
-    let columns = 1 + rows_keys.iter().map(|r| r.2.len()).max().unwrap_or(0);
-    let stride = u64::from(options.thumb + 2 * FRAME_WIDTH + GAP);
-    let width = u64::from(GAP) + columns as u64 * stride;
-    let height = u64::from(GAP) + rows_keys.len() as u64 * stride;
-    if width > u64::from(MAX_SHEET_SIDE) || height > u64::from(MAX_SHEET_SIDE) {
-        return Err(PreviewError::SheetTooLarge {
-            width,
-            height,
-            limit: MAX_SHEET_SIDE,
-        });
     }
-    // Both fit in u32: checked against MAX_SHEET_SIDE above.
-    let (width, height) = (width as u32, height as u32);
-    let stride = stride as u32;
+}
 
-    let mut rows = Vec::with_capacity(rows_keys.len());
-    for (r, (id, real, views)) in rows_keys.iter().enumerate() {
-        let y = GAP + r as u32 * stride + FRAME_WIDTH;
-        let cell = |key: &String, column: usize| {
-            // Invariant: every grouped key came from `metas`.
-            let meta = &metas[key];
-            PreviewCell {
-                key: key.clone(),
-                kind: meta.kind,
-                sample_index: meta.sample_index,
-                x: GAP + column as u32 * stride + FRAME_WIDTH,
-                y,
-                translation: meta.translation,
-                image_missing: !image_entries.contains_key(key.as_str()),
-            }
-        };
-        let mut cells: Vec<PreviewCell> = real.iter().map(|k| cell(k, 0)).collect();
-        cells.extend(views.iter().enumerate().map(|(c, k)| cell(k, c + 1)));
-        rows.push(PreviewRow {
-            log: id.0.clone(),
-            frame: id.1,
-            cells,
-        });
-    }
-
-    // Pass 2: decode only the images that are shown.
-    let wanted: HashMap<&str, &PreviewCell> = rows
+/// Pass 2: decodes only the images that are shown, each fitted to a thumbnail.
+fn decode_thumbnails(
+    shards: &[PathBuf],
+    index: &SampleIndex,
+    rows: &[PreviewRow],
+    thumb: u32,
+) -> Result<HashMap<String, RgbImage>, PreviewError> {
+    let wanted: HashSet<&str> = rows
         .iter()
         .flat_map(|r| &r.cells)
-        .map(|c| (c.key.as_str(), c))
+        .map(|c| c.key.as_str())
         .collect();
     let wanted_shards: HashSet<usize> = wanted
-        .keys()
-        .filter_map(|k| image_entries.get(*k).map(|(s, _)| *s))
+        .iter()
+        .filter_map(|k| index.image_entries.get(*k).map(|(s, _)| *s))
         .collect();
     let mut thumbs: HashMap<String, RgbImage> = HashMap::new();
     for (shard_index, shard) in shards.iter().enumerate() {
@@ -334,10 +427,11 @@ pub fn contact_sheet(dir: &Path, options: &PreviewOptions) -> Result<PreviewSumm
             continue;
         }
         for_each_entry(shard, |key, extension, entry| {
-            let is_chosen = image_entries
+            let is_chosen = index
+                .image_entries
                 .get(key)
                 .is_some_and(|(s, e)| *s == shard_index && e == extension);
-            if !is_chosen || !wanted.contains_key(key) {
+            if !is_chosen || !wanted.contains(key) {
                 return Ok(());
             }
             let data = read_entry(entry, shard, key, extension, MAX_IMAGE_BYTES)?;
@@ -353,76 +447,76 @@ pub fn contact_sheet(dir: &Path, options: &PreviewOptions) -> Result<PreviewSumm
                     source,
                 }
             })?;
-            thumbs.insert(key.to_owned(), fit(&decoded.to_rgb8(), options.thumb));
+            thumbs.insert(key.to_owned(), fit(&decoded.to_rgb8(), thumb));
             Ok(())
         })?;
     }
+    Ok(thumbs)
+}
 
-    let label_scale = rows
-        .iter()
+/// The translation magnitude drawn at full length: the largest on the sheet.
+fn label_scale(rows: &[PreviewRow]) -> f64 {
+    rows.iter()
         .flat_map(|r| &r.cells)
         .filter_map(|c| c.translation)
         .map(|[x, y, z]| x.hypot(y).max(z.abs()))
-        .fold(0.0_f64, f64::max);
+        .fold(0.0_f64, f64::max)
+}
 
-    let mut sheet = RgbImage::from_pixel(width, height, Rgb(BACKGROUND));
-    for (r, row) in rows.iter().enumerate() {
-        let y = GAP + r as u32 * stride + FRAME_WIDTH;
+/// A thumbnail-sized grey square crossed by one diagonal, or by both when `crossed`.
+fn placeholder(thumb: u32, crossed: bool) -> RgbImage {
+    let mut image = RgbImage::from_pixel(thumb, thumb, Rgb(THUMB_BACKGROUND));
+    let t = thumb as f32 - 1.0;
+    draw_line(&mut image, (0.0, 0.0), (t, t), EMPTY_COLOUR, 1.5);
+    if crossed {
+        draw_line(&mut image, (0.0, t), (t, 0.0), EMPTY_COLOUR, 1.5);
+    }
+    image
+}
+
+/// Draws every framed, labelled thumbnail onto the sheet.
+fn draw_sheet(
+    layout: &Layout,
+    thumbs: &HashMap<String, RgbImage>,
+    label_scale: f64,
+    thumb: u32,
+) -> RgbImage {
+    let mut sheet = RgbImage::from_pixel(layout.width, layout.height, Rgb(BACKGROUND));
+    for (r, row) in layout.rows.iter().enumerate() {
+        let y = GAP + r as u32 * layout.stride + FRAME_WIDTH;
         if row.cells.first().is_none_or(|c| c.kind != SampleKind::Real) {
-            let mut empty =
-                RgbImage::from_pixel(options.thumb, options.thumb, Rgb(THUMB_BACKGROUND));
-            let t = options.thumb as f32 - 1.0;
-            draw_line(&mut empty, (0.0, 0.0), (t, t), EMPTY_COLOUR, 1.5);
-            draw_line(&mut empty, (0.0, t), (t, 0.0), EMPTY_COLOUR, 1.5);
+            let empty = placeholder(thumb, true);
             place(&mut sheet, &empty, GAP + FRAME_WIDTH, y, EMPTY_COLOUR);
         }
         for cell in &row.cells {
-            let mut thumb = match thumbs.get(&cell.key) {
+            let mut image = match thumbs.get(&cell.key) {
                 Some(t) => t.clone(),
-                None => {
-                    let mut placeholder =
-                        RgbImage::from_pixel(options.thumb, options.thumb, Rgb(THUMB_BACKGROUND));
-                    let t = options.thumb as f32 - 1.0;
-                    draw_line(&mut placeholder, (0.0, 0.0), (t, t), EMPTY_COLOUR, 1.5);
-                    placeholder
-                }
+                None => placeholder(thumb, false),
             };
             if let Some(translation) = cell.translation {
-                draw_label(&mut thumb, translation, label_scale);
+                draw_label(&mut image, translation, label_scale);
             }
             let colour = match cell.kind {
                 SampleKind::Real => REAL_COLOUR,
                 SampleKind::Synthesized => SYNTHESIZED_COLOUR,
             };
-            place(&mut sheet, &thumb, cell.x, cell.y, colour);
+            place(&mut sheet, &image, cell.x, cell.y, colour);
         }
     }
     sheet
-        .save_with_format(&options.out, ImageFormat::Png)
+}
+
+/// Encodes the sheet as PNG and writes it through the output commit cycle.
+fn save_png(sheet: &RgbImage, out: &Path) -> Result<(), PreviewError> {
+    let mut png = io::Cursor::new(Vec::new());
+    sheet
+        .write_to(&mut png, ImageFormat::Png)
         .map_err(|source| PreviewError::Encode {
-            path: options.out.clone(),
+            path: out.to_path_buf(),
             source,
         })?;
-
-    for row in &mut rows {
-        for cell in &mut row.cells {
-            // A sample whose image entry existed but was not decoded cannot happen (decode
-            // errors are returned), so "missing" means no thumbnail was made.
-            cell.image_missing = !thumbs.contains_key(&cell.key);
-        }
-    }
-    Ok(PreviewSummary {
-        out: options.out.clone(),
-        width,
-        height,
-        thumb: options.thumb,
-        samples,
-        skipped,
-        frames,
-        frames_with_synthesized: candidates.len(),
-        label_scale,
-        rows,
-    })
+    crate::output::write_atomic(out, png.get_ref())?;
+    Ok(())
 }
 
 /// Draws an arrow from `from` to `to` (pixel-centre coordinates) with a two-stroke head at

@@ -14,19 +14,19 @@
 //! other file only ever appears under its final name once it is complete.
 
 use std::collections::HashSet;
-use std::fs::{self, File, OpenOptions};
-use std::io::{self, BufWriter, Write};
+use std::fs;
+use std::io::{self, Write};
 use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
-use sha2::{Digest, Sha256};
+
+use crate::output::{Closed, OutputError, PartialFile};
 
 /// Name of the manifest of a committed run.
 pub const MANIFEST_NAME: &str = "manifest.json";
 /// Name of the per-sample index of a committed run.
 pub const INDEX_NAME: &str = "index.jsonl";
-/// Suffix of files that are still being written, or were left by an interrupted run.
-pub const PARTIAL_SUFFIX: &str = ".partial";
+pub use crate::output::PARTIAL_SUFFIX;
 /// Value of [`ShardManifest::format`].
 pub const FORMAT: &str = "webdataset";
 /// A ustar header holds a name of at most 100 bytes without a `/` to split at; names that
@@ -170,48 +170,6 @@ pub enum ShardError {
     Poisoned { reason: String },
 }
 
-/// Counts and hashes everything written through it, so sizes and digests need no re-read.
-struct HashingWriter<W> {
-    inner: W,
-    hasher: Sha256,
-    bytes: u64,
-}
-
-impl<W: Write> HashingWriter<W> {
-    fn new(inner: W) -> Self {
-        Self {
-            inner,
-            hasher: Sha256::new(),
-            bytes: 0,
-        }
-    }
-}
-
-impl<W: Write> Write for HashingWriter<W> {
-    fn write(&mut self, buf: &[u8]) -> io::Result<usize> {
-        let n = self.inner.write(buf)?;
-        // `n <= buf.len()` by the `Write` contract; `get` keeps a broken writer from panicking us.
-        let written = buf.get(..n).unwrap_or(buf);
-        self.hasher.update(written);
-        self.bytes += written.len() as u64;
-        Ok(n)
-    }
-
-    fn flush(&mut self) -> io::Result<()> {
-        self.inner.flush()
-    }
-}
-
-pub(crate) fn hex(digest: &[u8]) -> String {
-    const DIGITS: &[u8; 16] = b"0123456789abcdef";
-    let mut out = String::with_capacity(digest.len() * 2);
-    for byte in digest {
-        out.push(DIGITS[usize::from(byte >> 4)] as char);
-        out.push(DIGITS[usize::from(byte & 0x0f)] as char);
-    }
-    out
-}
-
 fn io_err<'a>(action: &'static str, path: &'a Path) -> impl FnOnce(io::Error) -> ShardError + 'a {
     move |source| ShardError::Io {
         action,
@@ -220,47 +178,21 @@ fn io_err<'a>(action: &'static str, path: &'a Path) -> impl FnOnce(io::Error) ->
     }
 }
 
-fn partial_path(dir: &Path, name: &str) -> PathBuf {
-    dir.join(format!("{name}{PARTIAL_SUFFIX}"))
-}
-
-/// Creates `path`, failing rather than truncating if it exists.
-fn create_new(path: &Path) -> Result<File, ShardError> {
-    OpenOptions::new()
-        .write(true)
-        .create_new(true)
-        .open(path)
-        .map_err(|source| {
-            if source.kind() == io::ErrorKind::AlreadyExists {
-                ShardError::FileExists {
-                    path: path.to_path_buf(),
-                }
-            } else {
-                ShardError::Io {
-                    action: "create",
-                    path: path.to_path_buf(),
-                    source,
-                }
-            }
-        })
-}
-
-/// Flushes, fsyncs and digests a file written through a `HashingWriter`.
-fn close_file(
-    writer: HashingWriter<BufWriter<File>>,
-    path: &Path,
-) -> Result<(u64, String), ShardError> {
-    let HashingWriter {
-        inner,
-        hasher,
-        bytes,
-    } = writer;
-    let file = inner
-        .into_inner()
-        .map_err(|e| io_err("flush", path)(e.into_error()))?;
-    // Data must be on disk before the rename publishes the file under its final name.
-    file.sync_all().map_err(io_err("sync", path))?;
-    Ok((bytes, hex(&hasher.finalize())))
+impl From<OutputError> for ShardError {
+    fn from(error: OutputError) -> Self {
+        match error {
+            OutputError::Exists { path } => ShardError::FileExists { path },
+            OutputError::Io {
+                action,
+                path,
+                source,
+            } => ShardError::Io {
+                action,
+                path,
+                source,
+            },
+        }
+    }
 }
 
 fn is_name_char(c: char) -> bool {
@@ -374,7 +306,7 @@ struct OpenShard {
     /// Final name, e.g. `shard-000002.tar`.
     name: String,
     partial: PathBuf,
-    builder: tar::Builder<HashingWriter<BufWriter<File>>>,
+    builder: tar::Builder<PartialFile>,
     samples: u64,
 }
 
@@ -390,7 +322,7 @@ pub struct ShardWriter {
     completed: Vec<ShardEntry>,
     /// Every file this writer created that currently exists, under its current name.
     created: Vec<PathBuf>,
-    index: Option<HashingWriter<BufWriter<File>>>,
+    index: Option<PartialFile>,
     index_partial: PathBuf,
     keys: HashSet<String>,
     samples: u64,
@@ -432,7 +364,7 @@ impl ShardWriter {
         if manifest.exists() {
             return Err(ShardError::ManifestExists { path: manifest });
         }
-        let manifest_partial = partial_path(dir, MANIFEST_NAME);
+        let manifest_partial = crate::output::partial_path(&manifest);
         if manifest_partial.exists() {
             return Err(ShardError::InterruptedRunExists {
                 path: manifest_partial,
@@ -442,14 +374,14 @@ impl ShardWriter {
         if index_final.exists() {
             return Err(ShardError::FileExists { path: index_final });
         }
-        let index_partial = partial_path(dir, INDEX_NAME);
-        let index_file = create_new(&index_partial)?;
+        let index_file = PartialFile::create_new(&index_final)?;
+        let index_partial = index_file.partial_path().to_path_buf();
         Ok(Self {
             created_dir: !existed,
             current: None,
             completed: Vec::new(),
             created: vec![index_partial.clone()],
-            index: Some(HashingWriter::new(BufWriter::new(index_file))),
+            index: Some(index_file),
             index_partial,
             keys: HashSet::new(),
             samples: 0,
@@ -622,10 +554,10 @@ impl ShardWriter {
         if final_path.exists() {
             return Err(ShardError::FileExists { path: final_path });
         }
-        let partial = partial_path(&self.options.dir, &name);
-        let file = create_new(&partial)?;
+        let file = PartialFile::create_new(&final_path)?;
+        let partial = file.partial_path().to_path_buf();
         self.created.push(partial.clone());
-        let mut builder = tar::Builder::new(HashingWriter::new(BufWriter::new(file)));
+        let mut builder = tar::Builder::new(file);
         // Only `append` with our own headers is used, but keep the builder from ever
         // following or reading anything from the file system.
         builder.mode(tar::HeaderMode::Deterministic);
@@ -650,10 +582,9 @@ impl ShardWriter {
             builder,
             samples,
         } = open;
-        let writer = builder.into_inner().map_err(io_err("finish", &partial))?;
-        let (bytes, sha256) = close_file(writer, &partial)?;
+        let file = builder.into_inner().map_err(io_err("finish", &partial))?;
+        let closed = self.close_file(file, publish)?;
         let name = if publish {
-            self.publish(&partial, &name)?;
             name
         } else {
             format!("{name}{PARTIAL_SUFFIX}")
@@ -661,8 +592,8 @@ impl ShardWriter {
         self.completed.push(ShardEntry {
             name,
             samples,
-            bytes,
-            sha256,
+            bytes: closed.bytes,
+            sha256: closed.digest()?,
         });
         Ok(())
     }
@@ -673,34 +604,34 @@ impl ShardWriter {
                 reason: "index already closed".to_owned(),
             });
         };
-        let partial = self.index_partial.clone();
-        let (bytes, sha256) = close_file(writer, &partial)?;
+        let closed = self.close_file(writer, publish)?;
         let name = if publish {
-            self.publish(&partial, INDEX_NAME)?;
             INDEX_NAME.to_owned()
         } else {
             format!("{INDEX_NAME}{PARTIAL_SUFFIX}")
         };
         Ok(FileEntry {
             name,
-            bytes,
-            sha256,
+            bytes: closed.bytes,
+            sha256: closed.digest()?,
         })
     }
 
-    /// Renames `partial` to `dir/name`, refusing to replace a file someone else made.
-    fn publish(&mut self, partial: &Path, name: &str) -> Result<(), ShardError> {
-        let final_path = self.options.dir.join(name);
-        if final_path.exists() {
-            return Err(ShardError::FileExists { path: final_path });
-        }
-        fs::rename(partial, &final_path).map_err(io_err("rename", partial))?;
+    /// Closes a file this writer created: renamed to its final name if `publish` (refusing
+    /// to replace a file someone else made), else kept as `.partial`; `created` follows it.
+    fn close_file(&mut self, file: PartialFile, publish: bool) -> Result<Closed, ShardError> {
+        let partial = file.partial_path().to_path_buf();
+        let closed = if publish {
+            file.commit()?
+        } else {
+            file.keep_partial()?
+        };
         for path in &mut self.created {
-            if path == partial {
-                *path = final_path.clone();
+            if *path == partial {
+                *path = closed.path.clone();
             }
         }
-        Ok(())
+        Ok(closed)
     }
 
     fn manifest(&self, index: FileEntry, extra: serde_json::Value) -> ShardManifest {
@@ -725,16 +656,11 @@ impl ShardWriter {
             source,
         })?;
         text.push(b'\n');
-        let dir = self.options.dir.clone();
-        let partial = partial_path(&dir, MANIFEST_NAME);
-        let mut file = create_new(&partial)?;
+        let mut file = PartialFile::create_new(&self.options.dir.join(MANIFEST_NAME))?;
+        let partial = file.partial_path().to_path_buf();
         self.created.push(partial.clone());
         file.write_all(&text).map_err(io_err("write", &partial))?;
-        file.sync_all().map_err(io_err("sync", &partial))?;
-        drop(file);
-        if publish {
-            self.publish(&partial, MANIFEST_NAME)?;
-        }
+        self.close_file(file, publish)?;
         Ok(())
     }
 
@@ -781,6 +707,7 @@ impl Drop for ShardWriter {
 mod tests {
     use super::*;
     use serde_json::json;
+    use std::fs::File;
 
     fn sample(i: usize) -> ShardSample {
         let key = format!("log-{i:06}-s0");
@@ -816,6 +743,7 @@ mod tests {
 
     /// Independent of the writer's streaming hasher: digest of the file as read back.
     fn sha256_file(path: &Path) -> String {
+        use sha2::{Digest, Sha256};
         let data = fs::read(path).unwrap();
         let digest = Sha256::digest(&data);
         digest.iter().map(|b| format!("{b:02x}")).collect()

@@ -36,7 +36,7 @@ pub enum MarkerError {
     #[error("cannot write the done marker {}: {source}", path.display())]
     Write {
         path: PathBuf,
-        source: std::io::Error,
+        source: crate::output::OutputError,
     },
 }
 
@@ -70,7 +70,7 @@ pub fn graph_fingerprint(graph: &Graph) -> String {
         "graph": description,
     })
     .to_string();
-    crate::augment::shard::hex(&Sha256::digest(text.as_bytes()))
+    crate::output::hex(&Sha256::digest(text.as_bytes()))
 }
 
 /// Reads a marker; None when it is missing or unreadable (either way the output is redone).
@@ -83,10 +83,11 @@ pub fn read(path: &Path) -> Option<DoneMarker> {
 pub fn write(path: &Path, marker: &DoneMarker) -> Result<(), MarkerError> {
     let mut text = serde_json::to_vec_pretty(marker).unwrap_or_default();
     text.push(b'\n');
-    super::write_atomic(path, &text).map_err(|source| MarkerError::Write {
+    crate::output::write_atomic(path, &text).map_err(|source| MarkerError::Write {
         path: path.to_path_buf(),
         source,
-    })
+    })?;
+    Ok(())
 }
 
 impl DoneMarker {

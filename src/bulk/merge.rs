@@ -3,15 +3,15 @@
 
 use std::collections::BTreeMap;
 use std::fs::File;
-use std::io::{BufRead, BufReader, BufWriter, Write};
+use std::io::{BufRead, BufReader, Write};
 use std::path::{Path, PathBuf};
 
 use serde::Serialize;
-use sha2::{Digest, Sha256};
 
 use super::marker::{self, DoneMarker};
 use super::report::{BulkReport, InputStatus};
 use crate::augment::shard::{FileEntry, INDEX_NAME, MANIFEST_NAME, ShardEntry, ShardManifest};
+use crate::output::{OutputError, PartialFile};
 
 /// Value of [`MergedManifest::format`].
 pub const MERGED_FORMAT: &str = "dmdflow-bulk";
@@ -28,6 +28,8 @@ pub enum MergeError {
         path: PathBuf,
         source: std::io::Error,
     },
+    #[error(transparent)]
+    Output(#[from] OutputError),
     #[error("{}: not a bulk report: {source}", path.display())]
     BadReport {
         path: PathBuf,
@@ -110,12 +112,7 @@ pub fn merge(dir: &Path) -> Result<MergeSummary, MergeError> {
     }
 
     let index_path = dir.join(INDEX_NAME);
-    let index_partial = crate::ops::output_file::partial_path(&index_path);
-    let write_err = |path: &Path| {
-        let path = path.to_path_buf();
-        move |source| MergeError::Write { path, source }
-    };
-    let mut index = HashingFile::create(&index_partial).map_err(write_err(&index_partial))?;
+    let mut index = PartialFile::create(&index_path)?;
 
     let mut merged = Vec::new();
     let mut shards = Vec::new();
@@ -164,7 +161,7 @@ pub fn merge(dir: &Path) -> Result<MergeSummary, MergeError> {
             (manifest.samples, None)
         } else {
             let (sha256, bytes) =
-                super::sha256_file(&output).map_err(|source| MergeError::Read {
+                crate::output::sha256_file(&output).map_err(|source| MergeError::Read {
                     path: output.clone(),
                     source,
                 })?;
@@ -185,16 +182,15 @@ pub fn merge(dir: &Path) -> Result<MergeSummary, MergeError> {
             file,
         });
     }
-    let (index_bytes, index_sha256) = index.finish().map_err(write_err(&index_partial))?;
     let index_entry = if shards.is_empty() {
-        let _ = std::fs::remove_file(&index_partial);
+        index.remove()?;
         None
     } else {
-        std::fs::rename(&index_partial, &index_path).map_err(write_err(&index_path))?;
+        let closed = index.commit()?;
         Some(FileEntry {
             name: INDEX_NAME.to_owned(),
-            bytes: index_bytes,
-            sha256: index_sha256,
+            bytes: closed.bytes,
+            sha256: closed.digest()?,
         })
     };
     let manifest = MergedManifest {
@@ -210,7 +206,7 @@ pub fn merge(dir: &Path) -> Result<MergeSummary, MergeError> {
     let path = dir.join(MANIFEST_NAME);
     let mut text = serde_json::to_vec_pretty(&manifest).unwrap_or_default();
     text.push(b'\n');
-    super::write_atomic(&path, &text).map_err(write_err(&path))?;
+    crate::output::write_atomic(&path, &text)?;
     Ok(MergeSummary {
         manifest: path,
         inputs: manifest.inputs.len(),
@@ -302,7 +298,7 @@ fn copy_index(
     path: &Path,
     input: &str,
     output: &str,
-    to: &mut HashingFile,
+    to: &mut PartialFile,
 ) -> Result<(), MergeError> {
     let file = File::open(path).map_err(|source| MergeError::Read {
         path: path.to_path_buf(),
@@ -329,45 +325,10 @@ fn copy_index(
         object.insert("input".into(), input.into());
         let mut text = serde_json::to_vec(&value).map_err(|_| bad())?;
         text.push(b'\n');
-        to.write(&text).map_err(|source| MergeError::Write {
-            path: to.path.clone(),
+        to.write_all(&text).map_err(|source| MergeError::Write {
+            path: to.partial_path().to_path_buf(),
             source,
         })?;
     }
     Ok(())
-}
-
-/// A file written in order with its SHA-256 and size kept as it goes.
-struct HashingFile {
-    path: PathBuf,
-    out: BufWriter<File>,
-    hasher: Sha256,
-    bytes: u64,
-}
-
-impl HashingFile {
-    fn create(path: &Path) -> std::io::Result<Self> {
-        Ok(HashingFile {
-            path: path.to_path_buf(),
-            out: BufWriter::new(File::create(path)?),
-            hasher: Sha256::new(),
-            bytes: 0,
-        })
-    }
-
-    fn write(&mut self, data: &[u8]) -> std::io::Result<()> {
-        self.out.write_all(data)?;
-        self.hasher.update(data);
-        self.bytes += data.len() as u64;
-        Ok(())
-    }
-
-    fn finish(self) -> std::io::Result<(u64, String)> {
-        let file = self.out.into_inner().map_err(|e| e.into_error())?;
-        file.sync_all()?;
-        Ok((
-            self.bytes,
-            crate::augment::shard::hex(&self.hasher.finalize()),
-        ))
-    }
 }

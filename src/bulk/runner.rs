@@ -13,7 +13,7 @@ use super::marker::{self, DoneMarker, MARKER_VERSION};
 use super::report::{BulkReport, InputReport, InputStatus};
 use crate::graph::{self, Graph, Override};
 use crate::operator::Outcome;
-use crate::ops::output_file::partial_path;
+use crate::output::partial_path;
 use crate::runtime::{self, RunOptions, RunReport};
 
 /// What a bulk run needs besides the graph.
@@ -80,7 +80,7 @@ pub enum BulkError {
     #[error("cannot write the bulk report {}: {source}", path.display())]
     Report {
         path: PathBuf,
-        source: std::io::Error,
+        source: crate::output::OutputError,
     },
 }
 
@@ -237,7 +237,8 @@ pub fn run(base: &Graph, options: BulkOptions) -> Result<BulkReport, BulkError> 
     let path = options.out_dir.join(report.file_name(options.shard));
     let mut text = serde_json::to_vec_pretty(&report).unwrap_or_default();
     text.push(b'\n');
-    super::write_atomic(&path, &text).map_err(|source| BulkError::Report { path, source })?;
+    crate::output::write_atomic(&path, &text)
+        .map_err(|source| BulkError::Report { path, source })?;
     Ok(report)
 }
 
@@ -332,7 +333,7 @@ impl Plan {
             r.elapsed_secs = started.elapsed().as_secs_f64();
             r
         };
-        let (input_sha256, input_bytes) = match super::sha256_file(&input.path) {
+        let (input_sha256, input_bytes) = match crate::output::sha256_file(&input.path) {
             Ok(digest) => digest,
             Err(e) => return fail(format!("cannot read {}: {e}", input.path.display())),
         };

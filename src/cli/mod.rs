@@ -57,29 +57,7 @@ enum Command {
         set: Vec<String>,
     },
     /// Run a graph, once, or over many inputs with --inputs.
-    Run {
-        file: PathBuf,
-        /// Override a parameter: NODE.PARAM=VALUE (or graph.SETTING=VALUE, e.g. graph.mode=online).
-        #[arg(long = "set", value_name = "NODE.PARAM=VALUE")]
-        set: Vec<String>,
-        /// Write per-node metrics as JSON to this file.
-        #[arg(long, value_name = "FILE")]
-        metrics: Option<PathBuf>,
-        /// Run the graph over every input: a glob ('logs/**/*.mcap', quoted) or @LIST (a file of
-        /// paths, one a line). The graph names its input and output parameters in [graph].
-        #[arg(long, value_name = "PATTERN|@LIST")]
-        inputs: Option<String>,
-        /// With --inputs: the folder every input's output goes to (OUT/<input name>).
-        #[arg(long, value_name = "DIR", requires = "inputs")]
-        out: Option<PathBuf>,
-        /// With --inputs: inputs run at the same time.
-        #[arg(long, default_value_t = 1, value_name = "N", requires = "inputs")]
-        jobs: usize,
-        /// With --inputs: run only the I-th of N slices of the sorted inputs (0-based; e.g.
-        /// $SLURM_ARRAY_TASK_ID/N or $JOB_COMPLETION_INDEX/N); merge afterwards.
-        #[arg(long, value_name = "I/N", requires = "inputs")]
-        shard: Option<crate::bulk::ShardSpec>,
-    },
+    Run(RunArgs),
     /// Merge a bulk run's output folder (every shard reported) into one manifest.json and
     /// index.jsonl over all inputs, in input-name order.
     Merge {
@@ -149,6 +127,31 @@ enum Command {
         #[arg(long = "set", value_name = "NODE.PARAM=VALUE")]
         set: Vec<String>,
     },
+}
+
+#[derive(Debug, clap::Args)]
+struct RunArgs {
+    file: PathBuf,
+    /// Override a parameter: NODE.PARAM=VALUE (or graph.SETTING=VALUE, e.g. graph.mode=online).
+    #[arg(long = "set", value_name = "NODE.PARAM=VALUE")]
+    set: Vec<String>,
+    /// Write per-node metrics as JSON to this file.
+    #[arg(long, value_name = "FILE")]
+    metrics: Option<PathBuf>,
+    /// Run the graph over every input: a glob ('logs/**/*.mcap', quoted) or @LIST (a file of
+    /// paths, one a line). The graph names its input and output parameters in [graph].
+    #[arg(long, value_name = "PATTERN|@LIST")]
+    inputs: Option<String>,
+    /// With --inputs: the folder every input's output goes to (OUT/<input name>).
+    #[arg(long, value_name = "DIR", requires = "inputs")]
+    out: Option<PathBuf>,
+    /// With --inputs: inputs run at the same time.
+    #[arg(long, default_value_t = 1, value_name = "N", requires = "inputs")]
+    jobs: usize,
+    /// With --inputs: run only the I-th of N slices of the sorted inputs (0-based; e.g.
+    /// $SLURM_ARRAY_TASK_ID/N or $JOB_COMPLETION_INDEX/N); merge afterwards.
+    #[arg(long, value_name = "I/N", requires = "inputs")]
+    shard: Option<crate::bulk::ShardSpec>,
 }
 
 #[derive(Debug, Subcommand)]
@@ -257,98 +260,18 @@ pub fn main() -> ExitCode {
     }
 }
 
+/// One handler per command.
 fn dispatch(cli: &Cli) -> anyhow::Result<u8> {
+    let quiet = cli.quiet;
     match &cli.command {
-        Command::Check { files, set, bulk } => {
-            let overrides = parse_overrides(set)?;
-            let Some(overrides) = overrides else {
-                return Ok(exit::INVALID);
-            };
-            let mut code = exit::OK;
-            for file in files {
-                let loaded = if *bulk {
-                    graph::load_for_bulk(file, &overrides)
-                } else {
-                    graph::load(file, &overrides)
-                };
-                match loaded {
-                    Ok(g) => {
-                        if !cli.quiet {
-                            println!(
-                                "{}: ok ({} nodes, {} edges, {})",
-                                file.display(),
-                                g.nodes.len(),
-                                g.edges.len(),
-                                g.mode.name()
-                            );
-                        }
-                    }
-                    Err(report) => {
-                        print_report(&report);
-                        code = exit::INVALID;
-                    }
-                }
-            }
-            Ok(code)
-        }
-        Command::Run {
-            file,
-            set,
-            metrics,
-            inputs: Some(inputs),
-            out,
-            jobs,
-            shard,
-        } => {
-            let Some(overrides) = parse_overrides(set)? else {
-                return Ok(exit::INVALID);
-            };
-            let Some(out) = out else {
-                eprintln!(
-                    "error: --inputs needs --out DIR: the folder every input's output goes to"
-                );
-                return Ok(exit::INVALID);
-            };
-            if metrics.is_some() {
-                eprintln!(
-                    "error: --metrics is per run; with --inputs see OUT/bulk-report-shard-*.json"
-                );
-                return Ok(exit::INVALID);
-            }
-            let bulk = BulkArgs {
-                inputs,
-                out,
-                jobs: *jobs,
-                shard: shard.unwrap_or(crate::bulk::ShardSpec::WHOLE),
-            };
-            bulk_run(file, overrides, &bulk, cli.quiet)
-        }
-        Command::Merge { dir } => {
-            let summary = crate::bulk::merge(dir)?;
-            print_merge(&summary, cli.quiet);
-            Ok(if summary.missing.is_empty() {
-                exit::OK
-            } else {
-                exit::DATA_LOST
-            })
-        }
-        Command::Import { command } => import(command, cli.quiet),
-        Command::Run {
-            file, set, metrics, ..
-        } => {
-            let Some(overrides) = parse_overrides(set)? else {
-                return Ok(exit::INVALID);
-            };
-            let graph = match graph::load(file, &overrides) {
-                Ok(g) => g,
-                Err(report) => {
-                    print_report(&report);
-                    return Ok(exit::INVALID);
-                }
-            };
-            run(&graph, metrics.as_deref(), cli.quiet)
-        }
-        Command::Franka(args) => franka::run(args, cli.quiet),
+        Command::Check { files, set, bulk } => check(files, set, *bulk, quiet),
+        Command::Run(args) => match &args.inputs {
+            Some(inputs) => run_bulk_command(args, inputs, quiet),
+            None => run_command(&args.file, &args.set, args.metrics.as_deref(), quiet),
+        },
+        Command::Merge { dir } => merge(dir, quiet),
+        Command::Import { command } => import(command, quiet),
+        Command::Franka(args) => franka::run(args, quiet),
         Command::Ops { name, json } => ops_list::print(name.as_deref(), *json),
         Command::Preview {
             dir,
@@ -363,29 +286,133 @@ fn dispatch(cli: &Cli) -> anyhow::Result<u8> {
                 max_views_per_row: *views,
                 thumb: *thumb,
             };
-            let summary = crate::augment::preview::contact_sheet(dir, &options)?;
-            if !cli.quiet {
-                println!(
-                    "wrote {}: {} rows of {} frames, {}x{} px",
-                    summary.out.display(),
-                    summary.rows.len(),
-                    summary.frames,
-                    summary.width,
-                    summary.height
-                );
-            }
-            Ok(exit::OK)
+            preview(dir, &options, quiet)
         }
-        Command::Sim {
-            command:
-                SimCommand::Camera {
-                    service,
-                    seed,
-                    width,
-                    height,
-                    rate_hz,
-                    frames,
-                },
+        Command::Sim { command } => sim(command, quiet),
+        Command::Bench {
+            command: BenchCommand::Live(args),
+        } => live::bench_live(args),
+        Command::Inspect { file, json } => inspect(file, *json),
+        Command::Graph { file, set, .. } => graph_dot(file, set),
+    }
+}
+
+/// `dmdflow check`: every file, every problem.
+fn check(files: &[PathBuf], set: &[String], bulk: bool, quiet: bool) -> anyhow::Result<u8> {
+    let Some(overrides) = parse_overrides(set)? else {
+        return Ok(exit::INVALID);
+    };
+    let mut code = exit::OK;
+    for file in files {
+        let loaded = if bulk {
+            graph::load_for_bulk(file, &overrides)
+        } else {
+            graph::load(file, &overrides)
+        };
+        match loaded {
+            Ok(g) => {
+                if !quiet {
+                    println!(
+                        "{}: ok ({} nodes, {} edges, {})",
+                        file.display(),
+                        g.nodes.len(),
+                        g.edges.len(),
+                        g.mode.name()
+                    );
+                }
+            }
+            Err(report) => {
+                print_report(&report);
+                code = exit::INVALID;
+            }
+        }
+    }
+    Ok(code)
+}
+
+/// `dmdflow run GRAPH --inputs ...`: checks the bulk-only arguments, then runs.
+fn run_bulk_command(args: &RunArgs, inputs: &str, quiet: bool) -> anyhow::Result<u8> {
+    let Some(overrides) = parse_overrides(&args.set)? else {
+        return Ok(exit::INVALID);
+    };
+    let Some(out) = args.out.as_deref() else {
+        eprintln!("error: --inputs needs --out DIR: the folder every input's output goes to");
+        return Ok(exit::INVALID);
+    };
+    if args.metrics.is_some() {
+        eprintln!("error: --metrics is per run; with --inputs see OUT/bulk-report-shard-*.json");
+        return Ok(exit::INVALID);
+    }
+    let bulk = BulkArgs {
+        inputs,
+        out,
+        jobs: args.jobs,
+        shard: args.shard.unwrap_or(crate::bulk::ShardSpec::WHOLE),
+    };
+    bulk_run(&args.file, overrides, &bulk, quiet)
+}
+
+/// `dmdflow run GRAPH`: one run.
+fn run_command(
+    file: &std::path::Path,
+    set: &[String],
+    metrics: Option<&std::path::Path>,
+    quiet: bool,
+) -> anyhow::Result<u8> {
+    let Some(overrides) = parse_overrides(set)? else {
+        return Ok(exit::INVALID);
+    };
+    let graph = match graph::load(file, &overrides) {
+        Ok(g) => g,
+        Err(report) => {
+            print_report(&report);
+            return Ok(exit::INVALID);
+        }
+    };
+    run(&graph, metrics, quiet)
+}
+
+/// `dmdflow merge OUT`.
+fn merge(dir: &std::path::Path, quiet: bool) -> anyhow::Result<u8> {
+    let summary = crate::bulk::merge(dir)?;
+    print_merge(&summary, quiet);
+    Ok(if summary.missing.is_empty() {
+        exit::OK
+    } else {
+        exit::DATA_LOST
+    })
+}
+
+/// `dmdflow preview DIR --out PNG`.
+fn preview(
+    dir: &std::path::Path,
+    options: &crate::augment::preview::PreviewOptions,
+    quiet: bool,
+) -> anyhow::Result<u8> {
+    let summary = crate::augment::preview::contact_sheet(dir, options)?;
+    if !quiet {
+        println!(
+            "wrote {}: {} rows of {} frames, {}x{} px",
+            summary.out.display(),
+            summary.rows.len(),
+            summary.frames,
+            summary.width,
+            summary.height
+        );
+    }
+    Ok(exit::OK)
+}
+
+/// `dmdflow sim ...`.
+fn sim(command: &SimCommand, quiet: bool) -> anyhow::Result<u8> {
+    match command {
+        SimCommand::Camera {
+            service,
+            seed,
+            width,
+            height,
+            rate_hz,
+            frames,
         } => {
             crate::sim::camera::publish(&crate::sim::camera::CameraOptions {
                 service: service.clone(),
@@ -397,39 +424,16 @@ fn dispatch(cli: &Cli) -> anyhow::Result<u8> {
             })?;
             Ok(exit::OK)
         }
-        Command::Sim {
-            command: SimCommand::Robot(args),
-        } => live::sim_robot(args),
-        Command::Sim {
-            command: SimCommand::Eval(args),
-        } => live::sim_eval(args),
-        Command::Bench {
-            command: BenchCommand::Live(args),
-        } => live::bench_live(args),
-        Command::Inspect { file, json } => {
-            let report = crate::mcapio::inspect(file)?;
-            if *json {
-                println!("{}", serde_json::to_string_pretty(&report)?);
-            } else {
-                let text = report.to_string();
-                print!("{text}");
-                if !text.ends_with('\n') {
-                    println!();
-                }
-            }
-            Ok(exit::OK)
-        }
-        Command::Sim {
-            command:
-                SimCommand::Record {
-                    out,
-                    seed,
-                    width,
-                    height,
-                    jpeg_quality,
-                    rate_hz,
-                    play_steps,
-                },
+        SimCommand::Robot(args) => live::sim_robot(args),
+        SimCommand::Eval(args) => live::sim_eval(args),
+        SimCommand::Record {
+            out,
+            seed,
+            width,
+            height,
+            jpeg_quality,
+            rate_hz,
+            play_steps,
         } => {
             let options = crate::sim::record::RecordOptions {
                 out: out.clone(),
@@ -443,36 +447,58 @@ fn dispatch(cli: &Cli) -> anyhow::Result<u8> {
                     ..crate::sim::ExpertOptions::default()
                 },
             };
-            let summary = crate::sim::record::record(&options)?;
-            if !cli.quiet {
-                println!(
-                    "wrote {}: {} frames, {} bytes, expert {}",
-                    summary.path.display(),
-                    summary.frames,
-                    summary.bytes,
-                    if summary.success {
-                        "succeeded"
-                    } else {
-                        "did not reach the target"
-                    }
-                );
+            sim_record(&options, quiet)
+        }
+    }
+}
+
+/// `dmdflow sim record`.
+fn sim_record(options: &crate::sim::record::RecordOptions, quiet: bool) -> anyhow::Result<u8> {
+    let summary = crate::sim::record::record(options)?;
+    if !quiet {
+        println!(
+            "wrote {}: {} frames, {} bytes, expert {}",
+            summary.path.display(),
+            summary.frames,
+            summary.bytes,
+            if summary.success {
+                "succeeded"
+            } else {
+                "did not reach the target"
             }
+        );
+    }
+    Ok(exit::OK)
+}
+
+/// `dmdflow inspect LOG`.
+fn inspect(file: &std::path::Path, json: bool) -> anyhow::Result<u8> {
+    let report = crate::mcapio::inspect(file)?;
+    if json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        let text = report.to_string();
+        print!("{text}");
+        if !text.ends_with('\n') {
+            println!();
+        }
+    }
+    Ok(exit::OK)
+}
+
+/// `dmdflow graph GRAPH --dot`.
+fn graph_dot(file: &std::path::Path, set: &[String]) -> anyhow::Result<u8> {
+    let Some(overrides) = parse_overrides(set)? else {
+        return Ok(exit::INVALID);
+    };
+    match graph::load(file, &overrides) {
+        Ok(g) => {
+            print!("{}", graph::dot::to_dot(&g));
             Ok(exit::OK)
         }
-        Command::Graph { file, set, .. } => {
-            let Some(overrides) = parse_overrides(set)? else {
-                return Ok(exit::INVALID);
-            };
-            match graph::load(file, &overrides) {
-                Ok(g) => {
-                    print!("{}", graph::dot::to_dot(&g));
-                    Ok(exit::OK)
-                }
-                Err(report) => {
-                    print_report(&report);
-                    Ok(exit::INVALID)
-                }
-            }
+        Err(report) => {
+            print_report(&report);
+            Ok(exit::INVALID)
         }
     }
 }

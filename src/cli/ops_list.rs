@@ -32,8 +32,8 @@ pub fn print(name: Option<&str>, json: bool) -> anyhow::Result<u8> {
         Some(n) => match registry::find(n) {
             Some(s) => vec![s],
             None => {
-                let hint = crate::hint::closest(n, registry::all().iter().map(|s| s.name))
-                    .map(|c| format!(" (did you mean `{c}`?)"))
+                let hint = crate::hint::did_you_mean(n, registry::all().iter().map(|s| s.name))
+                    .map(|c| format!(" ({c})"))
                     .unwrap_or_default();
                 eprintln!("error: no operator `{n}`{hint}");
                 return Ok(exit::INVALID);

@@ -106,12 +106,16 @@ pub fn encode_action(action: &ActionRecord, out: &mut [u8]) {
     out[84..88].copy_from_slice(&action.hold.to_le_bytes());
 }
 
-pub fn decode_action(bytes: &[u8]) -> Result<ActionRecord, String> {
+/// A sample that is not an action record.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("action record of {found} bytes, expected {ACTION_BYTES}")]
+pub struct ActionRecordError {
+    pub found: usize,
+}
+
+pub fn decode_action(bytes: &[u8]) -> Result<ActionRecord, ActionRecordError> {
     if bytes.len() != ACTION_BYTES {
-        return Err(format!(
-            "action record of {} bytes, expected {ACTION_BYTES}",
-            bytes.len()
-        ));
+        return Err(ActionRecordError { found: bytes.len() });
     }
     let f = |i: usize| {
         let mut b = [0u8; 8];

@@ -2,6 +2,9 @@
 //! Schema (`dmdflow.GripperState`), as `dmdflow import` writes it and `pose-join` reads it;
 //! and the `gripper_state.json` file of recordings in the reference layout.
 
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
 use serde::{Deserialize, Serialize};
 
 /// The topic gripper states are written on.
@@ -43,21 +46,52 @@ impl GripperStateMsg {
     }
 }
 
+/// A `gripper_state.json` that cannot be read: which file, which entry, what was found.
+#[derive(Debug, thiserror::Error)]
+pub enum GripperFileError {
+    #[error("cannot read {}: {source}", path.display())]
+    Read {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("{}: not JSON: {source}", path.display())]
+    NotJson {
+        path: PathBuf,
+        #[source]
+        source: serde_json::Error,
+    },
+    #[error("{}: entry {key}: expected 0, 1, -1 or -2, found {found}", path.display())]
+    BadState {
+        path: PathBuf,
+        key: String,
+        found: serde_json::Value,
+    },
+    #[error("{}: key `{key}` is not a frame index", path.display())]
+    BadKey { path: PathBuf, key: String },
+    #[error("{}: expected an array or an object of gripper states", path.display())]
+    NotStates { path: PathBuf },
+}
+
 /// Reads a `gripper_state.json`: a JSON array (state per frame index) or an object whose keys
 /// are frame indices. Errors say which entry is wrong.
-pub fn read_gripper_states(path: &std::path::Path) -> Result<std::collections::BTreeMap<u64, f64>, String> {
-    let text = std::fs::read_to_string(path)
-        .map_err(|e| format!("cannot read {}: {e}", path.display()))?;
+pub fn read_gripper_states(path: &Path) -> Result<BTreeMap<u64, f64>, GripperFileError> {
+    let text = std::fs::read_to_string(path).map_err(|source| GripperFileError::Read {
+        path: path.to_path_buf(),
+        source,
+    })?;
     let value: serde_json::Value =
-        serde_json::from_str(&text).map_err(|e| format!("{}: not JSON: {e}", path.display()))?;
+        serde_json::from_str(&text).map_err(|source| GripperFileError::NotJson {
+            path: path.to_path_buf(),
+            source,
+        })?;
     let state = |key: &str, v: &serde_json::Value| {
         v.as_f64()
             .filter(|s| [0.0, 1.0, -1.0, -2.0].contains(s))
-            .ok_or_else(|| {
-                format!(
-                    "{}: entry {key}: expected 0, 1, -1 or -2, found {v}",
-                    path.display()
-                )
+            .ok_or_else(|| GripperFileError::BadState {
+                path: path.to_path_buf(),
+                key: key.to_owned(),
+                found: v.clone(),
             })
     };
     match value {
@@ -69,16 +103,16 @@ pub fn read_gripper_states(path: &std::path::Path) -> Result<std::collections::B
         serde_json::Value::Object(map) => map
             .iter()
             .map(|(k, v)| {
-                let index = k
-                    .parse::<u64>()
-                    .map_err(|_| format!("{}: key `{k}` is not a frame index", path.display()))?;
+                let index = k.parse::<u64>().map_err(|_| GripperFileError::BadKey {
+                    path: path.to_path_buf(),
+                    key: k.clone(),
+                })?;
                 Ok((index, state(k, v)?))
             })
             .collect(),
-        _ => Err(format!(
-            "{}: expected an array or an object of gripper states",
-            path.display()
-        )),
+        _ => Err(GripperFileError::NotStates {
+            path: path.to_path_buf(),
+        }),
     }
 }
 

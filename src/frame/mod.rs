@@ -405,6 +405,16 @@ impl Action {
     }
 }
 
+/// A frame of one kind arrived where another was expected: the validator wires only the
+/// declared kinds to each port, so this names a bug in a graph's checks or an operator.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("expected a {expected} frame, got a {found} frame")]
+pub struct WrongKind {
+    /// The kind or kinds the port accepts, as `dmdflow ops` names them.
+    pub expected: &'static str,
+    pub found: FrameKind,
+}
+
 /// One item on an edge. Cloning is a reference-count increment.
 #[derive(Debug, Clone)]
 pub enum Frame {
@@ -433,6 +443,95 @@ impl Frame {
             Frame::LabeledSample(_) => FrameKind::LabeledSample,
             Frame::Action(_) => FrameKind::Action,
             Frame::ViewPair(_) => FrameKind::ViewPair,
+        }
+    }
+
+    /// The error for this frame arriving where `expected` (a kind, or kinds joined by
+    /// "or") was declared.
+    pub fn wrong_kind(&self, expected: &'static str) -> WrongKind {
+        WrongKind {
+            expected,
+            found: self.kind(),
+        }
+    }
+
+    /// The CompressedImage payload, or which kind arrived instead.
+    pub fn into_compressed_image(self) -> Result<Arc<CompressedImage>, WrongKind> {
+        match self {
+            Frame::CompressedImage(f) => Ok(f),
+            other => Err(other.wrong_kind(FrameKind::CompressedImage.name())),
+        }
+    }
+
+    /// The Image payload, or which kind arrived instead.
+    pub fn into_image(self) -> Result<Arc<Image>, WrongKind> {
+        match self {
+            Frame::Image(f) => Ok(f),
+            other => Err(other.wrong_kind(FrameKind::Image.name())),
+        }
+    }
+
+    /// The Pose payload, or which kind arrived instead.
+    pub fn into_pose(self) -> Result<Arc<Pose>, WrongKind> {
+        match self {
+            Frame::Pose(f) => Ok(f),
+            other => Err(other.wrong_kind(FrameKind::Pose.name())),
+        }
+    }
+
+    /// The Calibration payload, or which kind arrived instead.
+    pub fn into_calibration(self) -> Result<Arc<Calibration>, WrongKind> {
+        match self {
+            Frame::Calibration(f) => Ok(f),
+            other => Err(other.wrong_kind(FrameKind::Calibration.name())),
+        }
+    }
+
+    /// The PosedImage payload, or which kind arrived instead.
+    pub fn into_posed_image(self) -> Result<Arc<PosedImage>, WrongKind> {
+        match self {
+            Frame::PosedImage(f) => Ok(f),
+            other => Err(other.wrong_kind(FrameKind::PosedImage.name())),
+        }
+    }
+
+    /// The Perturbation payload, or which kind arrived instead.
+    pub fn into_perturbation(self) -> Result<Arc<Perturbation>, WrongKind> {
+        match self {
+            Frame::Perturbation(f) => Ok(f),
+            other => Err(other.wrong_kind(FrameKind::Perturbation.name())),
+        }
+    }
+
+    /// The SynthesizedView payload, or which kind arrived instead.
+    pub fn into_synthesized_view(self) -> Result<Arc<SynthesizedView>, WrongKind> {
+        match self {
+            Frame::SynthesizedView(f) => Ok(f),
+            other => Err(other.wrong_kind(FrameKind::SynthesizedView.name())),
+        }
+    }
+
+    /// The LabeledSample payload, or which kind arrived instead.
+    pub fn into_labeled_sample(self) -> Result<Arc<LabeledSample>, WrongKind> {
+        match self {
+            Frame::LabeledSample(f) => Ok(f),
+            other => Err(other.wrong_kind(FrameKind::LabeledSample.name())),
+        }
+    }
+
+    /// The Action payload, or which kind arrived instead.
+    pub fn into_action(self) -> Result<Arc<Action>, WrongKind> {
+        match self {
+            Frame::Action(f) => Ok(f),
+            other => Err(other.wrong_kind(FrameKind::Action.name())),
+        }
+    }
+
+    /// The ViewPair payload, or which kind arrived instead.
+    pub fn into_view_pair(self) -> Result<Arc<ViewPair>, WrongKind> {
+        match self {
+            Frame::ViewPair(f) => Ok(f),
+            other => Err(other.wrong_kind(FrameKind::ViewPair.name())),
         }
     }
 

@@ -15,7 +15,7 @@ use serde::Serialize;
 use super::history::PoseHistory;
 use super::interpolate::{Interpolator, InterpolatorOptions};
 use super::limits::{FR3_LIMITS, LimitChecker, LimitReport};
-use super::link::{ArmLink, LinkError};
+use super::link::{ArmLink, ArmState, LinkError};
 use super::target::{TargetOptions, target_from_action};
 use crate::clock::wall_clock_nanos;
 use crate::transport::shm::ActionRecord;
@@ -215,185 +215,29 @@ pub fn run_loop(
     options: &BridgeOptions,
     stop_flag: &Arc<AtomicBool>,
 ) -> BridgeReport {
-    let mut refused: BTreeMap<String, u64> = BTreeMap::new();
-    let mut holds: BTreeMap<String, u64> = BTreeMap::new();
-    let mut first_refusal = None;
-    let mut targets: Vec<TargetRecord> = Vec::new();
-    let mut actions = 0u64;
-    let mut late_cycles = 0u64;
-    let mut periods = Histogram::new();
-    let mut jitter = Histogram::new();
-    let mut compute = Histogram::new();
-
     let first = match link.read() {
         Ok(state) => state,
-        Err(error) => {
-            let start = Isometry3::identity();
-            return BridgeReport {
-                end: BridgeEnd::Failed { error },
-                cycles: 0,
-                robot_secs: 0.0,
-                start: xyz_quat(&start),
-                actions,
-                targets,
-                refused,
-                first_refusal,
-                holds,
-                late_cycles,
-                longest_robot_period_secs: 0.0,
-                stamps_outside_history: 0,
-                engine_lost_at_secs: Vec::new(),
-                last_motion_secs: 0.0,
-                limits: LimitChecker::new(FR3_LIMITS, &start).report(),
-                timing: TimingReport::default(),
-            };
-        }
+        Err(error) => return BridgeReport::failed_at_start(error),
     };
     // The first command must equal the robot's last commanded pose; a robot that reports none
     // (not moving yet) is commanded where it is.
     let start = first.commanded.unwrap_or(first.base_from_ee);
-    let mut interpolator = Interpolator::new(options.interpolator, start);
-    let mut checker = LimitChecker::new(FR3_LIMITS, &start);
     let mut state = first;
-    let mut robot_secs = 0.0;
-    let mut cycles = 0u64;
-    let mut last_action_secs: Option<f64> = None;
-    let mut engine_lost = false;
-    let mut stopping: Option<(StopReason, f64)> = None;
+    let mut cycle = Loop::new(start, options);
     let mut last_state_at = Instant::now();
-    let mut engine_lost_at_secs = Vec::new();
-    let mut last_motion_secs = 0.0;
-    let mut longest_robot_period_secs = 0.0;
-    // 2 s of states: more than any frame's trip through a live graph.
-    let mut history = PoseHistory::new(2000);
-    let mut stamps_outside_history = 0u64;
-    let mut previous = start;
-
     let end = loop {
         let in_hand = Instant::now();
-        history.push(wall_clock_nanos(), state.base_from_ee);
-        robot_secs += state.period_secs;
-        if state.period_secs > 0.0015 {
-            late_cycles += 1;
+        cycle.take_state(&state);
+        if cycle.stopping.is_none() {
+            cycle.take_inputs(inputs, &state);
         }
-        longest_robot_period_secs = f64::max(longest_robot_period_secs, state.period_secs);
-
-        // Engine side: everything that arrived since the last cycle, in order.
-        if stopping.is_none() {
-            loop {
-                let input = match inputs.try_recv() {
-                    Ok(input) => input,
-                    Err(TryRecvError::Empty) => break,
-                    Err(TryRecvError::Disconnected) => {
-                        interpolator.hold();
-                        stopping = Some((StopReason::InputClosed, robot_secs));
-                        break;
-                    }
-                };
-                match input {
-                    BridgeInput::Action {
-                        record,
-                        stamp_nanos,
-                    } => {
-                        actions += 1;
-                        last_action_secs = Some(robot_secs);
-                        engine_lost = false;
-                        if record.hold != 0 {
-                            *holds.entry(hold_name(record.hold)).or_default() += 1;
-                            interpolator.hold();
-                            continue;
-                        }
-                        // From where the camera was when the frame was taken; the newest pose
-                        // when the stamp is not in the history (counted unless it is 0, "none").
-                        let from = match history.at(stamp_nanos) {
-                            Some(pose) => *pose,
-                            None => {
-                                if stamp_nanos != 0 {
-                                    stamps_outside_history += 1;
-                                }
-                                state.base_from_ee
-                            }
-                        };
-                        match target_from_action(&from, &record, &options.target) {
-                            Ok(target) => {
-                                if let Some(last) = targets.last_mut() {
-                                    close(last, &state.base_from_ee);
-                                }
-                                targets.push(TargetRecord {
-                                    at_secs: robot_secs,
-                                    stamp_nanos,
-                                    target: xyz_quat(&target),
-                                    final_error_m: f64::NAN,
-                                    final_error_rad: f64::NAN,
-                                });
-                                interpolator.set_target(target);
-                            }
-                            Err(e) => {
-                                *refused.entry(e.kind().to_owned()).or_default() += 1;
-                                first_refusal.get_or_insert_with(|| e.to_string());
-                                *holds.entry("refused".into()).or_default() += 1;
-                                interpolator.hold();
-                            }
-                        }
-                    }
-                    BridgeInput::Malformed { detail } => {
-                        *holds.entry("malformed".into()).or_default() += 1;
-                        first_refusal.get_or_insert(detail);
-                        interpolator.hold();
-                    }
-                    BridgeInput::Stop => {
-                        interpolator.hold();
-                        stopping = Some((StopReason::Requested, robot_secs));
-                        break;
-                    }
-                }
-            }
+        if cycle.stopping.is_none() {
+            cycle.watchdogs(stop_flag);
         }
-
-        // Watchdogs, on robot time.
-        if stopping.is_none() {
-            let silent_secs = robot_secs - last_action_secs.unwrap_or(0.0);
-            if stop_flag.load(Ordering::SeqCst) {
-                stopping = Some((StopReason::Requested, robot_secs));
-                interpolator.hold();
-            } else if options.max_secs.is_some_and(|m| robot_secs >= m) {
-                stopping = Some((StopReason::MaxTime, robot_secs));
-                interpolator.hold();
-            } else if last_action_secs.is_some()
-                && options.idle_exit_secs.is_some_and(|m| silent_secs >= m)
-            {
-                stopping = Some((StopReason::EngineIdle, robot_secs));
-                interpolator.hold();
-            } else if last_action_secs.is_some()
-                && !engine_lost
-                && silent_secs >= options.engine_timeout_secs
-            {
-                engine_lost = true;
-                engine_lost_at_secs.push(robot_secs);
-                *holds.entry("engine-lost".into()).or_default() += 1;
-                interpolator.hold();
-            }
-        }
-
-        // The first command is the robot's last commanded pose itself, whatever arrived.
-        let command = if cycles == 0 {
-            start
-        } else {
-            interpolator.step()
-        };
-        checker.check(&command);
-        let (moved_m, turned_rad) = crate::geometry::pose_distance(&previous, &command);
-        if moved_m > 1e-6 || turned_rad > 1e-5 {
-            last_motion_secs = robot_secs;
-        }
-        previous = command;
-        let finish = stopping.and_then(|(reason, since)| {
-            let settled = interpolator.settled(1e-4, 1e-3);
-            (settled || robot_secs - since >= options.settle_secs).then_some((reason, settled))
-        });
+        let (command, finish) = cycle.command();
         let sent = link.send(&command, finish.is_some());
-        compute.add(in_hand.elapsed().as_secs_f64() * 1e6);
-        cycles += 1;
+        cycle.compute.add(in_hand.elapsed().as_secs_f64() * 1e6);
+        cycle.cycles += 1;
         if let Err(error) = sent {
             break BridgeEnd::Failed { error };
         }
@@ -407,37 +251,261 @@ pub fn run_loop(
         let now = Instant::now();
         let period_us = (now - last_state_at).as_secs_f64() * 1e6;
         last_state_at = now;
-        periods.add(period_us);
-        jitter.add((period_us - 1000.0).abs());
+        cycle.periods.add(period_us);
+        cycle.jitter.add((period_us - 1000.0).abs());
     };
-    if let Some(last) = targets.last_mut() {
+    if let Some(last) = cycle.targets.last_mut() {
         close(last, &state.base_from_ee);
     }
-    BridgeReport {
-        end,
-        cycles,
-        robot_secs,
-        start: xyz_quat(&start),
-        actions,
-        targets,
-        refused,
-        first_refusal,
-        holds,
-        late_cycles,
-        longest_robot_period_secs,
-        stamps_outside_history,
-        engine_lost_at_secs,
-        last_motion_secs,
-        limits: checker.report(),
-        timing: TimingReport {
-            cycles: periods.total,
-            period_p50_us: periods.quantile(0.5),
-            period_max_us: periods.max_us,
-            jitter_p99_us: jitter.quantile(0.99),
-            jitter_max_us: jitter.max_us,
-            compute_p99_us: compute.quantile(0.99),
-            compute_max_us: compute.max_us,
-        },
+    cycle.report(end)
+}
+
+impl BridgeReport {
+    /// The report of a loop whose first robot state never came.
+    fn failed_at_start(error: LinkError) -> BridgeReport {
+        let start = Isometry3::identity();
+        BridgeReport {
+            end: BridgeEnd::Failed { error },
+            cycles: 0,
+            robot_secs: 0.0,
+            start: xyz_quat(&start),
+            actions: 0,
+            targets: Vec::new(),
+            refused: BTreeMap::new(),
+            first_refusal: None,
+            holds: BTreeMap::new(),
+            late_cycles: 0,
+            longest_robot_period_secs: 0.0,
+            stamps_outside_history: 0,
+            engine_lost_at_secs: Vec::new(),
+            last_motion_secs: 0.0,
+            limits: LimitChecker::new(FR3_LIMITS, &start).report(),
+            timing: TimingReport::default(),
+        }
+    }
+}
+
+/// The loop's state between cycles: what it commands, what it has seen and counted.
+struct Loop<'a> {
+    options: &'a BridgeOptions,
+    start: Isometry3<f64>,
+    interpolator: Interpolator,
+    checker: LimitChecker,
+    robot_secs: f64,
+    cycles: u64,
+    last_action_secs: Option<f64>,
+    engine_lost: bool,
+    stopping: Option<(StopReason, f64)>,
+    engine_lost_at_secs: Vec<f64>,
+    last_motion_secs: f64,
+    longest_robot_period_secs: f64,
+    /// 2 s of states: more than any frame's trip through a live graph.
+    history: PoseHistory,
+    stamps_outside_history: u64,
+    previous: Isometry3<f64>,
+    refused: BTreeMap<String, u64>,
+    holds: BTreeMap<String, u64>,
+    first_refusal: Option<String>,
+    targets: Vec<TargetRecord>,
+    actions: u64,
+    late_cycles: u64,
+    periods: Histogram,
+    jitter: Histogram,
+    compute: Histogram,
+}
+
+impl<'a> Loop<'a> {
+    fn new(start: Isometry3<f64>, options: &'a BridgeOptions) -> Loop<'a> {
+        Loop {
+            options,
+            start,
+            interpolator: Interpolator::new(options.interpolator, start),
+            checker: LimitChecker::new(FR3_LIMITS, &start),
+            robot_secs: 0.0,
+            cycles: 0,
+            last_action_secs: None,
+            engine_lost: false,
+            stopping: None,
+            engine_lost_at_secs: Vec::new(),
+            last_motion_secs: 0.0,
+            longest_robot_period_secs: 0.0,
+            history: PoseHistory::new(2000),
+            stamps_outside_history: 0,
+            previous: start,
+            refused: BTreeMap::new(),
+            holds: BTreeMap::new(),
+            first_refusal: None,
+            targets: Vec::new(),
+            actions: 0,
+            late_cycles: 0,
+            periods: Histogram::new(),
+            jitter: Histogram::new(),
+            compute: Histogram::new(),
+        }
+    }
+
+    /// Robot side: the state just read, on robot time.
+    fn take_state(&mut self, state: &ArmState) {
+        self.history.push(wall_clock_nanos(), state.base_from_ee);
+        self.robot_secs += state.period_secs;
+        if state.period_secs > 0.0015 {
+            self.late_cycles += 1;
+        }
+        self.longest_robot_period_secs =
+            f64::max(self.longest_robot_period_secs, state.period_secs);
+    }
+
+    /// Engine side: everything that arrived since the last cycle, in order.
+    fn take_inputs(&mut self, inputs: &Receiver<BridgeInput>, state: &ArmState) {
+        loop {
+            let input = match inputs.try_recv() {
+                Ok(input) => input,
+                Err(TryRecvError::Empty) => break,
+                Err(TryRecvError::Disconnected) => {
+                    self.interpolator.hold();
+                    self.stopping = Some((StopReason::InputClosed, self.robot_secs));
+                    break;
+                }
+            };
+            match input {
+                BridgeInput::Action {
+                    record,
+                    stamp_nanos,
+                } => self.take_action(&record, stamp_nanos, state),
+                BridgeInput::Malformed { detail } => {
+                    *self.holds.entry("malformed".into()).or_default() += 1;
+                    self.first_refusal.get_or_insert(detail);
+                    self.interpolator.hold();
+                }
+                BridgeInput::Stop => {
+                    self.interpolator.hold();
+                    self.stopping = Some((StopReason::Requested, self.robot_secs));
+                    break;
+                }
+            }
+        }
+    }
+
+    /// A hold holds; a move becomes the interpolator's target, or a counted refusal.
+    fn take_action(&mut self, record: &ActionRecord, stamp_nanos: u64, state: &ArmState) {
+        self.actions += 1;
+        self.last_action_secs = Some(self.robot_secs);
+        self.engine_lost = false;
+        if record.hold != 0 {
+            *self.holds.entry(hold_name(record.hold)).or_default() += 1;
+            self.interpolator.hold();
+            return;
+        }
+        // From where the camera was when the frame was taken; the newest pose when the stamp
+        // is not in the history (counted unless it is 0, "none").
+        let from = match self.history.at(stamp_nanos) {
+            Some(pose) => *pose,
+            None => {
+                if stamp_nanos != 0 {
+                    self.stamps_outside_history += 1;
+                }
+                state.base_from_ee
+            }
+        };
+        match target_from_action(&from, record, &self.options.target) {
+            Ok(target) => {
+                if let Some(last) = self.targets.last_mut() {
+                    close(last, &state.base_from_ee);
+                }
+                self.targets.push(TargetRecord {
+                    at_secs: self.robot_secs,
+                    stamp_nanos,
+                    target: xyz_quat(&target),
+                    final_error_m: f64::NAN,
+                    final_error_rad: f64::NAN,
+                });
+                self.interpolator.set_target(target);
+            }
+            Err(e) => {
+                *self.refused.entry(e.kind().to_owned()).or_default() += 1;
+                self.first_refusal.get_or_insert_with(|| e.to_string());
+                *self.holds.entry("refused".into()).or_default() += 1;
+                self.interpolator.hold();
+            }
+        }
+    }
+
+    /// Watchdogs, on robot time: the stop flag, the time limit, an idle or a silent engine.
+    fn watchdogs(&mut self, stop_flag: &AtomicBool) {
+        let options = self.options;
+        let silent_secs = self.robot_secs - self.last_action_secs.unwrap_or(0.0);
+        if stop_flag.load(Ordering::SeqCst) {
+            self.stopping = Some((StopReason::Requested, self.robot_secs));
+            self.interpolator.hold();
+        } else if options.max_secs.is_some_and(|m| self.robot_secs >= m) {
+            self.stopping = Some((StopReason::MaxTime, self.robot_secs));
+            self.interpolator.hold();
+        } else if self.last_action_secs.is_some()
+            && options.idle_exit_secs.is_some_and(|m| silent_secs >= m)
+        {
+            self.stopping = Some((StopReason::EngineIdle, self.robot_secs));
+            self.interpolator.hold();
+        } else if self.last_action_secs.is_some()
+            && !self.engine_lost
+            && silent_secs >= options.engine_timeout_secs
+        {
+            self.engine_lost = true;
+            self.engine_lost_at_secs.push(self.robot_secs);
+            *self.holds.entry("engine-lost".into()).or_default() += 1;
+            self.interpolator.hold();
+        }
+    }
+
+    /// This cycle's command, checked against the limits, and whether it finishes the motion
+    /// (a stop that has settled or waited long enough).
+    fn command(&mut self) -> (Isometry3<f64>, Option<(StopReason, bool)>) {
+        // The first command is the robot's last commanded pose itself, whatever arrived.
+        let command = if self.cycles == 0 {
+            self.start
+        } else {
+            self.interpolator.step()
+        };
+        self.checker.check(&command);
+        let (moved_m, turned_rad) = crate::geometry::pose_distance(&self.previous, &command);
+        if moved_m > 1e-6 || turned_rad > 1e-5 {
+            self.last_motion_secs = self.robot_secs;
+        }
+        self.previous = command;
+        let finish = self.stopping.and_then(|(reason, since)| {
+            let settled = self.interpolator.settled(1e-4, 1e-3);
+            (settled || self.robot_secs - since >= self.options.settle_secs)
+                .then_some((reason, settled))
+        });
+        (command, finish)
+    }
+
+    fn report(self, end: BridgeEnd) -> BridgeReport {
+        BridgeReport {
+            end,
+            cycles: self.cycles,
+            robot_secs: self.robot_secs,
+            start: xyz_quat(&self.start),
+            actions: self.actions,
+            targets: self.targets,
+            refused: self.refused,
+            first_refusal: self.first_refusal,
+            holds: self.holds,
+            late_cycles: self.late_cycles,
+            longest_robot_period_secs: self.longest_robot_period_secs,
+            stamps_outside_history: self.stamps_outside_history,
+            engine_lost_at_secs: self.engine_lost_at_secs,
+            last_motion_secs: self.last_motion_secs,
+            limits: self.checker.report(),
+            timing: TimingReport {
+                cycles: self.periods.total,
+                period_p50_us: self.periods.quantile(0.5),
+                period_max_us: self.periods.max_us,
+                jitter_p99_us: self.jitter.quantile(0.99),
+                jitter_max_us: self.jitter.max_us,
+                compute_p99_us: self.compute.quantile(0.99),
+                compute_max_us: self.compute.max_us,
+            },
+        }
     }
 }
 

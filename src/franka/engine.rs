@@ -73,9 +73,11 @@ fn read(
                     record,
                     stamp_nanos: header.stamp_nanos,
                 },
-                Err(detail) => {
+                Err(error) => {
                     report.malformed += 1;
-                    BridgeInput::Malformed { detail }
+                    BridgeInput::Malformed {
+                        detail: error.to_string(),
+                    }
                 }
             }
         };

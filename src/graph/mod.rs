@@ -13,37 +13,13 @@ use serde::Serialize;
 
 /// TOML with spans and the did-you-mean helper sit below `operator`, which checks
 /// parameters with them; graph files are their main user.
+pub use crate::operator::Mode;
 pub use crate::{hint, spanned};
 pub use diagnostic::{GraphReport, Problem};
 pub use validate::{validate, validate_as};
 
 use crate::operator::OpSpec;
 use crate::transport::EdgePolicy;
-
-/// Whether the graph runs over logs (nothing dropped) or live (latest frame wins).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum Mode {
-    Offline,
-    Online,
-}
-
-impl Mode {
-    pub fn name(self) -> &'static str {
-        match self {
-            Mode::Offline => "offline",
-            Mode::Online => "online",
-        }
-    }
-
-    /// The edge policy and capacity an edge gets unless it sets its own.
-    pub fn default_edge(self) -> (EdgePolicy, usize) {
-        match self {
-            Mode::Offline => (EdgePolicy::Block, 16),
-            Mode::Online => (EdgePolicy::DropOldest, 1),
-        }
-    }
-}
 
 /// A checked graph: every operator known, every port wired to a port of its type, no cycle,
 /// every parameter of the right type.
@@ -176,17 +152,28 @@ pub struct Override {
     pub text: String,
 }
 
+/// A `--set` that is not `node.param=value`.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum OverrideError {
+    #[error("`{text}` is not of the form node.param=value")]
+    NoValue { text: String },
+    #[error("`{lhs}` is not of the form node.param")]
+    NoParam { lhs: String },
+}
+
 impl Override {
     /// Parses `node.param=value`; the value is TOML (`3`, `true`, `"x"`, `[1, 2]`) or else a
     /// bare string.
-    pub fn parse(text: &str) -> Result<Override, String> {
-        let (lhs, rhs) = text
-            .split_once('=')
-            .ok_or_else(|| format!("`{text}` is not of the form node.param=value"))?;
+    pub fn parse(text: &str) -> Result<Override, OverrideError> {
+        let (lhs, rhs) = text.split_once('=').ok_or_else(|| OverrideError::NoValue {
+            text: text.to_owned(),
+        })?;
         let (target, key) = lhs
             .trim()
             .split_once('.')
-            .ok_or_else(|| format!("`{lhs}` is not of the form node.param"))?;
+            .ok_or_else(|| OverrideError::NoParam {
+                lhs: lhs.to_owned(),
+            })?;
         let rhs = rhs.trim();
         let value = toml::from_str::<toml::Table>(&format!("v = {rhs}"))
             .ok()

@@ -9,12 +9,12 @@ use indexmap::IndexMap;
 use toml::Spanned;
 
 use super::diagnostic::{GraphReport, Problem};
-use crate::hint::closest;
-use crate::spanned::{self, Key, Node, Value};
 use super::{BulkParams, EdgeDecl, Graph, Mode, NodeDecl, Override, ParamRef, graph_dir};
+use crate::hint::{closest, did_you_mean, did_you_mean_value};
 use crate::operator::params::ParamSchema;
-use crate::ops::registry;
 use crate::operator::{NodeContext, OpSpec, PortType};
+use crate::ops::registry;
+use crate::spanned::{self, Key, Node, Value};
 use crate::transport::EdgePolicy;
 
 /// Spans of values that came from `--set` rather than the file.
@@ -96,6 +96,17 @@ struct Wire {
     capacity: Option<usize>,
 }
 
+/// An edge table's reference (with its span), policy and capacity.
+type EdgeSettings = (
+    String,
+    Option<Range<usize>>,
+    Option<EdgePolicy>,
+    Option<usize>,
+);
+
+/// A node as declared: its name, its operator (None when unknown) and its parameters.
+type NodeEntry = (Key, Option<&'static OpSpec>, IndexMap<Key, Node>);
+
 struct Settings {
     name: Option<String>,
     mode: Mode,
@@ -114,59 +125,13 @@ impl Validator {
 
     fn graph(&mut self, text: &str, path: &Path, overrides: &[Override]) -> Option<Graph> {
         let (root, syntax_errors) = spanned::parse_document(text);
-        // Keys repeated inside a repeated node table are part of that one problem.
-        let mut duplicate_table: Option<Range<usize>> = None;
-        for (message, span) in syntax_errors {
-            if let (Some(table), Some(s)) = (&duplicate_table, &span)
-                && table.contains(&s.start)
-            {
-                continue;
-            }
-            if self.syntax(text, message, span) {
-                duplicate_table = self.problems.last().and_then(|p| p.span.clone()).map(|s| {
-                    let end = text[s.end..].find("\n[").map_or(text.len(), |i| s.end + i);
-                    s.start..end
-                });
-            }
-        }
+        self.syntax_problems(text, syntax_errors);
         let mut root = root?;
         self.apply_overrides(&mut root, overrides);
         let Value::Table(root) = root.into_inner() else {
             return None;
         };
-
-        let mut settings = Settings {
-            name: None,
-            mode: Mode::Offline,
-            capacity: None,
-            seed: 0,
-            inputs: Vec::new(),
-            output: None,
-            table_span: None,
-        };
-        let mut nodes_table = None;
-        for (key, value) in root {
-            match key.get_ref().as_str() {
-                "graph" => {
-                    settings.table_span = span_of(&key);
-                    self.settings(&value, &mut settings);
-                }
-                "nodes" => nodes_table = Some(value),
-                other => {
-                    let help =
-                        closest(other, ["graph", "nodes"]).map(|c| format!("did you mean `{c}`?"));
-                    self.push(
-                        Problem::new(
-                            "unknown-section",
-                            format!("unknown section `{other}`"),
-                            span_of(&key),
-                        )
-                        .label("expected `graph` or `nodes`")
-                        .help(help),
-                    );
-                }
-            }
-        }
+        let (settings, nodes_table) = self.sections(root);
         let Some(nodes_table) = nodes_table else {
             self.push(
                 Problem::new("empty-graph", "the graph has no nodes", Some(0..0))
@@ -176,29 +141,7 @@ impl Validator {
             return None;
         };
         let node_entries = self.table(&nodes_table, "`nodes`")?;
-
-        let dir = graph_dir(path);
-        let mut nodes: Vec<(Key, Option<&'static OpSpec>, IndexMap<Key, Node>)> = Vec::new();
-        let mut wires: Vec<Wire> = Vec::new();
-        for (name, body) in node_entries {
-            self.node_name(name);
-            let Some(body) = self.table(body, &format!("node `{}`", name.get_ref())) else {
-                continue;
-            };
-            let index = nodes.len();
-            let op = self.node_op(name, body);
-            let mut params = IndexMap::new();
-            for (key, value) in body {
-                match key.get_ref().as_str() {
-                    "op" => {}
-                    "inputs" => self.node_inputs(index, name, op, value, &mut wires),
-                    _ => {
-                        params.insert(key.clone(), value.clone());
-                    }
-                }
-            }
-            nodes.push((name.clone(), op, params));
-        }
+        let (nodes, wires) = self.nodes(node_entries);
         if nodes.is_empty() {
             self.push(
                 Problem::new(
@@ -209,35 +152,7 @@ impl Validator {
                 .label("this table declares no nodes"),
             );
         }
-
-        let mut decls = Vec::new();
-        for (index, (name, op, params)) in nodes.iter().enumerate() {
-            let connected_inputs = match op {
-                Some(op) => wires
-                    .iter()
-                    .filter(|w| w.to_node == index)
-                    .map(|w| op.inputs[w.to_port].name)
-                    .collect(),
-                None => Vec::new(),
-            };
-            let ctx = NodeContext {
-                node: name.get_ref().clone(),
-                graph_dir: dir.clone(),
-                seed: settings.seed,
-                connected_inputs,
-                graph: Default::default(),
-            };
-            if let Some(op) = op {
-                let params = self.node_params(name, op, params, &ctx);
-                decls.push(params.map(|params| NodeDecl {
-                    name: name.get_ref().clone(),
-                    op,
-                    params,
-                }));
-            } else {
-                decls.push(None);
-            }
-        }
+        let decls = self.node_decls(&nodes, &wires, &settings, &graph_dir(path));
 
         let bulk = self.bulk_settings(&nodes, &settings);
         let edges = self.resolve_wires(&nodes, &wires, &settings);
@@ -262,6 +177,123 @@ impl Validator {
             edges: edges.into_iter().flatten().collect(),
             order: order?,
         })
+    }
+
+    /// The parser's problems; keys repeated inside a repeated node table are part of that
+    /// one problem.
+    fn syntax_problems(&mut self, text: &str, errors: Vec<(String, Option<Range<usize>>)>) {
+        let mut duplicate_table: Option<Range<usize>> = None;
+        for (message, span) in errors {
+            if let (Some(table), Some(s)) = (&duplicate_table, &span)
+                && table.contains(&s.start)
+            {
+                continue;
+            }
+            if self.syntax(text, message, span) {
+                duplicate_table = self.problems.last().and_then(|p| p.span.clone()).map(|s| {
+                    let end = text[s.end..].find("\n[").map_or(text.len(), |i| s.end + i);
+                    s.start..end
+                });
+            }
+        }
+    }
+
+    /// The `[graph]` settings and the `[nodes]` table; anything else is a problem.
+    fn sections(&mut self, root: IndexMap<Key, Node>) -> (Settings, Option<Node>) {
+        let mut settings = Settings {
+            name: None,
+            mode: Mode::Offline,
+            capacity: None,
+            seed: 0,
+            inputs: Vec::new(),
+            output: None,
+            table_span: None,
+        };
+        let mut nodes_table = None;
+        for (key, value) in root {
+            match key.get_ref().as_str() {
+                "graph" => {
+                    settings.table_span = span_of(&key);
+                    self.settings(&value, &mut settings);
+                }
+                "nodes" => nodes_table = Some(value),
+                other => {
+                    let help = did_you_mean(other, ["graph", "nodes"]);
+                    self.push(
+                        Problem::new(
+                            "unknown-section",
+                            format!("unknown section `{other}`"),
+                            span_of(&key),
+                        )
+                        .label("expected `graph` or `nodes`")
+                        .help(help),
+                    );
+                }
+            }
+        }
+        (settings, nodes_table)
+    }
+
+    /// Every node's name, operator and parameters, and the wires its `inputs` declare.
+    fn nodes(&mut self, node_entries: &IndexMap<Key, Node>) -> (Vec<NodeEntry>, Vec<Wire>) {
+        let mut nodes: Vec<NodeEntry> = Vec::new();
+        let mut wires: Vec<Wire> = Vec::new();
+        for (name, body) in node_entries {
+            self.node_name(name);
+            let Some(body) = self.table(body, &format!("node `{}`", name.get_ref())) else {
+                continue;
+            };
+            let index = nodes.len();
+            let op = self.node_op(name, body);
+            let mut params = IndexMap::new();
+            for (key, value) in body {
+                match key.get_ref().as_str() {
+                    "op" => {}
+                    "inputs" => self.node_inputs(index, name, op, value, &mut wires),
+                    _ => {
+                        params.insert(key.clone(), value.clone());
+                    }
+                }
+            }
+            nodes.push((name.clone(), op, params));
+        }
+        (nodes, wires)
+    }
+
+    /// Each node's parameters checked against its operator; None where a node has problems.
+    fn node_decls(
+        &mut self,
+        nodes: &[NodeEntry],
+        wires: &[Wire],
+        settings: &Settings,
+        dir: &Path,
+    ) -> Vec<Option<NodeDecl>> {
+        let mut decls = Vec::new();
+        for (index, (name, op, params)) in nodes.iter().enumerate() {
+            let Some(op) = op else {
+                decls.push(None);
+                continue;
+            };
+            let ctx = NodeContext {
+                node: name.get_ref().clone(),
+                graph_dir: dir.to_path_buf(),
+                seed: settings.seed,
+                mode: settings.mode,
+                connected_inputs: wires
+                    .iter()
+                    .filter(|w| w.to_node == index)
+                    .map(|w| op.inputs[w.to_port].name)
+                    .collect(),
+                graph: Default::default(),
+            };
+            let params = self.node_params(name, op, params, &ctx);
+            decls.push(params.map(|params| NodeDecl {
+                name: name.get_ref().clone(),
+                op,
+                params,
+            }));
+        }
+        decls
     }
 
     /// Returns whether the problem was a duplicate node.
@@ -337,8 +369,7 @@ impl Validator {
                     "offline" => settings.mode = Mode::Offline,
                     "online" => settings.mode = Mode::Online,
                     other => {
-                        let help = closest(other, ["offline", "online"])
-                            .map(|c| format!("did you mean \"{c}\"?"));
+                        let help = did_you_mean_value(other, ["offline", "online"]);
                         self.push(
                             Problem::new("setting-type", format!("graph setting `mode`: expected \"offline\" or \"online\", found \"{other}\""), span_of(value))
                                 .label("unknown mode")
@@ -379,7 +410,7 @@ impl Validator {
                 ("output", _) => self.push(bad_type("\"NODE.PARAM\"")),
                 ("name" | "description" | "mode", _) => self.push(bad_type("a string")),
                 (other, _) => {
-                    let help = closest(other, SETTINGS).map(|c| format!("did you mean `{c}`?"));
+                    let help = did_you_mean(other, SETTINGS);
                     self.push(
                         Problem::new(
                             "unknown-setting",
@@ -435,8 +466,7 @@ impl Validator {
                         }
                         _ => Vec::new(),
                     };
-                    let help = closest(&o.target, names.iter().copied())
-                        .map(|c| format!("did you mean `{c}`?"));
+                    let help = did_you_mean(&o.target, names.iter().copied());
                     self.push(
                         Problem::new(
                             "unknown-node",
@@ -505,8 +535,8 @@ impl Validator {
         match registry::find(op_name) {
             Some(spec) => Some(spec),
             None => {
-                let help = closest(op_name, registry::all().iter().map(|s| s.name))
-                    .map(|c| format!("did you mean `{c}`? (`dmdflow ops` lists the operators)"))
+                let help = did_you_mean(op_name, registry::all().iter().map(|s| s.name))
+                    .map(|h| format!("{h} (`dmdflow ops` lists the operators)"))
                     .or_else(|| Some("`dmdflow ops` lists the operators".into()));
                 self.push(
                     Problem::new(
@@ -546,8 +576,7 @@ impl Validator {
                         } else {
                             format!("inputs of `{}`: {}", op.name, names.join(", "))
                         };
-                        let help = closest(port.get_ref(), names.iter().copied())
-                            .map(|c| format!("did you mean `{c}`?"));
+                        let help = did_you_mean(port.get_ref(), names.iter().copied());
                         self.push(
                             Problem::new(
                                 "unknown-port",
@@ -585,85 +614,7 @@ impl Validator {
     fn wire(&mut self, node: &str, port: &Key, source: &Node) -> Option<Wire> {
         let (reference, reference_span, policy, capacity) = match source.get_ref() {
             Value::String(s) => (s.clone(), span_of(source), None, None),
-            Value::Table(t) => {
-                let mut reference = None;
-                let mut policy = None;
-                let mut capacity = None;
-                for (key, value) in t {
-                    match (key.get_ref().as_str(), value.get_ref()) {
-                        ("from", Value::String(s)) => reference = Some((s.clone(), span_of(value))),
-                        ("policy", Value::String(s)) => match s.as_str() {
-                            "block" => policy = Some(EdgePolicy::Block),
-                            "drop-oldest" => policy = Some(EdgePolicy::DropOldest),
-                            other => {
-                                let help = closest(other, ["block", "drop-oldest"])
-                                    .map(|c| format!("did you mean \"{c}\"?"));
-                                self.push(
-                                    Problem::new("edge-setting", format!("input `{node}.{}`: policy must be \"block\" or \"drop-oldest\", found \"{other}\"", port.get_ref()), span_of(value))
-                                        .label("unknown policy")
-                                        .node(node)
-                                        .port(port.get_ref())
-                                        .help(help),
-                                );
-                            }
-                        },
-                        ("capacity", Value::Integer(n)) if *n >= 1 => capacity = Some(*n as usize),
-                        (k @ ("from" | "policy" | "capacity"), found) => {
-                            let expected = if k == "capacity" {
-                                "a positive integer"
-                            } else {
-                                "a string"
-                            };
-                            self.push(
-                                Problem::new(
-                                    "edge-setting",
-                                    format!(
-                                        "input `{node}.{}`: `{k}` must be {expected}, found {}",
-                                        port.get_ref(),
-                                        found.type_name()
-                                    ),
-                                    span_of(value),
-                                )
-                                .label(format!("expected {expected}"))
-                                .node(node)
-                                .port(port.get_ref()),
-                            );
-                        }
-                        (other, _) => {
-                            let help =
-                                closest(other, EDGE_KEYS).map(|c| format!("did you mean `{c}`?"));
-                            self.push(
-                                Problem::new(
-                                    "edge-setting",
-                                    format!(
-                                        "input `{node}.{}`: unknown edge setting `{other}`",
-                                        port.get_ref()
-                                    ),
-                                    span_of(key),
-                                )
-                                .label("expected from, policy or capacity")
-                                .node(node)
-                                .port(port.get_ref())
-                                .help(help),
-                            );
-                        }
-                    }
-                }
-                let Some((reference, span)) = reference else {
-                    self.push(
-                        Problem::new(
-                            "edge-setting",
-                            format!("input `{node}.{}` has no `from`", port.get_ref()),
-                            span_of(source),
-                        )
-                        .label("expected from = \"node.port\"")
-                        .node(node)
-                        .port(port.get_ref()),
-                    );
-                    return None;
-                };
-                (reference, span, policy, capacity)
-            }
+            Value::Table(t) => self.edge_table(node, port, t, source)?,
             other => {
                 self.push(
                     Problem::new(
@@ -710,6 +661,94 @@ impl Validator {
         })
     }
 
+    /// `{ from = "node.port", policy = ..., capacity = ... }`: the reference (with its span),
+    /// the policy and the capacity; None when `from` is missing.
+    fn edge_table(
+        &mut self,
+        node: &str,
+        port: &Key,
+        t: &IndexMap<Key, Node>,
+        source: &Node,
+    ) -> Option<EdgeSettings> {
+        let mut reference = None;
+        let mut policy = None;
+        let mut capacity = None;
+        for (key, value) in t {
+            match (key.get_ref().as_str(), value.get_ref()) {
+                ("from", Value::String(s)) => reference = Some((s.clone(), span_of(value))),
+                ("policy", Value::String(s)) => match s.as_str() {
+                    "block" => policy = Some(EdgePolicy::Block),
+                    "drop-oldest" => policy = Some(EdgePolicy::DropOldest),
+                    other => {
+                        let help = did_you_mean_value(other, ["block", "drop-oldest"]);
+                        self.push(
+                            Problem::new("edge-setting", format!("input `{node}.{}`: policy must be \"block\" or \"drop-oldest\", found \"{other}\"", port.get_ref()), span_of(value))
+                                .label("unknown policy")
+                                .node(node)
+                                .port(port.get_ref())
+                                .help(help),
+                        );
+                    }
+                },
+                ("capacity", Value::Integer(n)) if *n >= 1 => capacity = Some(*n as usize),
+                (k @ ("from" | "policy" | "capacity"), found) => {
+                    let expected = if k == "capacity" {
+                        "a positive integer"
+                    } else {
+                        "a string"
+                    };
+                    self.push(
+                        Problem::new(
+                            "edge-setting",
+                            format!(
+                                "input `{node}.{}`: `{k}` must be {expected}, found {}",
+                                port.get_ref(),
+                                found.type_name()
+                            ),
+                            span_of(value),
+                        )
+                        .label(format!("expected {expected}"))
+                        .node(node)
+                        .port(port.get_ref()),
+                    );
+                }
+                (other, _) => {
+                    let help = did_you_mean(other, EDGE_KEYS);
+                    self.push(
+                        Problem::new(
+                            "edge-setting",
+                            format!(
+                                "input `{node}.{}`: unknown edge setting `{other}`",
+                                port.get_ref()
+                            ),
+                            span_of(key),
+                        )
+                        .label("expected from, policy or capacity")
+                        .node(node)
+                        .port(port.get_ref())
+                        .help(help),
+                    );
+                }
+            }
+        }
+        let Some((reference, span)) = reference else {
+            self.push(
+                Problem::new(
+                    "edge-setting",
+                    format!("input `{node}.{}` has no `from`", port.get_ref()),
+                    span_of(source),
+                )
+                .label("expected from = \"node.port\"")
+                .node(node)
+                .port(port.get_ref()),
+            );
+            return None;
+        };
+        Some((reference, span, policy, capacity))
+    }
+
+    /// A node's parameters: names and types from the operator's schema, then the
+    /// operator's own checks; the parameter table when all pass.
     fn node_params(
         &mut self,
         name: &Key,
@@ -717,15 +756,30 @@ impl Validator {
         params: &IndexMap<Key, Node>,
         ctx: &NodeContext,
     ) -> Option<toml::Value> {
+        let before = self.problems.len();
+        self.param_types(name, op, params);
+        if self.problems.len() > before {
+            return None;
+        }
+        let table = toml::Value::Table(
+            params
+                .iter()
+                .map(|(k, v)| (k.get_ref().clone(), v.get_ref().to_toml()))
+                .collect(),
+        );
+        self.operator_checks(name, op, params, &table, ctx)
+            .then_some(table)
+    }
+
+    /// Unknown, mistyped and missing parameters, against the operator's schema.
+    fn param_types(&mut self, name: &Key, op: &'static OpSpec, params: &IndexMap<Key, Node>) {
         let node = name.get_ref();
         let schema = ParamSchema::new(op.param_schema());
         let known = schema.names();
-        let before = self.problems.len();
         for (key, value) in params {
             let param = key.get_ref().as_str();
             if !known.contains(&param) {
-                let help = closest(param, known.iter().copied())
-                    .map(|c| format!("did you mean `{c}`?"))
+                let help = did_you_mean(param, known.iter().copied())
                     .or_else(|| Some(format!("`dmdflow ops {}` lists its parameters", op.name)));
                 let label = if known.is_empty() {
                     format!("`{}` takes no parameters", op.name)
@@ -773,15 +827,18 @@ impl Validator {
                 );
             }
         }
-        if self.problems.len() > before {
-            return None;
-        }
-        let table = toml::Value::Table(
-            params
-                .iter()
-                .map(|(k, v)| (k.get_ref().clone(), v.get_ref().to_toml()))
-                .collect(),
-        );
+    }
+
+    /// The operator's own checks (ranges, files); whether they all passed.
+    fn operator_checks(
+        &mut self,
+        name: &Key,
+        op: &'static OpSpec,
+        params: &IndexMap<Key, Node>,
+        table: &toml::Value,
+        ctx: &NodeContext,
+    ) -> bool {
+        let node = name.get_ref();
         let span_of_param = |param: &Option<String>| {
             param
                 .as_deref()
@@ -791,7 +848,7 @@ impl Validator {
                 .or_else(|| span_of(name))
         };
         match op.check(table.clone(), ctx) {
-            Ok(problems) if problems.is_empty() => Some(table),
+            Ok(problems) if problems.is_empty() => true,
             Ok(problems) => {
                 for p in problems {
                     let what = p
@@ -809,7 +866,7 @@ impl Validator {
                         .node(node),
                     );
                 }
-                None
+                false
             }
             Err(p) => {
                 let what = p
@@ -826,18 +883,14 @@ impl Validator {
                     .label(p.message.clone())
                     .node(node),
                 );
-                None
+                false
             }
         }
     }
 
     /// Resolves `input` and `output` to parameters that exist; with `self.bulk`, both must
     /// be given.
-    fn bulk_settings(
-        &mut self,
-        nodes: &[(Key, Option<&'static OpSpec>, IndexMap<Key, Node>)],
-        settings: &Settings,
-    ) -> BulkParams {
+    fn bulk_settings(&mut self, nodes: &[NodeEntry], settings: &Settings) -> BulkParams {
         let mut resolve = |setting: &ParamSetting, which: &str| -> Option<ParamRef> {
             let Some((node, param)) = setting.text.split_once('.') else {
                 self.push(
@@ -854,8 +907,7 @@ impl Validator {
                 return None;
             };
             let Some((_, op, _)) = nodes.iter().find(|(k, _, _)| k.get_ref() == node) else {
-                let help = closest(node, nodes.iter().map(|(k, _, _)| k.get_ref().as_str()))
-                    .map(|c| format!("did you mean `{c}`?"));
+                let help = did_you_mean(node, nodes.iter().map(|(k, _, _)| k.get_ref().as_str()));
                 self.push(
                     Problem::new(
                         "bulk-setting",
@@ -871,8 +923,7 @@ impl Validator {
             let schema = ParamSchema::new(op.param_schema());
             let known = schema.names();
             if !known.contains(&param) {
-                let help =
-                    closest(param, known.iter().copied()).map(|c| format!("did you mean `{c}`?"));
+                let help = did_you_mean(param, known.iter().copied());
                 self.push(
                     Problem::new(
                         "bulk-setting",
@@ -933,7 +984,7 @@ impl Validator {
 
     fn resolve_wires(
         &mut self,
-        nodes: &[(Key, Option<&'static OpSpec>, IndexMap<Key, Node>)],
+        nodes: &[NodeEntry],
         wires: &[Wire],
         settings: &Settings,
     ) -> Vec<Option<EdgeDecl>> {
@@ -950,7 +1001,7 @@ impl Validator {
                 let to_spec = &to_op.inputs[wire.to_port];
                 let node = to_name.get_ref();
                 let Some(&from_index) = index.get(wire.from_node.get_ref().as_str()) else {
-                    let help = closest(wire.from_node.get_ref(), index.keys().copied()).map(|c| format!("did you mean `{c}`?"));
+                    let help = did_you_mean(wire.from_node.get_ref(), index.keys().copied());
                     self.push(
                         Problem::new("unknown-node", format!("input `{node}.{}` names node `{}`, which the graph does not declare", to_spec.name, wire.from_node.get_ref()), wire.span.clone())
                             .label("no such node")
@@ -1006,11 +1057,7 @@ impl Validator {
             .collect()
     }
 
-    fn unconnected_inputs(
-        &mut self,
-        nodes: &[(Key, Option<&'static OpSpec>, IndexMap<Key, Node>)],
-        wires: &[Wire],
-    ) {
+    fn unconnected_inputs(&mut self, nodes: &[NodeEntry], wires: &[Wire]) {
         for (index, (name, op, _)) in nodes.iter().enumerate() {
             let Some(op) = op else { continue };
             let any_wired = wires.iter().any(|w| w.to_node == index);
@@ -1083,7 +1130,7 @@ impl Validator {
     /// Kahn's algorithm; a cycle is reported once, at the wire that closes it.
     fn topological_order(
         &mut self,
-        nodes: &[(Key, Option<&'static OpSpec>, IndexMap<Key, Node>)],
+        nodes: &[NodeEntry],
         wires: &[Wire],
         edges: &[Option<EdgeDecl>],
     ) -> Option<Vec<usize>> {

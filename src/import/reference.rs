@@ -6,8 +6,8 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use super::{ImportError, ImportOptions, ImportSummary, LogBuilder, image_files, stamp_at_rate};
-use crate::geometry::trajectory::{self, TrajectoryFormat, frame_index_from_name};
 use crate::codecs::gripper::read_gripper_states;
+use crate::geometry::trajectory::{self, TrajectoryFormat, frame_index_from_name};
 
 /// Where the trajectory of a reference folder is, and in which format.
 fn trajectory_file(dir: &Path) -> Result<(PathBuf, TrajectoryFormat), ImportError> {
@@ -50,10 +50,7 @@ pub fn import(
         .collect();
     let gripper_path = dir.join("gripper_state.json");
     let gripper = if gripper_path.is_file() {
-        read_gripper_states(&gripper_path).map_err(|detail| ImportError::Gripper {
-            path: gripper_path.clone(),
-            detail,
-        })?
+        read_gripper_states(&gripper_path)?
     } else {
         BTreeMap::new()
     };

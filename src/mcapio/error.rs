@@ -16,6 +16,9 @@ pub enum McapIoError {
         #[source]
         source: std::io::Error,
     },
+    /// Creating, finishing, renaming or removing the output file failed.
+    #[error(transparent)]
+    Output(#[from] crate::output::OutputError),
     /// A topic was first written with one encoding (Foxglove or plain JSON) and then the other.
     #[error("{}: topic {topic} already carries {registered} messages", path.display())]
     TopicEncoding {

@@ -9,7 +9,7 @@
 use std::borrow::Cow;
 use std::fs::File;
 use std::io::Read;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use memmap2::Mmap;
 
@@ -429,11 +429,4 @@ pub(crate) fn read_header(path: &Path, bytes: &[u8]) -> Result<(String, String),
             "the first record is not a well-formed Header record",
         )),
     }
-}
-
-/// Path with `.partial` appended (not replacing the extension, so `a.mcap` -> `a.mcap.partial`).
-pub(crate) fn partial_path(path: &Path) -> PathBuf {
-    let mut os = path.as_os_str().to_os_string();
-    os.push(".partial");
-    PathBuf::from(os)
 }

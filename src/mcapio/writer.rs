@@ -2,15 +2,13 @@
 //! everything goes to `PATH.partial`, which becomes `PATH` only on [`LogWriter::commit`].
 
 use std::collections::BTreeMap;
-use std::fs::File;
-use std::io::BufWriter;
 use std::path::{Path, PathBuf};
 
 use mcap::records::MessageHeader;
 
 use super::McapIoError;
-use super::scan::partial_path;
 use crate::codecs::{Message, MessageKind, foxglove_proto};
+use crate::output::PartialFile;
 
 /// Default uncompressed chunk size: big enough for good zstd ratios, small enough that a reader
 /// holds little memory per chunk.
@@ -38,7 +36,7 @@ pub struct LogWriter {
     path: PathBuf,
     partial: PathBuf,
     /// None once finished or aborted; Drop then has nothing to clean up.
-    writer: Option<mcap::Writer<BufWriter<File>>>,
+    writer: Option<mcap::Writer<PartialFile>>,
     channels: BTreeMap<String, ChannelState>,
     schemas: BTreeMap<MessageKind, u16>,
     /// Topics of JSON messages with their own JSON schema: channel id and next sequence.
@@ -58,13 +56,9 @@ impl LogWriter {
         chunk_size_bytes: u64,
     ) -> Result<Self, McapIoError> {
         let path = path.as_ref().to_path_buf();
-        let partial = partial_path(&path);
         // A stale `.partial` from a crashed run is overwritten: it was never committed.
-        let file = File::create(&partial).map_err(|source| McapIoError::Io {
-            path: partial.clone(),
-            action: "create",
-            source,
-        })?;
+        let file = PartialFile::create(&path)?;
+        let partial = file.partial_path().to_path_buf();
         let writer = mcap::WriteOptions::new()
             .compression(Some(mcap::Compression::Zstd))
             .use_chunks(true)
@@ -78,18 +72,13 @@ impl LogWriter {
             // Multithreaded zstd output depends on the worker count, hence on the machine;
             // one thread keeps the same inputs giving the same bytes everywhere.
             .compression_threads(0)
-            .create(BufWriter::new(file));
-        let writer = match writer {
-            Ok(w) => w,
-            Err(source) => {
-                let _ = std::fs::remove_file(&partial);
-                return Err(McapIoError::Mcap {
-                    path: partial,
-                    context: "starting the MCAP file".into(),
-                    source,
-                });
-            }
-        };
+            // A failed start drops the partial file, which removes it.
+            .create(file)
+            .map_err(|source| McapIoError::Mcap {
+                path: partial.clone(),
+                context: "starting the MCAP file".into(),
+                source,
+            })?;
         Ok(Self {
             path,
             partial,
@@ -288,102 +277,56 @@ impl LogWriter {
 
     /// Finishes the file (summary, indexes, footer), syncs it and renames it to `PATH`.
     pub fn commit(mut self) -> Result<WriteSummary, McapIoError> {
-        self.finish()?;
-        std::fs::rename(&self.partial, &self.path).map_err(|source| McapIoError::Io {
-            path: self.partial.clone(),
-            action: "rename into place",
-            source,
-        })?;
-        self.summary(self.path.clone())
+        let closed = self.finish()?.commit()?;
+        Ok(self.summary(closed))
     }
 
     /// Finishes the file properly but leaves it at `PATH.partial` (e.g. an interrupted run whose
     /// output is valid but must not be mistaken for a complete one).
     pub fn finish_partial(mut self) -> Result<WriteSummary, McapIoError> {
-        self.finish()?;
-        self.summary(self.partial.clone())
+        let closed = self.finish()?.keep_partial()?;
+        Ok(self.summary(closed))
     }
 
     /// Discards the output: removes `PATH.partial`.
     pub fn abort(mut self) -> Result<(), McapIoError> {
-        self.discard()
+        match self.writer.take() {
+            // Unfinished: the summary is not worth writing into a file about to go.
+            Some(writer) => Ok(writer.into_inner().remove()?),
+            None => Ok(()),
+        }
     }
 
-    fn finish(&mut self) -> Result<(), McapIoError> {
+    /// Writes the summary section and hands back the file to commit or keep.
+    fn finish(&mut self) -> Result<PartialFile, McapIoError> {
         let Some(mut writer) = self.writer.take() else {
             return Err(McapIoError::WriterClosed {
                 path: self.partial.clone(),
                 detail: "already finished".into(),
             });
         };
-        let result = writer
-            .finish()
-            .map_err(|source| McapIoError::Mcap {
-                path: self.partial.clone(),
-                context: "writing the summary section".into(),
-                source,
-            })
-            .and_then(|_| {
-                let file = writer
-                    .into_inner()
-                    .into_inner()
-                    .map_err(|e| McapIoError::Io {
-                        path: self.partial.clone(),
-                        action: "flush",
-                        source: e.into_error(),
-                    })?;
-                file.sync_all().map_err(|source| McapIoError::Io {
-                    path: self.partial.clone(),
-                    action: "sync",
-                    source,
-                })
-            });
-        if result.is_err() {
-            // A half-written file is worthless; do not leave it behind.
-            let _ = std::fs::remove_file(&self.partial);
-        }
-        result
+        // On error the writer, and with it the half-written partial file, is dropped: removed.
+        writer.finish().map_err(|source| McapIoError::Mcap {
+            path: self.partial.clone(),
+            context: "writing the summary section".into(),
+            source,
+        })?;
+        Ok(writer.into_inner())
     }
 
-    fn summary(&self, path: PathBuf) -> Result<WriteSummary, McapIoError> {
-        let bytes = std::fs::metadata(&path)
-            .map_err(|source| McapIoError::Io {
-                path: path.clone(),
-                action: "stat",
-                source,
-            })?
-            .len();
-        Ok(WriteSummary {
-            path,
+    fn summary(&self, closed: crate::output::Closed) -> WriteSummary {
+        WriteSummary {
+            path: closed.path,
             messages: self.messages,
-            bytes,
-        })
-    }
-
-    fn discard(&mut self) -> Result<(), McapIoError> {
-        if let Some(writer) = self.writer.take() {
-            // Dropping the mcap writer finishes the file; it is deleted right after anyway.
-            drop(writer);
-            std::fs::remove_file(&self.partial).map_err(|source| McapIoError::Io {
-                path: self.partial.clone(),
-                action: "remove",
-                source,
-            })?;
+            bytes: closed.bytes,
         }
-        Ok(())
-    }
-}
-
-impl Drop for LogWriter {
-    fn drop(&mut self) {
-        let _ = self.discard();
     }
 }
 
 /// Writes one message on a registered channel `(id, next sequence)` at `(log, publish)` time
 /// and advances the sequence. MCAP sequence numbers are u32; they wrap, as the spec allows.
 fn append(
-    writer: &mut mcap::Writer<BufWriter<File>>,
+    writer: &mut mcap::Writer<PartialFile>,
     path: &Path,
     (channel_id, sequence): (u16, &mut u32),
     topic: &str,

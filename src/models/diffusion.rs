@@ -11,8 +11,8 @@ use ort::value::TensorRef;
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
-use super::contract::{self, Contract, ContractError, Dim, TensorSpec};
-use super::runtime::{self, Device, RuntimeError};
+use super::contract::{self, Contract, Dim, TensorSpec};
+use super::runtime::{self, Device};
 use super::sampler::{self, PcOptions, VeSchedule};
 use crate::frame::Intrinsics;
 use crate::geometry::opencv_to_opengl;
@@ -87,19 +87,8 @@ pub enum SamplerKind {
     Ddim,
 }
 
-#[derive(Debug, Clone, thiserror::Error)]
-pub enum DiffusionError {
-    #[error(transparent)]
-    Runtime(#[from] RuntimeError),
-    #[error(transparent)]
-    Contract(#[from] ContractError),
-    #[error("{}: inference failed: {detail}", path.display())]
-    Run { path: PathBuf, detail: String },
-    #[error(
-        "the diffusion synthesizer takes {IMAGE_SIZE}x{IMAGE_SIZE} RGB8 views, found {width}x{height}"
-    )]
-    Size { width: u32, height: u32 },
-}
+/// The synthesizer's errors are the models' errors.
+pub type DiffusionError = super::ModelError;
 
 struct Model {
     path: PathBuf,
@@ -282,7 +271,7 @@ impl Diffusion {
         let mut rngs = Vec::with_capacity(batch);
         for r in requests {
             if r.source_rgb.len() != 3 * IMAGE_SIZE * IMAGE_SIZE {
-                return Err(DiffusionError::Size {
+                return Err(DiffusionError::ViewSize {
                     width: r.intrinsics.width,
                     height: r.intrinsics.height,
                 });

@@ -7,3 +7,39 @@ pub mod diffusion;
 pub mod policy;
 pub mod runtime;
 pub mod sampler;
+
+use std::path::PathBuf;
+
+use contract::ContractError;
+use runtime::RuntimeError;
+
+/// What can go wrong opening or running a model (the policy or the synthesizer's three).
+#[derive(Debug, Clone, thiserror::Error)]
+pub enum ModelError {
+    #[error(transparent)]
+    Runtime(#[from] RuntimeError),
+    #[error(transparent)]
+    Contract(#[from] ContractError),
+    #[error("{}: inference failed: {detail}", path.display())]
+    Run { path: PathBuf, detail: String },
+    #[error("{}: output `{name}` has {found} values for a batch of {batch}, expected {expected}", path.display())]
+    OutputSize {
+        path: PathBuf,
+        name: &'static str,
+        found: usize,
+        batch: usize,
+        expected: usize,
+    },
+    #[error("image of {width}x{height} has {found} bytes, expected {expected} (RGB8)")]
+    ImageSize {
+        width: u32,
+        height: u32,
+        found: usize,
+        expected: usize,
+    },
+    #[error(
+        "the diffusion synthesizer takes {size}x{size} RGB8 views, found {width}x{height}",
+        size = diffusion::IMAGE_SIZE
+    )]
+    ViewSize { width: u32, height: u32 },
+}

@@ -10,8 +10,8 @@ use image::{ImageBuffer, Rgb};
 use ort::session::Session;
 use ort::value::TensorRef;
 
-use super::contract::{self, ContractError};
-use super::runtime::{self, Device, RuntimeError};
+use super::contract;
+use super::runtime::{self, Device};
 
 /// The policy's input side, in pixels.
 pub const INPUT_SIZE: u32 = 224;
@@ -19,30 +19,8 @@ pub const INPUT_SIZE: u32 = 224;
 pub const MEAN: [f32; 3] = [0.485, 0.456, 0.406];
 pub const STD: [f32; 3] = [0.229, 0.224, 0.225];
 
-#[derive(Debug, Clone, thiserror::Error)]
-pub enum PolicyError {
-    #[error(transparent)]
-    Runtime(#[from] RuntimeError),
-    #[error(transparent)]
-    Contract(#[from] ContractError),
-    #[error("{}: inference failed: {detail}", path.display())]
-    Run { path: PathBuf, detail: String },
-    #[error("{}: output `{name}` has {found} values for a batch of {batch}, expected {expected}", path.display())]
-    OutputSize {
-        path: PathBuf,
-        name: &'static str,
-        found: usize,
-        batch: usize,
-        expected: usize,
-    },
-    #[error("image of {width}x{height} has {found} bytes, expected {expected} (RGB8)")]
-    ImageSize {
-        width: u32,
-        height: u32,
-        found: usize,
-        expected: usize,
-    },
-}
+/// The policy's errors are the models' errors.
+pub type PolicyError = super::ModelError;
 
 /// One prediction.
 #[derive(Debug, Clone, PartialEq)]

@@ -17,6 +17,40 @@ pub use crate::transport::Emitter;
 /// converts into this.
 pub type BoxError = Box<dyn std::error::Error + Send + Sync + 'static>;
 
+/// An item arrived on an input port index the operator does not declare: a bug in the
+/// runtime's wiring, reported as an error rather than a panic.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("operator `{operator}` has no input port {port} (it declares {declared})")]
+pub struct UnknownPort {
+    pub operator: &'static str,
+    pub port: usize,
+    pub declared: usize,
+}
+
+impl UnknownPort {
+    pub fn of<K: OperatorKind>(port: usize) -> UnknownPort {
+        UnknownPort {
+            operator: K::NAME,
+            port,
+            declared: K::INPUTS.len(),
+        }
+    }
+}
+
+/// Checks that each port index constant of an operator names the port declared at that
+/// index, for the test every operator with such constants has.
+#[cfg(test)]
+pub(crate) fn assert_port_indices(ports: &[PortSpec], indices: &[(usize, &str)]) {
+    for &(index, name) in indices {
+        let declared = ports.get(index).map(|p| p.name);
+        assert_eq!(
+            declared,
+            Some(name),
+            "port index {index} should be `{name}`"
+        );
+    }
+}
+
 /// The type a port accepts or produces.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
 #[serde(rename_all = "kebab-case")]
@@ -95,6 +129,31 @@ impl PortSpec {
     }
 }
 
+/// Whether the graph runs over logs (nothing dropped) or live (latest frame wins).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Mode {
+    Offline,
+    Online,
+}
+
+impl Mode {
+    pub fn name(self) -> &'static str {
+        match self {
+            Mode::Offline => "offline",
+            Mode::Online => "online",
+        }
+    }
+
+    /// The edge policy and capacity an edge gets unless it sets its own.
+    pub fn default_edge(self) -> (crate::transport::EdgePolicy, usize) {
+        match self {
+            Mode::Offline => (crate::transport::EdgePolicy::Block, 16),
+            Mode::Online => (crate::transport::EdgePolicy::DropOldest, 1),
+        }
+    }
+}
+
 /// Facts available when checking and building a node.
 #[derive(Debug, Clone)]
 pub struct NodeContext {
@@ -103,6 +162,9 @@ pub struct NodeContext {
     pub graph_dir: PathBuf,
     /// The graph's seed, for operators that draw random numbers.
     pub seed: u64,
+    /// Offline over logs or online against a live robot: operators with clock-based checks
+    /// (deadlines, watchdogs) apply them online only.
+    pub mode: Mode,
     /// Names of this node's input ports that the graph connects.
     pub connected_inputs: Vec<&'static str>,
     /// The whole graph as JSON (name, mode, seed, every node's operator and parameters), for
@@ -117,6 +179,20 @@ impl NodeContext {
 
     pub fn resolve(&self, path: &Path) -> PathBuf {
         normalize(&self.graph_dir.join(path))
+    }
+}
+
+/// A context for building a node in a unit test: offline, seed 0, paths relative to the
+/// current folder, every input connected.
+#[cfg(test)]
+pub(crate) fn test_context(node: &str, connected_inputs: Vec<&'static str>) -> NodeContext {
+    NodeContext {
+        node: node.to_owned(),
+        graph_dir: PathBuf::from("."),
+        seed: 0,
+        mode: Mode::Offline,
+        connected_inputs,
+        graph: Default::default(),
     }
 }
 
@@ -158,27 +234,8 @@ impl ParamProblem {
     }
 }
 
-/// How a run ended, told to every node so outputs are committed only for complete runs.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum Outcome {
-    /// Every input ended and every node flushed: commit outputs under their final names.
-    Complete,
-    /// Stopped by the user: keep what was written under a name that says it is partial.
-    Interrupted,
-    /// A node failed: remove partial outputs.
-    Failed,
-}
-
-/// A file an operator left behind, for the end-of-run report.
-#[derive(Debug, Clone, Serialize)]
-pub struct Written {
-    pub path: PathBuf,
-    pub items: u64,
-    pub bytes: u64,
-    /// False where the file holds a partial run (interrupted).
-    pub complete: bool,
-}
+/// How a run ended, and the files operators leave, belong to the output commit cycle.
+pub use crate::output::{Outcome, Written};
 
 /// A node with no inputs: reads a log, a device or a generator.
 pub trait Source: Send {

@@ -145,8 +145,8 @@ impl ParamSchema {
             return match value {
                 Value::String(s) if values.contains(&s.as_str()) => Ok(()),
                 Value::String(s) => {
-                    let hint = crate::hint::closest(s, values.iter().copied())
-                        .map(|c| format!(" (did you mean \"{c}\"?)"))
+                    let hint = crate::hint::did_you_mean_value(s, values.iter().copied())
+                        .map(|c| format!(" ({c})"))
                         .unwrap_or_default();
                     Err(format!(
                         "expected {}, found \"{s}\"{hint}",

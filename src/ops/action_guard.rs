@@ -13,11 +13,11 @@ use nalgebra::{Isometry3, Point3, Vector3};
 use schemars::JsonSchema;
 use serde::Deserialize;
 
+use crate::clock::wall_clock_nanos;
 use crate::frame::{Action, Frame, FrameKind, FrameOrigin, HoldReason, Limited};
 use crate::operator::{
-    BoxError, Built, NodeContext, Operator, OperatorKind, ParamProblem, PortSpec,
+    BoxError, Built, Mode, NodeContext, Operator, OperatorKind, ParamProblem, PortSpec, UnknownPort,
 };
-use crate::clock::wall_clock_nanos;
 use crate::transport::Emitter;
 
 pub struct ActionGuard;
@@ -241,7 +241,7 @@ impl OperatorKind for ActionGuard {
     }
 
     fn build(config: Self::Config, ctx: &NodeContext) -> Result<Built, BoxError> {
-        let online = ctx.graph.get("mode").and_then(|m| m.as_str()) == Some("online");
+        let online = ctx.mode == Mode::Online;
         Ok(Built::Operator(Box::new(ActionGuardNode {
             bounds: Bounds::of(&config),
             deadline: Duration::from_secs_f64(config.deadline_ms / 1000.0),
@@ -324,15 +324,15 @@ impl ActionGuardNode {
 
 impl Operator for ActionGuardNode {
     fn process(&mut self, port: usize, frame: Frame, out: &mut Emitter) -> Result<(), BoxError> {
-        match (port, frame) {
-            (ACTIONS | HOLDS, Frame::Action(action)) => self.waiting.push_back((port, action)),
-            (POSES, Frame::Pose(pose)) => {
+        match port {
+            ACTIONS | HOLDS => self.waiting.push_back((port, frame.into_action()?)),
+            POSES => {
+                let pose = frame.into_pose()?;
                 let stamp = pose.origin.stamp_nanos;
                 self.poses.insert(stamp, pose.world_from_camera);
                 self.newest_pose = self.newest_pose.max(Some(stamp));
             }
-            // Invariant: the validator wires only the declared kinds to each port.
-            (port, frame) => unreachable!("action-guard port {port} got a {} frame", frame.kind()),
+            other => return Err(UnknownPort::of::<ActionGuard>(other).into()),
         }
         self.drain(out)
     }
@@ -378,6 +378,14 @@ mod tests {
     use super::*;
     use crate::rng::SplitMix64;
     use nalgebra::{Translation3, UnitQuaternion};
+
+    #[test]
+    fn port_indices_name_the_declared_ports() {
+        crate::operator::assert_port_indices(
+            ActionGuard::INPUTS,
+            &[(ACTIONS, "actions"), (HOLDS, "holds"), (POSES, "poses")],
+        );
+    }
 
     fn action(t: [f64; 3], r: Option<[f64; 3]>, g: Option<f64>) -> Action {
         Action {

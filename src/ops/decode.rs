@@ -95,6 +95,8 @@ impl OperatorKind for Decode {
 
 #[derive(Debug, thiserror::Error)]
 pub enum DecodeError {
+    #[error(transparent)]
+    WrongKind(#[from] crate::frame::WrongKind),
     #[error("{} frame {} (topic {}, stamp {} ns) does not decode as {format:?}: {source}", origin.log, origin.sequence, origin.topic, origin.stamp_nanos)]
     Undecodable {
         origin: FrameOrigin,
@@ -286,8 +288,7 @@ impl DecodeOperator {
                 to_rgb8(i)?,
                 i.from_recorded,
             ),
-            // Invariant: the validator only wires compressed-image and image edges here.
-            other => unreachable!("decode got a {} frame", other.kind()),
+            other => return Err(other.wrong_kind("compressed-image or image").into()),
         };
         let (width, height, pixels, map) = self.reshape(origin, width, height, rgb)?;
         Ok(Image {

@@ -59,3 +59,49 @@ impl Operator for DiscardSink {
         Ok(())
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::operator::test_context;
+
+    #[test]
+    fn takes_any_frame_and_emits_nothing() {
+        let Ok(Built::Operator(mut sink)) =
+            Discard::build(DiscardConfig::default(), &test_context("d", vec!["frames"]))
+        else {
+            panic!("discard builds an operator");
+        };
+        let (mut out, _, counters) = Emitter::capture(0);
+        let origin = crate::frame::FrameOrigin {
+            log: "log".into(),
+            topic: "/pose".into(),
+            sequence: 0,
+            stamp_nanos: 5,
+        };
+        let pose = crate::frame::Pose {
+            origin,
+            world_from_camera: nalgebra::Isometry3::identity(),
+        };
+        sink.process(0, Frame::Pose(std::sync::Arc::new(pose)), &mut out)
+            .unwrap();
+        sink.flush(&mut out).unwrap();
+        assert_eq!(
+            counters
+                .items_out
+                .load(std::sync::atomic::Ordering::Relaxed),
+            0
+        );
+    }
+
+    #[test]
+    fn a_negative_or_endless_delay_is_refused() {
+        let ctx = test_context("d", vec![]);
+        for delay_secs in [-1.0, f64::INFINITY, f64::NAN] {
+            let problems = Discard::check(&DiscardConfig { delay_secs }, &ctx);
+            assert_eq!(problems.len(), 1, "{delay_secs}");
+            assert_eq!(problems[0].param.as_deref(), Some("delay_secs"));
+        }
+        assert!(Discard::check(&DiscardConfig { delay_secs: 0.5 }, &ctx).is_empty());
+    }
+}

@@ -7,11 +7,11 @@ use schemars::JsonSchema;
 use serde::Deserialize;
 use serde_json::json;
 
-use super::output_file::OutputFile;
 use crate::frame::Frame;
 use crate::operator::{
     BoxError, Built, NodeContext, Operator, OperatorKind, Outcome, PortSpec, Written,
 };
+use crate::output::OutputFile;
 use crate::transport::Emitter;
 
 pub struct FrameLog;
@@ -148,5 +148,75 @@ impl Operator for FrameLogSink {
             Some(file) => Ok(file.finish(outcome)?),
             None => Ok(Vec::new()),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::operator::test_context;
+
+    fn pose_frame(sequence: u64) -> Frame {
+        Frame::Pose(std::sync::Arc::new(crate::frame::Pose {
+            origin: crate::frame::FrameOrigin {
+                log: "demo.mcap".into(),
+                topic: "/camera/pose".into(),
+                sequence,
+                stamp_nanos: 100 * sequence,
+            },
+            world_from_camera: nalgebra::Isometry3::translation(1.0, 2.0, 3.0),
+        }))
+    }
+
+    fn built(path: &std::path::Path) -> Box<dyn Operator> {
+        let config = FrameLogConfig {
+            path: path.to_path_buf(),
+            wall_clock: false,
+        };
+        match FrameLog::build(config, &test_context("log", vec!["frames"])) {
+            Ok(Built::Operator(sink)) => sink,
+            _ => panic!("frame-log builds an operator"),
+        }
+    }
+
+    #[test]
+    fn writes_one_line_per_frame_and_commits_on_complete() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("frames.jsonl");
+        let mut sink = built(&path);
+        let (mut out, _, _) = Emitter::capture(0);
+        sink.start().unwrap();
+        for sequence in 0..2 {
+            sink.process(0, pose_frame(sequence), &mut out).unwrap();
+        }
+        assert!(!path.exists(), "the final name appears only at commit");
+        let written = sink.finish(Outcome::Complete).unwrap();
+        assert_eq!(written.len(), 1);
+        assert_eq!((written[0].items, written[0].complete), (2, true));
+        let text = std::fs::read_to_string(&path).unwrap();
+        let lines: Vec<serde_json::Value> = text
+            .lines()
+            .map(|l| serde_json::from_str(l).unwrap())
+            .collect();
+        assert_eq!(lines.len(), 2);
+        assert_eq!(lines[1]["kind"], "pose");
+        assert_eq!(lines[1]["stamp_nanos"], 100);
+        assert_eq!(
+            lines[0]["world_from_camera"]["translation"],
+            serde_json::json!([1.0, 2.0, 3.0])
+        );
+        assert_eq!(written[0].bytes, text.len() as u64);
+    }
+
+    #[test]
+    fn a_failed_run_leaves_no_file() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("frames.jsonl");
+        let mut sink = built(&path);
+        let (mut out, _, _) = Emitter::capture(0);
+        sink.start().unwrap();
+        sink.process(0, pose_frame(0), &mut out).unwrap();
+        assert!(sink.finish(Outcome::Failed).unwrap().is_empty());
+        assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 0);
     }
 }

@@ -125,10 +125,7 @@ struct LabelNode {
 
 impl Operator for LabelNode {
     fn process(&mut self, _port: usize, frame: Frame, out: &mut Emitter) -> Result<(), BoxError> {
-        let Frame::SynthesizedView(view) = frame else {
-            // Invariant: the validator wires only synthesized-view edges here.
-            unreachable!("label got a {} frame", frame.kind())
-        };
+        let view = frame.into_synthesized_view()?;
         let p = &view.perturbation;
         let origin = &p.source.image.origin;
         let t = origin.sequence;

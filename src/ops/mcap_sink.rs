@@ -265,8 +265,11 @@ impl McapSinkNode {
                     stamp,
                 )?;
             }
-            // Invariant: the validator wires only the declared kinds here.
-            other => unreachable!("mcap-sink got a {} frame", other.kind()),
+            other => {
+                return Err(other
+                    .wrong_kind("compressed-image, image, pose, calibration or action")
+                    .into());
+            }
         }
         let writer = self.writer.as_mut().ok_or(McapSinkError::NotStarted)?;
         for (topic, message) in messages {
@@ -301,10 +304,7 @@ impl McapSinkNode {
 
 impl Operator for McapSinkNode {
     fn start(&mut self) -> Result<(), BoxError> {
-        if let Some(dir) = self.path.parent().filter(|d| !d.as_os_str().is_empty()) {
-            std::fs::create_dir_all(dir)
-                .map_err(|e| format!("cannot create the folder {}: {e}", dir.display()))?;
-        }
+        crate::output::create_parent_dir(&self.path)?;
         self.writer = Some(LogWriter::create(&self.path)?);
         Ok(())
     }
@@ -342,5 +342,15 @@ impl Operator for McapSinkNode {
             bytes: summary.bytes,
             complete,
         }])
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_declared_input_has_a_queue() {
+        assert_eq!(McapSink::INPUTS.len(), PORTS);
     }
 }

@@ -409,6 +409,19 @@ mod tests {
     use super::*;
     use crate::codecs::RawImageMsg;
 
+    #[test]
+    fn port_indices_name_the_declared_ports() {
+        crate::operator::assert_port_indices(
+            McapSource::OUTPUTS,
+            &[
+                (IMAGES, "images"),
+                (RAW, "raw"),
+                (POSES, "poses"),
+                (CALIBRATION, "calibration"),
+            ],
+        );
+    }
+
     fn node() -> McapSourceNode {
         let config: McapSourceConfig = toml::from_str("paths = []").unwrap();
         McapSourceNode {

@@ -19,5 +19,3 @@ pub mod shm_sink;
 pub mod shm_source;
 pub mod synthesize;
 pub mod test_pattern;
-
-pub(crate) mod output_file;

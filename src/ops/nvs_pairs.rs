@@ -8,11 +8,11 @@ use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
 use crate::augment::perturb::sample_rng;
+use crate::augment::sample::log_name;
 use crate::frame::{Frame, FrameKind, PosedImage, ViewPair};
 use crate::operator::{
     BoxError, Built, NodeContext, Operator, OperatorKind, ParamProblem, PortSpec,
 };
-use crate::augment::sample::log_name;
 use crate::transport::Emitter;
 
 pub struct NvsPairs;
@@ -145,10 +145,7 @@ impl NvsPairsNode {
 
 impl Operator for NvsPairsNode {
     fn process(&mut self, _port: usize, frame: Frame, out: &mut Emitter) -> Result<(), BoxError> {
-        let Frame::PosedImage(posed) = frame else {
-            // Invariant: the validator wires only posed-image edges here.
-            unreachable!("nvs-pairs got a {} frame", frame.kind())
-        };
+        let posed = frame.into_posed_image()?;
         if self
             .frames
             .first()

@@ -225,10 +225,7 @@ impl PerturbSampleNode {
 
 impl Operator for PerturbSampleNode {
     fn process(&mut self, _port: usize, frame: Frame, out: &mut Emitter) -> Result<(), BoxError> {
-        let Frame::PosedImage(posed) = frame else {
-            // Invariant: the validator wires only posed-image edges here.
-            unreachable!("perturb-sample got a {} frame", frame.kind())
-        };
+        let posed = frame.into_posed_image()?;
         let log = posed.image.origin.log.clone();
         if self.log.as_ref() != Some(&log) {
             // Sources emit logs one after another: a new log ends the previous trajectory.

@@ -157,10 +157,7 @@ impl Operator for PolicyInferNode {
     }
 
     fn process(&mut self, _port: usize, frame: Frame, out: &mut Emitter) -> Result<(), BoxError> {
-        let Frame::Image(image) = frame else {
-            // Invariant: the validator wires only image edges here.
-            unreachable!("policy-infer got a {} frame", frame.kind())
-        };
+        let image = frame.into_image()?;
         if image.format != PixelFormat::Rgb8 {
             return Err(PolicyInferError::Format {
                 log: image.origin.log.to_string(),

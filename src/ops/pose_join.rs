@@ -14,7 +14,7 @@ use crate::frame::{Calibration, Frame, FrameKind, Image, Intrinsics, Pose, Posed
 use crate::geometry::interpolate;
 use crate::geometry::trajectory::{self, TrajectoryFormat};
 use crate::operator::{
-    BoxError, Built, NodeContext, Operator, OperatorKind, ParamProblem, PortSpec,
+    BoxError, Built, NodeContext, Operator, OperatorKind, ParamProblem, PortSpec, UnknownPort,
 };
 use crate::transport::Emitter;
 
@@ -145,7 +145,7 @@ impl OperatorKind for PoseJoin {
         if let Some(path) = &config.gripper_states
             && let Err(e) = load_gripper_states(&ctx.resolve(path))
         {
-            problems.push(ParamProblem::new("gripper_states", e));
+            problems.push(ParamProblem::new("gripper_states", e.to_string()));
         }
         if let Some(path) = &config.trajectory {
             let path = ctx.resolve(path);
@@ -226,28 +226,44 @@ impl GripperStates {
     }
 }
 
+/// Why gripper states could not be loaded.
+#[derive(Debug, thiserror::Error)]
+pub enum GripperStatesError {
+    #[error(transparent)]
+    File(#[from] crate::codecs::gripper::GripperFileError),
+    #[error(transparent)]
+    Log(#[from] crate::mcapio::McapIoError),
+    #[error("{}: topic {topic}: message at log time {log_time_nanos} ns: {detail}", path.display())]
+    Message {
+        path: PathBuf,
+        topic: &'static str,
+        log_time_nanos: u64,
+        detail: String,
+    },
+}
+
 /// Reads gripper states from a `gripper_state.json` or from an MCAP log's `/gripper` topic.
-pub fn load_gripper_states(path: &std::path::Path) -> Result<GripperStates, String> {
+pub fn load_gripper_states(path: &std::path::Path) -> Result<GripperStates, GripperStatesError> {
     if path
         .extension()
         .is_some_and(|e| e.eq_ignore_ascii_case("mcap"))
     {
         use crate::codecs::gripper::{GRIPPER_TOPIC, GripperStateMsg};
-        let messages =
-            crate::mcapio::read_raw_topic(path, GRIPPER_TOPIC).map_err(|e| e.to_string())?;
+        let messages = crate::mcapio::read_raw_topic(path, GRIPPER_TOPIC)?;
         let mut states = BTreeMap::new();
         for (log_time, data) in messages {
-            let m = GripperStateMsg::decode(&data).map_err(|e| {
-                format!(
-                    "{}: topic {GRIPPER_TOPIC}: message at log time {log_time} ns: {e}",
-                    path.display()
-                )
-            })?;
+            let m =
+                GripperStateMsg::decode(&data).map_err(|detail| GripperStatesError::Message {
+                    path: path.to_path_buf(),
+                    topic: GRIPPER_TOPIC,
+                    log_time_nanos: log_time,
+                    detail,
+                })?;
             states.insert(m.stamp_nanos, f64::from(m.state));
         }
         return Ok(GripperStates::ByStamp(states));
     }
-    crate::codecs::gripper::read_gripper_states(path).map(GripperStates::ByFrame)
+    Ok(crate::codecs::gripper::read_gripper_states(path).map(GripperStates::ByFrame)?)
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -446,16 +462,19 @@ impl PoseJoinOperator {
 
 impl Operator for PoseJoinOperator {
     fn process(&mut self, port: usize, frame: Frame, out: &mut Emitter) -> Result<(), BoxError> {
-        match (port, frame) {
-            (IMAGES, Frame::Image(image)) => self.pending.push_back(image),
-            (POSES, Frame::Pose(pose)) => self.add_pose(&pose)?,
-            (CALIBRATION, Frame::Calibration(c)) => {
+        match port {
+            IMAGES => self.pending.push_back(frame.into_image()?),
+            POSES => {
+                let pose = frame.into_pose()?;
+                self.add_pose(&pose)?;
+            }
+            CALIBRATION => {
+                let c = frame.into_calibration()?;
                 if self.calibration.is_none() {
                     self.calibration = Some(c);
                 }
             }
-            // Invariant: the validator wires only the declared kinds to each port.
-            (port, frame) => unreachable!("pose-join port {port} got a {} frame", frame.kind()),
+            other => return Err(UnknownPort::of::<PoseJoin>(other).into()),
         }
         self.drain(out)
     }
@@ -482,6 +501,18 @@ mod tests {
     use crate::frame::{FrameOrigin, PixelFormat};
     use approx::assert_relative_eq;
     use nalgebra::{Translation3, UnitQuaternion, Vector3};
+
+    #[test]
+    fn port_indices_name_the_declared_ports() {
+        crate::operator::assert_port_indices(
+            PoseJoin::INPUTS,
+            &[
+                (IMAGES, "images"),
+                (POSES, "poses"),
+                (CALIBRATION, "calibration"),
+            ],
+        );
+    }
 
     fn origin(sequence: u64, stamp_nanos: u64) -> FrameOrigin {
         FrameOrigin {
@@ -611,6 +642,7 @@ mod tests {
             node: "j".into(),
             graph_dir: ".".into(),
             seed: 0,
+            mode: crate::operator::Mode::Offline,
             connected_inputs: vec!["images"],
             graph: Default::default(),
         };

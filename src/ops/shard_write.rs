@@ -124,7 +124,7 @@ fn is_shard_folder(path: &Path) -> bool {
 }
 
 fn staging_path(path: &Path) -> PathBuf {
-    crate::ops::output_file::partial_path(path)
+    crate::output::partial_path(path)
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -324,8 +324,7 @@ impl Operator for ShardWriteNode {
             Frame::LabeledSample(s) if s.is_real() => "real",
             Frame::LabeledSample(_) => "synthesized",
             Frame::ViewPair(_) => "pairs",
-            // Invariant: the validator wires only labeled-sample and view-pair edges here.
-            other => unreachable!("shard-write got a {} frame", other.kind()),
+            other => return Err(other.wrong_kind("labeled-sample or view-pair").into()),
         };
         let sample = match (&frame, self.config.format) {
             (_, ShardFormat::Mcap) => None,

@@ -4,11 +4,11 @@
 use schemars::JsonSchema;
 use serde::Deserialize;
 
+use crate::clock::wall_clock_nanos;
 use crate::frame::{Frame, FrameKind};
 use crate::operator::{
     BoxError, Built, NodeContext, Operator, OperatorKind, ParamProblem, PortSpec,
 };
-use crate::clock::wall_clock_nanos;
 use crate::transport::Emitter;
 use crate::transport::shm::{
     ACTION_BYTES, ActionRecord, ShmEncoding, ShmHeader, ShmPublisher, encode_action,
@@ -66,10 +66,7 @@ impl Operator for ShmSinkNode {
     }
 
     fn process(&mut self, _port: usize, frame: Frame, _out: &mut Emitter) -> Result<(), BoxError> {
-        let Frame::Action(action) = frame else {
-            // Invariant: the validator wires only action edges here.
-            unreachable!("shm-sink got a {} frame", frame.kind())
-        };
+        let action = frame.into_action()?;
         let publisher = self
             .publisher
             .as_ref()

@@ -11,6 +11,7 @@ use std::time::{Duration, Instant};
 use schemars::JsonSchema;
 use serde::Deserialize;
 
+use crate::clock::wall_clock_nanos;
 use crate::frame::{
     Action, CompressedImage, Frame, FrameKind, FrameOrigin, HoldReason, Image, ImageFormat,
     PixelFormat, PixelMap, Pose,
@@ -18,7 +19,6 @@ use crate::frame::{
 use crate::operator::{
     BoxError, Built, NodeContext, OperatorKind, ParamProblem, PortSpec, Produced, Source,
 };
-use crate::clock::wall_clock_nanos;
 use crate::transport::Emitter;
 use crate::transport::shm::{
     PublisherState, ShmEncoding, ShmHeader, ShmSubscriber, pose_from_wire,
@@ -301,5 +301,23 @@ impl Source for ShmSourceNode {
             Err(e) => return Err(e.into()),
         }
         Ok(Produced::More)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn port_indices_name_the_declared_ports() {
+        crate::operator::assert_port_indices(
+            ShmSource::OUTPUTS,
+            &[
+                (RAW, "raw"),
+                (COMPRESSED, "compressed"),
+                (POSES, "poses"),
+                (HOLDS, "holds"),
+            ],
+        );
     }
 }

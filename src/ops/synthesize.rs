@@ -13,6 +13,7 @@ use serde::{Deserialize, Serialize};
 use std::path::PathBuf;
 
 use crate::augment::perturb::sample_rng;
+use crate::augment::sample::log_name;
 use crate::augment::warp::{self, Plane};
 use crate::frame::{Frame, FrameKind, Image, Perturbation, PixelFormat, SynthesizedView};
 use crate::models::diffusion::{Diffusion, DiffusionOptions, DiffusionPaths, Request, SamplerKind};
@@ -20,7 +21,6 @@ use crate::models::runtime::Device;
 use crate::operator::{
     BoxError, Built, NodeContext, Operator, OperatorKind, ParamProblem, PortSpec,
 };
-use crate::augment::sample::log_name;
 use crate::transport::Emitter;
 
 pub struct Synthesize;
@@ -92,11 +92,11 @@ fn default_snr() -> f64 {
 }
 
 impl SynthesizeConfig {
-    fn open_diffusion(&self, ctx: &NodeContext) -> Result<Diffusion, String> {
-        let path = |p: &Option<PathBuf>, name: &str| {
+    fn open_diffusion(&self, ctx: &NodeContext) -> Result<Diffusion, SynthesizeError> {
+        let path = |p: &Option<PathBuf>, name: &'static str| {
             p.as_ref()
                 .map(|p| ctx.resolve(p))
-                .ok_or_else(|| format!("synthesizer = \"diffuse\" needs `{name}`"))
+                .ok_or(SynthesizeError::MissingModel { param: name })
         };
         let paths = DiffusionPaths {
             encoder: path(&self.encoder, "encoder")?,
@@ -110,7 +110,7 @@ impl SynthesizeConfig {
             device: self.device,
             threads: self.threads,
         };
-        Diffusion::open(&paths, &options).map_err(|e| e.to_string())
+        Ok(Diffusion::open(&paths, &options)?)
     }
 }
 
@@ -163,7 +163,7 @@ impl OperatorKind for Synthesize {
             }
             // Opening the models here makes a wrong or missing one fail at graph start.
             if let Err(e) = config.open_diffusion(ctx) {
-                problems.push(ParamProblem::new("score", e));
+                problems.push(ParamProblem::new("score", e.to_string()));
             }
         }
         problems
@@ -207,6 +207,10 @@ enum PlaneChoice {
 
 #[derive(Debug, thiserror::Error)]
 pub enum SynthesizeError {
+    #[error("synthesizer = \"diffuse\" needs `{param}`")]
+    MissingModel { param: &'static str },
+    #[error(transparent)]
+    Diffusion(#[from] crate::models::diffusion::DiffusionError),
     #[error(
         "{log} frame {sequence}: warp needs an RGB8 image of {kw}x{kh} (its intrinsics), found {w}x{h} {format:?}"
     )]
@@ -409,10 +413,7 @@ impl Operator for SynthesizeNode {
     }
 
     fn process(&mut self, _port: usize, frame: Frame, out: &mut Emitter) -> Result<(), BoxError> {
-        let Frame::Perturbation(view) = frame else {
-            // Invariant: the validator wires only perturbation edges here.
-            unreachable!("synthesize got a {} frame", frame.kind())
-        };
+        let view = frame.into_perturbation()?;
         self.pending.push(view);
         if self.pending.len() >= self.batch {
             self.run_batch(out)?;

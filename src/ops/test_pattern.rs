@@ -152,3 +152,40 @@ impl Source for TestPatternSource {
     }
 }
 
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::operator::test_context;
+
+    #[test]
+    fn emits_count_frames_numbered_from_zero() {
+        let config = TestPatternConfig {
+            count: 3,
+            width: 4,
+            height: 2,
+            ..TestPatternConfig::default()
+        };
+        let Ok(Built::Source(mut source)) =
+            TestPattern::build(config, &test_context("cam", vec![]))
+        else {
+            panic!("test-pattern builds a source");
+        };
+        assert_eq!(source.expected_items(), Some(3));
+        let (mut out, outputs, _) = Emitter::capture(1);
+        while source.produce(&mut out).unwrap() == Produced::More {}
+        let frames: Vec<Frame> = outputs[0].try_iter().collect();
+        assert_eq!(frames.len(), 3);
+        for (i, frame) in frames.into_iter().enumerate() {
+            let image = frame.into_image().unwrap();
+            assert_eq!(image.origin.sequence, i as u64);
+            assert_eq!(&*image.origin.log, "test-pattern:cam");
+            assert_eq!(image.pixels.as_ref(), pattern(4, 2, i as u64).as_slice());
+        }
+    }
+
+    #[test]
+    fn frames_differ_from_one_to_the_next() {
+        assert_ne!(pattern(8, 8, 0), pattern(8, 8, 1));
+        assert_eq!(pattern(8, 8, 3), pattern(8, 8, 3 + 256));
+    }
+}

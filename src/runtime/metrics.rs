@@ -23,11 +23,37 @@ pub struct RunReport {
     pub other_failures: Vec<NodeFailure>,
 }
 
+/// Why a node failed: its message for people, its causes one by one, and the error itself
+/// for callers that look for a particular cause (`error.downcast_ref`).
 #[derive(Debug, Clone, Serialize)]
 pub struct NodeFailure {
     pub node: String,
     pub op: String,
+    /// The whole chain on one line, each fact once.
     pub message: String,
+    /// The error, then each of its sources in turn.
+    pub causes: Vec<String>,
+    #[serde(skip)]
+    pub error: std::sync::Arc<dyn std::error::Error + Send + Sync>,
+}
+
+impl NodeFailure {
+    pub fn new(node: &str, op: &str, error: crate::operator::BoxError) -> NodeFailure {
+        let error: std::sync::Arc<dyn std::error::Error + Send + Sync> = error.into();
+        let mut causes = Vec::new();
+        let mut next: Option<&(dyn std::error::Error + 'static)> = Some(error.as_ref());
+        while let Some(cause) = next {
+            causes.push(cause.to_string());
+            next = cause.source();
+        }
+        NodeFailure {
+            node: node.to_owned(),
+            op: op.to_owned(),
+            message: super::error_chain(error.as_ref()),
+            causes,
+            error,
+        }
+    }
 }
 
 #[derive(Debug, Clone, Serialize)]

@@ -83,13 +83,10 @@ struct Shared {
 }
 
 impl Shared {
-    fn fail(&self, node: &str, op: &str, error: &BoxError) {
+    fn fail(&self, node: &str, op: &str, error: BoxError) {
+        let failure = NodeFailure::new(node, op, error);
         let mut failures = self.failures.lock().unwrap_or_else(|e| e.into_inner());
-        failures.push(NodeFailure {
-            node: node.to_owned(),
-            op: op.to_owned(),
-            message: error_chain(error.as_ref()),
-        });
+        failures.push(failure);
         self.failed.store(true, Ordering::SeqCst);
     }
 }
@@ -133,7 +130,65 @@ pub fn run(graph: &Graph, mut options: RunOptions) -> Result<RunReport, RunError
         cut_short: AtomicBool::new(false),
         failures: Mutex::new(Vec::new()),
     });
+    let built = build_nodes(graph)?;
+    let expected = built
+        .iter()
+        .map(|b| match b {
+            Built::Source(s) => s.expected_items(),
+            Built::Operator(_) => Some(0),
+        })
+        .sum::<Option<u64>>();
+    let (wiring, senders, receivers) = Wiring::of(graph);
+    let runs = node_runs(built, senders, receivers, &wiring.counters, &shared);
 
+    let done = Arc::new(AtomicBool::new(false));
+    let monitor = options.on_progress.take().map(|on_progress| {
+        let watch = ProgressWatch {
+            started,
+            expected,
+            counters: wiring.counters.clone(),
+            is_source: graph.nodes.iter().map(|n| n.op.inputs.is_empty()).collect(),
+            is_sink: graph
+                .nodes
+                .iter()
+                .map(|n| n.op.outputs.is_empty())
+                .collect(),
+        };
+        watch.spawn(on_progress, options.progress_interval, done.clone())
+    });
+    let mut results = run_nodes(graph, runs, &shared)?;
+    done.store(true, Ordering::Relaxed);
+    if let Some(Ok(m)) = monitor {
+        let _ = m.join();
+    }
+
+    let outcome = if shared.failed.load(Ordering::SeqCst) {
+        Outcome::Failed
+    } else if shared.cut_short.load(Ordering::SeqCst) {
+        Outcome::Interrupted
+    } else {
+        Outcome::Complete
+    };
+    let (outcome, written) = finish_nodes(graph, &mut results, outcome, &shared);
+
+    let mut failures =
+        std::mem::take(&mut *shared.failures.lock().unwrap_or_else(|e| e.into_inner()));
+    let failure = (!failures.is_empty()).then(|| failures.remove(0));
+    Ok(RunReport {
+        graph: graph.name.clone(),
+        mode: graph.mode,
+        outcome,
+        elapsed_secs: started.elapsed().as_secs_f64(),
+        nodes: node_metrics(graph, &wiring, &results),
+        written,
+        failure,
+        other_failures: failures,
+    })
+}
+
+/// Builds every node from its declaration, then starts them all (files opened, models
+/// loaded) before any runs.
+fn build_nodes(graph: &Graph) -> Result<Vec<Built>, RunError> {
     let description = Arc::new(graph.describe());
     let mut built = Vec::with_capacity(graph.nodes.len());
     for (index, node) in graph.nodes.iter().enumerate() {
@@ -143,6 +198,7 @@ pub fn run(graph: &Graph, mut options: RunOptions) -> Result<RunReport, RunError
             node: node.name.clone(),
             graph_dir: graph.dir(),
             seed: graph.seed,
+            mode: graph.mode,
         };
         let b = node
             .op
@@ -165,96 +221,139 @@ pub fn run(graph: &Graph, mut options: RunOptions) -> Result<RunReport, RunError
             source,
         })?;
     }
-    let expected = built
-        .iter()
-        .map(|b| match b {
-            Built::Source(s) => s.expected_items(),
-            Built::Operator(_) => Some(0),
-        })
-        .sum::<Option<u64>>();
+    Ok(built)
+}
 
-    // Wire the edges: senders grouped by producer port, receivers by consumer.
-    let mut senders: Vec<Vec<Vec<transport::EdgeSender>>> = graph
-        .nodes
-        .iter()
-        .map(|n| n.op.outputs.iter().map(|_| Vec::new()).collect())
-        .collect();
-    let mut receivers: Vec<Vec<(usize, EdgeReceiver)>> =
-        graph.nodes.iter().map(|_| Vec::new()).collect();
-    let mut edge_labels: Vec<Vec<String>> = graph.nodes.iter().map(|_| Vec::new()).collect();
-    for edge in &graph.edges {
-        let (tx, rx) = transport::edge(edge.policy, edge.capacity, &graph.nodes[edge.to_node].name);
-        senders[edge.from_node][edge.from_port].push(tx);
-        receivers[edge.to_node].push((edge.to_port, rx));
-        let from = &graph.nodes[edge.from_node];
-        edge_labels[edge.to_node].push(format!(
-            "{}.{}",
-            from.name, from.op.outputs[edge.from_port].name
-        ));
-    }
-    let counters: Vec<Arc<NodeCounters>> = graph
-        .nodes
-        .iter()
-        .map(|_| Arc::new(NodeCounters::default()))
-        .collect();
-    let input_counters: Vec<Vec<(usize, Arc<transport::EdgeCounters>)>> = receivers
-        .iter()
-        .map(|rs| {
-            rs.iter()
-                .map(|(port, r)| (*port, r.counters.clone()))
-                .collect()
-        })
-        .collect();
+/// Senders of each node, grouped by output port.
+type NodeSenders = Vec<Vec<transport::EdgeSender>>;
+/// Receivers of each node, with the input port each feeds.
+type NodeReceivers = Vec<(usize, EdgeReceiver)>;
 
-    let mut runs: Vec<NodeRun> = Vec::new();
-    for (((b, ports), inputs), c) in built.into_iter().zip(senders).zip(receivers).zip(&counters) {
-        let emitter = Emitter::new(ports, shared.failed.clone(), c.clone());
-        runs.push(NodeRun {
-            built: b,
-            emitter,
-            inputs,
-            counters: c.clone(),
-        });
-    }
+/// What the report reads of a run's edges and nodes afterwards.
+struct Wiring {
+    /// Per consumer, per input edge: `producer.port`.
+    edge_labels: Vec<Vec<String>>,
+    counters: Vec<Arc<NodeCounters>>,
+    input_counters: Vec<Vec<(usize, Arc<transport::EdgeCounters>)>>,
+}
 
-    let done = Arc::new(AtomicBool::new(false));
-    let monitor = options.on_progress.take().map(|mut on_progress| {
-        let counters = counters.clone();
-        let is_source: Vec<bool> = graph.nodes.iter().map(|n| n.op.inputs.is_empty()).collect();
-        let is_sink: Vec<bool> = graph
+impl Wiring {
+    /// Makes every edge: its sender goes to the producer's port, its receiver to the consumer.
+    fn of(graph: &Graph) -> (Wiring, Vec<NodeSenders>, Vec<NodeReceivers>) {
+        let mut senders: Vec<NodeSenders> = graph
             .nodes
             .iter()
-            .map(|n| n.op.outputs.is_empty())
+            .map(|n| n.op.outputs.iter().map(|_| Vec::new()).collect())
             .collect();
-        let done = done.clone();
-        let interval = options.progress_interval;
+        let mut receivers: Vec<NodeReceivers> = graph.nodes.iter().map(|_| Vec::new()).collect();
+        let mut edge_labels: Vec<Vec<String>> = graph.nodes.iter().map(|_| Vec::new()).collect();
+        for edge in &graph.edges {
+            let (tx, rx) =
+                transport::edge(edge.policy, edge.capacity, &graph.nodes[edge.to_node].name);
+            senders[edge.from_node][edge.from_port].push(tx);
+            receivers[edge.to_node].push((edge.to_port, rx));
+            let from = &graph.nodes[edge.from_node];
+            edge_labels[edge.to_node].push(format!(
+                "{}.{}",
+                from.name, from.op.outputs[edge.from_port].name
+            ));
+        }
+        let counters = graph
+            .nodes
+            .iter()
+            .map(|_| Arc::new(NodeCounters::default()))
+            .collect();
+        let input_counters = receivers
+            .iter()
+            .map(|rs| {
+                rs.iter()
+                    .map(|(port, r)| (*port, r.counters.clone()))
+                    .collect()
+            })
+            .collect();
+        let wiring = Wiring {
+            edge_labels,
+            counters,
+            input_counters,
+        };
+        (wiring, senders, receivers)
+    }
+}
+
+/// Hands each built node its emitter and inputs.
+fn node_runs(
+    built: Vec<Built>,
+    senders: Vec<NodeSenders>,
+    receivers: Vec<NodeReceivers>,
+    counters: &[Arc<NodeCounters>],
+    shared: &Shared,
+) -> Vec<NodeRun> {
+    built
+        .into_iter()
+        .zip(senders)
+        .zip(receivers)
+        .zip(counters)
+        .map(|(((b, ports), inputs), c)| NodeRun {
+            built: b,
+            emitter: Emitter::new(ports, shared.failed.clone(), c.clone()),
+            inputs,
+            counters: c.clone(),
+        })
+        .collect()
+}
+
+/// What the progress thread reads.
+struct ProgressWatch {
+    started: Instant,
+    expected: Option<u64>,
+    counters: Vec<Arc<NodeCounters>>,
+    is_source: Vec<bool>,
+    is_sink: Vec<bool>,
+}
+
+impl ProgressWatch {
+    fn snapshot(&self) -> Progress {
+        let sum = |select: &[bool], read: fn(&NodeCounters) -> u64| {
+            self.counters
+                .iter()
+                .zip(select)
+                .filter(|(_, s)| **s)
+                .map(|(c, _)| read(c))
+                .sum()
+        };
+        Progress {
+            elapsed: self.started.elapsed(),
+            produced: sum(&self.is_source, |c| c.items_out.load(Ordering::Relaxed)),
+            expected: self.expected,
+            consumed: sum(&self.is_sink, |c| c.items_in.load(Ordering::Relaxed)),
+        }
+    }
+
+    /// Calls `on_progress` every `interval` until `done`, and once more at the end.
+    fn spawn(
+        self,
+        mut on_progress: ProgressCallback,
+        interval: Duration,
+        done: Arc<AtomicBool>,
+    ) -> std::io::Result<thread::JoinHandle<()>> {
         thread::Builder::new()
             .name("progress".into())
             .spawn(move || {
-                let snapshot = || Progress {
-                    elapsed: started.elapsed(),
-                    produced: counters
-                        .iter()
-                        .zip(&is_source)
-                        .filter(|(_, s)| **s)
-                        .map(|(c, _)| c.items_out.load(Ordering::Relaxed))
-                        .sum(),
-                    expected,
-                    consumed: counters
-                        .iter()
-                        .zip(&is_sink)
-                        .filter(|(_, s)| **s)
-                        .map(|(c, _)| c.items_in.load(Ordering::Relaxed))
-                        .sum(),
-                };
                 while !done.load(Ordering::Relaxed) {
-                    on_progress(&snapshot());
+                    on_progress(&self.snapshot());
                     thread::sleep(interval);
                 }
-                on_progress(&snapshot());
+                on_progress(&self.snapshot());
             })
-    });
+    }
+}
 
+/// One named thread per node; waits for them all.
+fn run_nodes(
+    graph: &Graph,
+    runs: Vec<NodeRun>,
+    shared: &Arc<Shared>,
+) -> Result<Vec<NodeDone>, RunError> {
     let mut handles = Vec::new();
     for (node, run) in graph.nodes.iter().zip(runs) {
         let shared = shared.clone();
@@ -269,7 +368,7 @@ pub fn run(graph: &Graph, mut options: RunOptions) -> Result<RunReport, RunError
             })?;
         handles.push(handle);
     }
-    let mut results: Vec<NodeDone> = handles
+    Ok(handles
         .into_iter()
         .map(|h| {
             h.join().unwrap_or(NodeDone {
@@ -278,19 +377,17 @@ pub fn run(graph: &Graph, mut options: RunOptions) -> Result<RunReport, RunError
                 blocked: Duration::ZERO,
             })
         })
-        .collect();
-    done.store(true, Ordering::Relaxed);
-    if let Some(Ok(m)) = monitor {
-        let _ = m.join();
-    }
+        .collect())
+}
 
-    let mut outcome = if shared.failed.load(Ordering::SeqCst) {
-        Outcome::Failed
-    } else if shared.cut_short.load(Ordering::SeqCst) {
-        Outcome::Interrupted
-    } else {
-        Outcome::Complete
-    };
+/// Finishes every node in graph order with the run's outcome: outputs committed, kept or
+/// removed. A node that fails to finish turns the outcome to failed for the nodes after it.
+fn finish_nodes(
+    graph: &Graph,
+    results: &mut [NodeDone],
+    mut outcome: Outcome,
+    shared: &Shared,
+) -> (Outcome, Vec<crate::operator::Written>) {
     let mut written = Vec::new();
     for &i in &graph.order {
         let node = &graph.nodes[i];
@@ -302,22 +399,23 @@ pub fn run(graph: &Graph, mut options: RunOptions) -> Result<RunReport, RunError
         match finished {
             Ok(w) => written.extend(w),
             Err(e) => {
-                shared.fail(&node.name, node.op.name, &e);
+                shared.fail(&node.name, node.op.name, e);
                 // Outputs not yet committed must not be committed after one failed to be.
                 outcome = Outcome::Failed;
             }
         }
     }
+    (outcome, written)
+}
 
-    let mut failures =
-        std::mem::take(&mut *shared.failures.lock().unwrap_or_else(|e| e.into_inner()));
-    let failure = (!failures.is_empty()).then(|| failures.remove(0));
-    let nodes = graph
+/// Every node's counters and timings, and its input edges', for the report.
+fn node_metrics(graph: &Graph, wiring: &Wiring, results: &[NodeDone]) -> Vec<NodeMetrics> {
+    graph
         .nodes
         .iter()
         .enumerate()
         .map(|(i, node)| {
-            let c = &counters[i];
+            let c = &wiring.counters[i];
             let skipped = c.skipped.lock().unwrap_or_else(|e| e.into_inner()).clone();
             let filtered = c.filtered.lock().unwrap_or_else(|e| e.into_inner()).clone();
             let timings_secs = c
@@ -327,9 +425,9 @@ pub fn run(graph: &Graph, mut options: RunOptions) -> Result<RunReport, RunError
                 .iter()
                 .map(|(k, v)| (k.clone(), v.as_secs_f64()))
                 .collect();
-            let inputs = input_counters[i]
+            let inputs = wiring.input_counters[i]
                 .iter()
-                .zip(&edge_labels[i])
+                .zip(&wiring.edge_labels[i])
                 .map(|((port, ec), from)| {
                     let edge = graph
                         .edges
@@ -359,109 +457,22 @@ pub fn run(graph: &Graph, mut options: RunOptions) -> Result<RunReport, RunError
                 inputs,
             }
         })
-        .collect();
-    Ok(RunReport {
-        graph: graph.name.clone(),
-        mode: graph.mode,
-        outcome,
-        elapsed_secs: started.elapsed().as_secs_f64(),
-        nodes,
-        written,
-        failure,
-        other_failures: failures,
-    })
+        .collect()
 }
 
 /// The body of one node's thread.
 fn run_node(name: &str, op: &str, mut run: NodeRun, shared: &Shared) -> NodeDone {
-    let mut busy = Duration::ZERO;
-    let mut blocked = Duration::ZERO;
+    let mut time = Timing::default();
     let result = catch_unwind(AssertUnwindSafe(|| match &mut run.built {
-        Built::Source(source) => loop {
-            if shared.failed.load(Ordering::Relaxed) {
-                return Ok(());
-            }
-            if shared.interrupt.load(Ordering::Relaxed) {
-                shared.cut_short.store(true, Ordering::SeqCst);
-                return Ok(());
-            }
-            let t = Instant::now();
-            let produced = source.produce(&mut run.emitter);
-            busy += t.elapsed();
-            blocked += run.emitter.take_blocked();
-            if produced? == Produced::Done {
-                return Ok(());
-            }
-        },
-        Built::Operator(operator) => {
-            let mut select = Select::new();
-            for (_, input) in &run.inputs {
-                select.recv(&input.rx);
-            }
-            let mut open = run.inputs.len();
-            let tick_every = operator.tick_interval();
-            let mut next_tick = tick_every.map(|every| Instant::now() + every);
-            while open > 0 {
-                if let (Some(every), Some(due)) = (tick_every, next_tick)
-                    && Instant::now() >= due
-                {
-                    let t = Instant::now();
-                    let ticked = operator.tick(&mut run.emitter);
-                    busy += t.elapsed();
-                    blocked += run.emitter.take_blocked();
-                    ticked?;
-                    // Fixed rate without catch-up bursts after a long `process`.
-                    next_tick = Some((due + every).max(Instant::now()));
-                }
-                let ready = match next_tick {
-                    Some(due) => match select.select_deadline(due) {
-                        Ok(ready) => ready,
-                        Err(_) => continue,
-                    },
-                    None => select.select(),
-                };
-                let index = ready.index();
-                let (port, input) = &run.inputs[index];
-                match ready.recv(&input.rx) {
-                    Ok(frame) => {
-                        run.counters.items_in.fetch_add(1, Ordering::Relaxed);
-                        if frame
-                            .payload_bytes()
-                            .is_some_and(|b| transport::shm::is_received_sample(b.as_ptr()))
-                        {
-                            run.counters
-                                .items_in_shared_memory
-                                .fetch_add(1, Ordering::Relaxed);
-                        }
-                        let t = Instant::now();
-                        let processed = operator.process(*port, frame, &mut run.emitter);
-                        busy += t.elapsed();
-                        blocked += run.emitter.take_blocked();
-                        processed?;
-                    }
-                    Err(_) => {
-                        select.remove(index);
-                        open -= 1;
-                        if shared.failed.load(Ordering::Relaxed) {
-                            continue;
-                        }
-                        let t = Instant::now();
-                        let ended = operator.input_ended(*port, &mut run.emitter);
-                        busy += t.elapsed();
-                        blocked += run.emitter.take_blocked();
-                        ended?;
-                    }
-                }
-            }
-            if shared.failed.load(Ordering::Relaxed) {
-                return Ok(());
-            }
-            let t = Instant::now();
-            let flushed = operator.flush(&mut run.emitter);
-            busy += t.elapsed();
-            blocked += run.emitter.take_blocked();
-            flushed
-        }
+        Built::Source(source) => source_loop(source.as_mut(), &mut run.emitter, shared, &mut time),
+        Built::Operator(operator) => operator_loop(
+            operator.as_mut(),
+            &mut run.emitter,
+            &run.inputs,
+            &run.counters,
+            shared,
+            &mut time,
+        ),
     }));
     let error: Option<BoxError> = match result {
         Ok(Ok(())) => None,
@@ -476,14 +487,116 @@ fn run_node(name: &str, op: &str, mut run: NodeRun, shared: &Shared) -> NodeDone
             Some(format!("panicked: {what}").into())
         }
     };
-    if let Some(e) = &error {
+    if let Some(e) = error {
         shared.fail(name, op, e);
     }
     // Dropping the emitter and receivers here ends this node's edges for its neighbours.
     let NodeRun { built, .. } = run;
     NodeDone {
         built: Some(built),
-        busy: busy.saturating_sub(blocked),
-        blocked,
+        busy: time.busy.saturating_sub(time.blocked),
+        blocked: time.blocked,
     }
+}
+
+/// Where a node's time went: working (busy) and, within it, waiting on full edges.
+#[derive(Default)]
+struct Timing {
+    busy: Duration,
+    blocked: Duration,
+}
+
+impl Timing {
+    /// Runs one step of the operator, counting its time.
+    fn step<T>(&mut self, emitter: &mut Emitter, f: impl FnOnce(&mut Emitter) -> T) -> T {
+        let t = Instant::now();
+        let result = f(emitter);
+        self.busy += t.elapsed();
+        self.blocked += emitter.take_blocked();
+        result
+    }
+}
+
+/// A source produces until it is done, the run is interrupted or a node failed.
+fn source_loop(
+    source: &mut dyn crate::operator::Source,
+    emitter: &mut Emitter,
+    shared: &Shared,
+    time: &mut Timing,
+) -> Result<(), BoxError> {
+    loop {
+        if shared.failed.load(Ordering::Relaxed) {
+            return Ok(());
+        }
+        if shared.interrupt.load(Ordering::Relaxed) {
+            shared.cut_short.store(true, Ordering::SeqCst);
+            return Ok(());
+        }
+        if time.step(emitter, |out| source.produce(out))? == Produced::Done {
+            return Ok(());
+        }
+    }
+}
+
+/// An operator takes items from whichever input is ready (and ticks, if it asks to) until
+/// every input ended, then flushes.
+fn operator_loop(
+    operator: &mut dyn crate::operator::Operator,
+    emitter: &mut Emitter,
+    inputs: &[(usize, EdgeReceiver)],
+    counters: &NodeCounters,
+    shared: &Shared,
+    time: &mut Timing,
+) -> Result<(), BoxError> {
+    let mut select = Select::new();
+    for (_, input) in inputs {
+        select.recv(&input.rx);
+    }
+    let mut open = inputs.len();
+    let tick_every = operator.tick_interval();
+    let mut next_tick = tick_every.map(|every| Instant::now() + every);
+    while open > 0 {
+        if let (Some(every), Some(due)) = (tick_every, next_tick)
+            && Instant::now() >= due
+        {
+            time.step(emitter, |out| operator.tick(out))?;
+            // Fixed rate without catch-up bursts after a long `process`.
+            next_tick = Some((due + every).max(Instant::now()));
+        }
+        let ready = match next_tick {
+            Some(due) => match select.select_deadline(due) {
+                Ok(ready) => ready,
+                Err(_) => continue,
+            },
+            None => select.select(),
+        };
+        let index = ready.index();
+        let (port, input) = &inputs[index];
+        match ready.recv(&input.rx) {
+            Ok(frame) => {
+                counters.items_in.fetch_add(1, Ordering::Relaxed);
+                if frame
+                    .payload_bytes()
+                    .is_some_and(|b| transport::shm::is_received_sample(b.as_ptr()))
+                {
+                    counters
+                        .items_in_shared_memory
+                        .fetch_add(1, Ordering::Relaxed);
+                }
+                time.step(emitter, |out| operator.process(*port, frame, out))?;
+            }
+            Err(_) => {
+                select.remove(index);
+                open -= 1;
+                if shared.failed.load(Ordering::Relaxed) {
+                    continue;
+                }
+                time.step(emitter, |out| operator.input_ended(*port, out))?;
+            }
+        }
+    }
+    if shared.failed.load(Ordering::Relaxed) {
+        return Ok(());
+    }
+    time.step(emitter, |out| operator.flush(out))
 }

@@ -3,7 +3,7 @@
 
 use std::time::{Duration, Instant};
 
-use super::{ExpertOptions, Scene, push_demo, render};
+use super::{ExpertOptions, LiveSimError, Scene, push_demo, render};
 use crate::clock::wall_clock_nanos;
 use crate::transport::shm::{ShmEncoding, ShmHeader, ShmPublisher, pose_to_wire};
 
@@ -18,21 +18,13 @@ pub struct CameraOptions {
     pub frames: u64,
 }
 
-pub fn publish(options: &CameraOptions) -> anyhow::Result<()> {
-    anyhow::ensure!(
-        options.rate_hz > 0.0 && options.rate_hz.is_finite(),
-        "--rate-hz must be > 0"
-    );
-    anyhow::ensure!(
-        (16..=4096).contains(&options.width) && (16..=4096).contains(&options.height),
-        "image sides must be 16 to 4096"
-    );
+pub fn publish(options: &CameraOptions) -> Result<(), LiveSimError> {
+    check_rate_and_size(options.rate_hz, options.width, options.height)?;
     let scene = Scene::new_push(options.seed);
     let demo = push_demo(&scene, &ExpertOptions::default(), options.seed)?;
-    anyhow::ensure!(
-        !demo.frames.is_empty(),
-        "the expert's episode has no frames"
-    );
+    if demo.frames.is_empty() {
+        return Err(LiveSimError::EmptyEpisode);
+    }
     let k = super::record::intrinsics(options.width, options.height);
     let len = options.width as usize * options.height as usize * 3;
     let publisher = ShmPublisher::open(&options.service, len)?;
@@ -62,6 +54,29 @@ pub fn publish(options: &CameraOptions) -> anyhow::Result<()> {
         };
         publisher.publish(&header, &rgb)?;
         sequence += 1;
+    }
+    Ok(())
+}
+
+/// The rate and image size a live simulation accepts: a positive rate, sides of 16 to 4096.
+pub(crate) fn check_rate_and_size(
+    rate_hz: f64,
+    width: u32,
+    height: u32,
+) -> Result<(), LiveSimError> {
+    if !(rate_hz > 0.0 && rate_hz.is_finite()) {
+        return Err(LiveSimError::Option {
+            option: "--rate-hz",
+            expected: "> 0",
+            found: rate_hz.to_string(),
+        });
+    }
+    if !((16..=4096).contains(&width) && (16..=4096).contains(&height)) {
+        return Err(LiveSimError::Option {
+            option: "image sides",
+            expected: "16 to 4096",
+            found: format!("{width}x{height}"),
+        });
     }
     Ok(())
 }

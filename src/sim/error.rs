@@ -26,3 +26,43 @@ pub enum SimError {
         requirement: &'static str,
     },
 }
+
+/// Why a live simulation (`sim camera`, `sim robot`) could not start or go on.
+#[derive(Debug, Error)]
+pub enum LiveSimError {
+    #[error("{option} must be {expected}, found {found}")]
+    Option {
+        option: &'static str,
+        expected: &'static str,
+        found: String,
+    },
+    #[error("the expert's episode has no frames")]
+    EmptyEpisode,
+    #[error(
+        "no engine subscribed to `{service}` within {wait_secs} s (start `dmdflow run` with a live graph)"
+    )]
+    NoEngine { service: String, wait_secs: f64 },
+    #[error("service `{service}`: expected action records, found {found:?}")]
+    NotActions {
+        service: String,
+        found: crate::transport::shm::ShmEncoding,
+    },
+    #[error("service `{service}`: {source}")]
+    Action {
+        service: String,
+        #[source]
+        source: crate::codecs::action_record::ActionRecordError,
+    },
+    #[error("cannot create the folder {}: {source}", dir.display())]
+    Folder {
+        dir: std::path::PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error(transparent)]
+    Shm(#[from] crate::transport::shm::ShmError),
+    #[error(transparent)]
+    Sim(#[from] SimError),
+    #[error(transparent)]
+    Mcap(#[from] crate::mcapio::McapIoError),
+}

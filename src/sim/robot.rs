@@ -8,18 +8,17 @@ use std::collections::{BTreeMap, HashMap};
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
-use anyhow::Context;
 use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
 use serde::Serialize;
 
 use super::record::{
     CALIBRATION_TOPIC, IMAGE_TOPIC, POSE_TOPIC, calibration_msg, intrinsics, pose_msg,
 };
-use super::{ExpertOptions, Scene, encode_jpeg, push_demo, render};
+use super::{ExpertOptions, LiveSimError, Scene, encode_jpeg, push_demo, render};
+use crate::clock::wall_clock_nanos;
 use crate::codecs::action_json::{self, LoggedAction};
 use crate::codecs::{CompressedImageMsg, Message};
 use crate::mcapio::LogWriter;
-use crate::clock::wall_clock_nanos;
 use crate::transport::shm::{
     ActionRecord, ShmEncoding, ShmHeader, ShmPublisher, ShmSubscriber, decode_action, hold_name,
     pose_to_wire,
@@ -92,37 +91,39 @@ struct Published {
 }
 
 /// Runs the episodes; the engine must be running (or start within `wait_secs`).
-pub fn run(options: &RobotOptions) -> anyhow::Result<RobotReport> {
-    anyhow::ensure!(
-        options.rate_hz > 0.0 && options.rate_hz.is_finite(),
-        "--rate-hz must be > 0, found {}",
-        options.rate_hz
-    );
-    anyhow::ensure!(
-        (16..=4096).contains(&options.width) && (16..=4096).contains(&options.height),
-        "image sides must be 16 to 4096, found {}x{}",
-        options.width,
-        options.height
-    );
-    anyhow::ensure!(options.episodes > 0, "--episodes must be at least 1");
-    anyhow::ensure!(options.max_steps > 0, "--max-steps must be at least 1");
+pub fn run(options: &RobotOptions) -> Result<RobotReport, LiveSimError> {
+    super::camera::check_rate_and_size(options.rate_hz, options.width, options.height)?;
+    for (option, value) in [
+        ("--episodes", options.episodes),
+        ("--max-steps", options.max_steps),
+    ] {
+        if value == 0 {
+            return Err(LiveSimError::Option {
+                option,
+                expected: "at least 1",
+                found: value.to_string(),
+            });
+        }
+    }
     // JPEG frames are far below this; the bound is declared up front, as the transport needs.
     let max_frame = options.width as usize * options.height as usize * 3;
     let camera = ShmPublisher::open(&options.camera_service, max_frame)?;
     let actions = ShmSubscriber::open(&options.action_service)?;
     let waited = Instant::now();
     while camera.subscribers() == 0 {
-        anyhow::ensure!(
-            waited.elapsed().as_secs_f64() < options.wait_secs,
-            "no engine subscribed to `{}` within {} s (start `dmdflow run` with a live graph)",
-            options.camera_service,
-            options.wait_secs
-        );
+        if waited.elapsed().as_secs_f64() >= options.wait_secs {
+            return Err(LiveSimError::NoEngine {
+                service: options.camera_service.clone(),
+                wait_secs: options.wait_secs,
+            });
+        }
         std::thread::sleep(Duration::from_millis(10));
     }
     if let Some(dir) = &options.out {
-        std::fs::create_dir_all(dir)
-            .with_context(|| format!("cannot create the folder {}", dir.display()))?;
+        std::fs::create_dir_all(dir).map_err(|source| LiveSimError::Folder {
+            dir: dir.clone(),
+            source,
+        })?;
     }
     let mut reports = Vec::new();
     // Sequence numbers run on across episodes so a late action for an earlier episode's
@@ -151,15 +152,18 @@ struct Episode {
 
 impl Episode {
     /// Takes in every waiting action and applies the moves.
-    fn receive(&mut self, actions: &ShmSubscriber, service: &str) -> anyhow::Result<()> {
+    fn receive(&mut self, actions: &ShmSubscriber, service: &str) -> Result<(), LiveSimError> {
         while let Some((header, payload)) = actions.receive()? {
-            anyhow::ensure!(
-                header.encoding == ShmEncoding::Action,
-                "service `{service}`: expected action records, found {:?}",
-                header.encoding
-            );
-            let record = decode_action(&payload)
-                .map_err(|detail| anyhow::anyhow!("service `{service}`: {detail}"))?;
+            if header.encoding != ShmEncoding::Action {
+                return Err(LiveSimError::NotActions {
+                    service: service.to_owned(),
+                    found: header.encoding,
+                });
+            }
+            let record = decode_action(&payload).map_err(|source| LiveSimError::Action {
+                service: service.to_owned(),
+                source,
+            })?;
             let Some(frame) = self.published.get_mut(&header.sequence) else {
                 // A hold the engine raised on its own (no frame came, a dead camera) names
                 // the latest frame it saw, possibly of this episode's first moments.
@@ -219,7 +223,7 @@ impl Episode {
         camera: &ShmPublisher,
         k: &super::Intrinsics,
         sequence: u64,
-    ) -> anyhow::Result<()> {
+    ) -> Result<(), LiveSimError> {
         let rgb = render(&self.world, &self.pose, k);
         let jpeg = encode_jpeg(&rgb, options.width, options.height, options.jpeg_quality)?;
         let stamp = wall_clock_nanos();
@@ -266,7 +270,7 @@ fn episode(
     camera: &ShmPublisher,
     actions: &ShmSubscriber,
     sequence: &mut u64,
-) -> anyhow::Result<EpisodeReport> {
+) -> Result<EpisodeReport, LiveSimError> {
     let seed = options.seed + index;
     let world = Scene::new_push(seed);
     // The expert's first pose: a randomized start above the table, looking at the puck.
@@ -274,7 +278,7 @@ fn episode(
     let start = demo
         .frames
         .first()
-        .context("the expert's episode has no frames")?
+        .ok_or(LiveSimError::EmptyEpisode)?
         .world_from_camera;
     let k = intrinsics(options.width, options.height);
     let log_path = options

@@ -12,7 +12,8 @@ use bytes::Bytes;
 use iceoryx2::prelude::*;
 
 pub use crate::codecs::action_record::{
-    ACTION_BYTES, ActionRecord, decode_action, encode_action, hold_code, hold_name, hold_reason,
+    ACTION_BYTES, ActionRecord, ActionRecordError, decode_action, encode_action, hold_code,
+    hold_name, hold_reason,
 };
 
 /// Thread-safe ports: samples travel between the engine's threads inside frames.

@@ -111,25 +111,28 @@ fn main() {
     options.engine_timeout_secs = 10.0;
     // A 10 Hz policy stepping 1 cm back and forth along the optical axis, until the bridge
     // has stopped (at max_secs of robot time) and dropped its end of the channel.
-    let feeder = std::thread::spawn(move || {
-        for k in 0.. {
-            let z = if (k / 10) % 2 == 0 { 1.0 } else { -1.0 };
-            let action = BridgeInput::Action {
-                record: ActionRecord {
-                    translation: [0.0, 0.0, z],
-                    rotation: None,
-                    gripper: None,
-                    hold: 0,
-                    ..Default::default()
-                },
-                stamp_nanos: 0,
-            };
-            if tx.send(action).is_err() {
-                break;
+    let feeder = std::thread::Builder::new()
+        .name("feeder".into())
+        .spawn(move || {
+            for k in 0.. {
+                let z = if (k / 10) % 2 == 0 { 1.0 } else { -1.0 };
+                let action = BridgeInput::Action {
+                    record: ActionRecord {
+                        translation: [0.0, 0.0, z],
+                        rotation: None,
+                        gripper: None,
+                        hold: 0,
+                        ..Default::default()
+                    },
+                    stamp_nanos: 0,
+                };
+                if tx.send(action).is_err() {
+                    break;
+                }
+                std::thread::sleep(Duration::from_millis(100));
             }
-            std::thread::sleep(Duration::from_millis(100));
-        }
-    });
+        })
+        .expect("spawn the feeder thread");
     let stop = Arc::new(AtomicBool::new(false));
     let report = bridge::run(
         &sim.address,

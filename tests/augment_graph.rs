@@ -120,6 +120,10 @@ fn labeled(
 }
 
 #[test]
+#[allow(
+    clippy::too_many_lines,
+    reason = "one end-to-end scenario, read top to bottom"
+)]
 fn labels_equal_the_ground_truth_from_the_recorder_poses() {
     let dir = tempfile::tempdir().unwrap();
     let (log, _, truth) = record_log(dir.path(), 4);

@@ -77,15 +77,18 @@ fn the_bridge_drives_the_simulated_fr3_through_a_sequence_of_actions() {
     // Actions come 1.2 s apart here: no engine watchdog between them (the live test has it).
     let mut options = options(ActionMode::Pose);
     options.engine_timeout_secs = 10.0;
-    let bridge = std::thread::spawn(move || {
-        bridge::run(
-            &address,
-            franka::RealtimeConfig::Ignore,
-            &rx,
-            &options,
-            &stop,
-        )
-    });
+    let bridge = std::thread::Builder::new()
+        .name("bridge".into())
+        .spawn(move || {
+            bridge::run(
+                &address,
+                franka::RealtimeConfig::Ignore,
+                &rx,
+                &options,
+                &stop,
+            )
+        })
+        .expect("spawn the bridge thread");
     // Camera-frame moves: forward, right, up with a turn about the optical axis, a tilt.
     let actions = [
         pose_action([0.0, 0.0, 0.03], [0.0; 3]),
@@ -157,6 +160,10 @@ fn the_bridge_drives_the_simulated_fr3_through_a_sequence_of_actions() {
 }
 
 #[test]
+#[allow(
+    clippy::too_many_lines,
+    reason = "one end-to-end scenario, read top to bottom"
+)]
 fn a_live_policy_drives_the_bridge_and_losing_the_engine_holds_the_arm() {
     let _one = ONE_SIM.lock().unwrap_or_else(|e| e.into_inner());
     let python = support::python();
@@ -289,15 +296,18 @@ fn losing_the_robot_mid_motion_ends_the_loop_and_says_so() {
     let address = sim.address.clone();
     let mut options = options(ActionMode::Pose);
     options.engine_timeout_secs = 10.0;
-    let bridge = std::thread::spawn(move || {
-        bridge::run(
-            &address,
-            franka::RealtimeConfig::Ignore,
-            &rx,
-            &options,
-            &stop,
-        )
-    });
+    let bridge = std::thread::Builder::new()
+        .name("bridge".into())
+        .spawn(move || {
+            bridge::run(
+                &address,
+                franka::RealtimeConfig::Ignore,
+                &rx,
+                &options,
+                &stop,
+            )
+        })
+        .expect("spawn the bridge thread");
     std::thread::sleep(Duration::from_millis(500));
     tx.send(pose_action([0.0, 0.0, 0.04], [0.0; 3])).unwrap();
     std::thread::sleep(Duration::from_millis(100));

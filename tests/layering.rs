@@ -78,11 +78,12 @@ fn reaches(module: &[String], text: &str) -> Vec<Reach> {
         let code = code_of(raw);
         let indent: String = code.chars().take_while(|c| c.is_whitespace()).collect();
         let trimmed = code.trim();
-        if let Some((open_indent, _)) = inline.last() {
-            if trimmed == "}" && indent == *open_indent {
-                inline.pop();
-                continue;
-            }
+        if let Some((open_indent, _)) = inline.last()
+            && trimmed == "}"
+            && indent == *open_indent
+        {
+            inline.pop();
+            continue;
         }
         let base: Vec<String> = module
             .iter()

@@ -92,6 +92,10 @@ fn wait_with_limit(child: &mut Child, limit: Duration) -> std::process::ExitStat
 }
 
 #[test]
+#[allow(
+    clippy::too_many_lines,
+    reason = "one end-to-end scenario, read top to bottom"
+)]
 fn closed_loop_at_30_hz_then_the_offline_twin_gives_the_same_actions() {
     let _one = ONE_LOOP_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     let dir = tempfile::tempdir().unwrap();

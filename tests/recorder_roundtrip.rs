@@ -78,6 +78,10 @@ const WORST_TOLERANCE_M: f64 = 0.0075;
 const WORST_TOLERANCE_RAD: f64 = 0.01;
 
 #[test]
+#[allow(
+    clippy::too_many_lines,
+    reason = "one end-to-end scenario, read top to bottom"
+)]
 fn interpolated_poses_match_ground_truth_within_tolerance() {
     let dir = tempfile::tempdir().unwrap();
     let opts = options(dir.path().join("unused.mcap"), 2);

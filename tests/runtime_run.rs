@@ -169,10 +169,13 @@ fn an_interrupted_run_flushes_and_keeps_its_output_as_partial() {
     let g = validate("t.toml", &text, Path::new("t.toml"), &[]).unwrap();
     let options = RunOptions::default();
     let interrupt = options.interrupt.clone();
-    let stopper = std::thread::spawn(move || {
-        std::thread::sleep(Duration::from_millis(300));
-        interrupt.store(true, Ordering::SeqCst);
-    });
+    let stopper = std::thread::Builder::new()
+        .name("stopper".into())
+        .spawn(move || {
+            std::thread::sleep(Duration::from_millis(300));
+            interrupt.store(true, Ordering::SeqCst);
+        })
+        .expect("spawn the stopper thread");
     let report = run(&g, options).unwrap();
     stopper.join().unwrap();
     assert_eq!(report.outcome, Outcome::Interrupted);

@@ -24,26 +24,29 @@ fn a_camera_process_streams_frames_into_the_engine_over_shared_memory() {
     let g = graph::validate("live.toml", &text, Path::new("live.toml"), &[])
         .unwrap_or_else(|r| panic!("{r}"));
     // The camera starts once the engine is subscribed: iceoryx2 keeps no history here.
-    let camera = std::thread::spawn(move || {
-        std::thread::sleep(Duration::from_millis(500));
-        Command::new(env!("CARGO_BIN_EXE_dmdflow"))
-            .args([
-                "sim",
-                "camera",
-                "--service",
-                &service,
-                "--frames",
-                "40",
-                "--rate-hz",
-                "30",
-                "--width",
-                "64",
-                "--height",
-                "48",
-            ])
-            .output()
-            .unwrap()
-    });
+    let camera = std::thread::Builder::new()
+        .name("camera".into())
+        .spawn(move || {
+            std::thread::sleep(Duration::from_millis(500));
+            Command::new(env!("CARGO_BIN_EXE_dmdflow"))
+                .args([
+                    "sim",
+                    "camera",
+                    "--service",
+                    &service,
+                    "--frames",
+                    "40",
+                    "--rate-hz",
+                    "30",
+                    "--width",
+                    "64",
+                    "--height",
+                    "48",
+                ])
+                .output()
+                .unwrap()
+        })
+        .expect("spawn the camera thread");
     let report = run(&g, RunOptions::default()).unwrap();
     let camera = camera.join().unwrap();
     assert!(
@@ -77,6 +80,10 @@ fn a_camera_process_streams_frames_into_the_engine_over_shared_memory() {
 }
 
 #[test]
+#[allow(
+    clippy::too_many_lines,
+    reason = "one scenario across three processes, read top to bottom"
+)]
 fn camera_to_policy_to_robot_over_shared_memory() {
     use dmdflow::transport::shm::{ShmEncoding, ShmSubscriber, decode_action};
     let models = support::models_dir();
@@ -89,19 +96,22 @@ fn camera_to_policy_to_robot_over_shared_memory() {
         let stop = stop.clone();
         let service = action_service.clone();
         let robot = ShmSubscriber::open(&service).unwrap();
-        std::thread::spawn(move || {
-            let mut received = Vec::new();
-            while !stop.load(std::sync::atomic::Ordering::SeqCst) {
-                match robot.receive().unwrap() {
-                    Some((header, payload)) => {
-                        assert_eq!(header.encoding, ShmEncoding::Action);
-                        received.push((header, decode_action(&payload).unwrap()));
+        std::thread::Builder::new()
+            .name("helper".into())
+            .spawn(move || {
+                let mut received = Vec::new();
+                while !stop.load(std::sync::atomic::Ordering::SeqCst) {
+                    match robot.receive().unwrap() {
+                        Some((header, payload)) => {
+                            assert_eq!(header.encoding, ShmEncoding::Action);
+                            received.push((header, decode_action(&payload).unwrap()));
+                        }
+                        None => std::thread::sleep(Duration::from_micros(200)),
                     }
-                    None => std::thread::sleep(Duration::from_micros(200)),
                 }
-            }
-            received
-        })
+                received
+            })
+            .expect("spawn the helper thread")
     };
     let text = format!(
         "[graph]\nmode = \"online\"\n\
@@ -115,26 +125,29 @@ fn camera_to_policy_to_robot_over_shared_memory() {
     );
     let g = graph::validate("loop.toml", &text, Path::new("loop.toml"), &[])
         .unwrap_or_else(|r| panic!("{r}"));
-    let camera = std::thread::spawn(move || {
-        std::thread::sleep(Duration::from_millis(500));
-        Command::new(env!("CARGO_BIN_EXE_dmdflow"))
-            .args([
-                "sim",
-                "camera",
-                "--service",
-                &camera_service,
-                "--frames",
-                "20",
-                "--rate-hz",
-                "10",
-                "--width",
-                "224",
-                "--height",
-                "224",
-            ])
-            .output()
-            .unwrap()
-    });
+    let camera = std::thread::Builder::new()
+        .name("camera".into())
+        .spawn(move || {
+            std::thread::sleep(Duration::from_millis(500));
+            Command::new(env!("CARGO_BIN_EXE_dmdflow"))
+                .args([
+                    "sim",
+                    "camera",
+                    "--service",
+                    &camera_service,
+                    "--frames",
+                    "20",
+                    "--rate-hz",
+                    "10",
+                    "--width",
+                    "224",
+                    "--height",
+                    "224",
+                ])
+                .output()
+                .unwrap()
+        })
+        .expect("spawn the camera thread");
     let report = run(&g, RunOptions::default()).unwrap();
     assert!(camera.join().unwrap().status.success());
     assert_eq!(report.outcome, Outcome::Complete, "{:?}", report.failure);

@@ -101,6 +101,10 @@ pub struct MergeSummary {
 
 /// Merges what the shard reports in `dir` say is done into `dir/manifest.json` and
 /// `dir/index.jsonl` (both written through `.partial`).
+#[allow(
+    clippy::too_many_lines,
+    reason = "read, merge and write in one pass; to split (#17)"
+)]
 pub fn merge(dir: &Path) -> Result<MergeSummary, MergeError> {
     let reports = read_reports(dir)?;
     let graph = reports.first().map(|r| r.graph.clone()).unwrap_or_default();

@@ -101,6 +101,10 @@ struct Counters {
 /// Runs `base`'s graph over every input of `options` and reports input by input. `base` is
 /// the graph loaded for bulk with the `--set` overrides (its input and output parameters
 /// named); it fixes the fingerprint the done markers are checked against.
+#[allow(
+    clippy::too_many_lines,
+    reason = "the worker pool, progress and report in one place; to split (#17)"
+)]
 pub fn run(base: &Graph, options: BulkOptions) -> Result<BulkReport, BulkError> {
     let started = Instant::now();
     std::fs::create_dir_all(&options.out_dir).map_err(|source| BulkError::OutDir {

@@ -801,6 +801,10 @@ mod tests {
     }
 
     #[test]
+    #[allow(
+        clippy::too_many_lines,
+        reason = "one check per Foxglove schema, read top to bottom; to split (#17)"
+    )]
     fn descriptor_sets_decode_and_hold_expected_fields() {
         use std::collections::HashSet;
         type ExpectedFields = &'static [(&'static str, i32, Type)];

@@ -455,86 +455,6 @@ impl Frame {
         }
     }
 
-    /// The CompressedImage payload, or which kind arrived instead.
-    pub fn into_compressed_image(self) -> Result<Arc<CompressedImage>, WrongKind> {
-        match self {
-            Frame::CompressedImage(f) => Ok(f),
-            other => Err(other.wrong_kind(FrameKind::CompressedImage.name())),
-        }
-    }
-
-    /// The Image payload, or which kind arrived instead.
-    pub fn into_image(self) -> Result<Arc<Image>, WrongKind> {
-        match self {
-            Frame::Image(f) => Ok(f),
-            other => Err(other.wrong_kind(FrameKind::Image.name())),
-        }
-    }
-
-    /// The Pose payload, or which kind arrived instead.
-    pub fn into_pose(self) -> Result<Arc<Pose>, WrongKind> {
-        match self {
-            Frame::Pose(f) => Ok(f),
-            other => Err(other.wrong_kind(FrameKind::Pose.name())),
-        }
-    }
-
-    /// The Calibration payload, or which kind arrived instead.
-    pub fn into_calibration(self) -> Result<Arc<Calibration>, WrongKind> {
-        match self {
-            Frame::Calibration(f) => Ok(f),
-            other => Err(other.wrong_kind(FrameKind::Calibration.name())),
-        }
-    }
-
-    /// The PosedImage payload, or which kind arrived instead.
-    pub fn into_posed_image(self) -> Result<Arc<PosedImage>, WrongKind> {
-        match self {
-            Frame::PosedImage(f) => Ok(f),
-            other => Err(other.wrong_kind(FrameKind::PosedImage.name())),
-        }
-    }
-
-    /// The Perturbation payload, or which kind arrived instead.
-    pub fn into_perturbation(self) -> Result<Arc<Perturbation>, WrongKind> {
-        match self {
-            Frame::Perturbation(f) => Ok(f),
-            other => Err(other.wrong_kind(FrameKind::Perturbation.name())),
-        }
-    }
-
-    /// The SynthesizedView payload, or which kind arrived instead.
-    pub fn into_synthesized_view(self) -> Result<Arc<SynthesizedView>, WrongKind> {
-        match self {
-            Frame::SynthesizedView(f) => Ok(f),
-            other => Err(other.wrong_kind(FrameKind::SynthesizedView.name())),
-        }
-    }
-
-    /// The LabeledSample payload, or which kind arrived instead.
-    pub fn into_labeled_sample(self) -> Result<Arc<LabeledSample>, WrongKind> {
-        match self {
-            Frame::LabeledSample(f) => Ok(f),
-            other => Err(other.wrong_kind(FrameKind::LabeledSample.name())),
-        }
-    }
-
-    /// The Action payload, or which kind arrived instead.
-    pub fn into_action(self) -> Result<Arc<Action>, WrongKind> {
-        match self {
-            Frame::Action(f) => Ok(f),
-            other => Err(other.wrong_kind(FrameKind::Action.name())),
-        }
-    }
-
-    /// The ViewPair payload, or which kind arrived instead.
-    pub fn into_view_pair(self) -> Result<Arc<ViewPair>, WrongKind> {
-        match self {
-            Frame::ViewPair(f) => Ok(f),
-            other => Err(other.wrong_kind(FrameKind::ViewPair.name())),
-        }
-    }
-
     /// The origin of the recorded frame this item derives from.
     pub fn origin(&self) -> &FrameOrigin {
         match self {
@@ -567,3 +487,33 @@ impl Frame {
         }
     }
 }
+
+/// The typed accessors: `frame.into_image()` is the image, or a [`WrongKind`] error.
+macro_rules! frame_accessors {
+    ($($accessor:ident => $variant:ident),* $(,)?) => {
+        impl Frame {
+            $(
+                #[doc = concat!("The `", stringify!($variant), "` payload, or which kind arrived instead.")]
+                pub fn $accessor(self) -> Result<Arc<$variant>, WrongKind> {
+                    match self {
+                        Frame::$variant(f) => Ok(f),
+                        other => Err(other.wrong_kind(FrameKind::$variant.name())),
+                    }
+                }
+            )*
+        }
+    };
+}
+
+frame_accessors!(
+    into_compressed_image => CompressedImage,
+    into_image => Image,
+    into_pose => Pose,
+    into_calibration => Calibration,
+    into_posed_image => PosedImage,
+    into_perturbation => Perturbation,
+    into_synthesized_view => SynthesizedView,
+    into_labeled_sample => LabeledSample,
+    into_action => Action,
+    into_view_pair => ViewPair,
+);

@@ -72,6 +72,10 @@ fn compression_label(c: &str) -> String {
 
 /// Inspects `path`: through the summary and message indexes when the file has them (cheap),
 /// otherwise by streaming through the file one chunk at a time.
+#[allow(
+    clippy::too_many_lines,
+    reason = "the indexed and the streaming paths side by side; to split (#17)"
+)]
 pub fn inspect(path: impl AsRef<Path>) -> Result<InspectReport, McapIoError> {
     let path = path.as_ref();
     let mmap = scan::map_file(path)?;

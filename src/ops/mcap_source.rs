@@ -202,6 +202,10 @@ fn stamp(header_nanos: u64, log_time_nanos: u64) -> u64 {
 
 impl McapSourceNode {
     /// Turns one decoded message into frames, each with its output port.
+    #[allow(
+        clippy::too_many_lines,
+        reason = "one arm per message kind; to split with its typed error (#17)"
+    )]
     fn frames(&self, read: ReadMessage) -> Result<Vec<(usize, Frame)>, String> {
         let message = read.message.map_err(|e| e.to_string())?;
         let origin = |stamp_nanos| FrameOrigin {

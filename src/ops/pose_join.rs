@@ -231,8 +231,9 @@ impl GripperStates {
 pub enum GripperStatesError {
     #[error(transparent)]
     File(#[from] crate::codecs::gripper::GripperFileError),
+    /// Boxed: the MCAP error is large.
     #[error(transparent)]
-    Log(#[from] crate::mcapio::McapIoError),
+    Log(Box<crate::mcapio::McapIoError>),
     #[error("{}: topic {topic}: message at log time {log_time_nanos} ns: {detail}", path.display())]
     Message {
         path: PathBuf,
@@ -249,7 +250,8 @@ pub fn load_gripper_states(path: &std::path::Path) -> Result<GripperStates, Grip
         .is_some_and(|e| e.eq_ignore_ascii_case("mcap"))
     {
         use crate::codecs::gripper::{GRIPPER_TOPIC, GripperStateMsg};
-        let messages = crate::mcapio::read_raw_topic(path, GRIPPER_TOPIC)?;
+        let messages = crate::mcapio::read_raw_topic(path, GRIPPER_TOPIC)
+            .map_err(|e| GripperStatesError::Log(Box::new(e)))?;
         let mut states = BTreeMap::new();
         for (log_time, data) in messages {
             let m =

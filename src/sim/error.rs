@@ -63,6 +63,13 @@ pub enum LiveSimError {
     Shm(#[from] crate::transport::shm::ShmError),
     #[error(transparent)]
     Sim(#[from] SimError),
+    /// Boxed: the MCAP error is large, and this one travels by value on every call.
     #[error(transparent)]
-    Mcap(#[from] crate::mcapio::McapIoError),
+    Mcap(Box<crate::mcapio::McapIoError>),
+}
+
+impl From<crate::mcapio::McapIoError> for LiveSimError {
+    fn from(error: crate::mcapio::McapIoError) -> Self {
+        LiveSimError::Mcap(Box::new(error))
+    }
 }

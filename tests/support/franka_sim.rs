@@ -65,13 +65,16 @@ pub fn start(python: &Path) -> Result<SimRobot, SimError> {
         .take()
         .ok_or_else(|| SimError::Failed("no stdout".into()))?;
     let (tx, rx) = crossbeam_channel::bounded(16);
-    std::thread::spawn(move || {
-        for line in BufReader::new(stdout).lines().map_while(Result::ok) {
-            if tx.send(line).is_err() {
-                break;
+    std::thread::Builder::new()
+        .name("helper".into())
+        .spawn(move || {
+            for line in BufReader::new(stdout).lines().map_while(Result::ok) {
+                if tx.send(line).is_err() {
+                    break;
+                }
             }
-        }
-    });
+        })
+        .expect("spawn the helper thread");
     let sim = SimRobot { child, address };
     loop {
         match rx.recv_timeout(Duration::from_secs(90)) {

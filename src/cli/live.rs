@@ -14,6 +14,7 @@ use super::exit;
 use crate::models::policy::{self, Policy};
 use crate::models::runtime::Device;
 use crate::ops::test_pattern::wall_clock_nanos;
+use crate::sim::StartSpread;
 use crate::sim::robot::{self, RobotOptions, RobotReport, quantile};
 use crate::transport::shm::{ShmEncoding, ShmHeader, ShmPublisher, ShmSubscriber};
 
@@ -49,16 +50,36 @@ pub struct RobotArgs {
     /// Seconds to wait for the engine to subscribe.
     #[arg(long, default_value_t = 30.0)]
     pub wait_secs: f64,
+    /// Wait for each frame's action before stepping (same semantics as the live rate, at the
+    /// speed of inference); deadline misses are still counted against one period.
+    #[arg(long)]
+    pub lockstep: bool,
+    /// With --lockstep: seconds to wait for one frame's action before failing.
+    #[arg(long, default_value_t = 30.0)]
+    pub action_timeout_secs: f64,
+    /// Execution noise: each move lands off its commanded position by a Gaussian of this
+    /// standard deviation per axis (m), seeded by the episode; 0 for exact execution.
+    #[arg(long, default_value_t = robot::EXECUTION_NOISE_M)]
+    pub noise_m: f64,
+    /// Observable starts (puck and target in view) with offsets up to SCALE times the
+    /// demonstrations' (`sim record --start-scale 1`).
+    #[arg(long, default_value_t = robot::EVAL_START_SCALE, value_name = "SCALE")]
+    pub start_scale: f64,
+    /// Start anywhere over the table instead (the puck often out of view).
+    #[arg(long, conflicts_with = "start_scale")]
+    pub start_anywhere: bool,
     /// Print the report as JSON.
     #[arg(long)]
     pub json: bool,
+    /// Write the report as JSON to FILE: success rate with its 95% Wilson interval,
+    /// episodes, mean final distance to the target, deadline misses, and every episode.
+    #[arg(long, value_name = "FILE")]
+    pub report: Option<PathBuf>,
 }
 
 impl RobotArgs {
     fn options(&self) -> RobotOptions {
         RobotOptions {
-            camera_service: self.camera_service.clone(),
-            action_service: self.action_service.clone(),
             seed: self.seed,
             episodes: self.episodes,
             width: self.width,
@@ -68,8 +89,32 @@ impl RobotArgs {
             max_steps: self.max_steps,
             out: self.out.clone(),
             wait_secs: self.wait_secs,
-            stop_on_success: true,
+            lockstep: self.lockstep,
+            action_timeout_secs: self.action_timeout_secs,
+            noise_m: self.noise_m,
+            start: if self.start_anywhere {
+                StartSpread::Anywhere
+            } else {
+                StartSpread::Observable {
+                    scale: self.start_scale,
+                }
+            },
+            ..RobotOptions::new(&self.camera_service, &self.action_service)
         }
+    }
+
+    /// Prints the report and writes it to `--report` when given.
+    fn finish(&self, report: &RobotReport) -> anyhow::Result<()> {
+        print_robot_report(report, self.json)?;
+        if let Some(path) = &self.report {
+            if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+                std::fs::create_dir_all(dir)
+                    .with_context(|| format!("cannot create the folder {}", dir.display()))?;
+            }
+            std::fs::write(path, serde_json::to_string_pretty(report)? + "\n")
+                .with_context(|| format!("writing the report {}", path.display()))?;
+        }
+        Ok(())
     }
 }
 
@@ -100,10 +145,14 @@ fn print_robot_report(report: &RobotReport, json: bool) -> anyhow::Result<()> {
         );
     }
     println!(
-        "success rate {:.2} ({} of {} episodes), {} deadline misses in all",
+        "success rate {:.2} (95% interval {:.2} to {:.2}; {} of {} episodes, {}), mean final distance {:.3} m, {} deadline misses in all",
         report.success_rate,
-        report.episodes.iter().filter(|e| e.success).count(),
-        report.episodes.len(),
+        report.success_rate_95[0],
+        report.success_rate_95[1],
+        report.successes,
+        report.episodes_run,
+        report.pacing,
+        report.mean_final_distance_m,
         report.deadline_misses
     );
     Ok(())
@@ -111,7 +160,7 @@ fn print_robot_report(report: &RobotReport, json: bool) -> anyhow::Result<()> {
 
 pub fn sim_robot(args: &RobotArgs) -> anyhow::Result<u8> {
     let report = robot::run(&args.options())?;
-    print_robot_report(&report, args.json)?;
+    args.finish(&report)?;
     Ok(exit::OK)
 }
 
@@ -176,7 +225,7 @@ impl Drop for Engine {
 pub fn sim_eval(args: &EvalArgs) -> anyhow::Result<u8> {
     let engine = Engine::start(&args.graph, &args.set)?;
     let report = robot::run(&args.robot.options())?;
-    print_robot_report(&report, args.robot.json)?;
+    args.robot.finish(&report)?;
     match engine.wait(Duration::from_secs(30))? {
         Some(0) => Ok(exit::OK),
         Some(code) => {
@@ -363,18 +412,13 @@ pub fn bench_live(args: &BenchLiveArgs) -> anyhow::Result<u8> {
     set.extend(args.set.iter().cloned());
     let engine = Engine::start(&args.graph, &set)?;
     let options = RobotOptions {
-        camera_service: "dmdflow/camera".into(),
-        action_service: "dmdflow/actions".into(),
-        seed: 0,
-        episodes: 1,
         width: args.width,
         height: args.height,
-        jpeg_quality: 90,
         rate_hz: args.rate_hz,
         max_steps: args.frames,
-        out: None,
         wait_secs: 60.0,
         stop_on_success: false,
+        ..RobotOptions::new("dmdflow/camera", "dmdflow/actions")
     };
     let report = robot::run(&options)?;
     let episode = &report.episodes[0];

@@ -1,6 +1,7 @@
 //! The `dmdflow` command line: parses arguments, runs a command, maps the result to an exit
 //! code. Results go to stdout, diagnostics and progress to stderr.
 
+mod experiment;
 mod franka;
 mod live;
 mod ops_list;
@@ -207,8 +208,12 @@ enum SimCommand {
     /// each episode to MCAP and reports success, deadline misses and latency.
     Robot(live::RobotArgs),
     /// Start the engine on a live graph and run N robot episodes from randomized starts
-    /// against it; prints the success rate.
+    /// against it; prints the success rate (with --report, a JSON report).
     Eval(live::EvalArgs),
+    /// The learning loop end to end: record expert demos, augment them (warp and render),
+    /// train BC and DMD policies with the same budget, evaluate each in lockstep on held-out
+    /// seeds, and write results.md, results.json and results.png.
+    Experiment(Box<experiment::ExperimentArgs>),
     /// Record a demonstration (a scripted expert pushing the puck to the target, or play
     /// data) as an MCAP log with JPEG images, ground-truth poses and calibration.
     Record {
@@ -230,6 +235,11 @@ enum SimCommand {
         /// Record this many steps of random play around the puck instead of an expert push.
         #[arg(long)]
         play_steps: Option<usize>,
+        /// Start where the task is observable: near the hover pose behind the puck, facing
+        /// the target, offsets up to SCALE times the demos' (1 for demonstrations), puck and
+        /// target in view. Without it the start is anywhere over the table (schemas/sim.md).
+        #[arg(long, value_name = "SCALE")]
+        start_scale: Option<f64>,
     },
     /// Publish the scene's camera frames over iceoryx2 shared memory at a set rate, as a live
     /// camera process does (RGB8, the expert's episode, stamped with the wall clock).
@@ -410,6 +420,9 @@ fn dispatch(cli: &Cli) -> anyhow::Result<u8> {
         Command::Sim {
             command: SimCommand::Eval(args),
         } => live::sim_eval(args),
+        Command::Sim {
+            command: SimCommand::Experiment(args),
+        } => experiment::run(args, cli.quiet),
         Command::Bench {
             command: BenchCommand::Live(args),
         } => live::bench_live(args),
@@ -436,6 +449,7 @@ fn dispatch(cli: &Cli) -> anyhow::Result<u8> {
                     jpeg_quality,
                     rate_hz,
                     play_steps,
+                    start_scale,
                 },
         } => {
             let options = crate::sim::record::RecordOptions {
@@ -447,6 +461,9 @@ fn dispatch(cli: &Cli) -> anyhow::Result<u8> {
                 play_steps: *play_steps,
                 expert: crate::sim::ExpertOptions {
                     rate_hz: *rate_hz,
+                    start: start_scale.map_or(crate::sim::StartSpread::Anywhere, |scale| {
+                        crate::sim::StartSpread::Observable { scale }
+                    }),
                     ..crate::sim::ExpertOptions::default()
                 },
             };

@@ -1,9 +1,12 @@
 //! `synthesize`: makes the image of every view. Real views pass through (the same pixels,
 //! no copy); perturbed views come from a synthesizer: `warp` reprojects the source image to
-//! the perturbed camera through a plane (the diffusion synthesizer plugs into the same
-//! slot). Batches are spread over worker threads and emitted in order, so the output is the
-//! same whatever the thread count.
+//! the perturbed camera through a plane, `diffuse` runs the view-synthesis networks, and
+//! `render` ray-casts the recorded scene of a simulated log (exact: the upper bound that
+//! isolates the method from synthesis error). Batches are spread over worker threads and
+//! emitted in order, so the output is the same whatever the thread count.
 
+use std::collections::BTreeMap;
+use std::path::Path;
 use std::sync::Arc;
 
 use bytes::Bytes;
@@ -21,6 +24,7 @@ use crate::operator::{
     BoxError, Built, NodeContext, Operator, OperatorKind, ParamProblem, PortSpec,
 };
 use crate::ops::perturb_sample::log_name;
+use crate::sim::record::{RecordedScene, RecordedSceneError, SCENE_METADATA};
 use crate::transport::Emitter;
 
 pub struct Synthesize;
@@ -34,6 +38,10 @@ pub enum Synthesizer {
     Warp,
     /// A view-synthesis diffusion model: encoder, conditioned score network, decoder.
     Diffuse,
+    /// Ray-cast the scene a `dmdflow sim record` log was made from (its `dmdflow.scene`
+    /// metadata, the puck where `/scene/puck` has it at the frame) at the perturbed camera,
+    /// at the view's size and intrinsics. Exact; refused for logs without a scene.
+    Render,
 }
 
 /// Parameters of `synthesize`.
@@ -121,7 +129,7 @@ fn default_batch() -> usize {
 impl OperatorKind for Synthesize {
     type Config = SynthesizeConfig;
     const NAME: &'static str = "synthesize";
-    const SUMMARY: &'static str = "Makes the image of every view: real views pass through, perturbed ones come from the synthesizer (warp).";
+    const SUMMARY: &'static str = "Makes the image of every view: real views pass through, perturbed ones come from the synthesizer (warp, diffuse, or render for simulated logs).";
     const INPUTS: &'static [PortSpec] = &[PortSpec::input(
         "views",
         FrameKind::Perturbation,
@@ -195,6 +203,9 @@ impl OperatorKind for Synthesize {
             diffuse,
             diffusion: None,
             seed: ctx.seed,
+            render: config.synthesizer == Synthesizer::Render,
+            scenes: BTreeMap::new(),
+            node: ctx.node.clone(),
         })))
     }
 }
@@ -219,6 +230,24 @@ pub enum SynthesizeError {
         h: u32,
         format: PixelFormat,
     },
+    #[error(
+        "node `{node}`: synthesizer = \"render\" needs a log recorded by `dmdflow sim record` (metadata `{SCENE_METADATA}`); {log} has none"
+    )]
+    NoScene { node: String, log: String },
+    #[error("node `{node}`: synthesizer = \"render\": {source}")]
+    Scene {
+        node: String,
+        #[source]
+        source: RecordedSceneError,
+    },
+    #[error(
+        "{log} frame {sequence}: synthesizer = \"render\" needs the puck's pose at the frame's stamp {stamp_nanos} ns on /scene/puck, found none"
+    )]
+    NoPuck {
+        log: String,
+        sequence: u64,
+        stamp_nanos: u64,
+    },
 }
 
 struct DiffuseSetup {
@@ -234,16 +263,24 @@ struct SynthesizeNode {
     diffuse: Option<DiffuseSetup>,
     diffusion: Option<Diffusion>,
     seed: u64,
+    /// Render: the recorded scene of every log seen so far, by the log's path.
+    render: bool,
+    scenes: BTreeMap<Arc<str>, Arc<RecordedScene>>,
+    node: String,
+}
+
+/// How perturbed views are made by the workers.
+#[derive(Clone, Copy)]
+enum Method<'a> {
+    Warp(PlaneChoice),
+    Render(&'a BTreeMap<Arc<str>, Arc<RecordedScene>>),
 }
 
 /// Keeps the diffusion noise apart from the perturbation draws of the same (log, frame, index).
 const DIFFUSION_STREAM: u64 = 0x6469_6666_7573_6500;
 
 /// Makes one view's image.
-fn make_view(
-    view: &Arc<Perturbation>,
-    plane: PlaneChoice,
-) -> Result<SynthesizedView, SynthesizeError> {
+fn make_view(view: &Arc<Perturbation>, method: Method) -> Result<SynthesizedView, SynthesizeError> {
     let source = &view.source;
     let Some(t_from_tilde) = view.t_from_tilde else {
         return Ok(SynthesizedView {
@@ -252,6 +289,10 @@ fn make_view(
             valid_mask: None,
             valid_fraction: 1.0,
         });
+    };
+    let plane = match method {
+        Method::Warp(plane) => plane,
+        Method::Render(scenes) => return render_view(view, &t_from_tilde, scenes),
     };
     let image = &source.image;
     let k = source.intrinsics;
@@ -289,7 +330,64 @@ fn make_view(
     })
 }
 
+/// Render: the recorded world at the source frame (the puck where it was then), seen from
+/// the perturbed camera `world_from_camera * t_from_tilde` with the view's intrinsics, so
+/// the image has the size and pixel geometry decode gave the real view.
+fn render_view(
+    view: &Arc<Perturbation>,
+    t_from_tilde: &nalgebra::Isometry3<f64>,
+    scenes: &BTreeMap<Arc<str>, Arc<RecordedScene>>,
+) -> Result<SynthesizedView, SynthesizeError> {
+    let source = &view.source;
+    let image = &source.image;
+    let origin = &image.origin;
+    let no_puck = || SynthesizeError::NoPuck {
+        log: origin.log.to_string(),
+        sequence: origin.sequence,
+        stamp_nanos: origin.stamp_nanos,
+    };
+    // Invariant: process() loaded the scene of every log before its views reach a batch.
+    let recorded = scenes.get(&origin.log).ok_or_else(no_puck)?;
+    let world = recorded.at(origin.stamp_nanos).ok_or_else(no_puck)?;
+    let k = source.intrinsics;
+    let rgb = crate::sim::render(&world, &(source.world_from_camera * t_from_tilde), &k);
+    let out = Image {
+        origin: origin.clone(),
+        frame_id: image.frame_id.clone(),
+        width: k.width,
+        height: k.height,
+        format: PixelFormat::Rgb8,
+        pixels: Bytes::from(rgb),
+        from_recorded: image.from_recorded,
+    };
+    Ok(SynthesizedView {
+        perturbation: view.clone(),
+        image: Arc::new(out),
+        valid_mask: None,
+        valid_fraction: 1.0,
+    })
+}
+
 impl SynthesizeNode {
+    /// Render: reads the scene of a log the first time one of its views comes; a log without
+    /// one is refused, naming the log and the node.
+    fn load_scene(&mut self, log: &Arc<str>) -> Result<(), SynthesizeError> {
+        if self.scenes.contains_key(log) {
+            return Ok(());
+        }
+        let recorded = RecordedScene::read(Path::new(log.as_ref()))
+            .map_err(|source| SynthesizeError::Scene {
+                node: self.node.clone(),
+                source,
+            })?
+            .ok_or_else(|| SynthesizeError::NoScene {
+                node: self.node.clone(),
+                log: log.to_string(),
+            })?;
+        self.scenes.insert(log.clone(), Arc::new(recorded));
+        Ok(())
+    }
+
     /// Diffuse: real views pass through; perturbed ones go through the networks together.
     fn run_diffusion_batch(
         &mut self,
@@ -368,11 +466,15 @@ impl SynthesizeNode {
         if self.diffuse.is_some() {
             return self.run_diffusion_batch(batch, out);
         }
-        let plane = self.plane;
+        let method = if self.render {
+            Method::Render(&self.scenes)
+        } else {
+            Method::Warp(self.plane)
+        };
         let chunk = batch.len().div_ceil(self.workers.max(1));
         let results: Vec<Result<SynthesizedView, SynthesizeError>> =
             if self.workers <= 1 || batch.len() == 1 {
-                batch.iter().map(|v| make_view(v, plane)).collect()
+                batch.iter().map(|v| make_view(v, method)).collect()
             } else {
                 std::thread::scope(|scope| {
                     let handles: Vec<_> = batch
@@ -381,7 +483,7 @@ impl SynthesizeNode {
                             scope.spawn(move || {
                                 views
                                     .iter()
-                                    .map(|v| make_view(v, plane))
+                                    .map(|v| make_view(v, method))
                                     .collect::<Vec<_>>()
                             })
                         })
@@ -413,6 +515,9 @@ impl Operator for SynthesizeNode {
             // Invariant: the validator wires only perturbation edges here.
             unreachable!("synthesize got a {} frame", frame.kind())
         };
+        if self.render {
+            self.load_scene(&view.source.image.origin.log)?;
+        }
         self.pending.push(view);
         if self.pending.len() >= self.batch {
             self.run_batch(out)?;
@@ -422,5 +527,121 @@ impl Operator for SynthesizeNode {
 
     fn flush(&mut self, out: &mut Emitter) -> Result<(), BoxError> {
         self.run_batch(out)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::frame::{FrameOrigin, Intrinsics, PixelMap, PosedImage, Trajectory};
+    use crate::sim::{Scene, camera_pose, render};
+    use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
+
+    /// A view of frame 0 of a one-frame "log" whose scene is `scene`, at 96x96.
+    fn view(t_from_tilde: Option<Isometry3<f64>>) -> (Arc<Perturbation>, Isometry3<f64>) {
+        let world_from_camera = camera_pose(&Point3::new(-0.12, 0.02, 0.22), 0.1, 1.0);
+        let k = Intrinsics {
+            fx: 104.0,
+            fy: 104.0,
+            cx: 48.0,
+            cy: 48.0,
+            width: 96,
+            height: 96,
+        };
+        let origin = FrameOrigin {
+            log: Arc::from("scene.mcap"),
+            topic: Arc::from("/camera/image"),
+            sequence: 0,
+            stamp_nanos: 500,
+        };
+        let image = Image {
+            origin,
+            frame_id: Arc::from("camera"),
+            width: 96,
+            height: 96,
+            format: PixelFormat::Rgb8,
+            pixels: Bytes::from(vec![0u8; 96 * 96 * 3]),
+            from_recorded: PixelMap::IDENTITY,
+        };
+        let source = Arc::new(PosedImage {
+            image: Arc::new(image),
+            world_from_camera,
+            intrinsics: k,
+            gripper: None,
+        });
+        let trajectory = Arc::new(Trajectory {
+            log: Arc::from("scene.mcap"),
+            world_from_camera: [(0, world_from_camera)].into_iter().collect(),
+            gripper: BTreeMap::new(),
+            max_step: 0.01,
+        });
+        let view = Arc::new(Perturbation {
+            source,
+            t_from_tilde,
+            sample_index: 1,
+            trajectory,
+        });
+        (view, world_from_camera)
+    }
+
+    fn scenes(scene: &Scene, puck_xy: [f64; 2]) -> BTreeMap<Arc<str>, Arc<RecordedScene>> {
+        let recorded = RecordedScene {
+            scene: scene.clone(),
+            puck_xy_by_stamp: [(500, puck_xy)].into_iter().collect(),
+        };
+        [(Arc::from("scene.mcap"), Arc::new(recorded))]
+            .into_iter()
+            .collect()
+    }
+
+    #[test]
+    fn render_draws_the_recorded_world_at_the_perturbed_camera() {
+        let scene = Scene::new_push(4);
+        let puck_xy = [scene.puck.center_xy[0] + 0.01, scene.puck.center_xy[1]];
+        let t_from_tilde = Isometry3::from_parts(
+            Translation3::new(0.02, -0.01, 0.015),
+            UnitQuaternion::from_scaled_axis(Vector3::new(0.0, 0.05, 0.02)),
+        );
+        let (v, world_from_camera) = view(Some(t_from_tilde));
+        let scenes = scenes(&scene, puck_xy);
+        let made = make_view(&v, Method::Render(&scenes)).expect("renders");
+        let mut world = scene.clone();
+        world.puck.center_xy = puck_xy;
+        let direct = render(
+            &world,
+            &(world_from_camera * t_from_tilde),
+            &v.source.intrinsics,
+        );
+        assert_eq!(made.image.pixels.as_ref(), direct.as_slice());
+        assert_eq!((made.image.width, made.image.height), (96, 96));
+        assert!(made.valid_mask.is_none() && made.valid_fraction == 1.0);
+        // The frame's own puck position, not the scene's start position.
+        let at_start = render(
+            &scene,
+            &(world_from_camera * t_from_tilde),
+            &v.source.intrinsics,
+        );
+        assert_ne!(made.image.pixels.as_ref(), at_start.as_slice());
+    }
+
+    #[test]
+    fn render_without_the_frames_puck_pose_is_an_error_naming_the_frame() {
+        let scene = Scene::new_push(4);
+        let (v, _) = view(Some(Isometry3::identity()));
+        let mut scenes = scenes(&scene, [0.0, 0.0]);
+        Arc::make_mut(scenes.get_mut("scene.mcap").expect("inserted"))
+            .puck_xy_by_stamp
+            .clear();
+        let e = make_view(&v, Method::Render(&scenes))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("scene.mcap frame 0") && e.contains("500 ns"),
+            "{e}"
+        );
+        // Real views pass through untouched, with or without a scene.
+        let (real, _) = view(None);
+        let made = make_view(&real, Method::Render(&BTreeMap::new())).expect("passes");
+        assert!(Arc::ptr_eq(&made.image, &real.source.image));
     }
 }

@@ -32,7 +32,58 @@ pub struct ExpertOptions {
     pub pitch_down_rad: f64,
     /// Largest camera rotation per control step (rad).
     pub max_rotation_step_rad: f64,
+    /// How the episode's first camera pose is drawn. Left out of the recorded options when
+    /// it is the default, so logs recorded before it existed stay byte-identical.
+    #[serde(default, skip_serializing_if = "StartSpread::is_anywhere")]
+    pub start: StartSpread,
 }
+
+/// How an episode's first camera pose is drawn from its seed.
+#[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case", tag = "kind")]
+pub enum StartSpread {
+    /// Anywhere over the central 0.5 m square near travel height, any heading: most starts
+    /// see only table texture, and the expert's approach finds the puck from its true position.
+    #[default]
+    Anywhere,
+    /// Near the hover pose above the pre-push point (behind the puck on the puck-to-target
+    /// line, at travel height, facing the target), each offset drawn uniformly within
+    /// `scale` times [`OBSERVABLE_START_OFFSETS`], and redrawn until the puck and the target
+    /// both lie inside the image's centre square (what a policy sees after its square crop).
+    Observable { scale: f64 },
+}
+
+impl StartSpread {
+    pub fn is_anywhere(&self) -> bool {
+        *self == StartSpread::Anywhere
+    }
+}
+
+/// Half-ranges of the observable start's offsets at scale 1: back along the push line and
+/// sideways (m), height (m), heading and pitch (rad).
+pub const OBSERVABLE_START_OFFSETS: ObservableOffsets = ObservableOffsets {
+    back_m: 0.03,
+    side_m: 0.03,
+    height_m: 0.02,
+    yaw_rad: 0.08,
+    pitch_rad: 0.05,
+};
+
+/// See [`OBSERVABLE_START_OFFSETS`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ObservableOffsets {
+    pub back_m: f64,
+    pub side_m: f64,
+    pub height_m: f64,
+    pub yaw_rad: f64,
+    pub pitch_rad: f64,
+}
+
+/// Margin (in pixels of a 320x240 image) that the puck and target centres keep from the
+/// edges of the centre square for an observable start.
+const OBSERVABLE_MARGIN_PX: f64 = 12.0;
+/// Draws of an observable start before falling back to the nominal hover pose.
+const OBSERVABLE_TRIES: usize = 200;
 
 impl Default for ExpertOptions {
     fn default() -> Self {
@@ -43,6 +94,7 @@ impl Default for ExpertOptions {
             max_steps: 300,
             pitch_down_rad: 0.9,
             max_rotation_step_rad: 0.05,
+            start: StartSpread::Anywhere,
         }
     }
 }
@@ -84,6 +136,14 @@ impl ExpertOptions {
         )?;
         // At travel height the fingertip (about 0.125 m below the camera at most) must clear
         // the puck top with margin, or travelling would sweep the puck.
+        if let StartSpread::Observable { scale } = self.start {
+            check(
+                "start.scale",
+                scale,
+                (0.0..=4.0).contains(&scale),
+                "must be in [0, 4] (4 times the demos' offsets keeps the camera above the puck)",
+            )?;
+        }
         check(
             "camera_height_m",
             self.camera_height_m,
@@ -190,6 +250,80 @@ fn record(index: usize, arm: &Arm, world: &Scene, options: &ExpertOptions) -> De
     }
 }
 
+/// The episode's first arm state, as `options.start` says.
+fn start_arm(rng: &mut SplitMix64, world: &Scene, options: &ExpertOptions) -> Arm {
+    match options.start {
+        StartSpread::Anywhere => random_start(rng, options),
+        StartSpread::Observable { scale } => observable_start(rng, world, options, scale),
+    }
+}
+
+/// The first camera pose of an episode of `scene` drawn from `seed`, as `options.start`
+/// says: the same pose `push_demo` starts from.
+pub fn start_pose(
+    scene: &Scene,
+    options: &ExpertOptions,
+    seed: u64,
+) -> Result<Isometry3<f64>, SimError> {
+    options.validate()?;
+    let mut rng = SplitMix64::derive(seed, 10);
+    Ok(start_arm(&mut rng, scene, options).pose())
+}
+
+/// Whether a world point projects inside the centre square of the 320x240 image with the
+/// margin, in front of the camera.
+fn in_centre_square(pose: &Isometry3<f64>, point: Point3<f64>) -> bool {
+    let k = crate::frame::Intrinsics::default_320x240();
+    let side = f64::from(k.width.min(k.height));
+    let x0 = (f64::from(k.width) - side) / 2.0;
+    let y0 = (f64::from(k.height) - side) / 2.0;
+    let m = OBSERVABLE_MARGIN_PX;
+    k.project(&(pose.inverse() * point)).is_some_and(|[u, v]| {
+        u >= x0 + m && u <= x0 + side - m && v >= y0 + m && v <= y0 + side - m
+    })
+}
+
+/// See [`StartSpread::Observable`]. Falls back to the nominal hover pose (which sees both)
+/// if no draw does, so the function is total.
+fn observable_start(
+    rng: &mut SplitMix64,
+    world: &Scene,
+    options: &ExpertOptions,
+    scale: f64,
+) -> Arm {
+    let Some(p) = plan(world, options) else {
+        // Puck on the target: any pose will do, the episode is already a success.
+        return random_start(rng, options);
+    };
+    let nominal = Arm {
+        eye: p.eye_hover,
+        yaw: p.yaw,
+        pitch: options.pitch_down_rad,
+    };
+    let o = OBSERVABLE_START_OFFSETS;
+    let (forward, left) = (
+        Vector3::new(p.yaw.cos(), p.yaw.sin(), 0.0),
+        Vector3::new(-p.yaw.sin(), p.yaw.cos(), 0.0),
+    );
+    let c = world.puck.center_xy;
+    let puck = Point3::new(c[0], c[1], world.puck.height);
+    let target = Point3::new(world.target_xy[0], world.target_xy[1], 0.0);
+    for _ in 0..OBSERVABLE_TRIES {
+        let back = rng.uniform(-o.back_m, o.back_m) * scale;
+        let side = rng.uniform(-o.side_m, o.side_m) * scale;
+        let up = rng.uniform(-o.height_m, o.height_m) * scale;
+        let yaw = p.yaw + rng.uniform(-o.yaw_rad, o.yaw_rad) * scale;
+        let pitch = options.pitch_down_rad + rng.uniform(-o.pitch_rad, o.pitch_rad) * scale;
+        let eye = nominal.eye - forward * back + left * side + Vector3::new(0.0, 0.0, up);
+        let arm = Arm { eye, yaw, pitch };
+        let pose = arm.pose();
+        if in_centre_square(&pose, puck) && in_centre_square(&pose, target) {
+            return arm;
+        }
+    }
+    nominal
+}
+
 /// Random start: anywhere over the 0.5 m central square near travel height, any heading.
 fn random_start(rng: &mut SplitMix64, options: &ExpertOptions) -> Arm {
     let x = rng.uniform(-0.25, 0.25);
@@ -260,7 +394,7 @@ pub fn push_demo(scene: &Scene, options: &ExpertOptions, seed: u64) -> Result<De
     options.validate()?;
     let mut world = scene.clone();
     let mut rng = SplitMix64::derive(seed, 10);
-    let mut arm = random_start(&mut rng, options);
+    let mut arm = start_arm(&mut rng, &world, options);
     let mut frames = vec![record(0, &arm, &world, options)];
     let mut phase = Phase::Approach;
     let mut current = plan(&world, options);
@@ -354,7 +488,7 @@ pub fn play_demo(
     options.validate()?;
     let mut world = scene.clone();
     let mut rng = SplitMix64::derive(seed, 20);
-    let mut arm = random_start(&mut rng, options);
+    let mut arm = start_arm(&mut rng, &world, options);
     let mut frames = vec![record(0, &arm, &world, options)];
     let mut waypoint = play_waypoint(&mut rng, &world);
     for index in 1..=steps {

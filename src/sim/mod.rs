@@ -10,6 +10,7 @@ pub mod error;
 pub mod expert;
 pub mod record;
 pub mod render;
+pub mod results;
 pub mod rng;
 pub mod robot;
 pub mod scene;
@@ -18,7 +19,7 @@ pub use dynamics::{
     SUCCESS_RADIUS_M, TIP_IN_CAMERA_M, TIP_RADIUS_M, camera_from_tip, step, success, world_from_tip,
 };
 pub use error::SimError;
-pub use expert::{Demo, DemoFrame, ExpertOptions, play_demo, push_demo};
+pub use expert::{Demo, DemoFrame, ExpertOptions, StartSpread, play_demo, push_demo, start_pose};
 pub use render::{SKY_COLOUR, encode_jpeg, render, table_colour};
 pub use rng::SplitMix64;
 pub use scene::{

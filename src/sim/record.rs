@@ -164,3 +164,88 @@ pub fn scene_of(path: &Path) -> Result<Option<Scene>, McapIoError> {
     let metadata = crate::mcapio::read_metadata(path, SCENE_METADATA)?;
     Ok(metadata.and_then(|m| m.get("scene").and_then(|s| serde_json::from_str(s).ok())))
 }
+
+/// A recorder log's scene with the puck's position at every frame: what the `render`
+/// synthesizer needs to draw the log's world from any camera at any of its frames.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RecordedScene {
+    /// The scene as recorded (the puck at its start position).
+    pub scene: Scene,
+    /// The puck centre (m) by frame stamp (ns), from `/scene/puck`.
+    pub puck_xy_by_stamp: BTreeMap<u64, [f64; 2]>,
+}
+
+/// Why a log's recorded scene could not be read.
+#[derive(Debug, thiserror::Error)]
+pub enum RecordedSceneError {
+    #[error(transparent)]
+    Mcap(#[from] Box<McapIoError>),
+    #[error(
+        "{}: metadata `{SCENE_METADATA}` has no readable `scene` entry (expected the JSON a `dmdflow sim record` log carries): {detail}",
+        path.display()
+    )]
+    BadScene { path: PathBuf, detail: String },
+    #[error(
+        "{}: topic {PUCK_TOPIC}: message at log time {log_time_nanos} ns is not a pose: {detail}",
+        path.display()
+    )]
+    BadPuck {
+        path: PathBuf,
+        log_time_nanos: u64,
+        detail: String,
+    },
+}
+
+impl RecordedScene {
+    /// Reads the scene and the puck's track of a recorder log; `None` when the log has no
+    /// `dmdflow.scene` metadata (it was not made by `dmdflow sim record`).
+    pub fn read(path: &Path) -> Result<Option<RecordedScene>, RecordedSceneError> {
+        let Some(metadata) =
+            crate::mcapio::read_metadata(path, SCENE_METADATA).map_err(Box::new)?
+        else {
+            return Ok(None);
+        };
+        let bad = |detail: String| RecordedSceneError::BadScene {
+            path: path.to_path_buf(),
+            detail,
+        };
+        let json = metadata
+            .get("scene")
+            .ok_or_else(|| bad("no `scene` key".into()))?;
+        let scene: Scene = serde_json::from_str(json).map_err(|e| bad(e.to_string()))?;
+        let options = crate::mcapio::ReadOptions {
+            topics: vec![PUCK_TOPIC.to_owned()],
+            ..Default::default()
+        };
+        let mut puck_xy_by_stamp = BTreeMap::new();
+        for read in crate::mcapio::LogReader::open(path, &options).map_err(Box::new)? {
+            let read = read.map_err(Box::new)?;
+            let bad_puck = |detail: String| RecordedSceneError::BadPuck {
+                path: path.to_path_buf(),
+                log_time_nanos: read.log_time_nanos,
+                detail,
+            };
+            match &read.message {
+                Ok(crate::codecs::Message::Pose(pose)) => {
+                    let [x, y, _] = pose.translation;
+                    puck_xy_by_stamp.insert(read.log_time_nanos, [x, y]);
+                }
+                Ok(other) => return Err(bad_puck(format!("found {:?}", other.kind()))),
+                Err(e) => return Err(bad_puck(e.to_string())),
+            }
+        }
+        Ok(Some(RecordedScene {
+            scene,
+            puck_xy_by_stamp,
+        }))
+    }
+
+    /// The world at the frame stamped `stamp_nanos` (the puck where it was then); `None` when
+    /// the log has no puck pose at that stamp.
+    pub fn at(&self, stamp_nanos: u64) -> Option<Scene> {
+        let xy = self.puck_xy_by_stamp.get(&stamp_nanos)?;
+        let mut scene = self.scene.clone();
+        scene.puck.center_xy = *xy;
+        Some(scene)
+    }
+}

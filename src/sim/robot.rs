@@ -2,7 +2,13 @@
 //! renders the wrist camera, publishes the frame (JPEG, with the camera pose in the header)
 //! over iceoryx2, applies the actions the engine sends back (the push dynamics included),
 //! records the episode to MCAP (the published frames, poses and received actions), and reports
-//! success, deadline misses and frame-to-action latency. Conventions: schemas/live.md.
+//! success, deadline misses and frame-to-action latency. Conventions: schemas/live.md; the
+//! simulation's honesty settings (start states, execution noise, seeds): schemas/sim.md.
+//!
+//! Two pacings with the same semantics (the action for frame i moves the robot before frame
+//! i + 1 is rendered, if it came in time): live rate, where frame i + 1 is due one period
+//! after frame i whether or not its action came; and lockstep, where the robot waits for each
+//! frame's action, so an evaluation runs at the speed of inference.
 
 use std::collections::{BTreeMap, HashMap};
 use std::path::PathBuf;
@@ -15,7 +21,7 @@ use serde::Serialize;
 use super::record::{
     CALIBRATION_TOPIC, IMAGE_TOPIC, POSE_TOPIC, calibration_msg, intrinsics, pose_msg,
 };
-use super::{ExpertOptions, Scene, encode_jpeg, push_demo, render};
+use super::{ExpertOptions, Scene, SplitMix64, StartSpread, encode_jpeg, render, start_pose};
 use crate::codecs::action_json::{self, LoggedAction};
 use crate::codecs::{CompressedImageMsg, Message};
 use crate::mcapio::LogWriter;
@@ -45,7 +51,50 @@ pub struct RobotOptions {
     /// End an episode when the puck reaches the target (off for benchmarks, which want a
     /// fixed number of frames).
     pub stop_on_success: bool,
+    /// Wait for each frame's action before the next step instead of keeping the rate.
+    pub lockstep: bool,
+    /// Lockstep: how long to wait for one frame's action before giving up.
+    pub action_timeout_secs: f64,
+    /// How episode starts are drawn (see `ExpertOptions::start`).
+    pub start: StartSpread,
+    /// Execution noise: every move lands off its commanded camera position by a Gaussian
+    /// of this standard deviation per axis (m), drawn from the episode's seed.
+    pub noise_m: f64,
 }
+
+impl RobotOptions {
+    /// The defaults of `dmdflow sim robot`: live rate, observable starts at twice the demos'
+    /// spread, 2 mm execution noise.
+    pub fn new(camera_service: &str, action_service: &str) -> RobotOptions {
+        RobotOptions {
+            camera_service: camera_service.to_owned(),
+            action_service: action_service.to_owned(),
+            seed: 0,
+            episodes: 1,
+            width: 320,
+            height: 240,
+            jpeg_quality: 90,
+            rate_hz: 30.0,
+            max_steps: 300,
+            out: None,
+            wait_secs: 30.0,
+            stop_on_success: true,
+            lockstep: false,
+            action_timeout_secs: 30.0,
+            start: StartSpread::Observable {
+                scale: EVAL_START_SCALE,
+            },
+            noise_m: EXECUTION_NOISE_M,
+        }
+    }
+}
+
+/// Evaluation starts spread twice as wide as the demonstrations' (scale 1).
+pub const EVAL_START_SCALE: f64 = 2.0;
+/// Default execution noise per axis and move (m): a fifth of the 1 cm step.
+pub const EXECUTION_NOISE_M: f64 = 0.002;
+/// RNG stream of the execution noise, apart from the scene's and the start's.
+const NOISE_STREAM: u64 = 30;
 
 /// What one episode came to.
 #[derive(Debug, Clone, Serialize)]
@@ -70,9 +119,37 @@ pub struct EpisodeReport {
 /// All episodes.
 #[derive(Debug, Clone, Serialize)]
 pub struct RobotReport {
-    pub episodes: Vec<EpisodeReport>,
+    /// "lockstep" or "live-rate".
+    pub pacing: &'static str,
+    pub episodes_run: u64,
+    pub successes: u64,
     pub success_rate: f64,
+    /// Wilson score interval of the success rate at 95%.
+    pub success_rate_95: [f64; 2],
+    /// Mean over episodes of the puck's final distance to the target (m).
+    pub mean_final_distance_m: f64,
     pub deadline_misses: u64,
+    pub frames: u64,
+    pub first_seed: u64,
+    pub start: StartSpread,
+    pub noise_m: f64,
+    pub episodes: Vec<EpisodeReport>,
+}
+
+/// The Wilson score interval for `successes` of `n` at z = 1.96 (95%); [0, 1] for n = 0.
+/// Unlike the normal approximation it stays inside [0, 1] and is not empty at 0 or n.
+pub fn wilson_95(successes: u64, n: u64) -> [f64; 2] {
+    if n == 0 {
+        return [0.0, 1.0];
+    }
+    let z = 1.959_963_984_540_054;
+    let n = n as f64;
+    let p = successes as f64 / n;
+    let z2 = z * z;
+    let denominator = 1.0 + z2 / n;
+    let centre = (p + z2 / (2.0 * n)) / denominator;
+    let half = z * (p * (1.0 - p) / n + z2 / (4.0 * n * n)).sqrt() / denominator;
+    [(centre - half).max(0.0), (centre + half).min(1.0)]
 }
 
 /// Milliseconds at quantile `q` of sorted values (nearest rank); 0 for none.
@@ -106,6 +183,16 @@ pub fn run(options: &RobotOptions) -> anyhow::Result<RobotReport> {
     );
     anyhow::ensure!(options.episodes > 0, "--episodes must be at least 1");
     anyhow::ensure!(options.max_steps > 0, "--max-steps must be at least 1");
+    anyhow::ensure!(
+        options.noise_m >= 0.0 && options.noise_m.is_finite(),
+        "--noise-m must be a finite number >= 0, found {}",
+        options.noise_m
+    );
+    anyhow::ensure!(
+        options.action_timeout_secs > 0.0,
+        "the action timeout must be > 0, found {} s",
+        options.action_timeout_secs
+    );
     // JPEG frames are far below this; the bound is declared up front, as the transport needs.
     let max_frame = options.width as usize * options.height as usize * 3;
     let camera = ShmPublisher::open(&options.camera_service, max_frame)?;
@@ -131,12 +218,32 @@ pub fn run(options: &RobotOptions) -> anyhow::Result<RobotReport> {
     for i in 0..options.episodes {
         reports.push(episode(options, i, &camera, &actions, &mut sequence)?);
     }
-    let successes = reports.iter().filter(|r| r.success).count();
-    Ok(RobotReport {
-        success_rate: successes as f64 / reports.len() as f64,
-        deadline_misses: reports.iter().map(|r| r.deadline_misses).sum(),
-        episodes: reports,
-    })
+    Ok(summarize(options, reports))
+}
+
+/// The report over all episodes.
+fn summarize(options: &RobotOptions, episodes: Vec<EpisodeReport>) -> RobotReport {
+    let n = episodes.len() as u64;
+    let successes = episodes.iter().filter(|r| r.success).count() as u64;
+    let distance: f64 = episodes.iter().map(|r| r.puck_to_target_m).sum();
+    RobotReport {
+        pacing: if options.lockstep {
+            "lockstep"
+        } else {
+            "live-rate"
+        },
+        episodes_run: n,
+        successes,
+        success_rate: successes as f64 / n.max(1) as f64,
+        success_rate_95: wilson_95(successes, n),
+        mean_final_distance_m: distance / n.max(1) as f64,
+        deadline_misses: episodes.iter().map(|r| r.deadline_misses).sum(),
+        frames: episodes.iter().map(|r| r.frames).sum(),
+        first_seed: options.seed,
+        start: options.start,
+        noise_m: options.noise_m,
+        episodes,
+    }
 }
 
 /// The state of one running episode.
@@ -147,6 +254,9 @@ struct Episode {
     first_sequence: u64,
     report: EpisodeReport,
     log: Option<LogWriter>,
+    /// Execution noise: per move, the landing point's offset from the commanded one.
+    noise: SplitMix64,
+    noise_m: f64,
 }
 
 impl Episode {
@@ -197,9 +307,24 @@ impl Episode {
     /// Moves the camera (and the fingertip, pushing the puck) to where the action says: the
     /// engine's world target where it sent one, else the step from the frame's camera.
     fn apply(&mut self, frame_pose: &Isometry3<f64>, record: &ActionRecord) {
-        let target = record.target.map(Vector3::from).unwrap_or_else(|| {
+        let commanded = record.target.map(Vector3::from).unwrap_or_else(|| {
             (frame_pose * Point3::from(Vector3::from(record.translation))).coords
         });
+        let noise = Vector3::new(
+            self.noise.normal(),
+            self.noise.normal(),
+            self.noise.normal(),
+        ) * self.noise_m;
+        let mut target = commanded + noise;
+        // The fingertip cannot go through the table: a noisy landing below it stops on it.
+        let tip_low = super::world_from_tip(&Isometry3::from_parts(
+            Translation3::from(target),
+            self.pose.rotation,
+        ))
+        .z - super::TIP_RADIUS_M;
+        if tip_low < 0.0 {
+            target.z -= tip_low;
+        }
         let rotation = match record.rotation {
             Some(r) => frame_pose.rotation * UnitQuaternion::from_scaled_axis(Vector3::from(r)),
             None => self.pose.rotation,
@@ -211,6 +336,34 @@ impl Episode {
             super::world_from_tip(&next),
         );
         self.pose = next;
+    }
+
+    /// Lockstep: takes in actions until frame `sequence` has its answer (a move or a hold).
+    fn await_answer(
+        &mut self,
+        options: &RobotOptions,
+        actions: &ShmSubscriber,
+        sequence: u64,
+    ) -> anyhow::Result<()> {
+        let waited = Instant::now();
+        let limit = Duration::from_secs_f64(options.action_timeout_secs);
+        loop {
+            self.receive(actions, &options.action_service)?;
+            if self
+                .published
+                .get(&sequence)
+                .is_none_or(|f| f.answered_after.is_some())
+            {
+                return Ok(());
+            }
+            anyhow::ensure!(
+                waited.elapsed() < limit,
+                "lockstep: no action for frame {sequence} on `{}` within {} s (is the engine running?)",
+                options.action_service,
+                options.action_timeout_secs
+            );
+            std::thread::sleep(Duration::from_micros(200));
+        }
     }
 
     fn publish(
@@ -269,13 +422,12 @@ fn episode(
 ) -> anyhow::Result<EpisodeReport> {
     let seed = options.seed + index;
     let world = Scene::new_push(seed);
-    // The expert's first pose: a randomized start above the table, looking at the puck.
-    let demo = push_demo(&world, &ExpertOptions::default(), seed)?;
-    let start = demo
-        .frames
-        .first()
-        .context("the expert's episode has no frames")?
-        .world_from_camera;
+    // The first pose the expert would start from for this seed, drawn as `options.start` says.
+    let expert = ExpertOptions {
+        start: options.start,
+        ..ExpertOptions::default()
+    };
+    let start = start_pose(&world, &expert, seed)?;
     let k = intrinsics(options.width, options.height);
     let log_path = options
         .out
@@ -305,19 +457,27 @@ fn episode(
         published: HashMap::new(),
         first_sequence: *sequence,
         log,
+        noise: SplitMix64::derive(seed, NOISE_STREAM),
+        noise_m: options.noise_m,
     };
     let period = Duration::from_secs_f64(1.0 / options.rate_hz);
     let started = Instant::now();
     for step in 0..=options.max_steps {
-        let due = started + period.mul_f64(step as f64);
-        // Until the next frame is due, take in and apply actions.
-        loop {
-            ep.receive(actions, &options.action_service)?;
-            let now = Instant::now();
-            if now >= due {
-                break;
+        if options.lockstep {
+            if step > 0 {
+                ep.await_answer(options, actions, *sequence - 1)?;
             }
-            std::thread::sleep((due - now).min(Duration::from_micros(500)));
+        } else {
+            let due = started + period.mul_f64(step as f64);
+            // Until the next frame is due, take in and apply actions.
+            loop {
+                ep.receive(actions, &options.action_service)?;
+                let now = Instant::now();
+                if now >= due {
+                    break;
+                }
+                std::thread::sleep((due - now).min(Duration::from_micros(500)));
+            }
         }
         if (options.stop_on_success && super::success(&ep.world)) || step == options.max_steps {
             break;

@@ -162,6 +162,7 @@ pub fn run(args: &ExperimentArgs, quiet: bool) -> anyhow::Result<u8> {
         return Ok(exit::OK);
     }
 
+    require_trainer(&exe)?;
     let t = Instant::now();
     for &n in &args.demos {
         for &method in &args.methods {
@@ -330,6 +331,23 @@ fn shard_dir(out: &Path, synthesizer: &str, demo: &Path) -> PathBuf {
 fn policy_dir(out: &Path, demos: usize, method: Method) -> PathBuf {
     out.join("policies")
         .join(format!("{demos:02}-demos-{}", method.name()))
+}
+
+/// Fails, saying so, when this build has no `dmdflow train` (the trainer of issue #12).
+fn require_trainer(exe: &Path) -> anyhow::Result<()> {
+    let probe = Command::new(exe)
+        .args(["train", "--help"])
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .status()
+        .with_context(|| format!("starting {} train --help", exe.display()))?;
+    anyhow::ensure!(
+        probe.success(),
+        "train: {} has no `train` command (`dmdflow train --help` exited with {:?}); the train stage needs the trainer",
+        exe.display(),
+        probe.code()
+    );
+    Ok(())
 }
 
 /// The trainer call (the interface `dmdflow train` guarantees), the one place it is made.

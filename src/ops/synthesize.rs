@@ -537,9 +537,14 @@ mod tests {
     use crate::sim::{Scene, camera_pose, render};
     use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
 
-    /// A view of frame 0 of a one-frame "log" whose scene is `scene`, at 96x96.
-    fn view(t_from_tilde: Option<Isometry3<f64>>) -> (Arc<Perturbation>, Isometry3<f64>) {
-        let world_from_camera = camera_pose(&Point3::new(-0.12, 0.02, 0.22), 0.1, 1.0);
+    /// A view of frame 0 (stamped 500 ns) of a one-frame "log", at 96x96, from a camera
+    /// 0.12 m behind `look_at` and 0.2 m up, looking down at it.
+    fn view(
+        t_from_tilde: Option<Isometry3<f64>>,
+        look_at: [f64; 2],
+    ) -> (Arc<Perturbation>, Isometry3<f64>) {
+        let eye = Point3::new(look_at[0] - 0.12, look_at[1], 0.2);
+        let world_from_camera = camera_pose(&eye, 0.0, 1.0);
         let k = Intrinsics {
             fx: 104.0,
             fy: 104.0,
@@ -602,7 +607,7 @@ mod tests {
             Translation3::new(0.02, -0.01, 0.015),
             UnitQuaternion::from_scaled_axis(Vector3::new(0.0, 0.05, 0.02)),
         );
-        let (v, world_from_camera) = view(Some(t_from_tilde));
+        let (v, world_from_camera) = view(Some(t_from_tilde), scene.puck.center_xy);
         let scenes = scenes(&scene, puck_xy);
         let made = make_view(&v, Method::Render(&scenes)).expect("renders");
         let mut world = scene.clone();
@@ -612,7 +617,7 @@ mod tests {
             &(world_from_camera * t_from_tilde),
             &v.source.intrinsics,
         );
-        assert_eq!(made.image.pixels.as_ref(), direct.as_slice());
+        assert!(made.image.pixels.as_ref() == direct.as_slice());
         assert_eq!((made.image.width, made.image.height), (96, 96));
         assert!(made.valid_mask.is_none() && made.valid_fraction == 1.0);
         // The frame's own puck position, not the scene's start position.
@@ -621,13 +626,17 @@ mod tests {
             &(world_from_camera * t_from_tilde),
             &v.source.intrinsics,
         );
-        assert_ne!(made.image.pixels.as_ref(), at_start.as_slice());
+        assert!(made.image.pixels.as_ref() != at_start.as_slice());
+        assert!(
+            direct.chunks(3).any(|p| p == crate::sim::PUCK_COLOUR),
+            "the puck in view"
+        );
     }
 
     #[test]
     fn render_without_the_frames_puck_pose_is_an_error_naming_the_frame() {
         let scene = Scene::new_push(4);
-        let (v, _) = view(Some(Isometry3::identity()));
+        let (v, _) = view(Some(Isometry3::identity()), scene.puck.center_xy);
         let mut scenes = scenes(&scene, [0.0, 0.0]);
         Arc::make_mut(scenes.get_mut("scene.mcap").expect("inserted"))
             .puck_xy_by_stamp
@@ -640,7 +649,7 @@ mod tests {
             "{e}"
         );
         // Real views pass through untouched, with or without a scene.
-        let (real, _) = view(None);
+        let (real, _) = view(None, scene.puck.center_xy);
         let made = make_view(&real, Method::Render(&BTreeMap::new())).expect("passes");
         assert!(Arc::ptr_eq(&made.image, &real.source.image));
     }

@@ -3,6 +3,8 @@
 //! that checks the pipeline, not the numbers. The end-to-end test needs `dmdflow train`; where
 //! the build has none it fails, naming the missing command.
 
+mod support;
+
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
@@ -122,6 +124,79 @@ fn evaluation_seeds_overlapping_the_demos_are_refused() {
     let stderr = String::from_utf8_lossy(&run.stderr);
     assert!(stderr.contains("overlap"), "{stderr}");
     assert!(!dir.path().join("exp/demos").exists(), "nothing ran");
+}
+
+#[test]
+fn eval_and_report_stages_run_on_policies_already_in_place() {
+    // Each policy folder holds a policy with the stamp of the very train command the
+    // experiment would run, so the train stage keeps it (no trainer is called) and the
+    // evaluation and the report run for real. The untrained test ResNet-18 (the contract of
+    // schemas/models.md) stands in for the trained policies; the numbers mean nothing.
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("exp");
+    ok(&experiment(&out, &["--demos", "1", "--until", "augment"]));
+    let out = out.canonicalize().unwrap();
+    let model = support::models_dir().join("policy_resnet18.onnx");
+    let exe = env!("CARGO_BIN_EXE_dmdflow");
+    for (method, synthesizer, real_only) in [
+        ("bc", "warp", " --real-only"),
+        ("dmd-warp", "warp", ""),
+        ("dmd-render", "render", ""),
+    ] {
+        let policy = out.join(format!("policies/01-demos-{method}"));
+        std::fs::create_dir_all(&policy).unwrap();
+        std::fs::copy(&model, policy.join("policy.onnx")).unwrap();
+        let shards = out.join(format!("augment-{synthesizer}/demo-000"));
+        std::fs::write(
+            policy.join("train-command.txt"),
+            format!(
+                "{exe} train {} --out {}{real_only} --steps 3000 --seed 0 --threads 2\n",
+                shards.display(),
+                policy.display()
+            ),
+        )
+        .unwrap();
+    }
+    let run = experiment(
+        &out,
+        &["--demos", "1", "--episodes", "2", "--max-steps", "8"],
+    );
+    ok(&run);
+    let stderr = String::from_utf8_lossy(&run.stderr);
+    assert_eq!(
+        stderr.matches("[train] done before, kept").count(),
+        3,
+        "{stderr}"
+    );
+    assert_eq!(stderr.matches("[eval] ").count(), 3, "{stderr}");
+    let results = json(&out.join("results.json"));
+    let rows = results["rows"].as_array().unwrap();
+    assert_eq!(rows.len(), 3);
+    for row in rows {
+        assert_eq!(row["episodes"], 2, "{row}");
+        assert!(row["frames"].as_u64().unwrap() >= 2, "{row}");
+    }
+    assert!(
+        results["eval_seeds"][0].as_u64().unwrap() >= results["demo_seeds"][1].as_u64().unwrap()
+    );
+    let md = std::fs::read_to_string(out.join("results.md")).unwrap();
+    for label in ["| 1 | BC |", "| 1 | DMD (warp) |", "| 1 | DMD (render) |"] {
+        assert!(md.contains(label), "{md}");
+    }
+    image::open(out.join("results.png")).unwrap();
+    // Run again: every stage is kept, the results are the same.
+    let again = experiment(
+        &out,
+        &["--demos", "1", "--episodes", "2", "--max-steps", "8"],
+    );
+    ok(&again);
+    assert_eq!(
+        String::from_utf8_lossy(&again.stderr)
+            .matches("done before, kept")
+            .count(),
+        6
+    );
+    assert_eq!(json(&out.join("results.json"))["rows"], results["rows"]);
 }
 
 /// The whole loop, reduced: 1 and 2 demos, 3 methods, a few training steps, 2 episodes.

@@ -162,8 +162,8 @@ pub fn run(args: &ExperimentArgs, quiet: bool) -> anyhow::Result<u8> {
         return Ok(exit::OK);
     }
 
-    require_trainer(&exe)?;
     let t = Instant::now();
+    let mut trainer_checked = false;
     for &n in &args.demos {
         for &method in &args.methods {
             let shard_dirs: Vec<PathBuf> = demos[..n]
@@ -171,11 +171,12 @@ pub fn run(args: &ExperimentArgs, quiet: bool) -> anyhow::Result<u8> {
                 .map(|demo| shard_dir(&out, method.synthesizer(), demo))
                 .collect();
             let dir = policy_dir(&out, n, method);
-            run_stage(
-                train_command(args, &exe, &shard_dirs, &dir, method, quiet),
-                &dir,
-                "train",
-            )?;
+            let command = train_command(args, &exe, &shard_dirs, &dir, method, quiet);
+            if !stage_done(&command, &dir, "train", "policy.onnx") && !trainer_checked {
+                require_trainer(&exe)?;
+                trainer_checked = true;
+            }
+            run_stage(command, &dir, "train", "policy.onnx")?;
         }
     }
     timings.train_secs = t.elapsed().as_secs_f64();
@@ -187,7 +188,12 @@ pub fn run(args: &ExperimentArgs, quiet: bool) -> anyhow::Result<u8> {
     for &n in &args.demos {
         for &method in &args.methods {
             let dir = policy_dir(&out, n, method);
-            run_stage(eval_command(args, &exe, &dir, quiet), &dir, "eval")?;
+            run_stage(
+                eval_command(args, &exe, &dir, quiet),
+                &dir,
+                "eval",
+                "eval.json",
+            )?;
         }
     }
     timings.eval_secs = t.elapsed().as_secs_f64();
@@ -460,10 +466,35 @@ fn run_command(mut command: Command, stage: &str) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// Runs a train or eval stage unless `dir` holds its output from this very command (the
-/// command line is kept beside it in `<stage>-command.txt`, written after success).
-fn run_stage(command: Command, dir: &Path, stage: &str) -> anyhow::Result<()> {
+/// Runs a train or eval stage unless `dir` holds its `output` from this very command (the
+/// command line is kept beside it in `<stage>-command.txt`, written after success). A policy
+/// trained anew makes its old evaluation stale, so training removes the eval stamp.
+fn run_stage(command: Command, dir: &Path, stage: &str, output: &str) -> anyhow::Result<()> {
+    if stage_done(&command, dir, stage, output) {
+        eprintln!(
+            "[{stage}] done before, kept: {}",
+            dir.join(output).display()
+        );
+        return Ok(());
+    }
+    std::fs::create_dir_all(dir)
+        .with_context(|| format!("cannot create the folder {}", dir.display()))?;
+    if stage == "train" {
+        let stale = dir.join("eval-command.txt");
+        if stale.exists() {
+            std::fs::remove_file(&stale)
+                .with_context(|| format!("removing the stale {}", stale.display()))?;
+        }
+    }
     let line = command_line(&command);
+    run_command(command, stage)?;
+    let stamp = dir.join(format!("{stage}-command.txt"));
+    std::fs::write(&stamp, line + "\n").with_context(|| format!("writing {}", stamp.display()))
+}
+
+/// Whether `dir` holds the stage's `output` made by this very command.
+fn stage_done(command: &Command, dir: &Path, stage: &str, output: &str) -> bool {
+    let line = command_line(command);
     let stamp = dir.join(format!("{stage}-command.txt"));
     // The eval command names the experiment's process id in its services: not part of what
     // the stage computes, so left out of the comparison.
@@ -479,14 +510,8 @@ fn run_stage(command: Command, dir: &Path, stage: &str) -> anyhow::Result<()> {
             .collect::<Vec<_>>()
             .join(" ")
     };
-    if std::fs::read_to_string(&stamp).is_ok_and(|done| key(done.trim_end()) == key(&line)) {
-        eprintln!("[{stage}] done before, kept: {}", dir.display());
-        return Ok(());
-    }
-    std::fs::create_dir_all(dir)
-        .with_context(|| format!("cannot create the folder {}", dir.display()))?;
-    run_command(command, stage)?;
-    std::fs::write(&stamp, line + "\n").with_context(|| format!("writing {}", stamp.display()))
+    dir.join(output).is_file()
+        && std::fs::read_to_string(&stamp).is_ok_and(|done| key(done.trim_end()) == key(&line))
 }
 
 /// Reads every policy's evaluation report and writes results.md, results.json, results.png.

@@ -558,8 +558,8 @@ fn write_results(args: &ExperimentArgs, out: &Path, timings: &Timings) -> anyhow
     let json = serde_json::json!({
         "command": command,
         "machine": machine,
-        "demo_seeds": [args.demo_seed, args.demo_seed + max_demos],
-        "eval_seeds": [args.eval_seed, args.eval_seed + args.episodes],
+        "demo_seeds": [args.demo_seed, args.demo_seed + max_demos - 1],
+        "eval_seeds": [args.eval_seed, args.eval_seed + args.episodes - 1],
         "episodes_per_policy": args.episodes,
         "max_steps": args.max_steps,
         "train_steps": args.train_steps,
@@ -567,13 +567,13 @@ fn write_results(args: &ExperimentArgs, out: &Path, timings: &Timings) -> anyhow
         "rows": rows,
     });
     let md = format!(
-        "# DMD vs BC in closed loop (simulated push)\n\n{}\nCommand: `{command}`\n\nMachine: {machine}\n\nDemos: seeds {}..{} (observable starts, scale 1). Evaluation: {} lockstep episodes per policy, seeds {}..{} (observable starts, scale {}, execution noise {} m), at most {} frames each. Training: {} steps per policy.\n",
+        "# DMD vs BC in closed loop (simulated push)\n\n{}\nCommand: `{command}`\n\nMachine: {machine}\n\nDemos: seeds {} to {} (observable starts, scale 1). Evaluation: {} lockstep episodes per policy, seeds {} to {} (observable starts, scale {}, execution noise {} m), at most {} frames each. Training: {} steps per policy.\n",
         results::markdown(&rows),
         args.demo_seed,
-        args.demo_seed + max_demos,
+        args.demo_seed + max_demos - 1,
         args.episodes,
         args.eval_seed,
-        args.eval_seed + args.episodes,
+        args.eval_seed + args.episodes - 1,
         args.start_scale,
         args.noise_m,
         args.max_steps,

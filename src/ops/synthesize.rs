@@ -16,6 +16,7 @@ use serde::{Deserialize, Serialize};
 use std::path::PathBuf;
 
 use crate::augment::perturb::sample_rng;
+use crate::augment::sample::log_name;
 use crate::augment::warp::{self, Plane};
 use crate::frame::{Frame, FrameKind, Image, Perturbation, PixelFormat, SynthesizedView};
 use crate::models::diffusion::{Diffusion, DiffusionOptions, DiffusionPaths, Request, SamplerKind};
@@ -23,7 +24,6 @@ use crate::models::runtime::Device;
 use crate::operator::{
     BoxError, Built, NodeContext, Operator, OperatorKind, ParamProblem, PortSpec,
 };
-use crate::ops::perturb_sample::log_name;
 use crate::sim::record::{RecordedScene, RecordedSceneError, SCENE_METADATA};
 use crate::transport::Emitter;
 

@@ -11,17 +11,18 @@ pub mod expert;
 pub mod record;
 pub mod render;
 pub mod results;
-pub mod rng;
+/// The seeded RNG moved to the crate root (augment and models draw from it too).
+pub use crate::rng;
 pub mod robot;
 pub mod scene;
 
+pub use crate::rng::SplitMix64;
 pub use dynamics::{
     SUCCESS_RADIUS_M, TIP_IN_CAMERA_M, TIP_RADIUS_M, camera_from_tip, step, success, world_from_tip,
 };
 pub use error::SimError;
 pub use expert::{Demo, DemoFrame, ExpertOptions, StartSpread, play_demo, push_demo, start_pose};
 pub use render::{SKY_COLOUR, encode_jpeg, render, table_colour};
-pub use rng::SplitMix64;
 pub use scene::{
     Intrinsics, PUCK_COLOUR, Puck, Scene, TARGET_COLOUR, TableTexture, camera_pose,
     camera_rotation, table_homography_b_from_a,

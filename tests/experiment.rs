@@ -5,6 +5,7 @@
 
 mod support;
 
+use sha2::Digest;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
@@ -147,12 +148,19 @@ fn eval_and_report_stages_run_on_policies_already_in_place() {
         std::fs::create_dir_all(&policy).unwrap();
         std::fs::copy(&model, policy.join("policy.onnx")).unwrap();
         let shards = out.join(format!("augment-{synthesizer}/demo-000"));
+        // The stamp: the command, then the SHA-256 of every shard folder's manifest.
+        let manifest = shards.join("manifest.json");
+        let hash: String = sha2::Sha256::digest(std::fs::read(&manifest).unwrap())
+            .iter()
+            .map(|b| format!("{b:02x}"))
+            .collect();
         std::fs::write(
             policy.join("train-command.txt"),
             format!(
-                "{exe} train {} --out {}{real_only} --steps 3000 --seed 0 --threads 2\n",
+                "{exe} train {} --out {}{real_only} --steps 3000 --seed 0 --threads 2\n{hash} {}\n",
                 shards.display(),
-                policy.display()
+                policy.display(),
+                manifest.display()
             ),
         )
         .unwrap();

@@ -117,6 +117,10 @@ pub struct ExperimentArgs {
     pub width: u32,
     #[arg(long, default_value_t = 240)]
     pub height: u32,
+    /// Override a parameter of both augmentation graphs (NODE.PARAM=VALUE, e.g.
+    /// `perturb.samples=4`), as `run --set` does.
+    #[arg(long = "augment-set", value_name = "NODE.PARAM=VALUE")]
+    pub augment_set: Vec<String>,
     /// The folder holding augment.toml, augment-render.toml and sim-eval.toml.
     #[arg(long, default_value = "graphs")]
     pub graphs: PathBuf,
@@ -172,11 +176,12 @@ pub fn run(args: &ExperimentArgs, quiet: bool) -> anyhow::Result<u8> {
                 .collect();
             let dir = policy_dir(&out, n, method);
             let command = train_command(args, &exe, &shard_dirs, &dir, method, quiet);
-            if !stage_done(&command, &dir, "train", "policy.onnx") && !trainer_checked {
+            let inputs = manifests_digest(&shard_dirs)?;
+            if !stage_done(&command, &inputs, &dir, "train", "policy.onnx") && !trainer_checked {
                 require_trainer(&exe)?;
                 trainer_checked = true;
             }
-            run_stage(command, &dir, "train", "policy.onnx")?;
+            run_stage(command, &inputs, &dir, "train", "policy.onnx")?;
         }
     }
     timings.train_secs = t.elapsed().as_secs_f64();
@@ -188,12 +193,10 @@ pub fn run(args: &ExperimentArgs, quiet: bool) -> anyhow::Result<u8> {
     for &n in &args.demos {
         for &method in &args.methods {
             let dir = policy_dir(&out, n, method);
-            run_stage(
-                eval_command(args, &exe, &dir, quiet),
-                &dir,
-                "eval",
-                "eval.json",
-            )?;
+            // The policy's hash: a policy trained anew is evaluated anew.
+            let policy = files_digest(&[dir.join("policy.onnx")])?;
+            let command = eval_command(args, &exe, &dir, quiet);
+            run_stage(command, &policy, &dir, "eval", "eval.json")?;
         }
     }
     timings.eval_secs = t.elapsed().as_secs_f64();
@@ -322,6 +325,9 @@ fn augment(
         .arg(out.join(format!("augment-{synthesizer}")))
         .arg("--jobs")
         .arg(args.jobs.to_string());
+    for set in &args.augment_set {
+        command.arg("--set").arg(set);
+    }
     run_command(command, "augment")
 }
 
@@ -466,11 +472,38 @@ fn run_command(mut command: Command, stage: &str) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// Runs a train or eval stage unless `dir` holds its `output` from this very command (the
-/// command line is kept beside it in `<stage>-command.txt`, written after success). A policy
-/// trained anew makes its old evaluation stale, so training removes the eval stamp.
-fn run_stage(command: Command, dir: &Path, stage: &str, output: &str) -> anyhow::Result<()> {
-    if stage_done(&command, dir, stage, output) {
+/// SHA-256 of every shard folder's manifest, one `hash path` line each: what a policy was
+/// trained from, so shards made anew (other augmentation settings) retrain it.
+fn manifests_digest(shard_dirs: &[PathBuf]) -> anyhow::Result<String> {
+    let manifests: Vec<PathBuf> = shard_dirs.iter().map(|d| d.join("manifest.json")).collect();
+    files_digest(&manifests)
+}
+
+/// SHA-256 of each file, one `hash path` line each.
+fn files_digest(files: &[PathBuf]) -> anyhow::Result<String> {
+    use sha2::{Digest, Sha256};
+    let mut out = String::new();
+    for file in files {
+        let bytes = std::fs::read(file).with_context(|| format!("reading {}", file.display()))?;
+        let hash = Sha256::digest(&bytes);
+        let hex: String = hash.iter().map(|b| format!("{b:02x}")).collect();
+        out.push_str(&format!("{hex} {}\n", file.display()));
+    }
+    Ok(out)
+}
+
+/// Runs a train or eval stage unless `dir` holds its `output` from this very command and
+/// these very `inputs` (the command line and the inputs' hashes are kept beside it in
+/// `<stage>-command.txt`, written after success). A policy trained anew makes its old
+/// evaluation stale, so training removes the eval stamp.
+fn run_stage(
+    command: Command,
+    inputs: &str,
+    dir: &Path,
+    stage: &str,
+    output: &str,
+) -> anyhow::Result<()> {
+    if stage_done(&command, inputs, dir, stage, output) {
         eprintln!(
             "[{stage}] done before, kept: {}",
             dir.join(output).display()
@@ -489,11 +522,12 @@ fn run_stage(command: Command, dir: &Path, stage: &str, output: &str) -> anyhow:
     let line = command_line(&command);
     run_command(command, stage)?;
     let stamp = dir.join(format!("{stage}-command.txt"));
-    std::fs::write(&stamp, line + "\n").with_context(|| format!("writing {}", stamp.display()))
+    std::fs::write(&stamp, format!("{line}\n{inputs}"))
+        .with_context(|| format!("writing {}", stamp.display()))
 }
 
-/// Whether `dir` holds the stage's `output` made by this very command.
-fn stage_done(command: &Command, dir: &Path, stage: &str, output: &str) -> bool {
+/// Whether `dir` holds the stage's `output` made by this very command from these `inputs`.
+fn stage_done(command: &Command, inputs: &str, dir: &Path, stage: &str, output: &str) -> bool {
     let line = command_line(command);
     let stamp = dir.join(format!("{stage}-command.txt"));
     // The eval command names the experiment's process id in its services: not part of what
@@ -510,8 +544,12 @@ fn stage_done(command: &Command, dir: &Path, stage: &str, output: &str) -> bool 
             .collect::<Vec<_>>()
             .join(" ")
     };
+    let wanted = format!("{}\n{inputs}", key(&line));
     dir.join(output).is_file()
-        && std::fs::read_to_string(&stamp).is_ok_and(|done| key(done.trim_end()) == key(&line))
+        && std::fs::read_to_string(&stamp).is_ok_and(|done| {
+            let (first, rest) = done.split_once('\n').unwrap_or((done.as_str(), ""));
+            format!("{}\n{rest}", key(first)) == wanted
+        })
 }
 
 /// Reads every policy's evaluation report and writes results.md, results.json, results.png.

@@ -10,6 +10,7 @@ pub mod error;
 pub mod expert;
 pub mod record;
 pub mod render;
+pub mod results;
 /// The seeded RNG moved to the crate root (augment and models draw from it too).
 pub use crate::rng;
 pub mod robot;
@@ -20,7 +21,7 @@ pub use dynamics::{
     SUCCESS_RADIUS_M, TIP_IN_CAMERA_M, TIP_RADIUS_M, camera_from_tip, step, success, world_from_tip,
 };
 pub use error::{LiveSimError, SimError};
-pub use expert::{Demo, DemoFrame, ExpertOptions, play_demo, push_demo};
+pub use expert::{Demo, DemoFrame, ExpertOptions, StartSpread, play_demo, push_demo, start_pose};
 pub use render::{SKY_COLOUR, encode_jpeg, render, table_colour};
 pub use scene::{
     Intrinsics, PUCK_COLOUR, Puck, Scene, TARGET_COLOUR, TableTexture, camera_pose,

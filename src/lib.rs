@@ -16,4 +16,5 @@ pub mod operator;
 pub mod ops;
 pub mod runtime;
 pub mod sim;
+pub mod train;
 pub mod transport;

@@ -5,6 +5,7 @@ mod franka;
 mod live;
 mod ops_list;
 mod progress;
+mod train;
 
 use std::io::IsTerminal;
 use std::path::PathBuf;
@@ -147,6 +148,7 @@ enum Command {
     /// interpolation within limits, the robot's own limit check on every command, hold when
     /// the engine holds or goes silent. See schemas/franka.md.
     Franka(Box<franka::FrankaArgs>),
+    Train(Box<train::TrainArgs>),
     /// Print a checked graph's structure.
     Graph {
         file: PathBuf,
@@ -356,6 +358,7 @@ fn dispatch(cli: &Cli) -> anyhow::Result<u8> {
             run(&graph, metrics.as_deref(), cli.quiet)
         }
         Command::Franka(args) => franka::run(args, cli.quiet),
+        Command::Train(args) => Ok(train::run(args, cli.quiet)),
         Command::Ops { name, json } => ops_list::print(name.as_deref(), *json),
         Command::Preview {
             dir,

@@ -14,7 +14,13 @@ pub enum Dim {
     /// The batch dimension: dynamic in the model.
     Batch,
     Fixed(i64),
+    /// An image side the model fixes itself (static, at least [`MIN_IMAGE_SIDE`]): the
+    /// policy's input size follows the model.
+    Side,
 }
+
+/// The smallest image side a model may declare for a [`Dim::Side`] dimension.
+pub const MIN_IMAGE_SIDE: i64 = 16;
 
 /// One declared input or output.
 #[derive(Debug, Clone, Copy)]
@@ -49,13 +55,14 @@ const fn optional(name: &'static str, shape: &'static [Dim]) -> TensorSpec {
     }
 }
 
-use Dim::{Batch, Fixed};
+use Dim::{Batch, Fixed, Side};
 
-/// The policy: a normalised 224x224 RGB image in (see `schemas/models.md` for the
-/// preprocessing), a translation out, optional rotation and gripper heads.
+/// The policy: a normalised square RGB image in, of the side the model declares (see
+/// `schemas/models.md` for the preprocessing), a translation out, optional rotation and
+/// gripper heads.
 pub const POLICY: Contract = Contract {
     kind: "policy",
-    inputs: &[t("image", &[Batch, Fixed(3), Fixed(224), Fixed(224)])],
+    inputs: &[t("image", &[Batch, Fixed(3), Side, Side])],
     outputs: &[
         t("translation", &[Batch, Fixed(3)]),
         optional("rotation", &[Batch, Fixed(3)]),
@@ -105,6 +112,7 @@ impl fmt::Display for ShapeText<'_> {
             .map(|d| match d {
                 Dim::Batch => "batch".to_owned(),
                 Dim::Fixed(n) => n.to_string(),
+                Dim::Side => format!("side>={MIN_IMAGE_SIDE}"),
             })
             .collect();
         write!(f, "[{}]", dims.join(", "))
@@ -117,6 +125,7 @@ fn shape_matches(want: &[Dim], found: &[i64]) -> bool {
             // A dynamic dimension reads as -1; a model fixed to batch 1 is fine too.
             Dim::Batch => *f == -1 || *f >= 1,
             Dim::Fixed(n) => f == n || *f == -1,
+            Dim::Side => *f >= MIN_IMAGE_SIDE,
         })
 }
 

@@ -9,15 +9,22 @@ use image::imageops::FilterType;
 use image::{ImageBuffer, Rgb};
 use ort::session::Session;
 use ort::value::TensorRef;
+use serde::{Deserialize, Serialize};
 
 use super::contract::{self, ContractError};
 use super::runtime::{self, Device, RuntimeError};
 
-/// The policy's input side, in pixels.
+/// The input side of a model that does not declare its own preprocessing.
 pub const INPUT_SIZE: u32 = 224;
 /// ImageNet statistics the ResNet-18 backbone was trained with.
 pub const MEAN: [f32; 3] = [0.485, 0.456, 0.406];
 pub const STD: [f32; 3] = [0.229, 0.224, 0.225];
+/// The ONNX metadata key that carries a model's [`Preprocess`] as JSON.
+pub const PREPROCESS_KEY: &str = "dmdflow.preprocess";
+/// The only crop there is: the largest centred square.
+pub const CROP_CENTRE_SQUARE: &str = "centre-square";
+/// The only resize filter there is.
+pub const RESIZE_BILINEAR: &str = "bilinear";
 
 #[derive(Debug, Clone, thiserror::Error)]
 pub enum PolicyError {
@@ -42,6 +49,114 @@ pub enum PolicyError {
         found: usize,
         expected: usize,
     },
+    #[error("{}: metadata `{PREPROCESS_KEY}` is not a preprocessing record: {detail}", path.display())]
+    Metadata { path: PathBuf, detail: String },
+    #[error("{}: input `image` is {height}x{width}; the policy's input must be square", path.display())]
+    NotSquare {
+        path: PathBuf,
+        height: i64,
+        width: i64,
+    },
+    #[error(
+        "{}: metadata `{PREPROCESS_KEY}` says {what} {declared}, but {found}",
+        path.display()
+    )]
+    Disagrees {
+        path: PathBuf,
+        what: &'static str,
+        declared: String,
+        found: String,
+    },
+}
+
+/// How a camera image becomes the policy's input; the trainer writes it into the model
+/// (metadata `dmdflow.preprocess`) so that training and inference agree by construction.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Preprocess {
+    /// Always [`CROP_CENTRE_SQUARE`].
+    pub crop: String,
+    /// Always [`RESIZE_BILINEAR`] (the `image` crate's triangle filter).
+    pub resize: String,
+    /// The square's side after resizing, in pixels.
+    pub side: u32,
+    /// `(rgb / 255 - mean) / std`, per channel.
+    pub mean: [f32; 3],
+    pub std: [f32; 3],
+}
+
+impl Default for Preprocess {
+    /// What a model without metadata gets: ImageNet statistics at 224x224.
+    fn default() -> Self {
+        Preprocess::imagenet(INPUT_SIZE)
+    }
+}
+
+impl Preprocess {
+    /// Centre-square crop, bilinear resize to `side`, ImageNet normalisation.
+    pub fn imagenet(side: u32) -> Preprocess {
+        Preprocess {
+            crop: CROP_CENTRE_SQUARE.to_owned(),
+            resize: RESIZE_BILINEAR.to_owned(),
+            side,
+            mean: MEAN,
+            std: STD,
+        }
+    }
+
+    /// The largest centred square of an RGB8 image, resized to `side` x `side` (RGB8).
+    pub fn square_pixels(
+        &self,
+        rgb: &[u8],
+        width: u32,
+        height: u32,
+    ) -> Result<ImageBuffer<Rgb<u8>, Vec<u8>>, PolicyError> {
+        let expected = width as usize * height as usize * 3;
+        if rgb.len() != expected {
+            return Err(PolicyError::ImageSize {
+                width,
+                height,
+                found: rgb.len(),
+                expected,
+            });
+        }
+        let side = width.min(height);
+        let (x0, y0) = ((width - side) / 2, (height - side) / 2);
+        // Invariant: the length was checked above.
+        let image = ImageBuffer::<Rgb<u8>, Vec<u8>>::from_raw(width, height, rgb.to_vec())
+            .expect("checked size");
+        let square = image::imageops::crop_imm(&image, x0, y0, side, side).to_image();
+        Ok(if side == self.side {
+            square
+        } else {
+            image::imageops::resize(&square, self.side, self.side, FilterType::Triangle)
+        })
+    }
+
+    /// Appends the normalised NCHW planes of `side` x `side` RGB8 pixels to `out`.
+    pub fn normalise_into(&self, square: &[u8], out: &mut Vec<f32>) {
+        let plane = square.len() / 3;
+        let start = out.len();
+        out.resize(start + 3 * plane, 0.0);
+        for (i, p) in square.chunks_exact(3).enumerate() {
+            for c in 0..3 {
+                out[start + c * plane + i] = (f32::from(p[c]) / 255.0 - self.mean[c]) / self.std[c];
+            }
+        }
+    }
+
+    /// Appends the normalised NCHW input for one RGB8 image of any size to `out`.
+    pub fn apply(
+        &self,
+        rgb: &[u8],
+        width: u32,
+        height: u32,
+        out: &mut Vec<f32>,
+    ) -> Result<(), PolicyError> {
+        let square = self.square_pixels(rgb, width, height)?;
+        self.normalise_into(square.as_raw(), out);
+        Ok(())
+    }
 }
 
 /// One prediction.
@@ -52,48 +167,22 @@ pub struct PolicyOutput {
     pub gripper: Option<f32>,
 }
 
-/// Appends the normalised NCHW input for one RGB8 image to `out`.
+/// Appends the normalised NCHW input for one RGB8 image to `out`, as a model without
+/// preprocessing metadata expects it (224x224, ImageNet statistics).
 pub fn preprocess(
     rgb: &[u8],
     width: u32,
     height: u32,
     out: &mut Vec<f32>,
 ) -> Result<(), PolicyError> {
-    let expected = width as usize * height as usize * 3;
-    if rgb.len() != expected {
-        return Err(PolicyError::ImageSize {
-            width,
-            height,
-            found: rgb.len(),
-            expected,
-        });
-    }
-    let side = width.min(height);
-    let (x0, y0) = ((width - side) / 2, (height - side) / 2);
-    // Invariant: the length was checked above.
-    let image = ImageBuffer::<Rgb<u8>, Vec<u8>>::from_raw(width, height, rgb.to_vec())
-        .expect("checked size");
-    let square = image::imageops::crop_imm(&image, x0, y0, side, side).to_image();
-    let resized = if side == INPUT_SIZE {
-        square
-    } else {
-        image::imageops::resize(&square, INPUT_SIZE, INPUT_SIZE, FilterType::Triangle)
-    };
-    let plane = (INPUT_SIZE * INPUT_SIZE) as usize;
-    let start = out.len();
-    out.resize(start + 3 * plane, 0.0);
-    for (i, p) in resized.pixels().enumerate() {
-        for c in 0..3 {
-            out[start + c * plane + i] = (f32::from(p[c]) / 255.0 - MEAN[c]) / STD[c];
-        }
-    }
-    Ok(())
+    Preprocess::default().apply(rgb, width, height, out)
 }
 
 /// A policy session that has passed its contract check.
 pub struct Policy {
     path: PathBuf,
     session: Session,
+    preprocess: Preprocess,
     has_rotation: bool,
     has_gripper: bool,
 }
@@ -102,13 +191,20 @@ impl Policy {
     pub fn open(path: &Path, device: Device, threads: usize) -> Result<Policy, PolicyError> {
         let session = runtime::open_session(path, device, threads)?;
         contract::check(&session, &contract::POLICY, path)?;
+        let preprocess = read_preprocess(&session, path)?;
         let has = |name: &str| session.outputs().iter().any(|o| o.name() == name);
         Ok(Policy {
             path: path.to_path_buf(),
+            preprocess,
             has_rotation: has("rotation"),
             has_gripper: has("gripper"),
             session,
         })
+    }
+
+    /// How this model wants its images prepared.
+    pub fn preprocessing(&self) -> &Preprocess {
+        &self.preprocess
     }
 
     /// Runs a batch of preprocessed inputs (`batch` images, concatenated); returns the
@@ -118,7 +214,7 @@ impl Policy {
         input: &[f32],
         batch: usize,
     ) -> Result<(Vec<PolicyOutput>, Duration), PolicyError> {
-        let side = INPUT_SIZE as usize;
+        let side = self.preprocess.side as usize;
         let fail = |e: ort::Error| PolicyError::Run {
             path: self.path.clone(),
             detail: e.to_string(),
@@ -178,4 +274,78 @@ impl Policy {
             .collect();
         Ok((predictions, network))
     }
+}
+
+/// The model's preprocessing: its metadata record where it has one (checked against the
+/// input's declared side), else ImageNet statistics at the input's side.
+fn read_preprocess(session: &Session, path: &Path) -> Result<Preprocess, PolicyError> {
+    // Invariant: the contract check passed, so `image` exists with a static square-able shape.
+    let side = session
+        .inputs()
+        .iter()
+        .find(|i| i.name() == "image")
+        .and_then(|i| i.dtype().tensor_shape().map(|s| s.to_vec()))
+        .unwrap_or_default();
+    let (height, width) = match side.as_slice() {
+        [_, _, h, w] => (*h, *w),
+        _ => (i64::from(INPUT_SIZE), i64::from(INPUT_SIZE)),
+    };
+    if height != width {
+        return Err(PolicyError::NotSquare {
+            path: path.to_path_buf(),
+            height,
+            width,
+        });
+    }
+    let metadata = session.metadata().map_err(|e| PolicyError::Metadata {
+        path: path.to_path_buf(),
+        detail: e.to_string(),
+    })?;
+    let Some(text) = metadata.custom(PREPROCESS_KEY) else {
+        // Invariant: the contract's `Side` dimension is at least 16 and fits in u32.
+        return Ok(Preprocess::imagenet(
+            u32::try_from(width).unwrap_or(INPUT_SIZE),
+        ));
+    };
+    let spec: Preprocess = serde_json::from_str(&text).map_err(|e| PolicyError::Metadata {
+        path: path.to_path_buf(),
+        detail: e.to_string(),
+    })?;
+    let mismatch = |what, declared: String, found: String| PolicyError::Disagrees {
+        path: path.to_path_buf(),
+        what,
+        declared,
+        found,
+    };
+    if i64::from(spec.side) != width {
+        return Err(mismatch(
+            "side",
+            spec.side.to_string(),
+            format!("the `image` input is {height}x{width}"),
+        ));
+    }
+    if spec.crop != CROP_CENTRE_SQUARE {
+        return Err(mismatch(
+            "crop",
+            spec.crop.clone(),
+            format!("only `{CROP_CENTRE_SQUARE}` exists"),
+        ));
+    }
+    if spec.resize != RESIZE_BILINEAR {
+        return Err(mismatch(
+            "resize",
+            spec.resize.clone(),
+            format!("only `{RESIZE_BILINEAR}` exists"),
+        ));
+    }
+    if spec.std.iter().any(|s| !s.is_finite() || *s <= 0.0)
+        || spec.mean.iter().any(|m| !m.is_finite())
+    {
+        return Err(mismatch(
+            "mean/std",
+            format!("{:?}/{:?}", spec.mean, spec.std),
+            "std must be positive and both finite".to_owned(),
+        ));
+    }
+    Ok(spec)
 }

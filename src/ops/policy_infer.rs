@@ -9,7 +9,7 @@ use schemars::JsonSchema;
 use serde::Deserialize;
 
 use crate::frame::{Action, Frame, FrameKind, HoldReason, Image, PixelFormat};
-use crate::models::policy::{self, Policy};
+use crate::models::policy::Policy;
 use crate::models::runtime::Device;
 use crate::operator::{
     BoxError, Built, NodeContext, Operator, OperatorKind, ParamProblem, PortSpec,
@@ -105,8 +105,9 @@ impl PolicyInferNode {
             return Err("policy-infer used before start".into());
         };
         self.input.clear();
+        let preprocess = policy.preprocessing();
         for image in &self.pending {
-            policy::preprocess(&image.pixels, image.width, image.height, &mut self.input)?;
+            preprocess.apply(&image.pixels, image.width, image.height, &mut self.input)?;
         }
         let (predictions, network) = policy.run(&self.input, self.pending.len())?;
         out.add_time("network", network);

@@ -1,0 +1,166 @@
+//! Training and the trained policy, in one run:
+//! - training samples/s of `dmdflow train` (shards read and prepared, batches built, steps,
+//!   validation, checkpoints, export) against the bare optimiser steps on one batch held in
+//!   memory (the same network, batch and threads): the trainer's own share of the time;
+//! - the trained policy's per-frame latency at its input size through the engine
+//!   (test-pattern -> policy-infer -> frame-log, wall clock to wall clock) against calling
+//!   ONNX Runtime directly on the same frames.
+//!
+//! Run: `cargo bench --bench train` (needs the test venv's ONNX Runtime, see README).
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use dmdflow::graph;
+use dmdflow::models::policy::Policy;
+use dmdflow::models::runtime::Device as OrtDevice;
+use dmdflow::runtime::{RunOptions, run};
+use dmdflow::train::network::{self, Heads, Layout};
+use dmdflow::train::{self, TrainOptions};
+
+const SIDE: u32 = 64;
+const BATCH: usize = 32;
+const STEPS: u64 = 60;
+const THREADS: usize = 2;
+const FRAMES: usize = 200;
+
+fn percentile(sorted: &[f64], p: f64) -> f64 {
+    sorted[((sorted.len() - 1) as f64 * p).round() as usize]
+}
+
+fn shards(dir: &Path) -> PathBuf {
+    let out = dir.join("shards");
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let set = graph::Override::parse(&format!("shards.path={}", out.display())).expect("override");
+    let g = graph::load(&root.join("graphs/augment.toml"), &[set]).expect("augment graph");
+    run(&g, RunOptions::default()).expect("augment");
+    out
+}
+
+/// The network's own forward + backward + Adam-free gradient sum on one in-memory sample,
+/// repeated, on one thread: the arithmetic alone, per core.
+fn bare_gradients(samples: usize) -> f64 {
+    let heads = Heads {
+        rotation: false,
+        gripper: false,
+    };
+    let layout = Layout::new(SIDE as usize, heads);
+    let params = layout.init(0);
+    let side = SIDE as usize;
+    let image: Vec<f32> = (0..3 * side * side)
+        .map(|i| ((i % 255) as f32) / 127.0 - 1.0)
+        .collect();
+    let targets = vec![vec![0.1f32, -0.2, 0.3]];
+    let mut grad = vec![0.0f32; layout.parameters];
+    let started = Instant::now();
+    for _ in 0..samples {
+        network::gradient(&layout, &params, &image, &targets, BATCH, &mut grad);
+    }
+    samples as f64 / started.elapsed().as_secs_f64()
+}
+
+fn latency(model: &Path, dir: &Path) {
+    let log = dir.join("actions.jsonl");
+    let text = format!(
+        "[graph]\nmode = \"online\"\n\
+         [nodes.camera]\nop = \"test-pattern\"\ncount = {FRAMES}\nwidth = 320\nheight = 240\nrate_hz = 30.0\nwall_clock = true\n\
+         [nodes.policy]\nop = \"policy-infer\"\nmodel = \"{}\"\nthreads = 1\ninputs.images = \"camera.image\"\n\
+         [nodes.log]\nop = \"frame-log\"\npath = \"{}\"\nwall_clock = true\ninputs.frames = \"policy.actions\"\n",
+        model.display(),
+        log.display()
+    );
+    let g = graph::validate("bench.toml", &text, &dir.join("bench.toml"), &[]).expect("graph");
+    run(&g, RunOptions::default()).expect("run");
+    let mut engine: Vec<f64> = std::fs::read_to_string(&log)
+        .expect("actions")
+        .lines()
+        .map(|l| {
+            let v: serde_json::Value = serde_json::from_str(l).expect("json");
+            (v["logged_at_nanos"].as_u64().unwrap_or(0) as f64
+                - v["stamp_nanos"].as_u64().unwrap_or(0) as f64)
+                / 1e6
+        })
+        .skip(10)
+        .collect();
+    engine.sort_by(f64::total_cmp);
+    let mut policy = Policy::open(model, OrtDevice::Cpu, 1).expect("policy");
+    let rgb = dmdflow::ops::test_pattern::pattern(320, 240, 3);
+    let preprocess = policy.preprocessing().clone();
+    let mut direct = Vec::new();
+    for i in 0..FRAMES {
+        let started = Instant::now();
+        let mut input = Vec::new();
+        preprocess
+            .apply(&rgb, 320, 240, &mut input)
+            .expect("preprocess");
+        policy.run(&input, 1).expect("run");
+        if i >= 10 {
+            direct.push(started.elapsed().as_secs_f64() * 1e3);
+        }
+    }
+    direct.sort_by(f64::total_cmp);
+    println!(
+        "trained policy ({SIDE}x{SIDE} convnet, 1 ONNX Runtime thread), 320x240 frames at 30 Hz:"
+    );
+    println!(
+        "  through the engine (frame emitted -> action logged): p50 {:.3} ms  p99 {:.3} ms",
+        percentile(&engine, 0.5),
+        percentile(&engine, 0.99)
+    );
+    println!(
+        "  ONNX Runtime directly (preprocess + run):            p50 {:.3} ms  p99 {:.3} ms",
+        percentile(&direct, 0.5),
+        percentile(&direct, 0.99)
+    );
+    println!(
+        "  engine / direct: p50 {:.2}x  p99 {:.2}x",
+        percentile(&engine, 0.5) / percentile(&direct, 0.5),
+        percentile(&engine, 0.99) / percentile(&direct, 0.99)
+    );
+}
+
+fn main() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let shards = shards(dir.path());
+    let out = dir.path().join("policy");
+    let options = TrainOptions {
+        inputs: vec![shards],
+        out: out.clone(),
+        real_only: false,
+        epochs: 1,
+        steps: Some(STEPS),
+        batch: BATCH,
+        input_size: SIDE,
+        seed: 0,
+        learning_rate: 1e-4,
+        val_fraction: 0.1,
+        threads: THREADS,
+        resume: false,
+        progress: false,
+    };
+    let started = Instant::now();
+    let report = train::train(&options, vec!["bench".into()]).expect("train");
+    let wall = started.elapsed().as_secs_f64();
+    let whole = (STEPS as usize * BATCH) as f64 / wall;
+    let bare_one_core = bare_gradients(200);
+    println!(
+        "training ({SIDE}x{SIDE} convnet, batch {BATCH}, {THREADS} threads, {STEPS} steps on the fixture's {} samples):",
+        report.train_samples.real + report.train_samples.synthesized
+    );
+    println!(
+        "  dmdflow train, whole run (load, steps, validation, checkpoints, export): {whole:.0} samples/s"
+    );
+    println!(
+        "  dmdflow train, its training loop alone:                                   {:.0} samples/s",
+        report.samples_per_second
+    );
+    println!(
+        "  the network's gradient alone, one sample held in memory, one core:      {bare_one_core:.0} samples/s"
+    );
+    println!(
+        "  loop / ({THREADS} x one-core gradient): {:.2}; whole run / that: {:.2}",
+        report.samples_per_second / (THREADS as f64 * bare_one_core),
+        whole / (THREADS as f64 * bare_one_core)
+    );
+    latency(&out.join(train::MODEL_FILE), dir.path());
+}

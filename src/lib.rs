@@ -22,4 +22,5 @@ pub mod rng;
 pub mod runtime;
 pub mod sim;
 pub mod spanned;
+pub mod train;
 pub mod transport;

@@ -6,6 +6,7 @@ mod franka;
 mod live;
 mod ops_list;
 mod progress;
+mod train;
 
 use std::io::IsTerminal;
 use std::path::PathBuf;
@@ -119,6 +120,7 @@ enum Command {
     /// interpolation within limits, the robot's own limit check on every command, hold when
     /// the engine holds or goes silent. See schemas/franka.md.
     Franka(Box<franka::FrankaArgs>),
+    Train(Box<train::TrainArgs>),
     /// Print a checked graph's structure.
     Graph {
         file: PathBuf,
@@ -282,6 +284,7 @@ fn dispatch(cli: &Cli) -> anyhow::Result<u8> {
         Command::Merge { dir } => merge(dir, quiet),
         Command::Import { command } => import(command, quiet),
         Command::Franka(args) => franka::run(args, quiet),
+        Command::Train(args) => Ok(train::run(args, quiet)),
         Command::Ops { name, json } => ops_list::print(name.as_deref(), *json),
         Command::Preview {
             dir,

@@ -42,4 +42,19 @@ pub enum ModelError {
         size = diffusion::IMAGE_SIZE
     )]
     ViewSize { width: u32, height: u32 },
+    #[error("{}: metadata `{}` is not a preprocessing record: {detail}", path.display(), policy::PREPROCESS_KEY)]
+    Metadata { path: PathBuf, detail: String },
+    #[error("{}: input `image` is {height}x{width}; the policy's input must be square", path.display())]
+    NotSquare {
+        path: PathBuf,
+        height: i64,
+        width: i64,
+    },
+    #[error("{}: metadata `{}` says {what} {declared}, but {found}", path.display(), policy::PREPROCESS_KEY)]
+    Disagrees {
+        path: PathBuf,
+        what: &'static str,
+        declared: String,
+        found: String,
+    },
 }

@@ -192,12 +192,12 @@ fn bad_input_and_options_fail_loudly() {
         "{stderr}"
     );
 
-    let shards = shards().to_str().unwrap().to_owned();
-    let bad_size = dmdflow(&["train", &shards, "--out", o, "--input-size", "8", "--quiet"]);
+    let shard_dir = shards().to_str().unwrap().to_owned();
+    let bad_size = dmdflow(&["train", &shard_dir, "--out", o, "--input-size", "8", "--quiet"]);
     assert_eq!(bad_size.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&bad_size.stderr).contains("--input-size"));
 
-    let no_checkpoint = dmdflow(&["train", &shards, "--out", o, "--resume", "--quiet"]);
+    let no_checkpoint = dmdflow(&["train", &shard_dir, "--out", o, "--resume", "--quiet"]);
     assert_eq!(no_checkpoint.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&no_checkpoint.stderr).contains("no checkpoint"));
 

@@ -1,0 +1,347 @@
+//! The paper's own view-synthesis network: its architecture built from the reference code
+//! (a checkout named by `DMD_REFERENCE`; CI sets it to ../shared/third_party/dmd_diffusion),
+//! at reduced width with seeded random weights (none are published), exported by
+//! `tools/export_reference.py`. Checked: the exporter's self-check, the three models against
+//! dmdflow's contracts, `diffuse` against the reference's own sampler step by step on the same
+//! source image, pose and noise, and `graphs/augment-diffuse.toml` running on the exports.
+//!
+//! Needs PyTorch in the test venv (tests/requirements-torch.txt). Without `DMD_REFERENCE` the
+//! tests say so loudly and do nothing, except under CI, where they fail.
+
+mod support;
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::sync::OnceLock;
+
+use dmdflow::frame::Intrinsics;
+use dmdflow::graph::{self, Override};
+use dmdflow::models::diffusion::{
+    self, Diffusion, DiffusionOptions, DiffusionPaths, Request, SamplerKind,
+};
+use dmdflow::models::runtime::Device;
+use dmdflow::models::sampler::PcStep;
+use dmdflow::operator::Outcome;
+use dmdflow::runtime::{RunOptions, run};
+use dmdflow::sim::rng::SplitMix64;
+use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
+use serde_json::Value;
+
+fn root() -> &'static Path {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+}
+
+/// The reference checkout, or None (said loudly) outside CI when `DMD_REFERENCE` is unset.
+fn reference_checkout() -> Option<PathBuf> {
+    let Some(path) = std::env::var_os("DMD_REFERENCE").map(PathBuf::from) else {
+        assert!(
+            std::env::var_os("CI").is_none(),
+            "DMD_REFERENCE is not set: under CI the reference parity tests must run (.ci/run sets \
+             DMD_REFERENCE=../shared/third_party/dmd_diffusion)"
+        );
+        eprintln!(
+            "\n*** NOT RUN: the reference parity tests need a checkout of the DMD diffusion code: \
+             set DMD_REFERENCE (here: ../shared/third_party/dmd_diffusion) and install \
+             tests/requirements-torch.txt into .venv ***\n"
+        );
+        return None;
+    };
+    let path = if path.is_relative() {
+        root().join(path)
+    } else {
+        path
+    };
+    assert!(
+        path.join("src/models/score_sde/ncsnpp_dual.py").is_file(),
+        "DMD_REFERENCE={} is not a checkout of the DMD diffusion code (no src/models/score_sde/ncsnpp_dual.py)",
+        path.display()
+    );
+    Some(path)
+}
+
+fn tool() -> PathBuf {
+    root().join("tools/export_reference.py")
+}
+
+fn python_tool(reference: &Path, args: &[&str]) -> std::process::Output {
+    let out = Command::new(support::python())
+        .arg(tool())
+        .args(args)
+        .env("DMD_REFERENCE", reference)
+        .output()
+        .expect("run tools/export_reference.py");
+    assert!(
+        out.status.success(),
+        "tools/export_reference.py {} failed (is tests/requirements-torch.txt installed in .venv?):\n{}\n{}",
+        args.join(" "),
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    out
+}
+
+/// The reduced reference exported once per build tree, keyed by the exporter's contents.
+fn exported(reference: &Path) -> PathBuf {
+    static DIR: OnceLock<PathBuf> = OnceLock::new();
+    DIR.get_or_init(|| {
+        let text = std::fs::read(tool()).expect("read the exporter");
+        let key = text.iter().fold(0xcbf2_9ce4_8422_2325u64, |h, b| {
+            (h ^ u64::from(*b)).wrapping_mul(0x0000_0100_0000_01b3)
+        });
+        let out = PathBuf::from(env!("CARGO_TARGET_TMPDIR"))
+            .join(format!("reference-reduced-{key:016x}"));
+        if !out.join("models.json").is_file() {
+            let staging = out.with_extension("staging");
+            let _ = std::fs::remove_dir_all(&staging);
+            let staging_text = staging.to_str().expect("utf-8 temp path");
+            let run = python_tool(
+                reference,
+                &[
+                    "export",
+                    "--out",
+                    staging_text,
+                    "--random-weights",
+                    "7",
+                    "--size",
+                    "reduced",
+                ],
+            );
+            eprintln!("{}", String::from_utf8_lossy(&run.stdout));
+            std::fs::rename(&staging, &out).expect("move the exported models into place");
+        }
+        out
+    })
+    .clone()
+}
+
+fn models_json(dir: &Path) -> Value {
+    serde_json::from_str(&std::fs::read_to_string(dir.join("models.json")).unwrap()).unwrap()
+}
+
+fn paths(dir: &Path) -> DiffusionPaths {
+    DiffusionPaths {
+        encoder: dir.join("encoder.onnx"),
+        score: dir.join("score.onnx"),
+        decoder: dir.join("decoder.onnx"),
+    }
+}
+
+#[test]
+fn the_exporter_checks_itself_and_its_models_meet_contract_v2() {
+    let Some(reference) = reference_checkout() else {
+        return;
+    };
+    let dir = exported(&reference);
+    let record = models_json(&dir);
+    assert_eq!(record["contract_version"], 2);
+    let checks = record["self_check"].as_object().unwrap();
+    for name in ["encoder", "ray_encoding", "score", "decoder", "end_to_end"] {
+        assert_eq!(checks[name]["ok"], true, "{name}: {}", checks[name]);
+    }
+    // Opening checks each model against its contract.
+    let options = DiffusionOptions {
+        sampler: SamplerKind::PredictorCorrector,
+        steps: 2,
+        snr: 0.075,
+        device: Device::Cpu,
+        threads: 2,
+    };
+    Diffusion::open(&paths(&dir), &options).unwrap_or_else(|e| panic!("{e}"));
+}
+
+fn floats(v: &Value) -> Vec<f64> {
+    v.as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x.as_f64().unwrap())
+        .collect()
+}
+
+/// max |ours - theirs| over max |theirs|.
+fn relative_error(ours: &[f64], theirs: &[f64]) -> f64 {
+    assert_eq!(ours.len(), theirs.len());
+    let scale = theirs.iter().fold(0.0f64, |m, v| m.max(v.abs())).max(1e-12);
+    ours.iter()
+        .zip(theirs)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0, f64::max)
+        / scale
+}
+
+/// Relative float32 arithmetic (the reference runs in float32, dmdflow's sampler in float64
+/// around a float32 network): a few parts in 10^4 after the network's ~40 layers.
+const STEP_TOLERANCE: f64 = 2e-3;
+/// The decoded views may differ by a level where a value sits on a rounding boundary, more
+/// where the VQ-GAN's nearest code flips between two near-equal ones.
+const IMAGE_LEVELS: u8 = 3;
+
+#[test]
+fn diffuse_equals_the_reference_sampler_step_by_step() {
+    let Some(reference) = reference_checkout() else {
+        return;
+    };
+    let dir = exported(&reference);
+    let steps = 4;
+    let options = DiffusionOptions {
+        sampler: SamplerKind::PredictorCorrector,
+        steps,
+        snr: 0.075,
+        device: Device::Cpu,
+        threads: 2,
+    };
+    let mut diffusion = Diffusion::open(&paths(&dir), &options).unwrap();
+    let source = dmdflow::ops::test_pattern::pattern(256, 256, 3);
+    let k = Intrinsics {
+        fx: 186.0,
+        fy: 186.0,
+        cx: 128.0,
+        cy: 128.0,
+        width: 256,
+        height: 256,
+    };
+    // A relative perturbation in raw units of a trajectory whose scale s is 0.5.
+    let source_from_target = Isometry3::from_parts(
+        Translation3::new(0.2, -0.1, 0.3),
+        UnitQuaternion::from_scaled_axis(Vector3::new(0.05, -0.1, 0.08)),
+    );
+    let length_unit = 0.5;
+    let seed = 11;
+    let mut trace: Vec<PcStep> = Vec::new();
+    let (images, _) = diffusion
+        .synthesize_traced(
+            vec![Request {
+                source_rgb: &source,
+                intrinsics: k,
+                source_from_target,
+                length_unit,
+                rng: SplitMix64::new(seed),
+            }],
+            Some(&mut trace),
+        )
+        .unwrap();
+
+    let work = tempfile::tempdir().unwrap();
+    let image_path = work.path().join("source.rgb");
+    std::fs::write(&image_path, &source).unwrap();
+    let trace_path = work.path().join("trace.json");
+    let pose: Vec<String> = source_from_target
+        .to_homogeneous()
+        .transpose() // nalgebra is column-major; the tool takes rows
+        .iter()
+        .map(|v| format!("{v:.17e}"))
+        .collect();
+    let mut args = vec![
+        "sample".to_owned(),
+        "--models".to_owned(),
+        dir.display().to_string(),
+        "--image".to_owned(),
+        image_path.display().to_string(),
+        "--length-unit".to_owned(),
+        length_unit.to_string(),
+        "--focal-y".to_owned(),
+        (k.fy / f64::from(k.height)).to_string(),
+        "--steps".to_owned(),
+        steps.to_string(),
+        "--seed".to_owned(),
+        seed.to_string(),
+        "--out".to_owned(),
+        trace_path.display().to_string(),
+        "--pose".to_owned(),
+    ];
+    args.extend(pose);
+    let args: Vec<&str> = args.iter().map(String::as_str).collect();
+    python_tool(&reference, &args);
+    let theirs: Value =
+        serde_json::from_str(&std::fs::read_to_string(&trace_path).unwrap()).unwrap();
+
+    // The pose input: the reference's P T P with the translation over s.
+    let ours_pose = diffusion::model_pose(&source_from_target, length_unit);
+    let their_pose: Vec<f64> = theirs["model_pose"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .flat_map(floats)
+        .collect();
+    for (a, b) in ours_pose.iter().zip(&their_pose) {
+        assert!(
+            (f64::from(*a) - b).abs() < 1e-6,
+            "pose {ours_pose:?} vs {their_pose:?}"
+        );
+    }
+
+    let steps_theirs = theirs["steps"].as_array().unwrap();
+    assert_eq!(steps_theirs.len(), steps);
+    let mut report = Vec::new();
+    for (i, (ours, theirs)) in trace.iter().zip(steps_theirs).enumerate() {
+        assert!(
+            (ours.sigma - theirs["sigma"].as_f64().unwrap()).abs() <= 1e-6 * ours.sigma,
+            "step {}: sigma",
+            i + 1
+        );
+        for (name, ours) in [
+            ("predictor_mean", &ours.predictor_mean),
+            ("predictor_x", &ours.predictor_x),
+            ("corrector_mean", &ours.corrector_mean),
+            ("corrector_x", &ours.corrector_x),
+        ] {
+            let error = relative_error(ours, &floats(&theirs[name]));
+            report.push(format!("step {} {name}: {error:.2e}", i + 1));
+            assert!(
+                error <= STEP_TOLERANCE,
+                "step {} {name}: relative error {error:.3e} > {STEP_TOLERANCE:e}\n{}",
+                i + 1,
+                report.join("\n")
+            );
+        }
+    }
+    let their_image: Vec<u8> = theirs["image"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_u64().unwrap() as u8)
+        .collect();
+    let worst = images[0]
+        .iter()
+        .zip(&their_image)
+        .map(|(a, b)| a.abs_diff(*b))
+        .max()
+        .unwrap();
+    eprintln!("{}\ndecoded view: max {worst} levels", report.join("\n"));
+    assert!(worst <= IMAGE_LEVELS, "decoded view off by {worst} levels");
+}
+
+#[test]
+fn the_shipped_diffusion_graph_runs_on_the_exported_reference() {
+    let Some(reference) = reference_checkout() else {
+        return;
+    };
+    let dir = exported(&reference);
+    let out = tempfile::tempdir().unwrap();
+    let mut sets: Vec<String> = ["encoder", "score", "decoder"]
+        .iter()
+        .map(|m| format!("synth.{m}={}", dir.join(format!("{m}.onnx")).display()))
+        .collect();
+    // A short stretch of the fixture log and two sampler steps keep the test small.
+    sets.push("log.end_nanos=1100000000".to_owned());
+    sets.push("synth.steps=2".to_owned());
+    sets.push("perturb.samples=1".to_owned());
+    sets.push("label.min_motion=0.0".to_owned());
+    sets.push("label.min_motion_deg=0.0".to_owned());
+    sets.push(format!(
+        "shards.path={}",
+        out.path().join("shards").display()
+    ));
+    let overrides: Vec<Override> = sets.iter().map(|s| Override::parse(s).unwrap()).collect();
+    let g = graph::load(&root().join("graphs/augment-diffuse.toml"), &overrides)
+        .unwrap_or_else(|r| panic!("{}", r.render_plain()));
+    let report = run(&g, RunOptions::default()).unwrap();
+    assert_eq!(report.outcome, Outcome::Complete, "{:?}", report.failure);
+    let synth = report.nodes.iter().find(|n| n.node == "synth").unwrap();
+    assert!(synth.timings_secs["network"] > 0.0);
+    let manifest: Value = serde_json::from_str(
+        &std::fs::read_to_string(out.path().join("shards/manifest.json")).unwrap(),
+    )
+    .unwrap();
+    // Frames 0 and 10 of the first 1.1 s, one perturbed view each.
+    assert_eq!(manifest["counts"]["synthesized"], 2, "{manifest}");
+}

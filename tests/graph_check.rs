@@ -288,12 +288,27 @@ fn every_shipped_graph_checks_clean() {
             let needs_policy = std::fs::read_to_string(&path)
                 .unwrap()
                 .contains("policy_resnet18.onnx");
-            let overrides: Vec<graph::Override> = if needs_policy {
+            let text = std::fs::read_to_string(&path).unwrap();
+            let mut overrides: Vec<graph::Override> = Vec::new();
+            if needs_policy {
                 let model = support::models_dir().join("policy_resnet18.onnx");
-                vec![graph::Override::parse(&format!("policy.model={}", model.display())).unwrap()]
-            } else {
-                Vec::new()
-            };
+                overrides.push(
+                    graph::Override::parse(&format!("policy.model={}", model.display())).unwrap(),
+                );
+            }
+            // The diffusion graph names a user's exported models; here the contract-v2 test
+            // models stand in (tests/models_reference.rs runs it on the exported reference).
+            if text.contains("synthesizer = \"diffuse\"") {
+                let models = support::models_dir();
+                for (param, file) in [
+                    ("encoder", "latent_encoder.onnx"),
+                    ("score", "exact_score_cond.onnx"),
+                    ("decoder", "latent_decoder.onnx"),
+                ] {
+                    let value = format!("synth.{param}={}", models.join(file).display());
+                    overrides.push(graph::Override::parse(&value).unwrap());
+                }
+            }
             if let Err(report) = graph::load(&path, &overrides) {
                 panic!("{}", report.render_plain());
             }

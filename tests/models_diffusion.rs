@@ -79,7 +79,8 @@ fn block_mean(rgb: &image::RgbImage) -> Vec<u8> {
                         sum += f32::from(rgb.get_pixel(bx * 8 + x, by * 8 + y)[c]) / 127.5 - 1.0;
                     }
                 }
-                let v = (((sum / 64.0) + 1.0) * 127.5).round().clamp(0.0, 255.0) as u8;
+                // Truncated, as the synthesizer quantises (the reference's uint8 cast).
+                let v = (((sum / 64.0) + 1.0) * 127.5).clamp(0.0, 255.0) as u8;
                 for y in 0..8 {
                     for x in 0..8 {
                         out[((by * 8 + y) * 256 + bx * 8 + x) as usize * 3 + c] = v;
@@ -95,8 +96,12 @@ fn block_mean(rgb: &image::RgbImage) -> Vec<u8> {
 fn diffused_views_are_the_known_image_whatever_the_batch() {
     let models = support::models_dir();
     let dir = tempfile::tempdir().unwrap();
+    // The reference's predictor-corrector decodes the last corrector's mean, which keeps the
+    // last predictor's noise of sigma_min = 0.01 (up to ~5 sigma_min, ~6 levels); score_sde's
+    // order decodes a predictor mean.
     for (sampler, steps, tolerance) in [
-        ("predictor-corrector", 30, 1u8),
+        ("predictor-corrector", 30, 8u8),
+        ("corrector-predictor", 30, 1u8),
         ("euler", 20, 8u8),
         ("ddim", 10, 1u8),
     ] {
@@ -166,10 +171,12 @@ fn a_missing_or_wrong_diffusion_model_fails_check() {
     let report = graph::validate("d.toml", &text, &dir.path().join("d.toml"), &[]).unwrap_err();
     let message = &report.problems[0].message;
     assert!(
-        message.contains("exact_score_ve.onnx: not a conditioned VE score model"),
+        message.contains("exact_score_ve.onnx: not a view-synthesis VE score (contract v2"),
         "{message}"
     );
     assert!(message.contains("no input `cond`"), "{message}");
+    assert!(message.contains("no input `pose`"), "{message}");
+    assert!(message.contains("no input `focal_y`"), "{message}");
     let text =
         graph_text(dir.path(), &models, "euler", 4, 1, "x").replace("encoder = ", "# encoder = ");
     let report = graph::validate("d.toml", &text, &dir.path().join("d.toml"), &[]).unwrap_err();

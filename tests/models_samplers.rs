@@ -7,7 +7,7 @@ mod support;
 use std::path::Path;
 
 use dmdflow::models::runtime::{self, Device};
-use dmdflow::models::sampler::{self, PcOptions, PcStep, VeSchedule};
+use dmdflow::models::sampler::{self, PcOptions, PcOrder, PcStep, VeSchedule};
 use dmdflow::sim::rng::SplitMix64;
 use ort::value::TensorRef;
 use serde_json::Value;
@@ -51,11 +51,15 @@ fn exact_score(target: Vec<f64>) -> impl FnMut(&[f64], f64) -> Result<Vec<f64>, 
 #[test]
 fn predictor_corrector_matches_the_recorded_reference_arithmetic() {
     let r = reference();
-    for case in ["ve_pc_10", "ve_pc_50"] {
+    for (case, steps, order) in [
+        ("ve_pc_10", 10, PcOrder::Reference),
+        ("ve_pc_50", 50, PcOrder::Reference),
+        ("ve_pc_10_score_sde", 10, PcOrder::ScoreSde),
+    ] {
         let recorded = &r[case];
-        let steps = if case == "ve_pc_10" { 10 } else { 50 };
         let options = PcOptions {
             steps,
+            order,
             ..PcOptions::default()
         };
         let mut trace: Vec<PcStep> = Vec::new();
@@ -71,38 +75,65 @@ fn predictor_corrector_matches_the_recorded_reference_arithmetic() {
         for step in recorded["steps"].as_array().unwrap() {
             let i = step["step"].as_u64().unwrap() as usize - 1;
             let ours = &trace[i];
+            let what = |name: &str| format!("{case} step {} {name}", i + 1);
             assert_close(
-                &format!("{case} step {} sigma", i + 1),
+                &what("sigma"),
                 &[ours.sigma],
                 &[step["sigma"].as_f64().unwrap()],
             );
+            assert_close(&what("G"), &[ours.g], &[step["G"].as_f64().unwrap()]);
             assert_close(
-                &format!("{case} step {} G", i + 1),
-                &[ours.g],
-                &[step["G"].as_f64().unwrap()],
-            );
-            assert_close(
-                &format!("{case} step {} corrector step", i + 1),
+                &what("corrector step"),
                 &ours.corrector_step,
                 &floats(&step["corrector_step_size"]),
             );
-            assert_close(
-                &format!("{case} step {} corrector x", i + 1),
-                &ours.corrector_x[..8],
-                &floats(&step["corrector_x_first8"]),
-            );
-            assert_close(
-                &format!("{case} step {} x_mean", i + 1),
-                &ours.x_mean[..8],
-                &floats(&step["x_mean_first8"]),
-            );
+            for (name, ours) in [
+                ("predictor_mean", &ours.predictor_mean),
+                ("predictor_x", &ours.predictor_x),
+                ("corrector_mean", &ours.corrector_mean),
+                ("corrector_x", &ours.corrector_x),
+            ] {
+                assert_close(
+                    &what(name),
+                    &ours[..8],
+                    &floats(&step[format!("{name}_first8")]),
+                );
+            }
         }
         assert_close(
             &format!("{case} final"),
             &out,
-            &floats(&recorded["final_x_mean"]),
+            &floats(&recorded["final_mean"]),
         );
     }
+}
+
+#[test]
+fn the_two_orders_differ_and_each_outputs_its_last_updates_mean() {
+    let r = reference();
+    let run = |order| {
+        let mut trace = Vec::new();
+        let options = PcOptions {
+            steps: 10,
+            order,
+            ..PcOptions::default()
+        };
+        let mut score = exact_score(target(&r));
+        let out = sampler::predictor_corrector(
+            48,
+            &options,
+            &mut [SplitMix64::new(42)],
+            &mut score,
+            Some(&mut trace),
+        )
+        .unwrap();
+        (out, trace)
+    };
+    let (reference_out, reference_trace) = run(PcOrder::Reference);
+    let (score_sde_out, score_sde_trace) = run(PcOrder::ScoreSde);
+    assert_eq!(reference_out, reference_trace[9].corrector_mean);
+    assert_eq!(score_sde_out, score_sde_trace[9].predictor_mean);
+    assert_ne!(reference_out, score_sde_out);
 }
 
 #[test]
@@ -208,18 +239,24 @@ fn every_sampler_ends_at_the_known_image_through_the_exact_onnx_denoisers() {
     let target = target_image();
     let ve_path = models.join("exact_score_ve.onnx");
     let mut ve = onnx_network(&ve_path, "sigma", "score", target.clone());
-    let options = PcOptions {
-        steps: 100,
-        ..PcOptions::default()
-    };
-    let pc = sampler::predictor_corrector(3072, &options, &mut [SplitMix64::new(7)], &mut ve, None)
-        .unwrap();
-    // float32 network arithmetic at sigma up to 378: errors of a few float32 ulps of x.
-    assert!(
-        max_error(&pc, &target) < 1e-3,
-        "predictor-corrector: {}",
-        max_error(&pc, &target)
-    );
+    for (order, tolerance) in [(PcOrder::ScoreSde, 1e-3), (PcOrder::Reference, 0.06)] {
+        let options = PcOptions {
+            steps: 100,
+            order,
+            ..PcOptions::default()
+        };
+        let pc =
+            sampler::predictor_corrector(3072, &options, &mut [SplitMix64::new(7)], &mut ve, None)
+                .unwrap();
+        // score_sde's order ends on a predictor mean: float32 network arithmetic at sigma up to
+        // 378 leaves errors of a few float32 ulps of x. The reference's ends on the corrector's
+        // mean after the last predictor added noise of sigma_min = 0.01: up to ~5 sigma_min.
+        assert!(
+            max_error(&pc, &target) < tolerance,
+            "predictor-corrector {order:?}: {}",
+            max_error(&pc, &target)
+        );
+    }
     let euler = sampler::euler_ode(
         3072,
         &VeSchedule::PCNVS,

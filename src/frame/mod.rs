@@ -336,7 +336,11 @@ impl LabeledSample {
 pub struct ViewPair {
     pub a: Arc<PosedImage>,
     pub b: Arc<PosedImage>,
+    /// In the trajectory's own units.
     pub a_from_b: Isometry3<f64>,
+    /// The model's unit of length in the trajectory's units: 1 for metric poses, the
+    /// trajectory scale s for unknown-scale ones (the model takes translations over it).
+    pub length_unit: f64,
 }
 
 /// Why an action holds the robot instead of moving it.

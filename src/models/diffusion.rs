@@ -1,11 +1,12 @@
 //! The diffusion synthesizer's models and its pipeline: encode the source view to a latent,
-//! sample the target view's latent with a score network conditioned on the source latent and
-//! a ray map of the relative pose, decode it. Contracts in `schemas/models.md`.
+//! sample the target view's latent with a score network conditioned on the source latent, the
+//! relative pose and the focal length (score contract v2: the network builds its own ray
+//! conditioning, as the reference's does), decode it. Contracts in `schemas/models.md`.
 
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
-use nalgebra::{Isometry3, Vector3};
+use nalgebra::Isometry3;
 use ort::session::Session;
 use ort::value::TensorRef;
 use schemars::JsonSchema;
@@ -13,7 +14,7 @@ use serde::{Deserialize, Serialize};
 
 use super::contract::{self, Contract, ContractError, Dim, TensorSpec};
 use super::runtime::{self, Device, RuntimeError};
-use super::sampler::{self, PcOptions, VeSchedule};
+use super::sampler::{self, PcOptions, PcOrder, PcStep, VeSchedule};
 use crate::frame::Intrinsics;
 use crate::geometry::opencv_to_opengl;
 use crate::sim::rng::SplitMix64;
@@ -48,27 +49,31 @@ pub const DECODER: Contract = Contract {
     outputs: &[t("image", &[Batch, Fixed(3), Fixed(256), Fixed(256)])],
 };
 
-/// The score of the noisy target latent for the VE SDE, given the source latent and rays.
+/// The score of the noisy target latent for the VE SDE, given the source latent, the pose of
+/// the target camera in the source camera (4x4, the model's OpenGL axes, translation in the
+/// model's units) and `focal_y = fy / height`: score contract v2.
 pub const CONDITIONED_SCORE: Contract = Contract {
-    kind: "conditioned VE score",
+    kind: "view-synthesis VE score (contract v2: x, sigma, cond, pose, focal_y)",
     inputs: &[
         t("x", &[Batch, Fixed(4), Fixed(32), Fixed(32)]),
         t("sigma", &[Batch]),
         t("cond", &[Batch, Fixed(4), Fixed(32), Fixed(32)]),
-        t("rays", &[Batch, Fixed(6), Fixed(32), Fixed(32)]),
+        t("pose", &[Batch, Fixed(4), Fixed(4)]),
+        t("focal_y", &[Batch]),
     ],
     outputs: &[t("score", &[Batch, Fixed(4), Fixed(32), Fixed(32)])],
 };
 
-/// The noise of the target latent for a variance-preserving model, given the source latent
-/// and rays (sampled with DDIM).
+/// The noise of the target latent for a variance-preserving model, with the same
+/// conditioning as [`CONDITIONED_SCORE`] (sampled with DDIM).
 pub const CONDITIONED_EPS: Contract = Contract {
-    kind: "conditioned VP epsilon",
+    kind: "view-synthesis VP epsilon (contract v2: x, alpha_bar, cond, pose, focal_y)",
     inputs: &[
         t("x", &[Batch, Fixed(4), Fixed(32), Fixed(32)]),
         t("alpha_bar", &[Batch]),
         t("cond", &[Batch, Fixed(4), Fixed(32), Fixed(32)]),
-        t("rays", &[Batch, Fixed(6), Fixed(32), Fixed(32)]),
+        t("pose", &[Batch, Fixed(4), Fixed(4)]),
+        t("focal_y", &[Batch]),
     ],
     outputs: &[t("eps", &[Batch, Fixed(4), Fixed(32), Fixed(32)])],
 };
@@ -77,9 +82,13 @@ pub const CONDITIONED_EPS: Contract = Contract {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize, Serialize, JsonSchema)]
 #[serde(rename_all = "kebab-case")]
 pub enum SamplerKind {
-    /// The reference's predictor-corrector (2 network calls per step).
+    /// The reference's predictor-corrector: per step the predictor, then one Langevin
+    /// corrector step; the corrector's mean is decoded (2 network calls per step).
     #[default]
     PredictorCorrector,
+    /// score_sde's order of the same two updates: corrector, then predictor; the predictor's
+    /// mean is decoded.
+    CorrectorPredictor,
     /// Euler steps of the probability-flow ODE (1 call per step): few-step.
     Euler,
     /// Deterministic DDIM for variance-preserving (epsilon) models: linear betas 1e-4 to
@@ -99,6 +108,10 @@ pub enum DiffusionError {
         "the diffusion synthesizer takes {IMAGE_SIZE}x{IMAGE_SIZE} RGB8 views, found {width}x{height}"
     )]
     Size { width: u32, height: u32 },
+    #[error(
+        "the model's length unit must be a finite number > 0, found {unit} (a trajectory with no motion has no scale)"
+    )]
+    LengthUnit { unit: f64 },
 }
 
 struct Model {
@@ -162,6 +175,9 @@ pub struct Request<'a> {
     pub intrinsics: Intrinsics,
     /// The target camera's pose in the source camera (OpenCV axes): `t_from_tilde`.
     pub source_from_target: Isometry3<f64>,
+    /// The model's unit of length in the pose's units: the translation is divided by it (1
+    /// for metric poses, the trajectory scale s for relative ones, as the reference does).
+    pub length_unit: f64,
     /// The view's own noise stream.
     pub rng: SplitMix64,
 }
@@ -194,30 +210,24 @@ pub struct Diffusion {
     snr: f64,
 }
 
-/// Per-pixel rays of the target camera on the latent grid, in the source camera's frame and
-/// the model's OpenGL axes: direction (unit) then camera centre, `[6, 32, 32]`.
-pub fn ray_map(k: &Intrinsics, source_from_target: &Isometry3<f64>) -> Vec<f32> {
-    let gl = opencv_to_opengl(source_from_target);
-    let centre = gl.translation.vector;
-    let cell_w = f64::from(k.width) / LATENT_SIZE as f64;
-    let cell_h = f64::from(k.height) / LATENT_SIZE as f64;
-    let plane = LATENT_SIZE * LATENT_SIZE;
-    let mut rays = vec![0.0f32; 6 * plane];
-    for j in 0..LATENT_SIZE {
-        for i in 0..LATENT_SIZE {
-            let u = (i as f64 + 0.5) * cell_w;
-            let v = (j as f64 + 0.5) * cell_h;
-            // The pixel's ray in the target camera: OpenCV axes, then flipped to OpenGL's.
-            let cv = Vector3::new((u - k.cx) / k.fx, (v - k.cy) / k.fy, 1.0);
-            let direction = (gl.rotation * Vector3::new(cv.x, -cv.y, -cv.z)).normalize();
-            let p = j * LATENT_SIZE + i;
-            for c in 0..3 {
-                rays[c * plane + p] = direction[c] as f32;
-                rays[(3 + c) * plane + p] = centre[c] as f32;
-            }
+/// The score network's pose input: `source_from_target` in the model's OpenGL/Blender axes
+/// (`P T P`, `P = diag(1, -1, -1, 1)`), its translation divided by `length_unit`; 4x4 row-major.
+pub fn model_pose(source_from_target: &Isometry3<f64>, length_unit: f64) -> [f32; 16] {
+    let mut gl = opencv_to_opengl(source_from_target);
+    gl.translation.vector /= length_unit;
+    let m = gl.to_homogeneous();
+    let mut out = [0.0f32; 16];
+    for r in 0..4 {
+        for c in 0..4 {
+            out[r * 4 + c] = m[(r, c)] as f32;
         }
     }
-    rays
+    out
+}
+
+/// The model's only intrinsic, as PCNVS defines it: the focal length over the image height.
+pub fn focal_y(k: &Intrinsics) -> f32 {
+    (k.fy / f64::from(k.height.max(1))) as f32
 }
 
 /// RGB8 HWC to [-1, 1] CHW.
@@ -232,15 +242,15 @@ fn to_model(rgb: &[u8], out: &mut Vec<f32>) {
     }
 }
 
-/// [-1, 1] CHW to RGB8 HWC.
+/// [-1, 1] CHW to RGB8 HWC, quantised as the reference's sampler does: `(v + 1) * 127.5`
+/// clipped to [0, 255] and truncated.
 fn from_model(chw: &[f32]) -> Vec<u8> {
     let plane = IMAGE_SIZE * IMAGE_SIZE;
     let mut rgb = vec![0u8; 3 * plane];
     for p in 0..plane {
         for c in 0..3 {
-            rgb[p * 3 + c] = ((chw[c * plane + p] + 1.0) * 127.5)
-                .round()
-                .clamp(0.0, 255.0) as u8;
+            // `as u8` truncates toward zero, like the reference's `.type(torch.uint8)`.
+            rgb[p * 3 + c] = ((chw[c * plane + p] + 1.0) * 127.5).clamp(0.0, 255.0) as u8;
         }
     }
     rgb
@@ -276,9 +286,20 @@ impl Diffusion {
         &mut self,
         requests: Vec<Request<'_>>,
     ) -> Result<(Vec<Vec<u8>>, Duration), DiffusionError> {
+        self.synthesize_traced(requests, None)
+    }
+
+    /// As [`Diffusion::synthesize`]; with a predictor-corrector sampler, `trace` gets every
+    /// step's latents (for checks against the reference's own sampler).
+    pub fn synthesize_traced(
+        &mut self,
+        requests: Vec<Request<'_>>,
+        trace: Option<&mut Vec<PcStep>>,
+    ) -> Result<(Vec<Vec<u8>>, Duration), DiffusionError> {
         let batch = requests.len();
         let mut images = Vec::with_capacity(batch * 3 * IMAGE_SIZE * IMAGE_SIZE);
-        let mut rays = Vec::with_capacity(batch * 6 * LATENT_SIZE * LATENT_SIZE);
+        let mut poses = Vec::with_capacity(batch * 16);
+        let mut focals = Vec::with_capacity(batch);
         let mut rngs = Vec::with_capacity(batch);
         for r in requests {
             if r.source_rgb.len() != 3 * IMAGE_SIZE * IMAGE_SIZE {
@@ -287,8 +308,14 @@ impl Diffusion {
                     height: r.intrinsics.height,
                 });
             }
+            if !(r.length_unit.is_finite() && r.length_unit > 0.0) {
+                return Err(DiffusionError::LengthUnit {
+                    unit: r.length_unit,
+                });
+            }
             to_model(r.source_rgb, &mut images);
-            rays.extend(ray_map(&r.intrinsics, &r.source_from_target));
+            poses.extend(model_pose(&r.source_from_target, r.length_unit));
+            focals.push(focal_y(&r.intrinsics));
             rngs.push(r.rng);
         }
         let mut network = Duration::ZERO;
@@ -317,22 +344,35 @@ impl Diffusion {
                     ("x", latent_shape.clone(), &x32),
                     (level_input, vec![batch], &levels),
                     ("cond", latent_shape.clone(), &cond),
-                    ("rays", vec![batch, 6, LATENT_SIZE, LATENT_SIZE], &rays),
+                    ("pose", vec![batch, 4, 4], &poses),
+                    ("focal_y", vec![batch], &focals),
                 ],
                 output,
             )?;
             score_time += started.elapsed();
             Ok(out.into_iter().map(f64::from).collect())
         };
+        let pc = |order| PcOptions {
+            steps: self.steps,
+            snr: self.snr,
+            order,
+            ..PcOptions::default()
+        };
         let latent = match self.sampler {
-            SamplerKind::PredictorCorrector => {
-                let options = PcOptions {
-                    steps: self.steps,
-                    snr: self.snr,
-                    ..PcOptions::default()
-                };
-                sampler::predictor_corrector(LATENT_LEN, &options, &mut rngs, &mut score, None)?
-            }
+            SamplerKind::PredictorCorrector => sampler::predictor_corrector(
+                LATENT_LEN,
+                &pc(PcOrder::Reference),
+                &mut rngs,
+                &mut score,
+                trace,
+            )?,
+            SamplerKind::CorrectorPredictor => sampler::predictor_corrector(
+                LATENT_LEN,
+                &pc(PcOrder::ScoreSde),
+                &mut rngs,
+                &mut score,
+                trace,
+            )?,
             SamplerKind::Euler => sampler::euler_ode(
                 LATENT_LEN,
                 &VeSchedule::PCNVS,

@@ -1,17 +1,26 @@
 //! Samplers written around a network: the reference's predictor-corrector for the
-//! variance-exploding SDE, DDIM for variance-preserving models, and a few-step Euler sampler
-//! of the probability-flow ODE. Arithmetic is float64; the network is a closure, so the same
-//! code runs on an ONNX session or on a closed-form score in tests.
+//! variance-exploding SDE (and score_sde's order of the same two steps), DDIM for
+//! variance-preserving models, and a few-step Euler sampler of the probability-flow ODE.
+//! Arithmetic is float64; the network is a closure, so the same code runs on an ONNX session
+//! or on a closed-form score in tests.
 //!
 //! Conventions (recorded numbers in `fixtures/models/reference_sampler.json` come from an
 //! independent numpy implementation of exactly this):
-//! - VE: `sigma(t) = sigma_min * (sigma_max / sigma_min)^t`, `t_i = linspace(1, eps, N)`.
-//! - Each step: one Langevin corrector step, then the reverse-diffusion predictor with
-//!   `G = sqrt(sigma(t_i)^2 - sigma(t_(i+1))^2)` (`sigma(t_N) = 0`); the output is the last
-//!   predictor mean. The corrector's step size uses norms per batch item (score_sde averages
-//!   over the batch; per item keeps a sample independent of what it is batched with).
-//! - Noise: standard normals in C order, batch-major: the initial noise, then per step the
-//!   corrector's and the predictor's (also drawn on the last step).
+//! - VE: `sigma(t) = sigma_min * (sigma_max / sigma_min)^t`, `t_i = linspace(1, eps, N)`; the
+//!   network is evaluated at `sigma(t_i)`.
+//! - The predictor (reverse diffusion, SMLD discretisation) takes its `G` from the discrete
+//!   table `exp(linspace(ln sigma_min, ln sigma_max, N))` at index `N-1-i`:
+//!   `G = sqrt(table[N-1-i]^2 - table[N-2-i]^2)` (0 below index 0), as the reference's
+//!   `VESDE.discretize` does with `t_i` on that grid.
+//! - [`PcOrder::Reference`] (the DMD/PCNVS sampler): per step the predictor, then one
+//!   Langevin corrector step; the output is the last corrector mean.
+//!   [`PcOrder::ScoreSde`] (score_sde's `get_pc_sampler`): corrector, then predictor; the
+//!   output is the last predictor mean.
+//! - The corrector's step size uses norms per batch item (the reference averages them over the
+//!   batch; per item keeps a sample independent of what it is batched with, and is the same
+//!   for a batch of one).
+//! - Noise: standard normals in C order, batch-major: the initial noise, then per step one
+//!   draw for each of the two updates in the order they run (also on the last step).
 
 use crate::sim::rng::SplitMix64;
 
@@ -63,6 +72,33 @@ pub fn normals(rngs: &mut [SplitMix64], item_len: usize) -> Vec<f64> {
         .collect()
 }
 
+/// In which order the two updates of a predictor-corrector step run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum PcOrder {
+    /// The reference's (`sample-imgs-multi.py`, PCNVS): predictor, then corrector; the
+    /// corrector's mean is the output.
+    #[default]
+    Reference,
+    /// score_sde's `get_pc_sampler`: corrector, then predictor; the predictor's mean is the
+    /// output.
+    ScoreSde,
+}
+
+#[derive(Debug, Clone, Copy)]
+enum Update {
+    Predictor,
+    Corrector,
+}
+
+impl PcOrder {
+    fn updates(self) -> [Update; 2] {
+        match self {
+            PcOrder::Reference => [Update::Predictor, Update::Corrector],
+            PcOrder::ScoreSde => [Update::Corrector, Update::Predictor],
+        }
+    }
+}
+
 /// Predictor-corrector settings.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct PcOptions {
@@ -70,36 +106,95 @@ pub struct PcOptions {
     pub snr: f64,
     pub eps: f64,
     pub schedule: VeSchedule,
+    pub order: PcOrder,
 }
 
 impl Default for PcOptions {
-    /// DMD's settings: 500 steps (1000 network evaluations), SNR 0.075.
+    /// The reference's settings: 500 steps (1000 network evaluations), SNR 0.075, its order.
     fn default() -> Self {
         PcOptions {
             steps: 500,
             snr: 0.075,
             eps: 1e-5,
             schedule: VeSchedule::PCNVS,
+            order: PcOrder::Reference,
         }
     }
 }
 
-/// What one step did, for tests against recorded numbers.
+/// What one step did, for tests against recorded numbers and the reference's own sampler.
 #[derive(Debug, Clone, PartialEq)]
 pub struct PcStep {
+    /// The noise level the network is evaluated at, `sigma(t_i)`.
     pub sigma: f64,
+    /// The predictor's `G`.
     pub g: f64,
+    /// The corrector's step size, per batch item.
     pub corrector_step: Vec<f64>,
+    pub predictor_mean: Vec<f64>,
+    pub predictor_x: Vec<f64>,
+    pub corrector_mean: Vec<f64>,
     pub corrector_x: Vec<f64>,
-    pub x_mean: Vec<f64>,
 }
 
 fn norm(v: &[f64]) -> f64 {
     v.iter().map(|a| a * a).sum::<f64>().sqrt()
 }
 
-/// Runs the predictor-corrector sampler on a batch of `batch` items of equal size; `score`
-/// is the score network. Returns the final mean and, if `trace`, every step.
+/// The predictor's `G` at step `i` of `steps`, from the discrete sigma table.
+pub fn predictor_g(schedule: &VeSchedule, steps: usize, i: usize) -> f64 {
+    let table = |k: usize| {
+        let (lo, hi) = (schedule.sigma_min.ln(), schedule.sigma_max.ln());
+        linspace(lo, hi, steps)[k].exp()
+    };
+    let index = steps - 1 - i;
+    let sigma = table(index);
+    let adjacent = if index == 0 { 0.0 } else { table(index - 1) };
+    (sigma * sigma - adjacent * adjacent).sqrt()
+}
+
+/// Reverse diffusion: `x_mean = x + G^2 score`, `x = x_mean + G z`, in place; returns x_mean.
+fn predict(x: &mut [f64], score: &[f64], z: &[f64], big_g: f64) -> Vec<f64> {
+    let mut mean = vec![0.0; x.len()];
+    for k in 0..x.len() {
+        mean[k] = x[k] + big_g * big_g * score[k];
+        x[k] = mean[k] + big_g * z[k];
+    }
+    mean
+}
+
+/// One Langevin step at `snr`, per batch item, in place; returns x_mean and the step sizes.
+fn correct(
+    x: &mut [f64],
+    score: &[f64],
+    z: &[f64],
+    snr: f64,
+    item_len: usize,
+) -> (Vec<f64>, Vec<f64>) {
+    let mut mean = vec![0.0; x.len()];
+    let mut steps = Vec::with_capacity(x.len() / item_len.max(1));
+    for start in (0..x.len()).step_by(item_len.max(1)) {
+        let range = start..start + item_len;
+        let (g_norm, z_norm) = (norm(&score[range.clone()]), norm(&z[range.clone()]));
+        // A zero score (already at the mode) gives no step, not a division by zero.
+        let step = if g_norm > 0.0 {
+            2.0 * (snr * z_norm / g_norm).powi(2)
+        } else {
+            0.0
+        };
+        let noise = (2.0 * step).sqrt();
+        for k in range {
+            mean[k] = x[k] + step * score[k];
+            x[k] = mean[k] + noise * z[k];
+        }
+        steps.push(step);
+    }
+    (mean, steps)
+}
+
+/// Runs the predictor-corrector sampler on a batch of `rngs.len()` items of `item_len`
+/// values; `score` is the score network. Returns the final mean (the corrector's in the
+/// reference order, the predictor's in score_sde's) and, if `trace`, every step.
 pub fn predictor_corrector<E>(
     item_len: usize,
     options: &PcOptions,
@@ -107,58 +202,49 @@ pub fn predictor_corrector<E>(
     score: &mut Network<'_, E>,
     mut trace: Option<&mut Vec<PcStep>>,
 ) -> Result<Vec<f64>, E> {
-    let batch = rngs.len();
-    let n = batch * item_len;
     let sigma_max = options.schedule.sigma_max;
     let mut x: Vec<f64> = normals(rngs, item_len)
         .into_iter()
         .map(|z| z * sigma_max)
         .collect();
     let times = linspace(1.0, options.eps, options.steps);
-    let mut x_mean = x.clone();
+    let mut out = x.clone();
     for (i, &t) in times.iter().enumerate() {
         let sigma = options.schedule.sigma(t);
-        // Corrector: one Langevin step at the target signal-to-noise ratio.
-        let g = score(&x, sigma)?;
-        let z = normals(rngs, item_len);
-        let mut steps = Vec::with_capacity(batch);
-        for b in 0..batch {
-            let range = b * item_len..(b + 1) * item_len;
-            let (g_norm, z_norm) = (norm(&g[range.clone()]), norm(&z[range.clone()]));
-            let step = if g_norm > 0.0 {
-                2.0 * (options.snr * z_norm / g_norm).powi(2)
-            } else {
-                0.0
-            };
-            let noise = (2.0 * step).sqrt();
-            for k in range {
-                x[k] = x[k] + step * g[k] + noise * z[k];
+        let big_g = predictor_g(&options.schedule, options.steps, i);
+        let mut step = PcStep {
+            sigma,
+            g: big_g,
+            corrector_step: Vec::new(),
+            predictor_mean: Vec::new(),
+            predictor_x: Vec::new(),
+            corrector_mean: Vec::new(),
+            corrector_x: Vec::new(),
+        };
+        for update in options.order.updates() {
+            let g = score(&x, sigma)?;
+            let z = normals(rngs, item_len);
+            match update {
+                Update::Predictor => {
+                    step.predictor_mean = predict(&mut x, &g, &z, big_g);
+                    step.predictor_x.clone_from(&x);
+                }
+                Update::Corrector => {
+                    let (mean, sizes) = correct(&mut x, &g, &z, options.snr, item_len);
+                    (step.corrector_mean, step.corrector_step) = (mean, sizes);
+                    step.corrector_x.clone_from(&x);
+                }
             }
-            steps.push(step);
         }
-        let corrector_x = trace.is_some().then(|| x.clone());
-        // Predictor: reverse diffusion to the next noise level.
-        let next = times
-            .get(i + 1)
-            .map_or(0.0, |&t1| options.schedule.sigma(t1));
-        let big_g = (sigma * sigma - next * next).sqrt();
-        let g = score(&x, sigma)?;
-        let z = normals(rngs, item_len);
-        for k in 0..n {
-            x_mean[k] = x[k] + big_g * big_g * g[k];
-            x[k] = x_mean[k] + big_g * z[k];
-        }
+        out.clone_from(match options.order {
+            PcOrder::Reference => &step.corrector_mean,
+            PcOrder::ScoreSde => &step.predictor_mean,
+        });
         if let Some(trace) = trace.as_deref_mut() {
-            trace.push(PcStep {
-                sigma,
-                g: big_g,
-                corrector_step: steps,
-                corrector_x: corrector_x.unwrap_or_default(),
-                x_mean: x_mean.clone(),
-            });
+            trace.push(step);
         }
     }
-    Ok(x_mean)
+    Ok(out)
 }
 
 /// A linear-beta variance-preserving schedule: `alpha_bar = cumprod(1 - beta)`.

@@ -1,13 +1,15 @@
 //! `nvs-pairs`: fine-tuning triples (I_a, I_b, a_from_b) for the view-synthesis model, drawn
 //! from each trajectory by the reference's pairing rules: frames at least 15 apart and at most
 //! 45 more (play data: 100 more), with the same gripper state; any two frames for COLMAP data.
+//! Either every allowed pair, or seeded draws per frame; unknown-scale poses carry the
+//! trajectory scale s, so the pose is written over s as the reference's fine-tuning sees it.
 
 use std::sync::Arc;
 
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
-use crate::augment::perturb::sample_rng;
+use crate::augment::perturb::{max_step, sample_rng};
 use crate::frame::{Frame, FrameKind, PosedImage, ViewPair};
 use crate::operator::{
     BoxError, Built, NodeContext, Operator, OperatorKind, ParamProblem, PortSpec,
@@ -41,15 +43,62 @@ impl Pairing {
     }
 }
 
+/// Which of the allowed pairs are emitted.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize, Serialize, JsonSchema)]
+#[serde(rename_all = "kebab-case")]
+pub enum Selection {
+    /// `pairs_per_frame` seeded draws of a partner b for every frame a.
+    #[default]
+    Draw,
+    /// Every allowed ordered pair (a, b), a != b: what the reference's fine-tuning samples
+    /// from, one fresh pair at a time.
+    All,
+}
+
+/// The units `a_from_b` is written in.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Serialize, JsonSchema)]
+#[serde(rename_all = "kebab-case")]
+pub enum PairUnits {
+    /// The poses' own units (metric SLAM poses).
+    Metric,
+    /// Units of the trajectory's largest adjacent-frame step s (unknown-scale COLMAP poses),
+    /// as the reference's COLMAP dataset divides them.
+    TrajectoryScale,
+}
+
 /// Parameters of `nvs-pairs`.
 #[derive(Debug, Clone, Deserialize, JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct NvsPairsConfig {
     #[serde(default)]
     pub pairing: Pairing,
-    /// Pairs drawn per frame a (partners b chosen at random among the allowed frames).
+    /// `draw` (seeded partners per frame) or `all` (every allowed pair).
+    #[serde(default)]
+    pub selection: Selection,
+    /// draw: pairs drawn per frame a (partners b chosen at random among the allowed frames).
     #[serde(default = "default_pairs")]
     pub pairs_per_frame: u32,
+    /// draw: epochs of draws; each epoch draws afresh (seeded by log, frame, epoch, draw).
+    #[serde(default = "default_epochs")]
+    pub epochs: u32,
+    /// Units of the written `a_from_b`; default `trajectory-scale` for `colmap` pairing,
+    /// `metric` otherwise (the reference's COLMAP and SLAM datasets).
+    #[serde(default)]
+    pub units: Option<PairUnits>,
+}
+
+fn default_epochs() -> u32 {
+    1
+}
+
+impl NvsPairsConfig {
+    fn units(&self) -> PairUnits {
+        self.units.unwrap_or(if self.pairing == Pairing::Colmap {
+            PairUnits::TrajectoryScale
+        } else {
+            PairUnits::Metric
+        })
+    }
 }
 
 fn default_pairs() -> u32 {
@@ -72,11 +121,14 @@ impl OperatorKind for NvsPairs {
     )];
 
     fn check(config: &Self::Config, _ctx: &NodeContext) -> Vec<ParamProblem> {
+        let mut problems = Vec::new();
         if config.pairs_per_frame == 0 {
-            vec![ParamProblem::new("pairs_per_frame", "must be at least 1")]
-        } else {
-            Vec::new()
+            problems.push(ParamProblem::new("pairs_per_frame", "must be at least 1"));
         }
+        if config.epochs == 0 {
+            problems.push(ParamProblem::new("epochs", "must be at least 1"));
+        }
+        problems
     }
 
     fn build(config: Self::Config, ctx: &NodeContext) -> Result<Built, BoxError> {
@@ -102,6 +154,13 @@ pub fn allowed(pairing: Pairing, a: &PosedImage, b: &PosedImage) -> bool {
     gap >= least && gap <= most && same_gripper
 }
 
+/// A trajectory with no motion has no scale to divide by.
+#[derive(Debug, thiserror::Error)]
+#[error("nvs-pairs: log {log}: units = \"trajectory-scale\" needs camera motion, but no frame moves from the one before")]
+pub struct NoScale {
+    log: String,
+}
+
 impl NvsPairsNode {
     fn emit_trajectory(&mut self, out: &mut Emitter) -> Result<(), BoxError> {
         let frames = std::mem::take(&mut self.frames);
@@ -109,6 +168,24 @@ impl NvsPairsNode {
             return Ok(());
         };
         let name = log_name(&first.image.origin.log).to_owned();
+        let length_unit = match self.config.units() {
+            PairUnits::Metric => 1.0,
+            PairUnits::TrajectoryScale => {
+                let s = max_step(frames.iter().map(|f| &f.world_from_camera));
+                if !(s.is_finite() && s > 0.0) {
+                    return Err(Box::new(NoScale { log: name }));
+                }
+                s
+            }
+        };
+        let pair = |a: &Arc<PosedImage>, b: &Arc<PosedImage>| {
+            Frame::ViewPair(Arc::new(ViewPair {
+                a: a.clone(),
+                b: b.clone(),
+                a_from_b: a.world_from_camera.inverse() * b.world_from_camera,
+                length_unit,
+            }))
+        };
         for a in &frames {
             let partners: Vec<&Arc<PosedImage>> = frames
                 .iter()
@@ -117,26 +194,29 @@ impl NvsPairsNode {
             if partners.is_empty() {
                 continue;
             }
-            for draw in 0..self.config.pairs_per_frame {
-                // Seeded per (log, frame, draw), like perturbations: independent of the rest.
-                let mut rng = sample_rng(
-                    self.seed ^ 0x6e76_7370,
-                    &name,
-                    a.image.origin.sequence,
-                    draw,
-                );
-                let pick =
-                    ((rng.next_f64() * partners.len() as f64) as usize).min(partners.len() - 1);
-                let b = partners[pick];
-                let a_from_b = a.world_from_camera.inverse() * b.world_from_camera;
-                out.emit(
-                    0,
-                    Frame::ViewPair(Arc::new(ViewPair {
-                        a: a.clone(),
-                        b: b.clone(),
-                        a_from_b,
-                    })),
-                )?;
+            if self.config.selection == Selection::All {
+                for b in partners {
+                    out.emit(0, pair(a, b))?;
+                }
+                continue;
+            }
+            for epoch in 0..self.config.epochs {
+                for draw in 0..self.config.pairs_per_frame {
+                    // Seeded per (log, frame, epoch, draw), like perturbations: independent of
+                    // the rest; epoch 0 draws what a single-epoch run draws.
+                    let index = epoch
+                        .saturating_mul(self.config.pairs_per_frame)
+                        .saturating_add(draw);
+                    let mut rng = sample_rng(
+                        self.seed ^ 0x6e76_7370,
+                        &name,
+                        a.image.origin.sequence,
+                        index,
+                    );
+                    let pick = ((rng.next_f64() * partners.len() as f64) as usize)
+                        .min(partners.len() - 1);
+                    out.emit(0, pair(a, partners[pick]))?;
+                }
             }
         }
         Ok(())

@@ -9,6 +9,7 @@ use std::sync::Arc;
 
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
+use nalgebra::Isometry3;
 use serde_json::json;
 
 use crate::augment::sample::{key_stem, log_stem, pose_json, sample_json};
@@ -226,7 +227,10 @@ impl ShardWriteNode {
             "log": log_stem(&a.log),
             "frame_a": a.sequence,
             "frame_b": b.sequence,
-            "a_from_b": pose_json(&pair.a_from_b),
+            // In the model's units (translation over `length_unit`), as the reference's
+            // fine-tuning conditions on it; `length_unit` gives the raw translation back.
+            "a_from_b": pose_json(&scaled(&pair.a_from_b, pair.length_unit)),
+            "length_unit": pair.length_unit,
             "camera_convention": "opencv",
             "intrinsics": k,
             "focal_y": k.fy / f64::from(k.height.max(1)),
@@ -412,4 +416,11 @@ impl Operator for ShardWriteNode {
             }
         }
     }
+}
+
+/// `pose` with its translation divided by `unit`.
+fn scaled(pose: &Isometry3<f64>, unit: f64) -> Isometry3<f64> {
+    let mut pose = *pose;
+    pose.translation.vector /= unit;
+    pose
 }

@@ -59,7 +59,8 @@ pub struct SynthesizeConfig {
     /// diffuse: the encoder model (image to latent).
     #[serde(default)]
     pub encoder: Option<PathBuf>,
-    /// diffuse: the score network conditioned on the source latent and rays.
+    /// diffuse: the score network (contract v2: conditioned on the source latent, the
+    /// relative pose and focal_y).
     #[serde(default)]
     pub score: Option<PathBuf>,
     /// diffuse: the decoder model (latent to image).
@@ -68,6 +69,11 @@ pub struct SynthesizeConfig {
     /// diffuse: the sampler.
     #[serde(default)]
     pub sampler: SamplerKind,
+    /// diffuse: the units of the perturbations' translations, so the model sees the
+    /// reference's: `metric` (metres, passed as they are) or `trajectory-scale` (relative
+    /// perturbations of unknown-scale poses: divided by the trajectory's scale s).
+    #[serde(default)]
+    pub pose_units: PoseUnits,
     /// diffuse: sampler steps (the reference: 500 predictor-corrector steps).
     #[serde(default = "default_steps")]
     pub steps: usize,
@@ -81,6 +87,18 @@ pub struct SynthesizeConfig {
     /// another; the networks use the cores.
     #[serde(default)]
     pub threads: usize,
+}
+
+/// How the diffusion synthesizer scales a perturbation's translation for the model.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize, Serialize, JsonSchema)]
+#[serde(rename_all = "kebab-case")]
+pub enum PoseUnits {
+    /// Metric poses: the model takes metres.
+    #[default]
+    Metric,
+    /// Unknown-scale poses (COLMAP): the model takes units of the trajectory's largest
+    /// adjacent-frame step s, as the reference trains and samples it.
+    TrajectoryScale,
 }
 
 fn default_steps() -> usize {
@@ -192,6 +210,7 @@ impl OperatorKind for Synthesize {
             workers,
             batch: config.batch,
             pending: Vec::new(),
+            pose_units: config.pose_units,
             diffuse,
             diffusion: None,
             seed: ctx.seed,
@@ -231,6 +250,7 @@ struct SynthesizeNode {
     workers: usize,
     batch: usize,
     pending: Vec<Arc<Perturbation>>,
+    pose_units: PoseUnits,
     diffuse: Option<DiffuseSetup>,
     diffusion: Option<Diffusion>,
     seed: u64,
@@ -311,6 +331,10 @@ impl SynthesizeNode {
                 source_rgb: &image.pixels,
                 intrinsics: view.source.intrinsics,
                 source_from_target: t_from_tilde,
+                length_unit: match self.pose_units {
+                    PoseUnits::Metric => 1.0,
+                    PoseUnits::TrajectoryScale => view.trajectory.max_step,
+                },
                 rng: sample_rng(
                     self.seed ^ DIFFUSION_STREAM,
                     name,

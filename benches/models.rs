@@ -4,7 +4,14 @@
 //! network of the reference score network's size: time in the networks versus the node's
 //! total, and samples per second for each sampler.
 //!
-//! Run: `cargo bench --bench models` (makes the benchmark models with the test venv's Python).
+//! Then the paper's own network at full size (the reference architecture from
+//! `$DMD_REFERENCE`, default ../shared/third_party/dmd_diffusion, with seeded random weights,
+//! exported by tools/export_reference.py): views per second through the engine against the
+//! same views synthesized by calling the models directly, and the engine's share of the wall
+//! time.
+//!
+//! Run: `cargo bench --bench models` (makes the benchmark models with the test venv's Python;
+//! the full-size export needs tests/requirements-torch.txt and takes minutes the first time).
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -129,7 +136,7 @@ fn diffusion(models: &Path, dir: &Path, sampler: &str, steps: usize) {
         .find(|n| n.node == "synth")
         .expect("synth node");
     let views = node.items_out;
-    let calls = if sampler == "predictor-corrector" {
+    let calls = if sampler.contains("predictor") {
         2 * steps
     } else {
         steps
@@ -143,6 +150,132 @@ fn diffusion(models: &Path, dir: &Path, sampler: &str, steps: usize) {
     );
 }
 
+/// The full-size reference network, exported once into target/bench-models/reference-full.
+fn reference_models() -> Option<PathBuf> {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let reference = std::env::var_os("DMD_REFERENCE")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| root.join("../shared/third_party/dmd_diffusion"));
+    if !reference
+        .join("src/models/score_sde/ncsnpp_dual.py")
+        .is_file()
+    {
+        println!(
+            "reference network: NOT RUN (no reference checkout at {}; set DMD_REFERENCE)",
+            reference.display()
+        );
+        return None;
+    }
+    let out = root.join("target/bench-models/reference-full");
+    if !out.join("models.json").is_file() {
+        let status = std::process::Command::new(root.join(".venv/bin/python"))
+            .arg(root.join("tools/export_reference.py"))
+            .args([
+                "export",
+                "--size",
+                "full",
+                "--random-weights",
+                "3",
+                "--check-steps",
+                "2",
+            ])
+            .arg("--reference")
+            .arg(&reference)
+            .arg("--out")
+            .arg(&out)
+            .status()
+            .expect("run tools/export_reference.py with the test venv");
+        assert!(status.success(), "export_reference.py (full size) failed");
+    }
+    Some(out)
+}
+
+/// Views through the engine against the same views synthesized by calling the models.
+fn reference_diffusion(models: &Path, dir: &Path, steps: usize) {
+    use dmdflow::models::diffusion::{
+        Diffusion, DiffusionOptions, DiffusionPaths, Request, SamplerKind,
+    };
+    let fixture = Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/push_demo.mcap");
+    let m = models.display();
+    let text = format!(
+        "[nodes.log]\nop = \"mcap-source\"\npaths = [\"{}\"]\ntopics = [\"/camera/image\", \"/camera/pose\", \"/camera/calibration\"]\n\
+         [nodes.decode]\nop = \"decode\"\ncrop_square = true\nresize = [256, 256]\ninputs.compressed = \"log.images\"\n\
+         [nodes.join]\nop = \"pose-join\"\ninputs.images = \"decode.image\"\ninputs.poses = \"log.poses\"\ninputs.calibration = \"log.calibration\"\n\
+         [nodes.perturb]\nop = \"perturb-sample\"\npreset = \"stack\"\nevery_n = 50\nsamples = 1\ninclude_real = false\ninputs.posed = \"join.posed\"\n\
+         [nodes.synth]\nop = \"synthesize\"\nsynthesizer = \"diffuse\"\nencoder = \"{m}/encoder.onnx\"\nscore = \"{m}/score.onnx\"\ndecoder = \"{m}/decoder.onnx\"\nsteps = {steps}\nbatch = 1\nthreads = 2\ninputs.views = \"perturb.views\"\n\
+         [nodes.sink]\nop = \"discard\"\ninputs.frames = \"synth.images\"\n",
+        fixture.display(),
+    );
+    let g = graph::validate("bench.toml", &text, &dir.join("bench.toml"), &[])
+        .expect("reference bench graph");
+    let started = Instant::now();
+    let report = run(&g, RunOptions::default()).expect("run");
+    let engine_secs = started.elapsed().as_secs_f64();
+    let node = report
+        .nodes
+        .iter()
+        .find(|n| n.node == "synth")
+        .expect("synth node");
+    let views = node.items_out as usize;
+    let paths = DiffusionPaths {
+        encoder: models.join("encoder.onnx"),
+        score: models.join("score.onnx"),
+        decoder: models.join("decoder.onnx"),
+    };
+    let options = DiffusionOptions {
+        sampler: SamplerKind::PredictorCorrector,
+        steps,
+        snr: 0.075,
+        device: Device::Cpu,
+        threads: 2,
+    };
+    let mut diffusion = Diffusion::open(&paths, &options).expect("open the exported models");
+    let source = dmdflow::ops::test_pattern::pattern(256, 256, 1);
+    let k = dmdflow::frame::Intrinsics {
+        fx: 186.0,
+        fy: 186.0,
+        cx: 128.0,
+        cy: 128.0,
+        width: 256,
+        height: 256,
+    };
+    let started = Instant::now();
+    for view in 0..views {
+        let request = Request {
+            source_rgb: &source,
+            intrinsics: k,
+            source_from_target: nalgebra::Isometry3::translation(0.02, -0.01, 0.015),
+            length_unit: 1.0,
+            rng: dmdflow::sim::rng::SplitMix64::new(view as u64),
+        };
+        diffusion.synthesize(vec![request]).expect("synthesize");
+    }
+    let direct_secs = started.elapsed().as_secs_f64();
+    println!(
+        "reference network (full size, seeded random weights, CPU, 2 threads, batch 1), predictor-corrector {steps} steps ({} score calls per view):",
+        2 * steps
+    );
+    println!(
+        "  through the engine: {views} views in {engine_secs:.1} s = {:.4} views/s; network {:.2} s of the node's {:.2} s busy",
+        views as f64 / engine_secs,
+        node.timings_secs["network"],
+        node.busy_secs
+    );
+    println!(
+        "  models called directly: {views} views in {direct_secs:.1} s = {:.4} views/s",
+        views as f64 / direct_secs
+    );
+    println!(
+        "  engine / direct wall time: {:.3}; engine's share of the wall time (not in network calls): {:.1}%",
+        engine_secs / direct_secs,
+        100.0 * (1.0 - node.timings_secs["network"] / engine_secs)
+    );
+    println!(
+        "  at the reference's 500 steps that is about {:.1} s per view on this CPU",
+        engine_secs / views as f64 * 500.0 / steps as f64
+    );
+}
+
 fn main() {
     let models = models();
     let dir = std::env::temp_dir().join(format!("dmdflow-models-bench-{}", std::process::id()));
@@ -152,5 +285,8 @@ fn main() {
     diffusion(&models, &dir, "euler", 4);
     diffusion(&models, &dir, "predictor-corrector", 2);
     diffusion(&models, &dir, "ddim", 4);
+    if let Some(reference) = reference_models() {
+        reference_diffusion(&reference, &dir, 2);
+    }
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -548,6 +548,94 @@ fn nvs_pairs_follow_the_pairing_rules() {
     assert_eq!(index.len(), 147);
 }
 
+/// Every `KEY.json` of the pair shards in `dir`.
+fn pair_records(dir: &Path) -> Vec<serde_json::Value> {
+    let mut records = Vec::new();
+    for (name, data) in files_of(dir) {
+        if !name.ends_with(".tar") {
+            continue;
+        }
+        let mut archive = tar::Archive::new(&data[..]);
+        for entry in archive.entries().unwrap() {
+            let mut entry = entry.unwrap();
+            if entry.path().unwrap().to_string_lossy().ends_with(".json") {
+                records.push(serde_json::from_reader(&mut entry).unwrap());
+            }
+        }
+    }
+    records
+}
+
+#[test]
+fn nvs_pairs_offer_every_allowed_pair_in_the_trajectory_scale() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("graphs/nvs-pairs.toml");
+    let pairs = |units: &str| {
+        let out = dir.path().join(units);
+        let sets = [
+            format!("shards.path={}", out.display()),
+            "pairs.selection=\"all\"".to_owned(),
+            format!("pairs.units=\"{units}\""),
+            "log.end_nanos=3000000000".to_owned(),
+        ];
+        let overrides: Vec<Override> = sets.iter().map(|s| Override::parse(s).unwrap()).collect();
+        let report = run(
+            &graph::load(&path, &overrides).unwrap(),
+            RunOptions::default(),
+        )
+        .unwrap();
+        assert_eq!(report.outcome, Outcome::Complete);
+        let frames = report
+            .nodes
+            .iter()
+            .find(|n| n.node == "pairs")
+            .unwrap()
+            .items_in;
+        let mut records = pair_records(&out);
+        records.sort_by_key(|r| r["key"].as_str().unwrap().to_owned());
+        (frames, records)
+    };
+    let (frames, metric) = pairs("metric");
+    let (_, scaled) = pairs("trajectory-scale");
+    // Every ordered pair 15 to 60 frames apart (no gripper topic: one state).
+    let allowed: usize = (0..frames)
+        .map(|a| {
+            (0..frames)
+                .filter(|b| (15..=60).contains(&a.abs_diff(*b)))
+                .count()
+        })
+        .sum();
+    assert!(allowed > 0);
+    assert_eq!(metric.len(), allowed);
+    assert_eq!(scaled.len(), allowed);
+    let s = scaled[0]["length_unit"].as_f64().unwrap();
+    assert!(
+        s > 0.0 && s < 0.1,
+        "the fixture's largest step is a few cm: {s}"
+    );
+    for (m, r) in metric.iter().zip(&scaled) {
+        assert_eq!(m["key"], r["key"]);
+        assert_eq!(m["length_unit"].as_f64().unwrap(), 1.0);
+        assert_eq!(
+            r["length_unit"].as_f64().unwrap(),
+            s,
+            "one scale per trajectory"
+        );
+        let raw: Vec<f64> = arr(&r["a_from_b"]["translation"])
+            .iter()
+            .map(|v| v * s)
+            .collect();
+        assert!(
+            close(&raw, &arr(&m["a_from_b"]["translation"]), 1e-12),
+            "{m} {r}"
+        );
+        assert_eq!(
+            m["a_from_b"]["rotation_xyzw"],
+            r["a_from_b"]["rotation_xyzw"]
+        );
+    }
+}
+
 #[test]
 fn shard_write_can_write_the_samples_as_an_mcap_log_for_viewing() {
     let dir = tempfile::tempdir().unwrap();

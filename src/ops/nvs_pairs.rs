@@ -156,7 +156,9 @@ pub fn allowed(pairing: Pairing, a: &PosedImage, b: &PosedImage) -> bool {
 
 /// A trajectory with no motion has no scale to divide by.
 #[derive(Debug, thiserror::Error)]
-#[error("nvs-pairs: log {log}: units = \"trajectory-scale\" needs camera motion, but no frame moves from the one before")]
+#[error(
+    "nvs-pairs: log {log}: units = \"trajectory-scale\" needs camera motion, but no frame moves from the one before"
+)]
 pub struct NoScale {
     log: String,
 }
@@ -213,8 +215,8 @@ impl NvsPairsNode {
                         a.image.origin.sequence,
                         index,
                     );
-                    let pick = ((rng.next_f64() * partners.len() as f64) as usize)
-                        .min(partners.len() - 1);
+                    let pick =
+                        ((rng.next_f64() * partners.len() as f64) as usize).min(partners.len() - 1);
                     out.emit(0, pair(a, partners[pick]))?;
                 }
             }

@@ -7,9 +7,9 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
+use nalgebra::Isometry3;
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
-use nalgebra::Isometry3;
 use serde_json::json;
 
 use crate::augment::sample::{key_stem, log_stem, pose_json, sample_json};

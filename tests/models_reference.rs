@@ -230,7 +230,8 @@ fn diffuse_equals_the_reference_sampler_step_by_step() {
         .iter()
         .map(|v| format!("{v:.17e}"))
         .collect();
-    let mut args = vec![
+    let pose = pose.join(",");
+    let args = vec![
         "sample".to_owned(),
         "--models".to_owned(),
         dir.display().to_string(),
@@ -246,9 +247,8 @@ fn diffuse_equals_the_reference_sampler_step_by_step() {
         seed.to_string(),
         "--out".to_owned(),
         trace_path.display().to_string(),
-        "--pose".to_owned(),
+        format!("--pose={pose}"),
     ];
-    args.extend(pose);
     let args: Vec<&str> = args.iter().map(String::as_str).collect();
     python_tool(&reference, &args);
     let theirs: Value =
@@ -322,7 +322,7 @@ fn the_shipped_diffusion_graph_runs_on_the_exported_reference() {
         .map(|m| format!("synth.{m}={}", dir.join(format!("{m}.onnx")).display()))
         .collect();
     // A short stretch of the fixture log and two sampler steps keep the test small.
-    sets.push("log.end_nanos=1100000000".to_owned());
+    sets.push("log.end_nanos=1500000000".to_owned());
     sets.push("synth.steps=2".to_owned());
     sets.push("perturb.samples=1".to_owned());
     sets.push("label.min_motion=0.0".to_owned());
@@ -342,6 +342,6 @@ fn the_shipped_diffusion_graph_runs_on_the_exported_reference() {
         &std::fs::read_to_string(out.path().join("shards/manifest.json")).unwrap(),
     )
     .unwrap();
-    // Frames 0 and 10 of the first 1.1 s, one perturbed view each.
+    // Frames 0 and 10 of the first 1.5 s (10 per second; 10 has its t+3), one view each.
     assert_eq!(manifest["counts"]["synthesized"], 2, "{manifest}");
 }

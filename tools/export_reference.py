@@ -5,7 +5,7 @@ Usage:
     python tools/export_reference.py export --out DIR [--reference PATH]
         (--checkpoint SCORE.pth --vqgan VQGAN.ckpt | --random-weights SEED)
         [--size full|reduced] [--check-steps N]
-    python tools/export_reference.py sample --models DIR --image RGB.raw --pose 16 floats
+    python tools/export_reference.py sample --models DIR --image RGB.raw --pose M00,M01,...,M33
         --length-unit S --focal-y F --steps N --seed SEED --out TRACE.json
 
 `export` builds the networks from the reference's own code and configuration (a checkout of
@@ -649,7 +649,10 @@ def cmd_sample(args):
     source = np.fromfile(args.image, np.uint8)
     if source.size != 256 * 256 * 3:
         fail(f"{args.image}: expected 256x256 RGB8 (196608 bytes), found {source.size}")
-    pose = model_pose(np.array(args.pose, np.float64), args.length_unit)
+    values = [float(v) for v in args.pose.split(",")]
+    if len(values) != 16:
+        fail(f"--pose: expected 16 comma-separated numbers, found {len(values)}")
+    pose = model_pose(np.array(values, np.float64), args.length_unit)
     trace, image = reference_sample(nets, source.reshape(256, 256, 3), pose, args.focal_y, args.steps, args.seed)
     with open(args.out, "w") as fh:
         json.dump({"model_pose": pose.tolist(), "steps": trace, "image": image.reshape(-1).tolist()}, fh)
@@ -678,8 +681,8 @@ def main():
     reference_arg(s)
     s.add_argument("--models", required=True, help="a folder written by `export` (its models.json)")
     s.add_argument("--image", required=True, help="256x256 RGB8, raw bytes")
-    s.add_argument("--pose", type=float, nargs=16, required=True,
-                   help="target camera in source camera, OpenCV axes, 4x4 row-major, raw units")
+    s.add_argument("--pose", required=True,
+                   help="target camera in source camera, OpenCV axes, 4x4 row-major, raw units: 16 comma-separated numbers")
     s.add_argument("--length-unit", type=float, default=1.0, help="the translation is divided by it")
     s.add_argument("--focal-y", type=float, required=True)
     s.add_argument("--steps", type=int, required=True)

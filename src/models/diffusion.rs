@@ -399,3 +399,44 @@ impl Diffusion {
         Ok((images, network))
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::{Translation3, UnitQuaternion, Vector3};
+
+    #[test]
+    fn the_model_pose_is_p_t_p_with_the_translation_in_model_units() {
+        let t = Isometry3::from_parts(
+            Translation3::new(0.2, -0.4, 0.6),
+            UnitQuaternion::from_scaled_axis(Vector3::new(0.1, 0.2, -0.3)),
+        );
+        let pose = model_pose(&t, 2.0);
+        let p = nalgebra::Matrix4::from_diagonal(&nalgebra::Vector4::new(1.0, -1.0, -1.0, 1.0));
+        let want = p * t.to_homogeneous() * p;
+        for r in 0..4 {
+            for c in 0..4 {
+                let w = if c == 3 && r < 3 {
+                    want[(r, c)] / 2.0
+                } else {
+                    want[(r, c)]
+                };
+                assert!((f64::from(pose[r * 4 + c]) - w).abs() < 1e-6, "({r}, {c})");
+            }
+        }
+        // Row-major: the translation is the last column of the first three rows.
+        assert!((f64::from(pose[3]) - 0.1).abs() < 1e-7);
+        assert!((f64::from(pose[7]) - 0.2).abs() < 1e-7);
+        assert!((f64::from(pose[11]) + 0.3).abs() < 1e-7);
+    }
+
+    #[test]
+    fn views_are_quantised_by_truncation_like_the_reference() {
+        let mut chw = vec![0.0f32; 3 * IMAGE_SIZE * IMAGE_SIZE];
+        chw[0] = 0.999; // 254.87 -> 254
+        chw[1] = -1.5; // clipped to 0
+        chw[2] = 1.5; // clipped to 255
+        let rgb = from_model(&chw);
+        assert_eq!((rgb[0], rgb[3], rgb[6]), (254, 0, 255));
+    }
+}

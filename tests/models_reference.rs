@@ -343,5 +343,5 @@ fn the_shipped_diffusion_graph_runs_on_the_exported_reference() {
     )
     .unwrap();
     // Frames 0 and 10 of the first 1.5 s (10 per second; 10 has its t+3), one view each.
-    assert_eq!(manifest["counts"]["synthesized"], 2, "{manifest}");
+    assert_eq!(manifest["extra"]["counts"]["synthesized"], 2, "{manifest}");
 }

@@ -169,11 +169,11 @@ fn relative_error(ours: &[f64], theirs: &[f64]) -> f64 {
 }
 
 /// Relative float32 arithmetic (the reference runs in float32, dmdflow's sampler in float64
-/// around a float32 network): a few parts in 10^4 after the network's ~40 layers.
-const STEP_TOLERANCE: f64 = 2e-3;
-/// The decoded views may differ by a level where a value sits on a rounding boundary, more
-/// where the VQ-GAN's nearest code flips between two near-equal ones.
-const IMAGE_LEVELS: u8 = 3;
+/// around a float32 network): measured about 3e-7 of the largest value at every step here.
+const STEP_TOLERANCE: f64 = 1e-5;
+/// The decoded views may differ by a level where a value sits on a truncation boundary
+/// (measured: 1), more where the VQ-GAN's nearest code flips between two near-equal ones.
+const IMAGE_LEVELS: u8 = 2;
 
 #[test]
 fn diffuse_equals_the_reference_sampler_step_by_step() {

@@ -246,7 +246,7 @@ fn reference_diffusion(models: &Path, dir: &Path, steps: usize) {
             intrinsics: k,
             source_from_target: nalgebra::Isometry3::translation(0.02, -0.01, 0.015),
             length_unit: 1.0,
-            rng: dmdflow::sim::rng::SplitMix64::new(view as u64),
+            rng: dmdflow::rng::SplitMix64::new(view as u64),
         };
         diffusion.synthesize(vec![request]).expect("synthesize");
     }

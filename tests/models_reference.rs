@@ -22,8 +22,8 @@ use dmdflow::models::diffusion::{
 use dmdflow::models::runtime::Device;
 use dmdflow::models::sampler::PcStep;
 use dmdflow::operator::Outcome;
+use dmdflow::rng::SplitMix64;
 use dmdflow::runtime::{RunOptions, run};
-use dmdflow::sim::rng::SplitMix64;
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 use serde_json::Value;
 

@@ -22,7 +22,7 @@
 //! - Noise: standard normals in C order, batch-major: the initial noise, then per step one
 //!   draw for each of the two updates in the order they run (also on the last step).
 
-use crate::sim::rng::SplitMix64;
+use crate::rng::SplitMix64;
 
 /// The variance-exploding noise schedule.
 #[derive(Debug, Clone, Copy, PartialEq)]

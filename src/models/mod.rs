@@ -57,4 +57,8 @@ pub enum ModelError {
         declared: String,
         found: String,
     },
+    #[error(
+        "the model's length unit must be a finite number > 0, found {unit} (a trajectory with no motion has no scale)"
+    )]
+    LengthUnit { unit: f64 },
 }

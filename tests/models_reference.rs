@@ -176,6 +176,7 @@ const STEP_TOLERANCE: f64 = 1e-5;
 const IMAGE_LEVELS: u8 = 2;
 
 #[test]
+#[allow(clippy::too_many_lines)] // One parity walk: export, sample both ways, compare each step.
 fn diffuse_equals_the_reference_sampler_step_by_step() {
     let Some(reference) = reference_checkout() else {
         return;

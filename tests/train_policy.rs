@@ -193,7 +193,15 @@ fn bad_input_and_options_fail_loudly() {
     );
 
     let shard_dir = shards().to_str().unwrap().to_owned();
-    let bad_size = dmdflow(&["train", &shard_dir, "--out", o, "--input-size", "8", "--quiet"]);
+    let bad_size = dmdflow(&[
+        "train",
+        &shard_dir,
+        "--out",
+        o,
+        "--input-size",
+        "8",
+        "--quiet",
+    ]);
     assert_eq!(bad_size.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&bad_size.stderr).contains("--input-size"));
 

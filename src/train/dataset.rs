@@ -29,13 +29,13 @@ pub enum DatasetError {
     Image {
         shard: PathBuf,
         key: String,
-        source: image::ImageError,
+        source: Box<image::ImageError>,
     },
     #[error("{}: sample `{key}`: {source}", shard.display())]
     Prepare {
         shard: PathBuf,
         key: String,
-        source: PolicyError,
+        source: Box<PolicyError>,
     },
     #[error("sample key `{key}` appears in {} and in {}: a folder was given twice, or two runs share a log name", first.display(), second.display())]
     Duplicate {
@@ -323,7 +323,7 @@ fn example(
         .map_err(|source| DatasetError::Image {
             shard: shard.to_path_buf(),
             key: key.clone(),
-            source,
+            source: Box::new(source),
         })?
         .to_rgb8();
     let pixels = options
@@ -332,7 +332,7 @@ fn example(
         .map_err(|source| DatasetError::Prepare {
             shard: shard.to_path_buf(),
             key: key.clone(),
-            source,
+            source: Box::new(source),
         })?
         .into_raw();
     let group = mix64(name_hash(&record.log) ^ mix64(record.frame));

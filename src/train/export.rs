@@ -229,6 +229,39 @@ impl Builder<'_> {
             .push(node("Gemm", name, &[x, &w, &b], y, vec![int("transB", 1)]));
     }
 
+    /// `Conv` (stride 2, symmetric padding) then `Relu`; returns the activation's name.
+    fn conv(&mut self, i: usize, conv: &super::network::Conv, x: &str) -> String {
+        let (w, bias) = (format!("conv{i}.weight"), format!("conv{i}.bias"));
+        let k = conv.kernel;
+        let n = conv.output * conv.input * k * k;
+        self.initializers.push(tensor(
+            &w,
+            &[conv.output, conv.input, k, k],
+            &self.params[conv.weight..conv.weight + n],
+        ));
+        self.initializers.push(tensor(
+            &bias,
+            &[conv.output],
+            &self.params[conv.bias..conv.bias + conv.output],
+        ));
+        let y = format!("conv{i}");
+        let p = conv.pad as i64;
+        self.nodes.push(node(
+            "Conv",
+            &y,
+            &[x, &w, &bias],
+            &y,
+            vec![
+                ints("kernel_shape", &[k as i64, k as i64]),
+                ints("strides", &[STRIDE as i64, STRIDE as i64]),
+                ints("pads", &[p, p, p, p]),
+            ],
+        ));
+        let activated = format!("conv{i}.relu");
+        self.unary("Relu", &y, &activated);
+        activated
+    }
+
     fn unary(&mut self, op: &str, x: &str, y: &str) {
         self.nodes.push(node(op, y, &[x], y, Vec::new()));
     }
@@ -248,35 +281,7 @@ pub fn onnx_bytes(
     };
     let mut x = "image".to_owned();
     for (i, conv) in layout.convs.iter().enumerate() {
-        let (w, bias) = (format!("conv{i}.weight"), format!("conv{i}.bias"));
-        let k = conv.kernel;
-        let n = conv.output * conv.input * k * k;
-        b.initializers.push(tensor(
-            &w,
-            &[conv.output, conv.input, k, k],
-            &params[conv.weight..conv.weight + n],
-        ));
-        b.initializers.push(tensor(
-            &bias,
-            &[conv.output],
-            &params[conv.bias..conv.bias + conv.output],
-        ));
-        let y = format!("conv{i}");
-        let p = conv.pad as i64;
-        b.nodes.push(node(
-            "Conv",
-            &y,
-            &[&x, &w, &bias],
-            &y,
-            vec![
-                ints("kernel_shape", &[k as i64, k as i64]),
-                ints("strides", &[STRIDE as i64, STRIDE as i64]),
-                ints("pads", &[p, p, p, p]),
-            ],
-        ));
-        let activated = format!("conv{i}.relu");
-        b.unary("Relu", &y, &activated);
-        x = activated;
+        x = b.conv(i, conv, &x);
     }
     // Flatten keeps the [channel, row, column] order the trainer's feature vector has.
     b.nodes.push(node(

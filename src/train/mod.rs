@@ -103,13 +103,16 @@ pub enum TrainError {
     #[error("the loss became {loss} at step {step}: lower --lr, or check the labels")]
     Diverged { step: u64, loss: f64 },
     #[error("the exported policy {} does not run in ONNX Runtime: {source}", path.display())]
-    Runtime { path: PathBuf, source: PolicyError },
+    Runtime {
+        path: PathBuf,
+        source: Box<PolicyError>,
+    },
     #[error(
         "the exported policy differs from the trained network by {diff:e} on `{key}` (limit {PARITY_LIMIT:e}): the export is wrong, not written"
     )]
     Parity { key: String, diff: f32 },
     #[error("could not draw the loss plot: {0}")]
-    Plot(#[from] image::ImageError),
+    Plot(Box<image::ImageError>),
     #[error("could not start a training thread: {0}")]
     Thread(std::io::Error),
 }
@@ -312,7 +315,7 @@ fn check_parity(
 ) -> Result<f32, TrainError> {
     let runtime = |source| TrainError::Runtime {
         path: path.to_path_buf(),
-        source,
+        source: Box::new(source),
     };
     let mut policy = Policy::open(path, OrtDevice::Cpu, 1).map_err(runtime)?;
     let mut worst = 0.0f32;
@@ -390,7 +393,8 @@ fn write_report(out: &Path, report: &TrainReport) -> Result<(), TrainError> {
         step_loss: &report.step_loss,
         train: &train_points,
         validation: &val_points,
-    })?;
+    })
+    .map_err(|e| TrainError::Plot(Box::new(e)))?;
     let plot_path = out.join(PLOT_FILE);
     write(&partial(&plot_path), &png)?;
     rename(&partial(&plot_path), &plot_path)?;

@@ -283,11 +283,11 @@ fn every_shipped_graph_checks_clean() {
     for entry in std::fs::read_dir(&dir).unwrap() {
         let path = entry.unwrap().path();
         if path.extension().is_some_and(|e| e == "toml") {
-            // Graphs that run the policy name the model make_models.py writes to out/models;
-            // here it comes from the test models.
+            // Graphs that run the policy name the model the README's learning loop trains
+            // (out/loop/dmd-warp); here it comes from the test models.
             let needs_policy = std::fs::read_to_string(&path)
                 .unwrap()
-                .contains("policy_resnet18.onnx");
+                .contains("op = \"policy-infer\"");
             let text = std::fs::read_to_string(&path).unwrap();
             let mut overrides: Vec<graph::Override> = Vec::new();
             if needs_policy {

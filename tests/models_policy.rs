@@ -133,7 +133,7 @@ fn a_wrong_or_missing_model_fails_at_graph_start_with_what_was_expected() {
     .unwrap_err();
     let message = &wrong.problems[0].message;
     assert_eq!(wrong.problems[0].code, "param-invalid");
-    assert!(message.contains("exact_score_ve.onnx: not a policy model: no input `image` (expected float32 [batch, 3, 224, 224]; the model has inputs x, sigma, target)"), "{message}");
+    assert!(message.contains("exact_score_ve.onnx: not a policy model: no input `image` (expected float32 [batch, 3, side>=16, side>=16]; the model has inputs x, sigma, target)"), "{message}");
     assert!(
         message.contains("no output `translation` (expected float32 [batch, 3]"),
         "{message}"

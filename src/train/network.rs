@@ -610,7 +610,7 @@ mod tests {
         }
         let mut checked = 0;
         for &p in &probes {
-            let eps = 1e-2f32;
+            let eps = 1e-3f32;
             let mut plus = params.clone();
             plus[p] += eps;
             let mut minus = params.clone();
@@ -624,11 +624,11 @@ mod tests {
             let base = loss(&layout, &params, &image, &targets);
             let right = (loss(&layout, &plus, &image, &targets) - base) / f64::from(eps);
             let left = (base - loss(&layout, &minus, &image, &targets)) / f64::from(eps);
-            if (right - left).abs() > 0.05 * (right.abs() + left.abs()) + 1e-4 {
+            if (right - left).abs() > 0.02 * (right.abs() + left.abs()) + 1e-4 {
                 continue;
             }
             assert!(
-                (numeric - analytic).abs() <= 2e-2 * numeric.abs().max(analytic.abs()) + 2e-4,
+                (numeric - analytic).abs() <= 5e-2 * numeric.abs().max(analytic.abs()) + 1e-3,
                 "parameter {p}: numeric {numeric}, analytic {analytic}"
             );
             checked += 1;

@@ -9,7 +9,7 @@ use std::path::Path;
 use serde::{Deserialize, Serialize};
 
 use super::dataset::Dataset;
-use super::{EpochRecord, TrainError, TrainOptions, partial, rename, write};
+use super::{EpochRecord, TrainError, TrainOptions, publish};
 
 const PARAMS: &str = "params.f32";
 const MOMENT1: &str = "adam_m.f32";
@@ -142,15 +142,12 @@ pub fn save(dir: &Path, vectors: &Vectors, state: &CheckpointState) -> Result<()
         (MOMENT1, &vectors.moment1),
         (MOMENT2, &vectors.moment2),
     ] {
-        let path = dir.join(name);
-        write(&partial(&path), &to_bytes(values))?;
-        rename(&partial(&path), &path)?;
+        publish(&dir.join(name), &to_bytes(values))?;
     }
     let path = dir.join(STATE);
     // Invariant: the state is plain data.
     let json = serde_json::to_vec(state).expect("serialisable state");
-    write(&partial(&path), &json)?;
-    rename(&partial(&path), &path)
+    publish(&path, &json)
 }
 
 /// Loads a checkpoint made with `fingerprint`'s data and options for a network of

@@ -26,6 +26,8 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
+use crate::output;
+
 use crate::models::policy::{Policy, PolicyError, PolicyOutput, Preprocess};
 use crate::models::runtime::Device as OrtDevice;
 use checkpoint::Fingerprint;
@@ -113,6 +115,8 @@ pub enum TrainError {
     Parity { key: String, diff: f32 },
     #[error("could not draw the loss plot: {0}")]
     Plot(Box<image::ImageError>),
+    #[error(transparent)]
+    Output(Box<output::OutputError>),
     #[error("could not start a training thread: {0}")]
     Thread(std::io::Error),
 }
@@ -273,7 +277,7 @@ fn write_model(
     });
     let onnx = export::onnx_bytes(layout, &fitted.params, preprocess, &facts);
     let model_path = options.out.join(MODEL_FILE);
-    let staged = partial(&model_path);
+    let staged = output::partial_path(&model_path);
     write(&staged, &onnx)?;
     let checked = parity_examples(data);
     let diff =
@@ -396,13 +400,11 @@ fn write_report(out: &Path, report: &TrainReport) -> Result<(), TrainError> {
     })
     .map_err(|e| TrainError::Plot(Box::new(e)))?;
     let plot_path = out.join(PLOT_FILE);
-    write(&partial(&plot_path), &png)?;
-    rename(&partial(&plot_path), &plot_path)?;
+    publish(&plot_path, &png)?;
     let report_path = out.join(REPORT_FILE);
     // Invariant: the report is plain data.
     let json = serde_json::to_vec_pretty(report).expect("serialisable report");
-    write(&partial(&report_path), &json)?;
-    rename(&partial(&report_path), &report_path)
+    publish(&report_path, &json)
 }
 
 /// A trained network as the trainer holds it, loaded from an output folder's checkpoint:
@@ -452,10 +454,11 @@ impl Trained {
     }
 }
 
-fn partial(path: &Path) -> PathBuf {
-    let mut name = path.file_name().unwrap_or_default().to_os_string();
-    name.push(".partial");
-    path.with_file_name(name)
+/// Writes a whole file through the `output` commit cycle (`.partial`, then renamed).
+fn publish(path: &Path, bytes: &[u8]) -> Result<(), TrainError> {
+    output::write_atomic(path, bytes)
+        .map(drop)
+        .map_err(|e| TrainError::Output(Box::new(e)))
 }
 
 fn create_dir(dir: &Path) -> Result<(), TrainError> {

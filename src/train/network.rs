@@ -238,11 +238,11 @@ fn gemm(
     }
 }
 
-fn im2col(conv: &Conv, x: &[f32], cols: &mut Vec<f32>) {
+/// Calls `f(column_index, input_index)` for every tap of the convolution that lands inside
+/// the input (padding taps read zero and are skipped): im2col and its adjoint share it.
+fn for_each_tap(conv: &Conv, mut f: impl FnMut(usize, usize)) {
     let (side, out, k) = (conv.side, conv.out_side(), conv.kernel);
     let positions = out * out;
-    cols.clear();
-    cols.resize(conv.patch() * positions, 0.0);
     for c in 0..conv.input {
         for ky in 0..k {
             for kx in 0..k {
@@ -255,8 +255,10 @@ fn im2col(conv: &Conv, x: &[f32], cols: &mut Vec<f32>) {
                     for ox in 0..out {
                         let ix = (ox * STRIDE + kx) as isize - conv.pad as isize;
                         if ix >= 0 && ix < side as isize {
-                            cols[row + oy * out + ox] =
-                                x[(c * side + iy as usize) * side + ix as usize];
+                            f(
+                                row + oy * out + ox,
+                                (c * side + iy as usize) * side + ix as usize,
+                            );
                         }
                     }
                 }
@@ -265,30 +267,15 @@ fn im2col(conv: &Conv, x: &[f32], cols: &mut Vec<f32>) {
     }
 }
 
+fn im2col(conv: &Conv, x: &[f32], cols: &mut Vec<f32>) {
+    cols.clear();
+    cols.resize(conv.patch() * conv.out_side() * conv.out_side(), 0.0);
+    for_each_tap(conv, |col, input| cols[col] = x[input]);
+}
+
 fn col2im(conv: &Conv, dcols: &[f32], dx: &mut [f32]) {
-    let (side, out, k) = (conv.side, conv.out_side(), conv.kernel);
-    let positions = out * out;
     dx.fill(0.0);
-    for c in 0..conv.input {
-        for ky in 0..k {
-            for kx in 0..k {
-                let row = ((c * k + ky) * k + kx) * positions;
-                for oy in 0..out {
-                    let iy = (oy * STRIDE + ky) as isize - conv.pad as isize;
-                    if iy < 0 || iy >= side as isize {
-                        continue;
-                    }
-                    for ox in 0..out {
-                        let ix = (ox * STRIDE + kx) as isize - conv.pad as isize;
-                        if ix >= 0 && ix < side as isize {
-                            dx[(c * side + iy as usize) * side + ix as usize] +=
-                                dcols[row + oy * out + ox];
-                        }
-                    }
-                }
-            }
-        }
-    }
+    for_each_tap(conv, |col, input| dx[input] += dcols[col]);
 }
 
 fn conv_forward(conv: &Conv, params: &[f32], x: &[f32], cols: &mut Vec<f32>) -> Vec<f32> {

@@ -388,43 +388,79 @@ fn warp_matches_the_recorder_rendering_of_the_perturbed_camera() {
 /// the table it hides are outside a plane's model).
 const WARP_PSNR_DB: f64 = 40.0;
 
+/// Every file of a shard folder, the manifest included (the worker count is a run setting,
+/// not part of the graph the manifest records) with the folder's own path, which it records
+/// as `shards.path`, replaced by `OUT`.
 fn files_of(dir: &Path) -> BTreeMap<String, Vec<u8>> {
     std::fs::read_dir(dir)
         .unwrap()
         .map(|e| e.unwrap().path())
-        .filter(|p| p.file_name().unwrap() != "manifest.json")
         .map(|p| {
-            (
-                p.file_name().unwrap().to_string_lossy().into_owned(),
-                std::fs::read(&p).unwrap(),
-            )
+            let name = p.file_name().unwrap().to_string_lossy().into_owned();
+            let mut bytes = std::fs::read(&p).unwrap();
+            if name == "manifest.json" {
+                let text = String::from_utf8(bytes).unwrap();
+                bytes = text.replace(&dir.display().to_string(), "OUT").into_bytes();
+            }
+            (name, bytes)
         })
         .collect()
 }
 
 #[test]
-fn shards_are_byte_identical_across_runs_and_thread_counts() {
+fn shards_are_byte_identical_across_runs_and_worker_counts() {
     let dir = tempfile::tempdir().unwrap();
     let mut outputs = Vec::new();
-    for (i, workers) in ["1", "0", "1"].iter().enumerate() {
+    // One worker per node; every core; more workers than cores (items come back out of
+    // order more often); one worker again; and a node's own setting over the graph's.
+    let settings = [
+        "graph.workers=1",
+        "graph.workers=0",
+        "graph.workers=5",
+        "graph.workers=1",
+        "synth.workers=3",
+    ];
+    for (i, workers) in settings.iter().enumerate() {
         let out = dir.path().join(format!("run{i}"));
-        run_augment(&[
+        let report = run_augment(&[
             &format!("shards.path={}", out.display()),
-            &format!("synth.workers={workers}"),
-            "synth.batch=7",
+            workers,
             "shards.samples_per_shard=50",
         ]);
+        let ran_on = |node: &str| {
+            report
+                .nodes
+                .iter()
+                .find(|n| n.node == node)
+                .unwrap()
+                .workers
+        };
+        let expected = match *workers {
+            "graph.workers=1" => 1,
+            "graph.workers=5" => 5,
+            "synth.workers=3" => 3,
+            _ => std::thread::available_parallelism().unwrap().get().min(16),
+        };
+        let node = if i == 4 { "synth" } else { "decode" };
+        assert_eq!(ran_on(node), expected, "{workers}");
+        if i < 4 {
+            for per_frame in ["decode", "synth", "label", "shards"] {
+                assert_eq!(ran_on(per_frame), expected, "{workers}: {per_frame}");
+            }
+            // Sequential operators run on their one thread whatever the setting.
+            assert_eq!(ran_on("perturb"), 1);
+        }
         outputs.push(files_of(&out));
     }
     assert!(outputs[0].len() > 3, "{:?}", outputs[0].keys());
-    assert!(
-        outputs[0] == outputs[1],
-        "1 thread and every core give different shards"
-    );
-    assert!(
-        outputs[0] == outputs[2],
-        "two runs with the same seed give different shards"
-    );
+    for (i, other) in outputs.iter().enumerate().skip(1) {
+        assert!(
+            outputs[0] == *other,
+            "{} and {} give different shards",
+            settings[0],
+            settings[i]
+        );
+    }
 }
 
 #[test]

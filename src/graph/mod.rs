@@ -29,6 +29,10 @@ pub struct Graph {
     pub name: String,
     pub mode: Mode,
     pub seed: u64,
+    /// `[graph] workers`: how many workers run each per-frame node (0: the machine's
+    /// cores); None: the mode's default. A run setting, not part of what the outputs are
+    /// made of, so `describe` leaves it out.
+    pub workers: Option<usize>,
     /// The parameters a bulk run sets per input (`[graph] input` and `output`).
     pub bulk: BulkParams,
     pub nodes: Vec<NodeDecl>,
@@ -64,6 +68,8 @@ pub struct NodeDecl {
     pub op: &'static OpSpec,
     /// The parameters as a TOML table, already known to deserialize into the op's config.
     pub params: toml::Value,
+    /// The node's own `workers` setting, over the graph's.
+    pub workers: Option<usize>,
 }
 
 #[derive(Debug, Clone, Serialize)]

@@ -25,7 +25,7 @@ fn span_of<T>(s: &Spanned<T>) -> Option<Range<usize>> {
     (span != COMMAND_LINE).then_some(span)
 }
 
-const SETTINGS: [&str; 7] = [
+const SETTINGS: [&str; 8] = [
     "capacity",
     "description",
     "input",
@@ -33,6 +33,7 @@ const SETTINGS: [&str; 7] = [
     "name",
     "output",
     "seed",
+    "workers",
 ];
 const EDGE_KEYS: [&str; 3] = ["capacity", "from", "policy"];
 
@@ -59,6 +60,7 @@ pub fn validate_as(
     let mut v = Validator {
         problems: Vec::new(),
         bulk,
+        node_workers: Vec::new(),
     };
     let graph = v.graph(text, path, overrides);
     let mut problems = v.problems;
@@ -77,6 +79,8 @@ struct Validator {
     problems: Vec<Problem>,
     /// Whether the graph must name its input and output parameters.
     bulk: bool,
+    /// Each node's own `workers` setting, by node index.
+    node_workers: Vec<Option<usize>>,
 }
 
 /// A `NODE.PARAM` reference from the `input` or `output` setting, as written.
@@ -112,6 +116,7 @@ struct Settings {
     mode: Mode,
     capacity: Option<usize>,
     seed: u64,
+    workers: Option<usize>,
     inputs: Vec<ParamSetting>,
     output: Option<ParamSetting>,
     /// Where `[graph]` is, for problems about a setting that is missing.
@@ -172,6 +177,7 @@ impl Validator {
             name,
             mode: settings.mode,
             seed: settings.seed,
+            workers: settings.workers,
             bulk,
             nodes,
             edges: edges.into_iter().flatten().collect(),
@@ -205,6 +211,7 @@ impl Validator {
             mode: Mode::Offline,
             capacity: None,
             seed: 0,
+            workers: None,
             inputs: Vec::new(),
             output: None,
             table_span: None,
@@ -246,10 +253,12 @@ impl Validator {
             let index = nodes.len();
             let op = self.node_op(name, body);
             let mut params = IndexMap::new();
+            self.node_workers.push(None);
             for (key, value) in body {
                 match key.get_ref().as_str() {
                     "op" => {}
                     "inputs" => self.node_inputs(index, name, op, value, &mut wires),
+                    "workers" => self.node_workers_setting(index, name, value),
                     _ => {
                         params.insert(key.clone(), value.clone());
                     }
@@ -287,13 +296,34 @@ impl Validator {
                 graph: Default::default(),
             };
             let params = self.node_params(name, op, params, &ctx);
+            let workers = self.node_workers.get(index).copied().flatten();
             decls.push(params.map(|params| NodeDecl {
                 name: name.get_ref().clone(),
                 op,
                 params,
+                workers,
             }));
         }
         decls
+    }
+
+    /// A node's own `workers`: how many workers run a per-frame operator (0: the machine's
+    /// cores). Not a parameter of the operator: the runtime reads it.
+    fn node_workers_setting(&mut self, index: usize, name: &Key, value: &Node) {
+        match value.get_ref() {
+            Value::Integer(n) if *n >= 0 => self.node_workers[index] = Some(*n as usize),
+            found => {
+                let message = format!(
+                    "node `{}`: `workers` expects a non-negative integer, found {}",
+                    name.get_ref(),
+                    found.type_name()
+                );
+                self.push(
+                    Problem::new("setting-type", message, span_of(value))
+                        .label("expected a non-negative integer"),
+                );
+            }
+        }
     }
 
     /// Returns whether the problem was a duplicate node.
@@ -381,6 +411,8 @@ impl Validator {
                 ("capacity", _) => self.push(bad_type("a positive integer")),
                 ("seed", Value::Integer(n)) if *n >= 0 => settings.seed = *n as u64,
                 ("seed", _) => self.push(bad_type("a non-negative integer")),
+                ("workers", Value::Integer(n)) if *n >= 0 => settings.workers = Some(*n as usize),
+                ("workers", _) => self.push(bad_type("a non-negative integer")),
                 ("input", Value::String(s)) => settings.inputs.push(ParamSetting {
                     text: s.clone(),
                     span: span_of(value),

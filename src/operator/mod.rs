@@ -311,6 +311,91 @@ pub trait Operator: Send {
 pub enum Built {
     Source(Box<dyn Source>),
     Operator(Box<dyn Operator>),
+    /// A per-frame operator: the runtime may run its work on several workers at once.
+    PerFrame(PerFrameNode),
+}
+
+/// The work of a per-frame operator on one item: it reads `&self` only and carries nothing
+/// from one item to the next, so the runtime may hand items to several workers at once. What
+/// it emits (and skips, filters, times) through `out` reaches the node's outputs in input
+/// order whatever the worker count; what it returns goes to the node's [`InOrder`] part.
+pub trait PerFrame: Send + Sync {
+    fn process(&self, port: usize, frame: Frame, out: &mut Emitter) -> Result<Prepared, BoxError>;
+}
+
+/// What a per-frame operator's work made of one item for its in-order part (an encoded
+/// sample for a writer); `None` for operators that only emit.
+pub type Prepared = Option<Box<dyn std::any::Any + Send>>;
+
+/// The part of a per-frame operator that must see items one at a time in input order (the
+/// file a writer appends to). It runs on the node's own thread.
+pub trait InOrder: Send {
+    /// Acquire resources (open files). Called once, before any node runs.
+    fn start(&mut self) -> Result<(), BoxError> {
+        Ok(())
+    }
+
+    /// Takes what the work made of the next item in input order.
+    fn take(
+        &mut self,
+        prepared: Box<dyn std::any::Any + Send>,
+        out: &mut Emitter,
+    ) -> Result<(), BoxError>;
+
+    /// Release resources; commit or remove outputs according to the outcome.
+    fn finish(&mut self, _outcome: Outcome) -> Result<Vec<Written>, BoxError> {
+        Ok(Vec::new())
+    }
+}
+
+/// A per-frame operator as built: its shared work and, for writers, its in-order part.
+pub struct PerFrameNode {
+    pub work: std::sync::Arc<dyn PerFrame>,
+    pub in_order: Option<Box<dyn InOrder>>,
+}
+
+impl PerFrameNode {
+    pub fn new(work: impl PerFrame + 'static) -> Self {
+        PerFrameNode {
+            work: std::sync::Arc::new(work),
+            in_order: None,
+        }
+    }
+
+    /// Hands one item's prepared result to the in-order part; an item prepared for a node
+    /// without one is a bug in the operator, reported as an error.
+    pub fn take(&mut self, prepared: Prepared, out: &mut Emitter) -> Result<(), BoxError> {
+        match (prepared, self.in_order.as_mut()) {
+            (None, _) => Ok(()),
+            (Some(p), Some(in_order)) => in_order.take(p, out),
+            (Some(_), None) => {
+                Err("per-frame work prepared an item for a node with no in-order part".into())
+            }
+        }
+    }
+}
+
+/// One worker, the node's own thread: the work and the in-order part one item after the
+/// other. The runtime runs a per-frame node so when it has one worker, and unit tests use it.
+impl Operator for PerFrameNode {
+    fn start(&mut self) -> Result<(), BoxError> {
+        match self.in_order.as_mut() {
+            Some(in_order) => in_order.start(),
+            None => Ok(()),
+        }
+    }
+
+    fn process(&mut self, port: usize, frame: Frame, out: &mut Emitter) -> Result<(), BoxError> {
+        let prepared = self.work.process(port, frame, out)?;
+        self.take(prepared, out)
+    }
+
+    fn finish(&mut self, outcome: Outcome) -> Result<Vec<Written>, BoxError> {
+        match self.in_order.as_mut() {
+            Some(in_order) => in_order.finish(outcome),
+            None => Ok(Vec::new()),
+        }
+    }
 }
 
 /// The declaration of an operator kind. Implemented by a zero-sized type per operator; the

@@ -11,7 +11,8 @@ use serde::{Deserialize, Serialize};
 
 use crate::frame::{Frame, FrameKind, FrameOrigin, Image, ImageFormat, PixelFormat, PixelMap};
 use crate::operator::{
-    BoxError, Built, NodeContext, Operator, OperatorKind, ParamProblem, PortSpec,
+    BoxError, Built, NodeContext, OperatorKind, ParamProblem, PerFrame, PerFrameNode, PortSpec,
+    Prepared,
 };
 use crate::transport::Emitter;
 
@@ -89,7 +90,9 @@ impl OperatorKind for Decode {
     }
 
     fn build(config: Self::Config, _ctx: &NodeContext) -> Result<Built, BoxError> {
-        Ok(Built::Operator(Box::new(DecodeOperator { config })))
+        Ok(Built::PerFrame(PerFrameNode::new(DecodeOperator {
+            config,
+        })))
     }
 }
 
@@ -303,16 +306,17 @@ impl DecodeOperator {
     }
 }
 
-impl Operator for DecodeOperator {
-    fn process(&mut self, _port: usize, frame: Frame, out: &mut Emitter) -> Result<(), BoxError> {
+/// Per-frame: each frame decodes on its own, so the runtime spreads frames over workers.
+impl PerFrame for DecodeOperator {
+    fn process(&self, _port: usize, frame: Frame, out: &mut Emitter) -> Result<Prepared, BoxError> {
         match self.decode(&frame) {
-            Ok(image) => Ok(out.emit(0, Frame::Image(Arc::new(image)))?),
+            Ok(image) => out.emit(0, Frame::Image(Arc::new(image)))?,
             Err(e) if self.config.on_error == OnError::Skip => {
                 out.skip("undecodable", || e.to_string());
-                Ok(())
             }
-            Err(e) => Err(e.into()),
+            Err(e) => return Err(e.into()),
         }
+        Ok(None)
     }
 }
 

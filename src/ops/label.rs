@@ -10,7 +10,8 @@ use serde::{Deserialize, Serialize};
 use crate::augment::label::{relative, rotation_vector, translation_label, view_from_target};
 use crate::frame::{Frame, FrameKind, LabeledSample, TranslationUnits};
 use crate::operator::{
-    BoxError, Built, NodeContext, Operator, OperatorKind, ParamProblem, PortSpec,
+    BoxError, Built, NodeContext, OperatorKind, ParamProblem, PerFrame, PerFrameNode, PortSpec,
+    Prepared,
 };
 use crate::transport::Emitter;
 
@@ -115,7 +116,7 @@ impl OperatorKind for Label {
     }
 
     fn build(config: Self::Config, _ctx: &NodeContext) -> Result<Built, BoxError> {
-        Ok(Built::Operator(Box::new(LabelNode { config })))
+        Ok(Built::PerFrame(PerFrameNode::new(LabelNode { config })))
     }
 }
 
@@ -123,8 +124,9 @@ struct LabelNode {
     config: LabelConfig,
 }
 
-impl Operator for LabelNode {
-    fn process(&mut self, _port: usize, frame: Frame, out: &mut Emitter) -> Result<(), BoxError> {
+/// Per-frame: a view's label needs only the view and the trajectory it carries.
+impl PerFrame for LabelNode {
+    fn process(&self, _port: usize, frame: Frame, out: &mut Emitter) -> Result<Prepared, BoxError> {
         let view = frame.into_synthesized_view()?;
         let p = &view.perturbation;
         let origin = &p.source.image.origin;
@@ -132,14 +134,14 @@ impl Operator for LabelNode {
         let target = t + self.config.k;
         let Some(world_from_target) = p.trajectory.world_from_camera.get(&target) else {
             out.filter("no-target-frame");
-            return Ok(());
+            return Ok(None);
         };
         let t_from_target = relative(&p.source.world_from_camera, world_from_target);
         let moved = t_from_target.translation.vector.norm();
         let turned = t_from_target.rotation.angle().to_degrees();
         if moved < self.config.min_motion && turned < self.config.min_motion_deg {
             out.filter("static-frame");
-            return Ok(());
+            return Ok(None);
         }
         let label = view_from_target(&t_from_target, p.t_from_tilde.as_ref());
         let (units, scale) = match self.config.units {
@@ -161,6 +163,6 @@ impl Operator for LabelNode {
             view,
         };
         out.emit(0, Frame::LabeledSample(Arc::new(sample)))?;
-        Ok(())
+        Ok(None)
     }
 }

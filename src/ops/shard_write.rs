@@ -1,7 +1,8 @@
 //! `shard-write`: training shards a PyTorch trainer reads directly (WebDataset tar files: per
 //! sample an image, its validity mask and a JSON record with the label), with an index and a
 //! manifest (counts, checksums, the graph and its parameters); or an MCAP log of the samples
-//! for viewing. A folder under its final name is always a complete run.
+//! for viewing. A folder under its final name is always a complete run. Images are encoded
+//! per frame, on the node's workers; the files are written in input order.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -18,7 +19,8 @@ use crate::codecs::{CompressedImageMsg, Message, PoseMsg};
 use crate::frame::{Frame, FrameKind, Image, ImageFormat, LabeledSample, ViewPair};
 use crate::mcapio::LogWriter;
 use crate::operator::{
-    BoxError, Built, NodeContext, Operator, OperatorKind, Outcome, ParamProblem, PortSpec, Written,
+    BoxError, Built, InOrder, NodeContext, OperatorKind, Outcome, ParamProblem, PerFrame,
+    PerFrameNode, PortSpec, Prepared, Written,
 };
 use crate::ops::decode::encode;
 use crate::transport::Emitter;
@@ -110,13 +112,18 @@ impl OperatorKind for ShardWrite {
     }
 
     fn build(config: Self::Config, ctx: &NodeContext) -> Result<Built, BoxError> {
-        Ok(Built::Operator(Box::new(ShardWriteNode {
+        let writer = ShardWriteNode {
             path: ctx.resolve(&config.path),
-            config,
+            format: config.format,
+            samples_per_shard: config.samples_per_shard,
             graph: ctx.graph.clone(),
             target: None,
             counts: BTreeMap::new(),
-        })))
+        };
+        Ok(Built::PerFrame(PerFrameNode {
+            work: Arc::new(ShardEncoder { config }),
+            in_order: Some(Box::new(writer)),
+        }))
     }
 }
 
@@ -148,15 +155,35 @@ enum Target {
     Mcap(Box<LogWriter>),
 }
 
+/// The per-frame half: a sample's files (images encoded), on any of the node's workers.
+struct ShardEncoder {
+    config: ShardWriteConfig,
+}
+
+/// The in-order half: the files appended to the shards (or the log) in input order.
 struct ShardWriteNode {
     path: PathBuf,
-    config: ShardWriteConfig,
+    format: ShardFormat,
+    samples_per_shard: usize,
     graph: Arc<serde_json::Value>,
     target: Option<Target>,
     counts: BTreeMap<&'static str, u64>,
 }
 
-impl ShardWriteNode {
+/// What the encoder made of one item for the writer.
+struct Encoded {
+    /// The count it adds to: real, synthesized or pairs.
+    kind: &'static str,
+    item: EncodedItem,
+}
+
+enum EncodedItem {
+    Shard(ShardSample),
+    /// A labeled sample for the MCAP log, its image already JPEG; pairs have no MCAP form.
+    Mcap(Option<(Arc<LabeledSample>, Vec<u8>)>),
+}
+
+impl ShardEncoder {
     fn encode(&self, key: &str, image: &Image) -> Result<(String, Vec<u8>), ShardWriteError> {
         let (format, ext) = match self.config.image {
             ShardImage::Jpg => (ImageFormat::Jpeg, "jpg"),
@@ -247,20 +274,55 @@ impl ShardWriteNode {
         })
     }
 
-    fn write_mcap(writer: &mut LogWriter, frame: &Frame) -> Result<(), BoxError> {
-        let Frame::LabeledSample(sample) = frame else {
-            return Ok(());
-        };
-        let stamp = sample.source().image.origin.stamp_nanos;
+    /// A labeled sample's image as the MCAP log shows it.
+    fn mcap_jpeg(sample: &LabeledSample) -> Result<Vec<u8>, BoxError> {
         let image = &sample.view.image;
-        let jpeg = encode(
+        Ok(encode(
             &image.pixels,
             image.width,
             image.height,
             ImageFormat::Jpeg,
             90,
             false,
-        )?;
+        )?)
+    }
+}
+
+/// Per-frame: encoding one sample's images needs nothing from any other sample.
+impl PerFrame for ShardEncoder {
+    fn process(
+        &self,
+        _port: usize,
+        frame: Frame,
+        _out: &mut Emitter,
+    ) -> Result<Prepared, BoxError> {
+        let kind = match &frame {
+            Frame::LabeledSample(s) if s.is_real() => "real",
+            Frame::LabeledSample(_) => "synthesized",
+            Frame::ViewPair(_) => "pairs",
+            other => return Err(other.wrong_kind("labeled-sample or view-pair").into()),
+        };
+        let item = match (frame, self.config.format) {
+            (Frame::LabeledSample(s), ShardFormat::Mcap) => {
+                let jpeg = Self::mcap_jpeg(&s)?;
+                EncodedItem::Mcap(Some((s, jpeg)))
+            }
+            (_, ShardFormat::Mcap) => EncodedItem::Mcap(None),
+            (Frame::LabeledSample(s), _) => EncodedItem::Shard(self.sample_files(&s)?),
+            (Frame::ViewPair(p), _) => EncodedItem::Shard(self.pair_files(&p)?),
+            (other, _) => return Err(other.wrong_kind("labeled-sample or view-pair").into()),
+        };
+        Ok(Some(Box::new(Encoded { kind, item })))
+    }
+}
+
+impl ShardWriteNode {
+    fn write_mcap(
+        writer: &mut LogWriter,
+        sample: &LabeledSample,
+        jpeg: Vec<u8>,
+    ) -> Result<(), BoxError> {
+        let stamp = sample.source().image.origin.stamp_nanos;
         let group = if sample.is_real() {
             "real".to_owned()
         } else {
@@ -292,10 +354,10 @@ impl ShardWriteNode {
     }
 }
 
-impl Operator for ShardWriteNode {
+impl InOrder for ShardWriteNode {
     fn start(&mut self) -> Result<(), BoxError> {
         let staging = staging_path(&self.path);
-        self.target = Some(match self.config.format {
+        self.target = Some(match self.format {
             ShardFormat::Webdataset => {
                 // A staging folder left by an interrupted or killed run is never output: start over.
                 if staging.exists() {
@@ -305,7 +367,7 @@ impl Operator for ShardWriteNode {
                         source,
                     })?;
                 }
-                let mut options = ShardOptions::new(&staging, self.config.samples_per_shard);
+                let mut options = ShardOptions::new(&staging, self.samples_per_shard);
                 options.prefix = "shard".into();
                 Target::Shards(Box::new(ShardWriter::create(options)?))
             }
@@ -323,25 +385,25 @@ impl Operator for ShardWriteNode {
         Ok(())
     }
 
-    fn process(&mut self, _port: usize, frame: Frame, _out: &mut Emitter) -> Result<(), BoxError> {
-        let kind = match &frame {
-            Frame::LabeledSample(s) if s.is_real() => "real",
-            Frame::LabeledSample(_) => "synthesized",
-            Frame::ViewPair(_) => "pairs",
-            other => return Err(other.wrong_kind("labeled-sample or view-pair").into()),
+    fn take(
+        &mut self,
+        prepared: Box<dyn std::any::Any + Send>,
+        _out: &mut Emitter,
+    ) -> Result<(), BoxError> {
+        let Ok(encoded) = prepared.downcast::<Encoded>() else {
+            return Err(
+                "shard-write's writer was handed something its encoder did not make".into(),
+            );
         };
-        let sample = match (&frame, self.config.format) {
-            (_, ShardFormat::Mcap) => None,
-            (Frame::LabeledSample(s), _) => Some(self.sample_files(s)?),
-            (Frame::ViewPair(p), _) => Some(self.pair_files(p)?),
-            _ => None,
-        };
-        match (self.target.as_mut(), sample) {
-            (Some(Target::Shards(w)), Some(sample)) => w.write(&sample)?,
-            (Some(Target::Mcap(w)), _) => Self::write_mcap(w, &frame)?,
+        match (self.target.as_mut(), encoded.item) {
+            (Some(Target::Shards(w)), EncodedItem::Shard(sample)) => w.write(&sample)?,
+            (Some(Target::Mcap(w)), EncodedItem::Mcap(Some((sample, jpeg)))) => {
+                Self::write_mcap(w, &sample, jpeg)?
+            }
+            (Some(Target::Mcap(_)), EncodedItem::Mcap(None)) => {}
             _ => return Err("shard-write used before start".into()),
         }
-        *self.counts.entry(kind).or_insert(0) += 1;
+        *self.counts.entry(encoded.kind).or_insert(0) += 1;
         Ok(())
     }
 

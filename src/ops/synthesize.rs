@@ -2,12 +2,13 @@
 //! no copy); perturbed views come from a synthesizer: `warp` reprojects the source image to
 //! the perturbed camera through a plane, `diffuse` runs the view-synthesis networks, and
 //! `render` ray-casts the recorded scene of a simulated log (exact: the upper bound that
-//! isolates the method from synthesis error). Batches are spread over worker threads and
-//! emitted in order, so the output is the same whatever the thread count.
+//! isolates the method from synthesis error). `warp` and `render` are per-frame (the runtime
+//! spreads views over the node's workers and keeps their order); `diffuse` batches views
+//! through the networks, which use the cores themselves.
 
 use std::collections::BTreeMap;
 use std::path::Path;
-use std::sync::Arc;
+use std::sync::{Arc, PoisonError, RwLock};
 
 use bytes::Bytes;
 use schemars::JsonSchema;
@@ -22,7 +23,8 @@ use crate::frame::{Frame, FrameKind, Image, Perturbation, PixelFormat, Synthesiz
 use crate::models::diffusion::{Diffusion, DiffusionOptions, DiffusionPaths, Request, SamplerKind};
 use crate::models::runtime::Device;
 use crate::operator::{
-    BoxError, Built, NodeContext, Operator, OperatorKind, ParamProblem, PortSpec,
+    BoxError, Built, NodeContext, Operator, OperatorKind, ParamProblem, PerFrame, PerFrameNode,
+    PortSpec, Prepared,
 };
 use crate::sim::record::{RecordedScene, RecordedSceneError, SCENE_METADATA};
 use crate::transport::Emitter;
@@ -58,10 +60,8 @@ pub struct SynthesizeConfig {
     /// units for unknown-scale poses).
     #[serde(default)]
     pub depth: Option<f64>,
-    /// Threads for synthesis; 0 uses every core.
-    #[serde(default)]
-    pub workers: usize,
-    /// Views per batch handed to the workers (warp) or to the networks (diffuse).
+    /// diffuse: views per batch handed to the networks. (warp and render are per-frame: the
+    /// node's `workers` setting spreads them.)
     #[serde(default = "default_batch")]
     pub batch: usize,
     /// diffuse: the encoder model (image to latent).
@@ -196,11 +196,19 @@ impl OperatorKind for Synthesize {
     }
 
     fn build(config: Self::Config, ctx: &NodeContext) -> Result<Built, BoxError> {
-        let workers = if config.workers == 0 {
-            std::thread::available_parallelism().map_or(1, |n| n.get())
-        } else {
-            config.workers
-        };
+        if config.synthesizer == Synthesizer::Diffuse {
+            return Ok(Built::Operator(Box::new(DiffuseNode {
+                batch: config.batch,
+                pending: Vec::new(),
+                pose_units: config.pose_units,
+                setup: DiffuseSetup {
+                    config: config.clone(),
+                    ctx: ctx.clone(),
+                },
+                diffusion: None,
+                seed: ctx.seed,
+            })));
+        }
         let plane = match config.depth {
             Some(d) => PlaneChoice::FacingCamera(d),
             // Invariant: check() validated the coefficients.
@@ -209,21 +217,10 @@ impl OperatorKind for Synthesize {
                     .expect("checked plane"),
             ),
         };
-        let diffuse = (config.synthesizer == Synthesizer::Diffuse).then(|| DiffuseSetup {
-            config: config.clone(),
-            ctx: ctx.clone(),
-        });
-        Ok(Built::Operator(Box::new(SynthesizeNode {
+        Ok(Built::PerFrame(PerFrameNode::new(ViewMaker {
             plane,
-            workers,
-            batch: config.batch,
-            pending: Vec::new(),
-            pose_units: config.pose_units,
-            diffuse,
-            diffusion: None,
-            seed: ctx.seed,
             render: config.synthesizer == Synthesizer::Render,
-            scenes: BTreeMap::new(),
+            scenes: RwLock::new(BTreeMap::new()),
             node: ctx.node.clone(),
         })))
     }
@@ -278,19 +275,26 @@ struct DiffuseSetup {
     ctx: NodeContext,
 }
 
-struct SynthesizeNode {
+/// `warp` and `render`: one view at a time, on any of the node's workers.
+struct ViewMaker {
     plane: PlaneChoice,
-    workers: usize,
+    render: bool,
+    /// Render: the recorded scene of every log seen so far, by the log's path; workers read
+    /// it together, the first view of a new log loads its scene alone.
+    scenes: RwLock<Scenes>,
+    node: String,
+}
+
+type Scenes = BTreeMap<Arc<str>, Arc<RecordedScene>>;
+
+/// `diffuse`: views in batches through the networks.
+struct DiffuseNode {
     batch: usize,
     pending: Vec<Arc<Perturbation>>,
     pose_units: PoseUnits,
-    diffuse: Option<DiffuseSetup>,
+    setup: DiffuseSetup,
     diffusion: Option<Diffusion>,
     seed: u64,
-    /// Render: the recorded scene of every log seen so far, by the log's path.
-    render: bool,
-    scenes: BTreeMap<Arc<str>, Arc<RecordedScene>>,
-    node: String,
 }
 
 /// How perturbed views are made by the workers.
@@ -392,11 +396,21 @@ fn render_view(
     })
 }
 
-impl SynthesizeNode {
+impl ViewMaker {
     /// Render: reads the scene of a log the first time one of its views comes; a log without
     /// one is refused, naming the log and the node.
-    fn load_scene(&mut self, log: &Arc<str>) -> Result<(), SynthesizeError> {
-        if self.scenes.contains_key(log) {
+    fn load_scene(&self, log: &Arc<str>) -> Result<(), SynthesizeError> {
+        let read = |s: &Self| {
+            s.scenes
+                .read()
+                .unwrap_or_else(PoisonError::into_inner)
+                .contains_key(log)
+        };
+        if read(self) {
+            return Ok(());
+        }
+        let mut scenes = self.scenes.write().unwrap_or_else(PoisonError::into_inner);
+        if scenes.contains_key(log) {
             return Ok(());
         }
         let recorded = RecordedScene::read(Path::new(log.as_ref()))
@@ -408,16 +422,34 @@ impl SynthesizeNode {
                 node: self.node.clone(),
                 log: log.to_string(),
             })?;
-        self.scenes.insert(log.clone(), Arc::new(recorded));
+        scenes.insert(log.clone(), Arc::new(recorded));
         Ok(())
     }
+}
 
+/// Per-frame: a warped or rendered view needs only its own perturbation (and its log's scene).
+impl PerFrame for ViewMaker {
+    fn process(&self, _port: usize, frame: Frame, out: &mut Emitter) -> Result<Prepared, BoxError> {
+        let view = frame.into_perturbation()?;
+        let made = if self.render {
+            self.load_scene(&view.source.image.origin.log)?;
+            let scenes = self.scenes.read().unwrap_or_else(PoisonError::into_inner);
+            make_view(&view, Method::Render(&scenes))?
+        } else {
+            make_view(&view, Method::Warp(self.plane))?
+        };
+        out.emit(0, Frame::SynthesizedView(Arc::new(made)))?;
+        Ok(None)
+    }
+}
+
+impl DiffuseNode {
     /// Diffuse: real views pass through; perturbed ones go through the networks together.
-    fn run_diffusion_batch(
-        &mut self,
-        batch: Vec<Arc<Perturbation>>,
-        out: &mut Emitter,
-    ) -> Result<(), BoxError> {
+    fn run_batch(&mut self, out: &mut Emitter) -> Result<(), BoxError> {
+        let batch = std::mem::take(&mut self.pending);
+        if batch.is_empty() {
+            return Ok(());
+        }
         let diffusion = self
             .diffusion
             .as_mut()
@@ -485,64 +517,16 @@ impl SynthesizeNode {
         }
         Ok(())
     }
-
-    fn run_batch(&mut self, out: &mut Emitter) -> Result<(), BoxError> {
-        let batch = std::mem::take(&mut self.pending);
-        if batch.is_empty() {
-            return Ok(());
-        }
-        if self.diffuse.is_some() {
-            return self.run_diffusion_batch(batch, out);
-        }
-        let method = if self.render {
-            Method::Render(&self.scenes)
-        } else {
-            Method::Warp(self.plane)
-        };
-        let chunk = batch.len().div_ceil(self.workers.max(1));
-        let results: Vec<Result<SynthesizedView, SynthesizeError>> =
-            if self.workers <= 1 || batch.len() == 1 {
-                batch.iter().map(|v| make_view(v, method)).collect()
-            } else {
-                std::thread::scope(|scope| {
-                    let handles: Vec<_> = batch
-                        .chunks(chunk)
-                        .map(|views| {
-                            scope.spawn(move || {
-                                views
-                                    .iter()
-                                    .map(|v| make_view(v, method))
-                                    .collect::<Vec<_>>()
-                            })
-                        })
-                        .collect();
-                    // A worker only panics on a bug; carry the panic on rather than hide it.
-                    handles
-                        .into_iter()
-                        .flat_map(|h| h.join().unwrap_or_else(|p| std::panic::resume_unwind(p)))
-                        .collect()
-                })
-            };
-        for result in results {
-            out.emit(0, Frame::SynthesizedView(Arc::new(result?)))?;
-        }
-        Ok(())
-    }
 }
 
-impl Operator for SynthesizeNode {
+impl Operator for DiffuseNode {
     fn start(&mut self) -> Result<(), BoxError> {
-        if let Some(setup) = &self.diffuse {
-            self.diffusion = Some(setup.config.open_diffusion(&setup.ctx)?);
-        }
+        self.diffusion = Some(self.setup.config.open_diffusion(&self.setup.ctx)?);
         Ok(())
     }
 
     fn process(&mut self, _port: usize, frame: Frame, out: &mut Emitter) -> Result<(), BoxError> {
         let view = frame.into_perturbation()?;
-        if self.render {
-            self.load_scene(&view.source.image.origin.log)?;
-        }
         self.pending.push(view);
         if self.pending.len() >= self.batch {
             self.run_batch(out)?;

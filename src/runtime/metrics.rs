@@ -65,7 +65,10 @@ pub struct NodeMetrics {
     /// (zero-copy: nothing on the way copied them).
     pub items_in_shared_memory: u64,
     pub items_out: u64,
-    /// Time inside the operator's own code, excluding waits on full output edges.
+    /// Workers the node ran on: more than one for a per-frame node only.
+    pub workers: usize,
+    /// Time inside the operator's own code, excluding waits on full output edges; for a
+    /// per-frame node on several workers, the sum over its workers.
     pub busy_secs: f64,
     /// Time waiting for consumers to take output (backpressure).
     pub blocked_secs: f64,

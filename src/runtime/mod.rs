@@ -2,6 +2,7 @@
 //! stream flowing from sources to sinks, and outputs committed only when the run completes.
 
 pub mod metrics;
+pub mod parallel;
 
 use std::panic::{AssertUnwindSafe, catch_unwind};
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -13,8 +14,9 @@ use crossbeam_channel::Select;
 
 pub use metrics::{EdgeMetrics, NodeFailure, NodeMetrics, RunReport};
 
+use crate::frame::Frame;
 use crate::graph::Graph;
-use crate::operator::{BoxError, Built, NodeContext, Outcome, Produced};
+use crate::operator::{BoxError, Built, Mode, NodeContext, Outcome, Produced};
 use crate::transport::{self, EdgeReceiver, Emitter, NodeCounters, SendError};
 
 /// A run that could not start.
@@ -108,6 +110,8 @@ pub fn error_chain(error: &(dyn std::error::Error + 'static)) -> String {
 
 struct NodeRun {
     built: Built,
+    /// Workers of a per-frame node (1: on the node's own thread).
+    workers: usize,
     emitter: Emitter,
     inputs: Vec<(usize, EdgeReceiver)>,
     counters: Arc<NodeCounters>,
@@ -116,6 +120,8 @@ struct NodeRun {
 /// What a node thread hands back: the operator (to finish), and its timing.
 struct NodeDone {
     built: Option<Built>,
+    /// Workers the node ran on (1 for all but per-frame nodes).
+    workers: usize,
     busy: Duration,
     blocked: Duration,
 }
@@ -135,11 +141,21 @@ pub fn run(graph: &Graph, mut options: RunOptions) -> Result<RunReport, RunError
         .iter()
         .map(|b| match b {
             Built::Source(s) => s.expected_items(),
-            Built::Operator(_) => Some(0),
+            Built::Operator(_) | Built::PerFrame(_) => Some(0),
         })
         .sum::<Option<u64>>();
     let (wiring, senders, receivers) = Wiring::of(graph);
-    let runs = node_runs(built, senders, receivers, &wiring.counters, &shared);
+    let workers: Vec<usize> = (0..graph.nodes.len())
+        .map(|i| node_workers(graph, i))
+        .collect();
+    let runs = node_runs(
+        built,
+        &workers,
+        senders,
+        receivers,
+        &wiring.counters,
+        &shared,
+    );
 
     let done = Arc::new(AtomicBool::new(false));
     let monitor = options.on_progress.take().map(|on_progress| {
@@ -214,6 +230,7 @@ fn build_nodes(graph: &Graph) -> Result<Vec<Built>, RunError> {
         let result = match b {
             Built::Source(s) => s.start(),
             Built::Operator(o) => o.start(),
+            Built::PerFrame(p) => crate::operator::Operator::start(p),
         };
         result.map_err(|source| RunError::Start {
             node: node.name.clone(),
@@ -283,6 +300,7 @@ impl Wiring {
 /// Hands each built node its emitter and inputs.
 fn node_runs(
     built: Vec<Built>,
+    workers: &[usize],
     senders: Vec<NodeSenders>,
     receivers: Vec<NodeReceivers>,
     counters: &[Arc<NodeCounters>],
@@ -293,8 +311,10 @@ fn node_runs(
         .zip(senders)
         .zip(receivers)
         .zip(counters)
-        .map(|(((b, ports), inputs), c)| NodeRun {
+        .zip(workers)
+        .map(|((((b, ports), inputs), c), w)| NodeRun {
             built: b,
+            workers: *w,
             emitter: Emitter::new(ports, shared.failed.clone(), c.clone()),
             inputs,
             counters: c.clone(),
@@ -373,6 +393,7 @@ fn run_nodes(
         .map(|h| {
             h.join().unwrap_or(NodeDone {
                 built: None,
+                workers: 1,
                 busy: Duration::ZERO,
                 blocked: Duration::ZERO,
             })
@@ -394,6 +415,7 @@ fn finish_nodes(
         let finished = match results[i].built.as_mut() {
             Some(Built::Source(s)) => s.finish(outcome),
             Some(Built::Operator(o)) => o.finish(outcome),
+            Some(Built::PerFrame(p)) => crate::operator::Operator::finish(p, outcome),
             None => Ok(Vec::new()),
         };
         match finished {
@@ -406,6 +428,18 @@ fn finish_nodes(
         }
     }
     (outcome, written)
+}
+
+/// How many workers run node `index` if it is per-frame: its own `workers`, else the graph's,
+/// else the mode's default: offline the machine's cores (bounded); online one, since live
+/// frames come one at a time and a hop to a worker would only add latency. 0 is the cores.
+pub fn node_workers(graph: &Graph, index: usize) -> usize {
+    let set = graph.nodes[index].workers.or(graph.workers);
+    match (set, graph.mode) {
+        (Some(0), _) | (None, Mode::Offline) => parallel::default_workers(),
+        (Some(n), _) => n,
+        (None, Mode::Online) => 1,
+    }
 }
 
 /// Every node's counters and timings, and its input edges', for the report.
@@ -449,6 +483,7 @@ fn node_metrics(graph: &Graph, wiring: &Wiring, results: &[NodeDone]) -> Vec<Nod
                 items_in: c.items_in.load(Ordering::Relaxed),
                 items_in_shared_memory: c.items_in_shared_memory.load(Ordering::Relaxed),
                 items_out: c.items_out.load(Ordering::Relaxed),
+                workers: results[i].workers,
                 busy_secs: results[i].busy.as_secs_f64(),
                 blocked_secs: results[i].blocked.as_secs_f64(),
                 skipped,
@@ -463,8 +498,32 @@ fn node_metrics(graph: &Graph, wiring: &Wiring, results: &[NodeDone]) -> Vec<Nod
 /// The body of one node's thread.
 fn run_node(name: &str, op: &str, mut run: NodeRun, shared: &Shared) -> NodeDone {
     let mut time = Timing::default();
+    let workers = match &run.built {
+        Built::PerFrame(_) => run.workers.max(1),
+        _ => 1,
+    };
     let result = catch_unwind(AssertUnwindSafe(|| match &mut run.built {
         Built::Source(source) => source_loop(source.as_mut(), &mut run.emitter, shared, &mut time),
+        Built::PerFrame(node) if workers > 1 => parallel::per_frame_loop(
+            name,
+            node,
+            workers,
+            parallel::NodeIo {
+                emitter: &mut run.emitter,
+                inputs: &run.inputs,
+                counters: &run.counters,
+            },
+            shared,
+            &mut time,
+        ),
+        Built::PerFrame(node) => operator_loop(
+            node,
+            &mut run.emitter,
+            &run.inputs,
+            &run.counters,
+            shared,
+            &mut time,
+        ),
         Built::Operator(operator) => operator_loop(
             operator.as_mut(),
             &mut run.emitter,
@@ -478,14 +537,7 @@ fn run_node(name: &str, op: &str, mut run: NodeRun, shared: &Shared) -> NodeDone
         Ok(Ok(())) => None,
         Ok(Err(e)) if matches!(e.downcast_ref::<SendError>(), Some(SendError::Stopping)) => None,
         Ok(Err(e)) => Some(e),
-        Err(panic) => {
-            let what = panic
-                .downcast_ref::<String>()
-                .cloned()
-                .or_else(|| panic.downcast_ref::<&str>().map(|s| (*s).to_owned()))
-                .unwrap_or_else(|| "unknown panic".to_owned());
-            Some(format!("panicked: {what}").into())
-        }
+        Err(panic) => Some(panic_message(panic.as_ref()).into()),
     };
     if let Some(e) = error {
         shared.fail(name, op, e);
@@ -494,8 +546,32 @@ fn run_node(name: &str, op: &str, mut run: NodeRun, shared: &Shared) -> NodeDone
     let NodeRun { built, .. } = run;
     NodeDone {
         built: Some(built),
+        workers,
         busy: time.busy.saturating_sub(time.blocked),
         blocked: time.blocked,
+    }
+}
+
+/// `panicked: what`, from a caught panic's payload.
+fn panic_message(panic: &(dyn std::any::Any + Send)) -> String {
+    let what = panic
+        .downcast_ref::<String>()
+        .cloned()
+        .or_else(|| panic.downcast_ref::<&str>().map(|s| (*s).to_owned()))
+        .unwrap_or_else(|| "unknown panic".to_owned());
+    format!("panicked: {what}")
+}
+
+/// Counts an item a node took in, and whether it lies in received shared memory.
+fn count_input(counters: &NodeCounters, frame: &Frame) {
+    counters.items_in.fetch_add(1, Ordering::Relaxed);
+    if frame
+        .payload_bytes()
+        .is_some_and(|b| transport::shm::is_received_sample(b.as_ptr()))
+    {
+        counters
+            .items_in_shared_memory
+            .fetch_add(1, Ordering::Relaxed);
     }
 }
 
@@ -574,15 +650,7 @@ fn operator_loop(
         let (port, input) = &inputs[index];
         match ready.recv(&input.rx) {
             Ok(frame) => {
-                counters.items_in.fetch_add(1, Ordering::Relaxed);
-                if frame
-                    .payload_bytes()
-                    .is_some_and(|b| transport::shm::is_received_sample(b.as_ptr()))
-                {
-                    counters
-                        .items_in_shared_memory
-                        .fetch_add(1, Ordering::Relaxed);
-                }
+                count_input(counters, &frame);
                 time.step(emitter, |out| operator.process(*port, frame, out))?;
             }
             Err(_) => {

@@ -151,11 +151,25 @@ pub struct Skipped {
 }
 
 /// The output side of a node: sends to every consumer of a port and counts what it does.
+/// A worker's emitter ([`Emitter::recording`]) records instead, for the node to replay in
+/// input order.
 pub struct Emitter {
     ports: Vec<Vec<EdgeSender>>,
+    /// Per output port: whether anything consumes it (kept apart from `ports` so a
+    /// recording emitter answers as its node's would).
+    connected: Vec<bool>,
     failed: Arc<AtomicBool>,
     counters: Arc<NodeCounters>,
     blocked: Duration,
+    record: Option<Vec<Recorded>>,
+}
+
+/// What a worker's emitter took for one item, in the order the operator did it.
+pub enum Recorded {
+    Emit(usize, Frame),
+    Skip { reason: String, detail: String },
+    Filter(String),
+    Time(String, Duration),
 }
 
 impl Emitter {
@@ -166,11 +180,44 @@ impl Emitter {
         counters: Arc<NodeCounters>,
     ) -> Self {
         Emitter {
+            connected: ports.iter().map(|edges| !edges.is_empty()).collect(),
             ports,
             failed,
             counters,
             blocked: Duration::ZERO,
+            record: None,
         }
+    }
+
+    /// An emitter for one of this node's workers: it sends and counts nothing, it records,
+    /// and answers `is_connected` as this one does.
+    pub fn recording(&self) -> Emitter {
+        Emitter {
+            ports: Vec::new(),
+            connected: self.connected.clone(),
+            failed: self.failed.clone(),
+            counters: Arc::new(NodeCounters::default()),
+            blocked: Duration::ZERO,
+            record: Some(Vec::new()),
+        }
+    }
+
+    /// What a recording emitter took, emptied.
+    pub fn take_recorded(&mut self) -> Vec<Recorded> {
+        self.record.as_mut().map(std::mem::take).unwrap_or_default()
+    }
+
+    /// Does what a worker's emitter recorded, in its order, as if the operator did it here.
+    pub fn replay(&mut self, recorded: Vec<Recorded>) -> Result<(), SendError> {
+        for r in recorded {
+            match r {
+                Recorded::Emit(port, frame) => self.emit(port, frame)?,
+                Recorded::Skip { reason, detail } => self.skip(&reason, || detail),
+                Recorded::Filter(reason) => self.filter(&reason),
+                Recorded::Time(part, spent) => self.add_time(&part, spent),
+            }
+        }
+        Ok(())
     }
 
     /// An emitter with no consumers, for unit tests of operators that only count.
@@ -202,6 +249,10 @@ impl Emitter {
 
     /// Sends `frame` on output port `port` to every consumer (a pointer copy each).
     pub fn emit(&mut self, port: usize, frame: Frame) -> Result<(), SendError> {
+        if let Some(record) = self.record.as_mut() {
+            record.push(Recorded::Emit(port, frame));
+            return Ok(());
+        }
         let started = Instant::now();
         let result = self.emit_inner(port, frame);
         self.blocked += started.elapsed();
@@ -226,12 +277,19 @@ impl Emitter {
 
     /// Whether anything consumes output port `port` (an operator may skip work if not).
     pub fn is_connected(&self, port: usize) -> bool {
-        self.ports.get(port).is_some_and(|edges| !edges.is_empty())
+        self.connected.get(port).copied().unwrap_or(false)
     }
 
     /// Counts an item the operator could not use. `reason` groups the count in the report;
     /// `detail` (the first one is kept) says which item and why.
     pub fn skip(&mut self, reason: &str, detail: impl FnOnce() -> String) {
+        if let Some(record) = self.record.as_mut() {
+            record.push(Recorded::Skip {
+                reason: reason.to_owned(),
+                detail: detail(),
+            });
+            return;
+        }
         let mut skipped = self
             .counters
             .skipped
@@ -254,6 +312,10 @@ impl Emitter {
     /// Counts an item the graph's configuration chose to leave out (a frame with no t+k, a
     /// near-static frame): reported, but not data loss.
     pub fn filter(&mut self, reason: &str) {
+        if let Some(record) = self.record.as_mut() {
+            record.push(Recorded::Filter(reason.to_owned()));
+            return;
+        }
         let mut filtered = self
             .counters
             .filtered
@@ -265,6 +327,10 @@ impl Emitter {
     /// Adds time spent in a named part of the operator's work (say, inside the network), so
     /// the run reports it beside the node's busy time.
     pub fn add_time(&mut self, part: &str, spent: Duration) {
+        if let Some(record) = self.record.as_mut() {
+            record.push(Recorded::Time(part.to_owned(), spent));
+            return;
+        }
         let mut timings = self
             .counters
             .timings

@@ -1,11 +1,14 @@
 //! `decode`: compressed images (JPEG, PNG) to RGB8 pixels, raw images in other layouts to
-//! RGB8, then an optional centre crop and resize to a model's input size.
+//! RGB8, then an optional centre crop and resize to a model's input size. The resize is
+//! `fast_image_resize`'s SIMD bilinear convolution, on the same conventions as the image
+//! crate's `Triangle` filter it replaced (pixel edges onto pixel edges, the kernel widened
+//! when shrinking): within one grey level of it on the fixture.
 
+use std::cell::RefCell;
 use std::sync::Arc;
 
 use bytes::Bytes;
-use image::imageops::FilterType;
-use image::{ImageBuffer, Rgb, RgbImage};
+use fast_image_resize as fir;
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
@@ -115,6 +118,13 @@ pub enum DecodeError {
         expected: usize,
         found: usize,
     },
+    #[error("{} frame {} (topic {}): cannot resize to [{to_w}, {to_h}]: {source}", origin.log, origin.sequence, origin.topic)]
+    Resize {
+        origin: FrameOrigin,
+        to_w: u32,
+        to_h: u32,
+        source: ResizeFailed,
+    },
     #[error("{} frame {} (topic {}): crop [{crop_w}, {crop_h}] is larger than the {width}x{height} image", origin.log, origin.sequence, origin.topic)]
     CropTooLarge {
         origin: FrameOrigin,
@@ -127,6 +137,51 @@ pub enum DecodeError {
 
 struct DecodeOperator {
     config: DecodeConfig,
+}
+
+/// Why the resizer refused a buffer (it does not, for the sizes `check` allows).
+#[derive(Debug, thiserror::Error)]
+pub enum ResizeFailed {
+    #[error(transparent)]
+    Buffer(#[from] fir::ImageBufferError),
+    #[error(transparent)]
+    Resize(#[from] fir::ResizeError),
+}
+
+thread_local! {
+    /// One resizer per thread: it keeps its scratch buffers and the CPU's SIMD level between
+    /// frames, and every worker has its own.
+    static RESIZER: RefCell<fir::Resizer> = RefCell::new(fir::Resizer::new());
+}
+
+/// Bilinear resize of tightly packed RGB8 pixels, edges onto edges (the image crate's
+/// `Triangle` convention: output pixel x samples input (x + 0.5) * w / to_w - 0.5, the
+/// kernel widened by the scale when shrinking), rounded to the nearest level.
+pub fn resize_rgb8(
+    pixels: &[u8],
+    width: u32,
+    height: u32,
+    to_w: u32,
+    to_h: u32,
+) -> Result<Vec<u8>, ResizeFailed> {
+    let source = fir::images::ImageRef::new(width, height, pixels, fir::PixelType::U8x3)?;
+    let mut resized = fir::images::Image::new(to_w, to_h, fir::PixelType::U8x3);
+    let options = fir::ResizeOptions::new()
+        .resize_alg(fir::ResizeAlg::Convolution(fir::FilterType::Bilinear));
+    RESIZER.with(|r| r.borrow_mut().resize(&source, &mut resized, &options))?;
+    Ok(resized.into_vec())
+}
+
+/// The `cw` x `ch` block at (`x0`, `y0`) of tightly packed RGB8 pixels `width` wide, copied
+/// row by row. The caller has checked it lies inside the image.
+fn crop_rgb8(pixels: &[u8], width: u32, x0: u32, y0: u32, cw: u32, ch: u32) -> Vec<u8> {
+    let (stride, row) = (width as usize * 3, cw as usize * 3);
+    let mut out = Vec::with_capacity(row * ch as usize);
+    for y in y0 as usize..(y0 + ch) as usize {
+        let start = y * stride + x0 as usize * 3;
+        out.extend_from_slice(&pixels[start..start + row]);
+    }
+    out
 }
 
 /// Converts a raw image to RGB8; RGB8 input is returned without copying.
@@ -218,10 +273,8 @@ impl DecodeOperator {
             return Ok((width, height, rgb, PixelMap::IDENTITY));
         }
         let mut map = PixelMap::IDENTITY;
-        // Invariant: `rgb` has exactly width*height*3 bytes (checked or produced above).
-        let mut buffer: RgbImage =
-            ImageBuffer::<Rgb<u8>, Vec<u8>>::from_raw(width, height, rgb.to_vec())
-                .expect("RGB8 buffer of the declared size");
+        // `rgb` has exactly width*height*3 bytes (checked or produced above).
+        let (mut bw, mut bh, mut buffer) = (width, height, rgb);
         if let Some((cw, ch)) = crop {
             if cw > width || ch > height {
                 return Err(DecodeError::CropTooLarge {
@@ -233,7 +286,8 @@ impl DecodeOperator {
                 });
             }
             let (x0, y0) = ((width - cw) / 2, (height - ch) / 2);
-            buffer = image::imageops::crop_imm(&buffer, x0, y0, cw, ch).to_image();
+            buffer = Bytes::from(crop_rgb8(&buffer, width, x0, y0, cw, ch));
+            (bw, bh) = (cw, ch);
             map = PixelMap {
                 offset_x: f64::from(x0),
                 offset_y: f64::from(y0),
@@ -242,9 +296,8 @@ impl DecodeOperator {
             };
         }
         if let Some((rw, rh)) = resize
-            && (rw, rh) != buffer.dimensions()
+            && (rw, rh) != (bw, bh)
         {
-            let (bw, bh) = buffer.dimensions();
             // Resampling maps pixel edges onto pixel edges: a pure scale about the corner.
             map = map.then(PixelMap {
                 offset_x: 0.0,
@@ -252,10 +305,16 @@ impl DecodeOperator {
                 scale_x: f64::from(rw) / f64::from(bw),
                 scale_y: f64::from(rh) / f64::from(bh),
             });
-            buffer = image::imageops::resize(&buffer, rw, rh, FilterType::Triangle);
+            let resized =
+                resize_rgb8(&buffer, bw, bh, rw, rh).map_err(|source| DecodeError::Resize {
+                    origin: origin.clone(),
+                    to_w: rw,
+                    to_h: rh,
+                    source,
+                })?;
+            (bw, bh, buffer) = (rw, rh, Bytes::from(resized));
         }
-        let (w, h) = buffer.dimensions();
-        Ok((w, h, Bytes::from(buffer.into_raw()), map))
+        Ok((bw, bh, buffer, map))
     }
 
     fn decode(&self, frame: &Frame) -> Result<Image, DecodeError> {
@@ -390,5 +449,105 @@ mod tests {
                 ..
             })
         ));
+    }
+}
+
+#[cfg(test)]
+mod resize_tests {
+    use super::*;
+    use crate::codecs::Message;
+    use crate::mcapio::{LogReader, ReadOptions};
+    use image::imageops::{self, FilterType};
+
+    /// Every camera frame of the fixture log, decoded.
+    fn fixture_frames() -> Vec<image::RgbImage> {
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/push_demo.mcap");
+        let options = ReadOptions {
+            topics: vec!["/camera/image".into()],
+            ..ReadOptions::default()
+        };
+        LogReader::open(&path, &options)
+            .unwrap()
+            .filter_map(|m| match m.unwrap().message {
+                Ok(Message::CompressedImage(c)) => {
+                    Some(image::load_from_memory(&c.data).unwrap().into_rgb8())
+                }
+                _ => None,
+            })
+            .collect()
+    }
+
+    /// The resize this operator used before `fast_image_resize`: the image crate's
+    /// `Triangle` filter, the convention the new one keeps.
+    fn triangle(image: &image::RgbImage, w: u32, h: u32) -> Vec<u8> {
+        imageops::resize(image, w, h, FilterType::Triangle).into_raw()
+    }
+
+    #[test]
+    fn resize_is_within_one_grey_level_of_the_image_crates_triangle_on_the_fixture() {
+        let frames = fixture_frames();
+        assert!(frames.len() > 50, "{} frames", frames.len());
+        // The augmentation's crop and upscale, a change of aspect, and a shrink by 3.3x
+        // (where the kernel widens).
+        for (crop, (w, h)) in [
+            (Some((40, 0, 240, 240)), (256, 256)),
+            (None, (256, 256)),
+            (None, (96, 72)),
+        ] {
+            let (mut worst, mut off, mut total) = (0u8, 0usize, 0usize);
+            for frame in &frames {
+                let source = match crop {
+                    Some((x, y, cw, ch)) => imageops::crop_imm(frame, x, y, cw, ch).to_image(),
+                    None => frame.clone(),
+                };
+                let before = triangle(&source, w, h);
+                let (sw, sh) = source.dimensions();
+                let now = resize_rgb8(source.as_raw(), sw, sh, w, h).unwrap();
+                assert_eq!(now.len(), before.len());
+                for (a, b) in now.iter().zip(&before) {
+                    let d = a.abs_diff(*b);
+                    worst = worst.max(d);
+                    off += usize::from(d > 0);
+                }
+                total += now.len();
+            }
+            assert!(
+                worst <= 1,
+                "{crop:?} -> {w}x{h}: {worst} grey levels off the Triangle filter"
+            );
+            // Rounding (fixed point against f32), not a shifted grid: most values agree
+            // exactly (about 17% are one level off on the fixture).
+            assert!(
+                off * 4 < total,
+                "{crop:?} -> {w}x{h}: {off} of {total} differ"
+            );
+        }
+    }
+
+    #[test]
+    fn crop_then_resize_matches_cropping_first_with_the_image_crate() {
+        let frame = &fixture_frames()[10];
+        let op = DecodeOperator {
+            config: DecodeConfig {
+                crop_square: true,
+                resize: Some([256, 256]),
+                ..DecodeConfig::default()
+            },
+        };
+        let origin = FrameOrigin {
+            log: "t".into(),
+            topic: "t".into(),
+            sequence: 0,
+            stamp_nanos: 0,
+        };
+        let (w, h, pixels, map) = op
+            .reshape(&origin, 320, 240, Bytes::from(frame.as_raw().clone()))
+            .unwrap();
+        assert_eq!((w, h), (256, 256));
+        let square = imageops::crop_imm(frame, 40, 0, 240, 240).to_image();
+        let before = triangle(&square, 256, 256);
+        assert!(pixels.iter().zip(&before).all(|(a, b)| a.abs_diff(*b) <= 1));
+        assert_eq!((map.offset_x, map.offset_y), (40.0, 0.0));
+        assert_eq!(map.scale_x, 256.0 / 240.0);
     }
 }

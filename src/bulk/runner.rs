@@ -395,6 +395,7 @@ impl Plan {
                 })
             }),
             progress_interval: Duration::from_millis(250),
+            stamp_frames: false,
         };
         let result = runtime::run(&graph, run_options);
         let report = match result {

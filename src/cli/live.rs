@@ -184,9 +184,26 @@ struct Engine {
 
 impl Engine {
     fn start(graph: &Path, set: &[String]) -> anyhow::Result<Engine> {
+        Engine::start_with(graph, set, &[], None)
+    }
+
+    /// `dmdflow run GRAPH` with `run_args` after the graph, under `taskset -c CPUS` if given.
+    fn start_with(
+        graph: &Path,
+        set: &[String],
+        run_args: &[&std::ffi::OsStr],
+        cpus: Option<&str>,
+    ) -> anyhow::Result<Engine> {
         let exe = std::env::current_exe().context("finding the dmdflow executable")?;
-        let mut command = Command::new(exe);
-        command.arg("run").arg(graph);
+        let mut command = match cpus {
+            Some(cpus) => {
+                let mut c = Command::new("taskset");
+                c.arg("-c").arg(cpus).arg(exe);
+                c
+            }
+            None => Command::new(exe),
+        };
+        command.arg("run").arg(graph).args(run_args);
         for s in set {
             command.arg("--set").arg(s);
         }
@@ -266,6 +283,11 @@ pub struct BenchLiveArgs {
     /// Write the results as JSON here.
     #[arg(long, value_name = "FILE")]
     pub json: Option<PathBuf>,
+    /// Run the engine (and so the policy) under `taskset -c CPUS`; start the bench itself
+    /// under `taskset` on other cores to keep the camera apart: `taskset -c 1 dmdflow bench
+    /// live --engine-cpus 0 --threads 1`.
+    #[arg(long, value_name = "CPUS")]
+    pub engine_cpus: Option<String>,
 }
 
 #[derive(Debug, Clone, serde::Serialize)]
@@ -410,7 +432,14 @@ pub fn bench_live(args: &BenchLiveArgs) -> anyhow::Result<u8> {
     );
     let mut set = vec![format!("policy.threads={}", args.threads)];
     set.extend(args.set.iter().cloned());
-    let engine = Engine::start(&args.graph, &set)?;
+    let metrics =
+        std::env::temp_dir().join(format!("dmdflow-bench-live-{}.json", std::process::id()));
+    let run_args = [
+        std::ffi::OsStr::new("--metrics"),
+        metrics.as_os_str(),
+        std::ffi::OsStr::new("--stamp-frames"),
+    ];
+    let engine = Engine::start_with(&args.graph, &set, &run_args, args.engine_cpus.as_deref())?;
     let options = RobotOptions {
         width: args.width,
         height: args.height,
@@ -436,6 +465,10 @@ pub fn bench_live(args: &BenchLiveArgs) -> anyhow::Result<u8> {
         episode.latency_ms_p50 / inference.p50_ms.max(1e-9)
     );
     engine.wait(Duration::from_secs(30))?;
+    let stages = stage_breakdown(&metrics, &episode.frame_times);
+    let _ = std::fs::remove_file(&metrics);
+    let stages = stages?;
+    print_stages(&stages, args.engine_cpus.as_deref());
     if let Some(path) = &args.json {
         let json = serde_json::json!({
             "transport_64k": small,
@@ -445,9 +478,129 @@ pub fn bench_live(args: &BenchLiveArgs) -> anyhow::Result<u8> {
             "write_6m": large_write,
             "inference": inference,
             "loop": episode,
+            "stages": stages,
+            "engine_cpus": args.engine_cpus,
         });
         std::fs::write(path, serde_json::to_string_pretty(&json)?)
             .with_context(|| format!("writing {}", path.display()))?;
     }
     Ok(exit::OK)
+}
+
+/// Where each frame's time went, per stage, over the frames that got an action.
+#[derive(Debug, Clone, serde::Serialize)]
+struct Stages {
+    frames: usize,
+    /// (stage, latency) in the order a frame passes them.
+    stages: Vec<(&'static str, Latency)>,
+    /// Publish to the engine sending the action, less the policy node's own time: what the
+    /// engine itself adds (the camera-to-engine transport, a few microseconds, included).
+    engine: Latency,
+}
+
+/// The engine's stamps (per node, from its metrics) joined with the robot's per frame.
+fn stage_breakdown(metrics: &Path, frames: &[robot::FrameTimes]) -> anyhow::Result<Stages> {
+    use std::collections::BTreeMap;
+    let text = std::fs::read_to_string(metrics)
+        .with_context(|| format!("reading the engine's metrics {}", metrics.display()))?;
+    let report: serde_json::Value = serde_json::from_str(&text)
+        .with_context(|| format!("parsing the engine's metrics {}", metrics.display()))?;
+    // Per operator: sequence -> (taken, done) of its first frame of that sequence.
+    let mut by_op: BTreeMap<String, BTreeMap<u64, (Option<u64>, u64)>> = BTreeMap::new();
+    for node in report["nodes"].as_array().into_iter().flatten() {
+        let op = node["op"].as_str().unwrap_or_default().to_owned();
+        let stamps: Vec<crate::transport::Stamp> =
+            serde_json::from_value(node["stamps"].clone()).unwrap_or_default();
+        let entry = by_op.entry(op).or_default();
+        for s in stamps {
+            entry
+                .entry(s.sequence)
+                .or_insert((s.taken_nanos, s.done_nanos));
+        }
+    }
+    let at = |op: &str, seq: u64| by_op.get(op).and_then(|m| m.get(&seq)).copied();
+    let ms = |from: u64, to: u64| to.saturating_sub(from) as f64 / 1e6;
+    let names = [
+        "camera -> engine (shm-source: transport + poll)",
+        "decode",
+        "hand-off to the policy",
+        "policy-infer (preprocessing + network)",
+        "action-guard (with its hand-off)",
+        "shm-sink (with its hand-off)",
+        "engine -> robot (transport)",
+        "whole loop",
+    ];
+    let mut columns: Vec<Vec<f64>> = vec![Vec::new(); names.len()];
+    let mut engine = Vec::new();
+    for f in frames {
+        let (Some(received), Some(sent)) = (f.received_nanos, f.action_sent_nanos) else {
+            continue;
+        };
+        let seq = f.sequence;
+        let (
+            Some((_, camera)),
+            Some((_, decoded)),
+            Some((Some(policy_taken), inferred)),
+            Some((_, guarded)),
+            Some((_, sunk)),
+        ) = (
+            at("shm-source", seq),
+            at("decode", seq),
+            at("policy-infer", seq),
+            at("action-guard", seq),
+            at("shm-sink", seq),
+        )
+        else {
+            continue;
+        };
+        let row = [
+            ms(f.published_nanos, camera),
+            ms(camera, decoded),
+            ms(decoded, policy_taken),
+            ms(policy_taken, inferred),
+            ms(inferred, guarded),
+            ms(guarded, sunk),
+            ms(sent, received),
+            ms(f.published_nanos, received),
+        ];
+        for (column, v) in columns.iter_mut().zip(row) {
+            column.push(v);
+        }
+        engine.push(ms(f.published_nanos, sent) - ms(policy_taken, inferred));
+    }
+    anyhow::ensure!(
+        !engine.is_empty(),
+        "no frame of the loop has a stamp at every stage in {}",
+        metrics.display()
+    );
+    Ok(Stages {
+        frames: engine.len(),
+        stages: names
+            .into_iter()
+            .zip(columns.into_iter().map(Latency::of))
+            .collect(),
+        engine: Latency::of(engine),
+    })
+}
+
+fn print_stages(stages: &Stages, engine_cpus: Option<&str>) {
+    let where_ = engine_cpus.map_or_else(
+        || "engine and camera sharing the cores".to_owned(),
+        |c| format!("engine on cpus {c}, the camera apart"),
+    );
+    println!(
+        "per stage, over {} frames with an action ({where_}):",
+        stages.frames
+    );
+    for (name, l) in &stages.stages {
+        println!(
+            "  {name:48} p50 {:7.3} ms  p99 {:7.3} ms  max {:7.3} ms",
+            l.p50_ms, l.p99_ms, l.max_ms
+        );
+    }
+    let e = &stages.engine;
+    println!(
+        "  {:48} p50 {:7.3} ms  p99 {:7.3} ms  max {:7.3} ms",
+        "engine's own share (loop - policy - transport)", e.p50_ms, e.p99_ms, e.max_ms
+    );
 }

@@ -141,6 +141,10 @@ struct RunArgs {
     /// Write per-node metrics as JSON to this file.
     #[arg(long, value_name = "FILE")]
     metrics: Option<PathBuf>,
+    /// With --metrics: stamp every frame at every node (sequence, when taken, when sent on,
+    /// wall clock) into the metrics, to follow live frames stage by stage (`bench live`).
+    #[arg(long, requires = "metrics")]
+    stamp_frames: bool,
     /// Run the graph over every input: a glob ('logs/**/*.mcap', quoted) or @LIST (a file of
     /// paths, one a line). The graph names its input and output parameters in [graph].
     #[arg(long, value_name = "PATTERN|@LIST")]
@@ -279,7 +283,7 @@ fn dispatch(cli: &Cli) -> anyhow::Result<u8> {
         Command::Check { files, set, bulk } => check(files, set, *bulk, quiet),
         Command::Run(args) => match &args.inputs {
             Some(inputs) => run_bulk_command(args, inputs, quiet),
-            None => run_command(&args.file, &args.set, args.metrics.as_deref(), quiet),
+            None => run_command(args, quiet),
         },
         Command::Merge { dir } => merge(dir, quiet),
         Command::Import { command } => import(command, quiet),
@@ -366,23 +370,19 @@ fn run_bulk_command(args: &RunArgs, inputs: &str, quiet: bool) -> anyhow::Result
 }
 
 /// `dmdflow run GRAPH`: one run.
-fn run_command(
-    file: &std::path::Path,
-    set: &[String],
-    metrics: Option<&std::path::Path>,
-    quiet: bool,
-) -> anyhow::Result<u8> {
-    let Some(overrides) = parse_overrides(set)? else {
+fn run_command(args: &RunArgs, quiet: bool) -> anyhow::Result<u8> {
+    let Some(overrides) = parse_overrides(&args.set)? else {
         return Ok(exit::INVALID);
     };
-    let graph = match graph::load(file, &overrides) {
+    let graph = match graph::load(&args.file, &overrides) {
         Ok(g) => g,
         Err(report) => {
             print_report(&report);
             return Ok(exit::INVALID);
         }
     };
-    run(&graph, metrics, quiet)
+    let metrics = args.metrics.as_deref();
+    run(&graph, metrics, args.stamp_frames, quiet)
 }
 
 /// `dmdflow merge OUT`.
@@ -713,12 +713,18 @@ fn import(command: &ImportCommand, quiet: bool) -> anyhow::Result<u8> {
     Ok(code)
 }
 
-fn run(graph: &graph::Graph, metrics: Option<&std::path::Path>, quiet: bool) -> anyhow::Result<u8> {
+fn run(
+    graph: &graph::Graph,
+    metrics: Option<&std::path::Path>,
+    stamp_frames: bool,
+    quiet: bool,
+) -> anyhow::Result<u8> {
     let interrupt = interrupt_flag();
     let progress = progress::Display::new(quiet);
     let options = RunOptions {
         interrupt,
         on_progress: progress.callback(),
+        stamp_frames,
         ..RunOptions::default()
     };
     let report = runtime::run(graph, options)

@@ -7,7 +7,7 @@ use serde::Serialize;
 
 use crate::graph::Mode;
 use crate::operator::{Outcome, Written};
-use crate::transport::{EdgePolicy, Skipped};
+use crate::transport::{EdgePolicy, Skipped, Stamp};
 
 #[derive(Debug, Clone, Serialize)]
 pub struct RunReport {
@@ -78,6 +78,9 @@ pub struct NodeMetrics {
     /// Seconds the operator spent in named parts of its busy time (e.g. `network`).
     pub timings_secs: BTreeMap<String, f64>,
     pub inputs: Vec<EdgeMetrics>,
+    /// With `--stamp-frames`: when the node took and sent on each frame (wall clock).
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub stamps: Vec<Stamp>,
 }
 
 #[derive(Debug, Clone, Serialize)]

@@ -62,6 +62,9 @@ pub struct RunOptions {
     /// Called about every `progress_interval` while the run goes on.
     pub on_progress: Option<ProgressCallback>,
     pub progress_interval: Duration,
+    /// Stamp every frame at every node (`NodeMetrics::stamps`), for following live frames
+    /// stage by stage; off by default, since the stamps grow with the run.
+    pub stamp_frames: bool,
 }
 
 impl Default for RunOptions {
@@ -70,6 +73,7 @@ impl Default for RunOptions {
             interrupt: Arc::new(AtomicBool::new(false)),
             on_progress: None,
             progress_interval: Duration::from_millis(200),
+            stamp_frames: false,
         }
     }
 }
@@ -148,7 +152,7 @@ pub fn run(graph: &Graph, mut options: RunOptions) -> Result<RunReport, RunError
     let workers: Vec<usize> = (0..graph.nodes.len())
         .map(|i| node_workers(graph, i))
         .collect();
-    let runs = node_runs(
+    let mut runs = node_runs(
         built,
         &workers,
         senders,
@@ -157,6 +161,9 @@ pub fn run(graph: &Graph, mut options: RunOptions) -> Result<RunReport, RunError
         &shared,
     );
 
+    if options.stamp_frames {
+        runs.iter_mut().for_each(|r| r.emitter.stamp_frames());
+    }
     let done = Arc::new(AtomicBool::new(false));
     let monitor = options.on_progress.take().map(|on_progress| {
         let watch = ProgressWatch {
@@ -490,6 +497,7 @@ fn node_metrics(graph: &Graph, wiring: &Wiring, results: &[NodeDone]) -> Vec<Nod
                 filtered,
                 timings_secs,
                 inputs,
+                stamps: std::mem::take(&mut *c.stamps.lock().unwrap_or_else(|e| e.into_inner())),
             }
         })
         .collect()
@@ -651,7 +659,14 @@ fn operator_loop(
         match ready.recv(&input.rx) {
             Ok(frame) => {
                 count_input(counters, &frame);
+                emitter.taken_now();
+                // A sink's stamp is when it finished with the item.
+                let sink_origin = (emitter.is_stamping() && !emitter.has_outputs())
+                    .then(|| frame.origin().clone());
                 time.step(emitter, |out| operator.process(*port, frame, out))?;
+                if let Some(origin) = sink_origin {
+                    emitter.done_with(&origin);
+                }
             }
             Err(_) => {
                 select.remove(index);

@@ -114,6 +114,20 @@ pub struct EpisodeReport {
     pub latency_ms_p99: f64,
     pub latency_ms_max: f64,
     pub log: Option<PathBuf>,
+    /// Per frame, in sequence order: when it was published and its first action sent and
+    /// received, on the wall clock, for `bench live`'s stage breakdown (not in the JSON).
+    #[serde(skip)]
+    pub frame_times: Vec<FrameTimes>,
+}
+
+/// One frame's publish and its first action's send and receive (wall clock, ns).
+#[derive(Debug, Clone, Copy)]
+pub struct FrameTimes {
+    pub sequence: u64,
+    pub published_nanos: u64,
+    /// The engine's `sent_nanos` on the action, and when the robot took it in.
+    pub action_sent_nanos: Option<u64>,
+    pub received_nanos: Option<u64>,
 }
 
 /// All episodes.
@@ -166,6 +180,8 @@ struct Published {
     sent: Instant,
     /// When its action (the first, move or hold) arrived.
     answered_after: Option<Duration>,
+    /// The same on the wall clock, and the engine's send time of that action.
+    times: FrameTimes,
 }
 
 /// Runs the episodes; the engine must be running (or start within `wait_secs`).
@@ -281,6 +297,8 @@ impl Episode {
             };
             if frame.answered_after.is_none() {
                 frame.answered_after = Some(frame.sent.elapsed());
+                frame.times.received_nanos = Some(wall_clock_nanos());
+                frame.times.action_sent_nanos = Some(header.sent_nanos);
             }
             let frame_pose = frame.world_from_camera;
             self.report.actions += 1;
@@ -393,6 +411,12 @@ impl Episode {
                 world_from_camera: self.pose,
                 sent: Instant::now(),
                 answered_after: None,
+                times: FrameTimes {
+                    sequence,
+                    published_nanos: stamp,
+                    action_sent_nanos: None,
+                    received_nanos: None,
+                },
             },
         );
         if let Some(log) = self.log.as_mut() {
@@ -451,6 +475,7 @@ fn episode(
             latency_ms_p99: 0.0,
             latency_ms_max: 0.0,
             log: log_path,
+            frame_times: Vec::new(),
         },
         world,
         pose: start,
@@ -504,6 +529,8 @@ fn episode(
     report.latency_ms_p50 = quantile(&latencies, 0.5);
     report.latency_ms_p99 = quantile(&latencies, 0.99);
     report.latency_ms_max = latencies.last().copied().unwrap_or(0.0);
+    report.frame_times = ep.published.values().map(|f| f.times).collect();
+    report.frame_times.sort_by_key(|t| t.sequence);
     if let Some(log) = ep.log {
         log.commit()?;
     }

@@ -142,6 +142,21 @@ pub struct NodeCounters {
     pub filtered: Mutex<BTreeMap<String, u64>>,
     /// Time the operator reported spending in named parts of its work (e.g. `network`).
     pub timings: Mutex<BTreeMap<String, Duration>>,
+    /// With stamping on (`RunOptions::stamp_frames`): when each item was taken and done.
+    pub stamps: Mutex<Vec<Stamp>>,
+}
+
+/// When one node handled one frame, on the wall clock (nanoseconds since the epoch), so a
+/// frame's way through a live graph can be followed stage by stage across processes.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize)]
+pub struct Stamp {
+    /// The frame's sequence and stamp (for live frames: the camera's publish time).
+    pub sequence: u64,
+    pub origin_nanos: u64,
+    /// When the node's thread took the item it made this frame of; None for sources.
+    pub taken_nanos: Option<u64>,
+    /// When the node sent the frame on (a sink: when it finished with it).
+    pub done_nanos: u64,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -162,6 +177,9 @@ pub struct Emitter {
     counters: Arc<NodeCounters>,
     blocked: Duration,
     record: Option<Vec<Recorded>>,
+    /// Stamping: on, and when the item being processed was taken.
+    stamping: bool,
+    taken_nanos: Option<u64>,
 }
 
 /// What a worker's emitter took for one item, in the order the operator did it.
@@ -186,7 +204,52 @@ impl Emitter {
             counters,
             blocked: Duration::ZERO,
             record: None,
+            stamping: false,
+            taken_nanos: None,
         }
+    }
+
+    /// Stamps every frame this emitter sends (and every item a sink finishes).
+    pub fn stamp_frames(&mut self) {
+        self.stamping = true;
+    }
+
+    /// Whether the node declares any output port (a sink does not).
+    pub fn has_outputs(&self) -> bool {
+        !self.connected.is_empty()
+    }
+
+    /// Whether frames are stamped.
+    pub fn is_stamping(&self) -> bool {
+        self.stamping
+    }
+
+    /// The item being processed was taken now (stamping only).
+    pub fn taken_now(&mut self) {
+        if self.stamping {
+            self.taken_nanos = Some(crate::clock::wall_clock_nanos());
+        }
+    }
+
+    /// A sink finished with the item of `origin` (stamping only).
+    pub fn done_with(&mut self, origin: &crate::frame::FrameOrigin) {
+        if self.stamping {
+            self.push_stamp(origin.sequence, origin.stamp_nanos);
+        }
+    }
+
+    fn push_stamp(&self, sequence: u64, origin_nanos: u64) {
+        let stamp = Stamp {
+            sequence,
+            origin_nanos,
+            taken_nanos: self.taken_nanos,
+            done_nanos: crate::clock::wall_clock_nanos(),
+        };
+        self.counters
+            .stamps
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .push(stamp);
     }
 
     /// An emitter for one of this node's workers: it sends and counts nothing, it records,
@@ -199,6 +262,8 @@ impl Emitter {
             counters: Arc::new(NodeCounters::default()),
             blocked: Duration::ZERO,
             record: Some(Vec::new()),
+            stamping: false,
+            taken_nanos: None,
         }
     }
 
@@ -254,9 +319,15 @@ impl Emitter {
             return Ok(());
         }
         let started = Instant::now();
+        let origin = self
+            .stamping
+            .then(|| (frame.origin().sequence, frame.origin().stamp_nanos));
         let result = self.emit_inner(port, frame);
         self.blocked += started.elapsed();
         result?;
+        if let Some((sequence, origin_nanos)) = origin {
+            self.push_stamp(sequence, origin_nanos);
+        }
         self.counters.items_out.fetch_add(1, Ordering::Relaxed);
         Ok(())
     }

@@ -295,13 +295,18 @@ fn near_static_frames_are_filtered_and_reported_without_counting_as_loss() {
         &["k = 1", "min_motion = 0.05", "min_motion_deg = 1.0"],
         &["every_n = 1000", "samples = 1"],
     );
-    let label = report.nodes.iter().find(|n| n.node == "label").unwrap();
-    let statics = label.filtered["static-frame"] as usize;
+    // perturb-sample leaves out, by label's rule, the views label would drop, and counts them.
+    let node = |name: &str| report.nodes.iter().find(|n| n.node == name).unwrap();
+    let (perturb, label) = (node("perturb"), node("label"));
+    let statics = perturb.filtered["static-frame"] as usize;
     assert!(statics >= 10, "{statics}");
-    // Every real frame but the last (no t+1) is either labeled or filtered as static.
+    assert!(label.filtered.is_empty(), "{:?}", label.filtered);
+    assert_eq!(label.items_in as usize, samples.len());
+    // Every real view (and frame 0's one perturbed view) but the last frame's (no t+1) is
+    // either labeled or filtered as static.
     assert_eq!(
-        samples.len() + statics + label.filtered["no-target-frame"] as usize,
-        label.items_in as usize
+        samples.len() + statics + perturb.filtered["no-target-frame"] as usize,
+        perturb.items_in as usize + 1
     );
     assert!(samples.values().all(|s| s["label"]["rotation"].is_null()));
     assert!(!report.lost_data(), "configured filtering is not data loss");
@@ -387,6 +392,76 @@ fn warp_matches_the_recorder_rendering_of_the_perturbed_camera() {
 /// 33 dB with the (off-plane) puck in view and its pixels masked (its shadowless edges and
 /// the table it hides are outside a plane's model).
 const WARP_PSNR_DB: f64 = 40.0;
+
+/// The augmentation graph's text with `extra` appended (its paths resolve as the file's do).
+fn augment_with(extra: &str, overrides: &[&str]) -> graph::Graph {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("graphs/augment.toml");
+    let text = std::fs::read_to_string(&path).unwrap() + extra;
+    let overrides: Vec<Override> = overrides
+        .iter()
+        .map(|s| Override::parse(s).unwrap())
+        .collect();
+    graph::validate("augment.toml", &text, &path, &overrides).unwrap_or_else(|r| panic!("{r}"))
+}
+
+#[test]
+fn views_label_would_drop_are_never_synthesized_and_the_counts_stay() {
+    let dir = tempfile::tempdir().unwrap();
+    // Below 2 cm of motion to t+3 whatever the turn is static: most of the fixture's frames.
+    let strict = ["label.min_motion=0.02", "label.min_motion_deg=90.0"];
+    let run_to = |out: &Path, extra: &str| {
+        let mut overrides = vec![format!("shards.path={}", out.display())];
+        overrides.extend(strict.iter().map(|s| (*s).to_owned()));
+        let overrides: Vec<&str> = overrides.iter().map(String::as_str).collect();
+        let g = augment_with(extra, &overrides);
+        let report = run(&g, RunOptions::default()).unwrap();
+        assert_eq!(report.outcome, Outcome::Complete, "{:?}", report.failure);
+        assert!(!report.lost_data(), "{}", report.render_table());
+        report
+    };
+    let pruned = run_to(&dir.path().join("pruned"), "");
+    // A second consumer of the synthesized views: every view must then be made, and label
+    // drops what it drops itself.
+    let watched = run_to(
+        &dir.path().join("watched"),
+        "\n[nodes.watch]\nop = \"discard\"\ninputs.frames = \"synth.images\"\n",
+    );
+    let node = |r: &RunReport, name: &str| r.nodes.iter().find(|n| n.node == name).unwrap().clone();
+    let (perturb, synth, label) = (
+        node(&pruned, "perturb"),
+        node(&pruned, "synth"),
+        node(&pruned, "label"),
+    );
+    let dropped: u64 = perturb.filtered.values().sum();
+    let all_views = perturb.items_out + dropped;
+    assert!(
+        dropped * 2 > all_views,
+        "label drops most views: {dropped} of {all_views}"
+    );
+    // Only the views label keeps are synthesized, and label drops none.
+    assert_eq!(synth.items_in, label.items_out);
+    assert!(label.filtered.is_empty(), "{:?}", label.filtered);
+    // The same drops, by reason, as label makes when it sees every view.
+    let (w_perturb, w_synth, w_label) = (
+        node(&watched, "perturb"),
+        node(&watched, "synth"),
+        node(&watched, "label"),
+    );
+    assert!(w_perturb.filtered.is_empty(), "{:?}", w_perturb.filtered);
+    assert_eq!(w_synth.items_in, all_views);
+    assert_eq!(w_label.filtered, perturb.filtered);
+    assert_eq!(w_label.items_out, label.items_out);
+    // And the very same shards (the manifests differ in the graph they record).
+    let shards = |d: &str| {
+        let mut f = files_of(&dir.path().join(d));
+        f.remove("manifest.json");
+        f
+    };
+    assert!(
+        shards("pruned") == shards("watched"),
+        "pruning changed the shards"
+    );
+}
 
 /// Every file of a shard folder, the manifest included (the worker count is a run setting,
 /// not part of the graph the manifest records) with the folder's own path, which it records

@@ -1,14 +1,17 @@
 //! `label`: the action for every view toward frame t+k of its trajectory, 3-DoF or 6-DoF, in
 //! metric, unit or scaled translation units. Views of frames with no t+k, and of near-static
-//! frames, are filtered and counted.
+//! frames, are filtered and counted. [`target`] is the one rule for which views `label`
+//! keeps: `perturb-sample` asks it too, so it never emits a view `label` would drop.
 
 use std::sync::Arc;
+
+use nalgebra::Isometry3;
 
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
 use crate::augment::label::{relative, rotation_vector, translation_label, view_from_target};
-use crate::frame::{Frame, FrameKind, LabeledSample, TranslationUnits};
+use crate::frame::{Frame, FrameKind, LabeledSample, Perturbation, TranslationUnits};
 use crate::operator::{
     BoxError, Built, NodeContext, OperatorKind, ParamProblem, PerFrame, PerFrameNode, PortSpec,
     Prepared,
@@ -44,7 +47,7 @@ pub enum Units {
 }
 
 /// Parameters of `label`.
-#[derive(Debug, Clone, Deserialize, JsonSchema)]
+#[derive(Debug, Clone, PartialEq, Deserialize, JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct LabelConfig {
     /// Label toward frame t+k.
@@ -124,25 +127,57 @@ struct LabelNode {
     config: LabelConfig,
 }
 
+/// Why `label` leaves a view out (counted under this name in the run report).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Dropped {
+    /// The trajectory has no frame t+k.
+    NoTargetFrame,
+    /// The camera moves less than both thresholds from t to t+k.
+    StaticFrame,
+}
+
+impl Dropped {
+    pub fn reason(self) -> &'static str {
+        match self {
+            Dropped::NoTargetFrame => "no-target-frame",
+            Dropped::StaticFrame => "static-frame",
+        }
+    }
+}
+
+/// The rule for which views `label` keeps: a kept view's source camera to its target t+k
+/// (`t_from_target`), or why it is left out. The one place this is decided: `label` labels
+/// by it and `perturb-sample` asks it before emitting a view, so no view is synthesized only
+/// to be dropped.
+pub fn target(config: &LabelConfig, view: &Perturbation) -> Result<Isometry3<f64>, Dropped> {
+    let t = view.source.image.origin.sequence;
+    let world_from_target = view
+        .trajectory
+        .world_from_camera
+        .get(&(t + config.k))
+        .ok_or(Dropped::NoTargetFrame)?;
+    let t_from_target = relative(&view.source.world_from_camera, world_from_target);
+    let moved = t_from_target.translation.vector.norm();
+    let turned = t_from_target.rotation.angle().to_degrees();
+    if moved < config.min_motion && turned < config.min_motion_deg {
+        return Err(Dropped::StaticFrame);
+    }
+    Ok(t_from_target)
+}
+
 /// Per-frame: a view's label needs only the view and the trajectory it carries.
 impl PerFrame for LabelNode {
     fn process(&self, _port: usize, frame: Frame, out: &mut Emitter) -> Result<Prepared, BoxError> {
         let view = frame.into_synthesized_view()?;
         let p = &view.perturbation;
-        let origin = &p.source.image.origin;
-        let t = origin.sequence;
-        let target = t + self.config.k;
-        let Some(world_from_target) = p.trajectory.world_from_camera.get(&target) else {
-            out.filter("no-target-frame");
-            return Ok(None);
+        let t = p.source.image.origin.sequence;
+        let t_from_target = match target(&self.config, p) {
+            Ok(t_from_target) => t_from_target,
+            Err(dropped) => {
+                out.filter(dropped.reason());
+                return Ok(None);
+            }
         };
-        let t_from_target = relative(&p.source.world_from_camera, world_from_target);
-        let moved = t_from_target.translation.vector.norm();
-        let turned = t_from_target.rotation.angle().to_degrees();
-        if moved < self.config.min_motion && turned < self.config.min_motion_deg {
-            out.filter("static-frame");
-            return Ok(None);
-        }
         let label = view_from_target(&t_from_target, p.t_from_tilde.as_ref());
         let (units, scale) = match self.config.units {
             Units::Metric => (TranslationUnits::Metric, 1.0),

@@ -1,6 +1,9 @@
 //! `perturb-sample`: buffers each trajectory (one log's posed frames), then emits, for every
 //! frame, its real view and, for every n-th frame, m perturbed views `t_from_tilde`, each
-//! carrying the whole trajectory so `label` can look ahead to frame t+k.
+//! carrying the whole trajectory so `label` can look ahead to frame t+k. Where every view it
+//! emits goes through `synthesize` into `label` and nowhere else, it leaves out (and counts)
+//! the views `label` would drop, by label's own rule (`ops::label::target`), so none is
+//! synthesized to be thrown away.
 
 use std::collections::BTreeMap;
 use std::sync::Arc;
@@ -16,6 +19,8 @@ use crate::frame::{Frame, FrameKind, Perturbation, PosedImage, Trajectory};
 use crate::operator::{
     BoxError, Built, NodeContext, Operator, OperatorKind, ParamProblem, PortSpec,
 };
+use crate::ops::label::{self, Label, LabelConfig};
+use crate::ops::synthesize::Synthesize;
 use crate::transport::Emitter;
 
 pub struct PerturbSample;
@@ -143,10 +148,51 @@ impl OperatorKind for PerturbSample {
             ranges: config.ranges(),
             config,
             seed: ctx.seed,
+            label: downstream_label(&ctx.graph, &ctx.node),
             log: None,
             frames: Vec::new(),
         })))
     }
+}
+
+/// The rule of the `label` node every view of `node` ends in, where every consumer of its
+/// views is a `synthesize` node whose images go to `label` nodes only, all with the same
+/// parameters; None otherwise (a view that also goes anywhere else must be emitted).
+fn downstream_label(graph: &serde_json::Value, node: &str) -> Option<LabelConfig> {
+    let nodes = graph["nodes"].as_array()?;
+    let consumers = |producer: &str, port: &str| -> Vec<&serde_json::Value> {
+        let wire = format!("{producer}.{port}");
+        nodes
+            .iter()
+            .filter(|n| {
+                n["inputs"]
+                    .as_object()
+                    .is_some_and(|inputs| inputs.values().any(|v| v.as_str() == Some(&wire)))
+            })
+            .collect()
+    };
+    let synthesizers = consumers(node, PerturbSample::OUTPUTS[0].name);
+    let mut rule: Option<LabelConfig> = None;
+    for synth in &synthesizers {
+        if synth["op"].as_str() != Some(Synthesize::NAME) {
+            return None;
+        }
+        let labels = consumers(synth["name"].as_str()?, Synthesize::OUTPUTS[0].name);
+        for l in &labels {
+            if l["op"].as_str() != Some(Label::NAME) {
+                return None;
+            }
+            let config: LabelConfig = serde_json::from_value(l["params"].clone()).ok()?;
+            if rule.as_ref().is_some_and(|r| *r != config) {
+                return None;
+            }
+            rule = Some(config);
+        }
+        if labels.is_empty() {
+            return None;
+        }
+    }
+    rule
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -165,12 +211,26 @@ struct PerturbSampleNode {
     config: PerturbSampleConfig,
     ranges: PerturbationRanges,
     seed: u64,
+    /// The rule of the `label` node all views end in, if they all do: views it would drop
+    /// are counted here instead of emitted.
+    label: Option<LabelConfig>,
     /// The log being buffered.
     log: Option<Arc<str>>,
     frames: Vec<Arc<PosedImage>>,
 }
 
 impl PerturbSampleNode {
+    /// Emits `view`, or counts it under label's reason where `label` would drop it.
+    fn emit_unless_dropped(&self, view: Perturbation, out: &mut Emitter) -> Result<(), BoxError> {
+        if let Some(rule) = &self.label
+            && let Err(dropped) = label::target(rule, &view)
+        {
+            out.filter(dropped.reason());
+            return Ok(());
+        }
+        Ok(out.emit(0, Frame::Perturbation(Arc::new(view)))?)
+    }
+
     /// The whole trajectory is in: emit its views.
     fn emit_trajectory(&mut self, out: &mut Emitter) -> Result<(), BoxError> {
         let frames = std::mem::take(&mut self.frames);
@@ -202,7 +262,7 @@ impl PerturbSampleNode {
                     sample_index: 0,
                     trajectory: trajectory.clone(),
                 };
-                out.emit(0, Frame::Perturbation(Arc::new(real)))?;
+                self.emit_unless_dropped(real, out)?;
             }
             if sequence % self.config.every_n != 0 {
                 continue;
@@ -216,7 +276,7 @@ impl PerturbSampleNode {
                     sample_index: index,
                     trajectory: trajectory.clone(),
                 };
-                out.emit(0, Frame::Perturbation(Arc::new(view)))?;
+                self.emit_unless_dropped(view, out)?;
             }
         }
         Ok(())

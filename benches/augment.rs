@@ -1,5 +1,5 @@
 //! Augmented samples per second with the `warp` synthesizer on the fixture log, with one
-//! synthesis worker and with every core, against the same decode and encode work done alone
+//! worker per per-frame node pinned to one core and with every core, against the same decode and encode work done alone
 //! (raw library calls, no engine, no synthesis), in one run.
 //!
 //! Run: `cargo bench --bench augment`.
@@ -20,7 +20,7 @@ const REPEATS: usize = 3;
 fn augment(workers: usize, out: &Path) -> (u64, f64) {
     let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("graphs/augment.toml");
     let overrides = [
-        Override::parse(&format!("synth.workers={workers}")).expect("override"),
+        Override::parse(&format!("graph.workers={workers}")).expect("override"),
         Override::parse(&format!("shards.path={}", out.display())).expect("override"),
     ];
     let g = graph::load(&path, &overrides).expect("augment graph");
@@ -56,19 +56,17 @@ fn decode_encode_alone(samples_per_run: u64) -> f64 {
             if let Ok(Message::CompressedImage(c)) = m.expect("read").message {
                 let rgb = image::load_from_memory(&c.data).expect("jpeg").into_rgb8();
                 let square = image::imageops::crop_imm(&rgb, 40, 0, 240, 240).to_image();
-                images.push(image::imageops::resize(
-                    &square,
-                    256,
-                    256,
-                    image::imageops::FilterType::Triangle,
-                ));
+                images.push(
+                    dmdflow::ops::decode::resize_rgb8(square.as_raw(), 240, 240, 256, 256)
+                        .expect("resize"),
+                );
             }
         }
         for i in 0..samples_per_run as usize {
             let img = &images[i % images.len()];
             let mut out = Vec::new();
             image::codecs::jpeg::JpegEncoder::new_with_quality(&mut Cursor::new(&mut out), 95)
-                .write_image(img.as_raw(), 256, 256, image::ExtendedColorType::Rgb8)
+                .write_image(img, 256, 256, image::ExtendedColorType::Rgb8)
                 .expect("encode");
             std::hint::black_box(out);
         }

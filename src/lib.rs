@@ -10,6 +10,7 @@ pub mod franka;
 pub mod geometry;
 pub mod graph;
 pub mod import;
+pub mod lerobot;
 pub mod mcapio;
 pub mod models;
 pub mod operator;

@@ -20,6 +20,7 @@ static REGISTRY: LazyLock<Vec<OpSpec>> = LazyLock::new(|| {
         OpSpec::of::<ops::synthesize::Synthesize>(),
         OpSpec::of::<ops::label::Label>(),
         OpSpec::of::<ops::shard_write::ShardWrite>(),
+        OpSpec::of::<ops::lerobot_write::LeRobotWrite>(),
         OpSpec::of::<ops::nvs_pairs::NvsPairs>(),
         OpSpec::of::<ops::policy_infer::PolicyInfer>(),
         OpSpec::of::<ops::shm_source::ShmSource>(),

@@ -7,6 +7,7 @@ pub mod discard;
 pub mod frame_log;
 pub mod image_files;
 pub mod label;
+pub mod lerobot_write;
 pub mod mcap_sink;
 pub mod mcap_source;
 pub mod nvs_pairs;

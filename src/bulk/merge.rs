@@ -56,7 +56,17 @@ pub enum MergeError {
         "inputs were made by different graphs ({first} and {second}): rerun the stale shards with the same graph"
     )]
     MixedGraphs { first: String, second: String },
+    #[error("input {input}: its output is named {LEROBOT_MERGED}, the name of the merged LeRobot dataset: rename the log")]
+    NameTaken { input: String },
+    #[error("merging the LeRobot datasets into {}: {source}", path.display())]
+    LeRobot {
+        path: PathBuf,
+        source: crate::lerobot::LeRobotError,
+    },
 }
+
+/// `OUT/lerobot`: the one dataset a bulk run of a `lerobot-write` graph merges into.
+pub const LEROBOT_MERGED: &str = "lerobot";
 
 /// One input in the merged manifest.
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -86,6 +96,9 @@ pub struct MergedManifest {
     pub index: Option<FileEntry>,
     /// Inputs of the run with no output (failed or interrupted), by name.
     pub missing: Vec<String>,
+    /// The merged LeRobot dataset (relative to `OUT`), where the inputs' outputs are ones.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub lerobot: Option<String>,
 }
 
 #[derive(Debug, Clone)]
@@ -122,6 +135,7 @@ pub fn merge(dir: &Path) -> Result<MergeSummary, MergeError> {
     let mut missing = Vec::new();
     let mut graph_sha256: Option<String> = None;
     let mut samples = 0;
+    let mut datasets = Vec::new();
     for (name, (status, reason)) in &inputs {
         if !matches!(status, InputStatus::Done | InputStatus::Skipped) {
             missing.push((name.clone(), reason.clone().unwrap_or_default()));
@@ -139,7 +153,13 @@ pub fn merge(dir: &Path) -> Result<MergeSummary, MergeError> {
         }
         let output = dir.join(&m.output);
         let shard_manifest = output.join(MANIFEST_NAME);
-        let (count, file) = if shard_manifest.is_file() {
+        let (count, file) = if crate::lerobot::layout::is_dmdflow_dataset(&output) {
+            if m.output == LEROBOT_MERGED {
+                return Err(MergeError::NameTaken { input: name.clone() });
+            }
+            datasets.push(output.clone());
+            (m.items, None)
+        } else if shard_manifest.is_file() {
             let bytes = std::fs::read(&shard_manifest).map_err(|source| MergeError::Read {
                 path: shard_manifest.clone(),
                 source,
@@ -197,6 +217,12 @@ pub fn merge(dir: &Path) -> Result<MergeSummary, MergeError> {
             sha256: index_sha256,
         })
     };
+    let lerobot = if datasets.is_empty() {
+        None
+    } else {
+        merge_lerobot(dir, &datasets)?;
+        Some(LEROBOT_MERGED.to_owned())
+    };
     let manifest = MergedManifest {
         format: MERGED_FORMAT.to_owned(),
         graph,
@@ -206,6 +232,7 @@ pub fn merge(dir: &Path) -> Result<MergeSummary, MergeError> {
         shards,
         index: index_entry,
         missing: missing.iter().map(|(n, _)| n.clone()).collect(),
+        lerobot,
     };
     let path = dir.join(MANIFEST_NAME);
     let mut text = serde_json::to_vec_pretty(&manifest).unwrap_or_default();
@@ -217,6 +244,28 @@ pub fn merge(dir: &Path) -> Result<MergeSummary, MergeError> {
         samples,
         missing,
     })
+}
+
+/// Merges the inputs' LeRobot datasets into `dir/lerobot` through a staging folder: the
+/// previous merge is replaced only by a complete one.
+fn merge_lerobot(dir: &Path, datasets: &[PathBuf]) -> Result<(), MergeError> {
+    let path = dir.join(LEROBOT_MERGED);
+    let staging = crate::ops::output_file::partial_path(&path);
+    let io = |path: &Path| {
+        let path = path.to_path_buf();
+        move |source| MergeError::Write { path, source }
+    };
+    if staging.exists() {
+        std::fs::remove_dir_all(&staging).map_err(io(&staging))?;
+    }
+    crate::lerobot::merge_datasets(datasets, &staging).map_err(|source| MergeError::LeRobot {
+        path: path.clone(),
+        source,
+    })?;
+    if path.exists() {
+        std::fs::remove_dir_all(&path).map_err(io(&path))?;
+    }
+    std::fs::rename(&staging, &path).map_err(io(&path))
 }
 
 /// The shard reports of one split, all of them, in shard order.

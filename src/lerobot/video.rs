@@ -16,6 +16,24 @@ pub fn ffmpeg_program() -> String {
     std::env::var("DMDFLOW_FFMPEG").unwrap_or_else(|_| "ffmpeg".into())
 }
 
+/// Whether the encoder takes frames of this size: yuv420p needs even sides, and SVT-AV1
+/// (the one in Debian 12) refuses frames smaller than 64 x 64.
+pub fn check_size(key: &str, width: u32, height: u32, options: &VideoOptions) -> Result<(), LeRobotError> {
+    let small = options.codec == VideoCodec::Av1 && (width < 64 || height < 64);
+    if width % 2 == 0 && height % 2 == 0 && !small {
+        return Ok(());
+    }
+    Err(LeRobotError::Shape {
+        key: key.to_owned(),
+        expected: format!(
+            "even sides{} for {} video",
+            if options.codec == VideoCodec::Av1 { " of at least 64 pixels" } else { "" },
+            options.codec.codec_name()
+        ),
+        found: format!("{width}x{height}: resize in decode, use video_codec = \"h264\" or write images = \"image\""),
+    })
+}
+
 /// One video being encoded.
 pub struct VideoEncoder {
     key: String,
@@ -37,6 +55,7 @@ impl VideoEncoder {
         fps: u32,
         options: &VideoOptions,
     ) -> Result<VideoEncoder, LeRobotError> {
+        check_size(key, width, height, options)?;
         if let Some(dir) = path.parent() {
             std::fs::create_dir_all(dir).map_err(LeRobotError::io("create", dir))?;
         }

@@ -347,13 +347,8 @@ impl LeRobotWriteNode {
                 VideoCodec::H264 => "veryfast".into(),
             }),
         };
-        if self.storage() == ImageStorage::Video && (shape.width % 2 != 0 || shape.height % 2 != 0) {
-            return Err(LeRobotError::Shape {
-                key: self.image_key(),
-                expected: "an even width and height (yuv420p video)".into(),
-                found: format!("{}x{}; resize in decode or write images = \"image\"", shape.width, shape.height),
-            }
-            .into());
+        if self.storage() == ImageStorage::Video {
+            crate::lerobot::video::check_size(&self.image_key(), shape.width, shape.height, &video)?;
         }
         let options = DatasetOptions {
             fps: self.config.fps,

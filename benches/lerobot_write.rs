@@ -87,15 +87,30 @@ fn pair(base: &mut Job, others: &mut [Job], dir: &Path) {
 fn main() {
     let tmp = tempfile::tempdir().expect("temp dir");
     let dir = tmp.path();
-    println!("MCAP -> LeRobot against the same graph writing WebDataset, fixtures/push_demo.mcap, {REPEATS} runs each:");
+    println!(
+        "MCAP -> LeRobot against the same graph writing WebDataset, fixtures/push_demo.mcap, {REPEATS} runs each:"
+    );
 
     println!("DMD samples (real + 2 warped views every 2nd frame, labels toward t+3):");
-    let mut webdataset = Job::new("augment.toml -> WebDataset (JPEG)", "graphs/augment.toml", &["shards.path={out}"]);
-    let mut lerobot = Job::new("dmd-lerobot.toml -> LeRobot (PNG images)", "graphs/dmd-lerobot.toml", &["dataset.path={out}"]);
+    let mut webdataset = Job::new(
+        "augment.toml -> WebDataset (JPEG)",
+        "graphs/augment.toml",
+        &["shards.path={out}"],
+    );
+    let mut lerobot = Job::new(
+        "dmd-lerobot.toml -> LeRobot (PNG images)",
+        "graphs/dmd-lerobot.toml",
+        &["dataset.path={out}"],
+    );
     // Warm the caches and the page cache once.
     webdataset.run_once(&dir.join("warm-a"));
     lerobot.run_once(&dir.join("warm-b"));
-    (webdataset.secs, webdataset.frames, lerobot.secs, lerobot.frames) = (0.0, 0, 0.0, 0);
+    (
+        webdataset.secs,
+        webdataset.frames,
+        lerobot.secs,
+        lerobot.frames,
+    ) = (0.0, 0, 0.0, 0);
     pair(&mut webdataset, std::slice::from_mut(&mut lerobot), dir);
 
     println!("Demonstrations (every frame, action toward the next frame):");
@@ -106,9 +121,17 @@ fn main() {
         "label.min_motion=0.0",
         "label.min_motion_deg=0.0",
     ];
-    let mut webdataset = Job::new("real views only -> WebDataset (JPEG)", "graphs/augment.toml", &real_only);
+    let mut webdataset = Job::new(
+        "real views only -> WebDataset (JPEG)",
+        "graphs/augment.toml",
+        &real_only,
+    );
     let mut lerobot = [
-        Job::new("to-lerobot.toml -> LeRobot (AV1 video)", "graphs/to-lerobot.toml", &["dataset.path={out}"]),
+        Job::new(
+            "to-lerobot.toml -> LeRobot (AV1 video)",
+            "graphs/to-lerobot.toml",
+            &["dataset.path={out}"],
+        ),
         Job::new(
             "to-lerobot.toml -> LeRobot (PNG images)",
             "graphs/to-lerobot.toml",

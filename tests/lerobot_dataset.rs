@@ -53,7 +53,8 @@ fn ffmpeg_present() {
 /// Runs the checker on `dataset` (and its PNG twin `source`); returns its report.
 fn check(dataset: &Path, source: Option<&Path>) -> Value {
     let mut c = Command::new(support::python());
-    c.arg(repo().join("tests/python/check_lerobot.py")).arg(dataset);
+    c.arg(repo().join("tests/python/check_lerobot.py"))
+        .arg(dataset);
     if let Some(s) = source {
         c.arg("--source").arg(s);
     }
@@ -95,7 +96,11 @@ fn tree(dir: &Path) -> BTreeMap<String, Vec<u8>> {
 }
 
 fn assert_same_tree(a: &BTreeMap<String, Vec<u8>>, b: &BTreeMap<String, Vec<u8>>, what: &str) {
-    assert_eq!(a.keys().collect::<Vec<_>>(), b.keys().collect::<Vec<_>>(), "{what}: files differ");
+    assert_eq!(
+        a.keys().collect::<Vec<_>>(),
+        b.keys().collect::<Vec<_>>(),
+        "{what}: files differ"
+    );
     for (name, bytes) in a {
         assert!(b[name] == *bytes, "{what}: {name} differs");
     }
@@ -106,7 +111,10 @@ fn the_fixture_converts_to_a_dataset_whose_video_frames_match_the_source() {
     ffmpeg_present();
     let tmp = tempfile::tempdir().unwrap();
     let (video, png) = (tmp.path().join("video"), tmp.path().join("png"));
-    assert_ok(&convert("graphs/to-lerobot.toml", &video, &[]), "to-lerobot");
+    assert_ok(
+        &convert("graphs/to-lerobot.toml", &video, &[]),
+        "to-lerobot",
+    );
     assert_ok(
         &convert("graphs/to-lerobot.toml", &png, &["dataset.images=image"]),
         "to-lerobot with images = image",
@@ -115,7 +123,10 @@ fn the_fixture_converts_to_a_dataset_whose_video_frames_match_the_source() {
     assert_eq!(report["frames"], 147, "{report}");
     assert_eq!(report["episodes"], 1);
     assert_eq!(report["videos"][0], "observation.images.wrist");
-    assert!(report["worst_psnr_db"].as_f64().unwrap() >= 28.0, "{report}");
+    assert!(
+        report["worst_psnr_db"].as_f64().unwrap() >= 28.0,
+        "{report}"
+    );
     let png_report = check(&png, None);
     assert_eq!(png_report["images"][0], "observation.images.wrist");
 
@@ -151,14 +162,26 @@ fn a_rerun_gives_the_same_bytes() {
 fn dmd_samples_become_image_features_with_their_perturbation_and_flag() {
     let tmp = tempfile::tempdir().unwrap();
     let out = tmp.path().join("dmd");
-    assert_ok(&convert("graphs/dmd-lerobot.toml", &out, &[]), "dmd-lerobot");
+    assert_ok(
+        &convert("graphs/dmd-lerobot.toml", &out, &[]),
+        "dmd-lerobot",
+    );
     let report = check(&out, None);
     let frames = report["frames"].as_u64().unwrap();
     let synthesized = report["synthesized"].as_u64().unwrap();
     assert!(synthesized > 0 && synthesized < frames, "{report}");
-    for key in ["dmd.synthesized", "dmd.perturbation", "dmd.valid_fraction", "dmd.source_frame"] {
+    for key in [
+        "dmd.synthesized",
+        "dmd.perturbation",
+        "dmd.valid_fraction",
+        "dmd.source_frame",
+    ] {
         assert!(
-            report["features"].as_array().unwrap().iter().any(|f| f == key),
+            report["features"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .any(|f| f == key),
             "no {key}: {report}"
         );
     }
@@ -185,17 +208,26 @@ fn a_bulk_run_over_several_logs_gives_one_dataset_and_reruns_give_the_same_bytes
     let logs = tmp.path().join("logs");
     std::fs::create_dir_all(&logs).unwrap();
     for seed in 1..=3 {
-        support::record_small(&logs.join(format!("demo{seed}.mcap")), seed, 4 + seed as usize);
+        support::record_small(
+            &logs.join(format!("demo{seed}.mcap")),
+            seed,
+            4 + seed as usize,
+        );
     }
     let out = tmp.path().join("bulk");
     let bulk = || {
         let mut c = dmdflow();
-        c.args(["run", "graphs/to-lerobot.toml", "--set", "decode.resize=[64, 64]"])
-            .arg("--inputs")
-            .arg(logs.join("*.mcap"))
-            .arg("--out")
-            .arg(&out)
-            .args(["--jobs", "2"]);
+        c.args([
+            "run",
+            "graphs/to-lerobot.toml",
+            "--set",
+            "decode.resize=[64, 64]",
+        ])
+        .arg("--inputs")
+        .arg(logs.join("*.mcap"))
+        .arg("--out")
+        .arg(&out)
+        .args(["--jobs", "2"]);
         run(c)
     };
     assert_ok(&bulk(), "bulk run");
@@ -244,7 +276,12 @@ fn frames_off_the_fps_grid_are_counted_and_reported() {
     assert!(stderr(&o).contains("off-fps-grid"), "{}", stderr(&o));
     let made: Value =
         serde_json::from_slice(&std::fs::read(out.join("meta/dmdflow.json")).unwrap()).unwrap();
-    assert!(made["made_by"]["episodes"][0]["off_grid_frames"].as_u64().unwrap() > 0);
+    assert!(
+        made["made_by"]["episodes"][0]["off_grid_frames"]
+            .as_u64()
+            .unwrap()
+            > 0
+    );
     // The dataset is still whole and on its own grid.
     check(&out, None);
 }
@@ -267,8 +304,12 @@ fn episodes_of_one_frame_read_back() {
     };
     let mut writer = DatasetWriter::create(&root, options).unwrap();
     for e in 0..3u8 {
-        writer.begin_episode(if e == 1 { "other" } else { "task" }).unwrap();
-        let rgb: Vec<u8> = (0..64 * 64 * 3).map(|i| (i as u8).wrapping_mul(e + 1)).collect();
+        writer
+            .begin_episode(if e == 1 { "other" } else { "task" })
+            .unwrap();
+        let rgb: Vec<u8> = (0..64 * 64 * 3)
+            .map(|i| (i as u8).wrapping_mul(e + 1))
+            .collect();
         writer
             .push(&[FrameValue::Rgb(&rgb), FrameValue::F32(&[f32::from(e), 1.0])])
             .unwrap();
@@ -276,7 +317,10 @@ fn episodes_of_one_frame_read_back() {
     let summary = writer.finish(serde_json::json!({"test": true})).unwrap();
     assert_eq!((summary.episodes, summary.frames), (3, 3));
     // chunks_size 2: the third episode's video is the first file of chunk 1.
-    assert!(root.join("videos/observation.images.cam/chunk-001/file-000.mp4").is_file());
+    assert!(
+        root.join("videos/observation.images.cam/chunk-001/file-000.mp4")
+            .is_file()
+    );
     let report = check(&root, None);
     assert_eq!(report["lengths"], serde_json::json!([1, 1, 1]));
     assert_eq!(report["tasks"], serde_json::json!(["task", "other"]));

@@ -45,7 +45,11 @@ fn write(graph: &str, out: &Path, sets: &[&str]) {
         c.args(["--set", s]);
     }
     let o = c.output().expect("run dmdflow");
-    assert!(o.status.success(), "{graph}: {}", String::from_utf8_lossy(&o.stderr));
+    assert!(
+        o.status.success(),
+        "{graph}: {}",
+        String::from_utf8_lossy(&o.stderr)
+    );
 }
 
 fn load(python: &Path, dataset: &Path, backend: &str) -> serde_json::Value {
@@ -66,7 +70,9 @@ fn load(python: &Path, dataset: &Path, backend: &str) -> serde_json::Value {
 
 #[test]
 fn lerobots_loader_reads_demonstrations_as_video_and_as_images() {
-    let Some(python) = lerobot_python("lerobots_loader_reads_demonstrations_as_video_and_as_images") else {
+    let Some(python) =
+        lerobot_python("lerobots_loader_reads_demonstrations_as_video_and_as_images")
+    else {
         return;
     };
     let tmp = tempfile::tempdir().unwrap();

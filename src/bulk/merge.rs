@@ -56,7 +56,9 @@ pub enum MergeError {
         "inputs were made by different graphs ({first} and {second}): rerun the stale shards with the same graph"
     )]
     MixedGraphs { first: String, second: String },
-    #[error("input {input}: its output is named {LEROBOT_MERGED}, the name of the merged LeRobot dataset: rename the log")]
+    #[error(
+        "input {input}: its output is named {LEROBOT_MERGED}, the name of the merged LeRobot dataset: rename the log"
+    )]
     NameTaken { input: String },
     #[error("merging the LeRobot datasets into {}: {source}", path.display())]
     LeRobot {
@@ -155,7 +157,9 @@ pub fn merge(dir: &Path) -> Result<MergeSummary, MergeError> {
         let shard_manifest = output.join(MANIFEST_NAME);
         let (count, file) = if crate::lerobot::layout::is_dmdflow_dataset(&output) {
             if m.output == LEROBOT_MERGED {
-                return Err(MergeError::NameTaken { input: name.clone() });
+                return Err(MergeError::NameTaken {
+                    input: name.clone(),
+                });
             }
             datasets.push(output.clone());
             (m.items, None)

@@ -38,7 +38,9 @@ pub fn data_file(chunk: u64, file: u64) -> PathBuf {
 }
 
 pub fn episodes_file(chunk: u64, file: u64) -> PathBuf {
-    PathBuf::from(format!("meta/episodes/chunk-{chunk:03}/file-{file:03}.parquet"))
+    PathBuf::from(format!(
+        "meta/episodes/chunk-{chunk:03}/file-{file:03}.parquet"
+    ))
 }
 
 pub fn video_file(key: &str, chunk: u64, file: u64) -> PathBuf {
@@ -135,7 +137,17 @@ pub fn default_features() -> Vec<Feature> {
 }
 
 /// How video features are encoded.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Deserialize, serde::Serialize, schemars::JsonSchema)]
+#[derive(
+    Debug,
+    Clone,
+    Copy,
+    PartialEq,
+    Eq,
+    Default,
+    serde::Deserialize,
+    serde::Serialize,
+    schemars::JsonSchema,
+)]
 #[serde(rename_all = "kebab-case")]
 pub enum VideoCodec {
     /// AV1 with libsvtav1: LeRobot's default.
@@ -282,10 +294,11 @@ pub fn info_json(fields: &InfoFields, features: Value) -> Value {
 
 /// Writes pretty JSON with a final newline.
 pub fn write_json(path: &Path, value: &Value) -> Result<(), super::LeRobotError> {
-    let mut text = serde_json::to_vec_pretty(value).map_err(|source| super::LeRobotError::Json {
-        path: path.to_path_buf(),
-        source,
-    })?;
+    let mut text =
+        serde_json::to_vec_pretty(value).map_err(|source| super::LeRobotError::Json {
+            path: path.to_path_buf(),
+            source,
+        })?;
     text.push(b'\n');
     if let Some(dir) = path.parent() {
         std::fs::create_dir_all(dir).map_err(super::LeRobotError::io("create", dir))?;
@@ -324,7 +337,10 @@ mod tests {
         ];
         let json = features_json(&features, 10, &VideoOptions::default());
         for (key, f) in json.as_object().unwrap() {
-            assert!(f["names"].as_array().is_some_and(|n| !n.is_empty()), "{key}");
+            assert!(
+                f["names"].as_array().is_some_and(|n| !n.is_empty()),
+                "{key}"
+            );
         }
         let video = &json["observation.images.wrist"];
         assert_eq!(video["shape"], json!([128, 256, 3]));

@@ -24,7 +24,8 @@ fn parquet_files(dir: &Path, sub: &str) -> Result<Vec<PathBuf>, LeRobotError> {
     let mut files = Vec::new();
     let chunks = std::fs::read_dir(&base).map_err(LeRobotError::io("list", &base))?;
     for chunk in chunks.flatten() {
-        let entries = std::fs::read_dir(chunk.path()).map_err(LeRobotError::io("list", chunk.path()))?;
+        let entries =
+            std::fs::read_dir(chunk.path()).map_err(LeRobotError::io("list", chunk.path()))?;
         for e in entries.flatten() {
             if e.path().extension().is_some_and(|x| x == "parquet") {
                 files.push(e.path());
@@ -75,7 +76,9 @@ pub fn merge_datasets(inputs: &[PathBuf], out: &Path) -> Result<DatasetSummary, 
     })?;
     let info0 = read_json(&first.join(INFO_PATH))?;
     let features = info0["features"].as_object().cloned().unwrap_or_default();
-    let chunks_size = info0["chunks_size"].as_u64().unwrap_or(layout::DEFAULT_CHUNKS_SIZE);
+    let chunks_size = info0["chunks_size"]
+        .as_u64()
+        .unwrap_or(layout::DEFAULT_CHUNKS_SIZE);
     let video_keys: Vec<String> = features
         .iter()
         .filter(|(_, f)| f["dtype"] == "video")
@@ -151,12 +154,18 @@ pub fn merge_datasets(inputs: &[PathBuf], out: &Path) -> Result<DatasetSummary, 
                     .collect();
                 let batch = with_int_columns(
                     &batch,
-                    &[("episode_index", episode), ("index", index), ("task_index", task)],
+                    &[
+                        ("episode_index", episode),
+                        ("index", index),
+                        ("task_index", task),
+                    ],
                 )
                 .map_err(LeRobotError::arrow(&path))?;
                 for (key, f) in &features {
                     if matches!(f["dtype"].as_str(), Some("float32" | "int64"))
-                        && let Some(v) = batch.column_by_name(key).and_then(|c| numeric_values(c.as_ref()))
+                        && let Some(v) = batch
+                            .column_by_name(key)
+                            .and_then(|c| numeric_values(c.as_ref()))
                     {
                         values.entry(key.clone()).or_default().extend(v);
                     }
@@ -180,8 +189,14 @@ pub fn merge_datasets(inputs: &[PathBuf], out: &Path) -> Result<DatasetSummary, 
             let dir = format!("videos/{key}");
             let mut files = Vec::new();
             let base = input.join(&dir);
-            for chunk in std::fs::read_dir(&base).map_err(LeRobotError::io("list", &base))?.flatten() {
-                for e in std::fs::read_dir(chunk.path()).map_err(LeRobotError::io("list", chunk.path()))?.flatten() {
+            for chunk in std::fs::read_dir(&base)
+                .map_err(LeRobotError::io("list", &base))?
+                .flatten()
+            {
+                for e in std::fs::read_dir(chunk.path())
+                    .map_err(LeRobotError::io("list", chunk.path()))?
+                    .flatten()
+                {
                     files.push(e.path());
                 }
             }
@@ -191,7 +206,10 @@ pub fn merge_datasets(inputs: &[PathBuf], out: &Path) -> Result<DatasetSummary, 
                 let (chunk, file) = chunk_and_file(*n, chunks_size);
                 *n += 1;
                 let (in_chunk, in_file) = file_indices(&path);
-                video_map.insert((key.clone(), in_chunk, in_file), (chunk as i64, file as i64));
+                video_map.insert(
+                    (key.clone(), in_chunk, in_file),
+                    (chunk as i64, file as i64),
+                );
                 let target = out.join(layout::video_file(key, chunk, file));
                 if let Some(dir) = target.parent() {
                     std::fs::create_dir_all(dir).map_err(LeRobotError::io("create", dir))?;
@@ -210,12 +228,24 @@ pub fn merge_datasets(inputs: &[PathBuf], out: &Path) -> Result<DatasetSummary, 
             for batch in table::read_row_groups(&path)? {
                 let mut replace: Vec<(String, Vec<i64>)> = Vec::new();
                 let shift = |name: &str, by: i64| -> Result<Vec<i64>, LeRobotError> {
-                    Ok(int_values(&batch, name, &path)?.iter().map(|v| v + by).collect())
+                    Ok(int_values(&batch, name, &path)?
+                        .iter()
+                        .map(|v| v + by)
+                        .collect())
                 };
                 replace.push(("episode_index".into(), shift("episode_index", episodes)?));
-                replace.push(("dataset_from_index".into(), shift("dataset_from_index", frames)?));
-                replace.push(("dataset_to_index".into(), shift("dataset_to_index", frames)?));
-                let remap = |chunk_col: &str, file_col: &str, map: &dyn Fn(i64, i64) -> Option<(i64, i64)>| -> Result<(Vec<i64>, Vec<i64>), LeRobotError> {
+                replace.push((
+                    "dataset_from_index".into(),
+                    shift("dataset_from_index", frames)?,
+                ));
+                replace.push((
+                    "dataset_to_index".into(),
+                    shift("dataset_to_index", frames)?,
+                ));
+                let remap = |chunk_col: &str,
+                             file_col: &str,
+                             map: &dyn Fn(i64, i64) -> Option<(i64, i64)>|
+                 -> Result<(Vec<i64>, Vec<i64>), LeRobotError> {
                     let chunks = int_values(&batch, chunk_col, &path)?;
                     let files = int_values(&batch, file_col, &path)?;
                     let mapped: Vec<(i64, i64)> = chunks
@@ -223,9 +253,14 @@ pub fn merge_datasets(inputs: &[PathBuf], out: &Path) -> Result<DatasetSummary, 
                         .zip(&files)
                         .map(|(&c, &f)| map(c, f).unwrap_or((c, f)))
                         .collect();
-                    Ok((mapped.iter().map(|m| m.0).collect(), mapped.iter().map(|m| m.1).collect()))
+                    Ok((
+                        mapped.iter().map(|m| m.0).collect(),
+                        mapped.iter().map(|m| m.1).collect(),
+                    ))
                 };
-                let (c, f) = remap("data/chunk_index", "data/file_index", &|c, f| data_map.get(&(c, f)).copied())?;
+                let (c, f) = remap("data/chunk_index", "data/file_index", &|c, f| {
+                    data_map.get(&(c, f)).copied()
+                })?;
                 replace.push(("data/chunk_index".into(), c));
                 replace.push(("data/file_index".into(), f));
                 for key in &video_keys {
@@ -240,8 +275,12 @@ pub fn merge_datasets(inputs: &[PathBuf], out: &Path) -> Result<DatasetSummary, 
                 let lengths = int_values(&batch, "length", &path)?;
                 input_episodes += lengths.len() as i64;
                 input_frames += lengths.iter().sum::<i64>();
-                let refs: Vec<(&str, Vec<i64>)> = replace.iter().map(|(n, v)| (n.as_str(), v.clone())).collect();
-                episode_batches.push(with_int_columns(&batch, &refs).map_err(LeRobotError::arrow(&path))?);
+                let refs: Vec<(&str, Vec<i64>)> = replace
+                    .iter()
+                    .map(|(n, v)| (n.as_str(), v.clone()))
+                    .collect();
+                episode_batches
+                    .push(with_int_columns(&batch, &refs).map_err(LeRobotError::arrow(&path))?);
             }
         }
         episodes += input_episodes;
@@ -268,19 +307,24 @@ pub fn merge_datasets(inputs: &[PathBuf], out: &Path) -> Result<DatasetSummary, 
 
     let mut stats = Map::new();
     for (key, f) in &features {
-        let width = f["shape"]
-            .as_array()
-            .map_or(1, |s| s.iter().filter_map(Value::as_u64).product::<u64>() as usize);
+        let width = f["shape"].as_array().map_or(1, |s| {
+            s.iter().filter_map(Value::as_u64).product::<u64>() as usize
+        });
         let s = match f["dtype"].as_str() {
             Some("image" | "video") => pixels.get(key).and_then(FeatureStats::of_pixels),
-            _ => values.get(key).and_then(|v| FeatureStats::of_vectors(v, width)),
+            _ => values
+                .get(key)
+                .and_then(|v| FeatureStats::of_vectors(v, width)),
         };
         if let Some(s) = s {
             stats.insert(key.clone(), s.to_json());
         }
     }
     write_json(&out.join(STATS_PATH), &Value::Object(stats))?;
-    let histograms: Map<String, Value> = pixels.iter().map(|(k, h)| (k.clone(), h.to_json())).collect();
+    let histograms: Map<String, Value> = pixels
+        .iter()
+        .map(|(k, h)| (k.clone(), h.to_json()))
+        .collect();
     write_json(
         &out.join(DMDFLOW_PATH),
         &json!({"format": DMDFLOW_FORMAT, "made_by": {"merged": made_by}, "pixel_histograms": histograms}),

@@ -182,7 +182,12 @@ pub fn episodes_batch(rows: &[EpisodeRow]) -> Result<RecordBatch, String> {
         fields.push(Field::new(name, DataType::Int64, true));
         arrays.push(Arc::new(Int64Array::from(v)));
     };
-    int(&mut fields, &mut arrays, "episode_index", rows.iter().map(|r| r.episode_index).collect());
+    int(
+        &mut fields,
+        &mut arrays,
+        "episode_index",
+        rows.iter().map(|r| r.episode_index).collect(),
+    );
     let mut tasks = ListBuilder::new(StringBuilder::new());
     for r in rows {
         for t in &r.tasks {
@@ -193,35 +198,83 @@ pub fn episodes_batch(rows: &[EpisodeRow]) -> Result<RecordBatch, String> {
     let tasks = tasks.finish();
     fields.push(Field::new("tasks", tasks.data_type().clone(), true));
     arrays.push(Arc::new(tasks));
-    int(&mut fields, &mut arrays, "length", rows.iter().map(|r| r.length).collect());
-    int(&mut fields, &mut arrays, "data/chunk_index", rows.iter().map(|r| r.data_chunk as i64).collect());
-    int(&mut fields, &mut arrays, "data/file_index", rows.iter().map(|r| r.data_file as i64).collect());
-    int(&mut fields, &mut arrays, "dataset_from_index", rows.iter().map(|r| r.from_index).collect());
-    int(&mut fields, &mut arrays, "dataset_to_index", rows.iter().map(|r| r.to_index).collect());
+    int(
+        &mut fields,
+        &mut arrays,
+        "length",
+        rows.iter().map(|r| r.length).collect(),
+    );
+    int(
+        &mut fields,
+        &mut arrays,
+        "data/chunk_index",
+        rows.iter().map(|r| r.data_chunk as i64).collect(),
+    );
+    int(
+        &mut fields,
+        &mut arrays,
+        "data/file_index",
+        rows.iter().map(|r| r.data_file as i64).collect(),
+    );
+    int(
+        &mut fields,
+        &mut arrays,
+        "dataset_from_index",
+        rows.iter().map(|r| r.from_index).collect(),
+    );
+    int(
+        &mut fields,
+        &mut arrays,
+        "dataset_to_index",
+        rows.iter().map(|r| r.to_index).collect(),
+    );
     let video_keys: Vec<String> = rows
         .first()
         .map(|r| r.videos.iter().map(|v| v.key.clone()).collect())
         .unwrap_or_default();
     for (i, key) in video_keys.iter().enumerate() {
         let video = |r: &EpisodeRow| r.videos.get(i).cloned();
-        let pick = |f: fn(&VideoRef) -> i64| rows.iter().map(|r| video(r).map_or(0, |v| f(&v))).collect();
-        int(&mut fields, &mut arrays, &format!("videos/{key}/chunk_index"), pick(|v| v.chunk as i64));
-        int(&mut fields, &mut arrays, &format!("videos/{key}/file_index"), pick(|v| v.file as i64));
+        let pick =
+            |f: fn(&VideoRef) -> i64| rows.iter().map(|r| video(r).map_or(0, |v| f(&v))).collect();
+        int(
+            &mut fields,
+            &mut arrays,
+            &format!("videos/{key}/chunk_index"),
+            pick(|v| v.chunk as i64),
+        );
+        int(
+            &mut fields,
+            &mut arrays,
+            &format!("videos/{key}/file_index"),
+            pick(|v| v.file as i64),
+        );
         for (suffix, f) in [
-            ("from_timestamp", (|v: &VideoRef| v.from_secs) as fn(&VideoRef) -> f64),
+            (
+                "from_timestamp",
+                (|v: &VideoRef| v.from_secs) as fn(&VideoRef) -> f64,
+            ),
             ("to_timestamp", |v: &VideoRef| v.to_secs),
         ] {
             let mut b = Float64Builder::new();
             for r in rows {
                 b.append_value(video(r).map_or(0.0, |v| f(&v)));
             }
-            fields.push(Field::new(format!("videos/{key}/{suffix}"), DataType::Float64, true));
+            fields.push(Field::new(
+                format!("videos/{key}/{suffix}"),
+                DataType::Float64,
+                true,
+            ));
             arrays.push(Arc::new(b.finish()));
         }
     }
     let stat_features: Vec<(String, bool)> = rows
         .first()
-        .map(|r| r.stats.iter().map(|(k, s)| (k.clone(), s.is_image())).collect())
+        .map(|r| {
+            r.stats
+                .iter()
+                .map(|(k, s)| (k.clone(), s.is_image()))
+                .collect()
+        })
         .unwrap_or_default();
     for (i, (key, image)) in stat_features.iter().enumerate() {
         for stat in STAT_KEYS {
@@ -230,12 +283,14 @@ pub fn episodes_batch(rows: &[EpisodeRow]) -> Result<RecordBatch, String> {
             let array: ArrayRef = if stat == "count" {
                 let mut b = ListBuilder::new(Int64Builder::new());
                 for r in rows {
-                    b.values().append_value(stats(r).map_or(0, |s| s.count()) as i64);
+                    b.values()
+                        .append_value(stats(r).map_or(0, |s| s.count()) as i64);
                     b.append(true);
                 }
                 Arc::new(b.finish())
             } else if *image {
-                let mut b = ListBuilder::new(ListBuilder::new(ListBuilder::new(Float64Builder::new())));
+                let mut b =
+                    ListBuilder::new(ListBuilder::new(ListBuilder::new(Float64Builder::new())));
                 for r in rows {
                     for v in stats(r).map(|s| s.stat(stat)).unwrap_or_default() {
                         let rows_of_channel = b.values();
@@ -249,7 +304,8 @@ pub fn episodes_batch(rows: &[EpisodeRow]) -> Result<RecordBatch, String> {
             } else {
                 let mut b = ListBuilder::new(Float64Builder::new());
                 for r in rows {
-                    b.values().append_slice(&stats(r).map(|s| s.stat(stat)).unwrap_or_default());
+                    b.values()
+                        .append_slice(&stats(r).map(|s| s.stat(stat)).unwrap_or_default());
                     b.append(true);
                 }
                 Arc::new(b.finish())
@@ -258,8 +314,18 @@ pub fn episodes_batch(rows: &[EpisodeRow]) -> Result<RecordBatch, String> {
             arrays.push(array);
         }
     }
-    int(&mut fields, &mut arrays, "meta/episodes/chunk_index", vec![0; rows.len()]);
-    int(&mut fields, &mut arrays, "meta/episodes/file_index", vec![0; rows.len()]);
+    int(
+        &mut fields,
+        &mut arrays,
+        "meta/episodes/chunk_index",
+        vec![0; rows.len()],
+    );
+    int(
+        &mut fields,
+        &mut arrays,
+        "meta/episodes/file_index",
+        vec![0; rows.len()],
+    );
     RecordBatch::try_new(Arc::new(Schema::new(fields)), arrays).map_err(|e| e.to_string())
 }
 
@@ -287,7 +353,10 @@ pub fn tasks_batch(tasks: &[String]) -> Result<RecordBatch, String> {
     }
     RecordBatch::try_new(
         Arc::new(schema),
-        vec![Arc::new(Int64Array::from(indices)), Arc::new(names.finish())],
+        vec![
+            Arc::new(Int64Array::from(indices)),
+            Arc::new(names.finish()),
+        ],
     )
     .map_err(|e| e.to_string())
 }
@@ -307,8 +376,8 @@ impl ParquetFile {
         let props = WriterProperties::builder()
             .set_compression(Compression::SNAPPY)
             .build();
-        let writer = ArrowWriter::try_new(file, schema, Some(props))
-            .map_err(LeRobotError::parquet(path))?;
+        let writer =
+            ArrowWriter::try_new(file, schema, Some(props)).map_err(LeRobotError::parquet(path))?;
         Ok(ParquetFile {
             path: path.to_path_buf(),
             writer,
@@ -320,7 +389,9 @@ impl ParquetFile {
         self.writer
             .write(batch)
             .map_err(LeRobotError::parquet(&self.path))?;
-        self.writer.flush().map_err(LeRobotError::parquet(&self.path))
+        self.writer
+            .flush()
+            .map_err(LeRobotError::parquet(&self.path))
     }
 
     pub fn bytes_written(&self) -> u64 {
@@ -334,7 +405,10 @@ impl ParquetFile {
             .into_inner()
             .map_err(LeRobotError::parquet(&path))?;
         file.sync_all().map_err(LeRobotError::io("write", &path))?;
-        let len = file.metadata().map_err(LeRobotError::io("read", &path))?.len();
+        let len = file
+            .metadata()
+            .map_err(LeRobotError::io("read", &path))?
+            .len();
         Ok(len)
     }
 }
@@ -372,7 +446,10 @@ pub fn read_row_groups(path: &Path) -> Result<Vec<RecordBatch>, LeRobotError> {
 
 /// The int64 column `name` of `batch`.
 pub fn int_column<'a>(batch: &'a RecordBatch, name: &str) -> Option<&'a Int64Array> {
-    batch.column_by_name(name)?.as_any().downcast_ref::<Int64Array>()
+    batch
+        .column_by_name(name)?
+        .as_any()
+        .downcast_ref::<Int64Array>()
 }
 
 /// `batch` with the int64 columns named in `replace` swapped for new values.
@@ -385,12 +462,12 @@ pub fn with_int_columns(
         .fields()
         .iter()
         .zip(batch.columns())
-        .map(|(field, column)| {
-            match replace.iter().find(|(name, _)| name == field.name()) {
+        .map(
+            |(field, column)| match replace.iter().find(|(name, _)| name == field.name()) {
                 Some((_, values)) => Arc::new(Int64Array::from(values.clone())) as ArrayRef,
                 None => column.clone(),
-            }
-        })
+            },
+        )
         .collect();
     RecordBatch::try_new(schema, columns)
 }
@@ -425,13 +502,24 @@ mod tests {
         ];
         let schema = frames_schema(&features);
         let state = schema.field_with_name("observation.state").unwrap();
-        assert!(matches!(state.data_type(), DataType::FixedSizeList(item, 3) if item.data_type() == &DataType::Float32));
+        assert!(
+            matches!(state.data_type(), DataType::FixedSizeList(item, 3) if item.data_type() == &DataType::Float32)
+        );
         assert_eq!(
-            schema.field_with_name("dmd.valid_fraction").unwrap().data_type(),
+            schema
+                .field_with_name("dmd.valid_fraction")
+                .unwrap()
+                .data_type(),
             &DataType::Float32
         );
-        assert_eq!(schema.field_with_name("timestamp").unwrap().data_type(), &DataType::Float32);
-        assert_eq!(schema.field_with_name("index").unwrap().data_type(), &DataType::Int64);
+        assert_eq!(
+            schema.field_with_name("timestamp").unwrap().data_type(),
+            &DataType::Float32
+        );
+        assert_eq!(
+            schema.field_with_name("index").unwrap().data_type(),
+            &DataType::Int64
+        );
     }
 
     #[test]

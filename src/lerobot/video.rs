@@ -18,7 +18,12 @@ pub fn ffmpeg_program() -> String {
 
 /// Whether the encoder takes frames of this size: yuv420p needs even sides, and SVT-AV1
 /// (the one in Debian 12) refuses frames smaller than 64 x 64.
-pub fn check_size(key: &str, width: u32, height: u32, options: &VideoOptions) -> Result<(), LeRobotError> {
+pub fn check_size(
+    key: &str,
+    width: u32,
+    height: u32,
+    options: &VideoOptions,
+) -> Result<(), LeRobotError> {
     let small = options.codec == VideoCodec::Av1 && (width < 64 || height < 64);
     if width % 2 == 0 && height % 2 == 0 && !small {
         return Ok(());
@@ -27,10 +32,16 @@ pub fn check_size(key: &str, width: u32, height: u32, options: &VideoOptions) ->
         key: key.to_owned(),
         expected: format!(
             "even sides{} for {} video",
-            if options.codec == VideoCodec::Av1 { " of at least 64 pixels" } else { "" },
+            if options.codec == VideoCodec::Av1 {
+                " of at least 64 pixels"
+            } else {
+                ""
+            },
             options.codec.codec_name()
         ),
-        found: format!("{width}x{height}: resize in decode, use video_codec = \"h264\" or write images = \"image\""),
+        found: format!(
+            "{width}x{height}: resize in decode, use video_codec = \"h264\" or write images = \"image\""
+        ),
     })
 }
 
@@ -66,14 +77,26 @@ impl VideoEncoder {
             .args(["-s", &format!("{width}x{height}"), "-r", &fps.to_string()])
             .args(["-i", "-", "-an"])
             .args(["-c:v", options.codec.encoder(), "-pix_fmt", "yuv420p"])
-            .args(["-g", &options.gop.to_string(), "-crf", &options.crf.to_string()])
+            .args([
+                "-g",
+                &options.gop.to_string(),
+                "-crf",
+                &options.crf.to_string(),
+            ])
             .args(["-preset", &options.preset_for_codec()]);
         if options.codec == VideoCodec::H264 {
             // One thread: x264's output is the same for any thread count only when told so.
             command.args(["-threads", "1"]);
         }
         command
-            .args(["-map_metadata", "-1", "-fflags", "+bitexact", "-flags:v", "+bitexact"])
+            .args([
+                "-map_metadata",
+                "-1",
+                "-fflags",
+                "+bitexact",
+                "-flags:v",
+                "+bitexact",
+            ])
             .args(["-f", "mp4"])
             .arg(path)
             .stdin(Stdio::piped())
@@ -127,7 +150,11 @@ impl VideoEncoder {
             .child
             .wait()
             .map_err(LeRobotError::io("wait for ffmpeg writing", &self.path))?;
-        let stderr = self.stderr.take().and_then(|h| h.join().ok()).unwrap_or_default();
+        let stderr = self
+            .stderr
+            .take()
+            .and_then(|h| h.join().ok())
+            .unwrap_or_default();
         if !status.success() {
             return Err(LeRobotError::Ffmpeg {
                 path: self.path.clone(),
@@ -145,7 +172,11 @@ impl VideoEncoder {
             .wait()
             .map(|s| s.to_string())
             .unwrap_or_else(|e| e.to_string());
-        let stderr = self.stderr.take().and_then(|h| h.join().ok()).unwrap_or_default();
+        let stderr = self
+            .stderr
+            .take()
+            .and_then(|h| h.join().ok())
+            .unwrap_or_default();
         let mut text = last_lines(&stderr);
         if let Some(e) = write_error {
             text = format!("{text} (writing frames: {e})");

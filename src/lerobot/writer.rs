@@ -161,7 +161,11 @@ impl DatasetWriter {
                 expected: format!("{} {:?}", f.dtype.name(), f.shape),
                 found,
             };
-            match (f.dtype, value, &mut episode.columns[column.min(last_column)]) {
+            match (
+                f.dtype,
+                value,
+                &mut episode.columns[column.min(last_column)],
+            ) {
                 (Dtype::Float32, FrameValue::F32(v), Column::F32(out)) if v.len() == f.len() => {
                     out.extend_from_slice(v);
                 }
@@ -169,11 +173,18 @@ impl DatasetWriter {
                 (Dtype::Image, FrameValue::Rgb(rgb), Column::Png(out)) => {
                     check_rgb(f, rgb).map_err(shape_error)?;
                     let (w, h) = f.size();
-                    let png = crate::ops::decode::encode(rgb, w, h, crate::frame::ImageFormat::Png, 0, false)
-                        .map_err(|source| LeRobotError::Png {
-                            key: f.key.clone(),
-                            source,
-                        })?;
+                    let png = crate::ops::decode::encode(
+                        rgb,
+                        w,
+                        h,
+                        crate::frame::ImageFormat::Png,
+                        0,
+                        false,
+                    )
+                    .map_err(|source| LeRobotError::Png {
+                        key: f.key.clone(),
+                        source,
+                    })?;
                     out.push(png);
                     episode.histograms[i].add_rgb(rgb);
                 }
@@ -183,8 +194,14 @@ impl DatasetWriter {
                         let (chunk, file) = chunk_and_file(episode_index, self.options.chunks_size);
                         let path = self.root.join(layout::video_file(&f.key, chunk, file));
                         let (w, h) = f.size();
-                        episode.encoders[i] =
-                            Some(VideoEncoder::start(&f.key, &path, w, h, fps, &self.options.video)?);
+                        episode.encoders[i] = Some(VideoEncoder::start(
+                            &f.key,
+                            &path,
+                            w,
+                            h,
+                            fps,
+                            &self.options.video,
+                        )?);
                     }
                     if let Some(encoder) = episode.encoders[i].as_mut() {
                         encoder.push(rgb)?;
@@ -234,7 +251,11 @@ impl DatasetWriter {
                 message,
             })?;
         let limit = self.options.data_files_size_in_mb * 1024 * 1024;
-        if self.data.as_ref().is_some_and(|d| d.bytes_written() >= limit) {
+        if self
+            .data
+            .as_ref()
+            .is_some_and(|d| d.bytes_written() >= limit)
+        {
             self.close_data_file()?;
         }
         if self.data.is_none() {
@@ -249,7 +270,12 @@ impl DatasetWriter {
 
         let seconds = episode.frames as f64 / f64::from(self.options.fps);
         let mut videos = Vec::new();
-        for (f, encoder) in self.options.features.iter().zip(episode.encoders.iter_mut()) {
+        for (f, encoder) in self
+            .options
+            .features
+            .iter()
+            .zip(episode.encoders.iter_mut())
+        {
             if let Some(encoder) = encoder.take() {
                 let path = encoder.finish()?;
                 self.bytes += std::fs::metadata(&path).map_or(0, |m| m.len());
@@ -377,11 +403,22 @@ impl DatasetWriter {
             chunks_size: self.options.chunks_size,
             data_files_size_in_mb: self.options.data_files_size_in_mb,
             video_files_size_in_mb: layout::DEFAULT_VIDEO_FILE_SIZE_MB,
-            has_video: self.options.features.iter().any(|f| f.dtype == Dtype::Video),
+            has_video: self
+                .options
+                .features
+                .iter()
+                .any(|f| f.dtype == Dtype::Video),
         };
-        let features = layout::features_json(&self.options.features, self.options.fps, &self.options.video);
+        let features = layout::features_json(
+            &self.options.features,
+            self.options.fps,
+            &self.options.video,
+        );
         // info.json last: a folder with it (and dmdflow.json) is complete.
-        layout::write_json(&self.root.join(INFO_PATH), &layout::info_json(&info, features))?;
+        layout::write_json(
+            &self.root.join(INFO_PATH),
+            &layout::info_json(&info, features),
+        )?;
         Ok(DatasetSummary {
             episodes: self.episodes.len() as u64,
             frames: self.total_frames,
@@ -403,7 +440,12 @@ fn order_stats(
         features
             .iter()
             .position(|f| f.key == key)
-            .or_else(|| stored.iter().position(|f| f.key == key).map(|p| p + features.len()))
+            .or_else(|| {
+                stored
+                    .iter()
+                    .position(|f| f.key == key)
+                    .map(|p| p + features.len())
+            })
             .unwrap_or(usize::MAX)
     };
     all.sort_by_key(|(k, _)| rank(k));

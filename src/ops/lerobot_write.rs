@@ -16,9 +16,7 @@ use serde_json::{Value, json};
 use crate::augment::label::{relative, rotation_vector};
 use crate::augment::sample::units_name;
 use crate::frame::{Frame, FrameKind, Image, LabeledSample, PixelFormat, PosedImage};
-use crate::lerobot::layout::{
-    DEFAULT_CHUNKS_SIZE, DEFAULT_DATA_FILE_SIZE_MB, is_dmdflow_dataset,
-};
+use crate::lerobot::layout::{DEFAULT_CHUNKS_SIZE, DEFAULT_DATA_FILE_SIZE_MB, is_dmdflow_dataset};
 use crate::lerobot::{
     DatasetOptions, DatasetWriter, Dtype, Feature, FrameValue, LeRobotError, VideoCodec,
     VideoOptions,
@@ -134,22 +132,43 @@ impl OperatorKind for LeRobotWrite {
             problems.push(ParamProblem::new("fps", "must be at least 1"));
         }
         if config.task.trim().is_empty() {
-            problems.push(ParamProblem::new("task", "must name the task (LeRobot's language instruction)"));
+            problems.push(ParamProblem::new(
+                "task",
+                "must name the task (LeRobot's language instruction)",
+            ));
         }
         if config.camera.is_empty() || config.camera.contains(['/', '.']) {
-            problems.push(ParamProblem::new("camera", format!("must be a plain name (no `/` or `.`), found {:?}", config.camera)));
+            problems.push(ParamProblem::new(
+                "camera",
+                format!(
+                    "must be a plain name (no `/` or `.`), found {:?}",
+                    config.camera
+                ),
+            ));
         }
         if !(0.0..=0.5).contains(&config.grid_tolerance) {
-            problems.push(ParamProblem::new("grid_tolerance", format!("must be 0 to 0.5 of a period, found {}", config.grid_tolerance)));
+            problems.push(ParamProblem::new(
+                "grid_tolerance",
+                format!(
+                    "must be 0 to 0.5 of a period, found {}",
+                    config.grid_tolerance
+                ),
+            ));
         }
         if config.chunks_size == 0 {
             problems.push(ParamProblem::new("chunks_size", "must be at least 1"));
         }
         if config.data_files_size_in_mb == 0 {
-            problems.push(ParamProblem::new("data_files_size_in_mb", "must be at least 1"));
+            problems.push(ParamProblem::new(
+                "data_files_size_in_mb",
+                "must be at least 1",
+            ));
         }
         if config.crf > 63 {
-            problems.push(ParamProblem::new("crf", format!("must be 0 to 63, found {}", config.crf)));
+            problems.push(ParamProblem::new(
+                "crf",
+                format!("must be 0 to 63, found {}", config.crf),
+            ));
         }
         if config.gop == 0 {
             problems.push(ParamProblem::new("gop", "must be at least 1"));
@@ -254,8 +273,20 @@ fn staging_path(path: &Path) -> PathBuf {
 fn rgb(image: &Image) -> Cow<'_, [u8]> {
     match image.format {
         PixelFormat::Rgb8 => Cow::Borrowed(&image.pixels[..]),
-        PixelFormat::Bgr8 => Cow::Owned(image.pixels.chunks_exact(3).flat_map(|p| [p[2], p[1], p[0]]).collect()),
-        PixelFormat::Rgba8 => Cow::Owned(image.pixels.chunks_exact(4).flat_map(|p| [p[0], p[1], p[2]]).collect()),
+        PixelFormat::Bgr8 => Cow::Owned(
+            image
+                .pixels
+                .chunks_exact(3)
+                .flat_map(|p| [p[2], p[1], p[0]])
+                .collect(),
+        ),
+        PixelFormat::Rgba8 => Cow::Owned(
+            image
+                .pixels
+                .chunks_exact(4)
+                .flat_map(|p| [p[0], p[1], p[2]])
+                .collect(),
+        ),
         PixelFormat::Mono8 => Cow::Owned(image.pixels.iter().flat_map(|&v| [v, v, v]).collect()),
     }
 }
@@ -264,14 +295,20 @@ fn rgb(image: &Image) -> Cow<'_, [u8]> {
 fn pose_values(pose: &Isometry3<f64>) -> Vec<f32> {
     let t = pose.translation.vector;
     let q = pose.rotation.quaternion();
-    [t.x, t.y, t.z, q.i, q.j, q.k, q.w].iter().map(|&v| v as f32).collect()
+    [t.x, t.y, t.z, q.i, q.j, q.k, q.w]
+        .iter()
+        .map(|&v| v as f32)
+        .collect()
 }
 
 /// `[dx, dy, dz, rx, ry, rz]` of a relative motion.
 fn motion_values(motion: &Isometry3<f64>) -> Vec<f32> {
     let t = motion.translation.vector;
     let r = rotation_vector(motion);
-    [t.x, t.y, t.z, r[0], r[1], r[2]].iter().map(|&v| v as f32).collect()
+    [t.x, t.y, t.z, r[0], r[1], r[2]]
+        .iter()
+        .map(|&v| v as f32)
+        .collect()
 }
 
 const STATE_NAMES: [&str; 7] = ["x", "y", "z", "qx", "qy", "qz", "qw"];
@@ -302,24 +339,48 @@ impl LeRobotWriteNode {
         };
         let mut features = vec![
             Feature::visual(&self.image_key(), dtype, shape.width, shape.height),
-            Feature::vector("observation.state", Dtype::Float32, &with_gripper(&STATE_NAMES)),
+            Feature::vector(
+                "observation.state",
+                Dtype::Float32,
+                &with_gripper(&STATE_NAMES),
+            ),
         ];
         let action: &[&str] = if shape.rotation {
             &["dx", "dy", "dz", "rx", "ry", "rz"]
         } else {
             &["dx", "dy", "dz"]
         };
-        features.push(Feature::vector("action", Dtype::Float32, &with_gripper(action)));
+        features.push(Feature::vector(
+            "action",
+            Dtype::Float32,
+            &with_gripper(action),
+        ));
         if self.mode == Mode::Samples {
-            features.push(Feature::vector("dmd.synthesized", Dtype::Int64, &["synthesized"]));
+            features.push(Feature::vector(
+                "dmd.synthesized",
+                Dtype::Int64,
+                &["synthesized"],
+            ));
             features.push(Feature::vector(
                 "dmd.perturbation",
                 Dtype::Float32,
                 &["tx", "ty", "tz", "rx", "ry", "rz"],
             ));
-            features.push(Feature::vector("dmd.valid_fraction", Dtype::Float32, &["valid_fraction"]));
-            features.push(Feature::vector("dmd.source_frame", Dtype::Int64, &["source_frame"]));
-            features.push(Feature::vector("dmd.sample_index", Dtype::Int64, &["sample_index"]));
+            features.push(Feature::vector(
+                "dmd.valid_fraction",
+                Dtype::Float32,
+                &["valid_fraction"],
+            ));
+            features.push(Feature::vector(
+                "dmd.source_frame",
+                Dtype::Int64,
+                &["source_frame"],
+            ));
+            features.push(Feature::vector(
+                "dmd.sample_index",
+                Dtype::Int64,
+                &["sample_index"],
+            ));
         }
         features
     }
@@ -338,17 +399,25 @@ impl LeRobotWriteNode {
                 source,
             })?;
         }
-        let video = VideoOptions {
-            codec: self.config.video_codec,
-            crf: self.config.crf,
-            gop: self.config.gop,
-            preset: self.config.preset.clone().unwrap_or_else(|| match self.config.video_codec {
-                VideoCodec::Av1 => "12".into(),
-                VideoCodec::H264 => "veryfast".into(),
-            }),
-        };
+        let video =
+            VideoOptions {
+                codec: self.config.video_codec,
+                crf: self.config.crf,
+                gop: self.config.gop,
+                preset: self.config.preset.clone().unwrap_or_else(|| {
+                    match self.config.video_codec {
+                        VideoCodec::Av1 => "12".into(),
+                        VideoCodec::H264 => "veryfast".into(),
+                    }
+                }),
+            };
         if self.storage() == ImageStorage::Video {
-            crate::lerobot::video::check_size(&self.image_key(), shape.width, shape.height, &video)?;
+            crate::lerobot::video::check_size(
+                &self.image_key(),
+                shape.width,
+                shape.height,
+                &video,
+            )?;
         }
         let options = DatasetOptions {
             fps: self.config.fps,
@@ -433,16 +502,34 @@ impl LeRobotWriteNode {
         }
     }
 
-    fn consistent(&self, log: &str, frame: u64, image: &Image, gripper: bool, rotation: bool) -> Result<(), LeRobotWriteError> {
+    fn consistent(
+        &self,
+        log: &str,
+        frame: u64,
+        image: &Image,
+        gripper: bool,
+        rotation: bool,
+    ) -> Result<(), LeRobotWriteError> {
         let Some((_, shape)) = &self.dataset else {
             return Ok(());
         };
         let what = if (image.width, image.height) != (shape.width, shape.height) {
-            format!("image {}x{}, expected {}x{}", image.width, image.height, shape.width, shape.height)
+            format!(
+                "image {}x{}, expected {}x{}",
+                image.width, image.height, shape.width, shape.height
+            )
         } else if gripper != shape.gripper {
-            format!("gripper state {}, expected {}", if gripper { "present" } else { "absent" }, if shape.gripper { "one" } else { "none" })
+            format!(
+                "gripper state {}, expected {}",
+                if gripper { "present" } else { "absent" },
+                if shape.gripper { "one" } else { "none" }
+            )
         } else if rotation != shape.rotation {
-            format!("rotation label {}, expected {}", if rotation { "present" } else { "absent" }, if shape.rotation { "one" } else { "none" })
+            format!(
+                "rotation label {}, expected {}",
+                if rotation { "present" } else { "absent" },
+                if shape.rotation { "one" } else { "none" }
+            )
         } else {
             return Ok(());
         };
@@ -455,7 +542,11 @@ impl LeRobotWriteNode {
 
     /// Writes demonstration frame `frame` with the action toward `next` (None: the last
     /// frame, which stays where it is).
-    fn write_demonstration(&mut self, frame: &PosedImage, next: Option<&PosedImage>) -> Result<(), BoxError> {
+    fn write_demonstration(
+        &mut self,
+        frame: &PosedImage,
+        next: Option<&PosedImage>,
+    ) -> Result<(), BoxError> {
         let Some((dataset, shape)) = self.dataset.as_mut() else {
             return Err(LeRobotError::Closed.into());
         };
@@ -470,7 +561,11 @@ impl LeRobotWriteNode {
             action.push(target.unwrap_or_default() as f32);
         }
         let pixels = rgb(&frame.image);
-        dataset.push(&[FrameValue::Rgb(&pixels), FrameValue::F32(&state), FrameValue::F32(&action)])?;
+        dataset.push(&[
+            FrameValue::Rgb(&pixels),
+            FrameValue::F32(&state),
+            FrameValue::F32(&action),
+        ])?;
         if let Some(e) = self.episode.as_mut() {
             e.frames += 1;
         }
@@ -479,7 +574,13 @@ impl LeRobotWriteNode {
 
     fn process_posed(&mut self, frame: Arc<PosedImage>, out: &mut Emitter) -> Result<(), BoxError> {
         let origin = &frame.image.origin;
-        self.consistent(&origin.log, origin.sequence, &frame.image, frame.gripper.is_some(), true)?;
+        self.consistent(
+            &origin.log,
+            origin.sequence,
+            &frame.image,
+            frame.gripper.is_some(),
+            true,
+        )?;
         self.open(Self::shape_of(&frame.image, frame.gripper.is_some(), true))?;
         self.episode_for(&origin.log, origin.stamp_nanos)?;
         let pending = self.episode.as_mut().and_then(|e| e.pending.take());
@@ -608,10 +709,12 @@ impl Operator for LeRobotWriteNode {
                 // The previous run's dataset (checked to be one) goes only now, so a failed
                 // run never loses it.
                 if is_dmdflow_dataset(&self.path) {
-                    std::fs::remove_dir_all(&self.path).map_err(|source| LeRobotWriteError::Io {
-                        action: "replace",
-                        path: self.path.clone(),
-                        source,
+                    std::fs::remove_dir_all(&self.path).map_err(|source| {
+                        LeRobotWriteError::Io {
+                            action: "replace",
+                            path: self.path.clone(),
+                            source,
+                        }
                     })?;
                 }
                 std::fs::rename(&staging, &self.path).map_err(|source| LeRobotWriteError::Io {

@@ -173,15 +173,7 @@ impl DatasetWriter {
                 (Dtype::Image, FrameValue::Rgb(rgb), Column::Png(out)) => {
                     check_rgb(f, rgb).map_err(shape_error)?;
                     let (w, h) = f.size();
-                    let png = crate::ops::decode::encode(
-                        rgb,
-                        w,
-                        h,
-                        crate::frame::ImageFormat::Png,
-                        0,
-                        false,
-                    )
-                    .map_err(|source| LeRobotError::Png {
+                    let png = png(rgb, w, h).map_err(|source| LeRobotError::Png {
                         key: f.key.clone(),
                         source,
                     })?;
@@ -450,6 +442,19 @@ fn order_stats(
     };
     all.sort_by_key(|(k, _)| rank(k));
     all
+}
+
+/// PNG bytes of an RGB8 frame (lossless: LeRobot's image features are PNG too).
+fn png(rgb: &[u8], width: u32, height: u32) -> Result<Vec<u8>, image::ImageError> {
+    use image::ImageEncoder;
+    let mut data = Vec::new();
+    image::codecs::png::PngEncoder::new(&mut data).write_image(
+        rgb,
+        width,
+        height,
+        image::ExtendedColorType::Rgb8,
+    )?;
+    Ok(data)
 }
 
 fn check_rgb(f: &Feature, rgb: &[u8]) -> Result<(), String> {

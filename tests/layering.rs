@@ -245,7 +245,8 @@ fn upward_imports(src: &Path, order: &[String]) -> Vec<String> {
             if reach.target == *own {
                 continue;
             }
-            let (Some(&from), Some(&to)) = (rank.get(own.as_str()), rank.get(reach.target.as_str()))
+            let (Some(&from), Some(&to)) =
+                (rank.get(own.as_str()), rank.get(reach.target.as_str()))
             else {
                 continue; // an item of lib.rs, not a module
             };

@@ -262,16 +262,16 @@ fn frames_off_the_fps_grid_are_counted_and_reported() {
     let log = tmp.path().join("ten_hz.mcap");
     support::record_small(&log, 5, 6);
     let out = tmp.path().join("dataset");
-    // Recorded at 10 Hz, declared 15 fps: the frames drift off the 15 fps grid.
-    let o = convert(
-        "graphs/to-lerobot.toml",
-        &out,
-        &[
-            &format!("log.paths=[\"{}\"]", log.display()),
-            "decode.resize=[64, 64]",
-            "dataset.fps=15",
-        ],
-    );
+    // Recorded at 10 Hz, declared 15 fps: the frames drift off the 15 fps grid. Not quiet:
+    // the run's table names the skip reason and its first frame.
+    let mut c = Command::new(env!("CARGO_BIN_EXE_dmdflow"));
+    c.current_dir(repo())
+        .args(["run", "graphs/to-lerobot.toml", "--set"])
+        .arg(format!("dataset.path={}", out.display()))
+        .arg("--set")
+        .arg(format!("log.paths=[\"{}\"]", log.display()))
+        .args(["--set", "decode.resize=[64, 64]", "--set", "dataset.fps=15"]);
+    let o = run(c);
     assert_eq!(o.status.code(), Some(3), "{}", stderr(&o));
     assert!(stderr(&o).contains("off-fps-grid"), "{}", stderr(&o));
     let made: Value =

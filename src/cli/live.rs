@@ -11,9 +11,9 @@ use anyhow::Context;
 use clap::Args;
 
 use super::exit;
+use crate::clock::wall_clock_nanos;
 use crate::models::policy::{self, Policy};
 use crate::models::runtime::Device;
-use crate::clock::wall_clock_nanos;
 use crate::sim::robot::{self, RobotOptions, RobotReport, quantile};
 use crate::transport::shm::{ShmEncoding, ShmHeader, ShmPublisher, ShmSubscriber};
 

@@ -45,7 +45,9 @@ impl GripperStateMsg {
 
 /// Reads a `gripper_state.json`: a JSON array (state per frame index) or an object whose keys
 /// are frame indices. Errors say which entry is wrong.
-pub fn read_gripper_states(path: &std::path::Path) -> Result<std::collections::BTreeMap<u64, f64>, String> {
+pub fn read_gripper_states(
+    path: &std::path::Path,
+) -> Result<std::collections::BTreeMap<u64, f64>, String> {
     let text = std::fs::read_to_string(path)
         .map_err(|e| format!("cannot read {}: {e}", path.display()))?;
     let value: serde_json::Value =

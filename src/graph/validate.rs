@@ -9,12 +9,12 @@ use indexmap::IndexMap;
 use toml::Spanned;
 
 use super::diagnostic::{GraphReport, Problem};
-use crate::hint::closest;
-use crate::spanned::{self, Key, Node, Value};
 use super::{BulkParams, EdgeDecl, Graph, Mode, NodeDecl, Override, ParamRef, graph_dir};
+use crate::hint::closest;
 use crate::operator::params::ParamSchema;
-use crate::ops::registry;
 use crate::operator::{NodeContext, OpSpec, PortType};
+use crate::ops::registry;
+use crate::spanned::{self, Key, Node, Value};
 use crate::transport::EdgePolicy;
 
 /// Spans of values that came from `--set` rather than the file.

@@ -12,11 +12,11 @@ use std::path::{Path, PathBuf};
 use nalgebra::Isometry3;
 
 use crate::codecs::gripper::{GRIPPER_SCHEMA, GRIPPER_SCHEMA_NAME, GRIPPER_TOPIC, GripperStateMsg};
+use crate::codecs::topics::{CALIBRATION_TOPIC, IMAGE_TOPIC, POSE_TOPIC};
 use crate::codecs::{CalibrationMsg, CompressedImageMsg, Message, PoseMsg};
 use crate::frame::Intrinsics;
 use crate::geometry::trajectory::TrajectoryError;
 use crate::mcapio::{LogWriter, McapIoError};
-use crate::codecs::topics::{CALIBRATION_TOPIC, IMAGE_TOPIC, POSE_TOPIC};
 
 /// What every importer needs beyond its files.
 #[derive(Debug, Clone, Copy, PartialEq)]

@@ -6,8 +6,8 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use super::{ImportError, ImportOptions, ImportSummary, LogBuilder, image_files, stamp_at_rate};
-use crate::geometry::trajectory::{self, TrajectoryFormat, frame_index_from_name};
 use crate::codecs::gripper::read_gripper_states;
+use crate::geometry::trajectory::{self, TrajectoryFormat, frame_index_from_name};
 
 /// Where the trajectory of a reference folder is, and in which format.
 fn trajectory_file(dir: &Path) -> Result<(PathBuf, TrajectoryFormat), ImportError> {

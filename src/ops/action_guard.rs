@@ -13,11 +13,11 @@ use nalgebra::{Isometry3, Point3, Vector3};
 use schemars::JsonSchema;
 use serde::Deserialize;
 
+use crate::clock::wall_clock_nanos;
 use crate::frame::{Action, Frame, FrameKind, FrameOrigin, HoldReason, Limited};
 use crate::operator::{
     BoxError, Built, NodeContext, Operator, OperatorKind, ParamProblem, PortSpec,
 };
-use crate::clock::wall_clock_nanos;
 use crate::transport::Emitter;
 
 pub struct ActionGuard;

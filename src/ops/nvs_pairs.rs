@@ -8,11 +8,11 @@ use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
 use crate::augment::perturb::sample_rng;
+use crate::augment::sample::log_name;
 use crate::frame::{Frame, FrameKind, PosedImage, ViewPair};
 use crate::operator::{
     BoxError, Built, NodeContext, Operator, OperatorKind, ParamProblem, PortSpec,
 };
-use crate::augment::sample::log_name;
 use crate::transport::Emitter;
 
 pub struct NvsPairs;

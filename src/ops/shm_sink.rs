@@ -4,11 +4,11 @@
 use schemars::JsonSchema;
 use serde::Deserialize;
 
+use crate::clock::wall_clock_nanos;
 use crate::frame::{Frame, FrameKind};
 use crate::operator::{
     BoxError, Built, NodeContext, Operator, OperatorKind, ParamProblem, PortSpec,
 };
-use crate::clock::wall_clock_nanos;
 use crate::transport::Emitter;
 use crate::transport::shm::{
     ACTION_BYTES, ActionRecord, ShmEncoding, ShmHeader, ShmPublisher, encode_action,

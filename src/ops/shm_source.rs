@@ -11,6 +11,7 @@ use std::time::{Duration, Instant};
 use schemars::JsonSchema;
 use serde::Deserialize;
 
+use crate::clock::wall_clock_nanos;
 use crate::frame::{
     Action, CompressedImage, Frame, FrameKind, FrameOrigin, HoldReason, Image, ImageFormat,
     PixelFormat, PixelMap, Pose,
@@ -18,7 +19,6 @@ use crate::frame::{
 use crate::operator::{
     BoxError, Built, NodeContext, OperatorKind, ParamProblem, PortSpec, Produced, Source,
 };
-use crate::clock::wall_clock_nanos;
 use crate::transport::Emitter;
 use crate::transport::shm::{
     PublisherState, ShmEncoding, ShmHeader, ShmSubscriber, pose_from_wire,

@@ -13,6 +13,7 @@ use serde::{Deserialize, Serialize};
 use std::path::PathBuf;
 
 use crate::augment::perturb::sample_rng;
+use crate::augment::sample::log_name;
 use crate::augment::warp::{self, Plane};
 use crate::frame::{Frame, FrameKind, Image, Perturbation, PixelFormat, SynthesizedView};
 use crate::models::diffusion::{Diffusion, DiffusionOptions, DiffusionPaths, Request, SamplerKind};
@@ -20,7 +21,6 @@ use crate::models::runtime::Device;
 use crate::operator::{
     BoxError, Built, NodeContext, Operator, OperatorKind, ParamProblem, PortSpec,
 };
-use crate::augment::sample::log_name;
 use crate::transport::Emitter;
 
 pub struct Synthesize;

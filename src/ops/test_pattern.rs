@@ -151,4 +151,3 @@ impl Source for TestPatternSource {
         Some(self.config.count)
     }
 }
-

@@ -13,8 +13,8 @@ use nalgebra::{Isometry3, Point3, Vector3};
 
 use super::SimError;
 use super::dynamics::{self, TIP_IN_CAMERA_M, TIP_RADIUS_M};
-use crate::rng::{SplitMix64, det_atan2};
 use super::scene::{Scene, camera_pose, camera_rotation};
+use crate::rng::{SplitMix64, det_atan2};
 
 /// Settings of the scripted expert and of play motion.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]

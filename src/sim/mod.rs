@@ -15,13 +15,13 @@ pub use crate::rng;
 pub mod robot;
 pub mod scene;
 
+pub use crate::rng::SplitMix64;
 pub use dynamics::{
     SUCCESS_RADIUS_M, TIP_IN_CAMERA_M, TIP_RADIUS_M, camera_from_tip, step, success, world_from_tip,
 };
 pub use error::SimError;
 pub use expert::{Demo, DemoFrame, ExpertOptions, play_demo, push_demo};
 pub use render::{SKY_COLOUR, encode_jpeg, render, table_colour};
-pub use crate::rng::SplitMix64;
 pub use scene::{
     Intrinsics, PUCK_COLOUR, Puck, Scene, TARGET_COLOUR, TableTexture, camera_pose,
     camera_rotation, table_homography_b_from_a,

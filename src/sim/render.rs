@@ -14,8 +14,8 @@ use image::codecs::jpeg::JpegEncoder;
 use nalgebra::Isometry3;
 
 use super::SimError;
-use crate::rng::mix64;
 use super::scene::{Intrinsics, OCTAVES, Scene, TARGET_COLOUR};
+use crate::rng::mix64;
 
 /// Colour of rays that hit nothing (pointing above the horizon).
 pub const SKY_COLOUR: [u8; 3] = [150, 190, 235];

@@ -16,10 +16,10 @@ use super::record::{
     CALIBRATION_TOPIC, IMAGE_TOPIC, POSE_TOPIC, calibration_msg, intrinsics, pose_msg,
 };
 use super::{ExpertOptions, Scene, encode_jpeg, push_demo, render};
+use crate::clock::wall_clock_nanos;
 use crate::codecs::action_json::{self, LoggedAction};
 use crate::codecs::{CompressedImageMsg, Message};
 use crate::mcapio::LogWriter;
-use crate::clock::wall_clock_nanos;
 use crate::transport::shm::{
     ActionRecord, ShmEncoding, ShmHeader, ShmPublisher, ShmSubscriber, decode_action, hold_name,
     pose_to_wire,

@@ -13,6 +13,7 @@ pub mod geometry;
 pub mod graph;
 pub mod hint;
 pub mod import;
+pub mod lerobot;
 pub mod mcapio;
 pub mod models;
 pub mod operator;

@@ -331,7 +331,7 @@ fn ros2_cdr_and_foxglove_json_images_decode_through_the_engine() {
 fn an_unsupported_schema_fails_check_naming_topic_schema_and_what_is_supported() {
     let dir = tempfile::tempdir().unwrap();
     let talker =
-        support::shared_data().join("rosbag2/rosbag2_py_test_resources_mcap_talker_talker.mcap");
+        support::real_data().join("rosbag2/rosbag2_py_test_resources_mcap_talker_talker.mcap");
     let g = frame_log_graph(dir.path(), &talker);
     let report = graph::load(&g, &[]).unwrap_err();
     let message = &report.problems[0].message;

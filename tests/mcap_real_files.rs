@@ -7,7 +7,7 @@ use dmdflow::mcapio::{LogReader, McapIoError, ReadOptions, inspect};
 mod support;
 
 fn files(dir: &str) -> Vec<PathBuf> {
-    let dir = support::shared_data().join(dir);
+    let dir = support::real_data().join(dir);
     let entries = std::fs::read_dir(&dir).unwrap_or_else(|e| panic!("{}: {e}", dir.display()));
     let mut out: Vec<PathBuf> = entries
         .filter_map(|e| e.ok().map(|e| e.path()))
@@ -20,7 +20,7 @@ fn files(dir: &str) -> Vec<PathBuf> {
 #[test]
 fn rosbag2_files_inspect_and_are_rejected_as_unsupported() {
     let files = files("rosbag2");
-    assert!(!files.is_empty(), "no rosbag2 files in the shared data");
+    assert!(!files.is_empty(), "no rosbag2 files in fixtures/real");
     for path in files {
         let report = inspect(&path).unwrap_or_else(|e| panic!("inspect {}: {e}", path.display()));
         println!("{report}");
@@ -62,7 +62,7 @@ fn rosbag2_files_inspect_and_are_rejected_as_unsupported() {
 
 #[test]
 fn wrong_format_encoding_is_reported() {
-    let path = support::shared_data()
+    let path = support::real_data()
         .join("rosbag2/rosbag2_tests_resources_mcap_wrong_rmw_test_wrong_rmw_test_0.mcap");
     let report = inspect(&path).unwrap();
     assert!(

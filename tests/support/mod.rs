@@ -1,5 +1,6 @@
-//! Helpers shared by the integration tests: where the shared data and the Python venv are,
-//! and the reference-layout folders made from recorder logs (`reference_layout`).
+//! Helpers shared by the integration tests: where the real third-party files (`fixtures/real`)
+//! and the Python venv are, and the reference-layout folders made from recorder logs
+//! (`reference_layout`).
 
 #![allow(dead_code)]
 
@@ -8,15 +9,10 @@ pub mod reference_layout;
 
 use std::path::PathBuf;
 
-/// The real MCAP files from other projects, in `../shared/data/real` beside the checkout.
-pub fn shared_data() -> PathBuf {
-    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/data/real");
-    assert!(
-        dir.is_dir(),
-        "the real MCAP files are missing: expected them at {} (the shared/ folder beside the checkout)",
-        dir.display()
-    );
-    dir
+/// The real MCAP files from other projects, committed in `fixtures/real` with their
+/// licences and sources, so a fresh clone tests with nothing beside it.
+pub fn real_data() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("fixtures/real")
 }
 
 /// The Python of the test venv (`.venv`, made by the README's test command), or

@@ -69,6 +69,8 @@ fn import(dir: &Path, out: &Path) -> std::process::Output {
         .arg("--out")
         .arg(out)
         .args(["--intrinsics", "52,52,32,24"])
+        // These logs are short: the reference's 60-frame gate is tested in tests/reallogs.rs.
+        .args(["--min-valid", "1"])
         .output()
         .unwrap()
 }
@@ -124,8 +126,9 @@ fn orbslam_csv_folder_imports_with_the_originals_images_poses_and_gripper() {
         assert_eq!(states.get(&frames[k].stamp_nanos), Some(&want), "frame {k}");
     }
 
-    // The augmentation graph over the imported log labels each sample with its gripper state
-    // and filters the frame taken while the gripper closes.
+    // The augmentation graph over the imported log labels each sample with its gripper state;
+    // the frame taken while the gripper closes keeps its real view but has no synthesized
+    // ones.
     let bulk = tmp.path().join("bulk");
     let run = dmdflow()
         .current_dir(env!("CARGO_MANIFEST_DIR"))
@@ -143,18 +146,23 @@ fn orbslam_csv_folder_imports_with_the_originals_images_poses_and_gripper() {
     );
     let index = std::fs::read_to_string(bulk.join("index.jsonl")).unwrap();
     let mut labelled = 0;
+    let mut closing_real = 0;
     for line in index.lines() {
         let v: serde_json::Value = serde_json::from_str(line).unwrap();
         assert_eq!(v["input"], "demo_a.mcap");
         let frame = v["frame"].as_u64().unwrap() as usize;
         // Frame numbers in the imported log count its images, which skip the lost one.
         let k = kept[frame];
-        assert_ne!(k, n / 2, "the closing frame is filtered");
+        if k == n / 2 {
+            assert_eq!(v["kind"], "real", "the closing frame is no synthesis source: {line}");
+            closing_real += 1;
+        }
         let want = f64::from(reference_layout::gripper_state(k, n));
         assert_eq!(v["label"]["gripper"].as_f64(), Some(want), "{line}");
         labelled += 1;
     }
     assert!(labelled > 0);
+    assert_eq!(closing_real, 1, "the closing frame's real view stays");
 }
 
 #[test]

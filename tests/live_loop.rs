@@ -137,8 +137,19 @@ fn closed_loop_at_30_hz_then_the_offline_twin_gives_the_same_actions() {
     );
     assert!(episode["latency_ms_p50"].as_f64().unwrap() > 0.0);
     let status = wait_with_limit(&mut engine, Duration::from_secs(30));
-    // 0, or 3 where the loaded machine made frames late (counted holds).
-    assert!(matches!(status.code(), Some(0 | 3)), "engine: {status}");
+    // The exit code follows the engine's own report: 3 exactly when it counted skips (a
+    // loaded machine makes frames late or malformed), else 0.
+    let engine_metrics: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&metrics).unwrap()).unwrap();
+    let skipped: u64 = engine_metrics["nodes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .flat_map(|n| n["skipped"].as_object().unwrap().values())
+        .map(|s| s["count"].as_u64().unwrap())
+        .sum();
+    let expected = if skipped > 0 { 3 } else { 0 };
+    assert_eq!(status.code(), Some(expected), "engine: {status}, {skipped} skipped");
 
     // The same frames through the offline twin.
     let episode_log = dir.path().join("episode-000.mcap");

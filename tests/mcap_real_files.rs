@@ -113,7 +113,9 @@ fn mcap_crate_files() {
             let r = inspected.unwrap();
             assert!(r.indexed);
             assert_eq!(r.message_count, 826);
-            assert!(r.message_count > 0);
+            // Every message is on a declared channel, and the counts add up.
+            let per_channel: u64 = r.channels.iter().map(|c| c.message_count).sum();
+            assert_eq!(per_channel, 826, "{name}");
             assert!(matches!(
                 opened.err().unwrap(),
                 McapIoError::UnsupportedSchema { .. }

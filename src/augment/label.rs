@@ -6,6 +6,42 @@ use nalgebra::Isometry3;
 
 use crate::frame::TranslationUnits;
 
+/// How far ahead a label's target frame lies: a count of frames of the original recording,
+/// or a time, turned into frames by the trajectory's own frame rate.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Horizon {
+    Frames(u64),
+    Secs(f64),
+}
+
+/// The reference's GoPro logs run at 59.94 fps; its horizons of 30 (synthesized views) and
+/// 10 (real views) raw frames are these times.
+pub const GOPRO_FPS: f64 = 60_000.0 / 1001.0;
+
+impl Horizon {
+    /// Frames ahead on a trajectory with `period_secs` between frames: a time is rounded to
+    /// the nearest whole frame, at least one. `None` when a time is asked of a trajectory
+    /// whose frame rate is unknown (fewer than two frames with distinct stamps).
+    pub fn frames(self, period_secs: f64) -> Option<u64> {
+        match self {
+            Horizon::Frames(k) => Some(k),
+            Horizon::Secs(secs) if period_secs > 0.0 => {
+                Some(((secs / period_secs).round() as u64).max(1))
+            }
+            Horizon::Secs(_) => None,
+        }
+    }
+}
+
+impl std::fmt::Display for Horizon {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Horizon::Frames(k) => write!(f, "{k} frames"),
+            Horizon::Secs(s) => write!(f, "{s:.3} s"),
+        }
+    }
+}
+
 /// `t_from_(t+k)`: the pose of camera t+k in camera t.
 pub fn relative(
     world_from_t: &Isometry3<f64>,

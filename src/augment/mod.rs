@@ -7,4 +7,5 @@ pub mod perturb;
 pub mod preview;
 pub mod sample;
 pub mod shard;
+pub mod trajectory;
 pub mod warp;

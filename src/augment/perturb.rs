@@ -32,6 +32,16 @@ pub const METRIC_MAGNITUDE_M: [f64; 2] = [0.02, 0.04];
 pub const RELATIVE_MAGNITUDE: [f64; 2] = [0.2, 1.0];
 
 impl TaskPreset {
+    /// The magnitude range and whether it is relative to the trajectory's step size s, as
+    /// the released code samples them: push (COLMAP, no scale) [0.2 s, s], the GoPro tasks
+    /// (metric ORB-SLAM3) [0.02, 0.04] m.
+    pub fn magnitude(self) -> ([f64; 2], bool) {
+        match self {
+            TaskPreset::Push => (RELATIVE_MAGNITUDE, true),
+            TaskPreset::Stack | TaskPreset::Pour | TaskPreset::Hang => (METRIC_MAGNITUDE_M, false),
+        }
+    }
+
     /// Per-axis rotation ranges in degrees (x, y, z), None for translation only.
     pub fn rotation_deg(self) -> Option<[[f64; 2]; 3]> {
         match self {
@@ -89,19 +99,6 @@ pub fn sample(ranges: &PerturbationRanges, max_step: f64, rng: &mut SplitMix64) 
         None => nalgebra::UnitQuaternion::identity(),
     };
     Isometry3::from_parts(Translation3::from(direction * magnitude), rotation)
-}
-
-/// The largest camera displacement between adjacent poses of a trajectory, in order.
-pub fn max_step<'a>(poses: impl IntoIterator<Item = &'a Isometry3<f64>>) -> f64 {
-    let mut previous: Option<&Isometry3<f64>> = None;
-    let mut largest = 0.0f64;
-    for pose in poses {
-        if let Some(p) = previous {
-            largest = largest.max((pose.translation.vector - p.translation.vector).norm());
-        }
-        previous = Some(pose);
-    }
-    largest
 }
 
 #[cfg(test)]
@@ -184,11 +181,5 @@ mod tests {
                 .norm();
             assert!((0.1..=0.5).contains(&m), "{m}");
         }
-        let poses = [
-            Isometry3::translation(0.0, 0.0, 0.0),
-            Isometry3::translation(0.3, 0.0, 0.0),
-            Isometry3::translation(0.3, 0.5, 0.0),
-        ];
-        assert!((max_step(&poses) - 0.5).abs() < 1e-12);
     }
 }

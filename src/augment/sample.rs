@@ -71,7 +71,7 @@ pub fn sample_json(sample: &LabeledSample) -> Value {
         "stamp_nanos": origin.stamp_nanos,
         "kind": if sample.is_real() { "real" } else { "synthesized" },
         "sample_index": if sample.is_real() { Value::Null } else { json!(p.sample_index) },
-        "target_frame": origin.sequence + sample.k,
+        "target_frame": sample.target_sequence,
         "k": sample.k,
         "label": {
             "translation": sample.translation,

@@ -474,6 +474,22 @@ impl Plan {
                 Some(reason),
             ));
         }
+        if report.wrote_nothing() {
+            // Nothing written is not done: no marker, no empty output for the merge to list.
+            let _ = remove_any(output);
+            let reason = report
+                .warnings
+                .iter()
+                .map(|w| format!("{} (hint: {})", w.message, w.hint))
+                .collect::<Vec<_>>()
+                .join("; ");
+            return with_counts(InputReport::new(
+                input,
+                rel,
+                InputStatus::Failed,
+                Some(reason),
+            ));
+        }
         let lost = report.lost_data().then(|| {
             format!(
                 "{} skipped, {} dropped",

@@ -25,6 +25,7 @@ pub mod exit {
     pub const ERROR: u8 = 1;
     pub const INVALID: u8 = 2;
     pub const DATA_LOST: u8 = 3;
+    pub const NOTHING_WRITTEN: u8 = 4;
     pub const INTERRUPTED: u8 = 130;
 }
 
@@ -35,6 +36,8 @@ Exit codes:
        or the link to it failed)
   2    usage error or invalid graph (nothing was run)
   3    finished, but data was lost or skipped (see the report)
+  4    finished, but wrote nothing: every output is empty (the report names the filter or
+       node that removed everything, with a hint); in a bulk run, an input counts as failed
   130  interrupted by Ctrl-C (outputs kept as *.partial; `franka`: the arm held and the
        motion finished)
 
@@ -181,6 +184,19 @@ enum ImportCommand {
         /// Frame rate, for stamps where the trajectory has no times (COLMAP).
         #[arg(long, default_value_t = 10.0)]
         rate_hz: f64,
+        /// Quality gate: a demonstration with more lost frames (no valid pose) is not
+        /// written (the reference's 10).
+        #[arg(long, default_value_t = 10)]
+        max_lost: u64,
+        /// Quality gate: a demonstration with fewer valid frames is not written (the
+        /// reference's 60).
+        #[arg(long, default_value_t = 60)]
+        min_valid: u64,
+        /// The camera is a fisheye (Kannala-Brandt / OpenCV fisheye, as UMI's GoPro) with
+        /// these coefficients; `--intrinsics` is then its K. The calibration says so, for
+        /// `decode`'s `fisheye_calibration` to rectify the images.
+        #[arg(long, value_name = "K1,K2,K3,K4")]
+        fisheye: Option<String>,
     },
     /// A plain image folder with a TUM trajectory (timestamp tx ty tz qx qy qz qw).
     Tum {
@@ -274,7 +290,7 @@ fn dispatch(cli: &Cli) -> anyhow::Result<u8> {
             let mut code = exit::OK;
             for file in files {
                 let loaded = if *bulk {
-                    graph::load_for_bulk(file, &overrides)
+                    graph::load_for_bulk(file, &overrides, None)
                 } else {
                     graph::load(file, &overrides)
                 };
@@ -544,13 +560,6 @@ fn bulk_run(
     args: &BulkArgs,
     quiet: bool,
 ) -> anyhow::Result<u8> {
-    let base = match graph::load_for_bulk(file, &overrides) {
-        Ok(g) => g,
-        Err(report) => {
-            print_report(&report);
-            return Ok(exit::INVALID);
-        }
-    };
     let all = match crate::bulk::expand(args.inputs) {
         Ok(all) => all,
         Err(e) => {
@@ -558,9 +567,18 @@ fn bulk_run(
             return Ok(exit::INVALID);
         }
     };
-    let inputs = args.shard.slice(&all);
     let cwd = std::env::current_dir().context("finding the current folder")?;
     let out_dir = crate::operator::normalize(&cwd.join(args.out));
+    // Checked once as it will run, with an input in place of the file's placeholder.
+    let first = all.first().map(|i| (i.path.as_path(), out_dir.as_path()));
+    let base = match graph::load_for_bulk(file, &overrides, first) {
+        Ok(g) => g,
+        Err(report) => {
+            print_report(&report);
+            return Ok(exit::INVALID);
+        }
+    };
+    let inputs = args.shard.slice(&all);
     if !quiet {
         eprintln!(
             "bulk run of {}: {} of {} inputs (shard {}), {} at a time, into {}",
@@ -641,9 +659,39 @@ fn import(command: &ImportCommand, quiet: bool) -> anyhow::Result<u8> {
             return Ok(exit::INVALID);
         }
     };
+    let gates = match command {
+        ImportCommand::Reference {
+            max_lost,
+            min_valid,
+            ..
+        } => import::DemoGates {
+            max_lost_frames: *max_lost,
+            min_valid_frames: *min_valid,
+        },
+        // A TUM trajectory has no lost frames to count; every image in its span is kept.
+        ImportCommand::Tum { .. } => import::DemoGates {
+            max_lost_frames: u64::MAX,
+            min_valid_frames: 0,
+        },
+    };
+    let fisheye = match command {
+        ImportCommand::Reference {
+            fisheye: Some(text),
+            ..
+        } => match import::parse_fisheye(text) {
+            Ok(d) => Some(d),
+            Err(e) => {
+                eprintln!("error: --fisheye {e}");
+                return Ok(exit::INVALID);
+            }
+        },
+        _ => None,
+    };
     let options = ImportOptions {
         intrinsics,
         rate_hz,
+        gates,
+        fisheye,
     };
     let mut code = exit::OK;
     let mut report = |result: Result<import::ImportSummary, import::ImportError>| match result {
@@ -721,7 +769,19 @@ fn run(graph: &graph::Graph, metrics: Option<&std::path::Path>, quiet: bool) -> 
         eprintln!("no output of this run was kept");
         return Ok(exit::ERROR);
     }
+    // Loud whatever --quiet says: a run that filtered most of its input or wrote nothing
+    // is likely not what was meant.
+    for w in &report.warnings {
+        eprintln!("warning: {}\n  hint: {}", w.message, w.hint);
+    }
     Ok(match report.outcome {
+        Outcome::Complete if report.wrote_nothing() => {
+            eprintln!(
+                "finished in {:.2} s, but wrote nothing (exit code 4)",
+                report.elapsed_secs
+            );
+            exit::NOTHING_WRITTEN
+        }
         Outcome::Interrupted => {
             eprintln!(
                 "interrupted after {:.1} s: outputs kept under *.partial names",

@@ -1,10 +1,12 @@
 //! Message codecs: the neutral message structs the engine works with, and the decoders/encoders that
-//! map them to and from Foxglove protobuf, Foxglove JSON and ROS 2 CDR payloads found in MCAP files.
+//! map them to and from Foxglove protobuf, Foxglove JSON and ROS 2 CDR payloads found in MCAP files,
+//! and the strict decoder of the compressed images they carry (`image_data`).
 
 pub mod action_json;
 pub mod foxglove_json;
 pub mod foxglove_proto;
 pub mod gripper;
+pub mod image_data;
 pub mod ros2_cdr;
 
 /// A compressed image (JPEG, PNG, ...) as carried by `foxglove.CompressedImage` or

@@ -135,6 +135,10 @@ pub struct Image {
     /// How pixel coordinates of this image relate to those of the recorded image (crops and
     /// resizes), so intrinsics recorded for the camera can be carried over.
     pub from_recorded: PixelMap,
+    /// Where `decode` rectified a fisheye image: the pinhole camera it made. `from_recorded`
+    /// then maps from that camera's pixels, and these intrinsics replace the recorded
+    /// (fisheye) calibration.
+    pub rectified_to: Option<Intrinsics>,
 }
 
 /// A crop-and-scale of pixel coordinates: `u = (u_recorded - offset_x) * scale_x`, same for v.
@@ -266,8 +270,11 @@ pub struct Trajectory {
     pub log: Arc<str>,
     pub world_from_camera: std::collections::BTreeMap<u64, Isometry3<f64>>,
     pub gripper: std::collections::BTreeMap<u64, f64>,
-    /// The largest camera displacement between adjacent frames (`s` in the reference), the
-    /// trajectory's own length scale.
+    /// Frame numbers in the original recording (recovered from the stamps, so lost frames
+    /// leave gaps) and the frame period: what horizons count in.
+    pub clock: crate::augment::trajectory::FrameClock,
+    /// The largest camera displacement between adjacent frames per frame of gap (`s` in the
+    /// reference), the trajectory's own length scale.
     pub max_step: f64,
 }
 
@@ -309,7 +316,10 @@ pub enum TranslationUnits {
 #[derive(Debug, Clone)]
 pub struct LabeledSample {
     pub view: Arc<SynthesizedView>,
+    /// Frames ahead of the view's frame (in original frame numbers) the target lies.
     pub k: u64,
+    /// The target frame's sequence in the log.
+    pub target_sequence: u64,
     /// The label `view_from_(t+k)`, full SE(3), in the trajectory's units.
     pub view_from_target: Isometry3<f64>,
     /// Translation label as trained on, in `units`.

@@ -2,6 +2,7 @@
 //! `schemas/conventions.md`): `a_from_b` maps points in frame b into frame a; cameras use
 //! OpenCV axes (x right, y down, z forward).
 
+pub mod fisheye;
 pub mod trajectory;
 
 use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion, Vector3};

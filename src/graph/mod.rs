@@ -206,9 +206,84 @@ pub fn load(path: &Path, overrides: &[Override]) -> Result<Graph, GraphReport> {
 }
 
 /// As [`load`], for a run over many inputs: the graph must name its input and output
-/// parameters.
-pub fn load_for_bulk(path: &Path, overrides: &[Override]) -> Result<Graph, GraphReport> {
-    load_as(path, overrides, true)
+/// parameters. With `first_input`, the graph is checked as it runs: its input parameters
+/// set to that input and its output into `out_dir`, so the file's placeholder input (which
+/// `--inputs` replaces) need not exist.
+pub fn load_for_bulk(
+    path: &Path,
+    overrides: &[Override],
+    first_input: Option<(&Path, &Path)>,
+) -> Result<Graph, GraphReport> {
+    let mut all = overrides.to_vec();
+    if let Some((input, out_dir)) = first_input {
+        all.extend(bulk_template_overrides(path, input, out_dir));
+    }
+    load_as(path, &all, true)
+}
+
+/// The overrides a bulk run gives its graph for one input, read from the file's `[graph]`
+/// `input` and `output` settings as written (a list parameter gets a one-path list; the
+/// output keeps its file name, for its extension, inside `out_dir`). Settings that do not
+/// resolve give nothing here; validation reports them.
+fn bulk_template_overrides(path: &Path, input: &Path, out_dir: &Path) -> Vec<Override> {
+    let Some(root) = std::fs::read_to_string(path)
+        .ok()
+        .and_then(|text| text.parse::<toml::Table>().ok())
+    else {
+        return Vec::new();
+    };
+    let param = |text: &str| -> Option<(String, String, Option<toml::Value>)> {
+        let (node, key) = text.split_once('.')?;
+        let value = root
+            .get("nodes")
+            .and_then(|n| n.get(node))
+            .and_then(|n| n.get(key))
+            .cloned();
+        Some((node.to_owned(), key.to_owned(), value))
+    };
+    let settings = root.get("graph");
+    let inputs: Vec<String> = match settings.and_then(|g| g.get("input")) {
+        Some(toml::Value::String(s)) => vec![s.clone()],
+        Some(toml::Value::Array(a)) => a.iter().filter_map(|v| v.as_str().map(String::from)).collect(),
+        _ => Vec::new(),
+    };
+    let mut out = Vec::new();
+    let input_text = input.to_string_lossy().into_owned();
+    for text in &inputs {
+        let Some((node, key, value)) = param(text) else {
+            continue;
+        };
+        let path_value = toml::Value::String(input_text.clone());
+        let value = match value {
+            Some(toml::Value::Array(_)) => toml::Value::Array(vec![path_value]),
+            _ => path_value,
+        };
+        out.push(Override {
+            text: format!("{text}={input_text}"),
+            target: node,
+            key,
+            value,
+        });
+    }
+    if let Some((node, key, value)) = settings
+        .and_then(|g| g.get("output"))
+        .and_then(|o| o.as_str())
+        .and_then(param)
+    {
+        let name = value
+            .as_ref()
+            .and_then(|v| v.as_str())
+            .and_then(|p| Path::new(p).file_name().map(|n| n.to_os_string()))
+            .unwrap_or_else(|| "output".into());
+        let out_path = out_dir.join(name).to_string_lossy().into_owned();
+        out.push(Override {
+            text: format!("{node}.{key}={out_path}"),
+            target: node,
+            key,
+            value: toml::Value::String(out_path),
+        });
+    }
+    out
 }
 
 fn load_as(path: &Path, overrides: &[Override], bulk: bool) -> Result<Graph, GraphReport> {

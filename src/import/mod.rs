@@ -25,6 +25,48 @@ pub struct ImportOptions {
     pub intrinsics: (f64, f64, f64, f64),
     /// Stamps frames `frame / rate_hz` seconds where the files give no time.
     pub rate_hz: f64,
+    /// Which demonstrations are good enough to write (reference layout).
+    pub gates: DemoGates,
+    /// The camera is a fisheye (Kannala-Brandt / OpenCV fisheye) with these four
+    /// coefficients: the calibration says so (`kannala_brandt`, D), for `decode` to rectify.
+    pub fisheye: Option<[f64; 4]>,
+}
+
+/// The reference's quality gates for a demonstration: it drops one with more than 10 lost
+/// frames or fewer than 60 valid ones.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct DemoGates {
+    pub max_lost_frames: u64,
+    pub min_valid_frames: u64,
+}
+
+impl Default for DemoGates {
+    fn default() -> Self {
+        DemoGates {
+            max_lost_frames: 10,
+            min_valid_frames: 60,
+        }
+    }
+}
+
+impl DemoGates {
+    /// Why a demonstration with `valid` posed frames and `lost` frames without a pose fails
+    /// the gates, if it does.
+    pub fn verdict(&self, valid: u64, lost: u64) -> Option<String> {
+        if lost > self.max_lost_frames {
+            Some(format!(
+                "{lost} lost frames, more than --max-lost {}",
+                self.max_lost_frames
+            ))
+        } else if valid < self.min_valid_frames {
+            Some(format!(
+                "{valid} valid frames, fewer than --min-valid {}",
+                self.min_valid_frames
+            ))
+        } else {
+            None
+        }
+    }
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -50,6 +92,13 @@ pub enum ImportError {
     ImageName { path: PathBuf },
     #[error("{}: no image has a pose: every frame was lost or lies outside the trajectory", dir.display())]
     NothingToWrite { dir: PathBuf },
+    #[error("{}: demonstration rejected by the quality gates: {why} ({valid} valid, {lost} lost); nothing written (lower the gates with --max-lost / --min-valid to keep it)", dir.display())]
+    Rejected {
+        dir: PathBuf,
+        valid: u64,
+        lost: u64,
+        why: String,
+    },
     #[error("--rate-hz must be above 0, found {0}")]
     Rate(f64),
     #[error(transparent)]
@@ -67,6 +116,8 @@ pub struct ImportSummary {
     pub dropped: u64,
     pub dropped_reason: &'static str,
     pub bytes: u64,
+    /// The quality gates the demonstration passed, where the importer applies them.
+    pub gates: Option<DemoGates>,
 }
 
 impl fmt::Display for ImportSummary {
@@ -87,7 +138,27 @@ impl fmt::Display for ImportSummary {
                 self.dropped, self.dropped_reason
             )?;
         }
+        if let Some(g) = self.gates {
+            write!(
+                f,
+                "; passes the quality gates ({} valid >= {}, {} lost <= {})",
+                self.frames, g.min_valid_frames, self.dropped, g.max_lost_frames
+            )?;
+        }
         Ok(())
+    }
+}
+
+/// Parses `K1,K2,K3,K4`, the four Kannala-Brandt coefficients.
+pub fn parse_fisheye(text: &str) -> Result<[f64; 4], String> {
+    let values: Vec<f64> = text
+        .split(',')
+        .map(|v| v.trim().parse::<f64>())
+        .collect::<Result<_, _>>()
+        .map_err(|_| format!("`{text}`: expected four numbers K1,K2,K3,K4"))?;
+    match values[..] {
+        [a, b, c, d] if values.iter().all(|v| v.is_finite()) => Ok([a, b, c, d]),
+        _ => Err(format!("`{text}`: expected four finite numbers K1,K2,K3,K4")),
     }
 }
 
@@ -114,7 +185,7 @@ fn stamp_at_rate(frame: u64, rate_hz: f64) -> u64 {
 }
 
 /// The image format of a file, from its extension.
-fn image_format(path: &Path) -> Option<&'static str> {
+pub fn image_format(path: &Path) -> Option<&'static str> {
     let ext = path.extension()?.to_str()?.to_ascii_lowercase();
     match ext.as_str() {
         "jpg" | "jpeg" => Some("jpeg"),
@@ -142,6 +213,7 @@ fn image_files(dir: &Path) -> Result<Vec<PathBuf>, ImportError> {
 struct LogBuilder {
     writer: LogWriter,
     intrinsics: (f64, f64, f64, f64),
+    fisheye: Option<[f64; 4]>,
     calibrated: bool,
     frames: u64,
     poses: u64,
@@ -164,6 +236,7 @@ impl LogBuilder {
         Ok(LogBuilder {
             writer: LogWriter::create(path).map_err(Box::new)?,
             intrinsics: options.intrinsics,
+            fisheye: options.fisheye,
             calibrated: false,
             frames: 0,
             poses: 0,
@@ -189,8 +262,12 @@ impl LogBuilder {
                 width,
                 height,
             };
-            let calibration =
-                Message::Calibration(CalibrationMsg::pinhole(stamp_nanos, "camera", &k));
+            let mut msg = CalibrationMsg::pinhole(stamp_nanos, "camera", &k);
+            if let Some(d) = self.fisheye {
+                msg.distortion_model = "kannala_brandt".into();
+                msg.d = d.to_vec();
+            }
+            let calibration = Message::Calibration(msg);
             self.writer
                 .write(CALIBRATION_TOPIC, &calibration, stamp_nanos, stamp_nanos)
                 .map_err(Box::new)?;
@@ -259,6 +336,7 @@ impl LogBuilder {
             dropped,
             dropped_reason,
             bytes: summary.bytes,
+            gates: None,
         })
     }
 }

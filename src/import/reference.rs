@@ -25,8 +25,10 @@ fn trajectory_file(dir: &Path) -> Result<(PathBuf, TrajectoryFormat), ImportErro
     })
 }
 
-/// Imports one trajectory folder to `out_dir/<folder name>.mcap`. Images whose frame has
-/// no valid pose (lost by the SLAM, or absent from COLMAP's model) are dropped and counted;
+/// Imports one trajectory folder to `out_dir/<folder name>.mcap`. A demonstration that fails
+/// the quality gates (too many lost frames, too few valid ones) is not written. Images whose
+/// frame has no valid pose (lost by the SLAM, or absent from COLMAP's model) are dropped and
+/// counted;
 /// each written image is stamped with its pose's time (or `frame / rate_hz` where the
 /// trajectory has none, as COLMAP's) and carries the gripper state of its frame.
 pub fn import(
@@ -73,6 +75,18 @@ pub fn import(
         || "trajectory".to_owned(),
         |n| n.to_string_lossy().into_owned(),
     );
+    let valid = frames.iter().filter(|(f, _)| poses.contains_key(f)).count() as u64;
+    let lost = frames.len() as u64 - valid;
+    if valid > 0
+        && let Some(why) = options.gates.verdict(valid, lost)
+    {
+        return Err(ImportError::Rejected {
+            dir: dir.to_path_buf(),
+            valid,
+            lost,
+            why,
+        });
+    }
     let out = out_dir.join(format!("{name}.mcap"));
     let mut log = LogBuilder::create(&out, options)?;
     let mut dropped = 0;
@@ -96,5 +110,7 @@ pub fn import(
             dir: dir.to_path_buf(),
         });
     }
-    log.commit(dropped, "no valid pose for the frame")
+    let mut summary = log.commit(dropped, "no valid pose for the frame")?;
+    summary.gates = Some(options.gates);
+    Ok(summary)
 }

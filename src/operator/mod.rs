@@ -268,6 +268,9 @@ pub trait OperatorKind: 'static {
     const SUMMARY: &'static str;
     const INPUTS: &'static [PortSpec];
     const OUTPUTS: &'static [PortSpec];
+    /// The reasons this operator filters items by (`Emitter::filter`), each with what it
+    /// means and what to change when it removes most of a run's input.
+    const FILTERS: &'static [FilterReason] = &[];
 
     /// Checks beyond the parameter types (ranges, files that must exist), so that a graph
     /// that passes `dmdflow check` does not fail later for a reason visible now.
@@ -278,12 +281,21 @@ pub trait OperatorKind: 'static {
     fn build(config: Self::Config, ctx: &NodeContext) -> Result<Built, BoxError>;
 }
 
+/// A reason an operator leaves items out by configuration (not data loss), and the hint a
+/// run prints when it removes most of the input.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct FilterReason {
+    pub reason: &'static str,
+    pub hint: &'static str,
+}
+
 /// A type-erased operator declaration, as held by the registry.
 pub struct OpSpec {
     pub name: &'static str,
     pub summary: &'static str,
     pub inputs: &'static [PortSpec],
     pub outputs: &'static [PortSpec],
+    pub filters: &'static [FilterReason],
     schema: fn() -> schemars::Schema,
     check: fn(toml::Value, &NodeContext) -> Result<Vec<ParamProblem>, ParamProblem>,
     build: fn(toml::Value, &NodeContext) -> Result<Built, BoxError>,
@@ -304,6 +316,7 @@ impl OpSpec {
             summary: K::SUMMARY,
             inputs: K::INPUTS,
             outputs: K::OUTPUTS,
+            filters: K::FILTERS,
             schema: || schemars::schema_for!(K::Config),
             check: |params, ctx| {
                 let config: K::Config = deserialize_config(params)?;

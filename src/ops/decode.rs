@@ -1,5 +1,7 @@
 //! `decode`: compressed images (JPEG, PNG) to RGB8 pixels, raw images in other layouts to
-//! RGB8, then an optional centre crop and resize to a model's input size.
+//! RGB8, then an optional centre crop and resize to a model's input size. A truncated or
+//! corrupt image is a decode error (`on_error` fails the run or counts a skip), never a frame.
+//! Fisheye images are rectified to a pinhole view first, which they carry to `pose-join`.
 
 use std::sync::Arc;
 
@@ -9,7 +11,11 @@ use image::{ImageBuffer, Rgb, RgbImage};
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
-use crate::frame::{Frame, FrameKind, FrameOrigin, Image, ImageFormat, PixelFormat, PixelMap};
+use crate::codecs::image_data::{ImageDataError, decode_rgb8};
+use crate::frame::{
+    Frame, FrameKind, FrameOrigin, Image, ImageFormat, Intrinsics, PixelFormat, PixelMap,
+};
+use crate::geometry::fisheye::{FISHEYE_MODELS, KannalaBrandt, RectifyMap, rectified_pinhole};
 use crate::operator::{
     BoxError, Built, NodeContext, Operator, OperatorKind, ParamProblem, PortSpec,
 };
@@ -42,7 +48,31 @@ pub struct DecodeConfig {
     /// Resize to [width, height] pixels (bilinear); omit to keep the size.
     pub resize: Option<[u32; 2]>,
     pub on_error: OnError,
+    /// Rectify fisheye images to a pinhole view (before any crop or resize) with this
+    /// Kannala-Brandt / OpenCV fisheye camera, in pixels of the recorded images.
+    pub fisheye: Option<FisheyeParams>,
+    /// Or read the fisheye camera from an MCAP log's `/camera/calibration` (usually the log
+    /// being read): K and the four coefficients D with distortion model `equidistant`,
+    /// `kannala_brandt` or `fisheye` (as `dmdflow import --fisheye` writes it).
+    pub fisheye_calibration: Option<std::path::PathBuf>,
+    /// Size of the rectified view [width, height] (default the reference's [360, 360]).
+    pub rectified_size: Option<[u32; 2]>,
+    /// Horizontal and vertical field of view of the rectified view, degrees (default the
+    /// reference's [69, 69]).
+    pub rectified_fov_deg: Option<[f64; 2]>,
 }
+
+/// A fisheye camera: `k = [fx, fy, cx, cy]` in pixels and `d = [k1, k2, k3, k4]`.
+#[derive(Debug, Clone, Copy, Deserialize, Serialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct FisheyeParams {
+    pub k: [f64; 4],
+    pub d: [f64; 4],
+}
+
+/// The reference's rectified GoPro view: 360 x 360 pixels at 69 degrees (f = 261.9 px).
+pub const REFERENCE_RECTIFIED_SIZE: [u32; 2] = [360, 360];
+pub const REFERENCE_RECTIFIED_FOV_DEG: [f64; 2] = [69.0, 69.0];
 
 impl OperatorKind for Decode {
     type Config = DecodeConfig;
@@ -67,8 +97,9 @@ impl OperatorKind for Decode {
         "RGB8 pixels, cropped and resized",
     )];
 
-    fn check(config: &Self::Config, _ctx: &NodeContext) -> Vec<ParamProblem> {
+    fn check(config: &Self::Config, ctx: &NodeContext) -> Vec<ParamProblem> {
         let mut problems = Vec::new();
+        problems.extend(check_rectify(config, ctx));
         if config.crop.is_some() && config.crop_square {
             problems.push(ParamProblem::new(
                 "crop_square",
@@ -88,9 +119,151 @@ impl OperatorKind for Decode {
         problems
     }
 
-    fn build(config: Self::Config, _ctx: &NodeContext) -> Result<Built, BoxError> {
-        Ok(Built::Operator(Box::new(DecodeOperator { config })))
+    fn build(config: Self::Config, ctx: &NodeContext) -> Result<Built, BoxError> {
+        let rectifier = rectifier(&config, ctx)?;
+        Ok(Built::Operator(Box::new(DecodeOperator {
+            config,
+            rectifier,
+            map: None,
+        })))
     }
+}
+
+/// The problems of the rectification parameters, and whether the calibration reads.
+fn check_rectify(config: &DecodeConfig, ctx: &NodeContext) -> Vec<ParamProblem> {
+    let mut problems = Vec::new();
+    let rectifying = config.fisheye.is_some() || config.fisheye_calibration.is_some();
+    if config.fisheye.is_some() && config.fisheye_calibration.is_some() {
+        problems.push(ParamProblem::new(
+            "fisheye",
+            "give the fisheye camera either as `fisheye` or as `fisheye_calibration`, not both",
+        ));
+    }
+    if !rectifying && (config.rectified_size.is_some() || config.rectified_fov_deg.is_some()) {
+        problems.push(ParamProblem::new(
+            "rectified_size",
+            "rectified_size and rectified_fov_deg need a fisheye camera (`fisheye` or `fisheye_calibration`)",
+        ));
+    }
+    if let Some([w, h]) = config.rectified_size
+        && !((1..=MAX_SIDE).contains(&w) && (1..=MAX_SIDE).contains(&h))
+    {
+        problems.push(ParamProblem::new(
+            "rectified_size",
+            format!("sizes must be 1 to {MAX_SIDE}, found [{w}, {h}]"),
+        ));
+    }
+    if let Some(fov) = config.rectified_fov_deg
+        && !fov.iter().all(|f| *f > 0.0 && *f < 180.0)
+    {
+        problems.push(ParamProblem::new(
+            "rectified_fov_deg",
+            format!("fields of view must lie in (0, 180) degrees, found {fov:?}"),
+        ));
+    }
+    if let Some(f) = &config.fisheye
+        && !(f.k[0] > 0.0 && f.k[1] > 0.0 && f.k.iter().chain(&f.d).all(|v| v.is_finite()))
+    {
+        problems.push(ParamProblem::new(
+            "fisheye",
+            "k = [fx, fy, cx, cy] needs fx, fy > 0 and every value finite",
+        ));
+    }
+    if problems.is_empty()
+        && config.fisheye_calibration.is_some()
+        && let Err(e) = rectifier(config, ctx)
+    {
+        problems.push(ParamProblem::new("fisheye_calibration", e.to_string()));
+    }
+    problems
+}
+
+/// What `decode` rectifies with: the fisheye camera and its source size where known.
+#[derive(Debug, Clone, Copy)]
+struct Rectifier {
+    fisheye: KannalaBrandt,
+    /// The calibration's image size, which every image must have.
+    size: Option<(u32, u32)>,
+    out: Intrinsics,
+}
+
+fn rectifier(config: &DecodeConfig, ctx: &NodeContext) -> Result<Option<Rectifier>, DecodeError> {
+    let [w, h] = config.rectified_size.unwrap_or(REFERENCE_RECTIFIED_SIZE);
+    let out = rectified_pinhole(w, h, config.rectified_fov_deg.unwrap_or(REFERENCE_RECTIFIED_FOV_DEG));
+    if let Some(f) = config.fisheye {
+        let [fx, fy, cx, cy] = f.k;
+        return Ok(Some(Rectifier {
+            fisheye: KannalaBrandt { fx, fy, cx, cy, k: f.d },
+            size: None,
+            out,
+        }));
+    }
+    let Some(path) = &config.fisheye_calibration else {
+        return Ok(None);
+    };
+    let path = ctx.resolve(path);
+    let (fisheye, size) = read_fisheye_calibration(&path)?;
+    Ok(Some(Rectifier {
+        fisheye,
+        size: Some(size),
+        out,
+    }))
+}
+
+/// The first `/camera/calibration` of an MCAP log, as a fisheye camera and its image size.
+pub fn read_fisheye_calibration(
+    path: &std::path::Path,
+) -> Result<(KannalaBrandt, (u32, u32)), DecodeError> {
+    use crate::codecs::Message;
+    use crate::mcapio::{LogReader, ReadOptions};
+    let bad = |detail: String| DecodeError::FisheyeCalibration {
+        path: path.to_path_buf(),
+        detail,
+    };
+    let options = ReadOptions {
+        topics: vec![crate::sim::record::CALIBRATION_TOPIC.to_owned()],
+        ..ReadOptions::default()
+    };
+    let reader = LogReader::open(path, &options).map_err(|e| bad(e.to_string()))?;
+    for message in reader {
+        let message = message.map_err(|e| bad(e.to_string()))?;
+        let Ok(Message::Calibration(c)) = message.message else {
+            continue;
+        };
+        if !FISHEYE_MODELS.contains(&c.distortion_model.as_str()) {
+            return Err(bad(format!(
+                "topic {}: distortion model `{}` is not a fisheye model (expected one of {})",
+                crate::sim::record::CALIBRATION_TOPIC,
+                c.distortion_model,
+                FISHEYE_MODELS.join(", ")
+            )));
+        }
+        let [k1, k2, k3, k4] = c.d[..] else {
+            return Err(bad(format!(
+                "topic {}: a fisheye calibration has 4 coefficients D, found {}",
+                crate::sim::record::CALIBRATION_TOPIC,
+                c.d.len()
+            )));
+        };
+        let [fx, _, cx, _, fy, cy, ..] = c.k;
+        if !(fx > 0.0 && fy > 0.0) {
+            return Err(bad(format!("K has fx = {fx}, fy = {fy}: both must be > 0")));
+        }
+        return Ok((
+            KannalaBrandt {
+                fx,
+                fy,
+                cx,
+                cy,
+                k: [k1, k2, k3, k4],
+            },
+            (c.width, c.height),
+        ));
+    }
+    Err(bad(format!(
+        "no message on {}",
+        crate::sim::record::CALIBRATION_TOPIC
+    )))
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -99,7 +272,7 @@ pub enum DecodeError {
     Undecodable {
         origin: FrameOrigin,
         format: ImageFormat,
-        source: image::ImageError,
+        source: ImageDataError,
     },
     #[error("{} frame {} (topic {}): {width}x{height} {format:?} needs {expected} bytes, found {found}", origin.log, origin.sequence, origin.topic)]
     WrongSize {
@@ -109,6 +282,19 @@ pub enum DecodeError {
         format: PixelFormat,
         expected: usize,
         found: usize,
+    },
+    #[error("fisheye calibration {}: {detail}", path.display())]
+    FisheyeCalibration {
+        path: std::path::PathBuf,
+        detail: String,
+    },
+    #[error("{} frame {} (topic {}): the {width}x{height} image is not the fisheye calibration's {calib_w}x{calib_h}", origin.log, origin.sequence, origin.topic)]
+    FisheyeSize {
+        origin: FrameOrigin,
+        width: u32,
+        height: u32,
+        calib_w: u32,
+        calib_h: u32,
     },
     #[error("{} frame {} (topic {}): crop [{crop_w}, {crop_h}] is larger than the {width}x{height} image", origin.log, origin.sequence, origin.topic)]
     CropTooLarge {
@@ -122,11 +308,18 @@ pub enum DecodeError {
 
 struct DecodeOperator {
     config: DecodeConfig,
+    rectifier: Option<Rectifier>,
+    /// The rectification map for the fisheye image size seen so far.
+    map: Option<RectifyMap>,
 }
 
 /// Converts a raw image to RGB8; RGB8 input is returned without copying.
 pub fn to_rgb8(image: &Image) -> Result<Bytes, DecodeError> {
-    let expected = image.width as usize * image.height as usize * image.format.bytes_per_pixel();
+    // Checked: sizes from a damaged message must be an error, not an overflow.
+    let expected = (image.width as usize)
+        .checked_mul(image.height as usize)
+        .and_then(|n| n.checked_mul(image.format.bytes_per_pixel()))
+        .unwrap_or(usize::MAX);
     if image.pixels.len() != expected {
         return Err(DecodeError::WrongSize {
             origin: image.origin.clone(),
@@ -193,6 +386,38 @@ pub fn encode(
 }
 
 impl DecodeOperator {
+    /// Rectifies a fisheye image to the pinhole view, where the node has a fisheye camera:
+    /// the new pixels and that pinhole camera; else the input as it is.
+    fn rectify(
+        &mut self,
+        origin: &FrameOrigin,
+        width: u32,
+        height: u32,
+        rgb: Bytes,
+    ) -> Result<(u32, u32, Bytes, Option<Intrinsics>), DecodeError> {
+        let Some(r) = self.rectifier else {
+            return Ok((width, height, rgb, None));
+        };
+        if let Some((calib_w, calib_h)) = r.size
+            && (calib_w, calib_h) != (width, height)
+        {
+            return Err(DecodeError::FisheyeSize {
+                origin: origin.clone(),
+                width,
+                height,
+                calib_w,
+                calib_h,
+            });
+        }
+        let map = match self.map.take() {
+            Some(m) if (m.src_width, m.src_height) == (width, height) => m,
+            _ => RectifyMap::new(&r.fisheye, width, height, r.out),
+        };
+        let out = map.apply(&rgb);
+        self.map = Some(map);
+        Ok((r.out.width, r.out.height, Bytes::from(out), Some(r.out)))
+    }
+
     /// Crops and resizes; returns the input untouched (no copy) when neither is asked for.
     /// The map says how the output's pixel coordinates relate to the input's.
     fn reshape(
@@ -253,28 +478,22 @@ impl DecodeOperator {
         Ok((w, h, Bytes::from(buffer.into_raw()), map))
     }
 
-    fn decode(&self, frame: &Frame) -> Result<Image, DecodeError> {
+    fn decode(&mut self, frame: &Frame) -> Result<Image, DecodeError> {
         let (origin, frame_id, width, height, rgb, before) = match frame {
             Frame::CompressedImage(c) => {
-                let format = match c.format {
-                    ImageFormat::Jpeg => image::ImageFormat::Jpeg,
-                    ImageFormat::Png => image::ImageFormat::Png,
-                };
-                let decoded = image::load_from_memory_with_format(&c.data, format)
-                    .map_err(|source| DecodeError::Undecodable {
+                let decoded = decode_rgb8(&c.data, c.format).map_err(|source| {
+                    DecodeError::Undecodable {
                         origin: c.origin.clone(),
                         format: c.format,
                         source,
-                    })?
-                    .into_rgb8();
-                let (w, h) = decoded.dimensions();
-                let pixels = Bytes::from(decoded.into_raw());
+                    }
+                })?;
                 (
                     &c.origin,
                     c.frame_id.clone(),
-                    w,
-                    h,
-                    pixels,
+                    decoded.width,
+                    decoded.height,
+                    Bytes::from(decoded.pixels),
                     PixelMap::IDENTITY,
                 )
             }
@@ -289,6 +508,7 @@ impl DecodeOperator {
             // Invariant: the validator only wires compressed-image and image edges here.
             other => unreachable!("decode got a {} frame", other.kind()),
         };
+        let (width, height, rgb, rectified_to) = self.rectify(origin, width, height, rgb)?;
         let (width, height, pixels, map) = self.reshape(origin, width, height, rgb)?;
         Ok(Image {
             origin: origin.clone(),
@@ -297,7 +517,11 @@ impl DecodeOperator {
             height,
             format: PixelFormat::Rgb8,
             pixels,
-            from_recorded: before.then(map),
+            from_recorded: match rectified_to {
+                Some(_) => map,
+                None => before.then(map),
+            },
+            rectified_to,
         })
     }
 }
@@ -337,13 +561,16 @@ mod tests {
                     .collect::<Vec<u8>>(),
             ),
             from_recorded: PixelMap::IDENTITY,
+            rectified_to: None,
         }
     }
 
     #[test]
     fn rgb8_without_crop_or_resize_passes_the_same_memory_through() {
-        let op = DecodeOperator {
+        let mut op = DecodeOperator {
             config: DecodeConfig::default(),
+            rectifier: None,
+            map: None,
         };
         let input = rgb(4, 3);
         let before = input.pixels.as_ptr();
@@ -353,11 +580,13 @@ mod tests {
 
     #[test]
     fn centre_crop_takes_the_middle() {
-        let op = DecodeOperator {
+        let mut op = DecodeOperator {
             config: DecodeConfig {
                 crop: Some([2, 1]),
                 ..DecodeConfig::default()
             },
+            rectifier: None,
+            map: None,
         };
         let input = rgb(4, 3);
         let expected: Vec<u8> = input.pixels[(4 + 1) * 3..(4 + 3) * 3].to_vec();

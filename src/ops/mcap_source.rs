@@ -276,6 +276,7 @@ impl McapSourceNode {
                     format,
                     pixels,
                     from_recorded: PixelMap::IDENTITY,
+                    rectified_to: None,
                 };
                 vec![(RAW, Frame::Image(Arc::new(image)))]
             }

@@ -98,6 +98,12 @@ struct NvsPairsNode {
 pub fn allowed(pairing: Pairing, a: &PosedImage, b: &PosedImage) -> bool {
     let (least, most) = pairing.gap();
     let gap = a.image.origin.sequence.abs_diff(b.image.origin.sequence);
+    // A moving gripper (a negative state) pairs with nothing: the reference leaves such
+    // frames out of the view-synthesis model's training.
+    let moving = |g: Option<f64>| g.is_some_and(|g| g < 0.0);
+    if moving(a.gripper) || moving(b.gripper) {
+        return false;
+    }
     let same_gripper = pairing == Pairing::Colmap || a.gripper == b.gripper;
     gap >= least && gap <= most && same_gripper
 }

@@ -8,12 +8,13 @@ use std::sync::Arc;
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
+use crate::augment::trajectory::{FrameClock, max_step_per_frame};
 use crate::augment::perturb::{
     self, METRIC_MAGNITUDE_M, PerturbationRanges, RELATIVE_MAGNITUDE, TaskPreset,
 };
 use crate::frame::{Frame, FrameKind, Perturbation, PosedImage, Trajectory};
 use crate::operator::{
-    BoxError, Built, NodeContext, Operator, OperatorKind, ParamProblem, PortSpec,
+    BoxError, Built, FilterReason, NodeContext, Operator, OperatorKind, ParamProblem, PortSpec,
 };
 use crate::transport::Emitter;
 
@@ -44,8 +45,10 @@ pub struct PerturbSampleConfig {
     /// Perturbed views per perturbed frame.
     #[serde(default = "default_samples")]
     pub samples: u32,
+    /// Metric or relative magnitudes; default the preset's (push relative, the others
+    /// metric), metric without a preset.
     #[serde(default)]
-    pub scale: MagnitudeScale,
+    pub scale: Option<MagnitudeScale>,
     /// Translation magnitude range [min, max]: metres (metric) or steps of s (relative);
     /// defaults [0.02, 0.04] metric, [0.2, 1.0] relative.
     #[serde(default)]
@@ -71,7 +74,11 @@ fn default_true() -> bool {
 
 impl PerturbSampleConfig {
     fn ranges(&self) -> PerturbationRanges {
-        let relative = self.scale == MagnitudeScale::Relative;
+        let preset_relative = self.preset.is_some_and(|p| p.magnitude().1);
+        let relative = match self.scale {
+            Some(scale) => scale == MagnitudeScale::Relative,
+            None => preset_relative,
+        };
         let magnitude = self.magnitude.unwrap_or(if relative {
             RELATIVE_MAGNITUDE
         } else {
@@ -102,6 +109,11 @@ impl OperatorKind for PerturbSample {
         FrameKind::Perturbation,
         "real and perturbed views to make, in (log, frame, sample) order",
     )];
+
+    const FILTERS: &'static [FilterReason] = &[FilterReason {
+        reason: "gripper-moving",
+        hint: "the frames to perturb were taken while the gripper opened or closed (a negative gripper state): no views are synthesized of them, as in the reference; check the gripper states (pose-join.gripper_states)",
+    }];
 
     fn check(config: &Self::Config, _ctx: &NodeContext) -> Vec<ParamProblem> {
         let mut problems = Vec::new();
@@ -185,21 +197,8 @@ impl PerturbSampleNode {
         let Some(log) = self.log.take() else {
             return Ok(());
         };
-        let world_from_camera: BTreeMap<u64, _> = frames
-            .iter()
-            .map(|f| (f.image.origin.sequence, f.world_from_camera))
-            .collect();
-        let gripper = frames
-            .iter()
-            .filter_map(|f| Some((f.image.origin.sequence, f.gripper?)))
-            .collect();
-        let max_step = perturb::max_step(world_from_camera.values());
-        let trajectory = Arc::new(Trajectory {
-            log: log.clone(),
-            world_from_camera,
-            gripper,
-            max_step,
-        });
+        let trajectory = Arc::new(trajectory_of(log.clone(), &frames));
+        let max_step = trajectory.max_step;
         let name = log_name(&log).to_owned();
         for frame in frames {
             let sequence = frame.image.origin.sequence;
@@ -215,6 +214,12 @@ impl PerturbSampleNode {
             if sequence % self.config.every_n != 0 {
                 continue;
             }
+            if frame.gripper.is_some_and(|g| g < 0.0) {
+                // The reference synthesizes no views of a frame taken while the gripper opens
+                // or closes; the frame itself stays in the trajectory and its real view.
+                out.filter("gripper-moving");
+                continue;
+            }
             for index in 0..self.config.samples {
                 let mut rng = perturb::sample_rng(self.seed, &name, sequence, index);
                 let t_from_tilde = perturb::sample(&self.ranges, max_step, &mut rng);
@@ -228,6 +233,32 @@ impl PerturbSampleNode {
             }
         }
         Ok(())
+    }
+}
+
+/// One log's frames as a trajectory: poses and gripper states by sequence, frame numbers
+/// from the stamps, and the step size s per frame of gap.
+pub fn trajectory_of(log: Arc<str>, frames: &[Arc<PosedImage>]) -> Trajectory {
+    let world_from_camera: BTreeMap<u64, _> = frames
+        .iter()
+        .map(|f| (f.image.origin.sequence, f.world_from_camera))
+        .collect();
+    let gripper = frames
+        .iter()
+        .filter_map(|f| Some((f.image.origin.sequence, f.gripper?)))
+        .collect();
+    let stamps: Vec<(u64, u64)> = frames
+        .iter()
+        .map(|f| (f.image.origin.sequence, f.image.origin.stamp_nanos))
+        .collect();
+    let clock = FrameClock::from_stamps(&stamps);
+    let max_step = max_step_per_frame(&clock, &world_from_camera);
+    Trajectory {
+        log,
+        world_from_camera,
+        gripper,
+        clock,
+        max_step,
     }
 }
 

@@ -64,10 +64,13 @@ pub struct PoseJoinConfig {
     #[serde(default)]
     pub intrinsics: Option<IntrinsicsParams>,
     /// A `gripper_state.json` beside the images (the reference layout): the gripper state per
-    /// frame index, as a JSON array or an object of index to state (0 open, 1 closed,
-    /// -1 closing, -2 opening); or an MCAP log (`*.mcap`, usually the one being read) whose
-    /// `/gripper` topic gives the state per image stamp (as `dmdflow import` writes it; a log
-    /// without that topic has no states). Frames in a negative (moving) state are filtered out.
+    /// frame (0 open, 1 closed, -1 closing, -2 opening), keyed by image file name as the
+    /// reference writes it (`"00012.jpg": 0`), by frame index, or as an array; matched to the
+    /// image's sequence, so use it with image folders. Or an MCAP log (`*.mcap`, usually the
+    /// one being read) whose `/gripper` topic gives the state per image stamp (as `dmdflow
+    /// import` writes it, matched there by original frame number, lost frames included; a log
+    /// without that topic has no states). Frames in a negative (moving) state stay in the
+    /// trajectory; `perturb-sample` synthesizes no views of them.
     #[serde(default)]
     pub gripper_states: Option<PathBuf>,
 }
@@ -250,8 +253,9 @@ pub fn load_gripper_states(path: &std::path::Path) -> Result<GripperStates, Stri
     read_gripper_states(path).map(GripperStates::ByFrame)
 }
 
-/// Reads a `gripper_state.json`: a JSON array (state per frame index) or an object whose keys
-/// are frame indices. Errors say which entry is wrong.
+/// Reads a `gripper_state.json`: the reference's object keyed by image file name
+/// (`{"00012.jpg": 0}`), an object keyed by frame index, or an array (state per frame index).
+/// Errors say which entry is wrong.
 pub fn read_gripper_states(path: &std::path::Path) -> Result<BTreeMap<u64, f64>, String> {
     let text = std::fs::read_to_string(path)
         .map_err(|e| format!("cannot read {}: {e}", path.display()))?;
@@ -276,9 +280,12 @@ pub fn read_gripper_states(path: &std::path::Path) -> Result<BTreeMap<u64, f64>,
         serde_json::Value::Object(map) => map
             .iter()
             .map(|(k, v)| {
-                let index = k
-                    .parse::<u64>()
-                    .map_err(|_| format!("{}: key `{k}` is not a frame index", path.display()))?;
+                let index = gripper_key_frame(k).ok_or_else(|| {
+                    format!(
+                        "{}: key `{k}` is neither an image file name with its frame number (`00012.jpg`, as the reference writes) nor a frame index (`12`)",
+                        path.display()
+                    )
+                })?;
                 Ok((index, state(k, v)?))
             })
             .collect(),
@@ -287,6 +294,19 @@ pub fn read_gripper_states(path: &std::path::Path) -> Result<BTreeMap<u64, f64>,
             path.display()
         )),
     }
+}
+
+/// The frame a `gripper_state.json` key names: the reference keys by image file name
+/// (`"00012.jpg"`: frame 12, the number `images/%05d.jpg` gives it); a bare index is read too.
+fn gripper_key_frame(key: &str) -> Option<u64> {
+    if let Ok(index) = key.parse::<u64>() {
+        return Some(index);
+    }
+    let is_image = crate::import::image_format(std::path::Path::new(key)).is_some();
+    let stem = std::path::Path::new(key).file_stem()?.to_str()?;
+    (is_image && !stem.is_empty() && stem.bytes().all(|b| b.is_ascii_digit()))
+        .then(|| stem.parse().ok())
+        .flatten()
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -378,6 +398,15 @@ impl PoseJoinOperator {
     /// Intrinsics for this image's pixels: the recorded camera carried through decode's crop
     /// and resize.
     fn intrinsics_for(&self, image: &Image) -> Option<Intrinsics> {
+        // A rectified fisheye image is a pinhole view of decode's making: its camera, not the
+        // recorded (fisheye) calibration, is what crops and resizes carry on from.
+        if let Some(rectified) = image.rectified_to {
+            return Some(
+                image
+                    .from_recorded
+                    .apply(&rectified, image.width, image.height),
+            );
+        }
         let recorded = match self.intrinsics {
             Some((fx, fy, cx, cy)) => Intrinsics {
                 fx,
@@ -445,12 +474,10 @@ impl PoseJoinOperator {
             if self.match_by == MatchBy::Time {
                 self.poses.prune_before(image.origin.stamp_nanos);
             }
+            // Frames taken while the gripper moves (a negative state) stay: the reference
+            // leaves them in the trajectory and only synthesizes no views of them
+            // (`perturb-sample`) and pairs none of them (`nvs-pairs`).
             let gripper = self.gripper.of(&image.origin);
-            if gripper.is_some_and(|g| g < 0.0) {
-                // The reference skips frames taken while the gripper opens or closes.
-                out.filter("gripper-moving");
-                continue;
-            }
             out.emit(
                 0,
                 Frame::PosedImage(Arc::new(PosedImage {
@@ -540,6 +567,7 @@ mod tests {
             format: PixelFormat::Rgb8,
             pixels: bytes::Bytes::from(vec![0; 24]),
             from_recorded: crate::frame::PixelMap::IDENTITY,
+            rectified_to: None,
         }))
     }
 

@@ -182,9 +182,9 @@ impl ShmSourceNode {
         }
         let origin = self.origin(&header);
         let raw = |format: PixelFormat| -> Result<(usize, Frame), String> {
-            let expected =
-                header.width as usize * header.height as usize * format.bytes_per_pixel();
-            if payload.len() != expected || expected == 0 {
+            // Checked: a damaged header's size must be an error, not an overflow.
+            let expected = crate::transport::shm::raw_payload_len(&header, format.bytes_per_pixel())?;
+            if payload.len() != expected {
                 return Err(format!(
                     "frame {}: {}x{} {format:?} needs {expected} bytes, found {}",
                     header.sequence,
@@ -201,6 +201,7 @@ impl ShmSourceNode {
                 format,
                 pixels: payload.clone(),
                 from_recorded: PixelMap::IDENTITY,
+                rectified_to: None,
             };
             Ok((RAW, Frame::Image(Arc::new(image))))
         };

@@ -280,6 +280,7 @@ fn make_view(
         format: PixelFormat::Rgb8,
         pixels: Bytes::from(warped.rgb),
         from_recorded: image.from_recorded,
+        rectified_to: image.rectified_to,
     };
     Ok(SynthesizedView {
         perturbation: view.clone(),
@@ -346,6 +347,7 @@ impl SynthesizeNode {
                         format: PixelFormat::Rgb8,
                         pixels: Bytes::from(rgb),
                         from_recorded: source.from_recorded,
+                        rectified_to: source.rectified_to,
                     };
                     SynthesizedView {
                         perturbation: view.clone(),

@@ -140,6 +140,7 @@ impl Source for TestPatternSource {
             format: PixelFormat::Rgb8,
             pixels: Bytes::from(pattern(w, h, self.next)),
             from_recorded: PixelMap::IDENTITY,
+            rectified_to: None,
         };
         out.emit(0, Frame::Image(Arc::new(image)))?;
         self.next += 1;

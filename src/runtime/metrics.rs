@@ -21,6 +21,17 @@ pub struct RunReport {
     pub failure: Option<NodeFailure>,
     /// Later failures, usually consequences of the first.
     pub other_failures: Vec<NodeFailure>,
+    /// What a complete run must say loudly (most input filtered, nothing written).
+    pub warnings: Vec<RunWarning>,
+}
+
+/// Something a finished run says loudly, with what to change.
+#[derive(Debug, Clone, Serialize)]
+pub struct RunWarning {
+    /// The node it concerns (empty for the run as a whole).
+    pub node: String,
+    pub message: String,
+    pub hint: String,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -82,6 +93,77 @@ impl RunReport {
     /// stale frames by design; their drops are reported, not treated as loss).
     pub fn lost_data(&self) -> bool {
         self.skipped_total() > 0 || (self.mode == Mode::Offline && self.dropped_total() > 0)
+    }
+
+    /// Whether the run had outputs and wrote no item to any of them: not a success, whatever
+    /// else the run did.
+    pub fn wrote_nothing(&self) -> bool {
+        !self.written.is_empty() && self.written.iter().all(|w| w.items == 0)
+    }
+
+    /// What a finished run must say loudly: nodes whose filters removed most of their input
+    /// (with the operator's own hint for the main reason), and a run that wrote nothing
+    /// (with the first node that emitted nothing).
+    pub fn warnings(&self) -> Vec<RunWarning> {
+        let mut warnings = Vec::new();
+        for n in &self.nodes {
+            let filtered: u64 = n.filtered.values().sum();
+            if n.items_in == 0 || filtered * 2 <= n.items_in {
+                continue;
+            }
+            let Some((main, _)) = n.filtered.iter().max_by_key(|(_, count)| **count) else {
+                continue;
+            };
+            let reasons: Vec<String> = n
+                .filtered
+                .iter()
+                .map(|(reason, count)| format!("{count} x {reason}"))
+                .collect();
+            let hint = crate::operator::registry::find(&n.op)
+                .and_then(|spec| spec.filters.iter().find(|f| f.reason == main))
+                .map_or("see the operator's parameters (`dmdflow ops`)", |f| f.hint);
+            warnings.push(RunWarning {
+                node: n.node.clone(),
+                message: format!(
+                    "node `{}` ({}) filtered {filtered} of its {} inputs ({})",
+                    n.node,
+                    n.op,
+                    n.items_in,
+                    reasons.join(", ")
+                ),
+                hint: hint.to_owned(),
+            });
+        }
+        if self.wrote_nothing() {
+            let paths: Vec<String> = self
+                .written
+                .iter()
+                .map(|w| w.path.display().to_string())
+                .collect();
+            let silent = self.nodes.iter().find(|n| n.items_in > 0 && n.items_out == 0);
+            let (node, hint) = match silent {
+                Some(n) => (
+                    n.node.clone(),
+                    format!(
+                        "node `{}` ({}) took {} items and emitted none; see its filtered and skipped counts above",
+                        n.node, n.op, n.items_in
+                    ),
+                ),
+                None => (
+                    String::new(),
+                    "no input reached the outputs: check the source's paths and topics".to_owned(),
+                ),
+            };
+            warnings.push(RunWarning {
+                node,
+                message: format!(
+                    "the run wrote nothing: no item in {} (exit code 4)",
+                    paths.join(", ")
+                ),
+                hint,
+            });
+        }
+        warnings
     }
 
     /// A table of the nodes for the terminal.

@@ -11,7 +11,7 @@ use std::time::{Duration, Instant};
 
 use crossbeam_channel::Select;
 
-pub use metrics::{EdgeMetrics, NodeFailure, NodeMetrics, RunReport};
+pub use metrics::{EdgeMetrics, NodeFailure, NodeMetrics, RunReport, RunWarning};
 
 use crate::graph::Graph;
 use crate::operator::{BoxError, Built, NodeContext, Outcome, Produced};
@@ -360,7 +360,7 @@ pub fn run(graph: &Graph, mut options: RunOptions) -> Result<RunReport, RunError
             }
         })
         .collect();
-    Ok(RunReport {
+    let mut report = RunReport {
         graph: graph.name.clone(),
         mode: graph.mode,
         outcome,
@@ -369,7 +369,12 @@ pub fn run(graph: &Graph, mut options: RunOptions) -> Result<RunReport, RunError
         written,
         failure,
         other_failures: failures,
-    })
+        warnings: Vec::new(),
+    };
+    if report.outcome == Outcome::Complete {
+        report.warnings = report.warnings();
+    }
+    Ok(report)
 }
 
 /// The body of one node's thread.

@@ -225,8 +225,45 @@ pub fn render(
     world_from_camera: &Isometry3<f64>,
     intrinsics: &Intrinsics,
 ) -> Vec<u8> {
-    let w = intrinsics.width as usize;
-    let h = intrinsics.height as usize;
+    let inv_fx = 1.0 / intrinsics.fx;
+    let inv_fy = 1.0 / intrinsics.fy;
+    render_rays(
+        scene,
+        world_from_camera,
+        (intrinsics.width, intrinsics.height),
+        |i, j| {
+            Some([
+                (f64::from(i) + 0.5 - intrinsics.cx) * inv_fx,
+                (f64::from(j) + 0.5 - intrinsics.cy) * inv_fy,
+            ])
+        },
+    )
+}
+
+/// Renders the scene through a fisheye lens (Kannala-Brandt): ground truth for the
+/// rectification in `decode`. Pixels whose ray is 90 degrees or more off axis are sky.
+pub fn render_fisheye(
+    scene: &Scene,
+    world_from_camera: &Isometry3<f64>,
+    fisheye: &crate::geometry::fisheye::KannalaBrandt,
+    (width, height): (u32, u32),
+) -> Vec<u8> {
+    render_rays(scene, world_from_camera, (width, height), |i, j| {
+        let ray = fisheye.unproject(f64::from(i) + 0.5, f64::from(j) + 0.5)?;
+        Some([ray.x, ray.y])
+    })
+}
+
+/// Renders with a camera given by the ray through each pixel: `ray(i, j)` is the
+/// camera-frame direction `(a, b, 1)` of pixel (i, j), or none for a pixel that sees nothing.
+fn render_rays(
+    scene: &Scene,
+    world_from_camera: &Isometry3<f64>,
+    (width, height): (u32, u32),
+    ray: impl Fn(u32, u32) -> Option<[f64; 2]>,
+) -> Vec<u8> {
+    let w = width as usize;
+    let h = height as usize;
     let mut out = vec![0u8; w * h * 3];
     let shader = TableShader::new(scene);
     let rot = world_from_camera.rotation.to_rotation_matrix().into_inner();
@@ -240,21 +277,20 @@ pub fn render(
     let (ox, oy) = (o.x - pcx, o.y - pcy);
     let outside_puck = ox * ox + oy * oy > r2;
     let puck_rgb = puck.colour.map(|c| c as f64 / 255.0);
-    let inv_fx = 1.0 / intrinsics.fx;
-    let inv_fy = 1.0 / intrinsics.fy;
 
     let mut cache = [CellCache::new(); OCTAVES];
     for (j, row) in out.chunks_exact_mut(w * 3).enumerate() {
-        let b = (j as f64 + 0.5 - intrinsics.cy) * inv_fy;
-        let base = [c2[0] + b * c1[0], c2[1] + b * c1[1], c2[2] + b * c1[2]];
         for (i, px) in row.chunks_exact_mut(3).enumerate() {
-            let a = (i as f64 + 0.5 - intrinsics.cx) * inv_fx;
+            let Some([a, b]) = ray(i as u32, j as u32) else {
+                px.copy_from_slice(&SKY_COLOUR);
+                continue;
+            };
             // World ray direction R * (a, b, 1), not normalised: every hit below is found as
             // a ray parameter t of this same direction, so the scale cancels.
             let d = [
-                base[0] + a * c0[0],
-                base[1] + a * c0[1],
-                base[2] + a * c0[2],
+                c2[0] + b * c1[0] + a * c0[0],
+                c2[1] + b * c1[1] + a * c0[1],
+                c2[2] + b * c1[2] + a * c0[2],
             ];
             let mut best_t = f64::INFINITY;
             let mut rgb = None;

@@ -126,7 +126,8 @@ pub enum ShmError {
 }
 
 impl ShmHeader {
-    fn write(&self, out: &mut [u8]) {
+    /// Writes the header into the first [`HEADER_BYTES`] of `out`, which must be that long.
+    pub fn write(&self, out: &mut [u8]) {
         out[..HEADER_BYTES].fill(0);
         out[0..4].copy_from_slice(MAGIC);
         out[4..8].copy_from_slice(&VERSION.to_le_bytes());
@@ -189,6 +190,21 @@ impl ShmHeader {
         }
         Ok(header)
     }
+}
+
+/// The payload bytes a raw image of the header's size needs at `bytes_per_pixel`; Err when
+/// the header's size is zero or cannot be a real image (the product overflows).
+pub fn raw_payload_len(header: &ShmHeader, bytes_per_pixel: usize) -> Result<usize, String> {
+    (header.width as usize)
+        .checked_mul(header.height as usize)
+        .and_then(|n| n.checked_mul(bytes_per_pixel))
+        .filter(|n| *n > 0)
+        .ok_or_else(|| {
+            format!(
+                "frame {}: a {}x{} image of {bytes_per_pixel} bytes per pixel has no valid size",
+                header.sequence, header.width, header.height
+            )
+        })
 }
 
 fn port_error(service: &str, action: &'static str, e: impl std::fmt::Display) -> ShmError {

@@ -1,0 +1,212 @@
+//! The fisheye camera of UMI-style GoPro logs: the Kannala-Brandt model as OpenCV's
+//! `cv::fisheye` calibrates it (four radial coefficients on the angle from the optical
+//! axis), and the pinhole view it is rectified to. Pixel coordinates follow
+//! `schemas/conventions.md`: pixel (i, j) has its centre at (i + 0.5, j + 0.5).
+
+use nalgebra::Vector3;
+
+use crate::frame::Intrinsics;
+
+/// A Kannala-Brandt (OpenCV fisheye, ROS `equidistant`) camera: a camera-frame direction at
+/// angle theta from the optical axis lands at radius `theta_d = theta (1 + k1 theta^2 +
+/// k2 theta^4 + k3 theta^6 + k4 theta^8)` on the normalised image plane, then `u = fx x_d +
+/// cx`, `v = fy y_d + cy`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct KannalaBrandt {
+    pub fx: f64,
+    pub fy: f64,
+    pub cx: f64,
+    pub cy: f64,
+    pub k: [f64; 4],
+}
+
+/// Distortion model names that mean this camera, as calibration messages write them.
+pub const FISHEYE_MODELS: [&str; 4] = ["equidistant", "kannala_brandt", "kannala-brandt", "fisheye"];
+
+impl KannalaBrandt {
+    fn distort_angle(&self, theta: f64) -> f64 {
+        let t2 = theta * theta;
+        let [k1, k2, k3, k4] = self.k;
+        theta * (1.0 + t2 * (k1 + t2 * (k2 + t2 * (k3 + t2 * k4))))
+    }
+
+    /// The pixel a camera-frame direction lands on; `None` on the optical axis' far side
+    /// (more than 90 degrees from it) or where the model stops being monotonic.
+    pub fn project(&self, p: &Vector3<f64>) -> Option<[f64; 2]> {
+        let r = (p.x * p.x + p.y * p.y).sqrt();
+        let theta = r.atan2(p.z);
+        if !(0.0..std::f64::consts::FRAC_PI_2).contains(&theta) {
+            return None;
+        }
+        let theta_d = self.distort_angle(theta);
+        let (xd, yd) = if r > 0.0 {
+            (theta_d * p.x / r, theta_d * p.y / r)
+        } else {
+            (0.0, 0.0)
+        };
+        Some([self.fx * xd + self.cx, self.fy * yd + self.cy])
+    }
+
+    /// The camera-frame direction (z = 1) through continuous pixel (u, v): theta solved from
+    /// theta_d by Newton's method. `None` where no angle below 90 degrees maps there.
+    pub fn unproject(&self, u: f64, v: f64) -> Option<Vector3<f64>> {
+        let (xd, yd) = ((u - self.cx) / self.fx, (v - self.cy) / self.fy);
+        let theta_d = (xd * xd + yd * yd).sqrt();
+        if theta_d == 0.0 {
+            return Some(Vector3::new(0.0, 0.0, 1.0));
+        }
+        let mut theta = theta_d.min(1.5);
+        for _ in 0..20 {
+            let t2 = theta * theta;
+            let [k1, k2, k3, k4] = self.k;
+            let f = self.distort_angle(theta) - theta_d;
+            let df = 1.0 + t2 * (3.0 * k1 + t2 * (5.0 * k2 + t2 * (7.0 * k3 + t2 * 9.0 * k4)));
+            if df <= 0.0 {
+                return None;
+            }
+            let step = f / df;
+            theta -= step;
+            if step.abs() < 1e-14 {
+                break;
+            }
+        }
+        if !(0.0..std::f64::consts::FRAC_PI_2 - 1e-9).contains(&theta)
+            || (self.distort_angle(theta) - theta_d).abs() > 1e-9
+        {
+            return None;
+        }
+        let scale = theta.tan() / theta_d;
+        Some(Vector3::new(xd * scale, yd * scale, 1.0))
+    }
+}
+
+/// The pinhole camera a fisheye view is rectified to: `width x height` pixels with the
+/// given horizontal and vertical fields of view, principal point at the image centre, the
+/// same optical axis as the fisheye (no rotation).
+pub fn rectified_pinhole(width: u32, height: u32, fov_deg: [f64; 2]) -> Intrinsics {
+    let focal = |side: u32, fov: f64| f64::from(side) / 2.0 / (fov.to_radians() / 2.0).tan();
+    Intrinsics {
+        fx: focal(width, fov_deg[0]),
+        fy: focal(height, fov_deg[1]),
+        cx: f64::from(width) / 2.0,
+        cy: f64::from(height) / 2.0,
+        width,
+        height,
+    }
+}
+
+/// Where each pixel of a rectified view samples its fisheye image: computed once per
+/// fisheye image size, applied to every frame.
+#[derive(Debug, Clone)]
+pub struct RectifyMap {
+    pub src_width: u32,
+    pub src_height: u32,
+    pub out: Intrinsics,
+    /// Per output pixel, the fisheye sample position (pixel centres at integers), or none
+    /// where the ray lands outside the fisheye image.
+    samples: Vec<Option<[f64; 2]>>,
+}
+
+impl RectifyMap {
+    pub fn new(fisheye: &KannalaBrandt, src_width: u32, src_height: u32, out: Intrinsics) -> Self {
+        let (sw, sh) = (f64::from(src_width), f64::from(src_height));
+        let mut samples = Vec::with_capacity(out.width as usize * out.height as usize);
+        for j in 0..out.height {
+            for i in 0..out.width {
+                let ray = out.ray(f64::from(i) + 0.5, f64::from(j) + 0.5);
+                let sample = fisheye.project(&ray).and_then(|[u, v]| {
+                    // To sample space, where pixel centres are integers.
+                    let (su, sv) = (u - 0.5, v - 0.5);
+                    (su >= 0.0 && sv >= 0.0 && su <= sw - 1.0 && sv <= sh - 1.0)
+                        .then_some([su, sv])
+                });
+                samples.push(sample);
+            }
+        }
+        RectifyMap {
+            src_width,
+            src_height,
+            out,
+            samples,
+        }
+    }
+
+    /// Rectifies one RGB8 fisheye image of the map's source size (bilinear sampling; pixels
+    /// with no source are black).
+    pub fn apply(&self, src: &[u8]) -> Vec<u8> {
+        let sw = self.src_width as usize;
+        let sh = self.src_height as usize;
+        let mut rgb = vec![0u8; self.samples.len() * 3];
+        for (o, sample) in self.samples.iter().enumerate() {
+            let Some([su, sv]) = *sample else {
+                continue;
+            };
+            let (u0, v0) = (su.floor() as usize, sv.floor() as usize);
+            let (u1, v1) = ((u0 + 1).min(sw - 1), (v0 + 1).min(sh - 1));
+            let (fu, fv) = (su - u0 as f64, sv - v0 as f64);
+            let at = |u: usize, v: usize, c: usize| f64::from(src[(v * sw + u) * 3 + c]);
+            for c in 0..3 {
+                let top = at(u0, v0, c) * (1.0 - fu) + at(u1, v0, c) * fu;
+                let bottom = at(u0, v1, c) * (1.0 - fu) + at(u1, v1, c) * fu;
+                rgb[o * 3 + c] = (top * (1.0 - fv) + bottom * fv).round().clamp(0.0, 255.0) as u8;
+            }
+        }
+        rgb
+    }
+
+    /// Output pixels with a fisheye source.
+    pub fn valid_count(&self) -> usize {
+        self.samples.iter().filter(|s| s.is_some()).count()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The reference's GoPro calibration (2704 x 2028), from its label script.
+    fn gopro() -> KannalaBrandt {
+        KannalaBrandt {
+            fx: 796.854_462_522_634_2,
+            fy: 796.854_462_522_634_2 * 1.002_978_895_849_125_7,
+            cx: 1354.426_524_597_735_6,
+            cy: 1011.484_731_001_168_7,
+            k: [-0.021_961_179_644_053_94, -0.018_959_717_016_668_237, 0.001_693_880_829_392_453, -0.000_168_072_286_080_002_85],
+        }
+    }
+
+    #[test]
+    fn unproject_inverts_project() {
+        let cam = gopro();
+        for (x, y) in [(0.0, 0.0), (0.3, -0.2), (-1.2, 0.9), (2.5, 1.0)] {
+            let p = Vector3::new(x, y, 1.0);
+            let [u, v] = cam.project(&p).unwrap();
+            let back = cam.unproject(u, v).unwrap();
+            assert!((back - p).norm() < 1e-9 * p.norm(), "{p:?} -> {back:?}");
+        }
+    }
+
+    #[test]
+    fn with_zero_coefficients_theta_is_the_image_radius() {
+        let cam = KannalaBrandt {
+            fx: 100.0,
+            fy: 100.0,
+            cx: 50.0,
+            cy: 50.0,
+            k: [0.0; 4],
+        };
+        // 45 degrees off axis lands pi/4 focal lengths from the centre (equidistant).
+        let [u, v] = cam.project(&Vector3::new(1.0, 0.0, 1.0)).unwrap();
+        assert!((u - (50.0 + 100.0 * std::f64::consts::FRAC_PI_4)).abs() < 1e-12);
+        assert!((v - 50.0).abs() < 1e-12);
+        assert!(cam.project(&Vector3::new(1.0, 0.0, -0.1)).is_none());
+    }
+
+    #[test]
+    fn the_reference_rectified_camera_has_its_focal_length() {
+        // 360 x 360 at 69 degrees: f = 180 / tan(34.5 deg) = 261.9 px, as the reference.
+        let k = rectified_pinhole(360, 360, [69.0, 69.0]);
+        assert!((k.fx - 261.901).abs() < 1e-3, "{}", k.fx);
+        assert_eq!((k.cx, k.cy), (180.0, 180.0));
+    }
+}

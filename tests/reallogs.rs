@@ -1,0 +1,687 @@
+//! Real logs as the reference treats them, on recorder logs and imported layouts made from
+//! them: horizons in original frames or seconds with the task presets' targets on a 60 fps
+//! and a 10 fps log, a run that writes nothing failing loudly, frames around gripper motion,
+//! lost frames matched by number, the per-frame step size, the quality gates, the bulk
+//! template, fisheye rectification against the scene, and a damaged JPEG inside a
+//! well-formed log.
+
+mod support;
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+use dmdflow::codecs::Message;
+use dmdflow::frame::Intrinsics;
+use dmdflow::geometry::fisheye::{KannalaBrandt, RectifyMap, rectified_pinhole};
+use dmdflow::geometry::isometry_from_xyz_quat_xyzw;
+use dmdflow::mcapio::{LogReader, LogWriter, ReadOptions};
+use dmdflow::sim::record::{self, RecordOptions};
+use dmdflow::sim::render::render_fisheye;
+use dmdflow::sim::{DemoFrame, ExpertOptions, Scene, render};
+use nalgebra::Isometry3;
+use support::reference_layout::{self, Layout};
+
+fn dmdflow() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_dmdflow"))
+}
+
+fn text(out: &Output) -> String {
+    format!(
+        "{}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    )
+}
+
+/// An expert push recorded at `rate_hz`, 64 x 48 pixels, with its ground truth.
+fn record_at(dir: &Path, name: &str, rate_hz: f64) -> (PathBuf, Vec<DemoFrame>) {
+    let out = dir.join(format!("{name}.mcap"));
+    let options = RecordOptions {
+        out: out.clone(),
+        seed: 2,
+        width: 64,
+        height: 48,
+        jpeg_quality: 90,
+        play_steps: None,
+        expert: ExpertOptions {
+            rate_hz,
+            ..ExpertOptions::default()
+        },
+    };
+    record::record(&options).unwrap();
+    let (_, demo) = record::episode(&options).unwrap();
+    (out, demo.frames)
+}
+
+/// A graph from the recorder topics to a frame-log of labeled samples.
+fn label_graph(log: &Path, decode: &str, join: &str, perturb: &str, label: &str, out: &Path) -> String {
+    format!(
+        "[graph]\nseed = 5\n\
+         [nodes.log]\nop = \"mcap-source\"\npaths = [\"{}\"]\ntopics = [\"/camera/image\", \"/camera/pose\", \"/camera/calibration\"]\n\
+         [nodes.decode]\nop = \"decode\"\ninputs.compressed = \"log.images\"\n{decode}\n\
+         [nodes.join]\nop = \"pose-join\"\ninputs.images = \"decode.image\"\ninputs.poses = \"log.poses\"\ninputs.calibration = \"log.calibration\"\n{join}\n\
+         [nodes.perturb]\nop = \"perturb-sample\"\ninputs.posed = \"join.posed\"\n{perturb}\n\
+         [nodes.synth]\nop = \"synthesize\"\ninputs.views = \"perturb.views\"\n\
+         [nodes.label]\nop = \"label\"\ninputs.views = \"synth.images\"\n{label}\n\
+         [nodes.out]\nop = \"frame-log\"\npath = \"{}\"\ninputs.frames = \"label.samples\"\n",
+        log.display(),
+        out.display()
+    )
+}
+
+/// Runs a graph text with the CLI (as a user does) and reads its frame-log.
+fn run_graph(dir: &Path, graph: &str, out: &Path) -> (Output, Vec<serde_json::Value>) {
+    let file = dir.join("g.toml");
+    std::fs::write(&file, graph).unwrap();
+    let metrics = dir.join("metrics.json");
+    let run = dmdflow()
+        .arg("run")
+        .arg(&file)
+        .arg("--metrics")
+        .arg(&metrics)
+        .output()
+        .unwrap();
+    let samples = std::fs::read_to_string(out)
+        .map(|t| {
+            t.lines()
+                .map(|l| serde_json::from_str(l).unwrap())
+                .collect()
+        })
+        .unwrap_or_default();
+    (run, samples)
+}
+
+fn pose(v: &serde_json::Value) -> Isometry3<f64> {
+    let f = |a: &serde_json::Value| -> Vec<f64> {
+        a.as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect()
+    };
+    let t = f(&v["translation"]);
+    let q = f(&v["rotation_xyzw"]);
+    isometry_from_xyz_quat_xyzw([t[0], t[1], t[2]], [q[0], q[1], q[2], q[3]]).unwrap()
+}
+
+fn vec3(v: &serde_json::Value) -> nalgebra::Vector3<f64> {
+    let a: Vec<f64> = v.as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect();
+    nalgebra::Vector3::new(a[0], a[1], a[2])
+}
+
+/// Checks every sample of a preset run against the recorder's ground truth: the target
+/// frame lies the preset's horizon ahead (real and synthesized views each their own), and
+/// the label is the unit-length translation toward it.
+fn check_preset_targets(
+    samples: &[serde_json::Value],
+    truth: &[DemoFrame],
+    synthesized_ahead: u64,
+    real_ahead: u64,
+) -> (usize, usize) {
+    let (mut real, mut synthesized) = (0, 0);
+    for s in samples {
+        let frame = s["frame"].as_u64().unwrap();
+        let target = s["target_frame"].as_u64().unwrap();
+        let ahead = if s["kind"] == "real" {
+            real += 1;
+            real_ahead
+        } else {
+            synthesized += 1;
+            synthesized_ahead
+        };
+        assert_eq!(target - frame, ahead, "{}", s["key"]);
+        assert_eq!(s["k"].as_u64(), Some(ahead));
+        let t_from_target = truth[frame as usize].world_from_camera.inverse()
+            * truth[target as usize].world_from_camera;
+        let view_from_target = match s["perturbation"].is_null() {
+            true => t_from_target,
+            false => pose(&s["perturbation"]).inverse() * t_from_target,
+        };
+        let want = view_from_target.translation.vector.normalize();
+        let got = vec3(&s["label"]["translation"]);
+        assert_eq!(s["label"]["translation_units"], "unit");
+        assert!((got - want).norm() < 1e-9, "{}: {got:?} vs {want:?}", s["key"]);
+    }
+    (real, synthesized)
+}
+
+#[test]
+fn the_stack_preset_keeps_the_references_horizons_on_a_60_fps_and_a_10_fps_log() {
+    let dir = tempfile::tempdir().unwrap();
+    // The reference's 30 and 10 raw frames at 59.94 fps: 30 and 10 frames at 60 fps, 5 and 2
+    // at 10 fps.
+    for (rate, synthesized_ahead, real_ahead) in [(60.0, 30, 10), (10.0, 5, 2)] {
+        let (log, truth) = record_at(dir.path(), &format!("push{rate}"), rate);
+        let out = dir.path().join(format!("stack{rate}.jsonl"));
+        let g = label_graph(
+            &log,
+            "",
+            "",
+            "preset = \"stack\"\nevery_n = 7\nsamples = 2",
+            "preset = \"stack\"",
+            &out,
+        );
+        let (run, samples) = run_graph(dir.path(), &g, &out);
+        assert!(run.status.success(), "{}", text(&run));
+        let (real, synthesized) =
+            check_preset_targets(&samples, &truth, synthesized_ahead, real_ahead);
+        assert!(real > 0 && synthesized > 0, "{rate} Hz: {real} real, {synthesized} synthesized");
+        // Every frame with a frame `real_ahead` later has its real view.
+        assert_eq!(real, truth.len() - real_ahead as usize, "{rate} Hz");
+        for s in samples.iter().filter(|s| s["kind"] == "synthesized") {
+            let m = pose(&s["perturbation"]).translation.vector.norm();
+            assert!((0.02 - 1e-12..=0.04 + 1e-12).contains(&m), "{m}");
+        }
+    }
+}
+
+#[test]
+fn the_push_preset_labels_three_frames_ahead_and_real_views_one_with_relative_magnitudes() {
+    let dir = tempfile::tempdir().unwrap();
+    let (log, truth) = record_at(dir.path(), "push", 10.0);
+    let out = dir.path().join("push.jsonl");
+    let g = label_graph(
+        &log,
+        "",
+        "",
+        "preset = \"push\"\nevery_n = 3\nsamples = 2",
+        "preset = \"push\"",
+        &out,
+    );
+    let (run, samples) = run_graph(dir.path(), &g, &out);
+    assert!(run.status.success(), "{}", text(&run));
+    let (real, synthesized) = check_preset_targets(&samples, &truth, 3, 1);
+    assert!(real > 0 && synthesized > 0);
+    // [0.2 s, s], s the largest step between adjacent frames.
+    let s = truth
+        .windows(2)
+        .map(|w| (w[1].world_from_camera.translation.vector - w[0].world_from_camera.translation.vector).norm())
+        .fold(0.0f64, f64::max);
+    for v in samples.iter().filter(|s| s["kind"] == "synthesized") {
+        let m = pose(&v["perturbation"]).translation.vector.norm();
+        assert!(m >= 0.2 * s - 1e-12 && m <= s + 1e-12, "{m} outside [{}, {s}]", 0.2 * s);
+    }
+}
+
+#[test]
+fn a_run_that_writes_nothing_exits_4_naming_the_filter_and_a_hint() {
+    let dir = tempfile::tempdir().unwrap();
+    let (log, _) = record_at(dir.path(), "still", 30.0);
+    let out = dir.path().join("none.jsonl");
+    // Every synthesized view's source moves less than 10 m toward its target.
+    let g = label_graph(
+        &log,
+        "",
+        "",
+        "every_n = 1\nsamples = 1\ninclude_real = false",
+        "k = 3\nmin_motion = 10.0\nmin_motion_deg = 360.0",
+        &out,
+    );
+    let (run, samples) = run_graph(dir.path(), &g, &out);
+    let said = text(&run);
+    assert_eq!(run.status.code(), Some(4), "{said}");
+    assert!(samples.is_empty());
+    assert!(said.contains("wrote nothing"), "{said}");
+    assert!(said.contains("static-frame"), "{said}");
+    assert!(said.contains("hint: ") && said.contains("horizon_secs"), "{said}");
+
+    // With the real views in, the run writes them and succeeds, but still says that most
+    // of the label's input was filtered, and why.
+    let g = label_graph(
+        &log,
+        "",
+        "",
+        "every_n = 1\nsamples = 3",
+        "k = 3\nmin_motion = 10.0\nmin_motion_deg = 360.0",
+        &out,
+    );
+    let (run, samples) = run_graph(dir.path(), &g, &out);
+    let said = text(&run);
+    assert_eq!(run.status.code(), Some(0), "{said}");
+    assert!(samples.iter().all(|s| s["kind"] == "real") && !samples.is_empty());
+    assert!(said.contains("warning: node `label` (label) filtered"), "{said}");
+    let metrics: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("metrics.json")).unwrap())
+            .unwrap();
+    assert_eq!(metrics["warnings"][0]["node"], "label");
+}
+
+/// A reference-layout folder from a small recorder log: some frames lost, the gripper file
+/// keyed by image file name as the reference writes it, with the frames in `moving` closing.
+fn reference_folder(
+    dir: &Path,
+    seed: u64,
+    lost: &BTreeSet<usize>,
+    moving: &BTreeSet<usize>,
+) -> (PathBuf, Vec<reference_layout::LogFrame>, Vec<i8>) {
+    let log = dir.join(format!("rec-{seed}.mcap"));
+    support::record_small(&log, seed, 20);
+    let frames = reference_layout::log_frames(&log);
+    let folder = dir.join(format!("demo_{seed}"));
+    reference_layout::write(&frames, &folder, Layout::OrbSlamCsv, lost);
+    let states: Vec<i8> = (0..frames.len())
+        .map(|k| {
+            if moving.contains(&k) {
+                -1
+            } else {
+                i8::from(k > frames.len() / 2)
+            }
+        })
+        .collect();
+    let by_name: serde_json::Map<String, serde_json::Value> = states
+        .iter()
+        .enumerate()
+        .map(|(k, s)| (format!("{k:05}.jpg"), serde_json::json!(s)))
+        .collect();
+    std::fs::write(
+        folder.join("gripper_state.json"),
+        serde_json::to_string(&by_name).unwrap(),
+    )
+    .unwrap();
+    (folder, frames, states)
+}
+
+fn import(folder: &Path, out: &Path, gates: &[&str]) -> Output {
+    dmdflow()
+        .args(["import", "reference"])
+        .arg(folder)
+        .arg("--out")
+        .arg(out)
+        .args(["--intrinsics", "52,52,32,24"])
+        .args(gates)
+        .output()
+        .unwrap()
+}
+
+#[test]
+fn an_import_with_lost_frames_and_a_moving_gripper_labels_by_original_frame_number() {
+    let dir = tempfile::tempdir().unwrap();
+    let lost: BTreeSet<usize> = [4, 5, 11].into();
+    let moving: BTreeSet<usize> = [7, 8].into();
+    let (folder, frames, states) = reference_folder(dir.path(), 3, &lost, &moving);
+    let imported = dir.path().join("imported");
+    let run = import(&folder, &imported, &["--min-valid", "5", "--max-lost", "3"]);
+    assert_eq!(run.status.code(), Some(3), "lost frames are counted: {}", text(&run));
+    assert!(text(&run).contains("passes the quality gates"), "{}", text(&run));
+    let log = imported.join("demo_3.mcap");
+    let out = dir.path().join("labels.jsonl");
+    let g = label_graph(
+        &log,
+        "",
+        &format!("gripper_states = \"{}\"", log.display()),
+        "every_n = 1\nsamples = 1\nscale = \"relative\"",
+        "k = 2\nmin_motion = 0.0\nmin_motion_deg = 0.0",
+        &out,
+    );
+    let (run, samples) = run_graph(dir.path(), &g, &out);
+    assert!(run.status.success(), "{}", text(&run));
+    // The log's sequences count its images; the original frame numbers skip the lost ones.
+    let kept: Vec<usize> = (0..frames.len()).filter(|k| !lost.contains(k)).collect();
+    let period = frames[1].stamp_nanos - frames[0].stamp_nanos;
+    let mut real_of = BTreeSet::new();
+    for s in &samples {
+        let original = kept[s["frame"].as_u64().unwrap() as usize];
+        let target = kept[s["target_frame"].as_u64().unwrap() as usize];
+        assert_eq!(target, original + 2, "{}: two original frames ahead", s["key"]);
+        assert_eq!(
+            s["stamp_nanos"].as_u64().unwrap(),
+            frames[original].stamp_nanos
+        );
+        // The gripper state is the one the file gives the original frame.
+        assert_eq!(
+            s["label"]["gripper"].as_f64(),
+            Some(f64::from(states[original])),
+            "{}",
+            s["key"]
+        );
+        if s["kind"] == "real" {
+            real_of.insert(original);
+        } else {
+            assert!(!moving.contains(&original), "{}: a moving-gripper frame synthesized", s["key"]);
+        }
+    }
+    // Real views of the moving-gripper frames stay; frames whose t+2 was lost have none.
+    for k in &moving {
+        assert!(real_of.contains(k), "frame {k}: its real view was dropped");
+    }
+    for k in &kept {
+        let has_target = kept.contains(&(k + 2));
+        assert_eq!(real_of.contains(k), has_target, "frame {k}");
+    }
+    // The step size s divides each step by its frame gap: the two-frame step across the lost
+    // frames 4 and 5 (three periods) does not count as one.
+    let step = |a: usize, b: usize| {
+        (frames[b].world_from_camera.translation.vector
+            - frames[a].world_from_camera.translation.vector)
+            .norm()
+    };
+    let per_frame = kept
+        .windows(2)
+        .map(|w| step(w[0], w[1]) / (w[1] - w[0]) as f64)
+        .fold(0.0f64, f64::max);
+    let naive = kept.windows(2).map(|w| step(w[0], w[1])).fold(0.0f64, f64::max);
+    assert!(naive > per_frame * 1.05, "the test needs a lost-frame step to be the largest");
+    let mut largest = 0.0f64;
+    for s in samples.iter().filter(|s| s["kind"] == "synthesized") {
+        let m = pose(&s["perturbation"]).translation.vector.norm();
+        assert!(m <= per_frame * (1.0 + 1e-9), "{m} above s = {per_frame}");
+        largest = largest.max(m);
+    }
+    assert!(largest > 0.2 * per_frame);
+    let metrics: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("metrics.json")).unwrap())
+            .unwrap();
+    let perturb = metrics["nodes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|n| n["node"] == "perturb")
+        .unwrap();
+    assert_eq!(perturb["filtered"]["gripper-moving"], moving.len() as u64);
+    let _ = period;
+}
+
+#[test]
+fn the_quality_gates_reject_a_demo_with_too_many_lost_or_too_few_valid_frames() {
+    let dir = tempfile::tempdir().unwrap();
+    let (folder, frames, _) = reference_folder(dir.path(), 4, &[1, 2, 3].into(), &BTreeSet::new());
+    let out = dir.path().join("out");
+    // The reference's defaults: a 20-frame demo has fewer than 60 valid frames.
+    let run = import(&folder, &out, &[]);
+    let said = text(&run);
+    assert_eq!(run.status.code(), Some(3), "{said}");
+    assert!(said.contains(&format!("{} valid frames, fewer than --min-valid 60", frames.len() - 3)), "{said}");
+    assert!(!out.join("demo_4.mcap").exists());
+    let run = import(&folder, &out, &["--min-valid", "5", "--max-lost", "2"]);
+    let said = text(&run);
+    assert_eq!(run.status.code(), Some(3), "{said}");
+    assert!(said.contains("3 lost frames, more than --max-lost 2"), "{said}");
+    assert!(!out.join("demo_4.mcap").exists());
+    let run = import(&folder, &out, &["--min-valid", "5", "--max-lost", "3"]);
+    let said = text(&run);
+    assert!(said.contains(&format!("passes the quality gates ({} valid >= 5, 3 lost <= 3)", frames.len() - 3)), "{said}");
+    assert!(out.join("demo_4.mcap").is_file());
+}
+
+#[test]
+fn the_references_gripper_file_keyed_by_image_name_reads_and_a_bad_key_is_named() {
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("gripper_state.json");
+    std::fs::write(&file, r#"{"00000.jpg": 0, "00001.jpg": -1, "00012.jpg": 1, "3": -2}"#).unwrap();
+    let states = dmdflow::ops::pose_join::read_gripper_states(&file).unwrap();
+    assert_eq!(
+        states,
+        BTreeMap::from([(0, 0.0), (1, -1.0), (3, -2.0), (12, 1.0)])
+    );
+    std::fs::write(&file, r#"{"frame_a.jpg": 0}"#).unwrap();
+    let err = dmdflow::ops::pose_join::read_gripper_states(&file).unwrap_err();
+    assert!(err.contains("key `frame_a.jpg`") && err.contains("00012.jpg"), "{err}");
+}
+
+#[test]
+fn a_bulk_run_checks_the_graph_with_its_inputs_not_the_placeholder() {
+    let dir = tempfile::tempdir().unwrap();
+    let logs = dir.path().join("logs");
+    std::fs::create_dir_all(&logs).unwrap();
+    for seed in [1, 2] {
+        support::record_small(&logs.join(format!("d{seed}.mcap")), seed, 6);
+    }
+    let template = std::fs::read_to_string(
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("graphs/augment.toml"),
+    )
+    .unwrap()
+    .replace("../fixtures/push_demo.mcap", "placeholder/not-there.mcap");
+    let graph = dir.path().join("template.toml");
+    std::fs::write(&graph, template).unwrap();
+    // A plain run of the template names its missing placeholder...
+    let plain = dmdflow().arg("check").arg(&graph).output().unwrap();
+    assert_eq!(plain.status.code(), Some(2));
+    assert!(text(&plain).contains("not-there.mcap"), "{}", text(&plain));
+    // ...a bulk run checks the graph as it runs, with the inputs in its place.
+    let bulk = dmdflow()
+        .args(["--quiet", "run"])
+        .arg(&graph)
+        .arg("--inputs")
+        .arg(format!("{}/*.mcap", logs.display()))
+        .arg("--out")
+        .arg(dir.path().join("out"))
+        .output()
+        .unwrap();
+    assert_eq!(bulk.status.code(), Some(0), "{}", text(&bulk));
+    assert!(dir.path().join("out/d1/index.jsonl").is_file());
+}
+
+/// Rewrites a recorder log with the JPEG of frame `cut` cut in half: the MCAP stays well
+/// formed, the image does not.
+fn cut_one_jpeg(log: &Path, out: &Path, cut: usize) {
+    let options = ReadOptions {
+        topics: ["/camera/image", "/camera/pose", "/camera/calibration"]
+            .map(String::from)
+            .to_vec(),
+        ..ReadOptions::default()
+    };
+    let mut writer = LogWriter::create(out).unwrap();
+    let mut images = 0;
+    for m in LogReader::open(log, &options).unwrap() {
+        let m = m.unwrap();
+        let mut message = m.message.unwrap();
+        if let Message::CompressedImage(i) = &mut message {
+            if images == cut {
+                i.data.truncate(i.data.len() / 2);
+            }
+            images += 1;
+        }
+        writer
+            .write(&m.topic, &message, m.log_time_nanos, m.publish_time_nanos)
+            .unwrap();
+    }
+    writer.commit().unwrap();
+}
+
+#[test]
+fn a_jpeg_cut_in_half_inside_a_well_formed_log_is_a_decode_error_never_a_sample() {
+    let dir = tempfile::tempdir().unwrap();
+    let log = dir.path().join("whole.mcap");
+    support::record_small(&log, 7, 8);
+    let damaged = dir.path().join("damaged.mcap");
+    cut_one_jpeg(&log, &damaged, 3);
+    let out = dir.path().join("labels.jsonl");
+    let g = label_graph(&damaged, "", "", "every_n = 2\nsamples = 1", "k = 1\nmin_motion = 0.0", &out);
+    let (run, samples) = run_graph(dir.path(), &g, &out);
+    let said = text(&run);
+    assert_eq!(run.status.code(), Some(1), "{said}");
+    assert!(said.contains("damaged.mcap frame 3 (topic /camera/image"), "{said}");
+    assert!(said.contains("Jpeg"), "{said}");
+    assert!(samples.is_empty(), "a failed run keeps no output");
+
+    let g = label_graph(
+        &damaged,
+        "on_error = \"skip\"",
+        "",
+        "every_n = 2\nsamples = 1",
+        "k = 1\nmin_motion = 0.0",
+        &out,
+    );
+    let (run, samples) = run_graph(dir.path(), &g, &out);
+    let said = text(&run);
+    assert_eq!(run.status.code(), Some(3), "a counted skip: {said}");
+    assert!(said.contains("1 x undecodable"), "{said}");
+    assert!(!samples.is_empty());
+    assert!(samples.iter().all(|s| s["frame"] != 3), "the damaged frame became a sample");
+}
+
+/// The recorder's scene seen through a GoPro-like fisheye (the reference's Kannala-Brandt
+/// coefficients at 320 x 240).
+fn fisheye() -> KannalaBrandt {
+    KannalaBrandt {
+        fx: 110.0,
+        fy: 110.0,
+        cx: 160.0,
+        cy: 120.0,
+        k: [-0.021_961_18, -0.018_959_72, 0.001_693_88, -0.000_168_07],
+    }
+}
+
+/// PSNR of two RGB8 images over the pixels where `valid` is set and the truth is not sky.
+fn psnr_valid(a: &[u8], truth: &[u8], valid: &[bool]) -> f64 {
+    let sky = dmdflow::sim::SKY_COLOUR;
+    let mask: Vec<bool> = valid
+        .iter()
+        .enumerate()
+        .map(|(p, v)| *v && truth[p * 3..p * 3 + 3] != sky)
+        .collect();
+    dmdflow::augment::warp::psnr(a, truth, &mask)
+}
+
+#[test]
+fn a_rectified_fisheye_rendering_matches_the_pinhole_rendering_of_the_scene() {
+    let (scene, demo) = record::episode(&RecordOptions {
+        out: PathBuf::new(),
+        seed: 0,
+        width: 320,
+        height: 240,
+        jpeg_quality: 90,
+        play_steps: None,
+        expert: ExpertOptions::default(),
+    })
+    .unwrap();
+    let cam = fisheye();
+    let out = rectified_pinhole(160, 160, [69.0, 69.0]);
+    let map = RectifyMap::new(&cam, 320, 240, out);
+    assert_eq!(map.valid_count(), 160 * 160, "69 degrees lie inside the fisheye image");
+    let mut worst = f64::INFINITY;
+    for frame in demo.frames.iter().step_by(30) {
+        let fish = render_fisheye(&scene, &frame.world_from_camera, &cam, (320, 240));
+        let rectified = map.apply(&fish);
+        let truth = render(&scene, &frame.world_from_camera, &out);
+        let p = psnr_valid(&rectified, &truth, &vec![true; 160 * 160]);
+        worst = worst.min(p);
+    }
+    eprintln!("rectified fisheye vs pinhole rendering: worst PSNR {worst:.1} dB");
+    assert!(worst > 30.0, "{worst} dB");
+}
+
+#[test]
+fn a_fisheye_log_converts_to_rectified_views_with_their_intrinsics_carried_through() {
+    let dir = tempfile::tempdir().unwrap();
+    // A reference-layout folder of fisheye renderings of the recorder's push, imported with
+    // the fisheye calibration.
+    let options = RecordOptions {
+        out: PathBuf::new(),
+        seed: 1,
+        width: 320,
+        height: 240,
+        jpeg_quality: 95,
+        play_steps: None,
+        expert: ExpertOptions::default(),
+    };
+    let (scene, demo) = record::episode(&options).unwrap();
+    let cam = fisheye();
+    let frames: Vec<reference_layout::LogFrame> = demo
+        .frames
+        .iter()
+        .take(40)
+        .map(|f| {
+            let rgb = render_fisheye(&scene, &f.world_from_camera, &cam, (320, 240));
+            reference_layout::LogFrame {
+                stamp_nanos: f.stamp_nanos,
+                jpeg: dmdflow::sim::encode_jpeg(&rgb, 320, 240, 95).unwrap(),
+                world_from_camera: f.world_from_camera,
+            }
+        })
+        .collect();
+    let folder = dir.path().join("fisheye_demo");
+    reference_layout::write(&frames, &folder, Layout::OrbSlamCsv, &BTreeSet::new());
+    let imported = dir.path().join("imported");
+    let d = cam.k.map(|v| v.to_string()).join(",");
+    let run = dmdflow()
+        .args(["import", "reference"])
+        .arg(&folder)
+        .arg("--out")
+        .arg(&imported)
+        .args(["--intrinsics", "110,110,160,120", "--fisheye", &d, "--min-valid", "1"])
+        .output()
+        .unwrap();
+    assert!(run.status.success(), "{}", text(&run));
+    let log = imported.join("fisheye_demo.mcap");
+    let out = dir.path().join("labels.jsonl");
+    // Rectified to 160 x 160 at 69 degrees, then resized to 128 x 128.
+    let g = label_graph(
+        &log,
+        &format!(
+            "fisheye_calibration = \"{}\"\nrectified_size = [160, 160]\nresize = [128, 128]",
+            log.display()
+        ),
+        "",
+        "every_n = 5\nsamples = 1\ninclude_real = true",
+        "k = 1\nmin_motion = 0.0",
+        &out,
+    );
+    let (run, samples) = run_graph(dir.path(), &g, &out);
+    assert!(run.status.success(), "{}", text(&run));
+    let want = rectified_pinhole(160, 160, [69.0, 69.0]);
+    let k: Intrinsics = serde_json::from_value(samples[0]["intrinsics"].clone()).unwrap();
+    let scale = 128.0 / 160.0;
+    assert!((k.fx - want.fx * scale).abs() < 1e-9 && (k.cx - 64.0).abs() < 1e-9, "{k:?}");
+    assert_eq!((k.width, k.height), (128, 128));
+
+    // The real views, rectified from the fisheye JPEGs, against the pinhole rendering of the
+    // same pose with the intrinsics they carry.
+    let shards = dir.path().join("shards");
+    let g = label_graph(
+        &log,
+        &format!("fisheye_calibration = \"{}\"\nrectified_size = [160, 160]", log.display()),
+        "",
+        "every_n = 1000\nsamples = 0",
+        "k = 1\nmin_motion = 0.0",
+        &out,
+    )
+    .replace(
+        "op = \"frame-log\"",
+        &format!("op = \"shard-write\"\nimage = \"png\"\npath = \"{}\"", shards.display()),
+    )
+    .replace(&format!("path = \"{}\"\ninputs.frames", out.display()), "inputs.samples");
+    let (run, _) = run_graph(dir.path(), &g, &out);
+    assert!(run.status.success(), "{}", text(&run));
+    let mut checked = 0;
+    let mut worst = f64::INFINITY;
+    for (json, png) in shard_samples(&shards) {
+        let k: Intrinsics = serde_json::from_value(json["intrinsics"].clone()).unwrap();
+        let world_from_camera = pose(&json["world_from_camera"]);
+        let truth = render(&scene, &world_from_camera, &k);
+        let view = image::load_from_memory(&png).unwrap().into_rgb8().into_raw();
+        let p = psnr_valid(&view, &truth, &vec![true; (k.width * k.height) as usize]);
+        worst = worst.min(p);
+        checked += 1;
+    }
+    eprintln!("fisheye log: {checked} rectified views, worst PSNR {worst:.1} dB against the scene");
+    assert!(checked >= 39, "{checked}");
+    assert!(worst > 28.0, "{worst} dB");
+}
+
+/// (sample JSON, view image bytes) of every sample in a shard folder.
+fn shard_samples(dir: &Path) -> Vec<(serde_json::Value, Vec<u8>)> {
+    use std::io::Read;
+    let mut shards: Vec<PathBuf> = std::fs::read_dir(dir)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|e| e == "tar"))
+        .collect();
+    shards.sort();
+    let mut files = BTreeMap::<String, Vec<u8>>::new();
+    for shard in shards {
+        let mut archive = tar::Archive::new(std::fs::File::open(shard).unwrap());
+        for entry in archive.entries().unwrap() {
+            let mut entry = entry.unwrap();
+            let name = entry.path().unwrap().to_string_lossy().into_owned();
+            let mut bytes = Vec::new();
+            entry.read_to_end(&mut bytes).unwrap();
+            files.insert(name, bytes);
+        }
+    }
+    files
+        .iter()
+        .filter_map(|(name, bytes)| {
+            let key = name.strip_suffix(".json")?;
+            let view = files.get(&format!("{key}.png"))?;
+            Some((serde_json::from_slice(bytes).unwrap(), view.clone()))
+        })
+        .collect()
+}

@@ -126,7 +126,11 @@ fn labels_equal_the_ground_truth_from_the_recorder_poses() {
     let n = truth.len() as u64;
     let name = log.file_name().unwrap().to_str().unwrap().to_owned();
     let steps: Vec<Isometry3<f64>> = truth.iter().map(|f| f.world_from_camera).collect();
-    let s = perturb::max_step(&steps);
+    // The recorder's frames are regular: s is the largest step between adjacent frames.
+    let s = steps
+        .windows(2)
+        .map(|w| (w[1].translation.vector - w[0].translation.vector).norm())
+        .fold(0.0f64, f64::max);
     let cases: [(&str, &[&str], &[&str]); 4] = [
         (
             "3-DoF metric",

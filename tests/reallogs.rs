@@ -18,7 +18,7 @@ use dmdflow::geometry::isometry_from_xyz_quat_xyzw;
 use dmdflow::mcapio::{LogReader, LogWriter, ReadOptions};
 use dmdflow::sim::record::{self, RecordOptions};
 use dmdflow::sim::render::render_fisheye;
-use dmdflow::sim::{DemoFrame, ExpertOptions, Scene, render};
+use dmdflow::sim::{DemoFrame, ExpertOptions, render};
 use nalgebra::Isometry3;
 use support::reference_layout::{self, Layout};
 
@@ -119,7 +119,7 @@ fn check_preset_targets(
     for s in samples {
         let frame = s["frame"].as_u64().unwrap();
         let target = s["target_frame"].as_u64().unwrap();
-        let ahead = if s["kind"] == "real" {
+        let ahead = if s["perturbation"].is_null() {
             real += 1;
             real_ahead
         } else {
@@ -165,7 +165,7 @@ fn the_stack_preset_keeps_the_references_horizons_on_a_60_fps_and_a_10_fps_log()
         assert!(real > 0 && synthesized > 0, "{rate} Hz: {real} real, {synthesized} synthesized");
         // Every frame with a frame `real_ahead` later has its real view.
         assert_eq!(real, truth.len() - real_ahead as usize, "{rate} Hz");
-        for s in samples.iter().filter(|s| s["kind"] == "synthesized") {
+        for s in samples.iter().filter(|s| !s["perturbation"].is_null()) {
             let m = pose(&s["perturbation"]).translation.vector.norm();
             assert!((0.02 - 1e-12..=0.04 + 1e-12).contains(&m), "{m}");
         }
@@ -194,7 +194,7 @@ fn the_push_preset_labels_three_frames_ahead_and_real_views_one_with_relative_ma
         .windows(2)
         .map(|w| (w[1].world_from_camera.translation.vector - w[0].world_from_camera.translation.vector).norm())
         .fold(0.0f64, f64::max);
-    for v in samples.iter().filter(|s| s["kind"] == "synthesized") {
+    for v in samples.iter().filter(|s| !s["perturbation"].is_null()) {
         let m = pose(&v["perturbation"]).translation.vector.norm();
         assert!(m >= 0.2 * s - 1e-12 && m <= s + 1e-12, "{m} outside [{}, {s}]", 0.2 * s);
     }
@@ -235,7 +235,7 @@ fn a_run_that_writes_nothing_exits_4_naming_the_filter_and_a_hint() {
     let (run, samples) = run_graph(dir.path(), &g, &out);
     let said = text(&run);
     assert_eq!(run.status.code(), Some(0), "{said}");
-    assert!(samples.iter().all(|s| s["kind"] == "real") && !samples.is_empty());
+    assert!(samples.iter().all(|s| s["perturbation"].is_null()) && !samples.is_empty());
     assert!(said.contains("warning: node `label` (label) filtered"), "{said}");
     let metrics: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.path().join("metrics.json")).unwrap())
@@ -331,7 +331,7 @@ fn an_import_with_lost_frames_and_a_moving_gripper_labels_by_original_frame_numb
             "{}",
             s["key"]
         );
-        if s["kind"] == "real" {
+        if s["perturbation"].is_null() {
             real_of.insert(original);
         } else {
             assert!(!moving.contains(&original), "{}: a moving-gripper frame synthesized", s["key"]);
@@ -359,7 +359,7 @@ fn an_import_with_lost_frames_and_a_moving_gripper_labels_by_original_frame_numb
     let naive = kept.windows(2).map(|w| step(w[0], w[1])).fold(0.0f64, f64::max);
     assert!(naive > per_frame * 1.05, "the test needs a lost-frame step to be the largest");
     let mut largest = 0.0f64;
-    for s in samples.iter().filter(|s| s["kind"] == "synthesized") {
+    for s in samples.iter().filter(|s| !s["perturbation"].is_null()) {
         let m = pose(&s["perturbation"]).translation.vector.norm();
         assert!(m <= per_frame * (1.0 + 1e-9), "{m} above s = {per_frame}");
         largest = largest.max(m);

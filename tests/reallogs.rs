@@ -596,7 +596,8 @@ fn a_fisheye_log_converts_to_rectified_views_with_their_intrinsics_carried_throu
         .arg(&folder)
         .arg("--out")
         .arg(&imported)
-        .args(["--intrinsics", "110,110,160,120", "--fisheye", &d, "--min-valid", "1"])
+        // `=`: the coefficients start with a minus sign, which would read as a flag.
+        .args(["--intrinsics", "110,110,160,120", &format!("--fisheye={d}"), "--min-valid", "1"])
         .output()
         .unwrap();
     assert!(run.status.success(), "{}", text(&run));

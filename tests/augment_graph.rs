@@ -287,13 +287,13 @@ fn labels_equal_the_ground_truth_from_the_recorder_poses() {
 fn near_static_frames_are_filtered_and_reported_without_counting_as_loss() {
     let dir = tempfile::tempdir().unwrap();
     let (log, _, _) = record_log(dir.path(), 4);
-    // A 5 cm threshold over k = 1 (1 cm steps) filters every frame that does not also turn
-    // by a degree or more.
+    // A 5 cm threshold over k = 1 (1 cm steps) filters every synthesized view whose source
+    // does not also turn by a degree or more; real views are never filtered for it.
     let (samples, report) = labeled_with_report(
         dir.path(),
         &log,
         &["k = 1", "min_motion = 0.05", "min_motion_deg = 1.0"],
-        &["every_n = 1000", "samples = 1"],
+        &["every_n = 1", "samples = 1"],
     );
     let label = report.nodes.iter().find(|n| n.node == "label").unwrap();
     let statics = label.filtered["static-frame"] as usize;

@@ -88,8 +88,15 @@ fn mutate(input: &[u8], rng: &mut SplitMix64) -> Vec<u8> {
             2 => {
                 // A boundary value over 1, 2, 4 or 8 little-endian bytes: sizes and counts.
                 let width = [1, 2, 4, 8][below(rng, 4)];
-                let value: u64 = [0, 1, u64::MAX, u64::from(u32::MAX), 1 << 31, 1 << 63, 0x7FFF_FFFF]
-                    [below(rng, 7)];
+                let value: u64 = [
+                    0,
+                    1,
+                    u64::MAX,
+                    u64::from(u32::MAX),
+                    1 << 31,
+                    1 << 63,
+                    0x7FFF_FFFF,
+                ][below(rng, 7)];
                 for (i, b) in value.to_le_bytes().iter().take(width).enumerate() {
                     if let Some(slot) = data.get_mut(at + i) {
                         *slot = *b;
@@ -180,8 +187,11 @@ impl Harness {
             if let Some(problem) = problem {
                 let path = dir.join(format!("{}-{exec}.bin", self.name));
                 std::fs::write(&path, &input).unwrap();
-                self.findings
-                    .push(format!("{}: exec {exec}: {problem} ({})", self.name, path.display()));
+                self.findings.push(format!(
+                    "{}: exec {exec}: {problem} ({})",
+                    self.name,
+                    path.display()
+                ));
             }
         }
         std::panic::set_hook(previous_hook);
@@ -201,7 +211,12 @@ impl Harness {
         for f in &self.findings {
             eprintln!("  {f}");
         }
-        assert!(self.findings.is_empty(), "{}: {} findings", self.name, self.findings.len());
+        assert!(
+            self.findings.is_empty(),
+            "{}: {} findings",
+            self.name,
+            self.findings.len()
+        );
     }
 }
 
@@ -367,7 +382,10 @@ fn graph_seeds() -> Vec<Vec<u8>> {
         .filter(|p| p.extension().is_some_and(|e| e == "toml"))
         .collect();
     files.sort();
-    files.into_iter().map(|f| std::fs::read(f).unwrap()).collect()
+    files
+        .into_iter()
+        .map(|f| std::fs::read(f).unwrap())
+        .collect()
 }
 
 #[test]

@@ -283,17 +283,32 @@ fn every_shipped_graph_checks_clean() {
     for entry in std::fs::read_dir(&dir).unwrap() {
         let path = entry.unwrap().path();
         if path.extension().is_some_and(|e| e == "toml") {
-            // Graphs that run the policy name the model make_models.py writes to out/models;
-            // here it comes from the test models.
+            // Graphs that run the policy name the model the README's learning loop trains
+            // (out/loop/dmd-warp); here it comes from the test models.
             let needs_policy = std::fs::read_to_string(&path)
                 .unwrap()
-                .contains("policy_resnet18.onnx");
-            let overrides: Vec<graph::Override> = if needs_policy {
+                .contains("op = \"policy-infer\"");
+            let text = std::fs::read_to_string(&path).unwrap();
+            let mut overrides: Vec<graph::Override> = Vec::new();
+            if needs_policy {
                 let model = support::models_dir().join("policy_resnet18.onnx");
-                vec![graph::Override::parse(&format!("policy.model={}", model.display())).unwrap()]
-            } else {
-                Vec::new()
-            };
+                overrides.push(
+                    graph::Override::parse(&format!("policy.model={}", model.display())).unwrap(),
+                );
+            }
+            // The diffusion graph names a user's exported models; here the contract-v2 test
+            // models stand in (tests/models_reference.rs runs it on the exported reference).
+            if text.contains("synthesizer = \"diffuse\"") {
+                let models = support::models_dir();
+                for (param, file) in [
+                    ("encoder", "latent_encoder.onnx"),
+                    ("score", "exact_score_cond.onnx"),
+                    ("decoder", "latent_decoder.onnx"),
+                ] {
+                    let value = format!("synth.{param}={}", models.join(file).display());
+                    overrides.push(graph::Override::parse(&value).unwrap());
+                }
+            }
             if let Err(report) = graph::load(&path, &overrides) {
                 panic!("{}", report.render_plain());
             }

@@ -154,7 +154,10 @@ fn orbslam_csv_folder_imports_with_the_originals_images_poses_and_gripper() {
         // Frame numbers in the imported log count its images, which skip the lost one.
         let k = kept[frame];
         if k == n / 2 {
-            assert_eq!(v["kind"], "real", "the closing frame is no synthesis source: {line}");
+            assert_eq!(
+                v["kind"], "real",
+                "the closing frame is no synthesis source: {line}"
+            );
             closing_real += 1;
         }
         let want = f64::from(reference_layout::gripper_state(k, n));

@@ -11,13 +11,15 @@ use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
+use dmdflow::augment::rectify::{RectifyMap, rectified_pinhole};
 use dmdflow::codecs::Message;
 use dmdflow::frame::Intrinsics;
-use dmdflow::geometry::fisheye::{KannalaBrandt, RectifyMap, rectified_pinhole};
+use dmdflow::geometry::fisheye::KannalaBrandt;
 use dmdflow::geometry::isometry_from_xyz_quat_xyzw;
 use dmdflow::mcapio::{LogReader, LogWriter, ReadOptions};
 use dmdflow::sim::record::{self, RecordOptions};
 use dmdflow::sim::render::render_fisheye;
+use dmdflow::sim::scene::Scene;
 use dmdflow::sim::{DemoFrame, ExpertOptions, render};
 use nalgebra::Isometry3;
 use support::reference_layout::{self, Layout};
@@ -55,7 +57,14 @@ fn record_at(dir: &Path, name: &str, rate_hz: f64) -> (PathBuf, Vec<DemoFrame>) 
 }
 
 /// A graph from the recorder topics to a frame-log of labeled samples.
-fn label_graph(log: &Path, decode: &str, join: &str, perturb: &str, label: &str, out: &Path) -> String {
+fn label_graph(
+    log: &Path,
+    decode: &str,
+    join: &str,
+    perturb: &str,
+    label: &str,
+    out: &Path,
+) -> String {
     format!(
         "[graph]\nseed = 5\n\
          [nodes.log]\nop = \"mcap-source\"\npaths = [\"{}\"]\ntopics = [\"/camera/image\", \"/camera/pose\", \"/camera/calibration\"]\n\
@@ -94,7 +103,11 @@ fn run_graph(dir: &Path, graph: &str, out: &Path) -> (Output, Vec<serde_json::Va
 
 fn pose(v: &serde_json::Value) -> Isometry3<f64> {
     let f = |a: &serde_json::Value| -> Vec<f64> {
-        a.as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect()
+        a.as_array()
+            .unwrap()
+            .iter()
+            .map(|x| x.as_f64().unwrap())
+            .collect()
     };
     let t = f(&v["translation"]);
     let q = f(&v["rotation_xyzw"]);
@@ -102,7 +115,12 @@ fn pose(v: &serde_json::Value) -> Isometry3<f64> {
 }
 
 fn vec3(v: &serde_json::Value) -> nalgebra::Vector3<f64> {
-    let a: Vec<f64> = v.as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect();
+    let a: Vec<f64> = v
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x.as_f64().unwrap())
+        .collect();
     nalgebra::Vector3::new(a[0], a[1], a[2])
 }
 
@@ -137,7 +155,11 @@ fn check_preset_targets(
         let want = view_from_target.translation.vector.normalize();
         let got = vec3(&s["label"]["translation"]);
         assert_eq!(s["label"]["translation_units"], "unit");
-        assert!((got - want).norm() < 1e-9, "{}: {got:?} vs {want:?}", s["key"]);
+        assert!(
+            (got - want).norm() < 1e-9,
+            "{}: {got:?} vs {want:?}",
+            s["key"]
+        );
     }
     (real, synthesized)
 }
@@ -162,7 +184,10 @@ fn the_stack_preset_keeps_the_references_horizons_on_a_60_fps_and_a_10_fps_log()
         assert!(run.status.success(), "{}", text(&run));
         let (real, synthesized) =
             check_preset_targets(&samples, &truth, synthesized_ahead, real_ahead);
-        assert!(real > 0 && synthesized > 0, "{rate} Hz: {real} real, {synthesized} synthesized");
+        assert!(
+            real > 0 && synthesized > 0,
+            "{rate} Hz: {real} real, {synthesized} synthesized"
+        );
         // Every frame with a frame `real_ahead` later has its real view.
         assert_eq!(real, truth.len() - real_ahead as usize, "{rate} Hz");
         for s in samples.iter().filter(|s| !s["perturbation"].is_null()) {
@@ -192,11 +217,18 @@ fn the_push_preset_labels_three_frames_ahead_and_real_views_one_with_relative_ma
     // [0.2 s, s], s the largest step between adjacent frames.
     let s = truth
         .windows(2)
-        .map(|w| (w[1].world_from_camera.translation.vector - w[0].world_from_camera.translation.vector).norm())
+        .map(|w| {
+            (w[1].world_from_camera.translation.vector - w[0].world_from_camera.translation.vector)
+                .norm()
+        })
         .fold(0.0f64, f64::max);
     for v in samples.iter().filter(|s| !s["perturbation"].is_null()) {
         let m = pose(&v["perturbation"]).translation.vector.norm();
-        assert!(m >= 0.2 * s - 1e-12 && m <= s + 1e-12, "{m} outside [{}, {s}]", 0.2 * s);
+        assert!(
+            m >= 0.2 * s - 1e-12 && m <= s + 1e-12,
+            "{m} outside [{}, {s}]",
+            0.2 * s
+        );
     }
 }
 
@@ -220,7 +252,10 @@ fn a_run_that_writes_nothing_exits_4_naming_the_filter_and_a_hint() {
     assert!(samples.is_empty());
     assert!(said.contains("wrote nothing"), "{said}");
     assert!(said.contains("static-frame"), "{said}");
-    assert!(said.contains("hint: ") && said.contains("horizon_secs"), "{said}");
+    assert!(
+        said.contains("hint: ") && said.contains("horizon_secs"),
+        "{said}"
+    );
 
     // With the real views in, the run writes them and succeeds, but still says that most
     // of the label's input was filtered, and why.
@@ -236,7 +271,10 @@ fn a_run_that_writes_nothing_exits_4_naming_the_filter_and_a_hint() {
     let said = text(&run);
     assert_eq!(run.status.code(), Some(0), "{said}");
     assert!(samples.iter().all(|s| s["perturbation"].is_null()) && !samples.is_empty());
-    assert!(said.contains("warning: node `label` (label) filtered"), "{said}");
+    assert!(
+        said.contains("warning: node `label` (label) filtered"),
+        "{said}"
+    );
     let metrics: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.path().join("metrics.json")).unwrap())
             .unwrap();
@@ -298,8 +336,17 @@ fn an_import_with_lost_frames_and_a_moving_gripper_labels_by_original_frame_numb
     let (folder, frames, states) = reference_folder(dir.path(), 3, &lost, &moving);
     let imported = dir.path().join("imported");
     let run = import(&folder, &imported, &["--min-valid", "5", "--max-lost", "3"]);
-    assert_eq!(run.status.code(), Some(3), "lost frames are counted: {}", text(&run));
-    assert!(text(&run).contains("passes the quality gates"), "{}", text(&run));
+    assert_eq!(
+        run.status.code(),
+        Some(3),
+        "lost frames are counted: {}",
+        text(&run)
+    );
+    assert!(
+        text(&run).contains("passes the quality gates"),
+        "{}",
+        text(&run)
+    );
     let log = imported.join("demo_3.mcap");
     let out = dir.path().join("labels.jsonl");
     let g = label_graph(
@@ -314,12 +361,16 @@ fn an_import_with_lost_frames_and_a_moving_gripper_labels_by_original_frame_numb
     assert!(run.status.success(), "{}", text(&run));
     // The log's sequences count its images; the original frame numbers skip the lost ones.
     let kept: Vec<usize> = (0..frames.len()).filter(|k| !lost.contains(k)).collect();
-    let period = frames[1].stamp_nanos - frames[0].stamp_nanos;
     let mut real_of = BTreeSet::new();
     for s in &samples {
         let original = kept[s["frame"].as_u64().unwrap() as usize];
         let target = kept[s["target_frame"].as_u64().unwrap() as usize];
-        assert_eq!(target, original + 2, "{}: two original frames ahead", s["key"]);
+        assert_eq!(
+            target,
+            original + 2,
+            "{}: two original frames ahead",
+            s["key"]
+        );
         assert_eq!(
             s["stamp_nanos"].as_u64().unwrap(),
             frames[original].stamp_nanos
@@ -334,7 +385,11 @@ fn an_import_with_lost_frames_and_a_moving_gripper_labels_by_original_frame_numb
         if s["perturbation"].is_null() {
             real_of.insert(original);
         } else {
-            assert!(!moving.contains(&original), "{}: a moving-gripper frame synthesized", s["key"]);
+            assert!(
+                !moving.contains(&original),
+                "{}: a moving-gripper frame synthesized",
+                s["key"]
+            );
         }
     }
     // Real views of the moving-gripper frames stay; frames whose t+2 was lost have none.
@@ -345,26 +400,7 @@ fn an_import_with_lost_frames_and_a_moving_gripper_labels_by_original_frame_numb
         let has_target = kept.contains(&(k + 2));
         assert_eq!(real_of.contains(k), has_target, "frame {k}");
     }
-    // The step size s divides each step by its frame gap: the two-frame step across the lost
-    // frames 4 and 5 (three periods) does not count as one.
-    let step = |a: usize, b: usize| {
-        (frames[b].world_from_camera.translation.vector
-            - frames[a].world_from_camera.translation.vector)
-            .norm()
-    };
-    let per_frame = kept
-        .windows(2)
-        .map(|w| step(w[0], w[1]) / (w[1] - w[0]) as f64)
-        .fold(0.0f64, f64::max);
-    let naive = kept.windows(2).map(|w| step(w[0], w[1])).fold(0.0f64, f64::max);
-    assert!(naive > per_frame * 1.05, "the test needs a lost-frame step to be the largest");
-    let mut largest = 0.0f64;
-    for s in samples.iter().filter(|s| !s["perturbation"].is_null()) {
-        let m = pose(&s["perturbation"]).translation.vector.norm();
-        assert!(m <= per_frame * (1.0 + 1e-9), "{m} above s = {per_frame}");
-        largest = largest.max(m);
-    }
-    assert!(largest > 0.2 * per_frame);
+    perturbations_stay_within_the_per_frame_step(&frames, &kept, &samples);
     let metrics: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.path().join("metrics.json")).unwrap())
             .unwrap();
@@ -375,7 +411,39 @@ fn an_import_with_lost_frames_and_a_moving_gripper_labels_by_original_frame_numb
         .find(|n| n["node"] == "perturb")
         .unwrap();
     assert_eq!(perturb["filtered"]["gripper-moving"], moving.len() as u64);
-    let _ = period;
+}
+
+/// The step size s divides each step by its frame gap: the step across lost frames (several
+/// periods) does not count as one, so no perturbation exceeds the per-frame step.
+fn perturbations_stay_within_the_per_frame_step(
+    frames: &[reference_layout::LogFrame],
+    kept: &[usize],
+    samples: &[serde_json::Value],
+) {
+    let step = |a: usize, b: usize| {
+        (frames[b].world_from_camera.translation.vector
+            - frames[a].world_from_camera.translation.vector)
+            .norm()
+    };
+    let per_frame = kept
+        .windows(2)
+        .map(|w| step(w[0], w[1]) / (w[1] - w[0]) as f64)
+        .fold(0.0f64, f64::max);
+    let naive = kept
+        .windows(2)
+        .map(|w| step(w[0], w[1]))
+        .fold(0.0f64, f64::max);
+    assert!(
+        naive > per_frame * 1.05,
+        "the test needs a lost-frame step to be the largest"
+    );
+    let mut largest = 0.0f64;
+    for s in samples.iter().filter(|s| !s["perturbation"].is_null()) {
+        let m = pose(&s["perturbation"]).translation.vector.norm();
+        assert!(m <= per_frame * (1.0 + 1e-9), "{m} above s = {per_frame}");
+        largest = largest.max(m);
+    }
+    assert!(largest > 0.2 * per_frame);
 }
 
 #[test]
@@ -387,16 +455,31 @@ fn the_quality_gates_reject_a_demo_with_too_many_lost_or_too_few_valid_frames() 
     let run = import(&folder, &out, &[]);
     let said = text(&run);
     assert_eq!(run.status.code(), Some(3), "{said}");
-    assert!(said.contains(&format!("{} valid frames, fewer than --min-valid 60", frames.len() - 3)), "{said}");
+    assert!(
+        said.contains(&format!(
+            "{} valid frames, fewer than --min-valid 60",
+            frames.len() - 3
+        )),
+        "{said}"
+    );
     assert!(!out.join("demo_4.mcap").exists());
     let run = import(&folder, &out, &["--min-valid", "5", "--max-lost", "2"]);
     let said = text(&run);
     assert_eq!(run.status.code(), Some(3), "{said}");
-    assert!(said.contains("3 lost frames, more than --max-lost 2"), "{said}");
+    assert!(
+        said.contains("3 lost frames, more than --max-lost 2"),
+        "{said}"
+    );
     assert!(!out.join("demo_4.mcap").exists());
     let run = import(&folder, &out, &["--min-valid", "5", "--max-lost", "3"]);
     let said = text(&run);
-    assert!(said.contains(&format!("passes the quality gates ({} valid >= 5, 3 lost <= 3)", frames.len() - 3)), "{said}");
+    assert!(
+        said.contains(&format!(
+            "passes the quality gates ({} valid >= 5, 3 lost <= 3)",
+            frames.len() - 3
+        )),
+        "{said}"
+    );
     assert!(out.join("demo_4.mcap").is_file());
 }
 
@@ -404,15 +487,24 @@ fn the_quality_gates_reject_a_demo_with_too_many_lost_or_too_few_valid_frames() 
 fn the_references_gripper_file_keyed_by_image_name_reads_and_a_bad_key_is_named() {
     let dir = tempfile::tempdir().unwrap();
     let file = dir.path().join("gripper_state.json");
-    std::fs::write(&file, r#"{"00000.jpg": 0, "00001.jpg": -1, "00012.jpg": 1, "3": -2}"#).unwrap();
-    let states = dmdflow::ops::pose_join::read_gripper_states(&file).unwrap();
+    std::fs::write(
+        &file,
+        r#"{"00000.jpg": 0, "00001.jpg": -1, "00012.jpg": 1, "3": -2}"#,
+    )
+    .unwrap();
+    let states = dmdflow::codecs::gripper::read_gripper_states(&file).unwrap();
     assert_eq!(
         states,
         BTreeMap::from([(0, 0.0), (1, -1.0), (3, -2.0), (12, 1.0)])
     );
     std::fs::write(&file, r#"{"frame_a.jpg": 0}"#).unwrap();
-    let err = dmdflow::ops::pose_join::read_gripper_states(&file).unwrap_err();
-    assert!(err.contains("key `frame_a.jpg`") && err.contains("00012.jpg"), "{err}");
+    let err = dmdflow::codecs::gripper::read_gripper_states(&file)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("key `frame_a.jpg`") && err.contains("00012.jpg"),
+        "{err}"
+    );
 }
 
 #[test]
@@ -423,11 +515,10 @@ fn a_bulk_run_checks_the_graph_with_its_inputs_not_the_placeholder() {
     for seed in [1, 2] {
         support::record_small(&logs.join(format!("d{seed}.mcap")), seed, 6);
     }
-    let template = std::fs::read_to_string(
-        Path::new(env!("CARGO_MANIFEST_DIR")).join("graphs/augment.toml"),
-    )
-    .unwrap()
-    .replace("../fixtures/push_demo.mcap", "placeholder/not-there.mcap");
+    let template =
+        std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("graphs/augment.toml"))
+            .unwrap()
+            .replace("../fixtures/push_demo.mcap", "placeholder/not-there.mcap");
     let graph = dir.path().join("template.toml");
     std::fs::write(&graph, template).unwrap();
     // A plain run of the template names its missing placeholder...
@@ -483,11 +574,21 @@ fn a_jpeg_cut_in_half_inside_a_well_formed_log_is_a_decode_error_never_a_sample(
     let damaged = dir.path().join("damaged.mcap");
     cut_one_jpeg(&log, &damaged, 3);
     let out = dir.path().join("labels.jsonl");
-    let g = label_graph(&damaged, "", "", "every_n = 2\nsamples = 1", "k = 1\nmin_motion = 0.0", &out);
+    let g = label_graph(
+        &damaged,
+        "",
+        "",
+        "every_n = 2\nsamples = 1",
+        "k = 1\nmin_motion = 0.0",
+        &out,
+    );
     let (run, samples) = run_graph(dir.path(), &g, &out);
     let said = text(&run);
     assert_eq!(run.status.code(), Some(1), "{said}");
-    assert!(said.contains("damaged.mcap frame 3 (topic /camera/image"), "{said}");
+    assert!(
+        said.contains("damaged.mcap frame 3 (topic /camera/image"),
+        "{said}"
+    );
     assert!(said.contains("Jpeg"), "{said}");
     assert!(samples.is_empty(), "a failed run keeps no output");
 
@@ -504,7 +605,10 @@ fn a_jpeg_cut_in_half_inside_a_well_formed_log_is_a_decode_error_never_a_sample(
     assert_eq!(run.status.code(), Some(3), "a counted skip: {said}");
     assert!(said.contains("1 x undecodable"), "{said}");
     assert!(!samples.is_empty());
-    assert!(samples.iter().all(|s| s["frame"] != 3), "the damaged frame became a sample");
+    assert!(
+        samples.iter().all(|s| s["frame"] != 3),
+        "the damaged frame became a sample"
+    );
 }
 
 /// The recorder's scene seen through a GoPro-like fisheye (the reference's Kannala-Brandt
@@ -545,7 +649,11 @@ fn a_rectified_fisheye_rendering_matches_the_pinhole_rendering_of_the_scene() {
     let cam = fisheye();
     let out = rectified_pinhole(160, 160, [69.0, 69.0]);
     let map = RectifyMap::new(&cam, 320, 240, out);
-    assert_eq!(map.valid_count(), 160 * 160, "69 degrees lie inside the fisheye image");
+    assert_eq!(
+        map.valid_count(),
+        160 * 160,
+        "69 degrees lie inside the fisheye image"
+    );
     let mut worst = f64::INFINITY;
     for frame in demo.frames.iter().step_by(30) {
         let fish = render_fisheye(&scene, &frame.world_from_camera, &cam, (320, 240));
@@ -558,11 +666,9 @@ fn a_rectified_fisheye_rendering_matches_the_pinhole_rendering_of_the_scene() {
     assert!(worst > 30.0, "{worst} dB");
 }
 
-#[test]
-fn a_fisheye_log_converts_to_rectified_views_with_their_intrinsics_carried_through() {
-    let dir = tempfile::tempdir().unwrap();
-    // A reference-layout folder of fisheye renderings of the recorder's push, imported with
-    // the fisheye calibration.
+/// A reference-layout folder of fisheye renderings of the recorder's push, imported with
+/// the fisheye calibration: the scene and the imported log.
+fn imported_fisheye_log(dir: &Path) -> (Scene, PathBuf) {
     let options = RecordOptions {
         out: PathBuf::new(),
         seed: 1,
@@ -587,9 +693,9 @@ fn a_fisheye_log_converts_to_rectified_views_with_their_intrinsics_carried_throu
             }
         })
         .collect();
-    let folder = dir.path().join("fisheye_demo");
+    let folder = dir.join("fisheye_demo");
     reference_layout::write(&frames, &folder, Layout::OrbSlamCsv, &BTreeSet::new());
-    let imported = dir.path().join("imported");
+    let imported = dir.join("imported");
     let d = cam.k.map(|v| v.to_string()).join(",");
     let run = dmdflow()
         .args(["import", "reference"])
@@ -597,11 +703,23 @@ fn a_fisheye_log_converts_to_rectified_views_with_their_intrinsics_carried_throu
         .arg("--out")
         .arg(&imported)
         // `=`: the coefficients start with a minus sign, which would read as a flag.
-        .args(["--intrinsics", "110,110,160,120", &format!("--fisheye={d}"), "--min-valid", "1"])
+        .args([
+            "--intrinsics",
+            "110,110,160,120",
+            &format!("--fisheye={d}"),
+            "--min-valid",
+            "1",
+        ])
         .output()
         .unwrap();
     assert!(run.status.success(), "{}", text(&run));
-    let log = imported.join("fisheye_demo.mcap");
+    (scene, imported.join("fisheye_demo.mcap"))
+}
+
+#[test]
+fn a_fisheye_log_converts_to_rectified_views_with_their_intrinsics_carried_through() {
+    let dir = tempfile::tempdir().unwrap();
+    let (scene, log) = imported_fisheye_log(dir.path());
     let out = dir.path().join("labels.jsonl");
     // Rectified to 160 x 160 at 69 degrees, then resized to 128 x 128.
     let g = label_graph(
@@ -620,7 +738,10 @@ fn a_fisheye_log_converts_to_rectified_views_with_their_intrinsics_carried_throu
     let want = rectified_pinhole(160, 160, [69.0, 69.0]);
     let k: Intrinsics = serde_json::from_value(samples[0]["intrinsics"].clone()).unwrap();
     let scale = 128.0 / 160.0;
-    assert!((k.fx - want.fx * scale).abs() < 1e-9 && (k.cx - 64.0).abs() < 1e-9, "{k:?}");
+    assert!(
+        (k.fx - want.fx * scale).abs() < 1e-9 && (k.cx - 64.0).abs() < 1e-9,
+        "{k:?}"
+    );
     assert_eq!((k.width, k.height), (128, 128));
 
     // The real views, rectified from the fisheye JPEGs, against the pinhole rendering of the
@@ -628,7 +749,10 @@ fn a_fisheye_log_converts_to_rectified_views_with_their_intrinsics_carried_throu
     let shards = dir.path().join("shards");
     let g = label_graph(
         &log,
-        &format!("fisheye_calibration = \"{}\"\nrectified_size = [160, 160]", log.display()),
+        &format!(
+            "fisheye_calibration = \"{}\"\nrectified_size = [160, 160]",
+            log.display()
+        ),
         "",
         "every_n = 1000\nsamples = 0",
         "k = 1\nmin_motion = 0.0",
@@ -636,9 +760,15 @@ fn a_fisheye_log_converts_to_rectified_views_with_their_intrinsics_carried_throu
     )
     .replace(
         "op = \"frame-log\"",
-        &format!("op = \"shard-write\"\nimage = \"png\"\npath = \"{}\"", shards.display()),
+        &format!(
+            "op = \"shard-write\"\nimage = \"png\"\npath = \"{}\"",
+            shards.display()
+        ),
     )
-    .replace(&format!("path = \"{}\"\ninputs.frames", out.display()), "inputs.samples");
+    .replace(
+        &format!("path = \"{}\"\ninputs.frames", out.display()),
+        "inputs.samples",
+    );
     let (run, _) = run_graph(dir.path(), &g, &out);
     assert!(run.status.success(), "{}", text(&run));
     let mut checked = 0;
@@ -647,7 +777,10 @@ fn a_fisheye_log_converts_to_rectified_views_with_their_intrinsics_carried_throu
         let k: Intrinsics = serde_json::from_value(json["intrinsics"].clone()).unwrap();
         let world_from_camera = pose(&json["world_from_camera"]);
         let truth = render(&scene, &world_from_camera, &k);
-        let view = image::load_from_memory(&png).unwrap().into_rgb8().into_raw();
+        let view = image::load_from_memory(&png)
+            .unwrap()
+            .into_rgb8()
+            .into_raw();
         let p = psnr_valid(&view, &truth, &vec![true; (k.width * k.height) as usize]);
         worst = worst.min(p);
         checked += 1;

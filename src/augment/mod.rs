@@ -5,7 +5,9 @@
 pub mod label;
 pub mod perturb;
 pub mod preview;
+pub mod rectify;
 pub mod sample;
 pub mod shard;
+pub mod shard_read;
 pub mod trajectory;
 pub mod warp;

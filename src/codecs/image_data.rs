@@ -76,10 +76,8 @@ fn ends_with_eoi(data: &[u8]) -> bool {
 
 fn decode_png(data: &[u8]) -> Result<Rgb8, ImageDataError> {
     let png = |e: image::ImageError| ImageDataError::Png(e.to_string());
-    let mut reader = image::ImageReader::with_format(
-        std::io::Cursor::new(data),
-        image::ImageFormat::Png,
-    );
+    let mut reader =
+        image::ImageReader::with_format(std::io::Cursor::new(data), image::ImageFormat::Png);
     let mut limits = image::Limits::default();
     limits.max_image_width = Some(MAX_DECODED_SIDE);
     limits.max_image_height = Some(MAX_DECODED_SIDE);
@@ -118,17 +116,30 @@ mod tests {
             .collect()
     }
 
+    /// Encodes RGB8 pixels with the `image` crate (the encoder `decode` writes with).
+    fn encode(pixels: &[u8], width: u32, height: u32, format: ImageFormat) -> Vec<u8> {
+        use image::ImageEncoder;
+        let mut data = Vec::new();
+        let colour = image::ExtendedColorType::Rgb8;
+        match format {
+            ImageFormat::Jpeg => image::codecs::jpeg::JpegEncoder::new_with_quality(&mut data, 90)
+                .write_image(pixels, width, height, colour),
+            ImageFormat::Png => image::codecs::png::PngEncoder::new(&mut data)
+                .write_image(pixels, width, height, colour),
+        }
+        .unwrap();
+        data
+    }
+
     fn jpeg(width: u32, height: u32) -> Vec<u8> {
-        crate::ops::decode::encode(&gradient(width, height), width, height, ImageFormat::Jpeg, 90, false)
-            .unwrap()
+        encode(&gradient(width, height), width, height, ImageFormat::Jpeg)
     }
 
     #[test]
     fn a_whole_jpeg_and_png_decode_to_their_size() {
         let j = decode_rgb8(&jpeg(40, 24), ImageFormat::Jpeg).unwrap();
         assert_eq!((j.width, j.height, j.pixels.len()), (40, 24, 40 * 24 * 3));
-        let png = crate::ops::decode::encode(&gradient(9, 5), 9, 5, ImageFormat::Png, 0, false)
-            .unwrap();
+        let png = encode(&gradient(9, 5), 9, 5, ImageFormat::Png);
         let p = decode_rgb8(&png, ImageFormat::Png).unwrap();
         assert_eq!(p.pixels, gradient(9, 5), "PNG is lossless");
     }
@@ -136,16 +147,23 @@ mod tests {
     #[test]
     fn a_jpeg_cut_anywhere_is_an_error() {
         let data = jpeg(64, 48);
-        for cut in [data.len() / 2, data.len() - 40, data.len() - 2, data.len() - 1] {
+        for cut in [
+            data.len() / 2,
+            data.len() - 40,
+            data.len() - 2,
+            data.len() - 1,
+        ] {
             let err = decode_rgb8(&data[..cut], ImageFormat::Jpeg).unwrap_err();
-            assert!(matches!(err, ImageDataError::Jpeg(_)), "cut at {cut}: {err}");
+            assert!(
+                matches!(err, ImageDataError::Jpeg(_)),
+                "cut at {cut}: {err}"
+            );
         }
     }
 
     #[test]
     fn a_png_cut_in_half_is_an_error() {
-        let png = crate::ops::decode::encode(&gradient(32, 32), 32, 32, ImageFormat::Png, 0, false)
-            .unwrap();
+        let png = encode(&gradient(32, 32), 32, 32, ImageFormat::Png);
         let err = decode_rgb8(&png[..png.len() / 2], ImageFormat::Png).unwrap_err();
         assert!(matches!(err, ImageDataError::Png(_)), "{err}");
     }

@@ -3,11 +3,13 @@
 //! and the strict decoder of the compressed images they carry (`image_data`).
 
 pub mod action_json;
+pub mod action_record;
 pub mod foxglove_json;
 pub mod foxglove_proto;
 pub mod gripper;
 pub mod image_data;
 pub mod ros2_cdr;
+pub mod topics;
 
 /// A compressed image (JPEG, PNG, ...) as carried by `foxglove.CompressedImage` or
 /// `sensor_msgs/msg/CompressedImage`.

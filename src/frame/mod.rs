@@ -10,6 +10,8 @@ use bytes::Bytes;
 use nalgebra::{Isometry3, Matrix3, Point3, Vector3};
 use serde::Serialize;
 
+pub mod clock;
+
 /// The type of a port: what kind of frame travels on an edge.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize)]
 #[serde(rename_all = "kebab-case")]
@@ -272,7 +274,7 @@ pub struct Trajectory {
     pub gripper: std::collections::BTreeMap<u64, f64>,
     /// Frame numbers in the original recording (recovered from the stamps, so lost frames
     /// leave gaps) and the frame period: what horizons count in.
-    pub clock: crate::augment::trajectory::FrameClock,
+    pub clock: clock::FrameClock,
     /// The largest camera displacement between adjacent frames per frame of gap (`s` in the
     /// reference), the trajectory's own length scale.
     pub max_step: f64,
@@ -346,7 +348,11 @@ impl LabeledSample {
 pub struct ViewPair {
     pub a: Arc<PosedImage>,
     pub b: Arc<PosedImage>,
+    /// In the trajectory's own units.
     pub a_from_b: Isometry3<f64>,
+    /// The model's unit of length in the trajectory's units: 1 for metric poses, the
+    /// trajectory scale s for unknown-scale ones (the model takes translations over it).
+    pub length_unit: f64,
 }
 
 /// Why an action holds the robot instead of moving it.
@@ -415,6 +421,16 @@ impl Action {
     }
 }
 
+/// A frame of one kind arrived where another was expected: the validator wires only the
+/// declared kinds to each port, so this names a bug in a graph's checks or an operator.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("expected a {expected} frame, got a {found} frame")]
+pub struct WrongKind {
+    /// The kind or kinds the port accepts, as `dmdflow ops` names them.
+    pub expected: &'static str,
+    pub found: FrameKind,
+}
+
 /// One item on an edge. Cloning is a reference-count increment.
 #[derive(Debug, Clone)]
 pub enum Frame {
@@ -443,6 +459,15 @@ impl Frame {
             Frame::LabeledSample(_) => FrameKind::LabeledSample,
             Frame::Action(_) => FrameKind::Action,
             Frame::ViewPair(_) => FrameKind::ViewPair,
+        }
+    }
+
+    /// The error for this frame arriving where `expected` (a kind, or kinds joined by
+    /// "or") was declared.
+    pub fn wrong_kind(&self, expected: &'static str) -> WrongKind {
+        WrongKind {
+            expected,
+            found: self.kind(),
         }
     }
 
@@ -478,3 +503,33 @@ impl Frame {
         }
     }
 }
+
+/// The typed accessors: `frame.into_image()` is the image, or a [`WrongKind`] error.
+macro_rules! frame_accessors {
+    ($($accessor:ident => $variant:ident),* $(,)?) => {
+        impl Frame {
+            $(
+                #[doc = concat!("The `", stringify!($variant), "` payload, or which kind arrived instead.")]
+                pub fn $accessor(self) -> Result<Arc<$variant>, WrongKind> {
+                    match self {
+                        Frame::$variant(f) => Ok(f),
+                        other => Err(other.wrong_kind(FrameKind::$variant.name())),
+                    }
+                }
+            )*
+        }
+    };
+}
+
+frame_accessors!(
+    into_compressed_image => CompressedImage,
+    into_image => Image,
+    into_pose => Pose,
+    into_calibration => Calibration,
+    into_posed_image => PosedImage,
+    into_perturbation => Perturbation,
+    into_synthesized_view => SynthesizedView,
+    into_labeled_sample => LabeledSample,
+    into_action => Action,
+    into_view_pair => ViewPair,
+);

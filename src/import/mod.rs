@@ -12,11 +12,11 @@ use std::path::{Path, PathBuf};
 use nalgebra::Isometry3;
 
 use crate::codecs::gripper::{GRIPPER_SCHEMA, GRIPPER_SCHEMA_NAME, GRIPPER_TOPIC, GripperStateMsg};
+use crate::codecs::topics::{CALIBRATION_TOPIC, IMAGE_TOPIC, POSE_TOPIC};
 use crate::codecs::{CalibrationMsg, CompressedImageMsg, Message, PoseMsg};
 use crate::frame::Intrinsics;
 use crate::geometry::trajectory::TrajectoryError;
 use crate::mcapio::{LogWriter, McapIoError};
-use crate::sim::record::{CALIBRATION_TOPIC, IMAGE_TOPIC, POSE_TOPIC};
 
 /// What every importer needs beyond its files.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -80,8 +80,8 @@ pub enum ImportError {
     },
     #[error(transparent)]
     Trajectory(#[from] TrajectoryError),
-    #[error("{}: {detail}", path.display())]
-    Gripper { path: PathBuf, detail: String },
+    #[error(transparent)]
+    Gripper(#[from] crate::codecs::gripper::GripperFileError),
     #[error("{}: not a readable image ({expected}): {detail}", path.display())]
     Image {
         path: PathBuf,
@@ -158,7 +158,9 @@ pub fn parse_fisheye(text: &str) -> Result<[f64; 4], String> {
         .map_err(|_| format!("`{text}`: expected four numbers K1,K2,K3,K4"))?;
     match values[..] {
         [a, b, c, d] if values.iter().all(|v| v.is_finite()) => Ok([a, b, c, d]),
-        _ => Err(format!("`{text}`: expected four finite numbers K1,K2,K3,K4")),
+        _ => Err(format!(
+            "`{text}`: expected four finite numbers K1,K2,K3,K4"
+        )),
     }
 }
 

@@ -1,22 +1,23 @@
 //! The diffusion synthesizer's models and its pipeline: encode the source view to a latent,
-//! sample the target view's latent with a score network conditioned on the source latent and
-//! a ray map of the relative pose, decode it. Contracts in `schemas/models.md`.
+//! sample the target view's latent with a score network conditioned on the source latent, the
+//! relative pose and the focal length (score contract v2: the network builds its own ray
+//! conditioning, as the reference's does), decode it. Contracts in `schemas/models.md`.
 
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
-use nalgebra::{Isometry3, Vector3};
+use nalgebra::Isometry3;
 use ort::session::Session;
 use ort::value::TensorRef;
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
-use super::contract::{self, Contract, ContractError, Dim, TensorSpec};
-use super::runtime::{self, Device, RuntimeError};
-use super::sampler::{self, PcOptions, VeSchedule};
+use super::contract::{self, Contract, Dim, TensorSpec};
+use super::runtime::{self, Device};
+use super::sampler::{self, PcOptions, PcOrder, PcStep, VeSchedule};
 use crate::frame::Intrinsics;
 use crate::geometry::opencv_to_opengl;
-use crate::sim::rng::SplitMix64;
+use crate::rng::SplitMix64;
 
 /// Image side the models take, and the latent grid it maps to.
 pub const IMAGE_SIZE: usize = 256;
@@ -48,27 +49,31 @@ pub const DECODER: Contract = Contract {
     outputs: &[t("image", &[Batch, Fixed(3), Fixed(256), Fixed(256)])],
 };
 
-/// The score of the noisy target latent for the VE SDE, given the source latent and rays.
+/// The score of the noisy target latent for the VE SDE, given the source latent, the pose of
+/// the target camera in the source camera (4x4, the model's OpenGL axes, translation in the
+/// model's units) and `focal_y = fy / height`: score contract v2.
 pub const CONDITIONED_SCORE: Contract = Contract {
-    kind: "conditioned VE score",
+    kind: "view-synthesis VE score (contract v2: x, sigma, cond, pose, focal_y)",
     inputs: &[
         t("x", &[Batch, Fixed(4), Fixed(32), Fixed(32)]),
         t("sigma", &[Batch]),
         t("cond", &[Batch, Fixed(4), Fixed(32), Fixed(32)]),
-        t("rays", &[Batch, Fixed(6), Fixed(32), Fixed(32)]),
+        t("pose", &[Batch, Fixed(4), Fixed(4)]),
+        t("focal_y", &[Batch]),
     ],
     outputs: &[t("score", &[Batch, Fixed(4), Fixed(32), Fixed(32)])],
 };
 
-/// The noise of the target latent for a variance-preserving model, given the source latent
-/// and rays (sampled with DDIM).
+/// The noise of the target latent for a variance-preserving model, with the same
+/// conditioning as [`CONDITIONED_SCORE`] (sampled with DDIM).
 pub const CONDITIONED_EPS: Contract = Contract {
-    kind: "conditioned VP epsilon",
+    kind: "view-synthesis VP epsilon (contract v2: x, alpha_bar, cond, pose, focal_y)",
     inputs: &[
         t("x", &[Batch, Fixed(4), Fixed(32), Fixed(32)]),
         t("alpha_bar", &[Batch]),
         t("cond", &[Batch, Fixed(4), Fixed(32), Fixed(32)]),
-        t("rays", &[Batch, Fixed(6), Fixed(32), Fixed(32)]),
+        t("pose", &[Batch, Fixed(4), Fixed(4)]),
+        t("focal_y", &[Batch]),
     ],
     outputs: &[t("eps", &[Batch, Fixed(4), Fixed(32), Fixed(32)])],
 };
@@ -77,9 +82,13 @@ pub const CONDITIONED_EPS: Contract = Contract {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize, Serialize, JsonSchema)]
 #[serde(rename_all = "kebab-case")]
 pub enum SamplerKind {
-    /// The reference's predictor-corrector (2 network calls per step).
+    /// The reference's predictor-corrector: per step the predictor, then one Langevin
+    /// corrector step; the corrector's mean is decoded (2 network calls per step).
     #[default]
     PredictorCorrector,
+    /// score_sde's order of the same two updates: corrector, then predictor; the predictor's
+    /// mean is decoded.
+    CorrectorPredictor,
     /// Euler steps of the probability-flow ODE (1 call per step): few-step.
     Euler,
     /// Deterministic DDIM for variance-preserving (epsilon) models: linear betas 1e-4 to
@@ -87,19 +96,8 @@ pub enum SamplerKind {
     Ddim,
 }
 
-#[derive(Debug, Clone, thiserror::Error)]
-pub enum DiffusionError {
-    #[error(transparent)]
-    Runtime(#[from] RuntimeError),
-    #[error(transparent)]
-    Contract(#[from] ContractError),
-    #[error("{}: inference failed: {detail}", path.display())]
-    Run { path: PathBuf, detail: String },
-    #[error(
-        "the diffusion synthesizer takes {IMAGE_SIZE}x{IMAGE_SIZE} RGB8 views, found {width}x{height}"
-    )]
-    Size { width: u32, height: u32 },
-}
+/// The synthesizer's errors are the models' errors.
+pub type DiffusionError = super::ModelError;
 
 struct Model {
     path: PathBuf,
@@ -162,6 +160,9 @@ pub struct Request<'a> {
     pub intrinsics: Intrinsics,
     /// The target camera's pose in the source camera (OpenCV axes): `t_from_tilde`.
     pub source_from_target: Isometry3<f64>,
+    /// The model's unit of length in the pose's units: the translation is divided by it (1
+    /// for metric poses, the trajectory scale s for relative ones, as the reference does).
+    pub length_unit: f64,
     /// The view's own noise stream.
     pub rng: SplitMix64,
 }
@@ -194,30 +195,24 @@ pub struct Diffusion {
     snr: f64,
 }
 
-/// Per-pixel rays of the target camera on the latent grid, in the source camera's frame and
-/// the model's OpenGL axes: direction (unit) then camera centre, `[6, 32, 32]`.
-pub fn ray_map(k: &Intrinsics, source_from_target: &Isometry3<f64>) -> Vec<f32> {
-    let gl = opencv_to_opengl(source_from_target);
-    let centre = gl.translation.vector;
-    let cell_w = f64::from(k.width) / LATENT_SIZE as f64;
-    let cell_h = f64::from(k.height) / LATENT_SIZE as f64;
-    let plane = LATENT_SIZE * LATENT_SIZE;
-    let mut rays = vec![0.0f32; 6 * plane];
-    for j in 0..LATENT_SIZE {
-        for i in 0..LATENT_SIZE {
-            let u = (i as f64 + 0.5) * cell_w;
-            let v = (j as f64 + 0.5) * cell_h;
-            // The pixel's ray in the target camera: OpenCV axes, then flipped to OpenGL's.
-            let cv = Vector3::new((u - k.cx) / k.fx, (v - k.cy) / k.fy, 1.0);
-            let direction = (gl.rotation * Vector3::new(cv.x, -cv.y, -cv.z)).normalize();
-            let p = j * LATENT_SIZE + i;
-            for c in 0..3 {
-                rays[c * plane + p] = direction[c] as f32;
-                rays[(3 + c) * plane + p] = centre[c] as f32;
-            }
+/// The score network's pose input: `source_from_target` in the model's OpenGL/Blender axes
+/// (`P T P`, `P = diag(1, -1, -1, 1)`), its translation divided by `length_unit`; 4x4 row-major.
+pub fn model_pose(source_from_target: &Isometry3<f64>, length_unit: f64) -> [f32; 16] {
+    let mut gl = opencv_to_opengl(source_from_target);
+    gl.translation.vector /= length_unit;
+    let m = gl.to_homogeneous();
+    let mut out = [0.0f32; 16];
+    for r in 0..4 {
+        for c in 0..4 {
+            out[r * 4 + c] = m[(r, c)] as f32;
         }
     }
-    rays
+    out
+}
+
+/// The model's only intrinsic, as PCNVS defines it: the focal length over the image height.
+pub fn focal_y(k: &Intrinsics) -> f32 {
+    (k.fy / f64::from(k.height.max(1))) as f32
 }
 
 /// RGB8 HWC to [-1, 1] CHW.
@@ -232,15 +227,15 @@ fn to_model(rgb: &[u8], out: &mut Vec<f32>) {
     }
 }
 
-/// [-1, 1] CHW to RGB8 HWC.
+/// [-1, 1] CHW to RGB8 HWC, quantised as the reference's sampler does: `(v + 1) * 127.5`
+/// clipped to [0, 255] and truncated.
 fn from_model(chw: &[f32]) -> Vec<u8> {
     let plane = IMAGE_SIZE * IMAGE_SIZE;
     let mut rgb = vec![0u8; 3 * plane];
     for p in 0..plane {
         for c in 0..3 {
-            rgb[p * 3 + c] = ((chw[c * plane + p] + 1.0) * 127.5)
-                .round()
-                .clamp(0.0, 255.0) as u8;
+            // `as u8` truncates toward zero, like the reference's `.type(torch.uint8)`.
+            rgb[p * 3 + c] = ((chw[c * plane + p] + 1.0) * 127.5).clamp(0.0, 255.0) as u8;
         }
     }
     rgb
@@ -276,19 +271,36 @@ impl Diffusion {
         &mut self,
         requests: Vec<Request<'_>>,
     ) -> Result<(Vec<Vec<u8>>, Duration), DiffusionError> {
+        self.synthesize_traced(requests, None)
+    }
+
+    /// As [`Diffusion::synthesize`]; with a predictor-corrector sampler, `trace` gets every
+    /// step's latents (for checks against the reference's own sampler).
+    pub fn synthesize_traced(
+        &mut self,
+        requests: Vec<Request<'_>>,
+        trace: Option<&mut Vec<PcStep>>,
+    ) -> Result<(Vec<Vec<u8>>, Duration), DiffusionError> {
         let batch = requests.len();
         let mut images = Vec::with_capacity(batch * 3 * IMAGE_SIZE * IMAGE_SIZE);
-        let mut rays = Vec::with_capacity(batch * 6 * LATENT_SIZE * LATENT_SIZE);
+        let mut poses = Vec::with_capacity(batch * 16);
+        let mut focals = Vec::with_capacity(batch);
         let mut rngs = Vec::with_capacity(batch);
         for r in requests {
             if r.source_rgb.len() != 3 * IMAGE_SIZE * IMAGE_SIZE {
-                return Err(DiffusionError::Size {
+                return Err(DiffusionError::ViewSize {
                     width: r.intrinsics.width,
                     height: r.intrinsics.height,
                 });
             }
+            if !(r.length_unit.is_finite() && r.length_unit > 0.0) {
+                return Err(DiffusionError::LengthUnit {
+                    unit: r.length_unit,
+                });
+            }
             to_model(r.source_rgb, &mut images);
-            rays.extend(ray_map(&r.intrinsics, &r.source_from_target));
+            poses.extend(model_pose(&r.source_from_target, r.length_unit));
+            focals.push(focal_y(&r.intrinsics));
             rngs.push(r.rng);
         }
         let mut network = Duration::ZERO;
@@ -317,22 +329,35 @@ impl Diffusion {
                     ("x", latent_shape.clone(), &x32),
                     (level_input, vec![batch], &levels),
                     ("cond", latent_shape.clone(), &cond),
-                    ("rays", vec![batch, 6, LATENT_SIZE, LATENT_SIZE], &rays),
+                    ("pose", vec![batch, 4, 4], &poses),
+                    ("focal_y", vec![batch], &focals),
                 ],
                 output,
             )?;
             score_time += started.elapsed();
             Ok(out.into_iter().map(f64::from).collect())
         };
+        let pc = |order| PcOptions {
+            steps: self.steps,
+            snr: self.snr,
+            order,
+            ..PcOptions::default()
+        };
         let latent = match self.sampler {
-            SamplerKind::PredictorCorrector => {
-                let options = PcOptions {
-                    steps: self.steps,
-                    snr: self.snr,
-                    ..PcOptions::default()
-                };
-                sampler::predictor_corrector(LATENT_LEN, &options, &mut rngs, &mut score, None)?
-            }
+            SamplerKind::PredictorCorrector => sampler::predictor_corrector(
+                LATENT_LEN,
+                &pc(PcOrder::Reference),
+                &mut rngs,
+                &mut score,
+                trace,
+            )?,
+            SamplerKind::CorrectorPredictor => sampler::predictor_corrector(
+                LATENT_LEN,
+                &pc(PcOrder::ScoreSde),
+                &mut rngs,
+                &mut score,
+                trace,
+            )?,
             SamplerKind::Euler => sampler::euler_ode(
                 LATENT_LEN,
                 &VeSchedule::PCNVS,
@@ -357,5 +382,46 @@ impl Diffusion {
             .map(from_model)
             .collect();
         Ok((images, network))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::{Translation3, UnitQuaternion, Vector3};
+
+    #[test]
+    fn the_model_pose_is_p_t_p_with_the_translation_in_model_units() {
+        let t = Isometry3::from_parts(
+            Translation3::new(0.2, -0.4, 0.6),
+            UnitQuaternion::from_scaled_axis(Vector3::new(0.1, 0.2, -0.3)),
+        );
+        let pose = model_pose(&t, 2.0);
+        let p = nalgebra::Matrix4::from_diagonal(&nalgebra::Vector4::new(1.0, -1.0, -1.0, 1.0));
+        let want = p * t.to_homogeneous() * p;
+        for r in 0..4 {
+            for c in 0..4 {
+                let w = if c == 3 && r < 3 {
+                    want[(r, c)] / 2.0
+                } else {
+                    want[(r, c)]
+                };
+                assert!((f64::from(pose[r * 4 + c]) - w).abs() < 1e-6, "({r}, {c})");
+            }
+        }
+        // Row-major: the translation is the last column of the first three rows.
+        assert!((f64::from(pose[3]) - 0.1).abs() < 1e-7);
+        assert!((f64::from(pose[7]) - 0.2).abs() < 1e-7);
+        assert!((f64::from(pose[11]) + 0.3).abs() < 1e-7);
+    }
+
+    #[test]
+    fn views_are_quantised_by_truncation_like_the_reference() {
+        let mut chw = vec![0.0f32; 3 * IMAGE_SIZE * IMAGE_SIZE];
+        chw[0] = 0.999; // 254.87 -> 254
+        chw[1] = -1.5; // clipped to 0
+        chw[2] = 1.5; // clipped to 255
+        let rgb = from_model(&chw);
+        assert_eq!((rgb[0], rgb[3], rgb[6]), (254, 0, 255));
     }
 }

@@ -11,11 +11,12 @@ use image::{ImageBuffer, Rgb, RgbImage};
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
+use crate::augment::rectify::{RectifyMap, rectified_pinhole};
 use crate::codecs::image_data::{ImageDataError, decode_rgb8};
 use crate::frame::{
     Frame, FrameKind, FrameOrigin, Image, ImageFormat, Intrinsics, PixelFormat, PixelMap,
 };
-use crate::geometry::fisheye::{FISHEYE_MODELS, KannalaBrandt, RectifyMap, rectified_pinhole};
+use crate::geometry::fisheye::{FISHEYE_MODELS, KannalaBrandt};
 use crate::operator::{
     BoxError, Built, NodeContext, Operator, OperatorKind, ParamProblem, PortSpec,
 };
@@ -189,11 +190,23 @@ struct Rectifier {
 
 fn rectifier(config: &DecodeConfig, ctx: &NodeContext) -> Result<Option<Rectifier>, DecodeError> {
     let [w, h] = config.rectified_size.unwrap_or(REFERENCE_RECTIFIED_SIZE);
-    let out = rectified_pinhole(w, h, config.rectified_fov_deg.unwrap_or(REFERENCE_RECTIFIED_FOV_DEG));
+    let out = rectified_pinhole(
+        w,
+        h,
+        config
+            .rectified_fov_deg
+            .unwrap_or(REFERENCE_RECTIFIED_FOV_DEG),
+    );
     if let Some(f) = config.fisheye {
         let [fx, fy, cx, cy] = f.k;
         return Ok(Some(Rectifier {
-            fisheye: KannalaBrandt { fx, fy, cx, cy, k: f.d },
+            fisheye: KannalaBrandt {
+                fx,
+                fy,
+                cx,
+                cy,
+                k: f.d,
+            },
             size: None,
             out,
         }));
@@ -268,6 +281,8 @@ pub fn read_fisheye_calibration(
 
 #[derive(Debug, thiserror::Error)]
 pub enum DecodeError {
+    #[error(transparent)]
+    WrongKind(#[from] crate::frame::WrongKind),
     #[error("{} frame {} (topic {}, stamp {} ns) does not decode as {format:?}: {source}", origin.log, origin.sequence, origin.topic, origin.stamp_nanos)]
     Undecodable {
         origin: FrameOrigin,
@@ -481,13 +496,12 @@ impl DecodeOperator {
     fn decode(&mut self, frame: &Frame) -> Result<Image, DecodeError> {
         let (origin, frame_id, width, height, rgb, before) = match frame {
             Frame::CompressedImage(c) => {
-                let decoded = decode_rgb8(&c.data, c.format).map_err(|source| {
-                    DecodeError::Undecodable {
+                let decoded =
+                    decode_rgb8(&c.data, c.format).map_err(|source| DecodeError::Undecodable {
                         origin: c.origin.clone(),
                         format: c.format,
                         source,
-                    }
-                })?;
+                    })?;
                 (
                     &c.origin,
                     c.frame_id.clone(),
@@ -505,8 +519,7 @@ impl DecodeOperator {
                 to_rgb8(i)?,
                 i.from_recorded,
             ),
-            // Invariant: the validator only wires compressed-image and image edges here.
-            other => unreachable!("decode got a {} frame", other.kind()),
+            other => return Err(other.wrong_kind("compressed-image or image").into()),
         };
         let (width, height, rgb, rectified_to) = self.rectify(origin, width, height, rgb)?;
         let (width, height, pixels, map) = self.reshape(origin, width, height, rgb)?;

@@ -202,6 +202,10 @@ fn stamp(header_nanos: u64, log_time_nanos: u64) -> u64 {
 
 impl McapSourceNode {
     /// Turns one decoded message into frames, each with its output port.
+    #[allow(
+        clippy::too_many_lines,
+        reason = "one arm per message kind; to split with its typed error (#17)"
+    )]
     fn frames(&self, read: ReadMessage) -> Result<Vec<(usize, Frame)>, String> {
         let message = read.message.map_err(|e| e.to_string())?;
         let origin = |stamp_nanos| FrameOrigin {
@@ -409,6 +413,19 @@ impl Source for McapSourceNode {
 mod tests {
     use super::*;
     use crate::codecs::RawImageMsg;
+
+    #[test]
+    fn port_indices_name_the_declared_ports() {
+        crate::operator::assert_port_indices(
+            McapSource::OUTPUTS,
+            &[
+                (IMAGES, "images"),
+                (RAW, "raw"),
+                (POSES, "poses"),
+                (CALIBRATION, "calibration"),
+            ],
+        );
+    }
 
     fn node() -> McapSourceNode {
         let config: McapSourceConfig = toml::from_str("paths = []").unwrap();

@@ -8,10 +8,11 @@ use std::sync::Arc;
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
-use crate::augment::trajectory::{FrameClock, max_step_per_frame};
 use crate::augment::perturb::{
     self, METRIC_MAGNITUDE_M, PerturbationRanges, RELATIVE_MAGNITUDE, TaskPreset,
 };
+use crate::augment::sample::log_name;
+use crate::augment::trajectory::{FrameClock, max_step_per_frame};
 use crate::frame::{Frame, FrameKind, Perturbation, PosedImage, Trajectory};
 use crate::operator::{
     BoxError, Built, FilterReason, NodeContext, Operator, OperatorKind, ParamProblem, PortSpec,
@@ -181,15 +182,6 @@ struct PerturbSampleNode {
     frames: Vec<Arc<PosedImage>>,
 }
 
-/// The name a log's samples are seeded by: its file name, so moving a log does not change
-/// its samples.
-pub fn log_name(log: &str) -> &str {
-    std::path::Path::new(log)
-        .file_name()
-        .and_then(|n| n.to_str())
-        .unwrap_or(log)
-}
-
 impl PerturbSampleNode {
     /// The whole trajectory is in: emit its views.
     fn emit_trajectory(&mut self, out: &mut Emitter) -> Result<(), BoxError> {
@@ -264,10 +256,7 @@ pub fn trajectory_of(log: Arc<str>, frames: &[Arc<PosedImage>]) -> Trajectory {
 
 impl Operator for PerturbSampleNode {
     fn process(&mut self, _port: usize, frame: Frame, out: &mut Emitter) -> Result<(), BoxError> {
-        let Frame::PosedImage(posed) = frame else {
-            // Invariant: the validator wires only posed-image edges here.
-            unreachable!("perturb-sample got a {} frame", frame.kind())
-        };
+        let posed = frame.into_posed_image()?;
         let log = posed.image.origin.log.clone();
         if self.log.as_ref() != Some(&log) {
             // Sources emit logs one after another: a new log ends the previous trajectory.

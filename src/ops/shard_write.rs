@@ -7,6 +7,7 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
+use nalgebra::Isometry3;
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 use serde_json::json;
@@ -124,7 +125,7 @@ fn is_shard_folder(path: &Path) -> bool {
 }
 
 fn staging_path(path: &Path) -> PathBuf {
-    crate::ops::output_file::partial_path(path)
+    crate::output::partial_path(path)
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -226,7 +227,10 @@ impl ShardWriteNode {
             "log": log_stem(&a.log),
             "frame_a": a.sequence,
             "frame_b": b.sequence,
-            "a_from_b": pose_json(&pair.a_from_b),
+            // In the model's units (translation over `length_unit`), as the reference's
+            // fine-tuning conditions on it; `length_unit` gives the raw translation back.
+            "a_from_b": pose_json(&scaled(&pair.a_from_b, pair.length_unit)),
+            "length_unit": pair.length_unit,
             "camera_convention": "opencv",
             "intrinsics": k,
             "focal_y": k.fy / f64::from(k.height.max(1)),
@@ -324,8 +328,7 @@ impl Operator for ShardWriteNode {
             Frame::LabeledSample(s) if s.is_real() => "real",
             Frame::LabeledSample(_) => "synthesized",
             Frame::ViewPair(_) => "pairs",
-            // Invariant: the validator wires only labeled-sample and view-pair edges here.
-            other => unreachable!("shard-write got a {} frame", other.kind()),
+            other => return Err(other.wrong_kind("labeled-sample or view-pair").into()),
         };
         let sample = match (&frame, self.config.format) {
             (_, ShardFormat::Mcap) => None,
@@ -412,4 +415,11 @@ impl Operator for ShardWriteNode {
             }
         }
     }
+}
+
+/// `pose` with its translation divided by `unit`.
+fn scaled(pose: &Isometry3<f64>, unit: f64) -> Isometry3<f64> {
+    let mut pose = *pose;
+    pose.translation.vector /= unit;
+    pose
 }

@@ -34,11 +34,37 @@ pub struct RunWarning {
     pub hint: String,
 }
 
+/// Why a node failed: its message for people, its causes one by one, and the error itself
+/// for callers that look for a particular cause (`error.downcast_ref`).
 #[derive(Debug, Clone, Serialize)]
 pub struct NodeFailure {
     pub node: String,
     pub op: String,
+    /// The whole chain on one line, each fact once.
     pub message: String,
+    /// The error, then each of its sources in turn.
+    pub causes: Vec<String>,
+    #[serde(skip)]
+    pub error: std::sync::Arc<dyn std::error::Error + Send + Sync>,
+}
+
+impl NodeFailure {
+    pub fn new(node: &str, op: &str, error: crate::operator::BoxError) -> NodeFailure {
+        let error: std::sync::Arc<dyn std::error::Error + Send + Sync> = error.into();
+        let mut causes = Vec::new();
+        let mut next: Option<&(dyn std::error::Error + 'static)> = Some(error.as_ref());
+        while let Some(cause) = next {
+            causes.push(cause.to_string());
+            next = cause.source();
+        }
+        NodeFailure {
+            node: node.to_owned(),
+            op: op.to_owned(),
+            message: super::error_chain(error.as_ref()),
+            causes,
+            error,
+        }
+    }
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -119,7 +145,7 @@ impl RunReport {
                 .iter()
                 .map(|(reason, count)| format!("{count} x {reason}"))
                 .collect();
-            let hint = crate::operator::registry::find(&n.op)
+            let hint = crate::ops::registry::find(&n.op)
                 .and_then(|spec| spec.filters.iter().find(|f| f.reason == main))
                 .map_or("see the operator's parameters (`dmdflow ops`)", |f| f.hint);
             warnings.push(RunWarning {
@@ -140,7 +166,10 @@ impl RunReport {
                 .iter()
                 .map(|w| w.path.display().to_string())
                 .collect();
-            let silent = self.nodes.iter().find(|n| n.items_in > 0 && n.items_out == 0);
+            let silent = self
+                .nodes
+                .iter()
+                .find(|n| n.items_in > 0 && n.items_out == 0);
             let (node, hint) = match silent {
                 Some(n) => (
                     n.node.clone(),

@@ -139,7 +139,13 @@ fn labels_equal_the_ground_truth_from_the_recorder_poses() {
         (
             "3-DoF metric",
             &["k = 3", "min_motion = 0.0", "min_motion_deg = 0.0"],
-            &["preset = \"push\"", "every_n = 4", "samples = 2"],
+            // Push's own magnitudes are relative (the reference's COLMAP data); metric here.
+            &[
+                "preset = \"push\"",
+                "scale = \"metric\"",
+                "every_n = 4",
+                "samples = 2",
+            ],
         ),
         (
             "6-DoF metric",
@@ -159,12 +165,8 @@ fn labels_equal_the_ground_truth_from_the_recorder_poses() {
                 "min_motion = 0.0",
                 "min_motion_deg = 0.0",
             ],
-            &[
-                "preset = \"push\"",
-                "scale = \"relative\"",
-                "every_n = 6",
-                "samples = 1",
-            ],
+            // No scale: push's preset samples [0.2 s, s], as the reference's push data.
+            &["preset = \"push\"", "every_n = 6", "samples = 1"],
         ),
         (
             "6-DoF trajectory-scale",
@@ -205,7 +207,14 @@ fn labels_equal_the_ground_truth_from_the_recorder_poses() {
         } else {
             TaskPreset::Push
         };
-        let relative_scale = perturb_params.iter().any(|p| p.contains("relative"));
+        // An explicit scale wins; else the preset's own (push relative, the others metric).
+        let relative_scale = if perturb_params.iter().any(|p| p.contains("\"relative\"")) {
+            true
+        } else if perturb_params.iter().any(|p| p.contains("\"metric\"")) {
+            false
+        } else {
+            preset.magnitude().1
+        };
         let ranges = PerturbationRanges {
             magnitude: if relative_scale {
                 perturb::RELATIVE_MAGNITUDE
@@ -290,7 +299,8 @@ fn labels_equal_the_ground_truth_from_the_recorder_poses() {
 #[test]
 fn near_static_frames_are_filtered_and_reported_without_counting_as_loss() {
     let dir = tempfile::tempdir().unwrap();
-    let (log, _, _) = record_log(dir.path(), 4);
+    let (log, _, truth) = record_log(dir.path(), 4);
+    let n = truth.len() as u64;
     // A 5 cm threshold over k = 1 (1 cm steps) filters every synthesized view whose source
     // does not also turn by a degree or more; real views are never filtered for it.
     let (samples, report) = labeled_with_report(
@@ -302,11 +312,15 @@ fn near_static_frames_are_filtered_and_reported_without_counting_as_loss() {
     let label = report.nodes.iter().find(|n| n.node == "label").unwrap();
     let statics = label.filtered["static-frame"] as usize;
     assert!(statics >= 10, "{statics}");
-    // Every real frame but the last (no t+1) is either labeled or filtered as static.
+    // Every view but the last frame's (no t+1) is either labeled or filtered as static, and
+    // every real view with a t+1 is labeled: the filter is for synthesized views only.
     assert_eq!(
         samples.len() + statics + label.filtered["no-target-frame"] as usize,
         label.items_in as usize
     );
+    let real = samples.keys().filter(|k| k.ends_with("-real")).count();
+    assert_eq!(real, n as usize - 1, "a real view was filtered as static");
+    assert_eq!(statics + (samples.len() - real), n as usize - 1);
     assert!(samples.values().all(|s| s["label"]["rotation"].is_null()));
     assert!(!report.lost_data(), "configured filtering is not data loss");
 }

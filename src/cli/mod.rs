@@ -599,6 +599,11 @@ fn bulk_run(
     let all = match crate::bulk::expand(args.inputs) {
         Ok(all) => all,
         Err(e) => {
+            // With no input to put in the placeholder's place, the graph is still checked
+            // as a template, so its own problems are reported beside the inputs'.
+            if let Err(report) = graph::load_for_bulk(file, &overrides, None) {
+                print_report(&report);
+            }
             eprintln!("error: {e}");
             return Ok(exit::INVALID);
         }

@@ -107,13 +107,13 @@ fn a_failing_node_exits_1_naming_the_node() {
     assert!(stderr.contains("00000.jpg"), "{stderr}");
     assert!(!dir.path().join("out.jsonl").exists());
 
+    // Skipped, the only image leaves nothing to write: exit 4 (not 3, data lost), with the
+    // skip counted and the empty output named.
     let skip = dmdflow(&["run", &graph, "--set", "dec.on_error=skip"]);
-    assert_eq!(skip.status.code(), Some(3), "{}", text(&skip.stderr));
-    assert!(
-        text(&skip.stderr).contains("1 skipped"),
-        "{}",
-        text(&skip.stderr)
-    );
+    let said = text(&skip.stderr);
+    assert_eq!(skip.status.code(), Some(4), "{said}");
+    assert!(said.contains("1 x undecodable"), "{said}");
+    assert!(said.contains("the run wrote nothing"), "{said}");
 }
 
 #[test]

@@ -209,7 +209,7 @@ fn a_missing_or_malformed_trajectory_fails_check_with_file_and_line() {
 }
 
 #[test]
-fn gripper_states_beside_the_images_reach_the_frames_and_moving_frames_are_filtered() {
+fn gripper_states_beside_the_images_reach_the_frames_and_moving_frames_stay() {
     let dir = tempfile::tempdir().unwrap();
     image_folder(dir.path());
     std::fs::write(dir.path().join("trajectory.tum"), tum()).unwrap();
@@ -222,10 +222,7 @@ fn gripper_states_beside_the_images_reach_the_frames_and_moving_frames_are_filte
         .unwrap_or_else(|r| panic!("{r}"));
     let report = run(&g, RunOptions::default()).unwrap();
     assert_eq!(report.outcome, Outcome::Complete);
-    assert!(
-        !report.lost_data(),
-        "filtering moving-gripper frames is configured, not loss"
-    );
+    assert!(!report.lost_data());
     let lines: Vec<serde_json::Value> = std::fs::read_to_string(dir.path().join("posed.jsonl"))
         .unwrap()
         .lines()
@@ -240,7 +237,12 @@ fn gripper_states_beside_the_images_reach_the_frames_and_moving_frames_are_filte
             )
         })
         .collect();
-    assert_eq!(got, vec![(0, 0.0), (1, 0.0), (2, 0.0), (4, 1.0), (5, 1.0)]);
+    // The moving-gripper frame stays in the trajectory (the reference only synthesizes no
+    // views of it: perturb-sample's filter).
+    assert_eq!(
+        got,
+        vec![(0, 0.0), (1, 0.0), (2, 0.0), (3, -1.0), (4, 1.0), (5, 1.0)]
+    );
     let bad = text.replace("gripper_state.json", "bad.json");
     std::fs::write(dir.path().join("bad.json"), "[0, 3]").unwrap();
     let report = graph::validate("t.toml", &bad, &dir.path().join("t.toml"), &[]).unwrap_err();

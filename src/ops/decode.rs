@@ -11,15 +11,13 @@ use image::{ImageBuffer, Rgb, RgbImage};
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
-use crate::augment::rectify::{RectifyMap, rectified_pinhole};
+use crate::augment::rectify::RectifyMap;
 use crate::codecs::image_data::{ImageDataError, decode_rgb8};
-use crate::frame::{
-    Frame, FrameKind, FrameOrigin, Image, ImageFormat, Intrinsics, PixelFormat, PixelMap,
-};
-use crate::geometry::fisheye::{FISHEYE_MODELS, KannalaBrandt};
+use crate::frame::{Frame, FrameKind, FrameOrigin, Image, ImageFormat, PixelFormat, PixelMap};
 use crate::operator::{
     BoxError, Built, NodeContext, Operator, OperatorKind, ParamProblem, PortSpec,
 };
+use crate::ops::decode_rectify::{Rectifier, check_rectify, rectifier};
 use crate::transport::Emitter;
 
 pub struct Decode;
@@ -128,155 +126,6 @@ impl OperatorKind for Decode {
             map: None,
         })))
     }
-}
-
-/// The problems of the rectification parameters, and whether the calibration reads.
-fn check_rectify(config: &DecodeConfig, ctx: &NodeContext) -> Vec<ParamProblem> {
-    let mut problems = Vec::new();
-    let rectifying = config.fisheye.is_some() || config.fisheye_calibration.is_some();
-    if config.fisheye.is_some() && config.fisheye_calibration.is_some() {
-        problems.push(ParamProblem::new(
-            "fisheye",
-            "give the fisheye camera either as `fisheye` or as `fisheye_calibration`, not both",
-        ));
-    }
-    if !rectifying && (config.rectified_size.is_some() || config.rectified_fov_deg.is_some()) {
-        problems.push(ParamProblem::new(
-            "rectified_size",
-            "rectified_size and rectified_fov_deg need a fisheye camera (`fisheye` or `fisheye_calibration`)",
-        ));
-    }
-    if let Some([w, h]) = config.rectified_size
-        && !((1..=MAX_SIDE).contains(&w) && (1..=MAX_SIDE).contains(&h))
-    {
-        problems.push(ParamProblem::new(
-            "rectified_size",
-            format!("sizes must be 1 to {MAX_SIDE}, found [{w}, {h}]"),
-        ));
-    }
-    if let Some(fov) = config.rectified_fov_deg
-        && !fov.iter().all(|f| *f > 0.0 && *f < 180.0)
-    {
-        problems.push(ParamProblem::new(
-            "rectified_fov_deg",
-            format!("fields of view must lie in (0, 180) degrees, found {fov:?}"),
-        ));
-    }
-    if let Some(f) = &config.fisheye
-        && !(f.k[0] > 0.0 && f.k[1] > 0.0 && f.k.iter().chain(&f.d).all(|v| v.is_finite()))
-    {
-        problems.push(ParamProblem::new(
-            "fisheye",
-            "k = [fx, fy, cx, cy] needs fx, fy > 0 and every value finite",
-        ));
-    }
-    if problems.is_empty()
-        && config.fisheye_calibration.is_some()
-        && let Err(e) = rectifier(config, ctx)
-    {
-        problems.push(ParamProblem::new("fisheye_calibration", e.to_string()));
-    }
-    problems
-}
-
-/// What `decode` rectifies with: the fisheye camera and its source size where known.
-#[derive(Debug, Clone, Copy)]
-struct Rectifier {
-    fisheye: KannalaBrandt,
-    /// The calibration's image size, which every image must have.
-    size: Option<(u32, u32)>,
-    out: Intrinsics,
-}
-
-fn rectifier(config: &DecodeConfig, ctx: &NodeContext) -> Result<Option<Rectifier>, DecodeError> {
-    let [w, h] = config.rectified_size.unwrap_or(REFERENCE_RECTIFIED_SIZE);
-    let out = rectified_pinhole(
-        w,
-        h,
-        config
-            .rectified_fov_deg
-            .unwrap_or(REFERENCE_RECTIFIED_FOV_DEG),
-    );
-    if let Some(f) = config.fisheye {
-        let [fx, fy, cx, cy] = f.k;
-        return Ok(Some(Rectifier {
-            fisheye: KannalaBrandt {
-                fx,
-                fy,
-                cx,
-                cy,
-                k: f.d,
-            },
-            size: None,
-            out,
-        }));
-    }
-    let Some(path) = &config.fisheye_calibration else {
-        return Ok(None);
-    };
-    let path = ctx.resolve(path);
-    let (fisheye, size) = read_fisheye_calibration(&path)?;
-    Ok(Some(Rectifier {
-        fisheye,
-        size: Some(size),
-        out,
-    }))
-}
-
-/// The first `/camera/calibration` of an MCAP log, as a fisheye camera and its image size.
-pub fn read_fisheye_calibration(
-    path: &std::path::Path,
-) -> Result<(KannalaBrandt, (u32, u32)), DecodeError> {
-    use crate::codecs::Message;
-    use crate::mcapio::{LogReader, ReadOptions};
-    let bad = |detail: String| DecodeError::FisheyeCalibration {
-        path: path.to_path_buf(),
-        detail,
-    };
-    let options = ReadOptions {
-        topics: vec![crate::sim::record::CALIBRATION_TOPIC.to_owned()],
-        ..ReadOptions::default()
-    };
-    let reader = LogReader::open(path, &options).map_err(|e| bad(e.to_string()))?;
-    for message in reader {
-        let message = message.map_err(|e| bad(e.to_string()))?;
-        let Ok(Message::Calibration(c)) = message.message else {
-            continue;
-        };
-        if !FISHEYE_MODELS.contains(&c.distortion_model.as_str()) {
-            return Err(bad(format!(
-                "topic {}: distortion model `{}` is not a fisheye model (expected one of {})",
-                crate::sim::record::CALIBRATION_TOPIC,
-                c.distortion_model,
-                FISHEYE_MODELS.join(", ")
-            )));
-        }
-        let [k1, k2, k3, k4] = c.d[..] else {
-            return Err(bad(format!(
-                "topic {}: a fisheye calibration has 4 coefficients D, found {}",
-                crate::sim::record::CALIBRATION_TOPIC,
-                c.d.len()
-            )));
-        };
-        let [fx, _, cx, _, fy, cy, ..] = c.k;
-        if !(fx > 0.0 && fy > 0.0) {
-            return Err(bad(format!("K has fx = {fx}, fy = {fy}: both must be > 0")));
-        }
-        return Ok((
-            KannalaBrandt {
-                fx,
-                fy,
-                cx,
-                cy,
-                k: [k1, k2, k3, k4],
-            },
-            (c.width, c.height),
-        ));
-    }
-    Err(bad(format!(
-        "no message on {}",
-        crate::sim::record::CALIBRATION_TOPIC
-    )))
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -401,38 +250,6 @@ pub fn encode(
 }
 
 impl DecodeOperator {
-    /// Rectifies a fisheye image to the pinhole view, where the node has a fisheye camera:
-    /// the new pixels and that pinhole camera; else the input as it is.
-    fn rectify(
-        &mut self,
-        origin: &FrameOrigin,
-        width: u32,
-        height: u32,
-        rgb: Bytes,
-    ) -> Result<(u32, u32, Bytes, Option<Intrinsics>), DecodeError> {
-        let Some(r) = self.rectifier else {
-            return Ok((width, height, rgb, None));
-        };
-        if let Some((calib_w, calib_h)) = r.size
-            && (calib_w, calib_h) != (width, height)
-        {
-            return Err(DecodeError::FisheyeSize {
-                origin: origin.clone(),
-                width,
-                height,
-                calib_w,
-                calib_h,
-            });
-        }
-        let map = match self.map.take() {
-            Some(m) if (m.src_width, m.src_height) == (width, height) => m,
-            _ => RectifyMap::new(&r.fisheye, width, height, r.out),
-        };
-        let out = map.apply(&rgb);
-        self.map = Some(map);
-        Ok((r.out.width, r.out.height, Bytes::from(out), Some(r.out)))
-    }
-
     /// Crops and resizes; returns the input untouched (no copy) when neither is asked for.
     /// The map says how the output's pixel coordinates relate to the input's.
     fn reshape(
@@ -521,7 +338,13 @@ impl DecodeOperator {
             ),
             other => return Err(other.wrong_kind("compressed-image or image").into()),
         };
-        let (width, height, rgb, rectified_to) = self.rectify(origin, width, height, rgb)?;
+        let (width, height, rgb, rectified_to) = match self.rectifier {
+            Some(r) => {
+                let (w, h, rgb, k) = r.rectify(&mut self.map, origin, width, height, rgb)?;
+                (w, h, rgb, Some(k))
+            }
+            None => (width, height, rgb, None),
+        };
         let (width, height, pixels, map) = self.reshape(origin, width, height, rgb)?;
         Ok(Image {
             origin: origin.clone(),

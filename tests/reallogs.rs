@@ -124,14 +124,23 @@ fn vec3(v: &serde_json::Value) -> nalgebra::Vector3<f64> {
     nalgebra::Vector3::new(a[0], a[1], a[2])
 }
 
+/// What a preset's labels are: translation units, and whether rotation is labeled.
+#[derive(Clone, Copy)]
+enum PresetLabels {
+    /// 3-DoF, the unit-length translation (push, stack).
+    UnitTranslation,
+    /// 6-DoF, metric translation and the rotation vector (pour, hang).
+    MetricFull,
+}
+
 /// Checks every sample of a preset run against the recorder's ground truth: the target
 /// frame lies the preset's horizon ahead (real and synthesized views each their own), and
-/// the label is the unit-length translation toward it.
+/// the label is the motion toward it in the preset's units and degrees of freedom.
 fn check_preset_targets(
     samples: &[serde_json::Value],
     truth: &[DemoFrame],
-    synthesized_ahead: u64,
-    real_ahead: u64,
+    (synthesized_ahead, real_ahead): (u64, u64),
+    labels: PresetLabels,
 ) -> (usize, usize) {
     let (mut real, mut synthesized) = (0, 0);
     for s in samples {
@@ -152,9 +161,21 @@ fn check_preset_targets(
             true => t_from_target,
             false => pose(&s["perturbation"]).inverse() * t_from_target,
         };
-        let want = view_from_target.translation.vector.normalize();
         let got = vec3(&s["label"]["translation"]);
-        assert_eq!(s["label"]["translation_units"], "unit");
+        let want = match labels {
+            PresetLabels::UnitTranslation => {
+                assert_eq!(s["label"]["translation_units"], "unit");
+                assert!(s["label"]["rotation"].is_null(), "{}: 3-DoF", s["key"]);
+                view_from_target.translation.vector.normalize()
+            }
+            PresetLabels::MetricFull => {
+                assert_eq!(s["label"]["translation_units"], "metric");
+                let rotation = vec3(&s["label"]["rotation"]);
+                let want = view_from_target.rotation.scaled_axis();
+                assert!((rotation - want).norm() < 1e-9, "{}: rotation", s["key"]);
+                view_from_target.translation.vector
+            }
+        };
         assert!(
             (got - want).norm() < 1e-9,
             "{}: {got:?} vs {want:?}",
@@ -162,6 +183,45 @@ fn check_preset_targets(
         );
     }
     (real, synthesized)
+}
+
+/// Every synthesized view's perturbation lies in the preset's ranges: translation magnitude
+/// in metres, and extrinsic x, y, z Euler angles (R = Rz Ry Rx) in degrees.
+fn check_perturbation_ranges(
+    samples: &[serde_json::Value],
+    magnitude: [f64; 2],
+    rotation_deg: [[f64; 2]; 3],
+) {
+    let mut widest = [0.0f64; 3];
+    for s in samples.iter().filter(|s| !s["perturbation"].is_null()) {
+        let p = pose(&s["perturbation"]);
+        let m = p.translation.vector.norm();
+        assert!(
+            (magnitude[0] - 1e-12..=magnitude[1] + 1e-12).contains(&m),
+            "{}: {m} m",
+            s["key"]
+        );
+        let (x, y, z) = p.rotation.euler_angles();
+        for (axis, angle) in [x, y, z].into_iter().enumerate() {
+            let [lo, hi] = rotation_deg[axis];
+            let deg = angle.to_degrees();
+            assert!(
+                (lo - 1e-6..=hi + 1e-6).contains(&deg),
+                "{}: axis {axis} {deg} deg outside [{lo}, {hi}]",
+                s["key"]
+            );
+            widest[axis] = widest[axis].max(deg.abs());
+        }
+    }
+    // The ranges are drawn from, not only bounds: each non-empty one is reached to a third.
+    for (axis, [lo, hi]) in rotation_deg.into_iter().enumerate() {
+        let reach = lo.abs().max(hi.abs());
+        assert!(
+            widest[axis] >= reach / 3.0,
+            "axis {axis}: widest {}",
+            widest[axis]
+        );
+    }
 }
 
 #[test]
@@ -182,53 +242,90 @@ fn the_stack_preset_keeps_the_references_horizons_on_a_60_fps_and_a_10_fps_log()
         );
         let (run, samples) = run_graph(dir.path(), &g, &out);
         assert!(run.status.success(), "{}", text(&run));
-        let (real, synthesized) =
-            check_preset_targets(&samples, &truth, synthesized_ahead, real_ahead);
+        let (real, synthesized) = check_preset_targets(
+            &samples,
+            &truth,
+            (synthesized_ahead, real_ahead),
+            PresetLabels::UnitTranslation,
+        );
         assert!(
             real > 0 && synthesized > 0,
             "{rate} Hz: {real} real, {synthesized} synthesized"
         );
         // Every frame with a frame `real_ahead` later has its real view.
         assert_eq!(real, truth.len() - real_ahead as usize, "{rate} Hz");
-        for s in samples.iter().filter(|s| !s["perturbation"].is_null()) {
-            let m = pose(&s["perturbation"]).translation.vector.norm();
-            assert!((0.02 - 1e-12..=0.04 + 1e-12).contains(&m), "{m}");
-        }
+        check_perturbation_ranges(
+            &samples,
+            [0.02, 0.04],
+            [[-10.0, 10.0], [-10.0, 10.0], [-10.0, 15.0]],
+        );
+    }
+}
+
+#[test]
+fn the_pour_preset_labels_metric_6_dof_at_the_references_horizons_on_60_and_10_fps() {
+    let dir = tempfile::tempdir().unwrap();
+    for (rate, synthesized_ahead, real_ahead) in [(60.0, 30, 10), (10.0, 5, 2)] {
+        let (log, truth) = record_at(dir.path(), &format!("pour{rate}"), rate);
+        let out = dir.path().join(format!("pour{rate}.jsonl"));
+        let g = label_graph(
+            &log,
+            "",
+            "",
+            "preset = \"pour\"\nevery_n = 5\nsamples = 2",
+            "preset = \"pour\"",
+            &out,
+        );
+        let (run, samples) = run_graph(dir.path(), &g, &out);
+        assert!(run.status.success(), "{}", text(&run));
+        let (real, synthesized) = check_preset_targets(
+            &samples,
+            &truth,
+            (synthesized_ahead, real_ahead),
+            PresetLabels::MetricFull,
+        );
+        assert_eq!(real, truth.len() - real_ahead as usize, "{rate} Hz");
+        assert!(synthesized > 0, "{rate} Hz");
+        check_perturbation_ranges(
+            &samples,
+            [0.02, 0.04],
+            [[0.0, 0.0], [0.0, 0.0], [-10.0, 10.0]],
+        );
     }
 }
 
 #[test]
 fn the_push_preset_labels_three_frames_ahead_and_real_views_one_with_relative_magnitudes() {
     let dir = tempfile::tempdir().unwrap();
-    let (log, truth) = record_at(dir.path(), "push", 10.0);
-    let out = dir.path().join("push.jsonl");
-    let g = label_graph(
-        &log,
-        "",
-        "",
-        "preset = \"push\"\nevery_n = 3\nsamples = 2",
-        "preset = \"push\"",
-        &out,
-    );
-    let (run, samples) = run_graph(dir.path(), &g, &out);
-    assert!(run.status.success(), "{}", text(&run));
-    let (real, synthesized) = check_preset_targets(&samples, &truth, 3, 1);
-    assert!(real > 0 && synthesized > 0);
-    // [0.2 s, s], s the largest step between adjacent frames.
-    let s = truth
-        .windows(2)
-        .map(|w| {
-            (w[1].world_from_camera.translation.vector - w[0].world_from_camera.translation.vector)
-                .norm()
-        })
-        .fold(0.0f64, f64::max);
-    for v in samples.iter().filter(|s| !s["perturbation"].is_null()) {
-        let m = pose(&v["perturbation"]).translation.vector.norm();
-        assert!(
-            m >= 0.2 * s - 1e-12 && m <= s + 1e-12,
-            "{m} outside [{}, {s}]",
-            0.2 * s
+    // The paper's push horizon counts frames (its COLMAP data has no clock to speak of): t+3
+    // for synthesized views and t+1 for real ones at any rate, with no rotation.
+    for rate in [60.0, 10.0] {
+        let (log, truth) = record_at(dir.path(), &format!("push{rate}"), rate);
+        let out = dir.path().join(format!("push{rate}.jsonl"));
+        let g = label_graph(
+            &log,
+            "",
+            "",
+            "preset = \"push\"\nevery_n = 3\nsamples = 2",
+            "preset = \"push\"",
+            &out,
         );
+        let (run, samples) = run_graph(dir.path(), &g, &out);
+        assert!(run.status.success(), "{}", text(&run));
+        let (real, synthesized) =
+            check_preset_targets(&samples, &truth, (3, 1), PresetLabels::UnitTranslation);
+        assert_eq!(real, truth.len() - 1, "{rate} Hz");
+        assert!(synthesized > 0, "{rate} Hz");
+        // [0.2 s, s], s the largest step between adjacent frames.
+        let s = truth
+            .windows(2)
+            .map(|w| {
+                (w[1].world_from_camera.translation.vector
+                    - w[0].world_from_camera.translation.vector)
+                    .norm()
+            })
+            .fold(0.0f64, f64::max);
+        check_perturbation_ranges(&samples, [0.2 * s, s], [[0.0, 0.0]; 3]);
     }
 }
 

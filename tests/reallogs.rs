@@ -710,15 +710,21 @@ fn a_jpeg_cut_in_half_inside_a_well_formed_log_is_a_decode_error_never_a_sample(
 
 /// The recorder's scene seen through a GoPro-like fisheye (the reference's Kannala-Brandt
 /// coefficients at 320 x 240).
+/// The test's fisheye: the GoPro's coefficients (the reference's calibration), at 960 x 720
+/// with f = 330 px, three times the focal length of the 360 x 360, 69 degree view it is
+/// rectified to, as the GoPro's 797 px is of the reference's 262 px.
 fn fisheye() -> KannalaBrandt {
     KannalaBrandt {
-        fx: 110.0,
-        fy: 110.0,
-        cx: 160.0,
-        cy: 120.0,
+        fx: 330.0,
+        fy: 330.0,
+        cx: 480.0,
+        cy: 360.0,
         k: [-0.021_961_18, -0.018_959_72, 0.001_693_88, -0.000_168_07],
     }
 }
+
+/// The fisheye image size of `fisheye()`.
+const FISHEYE_SIZE: (u32, u32) = (960, 720);
 
 /// PSNR of two RGB8 images over the pixels where `valid` is set and the truth is not sky.
 fn psnr_valid(a: &[u8], truth: &[u8], valid: &[bool]) -> f64 {
@@ -744,23 +750,54 @@ fn a_rectified_fisheye_rendering_matches_the_pinhole_rendering_of_the_scene() {
     })
     .unwrap();
     let cam = fisheye();
-    let out = rectified_pinhole(160, 160, [69.0, 69.0]);
-    let map = RectifyMap::new(&cam, 320, 240, out);
+    let out = rectified_pinhole(360, 360, [69.0, 69.0]);
+    let map = RectifyMap::new(&cam, FISHEYE_SIZE.0, FISHEYE_SIZE.1, out);
     assert_eq!(
         map.valid_count(),
-        160 * 160,
+        360 * 360,
         "69 degrees lie inside the fisheye image"
     );
-    let mut worst = f64::INFINITY;
-    for frame in demo.frames.iter().step_by(30) {
-        let fish = render_fisheye(&scene, &frame.world_from_camera, &cam, (320, 240));
-        let rectified = map.apply(&fish);
-        let truth = render(&scene, &frame.world_from_camera, &out);
-        let p = psnr_valid(&rectified, &truth, &vec![true; 160 * 160]);
-        worst = worst.min(p);
+    // Measured as the pinhole pipeline's warp is (tests/augment_graph.rs,
+    // schemas/conventions.md): on the planar scene (the puck out of view), and with the
+    // (off-plane) puck in view and its pixels masked.
+    let mut planar = scene.clone();
+    planar.puck.center_xy = [5.0, 5.0];
+    let (mut worst_planar, mut worst_with_puck) = (f64::INFINITY, f64::INFINITY);
+    for frame in demo.frames.iter().step_by(40) {
+        let mut with_puck = scene.clone();
+        with_puck.puck.center_xy = frame.puck_xy;
+        for (scene, worst) in [
+            (&planar, &mut worst_planar),
+            (&with_puck, &mut worst_with_puck),
+        ] {
+            let fish = render_fisheye(scene, &frame.world_from_camera, &cam, FISHEYE_SIZE);
+            let rectified = map.apply(&fish);
+            let truth = render(scene, &frame.world_from_camera, &out);
+            *worst = worst.min(psnr_off_puck(&rectified, &truth));
+        }
     }
-    eprintln!("rectified fisheye vs pinhole rendering: worst PSNR {worst:.1} dB");
-    assert!(worst > 30.0, "{worst} dB");
+    eprintln!(
+        "rectified fisheye vs pinhole rendering: worst PSNR {worst_planar:.1} dB on the plane, {worst_with_puck:.1} dB with the puck masked"
+    );
+    assert!(worst_planar > PINHOLE_PLANAR_PSNR_DB, "{worst_planar} dB");
+    assert!(
+        worst_with_puck > PINHOLE_PUCK_MASKED_PSNR_DB,
+        "{worst_with_puck} dB"
+    );
+}
+
+/// The pinhole pipeline's thresholds (the warp's, `tests/augment_graph.rs`): bilinear
+/// resampling of the recorder's texture on the plane, and with the puck's pixels masked.
+const PINHOLE_PLANAR_PSNR_DB: f64 = 40.0;
+const PINHOLE_PUCK_MASKED_PSNR_DB: f64 = 33.0;
+
+/// PSNR over the pixels that show neither sky nor the puck in either image.
+fn psnr_off_puck(view: &[u8], truth: &[u8]) -> f64 {
+    let puck = dmdflow::sim::PUCK_COLOUR;
+    let valid: Vec<bool> = (0..view.len() / 3)
+        .map(|p| truth[p * 3..p * 3 + 3] != puck[..] && view[p * 3..p * 3 + 3] != puck[..])
+        .collect();
+    psnr_valid(view, truth, &valid)
 }
 
 /// A reference-layout folder of fisheye renderings of the recorder's push, imported with
@@ -782,10 +819,11 @@ fn imported_fisheye_log(dir: &Path) -> (Scene, PathBuf) {
         .iter()
         .take(40)
         .map(|f| {
-            let rgb = render_fisheye(&scene, &f.world_from_camera, &cam, (320, 240));
+            let rgb = render_fisheye(&scene, &f.world_from_camera, &cam, FISHEYE_SIZE);
+            let (w, h) = FISHEYE_SIZE;
             reference_layout::LogFrame {
                 stamp_nanos: f.stamp_nanos,
-                jpeg: dmdflow::sim::encode_jpeg(&rgb, 320, 240, 95).unwrap(),
+                jpeg: dmdflow::sim::encode_jpeg(&rgb, w, h, 95).unwrap(),
                 world_from_camera: f.world_from_camera,
             }
         })
@@ -802,7 +840,7 @@ fn imported_fisheye_log(dir: &Path) -> (Scene, PathBuf) {
         // `=`: the coefficients start with a minus sign, which would read as a flag.
         .args([
             "--intrinsics",
-            "110,110,160,120",
+            "330,330,480,360",
             &format!("--fisheye={d}"),
             "--min-valid",
             "1",
@@ -818,11 +856,11 @@ fn a_fisheye_log_converts_to_rectified_views_with_their_intrinsics_carried_throu
     let dir = tempfile::tempdir().unwrap();
     let (scene, log) = imported_fisheye_log(dir.path());
     let out = dir.path().join("labels.jsonl");
-    // Rectified to 160 x 160 at 69 degrees, then resized to 128 x 128.
+    // Rectified to the reference's 360 x 360 at 69 degrees, then resized to 128 x 128.
     let g = label_graph(
         &log,
         &format!(
-            "fisheye_calibration = \"{}\"\nrectified_size = [160, 160]\nresize = [128, 128]",
+            "fisheye_calibration = \"{}\"\nresize = [128, 128]",
             log.display()
         ),
         "",
@@ -832,9 +870,9 @@ fn a_fisheye_log_converts_to_rectified_views_with_their_intrinsics_carried_throu
     );
     let (run, samples) = run_graph(dir.path(), &g, &out);
     assert!(run.status.success(), "{}", text(&run));
-    let want = rectified_pinhole(160, 160, [69.0, 69.0]);
+    let want = rectified_pinhole(360, 360, [69.0, 69.0]);
     let k: Intrinsics = serde_json::from_value(samples[0]["intrinsics"].clone()).unwrap();
-    let scale = 128.0 / 160.0;
+    let scale = 128.0 / 360.0;
     assert!(
         (k.fx - want.fx * scale).abs() < 1e-9 && (k.cx - 64.0).abs() < 1e-9,
         "{k:?}"
@@ -846,10 +884,7 @@ fn a_fisheye_log_converts_to_rectified_views_with_their_intrinsics_carried_throu
     let shards = dir.path().join("shards");
     let g = label_graph(
         &log,
-        &format!(
-            "fisheye_calibration = \"{}\"\nrectified_size = [160, 160]",
-            log.display()
-        ),
+        &format!("fisheye_calibration = \"{}\"", log.display()),
         "",
         "every_n = 1000\nsamples = 0",
         "k = 1\nmin_motion = 0.0",
@@ -878,13 +913,16 @@ fn a_fisheye_log_converts_to_rectified_views_with_their_intrinsics_carried_throu
             .unwrap()
             .into_rgb8()
             .into_raw();
-        let p = psnr_valid(&view, &truth, &vec![true; (k.width * k.height) as usize]);
-        worst = worst.min(p);
+        assert_eq!((k.width, k.height), (360, 360));
+        worst = worst.min(psnr_off_puck(&view, &truth));
         checked += 1;
     }
-    eprintln!("fisheye log: {checked} rectified views, worst PSNR {worst:.1} dB against the scene");
+    eprintln!(
+        "fisheye log: {checked} rectified views, worst PSNR {worst:.1} dB against the scene (puck masked)"
+    );
     assert!(checked >= 39, "{checked}");
-    assert!(worst > 28.0, "{worst} dB");
+    // JPEG and all, within the pinhole pipeline's threshold for the puck-masked scene.
+    assert!(worst > PINHOLE_PUCK_MASKED_PSNR_DB, "{worst} dB");
 }
 
 /// (sample JSON, view image bytes) of every sample in a shard folder.

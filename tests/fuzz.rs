@@ -5,8 +5,9 @@
 //! 8 bytes, cut-outs, duplicated runs and truncation. An execution fails on a panic, on
 //! taking longer than `HANG_SECS`, or on asking the allocator for more than
 //! `ALLOC_LIMIT_BYTES` at once (a size read from the input and trusted); the input that
-//! failed is written to `target/fuzz-findings/`. No coverage guidance: cargo-afl and
-//! cargo-fuzz need a nightly toolchain or an AFL++ install, which this machine has neither of.
+//! failed is written to `target/tmp/fuzz-findings/`. No coverage guidance: cargo-fuzz
+//! (libFuzzer) needs a nightly toolchain and the project builds on stable, and cargo-afl
+//! builds AFL++'s LLVM mode, which needs clang (not installed here).
 //!
 //! The fuzzing runs are ignored tests (`cargo test --test fuzz -- --ignored --nocapture`;
 //! `DMDFLOW_FUZZ_EXECS` sets the executions per target); the inputs they found crashes with
@@ -448,4 +449,91 @@ fn fuzz_shm_frame_header() {
         let _ = dmdflow::transport::shm::decode_action(data);
     });
     h.report();
+}
+
+// Reproducers of what the fuzzing found. Each runs under the tracking allocator above, so
+// an allocation of a damaged length aborts the test instead of passing it.
+
+/// The position of the `u32` length before the last (or first) `text` in `data`.
+fn length_before(data: &[u8], text: &[u8], last: bool) -> usize {
+    let mut needle = (text.len() as u32).to_le_bytes().to_vec();
+    needle.extend_from_slice(text);
+    let hits: Vec<usize> = data
+        .windows(needle.len())
+        .enumerate()
+        .filter(|(_, w)| *w == needle.as_slice())
+        .map(|(i, _)| i)
+        .collect();
+    let at = if last { hits.last() } else { hits.first() };
+    *at.unwrap_or_else(|| panic!("{} not in the file", String::from_utf8_lossy(text)))
+}
+
+/// Found by `fuzz_mcap_reader` (exec 0 of seed 1): a channel record in the summary section
+/// whose topic claims 1.4 GB. The `mcap` crate reserves a string's claimed length before
+/// reading it; `LogReader::open` and `inspect` now check every length in the summary first.
+#[test]
+fn a_summary_string_claiming_gigabytes_is_a_corrupt_file_not_an_allocation() {
+    let dir = tempfile::tempdir().unwrap();
+    let log = dir.path().join("small.mcap");
+    support::record_small(&log, 1, 4);
+    let mut data = std::fs::read(&log).unwrap();
+    // The summary repeats the channels after the (compressed) data: the last plain topic.
+    let at = length_before(&data, b"/camera/image", true);
+    data[at..at + 4].copy_from_slice(&0x56C0_0000u32.to_le_bytes());
+    let damaged = dir.path().join("damaged.mcap");
+    std::fs::write(&damaged, &data).unwrap();
+    LARGEST.store(0, Ordering::Relaxed);
+    let err = LogReader::open(&damaged, &ReadOptions::default())
+        .err()
+        .expect("a damaged summary is an error")
+        .to_string();
+    assert!(err.contains("a length inside it runs past"), "{err}");
+    assert!(inspect(&damaged).is_err());
+    assert!(LARGEST.load(Ordering::Relaxed) < 1 << 26);
+}
+
+/// Found by `fuzz_mcap_reader` once the summary was checked: `read_raw_topic` (the gripper
+/// states `pose-join` reads from a log) went through the `mcap` crate's linear reader, which
+/// reserves a damaged channel's topic length. It now scans with the bounds-checked reader.
+#[test]
+fn a_raw_topic_read_of_a_channel_claiming_gigabytes_is_an_error_not_an_allocation() {
+    let dir = tempfile::tempdir().unwrap();
+    let log = dir.path().join("plain.mcap");
+    {
+        let file = std::io::BufWriter::new(std::fs::File::create(&log).unwrap());
+        let mut w = mcap::WriteOptions::new()
+            .use_chunks(false)
+            .create(file)
+            .unwrap();
+        let schema = w
+            .add_schema("dmdflow.GripperState", "jsonschema", b"{}")
+            .unwrap();
+        let channel = w
+            .add_channel(schema, "/gripper", "json", &Default::default())
+            .unwrap();
+        for i in 0..3u32 {
+            let header = mcap::records::MessageHeader {
+                channel_id: channel,
+                sequence: i,
+                log_time: u64::from(i),
+                publish_time: u64::from(i),
+            };
+            let msg = format!("{{\"stamp_nanos\":{i},\"state\":0}}");
+            w.write_to_known_channel(&header, msg.as_bytes()).unwrap();
+        }
+        w.finish().unwrap();
+    }
+    let good = dmdflow::mcapio::read_raw_topic(&log, "/gripper").unwrap();
+    assert_eq!(good.len(), 3);
+    let mut data = std::fs::read(&log).unwrap();
+    // The channel record before the messages, outside any chunk.
+    let at = length_before(&data, b"/gripper", false);
+    data[at..at + 4].copy_from_slice(&0x56C0_0000u32.to_le_bytes());
+    std::fs::write(&log, &data).unwrap();
+    LARGEST.store(0, Ordering::Relaxed);
+    let err = dmdflow::mcapio::read_raw_topic(&log, "/gripper")
+        .expect_err("a damaged channel record is an error")
+        .to_string();
+    assert!(err.contains("channel record"), "{err}");
+    assert!(LARGEST.load(Ordering::Relaxed) < 1 << 26);
 }

@@ -792,23 +792,27 @@ pub fn read_metadata(
 /// file has no such topic.
 pub fn read_raw_topic(path: &Path, topic: &str) -> Result<Vec<(u64, Vec<u8>)>, McapIoError> {
     let mmap = scan::map_file(path)?;
-    scan::check_magic(path, &mmap)?;
-    let stream = mcap::MessageStream::new(&mmap).map_err(|source| McapIoError::Mcap {
-        path: path.to_path_buf(),
-        context: format!("reading topic {topic}"),
-        source,
-    })?;
+    // Our own bounds-checked scan, not the `mcap` crate's linear reader: that one reserves
+    // whatever length a damaged string claims before reading it.
+    let mut channels = std::collections::BTreeSet::new();
     let mut out = Vec::new();
-    for message in stream {
-        let message = message.map_err(|source| McapIoError::Mcap {
-            path: path.to_path_buf(),
-            context: format!("reading topic {topic}"),
-            source,
-        })?;
-        if message.channel.topic == topic {
-            out.push((message.log_time, message.data.into_owned()));
+    scan::scan_linear(path, &mmap, &mut |item| {
+        match item {
+            scan::Item::Channel {
+                id, topic: name, ..
+            } if name == topic => {
+                channels.insert(id);
+            }
+            scan::Item::Message {
+                channel_id,
+                log_time,
+                data,
+                ..
+            } if channels.contains(&channel_id) => out.push((log_time, data.to_vec())),
+            _ => {}
         }
-    }
+        Ok(())
+    })?;
     Ok(out)
 }
 

@@ -66,11 +66,114 @@ pub(crate) fn read_summary(path: &Path, mmap: &[u8]) -> Result<Option<mcap::Summ
     if !has_end_magic(mmap) {
         return Ok(None);
     }
+    check_summary_lengths(mmap).map_err(|detail| corrupt(path, detail))?;
     mcap::Summary::read(mmap).map_err(|source| McapIoError::Mcap {
         path: path.to_path_buf(),
         context: "reading the summary section".into(),
         source,
     })
+}
+
+/// A length-prefixed field of a summary record, as the MCAP specification lays them out.
+#[derive(Clone, Copy)]
+enum Field {
+    U8,
+    U16,
+    U32,
+    U64,
+    /// `u32` byte length, then UTF-8.
+    Str,
+    /// `u32` byte length, then bytes.
+    Bytes,
+    /// `u32` byte length, then (string, string) pairs.
+    StrMap,
+}
+
+/// The fields of each summary record the `mcap` crate parses, up to its last variable-length
+/// one (what follows is fixed-size and checked by the crate itself). Integer maps are
+/// checked as byte arrays: their entries are fixed-size.
+fn summary_layout(opcode: u8) -> &'static [Field] {
+    use Field::*;
+    match opcode {
+        OP_SCHEMA => &[U16, Str, Str, Bytes],
+        OP_CHANNEL => &[U16, U16, Str, Str, StrMap],
+        // Chunk index: times, chunk offset and length, message index offsets, their length,
+        // compression.
+        0x08 => &[U64, U64, U64, U64, Bytes, U64, Str],
+        // Attachment index: offset, length, times, data size, name, media type.
+        0x0A => &[U64, U64, U64, U64, U64, Str, Str],
+        // Statistics: counts and times, then the per-channel message counts.
+        0x0B => &[U64, U16, U32, U32, U32, U32, U64, U64, Bytes],
+        // Metadata and metadata index: name, then the map or nothing more.
+        0x0C => &[Str, StrMap],
+        0x0D => &[U64, U64, Str],
+        0x0E => &[U8, U64, U64],
+        _ => &[],
+    }
+}
+
+/// Checks that every length-prefixed field of one record lies inside its body.
+fn fields_fit(body: &[u8], layout: &[Field]) -> Option<()> {
+    let mut f = Fields::new(body);
+    for field in layout {
+        match *field {
+            Field::U8 => f.take(1).map(drop)?,
+            Field::U16 => f.take(2).map(drop)?,
+            Field::U32 => f.take(4).map(drop)?,
+            Field::U64 => f.take(8).map(drop)?,
+            Field::Str | Field::Bytes => {
+                let len = usize::try_from(f.u32()?).ok()?;
+                f.take(len)?;
+            }
+            Field::StrMap => {
+                let len = usize::try_from(f.u32()?).ok()?;
+                let mut entries = Fields::new(f.take(len)?);
+                while entries.pos() < len {
+                    for _ in 0..2 {
+                        let n = usize::try_from(entries.u32()?).ok()?;
+                        entries.take(n)?;
+                    }
+                }
+            }
+        }
+    }
+    Some(())
+}
+
+/// Walks the summary section (footer to its start) before the `mcap` crate parses it: every
+/// record inside the file and every length inside its record. The crate reserves a string's
+/// or a byte array's claimed length before it reads it, so a damaged length of up to 4 GiB
+/// would be allocated; here it is a `Corrupt` error instead.
+fn check_summary_lengths(mmap: &[u8]) -> Result<(), String> {
+    let footer_at = mmap.len() - mcap::MAGIC.len() - RECORD_PREFIX_LEN - 20;
+    let footer = record_at(&mmap[..mmap.len() - mcap::MAGIC.len()], footer_at)?
+        .filter(|r| r.opcode == OP_FOOTER)
+        .ok_or_else(|| format!("no footer record at byte {footer_at}"))?;
+    let summary_start = Fields::new(footer.body)
+        .u64()
+        .ok_or_else(|| format!("footer at byte {footer_at} is cut off"))?;
+    if summary_start == 0 {
+        return Ok(());
+    }
+    let start = usize::try_from(summary_start)
+        .ok()
+        .filter(|s| *s <= footer_at)
+        .ok_or_else(|| {
+            format!("footer says the summary starts at byte {summary_start}, past the footer at {footer_at}")
+        })?;
+    let section = &mmap[..footer_at];
+    let mut pos = start;
+    while let Some(record) = record_at(section, pos)? {
+        if fields_fit(record.body, summary_layout(record.opcode)).is_none() {
+            return Err(format!(
+                "summary record at byte {pos} (opcode 0x{:02x}): a length inside it runs past its {} bytes",
+                record.opcode,
+                record.body.len()
+            ));
+        }
+        pos = record.next;
+    }
+    Ok(())
 }
 
 /// True if the file ends with the MCAP magic, i.e. it was closed properly and has a footer.

@@ -1,5 +1,7 @@
 //! `decode`: compressed images (JPEG, PNG) to RGB8 pixels, raw images in other layouts to
-//! RGB8, then an optional centre crop and resize to a model's input size.
+//! RGB8, then an optional centre crop and resize to a model's input size. A truncated or
+//! corrupt image is a decode error (`on_error` fails the run or counts a skip), never a frame.
+//! Fisheye images are rectified to a pinhole view first, which they carry to `pose-join`.
 
 use std::sync::Arc;
 
@@ -9,10 +11,13 @@ use image::{ImageBuffer, Rgb, RgbImage};
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
+use crate::augment::rectify::RectifyMap;
+use crate::codecs::image_data::{ImageDataError, decode_rgb8};
 use crate::frame::{Frame, FrameKind, FrameOrigin, Image, ImageFormat, PixelFormat, PixelMap};
 use crate::operator::{
     BoxError, Built, NodeContext, Operator, OperatorKind, ParamProblem, PortSpec,
 };
+use crate::ops::decode_rectify::{Rectifier, check_rectify, rectifier};
 use crate::transport::Emitter;
 
 pub struct Decode;
@@ -42,7 +47,31 @@ pub struct DecodeConfig {
     /// Resize to [width, height] pixels (bilinear); omit to keep the size.
     pub resize: Option<[u32; 2]>,
     pub on_error: OnError,
+    /// Rectify fisheye images to a pinhole view (before any crop or resize) with this
+    /// Kannala-Brandt / OpenCV fisheye camera, in pixels of the recorded images.
+    pub fisheye: Option<FisheyeParams>,
+    /// Or read the fisheye camera from an MCAP log's `/camera/calibration` (usually the log
+    /// being read): K and the four coefficients D with distortion model `equidistant`,
+    /// `kannala_brandt` or `fisheye` (as `dmdflow import --fisheye` writes it).
+    pub fisheye_calibration: Option<std::path::PathBuf>,
+    /// Size of the rectified view [width, height] (default the reference's [360, 360]).
+    pub rectified_size: Option<[u32; 2]>,
+    /// Horizontal and vertical field of view of the rectified view, degrees (default the
+    /// reference's [69, 69]).
+    pub rectified_fov_deg: Option<[f64; 2]>,
 }
+
+/// A fisheye camera: `k = [fx, fy, cx, cy]` in pixels and `d = [k1, k2, k3, k4]`.
+#[derive(Debug, Clone, Copy, Deserialize, Serialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct FisheyeParams {
+    pub k: [f64; 4],
+    pub d: [f64; 4],
+}
+
+/// The reference's rectified GoPro view: 360 x 360 pixels at 69 degrees (f = 261.9 px).
+pub const REFERENCE_RECTIFIED_SIZE: [u32; 2] = [360, 360];
+pub const REFERENCE_RECTIFIED_FOV_DEG: [f64; 2] = [69.0, 69.0];
 
 impl OperatorKind for Decode {
     type Config = DecodeConfig;
@@ -67,8 +96,9 @@ impl OperatorKind for Decode {
         "RGB8 pixels, cropped and resized",
     )];
 
-    fn check(config: &Self::Config, _ctx: &NodeContext) -> Vec<ParamProblem> {
+    fn check(config: &Self::Config, ctx: &NodeContext) -> Vec<ParamProblem> {
         let mut problems = Vec::new();
+        problems.extend(check_rectify(config, ctx));
         if config.crop.is_some() && config.crop_square {
             problems.push(ParamProblem::new(
                 "crop_square",
@@ -88,8 +118,13 @@ impl OperatorKind for Decode {
         problems
     }
 
-    fn build(config: Self::Config, _ctx: &NodeContext) -> Result<Built, BoxError> {
-        Ok(Built::Operator(Box::new(DecodeOperator { config })))
+    fn build(config: Self::Config, ctx: &NodeContext) -> Result<Built, BoxError> {
+        let rectifier = rectifier(&config, ctx)?;
+        Ok(Built::Operator(Box::new(DecodeOperator {
+            config,
+            rectifier,
+            map: None,
+        })))
     }
 }
 
@@ -101,7 +136,7 @@ pub enum DecodeError {
     Undecodable {
         origin: FrameOrigin,
         format: ImageFormat,
-        source: image::ImageError,
+        source: ImageDataError,
     },
     #[error("{} frame {} (topic {}): {width}x{height} {format:?} needs {expected} bytes, found {found}", origin.log, origin.sequence, origin.topic)]
     WrongSize {
@@ -111,6 +146,19 @@ pub enum DecodeError {
         format: PixelFormat,
         expected: usize,
         found: usize,
+    },
+    #[error("fisheye calibration {}: {detail}", path.display())]
+    FisheyeCalibration {
+        path: std::path::PathBuf,
+        detail: String,
+    },
+    #[error("{} frame {} (topic {}): the {width}x{height} image is not the fisheye calibration's {calib_w}x{calib_h}", origin.log, origin.sequence, origin.topic)]
+    FisheyeSize {
+        origin: FrameOrigin,
+        width: u32,
+        height: u32,
+        calib_w: u32,
+        calib_h: u32,
     },
     #[error("{} frame {} (topic {}): crop [{crop_w}, {crop_h}] is larger than the {width}x{height} image", origin.log, origin.sequence, origin.topic)]
     CropTooLarge {
@@ -124,11 +172,18 @@ pub enum DecodeError {
 
 struct DecodeOperator {
     config: DecodeConfig,
+    rectifier: Option<Rectifier>,
+    /// The rectification map for the fisheye image size seen so far.
+    map: Option<RectifyMap>,
 }
 
 /// Converts a raw image to RGB8; RGB8 input is returned without copying.
 pub fn to_rgb8(image: &Image) -> Result<Bytes, DecodeError> {
-    let expected = image.width as usize * image.height as usize * image.format.bytes_per_pixel();
+    // Checked: sizes from a damaged message must be an error, not an overflow.
+    let expected = (image.width as usize)
+        .checked_mul(image.height as usize)
+        .and_then(|n| n.checked_mul(image.format.bytes_per_pixel()))
+        .unwrap_or(usize::MAX);
     if image.pixels.len() != expected {
         return Err(DecodeError::WrongSize {
             origin: image.origin.clone(),
@@ -255,28 +310,21 @@ impl DecodeOperator {
         Ok((w, h, Bytes::from(buffer.into_raw()), map))
     }
 
-    fn decode(&self, frame: &Frame) -> Result<Image, DecodeError> {
+    fn decode(&mut self, frame: &Frame) -> Result<Image, DecodeError> {
         let (origin, frame_id, width, height, rgb, before) = match frame {
             Frame::CompressedImage(c) => {
-                let format = match c.format {
-                    ImageFormat::Jpeg => image::ImageFormat::Jpeg,
-                    ImageFormat::Png => image::ImageFormat::Png,
-                };
-                let decoded = image::load_from_memory_with_format(&c.data, format)
-                    .map_err(|source| DecodeError::Undecodable {
+                let decoded =
+                    decode_rgb8(&c.data, c.format).map_err(|source| DecodeError::Undecodable {
                         origin: c.origin.clone(),
                         format: c.format,
                         source,
-                    })?
-                    .into_rgb8();
-                let (w, h) = decoded.dimensions();
-                let pixels = Bytes::from(decoded.into_raw());
+                    })?;
                 (
                     &c.origin,
                     c.frame_id.clone(),
-                    w,
-                    h,
-                    pixels,
+                    decoded.width,
+                    decoded.height,
+                    Bytes::from(decoded.pixels),
                     PixelMap::IDENTITY,
                 )
             }
@@ -290,6 +338,13 @@ impl DecodeOperator {
             ),
             other => return Err(other.wrong_kind("compressed-image or image").into()),
         };
+        let (width, height, rgb, rectified_to) = match self.rectifier {
+            Some(r) => {
+                let (w, h, rgb, k) = r.rectify(&mut self.map, origin, width, height, rgb)?;
+                (w, h, rgb, Some(k))
+            }
+            None => (width, height, rgb, None),
+        };
         let (width, height, pixels, map) = self.reshape(origin, width, height, rgb)?;
         Ok(Image {
             origin: origin.clone(),
@@ -298,7 +353,11 @@ impl DecodeOperator {
             height,
             format: PixelFormat::Rgb8,
             pixels,
-            from_recorded: before.then(map),
+            from_recorded: match rectified_to {
+                Some(_) => map,
+                None => before.then(map),
+            },
+            rectified_to,
         })
     }
 }
@@ -338,13 +397,16 @@ mod tests {
                     .collect::<Vec<u8>>(),
             ),
             from_recorded: PixelMap::IDENTITY,
+            rectified_to: None,
         }
     }
 
     #[test]
     fn rgb8_without_crop_or_resize_passes_the_same_memory_through() {
-        let op = DecodeOperator {
+        let mut op = DecodeOperator {
             config: DecodeConfig::default(),
+            rectifier: None,
+            map: None,
         };
         let input = rgb(4, 3);
         let before = input.pixels.as_ptr();
@@ -354,11 +416,13 @@ mod tests {
 
     #[test]
     fn centre_crop_takes_the_middle() {
-        let op = DecodeOperator {
+        let mut op = DecodeOperator {
             config: DecodeConfig {
                 crop: Some([2, 1]),
                 ..DecodeConfig::default()
             },
+            rectifier: None,
+            map: None,
         };
         let input = rgb(4, 3);
         let expected: Vec<u8> = input.pixels[(4 + 1) * 3..(4 + 3) * 3].to_vec();

@@ -64,10 +64,13 @@ pub struct PoseJoinConfig {
     #[serde(default)]
     pub intrinsics: Option<IntrinsicsParams>,
     /// A `gripper_state.json` beside the images (the reference layout): the gripper state per
-    /// frame index, as a JSON array or an object of index to state (0 open, 1 closed,
-    /// -1 closing, -2 opening); or an MCAP log (`*.mcap`, usually the one being read) whose
-    /// `/gripper` topic gives the state per image stamp (as `dmdflow import` writes it; a log
-    /// without that topic has no states). Frames in a negative (moving) state are filtered out.
+    /// frame (0 open, 1 closed, -1 closing, -2 opening), keyed by image file name as the
+    /// reference writes it (`"00012.jpg": 0`), by frame index, or as an array; matched to the
+    /// image's sequence, so use it with image folders. Or an MCAP log (`*.mcap`, usually the
+    /// one being read) whose `/gripper` topic gives the state per image stamp (as `dmdflow
+    /// import` writes it, matched there by original frame number, lost frames included; a log
+    /// without that topic has no states). Frames in a negative (moving) state stay in the
+    /// trajectory; `perturb-sample` synthesizes no views of them.
     #[serde(default)]
     pub gripper_states: Option<PathBuf>,
 }
@@ -357,6 +360,15 @@ impl PoseJoinOperator {
     /// Intrinsics for this image's pixels: the recorded camera carried through decode's crop
     /// and resize.
     fn intrinsics_for(&self, image: &Image) -> Option<Intrinsics> {
+        // A rectified fisheye image is a pinhole view of decode's making: its camera, not the
+        // recorded (fisheye) calibration, is what crops and resizes carry on from.
+        if let Some(rectified) = image.rectified_to {
+            return Some(
+                image
+                    .from_recorded
+                    .apply(&rectified, image.width, image.height),
+            );
+        }
         let recorded = match self.intrinsics {
             Some((fx, fy, cx, cy)) => Intrinsics {
                 fx,
@@ -424,12 +436,10 @@ impl PoseJoinOperator {
             if self.match_by == MatchBy::Time {
                 self.poses.prune_before(image.origin.stamp_nanos);
             }
+            // Frames taken while the gripper moves (a negative state) stay: the reference
+            // leaves them in the trajectory and only synthesizes no views of them
+            // (`perturb-sample`) and pairs none of them (`nvs-pairs`).
             let gripper = self.gripper.of(&image.origin);
-            if gripper.is_some_and(|g| g < 0.0) {
-                // The reference skips frames taken while the gripper opens or closes.
-                out.filter("gripper-moving");
-                continue;
-            }
             out.emit(
                 0,
                 Frame::PosedImage(Arc::new(PosedImage {
@@ -534,6 +544,7 @@ mod tests {
             format: PixelFormat::Rgb8,
             pixels: bytes::Bytes::from(vec![0; 24]),
             from_recorded: crate::frame::PixelMap::IDENTITY,
+            rectified_to: None,
         }))
     }
 

@@ -345,6 +345,7 @@ fn make_view(view: &Arc<Perturbation>, method: Method) -> Result<SynthesizedView
         format: PixelFormat::Rgb8,
         pixels: Bytes::from(warped.rgb),
         from_recorded: image.from_recorded,
+        rectified_to: image.rectified_to,
     };
     Ok(SynthesizedView {
         perturbation: view.clone(),
@@ -383,6 +384,7 @@ fn render_view(
         format: PixelFormat::Rgb8,
         pixels: Bytes::from(rgb),
         from_recorded: image.from_recorded,
+        rectified_to: image.rectified_to,
     };
     Ok(SynthesizedView {
         perturbation: view.clone(),
@@ -472,6 +474,7 @@ impl SynthesizeNode {
                         format: PixelFormat::Rgb8,
                         pixels: Bytes::from(rgb),
                         from_recorded: source.from_recorded,
+                        rectified_to: source.rectified_to,
                     };
                     SynthesizedView {
                         perturbation: view.clone(),
@@ -592,6 +595,7 @@ mod tests {
             format: PixelFormat::Rgb8,
             pixels: Bytes::from(vec![0u8; 96 * 96 * 3]),
             from_recorded: PixelMap::IDENTITY,
+            rectified_to: None,
         };
         let source = Arc::new(PosedImage {
             image: Arc::new(image),
@@ -603,6 +607,7 @@ mod tests {
             log: Arc::from("scene.mcap"),
             world_from_camera: [(0, world_from_camera)].into_iter().collect(),
             gripper: BTreeMap::new(),
+            clock: crate::augment::trajectory::FrameClock::from_stamps(&[(0, 500)]),
             max_step: 0.01,
         });
         let view = Arc::new(Perturbation {

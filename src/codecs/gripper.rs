@@ -67,14 +67,18 @@ pub enum GripperFileError {
         key: String,
         found: serde_json::Value,
     },
-    #[error("{}: key `{key}` is not a frame index", path.display())]
+    #[error(
+        "{}: key `{key}` is neither an image file name with its frame number (`00012.jpg`, as the reference writes) nor a frame index (`12`)",
+        path.display()
+    )]
     BadKey { path: PathBuf, key: String },
     #[error("{}: expected an array or an object of gripper states", path.display())]
     NotStates { path: PathBuf },
 }
 
-/// Reads a `gripper_state.json`: a JSON array (state per frame index) or an object whose keys
-/// are frame indices. Errors say which entry is wrong.
+/// Reads a `gripper_state.json`: the reference's object keyed by image file name
+/// (`{"00012.jpg": 0}`), an object keyed by frame index, or an array (state per frame index).
+/// Errors say which entry is wrong.
 pub fn read_gripper_states(path: &Path) -> Result<BTreeMap<u64, f64>, GripperFileError> {
     let text = std::fs::read_to_string(path).map_err(|source| GripperFileError::Read {
         path: path.to_path_buf(),
@@ -103,7 +107,7 @@ pub fn read_gripper_states(path: &Path) -> Result<BTreeMap<u64, f64>, GripperFil
         serde_json::Value::Object(map) => map
             .iter()
             .map(|(k, v)| {
-                let index = k.parse::<u64>().map_err(|_| GripperFileError::BadKey {
+                let index = gripper_key_frame(k).ok_or_else(|| GripperFileError::BadKey {
                     path: path.to_path_buf(),
                     key: k.clone(),
                 })?;
@@ -114,6 +118,21 @@ pub fn read_gripper_states(path: &Path) -> Result<BTreeMap<u64, f64>, GripperFil
             path: path.to_path_buf(),
         }),
     }
+}
+
+/// The frame a `gripper_state.json` key names: the reference keys by image file name
+/// (`"00012.jpg"`: frame 12, the number `images/%05d.jpg` gives it); a bare index is read too.
+fn gripper_key_frame(key: &str) -> Option<u64> {
+    if let Ok(index) = key.parse::<u64>() {
+        return Some(index);
+    }
+    let path = Path::new(key);
+    let ext = path.extension()?.to_str()?.to_ascii_lowercase();
+    let is_image = matches!(ext.as_str(), "jpg" | "jpeg" | "png");
+    let stem = path.file_stem()?.to_str()?;
+    (is_image && !stem.is_empty() && stem.bytes().all(|b| b.is_ascii_digit()))
+        .then(|| stem.parse().ok())
+        .flatten()
 }
 
 #[cfg(test)]

@@ -1,22 +1,27 @@
 //! `decode`: compressed images (JPEG, PNG) to RGB8 pixels, raw images in other layouts to
-//! RGB8, then an optional centre crop and resize to a model's input size. The resize is
-//! `fast_image_resize`'s SIMD bilinear convolution, on the same conventions as the image
-//! crate's `Triangle` filter it replaced (pixel edges onto pixel edges, the kernel widened
-//! when shrinking): within one grey level of it on the fixture.
+//! RGB8, then an optional centre crop and resize to a model's input size. A truncated or
+//! corrupt image is a decode error (`on_error` fails the run or counts a skip), never a frame.
+//! Fisheye images are rectified to a pinhole view first, which they carry to `pose-join`.
+//! The resize is `fast_image_resize`'s SIMD bilinear convolution, on the same conventions as
+//! the image crate's `Triangle` filter it replaced (pixel edges onto pixel edges, the kernel
+//! widened when shrinking): within one grey level of it on the fixture.
 
 use std::cell::RefCell;
-use std::sync::Arc;
+use std::sync::{Arc, Mutex, PoisonError};
 
 use bytes::Bytes;
 use fast_image_resize as fir;
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
+use crate::augment::rectify::RectifyMap;
+use crate::codecs::image_data::{ImageDataError, decode_rgb8};
 use crate::frame::{Frame, FrameKind, FrameOrigin, Image, ImageFormat, PixelFormat, PixelMap};
 use crate::operator::{
     BoxError, Built, NodeContext, OperatorKind, ParamProblem, PerFrame, PerFrameNode, PortSpec,
     Prepared,
 };
+use crate::ops::decode_rectify::{Rectifier, check_rectify, rectifier};
 use crate::transport::Emitter;
 
 pub struct Decode;
@@ -46,7 +51,31 @@ pub struct DecodeConfig {
     /// Resize to [width, height] pixels (bilinear); omit to keep the size.
     pub resize: Option<[u32; 2]>,
     pub on_error: OnError,
+    /// Rectify fisheye images to a pinhole view (before any crop or resize) with this
+    /// Kannala-Brandt / OpenCV fisheye camera, in pixels of the recorded images.
+    pub fisheye: Option<FisheyeParams>,
+    /// Or read the fisheye camera from an MCAP log's `/camera/calibration` (usually the log
+    /// being read): K and the four coefficients D with distortion model `equidistant`,
+    /// `kannala_brandt` or `fisheye` (as `dmdflow import --fisheye` writes it).
+    pub fisheye_calibration: Option<std::path::PathBuf>,
+    /// Size of the rectified view [width, height] (default the reference's [360, 360]).
+    pub rectified_size: Option<[u32; 2]>,
+    /// Horizontal and vertical field of view of the rectified view, degrees (default the
+    /// reference's [69, 69]).
+    pub rectified_fov_deg: Option<[f64; 2]>,
 }
+
+/// A fisheye camera: `k = [fx, fy, cx, cy]` in pixels and `d = [k1, k2, k3, k4]`.
+#[derive(Debug, Clone, Copy, Deserialize, Serialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct FisheyeParams {
+    pub k: [f64; 4],
+    pub d: [f64; 4],
+}
+
+/// The reference's rectified GoPro view: 360 x 360 pixels at 69 degrees (f = 261.9 px).
+pub const REFERENCE_RECTIFIED_SIZE: [u32; 2] = [360, 360];
+pub const REFERENCE_RECTIFIED_FOV_DEG: [f64; 2] = [69.0, 69.0];
 
 impl OperatorKind for Decode {
     type Config = DecodeConfig;
@@ -71,8 +100,9 @@ impl OperatorKind for Decode {
         "RGB8 pixels, cropped and resized",
     )];
 
-    fn check(config: &Self::Config, _ctx: &NodeContext) -> Vec<ParamProblem> {
+    fn check(config: &Self::Config, ctx: &NodeContext) -> Vec<ParamProblem> {
         let mut problems = Vec::new();
+        problems.extend(check_rectify(config, ctx));
         if config.crop.is_some() && config.crop_square {
             problems.push(ParamProblem::new(
                 "crop_square",
@@ -92,9 +122,12 @@ impl OperatorKind for Decode {
         problems
     }
 
-    fn build(config: Self::Config, _ctx: &NodeContext) -> Result<Built, BoxError> {
+    fn build(config: Self::Config, ctx: &NodeContext) -> Result<Built, BoxError> {
+        let rectifier = rectifier(&config, ctx)?;
         Ok(Built::PerFrame(PerFrameNode::new(DecodeOperator {
             config,
+            rectifier,
+            map: Mutex::new(None),
         })))
     }
 }
@@ -107,7 +140,7 @@ pub enum DecodeError {
     Undecodable {
         origin: FrameOrigin,
         format: ImageFormat,
-        source: image::ImageError,
+        source: ImageDataError,
     },
     #[error("{} frame {} (topic {}): {width}x{height} {format:?} needs {expected} bytes, found {found}", origin.log, origin.sequence, origin.topic)]
     WrongSize {
@@ -117,6 +150,19 @@ pub enum DecodeError {
         format: PixelFormat,
         expected: usize,
         found: usize,
+    },
+    #[error("fisheye calibration {}: {detail}", path.display())]
+    FisheyeCalibration {
+        path: std::path::PathBuf,
+        detail: String,
+    },
+    #[error("{} frame {} (topic {}): the {width}x{height} image is not the fisheye calibration's {calib_w}x{calib_h}", origin.log, origin.sequence, origin.topic)]
+    FisheyeSize {
+        origin: FrameOrigin,
+        width: u32,
+        height: u32,
+        calib_w: u32,
+        calib_h: u32,
     },
     #[error("{} frame {} (topic {}): cannot resize to [{to_w}, {to_h}]: {source}", origin.log, origin.sequence, origin.topic)]
     Resize {
@@ -137,6 +183,10 @@ pub enum DecodeError {
 
 struct DecodeOperator {
     config: DecodeConfig,
+    rectifier: Option<Rectifier>,
+    /// The rectification map for the fisheye image size seen so far: a worker takes it out
+    /// while it rectifies and puts it back (another worker meanwhile builds its own, the same).
+    map: Mutex<Option<RectifyMap>>,
 }
 
 /// Why the resizer refused a buffer (it does not, for the sizes `check` allows).
@@ -186,7 +236,11 @@ fn crop_rgb8(pixels: &[u8], width: u32, x0: u32, y0: u32, cw: u32, ch: u32) -> V
 
 /// Converts a raw image to RGB8; RGB8 input is returned without copying.
 pub fn to_rgb8(image: &Image) -> Result<Bytes, DecodeError> {
-    let expected = image.width as usize * image.height as usize * image.format.bytes_per_pixel();
+    // Checked: sizes from a damaged message must be an error, not an overflow.
+    let expected = (image.width as usize)
+        .checked_mul(image.height as usize)
+        .and_then(|n| n.checked_mul(image.format.bytes_per_pixel()))
+        .unwrap_or(usize::MAX);
     if image.pixels.len() != expected {
         return Err(DecodeError::WrongSize {
             origin: image.origin.clone(),
@@ -320,25 +374,18 @@ impl DecodeOperator {
     fn decode(&self, frame: &Frame) -> Result<Image, DecodeError> {
         let (origin, frame_id, width, height, rgb, before) = match frame {
             Frame::CompressedImage(c) => {
-                let format = match c.format {
-                    ImageFormat::Jpeg => image::ImageFormat::Jpeg,
-                    ImageFormat::Png => image::ImageFormat::Png,
-                };
-                let decoded = image::load_from_memory_with_format(&c.data, format)
-                    .map_err(|source| DecodeError::Undecodable {
+                let decoded =
+                    decode_rgb8(&c.data, c.format).map_err(|source| DecodeError::Undecodable {
                         origin: c.origin.clone(),
                         format: c.format,
                         source,
-                    })?
-                    .into_rgb8();
-                let (w, h) = decoded.dimensions();
-                let pixels = Bytes::from(decoded.into_raw());
+                    })?;
                 (
                     &c.origin,
                     c.frame_id.clone(),
-                    w,
-                    h,
-                    pixels,
+                    decoded.width,
+                    decoded.height,
+                    Bytes::from(decoded.pixels),
                     PixelMap::IDENTITY,
                 )
             }
@@ -352,6 +399,20 @@ impl DecodeOperator {
             ),
             other => return Err(other.wrong_kind("compressed-image or image").into()),
         };
+        let (width, height, rgb, rectified_to) = match self.rectifier {
+            Some(r) => {
+                let mut map = self
+                    .map
+                    .lock()
+                    .unwrap_or_else(PoisonError::into_inner)
+                    .take();
+                let rectified = r.rectify(&mut map, origin, width, height, rgb);
+                *self.map.lock().unwrap_or_else(PoisonError::into_inner) = map;
+                let (w, h, rgb, k) = rectified?;
+                (w, h, rgb, Some(k))
+            }
+            None => (width, height, rgb, None),
+        };
         let (width, height, pixels, map) = self.reshape(origin, width, height, rgb)?;
         Ok(Image {
             origin: origin.clone(),
@@ -360,7 +421,11 @@ impl DecodeOperator {
             height,
             format: PixelFormat::Rgb8,
             pixels,
-            from_recorded: before.then(map),
+            from_recorded: match rectified_to {
+                Some(_) => map,
+                None => before.then(map),
+            },
+            rectified_to,
         })
     }
 }
@@ -401,6 +466,7 @@ mod tests {
                     .collect::<Vec<u8>>(),
             ),
             from_recorded: PixelMap::IDENTITY,
+            rectified_to: None,
         }
     }
 
@@ -408,6 +474,8 @@ mod tests {
     fn rgb8_without_crop_or_resize_passes_the_same_memory_through() {
         let op = DecodeOperator {
             config: DecodeConfig::default(),
+            rectifier: None,
+            map: Mutex::new(None),
         };
         let input = rgb(4, 3);
         let before = input.pixels.as_ptr();
@@ -422,6 +490,8 @@ mod tests {
                 crop: Some([2, 1]),
                 ..DecodeConfig::default()
             },
+            rectifier: None,
+            map: Mutex::new(None),
         };
         let input = rgb(4, 3);
         let expected: Vec<u8> = input.pixels[(4 + 1) * 3..(4 + 3) * 3].to_vec();
@@ -533,6 +603,8 @@ mod resize_tests {
                 resize: Some([256, 256]),
                 ..DecodeConfig::default()
             },
+            rectifier: None,
+            map: Mutex::new(None),
         };
         let origin = FrameOrigin {
             log: "t".into(),

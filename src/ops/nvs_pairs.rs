@@ -9,8 +9,9 @@ use std::sync::Arc;
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
-use crate::augment::perturb::{max_step, sample_rng};
+use crate::augment::perturb::sample_rng;
 use crate::augment::sample::log_name;
+use crate::augment::trajectory::{FrameClock, max_step_per_frame};
 use crate::frame::{Frame, FrameKind, PosedImage, ViewPair};
 use crate::operator::{
     BoxError, Built, NodeContext, Operator, OperatorKind, ParamProblem, PortSpec,
@@ -150,6 +151,12 @@ struct NvsPairsNode {
 pub fn allowed(pairing: Pairing, a: &PosedImage, b: &PosedImage) -> bool {
     let (least, most) = pairing.gap();
     let gap = a.image.origin.sequence.abs_diff(b.image.origin.sequence);
+    // A moving gripper (a negative state) pairs with nothing: the reference leaves such
+    // frames out of the view-synthesis model's training.
+    let moving = |g: Option<f64>| g.is_some_and(|g| g < 0.0);
+    if moving(a.gripper) || moving(b.gripper) {
+        return false;
+    }
     let same_gripper = pairing == Pairing::Colmap || a.gripper == b.gripper;
     gap >= least && gap <= most && same_gripper
 }
@@ -163,6 +170,20 @@ pub struct NoScale {
     log: String,
 }
 
+/// The trajectory's step size s, per frame of gap in original frame numbers (as
+/// `perturb-sample` measures it), so lost frames do not stretch the length unit.
+fn trajectory_step(frames: &[Arc<PosedImage>]) -> f64 {
+    let stamps: Vec<(u64, u64)> = frames
+        .iter()
+        .map(|f| (f.image.origin.sequence, f.image.origin.stamp_nanos))
+        .collect();
+    let poses: std::collections::BTreeMap<u64, _> = frames
+        .iter()
+        .map(|f| (f.image.origin.sequence, f.world_from_camera))
+        .collect();
+    max_step_per_frame(&FrameClock::from_stamps(&stamps), &poses)
+}
+
 impl NvsPairsNode {
     fn emit_trajectory(&mut self, out: &mut Emitter) -> Result<(), BoxError> {
         let frames = std::mem::take(&mut self.frames);
@@ -173,7 +194,7 @@ impl NvsPairsNode {
         let length_unit = match self.config.units() {
             PairUnits::Metric => 1.0,
             PairUnits::TrajectoryScale => {
-                let s = max_step(frames.iter().map(|f| &f.world_from_camera));
+                let s = trajectory_step(&frames);
                 if !(s.is_finite() && s > 0.0) {
                     return Err(Box::new(NoScale { log: name }));
                 }

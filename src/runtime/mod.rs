@@ -12,7 +12,7 @@ use std::time::{Duration, Instant};
 
 use crossbeam_channel::Select;
 
-pub use metrics::{EdgeMetrics, NodeFailure, NodeMetrics, RunReport};
+pub use metrics::{EdgeMetrics, NodeFailure, NodeMetrics, RunReport, RunWarning};
 
 use crate::frame::Frame;
 use crate::graph::Graph;
@@ -197,7 +197,7 @@ pub fn run(graph: &Graph, mut options: RunOptions) -> Result<RunReport, RunError
     let mut failures =
         std::mem::take(&mut *shared.failures.lock().unwrap_or_else(|e| e.into_inner()));
     let failure = (!failures.is_empty()).then(|| failures.remove(0));
-    Ok(RunReport {
+    let mut report = RunReport {
         graph: graph.name.clone(),
         mode: graph.mode,
         outcome,
@@ -206,7 +206,14 @@ pub fn run(graph: &Graph, mut options: RunOptions) -> Result<RunReport, RunError
         written,
         failure,
         other_failures: failures,
-    })
+        warnings: Vec::new(),
+    };
+    // Only a complete run is judged for writing nothing or filtering most of its input: a
+    // failed or interrupted one already says why it stopped.
+    if report.outcome == Outcome::Complete {
+        report.warnings = report.warnings();
+    }
+    Ok(report)
 }
 
 /// Builds every node from its declaration, then starts them all (files opened, models

@@ -425,7 +425,13 @@ fn augment_with(extra: &str, overrides: &[&str]) -> graph::Graph {
 fn views_label_would_drop_are_never_synthesized_and_the_counts_stay() {
     let dir = tempfile::tempdir().unwrap();
     // Below 2 cm of motion to t+3 whatever the turn is static: most of the fixture's frames.
-    let strict = ["label.min_motion=0.02", "label.min_motion_deg=90.0"];
+    // The filter is for synthesized views only, so three of them for every frame.
+    let strict = [
+        "label.min_motion=0.02",
+        "label.min_motion_deg=90.0",
+        "perturb.every_n=1",
+        "perturb.samples=3",
+    ];
     let run_to = |out: &Path, extra: &str| {
         let mut overrides = vec![format!("shards.path={}", out.display())];
         overrides.extend(strict.iter().map(|s| (*s).to_owned()));

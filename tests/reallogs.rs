@@ -355,7 +355,7 @@ fn a_run_that_writes_nothing_exits_4_naming_the_filter_and_a_hint() {
     );
 
     // With the real views in, the run writes them and succeeds, but still says that most
-    // of the label's input was filtered, and why.
+    // views were filtered, and why (perturb-sample leaves them out for label, by its rule).
     let g = label_graph(
         &log,
         "",
@@ -369,13 +369,13 @@ fn a_run_that_writes_nothing_exits_4_naming_the_filter_and_a_hint() {
     assert_eq!(run.status.code(), Some(0), "{said}");
     assert!(samples.iter().all(|s| s["perturbation"].is_null()) && !samples.is_empty());
     assert!(
-        said.contains("warning: node `label` (label) filtered"),
+        said.contains("warning: node `perturb` (perturb-sample) filtered"),
         "{said}"
     );
     let metrics: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.path().join("metrics.json")).unwrap())
             .unwrap();
-    assert_eq!(metrics["warnings"][0]["node"], "label");
+    assert_eq!(metrics["warnings"][0]["node"], "perturb");
 }
 
 /// A reference-layout folder from a small recorder log: some frames lost, the gripper file

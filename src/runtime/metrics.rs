@@ -140,7 +140,10 @@ impl RunReport {
         let mut warnings = Vec::new();
         for n in &self.nodes {
             let filtered: u64 = n.filtered.values().sum();
-            if n.items_in == 0 || filtered * 2 <= n.items_in {
+            // Items the node considered: its inputs, or for a node that filters what it would
+            // emit (perturb-sample leaving out views for label), its outputs and those.
+            let considered = n.items_in.max(n.items_out + filtered);
+            if n.items_in == 0 || filtered * 2 <= considered {
                 continue;
             }
             let Some((main, _)) = n.filtered.iter().max_by_key(|(_, count)| **count) else {
@@ -157,10 +160,10 @@ impl RunReport {
             warnings.push(RunWarning {
                 node: n.node.clone(),
                 message: format!(
-                    "node `{}` ({}) filtered {filtered} of its {} inputs ({})",
+                    "node `{}` ({}) filtered {filtered} of its {} items ({})",
                     n.node,
                     n.op,
-                    n.items_in,
+                    considered,
                     reasons.join(", ")
                 ),
                 hint: hint.to_owned(),

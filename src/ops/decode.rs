@@ -2,12 +2,15 @@
 //! RGB8, then an optional centre crop and resize to a model's input size. A truncated or
 //! corrupt image is a decode error (`on_error` fails the run or counts a skip), never a frame.
 //! Fisheye images are rectified to a pinhole view first, which they carry to `pose-join`.
+//! The resize is `fast_image_resize`'s SIMD bilinear convolution, on the same conventions as
+//! the image crate's `Triangle` filter it replaced (pixel edges onto pixel edges, the kernel
+//! widened when shrinking): within one grey level of it on the fixture.
 
-use std::sync::Arc;
+use std::cell::RefCell;
+use std::sync::{Arc, Mutex, PoisonError};
 
 use bytes::Bytes;
-use image::imageops::FilterType;
-use image::{ImageBuffer, Rgb, RgbImage};
+use fast_image_resize as fir;
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
@@ -15,7 +18,8 @@ use crate::augment::rectify::RectifyMap;
 use crate::codecs::image_data::{ImageDataError, decode_rgb8};
 use crate::frame::{Frame, FrameKind, FrameOrigin, Image, ImageFormat, PixelFormat, PixelMap};
 use crate::operator::{
-    BoxError, Built, NodeContext, Operator, OperatorKind, ParamProblem, PortSpec,
+    BoxError, Built, NodeContext, OperatorKind, ParamProblem, PerFrame, PerFrameNode, PortSpec,
+    Prepared,
 };
 use crate::ops::decode_rectify::{Rectifier, check_rectify, rectifier};
 use crate::transport::Emitter;
@@ -120,10 +124,10 @@ impl OperatorKind for Decode {
 
     fn build(config: Self::Config, ctx: &NodeContext) -> Result<Built, BoxError> {
         let rectifier = rectifier(&config, ctx)?;
-        Ok(Built::Operator(Box::new(DecodeOperator {
+        Ok(Built::PerFrame(PerFrameNode::new(DecodeOperator {
             config,
             rectifier,
-            map: None,
+            map: Mutex::new(None),
         })))
     }
 }
@@ -160,6 +164,13 @@ pub enum DecodeError {
         calib_w: u32,
         calib_h: u32,
     },
+    #[error("{} frame {} (topic {}): cannot resize to [{to_w}, {to_h}]: {source}", origin.log, origin.sequence, origin.topic)]
+    Resize {
+        origin: FrameOrigin,
+        to_w: u32,
+        to_h: u32,
+        source: ResizeFailed,
+    },
     #[error("{} frame {} (topic {}): crop [{crop_w}, {crop_h}] is larger than the {width}x{height} image", origin.log, origin.sequence, origin.topic)]
     CropTooLarge {
         origin: FrameOrigin,
@@ -173,8 +184,54 @@ pub enum DecodeError {
 struct DecodeOperator {
     config: DecodeConfig,
     rectifier: Option<Rectifier>,
-    /// The rectification map for the fisheye image size seen so far.
-    map: Option<RectifyMap>,
+    /// The rectification map for the fisheye image size seen so far: a worker takes it out
+    /// while it rectifies and puts it back (another worker meanwhile builds its own, the same).
+    map: Mutex<Option<RectifyMap>>,
+}
+
+/// Why the resizer refused a buffer (it does not, for the sizes `check` allows).
+#[derive(Debug, thiserror::Error)]
+pub enum ResizeFailed {
+    #[error(transparent)]
+    Buffer(#[from] fir::ImageBufferError),
+    #[error(transparent)]
+    Resize(#[from] fir::ResizeError),
+}
+
+thread_local! {
+    /// One resizer per thread: it keeps its scratch buffers and the CPU's SIMD level between
+    /// frames, and every worker has its own.
+    static RESIZER: RefCell<fir::Resizer> = RefCell::new(fir::Resizer::new());
+}
+
+/// Bilinear resize of tightly packed RGB8 pixels, edges onto edges (the image crate's
+/// `Triangle` convention: output pixel x samples input (x + 0.5) * w / to_w - 0.5, the
+/// kernel widened by the scale when shrinking), rounded to the nearest level.
+pub fn resize_rgb8(
+    pixels: &[u8],
+    width: u32,
+    height: u32,
+    to_w: u32,
+    to_h: u32,
+) -> Result<Vec<u8>, ResizeFailed> {
+    let source = fir::images::ImageRef::new(width, height, pixels, fir::PixelType::U8x3)?;
+    let mut resized = fir::images::Image::new(to_w, to_h, fir::PixelType::U8x3);
+    let options = fir::ResizeOptions::new()
+        .resize_alg(fir::ResizeAlg::Convolution(fir::FilterType::Bilinear));
+    RESIZER.with(|r| r.borrow_mut().resize(&source, &mut resized, &options))?;
+    Ok(resized.into_vec())
+}
+
+/// The `cw` x `ch` block at (`x0`, `y0`) of tightly packed RGB8 pixels `width` wide, copied
+/// row by row. The caller has checked it lies inside the image.
+fn crop_rgb8(pixels: &[u8], width: u32, x0: u32, y0: u32, cw: u32, ch: u32) -> Vec<u8> {
+    let (stride, row) = (width as usize * 3, cw as usize * 3);
+    let mut out = Vec::with_capacity(row * ch as usize);
+    for y in y0 as usize..(y0 + ch) as usize {
+        let start = y * stride + x0 as usize * 3;
+        out.extend_from_slice(&pixels[start..start + row]);
+    }
+    out
 }
 
 /// Converts a raw image to RGB8; RGB8 input is returned without copying.
@@ -270,10 +327,8 @@ impl DecodeOperator {
             return Ok((width, height, rgb, PixelMap::IDENTITY));
         }
         let mut map = PixelMap::IDENTITY;
-        // Invariant: `rgb` has exactly width*height*3 bytes (checked or produced above).
-        let mut buffer: RgbImage =
-            ImageBuffer::<Rgb<u8>, Vec<u8>>::from_raw(width, height, rgb.to_vec())
-                .expect("RGB8 buffer of the declared size");
+        // `rgb` has exactly width*height*3 bytes (checked or produced above).
+        let (mut bw, mut bh, mut buffer) = (width, height, rgb);
         if let Some((cw, ch)) = crop {
             if cw > width || ch > height {
                 return Err(DecodeError::CropTooLarge {
@@ -285,7 +340,8 @@ impl DecodeOperator {
                 });
             }
             let (x0, y0) = ((width - cw) / 2, (height - ch) / 2);
-            buffer = image::imageops::crop_imm(&buffer, x0, y0, cw, ch).to_image();
+            buffer = Bytes::from(crop_rgb8(&buffer, width, x0, y0, cw, ch));
+            (bw, bh) = (cw, ch);
             map = PixelMap {
                 offset_x: f64::from(x0),
                 offset_y: f64::from(y0),
@@ -294,9 +350,8 @@ impl DecodeOperator {
             };
         }
         if let Some((rw, rh)) = resize
-            && (rw, rh) != buffer.dimensions()
+            && (rw, rh) != (bw, bh)
         {
-            let (bw, bh) = buffer.dimensions();
             // Resampling maps pixel edges onto pixel edges: a pure scale about the corner.
             map = map.then(PixelMap {
                 offset_x: 0.0,
@@ -304,13 +359,19 @@ impl DecodeOperator {
                 scale_x: f64::from(rw) / f64::from(bw),
                 scale_y: f64::from(rh) / f64::from(bh),
             });
-            buffer = image::imageops::resize(&buffer, rw, rh, FilterType::Triangle);
+            let resized =
+                resize_rgb8(&buffer, bw, bh, rw, rh).map_err(|source| DecodeError::Resize {
+                    origin: origin.clone(),
+                    to_w: rw,
+                    to_h: rh,
+                    source,
+                })?;
+            (bw, bh, buffer) = (rw, rh, Bytes::from(resized));
         }
-        let (w, h) = buffer.dimensions();
-        Ok((w, h, Bytes::from(buffer.into_raw()), map))
+        Ok((bw, bh, buffer, map))
     }
 
-    fn decode(&mut self, frame: &Frame) -> Result<Image, DecodeError> {
+    fn decode(&self, frame: &Frame) -> Result<Image, DecodeError> {
         let (origin, frame_id, width, height, rgb, before) = match frame {
             Frame::CompressedImage(c) => {
                 let decoded =
@@ -340,7 +401,14 @@ impl DecodeOperator {
         };
         let (width, height, rgb, rectified_to) = match self.rectifier {
             Some(r) => {
-                let (w, h, rgb, k) = r.rectify(&mut self.map, origin, width, height, rgb)?;
+                let mut map = self
+                    .map
+                    .lock()
+                    .unwrap_or_else(PoisonError::into_inner)
+                    .take();
+                let rectified = r.rectify(&mut map, origin, width, height, rgb);
+                *self.map.lock().unwrap_or_else(PoisonError::into_inner) = map;
+                let (w, h, rgb, k) = rectified?;
                 (w, h, rgb, Some(k))
             }
             None => (width, height, rgb, None),
@@ -362,16 +430,17 @@ impl DecodeOperator {
     }
 }
 
-impl Operator for DecodeOperator {
-    fn process(&mut self, _port: usize, frame: Frame, out: &mut Emitter) -> Result<(), BoxError> {
+/// Per-frame: each frame decodes on its own, so the runtime spreads frames over workers.
+impl PerFrame for DecodeOperator {
+    fn process(&self, _port: usize, frame: Frame, out: &mut Emitter) -> Result<Prepared, BoxError> {
         match self.decode(&frame) {
-            Ok(image) => Ok(out.emit(0, Frame::Image(Arc::new(image)))?),
+            Ok(image) => out.emit(0, Frame::Image(Arc::new(image)))?,
             Err(e) if self.config.on_error == OnError::Skip => {
                 out.skip("undecodable", || e.to_string());
-                Ok(())
             }
-            Err(e) => Err(e.into()),
+            Err(e) => return Err(e.into()),
         }
+        Ok(None)
     }
 }
 
@@ -403,10 +472,10 @@ mod tests {
 
     #[test]
     fn rgb8_without_crop_or_resize_passes_the_same_memory_through() {
-        let mut op = DecodeOperator {
+        let op = DecodeOperator {
             config: DecodeConfig::default(),
             rectifier: None,
-            map: None,
+            map: Mutex::new(None),
         };
         let input = rgb(4, 3);
         let before = input.pixels.as_ptr();
@@ -416,13 +485,13 @@ mod tests {
 
     #[test]
     fn centre_crop_takes_the_middle() {
-        let mut op = DecodeOperator {
+        let op = DecodeOperator {
             config: DecodeConfig {
                 crop: Some([2, 1]),
                 ..DecodeConfig::default()
             },
             rectifier: None,
-            map: None,
+            map: Mutex::new(None),
         };
         let input = rgb(4, 3);
         let expected: Vec<u8> = input.pixels[(4 + 1) * 3..(4 + 3) * 3].to_vec();
@@ -450,5 +519,107 @@ mod tests {
                 ..
             })
         ));
+    }
+}
+
+#[cfg(test)]
+mod resize_tests {
+    use super::*;
+    use crate::codecs::Message;
+    use crate::mcapio::{LogReader, ReadOptions};
+    use image::imageops::{self, FilterType};
+
+    /// Every camera frame of the fixture log, decoded.
+    fn fixture_frames() -> Vec<image::RgbImage> {
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/push_demo.mcap");
+        let options = ReadOptions {
+            topics: vec!["/camera/image".into()],
+            ..ReadOptions::default()
+        };
+        LogReader::open(&path, &options)
+            .unwrap()
+            .filter_map(|m| match m.unwrap().message {
+                Ok(Message::CompressedImage(c)) => {
+                    Some(image::load_from_memory(&c.data).unwrap().into_rgb8())
+                }
+                _ => None,
+            })
+            .collect()
+    }
+
+    /// The resize this operator used before `fast_image_resize`: the image crate's
+    /// `Triangle` filter, the convention the new one keeps.
+    fn triangle(image: &image::RgbImage, w: u32, h: u32) -> Vec<u8> {
+        imageops::resize(image, w, h, FilterType::Triangle).into_raw()
+    }
+
+    #[test]
+    fn resize_is_within_one_grey_level_of_the_image_crates_triangle_on_the_fixture() {
+        let frames = fixture_frames();
+        assert!(frames.len() > 50, "{} frames", frames.len());
+        // The augmentation's crop and upscale, a change of aspect, and a shrink by 3.3x
+        // (where the kernel widens).
+        for (crop, (w, h)) in [
+            (Some((40, 0, 240, 240)), (256, 256)),
+            (None, (256, 256)),
+            (None, (96, 72)),
+        ] {
+            let (mut worst, mut off, mut total) = (0u8, 0usize, 0usize);
+            for frame in &frames {
+                let source = match crop {
+                    Some((x, y, cw, ch)) => imageops::crop_imm(frame, x, y, cw, ch).to_image(),
+                    None => frame.clone(),
+                };
+                let before = triangle(&source, w, h);
+                let (sw, sh) = source.dimensions();
+                let now = resize_rgb8(source.as_raw(), sw, sh, w, h).unwrap();
+                assert_eq!(now.len(), before.len());
+                for (a, b) in now.iter().zip(&before) {
+                    let d = a.abs_diff(*b);
+                    worst = worst.max(d);
+                    off += usize::from(d > 0);
+                }
+                total += now.len();
+            }
+            assert!(
+                worst <= 1,
+                "{crop:?} -> {w}x{h}: {worst} grey levels off the Triangle filter"
+            );
+            // Rounding (fixed point against f32), not a shifted grid: most values agree
+            // exactly (about 17% are one level off on the fixture).
+            assert!(
+                off * 4 < total,
+                "{crop:?} -> {w}x{h}: {off} of {total} differ"
+            );
+        }
+    }
+
+    #[test]
+    fn crop_then_resize_matches_cropping_first_with_the_image_crate() {
+        let frame = &fixture_frames()[10];
+        let op = DecodeOperator {
+            config: DecodeConfig {
+                crop_square: true,
+                resize: Some([256, 256]),
+                ..DecodeConfig::default()
+            },
+            rectifier: None,
+            map: Mutex::new(None),
+        };
+        let origin = FrameOrigin {
+            log: "t".into(),
+            topic: "t".into(),
+            sequence: 0,
+            stamp_nanos: 0,
+        };
+        let (w, h, pixels, map) = op
+            .reshape(&origin, 320, 240, Bytes::from(frame.as_raw().clone()))
+            .unwrap();
+        assert_eq!((w, h), (256, 256));
+        let square = imageops::crop_imm(frame, 40, 0, 240, 240).to_image();
+        let before = triangle(&square, 256, 256);
+        assert!(pixels.iter().zip(&before).all(|(a, b)| a.abs_diff(*b) <= 1));
+        assert_eq!((map.offset_x, map.offset_y), (40.0, 0.0));
+        assert_eq!(map.scale_x, 256.0 / 240.0);
     }
 }

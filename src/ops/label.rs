@@ -2,9 +2,13 @@
 //! metric, unit or scaled translation units. Horizons count frames of the original recording
 //! (lost frames leave gaps) or seconds, with real views on their own horizon; presets set
 //! them as the reference does. Views of frames with no t+k, and synthesized views of
-//! near-static frames, are filtered and counted.
+//! near-static frames, are filtered and counted. [`LabelRule::target`] is the one rule for
+//! which views `label` keeps: `perturb-sample` asks it too, so it never emits a view `label`
+//! would drop.
 
 use std::sync::Arc;
+
+use nalgebra::Isometry3;
 
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
@@ -13,9 +17,10 @@ use crate::augment::label::{
     GOPRO_FPS, Horizon, relative, rotation_vector, translation_label, view_from_target,
 };
 use crate::augment::perturb::TaskPreset;
-use crate::frame::{Frame, FrameKind, LabeledSample, SynthesizedView, TranslationUnits};
+use crate::frame::{Frame, FrameKind, LabeledSample, Perturbation, TranslationUnits};
 use crate::operator::{
-    BoxError, Built, FilterReason, NodeContext, Operator, OperatorKind, ParamProblem, PortSpec,
+    BoxError, Built, FilterReason, NodeContext, OperatorKind, ParamProblem, PerFrame, PerFrameNode,
+    PortSpec, Prepared,
 };
 use crate::transport::Emitter;
 
@@ -50,7 +55,7 @@ pub enum Units {
 }
 
 /// Parameters of `label`.
-#[derive(Debug, Clone, Deserialize, JsonSchema)]
+#[derive(Debug, Clone, PartialEq, Deserialize, JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct LabelConfig {
     /// Task preset (push, stack, pour, hang): the reference's horizons, degrees of freedom
@@ -171,6 +176,19 @@ impl LabelConfig {
     }
 }
 
+/// Why `label` leaves views out, with what to change; `perturb-sample` counts the views it
+/// leaves out for label under the same reasons.
+pub const FILTERS: &[FilterReason] = &[
+    FilterReason {
+        reason: "static-frame",
+        hint: "the synthesized views' source frames move less than min_motion (trajectory units) and min_motion_deg toward their target frame: the horizon is short for this log's frame rate and speed; give it in seconds (label.horizon_secs) or more frames (label.k), set a task preset (label.preset), or lower label.min_motion",
+    },
+    FilterReason {
+        reason: "no-target-frame",
+        hint: "the target frame t + k lies past the end of the trajectory or on a lost frame: the horizon is long for these logs; shorten label.k or label.horizon_secs (and k_real / horizon_real_secs)",
+    },
+];
+
 impl OperatorKind for Label {
     type Config = LabelConfig;
     const NAME: &'static str = "label";
@@ -186,16 +204,7 @@ impl OperatorKind for Label {
         "labeled samples, in input order",
     )];
 
-    const FILTERS: &'static [FilterReason] = &[
-        FilterReason {
-            reason: "static-frame",
-            hint: "the synthesized views' source frames move less than min_motion (trajectory units) and min_motion_deg toward their target frame: the horizon is short for this log's frame rate and speed; give it in seconds (label.horizon_secs) or more frames (label.k), set a task preset (label.preset), or lower label.min_motion",
-        },
-        FilterReason {
-            reason: "no-target-frame",
-            hint: "the target frame t + k lies past the end of the trajectory or on a lost frame: the horizon is long for these logs; shorten label.k or label.horizon_secs (and k_real / horizon_real_secs)",
-        },
-    ];
+    const FILTERS: &'static [FilterReason] = FILTERS;
 
     fn check(config: &Self::Config, _ctx: &NodeContext) -> Vec<ParamProblem> {
         let mut problems = Vec::new();
@@ -246,9 +255,8 @@ impl OperatorKind for Label {
     }
 
     fn build(config: Self::Config, _ctx: &NodeContext) -> Result<Built, BoxError> {
-        Ok(Built::Operator(Box::new(LabelNode {
-            settings: config.resolved(),
-            config,
+        Ok(Built::PerFrame(PerFrameNode::new(LabelNode {
+            rule: LabelRule::new(config),
         })))
     }
 }
@@ -262,14 +270,55 @@ pub enum LabelError {
 }
 
 struct LabelNode {
-    config: LabelConfig,
-    settings: LabelPreset,
+    rule: LabelRule,
 }
 
-impl LabelNode {
-    /// The target of a view: frames ahead and the target frame's sequence, or why it has none.
-    fn target(&self, view: &SynthesizedView) -> Result<Result<(u64, u64), &'static str>, BoxError> {
-        let p = &view.perturbation;
+/// A `label` node's parameters, resolved: what [`LabelRule::target`] decides by.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LabelRule {
+    pub config: LabelConfig,
+    pub settings: LabelPreset,
+}
+
+/// Why `label` leaves a view out (counted under this name in the run report).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Dropped {
+    /// The trajectory has no frame t+k (past its end, or a lost frame).
+    NoTargetFrame,
+    /// A synthesized view whose source camera moves less than both thresholds to t+k.
+    StaticFrame,
+}
+
+impl Dropped {
+    pub fn reason(self) -> &'static str {
+        match self {
+            Dropped::NoTargetFrame => "no-target-frame",
+            Dropped::StaticFrame => "static-frame",
+        }
+    }
+}
+
+/// A kept view's target: frames ahead, the target frame, and the source camera to it.
+#[derive(Debug, Clone, Copy)]
+pub struct Target {
+    pub k: u64,
+    pub sequence: u64,
+    pub t_from_target: Isometry3<f64>,
+}
+
+impl LabelRule {
+    pub fn new(config: LabelConfig) -> LabelRule {
+        LabelRule {
+            settings: config.resolved(),
+            config,
+        }
+    }
+
+    /// The rule for which views `label` keeps: a kept view's target, or why it is left out;
+    /// an error where the horizon cannot be resolved. The one place this is decided: `label`
+    /// labels by it and `perturb-sample` asks it before emitting a view, so no view is
+    /// synthesized only to be dropped.
+    pub fn target(&self, p: &Perturbation) -> Result<Result<Target, Dropped>, LabelError> {
         let horizon = if p.t_from_tilde.is_some() {
             self.settings.horizon
         } else {
@@ -279,32 +328,16 @@ impl LabelNode {
             return Err(LabelError::NoFrameRate {
                 log: p.trajectory.log.to_string(),
                 horizon,
-            }
-            .into());
+            });
         };
-        Ok(p.trajectory
-            .clock
-            .ahead(p.source.image.origin.sequence, k)
-            .map(|target| (k, target))
-            .ok_or("no-target-frame"))
-    }
-}
-
-impl Operator for LabelNode {
-    fn process(&mut self, _port: usize, frame: Frame, out: &mut Emitter) -> Result<(), BoxError> {
-        let view = frame.into_synthesized_view()?;
-        let (k, target) = match self.target(&view)? {
-            Ok(found) => found,
-            Err(reason) => {
-                out.filter(reason);
-                return Ok(());
-            }
-        };
-        let p = &view.perturbation;
         let t = p.source.image.origin.sequence;
-        let Some(world_from_target) = p.trajectory.world_from_camera.get(&target) else {
-            out.filter("no-target-frame");
-            return Ok(());
+        let Some((sequence, world_from_target)) = p
+            .trajectory
+            .clock
+            .ahead(t, k)
+            .and_then(|target| Some((target, p.trajectory.world_from_camera.get(&target)?)))
+        else {
+            return Ok(Err(Dropped::NoTargetFrame));
         };
         let t_from_target = relative(&p.source.world_from_camera, world_from_target);
         let moved = t_from_target.translation.vector.norm();
@@ -314,17 +347,41 @@ impl Operator for LabelNode {
             && moved < self.config.min_motion
             && turned < self.config.min_motion_deg
         {
-            out.filter("static-frame");
-            return Ok(());
+            return Ok(Err(Dropped::StaticFrame));
         }
+        Ok(Ok(Target {
+            k,
+            sequence,
+            t_from_target,
+        }))
+    }
+}
+
+/// Per-frame: a view's label needs only the view and the trajectory it carries.
+impl PerFrame for LabelNode {
+    fn process(&self, _port: usize, frame: Frame, out: &mut Emitter) -> Result<Prepared, BoxError> {
+        let view = frame.into_synthesized_view()?;
+        let Target {
+            k,
+            sequence: target,
+            t_from_target,
+        } = match self.rule.target(&view.perturbation)? {
+            Ok(found) => found,
+            Err(dropped) => {
+                out.filter(dropped.reason());
+                return Ok(None);
+            }
+        };
+        let p = &view.perturbation;
+        let t = p.source.image.origin.sequence;
         let label = view_from_target(&t_from_target, p.t_from_tilde.as_ref());
-        let (units, scale) = match self.settings.units {
+        let (units, scale) = match self.rule.settings.units {
             Units::Metric => (TranslationUnits::Metric, 1.0),
             Units::Unit => (TranslationUnits::Unit, 1.0),
             Units::TrajectoryScale => (TranslationUnits::TrajectoryScale, p.trajectory.max_step),
             Units::FixedScale => (
                 TranslationUnits::FixedScale,
-                self.config.scale_factor.unwrap_or(1.0),
+                self.rule.config.scale_factor.unwrap_or(1.0),
             ),
         };
         let sample = LabeledSample {
@@ -332,12 +389,12 @@ impl Operator for LabelNode {
             target_sequence: target,
             translation: translation_label(&label, units, scale),
             units,
-            rotation: (self.settings.dof == Dof::Full).then(|| rotation_vector(&label)),
+            rotation: (self.rule.settings.dof == Dof::Full).then(|| rotation_vector(&label)),
             gripper: p.trajectory.gripper.get(&t).copied(),
             view_from_target: label,
             view,
         };
         out.emit(0, Frame::LabeledSample(Arc::new(sample)))?;
-        Ok(())
+        Ok(None)
     }
 }

@@ -7,7 +7,7 @@ use serde::Serialize;
 
 use crate::graph::Mode;
 use crate::operator::{Outcome, Written};
-use crate::transport::{EdgePolicy, Skipped};
+use crate::transport::{EdgePolicy, Skipped, Stamp};
 
 #[derive(Debug, Clone, Serialize)]
 pub struct RunReport {
@@ -76,7 +76,10 @@ pub struct NodeMetrics {
     /// (zero-copy: nothing on the way copied them).
     pub items_in_shared_memory: u64,
     pub items_out: u64,
-    /// Time inside the operator's own code, excluding waits on full output edges.
+    /// Workers the node ran on: more than one for a per-frame node only.
+    pub workers: usize,
+    /// Time inside the operator's own code, excluding waits on full output edges; for a
+    /// per-frame node on several workers, the sum over its workers.
     pub busy_secs: f64,
     /// Time waiting for consumers to take output (backpressure).
     pub blocked_secs: f64,
@@ -86,6 +89,9 @@ pub struct NodeMetrics {
     /// Seconds the operator spent in named parts of its busy time (e.g. `network`).
     pub timings_secs: BTreeMap<String, f64>,
     pub inputs: Vec<EdgeMetrics>,
+    /// With `--stamp-frames`: when the node took and sent on each frame (wall clock).
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub stamps: Vec<Stamp>,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -134,7 +140,10 @@ impl RunReport {
         let mut warnings = Vec::new();
         for n in &self.nodes {
             let filtered: u64 = n.filtered.values().sum();
-            if n.items_in == 0 || filtered * 2 <= n.items_in {
+            // Items the node considered: its inputs, or for a node that filters what it would
+            // emit (perturb-sample leaving out views for label), its outputs and those.
+            let considered = n.items_in.max(n.items_out + filtered);
+            if n.items_in == 0 || filtered * 2 <= considered {
                 continue;
             }
             let Some((main, _)) = n.filtered.iter().max_by_key(|(_, count)| **count) else {
@@ -151,10 +160,10 @@ impl RunReport {
             warnings.push(RunWarning {
                 node: n.node.clone(),
                 message: format!(
-                    "node `{}` ({}) filtered {filtered} of its {} inputs ({})",
+                    "node `{}` ({}) filtered {filtered} of its {} items ({})",
                     n.node,
                     n.op,
-                    n.items_in,
+                    considered,
                     reasons.join(", ")
                 ),
                 hint: hint.to_owned(),

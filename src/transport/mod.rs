@@ -142,6 +142,21 @@ pub struct NodeCounters {
     pub filtered: Mutex<BTreeMap<String, u64>>,
     /// Time the operator reported spending in named parts of its work (e.g. `network`).
     pub timings: Mutex<BTreeMap<String, Duration>>,
+    /// With stamping on (`RunOptions::stamp_frames`): when each item was taken and done.
+    pub stamps: Mutex<Vec<Stamp>>,
+}
+
+/// When one node handled one frame, on the wall clock (nanoseconds since the epoch), so a
+/// frame's way through a live graph can be followed stage by stage across processes.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize)]
+pub struct Stamp {
+    /// The frame's sequence and stamp (for live frames: the camera's publish time).
+    pub sequence: u64,
+    pub origin_nanos: u64,
+    /// When the node's thread took the item it made this frame of; None for sources.
+    pub taken_nanos: Option<u64>,
+    /// When the node sent the frame on (a sink: when it finished with it).
+    pub done_nanos: u64,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -151,11 +166,28 @@ pub struct Skipped {
 }
 
 /// The output side of a node: sends to every consumer of a port and counts what it does.
+/// A worker's emitter ([`Emitter::recording`]) records instead, for the node to replay in
+/// input order.
 pub struct Emitter {
     ports: Vec<Vec<EdgeSender>>,
+    /// Per output port: whether anything consumes it (kept apart from `ports` so a
+    /// recording emitter answers as its node's would).
+    connected: Vec<bool>,
     failed: Arc<AtomicBool>,
     counters: Arc<NodeCounters>,
     blocked: Duration,
+    record: Option<Vec<Recorded>>,
+    /// Stamping: on, and when the item being processed was taken.
+    stamping: bool,
+    taken_nanos: Option<u64>,
+}
+
+/// What a worker's emitter took for one item, in the order the operator did it.
+pub enum Recorded {
+    Emit(usize, Frame),
+    Skip { reason: String, detail: String },
+    Filter(String),
+    Time(String, Duration),
 }
 
 impl Emitter {
@@ -166,11 +198,91 @@ impl Emitter {
         counters: Arc<NodeCounters>,
     ) -> Self {
         Emitter {
+            connected: ports.iter().map(|edges| !edges.is_empty()).collect(),
             ports,
             failed,
             counters,
             blocked: Duration::ZERO,
+            record: None,
+            stamping: false,
+            taken_nanos: None,
         }
+    }
+
+    /// Stamps every frame this emitter sends (and every item a sink finishes).
+    pub fn stamp_frames(&mut self) {
+        self.stamping = true;
+    }
+
+    /// Whether the node declares any output port (a sink does not).
+    pub fn has_outputs(&self) -> bool {
+        !self.connected.is_empty()
+    }
+
+    /// Whether frames are stamped.
+    pub fn is_stamping(&self) -> bool {
+        self.stamping
+    }
+
+    /// The item being processed was taken now (stamping only).
+    pub fn taken_now(&mut self) {
+        if self.stamping {
+            self.taken_nanos = Some(crate::clock::wall_clock_nanos());
+        }
+    }
+
+    /// A sink finished with the item of `origin` (stamping only).
+    pub fn done_with(&mut self, origin: &crate::frame::FrameOrigin) {
+        if self.stamping {
+            self.push_stamp(origin.sequence, origin.stamp_nanos);
+        }
+    }
+
+    fn push_stamp(&self, sequence: u64, origin_nanos: u64) {
+        let stamp = Stamp {
+            sequence,
+            origin_nanos,
+            taken_nanos: self.taken_nanos,
+            done_nanos: crate::clock::wall_clock_nanos(),
+        };
+        self.counters
+            .stamps
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .push(stamp);
+    }
+
+    /// An emitter for one of this node's workers: it sends and counts nothing, it records,
+    /// and answers `is_connected` as this one does.
+    pub fn recording(&self) -> Emitter {
+        Emitter {
+            ports: Vec::new(),
+            connected: self.connected.clone(),
+            failed: self.failed.clone(),
+            counters: Arc::new(NodeCounters::default()),
+            blocked: Duration::ZERO,
+            record: Some(Vec::new()),
+            stamping: false,
+            taken_nanos: None,
+        }
+    }
+
+    /// What a recording emitter took, emptied.
+    pub fn take_recorded(&mut self) -> Vec<Recorded> {
+        self.record.as_mut().map(std::mem::take).unwrap_or_default()
+    }
+
+    /// Does what a worker's emitter recorded, in its order, as if the operator did it here.
+    pub fn replay(&mut self, recorded: Vec<Recorded>) -> Result<(), SendError> {
+        for r in recorded {
+            match r {
+                Recorded::Emit(port, frame) => self.emit(port, frame)?,
+                Recorded::Skip { reason, detail } => self.skip(&reason, || detail),
+                Recorded::Filter(reason) => self.filter(&reason),
+                Recorded::Time(part, spent) => self.add_time(&part, spent),
+            }
+        }
+        Ok(())
     }
 
     /// An emitter with no consumers, for unit tests of operators that only count.
@@ -202,10 +314,20 @@ impl Emitter {
 
     /// Sends `frame` on output port `port` to every consumer (a pointer copy each).
     pub fn emit(&mut self, port: usize, frame: Frame) -> Result<(), SendError> {
+        if let Some(record) = self.record.as_mut() {
+            record.push(Recorded::Emit(port, frame));
+            return Ok(());
+        }
         let started = Instant::now();
+        let origin = self
+            .stamping
+            .then(|| (frame.origin().sequence, frame.origin().stamp_nanos));
         let result = self.emit_inner(port, frame);
         self.blocked += started.elapsed();
         result?;
+        if let Some((sequence, origin_nanos)) = origin {
+            self.push_stamp(sequence, origin_nanos);
+        }
         self.counters.items_out.fetch_add(1, Ordering::Relaxed);
         Ok(())
     }
@@ -226,12 +348,19 @@ impl Emitter {
 
     /// Whether anything consumes output port `port` (an operator may skip work if not).
     pub fn is_connected(&self, port: usize) -> bool {
-        self.ports.get(port).is_some_and(|edges| !edges.is_empty())
+        self.connected.get(port).copied().unwrap_or(false)
     }
 
     /// Counts an item the operator could not use. `reason` groups the count in the report;
     /// `detail` (the first one is kept) says which item and why.
     pub fn skip(&mut self, reason: &str, detail: impl FnOnce() -> String) {
+        if let Some(record) = self.record.as_mut() {
+            record.push(Recorded::Skip {
+                reason: reason.to_owned(),
+                detail: detail(),
+            });
+            return;
+        }
         let mut skipped = self
             .counters
             .skipped
@@ -254,6 +383,10 @@ impl Emitter {
     /// Counts an item the graph's configuration chose to leave out (a frame with no t+k, a
     /// near-static frame): reported, but not data loss.
     pub fn filter(&mut self, reason: &str) {
+        if let Some(record) = self.record.as_mut() {
+            record.push(Recorded::Filter(reason.to_owned()));
+            return;
+        }
         let mut filtered = self
             .counters
             .filtered
@@ -265,6 +398,10 @@ impl Emitter {
     /// Adds time spent in a named part of the operator's work (say, inside the network), so
     /// the run reports it beside the node's busy time.
     pub fn add_time(&mut self, part: &str, spent: Duration) {
+        if let Some(record) = self.record.as_mut() {
+            record.push(Recorded::Time(part.to_owned(), spent));
+            return;
+        }
         let mut timings = self
             .counters
             .timings

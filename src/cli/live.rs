@@ -12,7 +12,7 @@ use clap::Args;
 
 use super::exit;
 use crate::clock::wall_clock_nanos;
-use crate::models::policy::{self, Policy};
+use crate::models::policy::Policy;
 use crate::models::runtime::Device;
 use crate::sim::StartSpread;
 use crate::sim::robot::{self, RobotOptions, RobotReport, quantile};
@@ -385,8 +385,9 @@ fn inference_latency(model: &Path, threads: usize, frames: u64) -> anyhow::Resul
     let k = crate::sim::record::intrinsics(320, 240);
     let pose = crate::sim::camera_pose(&nalgebra::Point3::new(-0.1, 0.0, 0.2), 0.0, 1.0);
     let rgb = crate::sim::render(&scene, &pose, &k);
+    // The model's own preprocessing (its input size and statistics), as policy-infer uses it.
     let mut input = Vec::new();
-    policy::preprocess(&rgb, 320, 240, &mut input)?;
+    policy.preprocessing().apply(&rgb, 320, 240, &mut input)?;
     let mut ms = Vec::new();
     for i in 0..frames + 5 {
         let t = Instant::now();

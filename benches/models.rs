@@ -13,13 +13,17 @@
 //! Run: `cargo bench --bench models` (makes the benchmark models with the test venv's Python;
 //! the full-size export needs tests/requirements-torch.txt and takes minutes the first time).
 
+#[path = "support/policy_latency.rs"]
+mod policy_latency;
+
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use dmdflow::graph;
-use dmdflow::models::policy::{self, Policy};
+
 use dmdflow::models::runtime::Device;
 use dmdflow::runtime::{RunOptions, run};
+use policy_latency::{Latencies, Setup, percentile};
 
 const FRAMES: usize = 60;
 
@@ -38,49 +42,21 @@ fn models() -> PathBuf {
     out
 }
 
-fn percentile(sorted: &[f64], p: f64) -> f64 {
-    sorted[((sorted.len() - 1) as f64 * p).round() as usize]
-}
-
 fn policy_latency(models: &Path, dir: &Path) {
     let model = models.join("policy_resnet18.onnx");
-    let log = dir.join("actions.jsonl");
-    let text = format!(
-        "[graph]\nmode = \"online\"\n\
-         [nodes.camera]\nop = \"test-pattern\"\ncount = {FRAMES}\nwidth = 224\nheight = 224\nrate_hz = 10.0\nwall_clock = true\n\
-         [nodes.policy]\nop = \"policy-infer\"\nmodel = \"{}\"\nthreads = 2\ninputs.images = \"camera.image\"\n\
-         [nodes.log]\nop = \"frame-log\"\npath = \"{}\"\nwall_clock = true\ninputs.frames = \"policy.actions\"\n",
-        model.display(),
-        log.display()
-    );
-    let g =
-        graph::validate("bench.toml", &text, &dir.join("bench.toml"), &[]).expect("bench graph");
-    let report = run(&g, RunOptions::default()).expect("run");
-    let mut engine: Vec<f64> = std::fs::read_to_string(&log)
-        .expect("actions")
-        .lines()
-        .map(|l| {
-            let v: serde_json::Value = serde_json::from_str(l).expect("json");
-            (v["logged_at_nanos"].as_u64().unwrap_or(0) as f64
-                - v["stamp_nanos"].as_u64().unwrap_or(0) as f64)
-                / 1e6
-        })
-        .skip(5) // warm-up
-        .collect();
-    engine.sort_by(f64::total_cmp);
-    let mut direct_policy = Policy::open(&model, Device::Cpu, 2).expect("policy");
-    let rgb = dmdflow::ops::test_pattern::pattern(224, 224, 3);
-    let mut direct = Vec::new();
-    for i in 0..FRAMES {
-        let started = Instant::now();
-        let mut input = Vec::new();
-        policy::preprocess(&rgb, 224, 224, &mut input).expect("preprocess");
-        direct_policy.run(&input, 1).expect("run");
-        if i >= 5 {
-            direct.push(started.elapsed().as_secs_f64() * 1e3);
-        }
-    }
-    direct.sort_by(f64::total_cmp);
+    let setup = Setup {
+        width: 224,
+        height: 224,
+        rate_hz: 10.0,
+        threads: 2,
+        frames: FRAMES,
+        warmup: 5,
+    };
+    let Latencies {
+        engine_ms: engine,
+        direct_ms: direct,
+        report,
+    } = policy_latency::measure(&model, dir, &setup);
     let node = report
         .nodes
         .iter()

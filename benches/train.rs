@@ -8,25 +8,23 @@
 //!
 //! Run: `cargo bench --bench train` (needs the test venv's ONNX Runtime, see README).
 
+#[path = "support/policy_latency.rs"]
+mod policy_latency;
+
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use dmdflow::graph;
-use dmdflow::models::policy::Policy;
-use dmdflow::models::runtime::Device as OrtDevice;
 use dmdflow::runtime::{RunOptions, run};
 use dmdflow::train::network::{self, Heads, Layout};
 use dmdflow::train::{self, TrainOptions};
+use policy_latency::{Latencies, Setup, percentile};
 
 const SIDE: u32 = 64;
 const BATCH: usize = 32;
 const STEPS: u64 = 60;
 const THREADS: usize = 2;
 const FRAMES: usize = 200;
-
-fn percentile(sorted: &[f64], p: f64) -> f64 {
-    sorted[((sorted.len() - 1) as f64 * p).round() as usize]
-}
 
 fn shards(dir: &Path) -> PathBuf {
     let out = dir.join("shards");
@@ -60,45 +58,19 @@ fn bare_gradients(samples: usize) -> f64 {
 }
 
 fn latency(model: &Path, dir: &Path) {
-    let log = dir.join("actions.jsonl");
-    let text = format!(
-        "[graph]\nmode = \"online\"\n\
-         [nodes.camera]\nop = \"test-pattern\"\ncount = {FRAMES}\nwidth = 320\nheight = 240\nrate_hz = 30.0\nwall_clock = true\n\
-         [nodes.policy]\nop = \"policy-infer\"\nmodel = \"{}\"\nthreads = 1\ninputs.images = \"camera.image\"\n\
-         [nodes.log]\nop = \"frame-log\"\npath = \"{}\"\nwall_clock = true\ninputs.frames = \"policy.actions\"\n",
-        model.display(),
-        log.display()
-    );
-    let g = graph::validate("bench.toml", &text, &dir.join("bench.toml"), &[]).expect("graph");
-    run(&g, RunOptions::default()).expect("run");
-    let mut engine: Vec<f64> = std::fs::read_to_string(&log)
-        .expect("actions")
-        .lines()
-        .map(|l| {
-            let v: serde_json::Value = serde_json::from_str(l).expect("json");
-            (v["logged_at_nanos"].as_u64().unwrap_or(0) as f64
-                - v["stamp_nanos"].as_u64().unwrap_or(0) as f64)
-                / 1e6
-        })
-        .skip(10)
-        .collect();
-    engine.sort_by(f64::total_cmp);
-    let mut policy = Policy::open(model, OrtDevice::Cpu, 1).expect("policy");
-    let rgb = dmdflow::ops::test_pattern::pattern(320, 240, 3);
-    let preprocess = policy.preprocessing().clone();
-    let mut direct = Vec::new();
-    for i in 0..FRAMES {
-        let started = Instant::now();
-        let mut input = Vec::new();
-        preprocess
-            .apply(&rgb, 320, 240, &mut input)
-            .expect("preprocess");
-        policy.run(&input, 1).expect("run");
-        if i >= 10 {
-            direct.push(started.elapsed().as_secs_f64() * 1e3);
-        }
-    }
-    direct.sort_by(f64::total_cmp);
+    let setup = Setup {
+        width: 320,
+        height: 240,
+        rate_hz: 30.0,
+        threads: 1,
+        frames: FRAMES,
+        warmup: 10,
+    };
+    let Latencies {
+        engine_ms: engine,
+        direct_ms: direct,
+        ..
+    } = policy_latency::measure(model, dir, &setup);
     println!(
         "trained policy ({SIDE}x{SIDE} convnet, 1 ONNX Runtime thread), 320x240 frames at 30 Hz:"
     );

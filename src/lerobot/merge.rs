@@ -16,7 +16,8 @@ use super::layout::{
 };
 use super::stats::{FeatureStats, PixelHistogram, STAT_KEYS};
 use super::table::{
-    self, ParquetFile, int_column, numeric_values, with_f64_list_columns, with_int_columns,
+    self, NamedColumn, ParquetFile, f64_list_array, int_array, int_column, numeric_values,
+    with_columns,
 };
 use super::writer::{DMDFLOW_FORMAT, DatasetSummary};
 
@@ -65,9 +66,6 @@ fn read_tasks(dir: &Path) -> Result<Vec<String>, LeRobotError> {
 /// recomputed from the renumbered frames.
 const RENUMBERED: [&str; 3] = ["episode_index", "index", "task_index"];
 
-/// A named `List<Float64>` column, one list per row.
-type ListColumn = (String, Vec<Vec<f64>>);
-
 /// The renumbered values of [`RENUMBERED`] per (new) episode index, in that order.
 type RenumberedValues = BTreeMap<i64, [Vec<f64>; 3]>;
 
@@ -87,7 +85,7 @@ fn renumbered_stats(
     new_episodes: &[i64],
     values: &RenumberedValues,
     path: &Path,
-) -> Result<Vec<ListColumn>, LeRobotError> {
+) -> Result<Vec<NamedColumn>, LeRobotError> {
     let mut columns = Vec::new();
     for (n, name) in RENUMBERED.iter().enumerate() {
         let mut per_episode = Vec::with_capacity(new_episodes.len());
@@ -104,11 +102,25 @@ fn renumbered_stats(
         for stat in STAT_KEYS.iter().filter(|s| **s != "count") {
             let column = format!("stats/{name}/{stat}");
             if batch.column_by_name(&column).is_some() {
-                columns.push((column, per_episode.iter().map(|s| s.stat(stat)).collect()));
+                let rows: Vec<Vec<f64>> = per_episode.iter().map(|s| s.stat(stat)).collect();
+                columns.push((column, f64_list_array(&rows)));
             }
         }
     }
     Ok(columns)
+}
+
+/// The int64 column `name` of `batch`, each value plus `by`.
+fn shifted(
+    batch: &RecordBatch,
+    name: &str,
+    by: i64,
+    path: &Path,
+) -> Result<Vec<i64>, LeRobotError> {
+    Ok(int_values(batch, name, path)?
+        .iter()
+        .map(|v| v + by)
+        .collect())
 }
 
 fn int_values(batch: &RecordBatch, name: &str, path: &Path) -> Result<Vec<i64>, LeRobotError> {
@@ -291,25 +303,19 @@ impl Merger {
         task_map: &[i64],
         path: &Path,
     ) -> Result<RecordBatch, LeRobotError> {
-        let shift = |name: &str, by: i64| -> Result<Vec<i64>, LeRobotError> {
-            Ok(int_values(batch, name, path)?
-                .iter()
-                .map(|v| v + by)
-                .collect())
-        };
-        let episode = shift("episode_index", self.episodes)?;
-        let index = shift("index", self.frames)?;
+        let episode = shifted(batch, "episode_index", self.episodes, path)?;
+        let index = shifted(batch, "index", self.frames, path)?;
         let task: Vec<i64> = int_values(batch, "task_index", path)?
             .iter()
             .map(|&t| task_map.get(t as usize).copied().unwrap_or(t))
             .collect();
         collect_renumbered(&mut self.renumbered, &episode, &index, &task);
-        let batch = with_int_columns(
+        let batch = with_columns(
             batch,
             &[
-                ("episode_index", episode),
-                ("index", index),
-                ("task_index", task),
+                ("episode_index".into(), int_array(episode)),
+                ("index".into(), int_array(index)),
+                ("task_index".into(), int_array(task)),
             ],
         )
         .map_err(LeRobotError::arrow(path))?;
@@ -388,25 +394,13 @@ impl Merger {
         video_maps: &BTreeMap<String, FileMap>,
         path: &Path,
     ) -> Result<RecordBatch, LeRobotError> {
-        let shift = |name: &str, by: i64| -> Result<Vec<i64>, LeRobotError> {
-            Ok(int_values(batch, name, path)?
-                .iter()
-                .map(|v| v + by)
-                .collect())
-        };
-        let new_episodes = shift("episode_index", self.episodes)?;
-        let stats = renumbered_stats(batch, &new_episodes, &self.renumbered, path)?;
-        let mut replace: Vec<(String, Vec<i64>)> = vec![
-            ("episode_index".into(), new_episodes),
-            (
-                "dataset_from_index".into(),
-                shift("dataset_from_index", self.frames)?,
-            ),
-            (
-                "dataset_to_index".into(),
-                shift("dataset_to_index", self.frames)?,
-            ),
-        ];
+        let new_episodes = shifted(batch, "episode_index", self.episodes, path)?;
+        let mut replace = renumbered_stats(batch, &new_episodes, &self.renumbered, path)?;
+        replace.push(("episode_index".into(), int_array(new_episodes)));
+        for name in ["dataset_from_index", "dataset_to_index"] {
+            let values = shifted(batch, name, self.frames, path)?;
+            replace.push((name.into(), int_array(values)));
+        }
         let mut remap = |prefix: &str, map: &FileMap| -> Result<(), LeRobotError> {
             let chunks = int_values(batch, &format!("{prefix}/chunk_index"), path)?;
             let files = int_values(batch, &format!("{prefix}/file_index"), path)?;
@@ -417,11 +411,11 @@ impl Merger {
                 .collect();
             replace.push((
                 format!("{prefix}/chunk_index"),
-                mapped.iter().map(|m| m.0).collect(),
+                int_array(mapped.iter().map(|m| m.0).collect()),
             ));
             replace.push((
                 format!("{prefix}/file_index"),
-                mapped.iter().map(|m| m.1).collect(),
+                int_array(mapped.iter().map(|m| m.1).collect()),
             ));
             Ok(())
         };
@@ -429,12 +423,7 @@ impl Merger {
         for (key, map) in video_maps {
             remap(&format!("videos/{key}"), map)?;
         }
-        let refs: Vec<(&str, Vec<i64>)> = replace
-            .iter()
-            .map(|(n, v)| (n.as_str(), v.clone()))
-            .collect();
-        let batch = with_int_columns(batch, &refs).map_err(LeRobotError::arrow(path))?;
-        with_f64_list_columns(&batch, &stats).map_err(LeRobotError::arrow(path))
+        with_columns(batch, &replace).map_err(LeRobotError::arrow(path))
     }
 
     /// Writes the merged episodes, tasks, statistics and info.

@@ -461,49 +461,40 @@ pub fn int_column<'a>(batch: &'a RecordBatch, name: &str) -> Option<&'a Int64Arr
         .downcast_ref::<Int64Array>()
 }
 
-/// `batch` with the int64 columns named in `replace` swapped for new values.
-pub fn with_int_columns(
-    batch: &RecordBatch,
-    replace: &[(&str, Vec<i64>)],
-) -> Result<RecordBatch, arrow_schema::ArrowError> {
-    let schema = batch.schema();
-    let columns = schema
-        .fields()
-        .iter()
-        .zip(batch.columns())
-        .map(
-            |(field, column)| match replace.iter().find(|(name, _)| name == field.name()) {
-                Some((_, values)) => Arc::new(Int64Array::from(values.clone())) as ArrayRef,
-                None => column.clone(),
-            },
-        )
-        .collect();
-    RecordBatch::try_new(schema, columns)
+/// A named replacement column for [`with_columns`].
+pub type NamedColumn = (String, ArrayRef);
+
+/// An int64 column.
+pub fn int_array(values: Vec<i64>) -> ArrayRef {
+    Arc::new(Int64Array::from(values))
 }
 
-/// `batch` with the named `List<Float64>` columns (per-episode stats) replaced, one list per row.
-pub fn with_f64_list_columns(
+/// A `List<Float64>` column (per-episode stats), one list per row.
+pub fn f64_list_array(rows: &[Vec<f64>]) -> ArrayRef {
+    let mut b = ListBuilder::new(Float64Builder::new());
+    for row in rows {
+        b.values().append_slice(row);
+        b.append(true);
+    }
+    Arc::new(b.finish())
+}
+
+/// `batch` with the columns named in `replace` swapped for new ones of the same type.
+pub fn with_columns(
     batch: &RecordBatch,
-    replace: &[(String, Vec<Vec<f64>>)],
+    replace: &[NamedColumn],
 ) -> Result<RecordBatch, arrow_schema::ArrowError> {
     let schema = batch.schema();
     let columns = schema
         .fields()
         .iter()
         .zip(batch.columns())
-        .map(
-            |(field, column)| match replace.iter().find(|(name, _)| name == field.name()) {
-                Some((_, rows)) => {
-                    let mut b = ListBuilder::new(Float64Builder::new());
-                    for row in rows {
-                        b.values().append_slice(row);
-                        b.append(true);
-                    }
-                    Arc::new(b.finish()) as ArrayRef
-                }
-                None => column.clone(),
-            },
-        )
+        .map(|(field, column)| {
+            replace
+                .iter()
+                .find(|(name, _)| name == field.name())
+                .map_or_else(|| column.clone(), |(_, new)| new.clone())
+        })
         .collect();
     RecordBatch::try_new(schema, columns)
 }

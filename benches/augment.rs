@@ -57,7 +57,7 @@ fn decode_encode_alone(samples_per_run: u64) -> f64 {
                 let rgb = image::load_from_memory(&c.data).expect("jpeg").into_rgb8();
                 let square = image::imageops::crop_imm(&rgb, 40, 0, 240, 240).to_image();
                 images.push(
-                    dmdflow::ops::decode::resize_rgb8(square.as_raw(), 240, 240, 256, 256)
+                    dmdflow::frame::pixels::resize_rgb8(square.as_raw(), 240, 240, 256, 256)
                         .expect("resize"),
                 );
             }

@@ -8,8 +8,8 @@ use std::path::Path;
 use std::time::Instant;
 
 use dmdflow::codecs::Message;
+use dmdflow::frame::pixels::resize_rgb8;
 use dmdflow::mcapio::{LogReader, ReadOptions};
-use dmdflow::ops::decode::resize_rgb8;
 use image::imageops::{self, FilterType};
 
 const PASSES: usize = 20;

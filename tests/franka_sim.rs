@@ -220,26 +220,30 @@ fn a_live_policy_drives_the_bridge_and_losing_the_engine_holds_the_arm() {
         ),
     )
     .unwrap();
-    let mut engine = Command::new(exe)
-        .args(["run", "--quiet"])
-        .arg(&graph)
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
+    let mut engine = support::KillOnDrop(
+        Command::new(exe)
+            .args(["run", "--quiet"])
+            .arg(&graph)
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap(),
+    );
     std::thread::sleep(Duration::from_millis(1500));
-    let mut camera = Command::new(exe)
-        .args([
-            "sim",
-            "camera",
-            "--service",
-            &camera_service,
-            "--rate-hz",
-            "10",
-        ])
-        .args(["--width", "160", "--height", "120"])
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
+    let mut camera = support::KillOnDrop(
+        Command::new(exe)
+            .args([
+                "sim",
+                "camera",
+                "--service",
+                &camera_service,
+                "--rate-hz",
+                "10",
+            ])
+            .args(["--width", "160", "--height", "120"])
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap(),
+    );
     // Let the policy move the arm, then lose the engine mid-motion.
     std::thread::sleep(Duration::from_millis(2500));
     engine.kill().unwrap();

@@ -10,6 +10,7 @@ use std::time::{Duration, Instant};
 
 use dmdflow::codecs::action_json::LoggedAction;
 use dmdflow::transport::shm::{ShmEncoding, ShmSubscriber, decode_action, hold_code};
+use support::KillOnDrop;
 
 fn repo() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
@@ -29,7 +30,7 @@ fn services(test: &str) -> Services {
 }
 
 /// `dmdflow run graphs/live.toml` on the test's services and the test policy.
-fn engine(services: &Services, metrics: &Path, extra: &[&str]) -> Child {
+fn engine(services: &Services, metrics: &Path, extra: &[&str]) -> KillOnDrop {
     let model = support::models_dir().join("policy_resnet18.onnx");
     let mut command = Command::new(env!("CARGO_BIN_EXE_dmdflow"));
     command
@@ -44,10 +45,12 @@ fn engine(services: &Services, metrics: &Path, extra: &[&str]) -> Child {
     for e in extra {
         command.args(["--set", e]);
     }
-    command
-        .stdin(Stdio::null())
-        .spawn()
-        .expect("start the engine")
+    KillOnDrop(
+        command
+            .stdin(Stdio::null())
+            .spawn()
+            .expect("start the engine"),
+    )
 }
 
 /// The live tests run one at a time: each is a 30 Hz loop that wants the CPU to itself.
@@ -231,10 +234,12 @@ fn killing_the_robot_gives_holds_within_the_bound_and_an_engine_restart_needs_no
     // The test listens to the actions too, beside the robot.
     let listener = ShmSubscriber::open(&s.actions).unwrap();
     let mut engine_a = engine(&s, &dir.path().join("a.json"), &["camera.idle_secs=3.0"]);
-    let mut robot_a = robot(&s, &["--max-steps", "100000", "--rate-hz", "30"])
-        .stdout(Stdio::null())
-        .spawn()
-        .unwrap();
+    let mut robot_a = KillOnDrop(
+        robot(&s, &["--max-steps", "100000", "--rate-hz", "30"])
+            .stdout(Stdio::null())
+            .spawn()
+            .unwrap(),
+    );
     let listen = |until: Instant, stop_on_hold: bool| {
         let mut got = Vec::new();
         while Instant::now() < until {

@@ -11,6 +11,7 @@ use nalgebra::{Isometry3, Matrix3, Point3, Vector3};
 use serde::Serialize;
 
 pub mod clock;
+pub mod pixels;
 
 /// The type of a port: what kind of frame travels on an edge.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize)]

@@ -5,6 +5,8 @@ mod error;
 pub mod inspect;
 pub mod reader;
 mod scan;
+#[cfg(test)]
+pub(crate) mod testing;
 pub mod writer;
 
 pub use error::McapIoError;

@@ -38,6 +38,15 @@ pub enum ModelError {
         expected: usize,
     },
     #[error(
+        "resizing a {width}x{height} image to the policy's {side}x{side} input failed: {detail}"
+    )]
+    Resize {
+        width: u32,
+        height: u32,
+        side: u32,
+        detail: String,
+    },
+    #[error(
         "the diffusion synthesizer takes {size}x{size} RGB8 views, found {width}x{height}",
         size = diffusion::IMAGE_SIZE
     )]

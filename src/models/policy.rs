@@ -5,14 +5,13 @@
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
-use image::imageops::FilterType;
-use image::{ImageBuffer, Rgb};
 use ort::session::Session;
 use ort::value::TensorRef;
 use serde::{Deserialize, Serialize};
 
 use super::contract;
 use super::runtime::{self, Device};
+use crate::frame::pixels;
 
 /// The input side of a model that does not declare its own preprocessing.
 pub const INPUT_SIZE: u32 = 224;
@@ -36,7 +35,8 @@ pub type PolicyError = super::ModelError;
 pub struct Preprocess {
     /// Always [`CROP_CENTRE_SQUARE`].
     pub crop: String,
-    /// Always [`RESIZE_BILINEAR`] (the `image` crate's triangle filter).
+    /// Always [`RESIZE_BILINEAR`] (`frame::pixels::resize_rgb8`: the `image` crate's triangle
+    /// filter's conventions, within one grey level of it).
     pub resize: String,
     /// The square's side after resizing, in pixels.
     pub side: u32,
@@ -64,13 +64,13 @@ impl Preprocess {
         }
     }
 
-    /// The largest centred square of an RGB8 image, resized to `side` x `side` (RGB8).
+    /// The largest centred square of an RGB8 image, resized to `side` x `side` (RGB8 bytes).
     pub fn square_pixels(
         &self,
         rgb: &[u8],
         width: u32,
         height: u32,
-    ) -> Result<ImageBuffer<Rgb<u8>, Vec<u8>>, PolicyError> {
+    ) -> Result<Vec<u8>, PolicyError> {
         let expected = width as usize * height as usize * 3;
         if rgb.len() != expected {
             return Err(PolicyError::ImageSize {
@@ -80,16 +80,18 @@ impl Preprocess {
                 expected,
             });
         }
-        let side = width.min(height);
-        let (x0, y0) = ((width - side) / 2, (height - side) / 2);
-        // Invariant: the length was checked above.
-        let image = ImageBuffer::<Rgb<u8>, Vec<u8>>::from_raw(width, height, rgb.to_vec())
-            .expect("checked size");
-        let square = image::imageops::crop_imm(&image, x0, y0, side, side).to_image();
-        Ok(if side == self.side {
-            square
-        } else {
-            image::imageops::resize(&square, self.side, self.side, FilterType::Triangle)
+        let (x0, y0, side) = pixels::centre_square(width, height);
+        let square = pixels::crop_rgb8(rgb, width, x0, y0, side, side);
+        if side == self.side {
+            return Ok(square);
+        }
+        pixels::resize_rgb8(&square, side, side, self.side, self.side).map_err(|e| {
+            PolicyError::Resize {
+                width,
+                height,
+                side: self.side,
+                detail: e.to_string(),
+            }
         })
     }
 
@@ -114,7 +116,7 @@ impl Preprocess {
         out: &mut Vec<f32>,
     ) -> Result<(), PolicyError> {
         let square = self.square_pixels(rgb, width, height)?;
-        self.normalise_into(square.as_raw(), out);
+        self.normalise_into(&square, out);
         Ok(())
     }
 }
@@ -308,4 +310,52 @@ fn read_preprocess(session: &Session, path: &Path) -> Result<Preprocess, PolicyE
         ));
     }
     Ok(spec)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::mcapio::testing::{fixture_frames, triangle};
+
+    /// The preprocessing the trained policies before `fast_image_resize` saw: the image
+    /// crate's crop and `Triangle` resize. The new one (training and inference alike) stays
+    /// within one grey level of it, and a square of the input's own side is the crop itself.
+    #[test]
+    fn square_pixels_is_within_one_grey_level_of_the_image_crates_crop_and_triangle() {
+        let frames = fixture_frames();
+        for side in [224, 64, 240] {
+            let pre = Preprocess::imagenet(side);
+            for frame in frames.iter().step_by(7) {
+                let (w, h) = frame.dimensions();
+                let now = pre.square_pixels(frame.as_raw(), w, h).unwrap();
+                let square = image::imageops::crop_imm(frame, (w - h) / 2, 0, h, h).to_image();
+                let before = if side == h {
+                    square.into_raw()
+                } else {
+                    triangle(&square, side, side)
+                };
+                assert_eq!(now.len(), (side * side * 3) as usize);
+                let worst = now.iter().zip(&before).map(|(a, b)| a.abs_diff(*b)).max();
+                assert!(worst <= Some(1), "side {side}: {worst:?} grey levels off");
+                if side == h {
+                    assert_eq!(now, before);
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn an_image_of_the_wrong_length_is_refused_with_its_sizes() {
+        let err = Preprocess::imagenet(64)
+            .square_pixels(&[0; 10], 2, 2)
+            .unwrap_err();
+        assert!(matches!(
+            err,
+            PolicyError::ImageSize {
+                found: 10,
+                expected: 12,
+                ..
+            }
+        ));
+    }
 }

@@ -2,20 +2,17 @@
 //! RGB8, then an optional centre crop and resize to a model's input size. A truncated or
 //! corrupt image is a decode error (`on_error` fails the run or counts a skip), never a frame.
 //! Fisheye images are rectified to a pinhole view first, which they carry to `pose-join`.
-//! The resize is `fast_image_resize`'s SIMD bilinear convolution, on the same conventions as
-//! the image crate's `Triangle` filter it replaced (pixel edges onto pixel edges, the kernel
-//! widened when shrinking): within one grey level of it on the fixture.
+//! The resize is `frame::pixels::resize_rgb8` (its conventions are written there).
 
-use std::cell::RefCell;
 use std::sync::{Arc, Mutex, PoisonError};
 
 use bytes::Bytes;
-use fast_image_resize as fir;
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
 use crate::augment::rectify::RectifyMap;
 use crate::codecs::image_data::{ImageDataError, decode_rgb8};
+use crate::frame::pixels::{ResizeFailed, crop_rgb8, resize_rgb8};
 use crate::frame::{Frame, FrameKind, FrameOrigin, Image, ImageFormat, PixelFormat, PixelMap};
 use crate::operator::{
     BoxError, Built, NodeContext, OperatorKind, ParamProblem, PerFrame, PerFrameNode, PortSpec,
@@ -187,51 +184,6 @@ struct DecodeOperator {
     /// The rectification map for the fisheye image size seen so far: a worker takes it out
     /// while it rectifies and puts it back (another worker meanwhile builds its own, the same).
     map: Mutex<Option<RectifyMap>>,
-}
-
-/// Why the resizer refused a buffer (it does not, for the sizes `check` allows).
-#[derive(Debug, thiserror::Error)]
-pub enum ResizeFailed {
-    #[error(transparent)]
-    Buffer(#[from] fir::ImageBufferError),
-    #[error(transparent)]
-    Resize(#[from] fir::ResizeError),
-}
-
-thread_local! {
-    /// One resizer per thread: it keeps its scratch buffers and the CPU's SIMD level between
-    /// frames, and every worker has its own.
-    static RESIZER: RefCell<fir::Resizer> = RefCell::new(fir::Resizer::new());
-}
-
-/// Bilinear resize of tightly packed RGB8 pixels, edges onto edges (the image crate's
-/// `Triangle` convention: output pixel x samples input (x + 0.5) * w / to_w - 0.5, the
-/// kernel widened by the scale when shrinking), rounded to the nearest level.
-pub fn resize_rgb8(
-    pixels: &[u8],
-    width: u32,
-    height: u32,
-    to_w: u32,
-    to_h: u32,
-) -> Result<Vec<u8>, ResizeFailed> {
-    let source = fir::images::ImageRef::new(width, height, pixels, fir::PixelType::U8x3)?;
-    let mut resized = fir::images::Image::new(to_w, to_h, fir::PixelType::U8x3);
-    let options = fir::ResizeOptions::new()
-        .resize_alg(fir::ResizeAlg::Convolution(fir::FilterType::Bilinear));
-    RESIZER.with(|r| r.borrow_mut().resize(&source, &mut resized, &options))?;
-    Ok(resized.into_vec())
-}
-
-/// The `cw` x `ch` block at (`x0`, `y0`) of tightly packed RGB8 pixels `width` wide, copied
-/// row by row. The caller has checked it lies inside the image.
-fn crop_rgb8(pixels: &[u8], width: u32, x0: u32, y0: u32, cw: u32, ch: u32) -> Vec<u8> {
-    let (stride, row) = (width as usize * 3, cw as usize * 3);
-    let mut out = Vec::with_capacity(row * ch as usize);
-    for y in y0 as usize..(y0 + ch) as usize {
-        let start = y * stride + x0 as usize * 3;
-        out.extend_from_slice(&pixels[start..start + row]);
-    }
-    out
 }
 
 /// Converts a raw image to RGB8; RGB8 input is returned without copying.
@@ -525,33 +477,8 @@ mod tests {
 #[cfg(test)]
 mod resize_tests {
     use super::*;
-    use crate::codecs::Message;
-    use crate::mcapio::{LogReader, ReadOptions};
-    use image::imageops::{self, FilterType};
-
-    /// Every camera frame of the fixture log, decoded.
-    fn fixture_frames() -> Vec<image::RgbImage> {
-        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/push_demo.mcap");
-        let options = ReadOptions {
-            topics: vec!["/camera/image".into()],
-            ..ReadOptions::default()
-        };
-        LogReader::open(&path, &options)
-            .unwrap()
-            .filter_map(|m| match m.unwrap().message {
-                Ok(Message::CompressedImage(c)) => {
-                    Some(image::load_from_memory(&c.data).unwrap().into_rgb8())
-                }
-                _ => None,
-            })
-            .collect()
-    }
-
-    /// The resize this operator used before `fast_image_resize`: the image crate's
-    /// `Triangle` filter, the convention the new one keeps.
-    fn triangle(image: &image::RgbImage, w: u32, h: u32) -> Vec<u8> {
-        imageops::resize(image, w, h, FilterType::Triangle).into_raw()
-    }
+    use crate::mcapio::testing::{fixture_frames, triangle};
+    use image::imageops;
 
     #[test]
     fn resize_is_within_one_grey_level_of_the_image_crates_triangle_on_the_fixture() {

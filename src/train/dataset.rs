@@ -333,8 +333,7 @@ fn example(
             shard: shard.to_path_buf(),
             key: key.clone(),
             source: Box::new(source),
-        })?
-        .into_raw();
+        })?;
     let group = mix64(name_hash(&record.log) ^ mix64(record.frame));
     let f3 = |v: [f64; 3]| v.map(|x| x as f32);
     Ok(Parsed::Example(

@@ -7,7 +7,34 @@
 pub mod franka_sim;
 pub mod reference_layout;
 
+use std::ops::{Deref, DerefMut};
 use std::path::PathBuf;
+use std::process::Child;
+
+/// A child process that is killed and reaped when dropped: a test that fails part-way must
+/// not leave an engine or a robot running at full speed to slow every test after it.
+pub struct KillOnDrop(pub Child);
+
+impl Deref for KillOnDrop {
+    type Target = Child;
+    fn deref(&self) -> &Child {
+        &self.0
+    }
+}
+
+impl DerefMut for KillOnDrop {
+    fn deref_mut(&mut self) -> &mut Child {
+        &mut self.0
+    }
+}
+
+impl Drop for KillOnDrop {
+    fn drop(&mut self) {
+        // Already exited is fine: kill then fails and wait reaps.
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
 
 /// The real MCAP files from other projects, committed in `fixtures/real` with their
 /// licences and sources, so a fresh clone tests with nothing beside it.

@@ -226,6 +226,96 @@ fn closed_loop_at_30_hz_then_the_offline_twin_gives_the_same_actions() {
     }
 }
 
+/// A camera driver's raw RGB8 frames go through the same live graph (decode's raw input, no
+/// JPEG to decode), are recorded as raw images, and the offline twin replays them to the same
+/// actions bit for bit.
+#[test]
+fn raw_frames_run_the_same_graph_and_the_offline_twin_replays_them_bit_for_bit() {
+    let _one = ONE_LOOP_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = tempfile::tempdir().unwrap();
+    let s = services("raw");
+    let mut engine = engine(&s, &dir.path().join("metrics.json"), &[]);
+    let out = robot(
+        &s,
+        &[
+            "--raw-frames",
+            "--rate-hz",
+            "30",
+            "--max-steps",
+            "30",
+            "--seed",
+            "5",
+            "--out",
+            dir.path().to_str().unwrap(),
+        ],
+    )
+    .output()
+    .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let report: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(report["episodes"][0]["frames"], 30, "{report:#}");
+    wait_with_limit(&mut engine, Duration::from_secs(30));
+
+    let episode_log = dir.path().join("episode-000.mcap");
+    let bytes = std::fs::read(&episode_log).unwrap();
+    let image_schemas: Vec<String> = mcap::MessageStream::new(&bytes)
+        .unwrap()
+        .map(|m| m.unwrap())
+        .filter(|m| m.channel.topic == "/camera/image")
+        .filter_map(|m| m.channel.schema.as_ref().map(|s| s.name.clone()))
+        .collect();
+    assert_eq!(image_schemas.len(), 30);
+    assert!(
+        image_schemas.iter().all(|n| n == "foxglove.RawImage"),
+        "{:?}",
+        image_schemas.first()
+    );
+    let replayed = dir.path().join("replayed.mcap");
+    let model = support::models_dir().join("policy_resnet18.onnx");
+    let replay = Command::new(env!("CARGO_BIN_EXE_dmdflow"))
+        .arg("--quiet")
+        .arg("run")
+        .arg(repo().join("graphs/replay.toml"))
+        .args([
+            "--set",
+            &format!("camera.paths=[\"{}\"]", episode_log.display()),
+        ])
+        .args(["--set", &format!("robot.path={}", replayed.display())])
+        .args(["--set", &format!("policy.model={}", model.display())])
+        .output()
+        .unwrap();
+    assert!(
+        replay.status.success(),
+        "{}",
+        String::from_utf8_lossy(&replay.stderr)
+    );
+    let live = logged_actions(&episode_log);
+    let offline = logged_actions(&replayed);
+    assert_eq!(offline.len(), 30, "one action per recorded frame");
+    let moves: Vec<_> = live.iter().filter(|a| a.record.hold == 0).collect();
+    assert!(
+        moves.len() >= 5,
+        "only {} live moves to compare",
+        moves.len()
+    );
+    for a in moves {
+        let b = offline
+            .iter()
+            .find(|b| b.stamp_nanos == a.stamp_nanos)
+            .unwrap_or_else(|| panic!("no offline action for frame {}", a.sequence));
+        assert_eq!(
+            (a.record.translation, a.record.target),
+            (b.record.translation, b.record.target),
+            "frame {}",
+            a.sequence
+        );
+    }
+}
+
 #[test]
 fn killing_the_robot_gives_holds_within_the_bound_and_an_engine_restart_needs_no_clean_up() {
     let _one = ONE_LOOP_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());

@@ -38,6 +38,9 @@ pub struct RobotArgs {
     pub height: u32,
     #[arg(long, default_value_t = 90)]
     pub jpeg_quality: u8,
+    /// Send (and record) raw RGB8 frames, as a camera driver delivers them, instead of JPEG.
+    #[arg(long)]
+    pub raw_frames: bool,
     /// Camera and control rate.
     #[arg(long, default_value_t = 30.0)]
     pub rate_hz: f64,
@@ -85,6 +88,7 @@ impl RobotArgs {
             width: self.width,
             height: self.height,
             jpeg_quality: self.jpeg_quality,
+            raw_frames: self.raw_frames,
             rate_hz: self.rate_hz,
             max_steps: self.max_steps,
             out: self.out.clone(),
@@ -272,6 +276,10 @@ pub struct BenchLiveArgs {
     pub width: u32,
     #[arg(long, default_value_t = 240)]
     pub height: u32,
+    /// The camera sends raw RGB8 frames (a camera driver's) instead of JPEG (a log's): the
+    /// engine then has no JPEG to decode.
+    #[arg(long)]
+    pub raw_frames: bool,
     /// Frames through the whole loop.
     #[arg(long, default_value_t = 3000)]
     pub frames: u64,
@@ -448,6 +456,7 @@ pub fn bench_live(args: &BenchLiveArgs) -> anyhow::Result<u8> {
         max_steps: args.frames,
         wait_secs: 60.0,
         stop_on_success: false,
+        raw_frames: args.raw_frames,
         ..RobotOptions::new("dmdflow/camera", "dmdflow/actions")
     };
     let report = robot::run(&options)?;

@@ -24,7 +24,7 @@ use super::record::{
 use super::{ExpertOptions, Scene, SplitMix64, StartSpread, encode_jpeg, render, start_pose};
 use crate::clock::wall_clock_nanos;
 use crate::codecs::action_json::{self, LoggedAction};
-use crate::codecs::{CompressedImageMsg, Message};
+use crate::codecs::{CompressedImageMsg, Message, RawImageMsg};
 use crate::mcapio::LogWriter;
 use crate::transport::shm::{
     ActionRecord, ShmEncoding, ShmHeader, ShmPublisher, ShmSubscriber, decode_action, hold_name,
@@ -41,6 +41,9 @@ pub struct RobotOptions {
     pub width: u32,
     pub height: u32,
     pub jpeg_quality: u8,
+    /// Send frames as raw RGB8, as a camera driver delivers them (and record them so), instead
+    /// of JPEG at `jpeg_quality`, as a logged camera stream holds them.
+    pub raw_frames: bool,
     pub rate_hz: f64,
     /// Frames per episode at most; the episode ends early on success.
     pub max_steps: u64,
@@ -74,6 +77,7 @@ impl RobotOptions {
             width: 320,
             height: 240,
             jpeg_quality: 90,
+            raw_frames: false,
             rate_hz: 30.0,
             max_steps: 300,
             out: None,
@@ -392,7 +396,12 @@ impl Episode {
         sequence: u64,
     ) -> anyhow::Result<()> {
         let rgb = render(&self.world, &self.pose, k);
-        let jpeg = encode_jpeg(&rgb, options.width, options.height, options.jpeg_quality)?;
+        let (encoding, payload) = if options.raw_frames {
+            (ShmEncoding::Rgb8, rgb)
+        } else {
+            let jpeg = encode_jpeg(&rgb, options.width, options.height, options.jpeg_quality)?;
+            (ShmEncoding::Jpeg, jpeg)
+        };
         let stamp = wall_clock_nanos();
         let header = ShmHeader {
             stamp_nanos: stamp,
@@ -400,11 +409,11 @@ impl Episode {
             sequence,
             width: options.width,
             height: options.height,
-            encoding: ShmEncoding::Jpeg,
-            payload_len: jpeg.len() as u64,
+            encoding,
+            payload_len: payload.len() as u64,
             world_from_camera: Some(pose_to_wire(&self.pose)),
         };
-        camera.publish(&header, &jpeg)?;
+        camera.publish(&header, &payload)?;
         self.published.insert(
             sequence,
             Published {
@@ -423,12 +432,25 @@ impl Episode {
             if self.report.frames == 0 {
                 log.write(CALIBRATION_TOPIC, &calibration_msg(stamp, k), stamp, stamp)?;
             }
-            let image = Message::CompressedImage(CompressedImageMsg {
-                stamp_nanos: stamp,
-                frame_id: "camera".into(),
-                format: "jpeg".into(),
-                data: jpeg,
-            });
+            // The frame as it was sent, so the offline twin replays the same pixels.
+            let image = if options.raw_frames {
+                Message::RawImage(RawImageMsg {
+                    stamp_nanos: stamp,
+                    frame_id: "camera".into(),
+                    width: options.width,
+                    height: options.height,
+                    encoding: "rgb8".into(),
+                    step: options.width * 3,
+                    data: payload,
+                })
+            } else {
+                Message::CompressedImage(CompressedImageMsg {
+                    stamp_nanos: stamp,
+                    frame_id: "camera".into(),
+                    format: "jpeg".into(),
+                    data: payload,
+                })
+            };
             log.write(IMAGE_TOPIC, &image, stamp, stamp)?;
             log.write(POSE_TOPIC, &pose_msg(stamp, &self.pose), stamp, stamp)?;
         }

@@ -15,26 +15,34 @@ use dmdflow::mcapio::{LogReader, ReadOptions};
 use dmdflow::runtime::{RunOptions, run};
 
 const REPEATS: usize = 20;
+const ROUNDS: usize = 5;
 const TOPIC: &str = "/camera/image";
 
 fn fixture() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/push_demo.mcap")
 }
 
-/// The engine, decode on `workers` workers (0: every core).
+/// The fixture (147 frames) is read this many times over in one engine run, as one log of
+/// about 1500 frames would be: the run's start (threads, opening files) is then paid per
+/// 1500 frames, as a user's log pays it, not per 147.
+const LOGS_PER_RUN: usize = 10;
+
+/// The engine, decode on `workers` workers (0: every core), `REPEATS` frames of each
+/// fixture frame in all as the baselines read.
 fn engine_fps(workers: usize) -> f64 {
+    let path = format!("\"{}\"", fixture().display());
+    let paths = vec![path; LOGS_PER_RUN].join(", ");
     let text = format!(
         "[graph]\nworkers = {workers}\n\
-         [nodes.log]\nop = \"mcap-source\"\npaths = [\"{}\"]\ntopics = [\"{TOPIC}\"]\n\
+         [nodes.log]\nop = \"mcap-source\"\npaths = [{paths}]\ntopics = [\"{TOPIC}\"]\n\
          [nodes.dec]\nop = \"decode\"\ninputs.compressed = \"log.images\"\n\
-         [nodes.sink]\nop = \"discard\"\ninputs.frames = \"dec.image\"\n",
-        fixture().display()
+         [nodes.sink]\nop = \"discard\"\ninputs.frames = \"dec.image\"\n"
     );
     let g =
         graph::validate("bench.toml", &text, Path::new("bench.toml"), &[]).expect("bench graph");
     let started = Instant::now();
     let mut frames = 0;
-    for _ in 0..REPEATS {
+    for _ in 0..REPEATS / LOGS_PER_RUN {
         let report = run(&g, RunOptions::default()).expect("run");
         frames += report
             .nodes
@@ -134,13 +142,29 @@ fn main() {
     // Warm the page cache and the allocator so the first measurement is not penalised.
     let _ = raw_fps();
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
-    let engine = engine_fps(0);
-    let engine_one = engine_fps(1);
-    let raw = raw_fps();
-    let codec_one = codec_fps(1);
-    let codec_all = codec_fps(cores);
+    // A shared machine's speed drifts within seconds: every measurement is taken once per
+    // round, the rounds interleave them, and each figure is its median over the rounds.
+    let mut rounds: Vec<[f64; 6]> = Vec::new();
+    for _ in 0..ROUNDS {
+        rounds.push([
+            engine_fps(0),
+            engine_fps(1),
+            raw_fps(),
+            codec_fps(1),
+            codec_fps(cores),
+            python_fps().unwrap_or(f64::NAN),
+        ]);
+    }
+    let median = |i: usize| {
+        let mut v: Vec<f64> = rounds.iter().map(|r| r[i]).collect();
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    let (engine, engine_one, raw, codec_one, codec_all) =
+        (median(0), median(1), median(2), median(3), median(4));
+    let python = Some(median(5)).filter(|p| p.is_finite());
     println!(
-        "read + decode of {} ({TOPIC}, 320x240 JPEG), {REPEATS} passes, {cores} cores, one run:",
+        "read + decode of {} ({TOPIC}, 320x240 JPEG), {REPEATS} passes ({LOGS_PER_RUN} a graph run), {cores} cores, medians of {ROUNDS} interleaved rounds:",
         fixture().display()
     );
     println!(
@@ -160,7 +184,7 @@ fn main() {
         "  codec alone, {cores} threads at once:           {codec_all:8.0} frames/s   engine / codec on every core = {:.2}",
         engine / codec_all
     );
-    match python_fps() {
+    match python {
         Some(py) => println!(
             "  Python mcap reader + Pillow:               {py:8.0} frames/s   engine/python = {:.2}",
             engine / py

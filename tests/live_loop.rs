@@ -80,6 +80,69 @@ fn logged_actions(path: &Path) -> Vec<LoggedAction> {
         .collect()
 }
 
+/// One episode of the robot at 30 Hz against a running engine, recorded to `dir`; its report.
+fn record_episode(services: &Services, dir: &Path, args: &[&str]) -> serde_json::Value {
+    let out = robot(
+        services,
+        &["--rate-hz", "30", "--out", dir.to_str().unwrap()],
+    )
+    .args(args)
+    .output()
+    .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
+/// Runs the offline twin (graphs/replay.toml) on a recorded episode and checks that it gives
+/// one action per recorded frame and, for every move the robot received live, the same
+/// action bit for bit (the same frame bytes, decode, model and guard).
+fn replay_gives_the_live_moves(episode_log: &Path, dir: &Path, frames: usize) {
+    let replayed = dir.join("replayed.mcap");
+    let model = support::models_dir().join("policy_resnet18.onnx");
+    let replay = Command::new(env!("CARGO_BIN_EXE_dmdflow"))
+        .arg("--quiet")
+        .arg("run")
+        .arg(repo().join("graphs/replay.toml"))
+        .args([
+            "--set",
+            &format!("camera.paths=[\"{}\"]", episode_log.display()),
+        ])
+        .args(["--set", &format!("robot.path={}", replayed.display())])
+        .args(["--set", &format!("policy.model={}", model.display())])
+        .output()
+        .unwrap();
+    assert!(
+        replay.status.success(),
+        "{}",
+        String::from_utf8_lossy(&replay.stderr)
+    );
+    let live = logged_actions(episode_log);
+    let offline = logged_actions(&replayed);
+    assert_eq!(offline.len(), frames, "one action per recorded frame");
+    let mut compared = 0;
+    for a in live.iter().filter(|a| a.record.hold == 0) {
+        let b = offline
+            .iter()
+            .find(|b| b.stamp_nanos == a.stamp_nanos)
+            .unwrap_or_else(|| panic!("no offline action for frame {}", a.sequence));
+        let fields = |r: &LoggedAction| {
+            (
+                r.record.translation,
+                r.record.target,
+                r.record.step_clipped,
+                r.record.workspace_clipped,
+            )
+        };
+        assert_eq!(fields(a), fields(b), "frame {}", a.sequence);
+        compared += 1;
+    }
+    assert!(compared >= 5, "only {compared} live moves to compare");
+}
+
 fn wait_with_limit(child: &mut Child, limit: Duration) -> std::process::ExitStatus {
     let until = Instant::now() + limit;
     loop {
@@ -105,27 +168,7 @@ fn closed_loop_at_30_hz_then_the_offline_twin_gives_the_same_actions() {
     let s = services("loop");
     let metrics = dir.path().join("metrics.json");
     let mut engine = engine(&s, &metrics, &[]);
-    let out = robot(
-        &s,
-        &[
-            "--rate-hz",
-            "30",
-            "--max-steps",
-            "60",
-            "--seed",
-            "3",
-            "--out",
-            dir.path().to_str().unwrap(),
-        ],
-    )
-    .output()
-    .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let report: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let report = record_episode(&s, dir.path(), &["--max-steps", "60", "--seed", "3"]);
     let episode = &report["episodes"][0];
     // A full episode at 30 Hz (the untrained policy does not reach the target).
     assert_eq!(episode["frames"], 60, "{report:#}");
@@ -164,54 +207,7 @@ fn closed_loop_at_30_hz_then_the_offline_twin_gives_the_same_actions() {
 
     // The same frames through the offline twin.
     let episode_log = dir.path().join("episode-000.mcap");
-    let replayed = dir.path().join("replayed.mcap");
-    let model = support::models_dir().join("policy_resnet18.onnx");
-    let replay = Command::new(env!("CARGO_BIN_EXE_dmdflow"))
-        .arg("--quiet")
-        .arg("run")
-        .arg(repo().join("graphs/replay.toml"))
-        .args([
-            "--set",
-            &format!("camera.paths=[\"{}\"]", episode_log.display()),
-        ])
-        .args(["--set", &format!("robot.path={}", replayed.display())])
-        .args(["--set", &format!("policy.model={}", model.display())])
-        .output()
-        .unwrap();
-    assert!(
-        replay.status.success(),
-        "{}",
-        String::from_utf8_lossy(&replay.stderr)
-    );
-    let live = logged_actions(&episode_log);
-    let offline = logged_actions(&replayed);
-    assert_eq!(offline.len(), 60, "one action per recorded frame");
-    let mut compared = 0;
-    for a in live.iter().filter(|a| a.record.hold == 0) {
-        let b = offline
-            .iter()
-            .find(|b| b.stamp_nanos == a.stamp_nanos)
-            .unwrap_or_else(|| panic!("no offline action for frame {}", a.sequence));
-        // Bit for bit: the same JPEG bytes, decode, model and guard.
-        assert_eq!(
-            (
-                a.record.translation,
-                a.record.target,
-                a.record.step_clipped,
-                a.record.workspace_clipped
-            ),
-            (
-                b.record.translation,
-                b.record.target,
-                b.record.step_clipped,
-                b.record.workspace_clipped
-            ),
-            "frame {}",
-            a.sequence
-        );
-        compared += 1;
-    }
-    assert!(compared >= 5, "only {compared} live moves to compare");
+    replay_gives_the_live_moves(&episode_log, dir.path(), 60);
     // Reading "every topic" of the episode reads its frames and leaves the /actions records
     // (dmdflow's own JSON) to those who want them.
     let every = format!(
@@ -235,28 +231,11 @@ fn raw_frames_run_the_same_graph_and_the_offline_twin_replays_them_bit_for_bit()
     let dir = tempfile::tempdir().unwrap();
     let s = services("raw");
     let mut engine = engine(&s, &dir.path().join("metrics.json"), &[]);
-    let out = robot(
+    let report = record_episode(
         &s,
-        &[
-            "--raw-frames",
-            "--rate-hz",
-            "30",
-            "--max-steps",
-            "30",
-            "--seed",
-            "5",
-            "--out",
-            dir.path().to_str().unwrap(),
-        ],
-    )
-    .output()
-    .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
+        dir.path(),
+        &["--raw-frames", "--max-steps", "30", "--seed", "5"],
     );
-    let report: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(report["episodes"][0]["frames"], 30, "{report:#}");
     wait_with_limit(&mut engine, Duration::from_secs(30));
 
@@ -274,46 +253,7 @@ fn raw_frames_run_the_same_graph_and_the_offline_twin_replays_them_bit_for_bit()
         "{:?}",
         image_schemas.first()
     );
-    let replayed = dir.path().join("replayed.mcap");
-    let model = support::models_dir().join("policy_resnet18.onnx");
-    let replay = Command::new(env!("CARGO_BIN_EXE_dmdflow"))
-        .arg("--quiet")
-        .arg("run")
-        .arg(repo().join("graphs/replay.toml"))
-        .args([
-            "--set",
-            &format!("camera.paths=[\"{}\"]", episode_log.display()),
-        ])
-        .args(["--set", &format!("robot.path={}", replayed.display())])
-        .args(["--set", &format!("policy.model={}", model.display())])
-        .output()
-        .unwrap();
-    assert!(
-        replay.status.success(),
-        "{}",
-        String::from_utf8_lossy(&replay.stderr)
-    );
-    let live = logged_actions(&episode_log);
-    let offline = logged_actions(&replayed);
-    assert_eq!(offline.len(), 30, "one action per recorded frame");
-    let moves: Vec<_> = live.iter().filter(|a| a.record.hold == 0).collect();
-    assert!(
-        moves.len() >= 5,
-        "only {} live moves to compare",
-        moves.len()
-    );
-    for a in moves {
-        let b = offline
-            .iter()
-            .find(|b| b.stamp_nanos == a.stamp_nanos)
-            .unwrap_or_else(|| panic!("no offline action for frame {}", a.sequence));
-        assert_eq!(
-            (a.record.translation, a.record.target),
-            (b.record.translation, b.record.target),
-            "frame {}",
-            a.sequence
-        );
-    }
+    replay_gives_the_live_moves(&episode_log, dir.path(), 30);
 }
 
 #[test]

@@ -26,6 +26,10 @@ fn fixture() -> PathBuf {
 /// about 1500 frames would be: the run's start (threads, opening files) is then paid per
 /// 1500 frames, as a user's log pays it, not per 147.
 const LOGS_PER_RUN: usize = 10;
+const _: () = assert!(
+    REPEATS.is_multiple_of(LOGS_PER_RUN),
+    "whole engine runs only"
+);
 
 /// The engine, decode on `workers` workers (0: every core), `REPEATS` frames of each
 /// fixture frame in all as the baselines read.

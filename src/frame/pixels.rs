@@ -54,10 +54,10 @@ pub fn crop_rgb8(pixels: &[u8], width: u32, x0: u32, y0: u32, cw: u32, ch: u32) 
     out
 }
 
-/// The largest centred square of a `width` x `height` image: its corner and side.
-pub fn centre_square(width: u32, height: u32) -> (u32, u32, u32) {
-    let side = width.min(height);
-    ((width - side) / 2, (height - side) / 2, side)
+/// The corner of a `cw` x `ch` block centred in a `width` x `height` image (rounded towards
+/// the top left). The caller has checked that the block fits.
+pub fn centred_origin(width: u32, height: u32, cw: u32, ch: u32) -> (u32, u32) {
+    ((width - cw) / 2, (height - ch) / 2)
 }
 
 #[cfg(test)]
@@ -72,16 +72,17 @@ mod tests {
     }
 
     #[test]
-    fn crop_takes_the_block_the_image_crate_takes_and_centre_square_is_centred() {
+    fn crop_takes_the_block_the_image_crate_takes_and_centred_origin_centres_it() {
         let frame = &gradient(32, 24);
         let (w, h) = frame.dimensions();
-        assert_eq!(centre_square(w, h), ((w - h) / 2, 0, h));
-        assert_eq!(centre_square(240, 320), (0, 40, 240));
-        assert_eq!(centre_square(7, 7), (0, 0, 7));
-        let (x0, y0, side) = centre_square(w, h);
+        assert_eq!(centred_origin(w, h, h, h), (4, 0));
+        assert_eq!(centred_origin(240, 320, 240, 240), (0, 40));
+        assert_eq!(centred_origin(7, 7, 7, 7), (0, 0));
+        assert_eq!(centred_origin(7, 6, 4, 3), (1, 1));
+        let (x0, y0) = centred_origin(w, h, h, h);
         assert_eq!(
-            crop_rgb8(frame.as_raw(), w, x0, y0, side, side),
-            imageops::crop_imm(frame, x0, y0, side, side)
+            crop_rgb8(frame.as_raw(), w, x0, y0, h, h),
+            imageops::crop_imm(frame, x0, y0, h, h)
                 .to_image()
                 .into_raw()
         );

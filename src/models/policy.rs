@@ -80,7 +80,8 @@ impl Preprocess {
                 expected,
             });
         }
-        let (x0, y0, side) = pixels::centre_square(width, height);
+        let side = width.min(height);
+        let (x0, y0) = pixels::centred_origin(width, height, side, side);
         let square = pixels::crop_rgb8(rgb, width, x0, y0, side, side);
         if side == self.side {
             return Ok(square);

@@ -12,7 +12,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::augment::rectify::RectifyMap;
 use crate::codecs::image_data::{ImageDataError, decode_rgb8};
-use crate::frame::pixels::{ResizeFailed, crop_rgb8, resize_rgb8};
+use crate::frame::pixels::{ResizeFailed, centred_origin, crop_rgb8, resize_rgb8};
 use crate::frame::{Frame, FrameKind, FrameOrigin, Image, ImageFormat, PixelFormat, PixelMap};
 use crate::operator::{
     BoxError, Built, NodeContext, OperatorKind, ParamProblem, PerFrame, PerFrameNode, PortSpec,
@@ -291,7 +291,7 @@ impl DecodeOperator {
                     height,
                 });
             }
-            let (x0, y0) = ((width - cw) / 2, (height - ch) / 2);
+            let (x0, y0) = centred_origin(width, height, cw, ch);
             buffer = Bytes::from(crop_rgb8(&buffer, width, x0, y0, cw, ch));
             (bw, bh) = (cw, ch);
             map = PixelMap {

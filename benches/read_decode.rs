@@ -111,7 +111,8 @@ fn codec_fps(threads: usize) -> f64 {
     (threads * REPEATS * jpegs.len()) as f64 / started.elapsed().as_secs_f64()
 }
 
-fn python_fps() -> Option<f64> {
+/// The Python peer's read + decode rate and Pillow's decode alone, frames per second.
+fn python_fps() -> Option<(f64, f64)> {
     let python = Path::new(env!("CARGO_MANIFEST_DIR")).join(".venv/bin/python");
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("benches/read_decode.py");
     let out = Command::new(&python)
@@ -123,7 +124,7 @@ fn python_fps() -> Option<f64> {
     match out {
         Ok(out) if out.status.success() => {
             let v: serde_json::Value = serde_json::from_slice(&out.stdout).ok()?;
-            v["fps"].as_f64()
+            Some((v["fps"].as_f64()?, v["decode_fps"].as_f64()?))
         }
         Ok(out) => {
             eprintln!(
@@ -148,15 +149,17 @@ fn main() {
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
     // A shared machine's speed drifts within seconds: every measurement is taken once per
     // round, the rounds interleave them, and each figure is its median over the rounds.
-    let mut rounds: Vec<[f64; 6]> = Vec::new();
+    let mut rounds: Vec<[f64; 7]> = Vec::new();
     for _ in 0..ROUNDS {
+        let (python, pillow) = python_fps().unwrap_or((f64::NAN, f64::NAN));
         rounds.push([
             engine_fps(0),
             engine_fps(1),
             raw_fps(),
             codec_fps(1),
             codec_fps(cores),
-            python_fps().unwrap_or(f64::NAN),
+            python,
+            pillow,
         ]);
     }
     let median = |i: usize| {
@@ -166,7 +169,7 @@ fn main() {
     };
     let (engine, engine_one, raw, codec_one, codec_all) =
         (median(0), median(1), median(2), median(3), median(4));
-    let python = Some(median(5)).filter(|p| p.is_finite());
+    let python = Some((median(5), median(6))).filter(|(p, _)| p.is_finite());
     println!(
         "read + decode of {} ({TOPIC}, 320x240 JPEG), {REPEATS} passes ({LOGS_PER_RUN} a graph run), {cores} cores, medians of {ROUNDS} interleaved rounds:",
         fixture().display()
@@ -189,10 +192,17 @@ fn main() {
         engine / codec_all
     );
     match python {
-        Some(py) => println!(
-            "  Python mcap reader + Pillow:               {py:8.0} frames/s   engine/python = {:.2}",
-            engine / py
-        ),
+        Some((py, pillow)) => {
+            println!(
+                "  Python mcap reader + Pillow:               {py:8.0} frames/s   engine/python = {:.2}",
+                engine / py
+            );
+            // 3x the peer on every core would need this much read + decode from each core.
+            println!(
+                "  Pillow decode alone (libjpeg-turbo):        {pillow:8.0} frames/s   3x python needs {:.0} frames/s a core",
+                3.0 * py / cores as f64
+            );
+        }
         None => println!("  Python mcap reader + Pillow:               not measured"),
     }
 }

@@ -5,7 +5,7 @@
 //!
 //! `cargo bench --bench franka_loop` (FRANKA_BENCH_SECS, default 8 s per loop).
 
-#[path = "../tests/support/franka_sim.rs"]
+#[path = "../tests/it/support/franka_sim.rs"]
 mod franka_sim;
 
 use std::path::PathBuf;

@@ -5,7 +5,7 @@
 
 use std::collections::BTreeMap;
 use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::Instant;
 
 use crossbeam_channel::{Receiver, TryRecvError};
@@ -48,6 +48,52 @@ pub struct BridgeOptions {
     pub max_secs: Option<f64>,
     /// A stop waits at most this long for the arm to settle before it finishes the motion (s).
     pub settle_secs: f64,
+    /// Where the loop publishes its robot time and whether the arm has settled, every cycle,
+    /// for a caller that paces itself on the robot's time rather than the wall clock (a
+    /// simulator may run slower than 1 kHz). A `'static` reference keeps the options `Copy`.
+    #[serde(skip)]
+    pub progress: Option<&'static BridgeProgress>,
+}
+
+/// The loop's robot time and settled state, readable while it runs.
+#[derive(Debug, Default)]
+pub struct BridgeProgress {
+    robot_micros: AtomicU64,
+    settled: AtomicBool,
+    cycles: AtomicU64,
+}
+
+impl BridgeProgress {
+    pub const fn new() -> BridgeProgress {
+        BridgeProgress {
+            robot_micros: AtomicU64::new(0),
+            settled: AtomicBool::new(false),
+            cycles: AtomicU64::new(0),
+        }
+    }
+
+    /// Robot time since the loop started (s).
+    pub fn robot_secs(&self) -> f64 {
+        self.robot_micros.load(Ordering::Acquire) as f64 * 1e-6
+    }
+
+    /// Whether the commanded pose stands still at the current target (0.1 mm, 1 mrad).
+    pub fn settled(&self) -> bool {
+        self.settled.load(Ordering::Acquire)
+    }
+
+    /// Cycles run so far.
+    pub fn cycles(&self) -> u64 {
+        self.cycles.load(Ordering::Acquire)
+    }
+
+    fn publish(&self, robot_secs: f64, settled: bool, cycles: u64) {
+        // Robot time is non-negative and far below 2^64 us: the cast cannot wrap.
+        self.robot_micros
+            .store((robot_secs * 1e6) as u64, Ordering::Release);
+        self.settled.store(settled, Ordering::Release);
+        self.cycles.store(cycles, Ordering::Release);
+    }
 }
 
 impl BridgeOptions {
@@ -59,6 +105,7 @@ impl BridgeOptions {
             idle_exit_secs: None,
             max_secs: None,
             settle_secs: 3.0,
+            progress: None,
         }
     }
 }
@@ -238,6 +285,10 @@ pub fn run_loop(
         let sent = link.send(&command, finish.is_some());
         cycle.compute.add(in_hand.elapsed().as_secs_f64() * 1e6);
         cycle.cycles += 1;
+        if let Some(progress) = options.progress {
+            let settled = cycle.interpolator.settled(1e-4, 1e-3);
+            progress.publish(cycle.robot_secs, settled, cycle.cycles);
+        }
         if let Err(error) = sent {
             break BridgeEnd::Failed { error };
         }

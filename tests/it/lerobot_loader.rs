@@ -9,7 +9,7 @@
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-mod support;
+use crate::support;
 
 fn repo() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
@@ -25,12 +25,11 @@ fn lerobot_python(test: &str) -> Option<PathBuf> {
             .is_ok_and(|o| o.status.success())
     };
     if !has("torch") {
-        assert!(
-            std::env::var_os("CI").is_none(),
-            "{test}: the test venv has no torch, which LeRobot's loader needs (CI is set): run\n  \
-             .venv/bin/pip install -r tests/requirements-torch.txt"
+        support::skip_or_fail_in_ci(
+            test,
+            "the test venv has no torch, which LeRobot's loader needs",
+            "run .venv/bin/pip install -r tests/requirements-torch.txt",
         );
-        eprintln!("SKIPPED {test}: the test venv has no torch, which LeRobot's loader needs");
         return None;
     }
     assert!(

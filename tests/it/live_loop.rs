@@ -2,7 +2,7 @@
 //! iceoryx2 and applies actions, the engine runs graphs/live.toml between them. Also the live
 //! graph against its offline twin, and what happens when a process dies.
 
-mod support;
+use crate::support;
 
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
@@ -29,7 +29,63 @@ fn services(test: &str) -> Services {
     }
 }
 
-/// `dmdflow run graphs/live.toml` on the test's services and the test policy.
+/// The rate and guard deadline a live test runs at here, from the test policy's inference
+/// time measured on this machine first: the loop's behaviour is what the tests check, and a
+/// 30 Hz loop around a policy that takes 80 ms a call (a slow 2-core machine) only holds.
+#[derive(Debug, Clone, Copy)]
+struct LivePace {
+    rate_hz: f64,
+    deadline_ms: f64,
+}
+
+impl LivePace {
+    fn period(self) -> Duration {
+        Duration::from_secs_f64(1.0 / self.rate_hz)
+    }
+
+    /// A window long enough for `frames` frames at this pace, and never under `at_least`.
+    fn window(self, frames: u32, at_least: Duration) -> Duration {
+        (self.period() * frames).max(at_least)
+    }
+}
+
+fn live_pace() -> LivePace {
+    static PACE: std::sync::OnceLock<LivePace> = std::sync::OnceLock::new();
+    *PACE.get_or_init(|| {
+        use dmdflow::models::policy::Policy;
+        use dmdflow::models::runtime::Device;
+        let model = support::models_dir().join("policy_resnet18.onnx");
+        // The same two threads graphs/live.toml gives the policy.
+        let mut policy = Policy::open(&model, Device::Cpu, 2).expect("open the test policy");
+        let side = policy.preprocessing().side as usize;
+        let input = vec![0.25_f32; 3 * side * side];
+        let mut slowest = Duration::ZERO;
+        for call in 0..8 {
+            let started = Instant::now();
+            policy.run(&input, 1).expect("run the test policy");
+            if call >= 2 {
+                slowest = slowest.max(started.elapsed());
+            }
+        }
+        let slowest_ms = slowest.as_secs_f64() * 1e3;
+        // Decode, the guard and the robot's renderer share the cores with the policy: a
+        // period of twice the slowest call leaves room for them, and a deadline of three
+        // calls and 50 ms more lets an on-time frame through on a loaded machine.
+        let pace = LivePace {
+            rate_hz: f64::min(30.0, 1e3 / (2.0 * slowest_ms)),
+            deadline_ms: f64::max(100.0, 3.0 * slowest_ms + 50.0),
+        };
+        eprintln!(
+            "live pace: the test ResNet-18 takes up to {slowest_ms:.1} ms a call here, so the live \
+             tests run at {:.1} Hz with a {:.0} ms guard deadline",
+            pace.rate_hz, pace.deadline_ms
+        );
+        pace
+    })
+}
+
+/// `dmdflow run graphs/live.toml` on the test's services and the test policy, with the
+/// guard's deadline at this machine's pace.
 fn engine(services: &Services, metrics: &Path, extra: &[&str]) -> KillOnDrop {
     let model = support::models_dir().join("policy_resnet18.onnx");
     let mut command = Command::new(env!("CARGO_BIN_EXE_dmdflow"));
@@ -40,8 +96,18 @@ fn engine(services: &Services, metrics: &Path, extra: &[&str]) -> KillOnDrop {
         .args(["--set", &format!("camera.service={}", services.camera)])
         .args(["--set", &format!("robot.service={}", services.actions)])
         .args(["--set", &format!("policy.model={}", model.display())])
+        .args([
+            "--set",
+            &format!("guard.deadline_ms={}", live_pace().deadline_ms),
+        ])
         .arg("--metrics")
         .arg(metrics);
+    if !extra.iter().any(|e| e.starts_with("camera.idle_secs=")) {
+        // The engine ends when the camera falls silent; at a slow pace a period must not
+        // count as silence.
+        let idle_secs = f64::max(1.0, 6.0 / live_pace().rate_hz);
+        command.args(["--set", &format!("camera.idle_secs={idle_secs}")]);
+    }
     for e in extra {
         command.args(["--set", e]);
     }
@@ -52,9 +118,6 @@ fn engine(services: &Services, metrics: &Path, extra: &[&str]) -> KillOnDrop {
             .expect("start the engine"),
     )
 }
-
-/// The live tests run one at a time: each is a 30 Hz loop that wants the CPU to itself.
-static ONE_LOOP_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
 
 fn robot(services: &Services, args: &[&str]) -> Command {
     let mut command = Command::new(env!("CARGO_BIN_EXE_dmdflow"));
@@ -80,11 +143,13 @@ fn logged_actions(path: &Path) -> Vec<LoggedAction> {
         .collect()
 }
 
-/// One episode of the robot at 30 Hz against a running engine, recorded to `dir`; its report.
+/// One episode of the robot at the machine's pace against a running engine, recorded to `dir`;
+/// its report.
 fn record_episode(services: &Services, dir: &Path, args: &[&str]) -> serde_json::Value {
+    let rate = live_pace().rate_hz.to_string();
     let out = robot(
         services,
-        &["--rate-hz", "30", "--out", dir.to_str().unwrap()],
+        &["--rate-hz", &rate, "--out", dir.to_str().unwrap()],
     )
     .args(args)
     .output()
@@ -162,15 +227,15 @@ fn wait_with_limit(child: &mut Child, limit: Duration) -> std::process::ExitStat
     clippy::too_many_lines,
     reason = "one end-to-end scenario, read top to bottom"
 )]
-fn closed_loop_at_30_hz_then_the_offline_twin_gives_the_same_actions() {
-    let _one = ONE_LOOP_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+fn closed_loop_at_the_machines_pace_then_the_offline_twin_gives_the_same_actions() {
+    let _one = support::one_realtime_loop();
     let dir = tempfile::tempdir().unwrap();
     let s = services("loop");
     let metrics = dir.path().join("metrics.json");
     let mut engine = engine(&s, &metrics, &[]);
     let report = record_episode(&s, dir.path(), &["--max-steps", "60", "--seed", "3"]);
     let episode = &report["episodes"][0];
-    // A full episode at 30 Hz (the untrained policy does not reach the target).
+    // A full episode (the untrained policy does not reach the target).
     assert_eq!(episode["frames"], 60, "{report:#}");
     assert!(episode["deadline_misses"].is_u64(), "{report:#}");
     // Moves arrive (how many depends on the machine's load: late frames hold, counted).
@@ -227,7 +292,7 @@ fn closed_loop_at_30_hz_then_the_offline_twin_gives_the_same_actions() {
 /// actions bit for bit.
 #[test]
 fn raw_frames_run_the_same_graph_and_the_offline_twin_replays_them_bit_for_bit() {
-    let _one = ONE_LOOP_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let _one = support::one_realtime_loop();
     let dir = tempfile::tempdir().unwrap();
     let s = services("raw");
     let mut engine = engine(&s, &dir.path().join("metrics.json"), &[]);
@@ -258,14 +323,21 @@ fn raw_frames_run_the_same_graph_and_the_offline_twin_replays_them_bit_for_bit()
 
 #[test]
 fn killing_the_robot_gives_holds_within_the_bound_and_an_engine_restart_needs_no_clean_up() {
-    let _one = ONE_LOOP_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let _one = support::one_realtime_loop();
     let dir = tempfile::tempdir().unwrap();
     let s = services("crash");
     // The test listens to the actions too, beside the robot.
     let listener = ShmSubscriber::open(&s.actions).unwrap();
-    let mut engine_a = engine(&s, &dir.path().join("a.json"), &["camera.idle_secs=3.0"]);
+    let pace = live_pace();
+    let rate = pace.rate_hz.to_string();
+    let deadline = Duration::from_secs_f64(pace.deadline_ms / 1e3);
+    // The camera's silence ends the engine's run: long enough here for the guard to send a
+    // hold every deadline several times over after the camera is killed.
+    let idle_secs = f64::max(3.0, 10.0 * deadline.as_secs_f64());
+    let idle = format!("camera.idle_secs={idle_secs}");
+    let mut engine_a = engine(&s, &dir.path().join("a.json"), &[&idle]);
     let mut robot_a = KillOnDrop(
-        robot(&s, &["--max-steps", "100000", "--rate-hz", "30"])
+        robot(&s, &["--max-steps", "100000", "--rate-hz", &rate])
             .stdout(Stdio::null())
             .spawn()
             .unwrap(),
@@ -288,7 +360,8 @@ fn killing_the_robot_gives_holds_within_the_bound_and_an_engine_restart_needs_no
         got
     };
     // Moves flow once the loop runs.
-    let before = listen(Instant::now() + Duration::from_secs(4), false);
+    let flow = pace.window(24, Duration::from_secs(4));
+    let before = listen(Instant::now() + flow, false);
     assert!(
         before.iter().filter(|(_, r)| !r.is_hold()).count() >= 5,
         "{} actions before the kill",
@@ -299,8 +372,8 @@ fn killing_the_robot_gives_holds_within_the_bound_and_an_engine_restart_needs_no
     // no clean-up by hand (the dead engine's ports are reclaimed) and drive the robot again.
     engine_a.kill().unwrap();
     engine_a.wait().unwrap();
-    let mut engine_b = engine(&s, &dir.path().join("b.json"), &["camera.idle_secs=3.0"]);
-    let after_restart = listen(Instant::now() + Duration::from_secs(4), false);
+    let mut engine_b = engine(&s, &dir.path().join("b.json"), &[&idle]);
+    let after_restart = listen(Instant::now() + flow, false);
     assert!(
         after_restart.iter().filter(|(_, r)| !r.is_hold()).count() >= 5,
         "{} actions after the restart",
@@ -312,17 +385,18 @@ fn killing_the_robot_gives_holds_within_the_bound_and_an_engine_restart_needs_no
     robot_a.kill().unwrap();
     let killed = Instant::now();
     robot_a.wait().unwrap();
-    let holds = listen(killed + Duration::from_secs(2), false);
+    // A hold every deadline while the camera is silent: eight deadlines hold several.
+    let holds = listen(killed + (deadline * 8).max(Duration::from_secs(2)), false);
     let first_hold = holds
         .iter()
         .find(|(_, r)| r.is_hold())
         .expect("a hold after the camera died");
-    // Stated bound: the guard's deadline (100 ms) plus a watchdog tick (25 ms); the test allows
+    // Stated bound: the guard's deadline plus a watchdog tick (25 ms); the test allows 300 ms
     // for a loaded machine's scheduling on top.
     let waited = first_hold.0 - killed;
     assert!(
-        waited < Duration::from_millis(400),
-        "first hold after {waited:?}"
+        waited < deadline + Duration::from_millis(300),
+        "first hold after {waited:?} (deadline {deadline:?})"
     );
     assert!(
         holds
@@ -332,14 +406,18 @@ fn killing_the_robot_gives_holds_within_the_bound_and_an_engine_restart_needs_no
     let codes: Vec<u32> = holds.iter().map(|(_, r)| r.hold).collect();
     let peer_lost = hold_code(Some(dmdflow::frame::HoldReason::PeerLost));
     assert!(codes.contains(&peer_lost), "no peer-lost hold in {codes:?}");
-    // Holds keep coming while the camera is gone, and nothing moves.
+    // Holds keep coming while the camera is gone, and nothing moves once the last frame taken
+    // before the kill is past its deadline.
     assert!(holds.iter().filter(|(_, r)| r.is_hold()).count() >= 5);
     assert!(
         holds
             .iter()
-            .all(|(t, r)| *t < killed + Duration::from_millis(100) || r.is_hold())
+            .all(|(t, r)| *t < killed + deadline || r.is_hold())
     );
-    let status = wait_with_limit(&mut engine_b, Duration::from_secs(30));
+    let status = wait_with_limit(
+        &mut engine_b,
+        Duration::from_secs(30) + Duration::from_secs_f64(idle_secs),
+    );
     // The dead camera was lost data: exit code 3.
     assert_eq!(status.code(), Some(3));
 }

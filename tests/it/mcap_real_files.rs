@@ -4,7 +4,7 @@ use std::path::PathBuf;
 
 use dmdflow::mcapio::{LogReader, McapIoError, ReadOptions, inspect};
 
-mod support;
+use crate::support;
 
 fn files(dir: &str) -> Vec<PathBuf> {
     let dir = support::real_data().join(dir);

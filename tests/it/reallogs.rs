@@ -5,7 +5,7 @@
 //! template, fisheye rectification against the scene, and a damaged JPEG inside a
 //! well-formed log.
 
-mod support;
+use crate::support;
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
@@ -757,7 +757,7 @@ fn a_rectified_fisheye_rendering_matches_the_pinhole_rendering_of_the_scene() {
         360 * 360,
         "69 degrees lie inside the fisheye image"
     );
-    // Measured as the pinhole pipeline's warp is (tests/augment_graph.rs,
+    // Measured as the pinhole pipeline's warp is (tests/it/augment_graph.rs,
     // schemas/conventions.md): on the planar scene (the puck out of view), and with the
     // (off-plane) puck in view and its pixels masked.
     let mut planar = scene.clone();
@@ -786,7 +786,7 @@ fn a_rectified_fisheye_rendering_matches_the_pinhole_rendering_of_the_scene() {
     );
 }
 
-/// The pinhole pipeline's thresholds (the warp's, `tests/augment_graph.rs`): bilinear
+/// The pinhole pipeline's thresholds (the warp's, `tests/it/augment_graph.rs`): bilinear
 /// resampling of the recorder's texture on the plane, and with the puck's pixels masked.
 const PINHOLE_PLANAR_PSNR_DB: f64 = 40.0;
 const PINHOLE_PUCK_MASKED_PSNR_DB: f64 = 33.0;

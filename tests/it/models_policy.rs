@@ -2,7 +2,7 @@
 //! onnxruntime) for the same model and input, and a wrong or missing model fails at graph
 //! start.
 
-mod support;
+use crate::support;
 
 use std::path::{Path, PathBuf};
 use std::process::Command;

@@ -2,7 +2,7 @@
 //! direct renders and the real frames, its refusal of logs without a scene, observable and
 //! wider evaluation starts, and lockstep `sim eval` with its JSON report.
 
-mod support;
+use crate::support;
 
 use std::collections::BTreeMap;
 use std::io::Read;

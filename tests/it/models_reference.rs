@@ -8,7 +8,7 @@
 //! Needs PyTorch in the test venv (tests/requirements-torch.txt). Without `DMD_REFERENCE` the
 //! tests say so loudly and do nothing, except under CI, where they fail.
 
-mod support;
+use crate::support;
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -34,15 +34,12 @@ fn root() -> &'static Path {
 /// The reference checkout, or None (said loudly) outside CI when `DMD_REFERENCE` is unset.
 fn reference_checkout() -> Option<PathBuf> {
     let Some(path) = std::env::var_os("DMD_REFERENCE").map(PathBuf::from) else {
-        assert!(
-            std::env::var_os("CI").is_none(),
-            "DMD_REFERENCE is not set: under CI the reference parity tests must run (.ci/run sets \
-             DMD_REFERENCE=../shared/third_party/dmd_diffusion)"
-        );
-        eprintln!(
-            "\n*** NOT RUN: the reference parity tests need a checkout of the DMD diffusion code: \
-             set DMD_REFERENCE (here: ../shared/third_party/dmd_diffusion) and install \
-             tests/requirements-torch.txt into .venv ***\n"
+        support::skip_or_fail_in_ci(
+            "models_reference",
+            "DMD_REFERENCE is not set, and the reference parity tests need a checkout of the DMD \
+             diffusion code",
+            "set DMD_REFERENCE to one (.ci/run: ../shared/third_party/dmd_diffusion) and install \
+             tests/requirements-torch.txt into .venv",
         );
         return None;
     };
@@ -51,11 +48,20 @@ fn reference_checkout() -> Option<PathBuf> {
     } else {
         path
     };
-    assert!(
-        path.join("src/models/score_sde/ncsnpp_dual.py").is_file(),
-        "DMD_REFERENCE={} is not a checkout of the DMD diffusion code (no src/models/score_sde/ncsnpp_dual.py)",
-        path.display()
-    );
+    if !path.join("src/models/score_sde/ncsnpp_dual.py").is_file() {
+        // The README's command names ../shared/third_party/dmd_diffusion, which only machines
+        // that bring the checkout have: elsewhere this is a loud skip, under CI a failure.
+        support::skip_or_fail_in_ci(
+            "models_reference",
+            &format!(
+                "DMD_REFERENCE={} is not a checkout of the DMD diffusion code (no \
+                 src/models/score_sde/ncsnpp_dual.py)",
+                path.display()
+            ),
+            "point DMD_REFERENCE at one to run the reference parity tests",
+        );
+        return None;
+    }
     Some(path)
 }
 

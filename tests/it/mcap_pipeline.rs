@@ -2,7 +2,7 @@
 //! the recorder's own scene, determinism, ROS 2 and JSON-encoded inputs, and the errors a
 //! user sees for logs the engine cannot read.
 
-mod support;
+use crate::support;
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};

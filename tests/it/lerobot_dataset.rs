@@ -10,8 +10,8 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
+use crate::support;
 use serde_json::Value;
-mod support;
 
 use dmdflow::lerobot::{DatasetOptions, DatasetWriter, Dtype, Feature, FrameValue, VideoOptions};
 
@@ -39,14 +39,6 @@ fn assert_ok(o: &Output, what: &str) {
         "{what} failed ({}):\n{}",
         o.status,
         stderr(o)
-    );
-}
-
-fn ffmpeg_present() {
-    let found = Command::new("ffmpeg").arg("-version").output();
-    assert!(
-        found.is_ok_and(|o| o.status.success()),
-        "these tests encode videos with the system's ffmpeg, which is missing: apt-get install -y ffmpeg"
     );
 }
 
@@ -108,7 +100,11 @@ fn assert_same_tree(a: &BTreeMap<String, Vec<u8>>, b: &BTreeMap<String, Vec<u8>>
 
 #[test]
 fn the_fixture_converts_to_a_dataset_whose_video_frames_match_the_source() {
-    ffmpeg_present();
+    if !support::ffmpeg_or_skip(
+        "lerobot_dataset::the_fixture_converts_to_a_dataset_whose_video_frames_match_the_source",
+    ) {
+        return;
+    }
     let tmp = tempfile::tempdir().unwrap();
     let (video, png) = (tmp.path().join("video"), tmp.path().join("png"));
     assert_ok(
@@ -148,7 +144,9 @@ fn the_fixture_converts_to_a_dataset_whose_video_frames_match_the_source() {
 
 #[test]
 fn a_rerun_gives_the_same_bytes() {
-    ffmpeg_present();
+    if !support::ffmpeg_or_skip("lerobot_dataset::a_rerun_gives_the_same_bytes") {
+        return;
+    }
     let tmp = tempfile::tempdir().unwrap();
     let out = tmp.path().join("dataset");
     assert_ok(&convert("graphs/to-lerobot.toml", &out, &[]), "first run");
@@ -203,7 +201,11 @@ fn samples_refuse_video_storage_before_running() {
 
 #[test]
 fn a_bulk_run_over_several_logs_gives_one_dataset_and_reruns_give_the_same_bytes() {
-    ffmpeg_present();
+    if !support::ffmpeg_or_skip(
+        "lerobot_dataset::a_bulk_run_over_several_logs_gives_one_dataset_and_reruns_give_the_same_bytes",
+    ) {
+        return;
+    }
     let tmp = tempfile::tempdir().unwrap();
     let logs = tmp.path().join("logs");
     std::fs::create_dir_all(&logs).unwrap();
@@ -257,7 +259,10 @@ fn a_bulk_run_over_several_logs_gives_one_dataset_and_reruns_give_the_same_bytes
 
 #[test]
 fn frames_off_the_fps_grid_are_counted_and_reported() {
-    ffmpeg_present();
+    if !support::ffmpeg_or_skip("lerobot_dataset::frames_off_the_fps_grid_are_counted_and_reported")
+    {
+        return;
+    }
     let tmp = tempfile::tempdir().unwrap();
     let log = tmp.path().join("ten_hz.mcap");
     support::record_small(&log, 5, 6);
@@ -288,7 +293,9 @@ fn frames_off_the_fps_grid_are_counted_and_reported() {
 
 #[test]
 fn episodes_of_one_frame_read_back() {
-    ffmpeg_present();
+    if !support::ffmpeg_or_skip("lerobot_dataset::episodes_of_one_frame_read_back") {
+        return;
+    }
     let tmp = tempfile::tempdir().unwrap();
     let root = tmp.path().join("one");
     let options = DatasetOptions {

@@ -1,7 +1,7 @@
 //! Graph validation: every shipped graph checks clean, and each kind of broken graph gets
 //! its exact diagnostic, with line and column.
 
-mod support;
+use crate::support;
 
 use std::path::Path;
 
@@ -297,7 +297,7 @@ fn every_shipped_graph_checks_clean() {
                 );
             }
             // The diffusion graph names a user's exported models; here the contract-v2 test
-            // models stand in (tests/models_reference.rs runs it on the exported reference).
+            // models stand in (tests/it/models_reference.rs runs it on the exported reference).
             if text.contains("synthesizer = \"diffuse\"") {
                 let models = support::models_dir();
                 for (param, file) in [

@@ -24,7 +24,7 @@ use dmdflow::mcapio::{LogReader, ReadOptions, inspect};
 use dmdflow::sim::rng::SplitMix64;
 use dmdflow::transport::shm::{HEADER_BYTES, ShmEncoding, ShmHeader, raw_payload_len};
 
-mod support;
+use crate::support;
 
 /// The largest single allocation an execution may ask for: any more is a size taken from
 /// the input without a bound.

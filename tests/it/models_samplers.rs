@@ -2,7 +2,7 @@
 //! numbers, and each sampler ending at the known image through the exact-output denoisers on
 //! the real ONNX Runtime.
 
-mod support;
+use crate::support;
 
 use std::path::Path;
 

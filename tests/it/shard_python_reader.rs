@@ -4,9 +4,9 @@ use std::io::Cursor;
 use std::path::PathBuf;
 use std::process::Command;
 
+use crate::support;
 use image::{ImageFormat, Rgb, RgbImage};
 use serde_json::{Value, json};
-mod support;
 
 use dmdflow::augment::shard::{ShardOptions, ShardSample, ShardWriter};
 use support::python;

@@ -3,7 +3,7 @@
 //! decoder: 8x8 repeat): every synthesized view must come out as decode(encode(source)),
 //! the same whatever the batch size.
 
-mod support;
+use crate::support;
 
 use std::collections::BTreeMap;
 use std::io::Read;

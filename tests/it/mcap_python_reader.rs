@@ -1,7 +1,7 @@
 //! Checks that files written by LogWriter read back with the official Python `mcap` reader and
 //! `mcap-protobuf-support` decoder (from the test venv the README's test command makes).
 
-mod support;
+use crate::support;
 
 use std::path::Path;
 use std::process::Command;

@@ -1,6 +1,6 @@
 //! Frames from a separate camera process over iceoryx2 shared memory into a graph.
 
-mod support;
+use crate::support;
 
 use std::path::Path;
 use std::process::Command;

@@ -3,7 +3,7 @@
 //! that checks the pipeline, not the numbers. The end-to-end test needs `dmdflow train`; where
 //! the build has none it fails, naming the missing command.
 
-mod support;
+use crate::support;
 
 use sha2::Digest;
 use std::path::{Path, PathBuf};

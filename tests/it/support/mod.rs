@@ -36,6 +36,47 @@ impl Drop for KillOnDrop {
     }
 }
 
+/// Holds the machine for one real-time loop (a live engine and robot, a simulated FR3): they
+/// want the cores to themselves, and in the one test binary they would otherwise run beside
+/// each other. A test that failed while holding it does not poison the others.
+pub fn one_realtime_loop() -> std::sync::MutexGuard<'static, ()> {
+    static REALTIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    REALTIME
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner)
+}
+
+/// Says loudly that `test` did not run because `missing` is absent, and how to get it: straight
+/// to the process's stderr, since the harness swallows a passing test's `eprintln!`. Under CI
+/// (`CI` set) an absent input is a failure instead: CI installs everything.
+pub fn skip_or_fail_in_ci(test: &str, missing: &str, remedy: &str) {
+    assert!(
+        std::env::var_os("CI").is_none(),
+        "{test}: {missing}, and CI is set: {remedy}"
+    );
+    use std::io::Write;
+    let _ = writeln!(
+        std::io::stderr(),
+        "\n*** SKIPPED {test}: {missing}; {remedy} ***\n"
+    );
+}
+
+/// Whether the system's `ffmpeg` runs; a loud skip outside CI when not.
+pub fn ffmpeg_or_skip(test: &str) -> bool {
+    let found = std::process::Command::new("ffmpeg")
+        .arg("-version")
+        .output();
+    let ok = found.is_ok_and(|o| o.status.success());
+    if !ok {
+        skip_or_fail_in_ci(
+            test,
+            "the system's ffmpeg, which encodes the LeRobot videos, is missing",
+            "install it (Debian: apt-get install -y ffmpeg)",
+        );
+    }
+    ok
+}
+
 /// The real MCAP files from other projects, committed in `fixtures/real` with their
 /// licences and sources, so a fresh clone tests with nothing beside it.
 pub fn real_data() -> PathBuf {

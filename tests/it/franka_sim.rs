@@ -3,20 +3,19 @@
 //! live engine whose loss makes the arm hold. Skipped (with a SKIPPED line) where franky-sim
 //! is not installed; a failure in CI.
 
-mod support;
+use crate::support;
 
 use std::process::{Command, Stdio};
+use std::sync::Arc;
 use std::sync::atomic::AtomicBool;
-use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
-use dmdflow::franka::bridge::{self, BridgeEnd, BridgeInput, BridgeOptions, StopReason};
+use dmdflow::franka::bridge::{
+    self, BridgeEnd, BridgeInput, BridgeOptions, BridgeProgress, StopReason,
+};
 use dmdflow::franka::target::{ActionMode, TargetOptions, WorkspaceBox};
 use dmdflow::transport::shm::ActionRecord;
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
-
-/// One simulator at a time: each wants a core for its 1 kHz loop.
-static ONE_SIM: Mutex<()> = Mutex::new(());
 
 /// How close the measured end effector must come to each target.
 const REACH_TOLERANCE_M: f64 = 0.001;
@@ -59,6 +58,28 @@ fn pose_action(t: [f64; 3], r: [f64; 3]) -> BridgeInput {
     }
 }
 
+/// Waits until the running bridge's progress satisfies `done`, or the bridge has ended (its
+/// report then says why). The wall-clock limit is a safety net far beyond what any machine
+/// needs.
+fn wait_for_robot<T>(
+    bridge: &std::thread::JoinHandle<T>,
+    progress: &BridgeProgress,
+    what: &str,
+    done: impl Fn(&BridgeProgress) -> bool,
+) {
+    let limit = std::time::Instant::now() + Duration::from_secs(300);
+    while !done(progress) && !bridge.is_finished() {
+        assert!(
+            std::time::Instant::now() < limit,
+            "waited 300 s for {what}: robot time {:.3} s, {} cycles, settled {}",
+            progress.robot_secs(),
+            progress.cycles(),
+            progress.settled()
+        );
+        std::thread::sleep(Duration::from_millis(5));
+    }
+}
+
 fn pose_of(v: &[f64; 7]) -> Isometry3<f64> {
     dmdflow::geometry::isometry_from_xyz_quat_xyzw([v[0], v[1], v[2]], [v[3], v[4], v[5], v[6]])
         .unwrap()
@@ -66,7 +87,7 @@ fn pose_of(v: &[f64; 7]) -> Isometry3<f64> {
 
 #[test]
 fn the_bridge_drives_the_simulated_fr3_through_a_sequence_of_actions() {
-    let _one = ONE_SIM.lock().unwrap_or_else(|e| e.into_inner());
+    let _one = support::one_realtime_loop();
     let python = support::python();
     let Some(sim) = support::franka_sim::start_or_skip("franka_sim::sequence", &python) else {
         return;
@@ -74,9 +95,14 @@ fn the_bridge_drives_the_simulated_fr3_through_a_sequence_of_actions() {
     let (tx, rx) = crossbeam_channel::bounded(64);
     let stop = Arc::new(AtomicBool::new(false));
     let address = sim.address.clone();
-    // Actions come 1.2 s apart here: no engine watchdog between them (the live test has it).
+    // The test paces itself on the robot's own time and waits for the arm to settle at each
+    // target: a loaded machine runs the simulator below 1 kHz (3.7 ms periods seen), so a
+    // wall-clock spacing would leave targets before the arm reached them.
+    static PROGRESS: BridgeProgress = BridgeProgress::new();
     let mut options = options(ActionMode::Pose);
-    options.engine_timeout_secs = 10.0;
+    // Actions come seconds apart here: no engine watchdog between them (the live test has it).
+    options.engine_timeout_secs = 1e6;
+    options.progress = Some(&PROGRESS);
     let bridge = std::thread::Builder::new()
         .name("bridge".into())
         .spawn(move || {
@@ -97,19 +123,31 @@ fn the_bridge_drives_the_simulated_fr3_through_a_sequence_of_actions() {
         pose_action([0.0, 0.0, 0.0], [0.1, 0.0, 0.0]),
         pose_action([-0.01, 0.01, -0.02], [0.0, -0.05, 0.0]),
     ];
-    std::thread::sleep(Duration::from_millis(500));
+    wait_for_robot(&bridge, &PROGRESS, "the loop to start", |p| {
+        p.cycles() > 100
+    });
     let mut gone = false;
-    for action in actions.into_iter().chain([BridgeInput::Stop]) {
-        let stop = matches!(action, BridgeInput::Stop);
+    for (i, action) in actions.into_iter().enumerate() {
         // A send fails only when the bridge has ended: its result says why.
         if tx.send(action).is_err() {
             gone = true;
             break;
         }
-        if !stop {
-            std::thread::sleep(Duration::from_millis(1200));
-        }
+        // The target is taken on the next cycle; then the interpolator runs to it and stops,
+        // and the measured pose is given a quarter second of robot time to follow.
+        let sent_at = PROGRESS.robot_secs();
+        wait_for_robot(
+            &bridge,
+            &PROGRESS,
+            &format!("the arm to settle at target {i}"),
+            |p| p.robot_secs() > sent_at + 0.05 && p.settled(),
+        );
+        let settled_at = PROGRESS.robot_secs();
+        wait_for_robot(&bridge, &PROGRESS, "a quarter second of robot time", |p| {
+            p.robot_secs() > settled_at + 0.25
+        });
     }
+    gone |= tx.send(BridgeInput::Stop).is_err();
     let report = bridge
         .join()
         .unwrap()
@@ -165,7 +203,7 @@ fn the_bridge_drives_the_simulated_fr3_through_a_sequence_of_actions() {
     reason = "one end-to-end scenario, read top to bottom"
 )]
 fn a_live_policy_drives_the_bridge_and_losing_the_engine_holds_the_arm() {
-    let _one = ONE_SIM.lock().unwrap_or_else(|e| e.into_inner());
+    let _one = support::one_realtime_loop();
     let python = support::python();
     let Some(sim) = support::franka_sim::start_or_skip("franka_sim::live", &python) else {
         return;
@@ -197,7 +235,11 @@ fn a_live_policy_drives_the_bridge_and_losing_the_engine_holds_the_arm() {
             "--realtime",
             "ignore",
             "--idle-exit-secs",
-            "1.5",
+            "3",
+            // A slow machine's policy (200 ms a call on one thread seen) leaves gaps between
+            // actions that the default 0.3 s would take for a lost engine before the kill.
+            "--engine-timeout-secs",
+            "1.0",
             "--max-secs",
             "60",
         ])
@@ -206,6 +248,8 @@ fn a_live_policy_drives_the_bridge_and_losing_the_engine_holds_the_arm() {
         .stderr(Stdio::piped())
         .spawn()
         .unwrap();
+    // The test listens to the engine's actions too.
+    let listener = dmdflow::transport::shm::ShmSubscriber::open(&action_service).unwrap();
     std::thread::sleep(Duration::from_millis(1000));
     let graph = dir.path().join("live.toml");
     std::fs::write(
@@ -244,8 +288,24 @@ fn a_live_policy_drives_the_bridge_and_losing_the_engine_holds_the_arm() {
             .spawn()
             .unwrap(),
     );
-    // Let the policy move the arm, then lose the engine mid-motion.
-    std::thread::sleep(Duration::from_millis(2500));
+    // Let the policy move the arm (the test counts the moves it publishes, beside the bridge),
+    // then lose the engine mid-motion. Waiting for moves, not for a time, keeps the test true
+    // on a machine where the engine starts or infers slowly.
+    let mut moves = 0;
+    let limit = std::time::Instant::now() + Duration::from_secs(120);
+    while moves < 8 {
+        assert!(
+            std::time::Instant::now() < limit,
+            "only {moves} moves from the engine in 120 s"
+        );
+        match listener.receive().unwrap() {
+            Some((_, payload)) => {
+                let record = dmdflow::transport::shm::decode_action(&payload).unwrap();
+                moves += usize::from(!record.is_hold());
+            }
+            None => std::thread::sleep(Duration::from_millis(2)),
+        }
+    }
     engine.kill().unwrap();
     engine.wait().unwrap();
     let bridge = bridge.wait_with_output().unwrap();
@@ -289,7 +349,7 @@ fn a_live_policy_drives_the_bridge_and_losing_the_engine_holds_the_arm() {
 
 #[test]
 fn losing_the_robot_mid_motion_ends_the_loop_and_says_so() {
-    let _one = ONE_SIM.lock().unwrap_or_else(|e| e.into_inner());
+    let _one = support::one_realtime_loop();
     let python = support::python();
     let Some(mut sim) = support::franka_sim::start_or_skip("franka_sim::robot-lost", &python)
     else {
@@ -333,8 +393,9 @@ fn losing_the_robot_mid_motion_ends_the_loop_and_says_so() {
         error.to_string().contains("connection to the robot lost"),
         "{error}"
     );
-    // franka-rs gives up on the UDP stream after 1 s of silence.
-    assert!(started.elapsed() < Duration::from_secs(5));
+    // franka-rs gives up on the UDP stream after 1 s of silence (the rest is a loaded
+    // machine's scheduling, generously).
+    assert!(started.elapsed() < Duration::from_secs(15));
     assert_eq!(report.limits.violating_commands, 0);
 }
 

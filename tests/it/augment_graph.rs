@@ -2,7 +2,7 @@
 //! warp against the recorder's rendering of the perturbed camera, byte-identical shards
 //! whatever the thread count, and shards as Python's `webdataset` reads them.
 
-mod support;
+use crate::support;
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};

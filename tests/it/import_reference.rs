@@ -2,7 +2,7 @@
 //! an MCAP log with the same images (byte for byte), the same poses and the gripper states,
 //! which the augmentation graph then carries into its labels.
 
-mod support;
+use crate::support;
 
 use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
@@ -69,7 +69,7 @@ fn import(dir: &Path, out: &Path) -> std::process::Output {
         .arg("--out")
         .arg(out)
         .args(["--intrinsics", "52,52,32,24"])
-        // These logs are short: the reference's 60-frame gate is tested in tests/reallogs.rs.
+        // These logs are short: the reference's 60-frame gate is tested in tests/it/reallogs.rs.
         .args(["--min-valid", "1"])
         .output()
         .unwrap()

@@ -3,7 +3,7 @@
 //! input fails alone with its reason; a changed input is redone; a graph without its bulk
 //! settings is rejected where the settings belong.
 
-mod support;
+use crate::support;
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};

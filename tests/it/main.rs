@@ -1,0 +1,34 @@
+//! The integration tests, one binary (as ripgrep lays them out): one link of the engine and
+//! its dependencies instead of one per file, which kept the first build and CI slow and
+//! their disk large on a 2-core machine. Each module is one area, named as its file.
+
+mod support;
+
+mod augment_graph;
+mod bulk_run;
+mod cli;
+mod experiment;
+mod franka_sim;
+mod fuzz;
+mod graph_check;
+mod import_reference;
+mod layering;
+mod lerobot_dataset;
+mod lerobot_loader;
+mod live_loop;
+mod mcap_encodings;
+mod mcap_pipeline;
+mod mcap_python_reader;
+mod mcap_real_files;
+mod models_diffusion;
+mod models_policy;
+mod models_reference;
+mod models_samplers;
+mod pose_files;
+mod reallogs;
+mod recorder_roundtrip;
+mod runtime_run;
+mod shard_python_reader;
+mod shm_live;
+mod sim_loop;
+mod train_policy;

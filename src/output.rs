@@ -5,6 +5,8 @@
 //!
 //! Every writer goes through [`PartialFile`]: the MCAP writer, the shard writer, `frame-log`
 //! (through [`OutputFile`]), bulk markers and reports ([`write_atomic`]) and the merge.
+//! Folders have the same cycle in [`PartialDir`] (`NAME.partial/`): `shard-write`'s shard
+//! folder, `lerobot-write`'s dataset and the bulk merge's `lerobot/`.
 
 use std::fs::{File, OpenOptions};
 use std::io::{self, BufWriter, Seek, SeekFrom, Write};
@@ -50,13 +52,17 @@ pub enum OutputError {
     },
     #[error("{} already exists: refusing to replace a file this run did not make", path.display())]
     Exists { path: PathBuf },
+    #[error("{} exists and is not {what}: refusing to replace it", path.display())]
+    NotOurs { path: PathBuf, what: &'static str },
 }
 
 impl OutputError {
     /// The file the error is about.
     pub fn path(&self) -> &Path {
         match self {
-            OutputError::Io { path, .. } | OutputError::Exists { path } => path,
+            OutputError::Io { path, .. }
+            | OutputError::Exists { path }
+            | OutputError::NotOurs { path, .. } => path,
         }
     }
 }
@@ -342,6 +348,131 @@ impl Drop for PartialFile {
     }
 }
 
+/// What a staged folder may replace: a folder a previous run of ours left at the final name,
+/// recognised by the files only we write there (a shard folder's manifest, a dataset's
+/// `meta/dmdflow.json`), so a run never deletes a folder someone else made.
+#[derive(Debug, Clone, Copy)]
+pub struct FolderKind {
+    /// What such a folder is, for messages ("a shard folder of a previous run (it has no
+    /// manifest.json)").
+    pub what: &'static str,
+    /// Whether `path` is a complete folder of this kind.
+    pub is_ours: fn(&Path) -> bool,
+}
+
+impl FolderKind {
+    /// Ok where nothing is at `path` or a folder of ours is; the refusal otherwise.
+    pub fn check_replaceable(&self, path: &Path) -> Result<(), OutputError> {
+        if path.exists() && !(self.is_ours)(path) {
+            return Err(OutputError::NotOurs {
+                path: path.to_path_buf(),
+                what: self.what,
+            });
+        }
+        Ok(())
+    }
+}
+
+/// A folder being written as `NAME.partial/`, the folder counterpart of [`PartialFile`]:
+/// renamed to `NAME` when the run completes (replacing only a previous folder of ours, and
+/// only then, so a failed run never loses it), kept as `NAME.partial/` when interrupted,
+/// removed when the run failed or the folder was dropped unclosed.
+pub struct PartialDir {
+    path: PathBuf,
+    partial: PathBuf,
+    kind: FolderKind,
+    /// False once closed: dropping it then leaves the folder alone.
+    open: bool,
+}
+
+impl PartialDir {
+    /// Starts `path` as an empty `path.partial/` (with its parent folders). A staging folder
+    /// left by an interrupted or killed run was never output and is removed; a folder at
+    /// `path` that is not one of ours is refused now, before anything is written.
+    pub fn create(path: &Path, kind: FolderKind) -> Result<PartialDir, OutputError> {
+        kind.check_replaceable(path)?;
+        let partial = partial_path(path);
+        if std::fs::symlink_metadata(&partial).is_ok() {
+            remove_any(&partial).map_err(io_error("remove the stale", &partial))?;
+        }
+        std::fs::create_dir_all(&partial).map_err(io_error("create", &partial))?;
+        Ok(PartialDir {
+            path: path.to_path_buf(),
+            partial,
+            kind,
+            open: true,
+        })
+    }
+
+    /// The final name.
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    /// The folder's name until it is committed: where its files are written.
+    pub fn partial_path(&self) -> &Path {
+        &self.partial
+    }
+
+    /// Closes the folder as the run's outcome says: committed, kept as partial or removed
+    /// (None). Returns where it lies.
+    pub fn close(self, outcome: Outcome) -> Result<Option<PathBuf>, OutputError> {
+        match outcome {
+            Outcome::Complete => self.commit().map(Some),
+            Outcome::Interrupted => Ok(Some(self.keep_partial())),
+            Outcome::Failed => self.remove().map(|()| None),
+        }
+    }
+
+    /// Renames the folder to its final name, replacing a previous folder of ours (checked
+    /// again: one may have appeared since the start). A reader sees the old folder, then
+    /// none, then the new one; never a mix.
+    pub fn commit(mut self) -> Result<PathBuf, OutputError> {
+        self.kind.check_replaceable(&self.path)?;
+        if self.path.exists() {
+            remove_any(&self.path).map_err(io_error("replace", &self.path))?;
+        }
+        std::fs::rename(&self.partial, &self.path)
+            .map_err(io_error("rename into place", &self.partial))?;
+        self.open = false;
+        Ok(self.path.clone())
+    }
+
+    /// Leaves the folder as `NAME.partial/`: what an interrupted run wrote.
+    pub fn keep_partial(mut self) -> PathBuf {
+        self.open = false;
+        self.partial.clone()
+    }
+
+    /// Removes the staging folder and everything in it.
+    pub fn remove(mut self) -> Result<(), OutputError> {
+        self.open = false;
+        remove_any(&self.partial).map_err(io_error("remove", &self.partial))
+    }
+}
+
+impl Drop for PartialDir {
+    fn drop(&mut self) {
+        if self.open {
+            // Best effort: this runs on error paths, where the first error is the one to tell.
+            let _ = remove_any(&self.partial);
+        }
+    }
+}
+
+/// Removes a file or a folder (not following a link); a path that is not there is fine.
+pub fn remove_any(path: &Path) -> io::Result<()> {
+    let result = match std::fs::symlink_metadata(path) {
+        Ok(m) if m.is_dir() => std::fs::remove_dir_all(path),
+        Ok(_) => std::fs::remove_file(path),
+        Err(e) => Err(e),
+    };
+    match result {
+        Err(e) if e.kind() == io::ErrorKind::NotFound => Ok(()),
+        other => other,
+    }
+}
+
 /// An output file of items (records, lines) whose fate is the run's outcome: the file of a
 /// sink such as `frame-log`.
 pub struct OutputFile {
@@ -466,6 +597,71 @@ mod tests {
         let closed = file.commit().unwrap();
         assert_eq!(std::fs::read(&closed.path).unwrap(), b"aXcd");
         assert_eq!((closed.sha256, closed.bytes), (None, 4));
+    }
+
+    fn has_marker(dir: &Path) -> bool {
+        dir.join("ours").is_file()
+    }
+
+    const OURS: FolderKind = FolderKind {
+        what: "a test folder (no `ours`)",
+        is_ours: has_marker,
+    };
+
+    fn staged(path: &Path, text: &[u8]) -> PartialDir {
+        let dir = PartialDir::create(path, OURS).unwrap();
+        std::fs::write(dir.partial_path().join("ours"), text).unwrap();
+        dir
+    }
+
+    #[test]
+    fn a_staged_folder_is_renamed_on_commit_replacing_only_ours() {
+        let tmp = tempfile::tempdir().unwrap();
+        let path = tmp.path().join("set");
+        let dir = staged(&path, b"1");
+        assert_eq!(dir.partial_path(), tmp.path().join("set.partial"));
+        assert!(!path.exists());
+        assert_eq!(dir.commit().unwrap(), path);
+        assert_eq!(std::fs::read(path.join("ours")).unwrap(), b"1");
+        // A second run replaces the first one's folder, only when it completes.
+        let second = staged(&path, b"2");
+        assert_eq!(std::fs::read(path.join("ours")).unwrap(), b"1");
+        second.commit().unwrap();
+        assert_eq!(std::fs::read(path.join("ours")).unwrap(), b"2");
+        assert_eq!(std::fs::read_dir(tmp.path()).unwrap().count(), 1);
+        // A folder someone else made is refused at the start and at commit.
+        let theirs = tmp.path().join("theirs");
+        std::fs::create_dir(&theirs).unwrap();
+        assert!(matches!(
+            PartialDir::create(&theirs, OURS),
+            Err(OutputError::NotOurs { .. })
+        ));
+        let late = tmp.path().join("late");
+        let dir = staged(&late, b"3");
+        std::fs::create_dir(&late).unwrap();
+        assert!(matches!(dir.commit(), Err(OutputError::NotOurs { .. })));
+        assert!(late.is_dir() && !late.join("ours").exists());
+    }
+
+    #[test]
+    fn a_staged_folder_is_kept_when_interrupted_and_removed_when_failed_or_dropped() {
+        let tmp = tempfile::tempdir().unwrap();
+        let path = tmp.path().join("set");
+        let kept = staged(&path, b"x").close(Outcome::Interrupted).unwrap();
+        assert_eq!(kept, Some(tmp.path().join("set.partial")));
+        assert!(tmp.path().join("set.partial/ours").is_file() && !path.exists());
+        // The next run starts over: the interrupted folder was never output.
+        let dir = PartialDir::create(&path, OURS).unwrap();
+        assert_eq!(std::fs::read_dir(dir.partial_path()).unwrap().count(), 0);
+        drop(dir);
+        assert_eq!(std::fs::read_dir(tmp.path()).unwrap().count(), 0);
+        assert!(
+            staged(&path, b"y")
+                .close(Outcome::Failed)
+                .unwrap()
+                .is_none()
+        );
+        assert_eq!(std::fs::read_dir(tmp.path()).unwrap().count(), 0);
     }
 
     #[test]

@@ -20,7 +20,7 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
-use crate::output::{Closed, OutputError, PartialFile};
+use crate::output::{Closed, FolderKind, OutputError, PartialFile};
 
 /// Name of the manifest of a committed run.
 pub const MANIFEST_NAME: &str = "manifest.json";
@@ -67,6 +67,17 @@ pub struct ShardSample {
     /// A JSON object (or null for none) whose fields follow `key` and `shard` in this
     /// sample's `index.jsonl` line.
     pub index_entry: serde_json::Value,
+}
+
+/// A shard folder a previous run wrote, the one kind of folder `shard-write` replaces.
+pub const SHARD_FOLDER: FolderKind = FolderKind {
+    what: "a shard folder of a previous run (it has no manifest.json)",
+    is_ours: is_shard_folder,
+};
+
+/// Whether `path` is a folder with a committed `manifest.json`.
+pub fn is_shard_folder(path: &Path) -> bool {
+    path.is_dir() && path.join(MANIFEST_NAME).is_file()
 }
 
 /// What a run wrote; serialised as `manifest.json` (or `manifest.json.partial`).
@@ -181,7 +192,9 @@ fn io_err<'a>(action: &'static str, path: &'a Path) -> impl FnOnce(io::Error) ->
 impl From<OutputError> for ShardError {
     fn from(error: OutputError) -> Self {
         match error {
-            OutputError::Exists { path } => ShardError::FileExists { path },
+            OutputError::Exists { path } | OutputError::NotOurs { path, .. } => {
+                ShardError::FileExists { path }
+            }
             OutputError::Io {
                 action,
                 path,
@@ -745,8 +758,7 @@ mod tests {
     fn sha256_file(path: &Path) -> String {
         use sha2::{Digest, Sha256};
         let data = fs::read(path).unwrap();
-        let digest = Sha256::digest(&data);
-        digest.iter().map(|b| format!("{b:02x}")).collect()
+        crate::output::hex(&Sha256::digest(&data))
     }
 
     #[test]

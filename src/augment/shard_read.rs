@@ -76,10 +76,6 @@ fn io<'a>(
     }
 }
 
-fn hex(digest: &[u8]) -> String {
-    digest.iter().map(|b| format!("{b:02x}")).collect()
-}
-
 impl ShardFolder {
     /// Reads and checks `dir/manifest.json`.
     pub fn open(dir: &Path) -> Result<ShardFolder, ShardReadError> {
@@ -108,7 +104,7 @@ impl ShardFolder {
         Ok(ShardFolder {
             dir: dir.to_path_buf(),
             manifest,
-            manifest_sha256: hex(&Sha256::digest(&bytes)),
+            manifest_sha256: crate::output::hex(&Sha256::digest(&bytes)),
         })
     }
 
@@ -135,7 +131,7 @@ impl ShardFolder {
                 }
                 .into());
             }
-            let sha = hex(&Sha256::digest(&bytes));
+            let sha = crate::output::hex(&Sha256::digest(&bytes));
             if sha != entry.sha256 {
                 return Err(ShardReadError::Changed {
                     path,

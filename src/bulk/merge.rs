@@ -11,7 +11,8 @@ use serde::Serialize;
 use super::marker::{self, DoneMarker};
 use super::report::{BulkReport, InputStatus};
 use crate::augment::shard::{FileEntry, INDEX_NAME, MANIFEST_NAME, ShardEntry, ShardManifest};
-use crate::output::{OutputError, PartialFile};
+use crate::ops::lerobot_write::DATASET_FOLDER;
+use crate::output::{OutputError, PartialDir, PartialFile};
 
 /// Value of [`MergedManifest::format`].
 pub const MERGED_FORMAT: &str = "dmdflow-bulk";
@@ -250,26 +251,19 @@ pub fn merge(dir: &Path) -> Result<MergeSummary, MergeError> {
     })
 }
 
-/// Merges the inputs' LeRobot datasets into `dir/lerobot` through a staging folder: the
+/// Merges the inputs' LeRobot datasets into `dir/lerobot` through a staged folder: the
 /// previous merge is replaced only by a complete one.
 fn merge_lerobot(dir: &Path, datasets: &[PathBuf]) -> Result<(), MergeError> {
     let path = dir.join(LEROBOT_MERGED);
-    let staging = crate::output::partial_path(&path);
-    let io = |path: &Path| {
-        let path = path.to_path_buf();
-        move |source| MergeError::Write { path, source }
-    };
-    if staging.exists() {
-        std::fs::remove_dir_all(&staging).map_err(io(&staging))?;
-    }
-    crate::lerobot::merge_datasets(datasets, &staging).map_err(|source| MergeError::LeRobot {
-        path: path.clone(),
-        source,
+    let folder = PartialDir::create(&path, DATASET_FOLDER)?;
+    crate::lerobot::merge_datasets(datasets, folder.partial_path()).map_err(|source| {
+        MergeError::LeRobot {
+            path: path.clone(),
+            source,
+        }
     })?;
-    if path.exists() {
-        std::fs::remove_dir_all(&path).map_err(io(&path))?;
-    }
-    std::fs::rename(&staging, &path).map_err(io(&path))
+    folder.commit()?;
+    Ok(())
 }
 
 /// The shard reports of one split, all of them, in shard order.

@@ -13,7 +13,7 @@ use super::marker::{self, DoneMarker, MARKER_VERSION};
 use super::report::{BulkReport, InputReport, InputStatus};
 use crate::graph::{self, Graph, Override};
 use crate::operator::Outcome;
-use crate::output::partial_path;
+use crate::output::{partial_path, remove_any};
 use crate::runtime::{self, RunOptions, RunReport};
 
 /// What a bulk run needs besides the graph.
@@ -542,17 +542,4 @@ fn source_and_sink_items(graph: &Graph, report: &RunReport) -> (u64, u64) {
         }
     }
     (frames, samples)
-}
-
-/// Removes a file or a folder; a path that is not there is fine.
-fn remove_any(path: &Path) -> std::io::Result<()> {
-    let result = match std::fs::symlink_metadata(path) {
-        Ok(m) if m.is_dir() => std::fs::remove_dir_all(path),
-        Ok(_) => std::fs::remove_file(path),
-        Err(e) => Err(e),
-    };
-    match result {
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(()),
-        other => other,
-    }
 }

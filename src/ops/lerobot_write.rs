@@ -21,6 +21,7 @@ use crate::lerobot::{
     DatasetOptions, DatasetWriter, Dtype, Feature, FrameValue, LeRobotError, VideoCodec,
     VideoOptions,
 };
+use crate::output::{FolderKind, PartialDir};
 use crate::operator::{
     BoxError, Built, NodeContext, Operator, OperatorKind, Outcome, ParamProblem, PortSpec, Written,
 };
@@ -184,9 +185,8 @@ impl OperatorKind for LeRobotWrite {
             )),
             _ => {}
         }
-        let path = ctx.resolve(&config.path);
-        if path.exists() && !is_dmdflow_dataset(&path) {
-            problems.push(ParamProblem::new("path", format!("{} exists and is not a dataset of a previous run (no meta/info.json and meta/dmdflow.json); refusing to replace it", path.display())));
+        if let Err(refused) = DATASET_FOLDER.check_replaceable(&ctx.resolve(&config.path)) {
+            problems.push(ParamProblem::new("path", refused.to_string()));
         }
         problems
     }
@@ -204,6 +204,7 @@ impl OperatorKind for LeRobotWrite {
             config,
             graph: ctx.graph.clone(),
             dataset: None,
+            folder: None,
             episode: None,
             episodes: Vec::new(),
             units: None,
@@ -223,12 +224,6 @@ pub enum LeRobotWriteError {
     },
     #[error("node {node}: no frames arrived, so there is no dataset to write to {}", path.display())]
     NoFrames { node: String, path: PathBuf },
-    #[error("cannot {action} {}: {source}", path.display())]
-    Io {
-        action: &'static str,
-        path: PathBuf,
-        source: std::io::Error,
-    },
 }
 
 /// What the first frame fixed about every frame.
@@ -258,6 +253,8 @@ struct LeRobotWriteNode {
     config: LeRobotWriteConfig,
     graph: Arc<Value>,
     dataset: Option<(DatasetWriter, Shape)>,
+    /// The staged folder the dataset is written in, from its first frame.
+    folder: Option<PartialDir>,
     episode: Option<Episode>,
     /// Per finished episode: its log and what the checks found.
     episodes: Vec<Value>,
@@ -265,9 +262,12 @@ struct LeRobotWriteNode {
     units: Option<&'static str>,
 }
 
-fn staging_path(path: &Path) -> PathBuf {
-    crate::output::partial_path(path)
-}
+/// A dataset a previous run of ours wrote, the one kind of folder `lerobot-write` (and the
+/// bulk merge's `lerobot/`) replaces.
+pub const DATASET_FOLDER: FolderKind = FolderKind {
+    what: "a dataset of a previous run (no meta/info.json and meta/dmdflow.json)",
+    is_ours: is_dmdflow_dataset,
+};
 
 /// RGB8 pixels of an image, converted where it is stored otherwise.
 fn rgb(image: &Image) -> Cow<'_, [u8]> {
@@ -390,15 +390,7 @@ impl LeRobotWriteNode {
         if self.dataset.is_some() {
             return Ok(());
         }
-        let staging = staging_path(&self.path);
-        // A staging folder left by an interrupted or killed run is never output: start over.
-        if staging.exists() {
-            std::fs::remove_dir_all(&staging).map_err(|source| LeRobotWriteError::Io {
-                action: "remove the stale",
-                path: staging.clone(),
-                source,
-            })?;
-        }
+        let folder = PartialDir::create(&self.path, DATASET_FOLDER)?;
         let video =
             VideoOptions {
                 codec: self.config.video_codec,
@@ -427,7 +419,8 @@ impl LeRobotWriteNode {
             chunks_size: self.config.chunks_size,
             data_files_size_in_mb: self.config.data_files_size_in_mb,
         };
-        self.dataset = Some((DatasetWriter::create(&staging, options)?, shape));
+        self.dataset = Some((DatasetWriter::create(folder.partial_path(), options)?, shape));
+        self.folder = Some(folder);
         Ok(())
     }
 
@@ -676,9 +669,8 @@ impl Operator for LeRobotWriteNode {
     }
 
     fn finish(&mut self, outcome: Outcome) -> Result<Vec<Written>, BoxError> {
-        let staging = staging_path(&self.path);
         let made_by = self.made_by(self.units);
-        let Some((dataset, _)) = self.dataset.take() else {
+        let (Some((dataset, _)), Some(folder)) = (self.dataset.take(), self.folder.take()) else {
             return match outcome {
                 Outcome::Complete => Err(LeRobotWriteError::NoFrames {
                     node: self.node.clone(),
@@ -688,47 +680,20 @@ impl Operator for LeRobotWriteNode {
                 _ => Ok(Vec::new()),
             };
         };
-        match outcome {
-            Outcome::Failed => {
-                drop(dataset);
-                // Best effort: a failed run must leave nothing that could be taken as output.
-                let _ = std::fs::remove_dir_all(&staging);
-                Ok(Vec::new())
-            }
-            Outcome::Interrupted => {
-                let summary = dataset.finish(made_by)?;
-                Ok(vec![Written {
-                    path: staging,
-                    items: summary.frames,
-                    bytes: summary.bytes,
-                    complete: false,
-                }])
-            }
-            Outcome::Complete => {
-                let summary = dataset.finish(made_by)?;
-                // The previous run's dataset (checked to be one) goes only now, so a failed
-                // run never loses it.
-                if is_dmdflow_dataset(&self.path) {
-                    std::fs::remove_dir_all(&self.path).map_err(|source| {
-                        LeRobotWriteError::Io {
-                            action: "replace",
-                            path: self.path.clone(),
-                            source,
-                        }
-                    })?;
-                }
-                std::fs::rename(&staging, &self.path).map_err(|source| LeRobotWriteError::Io {
-                    action: "rename the finished dataset to",
-                    path: self.path.clone(),
-                    source,
-                })?;
-                Ok(vec![Written {
-                    path: self.path.clone(),
-                    items: summary.frames,
-                    bytes: summary.bytes,
-                    complete: true,
-                }])
-            }
+        if outcome == Outcome::Failed {
+            drop(dataset);
+            folder.remove()?;
+            return Ok(Vec::new());
         }
+        let summary = dataset.finish(made_by)?;
+        let Some(path) = folder.close(outcome)? else {
+            return Ok(Vec::new());
+        };
+        Ok(vec![Written {
+            path,
+            items: summary.frames,
+            bytes: summary.bytes,
+            complete: outcome == Outcome::Complete,
+        }])
     }
 }

@@ -14,7 +14,7 @@ use serde::{Deserialize, Serialize};
 use serde_json::json;
 
 use crate::augment::sample::{key_stem, log_stem, pose_json, sample_json};
-use crate::augment::shard::{MANIFEST_NAME, ShardOptions, ShardSample, ShardWriter};
+use crate::augment::shard::{SHARD_FOLDER, ShardOptions, ShardSample, ShardWriter};
 use crate::codecs::{CompressedImageMsg, Message, PoseMsg};
 use crate::frame::{Frame, FrameKind, Image, ImageFormat, LabeledSample, ViewPair};
 use crate::mcapio::LogWriter;
@@ -22,6 +22,7 @@ use crate::operator::{
     BoxError, Built, InOrder, NodeContext, OperatorKind, Outcome, ParamProblem, PerFrame,
     PerFrameNode, PortSpec, Prepared, Written,
 };
+use crate::output::PartialDir;
 use crate::ops::decode::encode;
 use crate::transport::Emitter;
 
@@ -105,8 +106,10 @@ impl OperatorKind for ShardWrite {
             });
         }
         let path = ctx.resolve(&config.path);
-        if config.format == ShardFormat::Webdataset && path.exists() && !is_shard_folder(&path) {
-            problems.push(ParamProblem::new("path", format!("{} exists and is not a shard folder of a previous run (no {MANIFEST_NAME}); refusing to replace it", path.display())));
+        if config.format == ShardFormat::Webdataset
+            && let Err(refused) = SHARD_FOLDER.check_replaceable(&path)
+        {
+            problems.push(ParamProblem::new("path", refused.to_string()));
         }
         problems
     }
@@ -127,22 +130,8 @@ impl OperatorKind for ShardWrite {
     }
 }
 
-fn is_shard_folder(path: &Path) -> bool {
-    path.is_dir() && path.join(MANIFEST_NAME).is_file()
-}
-
-fn staging_path(path: &Path) -> PathBuf {
-    crate::output::partial_path(path)
-}
-
 #[derive(Debug, thiserror::Error)]
 pub enum ShardWriteError {
-    #[error("cannot {action} {}: {source}", path.display())]
-    Io {
-        action: &'static str,
-        path: PathBuf,
-        source: std::io::Error,
-    },
     #[error("cannot encode {key} as an image: {source}")]
     Encode {
         key: String,
@@ -151,7 +140,8 @@ pub enum ShardWriteError {
 }
 
 enum Target {
-    Shards(Box<ShardWriter>),
+    /// The shard writer and the staged folder it writes in.
+    Shards(Box<ShardWriter>, PartialDir),
     Mcap(Box<LogWriter>),
 }
 
@@ -356,29 +346,15 @@ impl ShardWriteNode {
 
 impl InOrder for ShardWriteNode {
     fn start(&mut self) -> Result<(), BoxError> {
-        let staging = staging_path(&self.path);
         self.target = Some(match self.format {
             ShardFormat::Webdataset => {
-                // A staging folder left by an interrupted or killed run is never output: start over.
-                if staging.exists() {
-                    std::fs::remove_dir_all(&staging).map_err(|source| ShardWriteError::Io {
-                        action: "remove the stale",
-                        path: staging.clone(),
-                        source,
-                    })?;
-                }
-                let mut options = ShardOptions::new(&staging, self.samples_per_shard);
+                let folder = PartialDir::create(&self.path, SHARD_FOLDER)?;
+                let mut options = ShardOptions::new(folder.partial_path(), self.samples_per_shard);
                 options.prefix = "shard".into();
-                Target::Shards(Box::new(ShardWriter::create(options)?))
+                Target::Shards(Box::new(ShardWriter::create(options)?), folder)
             }
             ShardFormat::Mcap => {
-                if let Some(dir) = self.path.parent().filter(|d| !d.as_os_str().is_empty()) {
-                    std::fs::create_dir_all(dir).map_err(|source| ShardWriteError::Io {
-                        action: "create",
-                        path: dir.to_path_buf(),
-                        source,
-                    })?;
-                }
+                crate::output::create_parent_dir(&self.path)?;
                 Target::Mcap(Box::new(LogWriter::create(&self.path)?))
             }
         });
@@ -396,7 +372,7 @@ impl InOrder for ShardWriteNode {
             );
         };
         match (self.target.as_mut(), encoded.item) {
-            (Some(Target::Shards(w)), EncodedItem::Shard(sample)) => w.write(&sample)?,
+            (Some(Target::Shards(w, _)), EncodedItem::Shard(sample)) => w.write(&sample)?,
             (Some(Target::Mcap(w)), EncodedItem::Mcap(Some((sample, jpeg)))) => {
                 Self::write_mcap(w, &sample, jpeg)?
             }
@@ -412,45 +388,26 @@ impl InOrder for ShardWriteNode {
         let Some(target) = self.target.take() else {
             return Ok(Vec::new());
         };
-        let staging = staging_path(&self.path);
         match (target, outcome) {
-            (Target::Shards(w), Outcome::Failed) => {
+            (Target::Shards(w, folder), Outcome::Failed) => {
                 w.abort()?;
-                let _ = std::fs::remove_dir(&staging);
+                folder.remove()?;
                 Ok(Vec::new())
             }
-            (Target::Shards(w), Outcome::Interrupted) => {
-                let manifest = w.finish_partial(extra)?;
-                let bytes = manifest.shards.iter().map(|s| s.bytes).sum();
+            (Target::Shards(w, folder), outcome) => {
+                let manifest = if outcome == Outcome::Complete {
+                    w.commit(extra)?
+                } else {
+                    w.finish_partial(extra)?
+                };
+                let Some(path) = folder.close(outcome)? else {
+                    return Ok(Vec::new());
+                };
                 Ok(vec![Written {
-                    path: staging,
+                    path,
                     items: manifest.samples,
-                    bytes,
-                    complete: false,
-                }])
-            }
-            (Target::Shards(w), Outcome::Complete) => {
-                let manifest = w.commit(extra)?;
-                // Swap the finished folder in; the previous run's folder (checked to be one)
-                // goes only now, so a failed run never loses it.
-                if is_shard_folder(&self.path) {
-                    std::fs::remove_dir_all(&self.path).map_err(|source| ShardWriteError::Io {
-                        action: "replace",
-                        path: self.path.clone(),
-                        source,
-                    })?;
-                }
-                std::fs::rename(&staging, &self.path).map_err(|source| ShardWriteError::Io {
-                    action: "rename the finished shards to",
-                    path: self.path.clone(),
-                    source,
-                })?;
-                let bytes = manifest.shards.iter().map(|s| s.bytes).sum();
-                Ok(vec![Written {
-                    path: self.path.clone(),
-                    items: manifest.samples,
-                    bytes,
-                    complete: true,
+                    bytes: manifest.shards.iter().map(|s| s.bytes).sum(),
+                    complete: outcome == Outcome::Complete,
                 }])
             }
             (Target::Mcap(w), Outcome::Failed) => {

@@ -1,6 +1,7 @@
 //! `dmdflow run GRAPH --inputs`: a real process killed at seeded random points and rerun
-//! gives the bytes of an uninterrupted run; 1, 2 and 3 shards merged give the same; a bad
-//! input fails alone with its reason; a changed input is redone; a graph without its bulk
+//! gives the bytes of an uninterrupted run; 1, 2 and 3 shards merged give the same; a half
+//! done output folder moved elsewhere resumes and merges to the same bytes; a bad input
+//! fails alone with its reason; a changed input is redone; a graph without its bulk
 //! settings is rejected where the settings belong.
 
 mod support;
@@ -89,7 +90,6 @@ fn stderr(o: &Output) -> String {
 fn killed_runs_resume_to_the_bytes_of_an_uninterrupted_run() {
     let tmp = tempfile::tempdir().unwrap();
     let logs = logs(tmp.path(), 5);
-    // Outputs record their own path (the graph's parameters), so both runs use one folder.
     let out = tmp.path().join("out");
     let first = run(bulk(&logs, &out, &["--jobs", "2"]));
     assert_eq!(first.status.code(), Some(0), "{}", stderr(&first));
@@ -198,6 +198,50 @@ fn one_two_and_three_shards_merge_to_the_samples_of_one_run() {
             assert_eq!(merge.status.code(), Some(0), "{}", stderr(&merge));
         }
         assert_same(&want, &tree(&out), &format!("{n} shards"));
+    }
+}
+
+#[test]
+fn a_moved_output_folder_resumes_and_merges_to_the_bytes_of_a_direct_run() {
+    let tmp = tempfile::tempdir().unwrap();
+    let logs = logs(tmp.path(), 4);
+    let direct = tmp.path().join("direct");
+    let o = run(bulk(&logs, &direct, &[]));
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    let want = tree(&direct);
+    // Half the work in one place, then the folder moves (another mount, another machine).
+    let first = tmp.path().join("first");
+    let o = run(bulk(&logs, &first, &["--shard", "0/2"]));
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    let moved = tmp.path().join("elsewhere/moved");
+    std::fs::create_dir_all(moved.parent().unwrap()).unwrap();
+    std::fs::rename(&first, &moved).unwrap();
+    for shard in ["1/2", "0/2"] {
+        let o = run(bulk(&logs, &moved, &["--shard", shard]));
+        assert_eq!(o.status.code(), Some(0), "shard {shard}: {}", stderr(&o));
+    }
+    // The moved shard's inputs were done where it was: its markers still vouch for them.
+    let report: serde_json::Value = serde_json::from_slice(
+        &std::fs::read(moved.join("bulk-report-shard-0-of-2.json")).unwrap(),
+    )
+    .unwrap();
+    for input in report["inputs"].as_array().unwrap() {
+        assert_eq!(input["status"], "skipped", "{input}");
+    }
+    let merge = run({
+        let mut c = dmdflow();
+        c.arg("merge").arg(&moved);
+        c
+    });
+    assert_eq!(merge.status.code(), Some(0), "{}", stderr(&merge));
+    assert_same(&want, &tree(&moved), "a moved folder, resumed and merged");
+    // Nothing written names a folder of this machine.
+    for (name, bytes) in &want {
+        let text = String::from_utf8_lossy(bytes);
+        assert!(
+            !text.contains(&*tmp.path().to_string_lossy()),
+            "{name} names the folder it was written in"
+        );
     }
 }
 

@@ -292,33 +292,46 @@ impl Plan {
         format!("{}{}", output_name(&input.name), self.output_ext)
     }
 
-    fn overrides(&self, input: &Input, output: &Path, user: &[Override]) -> Vec<Override> {
+    /// The `--set` overrides for one input (its paths, absolute), and the values its outputs
+    /// record for them instead (the input's name, the output's path relative to the output
+    /// folder: see [`Graph::described_as`]).
+    fn overrides(
+        &self,
+        input: &Input,
+        output: (&Path, &str),
+        user: &[Override],
+    ) -> (Vec<Override>, Vec<(graph::ParamRef, toml::Value)>) {
         let mut overrides = user.to_vec();
+        let mut described = Vec::new();
         let path = input.path.to_string_lossy().into_owned();
         for (p, is_list) in &self.input_params {
-            let text = toml::Value::String(path.clone());
-            let value = if *is_list {
-                toml::Value::Array(vec![text])
-            } else {
-                text
+            let value = |text: &str| {
+                let text = toml::Value::String(text.to_owned());
+                if *is_list {
+                    toml::Value::Array(vec![text])
+                } else {
+                    text
+                }
             };
             overrides.push(Override {
                 target: p.node.clone(),
                 key: p.param.clone(),
                 text: format!("{p}={path}"),
-                value,
+                value: value(&path),
             });
+            described.push((p.clone(), value(&input.name)));
         }
         if let Some(p) = &self.output_param {
-            let out = output.to_string_lossy().into_owned();
+            let (out, rel) = (output.0.to_string_lossy().into_owned(), output.1);
             overrides.push(Override {
                 target: p.node.clone(),
                 key: p.param.clone(),
                 text: format!("{p}={out}"),
                 value: toml::Value::String(out),
             });
+            described.push((p.clone(), toml::Value::String(rel.to_owned())));
         }
-        overrides
+        (overrides, described)
     }
 
     fn run_input(
@@ -372,9 +385,9 @@ impl Plan {
         {
             return fail(format!("cannot create {}: {e}", parent.display()));
         }
-        let overrides = self.overrides(input, &output, &options.overrides);
+        let (overrides, described_as) = self.overrides(input, (&output, &rel), &options.overrides);
         let graph = match graph::load(&options.graph_file, &overrides) {
-            Ok(g) => g,
+            Ok(g) => Graph { described_as, ..g },
             Err(report) => {
                 let reasons: Vec<String> = report
                     .problems

@@ -35,6 +35,12 @@ pub struct Graph {
     pub workers: Option<usize>,
     /// The parameters a bulk run sets per input (`[graph] input` and `output`).
     pub bulk: BulkParams,
+    /// Values [`describe`](Graph::describe) records in place of the ones the run uses. A
+    /// bulk run sets each input's paths absolute and records the input by its name and the
+    /// output by its path relative to the output folder, so what its outputs say about
+    /// themselves names no folder of the machine: a moved output folder resumes and merges
+    /// as before. Empty outside bulk runs.
+    pub described_as: Vec<(ParamRef, toml::Value)>,
     pub nodes: Vec<NodeDecl>,
     pub edges: Vec<EdgeDecl>,
     /// Node indices in an order where every producer comes before its consumers.
@@ -89,8 +95,9 @@ impl Graph {
     }
 
     /// The graph as JSON: name, file name, mode, seed, and every node's operator, inputs and
-    /// parameters (after overrides), in file order. No absolute paths, so it is the same on
-    /// every machine.
+    /// parameters (after overrides, and with [`described_as`](Graph::described_as) in place
+    /// of the values it names), in file order. No absolute paths but those a user gave, so
+    /// it is the same on every machine.
     pub fn describe(&self) -> serde_json::Value {
         let nodes: Vec<serde_json::Value> = self
             .nodes
@@ -106,7 +113,13 @@ impl Graph {
                         (n.op.inputs[e.to_port].name.to_owned(), serde_json::json!(format!("{}.{}", from.name, from.op.outputs[e.from_port].name)))
                     })
                     .collect();
-                serde_json::json!({"name": n.name, "op": n.op.name, "params": n.params, "inputs": inputs})
+                let mut params = n.params.clone();
+                if let Some(table) = params.as_table_mut() {
+                    for (p, value) in self.described_as.iter().filter(|(p, _)| p.node == n.name) {
+                        table.insert(p.param.clone(), value.clone());
+                    }
+                }
+                serde_json::json!({"name": n.name, "op": n.op.name, "params": params, "inputs": inputs})
             })
             .collect();
         serde_json::json!({

@@ -179,6 +179,7 @@ impl Validator {
             seed: settings.seed,
             workers: settings.workers,
             bulk,
+            described_as: Vec::new(),
             nodes,
             edges: edges.into_iter().flatten().collect(),
             order: order?,

@@ -8,6 +8,11 @@ use indexmap::IndexMap;
 use serde::de::{self, Deserialize, Deserializer, MapAccess, SeqAccess, Visitor};
 use toml::Spanned;
 
+/// A TOML date or time where a parameter value goes: no parameter takes one.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("dates are not supported ({0})")]
+pub struct DateValue(pub String);
+
 /// A key with the span of its text in the file.
 pub type Key = Spanned<String>;
 
@@ -64,7 +69,7 @@ impl Value {
     }
 
     /// A value from outside any file (a `--set` override), with an empty span at `at`.
-    pub fn from_toml(value: &toml::Value, at: Range<usize>) -> Result<Value, String> {
+    pub fn from_toml(value: &toml::Value, at: Range<usize>) -> Result<Value, DateValue> {
         Ok(match value {
             toml::Value::String(s) => Value::String(s.clone()),
             toml::Value::Integer(i) => Value::Integer(*i),
@@ -74,7 +79,7 @@ impl Value {
                 items
                     .iter()
                     .map(|v| Ok(Spanned::new(at.clone(), Value::from_toml(v, at.clone())?)))
-                    .collect::<Result<_, String>>()?,
+                    .collect::<Result<_, DateValue>>()?,
             ),
             toml::Value::Table(t) => Value::Table(
                 t.iter()
@@ -84,9 +89,9 @@ impl Value {
                             Spanned::new(at.clone(), Value::from_toml(v, at.clone())?),
                         ))
                     })
-                    .collect::<Result<_, String>>()?,
+                    .collect::<Result<_, DateValue>>()?,
             ),
-            toml::Value::Datetime(d) => return Err(format!("dates are not supported ({d})")),
+            toml::Value::Datetime(d) => return Err(DateValue(d.to_string())),
         })
     }
 }

@@ -28,14 +28,11 @@ pub struct GripperStateMsg {
 
 impl GripperStateMsg {
     /// Parses one message; the error says what is wrong.
-    pub fn decode(data: &[u8]) -> Result<GripperStateMsg, String> {
-        let msg: GripperStateMsg = serde_json::from_slice(data)
-            .map_err(|e| format!("not a {GRIPPER_SCHEMA_NAME}: {e}"))?;
+    pub fn decode(data: &[u8]) -> Result<GripperStateMsg, BadGripperMessage> {
+        let msg: GripperStateMsg =
+            serde_json::from_slice(data).map_err(|e| BadGripperMessage::NotJson(e.to_string()))?;
         if ![0, 1, -1, -2].contains(&msg.state) {
-            return Err(format!(
-                "state {} is not 0 (open), 1 (closed), -1 (closing) or -2 (opening)",
-                msg.state
-            ));
+            return Err(BadGripperMessage::State(msg.state));
         }
         Ok(msg)
     }
@@ -44,6 +41,15 @@ impl GripperStateMsg {
         // A struct of integers always serializes.
         serde_json::to_vec(self).unwrap_or_default()
     }
+}
+
+/// A `/gripper` message that is not one.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum BadGripperMessage {
+    #[error("not a {GRIPPER_SCHEMA_NAME}: {0}")]
+    NotJson(String),
+    #[error("state {0} is not 0 (open), 1 (closed), -1 (closing) or -2 (opening)")]
+    State(i8),
 }
 
 /// A `gripper_state.json` that cannot be read: which file, which entry, what was found.
@@ -148,7 +154,7 @@ mod tests {
         };
         assert_eq!(GripperStateMsg::decode(&m.encode()).unwrap(), m);
         let e = GripperStateMsg::decode(br#"{"stamp_nanos":1,"state":3}"#).unwrap_err();
-        assert!(e.contains("state 3"), "{e}");
+        assert_eq!(e, BadGripperMessage::State(3));
         let schema: serde_json::Value = serde_json::from_str(GRIPPER_SCHEMA).unwrap();
         assert_eq!(schema["title"], GRIPPER_SCHEMA_NAME);
     }

@@ -839,7 +839,7 @@ impl Validator {
                         format!("node `{node}`: parameter `{param}`: {e}"),
                         span_of(value),
                     )
-                    .label(e)
+                    .label(e.to_string())
                     .node(node),
                 );
             }

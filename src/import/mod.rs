@@ -149,35 +149,43 @@ impl fmt::Display for ImportSummary {
     }
 }
 
-/// Parses `K1,K2,K3,K4`, the four Kannala-Brandt coefficients.
-pub fn parse_fisheye(text: &str) -> Result<[f64; 4], String> {
+/// A command-line list of four numbers that is not what it should be.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("`{text}`: expected {expected}")]
+pub struct BadNumbers {
+    pub text: String,
+    pub expected: &'static str,
+}
+
+/// Four comma-separated numbers; None where there are not four or one is not a number.
+fn four_numbers(text: &str) -> Option<[f64; 4]> {
     let values: Vec<f64> = text
         .split(',')
-        .map(|v| v.trim().parse::<f64>())
-        .collect::<Result<_, _>>()
-        .map_err(|_| format!("`{text}`: expected four numbers K1,K2,K3,K4"))?;
-    match values[..] {
-        [a, b, c, d] if values.iter().all(|v| v.is_finite()) => Ok([a, b, c, d]),
-        _ => Err(format!(
-            "`{text}`: expected four finite numbers K1,K2,K3,K4"
-        )),
-    }
+        .map(|v| v.trim().parse::<f64>().ok())
+        .collect::<Option<_>>()?;
+    values.try_into().ok()
+}
+
+/// Parses `K1,K2,K3,K4`, the four Kannala-Brandt coefficients.
+pub fn parse_fisheye(text: &str) -> Result<[f64; 4], BadNumbers> {
+    four_numbers(text)
+        .filter(|k| k.iter().all(|v| v.is_finite()))
+        .ok_or_else(|| BadNumbers {
+            text: text.to_owned(),
+            expected: "four finite numbers K1,K2,K3,K4",
+        })
 }
 
 /// Parses `FX,FY,CX,CY`.
-pub fn parse_intrinsics(text: &str) -> Result<(f64, f64, f64, f64), String> {
-    let values: Vec<f64> = text
-        .split(',')
-        .map(|v| v.trim().parse::<f64>())
-        .collect::<Result<_, _>>()
-        .map_err(|_| format!("`{text}`: expected four numbers FX,FY,CX,CY"))?;
-    match values[..] {
-        [fx, fy, cx, cy] if fx > 0.0 && fy > 0.0 && cx.is_finite() && cy.is_finite() => {
+pub fn parse_intrinsics(text: &str) -> Result<(f64, f64, f64, f64), BadNumbers> {
+    match four_numbers(text) {
+        Some([fx, fy, cx, cy]) if fx > 0.0 && fy > 0.0 && cx.is_finite() && cy.is_finite() => {
             Ok((fx, fy, cx, cy))
         }
-        _ => Err(format!(
-            "`{text}`: expected four numbers FX,FY,CX,CY with FX and FY above 0"
-        )),
+        _ => Err(BadNumbers {
+            text: text.to_owned(),
+            expected: "four numbers FX,FY,CX,CY with FX and FY above 0",
+        }),
     }
 }
 
@@ -371,7 +379,10 @@ mod tests {
         );
         for bad in ["260,260,160", "a,b,c,d", "0,260,160,120"] {
             assert!(
-                parse_intrinsics(bad).unwrap_err().contains("FX,FY,CX,CY"),
+                parse_intrinsics(bad)
+                    .unwrap_err()
+                    .to_string()
+                    .contains("FX,FY,CX,CY"),
                 "{bad}"
             );
         }

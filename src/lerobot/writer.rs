@@ -171,7 +171,7 @@ impl DatasetWriter {
                 }
                 (Dtype::Int64, FrameValue::I64(v), Column::I64(out)) => out.push(*v),
                 (Dtype::Image, FrameValue::Rgb(rgb), Column::Png(out)) => {
-                    check_rgb(f, rgb).map_err(shape_error)?;
+                    check_rgb(f, rgb)?;
                     let (w, h) = f.size();
                     let png = png(rgb, w, h).map_err(|source| LeRobotError::Png {
                         key: f.key.clone(),
@@ -181,7 +181,7 @@ impl DatasetWriter {
                     episode.histograms[i].add_rgb(rgb);
                 }
                 (Dtype::Video, FrameValue::Rgb(rgb), _) => {
-                    check_rgb(f, rgb).map_err(shape_error)?;
+                    check_rgb(f, rgb)?;
                     if episode.encoders[i].is_none() {
                         let (chunk, file) = chunk_and_file(episode_index, self.options.chunks_size);
                         let path = self.root.join(layout::video_file(&f.key, chunk, file));
@@ -450,19 +450,21 @@ fn png(rgb: &[u8], width: u32, height: u32) -> Result<Vec<u8>, image::ImageError
     Ok(data)
 }
 
-fn check_rgb(f: &Feature, rgb: &[u8]) -> Result<(), String> {
+/// Ok where `rgb` holds a whole image of the feature's size.
+fn check_rgb(f: &Feature, rgb: &[u8]) -> Result<(), LeRobotError> {
     let (w, h) = f.size();
     let expected = w as usize * h as usize * 3;
     if rgb.len() == expected {
-        Ok(())
-    } else {
-        Err(format!(
-            "{} bytes of RGB (a {}x{} image; every frame must have the size of the first)",
-            rgb.len(),
-            w,
-            h
-        ))
+        return Ok(());
     }
+    Err(LeRobotError::Shape {
+        key: f.key.clone(),
+        expected: format!("{} {:?}", f.dtype.name(), f.shape),
+        found: format!(
+            "{} bytes of RGB (a {w}x{h} image; every frame must have the size of the first)",
+            rgb.len()
+        ),
+    })
 }
 
 fn describe(value: &FrameValue) -> String {

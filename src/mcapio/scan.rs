@@ -144,32 +144,33 @@ fn fields_fit(body: &[u8], layout: &[Field]) -> Option<()> {
 /// record inside the file and every length inside its record. The crate reserves a string's
 /// or a byte array's claimed length before it reads it, so a damaged length of up to 4 GiB
 /// would be allocated; here it is a `Corrupt` error instead.
-fn check_summary_lengths(mmap: &[u8]) -> Result<(), String> {
+fn check_summary_lengths(mmap: &[u8]) -> Result<(), RecordDamage> {
     let footer_at = mmap.len() - mcap::MAGIC.len() - RECORD_PREFIX_LEN - 20;
     let footer = record_at(&mmap[..mmap.len() - mcap::MAGIC.len()], footer_at)?
         .filter(|r| r.opcode == OP_FOOTER)
-        .ok_or_else(|| format!("no footer record at byte {footer_at}"))?;
+        .ok_or(RecordDamage::NoFooter { at: footer_at })?;
     let summary_start = Fields::new(footer.body)
         .u64()
-        .ok_or_else(|| format!("footer at byte {footer_at} is cut off"))?;
+        .ok_or(RecordDamage::FooterCutOff { at: footer_at })?;
     if summary_start == 0 {
         return Ok(());
     }
     let start = usize::try_from(summary_start)
         .ok()
         .filter(|s| *s <= footer_at)
-        .ok_or_else(|| {
-            format!("footer says the summary starts at byte {summary_start}, past the footer at {footer_at}")
+        .ok_or(RecordDamage::SummaryStart {
+            start: summary_start,
+            footer_at,
         })?;
     let section = &mmap[..footer_at];
     let mut pos = start;
     while let Some(record) = record_at(section, pos)? {
         if fields_fit(record.body, summary_layout(record.opcode)).is_none() {
-            return Err(format!(
-                "summary record at byte {pos} (opcode 0x{:02x}): a length inside it runs past its {} bytes",
-                record.opcode,
-                record.body.len()
-            ));
+            return Err(RecordDamage::SummaryRecord {
+                pos,
+                opcode: record.opcode,
+                len: record.body.len(),
+            });
         }
         pos = record.next;
     }
@@ -182,11 +183,39 @@ pub(crate) fn has_end_magic(bytes: &[u8]) -> bool {
     bytes.len() >= 2 * mcap::MAGIC.len() + RECORD_PREFIX_LEN + 20 && bytes.ends_with(mcap::MAGIC)
 }
 
-pub(crate) fn corrupt(path: &Path, detail: impl Into<String>) -> McapIoError {
+pub(crate) fn corrupt(path: &Path, detail: impl std::fmt::Display) -> McapIoError {
     McapIoError::Corrupt {
         path: path.to_path_buf(),
-        detail: detail.into(),
+        detail: detail.to_string(),
     }
+}
+
+/// A record, or the summary section, whose lengths do not fit the bytes around them.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub(crate) enum RecordDamage {
+    #[error(
+        "record header at byte {pos} is cut off ({remaining} of {RECORD_PREFIX_LEN} bytes present)"
+    )]
+    HeaderCutOff { pos: usize, remaining: usize },
+    #[error(
+        "record at byte {pos} (opcode 0x{opcode:02x}) claims {len} bytes but only {available} remain"
+    )]
+    BodyCutOff {
+        pos: usize,
+        opcode: u8,
+        len: u64,
+        available: usize,
+    },
+    #[error("no footer record at byte {at}")]
+    NoFooter { at: usize },
+    #[error("footer at byte {at} is cut off")]
+    FooterCutOff { at: usize },
+    #[error("footer says the summary starts at byte {start}, past the footer at {footer_at}")]
+    SummaryStart { start: u64, footer_at: usize },
+    #[error(
+        "summary record at byte {pos} (opcode 0x{opcode:02x}): a length inside it runs past its {len} bytes"
+    )]
+    SummaryRecord { pos: usize, opcode: u8, len: usize },
 }
 
 /// A little-endian cursor over a record body; every read is bounds-checked and returns None when
@@ -250,25 +279,24 @@ pub(crate) struct RawRecord<'a> {
 
 /// Reads the record starting at `pos` in `buf`. `Ok(None)` at the exact end of the buffer;
 /// an error message (without the file name) if the record is cut off.
-pub(crate) fn record_at(buf: &[u8], pos: usize) -> Result<Option<RawRecord<'_>>, String> {
+pub(crate) fn record_at(buf: &[u8], pos: usize) -> Result<Option<RawRecord<'_>>, RecordDamage> {
     if pos >= buf.len() {
         return Ok(None);
     }
     let remaining = buf.len() - pos;
     let mut fields = Fields::new(&buf[pos..]);
     let (Some(opcode), Some(len)) = (fields.take(1).map(|b| b[0]), fields.u64()) else {
-        return Err(format!(
-            "record header at byte {pos} is cut off ({remaining} of {RECORD_PREFIX_LEN} bytes present)"
-        ));
+        return Err(RecordDamage::HeaderCutOff { pos, remaining });
     };
     let available = remaining - RECORD_PREFIX_LEN;
     let body = usize::try_from(len)
         .ok()
         .and_then(|len| fields.take(len))
-        .ok_or_else(|| {
-            format!(
-                "record at byte {pos} (opcode 0x{opcode:02x}) claims {len} bytes but only {available} remain"
-            )
+        .ok_or(RecordDamage::BodyCutOff {
+            pos,
+            opcode,
+            len,
+            available,
         })?;
     Ok(Some(RawRecord {
         opcode,

@@ -8,6 +8,27 @@ use serde_json::Value as Json;
 use crate::spanned::Value;
 
 /// One parameter as `dmdflow ops` lists it.
+/// How a parameter's value differs from its schema: what was expected and what was found.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum ParamMismatch {
+    /// `hint` is empty or a " (did you mean ...)" for a near-miss enum value.
+    #[error("expected {expected}, found {found}{hint}")]
+    Type {
+        expected: String,
+        found: String,
+        hint: String,
+    },
+    #[error("expected an integer of at least {min}, found {found}")]
+    BelowMinimum { min: f64, found: f64 },
+    #[error("expected an integer of at most {max}, found {found}")]
+    AboveMaximum { max: f64, found: f64 },
+    #[error("item {index}: {inner}")]
+    Item {
+        index: usize,
+        inner: Box<ParamMismatch>,
+    },
+}
+
 #[derive(Debug, Clone, Serialize)]
 pub struct ParamDoc {
     pub name: String,
@@ -132,14 +153,14 @@ impl ParamSchema {
 
     /// Checks one parameter value against its schema: `Err` says what was expected and what
     /// was found. Unknown names are the caller's business.
-    pub fn check_value(&self, name: &str, value: &Value) -> Result<(), String> {
+    pub fn check_value(&self, name: &str, value: &Value) -> Result<(), ParamMismatch> {
         match self.property(name) {
             Some(schema) => self.check_against(schema, value),
             None => Ok(()),
         }
     }
 
-    fn check_against(&self, schema: &Json, value: &Value) -> Result<(), String> {
+    fn check_against(&self, schema: &Json, value: &Value) -> Result<(), ParamMismatch> {
         let schema = self.resolve(schema);
         if let Some(values) = self.enum_values(schema) {
             return match value {
@@ -148,16 +169,17 @@ impl ParamSchema {
                     let hint = crate::hint::did_you_mean_value(s, values.iter().copied())
                         .map(|c| format!(" ({c})"))
                         .unwrap_or_default();
-                    Err(format!(
-                        "expected {}, found \"{s}\"{hint}",
-                        self.describe(schema)
-                    ))
+                    Err(ParamMismatch::Type {
+                        expected: self.describe(schema),
+                        found: format!("\"{s}\""),
+                        hint,
+                    })
                 }
-                other => Err(format!(
-                    "expected {}, found {}",
-                    self.describe(schema),
-                    other.type_name()
-                )),
+                other => Err(ParamMismatch::Type {
+                    expected: self.describe(schema),
+                    found: other.type_name().to_owned(),
+                    hint: String::new(),
+                }),
             };
         }
         let types = self.types(schema);
@@ -176,29 +198,32 @@ impl ParamSchema {
             )
         });
         if !fits {
-            return Err(format!(
-                "expected {}, found {}",
-                self.describe(schema),
-                describe_found(value)
-            ));
+            return Err(ParamMismatch::Type {
+                expected: self.describe(schema),
+                found: describe_found(value),
+                hint: String::new(),
+            });
         }
         if let Value::Integer(i) = value {
             let i = *i as f64;
             if let Some(min) = schema.get("minimum").and_then(Json::as_f64)
                 && i < min
             {
-                return Err(format!("expected an integer of at least {min}, found {i}"));
+                return Err(ParamMismatch::BelowMinimum { min, found: i });
             }
             if let Some(max) = schema.get("maximum").and_then(Json::as_f64)
                 && i > max
             {
-                return Err(format!("expected an integer of at most {max}, found {i}"));
+                return Err(ParamMismatch::AboveMaximum { max, found: i });
             }
         }
         if let (Value::Array(items), Some(item_schema)) = (value, schema.get("items")) {
             for (index, item) in items.iter().enumerate() {
                 self.check_against(item_schema, item.get_ref())
-                    .map_err(|e| format!("item {index}: {e}"))?;
+                    .map_err(|e| ParamMismatch::Item {
+                        index,
+                        inner: Box::new(e),
+                    })?;
             }
         }
         Ok(())

@@ -23,7 +23,8 @@ use crate::lerobot::{
 };
 use crate::output::{FolderKind, PartialDir};
 use crate::operator::{
-    BoxError, Built, NodeContext, Operator, OperatorKind, Outcome, ParamProblem, PortSpec, Written,
+    BoxError, Built, NodeContext, Operator, OperatorKind, Outcome, ParamProblem, PortSpec,
+    UnknownPort, Written,
 };
 use crate::transport::Emitter;
 
@@ -108,6 +109,9 @@ enum Mode {
     Demonstrations,
     Samples,
 }
+
+const POSED: usize = 0;
+const SAMPLES: usize = 1;
 
 impl OperatorKind for LeRobotWrite {
     type Config = LeRobotWriteConfig;
@@ -650,17 +654,17 @@ impl LeRobotWriteNode {
 }
 
 impl Operator for LeRobotWriteNode {
-    fn process(&mut self, _port: usize, frame: Frame, out: &mut Emitter) -> Result<(), BoxError> {
-        match frame {
-            Frame::PosedImage(p) => self.process_posed(p, out),
-            Frame::LabeledSample(s) => {
+    fn process(&mut self, port: usize, frame: Frame, out: &mut Emitter) -> Result<(), BoxError> {
+        match port {
+            POSED => self.process_posed(frame.into_posed_image()?, out),
+            SAMPLES => {
+                let s = frame.into_labeled_sample()?;
                 if self.units.is_none() {
                     self.units = Some(units_name(s.units));
                 }
                 self.process_sample(s)
             }
-            // Invariant: the validator wires only posed-image and labeled-sample edges here.
-            other => unreachable!("lerobot-write got a {} frame", other.kind()),
+            other => Err(UnknownPort::of::<LeRobotWrite>(other).into()),
         }
     }
 
@@ -695,5 +699,18 @@ impl Operator for LeRobotWriteNode {
             bytes: summary.bytes,
             complete: outcome == Outcome::Complete,
         }])
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn port_indices_name_the_declared_ports() {
+        crate::operator::assert_port_indices(
+            LeRobotWrite::INPUTS,
+            &[(POSED, "posed"), (SAMPLES, "samples")],
+        );
     }
 }

@@ -8,7 +8,9 @@ use bytes::Bytes;
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
-use crate::codecs::{Message, MessageKind};
+use crate::codecs::{
+    CalibrationMsg, CodecError, CompressedImageMsg, Message, MessageKind, RawImageMsg,
+};
 use crate::frame::{
     Calibration, CompressedImage, Frame, FrameKind, FrameOrigin, Image, ImageFormat, Intrinsics,
     PixelFormat, PixelMap, Pose,
@@ -157,7 +159,7 @@ pub enum McapSourceError {
         log: String,
         topic: String,
         log_time_nanos: u64,
-        detail: String,
+        detail: BadMessage,
     },
 }
 
@@ -200,147 +202,173 @@ fn stamp(header_nanos: u64, log_time_nanos: u64) -> u64 {
     }
 }
 
+/// Why a message did not become frames.
+#[derive(Debug, thiserror::Error)]
+pub enum BadMessage {
+    #[error(transparent)]
+    Decode(#[from] CodecError),
+    #[error("image format `{0}` is neither jpeg nor png")]
+    ImageFormat(String),
+    #[error("raw encoding `{0}` is not one of rgb8, bgr8, rgba8, mono8")]
+    RawEncoding(String),
+    #[error("raw image of {width}x{height} has no pixels")]
+    NoPixels { width: u32, height: u32 },
+    #[error(
+        "{width}x{height} {encoding} needs rows of {row} bytes, found step {step} and {found} bytes"
+    )]
+    RawLength {
+        width: u32,
+        height: u32,
+        encoding: String,
+        row: usize,
+        step: usize,
+        found: usize,
+    },
+    #[error("pose is not finite or its quaternion is zero")]
+    Pose,
+    #[error("calibration K has fx = {fx}, fy = {fy}; both must be > 0")]
+    Focal { fx: f64, fy: f64 },
+}
+
+/// One message's place in its log: what every frame made of it carries.
+struct At {
+    log: Arc<str>,
+    topic: Arc<str>,
+    sequence: u64,
+    log_time_nanos: u64,
+}
+
+impl At {
+    /// The origin of a frame stamped `header_nanos` (its log time where that is 0).
+    fn origin(&self, header_nanos: u64) -> FrameOrigin {
+        FrameOrigin {
+            log: self.log.clone(),
+            topic: self.topic.clone(),
+            sequence: self.sequence,
+            stamp_nanos: stamp(header_nanos, self.log_time_nanos),
+        }
+    }
+
+    fn pose(
+        &self,
+        stamp_nanos: u64,
+        t: [f64; 3],
+        q: [f64; 4],
+    ) -> Result<(usize, Frame), BadMessage> {
+        let world_from_camera = isometry_from_xyz_quat_xyzw(t, q).ok_or(BadMessage::Pose)?;
+        Ok((
+            POSES,
+            Frame::Pose(Arc::new(Pose {
+                origin: self.origin(stamp_nanos),
+                world_from_camera,
+            })),
+        ))
+    }
+
+    fn compressed(&self, m: CompressedImageMsg) -> Result<(usize, Frame), BadMessage> {
+        let format = image_format(&m.format).ok_or(BadMessage::ImageFormat(m.format))?;
+        let frame = CompressedImage {
+            origin: self.origin(m.stamp_nanos),
+            frame_id: Arc::from(m.frame_id),
+            format,
+            data: Bytes::from(m.data),
+        };
+        Ok((IMAGES, Frame::CompressedImage(Arc::new(frame))))
+    }
+
+    fn raw(&self, mut m: RawImageMsg) -> Result<(usize, Frame), BadMessage> {
+        let format =
+            pixel_format(&m.encoding).ok_or_else(|| BadMessage::RawEncoding(m.encoding.clone()))?;
+        let row = m.width as usize * format.bytes_per_pixel();
+        let step = m.step as usize;
+        if m.width == 0 || m.height == 0 {
+            return Err(BadMessage::NoPixels {
+                width: m.width,
+                height: m.height,
+            });
+        }
+        if step < row || m.data.len() < step.saturating_mul(m.height as usize) {
+            return Err(BadMessage::RawLength {
+                width: m.width,
+                height: m.height,
+                encoding: m.encoding,
+                row,
+                step,
+                found: m.data.len(),
+            });
+        }
+        // Rows padded to `step` are packed; tightly packed data is taken as is.
+        let pixels = if step == row {
+            m.data.truncate(row * m.height as usize);
+            Bytes::from(m.data)
+        } else {
+            Bytes::from(
+                m.data
+                    .chunks(step)
+                    .take(m.height as usize)
+                    .flat_map(|r| r[..row].to_vec())
+                    .collect::<Vec<u8>>(),
+            )
+        };
+        let image = Image {
+            origin: self.origin(m.stamp_nanos),
+            frame_id: Arc::from(m.frame_id),
+            width: m.width,
+            height: m.height,
+            format,
+            pixels,
+            from_recorded: PixelMap::IDENTITY,
+            rectified_to: None,
+        };
+        Ok((RAW, Frame::Image(Arc::new(image))))
+    }
+
+    fn calibration(&self, m: CalibrationMsg) -> Result<(usize, Frame), BadMessage> {
+        let [fx, _, cx, _, fy, cy, ..] = m.k;
+        if !(fx > 0.0 && fy > 0.0) {
+            return Err(BadMessage::Focal { fx, fy });
+        }
+        let intrinsics = Intrinsics {
+            fx,
+            fy,
+            cx,
+            cy,
+            width: m.width,
+            height: m.height,
+        };
+        let c = Calibration {
+            origin: self.origin(m.stamp_nanos),
+            frame_id: Arc::from(m.frame_id),
+            intrinsics,
+        };
+        Ok((CALIBRATION, Frame::Calibration(Arc::new(c))))
+    }
+}
+
 impl McapSourceNode {
     /// Turns one decoded message into frames, each with its output port.
-    #[allow(
-        clippy::too_many_lines,
-        reason = "one arm per message kind; to split with its typed error (#17)"
-    )]
-    fn frames(&self, read: ReadMessage) -> Result<Vec<(usize, Frame)>, String> {
-        let message = read.message.map_err(|e| e.to_string())?;
-        let origin = |stamp_nanos| FrameOrigin {
+    fn frames(&self, read: ReadMessage) -> Result<Vec<(usize, Frame)>, BadMessage> {
+        let at = At {
             log: self.log.clone(),
-            topic: read.topic.clone(),
+            topic: read.topic,
             sequence: read.sequence,
-            stamp_nanos,
+            log_time_nanos: read.log_time_nanos,
         };
-        let pose = |stamp_nanos, t: [f64; 3], q: [f64; 4]| -> Result<Frame, String> {
-            let world_from_camera = isometry_from_xyz_quat_xyzw(t, q)
-                .ok_or("pose is not finite or its quaternion is zero")?;
-            Ok(Frame::Pose(Arc::new(Pose {
-                origin: origin(stamp_nanos),
-                world_from_camera,
-            })))
-        };
+        let message = read.message?;
         Ok(match message {
-            Message::CompressedImage(m) => {
-                let format = image_format(&m.format).ok_or_else(|| {
-                    format!("image format `{}` is neither jpeg nor png", m.format)
-                })?;
-                let frame = CompressedImage {
-                    origin: origin(stamp(m.stamp_nanos, read.log_time_nanos)),
-                    frame_id: Arc::from(m.frame_id),
-                    format,
-                    data: Bytes::from(m.data),
-                };
-                vec![(IMAGES, Frame::CompressedImage(Arc::new(frame)))]
-            }
-            Message::RawImage(mut m) => {
-                let format = pixel_format(&m.encoding).ok_or_else(|| {
-                    format!(
-                        "raw encoding `{}` is not one of rgb8, bgr8, rgba8, mono8",
-                        m.encoding
-                    )
-                })?;
-                let row = m.width as usize * format.bytes_per_pixel();
-                let step = m.step as usize;
-                if m.width == 0 || m.height == 0 {
-                    return Err(format!(
-                        "raw image of {}x{} has no pixels",
-                        m.width, m.height
-                    ));
-                }
-                if step < row || m.data.len() < step.saturating_mul(m.height as usize) {
-                    return Err(format!(
-                        "{}x{} {} needs rows of {row} bytes, found step {step} and {} bytes",
-                        m.width,
-                        m.height,
-                        m.encoding,
-                        m.data.len()
-                    ));
-                }
-                // Rows padded to `step` are packed; tightly packed data is taken as is.
-                let pixels = if step == row {
-                    m.data.truncate(row * m.height as usize);
-                    Bytes::from(m.data)
-                } else {
-                    Bytes::from(
-                        m.data
-                            .chunks(step)
-                            .take(m.height as usize)
-                            .flat_map(|r| r[..row].to_vec())
-                            .collect::<Vec<u8>>(),
-                    )
-                };
-                let image = Image {
-                    origin: origin(stamp(m.stamp_nanos, read.log_time_nanos)),
-                    frame_id: Arc::from(m.frame_id),
-                    width: m.width,
-                    height: m.height,
-                    format,
-                    pixels,
-                    from_recorded: PixelMap::IDENTITY,
-                    rectified_to: None,
-                };
-                vec![(RAW, Frame::Image(Arc::new(image)))]
-            }
-            Message::Pose(m) => vec![(
-                POSES,
-                pose(
-                    stamp(m.stamp_nanos, read.log_time_nanos),
-                    m.translation,
-                    m.rotation_xyzw,
-                )?,
-            )],
+            Message::CompressedImage(m) => vec![at.compressed(m)?],
+            Message::RawImage(m) => vec![at.raw(m)?],
+            Message::Pose(m) => vec![at.pose(m.stamp_nanos, m.translation, m.rotation_xyzw)?],
             Message::Poses(ms) => ms
                 .into_iter()
-                .map(|m| {
-                    Ok((
-                        POSES,
-                        pose(
-                            stamp(m.stamp_nanos, read.log_time_nanos),
-                            m.translation,
-                            m.rotation_xyzw,
-                        )?,
-                    ))
-                })
-                .collect::<Result<_, String>>()?,
+                .map(|m| at.pose(m.stamp_nanos, m.translation, m.rotation_xyzw))
+                .collect::<Result<_, _>>()?,
             Message::Transforms(ts) => ts
                 .into_iter()
                 .filter(|t| Some(&t.child_frame_id) == self.config.camera_frame.as_ref())
-                .map(|t| {
-                    Ok((
-                        POSES,
-                        pose(
-                            stamp(t.stamp_nanos, read.log_time_nanos),
-                            t.translation,
-                            t.rotation_xyzw,
-                        )?,
-                    ))
-                })
-                .collect::<Result<_, String>>()?,
-            Message::Calibration(m) => {
-                let [fx, _, cx, _, fy, cy, ..] = m.k;
-                if !(fx > 0.0 && fy > 0.0) {
-                    return Err(format!(
-                        "calibration K has fx = {fx}, fy = {fy}; both must be > 0"
-                    ));
-                }
-                let intrinsics = Intrinsics {
-                    fx,
-                    fy,
-                    cx,
-                    cy,
-                    width: m.width,
-                    height: m.height,
-                };
-                let c = Calibration {
-                    origin: origin(stamp(m.stamp_nanos, read.log_time_nanos)),
-                    frame_id: Arc::from(m.frame_id),
-                    intrinsics,
-                };
-                vec![(CALIBRATION, Frame::Calibration(Arc::new(c)))]
-            }
+                .map(|t| at.pose(t.stamp_nanos, t.translation, t.rotation_xyzw))
+                .collect::<Result<_, _>>()?,
+            Message::Calibration(m) => vec![at.calibration(m)?],
         })
     }
 
@@ -461,12 +489,9 @@ mod tests {
     #[test]
     fn malformed_raw_images_are_errors_not_panics() {
         let n = node();
-        assert!(n.frames(raw(0, 0, 0, 0)).unwrap_err().contains("no pixels"));
-        assert!(
-            n.frames(raw(2, 2, 5, 12))
-                .unwrap_err()
-                .contains("needs rows of 6 bytes")
-        );
+        let error = |m| n.frames(m).unwrap_err().to_string();
+        assert!(error(raw(0, 0, 0, 0)).contains("no pixels"));
+        assert!(error(raw(2, 2, 5, 12)).contains("needs rows of 6 bytes"));
         assert!(n.frames(raw(2, 2, 6, 11)).is_err());
         assert!(n.frames(raw(2, 2, u32::MAX, 12)).is_err());
         // Padded rows are packed.

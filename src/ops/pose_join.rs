@@ -262,7 +262,7 @@ pub fn load_gripper_states(path: &std::path::Path) -> Result<GripperStates, Grip
                     path: path.to_path_buf(),
                     topic: GRIPPER_TOPIC,
                     log_time_nanos: log_time,
-                    detail,
+                    detail: detail.to_string(),
                 })?;
             states.insert(m.stamp_nanos, f64::from(m.state));
         }

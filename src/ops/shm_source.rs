@@ -21,7 +21,7 @@ use crate::operator::{
 };
 use crate::transport::Emitter;
 use crate::transport::shm::{
-    PublisherState, ShmEncoding, ShmHeader, ShmSubscriber, pose_from_wire,
+    MalformedFrame, PublisherState, ShmEncoding, ShmHeader, ShmSubscriber, pose_from_wire,
 };
 
 pub struct ShmSource;
@@ -149,9 +149,9 @@ impl ShmSourceNode {
         Frame::Action(Arc::new(Action::hold(origin, reason)))
     }
 
-    fn malformed(&mut self, detail: String, out: &mut Emitter) -> Result<(), BoxError> {
+    fn malformed(&mut self, detail: MalformedFrame, out: &mut Emitter) -> Result<(), BoxError> {
         // Counted, not fatal: the next frame may be fine. The robot holds meanwhile.
-        out.skip("malformed-frame", || detail);
+        out.skip("malformed-frame", || detail.to_string());
         out.emit(HOLDS, self.hold(HoldReason::MalformedFrame))?;
         Ok(())
     }
@@ -173,26 +173,33 @@ impl ShmSourceNode {
         }
     }
 
-    fn frame(&self, header: ShmHeader, payload: bytes::Bytes) -> Result<(usize, Frame), String> {
-        if header.world_from_camera.is_some() && self.pose(&header).is_none() {
-            return Err(format!(
-                "frame {}: the header's camera pose {:?} is not a finite rigid pose",
-                header.sequence, header.world_from_camera
-            ));
+    fn frame(
+        &self,
+        header: ShmHeader,
+        payload: bytes::Bytes,
+    ) -> Result<(usize, Frame), MalformedFrame> {
+        if let Some(pose) = header.world_from_camera
+            && self.pose(&header).is_none()
+        {
+            return Err(MalformedFrame::Pose {
+                sequence: header.sequence,
+                pose,
+            });
         }
         let origin = self.origin(&header);
-        let raw = |format: PixelFormat| -> Result<(usize, Frame), String> {
+        let raw = |format: PixelFormat| -> Result<(usize, Frame), MalformedFrame> {
             // Checked: a damaged header's size must be an error, not an overflow.
             let expected =
                 crate::transport::shm::raw_payload_len(&header, format.bytes_per_pixel())?;
             if payload.len() != expected {
-                return Err(format!(
-                    "frame {}: {}x{} {format:?} needs {expected} bytes, found {}",
-                    header.sequence,
-                    header.width,
-                    header.height,
-                    payload.len()
-                ));
+                return Err(MalformedFrame::RawLength {
+                    sequence: header.sequence,
+                    width: header.width,
+                    height: header.height,
+                    format,
+                    expected,
+                    found: payload.len(),
+                });
             }
             let image = Image {
                 origin: origin.clone(),
@@ -211,10 +218,9 @@ impl ShmSourceNode {
             ShmEncoding::Bgr8 => raw(PixelFormat::Bgr8),
             ShmEncoding::Rgba8 => raw(PixelFormat::Rgba8),
             ShmEncoding::Mono8 => raw(PixelFormat::Mono8),
-            ShmEncoding::Action => Err(format!(
-                "frame {}: an action record on a camera service",
-                header.sequence
-            )),
+            ShmEncoding::Action => Err(MalformedFrame::Action {
+                sequence: header.sequence,
+            }),
             ShmEncoding::Jpeg | ShmEncoding::Png => {
                 let format = if header.encoding == ShmEncoding::Jpeg {
                     ImageFormat::Jpeg

@@ -42,6 +42,14 @@ pub enum LiveSimError {
         "no engine subscribed to `{service}` within {wait_secs} s (start `dmdflow run` with a live graph)"
     )]
     NoEngine { service: String, wait_secs: f64 },
+    #[error(
+        "lockstep: no action for frame {sequence} on `{service}` within {timeout_secs} s (is the engine running?)"
+    )]
+    NoAnswer {
+        sequence: u64,
+        service: String,
+        timeout_secs: f64,
+    },
     #[error("service `{service}`: expected action records, found {found:?}")]
     NotActions {
         service: String,

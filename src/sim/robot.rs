@@ -14,14 +14,15 @@ use std::collections::{BTreeMap, HashMap};
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
-use anyhow::Context;
 use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
 use serde::Serialize;
 
 use super::record::{
     CALIBRATION_TOPIC, IMAGE_TOPIC, POSE_TOPIC, calibration_msg, intrinsics, pose_msg,
 };
-use super::{ExpertOptions, Scene, SplitMix64, StartSpread, encode_jpeg, render, start_pose};
+use super::{
+    ExpertOptions, LiveSimError, Scene, SplitMix64, StartSpread, encode_jpeg, render, start_pose,
+};
 use crate::clock::wall_clock_nanos;
 use crate::codecs::action_json::{self, LoggedAction};
 use crate::codecs::{CompressedImageMsg, Message, RawImageMsg};
@@ -90,6 +91,39 @@ impl RobotOptions {
             },
             noise_m: EXECUTION_NOISE_M,
         }
+    }
+
+    /// Ok where every option is in its range; the first that is not, named.
+    fn check(&self) -> Result<(), LiveSimError> {
+        super::camera::check_rate_and_size(self.rate_hz, self.width, self.height)?;
+        let option = |option, expected, found: String| {
+            Err(LiveSimError::Option {
+                option,
+                expected,
+                found,
+            })
+        };
+        if self.episodes == 0 {
+            return option("--episodes", "at least 1", "0".into());
+        }
+        if self.max_steps == 0 {
+            return option("--max-steps", "at least 1", "0".into());
+        }
+        if !(self.noise_m >= 0.0 && self.noise_m.is_finite()) {
+            return option(
+                "--noise-m",
+                "a finite number >= 0",
+                self.noise_m.to_string(),
+            );
+        }
+        if self.action_timeout_secs.is_nan() || self.action_timeout_secs <= 0.0 {
+            return option(
+                "the action timeout",
+                "> 0 s",
+                self.action_timeout_secs.to_string(),
+            );
+        }
+        Ok(())
     }
 }
 
@@ -189,47 +223,27 @@ struct Published {
 }
 
 /// Runs the episodes; the engine must be running (or start within `wait_secs`).
-pub fn run(options: &RobotOptions) -> anyhow::Result<RobotReport> {
-    anyhow::ensure!(
-        options.rate_hz > 0.0 && options.rate_hz.is_finite(),
-        "--rate-hz must be > 0, found {}",
-        options.rate_hz
-    );
-    anyhow::ensure!(
-        (16..=4096).contains(&options.width) && (16..=4096).contains(&options.height),
-        "image sides must be 16 to 4096, found {}x{}",
-        options.width,
-        options.height
-    );
-    anyhow::ensure!(options.episodes > 0, "--episodes must be at least 1");
-    anyhow::ensure!(options.max_steps > 0, "--max-steps must be at least 1");
-    anyhow::ensure!(
-        options.noise_m >= 0.0 && options.noise_m.is_finite(),
-        "--noise-m must be a finite number >= 0, found {}",
-        options.noise_m
-    );
-    anyhow::ensure!(
-        options.action_timeout_secs > 0.0,
-        "the action timeout must be > 0, found {} s",
-        options.action_timeout_secs
-    );
+pub fn run(options: &RobotOptions) -> Result<RobotReport, LiveSimError> {
+    options.check()?;
     // JPEG frames are far below this; the bound is declared up front, as the transport needs.
     let max_frame = options.width as usize * options.height as usize * 3;
     let camera = ShmPublisher::open(&options.camera_service, max_frame)?;
     let actions = ShmSubscriber::open(&options.action_service)?;
     let waited = Instant::now();
     while camera.subscribers() == 0 {
-        anyhow::ensure!(
-            waited.elapsed().as_secs_f64() < options.wait_secs,
-            "no engine subscribed to `{}` within {} s (start `dmdflow run` with a live graph)",
-            options.camera_service,
-            options.wait_secs
-        );
+        if waited.elapsed().as_secs_f64() >= options.wait_secs {
+            return Err(LiveSimError::NoEngine {
+                service: options.camera_service.clone(),
+                wait_secs: options.wait_secs,
+            });
+        }
         std::thread::sleep(Duration::from_millis(10));
     }
     if let Some(dir) = &options.out {
-        std::fs::create_dir_all(dir)
-            .with_context(|| format!("cannot create the folder {}", dir.display()))?;
+        std::fs::create_dir_all(dir).map_err(|source| LiveSimError::Folder {
+            dir: dir.clone(),
+            source,
+        })?;
     }
     let mut reports = Vec::new();
     // Sequence numbers run on across episodes so a late action for an earlier episode's
@@ -281,15 +295,18 @@ struct Episode {
 
 impl Episode {
     /// Takes in every waiting action and applies the moves.
-    fn receive(&mut self, actions: &ShmSubscriber, service: &str) -> anyhow::Result<()> {
+    fn receive(&mut self, actions: &ShmSubscriber, service: &str) -> Result<(), LiveSimError> {
         while let Some((header, payload)) = actions.receive()? {
-            anyhow::ensure!(
-                header.encoding == ShmEncoding::Action,
-                "service `{service}`: expected action records, found {:?}",
-                header.encoding
-            );
-            let record = decode_action(&payload)
-                .map_err(|detail| anyhow::anyhow!("service `{service}`: {detail}"))?;
+            if header.encoding != ShmEncoding::Action {
+                return Err(LiveSimError::NotActions {
+                    service: service.to_owned(),
+                    found: header.encoding,
+                });
+            }
+            let record = decode_action(&payload).map_err(|source| LiveSimError::Action {
+                service: service.to_owned(),
+                source,
+            })?;
             let Some(frame) = self.published.get_mut(&header.sequence) else {
                 // A hold the engine raised on its own (no frame came, a dead camera) names
                 // the latest frame it saw, possibly of this episode's first moments.
@@ -366,7 +383,7 @@ impl Episode {
         options: &RobotOptions,
         actions: &ShmSubscriber,
         sequence: u64,
-    ) -> anyhow::Result<()> {
+    ) -> Result<(), LiveSimError> {
         let waited = Instant::now();
         let limit = Duration::from_secs_f64(options.action_timeout_secs);
         loop {
@@ -378,12 +395,13 @@ impl Episode {
             {
                 return Ok(());
             }
-            anyhow::ensure!(
-                waited.elapsed() < limit,
-                "lockstep: no action for frame {sequence} on `{}` within {} s (is the engine running?)",
-                options.action_service,
-                options.action_timeout_secs
-            );
+            if waited.elapsed() >= limit {
+                return Err(LiveSimError::NoAnswer {
+                    sequence,
+                    service: options.action_service.clone(),
+                    timeout_secs: options.action_timeout_secs,
+                });
+            }
             std::thread::sleep(Duration::from_micros(200));
         }
     }
@@ -394,7 +412,7 @@ impl Episode {
         camera: &ShmPublisher,
         k: &super::Intrinsics,
         sequence: u64,
-    ) -> anyhow::Result<()> {
+    ) -> Result<(), LiveSimError> {
         let rgb = render(&self.world, &self.pose, k);
         let (encoding, payload) = if options.raw_frames {
             (ShmEncoding::Rgb8, rgb)
@@ -465,7 +483,7 @@ fn episode(
     camera: &ShmPublisher,
     actions: &ShmSubscriber,
     sequence: &mut u64,
-) -> anyhow::Result<EpisodeReport> {
+) -> Result<EpisodeReport, LiveSimError> {
     let seed = options.seed + index;
     let world = Scene::new_push(seed);
     // The first pose the expert would start from for this seed, drawn as `options.start` says.

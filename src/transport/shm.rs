@@ -125,7 +125,47 @@ pub enum ShmError {
         max: usize,
     },
     #[error("service `{service}`: malformed frame: {detail}")]
-    Malformed { service: String, detail: String },
+    Malformed {
+        service: String,
+        detail: MalformedFrame,
+    },
+}
+
+/// What is wrong with a frame on the wire: its header, or its payload for the header.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum MalformedFrame {
+    #[error("{found} bytes, shorter than the {HEADER_BYTES}-byte header")]
+    Short { found: usize },
+    #[error("no DMDF magic: not a dmdflow frame")]
+    NoMagic,
+    #[error("header version {found}, expected {VERSION}")]
+    Version { found: u32 },
+    #[error("unknown encoding code {code}")]
+    Encoding { code: u32 },
+    #[error("payload of {declared} bytes declared, {present} present")]
+    Payload { declared: u64, present: usize },
+    #[error(
+        "frame {sequence}: a {width}x{height} image of {bytes_per_pixel} bytes per pixel has no valid size"
+    )]
+    Size {
+        sequence: u64,
+        width: u32,
+        height: u32,
+        bytes_per_pixel: usize,
+    },
+    #[error("frame {sequence}: {width}x{height} {format:?} needs {expected} bytes, found {found}")]
+    RawLength {
+        sequence: u64,
+        width: u32,
+        height: u32,
+        format: crate::frame::PixelFormat,
+        expected: usize,
+        found: usize,
+    },
+    #[error("frame {sequence}: the header's camera pose {pose:?} is not a finite rigid pose")]
+    Pose { sequence: u64, pose: [f64; 7] },
+    #[error("frame {sequence}: an action record on a camera service")]
+    Action { sequence: u64 },
 }
 
 impl ShmHeader {
@@ -150,15 +190,12 @@ impl ShmHeader {
     }
 
     /// Reads a header, checking it against the sample's size; Err says what is wrong.
-    pub fn read(bytes: &[u8]) -> Result<ShmHeader, String> {
+    pub fn read(bytes: &[u8]) -> Result<ShmHeader, MalformedFrame> {
         if bytes.len() < HEADER_BYTES {
-            return Err(format!(
-                "{} bytes, shorter than the {HEADER_BYTES}-byte header",
-                bytes.len()
-            ));
+            return Err(MalformedFrame::Short { found: bytes.len() });
         }
         if &bytes[0..4] != MAGIC {
-            return Err("no DMDF magic: not a dmdflow frame".into());
+            return Err(MalformedFrame::NoMagic);
         }
         let u32_at =
             |i: usize| u32::from_le_bytes([bytes[i], bytes[i + 1], bytes[i + 2], bytes[i + 3]]);
@@ -168,10 +205,10 @@ impl ShmHeader {
             u64::from_le_bytes(b)
         };
         if u32_at(4) != VERSION {
-            return Err(format!("header version {}, expected {VERSION}", u32_at(4)));
+            return Err(MalformedFrame::Version { found: u32_at(4) });
         }
         let encoding = ShmEncoding::from_code(u32_at(40))
-            .ok_or_else(|| format!("unknown encoding code {}", u32_at(40)))?;
+            .ok_or(MalformedFrame::Encoding { code: u32_at(40) })?;
         let world_from_camera = (u32_at(52) & HAS_POSE != 0)
             .then(|| std::array::from_fn(|i| f64::from_bits(u64_at(56 + i * 8))));
         let header = ShmHeader {
@@ -185,11 +222,10 @@ impl ShmHeader {
             world_from_camera,
         };
         if header.payload_len > (bytes.len() - HEADER_BYTES) as u64 {
-            return Err(format!(
-                "payload of {} bytes declared, {} present",
-                header.payload_len,
-                bytes.len() - HEADER_BYTES
-            ));
+            return Err(MalformedFrame::Payload {
+                declared: header.payload_len,
+                present: bytes.len() - HEADER_BYTES,
+            });
         }
         Ok(header)
     }
@@ -197,16 +233,19 @@ impl ShmHeader {
 
 /// The payload bytes a raw image of the header's size needs at `bytes_per_pixel`; Err when
 /// the header's size is zero or cannot be a real image (the product overflows).
-pub fn raw_payload_len(header: &ShmHeader, bytes_per_pixel: usize) -> Result<usize, String> {
+pub fn raw_payload_len(
+    header: &ShmHeader,
+    bytes_per_pixel: usize,
+) -> Result<usize, MalformedFrame> {
     (header.width as usize)
         .checked_mul(header.height as usize)
         .and_then(|n| n.checked_mul(bytes_per_pixel))
         .filter(|n| *n > 0)
-        .ok_or_else(|| {
-            format!(
-                "frame {}: a {}x{} image of {bytes_per_pixel} bytes per pixel has no valid size",
-                header.sequence, header.width, header.height
-            )
+        .ok_or(MalformedFrame::Size {
+            sequence: header.sequence,
+            width: header.width,
+            height: header.height,
+            bytes_per_pixel,
         })
 }
 
@@ -496,13 +535,18 @@ mod tests {
         let mut bytes = vec![0u8; HEADER_BYTES + 6];
         h.write(&mut bytes);
         assert_eq!(ShmHeader::read(&bytes).unwrap(), h);
-        assert!(
-            ShmHeader::read(&bytes[..HEADER_BYTES + 5])
-                .unwrap_err()
-                .contains("declared")
+        assert_eq!(
+            ShmHeader::read(&bytes[..HEADER_BYTES + 5]).unwrap_err(),
+            MalformedFrame::Payload {
+                declared: 6,
+                present: 5
+            }
         );
         bytes[0] = b'X';
-        assert!(ShmHeader::read(&bytes).unwrap_err().contains("magic"));
+        assert_eq!(
+            ShmHeader::read(&bytes).unwrap_err(),
+            MalformedFrame::NoMagic
+        );
         assert!(ShmHeader::read(&bytes[..10]).is_err());
     }
 

@@ -319,28 +319,33 @@ pub enum Built {
 /// from one item to the next, so the runtime may hand items to several workers at once. What
 /// it emits (and skips, filters, times) through `out` reaches the node's outputs in input
 /// order whatever the worker count; what it returns goes to the node's [`InOrder`] part.
-pub trait PerFrame: Send + Sync {
-    fn process(&self, port: usize, frame: Frame, out: &mut Emitter) -> Result<Prepared, BoxError>;
-}
+pub trait PerFrame: Send + Sync + 'static {
+    /// What the work makes of one item for the node's in-order part (an encoded sample for
+    /// a writer); `()` for operators that only emit.
+    type Prepared: Send + 'static;
 
-/// What a per-frame operator's work made of one item for its in-order part (an encoded
-/// sample for a writer); `None` for operators that only emit.
-pub type Prepared = Option<Box<dyn std::any::Any + Send>>;
+    fn process(
+        &self,
+        port: usize,
+        frame: Frame,
+        out: &mut Emitter,
+    ) -> Result<Self::Prepared, BoxError>;
+}
 
 /// The part of a per-frame operator that must see items one at a time in input order (the
 /// file a writer appends to). It runs on the node's own thread.
-pub trait InOrder: Send {
+pub trait InOrder: Send + 'static {
+    /// What the node's work prepares for it: [`PerFrame::Prepared`] of the work it is built
+    /// with ([`PerFrameNode::with_in_order`] ties the two).
+    type Prepared: Send + 'static;
+
     /// Acquire resources (open files). Called once, before any node runs.
     fn start(&mut self) -> Result<(), BoxError> {
         Ok(())
     }
 
     /// Takes what the work made of the next item in input order.
-    fn take(
-        &mut self,
-        prepared: Box<dyn std::any::Any + Send>,
-        out: &mut Emitter,
-    ) -> Result<(), BoxError>;
+    fn take(&mut self, prepared: Self::Prepared, out: &mut Emitter) -> Result<(), BoxError>;
 
     /// Release resources; commit or remove outputs according to the outcome.
     fn finish(&mut self, _outcome: Outcome) -> Result<Vec<Written>, BoxError> {
@@ -348,30 +353,99 @@ pub trait InOrder: Send {
     }
 }
 
+/// One item's prepared result as the runtime carries it from a worker to the node's thread:
+/// the work's [`PerFrame::Prepared`], opaque to the runtime, taken back by the in-order part
+/// the node was built with, whose type [`PerFrameNode::with_in_order`] checked to be the same.
+pub struct Prepared(Box<dyn std::any::Any + Send>);
+
+/// Per-frame work as the runtime runs it on its workers, whatever its prepared type.
+pub trait Work: Send + Sync {
+    fn prepare(&self, port: usize, frame: Frame, out: &mut Emitter) -> Result<Prepared, BoxError>;
+}
+
+impl<W: PerFrame> Work for W {
+    fn prepare(&self, port: usize, frame: Frame, out: &mut Emitter) -> Result<Prepared, BoxError> {
+        Ok(Prepared(Box::new(self.process(port, frame, out)?)))
+    }
+}
+
+/// An in-order part as the node's thread drives it, whatever its prepared type.
+trait Ordered: Send {
+    fn start(&mut self) -> Result<(), BoxError>;
+    fn take(&mut self, prepared: Prepared, out: &mut Emitter) -> Result<(), BoxError>;
+    fn finish(&mut self, outcome: Outcome) -> Result<Vec<Written>, BoxError>;
+}
+
+/// Work that only emits: what it prepares (`()`) is dropped.
+struct Nothing;
+
+impl Ordered for Nothing {
+    fn start(&mut self) -> Result<(), BoxError> {
+        Ok(())
+    }
+
+    fn take(&mut self, _prepared: Prepared, _out: &mut Emitter) -> Result<(), BoxError> {
+        Ok(())
+    }
+
+    fn finish(&mut self, _outcome: Outcome) -> Result<Vec<Written>, BoxError> {
+        Ok(Vec::new())
+    }
+}
+
+impl<O: InOrder> Ordered for O {
+    fn start(&mut self) -> Result<(), BoxError> {
+        InOrder::start(self)
+    }
+
+    fn take(&mut self, prepared: Prepared, out: &mut Emitter) -> Result<(), BoxError> {
+        // `with_in_order` built this node from work whose `Prepared` is `O::Prepared`, and
+        // only that work's results come here: the downcast cannot fail.
+        let prepared = prepared.0.downcast::<O::Prepared>().map_err(|_| {
+            "a per-frame node's in-order part was handed another work's result".to_owned()
+        })?;
+        InOrder::take(self, *prepared, out)
+    }
+
+    fn finish(&mut self, outcome: Outcome) -> Result<Vec<Written>, BoxError> {
+        InOrder::finish(self, outcome)
+    }
+}
+
 /// A per-frame operator as built: its shared work and, for writers, its in-order part.
 pub struct PerFrameNode {
-    pub work: std::sync::Arc<dyn PerFrame>,
-    pub in_order: Option<Box<dyn InOrder>>,
+    work: std::sync::Arc<dyn Work>,
+    in_order: Box<dyn Ordered>,
 }
 
 impl PerFrameNode {
-    pub fn new(work: impl PerFrame + 'static) -> Self {
+    /// A node whose work only emits.
+    pub fn new(work: impl PerFrame<Prepared = ()>) -> Self {
         PerFrameNode {
             work: std::sync::Arc::new(work),
-            in_order: None,
+            in_order: Box::new(Nothing),
         }
     }
 
-    /// Hands one item's prepared result to the in-order part; an item prepared for a node
-    /// without one is a bug in the operator, reported as an error.
-    pub fn take(&mut self, prepared: Prepared, out: &mut Emitter) -> Result<(), BoxError> {
-        match (prepared, self.in_order.as_mut()) {
-            (None, _) => Ok(()),
-            (Some(p), Some(in_order)) => in_order.take(p, out),
-            (Some(_), None) => {
-                Err("per-frame work prepared an item for a node with no in-order part".into())
-            }
+    /// A node whose work prepares each item for `in_order`, which takes them in input order.
+    pub fn with_in_order<W: PerFrame, O: InOrder<Prepared = W::Prepared>>(
+        work: W,
+        in_order: O,
+    ) -> Self {
+        PerFrameNode {
+            work: std::sync::Arc::new(work),
+            in_order: Box::new(in_order),
         }
+    }
+
+    /// The work, for the runtime's workers.
+    pub fn work(&self) -> std::sync::Arc<dyn Work> {
+        self.work.clone()
+    }
+
+    /// Hands one item's prepared result to the in-order part.
+    pub fn take(&mut self, prepared: Prepared, out: &mut Emitter) -> Result<(), BoxError> {
+        self.in_order.take(prepared, out)
     }
 }
 
@@ -379,22 +453,16 @@ impl PerFrameNode {
 /// other. The runtime runs a per-frame node so when it has one worker, and unit tests use it.
 impl Operator for PerFrameNode {
     fn start(&mut self) -> Result<(), BoxError> {
-        match self.in_order.as_mut() {
-            Some(in_order) => in_order.start(),
-            None => Ok(()),
-        }
+        self.in_order.start()
     }
 
     fn process(&mut self, port: usize, frame: Frame, out: &mut Emitter) -> Result<(), BoxError> {
-        let prepared = self.work.process(port, frame, out)?;
-        self.take(prepared, out)
+        let prepared = self.work.prepare(port, frame, out)?;
+        self.in_order.take(prepared, out)
     }
 
     fn finish(&mut self, outcome: Outcome) -> Result<Vec<Written>, BoxError> {
-        match self.in_order.as_mut() {
-            Some(in_order) => in_order.finish(outcome),
-            None => Ok(Vec::new()),
-        }
+        self.in_order.finish(outcome)
     }
 }
 

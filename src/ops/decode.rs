@@ -16,7 +16,6 @@ use crate::frame::pixels::{ResizeFailed, centred_origin, crop_rgb8, resize_rgb8}
 use crate::frame::{Frame, FrameKind, FrameOrigin, Image, ImageFormat, PixelFormat, PixelMap};
 use crate::operator::{
     BoxError, Built, NodeContext, OperatorKind, ParamProblem, PerFrame, PerFrameNode, PortSpec,
-    Prepared,
 };
 use crate::ops::decode_rectify::{Rectifier, check_rectify, rectifier};
 use crate::transport::Emitter;
@@ -384,7 +383,9 @@ impl DecodeOperator {
 
 /// Per-frame: each frame decodes on its own, so the runtime spreads frames over workers.
 impl PerFrame for DecodeOperator {
-    fn process(&self, _port: usize, frame: Frame, out: &mut Emitter) -> Result<Prepared, BoxError> {
+    type Prepared = ();
+
+    fn process(&self, _port: usize, frame: Frame, out: &mut Emitter) -> Result<(), BoxError> {
         match self.decode(&frame) {
             Ok(image) => out.emit(0, Frame::Image(Arc::new(image)))?,
             Err(e) if self.config.on_error == OnError::Skip => {
@@ -392,7 +393,7 @@ impl PerFrame for DecodeOperator {
             }
             Err(e) => return Err(e.into()),
         }
-        Ok(None)
+        Ok(())
     }
 }
 

@@ -19,8 +19,7 @@ use crate::augment::label::{
 use crate::augment::perturb::TaskPreset;
 use crate::frame::{Frame, FrameKind, LabeledSample, Perturbation, TranslationUnits};
 use crate::operator::{
-    BoxError, Built, FilterReason, NodeContext, OperatorKind, ParamProblem, PerFrame, PerFrameNode,
-    PortSpec, Prepared,
+    BoxError, Built, FilterReason, NodeContext, OperatorKind, ParamProblem, PerFrame, PerFrameNode, PortSpec,
 };
 use crate::transport::Emitter;
 
@@ -359,7 +358,9 @@ impl LabelRule {
 
 /// Per-frame: a view's label needs only the view and the trajectory it carries.
 impl PerFrame for LabelNode {
-    fn process(&self, _port: usize, frame: Frame, out: &mut Emitter) -> Result<Prepared, BoxError> {
+    type Prepared = ();
+
+    fn process(&self, _port: usize, frame: Frame, out: &mut Emitter) -> Result<(), BoxError> {
         let view = frame.into_synthesized_view()?;
         let Target {
             k,
@@ -369,7 +370,7 @@ impl PerFrame for LabelNode {
             Ok(found) => found,
             Err(dropped) => {
                 out.filter(dropped.reason());
-                return Ok(None);
+                return Ok(());
             }
         };
         let p = &view.perturbation;
@@ -395,6 +396,6 @@ impl PerFrame for LabelNode {
             view,
         };
         out.emit(0, Frame::LabeledSample(Arc::new(sample)))?;
-        Ok(None)
+        Ok(())
     }
 }

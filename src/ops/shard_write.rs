@@ -20,7 +20,7 @@ use crate::frame::{Frame, FrameKind, Image, ImageFormat, LabeledSample, ViewPair
 use crate::mcapio::LogWriter;
 use crate::operator::{
     BoxError, Built, InOrder, NodeContext, OperatorKind, Outcome, ParamProblem, PerFrame,
-    PerFrameNode, PortSpec, Prepared, Written,
+    PerFrameNode, PortSpec, Written,
 };
 use crate::output::PartialDir;
 use crate::ops::decode::encode;
@@ -123,10 +123,10 @@ impl OperatorKind for ShardWrite {
             target: None,
             counts: BTreeMap::new(),
         };
-        Ok(Built::PerFrame(PerFrameNode {
-            work: Arc::new(ShardEncoder { config }),
-            in_order: Some(Box::new(writer)),
-        }))
+        Ok(Built::PerFrame(PerFrameNode::with_in_order(
+            ShardEncoder { config },
+            writer,
+        )))
     }
 }
 
@@ -280,12 +280,14 @@ impl ShardEncoder {
 
 /// Per-frame: encoding one sample's images needs nothing from any other sample.
 impl PerFrame for ShardEncoder {
+    type Prepared = Encoded;
+
     fn process(
         &self,
         _port: usize,
         frame: Frame,
         _out: &mut Emitter,
-    ) -> Result<Prepared, BoxError> {
+    ) -> Result<Encoded, BoxError> {
         let kind = match &frame {
             Frame::LabeledSample(s) if s.is_real() => "real",
             Frame::LabeledSample(_) => "synthesized",
@@ -302,7 +304,7 @@ impl PerFrame for ShardEncoder {
             (Frame::ViewPair(p), _) => EncodedItem::Shard(self.pair_files(&p)?),
             (other, _) => return Err(other.wrong_kind("labeled-sample or view-pair").into()),
         };
-        Ok(Some(Box::new(Encoded { kind, item })))
+        Ok(Encoded { kind, item })
     }
 }
 
@@ -345,6 +347,8 @@ impl ShardWriteNode {
 }
 
 impl InOrder for ShardWriteNode {
+    type Prepared = Encoded;
+
     fn start(&mut self) -> Result<(), BoxError> {
         self.target = Some(match self.format {
             ShardFormat::Webdataset => {
@@ -361,16 +365,7 @@ impl InOrder for ShardWriteNode {
         Ok(())
     }
 
-    fn take(
-        &mut self,
-        prepared: Box<dyn std::any::Any + Send>,
-        _out: &mut Emitter,
-    ) -> Result<(), BoxError> {
-        let Ok(encoded) = prepared.downcast::<Encoded>() else {
-            return Err(
-                "shard-write's writer was handed something its encoder did not make".into(),
-            );
-        };
+    fn take(&mut self, encoded: Encoded, _out: &mut Emitter) -> Result<(), BoxError> {
         match (self.target.as_mut(), encoded.item) {
             (Some(Target::Shards(w, _)), EncodedItem::Shard(sample)) => w.write(&sample)?,
             (Some(Target::Mcap(w)), EncodedItem::Mcap(Some((sample, jpeg)))) => {

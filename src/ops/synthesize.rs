@@ -24,7 +24,7 @@ use crate::models::diffusion::{Diffusion, DiffusionOptions, DiffusionPaths, Requ
 use crate::models::runtime::Device;
 use crate::operator::{
     BoxError, Built, NodeContext, Operator, OperatorKind, ParamProblem, PerFrame, PerFrameNode,
-    PortSpec, Prepared,
+    PortSpec,
 };
 use crate::sim::record::{RecordedScene, RecordedSceneError, SCENE_METADATA};
 use crate::transport::Emitter;
@@ -431,7 +431,9 @@ impl ViewMaker {
 
 /// Per-frame: a warped or rendered view needs only its own perturbation (and its log's scene).
 impl PerFrame for ViewMaker {
-    fn process(&self, _port: usize, frame: Frame, out: &mut Emitter) -> Result<Prepared, BoxError> {
+    type Prepared = ();
+
+    fn process(&self, _port: usize, frame: Frame, out: &mut Emitter) -> Result<(), BoxError> {
         let view = frame.into_perturbation()?;
         let made = if self.render {
             self.load_scene(&view.source.image.origin.log)?;
@@ -441,7 +443,7 @@ impl PerFrame for ViewMaker {
             make_view(&view, Method::Warp(self.plane))?
         };
         out.emit(0, Frame::SynthesizedView(Arc::new(made)))?;
-        Ok(None)
+        Ok(())
     }
 }
 

@@ -14,7 +14,7 @@ use crossbeam_channel::{Receiver, Select, Sender};
 
 use super::{Shared, Timing, count_input, panic_message};
 use crate::frame::Frame;
-use crate::operator::{BoxError, PerFrame, PerFrameNode, Prepared};
+use crate::operator::{BoxError, PerFrameNode, Prepared, Work};
 use crate::transport::{EdgeReceiver, Emitter, NodeCounters, Recorded};
 
 /// The most workers a node gets by default, however many cores the machine has: beyond it
@@ -73,7 +73,7 @@ pub(super) fn per_frame_loop(
     let (done_tx, done_rx) = crossbeam_channel::bounded::<Done>(limit);
     thread::scope(|scope| {
         for i in 0..workers {
-            let work = node.work.clone();
+            let work = node.work();
             let (jobs, done) = (job_rx.clone(), done_tx.clone());
             let recorder = emitter.recording();
             thread::Builder::new()
@@ -94,11 +94,11 @@ pub(super) fn per_frame_loop(
 }
 
 /// A worker: items until the node's thread stops handing them out.
-fn worker(work: &dyn PerFrame, jobs: &Receiver<Job>, done: &Sender<Done>, mut out: Emitter) {
+fn worker(work: &dyn Work, jobs: &Receiver<Job>, done: &Sender<Done>, mut out: Emitter) {
     while let Ok(job) = jobs.recv() {
         let started = Instant::now();
         let result = catch_unwind(AssertUnwindSafe(|| {
-            work.process(job.port, job.frame, &mut out)
+            work.prepare(job.port, job.frame, &mut out)
         }))
         .unwrap_or_else(|panic| Err(panic_message(panic.as_ref()).into()));
         let finished = Done {

@@ -117,10 +117,6 @@ pub struct MergeSummary {
 
 /// Merges what the shard reports in `dir` say is done into `dir/manifest.json` and
 /// `dir/index.jsonl` (both written through `.partial`).
-#[allow(
-    clippy::too_many_lines,
-    reason = "read, merge and write in one pass; to split (#17)"
-)]
 pub fn merge(dir: &Path) -> Result<MergeSummary, MergeError> {
     let reports = read_reports(dir)?;
     let graph = reports.first().map(|r| r.graph.clone()).unwrap_or_default();
@@ -130,64 +126,104 @@ pub fn merge(dir: &Path) -> Result<MergeSummary, MergeError> {
             inputs.insert(i.input.clone(), (i.status, i.reason.clone()));
         }
     }
-
-    let index_path = dir.join(INDEX_NAME);
-    let mut index = PartialFile::create(&index_path)?;
-
-    let mut merged = Vec::new();
-    let mut shards = Vec::new();
-    let mut missing = Vec::new();
-    let mut graph_sha256: Option<String> = None;
-    let mut samples = 0;
-    let mut datasets = Vec::new();
+    let mut index = PartialFile::create(&dir.join(INDEX_NAME))?;
+    let mut merged = Merged::default();
     for (name, (status, reason)) in &inputs {
         if !matches!(status, InputStatus::Done | InputStatus::Skipped) {
-            missing.push((name.clone(), reason.clone().unwrap_or_default()));
+            merged
+                .missing
+                .push((name.clone(), reason.clone().unwrap_or_default()));
             continue;
         }
-        let m = find_marker(dir, name, &reports)?;
-        match &graph_sha256 {
+        let marker = find_marker(dir, name, &reports)?;
+        merged.add(dir, name, &marker, &mut index)?;
+    }
+    let index_entry = if merged.shards.is_empty() {
+        index.remove()?;
+        None
+    } else {
+        let closed = index.commit()?;
+        Some(FileEntry {
+            name: INDEX_NAME.to_owned(),
+            bytes: closed.bytes,
+            sha256: closed.digest()?,
+        })
+    };
+    let lerobot = if merged.datasets.is_empty() {
+        None
+    } else {
+        merge_lerobot(dir, &merged.datasets)?;
+        Some(LEROBOT_MERGED.to_owned())
+    };
+    let manifest = MergedManifest {
+        format: MERGED_FORMAT.to_owned(),
+        graph,
+        graph_sha256: merged.graph_sha256.unwrap_or_default(),
+        samples: merged.samples,
+        inputs: merged.inputs,
+        shards: merged.shards,
+        index: index_entry,
+        missing: merged.missing.iter().map(|(n, _)| n.clone()).collect(),
+        lerobot,
+    };
+    let path = dir.join(MANIFEST_NAME);
+    let mut text = serde_json::to_vec_pretty(&manifest).unwrap_or_default();
+    text.push(b'\n');
+    crate::output::write_atomic(&path, &text)?;
+    Ok(MergeSummary {
+        manifest: path,
+        inputs: manifest.inputs.len(),
+        samples: manifest.samples,
+        missing: merged.missing,
+    })
+}
+
+/// What the merge gathered from the inputs so far, in input order.
+#[derive(Default)]
+struct Merged {
+    inputs: Vec<MergedInput>,
+    shards: Vec<ShardEntry>,
+    missing: Vec<(String, String)>,
+    /// The fingerprint every input's marker must share.
+    graph_sha256: Option<String>,
+    samples: u64,
+    /// The inputs' LeRobot datasets, merged into one at the end.
+    datasets: Vec<PathBuf>,
+}
+
+impl Merged {
+    /// Adds one done input: its shards and index lines, its dataset or its one file.
+    fn add(
+        &mut self,
+        dir: &Path,
+        name: &str,
+        m: &DoneMarker,
+        index: &mut PartialFile,
+    ) -> Result<(), MergeError> {
+        match &self.graph_sha256 {
             Some(g) if *g != m.graph_sha256 => {
                 return Err(MergeError::MixedGraphs {
                     first: g.clone(),
                     second: m.graph_sha256.clone(),
                 });
             }
-            _ => graph_sha256 = Some(m.graph_sha256.clone()),
+            _ => self.graph_sha256 = Some(m.graph_sha256.clone()),
         }
         let output = dir.join(&m.output);
         let shard_manifest = output.join(MANIFEST_NAME);
         let (count, file) = if crate::lerobot::layout::is_dmdflow_dataset(&output) {
             if m.output == LEROBOT_MERGED {
                 return Err(MergeError::NameTaken {
-                    input: name.clone(),
+                    input: name.to_owned(),
                 });
             }
-            datasets.push(output.clone());
+            self.datasets.push(output.clone());
             (m.items, None)
         } else if shard_manifest.is_file() {
-            let bytes = std::fs::read(&shard_manifest).map_err(|source| MergeError::Read {
-                path: shard_manifest.clone(),
-                source,
-            })?;
-            let manifest: ShardManifest =
-                serde_json::from_slice(&bytes).map_err(|source| MergeError::BadManifest {
-                    path: shard_manifest.clone(),
-                    source,
-                })?;
-            for s in &manifest.shards {
-                shards.push(ShardEntry {
-                    name: format!("{}/{}", m.output, s.name),
-                    ..s.clone()
-                });
-            }
-            copy_index(
-                &output.join(&manifest.index.name),
-                name,
-                &m.output,
-                &mut index,
-            )?;
-            (manifest.samples, None)
+            (
+                self.add_shards(&output, &shard_manifest, name, m, index)?,
+                None,
+            )
         } else {
             let (sha256, bytes) =
                 crate::output::sha256_file(&output).map_err(|source| MergeError::Read {
@@ -201,54 +237,46 @@ pub fn merge(dir: &Path) -> Result<MergeSummary, MergeError> {
             };
             (m.items, Some(file))
         };
-        samples += count;
-        merged.push(MergedInput {
-            input: name.clone(),
+        self.samples += count;
+        self.inputs.push(MergedInput {
+            input: name.to_owned(),
             input_sha256: m.input_sha256.clone(),
             output: m.output.clone(),
             samples: count,
             lost: m.lost.clone(),
             file,
         });
+        Ok(())
     }
-    let index_entry = if shards.is_empty() {
-        index.remove()?;
-        None
-    } else {
-        let closed = index.commit()?;
-        Some(FileEntry {
-            name: INDEX_NAME.to_owned(),
-            bytes: closed.bytes,
-            sha256: closed.digest()?,
-        })
-    };
-    let lerobot = if datasets.is_empty() {
-        None
-    } else {
-        merge_lerobot(dir, &datasets)?;
-        Some(LEROBOT_MERGED.to_owned())
-    };
-    let manifest = MergedManifest {
-        format: MERGED_FORMAT.to_owned(),
-        graph,
-        graph_sha256: graph_sha256.unwrap_or_default(),
-        samples,
-        inputs: merged,
-        shards,
-        index: index_entry,
-        missing: missing.iter().map(|(n, _)| n.clone()).collect(),
-        lerobot,
-    };
-    let path = dir.join(MANIFEST_NAME);
-    let mut text = serde_json::to_vec_pretty(&manifest).unwrap_or_default();
-    text.push(b'\n');
-    crate::output::write_atomic(&path, &text)?;
-    Ok(MergeSummary {
-        manifest: path,
-        inputs: manifest.inputs.len(),
-        samples,
-        missing,
-    })
+
+    /// One input's shard folder: its shards named below `dir`, its index lines copied.
+    /// Returns its samples.
+    fn add_shards(
+        &mut self,
+        output: &Path,
+        shard_manifest: &Path,
+        name: &str,
+        m: &DoneMarker,
+        index: &mut PartialFile,
+    ) -> Result<u64, MergeError> {
+        let bytes = std::fs::read(shard_manifest).map_err(|source| MergeError::Read {
+            path: shard_manifest.to_path_buf(),
+            source,
+        })?;
+        let manifest: ShardManifest =
+            serde_json::from_slice(&bytes).map_err(|source| MergeError::BadManifest {
+                path: shard_manifest.to_path_buf(),
+                source,
+            })?;
+        for s in &manifest.shards {
+            self.shards.push(ShardEntry {
+                name: format!("{}/{}", m.output, s.name),
+                ..s.clone()
+            });
+        }
+        copy_index(&output.join(&manifest.index.name), name, &m.output, index)?;
+        Ok(manifest.samples)
+    }
 }
 
 /// Merges the inputs' LeRobot datasets into `dir/lerobot` through a staged folder: the

@@ -101,10 +101,6 @@ struct Counters {
 /// Runs `base`'s graph over every input of `options` and reports input by input. `base` is
 /// the graph loaded for bulk with the `--set` overrides (its input and output parameters
 /// named); it fixes the fingerprint the done markers are checked against.
-#[allow(
-    clippy::too_many_lines,
-    reason = "the worker pool, progress and report in one place; to split (#17)"
-)]
 pub fn run(base: &Graph, options: BulkOptions) -> Result<BulkReport, BulkError> {
     let started = Instant::now();
     std::fs::create_dir_all(&options.out_dir).map_err(|source| BulkError::OutDir {
@@ -112,111 +108,13 @@ pub fn run(base: &Graph, options: BulkOptions) -> Result<BulkReport, BulkError> 
         source,
     })?;
     let plan = Plan::new(base);
-    let jobs = options.jobs.clamp(1, options.inputs.len().max(1));
-    let counters = Counters {
-        frames_running: (0..jobs).map(|_| Arc::default()).collect(),
-        samples_running: (0..jobs).map(|_| Arc::default()).collect(),
-        ..Counters::default()
-    };
-    let sizes: Vec<u64> = options
-        .inputs
-        .iter()
-        .map(|i| std::fs::metadata(&i.path).map_or(0, |m| m.len()))
-        .collect();
-    let bytes_total = sizes.iter().sum();
-    let results: Mutex<Vec<Option<InputReport>>> = Mutex::new(vec![None; options.inputs.len()]);
-    let next = AtomicUsize::new(0);
-    let all_done = AtomicBool::new(false);
-
-    let snapshot = || BulkProgress {
-        elapsed: started.elapsed(),
-        inputs_total: options.inputs.len(),
-        inputs_finished: counters.finished.load(Ordering::Relaxed),
-        inputs_running: counters.running.load(Ordering::Relaxed),
-        failed: counters.failed.load(Ordering::Relaxed),
-        frames: counters.frames_done.load(Ordering::Relaxed)
-            + counters
-                .frames_running
-                .iter()
-                .map(|c| c.load(Ordering::Relaxed))
-                .sum::<u64>(),
-        samples: counters.samples_done.load(Ordering::Relaxed)
-            + counters
-                .samples_running
-                .iter()
-                .map(|c| c.load(Ordering::Relaxed))
-                .sum::<u64>(),
-        bytes_total,
-        bytes_finished: counters.bytes_finished.load(Ordering::Relaxed),
-    };
-
-    thread::scope(|scope| -> Result<(), BulkError> {
-        let mut workers = Vec::new();
-        for worker in 0..jobs {
-            let (plan, counters, results, next, sizes) =
-                (&plan, &counters, &results, &next, &sizes);
-            let options = &options;
-            let handle = thread::Builder::new()
-                .name(format!("bulk:worker-{worker}"))
-                .spawn_scoped(scope, move || {
-                    loop {
-                        if options.interrupt.load(Ordering::SeqCst) {
-                            return;
-                        }
-                        let k = next.fetch_add(1, Ordering::SeqCst);
-                        let Some(input) = options.inputs.get(k) else {
-                            return;
-                        };
-                        counters.running.fetch_add(1, Ordering::Relaxed);
-                        let report = plan.run_input(input, options, counters, worker);
-                        counters.running.fetch_sub(1, Ordering::Relaxed);
-                        counters.frames_running[worker].store(0, Ordering::Relaxed);
-                        counters.samples_running[worker].store(0, Ordering::Relaxed);
-                        counters
-                            .frames_done
-                            .fetch_add(report.frames, Ordering::Relaxed);
-                        counters
-                            .samples_done
-                            .fetch_add(report.samples, Ordering::Relaxed);
-                        counters
-                            .bytes_finished
-                            .fetch_add(sizes[k], Ordering::Relaxed);
-                        if report.status == InputStatus::Failed {
-                            counters.failed.fetch_add(1, Ordering::Relaxed);
-                        }
-                        counters.finished.fetch_add(1, Ordering::Relaxed);
-                        let mut results = results.lock().unwrap_or_else(|e| e.into_inner());
-                        results[k] = Some(report);
-                    }
-                })
-                .map_err(BulkError::Spawn)?;
-            workers.push(handle);
-        }
-        if let Some(on_progress) = &options.on_progress {
-            let (all_done, snapshot) = (&all_done, &snapshot);
-            thread::Builder::new()
-                .name("bulk:progress".into())
-                .spawn_scoped(scope, move || {
-                    while !all_done.load(Ordering::Relaxed) {
-                        on_progress(&snapshot());
-                        thread::sleep(options.progress_interval);
-                    }
-                })
-                .map_err(BulkError::Spawn)?;
-        }
-        for w in workers {
-            // A worker that panicked leaves its inputs' slots empty: they are reported below.
-            let _ = w.join();
-        }
-        all_done.store(true, Ordering::Relaxed);
-        Ok(())
-    })?;
+    let pool = Pool::new(&options, started);
+    pool.run(&plan, &options)?;
     if let Some(on_progress) = &options.on_progress {
-        on_progress(&snapshot());
+        on_progress(&pool.snapshot());
     }
-
     let interrupted = options.interrupt.load(Ordering::SeqCst);
-    let results = results.into_inner().unwrap_or_else(|e| e.into_inner());
+    let results = pool.results.into_inner().unwrap_or_else(|e| e.into_inner());
     let inputs = results
         .into_iter()
         .zip(&options.inputs)
@@ -244,6 +142,139 @@ pub fn run(base: &Graph, options: BulkOptions) -> Result<BulkReport, BulkError> 
     crate::output::write_atomic(&path, &text)
         .map_err(|source| BulkError::Report { path, source })?;
     Ok(report)
+}
+
+/// The workers' shared state: what they count, the next input to take, the reports.
+struct Pool {
+    started: Instant,
+    counters: Counters,
+    /// Each input's size, and their sum (for the time left).
+    sizes: Vec<u64>,
+    bytes_total: u64,
+    inputs_total: usize,
+    results: Mutex<Vec<Option<InputReport>>>,
+    next: AtomicUsize,
+    all_done: AtomicBool,
+}
+
+impl Pool {
+    fn new(options: &BulkOptions, started: Instant) -> Pool {
+        let jobs = options.jobs.clamp(1, options.inputs.len().max(1));
+        let sizes: Vec<u64> = options
+            .inputs
+            .iter()
+            .map(|i| std::fs::metadata(&i.path).map_or(0, |m| m.len()))
+            .collect();
+        Pool {
+            started,
+            counters: Counters {
+                frames_running: (0..jobs).map(|_| Arc::default()).collect(),
+                samples_running: (0..jobs).map(|_| Arc::default()).collect(),
+                ..Counters::default()
+            },
+            bytes_total: sizes.iter().sum(),
+            sizes,
+            inputs_total: options.inputs.len(),
+            results: Mutex::new(vec![None; options.inputs.len()]),
+            next: AtomicUsize::new(0),
+            all_done: AtomicBool::new(false),
+        }
+    }
+
+    fn snapshot(&self) -> BulkProgress {
+        let c = &self.counters;
+        let running = |counts: &[Arc<AtomicU64>]| {
+            counts
+                .iter()
+                .map(|c| c.load(Ordering::Relaxed))
+                .sum::<u64>()
+        };
+        BulkProgress {
+            elapsed: self.started.elapsed(),
+            inputs_total: self.inputs_total,
+            inputs_finished: c.finished.load(Ordering::Relaxed),
+            inputs_running: c.running.load(Ordering::Relaxed),
+            failed: c.failed.load(Ordering::Relaxed),
+            frames: c.frames_done.load(Ordering::Relaxed) + running(&c.frames_running),
+            samples: c.samples_done.load(Ordering::Relaxed) + running(&c.samples_running),
+            bytes_total: self.bytes_total,
+            bytes_finished: c.bytes_finished.load(Ordering::Relaxed),
+        }
+    }
+
+    /// Runs every input on the workers (one named thread each) and, with a progress
+    /// callback, a progress thread; returns when every worker ended.
+    fn run(&self, plan: &Plan, options: &BulkOptions) -> Result<(), BulkError> {
+        thread::scope(|scope| -> Result<(), BulkError> {
+            let mut workers = Vec::new();
+            for worker in 0..self.counters.frames_running.len() {
+                let handle = thread::Builder::new()
+                    .name(format!("bulk:worker-{worker}"))
+                    .spawn_scoped(scope, move || self.work(plan, options, worker))
+                    .map_err(BulkError::Spawn)?;
+                workers.push(handle);
+            }
+            if let Some(on_progress) = &options.on_progress {
+                thread::Builder::new()
+                    .name("bulk:progress".into())
+                    .spawn_scoped(scope, move || {
+                        while !self.all_done.load(Ordering::Relaxed) {
+                            on_progress(&self.snapshot());
+                            thread::sleep(options.progress_interval);
+                        }
+                    })
+                    .map_err(BulkError::Spawn)?;
+            }
+            for w in workers {
+                // A worker that panicked leaves its inputs' slots empty: they are reported.
+                let _ = w.join();
+            }
+            self.all_done.store(true, Ordering::Relaxed);
+            Ok(())
+        })
+    }
+
+    /// One worker: the next input not taken, until none is left or the run is interrupted.
+    fn work(&self, plan: &Plan, options: &BulkOptions, worker: usize) {
+        let counters = &self.counters;
+        loop {
+            if options.interrupt.load(Ordering::SeqCst) {
+                return;
+            }
+            let k = self.next.fetch_add(1, Ordering::SeqCst);
+            let Some(input) = options.inputs.get(k) else {
+                return;
+            };
+            counters.running.fetch_add(1, Ordering::Relaxed);
+            let report = plan.run_input(input, options, counters, worker);
+            counters.running.fetch_sub(1, Ordering::Relaxed);
+            counters.frames_running[worker].store(0, Ordering::Relaxed);
+            counters.samples_running[worker].store(0, Ordering::Relaxed);
+            counters
+                .frames_done
+                .fetch_add(report.frames, Ordering::Relaxed);
+            counters
+                .samples_done
+                .fetch_add(report.samples, Ordering::Relaxed);
+            counters
+                .bytes_finished
+                .fetch_add(self.sizes[k], Ordering::Relaxed);
+            if report.status == InputStatus::Failed {
+                counters.failed.fetch_add(1, Ordering::Relaxed);
+            }
+            counters.finished.fetch_add(1, Ordering::Relaxed);
+            let mut results = self.results.lock().unwrap_or_else(|e| e.into_inner());
+            results[k] = Some(report);
+        }
+    }
+}
+
+/// Where one input's output and marker go.
+struct Place<'a> {
+    /// The output relative to the output folder.
+    rel: String,
+    output: &'a Path,
+    marker: &'a Path,
 }
 
 /// What is the same for every input of a run.
@@ -415,67 +446,33 @@ impl Plan {
             Ok(r) => r,
             Err(e) => return fail(runtime::error_chain(&e)),
         };
-        let mut r = self.finish_input(
-            input,
+        let place = Place {
             rel,
-            &graph,
-            &report,
-            &output,
-            &marker_path,
-            (input_sha256, input_bytes),
-        );
+            output: &output,
+            marker: &marker_path,
+        };
+        let mut r = self.finish_input(input, &graph, &report, place, (input_sha256, input_bytes));
         r.elapsed_secs = started.elapsed().as_secs_f64();
         r
     }
 
-    #[allow(clippy::too_many_arguments)]
-    fn finish_input(
-        &self,
-        input: &Input,
-        rel: String,
-        graph: &Graph,
-        report: &RunReport,
-        output: &Path,
-        marker_path: &Path,
-        (input_sha256, input_bytes): (String, u64),
-    ) -> InputReport {
-        let (frames, samples) = source_and_sink_items(graph, report);
-        let with_counts = |mut r: InputReport| {
-            r.frames = frames;
-            r.samples = samples;
-            r
-        };
+    /// Why a run did not complete its input (its status and reason), cleaning up what it
+    /// left; None where the output is there and holds something.
+    fn unfinished(&self, report: &RunReport, output: &Path) -> Option<(InputStatus, String)> {
         if let Some(failure) = &report.failure {
             let reason = format!(
                 "node `{}` ({}) failed: {}",
                 failure.node, failure.op, failure.message
             );
-            return with_counts(InputReport::new(
-                input,
-                rel,
-                InputStatus::Failed,
-                Some(reason),
-            ));
+            return Some((InputStatus::Failed, reason));
         }
         match report.outcome {
             Outcome::Complete => {}
-            Outcome::Failed => {
-                return with_counts(InputReport::new(
-                    input,
-                    rel,
-                    InputStatus::Failed,
-                    Some("the run failed".into()),
-                ));
-            }
+            Outcome::Failed => return Some((InputStatus::Failed, "the run failed".into())),
             Outcome::Interrupted => {
                 // Kept by the runtime as `.partial`; a rerun redoes the input anyway.
                 let _ = remove_any(&partial_path(output));
-                return with_counts(InputReport::new(
-                    input,
-                    rel,
-                    InputStatus::Interrupted,
-                    Some("interrupted".into()),
-                ));
+                return Some((InputStatus::Interrupted, "interrupted".into()));
             }
         }
         if !output.exists() {
@@ -486,12 +483,7 @@ impl Plan {
                     .as_ref()
                     .map_or_else(String::new, |p| p.to_string())
             );
-            return with_counts(InputReport::new(
-                input,
-                rel,
-                InputStatus::Failed,
-                Some(reason),
-            ));
+            return Some((InputStatus::Failed, reason));
         }
         if report.wrote_nothing() {
             // Nothing written is not done: no marker, no empty output for the merge to list.
@@ -502,12 +494,33 @@ impl Plan {
                 .map(|w| format!("{} (hint: {})", w.message, w.hint))
                 .collect::<Vec<_>>()
                 .join("; ");
-            return with_counts(InputReport::new(
-                input,
-                rel,
-                InputStatus::Failed,
-                Some(reason),
-            ));
+            return Some((InputStatus::Failed, reason));
+        }
+        None
+    }
+
+    /// After a run: the input's report, and its marker where the run completed it.
+    fn finish_input(
+        &self,
+        input: &Input,
+        graph: &Graph,
+        report: &RunReport,
+        place: Place<'_>,
+        (input_sha256, input_bytes): (String, u64),
+    ) -> InputReport {
+        let Place {
+            rel,
+            output,
+            marker: marker_path,
+        } = place;
+        let (frames, samples) = source_and_sink_items(graph, report);
+        let with_counts = |mut r: InputReport| {
+            r.frames = frames;
+            r.samples = samples;
+            r
+        };
+        if let Some((status, reason)) = self.unfinished(report, output) {
+            return with_counts(InputReport::new(input, rel, status, Some(reason)));
         }
         let lost = report.lost_data().then(|| {
             format!(

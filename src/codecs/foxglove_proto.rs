@@ -801,9 +801,9 @@ mod tests {
     }
 
     #[test]
-    #[allow(
+    #[expect(
         clippy::too_many_lines,
-        reason = "one check per Foxglove schema, read top to bottom; to split (#17)"
+        reason = "one check per Foxglove schema, read top to bottom like the schemas"
     )]
     fn descriptor_sets_decode_and_hold_expected_fields() {
         use std::collections::HashSet;

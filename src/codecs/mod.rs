@@ -108,9 +108,10 @@ impl CalibrationMsg {
 }
 
 /// One decoded message, whatever encoding it came from.
-// Calibration's fixed matrices make it the largest variant; boxing it would complicate every
-// match in the engine for a saving that does not matter next to image payloads.
-#[allow(clippy::large_enum_variant)]
+#[expect(
+    clippy::large_enum_variant,
+    reason = "Calibration's fixed matrices make it the largest variant; boxing it would complicate every match for a saving that does not matter next to image payloads"
+)]
 #[derive(Debug, Clone, PartialEq)]
 pub enum Message {
     CompressedImage(CompressedImageMsg),

@@ -206,10 +206,6 @@ impl<'a> CdrReader<'a> {
 
 /// Decodes a CDR payload of the ROS 2 message type that corresponds to `kind`. Bytes after the
 /// last field are ignored (writers may leave alignment padding there).
-#[allow(
-    clippy::too_many_lines,
-    reason = "one arm per ROS 2 message type, as the wire format lists them"
-)]
 pub fn decode(kind: MessageKind, data: &[u8]) -> Result<Message, CodecError> {
     let schema = ros2_schema_name(kind);
     let mut r = CdrReader::new(schema, data)?;

@@ -70,12 +70,11 @@ fn compression_label(c: &str) -> String {
     }
 }
 
+/// Channels by id: (topic, schema name, schema encoding, message encoding).
+type Channels = BTreeMap<u16, (String, String, String, String)>;
+
 /// Inspects `path`: through the summary and message indexes when the file has them (cheap),
 /// otherwise by streaming through the file one chunk at a time.
-#[allow(
-    clippy::too_many_lines,
-    reason = "the indexed and the streaming paths side by side; to split (#17)"
-)]
 pub fn inspect(path: impl AsRef<Path>) -> Result<InspectReport, McapIoError> {
     let path = path.as_ref();
     let mmap = scan::map_file(path)?;
@@ -89,23 +88,15 @@ pub fn inspect(path: impl AsRef<Path>) -> Result<InspectReport, McapIoError> {
             .iter()
             .any(|ci| !ci.message_index_offsets.is_empty())
     });
-    let mut tallies: BTreeMap<u16, Tally> = BTreeMap::new();
-    let summary = match summary {
-        Some(s) => match index_tallies(path, &mmap, &s)? {
-            Some(t) => {
-                tallies = t;
-                Some(s)
-            }
-            None => None,
-        },
+    let indexed = match summary {
+        Some(s) => index_tallies(path, &mmap, &s)?.map(|t| (s, t)),
         None => None,
     };
-
     let mut report = InspectReport {
         path: path.display().to_string(),
         profile,
         library,
-        indexed: summary.is_some(),
+        indexed: indexed.is_some(),
         message_count: 0,
         start_time_nanos: None,
         end_time_nanos: None,
@@ -113,64 +104,79 @@ pub fn inspect(path: impl AsRef<Path>) -> Result<InspectReport, McapIoError> {
         chunk_compression: BTreeMap::new(),
         channels: Vec::new(),
     };
-    // id -> (topic, schema name, schema encoding, message encoding)
-    let mut channels: BTreeMap<u16, (String, String, String, String)> = BTreeMap::new();
+    let (channels, tallies) = match indexed {
+        Some((summary, tallies)) => (summary_channels(&summary, &mut report), tallies),
+        None => scan_channels(path, &mmap, &mut report)?,
+    };
+    add_channels(&mut report, channels, tallies);
+    Ok(report)
+}
 
-    match &summary {
-        Some(summary) => {
-            for c in summary.channels.values() {
-                let (name, enc) = c
-                    .schema
-                    .as_ref()
-                    .map(|s| (s.name.clone(), s.encoding.clone()))
-                    .unwrap_or_default();
-                channels.insert(
-                    c.id,
-                    (c.topic.clone(), name, enc, c.message_encoding.clone()),
-                );
-            }
-            for ci in &summary.chunk_indexes {
-                report.chunk_count += 1;
-                *report
-                    .chunk_compression
-                    .entry(compression_label(&ci.compression))
-                    .or_default() += 1;
-            }
-        }
-        None => {
-            let mut schemas: HashMap<u16, (String, String)> = HashMap::new();
-            scan::scan_linear(path, &mmap, &mut |item| {
-                match item {
-                    Item::Schema { id, name, encoding } => {
-                        schemas.insert(id, (name, encoding));
-                    }
-                    Item::Channel {
-                        id,
-                        schema_id,
-                        topic,
-                        message_encoding,
-                    } => {
-                        let (name, enc) = schemas.get(&schema_id).cloned().unwrap_or_default();
-                        channels.insert(id, (topic, name, enc, message_encoding));
-                    }
-                    Item::Chunk { compression } => {
-                        report.chunk_count += 1;
-                        *report
-                            .chunk_compression
-                            .entry(compression_label(&compression))
-                            .or_default() += 1;
-                    }
-                    Item::Message {
-                        channel_id,
-                        log_time,
-                        ..
-                    } => tallies.entry(channel_id).or_default().add(log_time),
-                }
-                Ok(())
-            })?;
-        }
+fn count_chunk(report: &mut InspectReport, compression: &str) {
+    report.chunk_count += 1;
+    *report
+        .chunk_compression
+        .entry(compression_label(compression))
+        .or_default() += 1;
+}
+
+/// The channels and chunks the summary lists.
+fn summary_channels(summary: &mcap::Summary, report: &mut InspectReport) -> Channels {
+    let mut channels = Channels::new();
+    for c in summary.channels.values() {
+        let (name, enc) = c
+            .schema
+            .as_ref()
+            .map(|s| (s.name.clone(), s.encoding.clone()))
+            .unwrap_or_default();
+        channels.insert(
+            c.id,
+            (c.topic.clone(), name, enc, c.message_encoding.clone()),
+        );
     }
+    for ci in &summary.chunk_indexes {
+        count_chunk(report, &ci.compression);
+    }
+    channels
+}
 
+/// The channels, chunks and per-channel tallies of a file read from end to end.
+fn scan_channels(
+    path: &Path,
+    mmap: &[u8],
+    report: &mut InspectReport,
+) -> Result<(Channels, BTreeMap<u16, Tally>), McapIoError> {
+    let mut channels = Channels::new();
+    let mut tallies: BTreeMap<u16, Tally> = BTreeMap::new();
+    let mut schemas: HashMap<u16, (String, String)> = HashMap::new();
+    scan::scan_linear(path, mmap, &mut |item| {
+        match item {
+            Item::Schema { id, name, encoding } => {
+                schemas.insert(id, (name, encoding));
+            }
+            Item::Channel {
+                id,
+                schema_id,
+                topic,
+                message_encoding,
+            } => {
+                let (name, enc) = schemas.get(&schema_id).cloned().unwrap_or_default();
+                channels.insert(id, (topic, name, enc, message_encoding));
+            }
+            Item::Chunk { compression } => count_chunk(report, &compression),
+            Item::Message {
+                channel_id,
+                log_time,
+                ..
+            } => tallies.entry(channel_id).or_default().add(log_time),
+        }
+        Ok(())
+    })?;
+    Ok((channels, tallies))
+}
+
+/// One line per channel with its tally, the totals and the file's time span.
+fn add_channels(report: &mut InspectReport, channels: Channels, mut tallies: BTreeMap<u16, Tally>) {
     for (id, (topic, schema_name, schema_encoding, message_encoding)) in channels {
         let tally = tallies.remove(&id).unwrap_or_default();
         report.message_count += tally.count;
@@ -216,7 +222,6 @@ pub fn inspect(path: impl AsRef<Path>) -> Result<InspectReport, McapIoError> {
     report
         .channels
         .sort_by(|a, b| (&a.topic, a.channel_id).cmp(&(&b.topic, b.channel_id)));
-    Ok(report)
 }
 
 /// Per-channel counts and times from the message indexes; None if they disagree with the

@@ -202,7 +202,10 @@ impl Layout {
 
 /// `c = a * b (+ c when accumulate)` for row-major `a: [m, k]`, `b: [k, n]`, `c: [m, n]`,
 /// with strides given so transposed views need no copy.
-#[allow(clippy::too_many_arguments)]
+#[expect(
+    clippy::too_many_arguments,
+    reason = "matrixmultiply's GEMM signature: sizes, scalars, and each matrix with its strides"
+)]
 fn gemm(
     m: usize,
     k: usize,

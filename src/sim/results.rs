@@ -1,10 +1,12 @@
 //! The learning-loop experiment's results: one row per (demonstrations, method) policy with
-//! its closed-loop evaluation, written as a markdown table, JSON and a bar chart PNG.
+//! its closed-loop evaluation, written as a markdown table, JSON and a bar chart PNG (drawn with `raster`).
 
 use std::path::Path;
 
 use image::{Rgb, RgbImage};
 use serde::{Deserialize, Serialize};
+
+use crate::raster;
 
 /// One evaluated policy.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -87,26 +89,23 @@ pub fn chart(rows: &[ResultRow]) -> RgbImage {
     let y_of = |rate: f64| y_bottom - ((y_bottom - y_top) as f64 * rate.clamp(0.0, 1.0)) as i64;
     for pct in [0, 25, 50, 75, 100] {
         let y = y_of(f64::from(pct) / 100.0);
-        fill(
+        raster::fill_rect(
             &mut img,
-            x0,
-            y,
-            x1,
-            y + 1,
+            (x0, y),
+            (x1, y + 1),
             if pct == 0 { INK } else { GRID },
         );
         let label = pct.to_string();
-        text(
+        raster::text(
             &mut img,
-            x0 - 8 - text_width(&label, 2),
-            y - 7,
+            (x0 - 8 - raster::text_width(&label, 2), y - 7),
             &label,
             2,
             INK,
         );
     }
-    fill(&mut img, x0, y_top, x0 + 1, y_bottom, INK);
-    text(&mut img, x0, 14, "SUCCESS RATE % (95% INTERVAL)", 2, INK);
+    raster::fill_rect(&mut img, (x0, y_top), (x0 + 1, y_bottom), INK);
+    raster::text(&mut img, (x0, 14), "SUCCESS RATE % (95% INTERVAL)", 2, INK);
 
     let mut groups: Vec<usize> = rows.iter().map(|r| r.demos).collect();
     groups.sort_unstable();
@@ -116,8 +115,8 @@ pub fn chart(rows: &[ResultRow]) -> RgbImage {
     for (g, demos) in groups.iter().enumerate() {
         let gx = x0 + g as i64 * group_width;
         let label = format!("{demos} DEMOS");
-        let lx = gx + (group_width - text_width(&label, 2)) / 2;
-        text(&mut img, lx, y_bottom + 10, &label, 2, INK);
+        let lx = gx + (group_width - raster::text_width(&label, 2)) / 2;
+        raster::text(&mut img, (lx, y_bottom + 10), &label, 2, INK);
         let start = gx + (group_width - bar * METHOD_COLOURS.len() as i64) / 2;
         for (m, (method, colour)) in METHOD_COLOURS.iter().enumerate() {
             let Some(row) = rows
@@ -128,105 +127,36 @@ pub fn chart(rows: &[ResultRow]) -> RgbImage {
             };
             let bx = start + m as i64 * bar;
             let top = y_of(row.success_rate);
-            fill(&mut img, bx + 2, top, bx + bar - 2, y_bottom, *colour);
+            raster::fill_rect(&mut img, (bx + 2, top), (bx + bar - 2, y_bottom), *colour);
             let [lo, hi] = row.success_rate_95;
             let cx = bx + bar / 2;
-            fill(&mut img, cx, y_of(hi), cx + 2, y_of(lo) + 1, INK);
-            fill(&mut img, cx - 6, y_of(hi), cx + 8, y_of(hi) + 2, INK);
-            fill(&mut img, cx - 6, y_of(lo) - 1, cx + 8, y_of(lo) + 1, INK);
+            raster::fill_rect(&mut img, (cx, y_of(hi)), (cx + 2, y_of(lo) + 1), INK);
+            raster::fill_rect(&mut img, (cx - 6, y_of(hi)), (cx + 8, y_of(hi) + 2), INK);
+            raster::fill_rect(
+                &mut img,
+                (cx - 6, y_of(lo) - 1),
+                (cx + 8, y_of(lo) + 1),
+                INK,
+            );
             let pct = format!("{:.0}", 100.0 * row.success_rate);
-            let px = bx + (bar - text_width(&pct, 1)) / 2;
-            text(&mut img, px, top - 10, &pct, 1, INK);
+            let px = bx + (bar - raster::text_width(&pct, 1)) / 2;
+            raster::text(&mut img, (px, top - 10), &pct, 1, INK);
         }
     }
     // Legend, bottom line.
     let mut lx = x0;
     for (method, colour) in METHOD_COLOURS {
-        fill(
+        raster::fill_rect(
             &mut img,
-            lx,
-            i64::from(HEIGHT) - 22,
-            lx + 14,
-            i64::from(HEIGHT) - 8,
+            (lx, i64::from(HEIGHT) - 22),
+            (lx + 14, i64::from(HEIGHT) - 8),
             colour,
         );
         let label = method_label(method).to_uppercase();
-        text(&mut img, lx + 20, i64::from(HEIGHT) - 22, &label, 2, INK);
-        lx += 40 + text_width(&label, 2);
+        raster::text(&mut img, (lx + 20, i64::from(HEIGHT) - 22), &label, 2, INK);
+        lx += 40 + raster::text_width(&label, 2);
     }
     img
-}
-
-/// Fills the rectangle [x0, x1) x [y0, y1), clipped to the image.
-fn fill(img: &mut RgbImage, x0: i64, y0: i64, x1: i64, y1: i64, colour: [u8; 3]) {
-    let (w, h) = (i64::from(img.width()), i64::from(img.height()));
-    for y in y0.max(0)..y1.min(h) {
-        for x in x0.max(0)..x1.min(w) {
-            img.put_pixel(x as u32, y as u32, Rgb(colour));
-        }
-    }
-}
-
-/// Width in pixels of `s` drawn at `scale`.
-fn text_width(s: &str, scale: i64) -> i64 {
-    s.chars().count() as i64 * 6 * scale
-}
-
-/// Draws `s` with the 5x7 font, top-left at (x, y); characters it lacks are left blank.
-fn text(img: &mut RgbImage, x: i64, y: i64, s: &str, scale: i64, colour: [u8; 3]) {
-    for (i, c) in s.chars().enumerate() {
-        let Some(rows) = glyph(c) else { continue };
-        let cx = x + i as i64 * 6 * scale;
-        for (r, bits) in rows.iter().enumerate() {
-            for col in 0..5 {
-                if bits & (0b10000 >> col) != 0 {
-                    let px = cx + col * scale;
-                    let py = y + r as i64 * scale;
-                    fill(img, px, py, px + scale, py + scale, colour);
-                }
-            }
-        }
-    }
-}
-
-/// Rows (5 bits, most significant on the left) of the characters the chart writes.
-fn glyph(c: char) -> Option<[u8; 7]> {
-    Some(match c {
-        '0' => [14, 17, 19, 21, 25, 17, 14],
-        '1' => [4, 12, 4, 4, 4, 4, 14],
-        '2' => [14, 17, 1, 2, 4, 8, 31],
-        '3' => [31, 2, 4, 2, 1, 17, 14],
-        '4' => [2, 6, 10, 18, 31, 2, 2],
-        '5' => [31, 16, 30, 1, 1, 17, 14],
-        '6' => [6, 8, 16, 30, 17, 17, 14],
-        '7' => [31, 1, 2, 4, 8, 8, 8],
-        '8' => [14, 17, 17, 14, 17, 17, 14],
-        '9' => [14, 17, 17, 15, 1, 2, 12],
-        '%' => [24, 25, 2, 4, 8, 19, 3],
-        '(' => [2, 4, 8, 8, 8, 4, 2],
-        ')' => [8, 4, 2, 2, 2, 4, 8],
-        '.' => [0, 0, 0, 0, 0, 12, 12],
-        '-' => [0, 0, 0, 31, 0, 0, 0],
-        '=' => [0, 0, 31, 0, 31, 0, 0],
-        'A' => [14, 17, 17, 31, 17, 17, 17],
-        'B' => [30, 17, 17, 30, 17, 17, 30],
-        'C' => [14, 17, 16, 16, 16, 17, 14],
-        'D' => [28, 18, 17, 17, 17, 18, 28],
-        'E' => [31, 16, 16, 30, 16, 16, 31],
-        'I' => [14, 4, 4, 4, 4, 4, 14],
-        'L' => [16, 16, 16, 16, 16, 16, 31],
-        'M' => [17, 27, 21, 21, 17, 17, 17],
-        'N' => [17, 17, 25, 21, 19, 17, 17],
-        'O' => [14, 17, 17, 17, 17, 17, 14],
-        'P' => [30, 17, 17, 30, 16, 16, 16],
-        'R' => [30, 17, 17, 30, 20, 18, 17],
-        'S' => [15, 16, 16, 14, 1, 1, 30],
-        'T' => [31, 4, 4, 4, 4, 4, 4],
-        'U' => [17, 17, 17, 17, 17, 17, 14],
-        'V' => [17, 17, 17, 17, 17, 10, 4],
-        'W' => [17, 17, 17, 21, 21, 21, 10],
-        _ => return None,
-    })
 }
 
 #[cfg(test)]

@@ -1,7 +1,8 @@
 //! The module order in ARCHITECTURE.md is kept by the code: every `crate::` and `super::`
-//! path in `src/` may only reach a module at or below its own in that order. A helper that
-//! two layers need belongs below both; this test names the file, line and modules when one
-//! is imported from above.
+//! path in `src/` may only reach a module at or below its own in that order, and no operator
+//! (a file or folder below `src/ops/`) imports another. A helper that two layers (or two
+//! operators) need belongs below both; this test names the file, line and modules when one
+//! is imported from above or from beside.
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -68,6 +69,11 @@ fn code_of(line: &str) -> &str {
 /// the module at `module`. Inline modules (`mod tests {`) deepen `super::` by one while they
 /// are open; rustfmt closes them with a `}` at their own indentation.
 fn reaches(module: &[String], text: &str) -> Vec<Reach> {
+    reaches_below(module, text, &[])
+}
+
+/// As [`reaches`], for the modules directly below `within` (`[ops]`: the operators).
+fn reaches_below(module: &[String], text: &str, within: &[String]) -> Vec<Reach> {
     let mut found = Vec::new();
     let mut inline: Vec<(String, String)> = Vec::new(); // (indent, name)
     // A `use` statement over several lines is read whole, from its first line.
@@ -105,7 +111,7 @@ fn reaches(module: &[String], text: &str) -> Vec<Reach> {
         if in_use && !trimmed.ends_with(';') {
             continue;
         }
-        for target in targets(&base, &statement) {
+        for target in targets(&base, &statement, within) {
             found.push(Reach {
                 line: statement_line,
                 target,
@@ -126,8 +132,10 @@ fn inline_module(trimmed: &str) -> Option<String> {
     Some(name.to_owned())
 }
 
-/// The top-level modules that the paths in `code` reach from the module `base`.
-fn targets(base: &[String], code: &str) -> Vec<String> {
+/// The modules directly below `within` (top-level modules for `[]`) that the paths in `code`
+/// reach from the module `base`; paths that stay inside the one of them `base` is in, or
+/// leave `within`, are not listed.
+fn targets(base: &[String], code: &str, within: &[String]) -> Vec<String> {
     let mut out = Vec::new();
     let bytes = code.as_bytes();
     let mut at = 0;
@@ -160,8 +168,22 @@ fn targets(base: &[String], code: &str) -> Vec<String> {
                 path = next;
             }
         }
-        if !resolved.is_empty() {
-            // Still inside the importing top-level module.
+        // Climb down from the resolved prefix to `within`, by the path's own segments.
+        if !within.starts_with(&resolved) {
+            // Still inside the importing module, or somewhere else below `within`'s parent.
+            continue;
+        }
+        let mut inside = true;
+        for segment in &within[resolved.len()..] {
+            match path
+                .strip_prefix(segment.as_str())
+                .and_then(|p| p.strip_prefix("::"))
+            {
+                Some(rest) => path = rest,
+                None => inside = false,
+            }
+        }
+        if !inside {
             continue;
         }
         if let Some(group) = path.strip_prefix('{') {
@@ -264,6 +286,35 @@ fn upward_imports(src: &Path, order: &[String]) -> Vec<String> {
     problems
 }
 
+/// Every import of one operator's module by another's, as `file:line: ...` lines. An
+/// operator is a file or folder below `src/ops/`; `registry` and `ops/mod.rs` list them and
+/// are not operators. What two operators share belongs below `ops`.
+fn operator_imports(src: &Path) -> Vec<String> {
+    let mut files = Vec::new();
+    rust_files(&src.join("ops"), &mut files);
+    let ops = vec!["ops".to_owned()];
+    let mut problems = Vec::new();
+    for file in files {
+        let relative = file.strip_prefix(src).unwrap();
+        let module = module_path(relative);
+        let Some(own) = module.get(1).filter(|m| *m != "registry") else {
+            continue;
+        };
+        let text = std::fs::read_to_string(&file).unwrap();
+        for reach in reaches_below(&module, &text, &ops) {
+            if reach.target != *own && reach.target != "registry" {
+                problems.push(format!(
+                    "src/{}:{}: operator `{own}` imports operator `{}`: move what they share below `ops`",
+                    relative.display(),
+                    reach.line,
+                    reach.target
+                ));
+            }
+        }
+    }
+    problems
+}
+
 fn root() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
 }
@@ -278,6 +329,55 @@ fn layering_imports_run_only_downward() {
         "imports that run upward:\n{}",
         problems.join("\n")
     );
+}
+
+#[test]
+fn layering_operators_import_no_other_operator() {
+    let problems = operator_imports(&root().join("src"));
+    assert!(
+        problems.is_empty(),
+        "operators that import other operators:\n{}",
+        problems.join("\n")
+    );
+}
+
+#[test]
+fn layering_checker_sees_one_operator_reaching_another() {
+    let module = vec!["ops".to_owned(), "shard_write".to_owned()];
+    let text = "\
+use crate::ops::decode::encode;
+use crate::ops::{registry, label::LabelRule};
+use super::synthesize::Synthesize;
+use crate::augment::label;
+fn f() { crate::ops::shard_write::x(); }
+";
+    let ops = vec!["ops".to_owned()];
+    let found: Vec<(usize, String)> = reaches_below(&module, text, &ops)
+        .into_iter()
+        .map(|r| (r.line, r.target))
+        .collect();
+    let expected: Vec<(usize, String)> = [
+        (1, "decode"),
+        (2, "registry"),
+        (2, "label"),
+        (3, "synthesize"),
+        (5, "shard_write"),
+    ]
+    .into_iter()
+    .map(|(l, t)| (l, t.to_owned()))
+    .collect();
+    assert_eq!(found, expected);
+    // Inside an operator's own folder, `super::` is the operator itself.
+    let nested = vec!["ops".to_owned(), "decode".to_owned(), "rectify".to_owned()];
+    let found: Vec<String> = reaches_below(
+        &nested,
+        "use super::{DecodeConfig, MAX_SIDE};\nuse super::super::label::X;\n",
+        &ops,
+    )
+    .into_iter()
+    .map(|r| r.target)
+    .collect();
+    assert_eq!(found, ["label"]);
 }
 
 #[test]

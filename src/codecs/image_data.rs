@@ -1,6 +1,8 @@
 //! Compressed image data (JPEG, PNG) to tightly packed RGB8 pixels, strictly: a truncated or
 //! corrupt image is an error, never a picture padded with grey. Sizes are bounded before any
 //! pixel buffer is allocated, so a header that claims 65535 x 65535 pixels costs nothing.
+//! And the one encoder back (every JPEG and PNG dmdflow writes: shards, logs, datasets, the
+//! simulator's camera).
 
 use zune_core::bytestream::ZCursor;
 use zune_core::colorspace::ColorSpace;
@@ -36,6 +38,35 @@ pub fn decode_rgb8(data: &[u8], format: ImageFormat) -> Result<Rgb8, ImageDataEr
         ImageFormat::Jpeg => decode_jpeg(data),
         ImageFormat::Png => decode_png(data),
     }
+}
+
+/// The inverse of decoding, for sinks: tightly packed RGB8 (or, with `grey`, 8-bit grey)
+/// pixels to JPEG at `jpeg_quality`, or to PNG.
+pub fn encode(
+    pixels: &[u8],
+    width: u32,
+    height: u32,
+    format: ImageFormat,
+    jpeg_quality: u8,
+    grey: bool,
+) -> Result<Vec<u8>, image::ImageError> {
+    use image::ImageEncoder;
+    let colour = if grey {
+        image::ExtendedColorType::L8
+    } else {
+        image::ExtendedColorType::Rgb8
+    };
+    let mut data = Vec::new();
+    let mut cursor = std::io::Cursor::new(&mut data);
+    match format {
+        ImageFormat::Jpeg => {
+            image::codecs::jpeg::JpegEncoder::new_with_quality(&mut cursor, jpeg_quality)
+                .write_image(pixels, width, height, colour)?
+        }
+        ImageFormat::Png => image::codecs::png::PngEncoder::new(&mut cursor)
+            .write_image(pixels, width, height, colour)?,
+    }
+    Ok(data)
 }
 
 fn decode_jpeg(data: &[u8]) -> Result<Rgb8, ImageDataError> {
@@ -116,19 +147,8 @@ mod tests {
             .collect()
     }
 
-    /// Encodes RGB8 pixels with the `image` crate (the encoder `decode` writes with).
     fn encode(pixels: &[u8], width: u32, height: u32, format: ImageFormat) -> Vec<u8> {
-        use image::ImageEncoder;
-        let mut data = Vec::new();
-        let colour = image::ExtendedColorType::Rgb8;
-        match format {
-            ImageFormat::Jpeg => image::codecs::jpeg::JpegEncoder::new_with_quality(&mut data, 90)
-                .write_image(pixels, width, height, colour),
-            ImageFormat::Png => image::codecs::png::PngEncoder::new(&mut data)
-                .write_image(pixels, width, height, colour),
-        }
-        .unwrap();
-        data
+        super::encode(pixels, width, height, format, 90, false).unwrap()
     }
 
     fn jpeg(width: u32, height: u32) -> Vec<u8> {

@@ -1,5 +1,6 @@
-//! Crop and resize of tightly packed RGB8 pixels, shared by `decode` (a model's input size
-//! from a camera image) and the policy's preprocessing (the same in training and inference).
+//! Pixels: any raw layout to tightly packed RGB8 (`decode`, `lerobot-write`, `mcap-sink`),
+//! and the crop and resize of RGB8 pixels, shared by `decode` (a model's input size from a
+//! camera image) and the policy's preprocessing (the same in training and inference).
 //!
 //! The resize is `fast_image_resize`'s SIMD bilinear convolution on the image crate's
 //! `Triangle` conventions, which it replaced: pixel edges onto pixel edges (output pixel x
@@ -18,6 +19,60 @@ pub enum ResizeFailed {
     Buffer(#[from] fir::ImageBufferError),
     #[error(transparent)]
     Resize(#[from] fir::ResizeError),
+}
+
+/// The largest image side an operator makes (`decode`'s sizes, `test-pattern`): beyond it a
+/// typo would allocate gigabytes.
+pub const MAX_SIDE: u32 = 8192;
+
+/// An image whose pixel buffer does not hold `width * height` pixels of its layout.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("{width}x{height} {format:?} needs {expected} bytes, found {found}")]
+pub struct WrongSize {
+    pub width: u32,
+    pub height: u32,
+    pub format: super::PixelFormat,
+    pub expected: usize,
+    pub found: usize,
+}
+
+/// The image's pixels as RGB8, converted from its layout; RGB8 input is returned without
+/// copying. A buffer of the wrong size is an error, checked without overflow (the sizes may
+/// come from a damaged message).
+pub fn to_rgb8(image: &super::Image) -> Result<bytes::Bytes, WrongSize> {
+    use super::PixelFormat;
+    let expected = (image.width as usize)
+        .checked_mul(image.height as usize)
+        .and_then(|n| n.checked_mul(image.format.bytes_per_pixel()))
+        .unwrap_or(usize::MAX);
+    if image.pixels.len() != expected {
+        return Err(WrongSize {
+            width: image.width,
+            height: image.height,
+            format: image.format,
+            expected,
+            found: image.pixels.len(),
+        });
+    }
+    let converted = |pixels: Vec<u8>| bytes::Bytes::from(pixels);
+    Ok(match image.format {
+        PixelFormat::Rgb8 => image.pixels.clone(),
+        PixelFormat::Bgr8 => converted(
+            image
+                .pixels
+                .chunks_exact(3)
+                .flat_map(|p| [p[2], p[1], p[0]])
+                .collect(),
+        ),
+        PixelFormat::Rgba8 => converted(
+            image
+                .pixels
+                .chunks_exact(4)
+                .flat_map(|p| [p[0], p[1], p[2]])
+                .collect(),
+        ),
+        PixelFormat::Mono8 => converted(image.pixels.iter().flat_map(|&v| [v, v, v]).collect()),
+    })
 }
 
 thread_local! {

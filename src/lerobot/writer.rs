@@ -15,6 +15,7 @@ use super::layout::{
 use super::stats::{FeatureStats, PixelHistogram};
 use super::table::{self, Column, EpisodeRow, ParquetFile, VideoRef};
 use super::video::VideoEncoder;
+use crate::frame::ImageFormat;
 
 /// Value of `format` in `meta/dmdflow.json`.
 pub const DMDFLOW_FORMAT: &str = "dmdflow-lerobot";
@@ -439,15 +440,7 @@ fn order_stats(
 
 /// PNG bytes of an RGB8 frame (lossless: LeRobot's image features are PNG too).
 fn png(rgb: &[u8], width: u32, height: u32) -> Result<Vec<u8>, image::ImageError> {
-    use image::ImageEncoder;
-    let mut data = Vec::new();
-    image::codecs::png::PngEncoder::new(&mut data).write_image(
-        rgb,
-        width,
-        height,
-        image::ExtendedColorType::Rgb8,
-    )?;
-    Ok(data)
+    crate::codecs::image_data::encode(rgb, width, height, ImageFormat::Png, 0, false)
 }
 
 /// Ok where `rgb` holds a whole image of the feature's size.

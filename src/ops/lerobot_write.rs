@@ -4,8 +4,7 @@
 //! as PNG images with their label as action, the perturbation and a synthesized flag as
 //! extra features). Written into `PATH.partial` and renamed when the run completes.
 
-use std::borrow::Cow;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::sync::Arc;
 
 use nalgebra::Isometry3;
@@ -15,17 +14,17 @@ use serde_json::{Value, json};
 
 use crate::augment::label::{relative, rotation_vector};
 use crate::augment::sample::units_name;
-use crate::frame::{Frame, FrameKind, Image, LabeledSample, PixelFormat, PosedImage};
+use crate::frame::{Frame, FrameKind, Image, LabeledSample, PosedImage};
 use crate::lerobot::layout::{DEFAULT_CHUNKS_SIZE, DEFAULT_DATA_FILE_SIZE_MB, is_dmdflow_dataset};
 use crate::lerobot::{
     DatasetOptions, DatasetWriter, Dtype, Feature, FrameValue, LeRobotError, VideoCodec,
     VideoOptions,
 };
-use crate::output::{FolderKind, PartialDir};
 use crate::operator::{
     BoxError, Built, NodeContext, Operator, OperatorKind, Outcome, ParamProblem, PortSpec,
     UnknownPort, Written,
 };
+use crate::output::{FolderKind, PartialDir};
 use crate::transport::Emitter;
 
 pub struct LeRobotWrite;
@@ -226,6 +225,12 @@ pub enum LeRobotWriteError {
         frame: u64,
         what: String,
     },
+    #[error("{log} frame {frame}: {source}")]
+    Pixels {
+        log: String,
+        frame: u64,
+        source: crate::frame::pixels::WrongSize,
+    },
     #[error("node {node}: no frames arrived, so there is no dataset to write to {}", path.display())]
     NoFrames { node: String, path: PathBuf },
 }
@@ -273,26 +278,13 @@ pub const DATASET_FOLDER: FolderKind = FolderKind {
     is_ours: is_dmdflow_dataset,
 };
 
-/// RGB8 pixels of an image, converted where it is stored otherwise.
-fn rgb(image: &Image) -> Cow<'_, [u8]> {
-    match image.format {
-        PixelFormat::Rgb8 => Cow::Borrowed(&image.pixels[..]),
-        PixelFormat::Bgr8 => Cow::Owned(
-            image
-                .pixels
-                .chunks_exact(3)
-                .flat_map(|p| [p[2], p[1], p[0]])
-                .collect(),
-        ),
-        PixelFormat::Rgba8 => Cow::Owned(
-            image
-                .pixels
-                .chunks_exact(4)
-                .flat_map(|p| [p[0], p[1], p[2]])
-                .collect(),
-        ),
-        PixelFormat::Mono8 => Cow::Owned(image.pixels.iter().flat_map(|&v| [v, v, v]).collect()),
-    }
+/// The image's pixels as RGB8, the frame named where its buffer has the wrong size.
+fn rgb8(image: &Image) -> Result<bytes::Bytes, LeRobotWriteError> {
+    crate::frame::pixels::to_rgb8(image).map_err(|source| LeRobotWriteError::Pixels {
+        log: image.origin.log.to_string(),
+        frame: image.origin.sequence,
+        source,
+    })
 }
 
 /// `[x, y, z, qx, qy, qz, qw]` of a pose.
@@ -423,7 +415,10 @@ impl LeRobotWriteNode {
             chunks_size: self.config.chunks_size,
             data_files_size_in_mb: self.config.data_files_size_in_mb,
         };
-        self.dataset = Some((DatasetWriter::create(folder.partial_path(), options)?, shape));
+        self.dataset = Some((
+            DatasetWriter::create(folder.partial_path(), options)?,
+            shape,
+        ));
         self.folder = Some(folder);
         Ok(())
     }
@@ -557,7 +552,7 @@ impl LeRobotWriteNode {
             let target = next.and_then(|n| n.gripper).or(frame.gripper);
             action.push(target.unwrap_or_default() as f32);
         }
-        let pixels = rgb(&frame.image);
+        let pixels = rgb8(&frame.image)?;
         dataset.push(&[
             FrameValue::Rgb(&pixels),
             FrameValue::F32(&state),
@@ -618,7 +613,7 @@ impl LeRobotWriteNode {
             .t_from_tilde
             .as_ref()
             .map_or_else(|| vec![0.0; 6], motion_values);
-        let pixels = rgb(image);
+        let pixels = rgb8(image)?;
         let Some((dataset, _)) = self.dataset.as_mut() else {
             return Err(LeRobotError::Closed.into());
         };

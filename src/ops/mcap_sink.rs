@@ -9,13 +9,13 @@ use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
 use crate::codecs::action_json::{self, LoggedAction};
+use crate::codecs::image_data::encode;
 use crate::codecs::{CalibrationMsg, CompressedImageMsg, Message, PoseMsg, RawImageMsg};
 use crate::frame::{Frame, FrameKind, Image, ImageFormat, Intrinsics, PixelFormat};
 use crate::mcapio::LogWriter;
 use crate::operator::{
     BoxError, Built, NodeContext, Operator, OperatorKind, Outcome, ParamProblem, PortSpec, Written,
 };
-use crate::ops::decode::encode;
 use crate::transport::Emitter;
 
 pub struct McapSink;
@@ -152,7 +152,7 @@ impl McapSinkNode {
         let rgb = match image.format {
             PixelFormat::Rgb8 => image.pixels.clone(),
             // Decode converts everything to RGB8; other layouts reach here only from a source.
-            _ => crate::ops::decode::to_rgb8(image).map_err(|e| McapSinkError::Encode {
+            _ => crate::frame::pixels::to_rgb8(image).map_err(|e| McapSinkError::Encode {
                 log: image.origin.log.to_string(),
                 sequence: image.origin.sequence,
                 width: image.width,

@@ -3,7 +3,6 @@
 
 pub mod action_guard;
 pub mod decode;
-pub mod decode_rectify;
 pub mod discard;
 pub mod frame_log;
 pub mod image_files;

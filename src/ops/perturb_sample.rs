@@ -2,8 +2,8 @@
 //! frame, its real view and, for every n-th frame, m perturbed views `t_from_tilde`, each
 //! carrying the whole trajectory so `label` can look ahead to frame t+k. Where every view it
 //! emits goes through `synthesize` into `label` and nowhere else, it leaves out (and counts)
-//! the views `label` would drop, by label's own rule (`ops::label::LabelRule::target`), so none is
-//! synthesized to be thrown away.
+//! the views `label` would drop, by label's own rule (`augment::label::LabelRule::target`), so
+//! none is synthesized to be thrown away.
 
 use std::collections::BTreeMap;
 use std::sync::Arc;
@@ -11,6 +11,7 @@ use std::sync::Arc;
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
+use crate::augment::label::{DROPPED, LabelConfig, LabelRule};
 use crate::augment::perturb::{
     self, METRIC_MAGNITUDE_M, PerturbationRanges, RELATIVE_MAGNITUDE, TaskPreset,
 };
@@ -20,8 +21,7 @@ use crate::frame::{Frame, FrameKind, Perturbation, PosedImage, Trajectory};
 use crate::operator::{
     BoxError, Built, FilterReason, NodeContext, Operator, OperatorKind, ParamProblem, PortSpec,
 };
-use crate::ops::label::{self, Label, LabelConfig, LabelRule};
-use crate::ops::synthesize::Synthesize;
+use crate::ops::registry;
 use crate::transport::Emitter;
 
 pub struct PerturbSample;
@@ -122,8 +122,14 @@ impl OperatorKind for PerturbSample {
             reason: "gripper-moving",
             hint: "the frames to perturb were taken while the gripper opened or closed (a negative gripper state): no views are synthesized of them, as in the reference; check the gripper states (pose-join.gripper_states)",
         },
-        label::FILTERS[0],
-        label::FILTERS[1],
+        FilterReason {
+            reason: DROPPED[0].0,
+            hint: DROPPED[0].1,
+        },
+        FilterReason {
+            reason: DROPPED[1].0,
+            hint: DROPPED[1].1,
+        },
     ];
 
     fn check(config: &Self::Config, _ctx: &NodeContext) -> Vec<ParamProblem> {
@@ -188,15 +194,17 @@ fn downstream_label(graph: &serde_json::Value, node: &str) -> Option<LabelRule> 
             })
             .collect()
     };
+    // By name through the registry: an operator never imports another.
+    let synthesize = registry::find("synthesize")?;
     let synthesizers = consumers(node, PerturbSample::OUTPUTS[0].name);
     let mut rule: Option<LabelConfig> = None;
     for synth in &synthesizers {
-        if synth["op"].as_str() != Some(Synthesize::NAME) {
+        if synth["op"].as_str() != Some(synthesize.name) {
             return None;
         }
-        let labels = consumers(synth["name"].as_str()?, Synthesize::OUTPUTS[0].name);
+        let labels = consumers(synth["name"].as_str()?, synthesize.outputs.first()?.name);
         for l in &labels {
-            if l["op"].as_str() != Some(Label::NAME) {
+            if l["op"].as_str() != Some("label") {
                 return None;
             }
             let config: LabelConfig = serde_json::from_value(l["params"].clone()).ok()?;

@@ -5,7 +5,7 @@
 //! per frame, on the node's workers; the files are written in input order.
 
 use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::sync::Arc;
 
 use nalgebra::Isometry3;
@@ -15,6 +15,7 @@ use serde_json::json;
 
 use crate::augment::sample::{key_stem, log_stem, pose_json, sample_json};
 use crate::augment::shard::{SHARD_FOLDER, ShardOptions, ShardSample, ShardWriter};
+use crate::codecs::image_data::encode;
 use crate::codecs::{CompressedImageMsg, Message, PoseMsg};
 use crate::frame::{Frame, FrameKind, Image, ImageFormat, LabeledSample, ViewPair};
 use crate::mcapio::LogWriter;
@@ -23,7 +24,6 @@ use crate::operator::{
     PerFrameNode, PortSpec, Written,
 };
 use crate::output::PartialDir;
-use crate::ops::decode::encode;
 use crate::transport::Emitter;
 
 pub struct ShardWrite;
@@ -282,12 +282,7 @@ impl ShardEncoder {
 impl PerFrame for ShardEncoder {
     type Prepared = Encoded;
 
-    fn process(
-        &self,
-        _port: usize,
-        frame: Frame,
-        _out: &mut Emitter,
-    ) -> Result<Encoded, BoxError> {
+    fn process(&self, _port: usize, frame: Frame, _out: &mut Emitter) -> Result<Encoded, BoxError> {
         let kind = match &frame {
             Frame::LabeledSample(s) if s.is_real() => "real",
             Frame::LabeledSample(_) => "synthesized",

@@ -57,13 +57,13 @@ impl OperatorKind for TestPattern {
 
     fn check(config: &Self::Config, _ctx: &NodeContext) -> Vec<ParamProblem> {
         let mut problems = Vec::new();
-        let side = 1..=crate::ops::decode::MAX_SIDE;
+        let side = 1..=crate::frame::pixels::MAX_SIDE;
         if !(side.contains(&config.width) && side.contains(&config.height)) {
             problems.push(ParamProblem::new(
                 "width",
                 format!(
                     "width and height must be 1 to {}",
-                    crate::ops::decode::MAX_SIDE
+                    crate::frame::pixels::MAX_SIDE
                 ),
             ));
         }

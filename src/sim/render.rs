@@ -9,8 +9,7 @@
 //! The gripper fingertip is not drawn (it would be a camera-fixed blob that breaks the
 //! plane-warp property the later stages rely on).
 
-use image::ExtendedColorType;
-use image::codecs::jpeg::JpegEncoder;
+use crate::frame::ImageFormat;
 use nalgebra::Isometry3;
 
 use super::SimError;
@@ -358,15 +357,12 @@ pub fn encode_jpeg(rgb: &[u8], width: u32, height: u32, quality: u8) -> Result<V
     if !(1..=100).contains(&quality) {
         return Err(SimError::JpegQuality { quality });
     }
-    let mut buf = Vec::new();
-    JpegEncoder::new_with_quality(&mut buf, quality)
-        .encode(rgb, width, height, ExtendedColorType::Rgb8)
+    crate::codecs::image_data::encode(rgb, width, height, ImageFormat::Jpeg, quality, false)
         .map_err(|e| SimError::Jpeg {
             width,
             height,
             message: e.to_string(),
-        })?;
-    Ok(buf)
+        })
 }
 
 #[cfg(test)]

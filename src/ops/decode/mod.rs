@@ -4,6 +4,8 @@
 //! Fisheye images are rectified to a pinhole view first, which they carry to `pose-join`.
 //! The resize is `frame::pixels::resize_rgb8` (its conventions are written there).
 
+mod rectify;
+
 use std::sync::{Arc, Mutex, PoisonError};
 
 use bytes::Bytes;
@@ -12,18 +14,17 @@ use serde::{Deserialize, Serialize};
 
 use crate::augment::rectify::RectifyMap;
 use crate::codecs::image_data::{ImageDataError, decode_rgb8};
-use crate::frame::pixels::{ResizeFailed, centred_origin, crop_rgb8, resize_rgb8};
+use crate::frame::pixels::{self, ResizeFailed, centred_origin, crop_rgb8, resize_rgb8};
 use crate::frame::{Frame, FrameKind, FrameOrigin, Image, ImageFormat, PixelFormat, PixelMap};
 use crate::operator::{
     BoxError, Built, NodeContext, OperatorKind, ParamProblem, PerFrame, PerFrameNode, PortSpec,
 };
-use crate::ops::decode_rectify::{Rectifier, check_rectify, rectifier};
 use crate::transport::Emitter;
+use rectify::{Rectifier, check_rectify, rectifier};
 
 pub struct Decode;
 
-/// The largest image side an operator makes: beyond it a typo would allocate gigabytes.
-pub const MAX_SIDE: u32 = 8192;
+use crate::frame::pixels::MAX_SIDE;
 
 /// What to do with a frame that does not decode.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize, Serialize, JsonSchema)]
@@ -138,14 +139,10 @@ pub enum DecodeError {
         format: ImageFormat,
         source: ImageDataError,
     },
-    #[error("{} frame {} (topic {}): {width}x{height} {format:?} needs {expected} bytes, found {found}", origin.log, origin.sequence, origin.topic)]
+    #[error("{} frame {} (topic {}): {size}", origin.log, origin.sequence, origin.topic)]
     WrongSize {
         origin: FrameOrigin,
-        width: u32,
-        height: u32,
-        format: PixelFormat,
-        expected: usize,
-        found: usize,
+        size: pixels::WrongSize,
     },
     #[error("fisheye calibration {}: {detail}", path.display())]
     FisheyeCalibration {
@@ -185,76 +182,12 @@ struct DecodeOperator {
     map: Mutex<Option<RectifyMap>>,
 }
 
-/// Converts a raw image to RGB8; RGB8 input is returned without copying.
-pub fn to_rgb8(image: &Image) -> Result<Bytes, DecodeError> {
-    // Checked: sizes from a damaged message must be an error, not an overflow.
-    let expected = (image.width as usize)
-        .checked_mul(image.height as usize)
-        .and_then(|n| n.checked_mul(image.format.bytes_per_pixel()))
-        .unwrap_or(usize::MAX);
-    if image.pixels.len() != expected {
-        return Err(DecodeError::WrongSize {
-            origin: image.origin.clone(),
-            width: image.width,
-            height: image.height,
-            format: image.format,
-            expected,
-            found: image.pixels.len(),
-        });
-    }
-    Ok(match image.format {
-        PixelFormat::Rgb8 => image.pixels.clone(),
-        PixelFormat::Bgr8 => Bytes::from(
-            image
-                .pixels
-                .chunks_exact(3)
-                .flat_map(|p| [p[2], p[1], p[0]])
-                .collect::<Vec<u8>>(),
-        ),
-        PixelFormat::Rgba8 => Bytes::from(
-            image
-                .pixels
-                .chunks_exact(4)
-                .flat_map(|p| [p[0], p[1], p[2]])
-                .collect::<Vec<u8>>(),
-        ),
-        PixelFormat::Mono8 => Bytes::from(
-            image
-                .pixels
-                .iter()
-                .flat_map(|&v| [v, v, v])
-                .collect::<Vec<u8>>(),
-        ),
+/// Converts a raw image to RGB8 (see [`pixels::to_rgb8`]), naming the frame.
+fn to_rgb8(image: &Image) -> Result<Bytes, DecodeError> {
+    pixels::to_rgb8(image).map_err(|size| DecodeError::WrongSize {
+        origin: image.origin.clone(),
+        size,
     })
-}
-
-/// The inverse of decoding, for sinks: tightly packed RGB8 (or, with `grey`, 8-bit grey)
-/// pixels to JPEG at `jpeg_quality`, or to PNG.
-pub fn encode(
-    pixels: &[u8],
-    width: u32,
-    height: u32,
-    format: ImageFormat,
-    jpeg_quality: u8,
-    grey: bool,
-) -> Result<Vec<u8>, image::ImageError> {
-    use image::ImageEncoder;
-    let colour = if grey {
-        image::ExtendedColorType::L8
-    } else {
-        image::ExtendedColorType::Rgb8
-    };
-    let mut data = Vec::new();
-    let mut cursor = std::io::Cursor::new(&mut data);
-    match format {
-        ImageFormat::Jpeg => {
-            image::codecs::jpeg::JpegEncoder::new_with_quality(&mut cursor, jpeg_quality)
-                .write_image(pixels, width, height, colour)?
-        }
-        ImageFormat::Png => image::codecs::png::PngEncoder::new(&mut cursor)
-            .write_image(pixels, width, height, colour)?,
-    }
-    Ok(data)
 }
 
 impl DecodeOperator {
@@ -467,8 +400,11 @@ mod tests {
         assert!(matches!(
             to_rgb8(&mono),
             Err(DecodeError::WrongSize {
-                expected: 2,
-                found: 1,
+                size: pixels::WrongSize {
+                    expected: 2,
+                    found: 1,
+                    ..
+                },
                 ..
             })
         ));

@@ -5,14 +5,14 @@
 
 use bytes::Bytes;
 
+use super::{
+    DecodeConfig, DecodeError, MAX_SIDE, REFERENCE_RECTIFIED_FOV_DEG, REFERENCE_RECTIFIED_SIZE,
+};
 use crate::augment::rectify::{RectifyMap, rectified_pinhole};
 use crate::codecs::topics::CALIBRATION_TOPIC;
 use crate::frame::{FrameOrigin, Intrinsics};
 use crate::geometry::fisheye::{FISHEYE_MODELS, KannalaBrandt};
 use crate::operator::{NodeContext, ParamProblem};
-use crate::ops::decode::{
-    DecodeConfig, DecodeError, MAX_SIDE, REFERENCE_RECTIFIED_FOV_DEG, REFERENCE_RECTIFIED_SIZE,
-};
 
 /// The problems of the rectification parameters, and whether the calibration reads.
 pub fn check_rectify(config: &DecodeConfig, ctx: &NodeContext) -> Vec<ParamProblem> {

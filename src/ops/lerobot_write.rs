@@ -4,8 +4,7 @@
 //! as PNG images with their label as action, the perturbation and a synthesized flag as
 //! extra features). Written into `PATH.partial` and renamed when the run completes.
 
-use std::borrow::Cow;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::sync::Arc;
 
 use nalgebra::Isometry3;
@@ -15,15 +14,17 @@ use serde_json::{Value, json};
 
 use crate::augment::label::{relative, rotation_vector};
 use crate::augment::sample::units_name;
-use crate::frame::{Frame, FrameKind, Image, LabeledSample, PixelFormat, PosedImage};
+use crate::frame::{Frame, FrameKind, Image, LabeledSample, PosedImage};
 use crate::lerobot::layout::{DEFAULT_CHUNKS_SIZE, DEFAULT_DATA_FILE_SIZE_MB, is_dmdflow_dataset};
 use crate::lerobot::{
     DatasetOptions, DatasetWriter, Dtype, Feature, FrameValue, LeRobotError, VideoCodec,
     VideoOptions,
 };
 use crate::operator::{
-    BoxError, Built, NodeContext, Operator, OperatorKind, Outcome, ParamProblem, PortSpec, Written,
+    BoxError, Built, NodeContext, Operator, OperatorKind, Outcome, ParamProblem, PortSpec,
+    UnknownPort, Written,
 };
+use crate::output::{FolderKind, PartialDir};
 use crate::transport::Emitter;
 
 pub struct LeRobotWrite;
@@ -108,6 +109,9 @@ enum Mode {
     Samples,
 }
 
+const POSED: usize = 0;
+const SAMPLES: usize = 1;
+
 impl OperatorKind for LeRobotWrite {
     type Config = LeRobotWriteConfig;
     const NAME: &'static str = "lerobot-write";
@@ -184,9 +188,8 @@ impl OperatorKind for LeRobotWrite {
             )),
             _ => {}
         }
-        let path = ctx.resolve(&config.path);
-        if path.exists() && !is_dmdflow_dataset(&path) {
-            problems.push(ParamProblem::new("path", format!("{} exists and is not a dataset of a previous run (no meta/info.json and meta/dmdflow.json); refusing to replace it", path.display())));
+        if let Err(refused) = DATASET_FOLDER.check_replaceable(&ctx.resolve(&config.path)) {
+            problems.push(ParamProblem::new("path", refused.to_string()));
         }
         problems
     }
@@ -204,6 +207,7 @@ impl OperatorKind for LeRobotWrite {
             config,
             graph: ctx.graph.clone(),
             dataset: None,
+            folder: None,
             episode: None,
             episodes: Vec::new(),
             units: None,
@@ -221,14 +225,14 @@ pub enum LeRobotWriteError {
         frame: u64,
         what: String,
     },
+    #[error("{log} frame {frame}: {source}")]
+    Pixels {
+        log: String,
+        frame: u64,
+        source: crate::frame::pixels::WrongSize,
+    },
     #[error("node {node}: no frames arrived, so there is no dataset to write to {}", path.display())]
     NoFrames { node: String, path: PathBuf },
-    #[error("cannot {action} {}: {source}", path.display())]
-    Io {
-        action: &'static str,
-        path: PathBuf,
-        source: std::io::Error,
-    },
 }
 
 /// What the first frame fixed about every frame.
@@ -258,6 +262,8 @@ struct LeRobotWriteNode {
     config: LeRobotWriteConfig,
     graph: Arc<Value>,
     dataset: Option<(DatasetWriter, Shape)>,
+    /// The staged folder the dataset is written in, from its first frame.
+    folder: Option<PartialDir>,
     episode: Option<Episode>,
     /// Per finished episode: its log and what the checks found.
     episodes: Vec<Value>,
@@ -265,30 +271,20 @@ struct LeRobotWriteNode {
     units: Option<&'static str>,
 }
 
-fn staging_path(path: &Path) -> PathBuf {
-    crate::output::partial_path(path)
-}
+/// A dataset a previous run of ours wrote, the one kind of folder `lerobot-write` (and the
+/// bulk merge's `lerobot/`) replaces.
+pub const DATASET_FOLDER: FolderKind = FolderKind {
+    what: "a dataset of a previous run (no meta/info.json and meta/dmdflow.json)",
+    is_ours: is_dmdflow_dataset,
+};
 
-/// RGB8 pixels of an image, converted where it is stored otherwise.
-fn rgb(image: &Image) -> Cow<'_, [u8]> {
-    match image.format {
-        PixelFormat::Rgb8 => Cow::Borrowed(&image.pixels[..]),
-        PixelFormat::Bgr8 => Cow::Owned(
-            image
-                .pixels
-                .chunks_exact(3)
-                .flat_map(|p| [p[2], p[1], p[0]])
-                .collect(),
-        ),
-        PixelFormat::Rgba8 => Cow::Owned(
-            image
-                .pixels
-                .chunks_exact(4)
-                .flat_map(|p| [p[0], p[1], p[2]])
-                .collect(),
-        ),
-        PixelFormat::Mono8 => Cow::Owned(image.pixels.iter().flat_map(|&v| [v, v, v]).collect()),
-    }
+/// The image's pixels as RGB8, the frame named where its buffer has the wrong size.
+fn rgb8(image: &Image) -> Result<bytes::Bytes, LeRobotWriteError> {
+    crate::frame::pixels::to_rgb8(image).map_err(|source| LeRobotWriteError::Pixels {
+        log: image.origin.log.to_string(),
+        frame: image.origin.sequence,
+        source,
+    })
 }
 
 /// `[x, y, z, qx, qy, qz, qw]` of a pose.
@@ -390,15 +386,7 @@ impl LeRobotWriteNode {
         if self.dataset.is_some() {
             return Ok(());
         }
-        let staging = staging_path(&self.path);
-        // A staging folder left by an interrupted or killed run is never output: start over.
-        if staging.exists() {
-            std::fs::remove_dir_all(&staging).map_err(|source| LeRobotWriteError::Io {
-                action: "remove the stale",
-                path: staging.clone(),
-                source,
-            })?;
-        }
+        let folder = PartialDir::create(&self.path, DATASET_FOLDER)?;
         let video =
             VideoOptions {
                 codec: self.config.video_codec,
@@ -427,7 +415,11 @@ impl LeRobotWriteNode {
             chunks_size: self.config.chunks_size,
             data_files_size_in_mb: self.config.data_files_size_in_mb,
         };
-        self.dataset = Some((DatasetWriter::create(&staging, options)?, shape));
+        self.dataset = Some((
+            DatasetWriter::create(folder.partial_path(), options)?,
+            shape,
+        ));
+        self.folder = Some(folder);
         Ok(())
     }
 
@@ -560,7 +552,7 @@ impl LeRobotWriteNode {
             let target = next.and_then(|n| n.gripper).or(frame.gripper);
             action.push(target.unwrap_or_default() as f32);
         }
-        let pixels = rgb(&frame.image);
+        let pixels = rgb8(&frame.image)?;
         dataset.push(&[
             FrameValue::Rgb(&pixels),
             FrameValue::F32(&state),
@@ -621,7 +613,7 @@ impl LeRobotWriteNode {
             .t_from_tilde
             .as_ref()
             .map_or_else(|| vec![0.0; 6], motion_values);
-        let pixels = rgb(image);
+        let pixels = rgb8(image)?;
         let Some((dataset, _)) = self.dataset.as_mut() else {
             return Err(LeRobotError::Closed.into());
         };
@@ -657,17 +649,17 @@ impl LeRobotWriteNode {
 }
 
 impl Operator for LeRobotWriteNode {
-    fn process(&mut self, _port: usize, frame: Frame, out: &mut Emitter) -> Result<(), BoxError> {
-        match frame {
-            Frame::PosedImage(p) => self.process_posed(p, out),
-            Frame::LabeledSample(s) => {
+    fn process(&mut self, port: usize, frame: Frame, out: &mut Emitter) -> Result<(), BoxError> {
+        match port {
+            POSED => self.process_posed(frame.into_posed_image()?, out),
+            SAMPLES => {
+                let s = frame.into_labeled_sample()?;
                 if self.units.is_none() {
                     self.units = Some(units_name(s.units));
                 }
                 self.process_sample(s)
             }
-            // Invariant: the validator wires only posed-image and labeled-sample edges here.
-            other => unreachable!("lerobot-write got a {} frame", other.kind()),
+            other => Err(UnknownPort::of::<LeRobotWrite>(other).into()),
         }
     }
 
@@ -676,9 +668,8 @@ impl Operator for LeRobotWriteNode {
     }
 
     fn finish(&mut self, outcome: Outcome) -> Result<Vec<Written>, BoxError> {
-        let staging = staging_path(&self.path);
         let made_by = self.made_by(self.units);
-        let Some((dataset, _)) = self.dataset.take() else {
+        let (Some((dataset, _)), Some(folder)) = (self.dataset.take(), self.folder.take()) else {
             return match outcome {
                 Outcome::Complete => Err(LeRobotWriteError::NoFrames {
                     node: self.node.clone(),
@@ -688,47 +679,33 @@ impl Operator for LeRobotWriteNode {
                 _ => Ok(Vec::new()),
             };
         };
-        match outcome {
-            Outcome::Failed => {
-                drop(dataset);
-                // Best effort: a failed run must leave nothing that could be taken as output.
-                let _ = std::fs::remove_dir_all(&staging);
-                Ok(Vec::new())
-            }
-            Outcome::Interrupted => {
-                let summary = dataset.finish(made_by)?;
-                Ok(vec![Written {
-                    path: staging,
-                    items: summary.frames,
-                    bytes: summary.bytes,
-                    complete: false,
-                }])
-            }
-            Outcome::Complete => {
-                let summary = dataset.finish(made_by)?;
-                // The previous run's dataset (checked to be one) goes only now, so a failed
-                // run never loses it.
-                if is_dmdflow_dataset(&self.path) {
-                    std::fs::remove_dir_all(&self.path).map_err(|source| {
-                        LeRobotWriteError::Io {
-                            action: "replace",
-                            path: self.path.clone(),
-                            source,
-                        }
-                    })?;
-                }
-                std::fs::rename(&staging, &self.path).map_err(|source| LeRobotWriteError::Io {
-                    action: "rename the finished dataset to",
-                    path: self.path.clone(),
-                    source,
-                })?;
-                Ok(vec![Written {
-                    path: self.path.clone(),
-                    items: summary.frames,
-                    bytes: summary.bytes,
-                    complete: true,
-                }])
-            }
+        if outcome == Outcome::Failed {
+            drop(dataset);
+            folder.remove()?;
+            return Ok(Vec::new());
         }
+        let summary = dataset.finish(made_by)?;
+        let Some(path) = folder.close(outcome)? else {
+            return Ok(Vec::new());
+        };
+        Ok(vec![Written {
+            path,
+            items: summary.frames,
+            bytes: summary.bytes,
+            complete: outcome == Outcome::Complete,
+        }])
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn port_indices_name_the_declared_ports() {
+        crate::operator::assert_port_indices(
+            LeRobotWrite::INPUTS,
+            &[(POSED, "posed"), (SAMPLES, "samples")],
+        );
     }
 }

@@ -5,7 +5,7 @@
 //! per frame, on the node's workers; the files are written in input order.
 
 use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::sync::Arc;
 
 use nalgebra::Isometry3;
@@ -14,15 +14,16 @@ use serde::{Deserialize, Serialize};
 use serde_json::json;
 
 use crate::augment::sample::{key_stem, log_stem, pose_json, sample_json};
-use crate::augment::shard::{MANIFEST_NAME, ShardOptions, ShardSample, ShardWriter};
+use crate::augment::shard::{SHARD_FOLDER, ShardOptions, ShardSample, ShardWriter};
+use crate::codecs::image_data::encode;
 use crate::codecs::{CompressedImageMsg, Message, PoseMsg};
 use crate::frame::{Frame, FrameKind, Image, ImageFormat, LabeledSample, ViewPair};
 use crate::mcapio::LogWriter;
 use crate::operator::{
     BoxError, Built, InOrder, NodeContext, OperatorKind, Outcome, ParamProblem, PerFrame,
-    PerFrameNode, PortSpec, Prepared, Written,
+    PerFrameNode, PortSpec, Written,
 };
-use crate::ops::decode::encode;
+use crate::output::PartialDir;
 use crate::transport::Emitter;
 
 pub struct ShardWrite;
@@ -105,8 +106,10 @@ impl OperatorKind for ShardWrite {
             });
         }
         let path = ctx.resolve(&config.path);
-        if config.format == ShardFormat::Webdataset && path.exists() && !is_shard_folder(&path) {
-            problems.push(ParamProblem::new("path", format!("{} exists and is not a shard folder of a previous run (no {MANIFEST_NAME}); refusing to replace it", path.display())));
+        if config.format == ShardFormat::Webdataset
+            && let Err(refused) = SHARD_FOLDER.check_replaceable(&path)
+        {
+            problems.push(ParamProblem::new("path", refused.to_string()));
         }
         problems
     }
@@ -120,29 +123,15 @@ impl OperatorKind for ShardWrite {
             target: None,
             counts: BTreeMap::new(),
         };
-        Ok(Built::PerFrame(PerFrameNode {
-            work: Arc::new(ShardEncoder { config }),
-            in_order: Some(Box::new(writer)),
-        }))
+        Ok(Built::PerFrame(PerFrameNode::with_in_order(
+            ShardEncoder { config },
+            writer,
+        )))
     }
-}
-
-fn is_shard_folder(path: &Path) -> bool {
-    path.is_dir() && path.join(MANIFEST_NAME).is_file()
-}
-
-fn staging_path(path: &Path) -> PathBuf {
-    crate::output::partial_path(path)
 }
 
 #[derive(Debug, thiserror::Error)]
 pub enum ShardWriteError {
-    #[error("cannot {action} {}: {source}", path.display())]
-    Io {
-        action: &'static str,
-        path: PathBuf,
-        source: std::io::Error,
-    },
     #[error("cannot encode {key} as an image: {source}")]
     Encode {
         key: String,
@@ -151,7 +140,8 @@ pub enum ShardWriteError {
 }
 
 enum Target {
-    Shards(Box<ShardWriter>),
+    /// The shard writer and the staged folder it writes in.
+    Shards(Box<ShardWriter>, PartialDir),
     Mcap(Box<LogWriter>),
 }
 
@@ -290,12 +280,9 @@ impl ShardEncoder {
 
 /// Per-frame: encoding one sample's images needs nothing from any other sample.
 impl PerFrame for ShardEncoder {
-    fn process(
-        &self,
-        _port: usize,
-        frame: Frame,
-        _out: &mut Emitter,
-    ) -> Result<Prepared, BoxError> {
+    type Prepared = Encoded;
+
+    fn process(&self, _port: usize, frame: Frame, _out: &mut Emitter) -> Result<Encoded, BoxError> {
         let kind = match &frame {
             Frame::LabeledSample(s) if s.is_real() => "real",
             Frame::LabeledSample(_) => "synthesized",
@@ -312,7 +299,7 @@ impl PerFrame for ShardEncoder {
             (Frame::ViewPair(p), _) => EncodedItem::Shard(self.pair_files(&p)?),
             (other, _) => return Err(other.wrong_kind("labeled-sample or view-pair").into()),
         };
-        Ok(Some(Box::new(Encoded { kind, item })))
+        Ok(Encoded { kind, item })
     }
 }
 
@@ -355,48 +342,27 @@ impl ShardWriteNode {
 }
 
 impl InOrder for ShardWriteNode {
+    type Prepared = Encoded;
+
     fn start(&mut self) -> Result<(), BoxError> {
-        let staging = staging_path(&self.path);
         self.target = Some(match self.format {
             ShardFormat::Webdataset => {
-                // A staging folder left by an interrupted or killed run is never output: start over.
-                if staging.exists() {
-                    std::fs::remove_dir_all(&staging).map_err(|source| ShardWriteError::Io {
-                        action: "remove the stale",
-                        path: staging.clone(),
-                        source,
-                    })?;
-                }
-                let mut options = ShardOptions::new(&staging, self.samples_per_shard);
+                let folder = PartialDir::create(&self.path, SHARD_FOLDER)?;
+                let mut options = ShardOptions::new(folder.partial_path(), self.samples_per_shard);
                 options.prefix = "shard".into();
-                Target::Shards(Box::new(ShardWriter::create(options)?))
+                Target::Shards(Box::new(ShardWriter::create(options)?), folder)
             }
             ShardFormat::Mcap => {
-                if let Some(dir) = self.path.parent().filter(|d| !d.as_os_str().is_empty()) {
-                    std::fs::create_dir_all(dir).map_err(|source| ShardWriteError::Io {
-                        action: "create",
-                        path: dir.to_path_buf(),
-                        source,
-                    })?;
-                }
+                crate::output::create_parent_dir(&self.path)?;
                 Target::Mcap(Box::new(LogWriter::create(&self.path)?))
             }
         });
         Ok(())
     }
 
-    fn take(
-        &mut self,
-        prepared: Box<dyn std::any::Any + Send>,
-        _out: &mut Emitter,
-    ) -> Result<(), BoxError> {
-        let Ok(encoded) = prepared.downcast::<Encoded>() else {
-            return Err(
-                "shard-write's writer was handed something its encoder did not make".into(),
-            );
-        };
+    fn take(&mut self, encoded: Encoded, _out: &mut Emitter) -> Result<(), BoxError> {
         match (self.target.as_mut(), encoded.item) {
-            (Some(Target::Shards(w)), EncodedItem::Shard(sample)) => w.write(&sample)?,
+            (Some(Target::Shards(w, _)), EncodedItem::Shard(sample)) => w.write(&sample)?,
             (Some(Target::Mcap(w)), EncodedItem::Mcap(Some((sample, jpeg)))) => {
                 Self::write_mcap(w, &sample, jpeg)?
             }
@@ -412,45 +378,26 @@ impl InOrder for ShardWriteNode {
         let Some(target) = self.target.take() else {
             return Ok(Vec::new());
         };
-        let staging = staging_path(&self.path);
         match (target, outcome) {
-            (Target::Shards(w), Outcome::Failed) => {
+            (Target::Shards(w, folder), Outcome::Failed) => {
                 w.abort()?;
-                let _ = std::fs::remove_dir(&staging);
+                folder.remove()?;
                 Ok(Vec::new())
             }
-            (Target::Shards(w), Outcome::Interrupted) => {
-                let manifest = w.finish_partial(extra)?;
-                let bytes = manifest.shards.iter().map(|s| s.bytes).sum();
+            (Target::Shards(w, folder), outcome) => {
+                let manifest = if outcome == Outcome::Complete {
+                    w.commit(extra)?
+                } else {
+                    w.finish_partial(extra)?
+                };
+                let Some(path) = folder.close(outcome)? else {
+                    return Ok(Vec::new());
+                };
                 Ok(vec![Written {
-                    path: staging,
+                    path,
                     items: manifest.samples,
-                    bytes,
-                    complete: false,
-                }])
-            }
-            (Target::Shards(w), Outcome::Complete) => {
-                let manifest = w.commit(extra)?;
-                // Swap the finished folder in; the previous run's folder (checked to be one)
-                // goes only now, so a failed run never loses it.
-                if is_shard_folder(&self.path) {
-                    std::fs::remove_dir_all(&self.path).map_err(|source| ShardWriteError::Io {
-                        action: "replace",
-                        path: self.path.clone(),
-                        source,
-                    })?;
-                }
-                std::fs::rename(&staging, &self.path).map_err(|source| ShardWriteError::Io {
-                    action: "rename the finished shards to",
-                    path: self.path.clone(),
-                    source,
-                })?;
-                let bytes = manifest.shards.iter().map(|s| s.bytes).sum();
-                Ok(vec![Written {
-                    path: self.path.clone(),
-                    items: manifest.samples,
-                    bytes,
-                    complete: true,
+                    bytes: manifest.shards.iter().map(|s| s.bytes).sum(),
+                    complete: outcome == Outcome::Complete,
                 }])
             }
             (Target::Mcap(w), Outcome::Failed) => {

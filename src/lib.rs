@@ -19,6 +19,7 @@ pub mod models;
 pub mod operator;
 pub mod ops;
 pub mod output;
+pub mod program;
 pub mod rng;
 pub mod runtime;
 pub mod sim;

@@ -48,8 +48,10 @@ pub fn marker_path(output: &Path) -> PathBuf {
 }
 
 /// SHA-256 of the graph as it runs for every input: its description (operators, wiring,
-/// parameters after `--set`, seed; JSON with sorted keys) and the engine version. The
-/// per-input parameters are not in it: they are the marker's input and output.
+/// parameters after `--set`, seed; JSON with sorted keys) and the program that runs it (the
+/// executable's hash, `program::identity`: a rebuilt engine may make other bytes, so its
+/// markers vouch for nothing the old one made). The per-input parameters are not in it: they
+/// are the marker's input and output.
 pub fn graph_fingerprint(graph: &Graph) -> String {
     let mut description = graph.describe();
     // Without this the fingerprint would change with the graph file's placeholder input.
@@ -67,6 +69,7 @@ pub fn graph_fingerprint(graph: &Graph) -> String {
     }
     let text = serde_json::json!({
         "dmdflow": env!("CARGO_PKG_VERSION"),
+        "program": crate::program::identity(),
         "graph": description,
     })
     .to_string();

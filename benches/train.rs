@@ -106,6 +106,7 @@ fn main() {
         seed: 0,
         learning_rate: 1e-4,
         val_fraction: 0.1,
+        augment_images: false,
         threads: THREADS,
         resume: false,
         progress: false,

@@ -53,6 +53,11 @@ pub struct TrainArgs {
     /// Worker threads for the gradients; 0 = every core (the model does not depend on it).
     #[arg(long, default_value_t = 0, value_name = "N")]
     threads: usize,
+    /// Standard image augmentation, drawn afresh for every sample of every step from --seed:
+    /// shifts of up to 1/16 of the input side (edges replicated) and brightness, contrast and
+    /// saturation each scaled by 0.8-1.2. Validation and the exported model see plain images.
+    #[arg(long)]
+    augment_images: bool,
     /// Continue from OUT/checkpoint (same shards and options).
     #[arg(long)]
     resume: bool,
@@ -70,6 +75,7 @@ pub fn run(args: &TrainArgs, quiet: bool) -> u8 {
         seed: args.seed,
         learning_rate: args.learning_rate,
         val_fraction: args.val_fraction,
+        augment_images: args.augment_images,
         threads: args.threads,
         resume: args.resume,
         progress: !quiet,

@@ -35,6 +35,9 @@ pub struct Fingerprint {
     pub seed: u64,
     pub learning_rate: f64,
     pub val_fraction: f64,
+    /// `--augment-images`; absent in checkpoints made before it existed (none had it).
+    #[serde(default)]
+    pub augment_images: bool,
 }
 
 impl Fingerprint {
@@ -51,6 +54,7 @@ impl Fingerprint {
             seed: options.seed,
             learning_rate: options.learning_rate,
             val_fraction: options.val_fraction,
+            augment_images: options.augment_images,
         }
     }
 
@@ -58,7 +62,12 @@ impl Fingerprint {
     fn difference(&self, now: &Fingerprint) -> Option<(&'static str, String, String)> {
         let pair =
             |a: &dyn std::fmt::Debug, b: &dyn std::fmt::Debug| (format!("{a:?}"), format!("{b:?}"));
-        let fields: [(&'static str, bool, (String, String)); 7] = [
+        let fields: [(&'static str, bool, (String, String)); 8] = [
+            (
+                "--augment-images",
+                self.augment_images != now.augment_images,
+                pair(&self.augment_images, &now.augment_images),
+            ),
             (
                 "the shards (manifest SHA-256s)",
                 self.manifests != now.manifests,

@@ -4,6 +4,7 @@
 
 use std::time::Instant;
 
+use super::augment;
 use super::checkpoint::{self, CheckpointState, Fingerprint, Vectors};
 use super::dataset::{Dataset, Example};
 use super::network::{self, Head, Layout, Targets};
@@ -54,10 +55,32 @@ impl Adam {
     }
 }
 
-/// A sample's normalised image and labels, head by head.
-fn prepared(example: &Example, layout: &Layout, preprocess: &Preprocess) -> (Vec<f32>, Targets) {
+/// Which augmentation draw a training sample gets: the run's seed, the optimiser step and the
+/// sample's position in its batch (so the draw does not depend on which thread computes it).
+#[derive(Debug, Clone, Copy)]
+struct Draw {
+    seed: u64,
+    step: u64,
+    position: usize,
+}
+
+/// A sample's normalised image (augmented when `draw` is given) and labels, head by head.
+fn prepared(
+    example: &Example,
+    layout: &Layout,
+    preprocess: &Preprocess,
+    draw: Option<Draw>,
+) -> (Vec<f32>, Targets) {
     let mut image = Vec::new();
-    preprocess.normalise_into(&example.pixels, &mut image);
+    match draw {
+        Some(d) => {
+            let mut rng = augment::sample_rng(d.seed, d.step, d.position);
+            let side = preprocess.side as usize;
+            let pixels = augment::augmented(&example.pixels, side, &mut rng);
+            preprocess.normalise_into(&pixels, &mut image);
+        }
+        None => preprocess.normalise_into(&example.pixels, &mut image),
+    }
     let targets = layout
         .heads
         .iter()
@@ -70,12 +93,18 @@ fn prepared(example: &Example, layout: &Layout, preprocess: &Preprocess) -> (Vec
     (image, targets)
 }
 
-/// The batch's mean loss; `grad` becomes its gradient.
+/// The batch's mean loss; `grad` becomes its gradient. `augment` is the seed and step of the
+/// batch's augmentation draws, when the run augments.
+#[expect(
+    clippy::too_many_arguments,
+    reason = "the loop's state, passed once per step"
+)]
 fn batch_gradient(
     layout: &Layout,
     params: &[f32],
     batch: &[&Example],
     preprocess: &Preprocess,
+    augment: Option<(u64, u64)>,
     threads: usize,
     partials: &mut Vec<Vec<f32>>,
     grad: &mut [f32],
@@ -87,8 +116,13 @@ fn batch_gradient(
     let work = |index: usize, partial: &mut Vec<f32>| -> f64 {
         partial.fill(0.0);
         let mut loss = 0.0;
-        for example in groups[index] {
-            let (image, targets) = prepared(example, layout, preprocess);
+        for (j, example) in groups[index].iter().enumerate() {
+            let draw = augment.map(|(seed, step)| Draw {
+                seed,
+                step,
+                position: index * GROUP + j,
+            });
+            let (image, targets) = prepared(example, layout, preprocess, draw);
             loss += network::gradient(layout, params, &image, &targets, batch.len(), partial);
         }
         loss
@@ -155,7 +189,7 @@ fn mean_loss(
     let total: f64 = examples
         .iter()
         .map(|e| {
-            let (image, targets) = prepared(e, layout, preprocess);
+            let (image, targets) = prepared(e, layout, preprocess, None);
             network::loss(layout, params, &image, &targets)
         })
         .sum();
@@ -220,6 +254,9 @@ pub fn fit(
                 &params,
                 &batch,
                 preprocess,
+                options
+                    .augment_images
+                    .then_some((options.seed, state.step + 1)),
                 threads,
                 &mut partials,
                 &mut grad,

@@ -4,6 +4,7 @@
 //! are written here over `matrixmultiply`'s GEMM. Why not a framework: ARCHITECTURE.md,
 //! "Training".
 //!
+//! - [`augment`]: the standard image augmentation (`--augment-images`);
 //! - [`dataset`]: reading and preparing the shards, the validation split;
 //! - [`network`]: the layers, their gradients, the parameter layout;
 //! - [`export`]: the ONNX model in the contract, with the preprocessing in its metadata;
@@ -14,6 +15,7 @@
 //! seed give the same model bytes, whatever the thread count: each sample's gradient is
 //! computed alone and the batch's are summed in a fixed order.
 
+pub mod augment;
 pub mod checkpoint;
 pub mod dataset;
 pub mod export;
@@ -64,6 +66,10 @@ pub struct TrainOptions {
     pub seed: u64,
     pub learning_rate: f64,
     pub val_fraction: f64,
+    /// Standard image augmentation on the fly (`augment`: colour jitter, small shifts), drawn
+    /// per sample and step from `seed`.
+    #[serde(default)]
+    pub augment_images: bool,
     /// Worker threads for the gradients; 0 = every core. The result does not depend on it.
     pub threads: usize,
     /// Continue from `out/checkpoint` instead of starting afresh.
@@ -272,6 +278,7 @@ fn write_model(
         "translation_units": data.translation_units,
         "trained_by": format!("dmdflow {}", env!("CARGO_PKG_VERSION")),
         "real_only": options.real_only,
+        "augment_images": options.augment_images,
         "steps": fitted.state.step,
         "seed": options.seed,
     });

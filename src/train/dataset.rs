@@ -326,6 +326,28 @@ fn example(
             source: Box::new(source),
         })?
         .to_rgb8();
+    let mut rgb = rgb;
+    if let Some(mask) = files.files.get("mask.png") {
+        let mask = image::load_from_memory(mask)
+            .map_err(|source| DatasetError::Image {
+                shard: shard.to_path_buf(),
+                key: key.clone(),
+                source: Box::new(source),
+            })?
+            .to_luma8();
+        if mask.dimensions() != rgb.dimensions() {
+            return Err(problem(format!(
+                "its mask is {}x{}, its view {}x{}",
+                mask.width(),
+                mask.height(),
+                rgb.width(),
+                rgb.height()
+            )));
+        }
+        let (w, h) = (rgb.width() as usize, rgb.height() as usize);
+        let valid: Vec<bool> = mask.as_raw().iter().map(|&v| v > 127).collect();
+        fill_invalid(&mut rgb, &valid, w, h);
+    }
     let pixels = options
         .preprocess
         .square_pixels(rgb.as_raw(), rgb.width(), rgb.height())
@@ -353,9 +375,97 @@ fn example(
     ))
 }
 
+/// Overwrites the pixels a synthesizer had no source for (`valid` false) with the nearest
+/// valid pixel of their row, or where a row has none, with the nearest row that has: the
+/// black of an empty pixel would tell the network where the view was perturbed to, which no
+/// real frame can. The fill replicates edges as the trainer's shift augmentation does
+/// (`augment`), so filled borders look like the borders every augmented real frame has.
+pub fn fill_invalid(rgb: &mut image::RgbImage, valid: &[bool], w: usize, h: usize) {
+    let pixels: &mut [u8] = rgb;
+    let mut row_has_valid = vec![false; h];
+    for (y, has) in row_has_valid.iter_mut().enumerate() {
+        let row = &valid[y * w..(y + 1) * w];
+        let Some(first) = row.iter().position(|&v| v) else {
+            continue;
+        };
+        *has = true;
+        // Left of the first valid pixel: the first; after it, the last valid one seen, then
+        // a second pass from the right for gaps closer to a later valid pixel.
+        let mut nearest = vec![first; w];
+        let mut last = first;
+        for (x, n) in nearest.iter_mut().enumerate().skip(first) {
+            if row[x] {
+                last = x;
+            }
+            *n = last;
+        }
+        let mut next: Option<usize> = None;
+        for x in (0..w).rev() {
+            if row[x] {
+                next = Some(x);
+            } else if let Some(nx) = next
+                && (nx - x) < x.abs_diff(nearest[x])
+            {
+                nearest[x] = nx;
+            }
+        }
+        for x in 0..w {
+            if !row[x] {
+                let (to, from) = (3 * (y * w + x), 3 * (y * w + nearest[x]));
+                pixels.copy_within(from..from + 3, to);
+            }
+        }
+    }
+    for y in 0..h {
+        if row_has_valid[y] {
+            continue;
+        }
+        let source = (0..h)
+            .filter(|&r| row_has_valid[r])
+            .min_by_key(|&r| r.abs_diff(y));
+        if let Some(r) = source {
+            let (to, from) = (3 * y * w, 3 * r * w);
+            pixels.copy_within(from..from + 3 * w, to);
+        }
+    }
+}
+
 /// FNV-1a of a log name: a stable number for grouping its frames.
 fn name_hash(name: &str) -> u64 {
     name.bytes().fold(0xcbf2_9ce4_8422_2325, |h, b| {
         (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3)
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn invalid_pixels_take_the_nearest_valid_pixel_and_empty_rows_the_nearest_row() {
+        let (w, h) = (5usize, 3usize);
+        let mut rgb = image::RgbImage::from_fn(w as u32, h as u32, |x, y| {
+            image::Rgb([(10 * x + 100 * y) as u8, 0, 0])
+        });
+        // Row 0: valid at x = 1 and 4; row 1: none valid; row 2: all valid.
+        let mut valid = vec![false; w * h];
+        valid[1] = true;
+        valid[4] = true;
+        for x in 0..w {
+            valid[2 * w + x] = true;
+        }
+        fill_invalid(&mut rgb, &valid, w, h);
+        let red = |x: u32, y: u32| rgb.get_pixel(x, y)[0];
+        // Row 0: x0 <- x1, x2 <- x1 (1 away vs 2), x3 <- x4.
+        assert_eq!(
+            (0..5).map(|x| red(x, 0)).collect::<Vec<_>>(),
+            [10, 10, 10, 40, 40]
+        );
+        // Row 1 is a copy of its nearest filled row (row 0 and row 2 tie: the first).
+        assert_eq!(
+            (0..5).map(|x| red(x, 1)).collect::<Vec<_>>(),
+            [10, 10, 10, 40, 40]
+        );
+        assert_eq!(red(3, 2), 230);
+    }
 }

@@ -36,6 +36,106 @@ pub struct ExpertOptions {
     /// it is the default, so logs recorded before it existed stay byte-identical.
     #[serde(default, skip_serializing_if = "StartSpread::is_anywhere")]
     pub start: StartSpread,
+    /// How a teleoperator's imperfection enters the demonstration; None executes the script
+    /// exactly. Left out of the recorded options when None, as `start` is.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub teleop: Option<Teleop>,
+}
+
+/// A teleoperator's imperfection (schemas/sim.md, "Demonstrations"): each demo runs at its
+/// own speed, its moves land off the commanded pose, and its aim carries slowly varying
+/// sideways and heading errors that it corrects as they fade (an Ornstein-Uhlenbeck process
+/// around the scripted aim, so the expert's closed loop on the true state pulls it back).
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Teleop {
+    /// Standard deviation per world axis of each move's landing error (m), as evaluation's.
+    pub noise_m: f64,
+    /// Standard deviation of the sideways aim error, across the push line (m).
+    pub lateral_m: f64,
+    /// Standard deviation of the heading aim error (rad).
+    pub heading_rad: f64,
+    /// Steps over which an aim error fades to 1/e of itself.
+    pub correlation_steps: f64,
+    /// Range of the demo's speed, as a factor on `step_m` and `max_rotation_step_rad`.
+    pub speed: [f64; 2],
+}
+
+/// The teleoperator of the experiment's demonstrations, fixed before any result was seen:
+/// 2 mm landing error (evaluation's `robot::EXECUTION_NOISE_M`), 6 mm and 0.06 rad aim errors
+/// fading over 8 steps, speed 60-100% of the script's.
+pub const TELEOP: Teleop = Teleop {
+    noise_m: 0.002,
+    lateral_m: 0.006,
+    heading_rad: 0.06,
+    correlation_steps: 8.0,
+    speed: [0.6, 1.0],
+};
+
+/// RNG stream of the teleoperator's draws, apart from the start's (10).
+const TELEOP_STREAM: u64 = 40;
+
+/// The teleoperator's state through one demo.
+struct Operator {
+    teleop: Teleop,
+    rng: SplitMix64,
+    lateral_m: f64,
+    heading_rad: f64,
+}
+
+impl Operator {
+    /// The demo's operator and its options at the demo's speed.
+    fn new(teleop: Teleop, seed: u64, options: &ExpertOptions) -> (Operator, ExpertOptions) {
+        let mut rng = SplitMix64::derive(seed, TELEOP_STREAM);
+        let speed = rng.uniform(teleop.speed[0], teleop.speed[1]);
+        let paced = ExpertOptions {
+            step_m: options.step_m * speed,
+            max_rotation_step_rad: options.max_rotation_step_rad * speed,
+            ..options.clone()
+        };
+        let mut operator = Operator {
+            teleop,
+            rng,
+            lateral_m: 0.0,
+            heading_rad: 0.0,
+        };
+        // Start from the errors' stationary spread, not from a perfect aim.
+        operator.lateral_m = operator.rng.normal() * teleop.lateral_m;
+        operator.heading_rad = operator.rng.normal() * teleop.heading_rad;
+        (operator, paced)
+    }
+
+    /// One step of the aim errors: each decays by 1/correlation_steps toward 0 and takes a
+    /// fresh draw that keeps its stationary standard deviation.
+    fn advance(&mut self) {
+        let decay = (1.0 - 1.0 / self.teleop.correlation_steps.max(1.0)).max(0.0);
+        let fresh = (1.0 - decay * decay).sqrt();
+        self.lateral_m = decay * self.lateral_m + fresh * self.teleop.lateral_m * self.rng.normal();
+        self.heading_rad =
+            decay * self.heading_rad + fresh * self.teleop.heading_rad * self.rng.normal();
+    }
+
+    /// The aim as the operator holds it: `yaw` turned by the heading error and `eye` moved
+    /// sideways (across heading `yaw`) by the lateral error.
+    fn aim(&self, yaw: f64, eye: Point3<f64>) -> (f64, Point3<f64>) {
+        let left = Vector3::new(-yaw.sin(), yaw.cos(), 0.0);
+        (yaw + self.heading_rad, eye + left * self.lateral_m)
+    }
+
+    /// Where a move lands: off the commanded eye by the landing error, the fingertip kept on
+    /// or above the table (as the evaluation's robot does).
+    fn land(&mut self, arm: Arm) -> Arm {
+        let n = self.teleop.noise_m;
+        let noise = Vector3::new(self.rng.normal(), self.rng.normal(), self.rng.normal()) * n;
+        let mut landed = Arm {
+            eye: arm.eye + noise,
+            ..arm
+        };
+        let tip_low = landed.tip().z - TIP_RADIUS_M;
+        if tip_low < 0.0 {
+            landed.eye.z -= tip_low;
+        }
+        landed
+    }
 }
 
 /// How an episode's first camera pose is drawn from its seed.
@@ -95,6 +195,7 @@ impl Default for ExpertOptions {
             pitch_down_rad: 0.9,
             max_rotation_step_rad: 0.05,
             start: StartSpread::Anywhere,
+            teleop: None,
         }
     }
 }
@@ -395,6 +496,15 @@ pub fn push_demo(scene: &Scene, options: &ExpertOptions, seed: u64) -> Result<De
     let mut world = scene.clone();
     let mut rng = SplitMix64::derive(seed, 10);
     let mut arm = start_arm(&mut rng, &world, options);
+    // With a teleoperator the demo runs at its own speed; the start is drawn as without one.
+    let (mut operator, paced) = match options.teleop {
+        Some(t) => {
+            let (operator, paced) = Operator::new(t, seed, options);
+            (Some(operator), paced)
+        }
+        None => (None, options.clone()),
+    };
+    let options = &paced;
     let mut frames = vec![record(0, &arm, &world, options)];
     let mut phase = Phase::Approach;
     let mut current = plan(&world, options);
@@ -411,14 +521,28 @@ pub fn push_demo(scene: &Scene, options: &ExpertOptions, seed: u64) -> Result<De
         };
         let tip_before = arm.tip();
         let pitch0 = options.pitch_down_rad;
+        if let Some(o) = operator.as_mut() {
+            o.advance();
+        }
+        // The scripted aim (heading, eye goal), as the operator holds it.
+        let aim = |yaw: f64, eye: Point3<f64>| match &operator {
+            Some(o) => o.aim(yaw, eye),
+            None => (yaw, eye),
+        };
         let (next, reached) = match phase {
             Phase::Lift => {
                 let mut goal = arm.eye;
                 goal.z = options.camera_height_m;
                 arm.toward(arm.yaw, arm.pitch, |_, _| goal, options)
             }
-            Phase::Approach => arm.toward(p.yaw, pitch0, |_, _| p.eye_hover, options),
-            Phase::Descend => arm.toward(p.yaw, pitch0, |_, _| p.eye_pre, options),
+            Phase::Approach => {
+                let (yaw, eye) = aim(p.yaw, p.eye_hover);
+                arm.toward(yaw, pitch0, |_, _| eye, options)
+            }
+            Phase::Descend => {
+                let (yaw, eye) = aim(p.yaw, p.eye_pre);
+                arm.toward(yaw, pitch0, |_, _| eye, options)
+            }
             Phase::Push => {
                 let u = push_direction(&world).unwrap_or([p.yaw.cos(), p.yaw.sin()]);
                 let c = world.puck.center_xy;
@@ -427,14 +551,26 @@ pub fn push_demo(scene: &Scene, options: &ExpertOptions, seed: u64) -> Result<De
                 // Aim one step further along the centre line than the fingertip is now: moves
                 // forward and pulls any lateral offset back onto the line.
                 let s = along + options.step_m;
-                let tip_goal = Point3::new(c[0] + s * u[0], c[1] + s * u[1], push_z);
-                arm.toward(
+                let (yaw, tip_goal) = aim(
                     det_atan2(u[1], u[0]),
+                    Point3::new(c[0] + s * u[0], c[1] + s * u[1], push_z),
+                );
+                arm.toward(
+                    yaw,
                     pitch0,
                     |yaw, pitch| tip_goal - tip_offset(yaw, pitch),
                     options,
                 )
             }
+        };
+        // A noisy landing rarely reaches a goal exactly: a phase whose goal is within the
+        // landing error counts as reached, or the operator would never leave it.
+        let (next, reached) = match operator.as_mut() {
+            Some(o) => {
+                let close = reached || (next.eye - arm.eye).norm() < 0.5 * options.step_m;
+                (o.land(next), close)
+            }
+            None => (next, reached),
         };
         arm = next;
         dynamics::step(&mut world, tip_before, arm.tip());

@@ -113,6 +113,8 @@ pub struct EpisodeReport {
     pub deadline_misses: u64,
     pub success: bool,
     pub puck_to_target_m: f64,
+    /// How far the puck ended from where it started (m): 0 when the policy never touched it.
+    pub puck_moved_m: f64,
     /// Frame publish to action receive, over the frames that got an action (ms).
     pub latency_ms_p50: f64,
     pub latency_ms_p99: f64,
@@ -468,6 +470,7 @@ fn episode(
 ) -> anyhow::Result<EpisodeReport> {
     let seed = options.seed + index;
     let world = Scene::new_push(seed);
+    let puck_start = world.puck.center_xy;
     // The first pose the expert would start from for this seed, drawn as `options.start` says.
     let expert = ExpertOptions {
         start: options.start,
@@ -493,6 +496,7 @@ fn episode(
             deadline_misses: 0,
             success: false,
             puck_to_target_m: world.puck_to_target_m(),
+            puck_moved_m: 0.0,
             latency_ms_p50: 0.0,
             latency_ms_p99: 0.0,
             latency_ms_max: 0.0,
@@ -541,6 +545,8 @@ fn episode(
         .count() as u64;
     report.success = super::success(&ep.world);
     report.puck_to_target_m = ep.world.puck_to_target_m();
+    let [x, y] = ep.world.puck.center_xy;
+    report.puck_moved_m = ((x - puck_start[0]).powi(2) + (y - puck_start[1]).powi(2)).sqrt();
     let mut latencies: Vec<f64> = ep
         .published
         .values()

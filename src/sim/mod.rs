@@ -8,6 +8,7 @@ pub mod camera;
 pub mod dynamics;
 pub mod error;
 pub mod expert;
+pub mod paired;
 pub mod record;
 pub mod render;
 pub mod results;

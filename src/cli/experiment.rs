@@ -1,11 +1,14 @@
-//! `dmdflow sim experiment`: the learning loop end to end. Records scripted-expert
-//! demonstrations, augments them with DMD (a bulk run of `graphs/augment.toml` for `warp` and
-//! `graphs/augment-render.toml` for `render`), trains BC (real samples only) and DMD policies
-//! with the same budget (`dmdflow train`), evaluates each in closed loop (`sim eval
-//! --lockstep` on `graphs/sim-eval.toml`, held-out seeds), and writes the results table
-//! (markdown, JSON) and a bar chart. Each stage is an ordinary `dmdflow` command run as a
-//! child process, printed before it runs, so any one can be rerun by hand; a stage whose
-//! output exists from the same command is not redone, so an interrupted run resumes.
+//! `dmdflow sim experiment`: the learning loop end to end, replicated. For each of R
+//! replicates (disjoint demo, evaluation, training and augmentation seeds) it records
+//! teleoperator-like demonstrations of the scripted expert and keeps the successful ones (the
+//! demo gate), augments them with DMD (a bulk run of `graphs/experiment-warp.toml` or
+//! `graphs/experiment-render.toml`, the paper's push settings), trains every arm with the same budget
+//! (`dmdflow train`: BC, BC with image augmentation, DMD-warp and DMD-render with it),
+//! evaluates each in closed loop on the replicate's evaluation seeds (`sim eval --lockstep`
+//! on `graphs/sim-eval.toml`), and writes the results with paired statistics
+//! (`experiment_report`). Each stage is an ordinary `dmdflow` command run as a child process,
+//! printed before it runs, so any one can be rerun by hand; a stage whose output exists from
+//! the same command, inputs and program is not redone, so an interrupted run resumes.
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -16,8 +19,9 @@ use clap::{Args, ValueEnum};
 use serde::Serialize;
 
 use super::exit;
+use super::experiment_report::{self, Timings};
+use crate::sim::expert::TELEOP;
 use crate::sim::record::{RecordOptions, record};
-use crate::sim::results::{self, ResultRow};
 use crate::sim::{ExpertOptions, StartSpread};
 
 /// The stages, in order; `--until` stops after one.
@@ -36,9 +40,11 @@ pub enum Stage {
 pub enum Method {
     /// Behaviour cloning: the real samples only (`train --real-only`).
     Bc,
-    /// DMD with the plane-warp synthesizer.
+    /// Behaviour cloning with the standard image augmentation (`--augment-images`).
+    BcAug,
+    /// DMD with the plane-warp synthesizer, with image augmentation.
     DmdWarp,
-    /// DMD with the exact ray-cast synthesizer (the upper bound).
+    /// DMD with the exact ray-cast synthesizer (the upper bound), with image augmentation.
     DmdRender,
 }
 
@@ -46,6 +52,7 @@ impl Method {
     pub fn name(self) -> &'static str {
         match self {
             Method::Bc => "bc",
+            Method::BcAug => "bc-aug",
             Method::DmdWarp => "dmd-warp",
             Method::DmdRender => "dmd-render",
         }
@@ -55,43 +62,65 @@ impl Method {
     /// warp run: real samples are the same in both).
     fn synthesizer(self) -> &'static str {
         match self {
-            Method::Bc | Method::DmdWarp => "warp",
+            Method::Bc | Method::BcAug | Method::DmdWarp => "warp",
             Method::DmdRender => "render",
         }
     }
+
+    fn real_only(self) -> bool {
+        matches!(self, Method::Bc | Method::BcAug)
+    }
+
+    fn augment_images(self) -> bool {
+        self != Method::Bc
+    }
 }
+
+/// Seeds of one replicate lie in their own block of this many: demos from
+/// `--demo-seed + r * SEED_BLOCK`, evaluation from `--eval-seed + r * SEED_BLOCK`.
+pub const SEED_BLOCK: u64 = 100_000;
 
 /// Options of `sim experiment`.
 #[derive(Debug, Clone, Args)]
 pub struct ExperimentArgs {
-    /// Everything goes here: demos/, augment-warp/, augment-render/, policies/, results.*.
+    /// Everything goes here: replicate-R/{demos, augment-warp, augment-render, policies},
+    /// results.*, timings.json.
     #[arg(long, default_value = "out/experiment")]
     pub out: PathBuf,
-    /// Demonstration counts; each trains its policies on the first N demos.
-    #[arg(long, value_delimiter = ',', default_value = "8,16,24")]
+    /// Independent replicates: disjoint demo, evaluation, training and augmentation seeds.
+    #[arg(long, default_value_t = 3)]
+    pub replicates: usize,
+    /// Demonstration counts; each trains its policies on the first N kept demos.
+    #[arg(long, value_delimiter = ',', default_value = "8,16")]
     pub demos: Vec<usize>,
     /// Policies per demonstration count.
-    #[arg(long, value_delimiter = ',', default_value = "bc,dmd-warp,dmd-render")]
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "bc,bc-aug,dmd-warp,dmd-render"
+    )]
     pub methods: Vec<Method>,
-    /// Evaluation episodes per policy.
-    #[arg(long, default_value_t = 30)]
+    /// Evaluation episodes per policy (the same seeds for every method of a replicate).
+    #[arg(long, default_value_t = 100)]
     pub episodes: u64,
     /// Frames per evaluation episode at most (ends early on success).
     #[arg(long, default_value_t = 120)]
     pub max_steps: u64,
     /// Training steps per policy, the same for every method (`train --steps`).
-    #[arg(long, default_value_t = 3000)]
+    #[arg(long, default_value_t = 1000)]
     pub train_steps: u64,
-    /// `train --batch`, when given.
-    #[arg(long)]
-    pub batch: Option<usize>,
-    /// `train --input-size`, when given.
-    #[arg(long)]
-    pub input_size: Option<u32>,
-    /// `train --lr`, when given.
-    #[arg(long)]
-    pub lr: Option<f64>,
-    /// Training seed (the same for every policy).
+    /// `train --batch`, the same for every method.
+    #[arg(long, default_value_t = 32)]
+    pub batch: usize,
+    /// `train --input-size`, the same for every method.
+    #[arg(long, default_value_t = 64)]
+    pub input_size: u32,
+    /// `train --lr`, the same for every method (10x the trainer's default, so that the step
+    /// budget converges).
+    #[arg(long, default_value_t = 1e-3)]
+    pub lr: f64,
+    /// Training seed of replicate 1; replicate r uses SEED + r - 1 (weights, shuffles, image
+    /// augmentation), and so does its augmentation graph (`graph.seed`).
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// Threads for training and for the policy in evaluation.
@@ -100,10 +129,12 @@ pub struct ExperimentArgs {
     /// Logs augmented at the same time.
     #[arg(long, default_value_t = 2)]
     pub jobs: usize,
-    /// Demonstration i is recorded with seed DEMO_SEED + i.
+    /// Demonstration seeds of replicate r are tried from DEMO_SEED + (r - 1) * 100000 on,
+    /// keeping the successful demos.
     #[arg(long, default_value_t = 1)]
     pub demo_seed: u64,
-    /// Evaluation episode i runs seed EVAL_SEED + i; must not overlap the demos' seeds.
+    /// Evaluation episode i of replicate r runs seed EVAL_SEED + (r - 1) * 100000 + i; no
+    /// replicate's block may overlap a demo block.
     #[arg(long, default_value_t = 1_000_000)]
     pub eval_seed: u64,
     /// Evaluation execution noise per axis and move (m), `sim eval --noise-m`.
@@ -121,7 +152,7 @@ pub struct ExperimentArgs {
     /// `perturb.samples=4`), as `run --set` does.
     #[arg(long = "augment-set", value_name = "NODE.PARAM=VALUE")]
     pub augment_set: Vec<String>,
-    /// The folder holding augment.toml, augment-render.toml and sim-eval.toml.
+    /// The folder holding experiment-warp.toml, experiment-render.toml and sim-eval.toml.
     #[arg(long, default_value = "graphs")]
     pub graphs: PathBuf,
     /// Stop after this stage.
@@ -129,13 +160,27 @@ pub struct ExperimentArgs {
     pub until: Stage,
 }
 
-/// How one stage's commands and times went, for the results JSON.
-#[derive(Debug, Default, Serialize)]
-struct Timings {
-    record_secs: f64,
-    augment_secs: f64,
-    train_secs: f64,
-    eval_secs: f64,
+/// What a replicate is made of: its seeds and folder.
+#[derive(Debug, Clone, Serialize)]
+pub struct Replicate {
+    /// 1-based.
+    pub index: usize,
+    #[serde(skip)]
+    pub dir: PathBuf,
+    /// The first demo seed tried; kept and rejected demos are listed in the results.
+    pub demo_seed: u64,
+    pub eval_seed: u64,
+    /// Training seed and augmentation graph seed.
+    pub seed: u64,
+}
+
+/// The kept demonstrations of a replicate.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct Demos {
+    #[serde(skip)]
+    pub paths: Vec<PathBuf>,
+    pub kept_seeds: Vec<u64>,
+    pub rejected_seeds: Vec<u64>,
 }
 
 /// Runs the experiment.
@@ -148,18 +193,24 @@ pub fn run(args: &ExperimentArgs, quiet: bool) -> anyhow::Result<u8> {
         .canonicalize()
         .with_context(|| format!("resolving {}", args.out.display()))?;
     let exe = std::env::current_exe().context("finding the dmdflow executable")?;
+    let replicates = replicates(args, &out);
     let mut timings = Timings::default();
 
     let t = Instant::now();
-    let demos = record_demos(args, &out, max_demos, quiet)?;
+    let mut demos = Vec::new();
+    for r in &replicates {
+        demos.push(record_demos(args, r, max_demos, quiet)?);
+    }
     timings.record_secs = t.elapsed().as_secs_f64();
     if args.until == Stage::Record {
         return Ok(exit::OK);
     }
 
     let t = Instant::now();
-    for synthesizer in synthesizers(&args.methods) {
-        augment(args, &exe, &out, &demos, synthesizer, quiet)?;
+    for (r, kept) in replicates.iter().zip(&demos) {
+        for synthesizer in synthesizers(&args.methods) {
+            augment(args, &exe, r, &kept.paths, synthesizer, quiet)?;
+        }
     }
     timings.augment_secs = t.elapsed().as_secs_f64();
     if args.until == Stage::Augment {
@@ -167,43 +218,36 @@ pub fn run(args: &ExperimentArgs, quiet: bool) -> anyhow::Result<u8> {
     }
 
     let t = Instant::now();
-    let mut trainer_checked = false;
-    for &n in &args.demos {
-        for &method in &args.methods {
-            let shard_dirs: Vec<PathBuf> = demos[..n]
-                .iter()
-                .map(|demo| shard_dir(&out, method.synthesizer(), demo))
-                .collect();
-            let dir = policy_dir(&out, n, method);
-            let command = train_command(args, &exe, &shard_dirs, &dir, method, quiet);
-            let inputs = manifests_digest(&shard_dirs)?;
-            if !stage_done(&command, &inputs, &dir, "train", "policy.onnx") && !trainer_checked {
-                require_trainer(&exe)?;
-                trainer_checked = true;
-            }
-            run_stage(command, &inputs, &dir, "train", "policy.onnx")?;
-        }
-    }
+    train_all(args, &exe, &replicates, &demos, quiet)?;
     timings.train_secs = t.elapsed().as_secs_f64();
     if args.until == Stage::Train {
         return Ok(exit::OK);
     }
 
     let t = Instant::now();
-    for &n in &args.demos {
-        for &method in &args.methods {
-            let dir = policy_dir(&out, n, method);
-            // The policy's hash: a policy trained anew is evaluated anew.
-            let policy = files_digest(&[dir.join("policy.onnx")])?;
-            let command = eval_command(args, &exe, &dir, quiet);
-            run_stage(command, &policy, &dir, "eval", "eval.json")?;
+    let eval_graph = files_digest(&[args.graphs.join("sim-eval.toml")])?;
+    for r in &replicates {
+        for &n in &args.demos {
+            for &method in &args.methods {
+                let dir = policy_dir(r, n, method);
+                // The policy's hash: a policy trained anew is evaluated anew.
+                let policy = files_digest(&[dir.join("policy.onnx")])?;
+                let command = eval_command(args, &exe, r, &dir, quiet);
+                run_stage(
+                    command,
+                    &format!("{policy}{eval_graph}"),
+                    &dir,
+                    "eval",
+                    "eval.json",
+                )?;
+            }
         }
     }
     timings.eval_secs = t.elapsed().as_secs_f64();
     if args.until == Stage::Eval {
         return Ok(exit::OK);
     }
-    write_results(args, &out, &timings)?;
+    experiment_report::write(args, &out, &replicates, &demos, &timings)?;
     Ok(exit::OK)
 }
 
@@ -219,19 +263,39 @@ fn validate(args: &ExperimentArgs) -> anyhow::Result<usize> {
         !args.methods.is_empty(),
         "--methods needs at least one method"
     );
-    anyhow::ensure!(args.episodes > 0, "--episodes must be at least 1");
-    // Held-out evaluation: no evaluation episode may reuse a demonstration's scene and start.
-    let demo_seeds = args.demo_seed..args.demo_seed + max_demos as u64;
-    let eval_seeds = args.eval_seed..args.eval_seed + args.episodes;
+    anyhow::ensure!(args.replicates > 0, "--replicates must be at least 1");
+    anyhow::ensure!(
+        args.episodes > 0 && args.episodes <= SEED_BLOCK,
+        "--episodes must be in 1..={SEED_BLOCK} (a replicate's block of seeds), found {}",
+        args.episodes
+    );
+    // Held-out evaluation: no evaluation episode of any replicate may reuse a demonstration's
+    // scene and start, and replicates share no seed.
+    let span = SEED_BLOCK * args.replicates as u64;
+    let demo_seeds = args.demo_seed..args.demo_seed + span;
+    let eval_seeds = args.eval_seed..args.eval_seed + span;
     anyhow::ensure!(
         demo_seeds.end <= eval_seeds.start || eval_seeds.end <= demo_seeds.start,
-        "evaluation seeds {}..{} overlap the demonstrations' {}..{}: choose another --eval-seed",
+        "evaluation seeds {}..{} overlap the demonstrations' {}..{} ({} replicates of {SEED_BLOCK} seeds each): choose another --eval-seed",
         eval_seeds.start,
         eval_seeds.end,
         demo_seeds.start,
-        demo_seeds.end
+        demo_seeds.end,
+        args.replicates
     );
     Ok(max_demos)
+}
+
+fn replicates(args: &ExperimentArgs, out: &Path) -> Vec<Replicate> {
+    (0..args.replicates)
+        .map(|r| Replicate {
+            index: r + 1,
+            dir: out.join(format!("replicate-{}", r + 1)),
+            demo_seed: args.demo_seed + r as u64 * SEED_BLOCK,
+            eval_seed: args.eval_seed + r as u64 * SEED_BLOCK,
+            seed: args.seed + r as u64,
+        })
+        .collect()
 }
 
 /// The synthesizers the methods need, each once, warp first.
@@ -245,68 +309,103 @@ fn synthesizers(methods: &[Method]) -> Vec<&'static str> {
     out
 }
 
-/// Records the demonstrations (observable starts at the demos' spread, seed DEMO_SEED + i);
-/// a log already there is kept, since the same seed records the same bytes.
+/// The demo gate gives up after this many tries per demo wanted: an expert that fails this
+/// often is broken, not unlucky.
+const TRIES_PER_DEMO: usize = 4;
+
+/// Records teleoperator-like demonstrations (observable starts at the demos' spread, the
+/// [`TELEOP`] imperfection) from the replicate's first demo seed on, keeping the successful
+/// ones (`demos/demo-SEED.mcap`) until `count` are kept; a failed one is moved to
+/// `demos/rejected/`. A log already in either place is not recorded again: the same seed
+/// records the same bytes.
 fn record_demos(
     args: &ExperimentArgs,
-    out: &Path,
+    r: &Replicate,
     count: usize,
     quiet: bool,
-) -> anyhow::Result<Vec<PathBuf>> {
-    let dir = out.join("demos");
-    std::fs::create_dir_all(&dir)
-        .with_context(|| format!("cannot create the folder {}", dir.display()))?;
-    let mut demos = Vec::new();
-    for i in 0..count {
-        let path = dir.join(format!("demo-{i:03}.mcap"));
-        let seed = args.demo_seed + i as u64;
-        if !path.exists() {
-            let options = RecordOptions {
-                out: path.clone(),
-                seed,
-                width: args.width,
-                height: args.height,
-                jpeg_quality: 90,
-                play_steps: None,
-                expert: ExpertOptions {
-                    start: StartSpread::Observable { scale: 1.0 },
-                    ..ExpertOptions::default()
-                },
-            };
-            let summary = record(&options)?;
+) -> anyhow::Result<Demos> {
+    let dir = r.dir.join("demos");
+    let rejected_dir = dir.join("rejected");
+    std::fs::create_dir_all(&rejected_dir)
+        .with_context(|| format!("cannot create the folder {}", rejected_dir.display()))?;
+    let mut demos = Demos::default();
+    let tries = (count * TRIES_PER_DEMO) as u64;
+    for seed in r.demo_seed..r.demo_seed + tries {
+        if demos.paths.len() == count {
+            break;
+        }
+        let name = format!("demo-{seed:06}.mcap");
+        let (kept, rejected) = (dir.join(&name), rejected_dir.join(&name));
+        if !kept.exists() && !rejected.exists() {
+            let unchecked = dir.join(format!("unchecked-{seed:06}.mcap"));
+            let summary = record(&demo_options(args, &unchecked, seed))?;
+            let to = if summary.success { &kept } else { &rejected };
+            std::fs::rename(&unchecked, to)
+                .with_context(|| format!("moving {} to {}", unchecked.display(), to.display()))?;
             if !quiet {
                 println!(
-                    "demo {i}: seed {seed}, {} frames, expert {}",
+                    "replicate {}: demo seed {seed}, {} frames, {}",
+                    r.index,
                     summary.frames,
                     if summary.success {
-                        "succeeded"
+                        "kept"
                     } else {
-                        "did not reach the target"
+                        "did not reach the target: rejected"
                     }
                 );
             }
         }
-        demos.push(path);
+        if kept.exists() {
+            demos.kept_seeds.push(seed);
+            demos.paths.push(kept);
+        } else {
+            demos.rejected_seeds.push(seed);
+        }
     }
-    let list = out.join("demos.list");
-    let text: String = demos.iter().map(|p| format!("{}\n", p.display())).collect();
+    anyhow::ensure!(
+        demos.paths.len() == count,
+        "record: replicate {}: only {} of {tries} demonstrations from seed {} reached the target, {count} wanted",
+        r.index,
+        demos.paths.len(),
+        r.demo_seed
+    );
+    let list = r.dir.join("demos.list");
+    let text: String = demos
+        .paths
+        .iter()
+        .map(|p| format!("{}\n", p.display()))
+        .collect();
     std::fs::write(&list, text).with_context(|| format!("writing {}", list.display()))?;
     Ok(demos)
 }
 
-/// The graph of a synthesizer.
-fn augment_graph(args: &ExperimentArgs, synthesizer: &str) -> PathBuf {
-    match synthesizer {
-        "render" => args.graphs.join("augment-render.toml"),
-        _ => args.graphs.join("augment.toml"),
+fn demo_options(args: &ExperimentArgs, out: &Path, seed: u64) -> RecordOptions {
+    RecordOptions {
+        out: out.to_path_buf(),
+        seed,
+        width: args.width,
+        height: args.height,
+        jpeg_quality: 90,
+        play_steps: None,
+        expert: ExpertOptions {
+            start: StartSpread::Observable { scale: 1.0 },
+            teleop: Some(TELEOP),
+            ..ExpertOptions::default()
+        },
     }
 }
 
-/// Augments every demo with one synthesizer: a bulk run (resumable by itself).
+/// The graph of a synthesizer: the paper's push settings (schemas/sim.md, "The experiment").
+fn augment_graph(args: &ExperimentArgs, synthesizer: &str) -> PathBuf {
+    args.graphs.join(format!("experiment-{synthesizer}.toml"))
+}
+
+/// Augments every kept demo with one synthesizer: a bulk run (resumable by itself: its done
+/// markers key on the program and the graph), seeded with the replicate's seed.
 fn augment(
     args: &ExperimentArgs,
     exe: &Path,
-    out: &Path,
+    r: &Replicate,
     demos: &[PathBuf],
     synthesizer: &str,
     quiet: bool,
@@ -320,28 +419,62 @@ fn augment(
         .arg("run")
         .arg(augment_graph(args, synthesizer))
         .arg("--inputs")
-        .arg(format!("@{}", out.join("demos.list").display()))
+        .arg(format!("@{}", r.dir.join("demos.list").display()))
         .arg("--out")
-        .arg(out.join(format!("augment-{synthesizer}")))
+        .arg(r.dir.join(format!("augment-{synthesizer}")))
         .arg("--jobs")
-        .arg(args.jobs.to_string());
+        .arg(args.jobs.to_string())
+        .arg("--set")
+        .arg(format!("graph.seed={}", r.seed));
     for set in &args.augment_set {
         command.arg("--set").arg(set);
     }
     run_command(command, "augment")
 }
 
+/// Trains every (replicate, count, method) policy on the first N kept demos' shards.
+fn train_all(
+    args: &ExperimentArgs,
+    exe: &Path,
+    replicates: &[Replicate],
+    demos: &[Demos],
+    quiet: bool,
+) -> anyhow::Result<()> {
+    let mut trainer_checked = false;
+    for (r, kept) in replicates.iter().zip(demos) {
+        for &n in &args.demos {
+            for &method in &args.methods {
+                let shard_dirs: Vec<PathBuf> = kept.paths[..n]
+                    .iter()
+                    .map(|demo| shard_dir(r, method.synthesizer(), demo))
+                    .collect();
+                let dir = policy_dir(r, n, method);
+                let command = train_command(args, exe, r, &shard_dirs, &dir, method, quiet);
+                let inputs = manifests_digest(&shard_dirs)?;
+                if !stage_done(&command, &inputs, &dir, "train", "policy.onnx") && !trainer_checked
+                {
+                    require_trainer(exe)?;
+                    trainer_checked = true;
+                }
+                run_stage(command, &inputs, &dir, "train", "policy.onnx")?;
+            }
+        }
+    }
+    Ok(())
+}
+
 /// Where the bulk run put a demo's shards.
-fn shard_dir(out: &Path, synthesizer: &str, demo: &Path) -> PathBuf {
+fn shard_dir(r: &Replicate, synthesizer: &str, demo: &Path) -> PathBuf {
     let stem = demo.file_stem().map_or_else(
         || demo.display().to_string(),
         |s| s.to_string_lossy().into_owned(),
     );
-    out.join(format!("augment-{synthesizer}")).join(stem)
+    r.dir.join(format!("augment-{synthesizer}")).join(stem)
 }
 
-fn policy_dir(out: &Path, demos: usize, method: Method) -> PathBuf {
-    out.join("policies")
+pub(super) fn policy_dir(r: &Replicate, demos: usize, method: Method) -> PathBuf {
+    r.dir
+        .join("policies")
         .join(format!("{demos:02}-demos-{}", method.name()))
 }
 
@@ -362,10 +495,12 @@ fn require_trainer(exe: &Path) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// The trainer call (the interface `dmdflow train` guarantees), the one place it is made.
+/// The trainer call (the interface `dmdflow train` guarantees), the one place it is made:
+/// every method gets the same steps, batch, input size, learning rate and seed.
 fn train_command(
     args: &ExperimentArgs,
     exe: &Path,
+    r: &Replicate,
     shard_dirs: &[PathBuf],
     out: &Path,
     method: Method,
@@ -373,34 +508,40 @@ fn train_command(
 ) -> Command {
     let mut command = Command::new(exe);
     command.arg("train").args(shard_dirs).arg("--out").arg(out);
-    if method == Method::Bc {
+    if method.real_only() {
         command.arg("--real-only");
+    }
+    if method.augment_images() {
+        command.arg("--augment-images");
     }
     command
         .arg("--steps")
         .arg(args.train_steps.to_string())
+        .arg("--batch")
+        .arg(args.batch.to_string())
+        .arg("--input-size")
+        .arg(args.input_size.to_string())
+        .arg("--lr")
+        .arg(args.lr.to_string())
         .arg("--seed")
-        .arg(args.seed.to_string())
+        .arg(r.seed.to_string())
         .arg("--threads")
         .arg(args.threads.to_string());
-    if let Some(batch) = args.batch {
-        command.arg("--batch").arg(batch.to_string());
-    }
-    if let Some(size) = args.input_size {
-        command.arg("--input-size").arg(size.to_string());
-    }
-    if let Some(lr) = args.lr {
-        command.arg("--lr").arg(lr.to_string());
-    }
     if quiet {
         command.arg("--quiet");
     }
     command
 }
 
-/// The closed-loop evaluation of the policy in `dir`: lockstep, held-out seeds, its own
-/// shared-memory services (so evaluations of other runs cannot cross).
-fn eval_command(args: &ExperimentArgs, exe: &Path, dir: &Path, quiet: bool) -> Command {
+/// The closed-loop evaluation of the policy in `dir`: lockstep, the replicate's held-out
+/// seeds, its own shared-memory services (so evaluations of other runs cannot cross).
+fn eval_command(
+    args: &ExperimentArgs,
+    exe: &Path,
+    r: &Replicate,
+    dir: &Path,
+    quiet: bool,
+) -> Command {
     let model = dir.join("policy.onnx");
     let service = format!("dmdflow/experiment/{}", std::process::id());
     let camera = format!("{service}/camera");
@@ -430,7 +571,7 @@ fn eval_command(args: &ExperimentArgs, exe: &Path, dir: &Path, quiet: bool) -> C
         .arg("--episodes")
         .arg(args.episodes.to_string())
         .arg("--seed")
-        .arg(args.eval_seed.to_string())
+        .arg(r.eval_seed.to_string())
         .arg("--max-steps")
         .arg(args.max_steps.to_string())
         .arg("--width")
@@ -485,17 +626,22 @@ fn files_digest(files: &[PathBuf]) -> anyhow::Result<String> {
     let mut out = String::new();
     for file in files {
         let bytes = std::fs::read(file).with_context(|| format!("reading {}", file.display()))?;
-        let hash = Sha256::digest(&bytes);
-        let hex: String = hash.iter().map(|b| format!("{b:02x}")).collect();
+        let hex = crate::output::hex(&Sha256::digest(&bytes));
         out.push_str(&format!("{hex} {}\n", file.display()));
     }
     Ok(out)
 }
 
-/// Runs a train or eval stage unless `dir` holds its `output` from this very command and
-/// these very `inputs` (the command line and the inputs' hashes are kept beside it in
-/// `<stage>-command.txt`, written after success). A policy trained anew makes its old
-/// evaluation stale, so training removes the eval stamp.
+/// What a stage's stamp vouches for besides its command line: its inputs' hashes and the
+/// program that ran it (`program::identity`), so a rebuilt dmdflow redoes every stage.
+fn stamp_inputs(inputs: &str) -> String {
+    format!("{inputs}program {}\n", crate::program::identity())
+}
+
+/// Runs a train or eval stage unless `dir` holds its `output` from this very command, these
+/// very `inputs` and this very program (kept beside it in `<stage>-command.txt`, written
+/// after success). A policy trained anew makes its old evaluation stale, so training removes
+/// the eval stamp.
 fn run_stage(
     command: Command,
     inputs: &str,
@@ -522,11 +668,12 @@ fn run_stage(
     let line = command_line(&command);
     run_command(command, stage)?;
     let stamp = dir.join(format!("{stage}-command.txt"));
-    std::fs::write(&stamp, format!("{line}\n{inputs}"))
+    std::fs::write(&stamp, format!("{line}\n{}", stamp_inputs(inputs)))
         .with_context(|| format!("writing {}", stamp.display()))
 }
 
-/// Whether `dir` holds the stage's `output` made by this very command from these `inputs`.
+/// Whether `dir` holds the stage's `output` made by this very command from these `inputs` by
+/// this program.
 fn stage_done(command: &Command, inputs: &str, dir: &Path, stage: &str, output: &str) -> bool {
     let line = command_line(command);
     let stamp = dir.join(format!("{stage}-command.txt"));
@@ -544,102 +691,10 @@ fn stage_done(command: &Command, inputs: &str, dir: &Path, stage: &str, output: 
             .collect::<Vec<_>>()
             .join(" ")
     };
-    let wanted = format!("{}\n{inputs}", key(&line));
+    let wanted = format!("{}\n{}", key(&line), stamp_inputs(inputs));
     dir.join(output).is_file()
         && std::fs::read_to_string(&stamp).is_ok_and(|done| {
             let (first, rest) = done.split_once('\n').unwrap_or((done.as_str(), ""));
             format!("{}\n{rest}", key(first)) == wanted
         })
-}
-
-/// Reads every policy's evaluation report and writes results.md, results.json, results.png.
-fn write_results(args: &ExperimentArgs, out: &Path, timings: &Timings) -> anyhow::Result<()> {
-    let mut rows = Vec::new();
-    for &n in &args.demos {
-        for &method in &args.methods {
-            let dir = policy_dir(out, n, method);
-            let path = dir.join("eval.json");
-            let text = std::fs::read_to_string(&path)
-                .with_context(|| format!("reading the evaluation report {}", path.display()))?;
-            let report: serde_json::Value = serde_json::from_str(&text)
-                .with_context(|| format!("{} is not JSON", path.display()))?;
-            let number = |key: &str| {
-                report[key]
-                    .as_f64()
-                    .with_context(|| format!("{}: no number `{key}`", path.display()))
-            };
-            let interval = report["success_rate_95"]
-                .as_array()
-                .and_then(|a| Some([a.first()?.as_f64()?, a.get(1)?.as_f64()?]))
-                .with_context(|| format!("{}: no `success_rate_95` pair", path.display()))?;
-            rows.push(ResultRow {
-                demos: n,
-                method: method.name().to_owned(),
-                episodes: number("episodes_run")? as u64,
-                successes: number("successes")? as u64,
-                success_rate: number("success_rate")?,
-                success_rate_95: interval,
-                mean_final_distance_m: number("mean_final_distance_m")?,
-                deadline_misses: number("deadline_misses")? as u64,
-                frames: number("frames")? as u64,
-                policy: format!(
-                    "policies/{}/policy.onnx",
-                    dir.file_name()
-                        .map_or_else(String::new, |f| f.to_string_lossy().into_owned())
-                ),
-            });
-        }
-    }
-    let command = std::env::args().collect::<Vec<_>>().join(" ");
-    let machine = machine();
-    let max_demos = args.demos.iter().copied().max().unwrap_or(0) as u64;
-    let json = serde_json::json!({
-        "command": command,
-        "machine": machine,
-        "demo_seeds": [args.demo_seed, args.demo_seed + max_demos - 1],
-        "eval_seeds": [args.eval_seed, args.eval_seed + args.episodes - 1],
-        "episodes_per_policy": args.episodes,
-        "max_steps": args.max_steps,
-        "train_steps": args.train_steps,
-        "timings": timings,
-        "rows": rows,
-    });
-    let md = format!(
-        "# DMD vs BC in closed loop (simulated push)\n\n{}\nCommand: `{command}`\n\nMachine: {machine}\n\nDemos: seeds {} to {} (observable starts, scale 1). Evaluation: {} lockstep episodes per policy, seeds {} to {} (observable starts, scale {}, execution noise {} m), at most {} frames each. Training: {} steps per policy.\n",
-        results::markdown(&rows),
-        args.demo_seed,
-        args.demo_seed + max_demos - 1,
-        args.episodes,
-        args.eval_seed,
-        args.eval_seed + args.episodes - 1,
-        args.start_scale,
-        args.noise_m,
-        args.max_steps,
-        args.train_steps,
-    );
-    let write = |name: &str, text: String| {
-        let path = out.join(name);
-        std::fs::write(&path, text).with_context(|| format!("writing {}", path.display()))
-    };
-    write("results.md", md.clone())?;
-    write("results.json", serde_json::to_string_pretty(&json)? + "\n")?;
-    let png = out.join("results.png");
-    results::write_chart(&rows, &png).with_context(|| format!("writing {}", png.display()))?;
-    print!("{md}");
-    Ok(())
-}
-
-/// The machine, in words: cores and CPU model.
-fn machine() -> String {
-    let cores = std::thread::available_parallelism().map_or(0, |n| n.get());
-    let model = std::fs::read_to_string("/proc/cpuinfo")
-        .ok()
-        .and_then(|s| {
-            s.lines()
-                .find(|l| l.starts_with("model name"))
-                .and_then(|l| l.split_once(':'))
-                .map(|(_, m)| m.trim().to_owned())
-        })
-        .unwrap_or_else(|| "unknown CPU".to_owned());
-    format!("{cores} cores, {model}")
 }

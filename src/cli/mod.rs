@@ -2,6 +2,7 @@
 //! code. Results go to stdout, diagnostics and progress to stderr.
 
 mod experiment;
+mod experiment_report;
 mod franka;
 mod live;
 mod ops_list;
@@ -227,9 +228,10 @@ enum SimCommand {
     /// Start the engine on a live graph and run N robot episodes from randomized starts
     /// against it; prints the success rate (with --report, a JSON report).
     Eval(live::EvalArgs),
-    /// The learning loop end to end: record expert demos, augment them (warp and render),
-    /// train BC and DMD policies with the same budget, evaluate each in lockstep on held-out
-    /// seeds, and write results.md, results.json and results.png.
+    /// The learning loop end to end, in R replicates: record teleoperator-like expert demos
+    /// (successful ones kept), augment them (warp and render), train BC, BC with image
+    /// augmentation and DMD policies with the same budget, evaluate each in lockstep on
+    /// held-out seeds, and write results.md, results.json and results.png with paired tests.
     Experiment(Box<experiment::ExperimentArgs>),
     /// Record a demonstration (a scripted expert pushing the puck to the target, or play
     /// data) as an MCAP log with JPEG images, ground-truth poses and calibration.

@@ -104,6 +104,44 @@ impl Operator {
         (operator, paced)
     }
 
+    /// The demo's operator where the options have one, and the options at its speed.
+    fn for_demo(options: &ExpertOptions, seed: u64) -> (Option<Operator>, ExpertOptions) {
+        match options.teleop {
+            Some(t) => {
+                let (operator, paced) = Operator::new(t, seed, options);
+                (Some(operator), paced)
+            }
+            None => (None, options.clone()),
+        }
+    }
+
+    /// The aim `operator` holds for the scripted one (the script's own without an operator).
+    fn aim_of(operator: Option<&Operator>, yaw: f64, eye: Point3<f64>) -> (f64, Point3<f64>) {
+        match operator {
+            Some(o) => o.aim(yaw, eye),
+            None => (yaw, eye),
+        }
+    }
+
+    /// The step from `arm` to `next` as made: landed by the operator, if any. A noisy landing
+    /// rarely reaches a goal exactly, so a phase whose goal lay within half a step counts as
+    /// reached, or the operator would never leave it.
+    fn landed(
+        operator: Option<&mut Operator>,
+        arm: &Arm,
+        next: Arm,
+        reached: bool,
+        options: &ExpertOptions,
+    ) -> (Arm, bool) {
+        match operator {
+            Some(o) => {
+                let close = reached || (next.eye - arm.eye).norm() < 0.5 * options.step_m;
+                (o.land(next), close)
+            }
+            None => (next, reached),
+        }
+    }
+
     /// One step of the aim errors: each decays by 1/correlation_steps toward 0 and takes a
     /// fresh draw that keeps its stationary standard deviation.
     fn advance(&mut self) {
@@ -497,13 +535,7 @@ pub fn push_demo(scene: &Scene, options: &ExpertOptions, seed: u64) -> Result<De
     let mut rng = SplitMix64::derive(seed, 10);
     let mut arm = start_arm(&mut rng, &world, options);
     // With a teleoperator the demo runs at its own speed; the start is drawn as without one.
-    let (mut operator, paced) = match options.teleop {
-        Some(t) => {
-            let (operator, paced) = Operator::new(t, seed, options);
-            (Some(operator), paced)
-        }
-        None => (None, options.clone()),
-    };
+    let (mut operator, paced) = Operator::for_demo(options, seed);
     let options = &paced;
     let mut frames = vec![record(0, &arm, &world, options)];
     let mut phase = Phase::Approach;
@@ -525,10 +557,7 @@ pub fn push_demo(scene: &Scene, options: &ExpertOptions, seed: u64) -> Result<De
             o.advance();
         }
         // The scripted aim (heading, eye goal), as the operator holds it.
-        let aim = |yaw: f64, eye: Point3<f64>| match &operator {
-            Some(o) => o.aim(yaw, eye),
-            None => (yaw, eye),
-        };
+        let aim = |yaw: f64, eye: Point3<f64>| Operator::aim_of(operator.as_ref(), yaw, eye);
         let (next, reached) = match phase {
             Phase::Lift => {
                 let mut goal = arm.eye;
@@ -563,15 +592,7 @@ pub fn push_demo(scene: &Scene, options: &ExpertOptions, seed: u64) -> Result<De
                 )
             }
         };
-        // A noisy landing rarely reaches a goal exactly: a phase whose goal is within the
-        // landing error counts as reached, or the operator would never leave it.
-        let (next, reached) = match operator.as_mut() {
-            Some(o) => {
-                let close = reached || (next.eye - arm.eye).norm() < 0.5 * options.step_m;
-                (o.land(next), close)
-            }
-            None => (next, reached),
-        };
+        let (next, reached) = Operator::landed(operator.as_mut(), &arm, next, reached, options);
         arm = next;
         dynamics::step(&mut world, tip_before, arm.tip());
         frames.push(record(index, &arm, &world, options));

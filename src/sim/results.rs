@@ -357,7 +357,7 @@ const TOP: i64 = 50;
 const BOTTOM: i64 = 60;
 const INK: [u8; 3] = [30, 30, 30];
 const GRID: [u8; 3] = [225, 225, 225];
-/// The replicates' marks: a small black square per replicate's rate on its method's bar.
+/// The replicates' marks: a small black dot (square) per replicate's rate on its bar.
 const MARK: [u8; 3] = [0, 0, 0];
 
 /// Draws the pooled success rates as grouped bars (one group per demonstration count, one
@@ -398,7 +398,7 @@ pub fn chart(pooled: &[PooledRow]) -> RgbImage {
         &mut img,
         x0,
         14,
-        "SUCCESS RATE % POOLED (95% INTERVAL), SQUARES = REPLICATES",
+        "SUCCESS RATE % (95% INTERVAL), DOTS = REPLICATES",
         2,
         INK,
     );
@@ -510,6 +510,8 @@ fn glyph(c: char) -> Option<[u8; 7]> {
         '.' => [0, 0, 0, 0, 0, 12, 12],
         '-' => [0, 0, 0, 31, 0, 0, 0],
         '=' => [0, 0, 31, 0, 31, 0, 0],
+        '+' => [0, 4, 4, 31, 4, 4, 0],
+        ',' => [0, 0, 0, 0, 12, 4, 8],
         'A' => [14, 17, 17, 31, 17, 17, 17],
         'B' => [30, 17, 17, 30, 17, 17, 30],
         'C' => [14, 17, 16, 16, 16, 17, 14],

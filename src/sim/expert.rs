@@ -695,6 +695,42 @@ mod tests {
     use crate::sim::render::render;
     use crate::sim::scene::Intrinsics;
 
+    #[test]
+    fn a_teleoperated_demo_is_reproducible_starts_where_the_script_does_and_mostly_succeeds() {
+        let exact = ExpertOptions {
+            start: StartSpread::Observable { scale: 1.0 },
+            ..ExpertOptions::default()
+        };
+        let teleop = ExpertOptions {
+            teleop: Some(TELEOP),
+            ..exact.clone()
+        };
+        let mut successes = 0;
+        for seed in 1..=12 {
+            let scene = Scene::new_push(seed);
+            let a = push_demo(&scene, &teleop, seed).unwrap();
+            assert_eq!(a, push_demo(&scene, &teleop, seed).unwrap(), "seed {seed}");
+            let b = push_demo(&scene, &exact, seed).unwrap();
+            assert_eq!(a.frames[0], b.frames[0], "the start is the script's");
+            assert_ne!(
+                a.frames, b.frames,
+                "seed {seed}: the operator changes the path"
+            );
+            // No step is longer than the script's step plus the landing error's tail.
+            for w in a.frames.windows(2) {
+                let d = (w[1].world_from_camera.translation.vector
+                    - w[0].world_from_camera.translation.vector)
+                    .norm();
+                assert!(d < exact.step_m + 8.0 * TELEOP.noise_m, "seed {seed}: {d}");
+            }
+            successes += usize::from(a.success);
+        }
+        assert!(
+            successes >= 9,
+            "{successes} of 12 teleoperated demos succeeded"
+        );
+    }
+
     fn rotation_angle(a: &Isometry3<f64>, b: &Isometry3<f64>) -> f64 {
         a.rotation.angle_to(&b.rotation)
     }

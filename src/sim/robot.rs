@@ -169,7 +169,19 @@ pub fn wilson_95(successes: u64, n: u64) -> [f64; 2] {
     let denominator = 1.0 + z2 / n;
     let centre = (p + z2 / (2.0 * n)) / denominator;
     let half = z * (p * (1.0 - p) / n + z2 / (4.0 * n * n)).sqrt() / denominator;
-    [(centre - half).max(0.0), (centre + half).min(1.0)]
+    // At 0 (or n) successes the bound is exactly 0 (or 1); rounding would leave ~1e-17,
+    // an interval that no longer contains its own rate.
+    let lo = if successes == 0 {
+        0.0
+    } else {
+        (centre - half).max(0.0)
+    };
+    let hi = if p >= 1.0 {
+        1.0
+    } else {
+        (centre + half).min(1.0)
+    };
+    [lo, hi]
 }
 
 /// Milliseconds at quantile `q` of sorted values (nearest rank); 0 for none.

@@ -1,12 +1,13 @@
-//! `dmdflow sim experiment`: its stages on their own (record, augment with warp and render),
-//! its refusals, and a reduced run end to end (few demos, few training steps, few episodes)
-//! that checks the pipeline, not the numbers. The end-to-end test needs `dmdflow train`; where
-//! the build has none it fails, naming the missing command.
+//! `dmdflow sim experiment`: its stages on their own (record with the demo gate, augment with
+//! warp and render on the push settings), its refusals, and a reduced replicated run end to
+//! end (few demos, training steps and episodes) that checks the pipeline and its
+//! reproducibility (twice from clean and once resumed: the same result bytes), not the
+//! numbers.
 
 mod support;
 
 use sha2::Digest;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::{Command, Output};
 
 fn root() -> &'static Path {
@@ -61,62 +62,100 @@ fn real_keys(dir: &Path) -> Vec<String> {
 }
 
 #[test]
-fn record_and_augment_stages_make_demos_and_shards_of_both_synthesizers() {
+fn record_and_augment_stages_keep_successful_teleop_demos_and_label_on_the_push_settings() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("exp");
-    let run = experiment(&out, &["--demos", "2", "--until", "augment", "--jobs", "2"]);
+    let args = ["--replicates", "1", "--demos", "2", "--until", "augment"];
+    let run = experiment(&out, &args);
     ok(&run);
     let stderr = String::from_utf8_lossy(&run.stderr);
     assert!(
-        stderr.contains("[augment] "),
-        "commands are printed: {stderr}"
+        stderr.contains("[augment] ") && stderr.contains("graph.seed=0"),
+        "commands are printed, with the replicate's seed: {stderr}"
     );
-    for i in 0..2 {
-        let demo = out.join(format!("demos/demo-{i:03}.mcap"));
-        let scene = dmdflow::sim::record::RecordedScene::read(&demo).unwrap();
+    let rep = out.join("replicate-1");
+    let list = std::fs::read_to_string(rep.join("demos.list")).unwrap();
+    let demos: Vec<&Path> = list.lines().map(Path::new).collect();
+    assert_eq!(demos.len(), 2, "{list}");
+    for demo in &demos {
+        let stem = demo.file_stem().unwrap().to_str().unwrap();
+        assert!(stem.starts_with("demo-"), "{stem}");
+        let scene = dmdflow::sim::record::RecordedScene::read(demo).unwrap();
         assert!(scene.is_some(), "{} carries its scene", demo.display());
-        let warp = out.join(format!("augment-warp/demo-{i:03}"));
-        let render = out.join(format!("augment-render/demo-{i:03}"));
+        // Demos start where the task is observable and are teleoperated.
+        let metadata = dmdflow::mcapio::read_metadata(demo, "dmdflow.scene")
+            .unwrap()
+            .unwrap();
+        let options = &metadata["options"];
+        assert!(options.contains("\"observable\""), "{options}");
+        assert!(options.contains("\"teleop\""), "{options}");
+        let warp = rep.join(format!("augment-warp/{stem}"));
+        let render = rep.join(format!("augment-render/{stem}"));
         let (real_w, synth_w) = counts(&warp);
         let (real_r, synth_r) = counts(&render);
-        println!(
-            "demo {i}: warp {real_w} real + {synth_w} synthesized; render {real_r} + {synth_r}"
-        );
-        assert!(real_w > 10 && synth_w > 10);
+        assert!(real_w > 10 && synth_w > 10, "{real_w} + {synth_w}");
         // The same views are made by both; only the synthesized pixels differ.
         assert_eq!((real_w, synth_w), (real_r, synth_r));
         assert_eq!(real_keys(&warp), real_keys(&render));
+        // The push preset: unit-length labels for real and synthesized views alike.
+        for line in std::fs::read_to_string(warp.join("index.jsonl"))
+            .unwrap()
+            .lines()
+        {
+            let v: serde_json::Value = serde_json::from_str(line).unwrap();
+            let Some(t) = v["label"]["translation"].as_array() else {
+                continue;
+            };
+            let norm = t
+                .iter()
+                .map(|x| x.as_f64().unwrap().powi(2))
+                .sum::<f64>()
+                .sqrt();
+            assert!((norm - 1.0).abs() < 1e-6, "{line}");
+        }
     }
-    // Demos start where the task is observable, not anywhere over the table.
-    let metadata = dmdflow::mcapio::read_metadata(out.join("demos/demo-000.mcap"), "dmdflow.scene")
-        .unwrap()
-        .unwrap();
-    assert!(
-        metadata["options"].contains("\"observable\""),
-        "{}",
-        metadata["options"]
-    );
+    // Every seed tried is either kept or rejected, in order from the replicate's first seed.
+    let seeds: Vec<u64> = demos
+        .iter()
+        .map(|d| {
+            d.file_stem().unwrap().to_str().unwrap()[5..]
+                .parse()
+                .unwrap()
+        })
+        .collect();
+    assert!(seeds[0] >= 1, "{seeds:?}");
+    for seed in 1..seeds[1] {
+        let name = format!("demo-{seed:06}.mcap");
+        assert!(
+            rep.join("demos").join(&name).exists()
+                || rep.join("demos/rejected").join(&name).exists(),
+            "seed {seed} was tried"
+        );
+    }
     // A second run finds everything done and changes nothing.
-    let before = std::fs::read(out.join("augment-render/manifest.json")).unwrap();
-    ok(&experiment(&out, &["--demos", "2", "--until", "augment"]));
+    let before = std::fs::read(rep.join("augment-render/manifest.json")).unwrap();
+    ok(&experiment(&out, &args));
     assert_eq!(
         before,
-        std::fs::read(out.join("augment-render/manifest.json")).unwrap()
+        std::fs::read(rep.join("augment-render/manifest.json")).unwrap()
     );
 }
 
 #[test]
 fn evaluation_seeds_overlapping_the_demos_are_refused() {
     let dir = tempfile::tempdir().unwrap();
+    // Replicate 2's demo block (100001..) reaches evaluation seed 150000.
     let run = experiment(
         &dir.path().join("exp"),
         &[
+            "--replicates",
+            "2",
             "--demos",
             "8",
             "--demo-seed",
             "1",
             "--eval-seed",
-            "5",
+            "150000",
             "--until",
             "record",
         ],
@@ -124,140 +163,131 @@ fn evaluation_seeds_overlapping_the_demos_are_refused() {
     assert_eq!(run.status.code(), Some(1));
     let stderr = String::from_utf8_lossy(&run.stderr);
     assert!(stderr.contains("overlap"), "{stderr}");
-    assert!(!dir.path().join("exp/demos").exists(), "nothing ran");
+    assert!(!dir.path().join("exp/replicate-1").exists(), "nothing ran");
 }
 
-#[test]
-fn eval_and_report_stages_run_on_policies_already_in_place() {
-    // Each policy folder holds a policy with the stamp of the very train command the
-    // experiment would run, so the train stage keeps it (no trainer is called) and the
-    // evaluation and the report run for real. The untrained test ResNet-18 (the contract of
-    // schemas/models.md) stands in for the trained policies; the numbers mean nothing.
-    let dir = tempfile::tempdir().unwrap();
-    let out = dir.path().join("exp");
-    ok(&experiment(&out, &["--demos", "1", "--until", "augment"]));
-    let out = out.canonicalize().unwrap();
-    let model = support::models_dir().join("policy_resnet18.onnx");
-    let exe = env!("CARGO_BIN_EXE_dmdflow");
-    for (method, synthesizer, real_only) in [
-        ("bc", "warp", " --real-only"),
-        ("dmd-warp", "warp", ""),
-        ("dmd-render", "render", ""),
-    ] {
-        let policy = out.join(format!("policies/01-demos-{method}"));
-        std::fs::create_dir_all(&policy).unwrap();
-        std::fs::copy(&model, policy.join("policy.onnx")).unwrap();
-        let shards = out.join(format!("augment-{synthesizer}/demo-000"));
-        // The stamp: the command, then the SHA-256 of every shard folder's manifest.
-        let manifest = shards.join("manifest.json");
-        let hash: String = sha2::Sha256::digest(std::fs::read(&manifest).unwrap())
-            .iter()
-            .map(|b| format!("{b:02x}"))
-            .collect();
-        std::fs::write(
-            policy.join("train-command.txt"),
-            format!(
-                "{exe} train {} --out {}{real_only} --steps 3000 --seed 0 --threads 2\n{hash} {}\n",
-                shards.display(),
-                policy.display(),
-                manifest.display()
-            ),
-        )
-        .unwrap();
-    }
-    let run = experiment(
-        &out,
-        &["--demos", "1", "--episodes", "2", "--max-steps", "8"],
-    );
-    ok(&run);
-    let stderr = String::from_utf8_lossy(&run.stderr);
-    assert_eq!(
-        stderr.matches("[train] done before, kept").count(),
-        3,
-        "{stderr}"
-    );
-    assert_eq!(stderr.matches("[eval] ").count(), 3, "{stderr}");
-    let results = json(&out.join("results.json"));
-    let rows = results["rows"].as_array().unwrap();
-    assert_eq!(rows.len(), 3);
-    for row in rows {
-        assert_eq!(row["episodes"], 2, "{row}");
-        assert!(row["frames"].as_u64().unwrap() >= 2, "{row}");
-    }
-    assert!(
-        results["eval_seeds"][0].as_u64().unwrap() >= results["demo_seeds"][1].as_u64().unwrap()
-    );
-    let md = std::fs::read_to_string(out.join("results.md")).unwrap();
-    for label in ["| 1 | BC |", "| 1 | DMD (warp) |", "| 1 | DMD (render) |"] {
-        assert!(md.contains(label), "{md}");
-    }
-    image::open(out.join("results.png")).unwrap();
-    // Run again: every stage is kept, the results are the same.
-    let again = experiment(
-        &out,
-        &["--demos", "1", "--episodes", "2", "--max-steps", "8"],
-    );
-    ok(&again);
-    assert_eq!(
-        String::from_utf8_lossy(&again.stderr)
-            .matches("done before, kept")
-            .count(),
-        6
-    );
-    assert_eq!(json(&out.join("results.json"))["rows"], results["rows"]);
+/// The results a run leaves, as bytes.
+fn result_files(out: &Path) -> Vec<(String, Vec<u8>)> {
+    ["results.json", "results.md", "results.png"]
+        .iter()
+        .map(|name| (name.to_string(), std::fs::read(out.join(name)).unwrap()))
+        .collect()
 }
 
-/// The whole loop, reduced: 1 and 2 demos, 3 methods, a few training steps, 2 episodes.
-/// Needs `dmdflow train` (issue #12's trainer): without it the train stage fails and so does
-/// this test, loudly.
+const REDUCED: [&str; 18] = [
+    "--replicates",
+    "2",
+    "--demos",
+    "1",
+    "--methods",
+    "bc,dmd-warp",
+    "--episodes",
+    "3",
+    "--max-steps",
+    "10",
+    "--train-steps",
+    "4",
+    "--batch",
+    "4",
+    "--input-size",
+    "32",
+    "--threads",
+    "2",
+];
+
+/// The whole loop, reduced: 2 replicates of 1 demo, BC and DMD-warp, a few training steps,
+/// 3 episodes. Run from clean twice and once interrupted after training and resumed: the
+/// results are the same bytes each time.
 #[test]
-fn a_reduced_experiment_runs_end_to_end_and_writes_the_results() {
+fn a_reduced_experiment_gives_the_same_results_from_clean_twice_and_resumed() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("exp");
-    let run = experiment(
-        &out,
-        &[
-            "--demos",
-            "1,2",
-            "--episodes",
-            "2",
-            "--max-steps",
-            "10",
-            "--train-steps",
-            "4",
-            "--batch",
-            "4",
-            "--input-size",
-            "64",
-            "--threads",
-            "2",
-        ],
-    );
-    ok(&run);
+    ok(&experiment(&out, &REDUCED));
+    let first = result_files(&out);
+
     let results = json(&out.join("results.json"));
-    let rows = results["rows"].as_array().unwrap();
-    assert_eq!(rows.len(), 6, "2 demo counts x 3 methods");
-    for row in rows {
-        assert_eq!(row["episodes"], 2, "{row}");
+    let policies = results["policies"].as_array().unwrap();
+    assert_eq!(policies.len(), 4, "2 replicates x 2 methods");
+    for row in policies {
+        assert_eq!(row["episodes"], 3, "{row}");
+        assert_eq!(row["outcomes"].as_array().unwrap().len(), 3, "{row}");
         let rate = row["success_rate"].as_f64().unwrap();
         let [lo, hi] = [
             row["success_rate_95"][0].as_f64().unwrap(),
             row["success_rate_95"][1].as_f64().unwrap(),
         ];
         assert!(lo <= rate && rate <= hi, "{row}");
-        assert!(row["mean_final_distance_m"].as_f64().unwrap() > 0.0);
-        let policy: PathBuf = out.join(row["policy"].as_str().unwrap());
-        assert!(policy.exists(), "{}", policy.display());
+        let policy = out.join(row["policy"].as_str().unwrap());
         let eval = json(&policy.with_file_name("eval.json"));
         assert_eq!(eval["pacing"], "lockstep");
-        assert!(eval["first_seed"].as_u64().unwrap() >= 1_000_000);
     }
-    let md = std::fs::read_to_string(out.join("results.md")).unwrap();
-    assert!(md.contains("| 2 | DMD (render) |"), "{md}");
-    let png = image::open(out.join("results.png")).unwrap();
-    assert!(png.width() > 300 && png.height() > 200);
-    // BC trained on the real samples only.
-    let train =
-        std::fs::read_to_string(out.join("policies/01-demos-bc/train-command.txt")).unwrap();
-    assert!(train.contains("--real-only"), "{train}");
+    // Both methods of a replicate ran the replicate's seeds; replicates ran other seeds.
+    let seeds = |row: &serde_json::Value| -> Vec<u64> {
+        row["outcomes"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|o| o["seed"].as_u64().unwrap())
+            .collect()
+    };
+    assert_eq!(seeds(&policies[0]), seeds(&policies[1]));
+    assert_eq!(seeds(&policies[0])[0], 1_000_000);
+    assert_eq!(seeds(&policies[2])[0], 1_100_000);
+    // A comparison per replicate and a pooled one.
+    let comparisons = results["comparisons"].as_array().unwrap();
+    assert_eq!(comparisons.len(), 3, "{comparisons:?}");
+    assert!(comparisons[2]["replicate"].is_null());
+    let exe = std::fs::read(env!("CARGO_BIN_EXE_dmdflow")).unwrap();
+    let hash: String = sha2::Sha256::digest(&exe)
+        .iter()
+        .map(|b| format!("{b:02x}"))
+        .collect();
+    assert_eq!(results["program_sha256"], hash);
+    // BC trained on the real samples only, DMD with image augmentation.
+    let stamp = |method: &str| {
+        std::fs::read_to_string(out.join(format!(
+            "replicate-1/policies/01-demos-{method}/train-command.txt"
+        )))
+        .unwrap()
+    };
+    assert!(stamp("bc").contains("--real-only") && !stamp("bc").contains("--augment-images"));
+    assert!(stamp("dmd-warp").contains("--augment-images"));
+    assert!(stamp("dmd-warp").contains(&format!("program {hash}")));
+
+    // Every stage is kept on a rerun; a stage made by another program is redone.
+    let stamp_path = out.join("replicate-2/policies/01-demos-bc/train-command.txt");
+    let other = stamp("bc").replace(&hash, &"0".repeat(64));
+    std::fs::write(&stamp_path, other).unwrap();
+    let again = experiment(&out, &REDUCED);
+    ok(&again);
+    let stderr = String::from_utf8_lossy(&again.stderr);
+    assert_eq!(
+        stderr.matches("[train] done before, kept").count(),
+        3,
+        "{stderr}"
+    );
+    assert_eq!(
+        stderr.matches("[eval] done before, kept").count(),
+        3,
+        "{stderr}"
+    );
+    assert_eq!(
+        result_files(&out),
+        first,
+        "a retrained policy is the same bytes"
+    );
+
+    std::fs::remove_dir_all(&out).unwrap();
+    ok(&experiment(&out, &REDUCED));
+    assert_eq!(result_files(&out), first, "from clean, again");
+
+    std::fs::remove_dir_all(&out).unwrap();
+    let mut until: Vec<&str> = REDUCED.to_vec();
+    until.extend(["--until", "train"]);
+    ok(&experiment(&out, &until));
+    assert!(!out.join("results.json").exists());
+    ok(&experiment(&out, &REDUCED));
+    assert_eq!(result_files(&out), first, "resumed after training");
+    let timings = json(&out.join("timings.json"));
+    assert!(timings["stages"]["eval_secs"].as_f64().is_some());
 }

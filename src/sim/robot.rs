@@ -147,6 +147,8 @@ pub struct EpisodeReport {
     pub deadline_misses: u64,
     pub success: bool,
     pub puck_to_target_m: f64,
+    /// How far the puck ended from where it started (m): 0 when the policy never touched it.
+    pub puck_moved_m: f64,
     /// Frame publish to action receive, over the frames that got an action (ms).
     pub latency_ms_p50: f64,
     pub latency_ms_p99: f64,
@@ -201,7 +203,19 @@ pub fn wilson_95(successes: u64, n: u64) -> [f64; 2] {
     let denominator = 1.0 + z2 / n;
     let centre = (p + z2 / (2.0 * n)) / denominator;
     let half = z * (p * (1.0 - p) / n + z2 / (4.0 * n * n)).sqrt() / denominator;
-    [(centre - half).max(0.0), (centre + half).min(1.0)]
+    // At 0 (or n) successes the bound is exactly 0 (or 1); rounding would leave ~1e-17,
+    // an interval that no longer contains its own rate.
+    let lo = if successes == 0 {
+        0.0
+    } else {
+        (centre - half).max(0.0)
+    };
+    let hi = if p >= 1.0 {
+        1.0
+    } else {
+        (centre + half).min(1.0)
+    };
+    [lo, hi]
 }
 
 /// Milliseconds at quantile `q` of sorted values (nearest rank); 0 for none.
@@ -486,6 +500,7 @@ fn episode(
 ) -> Result<EpisodeReport, LiveSimError> {
     let seed = options.seed + index;
     let world = Scene::new_push(seed);
+    let puck_start = world.puck.center_xy;
     // The first pose the expert would start from for this seed, drawn as `options.start` says.
     let expert = ExpertOptions {
         start: options.start,
@@ -511,6 +526,7 @@ fn episode(
             deadline_misses: 0,
             success: false,
             puck_to_target_m: world.puck_to_target_m(),
+            puck_moved_m: 0.0,
             latency_ms_p50: 0.0,
             latency_ms_p99: 0.0,
             latency_ms_max: 0.0,
@@ -559,6 +575,8 @@ fn episode(
         .count() as u64;
     report.success = super::success(&ep.world);
     report.puck_to_target_m = ep.world.puck_to_target_m();
+    let [x, y] = ep.world.puck.center_xy;
+    report.puck_moved_m = ((x - puck_start[0]).powi(2) + (y - puck_start[1]).powi(2)).sqrt();
     let mut latencies: Vec<f64> = ep
         .published
         .values()

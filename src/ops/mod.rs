@@ -6,6 +6,8 @@ pub mod decode;
 pub mod decode_rectify;
 pub mod discard;
 pub mod frame_log;
+pub mod gst_frames;
+pub mod gst_source;
 pub mod image_files;
 pub mod label;
 pub mod lerobot_write;

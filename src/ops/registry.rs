@@ -24,6 +24,7 @@ static REGISTRY: LazyLock<Vec<OpSpec>> = LazyLock::new(|| {
         OpSpec::of::<ops::nvs_pairs::NvsPairs>(),
         OpSpec::of::<ops::policy_infer::PolicyInfer>(),
         OpSpec::of::<ops::shm_source::ShmSource>(),
+        OpSpec::of::<ops::gst_source::GstSource>(),
         OpSpec::of::<ops::shm_sink::ShmSink>(),
         OpSpec::of::<ops::action_guard::ActionGuard>(),
     ];

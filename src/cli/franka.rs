@@ -43,6 +43,19 @@ pub struct FrankaArgs {
     /// (metres; camera in OpenCV axes; see schemas/franka.md). No default: it is a calibration.
     #[arg(long, value_name = "X,Y,Z,QX,QY,QZ,QW", allow_hyphen_values = true)]
     ee_from_camera: String,
+    /// The iceoryx2 service the hand camera's pose (`O_T_EE * ee_from_camera`, base frame) is
+    /// published on, for the engine's `shm-source` and `pose-join` (schemas/franka.md).
+    #[arg(long, default_value = "dmdflow/poses")]
+    poses: String,
+    /// How often the camera pose is published (Hz, at most 1000: one per robot state); 0
+    /// publishes none.
+    #[arg(long, default_value_t = 100.0)]
+    pose_rate_hz: f64,
+    /// Record demonstrations instead of running a policy: put the arm in guiding mode (all six
+    /// axes free, moved by hand with the pilot's enabling button), command nothing, and only
+    /// publish the camera pose until Ctrl-C or --max-secs; with graphs/record-franka.toml.
+    #[arg(long)]
+    guiding: bool,
     /// How actions are read.
     #[arg(long, value_enum, default_value = "direction")]
     mode: Mode,
@@ -174,26 +187,38 @@ pub fn run(args: &FrankaArgs, quiet: bool) -> anyhow::Result<u8> {
             eprintln!("warning: cannot install the Ctrl-C handler: {e}");
         }
     }
+    if args.guiding {
+        return guide(args, &options, &stop, quiet);
+    }
     // The loop takes everything each millisecond; 64 is far more than a policy sends in one.
     let (to_loop, from_reader) = crossbeam_channel::bounded(64);
     let reader = crate::franka::engine::spawn_reader(&args.actions, to_loop, stop.clone())
         .with_context(|| format!("subscribing to the action service {}", args.actions))?;
-    let realtime = match args.realtime {
-        Realtime::Enforce => franka::RealtimeConfig::Enforce,
-        Realtime::Ignore => franka::RealtimeConfig::Ignore,
-    };
+    let poses = pose_output(args, &options, &stop)?;
+    let realtime = realtime_config(args);
     if !quiet {
         eprintln!(
             "franka: connecting to {}, actions from {}",
             args.robot, args.actions
         );
     }
-    let result = bridge::run(&args.robot, realtime, &from_reader, &options, &stop);
+    let (output, publisher) = match poses {
+        Some((output, publisher)) => (Some(output), Some(publisher)),
+        None => (None, None),
+    };
+    let result = bridge::run_publishing(&args.robot, realtime, &from_reader, &options, &stop, output);
     stop.store(true, Ordering::SeqCst);
     let reader = reader.join().unwrap_or_default();
-    let report = result?;
+    let publisher = publisher.map(|p| p.join().unwrap_or_default());
+    let (report, poses_dropped) = result?;
     if let Some(path) = &args.report {
-        let json = serde_json::json!({ "bridge": report, "reader": reader, "options": options });
+        let json = serde_json::json!({
+            "bridge": report,
+            "reader": reader,
+            "poses": publisher,
+            "poses_dropped": poses_dropped,
+            "options": options,
+        });
         std::fs::write(path, serde_json::to_string_pretty(&json)?)
             .with_context(|| format!("writing the report to {}", path.display()))?;
     }
@@ -210,6 +235,96 @@ pub fn run(args: &FrankaArgs, quiet: bool) -> anyhow::Result<u8> {
         BridgeEnd::Stopped { .. } => exit::OK,
         BridgeEnd::Failed { .. } => exit::ERROR,
     })
+}
+
+fn realtime_config(args: &FrankaArgs) -> franka::RealtimeConfig {
+    match args.realtime {
+        Realtime::Enforce => franka::RealtimeConfig::Enforce,
+        Realtime::Ignore => franka::RealtimeConfig::Ignore,
+    }
+}
+
+/// `--guiding`: the arm moved by hand, its camera pose published, nothing commanded.
+fn guide(
+    args: &FrankaArgs,
+    options: &BridgeOptions,
+    stop: &Arc<AtomicBool>,
+    quiet: bool,
+) -> anyhow::Result<u8> {
+    let Some((output, publisher)) = pose_output(args, options, stop)? else {
+        bail!("--guiding publishes poses: --pose-rate-hz must be above 0");
+    };
+    if !quiet {
+        eprintln!(
+            "franka: guiding at {}, camera poses on {} at {} Hz; Ctrl-C ends",
+            args.robot, args.poses, args.pose_rate_hz
+        );
+    }
+    let result = crate::franka::guide::guide(
+        &args.robot,
+        realtime_config(args),
+        &output.to_publisher,
+        output.every_cycles,
+        stop,
+        args.max_secs,
+    );
+    // Set by Ctrl-C (not by --max-secs, which the read loop checks itself).
+    let interrupted = stop.swap(true, Ordering::SeqCst);
+    drop(output);
+    let publisher = publisher.join().unwrap_or_default();
+    let report = result?;
+    if let Some(path) = &args.report {
+        let json = serde_json::json!({ "guide": report, "poses": publisher });
+        std::fs::write(path, serde_json::to_string_pretty(&json)?)
+            .with_context(|| format!("writing the report to {}", path.display()))?;
+    }
+    if !quiet {
+        eprintln!(
+            "franka: {} states ({:.1} s robot time), {} poses published, {} dropped",
+            report.states, report.robot_secs, publisher.published, report.dropped
+        );
+    }
+    Ok(if interrupted {
+        exit::INTERRUPTED
+    } else {
+        exit::OK
+    })
+}
+
+/// The pose publisher's channel and thread, when poses are published at all.
+type PosePublisher = (
+    bridge::PoseOutput,
+    std::thread::JoinHandle<crate::franka::poses::PublisherReport>,
+);
+
+fn pose_output(
+    args: &FrankaArgs,
+    options: &BridgeOptions,
+    stop: &Arc<AtomicBool>,
+) -> anyhow::Result<Option<PosePublisher>> {
+    if args.pose_rate_hz == 0.0 {
+        return Ok(None);
+    }
+    if !(args.pose_rate_hz > 0.0 && args.pose_rate_hz <= 1000.0) {
+        bail!(
+            "--pose-rate-hz {}: expected a rate in (0, 1000] Hz, or 0 for none",
+            args.pose_rate_hz
+        );
+    }
+    // A few poses of slack: the publisher takes each at once, the loop never waits.
+    let (to_publisher, from_loop) = crossbeam_channel::bounded(16);
+    let publisher = crate::franka::poses::spawn_publisher(
+        &args.poses,
+        from_loop,
+        options.target.ee_from_camera,
+        stop.clone(),
+    )
+    .with_context(|| format!("opening the pose service {}", args.poses))?;
+    let output = bridge::PoseOutput {
+        to_publisher,
+        every_cycles: (1000.0 / args.pose_rate_hz).round() as u64,
+    };
+    Ok(Some((output, publisher)))
 }
 
 fn print_summary(report: &BridgeReport, quiet: bool) {

@@ -120,7 +120,8 @@ enum Command {
     },
     /// Drive a Franka Research 3 (or a simulator speaking FCI) with the engine's actions: 1 kHz
     /// interpolation within limits, the robot's own limit check on every command, hold when
-    /// the engine holds or goes silent. See schemas/franka.md.
+    /// the engine holds or goes silent; publishes the hand camera's pose for the engine
+    /// (`--poses`). See schemas/franka.md.
     Franka(Box<franka::FrankaArgs>),
     Train(Box<train::TrainArgs>),
     /// Print a checked graph's structure.

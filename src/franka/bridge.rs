@@ -530,6 +530,26 @@ pub fn run(
     options: &BridgeOptions,
     stop_flag: &Arc<AtomicBool>,
 ) -> Result<BridgeReport, BridgeError> {
+    run_publishing(address, realtime, inputs, options, stop_flag, None).map(|(report, _)| report)
+}
+
+/// Where the loop hands the arm's states for the engine's poses, and how often.
+pub struct PoseOutput {
+    pub to_publisher: crossbeam_channel::Sender<super::poses::ArmPose>,
+    /// Every this many robot states (1 ms each): 10 gives 100 Hz.
+    pub every_cycles: u64,
+}
+
+/// [`run`], handing robot states to a pose publisher as it goes; also returns how many
+/// states the publisher had no room for.
+pub fn run_publishing(
+    address: &str,
+    realtime: franka::RealtimeConfig,
+    inputs: &Receiver<BridgeInput>,
+    options: &BridgeOptions,
+    stop_flag: &Arc<AtomicBool>,
+    poses: Option<PoseOutput>,
+) -> Result<(BridgeReport, u64), BridgeError> {
     let robot =
         franka::Robot::with_options(address, franka::RobotOptions::new(realtime)).map_err(|e| {
             BridgeError::Connect {
@@ -541,7 +561,15 @@ pub fn run(
         address: address.to_owned(),
         error,
     })?;
-    Ok(run_loop(&mut link, inputs, options, stop_flag))
+    Ok(match poses {
+        None => (run_loop(&mut link, inputs, options, stop_flag), 0),
+        Some(poses) => {
+            let mut tap =
+                super::poses::PoseTap::new(&mut link, poses.to_publisher, poses.every_cycles);
+            let report = run_loop(&mut tap, inputs, options, stop_flag);
+            (report, tap.dropped)
+        }
+    })
 }
 
 /// Failures before the loop runs.

@@ -4,8 +4,10 @@
 
 pub mod bridge;
 pub mod engine;
+pub mod guide;
 pub mod history;
 pub mod interpolate;
 pub mod limits;
+pub mod poses;
 pub mod link;
 pub mod target;

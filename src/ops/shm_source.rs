@@ -2,7 +2,8 @@
 //! raw frames go out as images whose pixels are the shared-memory sample itself, compressed
 //! frames as compressed images. A frame whose header carries the camera pose also gives a
 //! pose (same stamp) for `action-guard`. A malformed frame or the publisher's death gives a
-//! hold action on `holds`, counted. Runs until the publisher falls silent for `idle_secs` (or
+//! hold action on `holds`, counted. A pose sample (the arm's camera pose from `dmdflow
+//! franka`, on its own service) gives a pose alone. Runs until the publisher falls silent for `idle_secs` (or
 //! `max_frames`), or the run is stopped.
 
 use std::sync::Arc;
@@ -173,7 +174,37 @@ impl ShmSourceNode {
         }
     }
 
-    fn frame(&self, header: ShmHeader, payload: bytes::Bytes) -> Result<(usize, Frame), String> {
+    /// What a sample makes: an image or a compressed image, or nothing more than its pose (a
+    /// pose sample); Err says why it is malformed.
+    fn frame(
+        &self,
+        header: ShmHeader,
+        payload: bytes::Bytes,
+    ) -> Result<Option<(usize, Frame)>, String> {
+        if header.encoding == ShmEncoding::Pose {
+            if header.world_from_camera.is_none() {
+                return Err(format!(
+                    "frame {}: a pose sample without a pose",
+                    header.sequence
+                ));
+            }
+            if crate::transport::shm::decode_pose_payload(&payload).is_none() {
+                return Err(format!(
+                    "frame {}: a pose sample's payload is {} bytes, expected {}",
+                    header.sequence,
+                    payload.len(),
+                    crate::transport::shm::POSE_PAYLOAD_BYTES
+                ));
+            }
+        }
+        self.image(header, payload)
+    }
+
+    fn image(
+        &self,
+        header: ShmHeader,
+        payload: bytes::Bytes,
+    ) -> Result<Option<(usize, Frame)>, String> {
         if header.world_from_camera.is_some() && self.pose(&header).is_none() {
             return Err(format!(
                 "frame {}: the header's camera pose {:?} is not a finite rigid pose",
@@ -181,7 +212,7 @@ impl ShmSourceNode {
             ));
         }
         let origin = self.origin(&header);
-        let raw = |format: PixelFormat| -> Result<(usize, Frame), String> {
+        let raw = |format: PixelFormat| -> Result<Option<(usize, Frame)>, String> {
             // Checked: a damaged header's size must be an error, not an overflow.
             let expected =
                 crate::transport::shm::raw_payload_len(&header, format.bytes_per_pixel())?;
@@ -204,7 +235,7 @@ impl ShmSourceNode {
                 from_recorded: PixelMap::IDENTITY,
                 rectified_to: None,
             };
-            Ok((RAW, Frame::Image(Arc::new(image))))
+            Ok(Some((RAW, Frame::Image(Arc::new(image)))))
         };
         match header.encoding {
             ShmEncoding::Rgb8 => raw(PixelFormat::Rgb8),
@@ -215,6 +246,7 @@ impl ShmSourceNode {
                 "frame {}: an action record on a camera service",
                 header.sequence
             )),
+            ShmEncoding::Pose => Ok(None),
             ShmEncoding::Jpeg | ShmEncoding::Png => {
                 let format = if header.encoding == ShmEncoding::Jpeg {
                     ImageFormat::Jpeg
@@ -227,7 +259,7 @@ impl ShmSourceNode {
                     format,
                     data: payload,
                 };
-                Ok((COMPRESSED, Frame::CompressedImage(Arc::new(frame))))
+                Ok(Some((COMPRESSED, Frame::CompressedImage(Arc::new(frame)))))
             }
         }
     }
@@ -255,12 +287,14 @@ impl Source for ShmSourceNode {
                 self.last_sequence = header.sequence;
                 let pose = self.pose(&header);
                 match self.frame(header, payload) {
-                    Ok((port, frame)) => {
+                    Ok(frame) => {
                         // The pose first: the guard waits for it, never the other way round.
                         if let Some(pose) = pose {
                             out.emit(POSES, pose)?;
                         }
-                        out.emit(port, frame)?;
+                        if let Some((port, frame)) = frame {
+                            out.emit(port, frame)?;
+                        }
                     }
                     Err(detail) => self.malformed(detail, out)?,
                 }

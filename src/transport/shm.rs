@@ -40,6 +40,24 @@ pub enum ShmEncoding {
     Png,
     /// An action record (`ACTION_BYTES`), see [`encode_action`].
     Action,
+    /// A pose alone (the header's `world_from_camera`), with the robot's own time in the
+    /// payload ([`POSE_PAYLOAD_BYTES`], see [`encode_pose_payload`]): the arm's camera pose
+    /// from `dmdflow franka`.
+    Pose,
+}
+
+/// The payload of a pose sample: the robot's time of the state, nanoseconds since the
+/// bridge's first state (u64, little-endian).
+pub const POSE_PAYLOAD_BYTES: usize = 8;
+
+/// The payload of a pose sample.
+pub fn encode_pose_payload(robot_nanos: u64) -> [u8; POSE_PAYLOAD_BYTES] {
+    robot_nanos.to_le_bytes()
+}
+
+/// The robot time a pose sample carries; None for a payload of the wrong size.
+pub fn decode_pose_payload(payload: &[u8]) -> Option<u64> {
+    Some(u64::from_le_bytes(payload.try_into().ok()?))
 }
 
 impl ShmEncoding {
@@ -52,6 +70,7 @@ impl ShmEncoding {
             ShmEncoding::Jpeg => 16,
             ShmEncoding::Png => 17,
             ShmEncoding::Action => 32,
+            ShmEncoding::Pose => 48,
         }
     }
 
@@ -64,6 +83,7 @@ impl ShmEncoding {
             16 => ShmEncoding::Jpeg,
             17 => ShmEncoding::Png,
             32 => ShmEncoding::Action,
+            48 => ShmEncoding::Pose,
             _ => return None,
         })
     }

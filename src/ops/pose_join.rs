@@ -1,6 +1,9 @@
 //! `pose-join`: gives every image its camera pose `world_from_camera` and intrinsics, from a
 //! pose stream (interpolated between the two bracketing poses) or from a trajectory file,
-//! with intrinsics from a calibration stream or from parameters.
+//! with intrinsics from a calibration stream or from parameters. Online (the arm's poses from
+//! `dmdflow franka`), poses are kept for `history_secs`, and an image whose poses have gone
+//! stale is refused rather than waited for; each image's pose also goes out alone, for the
+//! action guard.
 
 use std::collections::{BTreeMap, VecDeque};
 use std::path::PathBuf;
@@ -73,6 +76,16 @@ pub struct PoseJoinConfig {
     /// trajectory; `perturb-sample` synthesizes no views of them.
     #[serde(default)]
     pub gripper_states: Option<PathBuf>,
+    /// Online: poses are kept this long behind the newest one; an image older than that is
+    /// refused (`older-than-history`). An image still without a later pose `max_gap_secs`
+    /// after it was captured (wall clock) is refused too (`stale-poses`): the arm's poses
+    /// stopped.
+    #[serde(default = "default_history")]
+    pub history_secs: f64,
+}
+
+fn default_history() -> f64 {
+    2.0
 }
 
 fn default_max_gap() -> f64 {
@@ -82,6 +95,11 @@ fn default_max_gap() -> f64 {
 const IMAGES: usize = 0;
 const POSES: usize = 1;
 const CALIBRATION: usize = 2;
+/// Output ports.
+const POSED: usize = 0;
+const POSES_OUT: usize = 1;
+/// How often an online pose-join looks for images whose poses went stale.
+const STALE_CHECK: std::time::Duration = std::time::Duration::from_millis(10);
 
 impl OperatorKind for PoseJoin {
     type Config = PoseJoinConfig;
@@ -100,14 +118,27 @@ impl OperatorKind for PoseJoin {
             "camera intrinsics (the first one is used)",
         ),
     ];
-    const OUTPUTS: &'static [PortSpec] = &[PortSpec::output(
-        "posed",
-        FrameKind::PosedImage,
-        "images with pose and intrinsics",
-    )];
+    const OUTPUTS: &'static [PortSpec] = &[
+        PortSpec::output(
+            "posed",
+            FrameKind::PosedImage,
+            "images with pose and intrinsics",
+        ),
+        PortSpec::output(
+            "poses",
+            FrameKind::Pose,
+            "each image's pose alone, stamped as the image (for action-guard)",
+        ),
+    ];
 
     fn check(config: &Self::Config, ctx: &NodeContext) -> Vec<ParamProblem> {
         let mut problems = Vec::new();
+        if !(config.history_secs.is_finite() && config.history_secs > 0.0) {
+            problems.push(ParamProblem::new(
+                "history_secs",
+                "must be a finite number > 0",
+            ));
+        }
         if !(config.max_gap_secs.is_finite() && config.max_gap_secs > 0.0) {
             problems.push(ParamProblem::new(
                 "max_gap_secs",
@@ -204,6 +235,8 @@ impl OperatorKind for PoseJoin {
             calibration_ended: config.intrinsics.is_some(),
             poses,
             pending: VecDeque::new(),
+            online: ctx.mode == crate::operator::Mode::Online,
+            history_nanos: (config.history_secs * 1e9) as u64,
         })))
     }
 }
@@ -293,6 +326,9 @@ struct PoseTable {
     by_index: BTreeMap<u64, Isometry3<f64>>,
     /// No more poses will come (the input ended, or they came from a file).
     ended: bool,
+    /// Online, poses older than the history were forgotten: an image before the first kept
+    /// one is older than the history, not before the stream.
+    trimmed: bool,
 }
 
 /// What the pose table says about an image time.
@@ -325,6 +361,10 @@ impl PoseTable {
                 }
             }
             (_, None) if !self.ended => Lookup::Wait,
+            (None, Some((t0, _))) if self.trimmed => Lookup::Missing(
+                "older-than-history",
+                format!("before the pose history, which starts at {t0} ns"),
+            ),
             (None, _) => Lookup::Missing("no-pose", "before the first pose".to_owned()),
             (Some((t0, _)), None) => {
                 Lookup::Missing("no-pose", format!("after the last pose at {t0} ns"))
@@ -354,6 +394,9 @@ struct PoseJoinOperator {
     poses: PoseTable,
     /// Images waiting for a bracketing pose or for intrinsics, in arrival order.
     pending: VecDeque<Arc<Image>>,
+    /// Live poses: keep `history_nanos` of them, refuse images whose poses went stale.
+    online: bool,
+    history_nanos: u64,
 }
 
 impl PoseJoinOperator {
@@ -405,6 +448,20 @@ impl PoseJoinOperator {
                     ),
                 },
             };
+            let stamp = image.origin.stamp_nanos;
+            let waited = crate::clock::wall_clock_nanos().saturating_sub(stamp);
+            let lookup = match lookup {
+                // Live, a pose after the image must come within the gap, or it never will.
+                Lookup::Wait if self.online && waited > self.max_gap_nanos => Lookup::Missing(
+                    "stale-poses",
+                    format!(
+                        "no pose after it {} ms after capture (the newest is at {} ns)",
+                        waited / 1_000_000,
+                        self.poses.by_time.back().map_or(0, |(t, _)| *t)
+                    ),
+                ),
+                other => other,
+            };
             let world_from_camera = match lookup {
                 Lookup::Wait => return Ok(()),
                 Lookup::Found(p) => p,
@@ -440,8 +497,15 @@ impl PoseJoinOperator {
             // leaves them in the trajectory and only synthesizes no views of them
             // (`perturb-sample`) and pairs none of them (`nvs-pairs`).
             let gripper = self.gripper.of(&image.origin);
+            if out.is_connected(POSES_OUT) {
+                let pose = Pose {
+                    origin: image.origin.clone(),
+                    world_from_camera,
+                };
+                out.emit(POSES_OUT, Frame::Pose(Arc::new(pose)))?;
+            }
             out.emit(
-                0,
+                POSED,
                 Frame::PosedImage(Arc::new(PosedImage {
                     image,
                     world_from_camera,
@@ -468,6 +532,15 @@ impl PoseJoinOperator {
         self.poses
             .by_time
             .push_back((stamp, pose.world_from_camera));
+        if self.online {
+            let oldest = stamp.saturating_sub(self.history_nanos);
+            while self.poses.by_time.len() > 1
+                && self.poses.by_time.front().is_some_and(|(t, _)| *t < oldest)
+            {
+                self.poses.by_time.pop_front();
+                self.poses.trimmed = true;
+            }
+        }
         Ok(())
     }
 }
@@ -488,6 +561,14 @@ impl Operator for PoseJoinOperator {
             }
             other => return Err(UnknownPort::of::<PoseJoin>(other).into()),
         }
+        self.drain(out)
+    }
+
+    fn tick_interval(&self) -> Option<std::time::Duration> {
+        self.online.then_some(STALE_CHECK)
+    }
+
+    fn tick(&mut self, out: &mut Emitter) -> Result<(), BoxError> {
         self.drain(out)
     }
 
@@ -523,6 +604,10 @@ mod tests {
                 (POSES, "poses"),
                 (CALIBRATION, "calibration"),
             ],
+        );
+        crate::operator::assert_port_indices(
+            PoseJoin::OUTPUTS,
+            &[(POSED, "posed"), (POSES_OUT, "poses")],
         );
     }
 
@@ -568,6 +653,8 @@ mod tests {
             calibration_ended: true,
             poses: PoseTable::default(),
             pending: VecDeque::new(),
+            online: false,
+            history_nanos: 2_000_000_000,
         }
     }
 
@@ -668,5 +755,37 @@ mod tests {
                 "no intrinsics: connect the `calibration` input or give `intrinsics`",
             ]
         );
+    }
+    #[test]
+    fn online_images_older_than_the_history_or_with_stale_poses_are_refused_and_counted() {
+        let mut op = operator(0.1);
+        op.online = true;
+        op.history_nanos = 1_000_000_000;
+        let (mut out, rx, counters) = Emitter::capture(2);
+        // Poses from 0 to 5 s every 100 ms: only the last second of them is kept.
+        for i in 0..=50 {
+            op.process(POSES, pose(i * 100, i as f64, 0.0), &mut out).unwrap();
+        }
+        assert_eq!(op.poses.by_time.front().map(|(t, _)| *t), Some(4_000_000_000));
+        op.process(IMAGES, image(0, 2_000), &mut out).unwrap();
+        // Inside the history, bracketed: joined, and its pose goes out alone too.
+        op.process(IMAGES, image(1, 4_550), &mut out).unwrap();
+        // After the newest pose, captured long ago on the wall clock: the poses are stale.
+        op.process(IMAGES, image(2, 5_050), &mut out).unwrap();
+        let posed: Vec<Frame> = rx[POSED].try_iter().collect();
+        let alone: Vec<Frame> = rx[POSES_OUT].try_iter().collect();
+        assert_eq!(posed.len(), 1);
+        assert_eq!(posed[0].origin().sequence, 1);
+        assert_eq!(alone.len(), 1);
+        assert_eq!(alone[0].origin(), posed[0].origin());
+        let skipped = counters.skipped.lock().unwrap();
+        assert_eq!(skipped["older-than-history"].count, 1);
+        assert_eq!(skipped["stale-poses"].count, 1);
+        drop(skipped);
+        // An image from the future (a clock ahead) is waited for, not refused.
+        let future = crate::clock::wall_clock_nanos() / 1_000_000 + 60_000;
+        op.process(IMAGES, image(3, future), &mut out).unwrap();
+        op.tick(&mut out).unwrap();
+        assert_eq!(op.pending.len(), 1);
     }
 }

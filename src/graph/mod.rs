@@ -33,6 +33,10 @@ pub struct Graph {
     /// cores); None: the mode's default. A run setting, not part of what the outputs are
     /// made of, so `describe` leaves it out.
     pub workers: Option<usize>,
+    /// `[graph] on_interrupt = "end"`: Ctrl-C ends the sources' streams as if they had run
+    /// out, and the run completes and commits its outputs (a recording's stop key); by
+    /// default an interrupted run keeps them as `.partial`.
+    pub interrupt_ends: bool,
     /// The parameters a bulk run sets per input (`[graph] input` and `output`).
     pub bulk: BulkParams,
     pub nodes: Vec<NodeDecl>,

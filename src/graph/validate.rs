@@ -25,12 +25,13 @@ fn span_of<T>(s: &Spanned<T>) -> Option<Range<usize>> {
     (span != COMMAND_LINE).then_some(span)
 }
 
-const SETTINGS: [&str; 8] = [
+const SETTINGS: [&str; 9] = [
     "capacity",
     "description",
     "input",
     "mode",
     "name",
+    "on_interrupt",
     "output",
     "seed",
     "workers",
@@ -117,6 +118,7 @@ struct Settings {
     capacity: Option<usize>,
     seed: u64,
     workers: Option<usize>,
+    interrupt_ends: bool,
     inputs: Vec<ParamSetting>,
     output: Option<ParamSetting>,
     /// Where `[graph]` is, for problems about a setting that is missing.
@@ -178,6 +180,7 @@ impl Validator {
             mode: settings.mode,
             seed: settings.seed,
             workers: settings.workers,
+            interrupt_ends: settings.interrupt_ends,
             bulk,
             nodes,
             edges: edges.into_iter().flatten().collect(),
@@ -212,6 +215,7 @@ impl Validator {
             capacity: None,
             seed: 0,
             workers: None,
+            interrupt_ends: false,
             inputs: Vec::new(),
             output: None,
             table_span: None,
@@ -413,6 +417,10 @@ impl Validator {
                 ("seed", _) => self.push(bad_type("a non-negative integer")),
                 ("workers", Value::Integer(n)) if *n >= 0 => settings.workers = Some(*n as usize),
                 ("workers", _) => self.push(bad_type("a non-negative integer")),
+                ("on_interrupt", Value::String(s)) if s == "end" || s == "stop" => {
+                    settings.interrupt_ends = s == "end";
+                }
+                ("on_interrupt", _) => self.push(bad_type("\"end\" or \"stop\"")),
                 ("input", Value::String(s)) => settings.inputs.push(ParamSetting {
                     text: s.clone(),
                     span: span_of(value),

@@ -85,6 +85,8 @@ struct Shared {
     failed: Arc<AtomicBool>,
     /// Set when a source stopped early because of an interrupt.
     cut_short: AtomicBool,
+    /// An interrupt ends the streams like their own end (`[graph] on_interrupt = "end"`).
+    interrupt_ends: bool,
     failures: Mutex<Vec<NodeFailure>>,
 }
 
@@ -138,6 +140,7 @@ pub fn run(graph: &Graph, mut options: RunOptions) -> Result<RunReport, RunError
         interrupt: options.interrupt.clone(),
         failed: Arc::new(AtomicBool::new(false)),
         cut_short: AtomicBool::new(false),
+        interrupt_ends: graph.interrupt_ends,
         failures: Mutex::new(Vec::new()),
     });
     let built = build_nodes(graph)?;
@@ -620,7 +623,9 @@ fn source_loop(
             return Ok(());
         }
         if shared.interrupt.load(Ordering::Relaxed) {
-            shared.cut_short.store(true, Ordering::SeqCst);
+            if !shared.interrupt_ends {
+                shared.cut_short.store(true, Ordering::SeqCst);
+            }
             return Ok(());
         }
         if time.step(emitter, |out| source.produce(out))? == Produced::Done {

@@ -87,7 +87,10 @@ fn the_bridge_publishes_the_camera_pose_and_pose_join_gives_it_to_every_frame() 
     let bridge = support::KillOnDrop(
         Command::new(env!("CARGO_BIN_EXE_dmdflow"))
             .args(["franka", "--robot", &sim.address])
-            .args(["--actions", &format!("dmdflow/test/franka-poses-actions/{id}")])
+            .args([
+                "--actions",
+                &format!("dmdflow/test/franka-poses-actions/{id}"),
+            ])
             .args(["--poses", &poses_service, "--pose-rate-hz", "100"])
             .args(["--ee-from-camera", EE_FROM_CAMERA_ARG])
             .args(["--realtime", "ignore", "--max-secs", "6"])
@@ -150,7 +153,11 @@ fn the_bridge_publishes_the_camera_pose_and_pose_join_gives_it_to_every_frame() 
         let pose = pose_from_wire(&header.world_from_camera.unwrap()).unwrap();
         assert_near("published", &pose, &camera_at_rest);
     }
-    assert!(json["poses"]["published"].as_u64().unwrap() >= 20, "{}", json["poses"]);
+    assert!(
+        json["poses"]["published"].as_u64().unwrap() >= 20,
+        "{}",
+        json["poses"]
+    );
 
     // Every frame after the first pose got the arm's pose; none waited on stale poses.
     let join = report.nodes.iter().find(|n| n.node == "join").unwrap();
@@ -172,6 +179,10 @@ fn the_bridge_publishes_the_camera_pose_and_pose_join_gives_it_to_every_frame() 
         }
     }
     let no_pose = join.skipped.get("no-pose").map_or(0, |s| s.count);
-    assert_eq!(posed + no_pose, 15, "every frame is posed or before the first pose");
+    assert_eq!(
+        posed + no_pose,
+        15,
+        "every frame is posed or before the first pose"
+    );
     assert!(posed >= 10, "only {posed} of 15 frames posed");
 }

@@ -127,8 +127,20 @@ fn a_demonstration_recorded_on_the_arm_has_its_poses_and_goes_straight_into_augm
         Command::new(exe)
             .args(["franka", "--robot", &sim.address, "--actions", &actions])
             .args(["--poses", &poses, "--pose-rate-hz", "100"])
-            .args(["--ee-from-camera", EE_FROM_CAMERA_ARG, "--mode", "direction"])
-            .args(["--step-m", "0.02", "--realtime", "ignore", "--max-secs", "30"])
+            .args([
+                "--ee-from-camera",
+                EE_FROM_CAMERA_ARG,
+                "--mode",
+                "direction",
+            ])
+            .args([
+                "--step-m",
+                "0.02",
+                "--realtime",
+                "ignore",
+                "--max-secs",
+                "30",
+            ])
             .args(["--idle-exit-secs", "4"])
             .arg("--report")
             .arg(&report_path)
@@ -165,7 +177,10 @@ fn a_demonstration_recorded_on_the_arm_has_its_poses_and_goes_straight_into_augm
         use std::io::Read;
         let _ = pipe.read_to_string(&mut stderr);
     }
-    assert!(status.success(), "the recorder failed: {status:?}\n{stderr}");
+    assert!(
+        status.success(),
+        "the recorder failed: {status:?}\n{stderr}"
+    );
     let bridge_status = { bridge }.0.wait().unwrap();
     drop(sim);
     assert!(bridge_status.success(), "the bridge failed");
@@ -209,11 +224,11 @@ fn a_demonstration_recorded_on_the_arm_has_its_poses_and_goes_straight_into_augm
     let (m, r) = distance(&poses.last().unwrap().1, &end);
     assert!(m < 0.001 && r < 0.005, "last frame: {m} m, {r} rad");
     // The path between: three 2 cm steps, so the camera moved about 6 cm in all.
-    let travelled: f64 = poses
-        .windows(2)
-        .map(|w| distance(&w[0].1, &w[1].1).0)
-        .sum();
-    assert!((0.055..0.07).contains(&travelled), "travelled {travelled} m");
+    let travelled: f64 = poses.windows(2).map(|w| distance(&w[0].1, &w[1].1).0).sum();
+    assert!(
+        (0.055..0.07).contains(&travelled),
+        "travelled {travelled} m"
+    );
 
     // The official Python reader opens it.
     let listed = Command::new(&python)

@@ -47,10 +47,7 @@ fn gstreamer_or_skip(test: &str, elements: &[&str]) -> bool {
 /// GStreamer itself writes them (for raw video, rows padded to 4 bytes).
 fn pipeline_buffers(head: &str, dir: &Path) -> Vec<Vec<u8>> {
     std::fs::create_dir_all(dir).unwrap();
-    let description = format!(
-        "{head} ! multifilesink location={}/%05d.bin",
-        dir.display()
-    );
+    let description = format!("{head} ! multifilesink location={}/%05d.bin", dir.display());
     let pipeline = gst::parse::launch(&description).unwrap();
     pipeline.set_state(gst::State::Playing).unwrap();
     let bus = pipeline.bus().unwrap();
@@ -74,8 +71,8 @@ fn pipeline_buffers(head: &str, dir: &Path) -> Vec<Vec<u8>> {
 }
 
 fn run_graph(text: &str) -> RunReport {
-    let graph = validate("test.toml", text, Path::new("test.toml"), &[])
-        .unwrap_or_else(|r| panic!("{r}"));
+    let graph =
+        validate("test.toml", text, Path::new("test.toml"), &[]).unwrap_or_else(|r| panic!("{r}"));
     run(&graph, RunOptions::default()).unwrap()
 }
 
@@ -138,7 +135,10 @@ fn jpeg_frames_reach_the_graph_byte_for_byte_stamped_at_capture() {
     let got = logged(&out);
     let bytes: Vec<&Vec<u8>> = got.compressed.iter().map(|(_, b)| b).collect();
     assert_eq!(bytes.len(), expected.len());
-    assert!(bytes.iter().zip(&expected).all(|(a, b)| *a == b), "JPEG bytes differ");
+    assert!(
+        bytes.iter().zip(&expected).all(|(a, b)| *a == b),
+        "JPEG bytes differ"
+    );
     // The first frame was captured when the pipeline started playing, inside the run; the
     // others follow at the stream's 1/30 s, whenever they were pulled.
     let stamps: Vec<u64> = got.compressed.iter().map(|(t, _)| *t).collect();
@@ -154,7 +154,12 @@ fn raw_frames_reach_decode_pixel_for_pixel_with_padded_rows_repacked() {
     let test = "raw_frames_reach_decode_pixel_for_pixel_with_padded_rows_repacked";
     if !gstreamer_or_skip(
         test,
-        &["videotestsrc", "timeoverlay", "videoconvert", "multifilesink"],
+        &[
+            "videotestsrc",
+            "timeoverlay",
+            "videoconvert",
+            "multifilesink",
+        ],
     ) {
         return;
     }
@@ -251,7 +256,10 @@ fn fixture_jpegs_played_by_gstreamer_give_the_policy_the_actions_the_log_gives()
     assert_eq!(report.outcome, Outcome::Complete, "{:?}", report.failure);
     let (gst, log) = (logged(&from_gst), logged(&from_log));
     let bytes: Vec<Vec<u8>> = gst.compressed.into_iter().map(|(_, d)| d).collect();
-    assert!(bytes == jpegs, "the graph got other bytes than the files hold");
+    assert!(
+        bytes == jpegs,
+        "the graph got other bytes than the files hold"
+    );
     // The stamps differ (capture on this run's clock against the recording's); all else
     // the policy made is the same.
     let strip = |actions: Vec<serde_json::Value>| -> Vec<serde_json::Value> {
@@ -270,8 +278,8 @@ fn fixture_jpegs_played_by_gstreamer_give_the_policy_the_actions_the_log_gives()
 
 /// The run's failure, or the error that stopped it starting, as text.
 fn failure(text: &str) -> String {
-    let graph = validate("test.toml", text, Path::new("test.toml"), &[])
-        .unwrap_or_else(|r| panic!("{r}"));
+    let graph =
+        validate("test.toml", text, Path::new("test.toml"), &[]).unwrap_or_else(|r| panic!("{r}"));
     match run(&graph, RunOptions::default()) {
         Err(e) => format!("{e:#}"),
         Ok(report) => match report.failure {
@@ -298,7 +306,12 @@ fn pipelines_that_cannot_run_are_refused_naming_the_element_and_what_was_expecte
     }
     // Found by the check, before anything plays.
     let checked = |pipeline: &str| -> String {
-        match validate("test.toml", &camera_graph(pipeline), Path::new("t.toml"), &[]) {
+        match validate(
+            "test.toml",
+            &camera_graph(pipeline),
+            Path::new("t.toml"),
+            &[],
+        ) {
             Ok(_) => panic!("`{pipeline}` should not pass the check"),
             Err(report) => report.to_string(),
         }
@@ -308,7 +321,10 @@ fn pipelines_that_cannot_run_are_refused_naming_the_element_and_what_was_expecte
     let no_sink = checked("videotestsrc ! fakesink");
     assert!(no_sink.contains("no appsink"), "{no_sink}");
     let caps = checked("videotestsrc ! appsink caps=audio/x-raw");
-    assert!(caps.contains("audio/x-raw") && caps.contains("image/jpeg"), "{caps}");
+    assert!(
+        caps.contains("audio/x-raw") && caps.contains("image/jpeg"),
+        "{caps}"
+    );
     // Found when it plays: caps the graph cannot take, a camera that is not there.
     let negotiation = failure(&camera_graph(
         "videotestsrc num-buffers=3 ! video/x-raw,format=I420 ! appsink",
@@ -319,7 +335,10 @@ fn pipelines_that_cannot_run_are_refused_naming_the_element_and_what_was_expecte
     );
     let device = "/dev/video-dmdflow-test-absent";
     let absent = failure(&camera_graph(&format!("v4l2src device={device} ! appsink")));
-    assert!(absent.contains("v4l2src0") && absent.contains(device), "{absent}");
+    assert!(
+        absent.contains("v4l2src0") && absent.contains(device),
+        "{absent}"
+    );
 }
 
 #[test]

@@ -206,7 +206,8 @@ pub fn run(args: &FrankaArgs, quiet: bool) -> anyhow::Result<u8> {
         Some((output, publisher)) => (Some(output), Some(publisher)),
         None => (None, None),
     };
-    let result = bridge::run_publishing(&args.robot, realtime, &from_reader, &options, &stop, output);
+    let result =
+        bridge::run_publishing(&args.robot, realtime, &from_reader, &options, &stop, output);
     stop.store(true, Ordering::SeqCst);
     let reader = reader.join().unwrap_or_default();
     let publisher = publisher.map(|p| p.join().unwrap_or_default());

@@ -8,6 +8,6 @@ pub mod guide;
 pub mod history;
 pub mod interpolate;
 pub mod limits;
-pub mod poses;
 pub mod link;
+pub mod poses;
 pub mod target;

@@ -42,7 +42,11 @@ pub struct PoseTap<'a> {
 }
 
 impl<'a> PoseTap<'a> {
-    pub fn new(link: &'a mut dyn ArmLink, to_publisher: Sender<ArmPose>, every_cycles: u64) -> Self {
+    pub fn new(
+        link: &'a mut dyn ArmLink,
+        to_publisher: Sender<ArmPose>,
+        every_cycles: u64,
+    ) -> Self {
         PoseTap {
             link,
             to_publisher,

@@ -129,7 +129,11 @@ pub fn repack(data: &[u8], row: usize, stride: usize) -> Vec<u8> {
 /// How far the wall clock is ahead of the pipeline clock, from one reading of the pipeline
 /// clock bracketed by two of the wall clock; None when the bracket is too wide to trust (the
 /// thread was preempted between the readings).
-pub fn clock_offset(wall_before_nanos: u64, clock_nanos: u64, wall_after_nanos: u64) -> Option<i128> {
+pub fn clock_offset(
+    wall_before_nanos: u64,
+    clock_nanos: u64,
+    wall_after_nanos: u64,
+) -> Option<i128> {
     let bracket = wall_after_nanos.checked_sub(wall_before_nanos)?;
     if bracket > MAX_BRACKET_NANOS {
         return None;
@@ -167,8 +171,13 @@ mod tests {
             })
         );
         assert_eq!(
-            sample_kind("video/x-raw", Some("GRAY8"), Some((4, 2)), "x")
-                .map(|k| matches!(k, SampleKind::Raw { format: PixelFormat::Mono8, .. })),
+            sample_kind("video/x-raw", Some("GRAY8"), Some((4, 2)), "x").map(|k| matches!(
+                k,
+                SampleKind::Raw {
+                    format: PixelFormat::Mono8,
+                    ..
+                }
+            )),
             Ok(true)
         );
     }
@@ -179,7 +188,10 @@ mod tests {
         let e = sample_kind("video/x-raw", Some("I420"), Some((320, 240)), caps).unwrap_err();
         let text = e.to_string();
         assert!(text.contains("I420"), "{text}");
-        assert!(text.contains("image/jpeg") && text.contains("RGB"), "{text}");
+        assert!(
+            text.contains("image/jpeg") && text.contains("RGB"),
+            "{text}"
+        );
         assert!(sample_kind("audio/x-raw", None, None, "audio/x-raw").is_err());
         assert!(sample_kind("video/x-raw", Some("RGB"), Some((0, 240)), "x").is_err());
         assert!(sample_kind("video/x-raw", Some("RGB"), None, "x").is_err());
@@ -190,7 +202,10 @@ mod tests {
         // 2x2 RGB: rows of 6 bytes padded to 8.
         assert_eq!(default_stride(PixelFormat::Rgb8, 2), 8);
         assert_eq!(default_stride(PixelFormat::Rgba8, 3), 12);
-        assert_eq!(raw_layout(PixelFormat::Rgb8, 2, 2, 12), Ok(RawLayout::Tight));
+        assert_eq!(
+            raw_layout(PixelFormat::Rgb8, 2, 2, 12),
+            Ok(RawLayout::Tight)
+        );
         assert_eq!(
             raw_layout(PixelFormat::Rgb8, 2, 2, 16),
             Ok(RawLayout::Padded { stride: 8 })

@@ -24,8 +24,8 @@ use crate::operator::{
     Produced, Source,
 };
 use crate::ops::gst_frames::{
-    ACCEPTED_CAPS, RawLayout, RawSizeMismatch, SampleKind, UnsupportedCaps, raw_layout, repack,
-    clock_offset, sample_kind, wall_from_clock,
+    ACCEPTED_CAPS, RawLayout, RawSizeMismatch, SampleKind, UnsupportedCaps, clock_offset,
+    raw_layout, repack, sample_kind, wall_from_clock,
 };
 use crate::transport::Emitter;
 
@@ -149,8 +149,16 @@ impl OperatorKind for GstSource {
     const SUMMARY: &'static str = "Reads camera frames from a GStreamer pipeline ending in an appsink (v4l2src, rtspsrc, files, test sources), stamped at capture.";
     const INPUTS: &'static [PortSpec] = &[];
     const OUTPUTS: &'static [PortSpec] = &[
-        PortSpec::output("raw", FrameKind::Image, "raw frames (RGB, BGR, RGBA, GRAY8)"),
-        PortSpec::output("compressed", FrameKind::CompressedImage, "JPEG or PNG frames"),
+        PortSpec::output(
+            "raw",
+            FrameKind::Image,
+            "raw frames (RGB, BGR, RGBA, GRAY8)",
+        ),
+        PortSpec::output(
+            "compressed",
+            FrameKind::CompressedImage,
+            "JPEG or PNG frames",
+        ),
         PortSpec::output(
             "holds",
             FrameKind::Action,
@@ -347,7 +355,11 @@ enum BusNews {
     Failed(GstSourceError),
 }
 
-fn element_error(message: &gst::Message, error: &gst::glib::Error, debug: Option<String>) -> GstSourceError {
+fn element_error(
+    message: &gst::Message,
+    error: &gst::glib::Error,
+    debug: Option<String>,
+) -> GstSourceError {
     GstSourceError::Element {
         element: message
             .src()
@@ -358,8 +370,7 @@ fn element_error(message: &gst::Message, error: &gst::glib::Error, debug: Option
 }
 
 fn read_bus(bus: &gst::Bus) -> BusNews {
-    while let Some(message) = bus.pop_filtered(&[gst::MessageType::Error, gst::MessageType::Eos])
-    {
+    while let Some(message) = bus.pop_filtered(&[gst::MessageType::Error, gst::MessageType::Eos]) {
         match message.view() {
             gst::MessageView::Error(e) => {
                 let debug = e.debug().map(|d| d.to_string());
@@ -414,10 +425,8 @@ impl GstSourceNode {
         })?;
         if let Err(e) = pipeline.set_state(gst::State::Playing) {
             // The element that failed (a device that is not there) said why on the bus.
-            let news = bus.timed_pop_filtered(
-                gst::ClockTime::from_seconds(1),
-                &[gst::MessageType::Error],
-            );
+            let news =
+                bus.timed_pop_filtered(gst::ClockTime::from_seconds(1), &[gst::MessageType::Error]);
             let _ = pipeline.set_state(gst::State::Null);
             if let Some(message) = news
                 && let gst::MessageView::Error(err) = message.view()
@@ -465,15 +474,12 @@ impl GstSourceNode {
     /// the base time, is when it was captured on the pipeline clock, carried onto the wall by
     /// the clocks' offset. A sample with no timestamp gets the time now.
     fn capture_nanos(&mut self, sample: &gst::Sample) -> u64 {
-        let running_time = sample
-            .buffer()
-            .and_then(|b| b.pts())
-            .and_then(|pts| {
-                sample
-                    .segment()?
-                    .downcast_ref::<gst::ClockTime>()?
-                    .to_running_time(pts)
-            });
+        let running_time = sample.buffer().and_then(|b| b.pts()).and_then(|pts| {
+            sample
+                .segment()?
+                .downcast_ref::<gst::ClockTime>()?
+                .to_running_time(pts)
+        });
         let Some(pipeline) = self.running.as_ref().map(|r| r.pipeline.clone()) else {
             return wall_clock_nanos();
         };
@@ -517,7 +523,9 @@ impl GstSourceNode {
             sequence,
             source,
         })?;
-        let buffer = sample.buffer_owned().ok_or_else(|| incomplete("a buffer"))?;
+        let buffer = sample
+            .buffer_owned()
+            .ok_or_else(|| incomplete("a buffer"))?;
         let mapped = buffer
             .into_mapped_buffer_readable()
             .map_err(|_| incomplete("readable memory"))?;
@@ -629,8 +637,7 @@ impl Source for GstSourceNode {
             }
         }
         if let Some((sequence, sample)) = self.next_sample(out) {
-            let Some(appsink) = self.running.as_ref().map(|r| r.appsink.name().to_string())
-            else {
+            let Some(appsink) = self.running.as_ref().map(|r| r.appsink.name().to_string()) else {
                 return Err("gst-source used before start".into());
             };
             self.received += 1;
@@ -661,7 +668,10 @@ impl Source for GstSourceNode {
         Ok(Produced::More)
     }
 
-    fn finish(&mut self, _outcome: crate::operator::Outcome) -> Result<Vec<crate::operator::Written>, BoxError> {
+    fn finish(
+        &mut self,
+        _outcome: crate::operator::Outcome,
+    ) -> Result<Vec<crate::operator::Written>, BoxError> {
         self.stop();
         Ok(Vec::new())
     }
@@ -762,9 +772,16 @@ mod tests {
         };
         let sequence = image.origin.sequence;
         assert!(sequence >= 9, "the newest frame, got {sequence}");
-        assert_eq!((image.width, image.height, image.pixels.len()), (32, 24, 32 * 24 * 3));
+        assert_eq!(
+            (image.width, image.height, image.pixels.len()),
+            (32, 24, 32 * 24 * 3)
+        );
         let superseded = counters.filtered.lock().unwrap().get(SUPERSEDED).copied();
-        assert_eq!(superseded, Some(sequence), "every earlier frame was replaced");
+        assert_eq!(
+            superseded,
+            Some(sequence),
+            "every earlier frame was replaced"
+        );
         camera.finish(crate::operator::Outcome::Complete).unwrap();
     }
 

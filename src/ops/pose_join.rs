@@ -764,9 +764,13 @@ mod tests {
         let (mut out, rx, counters) = Emitter::capture(2);
         // Poses from 0 to 5 s every 100 ms: only the last second of them is kept.
         for i in 0..=50 {
-            op.process(POSES, pose(i * 100, i as f64, 0.0), &mut out).unwrap();
+            op.process(POSES, pose(i * 100, i as f64, 0.0), &mut out)
+                .unwrap();
         }
-        assert_eq!(op.poses.by_time.front().map(|(t, _)| *t), Some(4_000_000_000));
+        assert_eq!(
+            op.poses.by_time.front().map(|(t, _)| *t),
+            Some(4_000_000_000)
+        );
         op.process(IMAGES, image(0, 2_000), &mut out).unwrap();
         // Inside the history, bracketed: joined, and its pose goes out alone too.
         op.process(IMAGES, image(1, 4_550), &mut out).unwrap();

@@ -301,7 +301,10 @@ fn camera_graph(pipeline: &str) -> String {
 #[test]
 fn pipelines_that_cannot_run_are_refused_naming_the_element_and_what_was_expected() {
     let test = "pipelines_that_cannot_run_are_refused_naming_the_element_and_what_was_expected";
-    if !gstreamer_or_skip(test, &["videotestsrc", "fakesink", "v4l2src"]) {
+    if !gstreamer_or_skip(
+        test,
+        &["videotestsrc", "audiotestsrc", "fakesink", "v4l2src"],
+    ) {
         return;
     }
     // Found by the check, before anything plays.
@@ -320,7 +323,9 @@ fn pipelines_that_cannot_run_are_refused_naming_the_element_and_what_was_expecte
     assert!(typo.contains("videotestsrcc"), "{typo}");
     let no_sink = checked("videotestsrc ! fakesink");
     assert!(no_sink.contains("no appsink"), "{no_sink}");
-    let caps = checked("videotestsrc ! appsink caps=audio/x-raw");
+    // Linked (GStreamer refuses a link whose caps cannot meet before we see it), but the
+    // appsink's caps take nothing the graph can.
+    let caps = checked("audiotestsrc ! appsink caps=audio/x-raw");
     assert!(
         caps.contains("audio/x-raw") && caps.contains("image/jpeg"),
         "{caps}"

@@ -71,7 +71,7 @@ pub fn guide(
         let millis = state.time.as_millis();
         let first = *first_millis.get_or_insert(millis);
         report.robot_secs = millis.saturating_sub(first) as f64 / 1000.0;
-        if report.states % every == 0 {
+        if report.states.is_multiple_of(every) {
             match pose_from_column_major(&state.O_T_EE) {
                 Some(base_from_ee) => {
                     let pose = ArmPose {

@@ -63,7 +63,7 @@ impl ArmLink for PoseTap<'_> {
         let state = self.link.read()?;
         let wall_nanos = wall_clock_nanos();
         self.robot_nanos += (state.period_secs * 1e9).round() as u64;
-        if self.cycle % self.every_cycles == 0 {
+        if self.cycle.is_multiple_of(self.every_cycles) {
             let pose = ArmPose {
                 wall_nanos,
                 robot_nanos: self.robot_nanos,

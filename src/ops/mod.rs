@@ -5,6 +5,7 @@ pub mod action_guard;
 pub mod decode;
 pub mod discard;
 pub mod frame_log;
+pub mod gst_source;
 pub mod image_files;
 pub mod label;
 pub mod lerobot_write;

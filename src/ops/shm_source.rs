@@ -2,8 +2,9 @@
 //! raw frames go out as images whose pixels are the shared-memory sample itself, compressed
 //! frames as compressed images. A frame whose header carries the camera pose also gives a
 //! pose (same stamp) for `action-guard`. A malformed frame or the publisher's death gives a
-//! hold action on `holds`, counted. Runs until the publisher falls silent for `idle_secs` (or
-//! `max_frames`), or the run is stopped.
+//! hold action on `holds`, counted. A pose sample (the arm's camera pose from `dmdflow
+//! franka`, on its own service) gives a pose alone. Runs until the publisher falls silent for
+//! `idle_secs` (or `max_frames`), or the run is stopped.
 
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -173,11 +174,34 @@ impl ShmSourceNode {
         }
     }
 
+    /// What a sample makes: an image or a compressed image, or nothing more than its pose (a
+    /// pose sample); Err says why it is malformed.
     fn frame(
         &self,
         header: ShmHeader,
         payload: bytes::Bytes,
-    ) -> Result<(usize, Frame), MalformedFrame> {
+    ) -> Result<Option<(usize, Frame)>, MalformedFrame> {
+        if header.encoding == ShmEncoding::Pose {
+            if header.world_from_camera.is_none() {
+                return Err(MalformedFrame::PoseSampleWithoutPose {
+                    sequence: header.sequence,
+                });
+            }
+            if crate::transport::shm::decode_pose_payload(&payload).is_none() {
+                return Err(MalformedFrame::PoseSamplePayload {
+                    sequence: header.sequence,
+                    found: payload.len(),
+                });
+            }
+        }
+        self.image(header, payload)
+    }
+
+    fn image(
+        &self,
+        header: ShmHeader,
+        payload: bytes::Bytes,
+    ) -> Result<Option<(usize, Frame)>, MalformedFrame> {
         if let Some(pose) = header.world_from_camera
             && self.pose(&header).is_none()
         {
@@ -187,7 +211,7 @@ impl ShmSourceNode {
             });
         }
         let origin = self.origin(&header);
-        let raw = |format: PixelFormat| -> Result<(usize, Frame), MalformedFrame> {
+        let raw = |format: PixelFormat| -> Result<Option<(usize, Frame)>, MalformedFrame> {
             // Checked: a damaged header's size must be an error, not an overflow.
             let expected =
                 crate::transport::shm::raw_payload_len(&header, format.bytes_per_pixel())?;
@@ -211,7 +235,7 @@ impl ShmSourceNode {
                 from_recorded: PixelMap::IDENTITY,
                 rectified_to: None,
             };
-            Ok((RAW, Frame::Image(Arc::new(image))))
+            Ok(Some((RAW, Frame::Image(Arc::new(image)))))
         };
         match header.encoding {
             ShmEncoding::Rgb8 => raw(PixelFormat::Rgb8),
@@ -221,6 +245,7 @@ impl ShmSourceNode {
             ShmEncoding::Action => Err(MalformedFrame::Action {
                 sequence: header.sequence,
             }),
+            ShmEncoding::Pose => Ok(None),
             ShmEncoding::Jpeg | ShmEncoding::Png => {
                 let format = if header.encoding == ShmEncoding::Jpeg {
                     ImageFormat::Jpeg
@@ -233,7 +258,7 @@ impl ShmSourceNode {
                     format,
                     data: payload,
                 };
-                Ok((COMPRESSED, Frame::CompressedImage(Arc::new(frame))))
+                Ok(Some((COMPRESSED, Frame::CompressedImage(Arc::new(frame)))))
             }
         }
     }
@@ -261,12 +286,14 @@ impl Source for ShmSourceNode {
                 self.last_sequence = header.sequence;
                 let pose = self.pose(&header);
                 match self.frame(header, payload) {
-                    Ok((port, frame)) => {
+                    Ok(frame) => {
                         // The pose first: the guard waits for it, never the other way round.
                         if let Some(pose) = pose {
                             out.emit(POSES, pose)?;
                         }
-                        out.emit(port, frame)?;
+                        if let Some((port, frame)) = frame {
+                            out.emit(port, frame)?;
+                        }
                     }
                     Err(detail) => self.malformed(detail, out)?,
                 }

@@ -30,12 +30,13 @@ fn span_of<T>(s: &Spanned<T>) -> Option<Range<usize>> {
     (span != COMMAND_LINE).then_some(span)
 }
 
-const SETTINGS: [&str; 8] = [
+const SETTINGS: [&str; 9] = [
     "capacity",
     "description",
     "input",
     "mode",
     "name",
+    "on_interrupt",
     "output",
     "seed",
     "workers",
@@ -122,6 +123,7 @@ struct Settings {
     capacity: Option<usize>,
     seed: u64,
     workers: Option<usize>,
+    interrupt_ends: bool,
     inputs: Vec<ParamSetting>,
     output: Option<ParamSetting>,
     /// Where `[graph]` is, for problems about a setting that is missing.
@@ -183,6 +185,7 @@ impl Validator {
             mode: settings.mode,
             seed: settings.seed,
             workers: settings.workers,
+            interrupt_ends: settings.interrupt_ends,
             bulk,
             described_as: Vec::new(),
             nodes,

@@ -92,6 +92,7 @@ impl Validator {
             capacity: None,
             seed: 0,
             workers: None,
+            interrupt_ends: false,
             inputs: Vec::new(),
             output: None,
             table_span: None,
@@ -160,6 +161,10 @@ impl Validator {
                 ("seed", _) => self.push(bad_type("a non-negative integer")),
                 ("workers", Value::Integer(n)) if *n >= 0 => settings.workers = Some(*n as usize),
                 ("workers", _) => self.push(bad_type("a non-negative integer")),
+                ("on_interrupt", Value::String(s)) if s == "end" || s == "stop" => {
+                    settings.interrupt_ends = s == "end";
+                }
+                ("on_interrupt", _) => self.push(bad_type("\"end\" or \"stop\"")),
                 ("input", Value::String(s)) => settings.inputs.push(ParamSetting {
                     text: s.clone(),
                     span: span_of(value),

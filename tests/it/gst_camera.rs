@@ -335,13 +335,14 @@ fn pipelines_that_cannot_run_are_refused_naming_the_element_and_what_was_expecte
         "videotestsrc num-buffers=3 ! video/x-raw,format=I420 ! appsink",
     ));
     assert!(
-        negotiation.contains("videotestsrc0") && negotiation.contains("video/x-raw,format=RGB"),
+        negotiation.contains("element `videotestsrc")
+            && negotiation.contains("video/x-raw,format=RGB"),
         "{negotiation}"
     );
     let device = "/dev/video-dmdflow-test-absent";
     let absent = failure(&camera_graph(&format!("v4l2src device={device} ! appsink")));
     assert!(
-        absent.contains("v4l2src0") && absent.contains(device),
+        absent.contains("element `v4l2src") && absent.contains(device),
         "{absent}"
     );
 }

@@ -27,22 +27,6 @@ fn ee_from_camera() -> Isometry3<f64> {
 
 const EE_FROM_CAMERA_ARG: &str = "0.04,0,0.06,0,0,0.7071067811865476,0.7071067811865476";
 
-fn gstreamer_or_skip(test: &str) -> bool {
-    let present = gstreamer::init().is_ok()
-        && ["videotestsrc", "appsink"]
-            .iter()
-            .all(|e| gstreamer::ElementFactory::find(e).is_some());
-    if present {
-        return true;
-    }
-    assert!(
-        std::env::var_os("CI").is_none(),
-        "{test}: CI must have GStreamer (.ci/run installs it)"
-    );
-    eprintln!("SKIPPED {test}: GStreamer or its base plugins are missing");
-    false
-}
-
 /// The pose of the arm at rest, from the bridge's report: `start` as x, y, z, qx, qy, qz, qw.
 fn start_pose(report: &serde_json::Value) -> Isometry3<f64> {
     let v: Vec<f64> = report["bridge"]["start"]
@@ -72,7 +56,7 @@ fn assert_near(what: &str, got: &Isometry3<f64>, want: &Isometry3<f64>) {
 fn the_bridge_publishes_the_camera_pose_and_pose_join_gives_it_to_every_frame() {
     let test = "franka_poses::published";
     let python = support::python();
-    if !gstreamer_or_skip(test) {
+    if !support::gstreamer_or_skip(test, &["videotestsrc", "appsink"]) {
         return;
     }
     let Some(sim) = support::franka_sim::start_or_skip(test, &python) else {

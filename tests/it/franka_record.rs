@@ -30,22 +30,6 @@ fn ee_from_camera() -> Isometry3<f64> {
 
 const EE_FROM_CAMERA_ARG: &str = "0.04,0,0.06,0,0,0.7071067811865476,0.7071067811865476";
 
-fn gstreamer_or_skip(test: &str) -> bool {
-    let present = gstreamer::init().is_ok()
-        && ["videotestsrc", "timeoverlay", "jpegenc", "appsink"]
-            .iter()
-            .all(|e| gstreamer::ElementFactory::find(e).is_some());
-    if present {
-        return true;
-    }
-    assert!(
-        std::env::var_os("CI").is_none(),
-        "{test}: CI must have GStreamer (.ci/run installs it)"
-    );
-    eprintln!("SKIPPED {test}: GStreamer or its plugins are missing");
-    false
-}
-
 fn xyz_quat(values: &serde_json::Value) -> Isometry3<f64> {
     let v: Vec<f64> = values
         .as_array()
@@ -110,7 +94,7 @@ fn interrupt(child: &std::process::Child) {
 fn a_demonstration_recorded_on_the_arm_has_its_poses_and_goes_straight_into_augment() {
     let test = "franka_record::demonstration";
     let python = support::python();
-    if !gstreamer_or_skip(test) {
+    if !support::gstreamer_or_skip(test, &["videotestsrc", "timeoverlay", "jpegenc", "appsink"]) {
         return;
     }
     let Some(sim) = support::franka_sim::start_or_skip(test, &python) else {

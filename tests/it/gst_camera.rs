@@ -21,28 +21,6 @@ fn repo() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
 }
 
-/// Whether GStreamer and these elements are here; prints SKIPPED where not, and fails under
-/// CI, which installs them (`.ci/run`).
-fn gstreamer_or_skip(test: &str, elements: &[&str]) -> bool {
-    let missing: Vec<&str> = match gst::init() {
-        Ok(()) => elements
-            .iter()
-            .copied()
-            .filter(|e| gst::ElementFactory::find(e).is_none())
-            .collect(),
-        Err(_) => vec!["GStreamer itself"],
-    };
-    if missing.is_empty() {
-        return true;
-    }
-    assert!(
-        std::env::var_os("CI").is_none(),
-        "{test}: CI must have GStreamer with {missing:?} (.ci/run installs it)"
-    );
-    eprintln!("SKIPPED {test}: GStreamer lacks {missing:?}; see the README's set-up");
-    false
-}
-
 /// Plays `head ! multifilesink` to the end: the buffers the pipeline makes, one file each, as
 /// GStreamer itself writes them (for raw video, rows padded to 4 bytes).
 fn pipeline_buffers(head: &str, dir: &Path) -> Vec<Vec<u8>> {
@@ -110,7 +88,7 @@ fn logged(path: &Path) -> Logged {
 #[test]
 fn jpeg_frames_reach_the_graph_byte_for_byte_stamped_at_capture() {
     let test = "jpeg_frames_reach_the_graph_byte_for_byte_stamped_at_capture";
-    if !gstreamer_or_skip(
+    if !support::gstreamer_or_skip(
         test,
         &["videotestsrc", "timeoverlay", "jpegenc", "multifilesink"],
     ) {
@@ -152,7 +130,7 @@ fn jpeg_frames_reach_the_graph_byte_for_byte_stamped_at_capture() {
 #[test]
 fn raw_frames_reach_decode_pixel_for_pixel_with_padded_rows_repacked() {
     let test = "raw_frames_reach_decode_pixel_for_pixel_with_padded_rows_repacked";
-    if !gstreamer_or_skip(
+    if !support::gstreamer_or_skip(
         test,
         &[
             "videotestsrc",
@@ -211,7 +189,7 @@ fn fixture_jpegs(dir: &Path) -> Vec<Vec<u8>> {
 #[test]
 fn fixture_jpegs_played_by_gstreamer_give_the_policy_the_actions_the_log_gives() {
     let test = "fixture_jpegs_played_by_gstreamer_give_the_policy_the_actions_the_log_gives";
-    if !gstreamer_or_skip(test, &["multifilesrc"]) {
+    if !support::gstreamer_or_skip(test, &["multifilesrc"]) {
         return;
     }
     let dir = tempfile::tempdir().unwrap();
@@ -301,7 +279,7 @@ fn camera_graph(pipeline: &str) -> String {
 #[test]
 fn pipelines_that_cannot_run_are_refused_naming_the_element_and_what_was_expected() {
     let test = "pipelines_that_cannot_run_are_refused_naming_the_element_and_what_was_expected";
-    if !gstreamer_or_skip(
+    if !support::gstreamer_or_skip(
         test,
         &["videotestsrc", "audiotestsrc", "fakesink", "v4l2src"],
     ) {
@@ -350,7 +328,7 @@ fn pipelines_that_cannot_run_are_refused_naming_the_element_and_what_was_expecte
 #[test]
 fn a_stalled_camera_ends_the_stream_after_idle_secs() {
     let test = "a_stalled_camera_ends_the_stream_after_idle_secs";
-    if !gstreamer_or_skip(test, &["videotestsrc"]) {
+    if !support::gstreamer_or_skip(test, &["videotestsrc"]) {
         return;
     }
     let dir = tempfile::tempdir().unwrap();

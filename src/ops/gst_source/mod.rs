@@ -715,7 +715,12 @@ mod tests {
             std::env::var_os("CI").is_none(),
             "{test}: CI must have GStreamer with {missing:?} (.ci/run installs it)"
         );
-        eprintln!("SKIPPED {test}: GStreamer lacks {missing:?}; see the README's set-up");
+        // Straight to stderr: the harness swallows a passing test's `eprintln!`.
+        use std::io::Write;
+        let _ = writeln!(
+            std::io::stderr(),
+            "SKIPPED {test}: GStreamer lacks {missing:?}; see the README's set-up"
+        );
         false
     }
 

@@ -61,6 +61,27 @@ pub fn skip_or_fail_in_ci(test: &str, missing: &str, remedy: &str) {
     );
 }
 
+/// Whether GStreamer starts and has `elements`; a loud skip outside CI when not (`.ci/run`
+/// installs it).
+pub fn gstreamer_or_skip(test: &str, elements: &[&str]) -> bool {
+    let missing: Vec<&str> = match gstreamer::init() {
+        Ok(()) => elements
+            .iter()
+            .copied()
+            .filter(|e| gstreamer::ElementFactory::find(e).is_none())
+            .collect(),
+        Err(_) => vec!["GStreamer itself"],
+    };
+    if !missing.is_empty() {
+        skip_or_fail_in_ci(
+            test,
+            &format!("GStreamer lacks {missing:?}"),
+            "install the packages in the README's set-up",
+        );
+    }
+    missing.is_empty()
+}
+
 /// Whether the system's `ffmpeg` runs; a loud skip outside CI when not.
 pub fn ffmpeg_or_skip(test: &str) -> bool {
     let found = std::process::Command::new("ffmpeg")

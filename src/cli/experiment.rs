@@ -143,10 +143,12 @@ pub struct ExperimentArgs {
     /// Evaluation start spread relative to the demos' (`sim eval --start-scale`).
     #[arg(long, default_value_t = crate::sim::robot::EVAL_START_SCALE)]
     pub start_scale: f64,
-    /// Camera image size of demos and evaluation.
-    #[arg(long, default_value_t = 320)]
+    /// Camera image size of demos and evaluation. The policy sees a 64 px square either way;
+    /// a closed-loop frame at 160x120 took 10.5 ms against 17 ms at 320x240 (rendering, JPEG
+    /// and decode; measured), which keeps three replicates inside the time budget.
+    #[arg(long, default_value_t = 160)]
     pub width: u32,
-    #[arg(long, default_value_t = 240)]
+    #[arg(long, default_value_t = 120)]
     pub height: u32,
     /// Override a parameter of both augmentation graphs (NODE.PARAM=VALUE, e.g.
     /// `perturb.samples=4`), as `run --set` does.

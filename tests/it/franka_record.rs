@@ -249,4 +249,31 @@ fn a_demonstration_recorded_on_the_arm_has_its_poses_and_goes_straight_into_augm
     );
     let written = std::fs::read_dir(&shards).map_or(0, |d| d.count());
     assert!(written > 0, "augment wrote nothing to {}", shards.display());
+
+    // And so does the LeRobot exporter (PNG frames: no ffmpeg needed), one episode with every
+    // posed frame on the camera's 10 fps grid.
+    let dataset = dir.path().join("lerobot");
+    let export = Command::new(exe)
+        .args(["--quiet", "run"])
+        .arg(repo().join("graphs/to-lerobot.toml"))
+        .args(["--set", &format!("log.paths=[\"{}\"]", log.display())])
+        .args(["--set", &format!("dataset.path={}", dataset.display())])
+        .args(["--set", "dataset.images=image"])
+        .output()
+        .unwrap();
+    assert!(
+        export.status.success(),
+        "to-lerobot failed: {}",
+        String::from_utf8_lossy(&export.stderr)
+    );
+    let info: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(dataset.join("meta/info.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(info["total_episodes"], 1, "{info}");
+    assert_eq!(
+        info["total_frames"].as_u64().unwrap(),
+        images.len() as u64,
+        "{info}"
+    );
 }

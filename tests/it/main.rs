@@ -8,6 +8,7 @@ mod augment_graph;
 mod bulk_run;
 mod cli;
 mod experiment;
+mod franka_live;
 mod franka_poses;
 mod franka_record;
 mod franka_sim;

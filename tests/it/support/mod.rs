@@ -5,6 +5,7 @@
 #![allow(dead_code)]
 
 pub mod franka_sim;
+pub mod pace;
 pub mod reference_layout;
 
 use std::ops::{Deref, DerefMut};

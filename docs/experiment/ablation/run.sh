@@ -1,0 +1,24 @@
+#!/usr/bin/env bash
+# The ablation of docs/experiment/ablation/README.md: replicate 1 of the experiment at 8
+# demonstrations, BC with image augmentation against DMD-warp, with the perturbation's
+# magnitude (relative to the trajectory's largest step) and the views per perturbed frame
+# changed from the push preset's [0.2, 1] and 2. Each setting is one `sim experiment` run of
+# its own (its own demos, shards, policies and results.md, with the paired statistics),
+# made with the release binary of the commit the main results name.
+#   docs/experiment/ablation/run.sh [OUT]      (default out/ablation)
+set -euo pipefail
+out=${1:-out/ablation}
+dmdflow=${DMDFLOW:-target/release/dmdflow}
+run() {
+  local name=$1
+  shift
+  local sets=()
+  for s in "$@"; do sets+=(--augment-set "$s"); done
+  echo "== $name: $*"
+  /usr/bin/time -f "$name: %e s" "$dmdflow" --quiet sim experiment --replicates 1 --demos 8 \
+    --methods bc-aug,dmd-warp "${sets[@]}" --out "$out/$name"
+}
+run views-6 perturb.samples=6
+run magnitude-1-2 'perturb.magnitude=[1.0, 2.0]'
+run magnitude-1-2-views-6 'perturb.magnitude=[1.0, 2.0]' perturb.samples=6
+run magnitude-2-4 'perturb.magnitude=[2.0, 4.0]'

@@ -4,7 +4,9 @@
 # magnitude (relative to the trajectory's largest step) and the views per perturbed frame
 # changed from the push preset's [0.2, 1] and 2. Each setting is one `sim experiment` run of
 # its own (its own demos, shards, policies and results.md, with the paired statistics),
-# made with the release binary of the commit the main results name.
+# made with the release binary of the commit the main results name. The last two change only
+# the training and augmentation seed (same demos, same settings as the main run): how much
+# two policies trained alike on the same 8 demos differ.
 #   docs/experiment/ablation/run.sh [OUT]      (default out/ablation)
 set -euo pipefail
 out=${1:-out/ablation}
@@ -16,9 +18,11 @@ run() {
   for s in "$@"; do sets+=(--augment-set "$s"); done
   echo "== $name: $*"
   /usr/bin/time -f "$name: %e s" "$dmdflow" --quiet sim experiment --replicates 1 --demos 8 \
-    --methods bc-aug,dmd-warp "${sets[@]}" --out "$out/$name"
+    --methods bc-aug,dmd-warp "${sets[@]}" ${seed:+--seed "$seed"} --out "$out/$name"
 }
 run views-6 perturb.samples=6
 run magnitude-1-2 'perturb.magnitude=[1.0, 2.0]'
 run magnitude-1-2-views-6 'perturb.magnitude=[1.0, 2.0]' perturb.samples=6
 run magnitude-2-4 'perturb.magnitude=[2.0, 4.0]'
+seed=10 run seed-10
+seed=20 run seed-20

@@ -433,3 +433,33 @@ fn bad_bridge_flags_are_a_usage_error_naming_the_flag() {
         assert!(stderr.contains(expected), "{flags:?}: {stderr}");
     }
 }
+
+/// franky-sim 1.0.4 has no guiding mode: it closes the connection on the command. The
+/// bridge's `--guiding` says so by name and exits 1 instead of publishing poses of an arm
+/// nobody can move. (On a real FR3 the command is the robot's own; it is not run here.)
+#[test]
+fn guiding_mode_refused_by_the_simulator_is_a_clear_error() {
+    let _one = support::one_realtime_loop();
+    let python = support::python();
+    let Some(sim) = support::franka_sim::start_or_skip("franka_sim::guiding", &python) else {
+        return;
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let output = Command::new(env!("CARGO_BIN_EXE_dmdflow"))
+        .args(["franka", "--robot", &sim.address, "--guiding"])
+        .args(["--poses", &format!("dmdflow/test/franka-guiding/{}", std::process::id())])
+        .args(["--ee-from-camera", EE_FROM_CAMERA_ARG])
+        .args(["--realtime", "ignore", "--max-secs", "3"])
+        .arg("--report")
+        .arg(dir.path().join("bridge.json"))
+        .output()
+        .unwrap();
+    let address = sim.address.clone();
+    drop(sim);
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert_eq!(output.status.code(), Some(1), "{stderr}");
+    assert!(
+        stderr.contains(&format!("the robot at {address} refused guiding mode")),
+        "{stderr}"
+    );
+}

@@ -34,4 +34,5 @@ mod runtime_run;
 mod shard_python_reader;
 mod shm_live;
 mod sim_loop;
+mod torch_policy;
 mod train_policy;

@@ -31,6 +31,7 @@ mod models_samplers;
 mod pose_files;
 mod reallogs;
 mod recorder_roundtrip;
+mod reference_finetune;
 mod runtime_run;
 mod shard_python_reader;
 mod shm_live;

@@ -32,7 +32,8 @@ moves only because the weights do. The run writes into RUN:
 
     score.pth      the trainer's checkpoint form: score_sde_model (its DistributedDataParallel
                    key names), ema, optimizer, epoch, total_iterations; what
-                   `tools/export_reference.py export --checkpoint` loads (its EMA weights)
+                   `tools/export_reference.py export --checkpoint` loads (its EMA weights).
+                   Not a point `mini_train.py` resumes from: it has no data sampler state
     vqgan.ckpt     {"state_dict": ...} as the reference's VQModel loads it (`--vqgan`)
     report.json    settings, per-step losses and times, what was read, which weights are random
 
@@ -48,7 +49,6 @@ import bisect
 import importlib
 import importlib.util
 import json
-import math
 import os
 import sys
 import time
@@ -102,7 +102,7 @@ def training_pieces(ref):
         board = types.ModuleType("torch.utils.tensorboard")
         board.SummaryWriter = NotInstalled("tensorboard")
         sys.modules["torch.utils.tensorboard"] = board
-    src = os.path.join(ref.root, "src")
+    src = os.path.abspath(os.path.join(ref.root, "src"))
     for name in ("datasets", "utils"):
         loaded = sys.modules.get(name)
         if loaded is not None and not os.path.abspath(getattr(loaded, "__file__", "") or "").startswith(src):

@@ -47,6 +47,7 @@ reason; the others are still written); 2 usage error.
 
 import argparse
 import base64
+import bisect
 import io
 import json
 import math
@@ -136,7 +137,6 @@ class PoseTable:
 
     def at(self, stamp):
         """(translation, quaternion, how) or (None, None, why not)."""
-        import bisect
         after = bisect.bisect_left(self.stamps, stamp)
         if after < len(self.stamps) and self.stamps[after] == stamp:
             t, q = self.poses[after]

@@ -705,3 +705,80 @@ fn the_reference_fine_tunes_on_an_exported_log_and_the_diffuse_graph_runs_its_ex
          {graph_secs:.1} s; {figures}"
     );
 }
+
+#[test]
+fn raw_and_png_images_are_written_as_the_same_jpeg_close_to_their_pixels() {
+    let tmp = tempfile::tempdir().unwrap();
+    let mut logs = Vec::new();
+    for encoding in ["raw", "png"] {
+        let log = tmp.path().join(format!("{encoding}.mcap"));
+        let run = dmdflow()
+            .current_dir(root())
+            .args(["--quiet", "run", "graphs/convert.toml"])
+            .args(["--set", "log.end_nanos=500000000"])
+            .arg("--set")
+            .arg(format!("out.image_encoding={encoding}"))
+            .arg("--set")
+            .arg(format!("out.path={}", log.display()))
+            .output()
+            .unwrap();
+        assert_eq!(run.status.code(), Some(0), "{}", text(&run));
+        logs.push(log);
+    }
+    let out = tmp.path().join("layouts");
+    // mcap-sink writes raw images on PREFIX/image_raw.
+    export_layout(
+        &[logs[0].as_path()],
+        &out,
+        &["--image-topic", "/camera/image_raw"],
+    );
+    export_layout(&[logs[1].as_path()], &out, &[]);
+    let raw: Vec<(u32, u32, Vec<u8>)> = {
+        let options = ReadOptions {
+            topics: vec!["/camera/image_raw".to_owned()],
+            ..ReadOptions::default()
+        };
+        let reader = LogReader::open(&logs[0], &options).unwrap_or_else(|e| panic!("{e}"));
+        reader
+            .filter_map(|m| match m.unwrap().message.unwrap() {
+                Message::RawImage(r) => {
+                    assert_eq!(r.encoding, "rgb8");
+                    assert_eq!(r.step, r.width * 3);
+                    Some((r.width, r.height, r.data))
+                }
+                _ => None,
+            })
+            .collect()
+    };
+    assert_eq!(raw.len(), 5);
+    for name in ["raw", "png"] {
+        let record = read_json(&out.join(name).join("layout.json"));
+        assert_eq!(record["images"]["encoded_jpeg"], 5, "{name}");
+        assert_eq!(record["images"]["as_recorded"], 0, "{name}");
+        assert_eq!(record["images"]["jpeg_quality"], 95, "{name}");
+    }
+    for (k, (width, height, pixels)) in raw.iter().enumerate() {
+        let file = format!("{k:05}.jpg");
+        let from_raw = std::fs::read(out.join("raw/images").join(&file)).unwrap();
+        let from_png = std::fs::read(out.join("png/images").join(&file)).unwrap();
+        assert!(
+            from_raw == from_png,
+            "{file}: the raw and PNG logs' JPEGs differ"
+        );
+        let decoded = image::load_from_memory(&from_raw).unwrap().into_rgb8();
+        assert_eq!((decoded.width(), decoded.height()), (*width, *height));
+        let error: u64 = decoded
+            .as_raw()
+            .iter()
+            .zip(pixels)
+            .map(|(a, b)| u64::from(a.abs_diff(*b)))
+            .sum();
+        let mean = error as f64 / pixels.len() as f64;
+        // Measured 0.9 with Pillow's decoder; other decoders upsample chroma a little
+        // differently.
+        assert!(
+            mean < 3.0,
+            "{file}: JPEG (quality 95) off by {mean} levels on average"
+        );
+    }
+}

@@ -92,12 +92,17 @@ class NotInstalled:
 
 def training_pieces(ref):
     """The reference's SlamDataset, loss_fn, Score_sde_model and freq_enc, imported from its
-    checkout. Its files import scipy (COLMAP labels) and TensorBoard (the trainer's writer) at
-    the top; where those are not installed, a stand-in takes that import alone."""
+    checkout. Its files import at the top scipy (COLMAP labels), TensorBoard (the trainer's
+    writer), termcolor (its logger) and tqdm (the UMI dataset); where one is not installed, a
+    stand-in takes that import alone."""
     if importlib.util.find_spec("scipy") is None:
         for name in ("scipy", "scipy.spatial", "scipy.spatial.transform"):
             sys.modules.setdefault(name, types.ModuleType(name))
         sys.modules["scipy.spatial.transform"].Rotation = NotInstalled("scipy")
+    for package, name in (("termcolor", "colored"), ("tqdm", "tqdm")):
+        if importlib.util.find_spec(package) is None:
+            module = sys.modules.setdefault(package, types.ModuleType(package))
+            setattr(module, name, NotInstalled(package))
     if importlib.util.find_spec("tensorboard") is None:
         board = types.ModuleType("torch.utils.tensorboard")
         board.SummaryWriter = NotInstalled("tensorboard")

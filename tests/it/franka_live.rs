@@ -86,7 +86,12 @@ fn a_policy_on_a_gstreamer_camera_drives_the_fr3_and_a_killed_camera_holds_it() 
     let bridge = Command::new(exe)
         .args(["franka", "--robot", &sim.address])
         .args(["--actions", &actions_service, "--poses", &poses_service])
-        .args(["--ee-from-camera", EE_FROM_CAMERA_ARG, "--mode", "direction"])
+        .args([
+            "--ee-from-camera",
+            EE_FROM_CAMERA_ARG,
+            "--mode",
+            "direction",
+        ])
         .args(["--realtime", "ignore", "--engine-timeout-secs", "10"])
         .args(["--idle-exit-secs", "3", "--max-secs", "120"])
         .arg("--report")
@@ -227,7 +232,10 @@ fn a_policy_on_a_gstreamer_camera_drives_the_fr3_and_a_killed_camera_holds_it() 
         report["actions"].as_u64().unwrap() >= 12,
         "too few actions reached the bridge: {report}"
     );
-    assert!(!report["targets"].as_array().unwrap().is_empty(), "{report}");
+    assert!(
+        !report["targets"].as_array().unwrap().is_empty(),
+        "{report}"
+    );
     assert_eq!(
         report["limits"]["violating_commands"], 0,
         "{}",

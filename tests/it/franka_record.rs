@@ -266,10 +266,9 @@ fn a_demonstration_recorded_on_the_arm_has_its_poses_and_goes_straight_into_augm
         "to-lerobot failed: {}",
         String::from_utf8_lossy(&export.stderr)
     );
-    let info: serde_json::Value = serde_json::from_str(
-        &std::fs::read_to_string(dataset.join("meta/info.json")).unwrap(),
-    )
-    .unwrap();
+    let info: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dataset.join("meta/info.json")).unwrap())
+            .unwrap();
     assert_eq!(info["total_episodes"], 1, "{info}");
     assert_eq!(
         info["total_frames"].as_u64().unwrap(),

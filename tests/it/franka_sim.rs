@@ -447,7 +447,10 @@ fn guiding_mode_refused_by_the_simulator_is_a_clear_error() {
     let dir = tempfile::tempdir().unwrap();
     let output = Command::new(env!("CARGO_BIN_EXE_dmdflow"))
         .args(["franka", "--robot", &sim.address, "--guiding"])
-        .args(["--poses", &format!("dmdflow/test/franka-guiding/{}", std::process::id())])
+        .args([
+            "--poses",
+            &format!("dmdflow/test/franka-guiding/{}", std::process::id()),
+        ])
         .args(["--ee-from-camera", EE_FROM_CAMERA_ARG])
         .args(["--realtime", "ignore", "--max-secs", "3"])
         .arg("--report")

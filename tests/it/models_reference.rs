@@ -31,40 +31,6 @@ fn root() -> &'static Path {
     Path::new(env!("CARGO_MANIFEST_DIR"))
 }
 
-/// The reference checkout, or None (said loudly) outside CI when `DMD_REFERENCE` is unset.
-fn reference_checkout() -> Option<PathBuf> {
-    let Some(path) = std::env::var_os("DMD_REFERENCE").map(PathBuf::from) else {
-        support::skip_or_fail_in_ci(
-            "models_reference",
-            "DMD_REFERENCE is not set, and the reference parity tests need a checkout of the DMD \
-             diffusion code",
-            "set DMD_REFERENCE to one (.ci/run: ../shared/third_party/dmd_diffusion) and install \
-             tests/requirements-torch.txt into .venv",
-        );
-        return None;
-    };
-    let path = if path.is_relative() {
-        root().join(path)
-    } else {
-        path
-    };
-    if !path.join("src/models/score_sde/ncsnpp_dual.py").is_file() {
-        // The README's command names ../shared/third_party/dmd_diffusion, which only machines
-        // that bring the checkout have: elsewhere this is a loud skip, under CI a failure.
-        support::skip_or_fail_in_ci(
-            "models_reference",
-            &format!(
-                "DMD_REFERENCE={} is not a checkout of the DMD diffusion code (no \
-                 src/models/score_sde/ncsnpp_dual.py)",
-                path.display()
-            ),
-            "point DMD_REFERENCE at one to run the reference parity tests",
-        );
-        return None;
-    }
-    Some(path)
-}
-
 fn tool() -> PathBuf {
     root().join("tools/export_reference.py")
 }
@@ -134,7 +100,9 @@ fn paths(dir: &Path) -> DiffusionPaths {
 
 #[test]
 fn the_exporter_checks_itself_and_its_models_meet_contract_v2() {
-    let Some(reference) = reference_checkout() else {
+    let Some(reference) =
+        support::reference_checkout("models_reference", "the reference parity tests")
+    else {
         return;
     };
     let dir = exported(&reference);
@@ -184,7 +152,9 @@ const IMAGE_LEVELS: u8 = 2;
 #[test]
 #[allow(clippy::too_many_lines)] // One parity walk: export, sample both ways, compare each step.
 fn diffuse_equals_the_reference_sampler_step_by_step() {
-    let Some(reference) = reference_checkout() else {
+    let Some(reference) =
+        support::reference_checkout("models_reference", "the reference parity tests")
+    else {
         return;
     };
     let dir = exported(&reference);
@@ -319,7 +289,9 @@ fn diffuse_equals_the_reference_sampler_step_by_step() {
 
 #[test]
 fn the_shipped_diffusion_graph_runs_on_the_exported_reference() {
-    let Some(reference) = reference_checkout() else {
+    let Some(reference) =
+        support::reference_checkout("models_reference", "the reference parity tests")
+    else {
         return;
     };
     let dir = exported(&reference);

@@ -466,39 +466,6 @@ fn interpolated_poses_are_pose_joins_and_an_image_without_one_is_an_error() {
     );
 }
 
-/// The reference checkout, or None (said loudly) outside CI when `DMD_REFERENCE` is unset or
-/// is not one.
-fn reference_checkout() -> Option<PathBuf> {
-    let Some(path) = std::env::var_os("DMD_REFERENCE").map(PathBuf::from) else {
-        support::skip_or_fail_in_ci(
-            "reference_finetune",
-            "DMD_REFERENCE is not set, and the fine-tuning round trip needs a checkout of the DMD \
-             diffusion code",
-            "set DMD_REFERENCE to one (.ci/run: ../shared/third_party/dmd_diffusion) and install \
-             tests/requirements-torch.txt into .venv",
-        );
-        return None;
-    };
-    let path = if path.is_relative() {
-        root().join(path)
-    } else {
-        path
-    };
-    if !path.join("src/datasets/colmap_dataset.py").is_file() {
-        support::skip_or_fail_in_ci(
-            "reference_finetune",
-            &format!(
-                "DMD_REFERENCE={} is not a checkout of the DMD diffusion code (no \
-                 src/datasets/colmap_dataset.py)",
-                path.display()
-            ),
-            "point DMD_REFERENCE at one to run the fine-tuning round trip",
-        );
-        return None;
-    }
-    Some(path)
-}
-
 fn mean(values: &[f64]) -> f64 {
     values.iter().sum::<f64>() / values.len() as f64
 }
@@ -509,7 +476,9 @@ const STEPS: usize = 4;
 #[test]
 #[allow(clippy::too_many_lines)] // One walk: layout, fine-tune, export, run the graph.
 fn the_reference_fine_tunes_on_an_exported_log_and_the_diffuse_graph_runs_its_export() {
-    let Some(reference) = reference_checkout() else {
+    let Some(reference) =
+        support::reference_checkout("reference_finetune", "the fine-tuning round trip tests")
+    else {
         return;
     };
     let tmp = tempfile::tempdir().unwrap();

@@ -187,3 +187,44 @@ pub fn record_small(path: &std::path::Path, seed: u64, play_steps: usize) {
         .expect("run dmdflow sim record");
     assert!(status.success(), "sim record --seed {seed} failed");
 }
+
+/// The reference checkout `DMD_REFERENCE` names (relative to the repository), or None, said
+/// loudly (a failure under CI), when it is unset or is not one. `purpose` ends the sentence
+/// "... and {purpose} need a checkout of the DMD diffusion code".
+pub fn reference_checkout(test: &str, purpose: &str) -> Option<PathBuf> {
+    let Some(path) = std::env::var_os("DMD_REFERENCE").map(PathBuf::from) else {
+        skip_or_fail_in_ci(
+            test,
+            &format!(
+                "DMD_REFERENCE is not set, and {purpose} need a checkout of the DMD diffusion code"
+            ),
+            "set DMD_REFERENCE to one (.ci/run: ../shared/third_party/dmd_diffusion) and install \
+             tests/requirements-torch.txt into .venv",
+        );
+        return None;
+    };
+    let path = if path.is_relative() {
+        PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(path)
+    } else {
+        path
+    };
+    // The README's command names ../shared/third_party/dmd_diffusion, which only machines that
+    // bring the checkout have: elsewhere this is a loud skip, under CI a failure. The files
+    // checked are the ones the tests build from (the score network, the dataset classes).
+    let markers = [
+        "src/models/score_sde/ncsnpp_dual.py",
+        "src/datasets/colmap_dataset.py",
+    ];
+    if let Some(missing) = markers.iter().find(|m| !path.join(m).is_file()) {
+        skip_or_fail_in_ci(
+            test,
+            &format!(
+                "DMD_REFERENCE={} is not a checkout of the DMD diffusion code (no {missing})",
+                path.display()
+            ),
+            &format!("point DMD_REFERENCE at one to run {purpose}"),
+        );
+        return None;
+    }
+    Some(path)
+}

@@ -57,4 +57,3 @@ pub fn live_pace() -> LivePace {
         pace
     })
 }
-

@@ -598,6 +598,14 @@ impl GstSourceNode {
         }
     }
 
+    /// The camera is gone: the robot holds before the run stops on the error.
+    fn fail(&self, e: GstSourceError, out: &mut Emitter) -> Result<Produced, BoxError> {
+        let detail = e.to_string();
+        out.skip("pipeline-failed", || detail);
+        out.emit(HOLDS, self.hold(HoldReason::PeerLost))?;
+        Err(e.into())
+    }
+
     fn ended(&self) -> bool {
         match self.mode {
             Mode::Offline => self.running.as_ref().is_none_or(|r| r.appsink.is_eos()),
@@ -630,13 +638,7 @@ impl Source for GstSourceNode {
         match read_bus(&bus) {
             BusNews::Nothing => {}
             BusNews::Ended => ended = true,
-            BusNews::Failed(e) => {
-                // The camera is gone: the robot holds before the run stops on the error.
-                let detail = e.to_string();
-                out.skip("pipeline-failed", || detail);
-                out.emit(HOLDS, self.hold(HoldReason::PeerLost))?;
-                return Err(e.into());
-            }
+            BusNews::Failed(e) => return self.fail(e, out),
         }
         if let Some((sequence, sample)) = self.next_sample(out) {
             let Some(appsink) = self.running.as_ref().map(|r| r.appsink.name().to_string()) else {
@@ -656,6 +658,13 @@ impl Source for GstSourceNode {
             return Ok(Produced::More);
         }
         if ended || self.ended() {
+            // A fatal streaming error (caps that cannot be negotiated, a device gone) is posted
+            // on the bus before the source sends the EOS that ends the appsink, so the error
+            // may have come while this call waited for a sample: look again, or a failed
+            // pipeline would end as a complete stream.
+            if let BusNews::Failed(e) = read_bus(&bus) {
+                return self.fail(e, out);
+            }
             return Ok(Produced::Done);
         }
         let idle = self.last_frame.map_or(Duration::ZERO, |t| t.elapsed());

@@ -3,19 +3,15 @@
 //! which the augmentation graph then carries into its labels.
 
 use crate::support;
+use support::dmdflow;
 
 use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
-use std::process::Command;
 
 use dmdflow::codecs::Message;
 use dmdflow::mcapio::{LogReader, ReadOptions};
 use dmdflow::ops::pose_join::{GripperStates, load_gripper_states};
 use support::reference_layout::{self, Layout};
-
-fn dmdflow() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_dmdflow"))
-}
 
 fn record(dir: &Path, seed: u64) -> PathBuf {
     let out = dir.join(format!("rec-{seed}.mcap"));

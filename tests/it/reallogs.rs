@@ -6,10 +6,11 @@
 //! well-formed log.
 
 use crate::support;
+use support::dmdflow;
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+use std::process::Output;
 
 use dmdflow::augment::rectify::{RectifyMap, rectified_pinhole};
 use dmdflow::codecs::Message;
@@ -23,18 +24,6 @@ use dmdflow::sim::scene::Scene;
 use dmdflow::sim::{DemoFrame, ExpertOptions, render};
 use nalgebra::Isometry3;
 use support::reference_layout::{self, Layout};
-
-fn dmdflow() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_dmdflow"))
-}
-
-fn text(out: &Output) -> String {
-    format!(
-        "{}{}",
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    )
-}
 
 /// An expert push recorded at `rate_hz`, 64 x 48 pixels, with its ground truth.
 fn record_at(dir: &Path, name: &str, rate_hz: f64) -> (PathBuf, Vec<DemoFrame>) {
@@ -241,7 +230,7 @@ fn the_stack_preset_keeps_the_references_horizons_on_a_60_fps_and_a_10_fps_log()
             &out,
         );
         let (run, samples) = run_graph(dir.path(), &g, &out);
-        assert!(run.status.success(), "{}", text(&run));
+        assert!(run.status.success(), "{}", support::output_text(&run));
         let (real, synthesized) = check_preset_targets(
             &samples,
             &truth,
@@ -277,7 +266,7 @@ fn the_pour_preset_labels_metric_6_dof_at_the_references_horizons_on_60_and_10_f
             &out,
         );
         let (run, samples) = run_graph(dir.path(), &g, &out);
-        assert!(run.status.success(), "{}", text(&run));
+        assert!(run.status.success(), "{}", support::output_text(&run));
         let (real, synthesized) = check_preset_targets(
             &samples,
             &truth,
@@ -311,7 +300,7 @@ fn the_push_preset_labels_three_frames_ahead_and_real_views_one_with_relative_ma
             &out,
         );
         let (run, samples) = run_graph(dir.path(), &g, &out);
-        assert!(run.status.success(), "{}", text(&run));
+        assert!(run.status.success(), "{}", support::output_text(&run));
         let (real, synthesized) =
             check_preset_targets(&samples, &truth, (3, 1), PresetLabels::UnitTranslation);
         assert_eq!(real, truth.len() - 1, "{rate} Hz");
@@ -344,7 +333,7 @@ fn a_run_that_writes_nothing_exits_4_naming_the_filter_and_a_hint() {
         &out,
     );
     let (run, samples) = run_graph(dir.path(), &g, &out);
-    let said = text(&run);
+    let said = support::output_text(&run);
     assert_eq!(run.status.code(), Some(4), "{said}");
     assert!(samples.is_empty());
     assert!(said.contains("wrote nothing"), "{said}");
@@ -365,7 +354,7 @@ fn a_run_that_writes_nothing_exits_4_naming_the_filter_and_a_hint() {
         &out,
     );
     let (run, samples) = run_graph(dir.path(), &g, &out);
-    let said = text(&run);
+    let said = support::output_text(&run);
     assert_eq!(run.status.code(), Some(0), "{said}");
     assert!(samples.iter().all(|s| s["perturbation"].is_null()) && !samples.is_empty());
     assert!(
@@ -437,12 +426,12 @@ fn an_import_with_lost_frames_and_a_moving_gripper_labels_by_original_frame_numb
         run.status.code(),
         Some(3),
         "lost frames are counted: {}",
-        text(&run)
+        support::output_text(&run)
     );
     assert!(
-        text(&run).contains("passes the quality gates"),
+        support::output_text(&run).contains("passes the quality gates"),
         "{}",
-        text(&run)
+        support::output_text(&run)
     );
     let log = imported.join("demo_3.mcap");
     let out = dir.path().join("labels.jsonl");
@@ -455,7 +444,7 @@ fn an_import_with_lost_frames_and_a_moving_gripper_labels_by_original_frame_numb
         &out,
     );
     let (run, samples) = run_graph(dir.path(), &g, &out);
-    assert!(run.status.success(), "{}", text(&run));
+    assert!(run.status.success(), "{}", support::output_text(&run));
     // The log's sequences count its images; the original frame numbers skip the lost ones.
     let kept: Vec<usize> = (0..frames.len()).filter(|k| !lost.contains(k)).collect();
     let mut real_of = BTreeSet::new();
@@ -550,7 +539,7 @@ fn the_quality_gates_reject_a_demo_with_too_many_lost_or_too_few_valid_frames() 
     let out = dir.path().join("out");
     // The reference's defaults: a 20-frame demo has fewer than 60 valid frames.
     let run = import(&folder, &out, &[]);
-    let said = text(&run);
+    let said = support::output_text(&run);
     assert_eq!(run.status.code(), Some(3), "{said}");
     assert!(
         said.contains(&format!(
@@ -561,7 +550,7 @@ fn the_quality_gates_reject_a_demo_with_too_many_lost_or_too_few_valid_frames() 
     );
     assert!(!out.join("demo_4.mcap").exists());
     let run = import(&folder, &out, &["--min-valid", "5", "--max-lost", "2"]);
-    let said = text(&run);
+    let said = support::output_text(&run);
     assert_eq!(run.status.code(), Some(3), "{said}");
     assert!(
         said.contains("3 lost frames, more than --max-lost 2"),
@@ -569,7 +558,7 @@ fn the_quality_gates_reject_a_demo_with_too_many_lost_or_too_few_valid_frames() 
     );
     assert!(!out.join("demo_4.mcap").exists());
     let run = import(&folder, &out, &["--min-valid", "5", "--max-lost", "3"]);
-    let said = text(&run);
+    let said = support::output_text(&run);
     assert!(
         said.contains(&format!(
             "passes the quality gates ({} valid >= 5, 3 lost <= 3)",
@@ -621,7 +610,11 @@ fn a_bulk_run_checks_the_graph_with_its_inputs_not_the_placeholder() {
     // A plain run of the template names its missing placeholder...
     let plain = dmdflow().arg("check").arg(&graph).output().unwrap();
     assert_eq!(plain.status.code(), Some(2));
-    assert!(text(&plain).contains("not-there.mcap"), "{}", text(&plain));
+    assert!(
+        support::output_text(&plain).contains("not-there.mcap"),
+        "{}",
+        support::output_text(&plain)
+    );
     // ...a bulk run checks the graph as it runs, with the inputs in its place.
     let bulk = dmdflow()
         .args(["--quiet", "run"])
@@ -632,7 +625,12 @@ fn a_bulk_run_checks_the_graph_with_its_inputs_not_the_placeholder() {
         .arg(dir.path().join("out"))
         .output()
         .unwrap();
-    assert_eq!(bulk.status.code(), Some(0), "{}", text(&bulk));
+    assert_eq!(
+        bulk.status.code(),
+        Some(0),
+        "{}",
+        support::output_text(&bulk)
+    );
     assert!(dir.path().join("out/d1/index.jsonl").is_file());
 }
 
@@ -680,7 +678,7 @@ fn a_jpeg_cut_in_half_inside_a_well_formed_log_is_a_decode_error_never_a_sample(
         &out,
     );
     let (run, samples) = run_graph(dir.path(), &g, &out);
-    let said = text(&run);
+    let said = support::output_text(&run);
     assert_eq!(run.status.code(), Some(1), "{said}");
     assert!(
         said.contains("damaged.mcap frame 3 (topic /camera/image"),
@@ -698,7 +696,7 @@ fn a_jpeg_cut_in_half_inside_a_well_formed_log_is_a_decode_error_never_a_sample(
         &out,
     );
     let (run, samples) = run_graph(dir.path(), &g, &out);
-    let said = text(&run);
+    let said = support::output_text(&run);
     assert_eq!(run.status.code(), Some(3), "a counted skip: {said}");
     assert!(said.contains("1 x undecodable"), "{said}");
     assert!(!samples.is_empty());
@@ -847,7 +845,7 @@ fn imported_fisheye_log(dir: &Path) -> (Scene, PathBuf) {
         ])
         .output()
         .unwrap();
-    assert!(run.status.success(), "{}", text(&run));
+    assert!(run.status.success(), "{}", support::output_text(&run));
     (scene, imported.join("fisheye_demo.mcap"))
 }
 
@@ -869,7 +867,7 @@ fn a_fisheye_log_converts_to_rectified_views_with_their_intrinsics_carried_throu
         &out,
     );
     let (run, samples) = run_graph(dir.path(), &g, &out);
-    assert!(run.status.success(), "{}", text(&run));
+    assert!(run.status.success(), "{}", support::output_text(&run));
     let want = rectified_pinhole(360, 360, [69.0, 69.0]);
     let k: Intrinsics = serde_json::from_value(samples[0]["intrinsics"].clone()).unwrap();
     let scale = 128.0 / 360.0;
@@ -902,7 +900,7 @@ fn a_fisheye_log_converts_to_rectified_views_with_their_intrinsics_carried_throu
         "inputs.samples",
     );
     let (run, _) = run_graph(dir.path(), &g, &out);
-    assert!(run.status.success(), "{}", text(&run));
+    assert!(run.status.success(), "{}", support::output_text(&run));
     let mut checked = 0;
     let mut worst = f64::INFINITY;
     for (json, png) in shard_samples(&shards) {

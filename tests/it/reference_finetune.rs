@@ -12,6 +12,7 @@
 //! nothing, except under CI, where it fails.
 
 use crate::support;
+use support::dmdflow;
 
 use std::collections::BTreeMap;
 use std::io::Write as _;
@@ -40,18 +41,6 @@ fn fixture() -> PathBuf {
     root().join("fixtures/push_demo.mcap")
 }
 
-fn dmdflow() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_dmdflow"))
-}
-
-fn text(out: &Output) -> String {
-    format!(
-        "{}{}",
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    )
-}
-
 /// Runs a Python tool of `tools/` with the test venv; returns its output and wall time.
 fn python_tool(name: &str, args: &[String], reference: Option<&Path>) -> (Output, f64) {
     let mut command = Command::new(support::python());
@@ -77,7 +66,7 @@ fn export_layout(logs: &[&Path], out: &Path, extra: &[&str]) -> f64 {
         run.status.success(),
         "tools/mcap_to_reference.py {} failed (is tests/requirements.txt installed in .venv?):\n{}",
         args.join(" "),
-        text(&run)
+        support::output_text(&run)
     );
     secs
 }
@@ -224,7 +213,7 @@ fn import_reference(dir: &Path, out: &Path) {
         .args(["--intrinsics", FIXTURE_INTRINSICS])
         .output()
         .unwrap();
-    assert_eq!(run.status.code(), Some(0), "{}", text(&run));
+    assert_eq!(run.status.code(), Some(0), "{}", support::output_text(&run));
 }
 
 /// The fixture exported (A), given gripper states, imported back with `dmdflow import
@@ -381,7 +370,7 @@ fn interpolated_poses_are_pose_joins_and_an_image_without_one_is_an_error() {
     let frames = log_frames(&fixture());
     let (log, run) = tum_log(tmp.path(), &frames, "tum", &[]);
     // The first image (0 ms) is before the first pose (30 ms): the importer drops it.
-    assert_eq!(run.status.code(), Some(3), "{}", text(&run));
+    assert_eq!(run.status.code(), Some(3), "{}", support::output_text(&run));
 
     // dmdflow's own pose-join on the same log: graphs/convert.toml writes every image with the
     // pose it interpolated, at the image's stamp.
@@ -395,7 +384,7 @@ fn interpolated_poses_are_pose_joins_and_an_image_without_one_is_an_error() {
         .arg(format!("out.path={}", converted.display()))
         .output()
         .unwrap();
-    assert_eq!(run.status.code(), Some(0), "{}", text(&run));
+    assert_eq!(run.status.code(), Some(0), "{}", support::output_text(&run));
 
     // The graph's tolerance (its pose-join's max_gap_secs is 0.15).
     let out = tmp.path().join("layouts");
@@ -435,7 +424,7 @@ fn interpolated_poses_are_pose_joins_and_an_image_without_one_is_an_error() {
         "0.15".to_owned(),
     ];
     let (run, _) = python_tool("mcap_to_reference.py", &args, None);
-    let said = text(&run);
+    let said = support::output_text(&run);
     assert_eq!(run.status.code(), Some(1), "{said}");
     let gap_name = gap_log.display().to_string();
     for needle in [
@@ -458,7 +447,7 @@ fn interpolated_poses_are_pose_joins_and_an_image_without_one_is_an_error() {
         "/arm/pose".to_owned(),
     ];
     let (run, _) = python_tool("mcap_to_reference.py", &args, None);
-    let said = text(&run);
+    let said = support::output_text(&run);
     assert_eq!(run.status.code(), Some(1), "{said}");
     assert!(
         said.contains("no topic /arm/pose (the pose topic; the log has /camera/calibration, /camera/image, /camera/pose)"),
@@ -522,7 +511,7 @@ fn the_reference_fine_tunes_on_an_exported_log_and_the_diffuse_graph_runs_its_ex
     assert!(
         run.status.success(),
         "tools/finetune_reference.py failed (is tests/requirements-torch.txt installed in .venv?):\n{}",
-        text(&run)
+        support::output_text(&run)
     );
     let report = read_json(&run_dir.join("report.json"));
 
@@ -609,7 +598,7 @@ fn the_reference_fine_tunes_on_an_exported_log_and_the_diffuse_graph_runs_its_ex
     assert!(
         run.status.success(),
         "tools/export_reference.py export failed:\n{}",
-        text(&run)
+        support::output_text(&run)
     );
     let exported = read_json(&models.join("models.json"));
     assert_eq!(exported["weights"]["ema"], true);
@@ -645,7 +634,7 @@ fn the_reference_fine_tunes_on_an_exported_log_and_the_diffuse_graph_runs_its_ex
     let started = Instant::now();
     let run = command.output().unwrap();
     let graph_secs = started.elapsed().as_secs_f64();
-    assert_eq!(run.status.code(), Some(0), "{}", text(&run));
+    assert_eq!(run.status.code(), Some(0), "{}", support::output_text(&run));
     let manifest = read_json(&shards.join("manifest.json"));
     // Frames 0 and 10 of the first 1.5 s (10 per second; 10 has its t+3), one view each, and
     // the 12 real frames that have their t+3.
@@ -691,7 +680,7 @@ fn raw_and_png_images_are_written_as_the_same_jpeg_close_to_their_pixels() {
             .arg(format!("out.path={}", log.display()))
             .output()
             .unwrap();
-        assert_eq!(run.status.code(), Some(0), "{}", text(&run));
+        assert_eq!(run.status.code(), Some(0), "{}", support::output_text(&run));
         logs.push(log);
     }
     let out = tmp.path().join("layouts");

@@ -3,6 +3,7 @@
 //! wider evaluation starts, and lockstep `sim eval` with its JSON report.
 
 use crate::support;
+use support::dmdflow;
 
 use std::collections::BTreeMap;
 use std::io::Read;
@@ -19,10 +20,6 @@ use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion, Vector3};
 
 fn root() -> &'static Path {
     Path::new(env!("CARGO_MANIFEST_DIR"))
-}
-
-fn dmdflow() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_dmdflow"))
 }
 
 fn fixture() -> PathBuf {

@@ -4,7 +4,8 @@
 # magnitude (relative to the trajectory's largest step) and the views per perturbed frame
 # changed from the push preset's [0.2, 1] and 2. Each setting is one `sim experiment` run of
 # its own (its own demos, shards, policies and results.md, with the paired statistics),
-# made with the release binary of the commit the main results name. The last two change only
+# made with the release binary of commit dcfd244 (the main results' first run; the committed
+# main results, from e163a0b, are byte-identical to it). The last two change only
 # the training and augmentation seed (same demos, same settings as the main run): how much
 # two policies trained alike on the same 8 demos differ. The last one trains replicate 3's
 # demos (its demo and evaluation seeds) with another training seed: is its DMD-warp policy's

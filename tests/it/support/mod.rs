@@ -10,7 +10,7 @@ pub mod reference_layout;
 
 use std::ops::{Deref, DerefMut};
 use std::path::PathBuf;
-use std::process::Child;
+use std::process::{Child, Command, Output};
 
 /// A child process that is killed and reaped when dropped: a test that fails part-way must
 /// not leave an engine or a robot running at full speed to slow every test after it.
@@ -101,6 +101,20 @@ pub fn ffmpeg_or_skip(test: &str) -> bool {
 
 /// The real MCAP files from other projects, committed in `fixtures/real` with their
 /// licences and sources, so a fresh clone tests with nothing beside it.
+/// The dmdflow binary under test.
+pub fn dmdflow() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_dmdflow"))
+}
+
+/// A finished command's stdout then stderr, for assertion messages and output checks.
+pub fn output_text(out: &Output) -> String {
+    format!(
+        "{}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    )
+}
+
 pub fn real_data() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("fixtures/real")
 }

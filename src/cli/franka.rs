@@ -23,6 +23,15 @@ pub enum Mode {
     Pose,
 }
 
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum Gripper {
+    /// The Franka Hand, read on the robot's host at its port 1338; its width and state go out
+    /// with every camera pose (and into a recording's /gripper topic).
+    Franka,
+    /// No gripper read: poses go out without one.
+    None,
+}
+
 #[derive(Debug, Clone, Copy, ValueEnum)]
 pub enum Realtime {
     /// Require a realtime kernel and SCHED_FIFO (for a real robot).
@@ -51,6 +60,10 @@ pub struct FrankaArgs {
     /// publishes none.
     #[arg(long, default_value_t = 100.0)]
     pose_rate_hz: f64,
+    /// The gripper whose width and state are published with the poses. A Franka Hand that
+    /// cannot be reached is an error before anything moves.
+    #[arg(long, value_enum, default_value = "franka")]
+    gripper: Gripper,
     /// Record demonstrations instead of running a policy: put the arm in guiding mode (all six
     /// axes free, moved by hand with the pilot's enabling button), command nothing, and only
     /// publish the camera pose until Ctrl-C or --max-secs; with graphs/record-franka.toml.
@@ -210,13 +223,17 @@ pub fn run(args: &FrankaArgs, quiet: bool) -> anyhow::Result<u8> {
         bridge::run_publishing(&args.robot, realtime, &from_reader, &options, &stop, output);
     stop.store(true, Ordering::SeqCst);
     let reader = reader.join().unwrap_or_default();
-    let publisher = publisher.map(|p| p.join().unwrap_or_default());
+    let (publisher, gripper) = match publisher.map(PoseThreads::join) {
+        Some((p, g)) => (Some(p), g),
+        None => (None, None),
+    };
     let (report, poses_dropped) = result?;
     if let Some(path) = &args.report {
         let json = serde_json::json!({
             "bridge": report,
             "reader": reader,
             "poses": publisher,
+            "gripper": gripper,
             "poses_dropped": poses_dropped,
             "options": options,
         });
@@ -224,6 +241,7 @@ pub fn run(args: &FrankaArgs, quiet: bool) -> anyhow::Result<u8> {
             .with_context(|| format!("writing the report to {}", path.display()))?;
     }
     print_summary(&report, quiet);
+    warn_gripper(gripper.as_ref());
     if let Some(e) = &reader.error {
         eprintln!("warning: the action reader failed: {e}");
     }
@@ -272,10 +290,11 @@ fn guide(
     // Set by Ctrl-C (not by --max-secs, which the read loop checks itself).
     let interrupted = stop.swap(true, Ordering::SeqCst);
     drop(output);
-    let publisher = publisher.join().unwrap_or_default();
+    let (publisher, gripper) = publisher.join();
+    warn_gripper(gripper.as_ref());
     let report = result?;
     if let Some(path) = &args.report {
-        let json = serde_json::json!({ "guide": report, "poses": publisher });
+        let json = serde_json::json!({ "guide": report, "poses": publisher, "gripper": gripper });
         std::fs::write(path, serde_json::to_string_pretty(&json)?)
             .with_context(|| format!("writing the report to {}", path.display()))?;
     }
@@ -293,10 +312,46 @@ fn guide(
 }
 
 /// The pose publisher's channel and thread, when poses are published at all.
-type PosePublisher = (
-    bridge::PoseOutput,
-    std::thread::JoinHandle<crate::franka::poses::PublisherReport>,
-);
+type PosePublisher = (bridge::PoseOutput, PoseThreads);
+
+/// The threads beside the loop that publish poses: their reports go into the bridge's.
+struct PoseThreads {
+    publisher: std::thread::JoinHandle<crate::franka::poses::PublisherReport>,
+    gripper: Option<std::thread::JoinHandle<crate::franka::gripper::GripperReport>>,
+}
+
+impl PoseThreads {
+    /// Waits for both (after `stop` is set) and gives their reports.
+    fn join(
+        self,
+    ) -> (
+        crate::franka::poses::PublisherReport,
+        Option<crate::franka::gripper::GripperReport>,
+    ) {
+        (
+            self.publisher.join().unwrap_or_default(),
+            self.gripper.map(|g| g.join().unwrap_or_default()),
+        )
+    }
+}
+
+/// Always said: poses after a gripper failure went out (and were recorded) without one.
+fn warn_gripper(report: Option<&crate::franka::gripper::GripperReport>) {
+    if let Some(e) = report.and_then(|r| r.error.as_ref()) {
+        eprintln!(
+            "warning: the gripper stopped answering after {} readings ({e}); the poses after it carry no gripper",
+            report.map_or(0, |r| r.readings)
+        );
+    }
+}
+
+/// The robot's host without a port: the gripper listens on its own port there.
+fn robot_host(robot: &str) -> &str {
+    match robot.rsplit_once(':') {
+        Some((host, port)) if port.parse::<u16>().is_ok() => host,
+        _ => robot,
+    }
+}
 
 fn pose_output(
     args: &FrankaArgs,
@@ -312,20 +367,33 @@ fn pose_output(
             args.pose_rate_hz
         );
     }
+    let (latest, gripper) = match args.gripper {
+        Gripper::None => (None, None),
+        Gripper::Franka => {
+            let latest = Arc::new(crate::franka::gripper::LatestGripper::default());
+            let thread = crate::franka::gripper::spawn_reader(
+                robot_host(&args.robot),
+                Default::default(),
+                latest.clone(),
+                stop.clone(),
+            )?;
+            (Some(latest), Some(thread))
+        }
+    };
     // A few poses of slack: the publisher takes each at once, the loop never waits.
     let (to_publisher, from_loop) = crossbeam_channel::bounded(16);
-    let publisher = crate::franka::poses::spawn_publisher(
-        &args.poses,
-        from_loop,
-        options.target.ee_from_camera,
-        stop.clone(),
-    )
-    .with_context(|| format!("opening the pose service {}", args.poses))?;
+    let extras = crate::franka::poses::PoseExtras {
+        ee_from_camera: options.target.ee_from_camera,
+        gripper: latest,
+    };
+    let publisher =
+        crate::franka::poses::spawn_publisher(&args.poses, from_loop, extras, stop.clone())
+            .with_context(|| format!("opening the pose service {}", args.poses))?;
     let output = bridge::PoseOutput {
         to_publisher,
         every_cycles: (1000.0 / args.pose_rate_hz).round() as u64,
     };
-    Ok(Some((output, publisher)))
+    Ok(Some((output, PoseThreads { publisher, gripper })))
 }
 
 fn print_summary(report: &BridgeReport, quiet: bool) {

@@ -12,10 +12,10 @@ pub const GRIPPER_TOPIC: &str = "/gripper";
 /// The schema name of [`GripperStateMsg`].
 pub const GRIPPER_SCHEMA_NAME: &str = "dmdflow.GripperState";
 /// The JSON Schema registered with the channel.
-pub const GRIPPER_SCHEMA: &str = r#"{"$schema":"https://json-schema.org/draft/2020-12/schema","title":"dmdflow.GripperState","description":"The gripper state at the image of the same stamp: 0 open, 1 closed, -1 closing, -2 opening","type":"object","properties":{"stamp_nanos":{"type":"integer","minimum":0,"description":"stamp of the image this state belongs to, ns"},"frame":{"type":"integer","minimum":0,"description":"frame number in the source recording"},"state":{"type":"integer","enum":[0,1,-1,-2]}},"required":["stamp_nanos","state"]}"#;
+pub const GRIPPER_SCHEMA: &str = r#"{"$schema":"https://json-schema.org/draft/2020-12/schema","title":"dmdflow.GripperState","description":"The gripper state at the image of the same stamp: 0 open, 1 closed, -1 closing, -2 opening","type":"object","properties":{"stamp_nanos":{"type":"integer","minimum":0,"description":"stamp of the image this state belongs to, ns"},"frame":{"type":"integer","minimum":0,"description":"frame number in the source recording"},"state":{"type":"integer","enum":[0,1,-1,-2]},"width_m":{"type":"number","minimum":0,"description":"the opening between the fingers as the gripper reported it, m (recordings on the arm)"}},"required":["stamp_nanos","state"]}"#;
 
 /// The gripper state of the image stamped `stamp_nanos`.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct GripperStateMsg {
     pub stamp_nanos: u64,
@@ -24,6 +24,9 @@ pub struct GripperStateMsg {
     pub frame: Option<u64>,
     /// 0 open, 1 closed, -1 closing, -2 opening.
     pub state: i8,
+    /// The width the gripper reported, where the state was read from one (`dmdflow franka`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub width_m: Option<f64>,
 }
 
 impl GripperStateMsg {
@@ -34,11 +37,16 @@ impl GripperStateMsg {
         if ![0, 1, -1, -2].contains(&msg.state) {
             return Err(BadGripperMessage::State(msg.state));
         }
+        if let Some(w) = msg.width_m
+            && w < 0.0
+        {
+            return Err(BadGripperMessage::Width(w.to_string()));
+        }
         Ok(msg)
     }
 
     pub fn encode(&self) -> Vec<u8> {
-        // A struct of integers always serializes.
+        // A struct of integers and one finite width always serializes.
         serde_json::to_vec(self).unwrap_or_default()
     }
 }
@@ -50,6 +58,8 @@ pub enum BadGripperMessage {
     NotJson(String),
     #[error("state {0} is not 0 (open), 1 (closed), -1 (closing) or -2 (opening)")]
     State(i8),
+    #[error("width_m {0} is negative")]
+    Width(String),
 }
 
 /// A `gripper_state.json` that cannot be read: which file, which entry, what was found.
@@ -151,10 +161,21 @@ mod tests {
             stamp_nanos: 5,
             frame: Some(2),
             state: -1,
+            width_m: None,
         };
         assert_eq!(GripperStateMsg::decode(&m.encode()).unwrap(), m);
         let e = GripperStateMsg::decode(br#"{"stamp_nanos":1,"state":3}"#).unwrap_err();
         assert_eq!(e, BadGripperMessage::State(3));
+        let measured = GripperStateMsg {
+            width_m: Some(0.0425),
+            ..m
+        };
+        assert_eq!(
+            GripperStateMsg::decode(&measured.encode()).unwrap(),
+            measured
+        );
+        let e = GripperStateMsg::decode(br#"{"stamp_nanos":1,"state":0,"width_m":-0.1}"#);
+        assert_eq!(e.unwrap_err(), BadGripperMessage::Width("-0.1".into()));
         let schema: serde_json::Value = serde_json::from_str(GRIPPER_SCHEMA).unwrap();
         assert_eq!(schema["title"], GRIPPER_SCHEMA_NAME);
     }

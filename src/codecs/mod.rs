@@ -4,6 +4,7 @@
 
 pub mod action_json;
 pub mod action_record;
+pub mod extrinsics;
 pub mod foxglove_json;
 pub mod foxglove_proto;
 pub mod gripper;

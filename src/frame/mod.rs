@@ -255,6 +255,25 @@ pub struct Calibration {
 pub struct Pose {
     pub origin: FrameOrigin,
     pub world_from_camera: Isometry3<f64>,
+    /// What the arm reported with this pose, for poses from `dmdflow franka`.
+    pub arm: Option<ArmReading>,
+}
+
+/// The arm's side of a camera pose from `dmdflow franka`: the extrinsics the pose was made
+/// with (`world_from_camera = O_T_EE * ee_from_camera`) and the gripper at that robot state.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ArmReading {
+    pub ee_from_camera: Isometry3<f64>,
+    pub gripper: Option<GripperReading>,
+}
+
+/// The gripper as the bridge read it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct GripperReading {
+    /// The opening between the fingers (m).
+    pub width_m: f64,
+    /// 0 open, 1 closed, -1 closing, -2 opening (the `/gripper` topic's states).
+    pub state: i8,
 }
 
 #[derive(Debug, Clone)]
@@ -264,6 +283,17 @@ pub struct PosedImage {
     pub intrinsics: Intrinsics,
     /// Gripper state at this frame where the log has one (0 open, 1 closed).
     pub gripper: Option<f64>,
+    /// The arm's extrinsics and gripper width at this frame, where the poses came from the
+    /// arm (`dmdflow franka`): what a recording writes beside the pose.
+    pub arm: Option<ArmAtFrame>,
+}
+
+/// The arm at an image's capture time.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ArmAtFrame {
+    pub ee_from_camera: Isometry3<f64>,
+    /// Interpolated between the bracketing poses' readings, where both had one.
+    pub gripper_width_m: Option<f64>,
 }
 
 /// The camera poses (and gripper states) of one whole trajectory, by frame sequence number,

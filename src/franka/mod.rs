@@ -4,6 +4,7 @@
 
 pub mod bridge;
 pub mod engine;
+pub mod gripper;
 pub mod guide;
 pub mod history;
 pub mod interpolate;

@@ -1,7 +1,8 @@
 //! The arm's camera poses for the engine: a tap on the link hands every n-th robot state to a
 //! named publisher thread, which sends the hand camera's pose (`O_T_EE * ee_from_camera`)
-//! over shared memory, stamped on the wall clock when the state reached the bridge and with
-//! the robot's own time beside it. The 1 kHz loop only ever does a `try_send`.
+//! over shared memory, stamped on the wall clock when the state reached the bridge, with the
+//! robot's own time, the extrinsics and the gripper's latest reading (`franka::gripper`)
+//! beside it. The 1 kHz loop only ever does a `try_send`.
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -11,11 +12,12 @@ use std::time::Duration;
 use crossbeam_channel::{Receiver, RecvTimeoutError, Sender, TrySendError};
 use nalgebra::Isometry3;
 
+use super::gripper::LatestGripper;
 use super::link::{ArmLink, ArmState, LinkError};
 use crate::clock::wall_clock_nanos;
 use crate::transport::shm::{
-    POSE_PAYLOAD_BYTES, ShmEncoding, ShmError, ShmHeader, ShmPublisher, encode_pose_payload,
-    pose_to_wire,
+    POSE_PAYLOAD_BYTES, PosePayload, ShmEncoding, ShmError, ShmHeader, ShmPublisher,
+    encode_pose_payload, pose_to_wire,
 };
 
 /// One robot state as the publisher gets it.
@@ -91,18 +93,25 @@ pub struct PublisherReport {
     pub error: Option<String>,
 }
 
+/// What goes out with every pose besides the arm's state.
+pub struct PoseExtras {
+    pub ee_from_camera: Isometry3<f64>,
+    /// The gripper's latest reading, where one is read (`--gripper`).
+    pub gripper: Option<Arc<LatestGripper>>,
+}
+
 /// Opens `service` now (so a bad name fails at once) and publishes the poses from the loop on
 /// a thread until `stop` is set or the loop is gone.
 pub fn spawn_publisher(
     service: &str,
     from_loop: Receiver<ArmPose>,
-    ee_from_camera: Isometry3<f64>,
+    extras: PoseExtras,
     stop: Arc<AtomicBool>,
 ) -> Result<JoinHandle<PublisherReport>, ShmError> {
     let publisher = ShmPublisher::open(service, POSE_PAYLOAD_BYTES)?;
     let thread = std::thread::Builder::new()
         .name("franka-poses".into())
-        .spawn(move || publish(&publisher, &from_loop, &ee_from_camera, &stop));
+        .spawn(move || publish(&publisher, &from_loop, &extras, &stop));
     thread.map_err(|e| ShmError::Port {
         service: service.to_owned(),
         action: "start the pose publisher thread",
@@ -128,7 +137,7 @@ pub fn pose_header(pose: &ArmPose, ee_from_camera: &Isometry3<f64>, sequence: u6
 fn publish(
     publisher: &ShmPublisher,
     from_loop: &Receiver<ArmPose>,
-    ee_from_camera: &Isometry3<f64>,
+    extras: &PoseExtras,
     stop: &AtomicBool,
 ) -> PublisherReport {
     let mut report = PublisherReport::default();
@@ -138,8 +147,13 @@ fn publish(
             Err(RecvTimeoutError::Timeout) => continue,
             Err(RecvTimeoutError::Disconnected) => break,
         };
-        let header = pose_header(&pose, ee_from_camera, report.published);
-        if let Err(e) = publisher.publish(&header, &encode_pose_payload(pose.robot_nanos)) {
+        let header = pose_header(&pose, &extras.ee_from_camera, report.published);
+        let payload = PosePayload {
+            robot_nanos: pose.robot_nanos,
+            gripper: extras.gripper.as_ref().and_then(|g| g.get()),
+            ee_from_camera: extras.ee_from_camera,
+        };
+        if let Err(e) = publisher.publish(&header, &encode_pose_payload(&payload)) {
             report.error = Some(e.to_string());
             break;
         }

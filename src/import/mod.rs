@@ -318,6 +318,7 @@ impl LogBuilder {
             stamp_nanos,
             frame: Some(frame),
             state,
+            width_m: None,
         };
         self.writer
             .write_json(

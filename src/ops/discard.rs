@@ -82,6 +82,7 @@ mod tests {
         let pose = crate::frame::Pose {
             origin,
             world_from_camera: nalgebra::Isometry3::identity(),
+            arm: None,
         };
         sink.process(0, Frame::Pose(std::sync::Arc::new(pose)), &mut out)
             .unwrap();

@@ -165,6 +165,7 @@ mod tests {
                 stamp_nanos: 100 * sequence,
             },
             world_from_camera: nalgebra::Isometry3::translation(1.0, 2.0, 3.0),
+            arm: None,
         }))
     }
 

@@ -107,6 +107,7 @@ impl OperatorKind for McapSink {
             // Unconnected inputs never deliver: they count as ended from the start.
             ended: std::array::from_fn(|p| !ctx.is_connected(Self::INPUTS[p].name)),
             last_intrinsics: None,
+            last_extrinsics: None,
         })))
     }
 }
@@ -120,6 +121,17 @@ struct McapSinkNode {
     queues: [VecDeque<Frame>; PORTS],
     ended: [bool; PORTS],
     last_intrinsics: Option<Intrinsics>,
+    /// The arm's extrinsics last written (a recording on the arm writes them once, and again
+    /// only if they change).
+    last_extrinsics: Option<nalgebra::Isometry3<f64>>,
+}
+
+/// A message in one of dmdflow's own JSON schemas.
+struct JsonMessage {
+    topic: String,
+    schema_name: &'static str,
+    schema: &'static str,
+    data: Vec<u8>,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -141,6 +153,12 @@ pub enum McapSinkError {
     },
     #[error("mcap-sink used before start")]
     NotStarted,
+    #[error("{log} frame {sequence}: gripper state {state} is not 0, 1, -1 or -2")]
+    GripperState {
+        log: String,
+        sequence: u64,
+        state: f64,
+    },
 }
 
 impl McapSinkNode {
@@ -211,6 +229,7 @@ impl McapSinkNode {
     fn write(&mut self, frame: &Frame) -> Result<(), BoxError> {
         let stamp = frame.origin().stamp_nanos;
         let mut messages: Vec<(String, Message)> = Vec::new();
+        let mut json: Vec<JsonMessage> = Vec::new();
         let pose_message = |stamp_nanos, pose: &nalgebra::Isometry3<f64>| {
             Message::Pose(PoseMsg::from_isometry(stamp_nanos, "world", pose))
         };
@@ -229,6 +248,7 @@ impl McapSinkNode {
                     self.topic("pose"),
                     pose_message(stamp, &p.world_from_camera),
                 ));
+                json.extend(self.arm_messages(p)?);
             }
             Frame::Image(i) => messages.push(self.image_message(i)?),
             Frame::CompressedImage(c) => {
@@ -275,7 +295,57 @@ impl McapSinkNode {
         for (topic, message) in messages {
             writer.write(&topic, &message, stamp, stamp)?;
         }
+        for m in json {
+            writer.write_json(&m.topic, m.schema_name, m.schema.as_bytes(), &m.data, stamp)?;
+        }
         Ok(())
+    }
+
+    /// The gripper state of a posed image (with the arm's width, where it came from the arm)
+    /// on `/gripper`, and the arm's extrinsics when they are new.
+    fn arm_messages(
+        &mut self,
+        p: &crate::frame::PosedImage,
+    ) -> Result<Vec<JsonMessage>, McapSinkError> {
+        use crate::codecs::extrinsics::{EXTRINSICS_SCHEMA, EXTRINSICS_SCHEMA_NAME, ExtrinsicsMsg};
+        use crate::codecs::gripper::{GRIPPER_SCHEMA, GRIPPER_SCHEMA_NAME, GRIPPER_TOPIC};
+        let stamp = p.image.origin.stamp_nanos;
+        let mut out = Vec::new();
+        if let Some(arm) = &p.arm
+            && self.last_extrinsics != Some(arm.ee_from_camera)
+        {
+            self.last_extrinsics = Some(arm.ee_from_camera);
+            let msg = ExtrinsicsMsg::new(stamp, &p.image.frame_id, &arm.ee_from_camera);
+            out.push(JsonMessage {
+                topic: self.topic("extrinsics"),
+                schema_name: EXTRINSICS_SCHEMA_NAME,
+                schema: EXTRINSICS_SCHEMA,
+                data: msg.encode(),
+            });
+        }
+        if let Some(state) = p.gripper {
+            let valid = [0.0, 1.0, -1.0, -2.0].contains(&state);
+            if !valid {
+                return Err(McapSinkError::GripperState {
+                    log: p.image.origin.log.to_string(),
+                    sequence: p.image.origin.sequence,
+                    state,
+                });
+            }
+            let msg = crate::codecs::gripper::GripperStateMsg {
+                stamp_nanos: stamp,
+                frame: Some(p.image.origin.sequence),
+                state: state as i8,
+                width_m: p.arm.and_then(|a| a.gripper_width_m),
+            };
+            out.push(JsonMessage {
+                topic: GRIPPER_TOPIC.to_owned(),
+                schema_name: GRIPPER_SCHEMA_NAME,
+                schema: GRIPPER_SCHEMA,
+                data: msg.encode(),
+            });
+        }
+        Ok(out)
     }
 
     /// Writes queued frames in (time, input port, sequence) order as far as every open input

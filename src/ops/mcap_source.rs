@@ -261,6 +261,7 @@ impl At {
             Frame::Pose(Arc::new(Pose {
                 origin: self.origin(stamp_nanos),
                 world_from_camera,
+                arm: None,
             })),
         ))
     }

@@ -13,7 +13,9 @@ use nalgebra::Isometry3;
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
-use crate::frame::{Calibration, Frame, FrameKind, Image, Intrinsics, Pose, PosedImage};
+use crate::frame::{
+    ArmAtFrame, ArmReading, Calibration, Frame, FrameKind, Image, Intrinsics, Pose, PosedImage,
+};
 use crate::geometry::interpolate;
 use crate::geometry::trajectory::{self, TrajectoryFormat};
 use crate::operator::{
@@ -217,7 +219,7 @@ impl OperatorKind for PoseJoin {
                     poses.by_index.insert(i, p.world_from_camera);
                 }
                 if let Some(t) = p.stamp_nanos {
-                    poses.by_time.push_back((t, p.world_from_camera));
+                    poses.by_time.push_back((t, p.world_from_camera, None));
                 }
             }
             poses.ended = true;
@@ -322,7 +324,8 @@ pub enum PoseJoinError {
 
 #[derive(Default)]
 struct PoseTable {
-    by_time: VecDeque<(u64, Isometry3<f64>)>,
+    /// Stamp, pose and what the arm said with it (poses from `dmdflow franka`).
+    by_time: VecDeque<(u64, Isometry3<f64>, Option<ArmReading>)>,
     by_index: BTreeMap<u64, Isometry3<f64>>,
     /// No more poses will come (the input ended, or they came from a file).
     ended: bool,
@@ -333,21 +336,27 @@ struct PoseTable {
 
 /// What the pose table says about an image time.
 enum Lookup {
-    Found(Isometry3<f64>),
+    Found(Isometry3<f64>, Option<ArmAtFrame>),
     /// A later pose may still bracket it.
     Wait,
+    /// Captured before the pose stream began: online, not data loss (the stream starts at
+    /// its first pose), filtered and counted.
+    BeforeFirstPose,
     Missing(&'static str, String),
 }
 
 impl PoseTable {
-    fn at_time(&self, stamp: u64, max_gap: u64) -> Lookup {
-        let after = self.by_time.partition_point(|(t, _)| *t < stamp);
+    /// `online`: the poses are live, so an image before the first is before the stream began.
+    fn at_time(&self, stamp: u64, max_gap: u64, online: bool) -> Lookup {
+        let after = self.by_time.partition_point(|(t, ..)| *t < stamp);
         match (
             after.checked_sub(1).and_then(|i| self.by_time.get(i)),
             self.by_time.get(after),
         ) {
-            (_, Some((t, pose))) if *t == stamp => Lookup::Found(*pose),
-            (Some((t0, p0)), Some((t1, p1))) => {
+            (_, Some((t, pose, arm))) if *t == stamp => {
+                Lookup::Found(*pose, arm_between(arm.as_ref(), arm.as_ref(), 0.0))
+            }
+            (Some((t0, p0, a0)), Some((t1, p1, a1))) => {
                 if t1 - t0 > max_gap {
                     Lookup::Missing(
                         "pose-gap",
@@ -357,16 +366,21 @@ impl PoseTable {
                         ),
                     )
                 } else {
-                    Lookup::Found(interpolate(p0, p1, (stamp - t0) as f64 / (t1 - t0) as f64))
+                    let f = (stamp - t0) as f64 / (t1 - t0) as f64;
+                    Lookup::Found(
+                        interpolate(p0, p1, f),
+                        arm_between(a0.as_ref(), a1.as_ref(), f),
+                    )
                 }
             }
             (_, None) if !self.ended => Lookup::Wait,
-            (None, Some((t0, _))) if self.trimmed => Lookup::Missing(
+            (None, Some((t0, ..))) if self.trimmed => Lookup::Missing(
                 "older-than-history",
                 format!("before the pose history, which starts at {t0} ns"),
             ),
+            (None, _) if online => Lookup::BeforeFirstPose,
             (None, _) => Lookup::Missing("no-pose", "before the first pose".to_owned()),
-            (Some((t0, _)), None) => {
+            (Some((t0, ..)), None) => {
                 Lookup::Missing("no-pose", format!("after the last pose at {t0} ns"))
             }
         }
@@ -376,9 +390,39 @@ impl PoseTable {
     fn prune_before(&mut self, stamp: u64) {
         let keep_from = self
             .by_time
-            .partition_point(|(t, _)| *t < stamp)
+            .partition_point(|(t, ..)| *t < stamp)
             .saturating_sub(1);
         self.by_time.drain(..keep_from);
+    }
+}
+
+/// The arm between two bracketing poses' readings, `f` of the way from the first: the
+/// extrinsics of the first (they do not change within a run), the gripper width interpolated
+/// where both poses had one.
+fn arm_between(a0: Option<&ArmReading>, a1: Option<&ArmReading>, f: f64) -> Option<ArmAtFrame> {
+    let first = a0.or(a1)?;
+    let gripper_width_m = match (a0.and_then(|a| a.gripper), a1.and_then(|a| a.gripper)) {
+        (Some(g0), Some(g1)) => Some(g0.width_m + (g1.width_m - g0.width_m) * f),
+        (g0, g1) => g0.or(g1).map(|g| g.width_m),
+    };
+    Some(ArmAtFrame {
+        ee_from_camera: first.ee_from_camera,
+        gripper_width_m,
+    })
+}
+
+impl PoseTable {
+    /// The gripper state the arm reported with the pose nearest `stamp` (a state is discrete:
+    /// not interpolated).
+    fn gripper_state_near(&self, stamp: u64) -> Option<i8> {
+        let after = self.by_time.partition_point(|(t, ..)| *t < stamp);
+        let candidates = [after.checked_sub(1), Some(after)];
+        candidates
+            .into_iter()
+            .flatten()
+            .filter_map(|i| self.by_time.get(i))
+            .min_by_key(|(t, ..)| t.abs_diff(stamp))
+            .and_then(|(_, _, arm)| arm.and_then(|a| a.gripper).map(|g| g.state))
     }
 }
 
@@ -434,11 +478,12 @@ impl PoseJoinOperator {
     fn drain(&mut self, out: &mut Emitter) -> Result<(), BoxError> {
         while let Some(image) = self.pending.front() {
             let lookup = match self.match_by {
-                MatchBy::Time => self
-                    .poses
-                    .at_time(image.origin.stamp_nanos, self.max_gap_nanos),
+                MatchBy::Time => {
+                    self.poses
+                        .at_time(image.origin.stamp_nanos, self.max_gap_nanos, self.online)
+                }
                 MatchBy::Index => match self.poses.by_index.get(&image.origin.sequence) {
-                    Some(p) => Lookup::Found(*p),
+                    Some(p) => Lookup::Found(*p, None),
                     None => Lookup::Missing(
                         "no-pose",
                         format!(
@@ -451,20 +496,33 @@ impl PoseJoinOperator {
             let stamp = image.origin.stamp_nanos;
             let waited = crate::clock::wall_clock_nanos().saturating_sub(stamp);
             let lookup = match lookup {
-                // Live, a pose after the image must come within the gap, or it never will.
+                // Live, a pose after the image must come within the gap, or it never will;
+                // while none has come at all, the arm's stream has not begun.
+                Lookup::Wait
+                    if self.online
+                        && waited > self.max_gap_nanos
+                        && self.poses.by_time.is_empty() =>
+                {
+                    Lookup::BeforeFirstPose
+                }
                 Lookup::Wait if self.online && waited > self.max_gap_nanos => Lookup::Missing(
                     "stale-poses",
                     format!(
                         "no pose after it {} ms after capture (the newest is at {} ns)",
                         waited / 1_000_000,
-                        self.poses.by_time.back().map_or(0, |(t, _)| *t)
+                        self.poses.by_time.back().map_or(0, |(t, ..)| *t)
                     ),
                 ),
                 other => other,
             };
-            let world_from_camera = match lookup {
+            let (world_from_camera, arm) = match lookup {
                 Lookup::Wait => return Ok(()),
-                Lookup::Found(p) => p,
+                Lookup::Found(p, arm) => (p, arm),
+                Lookup::BeforeFirstPose => {
+                    self.pending.pop_front();
+                    out.filter("before-first-pose");
+                    continue;
+                }
                 Lookup::Missing(reason, why) => {
                     let image = self.pending.pop_front().expect("front exists");
                     out.skip(reason, || {
@@ -496,11 +554,17 @@ impl PoseJoinOperator {
             // Frames taken while the gripper moves (a negative state) stay: the reference
             // leaves them in the trajectory and only synthesizes no views of them
             // (`perturb-sample`) and pairs none of them (`nvs-pairs`).
-            let gripper = self.gripper.of(&image.origin);
+            // A gripper file or topic named in the graph wins over the arm's own reading.
+            let gripper = self.gripper.of(&image.origin).or_else(|| {
+                self.poses
+                    .gripper_state_near(image.origin.stamp_nanos)
+                    .map(f64::from)
+            });
             if out.is_connected(POSES_OUT) {
                 let pose = Pose {
                     origin: image.origin.clone(),
                     world_from_camera,
+                    arm: None,
                 };
                 out.emit(POSES_OUT, Frame::Pose(Arc::new(pose)))?;
             }
@@ -511,6 +575,7 @@ impl PoseJoinOperator {
                     world_from_camera,
                     intrinsics,
                     gripper,
+                    arm,
                 })),
             )?;
         }
@@ -519,7 +584,7 @@ impl PoseJoinOperator {
 
     fn add_pose(&mut self, pose: &Pose) -> Result<(), BoxError> {
         let stamp = pose.origin.stamp_nanos;
-        if let Some((latest, _)) = self.poses.by_time.back()
+        if let Some((latest, ..)) = self.poses.by_time.back()
             && stamp < *latest
         {
             return Err(PoseJoinError::OutOfOrder {
@@ -531,11 +596,15 @@ impl PoseJoinOperator {
         }
         self.poses
             .by_time
-            .push_back((stamp, pose.world_from_camera));
+            .push_back((stamp, pose.world_from_camera, pose.arm));
         if self.online {
             let oldest = stamp.saturating_sub(self.history_nanos);
             while self.poses.by_time.len() > 1
-                && self.poses.by_time.front().is_some_and(|(t, _)| *t < oldest)
+                && self
+                    .poses
+                    .by_time
+                    .front()
+                    .is_some_and(|(t, ..)| *t < oldest)
             {
                 self.poses.by_time.pop_front();
                 self.poses.trimmed = true;
@@ -640,6 +709,7 @@ mod tests {
                 Translation3::new(x, 0.0, 0.0),
                 UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw),
             ),
+            arm: None,
         }))
     }
 
@@ -768,7 +838,7 @@ mod tests {
                 .unwrap();
         }
         assert_eq!(
-            op.poses.by_time.front().map(|(t, _)| *t),
+            op.poses.by_time.front().map(|(t, ..)| *t),
             Some(4_000_000_000)
         );
         op.process(IMAGES, image(0, 2_000), &mut out).unwrap();
@@ -791,5 +861,44 @@ mod tests {
         op.process(IMAGES, image(3, future), &mut out).unwrap();
         op.tick(&mut out).unwrap();
         assert_eq!(op.pending.len(), 1);
+    }
+
+    fn arm_pose(stamp_ms: u64, x: f64, width_m: f64, state: i8) -> Frame {
+        let Frame::Pose(p) = pose(stamp_ms, x, 0.0) else {
+            panic!("pose() makes poses")
+        };
+        Frame::Pose(Arc::new(Pose {
+            arm: Some(ArmReading {
+                ee_from_camera: Isometry3::translation(0.0, 0.0, 0.1),
+                gripper: Some(crate::frame::GripperReading { width_m, state }),
+            }),
+            ..(*p).clone()
+        }))
+    }
+
+    #[test]
+    fn online_the_arm_reading_goes_with_the_image_and_images_before_the_first_pose_are_filtered() {
+        let mut op = operator(0.5);
+        op.online = true;
+        let (mut out, rx, counters) = Emitter::capture(2);
+        // Captured before the arm's first pose: the stream had not begun.
+        op.process(IMAGES, image(0, 50), &mut out).unwrap();
+        op.process(POSES, arm_pose(100, 0.0, 0.08, 0), &mut out)
+            .unwrap();
+        op.process(POSES, arm_pose(200, 1.0, 0.06, -1), &mut out)
+            .unwrap();
+        // A quarter of the way: the width interpolated, the state of the nearer pose.
+        op.process(IMAGES, image(1, 125), &mut out).unwrap();
+        op.process(IMAGES, image(2, 190), &mut out).unwrap();
+        let posed: Vec<Frame> = rx[POSED].try_iter().collect();
+        let [Frame::PosedImage(a), Frame::PosedImage(b)] = posed.as_slice() else {
+            panic!("expected two posed images, got {}", posed.len());
+        };
+        let arm = a.arm.unwrap();
+        assert!((arm.gripper_width_m.unwrap() - 0.075).abs() < 1e-12);
+        assert_eq!(arm.ee_from_camera, Isometry3::translation(0.0, 0.0, 0.1));
+        assert_eq!((a.gripper, b.gripper), (Some(0.0), Some(-1.0)));
+        assert_eq!(counters.filtered.lock().unwrap()["before-first-pose"], 1);
+        assert!(counters.skipped.lock().unwrap().is_empty());
     }
 }

@@ -14,8 +14,8 @@ use serde::Deserialize;
 
 use crate::clock::wall_clock_nanos;
 use crate::frame::{
-    Action, CompressedImage, Frame, FrameKind, FrameOrigin, HoldReason, Image, ImageFormat,
-    PixelFormat, PixelMap, Pose,
+    Action, ArmReading, CompressedImage, Frame, FrameKind, FrameOrigin, HoldReason, Image,
+    ImageFormat, PixelFormat, PixelMap, Pose,
 };
 use crate::operator::{
     BoxError, Built, NodeContext, OperatorKind, ParamProblem, PortSpec, Produced, Source,
@@ -157,11 +157,21 @@ impl ShmSourceNode {
         Ok(())
     }
 
-    fn pose(&self, header: &ShmHeader) -> Option<Frame> {
+    /// The camera pose a sample's header carries, with the arm's reading from the payload of
+    /// a pose sample (one whose payload does not decode is refused by `frame`).
+    fn pose(&self, header: &ShmHeader, payload: &[u8]) -> Option<Frame> {
         let world_from_camera = pose_from_wire(header.world_from_camera.as_ref()?)?;
+        let arm = (header.encoding == ShmEncoding::Pose)
+            .then(|| crate::transport::shm::decode_pose_payload(payload).ok())
+            .flatten()
+            .map(|p| ArmReading {
+                ee_from_camera: p.ee_from_camera,
+                gripper: p.gripper,
+            });
         Some(Frame::Pose(Arc::new(Pose {
             origin: self.origin(header),
             world_from_camera,
+            arm,
         })))
     }
 
@@ -187,10 +197,10 @@ impl ShmSourceNode {
                     sequence: header.sequence,
                 });
             }
-            if crate::transport::shm::decode_pose_payload(&payload).is_none() {
+            if let Err(error) = crate::transport::shm::decode_pose_payload(&payload) {
                 return Err(MalformedFrame::PoseSamplePayload {
                     sequence: header.sequence,
-                    found: payload.len(),
+                    error,
                 });
             }
         }
@@ -203,7 +213,7 @@ impl ShmSourceNode {
         payload: bytes::Bytes,
     ) -> Result<Option<(usize, Frame)>, MalformedFrame> {
         if let Some(pose) = header.world_from_camera
-            && self.pose(&header).is_none()
+            && pose_from_wire(&pose).is_none()
         {
             return Err(MalformedFrame::Pose {
                 sequence: header.sequence,
@@ -284,7 +294,7 @@ impl Source for ShmSourceNode {
                 self.peer_alive = true;
                 self.last_frame = Some(Instant::now());
                 self.last_sequence = header.sequence;
-                let pose = self.pose(&header);
+                let pose = self.pose(&header, &payload);
                 match self.frame(header, payload) {
                     Ok(frame) => {
                         // The pose first: the guard waits for it, never the other way round.

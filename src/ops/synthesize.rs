@@ -588,6 +588,7 @@ mod tests {
             world_from_camera,
             intrinsics: k,
             gripper: None,
+            arm: None,
         });
         let trajectory = Arc::new(Trajectory {
             log: Arc::from("scene.mcap"),

@@ -40,24 +40,83 @@ pub enum ShmEncoding {
     Png,
     /// An action record (`ACTION_BYTES`), see [`encode_action`].
     Action,
-    /// A pose alone (the header's `world_from_camera`), with the robot's own time in the
-    /// payload ([`POSE_PAYLOAD_BYTES`], see [`encode_pose_payload`]): the arm's camera pose
-    /// from `dmdflow franka`.
+    /// A pose alone (the header's `world_from_camera`), with the robot's own time, the
+    /// gripper and the extrinsics in the payload ([`POSE_PAYLOAD_BYTES`], see
+    /// [`encode_pose_payload`]): the arm's camera pose from `dmdflow franka`.
     Pose,
 }
 
-/// The payload of a pose sample: the robot's time of the state, nanoseconds since the
-/// bridge's first state (u64, little-endian).
-pub const POSE_PAYLOAD_BYTES: usize = 8;
+/// The payload of a pose sample (little-endian): the robot's time of the state in
+/// nanoseconds since the bridge's first state (u64); the gripper's opening width in metres
+/// and its state (0 open, 1 closed, -1 closing, -2 opening) as two f64, NaN where the arm has
+/// no gripper read; and the extrinsics `ee_from_camera` the camera pose was made with
+/// (x, y, z, qx, qy, qz, qw as f64), so a recording keeps its calibration.
+pub const POSE_PAYLOAD_BYTES: usize = 8 + 2 * 8 + 7 * 8;
 
-/// The payload of a pose sample.
-pub fn encode_pose_payload(robot_nanos: u64) -> [u8; POSE_PAYLOAD_BYTES] {
-    robot_nanos.to_le_bytes()
+/// What a pose sample carries besides the camera pose in its header.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PosePayload {
+    pub robot_nanos: u64,
+    pub gripper: Option<crate::frame::GripperReading>,
+    pub ee_from_camera: nalgebra::Isometry3<f64>,
 }
 
-/// The robot time a pose sample carries; None for a payload of the wrong size.
-pub fn decode_pose_payload(payload: &[u8]) -> Option<u64> {
-    Some(u64::from_le_bytes(payload.try_into().ok()?))
+/// The payload of a pose sample.
+pub fn encode_pose_payload(payload: &PosePayload) -> [u8; POSE_PAYLOAD_BYTES] {
+    let mut out = [0u8; POSE_PAYLOAD_BYTES];
+    out[..8].copy_from_slice(&payload.robot_nanos.to_le_bytes());
+    let (width, state) = payload
+        .gripper
+        .map_or((f64::NAN, f64::NAN), |g| (g.width_m, f64::from(g.state)));
+    let numbers = [width, state]
+        .into_iter()
+        .chain(pose_to_wire(&payload.ee_from_camera));
+    for (chunk, value) in out[8..].chunks_exact_mut(8).zip(numbers) {
+        chunk.copy_from_slice(&value.to_le_bytes());
+    }
+    out
+}
+
+/// Why a pose sample's payload is not one.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum PosePayloadError {
+    #[error("the payload is {0} bytes, expected {POSE_PAYLOAD_BYTES}")]
+    Length(usize),
+    #[error(
+        "the gripper reading (width {width} m, state {state}) is not a width >= 0 and a state of 0, 1, -1 or -2"
+    )]
+    Gripper { width: f64, state: f64 },
+    #[error("the extrinsics ee_from_camera {0:?} are not a finite rigid pose")]
+    Extrinsics([f64; 7]),
+}
+
+/// What a pose sample's payload says.
+pub fn decode_pose_payload(payload: &[u8]) -> Result<PosePayload, PosePayloadError> {
+    if payload.len() != POSE_PAYLOAD_BYTES {
+        return Err(PosePayloadError::Length(payload.len()));
+    }
+    let mut numbers = [0f64; 9];
+    for (value, chunk) in numbers.iter_mut().zip(payload[8..].chunks_exact(8)) {
+        *value = f64::from_le_bytes(chunk.try_into().expect("8-byte chunks"));
+    }
+    let robot_nanos = u64::from_le_bytes(payload[..8].try_into().expect("8 bytes"));
+    let [width, state, wire @ ..] = numbers;
+    let gripper = if width.is_nan() && state.is_nan() {
+        None
+    } else if width >= 0.0 && width.is_finite() && [0.0, 1.0, -1.0, -2.0].contains(&state) {
+        Some(crate::frame::GripperReading {
+            width_m: width,
+            state: state as i8,
+        })
+    } else {
+        return Err(PosePayloadError::Gripper { width, state });
+    };
+    let ee_from_camera = pose_from_wire(&wire).ok_or(PosePayloadError::Extrinsics(wire))?;
+    Ok(PosePayload {
+        robot_nanos,
+        gripper,
+        ee_from_camera,
+    })
 }
 
 impl ShmEncoding {
@@ -188,10 +247,11 @@ pub enum MalformedFrame {
     Action { sequence: u64 },
     #[error("frame {sequence}: a pose sample without a pose")]
     PoseSampleWithoutPose { sequence: u64 },
-    #[error(
-        "frame {sequence}: a pose sample's payload is {found} bytes, expected {POSE_PAYLOAD_BYTES}"
-    )]
-    PoseSamplePayload { sequence: u64, found: usize },
+    #[error("frame {sequence}: a pose sample's payload: {error}")]
+    PoseSamplePayload {
+        sequence: u64,
+        error: PosePayloadError,
+    },
 }
 
 impl ShmHeader {
@@ -545,6 +605,38 @@ impl ShmSubscriber {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_pose_payload_round_trips_and_a_bad_one_says_what_is_wrong() {
+        let payload = PosePayload {
+            robot_nanos: 12_000_000,
+            gripper: Some(crate::frame::GripperReading {
+                width_m: 0.042,
+                state: -2,
+            }),
+            ee_from_camera: nalgebra::Isometry3::translation(0.0, 0.05, 0.1),
+        };
+        let bytes = encode_pose_payload(&payload);
+        assert_eq!(decode_pose_payload(&bytes), Ok(payload));
+        let without = PosePayload {
+            gripper: None,
+            ..payload
+        };
+        assert_eq!(
+            decode_pose_payload(&encode_pose_payload(&without)),
+            Ok(without)
+        );
+        assert_eq!(
+            decode_pose_payload(&bytes[..8]),
+            Err(PosePayloadError::Length(8))
+        );
+        let mut bad = bytes;
+        bad[16..24].copy_from_slice(&3.0f64.to_le_bytes());
+        assert!(matches!(
+            decode_pose_payload(&bad),
+            Err(PosePayloadError::Gripper { state, .. }) if state == 3.0
+        ));
+    }
 
     #[test]
     fn header_round_trips_and_rejects_garbage() {

@@ -129,7 +129,16 @@ fn the_bridge_publishes_the_camera_pose_and_pose_join_gives_it_to_every_frame() 
         let ((h0, p0), (h1, p1)) = (&pair[0], &pair[1]);
         assert_eq!(h1.encoding, ShmEncoding::Pose);
         assert!(h1.stamp_nanos > h0.stamp_nanos);
-        let step = decode_pose_payload(p1).unwrap() - decode_pose_payload(p0).unwrap();
+        let (a, b) = (
+            decode_pose_payload(p0).unwrap(),
+            decode_pose_payload(p1).unwrap(),
+        );
+        let step = b.robot_nanos - a.robot_nanos;
+        // The extrinsics the poses were made with travel with them, and the simulator's
+        // Franka Hand is read (open: franky-sim starts it at its full width).
+        assert_near("extrinsics", &b.ee_from_camera, &ee_from_camera());
+        let gripper = b.gripper.expect("a gripper reading");
+        assert!(gripper.width_m > 0.01 && gripper.state == 0, "{gripper:?}");
         // Every 10th state; a state the simulator was late with is longer than 1 ms.
         assert!(step >= 9_000_000, "robot time step {step} ns");
     }
@@ -143,14 +152,10 @@ fn the_bridge_publishes_the_camera_pose_and_pose_join_gives_it_to_every_frame() 
         json["poses"]
     );
 
-    // Every frame after the first pose got the arm's pose; none waited on stale poses.
+    // Every frame after the first pose got the arm's pose; the ones before it are filtered
+    // (the stream had not begun), and none was refused.
     let join = report.nodes.iter().find(|n| n.node == "join").unwrap();
-    let refused: Vec<&String> = join.skipped.keys().collect();
-    assert!(
-        refused.iter().all(|r| r.as_str() == "no-pose"),
-        "refused: {:?}",
-        join.skipped
-    );
+    assert!(join.skipped.is_empty(), "refused: {:?}", join.skipped);
     let mut posed = 0;
     let log = dir.path().join("posed.mcap");
     for m in dmdflow::mcapio::LogReader::open(&log, &Default::default()).unwrap() {
@@ -162,9 +167,9 @@ fn the_bridge_publishes_the_camera_pose_and_pose_join_gives_it_to_every_frame() 
             assert_near("joined", &pose, &camera_at_rest);
         }
     }
-    let no_pose = join.skipped.get("no-pose").map_or(0, |s| s.count);
+    let before = join.filtered.get("before-first-pose").copied().unwrap_or(0);
     assert_eq!(
-        posed + no_pose,
+        posed + before,
         15,
         "every frame is posed or before the first pose"
     );

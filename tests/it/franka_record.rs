@@ -1,9 +1,10 @@
 //! Recording a demonstration on the franky-sim FR3 with `graphs/record-franka.toml`: the
 //! bridge moves the arm along a known path (three 2 cm steps) while a live GStreamer test
 //! camera plays; Ctrl-C ends the recording and commits the log; every frame has the arm's
-//! camera pose, the poses at rest match the simulator's through the extrinsics within 1 mm
-//! and 0.005 rad, the official Python reader opens the log, and `graphs/augment.toml` runs on
-//! it. Skipped (with a SKIPPED line) where franky-sim or GStreamer is missing; a failure in CI.
+//! camera pose and the gripper's width and state, the poses at rest match the simulator's
+//! through the extrinsics within 1 mm and 0.005 rad, the extrinsics are in the log, the
+//! official Python reader opens it, and `graphs/augment.toml` and `graphs/to-lerobot.toml`
+//! run on it. Skipped (with a SKIPPED line) where franky-sim or GStreamer is missing; a failure in CI.
 
 use crate::support;
 
@@ -86,6 +87,96 @@ fn interrupt(child: &std::process::Child) {
     assert_eq!(rc, 0, "SIGINT to the recorder");
 }
 
+/// `graphs/record-franka.toml` recording the arm's poses from `poses` into `log`.
+fn start_recorder(poses: &str, log: &std::path::Path) -> support::KillOnDrop {
+    support::KillOnDrop(
+        Command::new(env!("CARGO_BIN_EXE_dmdflow"))
+            .args(["--quiet", "run"])
+            .arg(repo().join("graphs/record-franka.toml"))
+            .args(["--set", &format!("arm.service={poses}")])
+            .args(["--set", &format!("log.path={}", log.display())])
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap(),
+    )
+}
+
+/// Ctrl-C to the recorder, which must commit the log and exit 0: frames captured before the
+/// arm's first pose are filtered (`before-first-pose`), not lost, since the recording begins
+/// at the first pose.
+fn stop_recorder(recorder: &mut support::KillOnDrop) {
+    interrupt(&recorder.0);
+    let status = recorder.0.wait().unwrap();
+    let mut stderr = String::new();
+    if let Some(mut pipe) = recorder.0.stderr.take() {
+        use std::io::Read;
+        let _ = pipe.read_to_string(&mut stderr);
+    }
+    assert!(
+        status.success(),
+        "the recorder failed: {status:?}\n{stderr}"
+    );
+}
+
+/// What a recorded log holds: image stamps, the poses and how many calibrations.
+struct Recorded {
+    images: Vec<u64>,
+    poses: Vec<(u64, Isometry3<f64>)>,
+    calibrations: usize,
+}
+
+/// Reads a recording and checks what every one must have: at least `min_frames` frames, a
+/// pose and a gripper state (franky-sim's Franka Hand, at rest and open, with its width) at
+/// every frame's stamp, the calibration, and the extrinsics the poses were made with, once.
+fn read_recording(log: &std::path::Path, min_frames: usize) -> Recorded {
+    let (mut images, mut poses, mut calibrations) = (Vec::new(), Vec::new(), 0);
+    for m in dmdflow::mcapio::LogReader::open(log, &Default::default()).unwrap() {
+        let m = m.unwrap();
+        match m.message.unwrap() {
+            Message::CompressedImage(_) => images.push(m.log_time_nanos),
+            Message::Pose(p) => poses.push((
+                m.log_time_nanos,
+                dmdflow::geometry::isometry_from_xyz_quat_xyzw(p.translation, p.rotation_xyzw)
+                    .unwrap(),
+            )),
+            Message::Calibration(_) => calibrations += 1,
+            _ => {}
+        }
+    }
+    assert!(
+        images.len() >= min_frames,
+        "only {} frames recorded",
+        images.len()
+    );
+    assert_eq!(
+        images,
+        poses.iter().map(|(t, _)| *t).collect::<Vec<_>>(),
+        "every frame has a pose at its stamp"
+    );
+    assert!(calibrations >= 1);
+    let gripper = dmdflow::mcapio::read_raw_topic(log, "/gripper").unwrap();
+    assert_eq!(
+        gripper.iter().map(|(t, _)| *t).collect::<Vec<_>>(),
+        images,
+        "a gripper state per frame"
+    );
+    for (_, data) in &gripper {
+        let m = dmdflow::codecs::gripper::GripperStateMsg::decode(data).unwrap();
+        let width = m.width_m.expect("the measured width");
+        assert!(m.state == 0 && width > 0.01, "{m:?}");
+    }
+    let extrinsics = dmdflow::mcapio::read_raw_topic(log, "/camera/extrinsics").unwrap();
+    assert_eq!(extrinsics.len(), 1);
+    let logged = dmdflow::codecs::extrinsics::ExtrinsicsMsg::decode(&extrinsics[0].1).unwrap();
+    let (m, r) = distance(&logged, &ee_from_camera());
+    assert!(m < 1e-12 && r < 1e-9, "extrinsics off by {m} m, {r} rad");
+    Recorded {
+        images,
+        poses,
+        calibrations,
+    }
+}
+
 #[test]
 #[allow(
     clippy::too_many_lines,
@@ -133,16 +224,7 @@ fn a_demonstration_recorded_on_the_arm_has_its_poses_and_goes_straight_into_augm
             .unwrap(),
     );
     wait_for_poses(&poses, 10);
-    let mut recorder = support::KillOnDrop(
-        Command::new(exe)
-            .args(["--quiet", "run"])
-            .arg(repo().join("graphs/record-franka.toml"))
-            .args(["--set", &format!("arm.service={poses}")])
-            .args(["--set", &format!("log.path={}", log.display())])
-            .stderr(Stdio::piped())
-            .spawn()
-            .unwrap(),
-    );
+    let mut recorder = start_recorder(&poses, &log);
     // The arm at rest for a second, three steps a second apart, at rest again.
     std::thread::sleep(Duration::from_millis(1500));
     let publisher = ShmPublisher::open(&actions, ACTION_BYTES).unwrap();
@@ -154,19 +236,7 @@ fn a_demonstration_recorded_on_the_arm_has_its_poses_and_goes_straight_into_augm
         std::thread::sleep(Duration::from_millis(1200));
     }
     std::thread::sleep(Duration::from_millis(800));
-    interrupt(&recorder);
-    let status = recorder.wait().unwrap();
-    let mut stderr = String::new();
-    if let Some(mut pipe) = recorder.stderr.take() {
-        use std::io::Read;
-        let _ = pipe.read_to_string(&mut stderr);
-    }
-    // Exit 3 is a camera frame captured before the first pose reached the engine, refused
-    // and counted (`no-pose`); every frame written has its pose (checked below).
-    assert!(
-        matches!(status.code(), Some(0 | 3)),
-        "the recorder failed: {status:?}\n{stderr}"
-    );
+    stop_recorder(&mut recorder);
     let bridge_status = { bridge }.0.wait().unwrap();
     drop(sim);
     assert!(bridge_status.success(), "the bridge failed");
@@ -177,28 +247,11 @@ fn a_demonstration_recorded_on_the_arm_has_its_poses_and_goes_straight_into_augm
     let targets = report["targets"].as_array().unwrap();
     assert_eq!(targets.len(), 3, "{report}");
 
-    // Every frame has its pose, and the calibration is in the log.
-    let (mut images, mut poses, mut calibrations) = (Vec::new(), Vec::new(), 0);
-    for m in dmdflow::mcapio::LogReader::open(&log, &Default::default()).unwrap() {
-        let m = m.unwrap();
-        match m.message.unwrap() {
-            Message::CompressedImage(_) => images.push(m.log_time_nanos),
-            Message::Pose(p) => poses.push((
-                m.log_time_nanos,
-                dmdflow::geometry::isometry_from_xyz_quat_xyzw(p.translation, p.rotation_xyzw)
-                    .unwrap(),
-            )),
-            Message::Calibration(_) => calibrations += 1,
-            _ => {}
-        }
-    }
-    assert!(images.len() >= 30, "only {} frames recorded", images.len());
-    assert_eq!(
+    let Recorded {
         images,
-        poses.iter().map(|(t, _)| *t).collect::<Vec<_>>(),
-        "every frame has a pose at its stamp"
-    );
-    assert!(calibrations >= 1);
+        poses,
+        calibrations,
+    } = read_recording(&log, 30);
     // At rest before the first step: the simulator's start pose through the extrinsics; at
     // rest after the last: its last target (which the arm reached, per the report).
     let start = xyz_quat(&report["start"]) * ee_from_camera();
@@ -229,8 +282,8 @@ fn a_demonstration_recorded_on_the_arm_has_its_poses_and_goes_straight_into_augm
     );
     assert_eq!(
         String::from_utf8_lossy(&listed.stdout).lines().count(),
-        images.len() * 2 + calibrations,
-        "an image and a pose per frame, and the calibration"
+        images.len() * 3 + calibrations + 1,
+        "an image, a pose and a gripper state per frame, the calibration and the extrinsics"
     );
 
     // And augment runs on it as it is.
@@ -275,4 +328,64 @@ fn a_demonstration_recorded_on_the_arm_has_its_poses_and_goes_straight_into_augm
         images.len() as u64,
         "{info}"
     );
+}
+
+/// Guiding, as a lab records: `dmdflow franka --guiding` (the simulator answering
+/// SetGuidingMode as the FR3 does; no hand moves the arm, so it rests) publishes the camera
+/// pose with the gripper, and a demonstration recorded from it has a pose, the gripper and the
+/// extrinsics at every frame, all at the arm's resting pose; Ctrl-C ends the bridge (exit 130).
+#[test]
+fn a_demonstration_recorded_in_guiding_mode_has_the_arms_pose_and_gripper_at_every_frame() {
+    let test = "franka_record::guiding";
+    let python = support::python();
+    if !support::gstreamer_or_skip(test, &["videotestsrc", "timeoverlay", "jpegenc", "appsink"]) {
+        return;
+    }
+    let Some(sim) = support::franka_sim::start_or_skip_with(test, &python, &["--accept-guiding"])
+    else {
+        return;
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let poses = format!("dmdflow/test/record-guiding/{}", std::process::id());
+    let report_path = dir.path().join("guide.json");
+    let log = dir.path().join("demo-001.mcap");
+    let mut bridge = support::KillOnDrop(
+        Command::new(env!("CARGO_BIN_EXE_dmdflow"))
+            .args(["franka", "--robot", &sim.address, "--guiding"])
+            .args(["--poses", &poses, "--pose-rate-hz", "100"])
+            .args(["--ee-from-camera", EE_FROM_CAMERA_ARG])
+            .args(["--realtime", "ignore", "--max-secs", "60"])
+            .arg("--report")
+            .arg(&report_path)
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap(),
+    );
+    wait_for_poses(&poses, 10);
+    let mut recorder = start_recorder(&poses, &log);
+    std::thread::sleep(Duration::from_millis(2500));
+    stop_recorder(&mut recorder);
+    interrupt(&bridge.0);
+    let bridge_status = bridge.0.wait().unwrap();
+    drop(sim);
+    assert_eq!(bridge_status.code(), Some(130), "Ctrl-C ends guiding");
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&report_path).unwrap()).unwrap();
+    assert!(json["guide"]["states"].as_u64().unwrap() > 1000, "{json}");
+    assert_eq!(json["guide"]["bad_states"], 0);
+    assert!(json["poses"]["published"].as_u64().unwrap() > 100, "{json}");
+    let gripper = &json["gripper"];
+    assert!(gripper["readings"].as_u64().unwrap() > 0, "{json}");
+    assert_eq!(gripper["readings"], gripper["open"], "{json}");
+    assert!(gripper["error"].is_null(), "{json}");
+
+    let recorded = read_recording(&log, 10);
+    let rest = recorded.poses[0].1;
+    for (t, pose) in &recorded.poses {
+        let (m, r) = distance(pose, &rest);
+        assert!(
+            m < 1e-4 && r < 1e-3,
+            "at {t} ns the resting arm moved {m} m, {r} rad"
+        );
+    }
 }

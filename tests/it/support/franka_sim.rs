@@ -45,6 +45,12 @@ static NEXT: AtomicU32 = AtomicU32::new(0);
 /// Starts the simulator with `python` on an address of its own (tests run in parallel and
 /// the server always listens on port 1337).
 pub fn start(python: &Path) -> Result<SimRobot, SimError> {
+    start_with(python, &[])
+}
+
+/// `start`, with the runner's own options (`--accept-guiding`: see
+/// `tests/python/franky_sim_server.py`).
+pub fn start_with(python: &Path, options: &[&str]) -> Result<SimRobot, SimError> {
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/python/franky_sim_server.py");
     let n = NEXT.fetch_add(1, Ordering::SeqCst);
     let address = format!(
@@ -56,6 +62,7 @@ pub fn start(python: &Path) -> Result<SimRobot, SimError> {
     let mut child = Command::new(python)
         .arg(&script)
         .arg(&address)
+        .args(options)
         .stdout(Stdio::piped())
         .stderr(Stdio::inherit())
         .spawn()
@@ -95,7 +102,12 @@ pub fn start(python: &Path) -> Result<SimRobot, SimError> {
 /// The simulator, or None after printing a SKIPPED line when it is not installed; in CI
 /// (`CI` set) a missing simulator fails the test instead.
 pub fn start_or_skip(test: &str, python: &Path) -> Option<SimRobot> {
-    match start(python) {
+    start_or_skip_with(test, python, &[])
+}
+
+/// `start_or_skip`, with the runner's own options.
+pub fn start_or_skip_with(test: &str, python: &Path, options: &[&str]) -> Option<SimRobot> {
+    match start_with(python, options) {
         Ok(sim) => Some(sim),
         Err(SimError::Missing(reason)) => {
             if std::env::var_os("CI").is_some() {

@@ -173,8 +173,10 @@ enum BenchCommand {
 
 #[derive(Debug, Subcommand)]
 enum ImportCommand {
-    /// Reference-layout trajectory folders (images/%05d.jpg, camera_trajectory.csv or
-    /// sparse/0/images.txt, optional gripper_state.json): one MCAP log each, OUT/<folder>.mcap.
+    /// Reference-layout trajectory folders (images/%05d.jpg; raw_labels.json,
+    /// camera_trajectory.csv or sparse/0/images.txt; optional gripper_state.json): one MCAP log
+    /// each, OUT/<folder>.mcap. raw_labels.json gives the poses where present, stamped from a
+    /// camera_trajectory.csv beside it (which must hold the same poses) or at --rate-hz.
     Reference {
         /// Trajectory folders.
         #[arg(required = true)]
@@ -185,7 +187,8 @@ enum ImportCommand {
         /// Pinhole intrinsics of the images: FX,FY,CX,CY in pixels.
         #[arg(long, value_name = "FX,FY,CX,CY")]
         intrinsics: String,
-        /// Frame rate, for stamps where the trajectory has no times (COLMAP).
+        /// Frame rate, for stamps where the poses have no times (COLMAP, raw_labels.json
+        /// alone; the reference's GoPro logs are 59.94).
         #[arg(long, default_value_t = 10.0)]
         rate_hz: f64,
         /// Quality gate: a demonstration with more lost frames (no valid pose) is not

@@ -1,7 +1,7 @@
 //! The arm as the bridge loop sees it: a state each cycle, a pose command back. `FciLink` is the
 //! real one over `franka-rs` (a Cartesian pose motion); tests drive the loop through fakes.
 
-use nalgebra::{Isometry3, Matrix3, Rotation3, Translation3, UnitQuaternion};
+use nalgebra::{Isometry3, Matrix3};
 use serde::Serialize;
 
 /// What the loop needs from one robot state.
@@ -51,19 +51,8 @@ pub trait ArmLink {
 /// A column-major homogeneous matrix (libfranka's layout) as a pose; None unless it is a
 /// finite rigid transform.
 pub fn pose_from_column_major(m: &[f64; 16]) -> Option<Isometry3<f64>> {
-    if !m.iter().all(|v| v.is_finite()) {
-        return None;
-    }
     let r = Matrix3::new(m[0], m[4], m[8], m[1], m[5], m[9], m[2], m[6], m[10]);
-    let orthonormal = (r.transpose() * r - Matrix3::identity()).norm() < 1e-6;
-    if !orthonormal || (r.determinant() - 1.0).abs() > 1e-6 {
-        return None;
-    }
-    let rotation = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(r));
-    Some(Isometry3::from_parts(
-        Translation3::new(m[12], m[13], m[14]),
-        rotation,
-    ))
+    crate::geometry::isometry_from_rotation_matrix(&r, [m[12], m[13], m[14]]).ok()
 }
 
 pub fn column_major_from_pose(pose: &Isometry3<f64>) -> [f64; 16] {
@@ -131,7 +120,7 @@ impl ArmLink for FciLink<'_> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use nalgebra::Vector3;
+    use nalgebra::{Translation3, UnitQuaternion, Vector3};
 
     #[test]
     fn poses_round_trip_through_libfranka_layout() {

@@ -1,8 +1,10 @@
 //! Rigid transforms and the project's frame conventions (written out in
 //! `schemas/conventions.md`): `a_from_b` maps points in frame b into frame a; cameras use
-//! OpenCV axes (x right, y down, z forward).
+//! OpenCV axes (x right, y down, z forward). `trajectory` and `raw_labels` read the pose files
+//! written beside image folders.
 
 pub mod fisheye;
+pub mod raw_labels;
 pub mod trajectory;
 
 use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion, Vector3};
@@ -18,6 +20,58 @@ pub fn isometry_from_xyz_quat_xyzw(t: [f64; 3], q: [f64; 4]) -> Option<Isometry3
     Some(Isometry3::from_parts(
         Translation3::new(t[0], t[1], t[2]),
         UnitQuaternion::from_quaternion(quat),
+    ))
+}
+
+/// How far a matrix may be from a rotation (`|R^T R - I|`, Frobenius, and `|det R - 1|`) and
+/// still be taken for one: float32 poses written with 7 digits are off by about 1e-7.
+pub const ROTATION_TOLERANCE: f64 = 1e-6;
+
+/// Why a matrix is not a rigid transform.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct NotRigid {
+    /// `|R^T R - I|` (Frobenius); NaN where an entry is not finite.
+    pub orthonormality: f64,
+    pub determinant: f64,
+}
+
+impl std::fmt::Display for NotRigid {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        if !(self.orthonormality.is_finite() && self.determinant.is_finite()) {
+            return f.write_str("not a rigid transform: an entry is not finite");
+        }
+        write!(
+            f,
+            "not a rigid transform: the rotation part is off a rotation by |R^T R - I| = {:.3e} with det R = {:.6} (at most {ROTATION_TOLERANCE:e} and 1 +- {ROTATION_TOLERANCE:e})",
+            self.orthonormality, self.determinant
+        )
+    }
+}
+
+/// A rigid transform from a rotation matrix and a translation, where the matrix is a rotation
+/// within [`ROTATION_TOLERANCE`] and every entry is finite. The one check of a pose given as
+/// a matrix (robot states, pose files).
+pub fn isometry_from_rotation_matrix(
+    r: &nalgebra::Matrix3<f64>,
+    t: [f64; 3],
+) -> Result<Isometry3<f64>, NotRigid> {
+    let finite = r.iter().chain(&t).all(|v| v.is_finite());
+    let orthonormality = (r.transpose() * r - nalgebra::Matrix3::identity()).norm();
+    let determinant = r.determinant();
+    if !finite
+        || orthonormality > ROTATION_TOLERANCE
+        || (determinant - 1.0).abs() > ROTATION_TOLERANCE
+    {
+        return Err(NotRigid {
+            orthonormality: if finite { orthonormality } else { f64::NAN },
+            determinant: if finite { determinant } else { f64::NAN },
+        });
+    }
+    // Shepperd's method assumes an exact rotation: renormalise what a nearly exact one gives.
+    let q = UnitQuaternion::from_rotation_matrix(&nalgebra::Rotation3::from_matrix_unchecked(*r));
+    Ok(Isometry3::from_parts(
+        Translation3::new(t[0], t[1], t[2]),
+        UnitQuaternion::new_normalize(q.into_inner()),
     ))
 }
 
@@ -151,6 +205,23 @@ mod tests {
             rz * ry * rx,
             epsilon = 1e-12
         );
+    }
+
+    #[test]
+    fn a_rotation_matrix_within_tolerance_is_a_pose_and_anything_else_says_how_far_off() {
+        let q = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), 0.3);
+        let r = q.to_rotation_matrix().into_inner();
+        let pose = isometry_from_rotation_matrix(&r, [1.0, 2.0, 3.0]).unwrap();
+        assert_relative_eq!(pose.rotation.angle(), 0.3, epsilon = 1e-12);
+        assert_relative_eq!(pose.translation.vector, Vector3::new(1.0, 2.0, 3.0));
+        let scaled = isometry_from_rotation_matrix(&(r * 1.01), [0.0; 3]).unwrap_err();
+        assert!(scaled.orthonormality > 0.01, "{scaled:?}");
+        assert!(scaled.to_string().contains("|R^T R - I|"), "{scaled}");
+        let mirrored = r * nalgebra::Matrix3::from_diagonal(&Vector3::new(1.0, 1.0, -1.0));
+        let e = isometry_from_rotation_matrix(&mirrored, [0.0; 3]).unwrap_err();
+        assert_relative_eq!(e.determinant, -1.0, epsilon = 1e-12);
+        let e = isometry_from_rotation_matrix(&r, [f64::INFINITY, 0.0, 0.0]).unwrap_err();
+        assert!(e.to_string().contains("not finite"), "{e}");
     }
 
     #[test]

@@ -66,6 +66,13 @@ pub enum TrajectoryError {
         line: usize,
         message: String,
     },
+    /// A file keyed by image name (`raw_labels.json`) with a bad entry.
+    #[error("{}: key `{key}`: {message}", path.display())]
+    Entry {
+        path: PathBuf,
+        key: String,
+        message: String,
+    },
 }
 
 pub fn read(path: &Path, format: TrajectoryFormat) -> Result<Trajectory, TrajectoryError> {

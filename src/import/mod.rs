@@ -1,7 +1,7 @@
 //! `dmdflow import`: recordings in other layouts turned into MCAP logs the graphs read
 //! (JPEG or PNG images as recorded, camera poses, calibration, gripper state), one log per
-//! trajectory. `reference` reads the reference layout, `tum` an image folder with a TUM
-//! trajectory; both write through [`LogBuilder`].
+//! trajectory. `reference` reads the reference layout (`raw_labels.json` or a camera
+//! trajectory), `tum` an image folder with a TUM trajectory; both write through [`LogBuilder`].
 
 pub mod reference;
 pub mod tum;
@@ -99,6 +99,20 @@ pub enum ImportError {
         lost: u64,
         why: String,
     },
+    #[error("{}: key `{key}` names no image in the folder's images/ (the reference's trainer opens images/KEY for every key)", path.display())]
+    LabelWithoutImage { path: PathBuf, key: String },
+    #[error(
+        "{} and {} disagree on {count} image(s), the first {image}: {detail}. The poses are taken from the first and the stamps from the second only where both hold the same poses: remove the one that is wrong",
+        labels.display(),
+        trajectory.display()
+    )]
+    PoseFilesDisagree {
+        labels: PathBuf,
+        trajectory: PathBuf,
+        image: String,
+        detail: String,
+        count: usize,
+    },
     #[error("--rate-hz must be above 0, found {0}")]
     Rate(f64),
     #[error(transparent)]
@@ -118,6 +132,8 @@ pub struct ImportSummary {
     pub bytes: u64,
     /// The quality gates the demonstration passed, where the importer applies them.
     pub gates: Option<DemoGates>,
+    /// Which file gave the poses (and the stamps), where the importer had a choice.
+    pub poses_from: Option<String>,
 }
 
 impl fmt::Display for ImportSummary {
@@ -137,6 +153,9 @@ impl fmt::Display for ImportSummary {
                 "; {} images dropped ({})",
                 self.dropped, self.dropped_reason
             )?;
+        }
+        if let Some(from) = &self.poses_from {
+            write!(f, "; poses from {from}")?;
         }
         if let Some(g) = self.gates {
             write!(
@@ -347,6 +366,7 @@ impl LogBuilder {
             dropped_reason,
             bytes: summary.bytes,
             gates: None,
+            poses_from: None,
         })
     }
 }

@@ -1,6 +1,7 @@
 //! `dmdflow import reference`: a reference-layout folder made from a recorder log imports to
 //! an MCAP log with the same images (byte for byte), the same poses and the gripper states,
-//! which the augmentation graph then carries into its labels.
+//! which the augmentation graph then carries into its labels; from `raw_labels.json` as from
+//! a camera trajectory, and with both only where they agree.
 
 use crate::support;
 use support::dmdflow;
@@ -205,8 +206,158 @@ fn a_folder_without_a_trajectory_is_an_error_naming_what_is_expected() {
     assert_eq!(run.status.code(), Some(3));
     assert!(
         stderr.contains(
-            "demo: no camera_trajectory.csv (ORB-SLAM3/UMI) or sparse/0/images.txt (COLMAP)"
+            "demo: no raw_labels.json (the reference's poses), camera_trajectory.csv (ORB-SLAM3/UMI) or sparse/0/images.txt (COLMAP)"
         ),
         "{stderr}"
     );
+}
+
+/// The recorder log as a reference folder with `raw_labels.json` alone (frames in `lost`
+/// unlabelled), as the reference's own layout is.
+fn raw_labels_folder(
+    tmp: &Path,
+    seed: u64,
+    lost: &BTreeSet<usize>,
+) -> (Vec<reference_layout::LogFrame>, PathBuf) {
+    let frames = reference_layout::log_frames(&record(tmp, seed));
+    let folder = tmp.join("demo_r");
+    reference_layout::write(&frames, &folder, Layout::OrbSlamCsv, &BTreeSet::new());
+    std::fs::remove_file(folder.join("camera_trajectory.csv")).unwrap();
+    reference_layout::write_raw_labels(&frames, &folder, lost);
+    (frames, folder)
+}
+
+#[test]
+fn raw_labels_folder_imports_with_the_originals_poses_and_an_unlabelled_image_is_dropped() {
+    let tmp = tempfile::tempdir().unwrap();
+    let lost: BTreeSet<usize> = [6].into();
+    let (frames, folder) = raw_labels_folder(tmp.path(), 7, &lost);
+    let out = tmp.path().join("imported");
+    let run = import(&folder, &out);
+    let stdout = String::from_utf8_lossy(&run.stdout);
+    // An image without a label is what the reference's trainer never sees (its black-listed
+    // frames): dropped and counted like a lost frame, exit code 3.
+    assert_eq!(
+        run.status.code(),
+        Some(3),
+        "{stdout}{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    assert!(
+        stdout.contains("1 images dropped (no pose in raw_labels.json)"),
+        "{stdout}"
+    );
+    assert!(
+        stdout.contains("poses from raw_labels.json, stamped at --rate-hz"),
+        "{stdout}"
+    );
+    let got = read_imported(&out.join("demo_r.mcap"));
+    let kept: Vec<usize> = (0..frames.len()).filter(|k| !lost.contains(k)).collect();
+    assert_eq!(got.images.len(), kept.len());
+    for (i, &k) in kept.iter().enumerate() {
+        assert!(
+            got.images[i] == frames[k].jpeg,
+            "frame {k}: JPEG bytes differ"
+        );
+        // raw_labels.json has no times: frames are stamped at --rate-hz (10 Hz by default),
+        // so the lost frame leaves its gap.
+        assert_eq!(got.stamps[i], k as u64 * 100_000_000, "frame {k}");
+        let (a, b) = (&got.poses[i], &frames[k].world_from_camera);
+        assert!(
+            (a.translation.vector - b.translation.vector).norm() < 1e-12,
+            "frame {k}"
+        );
+        assert!(
+            (a.rotation.inverse() * b.rotation).angle() < 1e-9,
+            "frame {k}"
+        );
+    }
+}
+
+#[test]
+fn raw_labels_beside_a_csv_give_the_poses_and_the_csv_the_stamps_only_where_they_agree() {
+    let tmp = tempfile::tempdir().unwrap();
+    let frames = reference_layout::log_frames(&record(tmp.path(), 9));
+    let folder = tmp.path().join("demo_b");
+    reference_layout::write(&frames, &folder, Layout::OrbSlamCsv, &BTreeSet::new());
+    reference_layout::write_raw_labels(&frames, &folder, &BTreeSet::new());
+    let out = tmp.path().join("imported");
+    let run = import(&folder, &out);
+    let stdout = String::from_utf8_lossy(&run.stdout);
+    assert_eq!(
+        run.status.code(),
+        Some(0),
+        "{stdout}{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    assert!(
+        stdout.contains("poses from raw_labels.json, stamped from camera_trajectory.csv"),
+        "{stdout}"
+    );
+    let got = read_imported(&out.join("demo_b.mcap"));
+    let stamps: Vec<u64> = frames.iter().map(|f| f.stamp_nanos).collect();
+    assert_eq!(got.stamps, stamps);
+
+    // One camera moved by 1 mm in raw_labels.json only: which file is right cannot be told.
+    let mut moved: Vec<reference_layout::LogFrame> = frames
+        .iter()
+        .map(|f| reference_layout::LogFrame {
+            stamp_nanos: f.stamp_nanos,
+            jpeg: f.jpeg.clone(),
+            world_from_camera: f.world_from_camera,
+        })
+        .collect();
+    moved[3].world_from_camera.translation.vector.x += 0.001;
+    reference_layout::write_raw_labels(&moved, &folder, &BTreeSet::new());
+    let run = import(&folder, &tmp.path().join("refused"));
+    let stderr = String::from_utf8_lossy(&run.stderr);
+    assert!(!run.status.success(), "{stderr}");
+    for want in [
+        "raw_labels.json and ",
+        "camera_trajectory.csv disagree on 1 image(s), the first 00003.jpg: the camera is at (",
+        "1.000e-3 apart",
+        "remove the one that is wrong",
+    ] {
+        assert!(stderr.contains(want), "{want}\n{stderr}");
+    }
+    assert!(!tmp.path().join("refused/demo_b.mcap").exists());
+
+    // A frame labelled in raw_labels.json but lost in the csv is a disagreement too.
+    reference_layout::write(&frames, &folder, Layout::OrbSlamCsv, &BTreeSet::from([5]));
+    reference_layout::write_raw_labels(&frames, &folder, &BTreeSet::new());
+    let run = import(&folder, &tmp.path().join("refused"));
+    let stderr = String::from_utf8_lossy(&run.stderr);
+    assert!(
+        stderr.contains("the first 00005.jpg: raw_labels.json has its pose, camera_trajectory.csv none (no row, or a lost one)"),
+        "{stderr}"
+    );
+}
+
+#[test]
+fn a_label_without_its_image_and_a_bad_entry_are_errors_naming_the_file_and_key() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (_, folder) = raw_labels_folder(tmp.path(), 11, &BTreeSet::new());
+    std::fs::remove_file(folder.join("images/00002.jpg")).unwrap();
+    let run = import(&folder, &tmp.path().join("out"));
+    let stderr = String::from_utf8_lossy(&run.stderr);
+    assert!(!run.status.success(), "{stderr}");
+    assert!(
+        stderr.contains(
+            "demo_r/raw_labels.json: key `00002.jpg` names no image in the folder's images/"
+        ),
+        "{stderr}"
+    );
+    // A malformed entry: the file, the key and what was expected, not a panic.
+    std::fs::write(
+        folder.join("raw_labels.json"),
+        r#"{"00000.jpg": [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1]]}"#,
+    )
+    .unwrap();
+    let run = import(&folder, &tmp.path().join("out"));
+    let stderr = String::from_utf8_lossy(&run.stderr);
+    assert!(
+        stderr.contains("demo_r/raw_labels.json: key `00000.jpg`: expected 4 rows of 4 numbers"),
+        "{stderr}"
+    );
+    assert!(!stderr.contains("panicked"), "{stderr}");
 }

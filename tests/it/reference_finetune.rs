@@ -316,6 +316,49 @@ fn a_log_exported_to_the_reference_layout_imports_back_with_its_poses_images_and
     assert_eq!(record["topics"]["gripper"], "/gripper");
 }
 
+/// raw_labels.json's matrices read back as poses: written from the log's quaternions and
+/// turned back into quaternions, float rounding only (measured below 1e-15).
+const RAW_LABELS_TOLERANCE: f64 = 1e-9;
+
+#[test]
+fn a_layout_imported_from_its_raw_labels_alone_has_the_logs_poses_and_gripper_states() {
+    let tmp = tempfile::tempdir().unwrap();
+    let fixture_log = fixture();
+    let frames = log_frames(&fixture_log);
+    export_layout(&[fixture_log.as_path()], &tmp.path().join("a"), &[]);
+    let layout = tmp.path().join("a/push_demo");
+    write_gripper_states(&layout, frames.len());
+    // The reference's own layout has no csv: the poses come from raw_labels.json alone, the
+    // stamps from --rate-hz (the importer's 10 Hz, the fixture's rate).
+    std::fs::remove_file(layout.join("camera_trajectory.csv")).unwrap();
+    import_reference(&layout, &tmp.path().join("b"));
+    let log = tmp.path().join("b/push_demo.mcap");
+    let back = log_frames(&log);
+    assert_eq!(back.len(), frames.len());
+    let (mut worst_t, mut worst_r) = (0.0f64, 0.0f64);
+    for (k, (a, b)) in frames.iter().zip(&back).enumerate() {
+        assert_eq!(b.stamp, k as u64 * 100_000_000, "frame {k}: stamp");
+        assert!(a.jpeg == b.jpeg, "frame {k}: JPEG bytes differ");
+        worst_t = worst_t.max((a.pose.translation.vector - b.pose.translation.vector).norm());
+        worst_r = worst_r.max((a.pose.rotation.inverse() * b.pose.rotation).angle());
+    }
+    assert!(
+        worst_t < RAW_LABELS_TOLERANCE && worst_r < RAW_LABELS_TOLERANCE,
+        "poses off by up to {worst_t} m, {worst_r} rad"
+    );
+    let GripperStates::ByStamp(states) = load_gripper_states(&log).unwrap() else {
+        panic!("an MCAP gives states by stamp")
+    };
+    for (k, b) in back.iter().enumerate() {
+        let want = f64::from(gripper_state(k));
+        assert_eq!(states.get(&b.stamp), Some(&want), "frame {k}");
+    }
+    let _ = writeln!(
+        std::io::stderr(),
+        "raw_labels.json round trip: poses off by at most {worst_t:e} m, {worst_r:e} rad"
+    );
+}
+
 /// Seconds with exactly the digits of `nanos`, as a TUM trajectory writes them.
 fn seconds(nanos: u64) -> String {
     format!("{}.{:09}", nanos / 1_000_000_000, nanos % 1_000_000_000)

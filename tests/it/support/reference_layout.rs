@@ -1,7 +1,8 @@
 //! Turns a recorder log (`dmdflow sim record`) into a reference-layout trajectory folder:
 //! `images/%05d.jpg` (the log's JPEG bytes as they are), `camera_trajectory.csv` in the
-//! ORB-SLAM3/UMI columns or COLMAP's `sparse/0/images.txt`, and `gripper_state.json`, so
-//! the importer can be checked against the poses and images it came from.
+//! ORB-SLAM3/UMI columns or COLMAP's `sparse/0/images.txt`, `gripper_state.json`, and on
+//! request the reference's `raw_labels.json`, so the importer can be checked against the poses
+//! and images it came from.
 
 use std::collections::BTreeSet;
 use std::fmt::Write as _;
@@ -138,6 +139,29 @@ pub fn write(frames: &[LogFrame], dir: &Path, layout: Layout, lost: &BTreeSet<us
     std::fs::write(
         dir.join("gripper_state.json"),
         serde_json::to_string(&states).unwrap(),
+    )
+    .unwrap();
+}
+
+/// Writes `raw_labels.json` beside the images: every frame's `world_from_camera` row by row,
+/// keyed by image name, less the frames in `lost` (as the reference leaves out black-listed
+/// frames). `serde_json` writes each float in its shortest round-trip form.
+pub fn write_raw_labels(frames: &[LogFrame], dir: &Path, lost: &BTreeSet<usize>) {
+    let labels: serde_json::Map<String, serde_json::Value> = frames
+        .iter()
+        .enumerate()
+        .filter(|(k, _)| !lost.contains(k))
+        .map(|(k, f)| {
+            let m = f.world_from_camera.to_homogeneous();
+            let rows: Vec<Vec<f64>> = (0..4)
+                .map(|r| (0..4).map(|c| m[(r, c)]).collect())
+                .collect();
+            (format!("{k:05}.jpg"), serde_json::json!(rows))
+        })
+        .collect();
+    std::fs::write(
+        dir.join("raw_labels.json"),
+        serde_json::to_string_pretty(&labels).unwrap(),
     )
     .unwrap();
 }

@@ -3,7 +3,8 @@
 
 Usage:
     python tools/export_reference.py export --out DIR [--reference PATH]
-        (--checkpoint SCORE.pth --vqgan VQGAN.ckpt | --random-weights SEED)
+        (--checkpoint SCORE.pth --vqgan VQGAN.ckpt --pose-units metric|trajectory-scale
+         | --random-weights SEED [--pose-units ...])
         [--size full|reduced] [--check-steps N]
     python tools/export_reference.py sample --models DIR --image RGB.raw --pose M00,M01,...,M33
         --length-unit S --focal-y F --steps N --seed SEED --out TRACE.json
@@ -12,7 +13,15 @@ Usage:
 the DMD diffusion repository, `--reference PATH` or the environment variable
 `DMD_REFERENCE`), loads the fine-tuned checkpoint's EMA weights the way its sampler
 (`src/scripts/sample-imgs-multi.py`) does, or seeds random weights when none are given, and
-writes `encoder.onnx`, `score.onnx`, `decoder.onnx` and `models.json` into DIR. It then checks
+writes `encoder.onnx`, `score.onnx`, `decoder.onnx` and `models.json` into DIR. `score.onnx`
+records in its metadata the pose units the checkpoint was trained with (`dmdflow.pose_units`,
+with `dmdflow.pose_scale` in words), which dmdflow's `synthesize` checks against the graph's
+`pose_units`: `metric` for a model fine-tuned on `raw_labels.json` folders (the reference's
+`SlamDataset`, `mini_train.py --sfm_method grabber_orbslam`, which takes the poses as they
+are), `trajectory-scale` for one fine-tuned with its COLMAP dataset (which divides every
+translation by the trajectory's scale). A checkpoint does not say which: `--pose-units` is
+required with `--checkpoint`; random weights are trained on nothing and get `metric`, the
+graphs' default, unless it is given. It then checks
 itself: every exported model against PyTorch on fixed inputs (max abs difference, bounded),
 and one image sampled end to end from the ONNX models against the reference's own predictor
 and corrector with the same noise. The figures are printed and written to `models.json`.
@@ -496,6 +505,33 @@ def export_onnx(module, args, path, inputs, outputs):
         program.save(path, external_data=False)
 
 
+# What one unit of the score network's pose translation is, per `--pose-units`, in the
+# reference's own terms (schemas/models.md): `synthesize` shows it when it refuses a graph.
+POSE_UNITS_KEY = "dmdflow.pose_units"
+POSE_SCALE_KEY = "dmdflow.pose_scale"
+POSE_SCALES = {
+    "metric": "1: the poses' own unit, unscaled (the reference's SlamDataset on raw_labels.json; "
+              "metres for ORB-SLAM3 with an IMU)",
+    "trajectory-scale": "s: each trajectory's largest adjacent-frame camera step (the reference's "
+                        "COLMAP dataset divides every translation by it)",
+}
+
+
+def record_pose_units(path, units, trained):
+    """Writes the pose units into the ONNX file's metadata (in place)."""
+    import onnx
+    model = onnx.load(path)
+    kept = [p for p in model.metadata_props if p.key not in (POSE_UNITS_KEY, POSE_SCALE_KEY)]
+    del model.metadata_props[:]
+    model.metadata_props.extend(kept)
+    scale = POSE_SCALES[units] if trained else POSE_SCALES[units] + "; random weights, trained on nothing"
+    for key, value in ((POSE_UNITS_KEY, units), (POSE_SCALE_KEY, scale)):
+        entry = model.metadata_props.add()
+        entry.key, entry.value = key, value
+    onnx.save(model, path)
+    return {"units": units, "scale": scale}
+
+
 def sha256(path):
     h = hashlib.sha256()
     with open(path, "rb") as fh:
@@ -597,6 +633,10 @@ def cmd_export(args):
         fail("give either --checkpoint (with --vqgan) or --random-weights SEED")
     if args.checkpoint is not None and args.vqgan is None:
         fail("--checkpoint needs --vqgan (the frozen VQ-GAN checkpoint the score model was trained with)")
+    if args.checkpoint is not None and args.pose_units is None:
+        fail("--checkpoint needs --pose-units: metric for a model fine-tuned on raw_labels.json folders "
+             "(the reference's SlamDataset, --sfm_method grabber_orbslam; tools/finetune_reference.py), "
+             "trajectory-scale for one fine-tuned with its COLMAP dataset (--sfm_method colmap)")
     for path in (args.checkpoint, args.vqgan):
         if path is not None and not os.path.isfile(path):
             fail(f"no such checkpoint: {path}")
@@ -613,7 +653,9 @@ def cmd_export(args):
                 os.path.join(args.out, "score.onnx"), ["x", "sigma", "cond", "pose", "focal_y"], ["score"])
     export_onnx(Decoder(nets), (torch.zeros((2,) + LATENT),), os.path.join(args.out, "decoder.onnx"),
                 ["latent"], ["image"])
-    print(f"exported in {time.time() - started:.1f} s")
+    pose_units = record_pose_units(os.path.join(args.out, "score.onnx"), args.pose_units or "metric",
+                                   trained=args.checkpoint is not None)
+    print(f"exported in {time.time() - started:.1f} s; score.onnx takes pose_units = \"{pose_units['units']}\"")
     figures = self_check(nets, args.out, args.check_steps, args.random_weights or 0)
     files = {}
     for name in ("encoder.onnx", "score.onnx", "decoder.onnx"):
@@ -631,6 +673,7 @@ def cmd_export(args):
                          "attn_resolutions": list(nets.config.model.attn_resolutions),
                          "sigma_min": nets.config.model.sigma_min, "sigma_max": nets.config.model.sigma_max},
         "parameters": {"score": count(nets.score_sde), "vqgan": count(nets.vqgan)},
+        "pose_units": pose_units,
         "opset": OPSET,
         "files": files,
         "self_check": figures,
@@ -681,6 +724,10 @@ def main():
     e.add_argument("--checkpoint", help="the fine-tuned score checkpoint (score_sde_model and ema)")
     e.add_argument("--vqgan", help="the VQ-GAN checkpoint (state_dict)")
     e.add_argument("--random-weights", type=int, metavar="SEED", help="seeded random weights instead")
+    e.add_argument("--pose-units", choices=sorted(POSE_SCALES),
+                   help="the units the checkpoint's poses were trained in, recorded in score.onnx "
+                        "(required with --checkpoint): metric for raw_labels.json / SlamDataset, "
+                        "trajectory-scale for the reference's COLMAP dataset")
     e.add_argument("--size", choices=["full", "reduced"], default="full",
                    help="full: the reference's configuration; reduced: nf 16, one block per level (tests)")
     e.add_argument("--check-steps", type=int, default=3, help="sampler steps of the end-to-end check")

@@ -41,7 +41,10 @@ Seeded (numpy for the reference's pair draws, torch for its noise): the same com
 the same losses on the same machine. Then export and run dmdflow with it:
 
     python tools/export_reference.py export --checkpoint RUN/score.pth --vqgan RUN/vqgan.ckpt \\
-        --size reduced --out RUN/models
+        --pose-units metric --size reduced --out RUN/models
+
+(`metric`: `SlamDataset` takes the poses of `raw_labels.json` as they are, so the model is
+trained in the poses' own units; `synthesize` checks its `pose_units` against it.)
 """
 
 import argparse
@@ -408,6 +411,8 @@ def main():
                      "gripper_state": d.get("gripper_state"), "focal_length": d["focal_length"]}
                     for folder, d in dataset.poses.items()],
         "relative_pose_max_abs_diff": relative_pose_check(drawn, poses),
+        # SlamDataset takes raw_labels.json's translations as they are: what to export with.
+        "pose_units": "metric",
         "fixed_batch_loss_before": before,
         "fixed_batch_loss_after_ema": after_ema,
         "steps": steps,
@@ -422,7 +427,7 @@ def main():
         fh.write("\n")
     print(f"wrote {checkpoint}, {vqgan_path} and report.json ({time.time() - started:.1f} s in all); export with\n"
           f"  python tools/export_reference.py export --checkpoint {checkpoint} --vqgan {vqgan_path} "
-          f"--size {args.size} --out {os.path.join(args.out, 'models')}")
+          f"--pose-units metric --size {args.size} --out {os.path.join(args.out, 'models')}")
     return 0
 
 

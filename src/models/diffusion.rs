@@ -96,6 +96,57 @@ pub enum SamplerKind {
     Ddim,
 }
 
+/// The units a score network takes its pose's translation in, which the graph must give it
+/// (`synthesize`'s `pose_units`) and the model records (metadata [`POSE_UNITS_KEY`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize, Serialize, JsonSchema)]
+#[serde(rename_all = "kebab-case")]
+pub enum PoseUnits {
+    /// The poses' own units, passed as they are: metres for metric trajectories (ORB-SLAM3
+    /// with an IMU, the recorder). The reference's `SlamDataset` trains so.
+    #[default]
+    Metric,
+    /// Unknown-scale poses (COLMAP): units of the trajectory's largest adjacent-frame step s,
+    /// as the reference's COLMAP dataset trains and its sampler samples.
+    TrajectoryScale,
+}
+
+impl PoseUnits {
+    /// The name a graph and a model's metadata give it.
+    pub fn name(self) -> &'static str {
+        match self {
+            PoseUnits::Metric => "metric",
+            PoseUnits::TrajectoryScale => "trajectory-scale",
+        }
+    }
+
+    fn from_name(name: &str) -> Option<PoseUnits> {
+        [PoseUnits::Metric, PoseUnits::TrajectoryScale]
+            .into_iter()
+            .find(|u| u.name() == name)
+    }
+}
+
+impl std::fmt::Display for PoseUnits {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// The score model's metadata key naming the [`PoseUnits`] it was trained with
+/// (`tools/export_reference.py` writes it).
+pub const POSE_UNITS_KEY: &str = "dmdflow.pose_units";
+/// The score model's metadata key saying, in words, what one unit of its pose's translation
+/// was in training (shown in messages; not interpreted).
+pub const POSE_SCALE_KEY: &str = "dmdflow.pose_scale";
+
+/// What a score model records about the pose units it was trained with.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct TrainedPoseUnits {
+    pub units: PoseUnits,
+    /// [`POSE_SCALE_KEY`], where the model has it.
+    pub scale: Option<String>,
+}
+
 /// The synthesizer's errors are the models' errors.
 pub type DiffusionError = super::ModelError;
 
@@ -190,9 +241,34 @@ pub struct Diffusion {
     encoder: Model,
     score: Model,
     decoder: Model,
+    /// What the score model's metadata says of its pose units; None where it says nothing.
+    trained_pose_units: Option<TrainedPoseUnits>,
     sampler: SamplerKind,
     steps: usize,
     snr: f64,
+}
+
+/// The score model's [`POSE_UNITS_KEY`] and [`POSE_SCALE_KEY`]; a units value that is not a
+/// [`PoseUnits`] name is an error naming the model, the key and the value.
+fn read_pose_units(
+    session: &Session,
+    path: &Path,
+) -> Result<Option<TrainedPoseUnits>, DiffusionError> {
+    let metadata = session.metadata().map_err(|e| DiffusionError::Run {
+        path: path.to_path_buf(),
+        detail: format!("reading the model's metadata: {e}"),
+    })?;
+    let Some(name) = metadata.custom(POSE_UNITS_KEY) else {
+        return Ok(None);
+    };
+    let units = PoseUnits::from_name(&name).ok_or_else(|| DiffusionError::PoseUnitsMetadata {
+        path: path.to_path_buf(),
+        found: name.clone(),
+    })?;
+    Ok(Some(TrainedPoseUnits {
+        units,
+        scale: metadata.custom(POSE_SCALE_KEY),
+    }))
 }
 
 /// The score network's pose input: `source_from_target` in the model's OpenGL/Blender axes
@@ -247,23 +323,31 @@ impl Diffusion {
         options: &DiffusionOptions,
     ) -> Result<Diffusion, DiffusionError> {
         let (device, threads) = (options.device, options.threads);
+        let score = Model::open(
+            &paths.score,
+            if options.sampler == SamplerKind::Ddim {
+                &CONDITIONED_EPS
+            } else {
+                &CONDITIONED_SCORE
+            },
+            device,
+            threads,
+        )?;
+        let trained_pose_units = read_pose_units(&score.session, &paths.score)?;
         Ok(Diffusion {
             encoder: Model::open(&paths.encoder, &ENCODER, device, threads)?,
-            score: Model::open(
-                &paths.score,
-                if options.sampler == SamplerKind::Ddim {
-                    &CONDITIONED_EPS
-                } else {
-                    &CONDITIONED_SCORE
-                },
-                device,
-                threads,
-            )?,
+            score,
             decoder: Model::open(&paths.decoder, &DECODER, device, threads)?,
+            trained_pose_units,
             sampler: options.sampler,
             steps: options.steps,
             snr: options.snr,
         })
+    }
+
+    /// The pose units the score model says it was trained with; None where it does not say.
+    pub fn trained_pose_units(&self) -> Option<&TrainedPoseUnits> {
+        self.trained_pose_units.as_ref()
     }
 
     /// Synthesizes a batch of views; returns RGB8 images and the time spent in the networks.

@@ -67,6 +67,12 @@ pub enum ModelError {
         found: String,
     },
     #[error(
+        "{}: metadata `{}` is {found:?}, expected \"metric\" or \"trajectory-scale\" (the pose units the score model was trained with)",
+        path.display(),
+        diffusion::POSE_UNITS_KEY
+    )]
+    PoseUnitsMetadata { path: PathBuf, found: String },
+    #[error(
         "the model's length unit must be a finite number > 0, found {unit} (a trajectory with no motion has no scale)"
     )]
     LengthUnit { unit: f64 },

@@ -20,7 +20,10 @@ use crate::augment::perturb::sample_rng;
 use crate::augment::sample::log_name;
 use crate::augment::warp::{self, Plane};
 use crate::frame::{Frame, FrameKind, Image, Perturbation, PixelFormat, SynthesizedView};
-use crate::models::diffusion::{Diffusion, DiffusionOptions, DiffusionPaths, Request, SamplerKind};
+use crate::models::diffusion::{
+    Diffusion, DiffusionOptions, DiffusionPaths, POSE_UNITS_KEY, PoseUnits, Request, SamplerKind,
+    TrainedPoseUnits,
+};
 use crate::models::runtime::Device;
 use crate::operator::{
     BoxError, Built, NodeContext, Operator, OperatorKind, ParamProblem, PerFrame, PerFrameNode,
@@ -79,7 +82,8 @@ pub struct SynthesizeConfig {
     pub sampler: SamplerKind,
     /// diffuse: the units of the perturbations' translations, so the model sees the
     /// reference's: `metric` (metres, passed as they are) or `trajectory-scale` (relative
-    /// perturbations of unknown-scale poses: divided by the trajectory's scale s).
+    /// perturbations of unknown-scale poses: divided by the trajectory's scale s). Must be
+    /// the units the score model records it was trained with (metadata `dmdflow.pose_units`).
     #[serde(default)]
     pub pose_units: PoseUnits,
     /// diffuse: sampler steps (the reference: 500 predictor-corrector steps).
@@ -95,18 +99,6 @@ pub struct SynthesizeConfig {
     /// another; the networks use the cores.
     #[serde(default)]
     pub threads: usize,
-}
-
-/// How the diffusion synthesizer scales a perturbation's translation for the model.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize, Serialize, JsonSchema)]
-#[serde(rename_all = "kebab-case")]
-pub enum PoseUnits {
-    /// Metric poses: the model takes metres.
-    #[default]
-    Metric,
-    /// Unknown-scale poses (COLMAP): the model takes units of the trajectory's largest
-    /// adjacent-frame step s, as the reference trains and samples it.
-    TrajectoryScale,
 }
 
 fn default_steps() -> usize {
@@ -136,8 +128,42 @@ impl SynthesizeConfig {
             device: self.device,
             threads: self.threads,
         };
-        Ok(Diffusion::open(&paths, &options)?)
+        let diffusion = Diffusion::open(&paths, &options)?;
+        check_pose_units(
+            self.pose_units,
+            &paths.score,
+            diffusion.trained_pose_units(),
+        )?;
+        Ok(diffusion)
     }
+}
+
+/// Refuses a graph whose `pose_units` are not the ones the score model was trained with, and
+/// a model that does not say: either way the network would be conditioned on translations it
+/// reads in other units, and its views would silently be of the wrong place.
+fn check_pose_units(
+    graph: PoseUnits,
+    score: &Path,
+    trained: Option<&TrainedPoseUnits>,
+) -> Result<(), SynthesizeError> {
+    let Some(trained) = trained else {
+        return Err(SynthesizeError::PoseUnitsUnrecorded {
+            graph,
+            score: score.to_path_buf(),
+        });
+    };
+    if trained.units == graph {
+        return Ok(());
+    }
+    Err(SynthesizeError::PoseUnitsDisagree {
+        graph,
+        model: trained.units,
+        scale: trained
+            .scale
+            .as_ref()
+            .map_or_else(String::new, |s| format!("; one unit: {s}")),
+        score: score.to_path_buf(),
+    })
 }
 
 fn default_batch() -> usize {
@@ -187,9 +213,14 @@ impl OperatorKind for Synthesize {
             if config.steps == 0 {
                 problems.push(ParamProblem::new("steps", "must be at least 1"));
             }
-            // Opening the models here makes a wrong or missing one fail at graph start.
+            // Opening the models here makes a wrong or missing one, or one trained with other
+            // pose units, fail when the graph is checked.
             if let Err(e) = config.open_diffusion(ctx) {
-                problems.push(ParamProblem::new("score", e.to_string()));
+                let param = match e {
+                    SynthesizeError::PoseUnitsDisagree { .. } => "pose_units",
+                    _ => "score",
+                };
+                problems.push(ParamProblem::new(param, e.to_string()));
             }
         }
         problems
@@ -238,6 +269,22 @@ pub enum SynthesizeError {
     MissingModel { param: &'static str },
     #[error(transparent)]
     Diffusion(#[from] crate::models::diffusion::DiffusionError),
+    #[error(
+        "pose_units = \"{graph}\", but the score model was trained with pose_units = \"{model}\" (its metadata `{POSE_UNITS_KEY}`{scale}): it would read every perturbation's translation in the wrong units. Give the graph the model's units if the logs' poses are in them (\"trajectory-scale\" with perturb-sample's scale = \"relative\" for unknown-scale poses), or use a model trained in \"{graph}\" units: {}",
+        score.display()
+    )]
+    PoseUnitsDisagree {
+        graph: PoseUnits,
+        model: PoseUnits,
+        /// `"; one unit: ..."` from the model's `dmdflow.pose_scale`, or empty.
+        scale: String,
+        score: PathBuf,
+    },
+    #[error(
+        "the score model does not say which pose units it was trained with (no metadata `{POSE_UNITS_KEY}`), so pose_units = \"{graph}\" cannot be checked against it. Export it again with tools/export_reference.py --pose-units (metric for a model fine-tuned on raw_labels.json, as the reference's SlamDataset trains; trajectory-scale for its COLMAP dataset), or record the key as schemas/models.md shows: {}",
+        score.display()
+    )]
+    PoseUnitsUnrecorded { graph: PoseUnits, score: PathBuf },
     #[error(
         "{log} frame {sequence}: warp needs an RGB8 image of {kw}x{kh} (its intrinsics), found {w}x{h} {format:?}"
     )]
@@ -646,6 +693,48 @@ mod tests {
         assert!(
             direct.chunks(3).any(|p| p == crate::sim::PUCK_COLOUR),
             "the puck in view"
+        );
+    }
+
+    #[test]
+    fn pose_units_the_model_was_not_trained_with_are_refused_naming_both() {
+        let score = Path::new("models/score.onnx");
+        let trained = |units, scale: Option<&str>| TrainedPoseUnits {
+            units,
+            scale: scale.map(str::to_owned),
+        };
+        let metric = trained(PoseUnits::Metric, None);
+        assert!(check_pose_units(PoseUnits::Metric, score, Some(&metric)).is_ok());
+        let colmap = trained(
+            PoseUnits::TrajectoryScale,
+            Some("the trajectory's largest adjacent-frame step s"),
+        );
+        let e = check_pose_units(PoseUnits::Metric, score, Some(&colmap))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.starts_with(
+                "pose_units = \"metric\", but the score model was trained with pose_units = \"trajectory-scale\" (its metadata `dmdflow.pose_units`; one unit: the trajectory's largest adjacent-frame step s)"
+            ),
+            "{e}"
+        );
+        assert!(e.ends_with(": models/score.onnx"), "{e}");
+        let e = check_pose_units(PoseUnits::TrajectoryScale, score, Some(&metric))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("pose_units = \"trajectory-scale\", but the score model was trained with pose_units = \"metric\" (its metadata `dmdflow.pose_units`)"),
+            "{e}"
+        );
+        let e = check_pose_units(PoseUnits::Metric, score, None)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.starts_with("the score model does not say which pose units it was trained with (no metadata `dmdflow.pose_units`)")
+                && e.contains("pose_units = \"metric\" cannot be checked")
+                && e.contains("tools/export_reference.py --pose-units")
+                && e.ends_with(": models/score.onnx"),
+            "{e}"
         );
     }
 

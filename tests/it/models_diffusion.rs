@@ -188,3 +188,36 @@ fn a_missing_or_wrong_diffusion_model_fails_check() {
         report.problems[0].message
     );
 }
+
+#[test]
+fn a_graph_whose_pose_units_the_score_model_was_not_trained_with_fails_check_naming_both() {
+    let models = support::models_dir();
+    let dir = tempfile::tempdir().unwrap();
+    // The stand-in score model records metric units (make_models.py), as the graph's default.
+    let text = graph_text(dir.path(), &models, "euler", 4, 1, "x").replace(
+        "sampler = \"euler\"",
+        "sampler = \"euler\"\npose_units = \"trajectory-scale\"",
+    );
+    let report = graph::validate("d.toml", &text, &dir.path().join("d.toml"), &[]).unwrap_err();
+    let problem = &report.problems[0];
+    assert!(
+        problem.message.starts_with(
+            "node `synth`: parameter `pose_units`: pose_units = \"trajectory-scale\", but the score model was trained with pose_units = \"metric\""
+        ),
+        "{}",
+        problem.message
+    );
+    assert!(
+        problem.message.ends_with("exact_score_cond.onnx"),
+        "{}",
+        problem.message
+    );
+    // The caret is on the graph's own `pose_units`.
+    let span = problem.span.clone().expect("a span in the file");
+    let line_start = text[..span.start].rfind('\n').map_or(0, |i| i + 1);
+    let line_end = span.start + text[span.start..].find('\n').unwrap_or(0);
+    assert_eq!(
+        &text[line_start..line_end],
+        "pose_units = \"trajectory-scale\""
+    );
+}

@@ -627,6 +627,8 @@ fn the_reference_fine_tunes_on_an_exported_log_and_the_diffuse_graph_runs_its_ex
         run_dir.join("score.pth").to_str().unwrap(),
         "--vqgan",
         run_dir.join("vqgan.ckpt").to_str().unwrap(),
+        "--pose-units",
+        "metric",
         "--size",
         "reduced",
         "--check-steps",
@@ -645,6 +647,9 @@ fn the_reference_fine_tunes_on_an_exported_log_and_the_diffuse_graph_runs_its_ex
     );
     let exported = read_json(&models.join("models.json"));
     assert_eq!(exported["weights"]["ema"], true);
+    // SlamDataset trains on raw_labels.json's poses as they are: the graph's metric units.
+    assert_eq!(report["pose_units"], "metric");
+    assert_eq!(exported["pose_units"]["units"], "metric");
     for (name, check) in exported["self_check"].as_object().unwrap() {
         assert_eq!(check["ok"], true, "{name}: {check}");
     }

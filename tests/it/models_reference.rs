@@ -301,7 +301,7 @@ fn the_shipped_diffusion_graph_runs_on_the_exported_reference() {
         .map(|m| format!("synth.{m}={}", dir.join(format!("{m}.onnx")).display()))
         .collect();
     // A short stretch of the fixture log and two sampler steps keep the test small.
-    sets.push("log.end_nanos=1500000000".to_owned());
+    sets.push("log.end_nanos=1600000000".to_owned());
     sets.push("synth.steps=2".to_owned());
     sets.push("perturb.samples=1".to_owned());
     sets.push("label.min_motion=0.0".to_owned());
@@ -321,6 +321,8 @@ fn the_shipped_diffusion_graph_runs_on_the_exported_reference() {
         &std::fs::read_to_string(out.path().join("shards/manifest.json")).unwrap(),
     )
     .unwrap();
-    // Frames 0 and 10 of the first 1.5 s (10 per second; 10 has its t+3), one view each.
+    // Frames 0 and 10 of the first 16 (10 per second), one view each: the graph's stack
+    // labels look 30 frames at 59.94 fps ahead, 5 here, and frame 10 has its t+5.
     assert_eq!(manifest["extra"]["counts"]["synthesized"], 2, "{manifest}");
+    assert_eq!(manifest["extra"]["counts"]["real"], 14, "{manifest}");
 }

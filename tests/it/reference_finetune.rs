@@ -655,7 +655,8 @@ fn the_reference_fine_tunes_on_an_exported_log_and_the_diffuse_graph_runs_its_ex
     }
 
     // The shipped diffuse graph with the exported models on the fixture: a short stretch and
-    // two sampler steps, one view per source frame.
+    // two sampler steps, one view per source frame; its labels are the stack preset's (30 and
+    // 10 frames at 59.94 fps: 5 and 2 frames of this 10 Hz log).
     let shards = tmp.path().join("shards");
     let mut sets: Vec<String> = ["encoder", "score", "decoder"]
         .iter()
@@ -663,7 +664,7 @@ fn the_reference_fine_tunes_on_an_exported_log_and_the_diffuse_graph_runs_its_ex
         .collect();
     sets.extend(
         [
-            "log.end_nanos=1500000000",
+            "log.end_nanos=1600000000",
             "synth.steps=2",
             "perturb.samples=1",
             "label.min_motion=0.0",
@@ -684,10 +685,10 @@ fn the_reference_fine_tunes_on_an_exported_log_and_the_diffuse_graph_runs_its_ex
     let graph_secs = started.elapsed().as_secs_f64();
     assert_eq!(run.status.code(), Some(0), "{}", support::output_text(&run));
     let manifest = read_json(&shards.join("manifest.json"));
-    // Frames 0 and 10 of the first 1.5 s (10 per second; 10 has its t+3), one view each, and
-    // the 12 real frames that have their t+3.
+    // Frames 0 and 10 of the first 16 (10 per second; 10 has its t+5), one view each, and the
+    // 14 real frames that have their t+2.
     assert_eq!(manifest["extra"]["counts"]["synthesized"], 2, "{manifest}");
-    assert_eq!(manifest["extra"]["counts"]["real"], 12, "{manifest}");
+    assert_eq!(manifest["extra"]["counts"]["real"], 14, "{manifest}");
     let mut views = 0;
     for shard in manifest["shards"].as_array().unwrap() {
         let path = shards.join(shard["name"].as_str().unwrap());

@@ -316,6 +316,49 @@ fn a_log_exported_to_the_reference_layout_imports_back_with_its_poses_images_and
     assert_eq!(record["topics"]["gripper"], "/gripper");
 }
 
+/// raw_labels.json's matrices read back as poses: written from the log's quaternions and
+/// turned back into quaternions, float rounding only (measured below 1e-15).
+const RAW_LABELS_TOLERANCE: f64 = 1e-9;
+
+#[test]
+fn a_layout_imported_from_its_raw_labels_alone_has_the_logs_poses_and_gripper_states() {
+    let tmp = tempfile::tempdir().unwrap();
+    let fixture_log = fixture();
+    let frames = log_frames(&fixture_log);
+    export_layout(&[fixture_log.as_path()], &tmp.path().join("a"), &[]);
+    let layout = tmp.path().join("a/push_demo");
+    write_gripper_states(&layout, frames.len());
+    // The reference's own layout has no csv: the poses come from raw_labels.json alone, the
+    // stamps from --rate-hz (the importer's 10 Hz, the fixture's rate).
+    std::fs::remove_file(layout.join("camera_trajectory.csv")).unwrap();
+    import_reference(&layout, &tmp.path().join("b"));
+    let log = tmp.path().join("b/push_demo.mcap");
+    let back = log_frames(&log);
+    assert_eq!(back.len(), frames.len());
+    let (mut worst_t, mut worst_r) = (0.0f64, 0.0f64);
+    for (k, (a, b)) in frames.iter().zip(&back).enumerate() {
+        assert_eq!(b.stamp, k as u64 * 100_000_000, "frame {k}: stamp");
+        assert!(a.jpeg == b.jpeg, "frame {k}: JPEG bytes differ");
+        worst_t = worst_t.max((a.pose.translation.vector - b.pose.translation.vector).norm());
+        worst_r = worst_r.max((a.pose.rotation.inverse() * b.pose.rotation).angle());
+    }
+    assert!(
+        worst_t < RAW_LABELS_TOLERANCE && worst_r < RAW_LABELS_TOLERANCE,
+        "poses off by up to {worst_t} m, {worst_r} rad"
+    );
+    let GripperStates::ByStamp(states) = load_gripper_states(&log).unwrap() else {
+        panic!("an MCAP gives states by stamp")
+    };
+    for (k, b) in back.iter().enumerate() {
+        let want = f64::from(gripper_state(k));
+        assert_eq!(states.get(&b.stamp), Some(&want), "frame {k}");
+    }
+    let _ = writeln!(
+        std::io::stderr(),
+        "raw_labels.json round trip: poses off by at most {worst_t:e} m, {worst_r:e} rad"
+    );
+}
+
 /// Seconds with exactly the digits of `nanos`, as a TUM trajectory writes them.
 fn seconds(nanos: u64) -> String {
     format!("{}.{:09}", nanos / 1_000_000_000, nanos % 1_000_000_000)
@@ -584,6 +627,8 @@ fn the_reference_fine_tunes_on_an_exported_log_and_the_diffuse_graph_runs_its_ex
         run_dir.join("score.pth").to_str().unwrap(),
         "--vqgan",
         run_dir.join("vqgan.ckpt").to_str().unwrap(),
+        "--pose-units",
+        "metric",
         "--size",
         "reduced",
         "--check-steps",
@@ -602,12 +647,16 @@ fn the_reference_fine_tunes_on_an_exported_log_and_the_diffuse_graph_runs_its_ex
     );
     let exported = read_json(&models.join("models.json"));
     assert_eq!(exported["weights"]["ema"], true);
+    // SlamDataset trains on raw_labels.json's poses as they are: the graph's metric units.
+    assert_eq!(report["pose_units"], "metric");
+    assert_eq!(exported["pose_units"]["units"], "metric");
     for (name, check) in exported["self_check"].as_object().unwrap() {
         assert_eq!(check["ok"], true, "{name}: {check}");
     }
 
     // The shipped diffuse graph with the exported models on the fixture: a short stretch and
-    // two sampler steps, one view per source frame.
+    // two sampler steps, one view per source frame; its labels are the stack preset's (30 and
+    // 10 frames at 59.94 fps: 5 and 2 frames of this 10 Hz log).
     let shards = tmp.path().join("shards");
     let mut sets: Vec<String> = ["encoder", "score", "decoder"]
         .iter()
@@ -615,7 +664,7 @@ fn the_reference_fine_tunes_on_an_exported_log_and_the_diffuse_graph_runs_its_ex
         .collect();
     sets.extend(
         [
-            "log.end_nanos=1500000000",
+            "log.end_nanos=1600000000",
             "synth.steps=2",
             "perturb.samples=1",
             "label.min_motion=0.0",
@@ -636,10 +685,10 @@ fn the_reference_fine_tunes_on_an_exported_log_and_the_diffuse_graph_runs_its_ex
     let graph_secs = started.elapsed().as_secs_f64();
     assert_eq!(run.status.code(), Some(0), "{}", support::output_text(&run));
     let manifest = read_json(&shards.join("manifest.json"));
-    // Frames 0 and 10 of the first 1.5 s (10 per second; 10 has its t+3), one view each, and
-    // the 12 real frames that have their t+3.
+    // Frames 0 and 10 of the first 16 (10 per second; 10 has its t+5), one view each, and the
+    // 14 real frames that have their t+2.
     assert_eq!(manifest["extra"]["counts"]["synthesized"], 2, "{manifest}");
-    assert_eq!(manifest["extra"]["counts"]["real"], 12, "{manifest}");
+    assert_eq!(manifest["extra"]["counts"]["real"], 14, "{manifest}");
     let mut views = 0;
     for shard in manifest["shards"].as_array().unwrap() {
         let path = shards.join(shard["name"].as_str().unwrap());

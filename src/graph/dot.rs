@@ -1,5 +1,5 @@
 //! Draws a checked graph in Graphviz DOT: nodes with their operator, edges with port names,
-//! frame types and policies.
+//! frame types and policies; a graph placed in several processes draws each as a cluster.
 
 use super::Graph;
 
@@ -8,14 +8,30 @@ pub fn to_dot(graph: &Graph) -> String {
         "digraph \"{}\" {{\n  rankdir=LR;\n  node [shape=box, fontname=\"monospace\"];\n",
         escape(&graph.name)
     );
-    for &i in &graph.order {
+    let node_line = |i: usize, indent: &str| {
         let node = &graph.nodes[i];
-        out.push_str(&format!(
-            "  \"{}\" [label=\"{}\\n({})\"];\n",
+        format!(
+            "{indent}\"{}\" [label=\"{}\\n({})\"];\n",
             escape(&node.name),
             escape(&node.name),
             node.op.name
-        ));
+        )
+    };
+    if graph.is_placed() {
+        for (p, process) in graph.processes.iter().enumerate() {
+            out.push_str(&format!(
+                "  subgraph \"cluster_{p}\" {{\n    label=\"process {}\";\n    style=rounded;\n",
+                escape(&process.name)
+            ));
+            for &i in graph.order.iter().filter(|&&i| graph.nodes[i].process == p) {
+                out.push_str(&node_line(i, "    "));
+            }
+            out.push_str("  }\n");
+        }
+    } else {
+        for &i in &graph.order {
+            out.push_str(&node_line(i, "  "));
+        }
     }
     for edge in &graph.edges {
         let from = &graph.nodes[edge.from_node];

@@ -46,6 +46,11 @@ pub struct Graph {
     /// as before. Empty outside bulk runs.
     pub described_as: Vec<(ParamRef, toml::Value)>,
     pub nodes: Vec<NodeDecl>,
+    /// Where the nodes run (`process` on a node; `schemas/graph-format.md`): at least one,
+    /// the default process `main` when no node names one. A run setting like `workers`:
+    /// `dmdflow run` runs every node in one process whatever the placement, and `describe`
+    /// leaves it out, so placement never changes what the outputs are made of.
+    pub processes: Vec<Process>,
     pub edges: Vec<EdgeDecl>,
     /// Node indices in an order where every producer comes before its consumers.
     pub order: Vec<usize>,
@@ -80,6 +85,22 @@ pub struct NodeDecl {
     pub params: toml::Value,
     /// The node's own `workers` setting, over the graph's.
     pub workers: Option<usize>,
+    /// Index into [`Graph::processes`] of the process it runs in.
+    pub process: usize,
+}
+
+/// A process of the graph and the nodes placed in it (indices into [`Graph::nodes`]).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Process {
+    pub name: String,
+    pub nodes: Vec<usize>,
+}
+
+impl Graph {
+    /// Whether nodes are placed in more than one process.
+    pub fn is_placed(&self) -> bool {
+        self.processes.len() > 1
+    }
 }
 
 #[derive(Debug, Clone, Serialize)]

@@ -2,6 +2,7 @@
 
 mod bulk;
 mod nodes;
+pub(crate) mod placement;
 mod syntax;
 mod wiring;
 
@@ -21,6 +22,7 @@ use crate::operator::{NodeContext, OpSpec, PortType};
 use crate::ops::registry;
 use crate::spanned::{self, Key, Node, Value};
 use crate::transport::EdgePolicy;
+use placement::ProcessSetting;
 
 /// Spans of values that came from `--set` rather than the file.
 const COMMAND_LINE: Range<usize> = usize::MAX..usize::MAX;
@@ -67,6 +69,7 @@ pub fn validate_as(
         problems: Vec::new(),
         bulk,
         node_workers: Vec::new(),
+        node_process: Vec::new(),
     };
     let graph = v.graph(text, path, overrides);
     let mut problems = v.problems;
@@ -87,6 +90,8 @@ struct Validator {
     bulk: bool,
     /// Each node's own `workers` setting, by node index.
     node_workers: Vec<Option<usize>>,
+    /// Each node's own `process` setting, by node index.
+    node_process: Vec<Option<ProcessSetting>>,
 }
 
 /// A `NODE.PARAM` reference from the `input` or `output` setting, as written.
@@ -128,6 +133,8 @@ struct Settings {
     output: Option<ParamSetting>,
     /// Where `[graph]` is, for problems about a setting that is missing.
     table_span: Option<Range<usize>>,
+    /// The `[processes.NAME]` tables: each name and where it is.
+    processes: Vec<(String, Option<Range<usize>>)>,
 }
 
 impl Validator {
@@ -170,11 +177,15 @@ impl Validator {
         let edges = self.resolve_wires(&nodes, &wires, &settings);
         self.unconnected_inputs(&nodes, &wires);
         let order = self.topological_order(&nodes, &wires, &edges);
+        let (processes, node_process) = self.placement(&nodes, &settings.processes, &wires, &edges);
 
         if !self.problems.is_empty() {
             return None;
         }
-        let nodes: Vec<NodeDecl> = decls.into_iter().collect::<Option<_>>()?;
+        let mut nodes: Vec<NodeDecl> = decls.into_iter().collect::<Option<_>>()?;
+        for (node, process) in nodes.iter_mut().zip(node_process) {
+            node.process = process;
+        }
         let name = settings.name.unwrap_or_else(|| {
             path.file_stem()
                 .map_or_else(|| "graph".to_owned(), |s| s.to_string_lossy().into_owned())
@@ -189,6 +200,7 @@ impl Validator {
             bulk,
             described_as: Vec::new(),
             nodes,
+            processes,
             edges: edges.into_iter().flatten().collect(),
             order: order?,
         })

@@ -20,11 +20,13 @@ impl Validator {
             let op = self.node_op(name, body);
             let mut params = IndexMap::new();
             self.node_workers.push(None);
+            self.node_process.push(None);
             for (key, value) in body {
                 match key.get_ref().as_str() {
                     "op" => {}
                     "inputs" => self.node_inputs(index, name, op, value, &mut wires),
                     "workers" => self.node_workers_setting(index, name, value),
+                    "process" => self.node_process_setting(index, name, value),
                     _ => {
                         params.insert(key.clone(), value.clone());
                     }
@@ -68,6 +70,8 @@ impl Validator {
                 op,
                 params,
                 workers,
+                // Set once placement is checked.
+                process: 0,
             }));
         }
         decls

@@ -96,6 +96,7 @@ impl Validator {
             inputs: Vec::new(),
             output: None,
             table_span: None,
+            processes: Vec::new(),
         };
         let mut nodes_table = None;
         for (key, value) in root {
@@ -105,15 +106,16 @@ impl Validator {
                     self.settings(&value, &mut settings);
                 }
                 "nodes" => nodes_table = Some(value),
+                "processes" => settings.processes = self.declared_processes(&value),
                 other => {
-                    let help = did_you_mean(other, ["graph", "nodes"]);
+                    let help = did_you_mean(other, ["graph", "nodes", "processes"]);
                     self.push(
                         Problem::new(
                             "unknown-section",
                             format!("unknown section `{other}`"),
                             span_of(&key),
                         )
-                        .label("expected `graph` or `nodes`")
+                        .label("expected `graph`, `nodes` or `processes`")
                         .help(help),
                     );
                 }

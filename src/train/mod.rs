@@ -23,10 +23,10 @@ mod fit;
 pub mod network;
 pub mod plot;
 
+use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
-use sha2::{Digest, Sha256};
 
 use crate::output;
 
@@ -262,8 +262,9 @@ pub fn train(options: &TrainOptions, command: Vec<String>) -> Result<TrainReport
     Ok(report)
 }
 
-/// Writes the ONNX model, checks it in ONNX Runtime against the trainer's own forward pass
-/// and renames it into place; a model that is not the trained network is not left behind.
+/// Writes the ONNX model through the `output` commit cycle, checks the staged file in ONNX
+/// Runtime against the trainer's own forward pass and only then commits it; a model that is
+/// not the trained network is removed, never left behind.
 fn write_model(
     options: &TrainOptions,
     data: &Dataset,
@@ -284,21 +285,32 @@ fn write_model(
     });
     let onnx = export::onnx_bytes(layout, &fitted.params, preprocess, &facts);
     let model_path = options.out.join(MODEL_FILE);
-    let staged = output::partial_path(&model_path);
-    write(&staged, &onnx)?;
+    let output_error = |e: output::OutputError| TrainError::Output(Box::new(e));
+    let mut staged = output::PartialFile::create(&model_path).map_err(output_error)?;
+    // Flushed, not committed: ONNX Runtime reads the staged file by its `.partial` name.
+    let written = staged.write_all(&onnx).and_then(|()| staged.flush());
+    if let Err(source) = written {
+        let _ = staged.remove();
+        return Err(TrainError::Io {
+            action: "write",
+            path: model_path,
+            source,
+        });
+    }
     let checked = parity_examples(data);
-    let diff =
-        check_parity(&staged, layout, &fitted.params, &checked, preprocess).inspect_err(|_| {
-            let _ = std::fs::remove_file(&staged);
-        })?;
-    rename(&staged, &model_path)?;
+    let parity = check_parity(staged.partial_path(), layout, &fitted.params, &checked, preprocess);
+    let diff = match parity {
+        Ok(diff) => diff,
+        Err(e) => {
+            let _ = staged.remove();
+            return Err(e);
+        }
+    };
+    let committed = staged.commit().map_err(output_error)?;
     Ok(ModelRecord {
         file: MODEL_FILE.to_owned(),
-        bytes: onnx.len() as u64,
-        sha256: Sha256::digest(&onnx)
-            .iter()
-            .map(|b| format!("{b:02x}"))
-            .collect(),
+        bytes: committed.bytes,
+        sha256: committed.digest().map_err(output_error)?,
         onnx_max_abs_diff: diff,
         onnx_checked_examples: checked.len(),
     })
@@ -476,18 +488,3 @@ fn create_dir(dir: &Path) -> Result<(), TrainError> {
     })
 }
 
-fn write(path: &Path, bytes: &[u8]) -> Result<(), TrainError> {
-    std::fs::write(path, bytes).map_err(|source| TrainError::Io {
-        action: "write",
-        path: path.to_path_buf(),
-        source,
-    })
-}
-
-fn rename(from: &Path, to: &Path) -> Result<(), TrainError> {
-    std::fs::rename(from, to).map_err(|source| TrainError::Io {
-        action: "rename into place",
-        path: to.to_path_buf(),
-        source,
-    })
-}

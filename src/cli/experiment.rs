@@ -3,10 +3,12 @@
 //! teleoperator-like demonstrations of the scripted expert and keeps the successful ones (the
 //! demo gate), augments them with DMD (a bulk run of `graphs/experiment-warp.toml` or
 //! `graphs/experiment-render.toml`, the paper's push settings), trains every arm with the same budget
-//! (`dmdflow train`: BC, BC with image augmentation, DMD-warp and DMD-render with it),
+//! (BC, BC with image augmentation, DMD-warp and DMD-render with it; `dmdflow train`, or the
+//! paper's ResNet-18 in PyTorch with `--trainer torch`: `experiment_trainer`),
 //! evaluates each in closed loop on the replicate's evaluation seeds (`sim eval --lockstep`
 //! on `graphs/sim-eval.toml`), and writes the results with paired statistics
-//! (`experiment_report`). Each stage is an ordinary `dmdflow` command run as a child process,
+//! (`experiment_report`). Each stage is an ordinary command (`dmdflow`, or the PyTorch
+//! trainer's `python tools/train_policy.py`) run as a child process,
 //! printed before it runs, so any one can be rerun by hand; a stage whose output exists from
 //! the same command, inputs and program is not redone, so an interrupted run resumes.
 
@@ -20,6 +22,7 @@ use serde::Serialize;
 
 use super::exit;
 use super::experiment_report::{self, Timings};
+use super::experiment_trainer::{self, Trainer};
 use crate::sim::expert::TELEOP;
 use crate::sim::record::{RecordOptions, record};
 use crate::sim::{ExpertOptions, StartSpread};
@@ -67,11 +70,11 @@ impl Method {
         }
     }
 
-    fn real_only(self) -> bool {
+    pub(super) fn real_only(self) -> bool {
         matches!(self, Method::Bc | Method::BcAug)
     }
 
-    fn augment_images(self) -> bool {
+    pub(super) fn augment_images(self) -> bool {
         self != Method::Bc
     }
 }
@@ -82,6 +85,16 @@ pub const SEED_BLOCK: u64 = 100_000;
 
 /// Options of `sim experiment`.
 #[derive(Debug, Clone, Args)]
+#[command(after_help = "\
+Time on this project's 2-core machine (docs/experiment/README.md): the defaults (3 replicates,
+24 policies) took 30 min with the built-in trainer, about 43 s per policy. With --trainer torch
+one policy at the defaults (ResNet-18, 1000 steps of 32 at 64 px, 2 threads, 16 demos of
+DMD-warp) took 2422 CPU s (55 min wall, the machine shared): 24 such policies are 8 hours or
+more here, far past 90 minutes. Run the PyTorch arms where a GPU is, or fewer of them here.
+
+Example (the paper's policy, from torchvision's ImageNet weights on disk):
+  dmdflow sim experiment --out out/experiment-torch --trainer torch \\
+      --torch-weights resnet18-f37072fd.pth")]
 pub struct ExperimentArgs {
     /// Everything goes here: replicate-R/{demos, augment-warp, augment-render, policies},
     /// results.*, timings.json.
@@ -115,10 +128,11 @@ pub struct ExperimentArgs {
     /// `train --input-size`, the same for every method.
     #[arg(long, default_value_t = 64)]
     pub input_size: u32,
-    /// `train --lr`, the same for every method (10x the trainer's default, so that the step
-    /// budget converges).
-    #[arg(long, default_value_t = 1e-3)]
-    pub lr: f64,
+    /// `train --lr`, the same for every method. Without it: 1e-3 for `--trainer dmdflow` (10x
+    /// that trainer's default, so that the step budget converges), 1e-4 for `--trainer torch`
+    /// (the paper's).
+    #[arg(long)]
+    pub lr: Option<f64>,
     /// Training seed of replicate 1; replicate r uses SEED + r - 1 (weights, shuffles, image
     /// augmentation), and so does its augmentation graph (`graph.seed`).
     #[arg(long, default_value_t = 0)]
@@ -160,6 +174,24 @@ pub struct ExperimentArgs {
     /// Stop after this stage.
     #[arg(long, value_enum, default_value = "report")]
     pub until: Stage,
+    /// Who trains every arm: `dmdflow` (`dmdflow train`, the built-in network; policies in
+    /// replicate-R/policies/) or `torch` (`tools/train_policy.py`, the paper's ResNet-18 in
+    /// PyTorch, on CUDA where PyTorch sees it; policies in replicate-R/policies-torch/). Both
+    /// get the same steps, batch, input size, seed and threads, and are evaluated alike.
+    #[arg(long, value_enum, default_value = "dmdflow")]
+    pub trainer: Trainer,
+    /// The Python that runs `--trainer torch` (with tests/requirements-torch.txt installed)
+    /// [default: .venv/bin/python, relative to the current folder]. A missing one is an error.
+    #[arg(long, value_name = "PATH")]
+    pub python: Option<PathBuf>,
+    /// The PyTorch trainer `--trainer torch` runs [default: tools/train_policy.py, relative to
+    /// the current folder].
+    #[arg(long, value_name = "PATH")]
+    pub torch_script: Option<PathBuf>,
+    /// torchvision's ImageNet ResNet-18 weights on disk (resnet18-f37072fd.pth), for `--trainer
+    /// torch` (its `--weights`); without them the ResNet-18 starts from random weights.
+    #[arg(long, value_name = "PATH")]
+    pub torch_weights: Option<PathBuf>,
 }
 
 /// What a replicate is made of: its seeds and folder.
@@ -231,7 +263,7 @@ pub fn run(args: &ExperimentArgs, quiet: bool) -> anyhow::Result<u8> {
     for r in &replicates {
         for &n in &args.demos {
             for &method in &args.methods {
-                let dir = policy_dir(r, n, method);
+                let dir = policy_dir(r, n, method, args.trainer);
                 // The policy's hash: a policy trained anew is evaluated anew.
                 let policy = files_digest(&[dir.join("policy.onnx")])?;
                 let command = eval_command(args, &exe, r, &dir, quiet);
@@ -266,6 +298,7 @@ fn validate(args: &ExperimentArgs) -> anyhow::Result<usize> {
         "--methods needs at least one method"
     );
     anyhow::ensure!(args.replicates > 0, "--replicates must be at least 1");
+    experiment_trainer::check_options(args)?;
     anyhow::ensure!(
         args.episodes > 0 && args.episodes <= SEED_BLOCK,
         "--episodes must be in 1..={SEED_BLOCK} (a replicate's block of seeds), found {}",
@@ -450,12 +483,14 @@ fn train_all(
                     .iter()
                     .map(|demo| shard_dir(r, method.synthesizer(), demo))
                     .collect();
-                let dir = policy_dir(r, n, method);
-                let command = train_command(args, exe, r, &shard_dirs, &dir, method, quiet);
-                let inputs = manifests_digest(&shard_dirs)?;
+                let dir = policy_dir(r, n, method, args.trainer);
+                let command =
+                    experiment_trainer::command(args, exe, r, &shard_dirs, &dir, method, quiet);
+                let inputs =
+                    experiment_trainer::stamp_inputs(args, manifests_digest(&shard_dirs)?)?;
                 if !stage_done(&command, &inputs, &dir, "train", "policy.onnx") && !trainer_checked
                 {
-                    require_trainer(exe)?;
+                    experiment_trainer::require(args, exe)?;
                     trainer_checked = true;
                 }
                 run_stage(command, &inputs, &dir, "train", "policy.onnx")?;
@@ -474,65 +509,10 @@ fn shard_dir(r: &Replicate, synthesizer: &str, demo: &Path) -> PathBuf {
     r.dir.join(format!("augment-{synthesizer}")).join(stem)
 }
 
-pub(super) fn policy_dir(r: &Replicate, demos: usize, method: Method) -> PathBuf {
+pub(super) fn policy_dir(r: &Replicate, demos: usize, method: Method, trainer: Trainer) -> PathBuf {
     r.dir
-        .join("policies")
+        .join(trainer.policies_folder())
         .join(format!("{demos:02}-demos-{}", method.name()))
-}
-
-/// Fails, saying so, when this build has no `dmdflow train` (the trainer of issue #12).
-fn require_trainer(exe: &Path) -> anyhow::Result<()> {
-    let probe = Command::new(exe)
-        .args(["train", "--help"])
-        .stdout(std::process::Stdio::null())
-        .stderr(std::process::Stdio::null())
-        .status()
-        .with_context(|| format!("starting {} train --help", exe.display()))?;
-    anyhow::ensure!(
-        probe.success(),
-        "train: {} has no `train` command (`dmdflow train --help` exited with {:?}); the train stage needs the trainer",
-        exe.display(),
-        probe.code()
-    );
-    Ok(())
-}
-
-/// The trainer call (the interface `dmdflow train` guarantees), the one place it is made:
-/// every method gets the same steps, batch, input size, learning rate and seed.
-fn train_command(
-    args: &ExperimentArgs,
-    exe: &Path,
-    r: &Replicate,
-    shard_dirs: &[PathBuf],
-    out: &Path,
-    method: Method,
-    quiet: bool,
-) -> Command {
-    let mut command = Command::new(exe);
-    command.arg("train").args(shard_dirs).arg("--out").arg(out);
-    if method.real_only() {
-        command.arg("--real-only");
-    }
-    if method.augment_images() {
-        command.arg("--augment-images");
-    }
-    command
-        .arg("--steps")
-        .arg(args.train_steps.to_string())
-        .arg("--batch")
-        .arg(args.batch.to_string())
-        .arg("--input-size")
-        .arg(args.input_size.to_string())
-        .arg("--lr")
-        .arg(args.lr.to_string())
-        .arg("--seed")
-        .arg(r.seed.to_string())
-        .arg("--threads")
-        .arg(args.threads.to_string());
-    if quiet {
-        command.arg("--quiet");
-    }
-    command
 }
 
 /// The closed-loop evaluation of the policy in `dir`: lockstep, the replicate's held-out
@@ -623,7 +603,7 @@ fn manifests_digest(shard_dirs: &[PathBuf]) -> anyhow::Result<String> {
 }
 
 /// SHA-256 of each file, one `hash path` line each.
-fn files_digest(files: &[PathBuf]) -> anyhow::Result<String> {
+pub(super) fn files_digest(files: &[PathBuf]) -> anyhow::Result<String> {
     use sha2::{Digest, Sha256};
     let mut out = String::new();
     for file in files {

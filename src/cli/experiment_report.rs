@@ -10,6 +10,7 @@ use anyhow::Context;
 use serde::Serialize;
 
 use super::experiment::{Demos, ExperimentArgs, Replicate, policy_dir};
+use super::experiment_trainer;
 use crate::sim::expert::TELEOP;
 use crate::sim::results::{self, EpisodeOutcome, ResultRow, Summary};
 
@@ -33,8 +34,9 @@ fn read_evaluation(
     r: &Replicate,
     demos: usize,
     method: super::experiment::Method,
+    trainer: experiment_trainer::Trainer,
 ) -> anyhow::Result<Evaluation> {
-    let dir = policy_dir(r, demos, method);
+    let dir = policy_dir(r, demos, method, trainer);
     let path = dir.join("eval.json");
     let text = std::fs::read_to_string(&path)
         .with_context(|| format!("reading the evaluation report {}", path.display()))?;
@@ -83,10 +85,12 @@ pub fn write(
 ) -> anyhow::Result<()> {
     let mut rows = Vec::new();
     let mut misses = Vec::new();
+    let mut policy_dirs = Vec::new();
     for r in replicates {
         for &n in &args.demos {
             for &method in &args.methods {
-                let e = read_evaluation(out, r, n, method)?;
+                policy_dirs.push(policy_dir(r, n, method, args.trainer));
+                let e = read_evaluation(out, r, n, method, args.trainer)?;
                 misses.push(serde_json::json!({
                     "replicate": r.index, "demos": n, "method": method.name(),
                     "deadline_misses": e.deadline_misses,
@@ -117,7 +121,7 @@ pub fn write(
         "program_sha256": crate::program::identity(),
         "source": source,
         "machine": machine(),
-        "settings": settings(args),
+        "settings": settings(args, &policy_dirs)?,
         "replicates": reps,
         "policies": rows,
         "pooled": summary.pooled,
@@ -145,8 +149,12 @@ pub fn write(
 }
 
 /// The options every policy shared, as results.json records them.
-fn settings(args: &ExperimentArgs) -> serde_json::Value {
-    serde_json::json!({
+fn settings(
+    args: &ExperimentArgs,
+    policy_dirs: &[std::path::PathBuf],
+) -> anyhow::Result<serde_json::Value> {
+    Ok(serde_json::json!({
+        "trainer": experiment_trainer::describe(args, policy_dirs)?,
         "replicates": args.replicates,
         "demos": args.demos,
         "methods": args.methods,
@@ -155,14 +163,14 @@ fn settings(args: &ExperimentArgs) -> serde_json::Value {
         "train_steps": args.train_steps,
         "batch": args.batch,
         "input_size": args.input_size,
-        "lr": args.lr,
+        "lr": args.lr(),
         "eval_noise_m": args.noise_m,
         "eval_start_scale": args.start_scale,
         "demo_start_scale": 1.0,
         "teleop": TELEOP,
         "augment_set": args.augment_set,
         "success": success_rule(),
-    })
+    }))
 }
 
 /// What counts as a success, in words (schemas/sim.md, "Success").
@@ -195,7 +203,7 @@ fn markdown(
         },
     );
     format!(
-        "# DMD vs BC in closed loop (simulated push), {} replicates\n\n## Pooled over replicates\n\n{}\n## Paired comparisons (same evaluation seeds)\n\nPer replicate: exact McNemar test on the discordant episodes. Pooled: the exact McNemar test on the discordant episodes summed over replicates (the exact conditional Mantel-Haenszel test for matched pairs, each evaluation seed its own stratum).\n\n{}\n## Per replicate\n\n{}\nSuccess: {}.\n\nCommand: `{command}`\n\nProgram: dmdflow executable SHA-256 {}, {source}.\n\nMachine: {}\n\nEvaluation: {} lockstep episodes per policy and replicate, at most {} frames each, starts at scale {}, execution noise {} m. Training: {} steps, batch {}, input {} px, lr {} for every policy. Seeds: results.json.\n",
+        "# DMD vs BC in closed loop (simulated push), {} replicates\n\n## Pooled over replicates\n\n{}\n## Paired comparisons (same evaluation seeds)\n\nPer replicate: exact McNemar test on the discordant episodes. Pooled: the exact McNemar test on the discordant episodes summed over replicates (the exact conditional Mantel-Haenszel test for matched pairs, each evaluation seed its own stratum).\n\n{}\n## Per replicate\n\n{}\nSuccess: {}.\n\nCommand: `{command}`\n\nProgram: dmdflow executable SHA-256 {}, {source}.\n\nMachine: {}\n\nEvaluation: {} lockstep episodes per policy and replicate, at most {} frames each, starts at scale {}, execution noise {} m. Training: {}, {} steps, batch {}, input {} px, lr {} for every policy. Seeds: results.json.\n",
         args.replicates,
         results::pooled_markdown(&summary.pooled),
         results::comparisons_markdown(&summary.comparisons),
@@ -207,10 +215,11 @@ fn markdown(
         args.max_steps,
         args.start_scale,
         args.noise_m,
+        experiment_trainer::words(args),
         args.train_steps,
         args.batch,
         args.input_size,
-        args.lr,
+        args.lr(),
     )
 }
 

@@ -2,7 +2,8 @@
 //! warp and render on the push settings), its refusals, and a reduced replicated run end to
 //! end (few demos, training steps and episodes) that checks the pipeline and its
 //! reproducibility (twice from clean and once resumed: the same result bytes), not the
-//! numbers.
+//! numbers; and the same loop, tinier, with the paper's ResNet-18 trained in PyTorch
+//! (`--trainer torch`; a SKIPPED line without tests/requirements-torch.txt, a failure in CI).
 
 use sha2::Digest;
 use std::path::Path;
@@ -288,4 +289,168 @@ fn a_reduced_experiment_gives_the_same_results_from_clean_twice_and_resumed() {
     assert_eq!(result_files(&out), first, "resumed after training");
     let timings = json(&out.join("timings.json"));
     assert!(timings["stages"]["eval_secs"].as_f64().is_some());
+}
+
+#[test]
+fn the_torch_trainer_without_its_python_is_refused_before_anything_runs() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("exp");
+    let missing = dir.path().join("no-venv/bin/python");
+    let run = experiment(
+        &out,
+        &[
+            "--replicates",
+            "1",
+            "--demos",
+            "1",
+            "--trainer",
+            "torch",
+            "--python",
+            missing.to_str().unwrap(),
+        ],
+    );
+    assert_eq!(run.status.code(), Some(1));
+    let stderr = String::from_utf8_lossy(&run.stderr);
+    assert!(
+        stderr.contains(&format!("no {}", missing.display())) && stderr.contains("--python"),
+        "names what it looked for: {stderr}"
+    );
+    assert!(!out.join("replicate-1").exists(), "nothing ran");
+
+    // An option of the PyTorch trainer with the built-in one is a mistake, not ignored.
+    let run = experiment(&out, &["--python", missing.to_str().unwrap()]);
+    assert_eq!(run.status.code(), Some(1));
+    let stderr = String::from_utf8_lossy(&run.stderr);
+    assert!(
+        stderr.contains("--python is for --trainer torch"),
+        "{stderr}"
+    );
+}
+
+/// What a `--trainer torch` run's results say: the trainer (script, its hash, the torch that
+/// ran), the paper's learning rate, a success rate for every arm from a ResNet-18 trained in
+/// PyTorch, and the stamps that name the script.
+fn torch_results_name_the_trainer_and_rate_every_arm(out: &Path, files: &[(String, Vec<u8>)]) {
+    let results = json(&out.join("results.json"));
+    let trainer = &results["settings"]["trainer"];
+    assert_eq!(trainer["name"], "torch", "{trainer}");
+    assert!(
+        trainer["command"]
+            .as_str()
+            .unwrap()
+            .ends_with("train_policy.py train --arch resnet18"),
+        "{trainer}"
+    );
+    assert_eq!(trainer["script_sha256"].as_str().unwrap().len(), 64);
+    assert!(trainer["imagenet_weights_sha256"].is_null());
+    let ran_on = trainer["ran_on"].as_array().unwrap();
+    assert_eq!(ran_on.len(), 1, "{trainer}");
+    assert!(
+        ran_on[0].as_str().unwrap().starts_with("torch "),
+        "{trainer}"
+    );
+    assert_eq!(results["settings"]["lr"], 1e-4, "the paper's learning rate");
+    let md = String::from_utf8_lossy(&files[1].1);
+    assert!(md.contains("PyTorch ResNet-18"), "{md}");
+
+    let policies = results["policies"].as_array().unwrap();
+    let methods: Vec<&str> = policies
+        .iter()
+        .map(|p| p["method"].as_str().unwrap())
+        .collect();
+    assert_eq!(methods, ["bc", "bc-aug", "dmd-warp", "dmd-render"]);
+    for row in policies {
+        let rate = row["success_rate"].as_f64().unwrap();
+        assert!((0.0..=1.0).contains(&rate), "{row}");
+        assert_eq!(row["episodes"], 2, "{row}");
+        let policy = row["policy"].as_str().unwrap();
+        assert!(policy.starts_with("replicate-1/policies-torch/"), "{row}");
+        let report = json(&out.join(policy).with_file_name("report.json"));
+        assert_eq!(report["trainer"], "pytorch", "{policy}");
+        assert_eq!(report["options"]["arch"], "resnet18", "{policy}");
+        assert_eq!(report["steps"], 2, "{policy}");
+        assert_eq!(report["options"]["seed"], 0, "{policy}");
+    }
+    assert_eq!(results["pooled"].as_array().unwrap().len(), 4, "every arm");
+    let stamp = std::fs::read_to_string(
+        out.join("replicate-1/policies-torch/01-demos-bc/train-command.txt"),
+    )
+    .unwrap();
+    assert!(
+        stamp.contains("train_policy.py train ")
+            && stamp.contains("--arch resnet18")
+            && stamp.contains("--real-only"),
+        "{stamp}"
+    );
+    assert!(
+        stamp.contains("tools/train_policy.py\n"),
+        "the script's hash: {stamp}"
+    );
+}
+
+/// The whole loop with the paper's ResNet-18 trained in PyTorch, as small as the options go:
+/// one replicate of one demo, every arm, two training steps at 32 px, two short episodes.
+/// Then the built-in trainer on the same folder trains its own policies (none of PyTorch's
+/// is taken for one of its), and PyTorch's are kept on a rerun, giving the same results.
+#[test]
+fn a_tiny_experiment_trained_in_pytorch_names_the_trainer_and_rates_every_arm() {
+    let test = "a_tiny_experiment_trained_in_pytorch_names_the_trainer_and_rates_every_arm";
+    let Some(python) = crate::support::torch_python(test) else {
+        return;
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("exp");
+    let tiny = [
+        "--replicates",
+        "1",
+        "--demos",
+        "1",
+        "--episodes",
+        "2",
+        "--max-steps",
+        "10",
+        "--train-steps",
+        "2",
+        "--batch",
+        "4",
+        "--input-size",
+        "32",
+        "--threads",
+        "2",
+    ];
+    let mut torch: Vec<&str> = tiny.to_vec();
+    torch.extend(["--trainer", "torch", "--python", python.to_str().unwrap()]);
+    ok(&experiment(&out, &torch));
+    let first = result_files(&out);
+
+    torch_results_name_the_trainer_and_rate_every_arm(&out, &first);
+
+    // The built-in trainer trains its own four policies in their own folder.
+    let mut built_in: Vec<&str> = tiny.to_vec();
+    built_in.extend(["--until", "train"]);
+    let run = experiment(&out, &built_in);
+    ok(&run);
+    let stderr = String::from_utf8_lossy(&run.stderr);
+    assert_eq!(stderr.matches("[train] done before").count(), 0, "{stderr}");
+    assert_eq!(stderr.matches("[train] ").count(), 4, "{stderr}");
+    assert!(
+        out.join("replicate-1/policies/01-demos-bc/policy.onnx")
+            .is_file()
+    );
+
+    // Back to PyTorch: its policies and evaluations are kept, the results the same bytes.
+    let run = experiment(&out, &torch);
+    ok(&run);
+    let stderr = String::from_utf8_lossy(&run.stderr);
+    assert_eq!(
+        stderr.matches("[train] done before, kept").count(),
+        4,
+        "{stderr}"
+    );
+    assert_eq!(
+        stderr.matches("[eval] done before, kept").count(),
+        4,
+        "{stderr}"
+    );
+    assert_eq!(result_files(&out), first);
 }

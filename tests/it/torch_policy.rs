@@ -61,38 +61,6 @@ fn dmdflow(args: &[&str]) -> Output {
         .expect("run dmdflow")
 }
 
-/// The test venv's Python when it imports `modules`; None (after a SKIPPED line) otherwise.
-fn python_with(test: &str, modules: &[&str], remedy: &str) -> Option<PathBuf> {
-    let python = support::python();
-    let missing: Vec<&str> = modules
-        .iter()
-        .copied()
-        .filter(|m| {
-            !Command::new(&python)
-                .args(["-c", &format!("import {m}")])
-                .output()
-                .is_ok_and(|o| o.status.success())
-        })
-        .collect();
-    if missing.is_empty() {
-        return Some(python);
-    }
-    support::skip_or_fail_in_ci(
-        test,
-        &format!("the test venv cannot import {missing:?}"),
-        remedy,
-    );
-    None
-}
-
-fn torch_python(test: &str) -> Option<PathBuf> {
-    python_with(
-        test,
-        &["torch", "torchvision", "onnx", "onnxruntime", "onnxscript"],
-        "run .venv/bin/pip install -r tests/requirements-torch.txt",
-    )
-}
-
 fn tool(python: &Path, args: &[&str]) -> Output {
     let output = Command::new(python)
         .arg(root().join("tools/train_policy.py"))
@@ -387,7 +355,7 @@ fn sim_eval_one_episode(model: &Path, dir: &Path) -> Value {
 #[test]
 fn resnet18_on_the_fixtures_shards_runs_in_policy_infer_as_in_pytorch() {
     let Some(python) =
-        torch_python("resnet18_on_the_fixtures_shards_runs_in_policy_infer_as_in_pytorch")
+        support::torch_python("resnet18_on_the_fixtures_shards_runs_in_policy_infer_as_in_pytorch")
     else {
         return;
     };
@@ -435,7 +403,8 @@ fn resnet18_on_the_fixtures_shards_runs_in_policy_infer_as_in_pytorch() {
 
 #[test]
 fn resnet18_trains_on_a_lerobot_dataset_dmdflow_wrote() {
-    let Some(python) = torch_python("resnet18_trains_on_a_lerobot_dataset_dmdflow_wrote") else {
+    let Some(python) = support::torch_python("resnet18_trains_on_a_lerobot_dataset_dmdflow_wrote")
+    else {
         return;
     };
     let out = fresh("lerobot");
@@ -458,10 +427,10 @@ fn resnet18_trains_on_a_lerobot_dataset_dmdflow_wrote() {
 #[test]
 fn a_lerobot_act_policy_on_one_image_exports_and_matches_lerobots_pipeline() {
     let test = "a_lerobot_act_policy_on_one_image_exports_and_matches_lerobots_pipeline";
-    if torch_python(test).is_none() {
+    if support::torch_python(test).is_none() {
         return;
     }
-    let Some(python) = python_with(
+    let Some(python) = support::python_with(
         test,
         &["lerobot.policies.act.modeling_act"],
         "run .venv/bin/pip install --no-deps -r tests/requirements-lerobot.txt",

@@ -135,6 +135,41 @@ pub fn python() -> PathBuf {
     python
 }
 
+/// The test venv's Python when it imports `modules`; None (after a SKIPPED line, a failure
+/// under CI) otherwise.
+pub fn python_with(test: &str, modules: &[&str], remedy: &str) -> Option<PathBuf> {
+    let python = python();
+    let missing: Vec<&str> = modules
+        .iter()
+        .copied()
+        .filter(|m| {
+            !Command::new(&python)
+                .args(["-c", &format!("import {m}")])
+                .output()
+                .is_ok_and(|o| o.status.success())
+        })
+        .collect();
+    if missing.is_empty() {
+        return Some(python);
+    }
+    skip_or_fail_in_ci(
+        test,
+        &format!("the test venv cannot import {missing:?}"),
+        remedy,
+    );
+    None
+}
+
+/// The test venv's Python when it has what `tools/train_policy.py` needs
+/// (tests/requirements-torch.txt); None (after a SKIPPED line, a failure under CI) otherwise.
+pub fn torch_python(test: &str) -> Option<PathBuf> {
+    python_with(
+        test,
+        &["torch", "torchvision", "onnx", "onnxruntime", "onnxscript"],
+        "run .venv/bin/pip install -r tests/requirements-torch.txt",
+    )
+}
+
 /// The test models made by `fixtures/models/make_models.py` (run once per build tree with the
 /// test venv's Python; the files are not committed). The folder is keyed by the script's
 /// contents, so an edited script makes fresh models.

@@ -171,6 +171,8 @@ fn reference_diffusion(models: &Path, dir: &Path, steps: usize) {
     use dmdflow::models::diffusion::{
         Diffusion, DiffusionOptions, DiffusionPaths, Request, SamplerKind,
     };
+    use dmdflow::models::sampler::CorrectorNorm;
+    use dmdflow::models::source_view::SourceResize;
     let fixture = Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/push_demo.mcap");
     let m = models.display();
     let text = format!(
@@ -202,6 +204,8 @@ fn reference_diffusion(models: &Path, dir: &Path, steps: usize) {
         sampler: SamplerKind::PredictorCorrector,
         steps,
         snr: 0.075,
+        corrector_norm: CorrectorNorm::default(),
+        resize: SourceResize::default(),
         device: Device::Cpu,
         threads: 2,
     };

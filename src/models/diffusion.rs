@@ -14,7 +14,8 @@ use serde::{Deserialize, Serialize};
 
 use super::contract::{self, Contract, Dim, TensorSpec};
 use super::runtime::{self, Device};
-use super::sampler::{self, PcOptions, PcOrder, PcStep, VeSchedule};
+use super::sampler::{self, CorrectorNorm, PcOptions, PcOrder, PcStep, VeSchedule};
+use super::source_view::SourceResize;
 use crate::frame::Intrinsics;
 use crate::geometry::opencv_to_opengl;
 use crate::rng::SplitMix64;
@@ -206,7 +207,8 @@ impl Model {
 
 /// One view to synthesize.
 pub struct Request<'a> {
-    /// The source view, RGB8, 256x256.
+    /// The source view, RGB8 of `intrinsics`' size; brought to 256x256 by the options'
+    /// [`SourceResize`].
     pub source_rgb: &'a [u8],
     pub intrinsics: Intrinsics,
     /// The target camera's pose in the source camera (OpenCV axes): `t_from_tilde`.
@@ -232,6 +234,10 @@ pub struct DiffusionOptions {
     pub sampler: SamplerKind,
     pub steps: usize,
     pub snr: f64,
+    /// Whose norms set the predictor-corrector samplers' Langevin step.
+    pub corrector_norm: CorrectorNorm,
+    /// How a view that is not 256x256 becomes the encoder's input.
+    pub resize: SourceResize,
     pub device: Device,
     pub threads: usize,
 }
@@ -246,6 +252,8 @@ pub struct Diffusion {
     sampler: SamplerKind,
     steps: usize,
     snr: f64,
+    corrector_norm: CorrectorNorm,
+    resize: SourceResize,
 }
 
 /// The score model's [`POSE_UNITS_KEY`] and [`POSE_SCALE_KEY`]; a units value that is not a
@@ -342,6 +350,8 @@ impl Diffusion {
             sampler: options.sampler,
             steps: options.steps,
             snr: options.snr,
+            corrector_norm: options.corrector_norm,
+            resize: options.resize,
         })
     }
 
@@ -370,21 +380,23 @@ impl Diffusion {
         let mut poses = Vec::with_capacity(batch * 16);
         let mut focals = Vec::with_capacity(batch);
         let mut rngs = Vec::with_capacity(batch);
-        for r in requests {
-            if r.source_rgb.len() != 3 * IMAGE_SIZE * IMAGE_SIZE {
-                return Err(DiffusionError::ViewSize {
-                    width: r.intrinsics.width,
-                    height: r.intrinsics.height,
-                });
-            }
+        for (index, r) in requests.into_iter().enumerate() {
+            let k = r.intrinsics;
+            let view = self
+                .resize
+                .apply(r.source_rgb, k.width, k.height)
+                .map_err(|source| DiffusionError::SourceView { index, source })?;
             if !(r.length_unit.is_finite() && r.length_unit > 0.0) {
                 return Err(DiffusionError::LengthUnit {
                     unit: r.length_unit,
                 });
             }
-            to_model(r.source_rgb, &mut images);
+            to_model(&view.rgb, &mut images);
             poses.extend(model_pose(&r.source_from_target, r.length_unit));
-            focals.push(focal_y(&r.intrinsics));
+            focals.push(focal_y(&Intrinsics {
+                height: view.span_height,
+                ..k
+            }));
             rngs.push(r.rng);
         }
         let mut network = Duration::ZERO;
@@ -425,6 +437,7 @@ impl Diffusion {
             steps: self.steps,
             snr: self.snr,
             order,
+            corrector_norm: self.corrector_norm,
             ..PcOptions::default()
         };
         let latent = match self.sampler {

@@ -6,7 +6,9 @@ pub mod contract;
 pub mod diffusion;
 pub mod policy;
 pub mod runtime;
+pub mod pillow;
 pub mod sampler;
+pub mod source_view;
 
 use std::path::PathBuf;
 
@@ -46,11 +48,12 @@ pub enum ModelError {
         side: u32,
         detail: String,
     },
-    #[error(
-        "the diffusion synthesizer takes {size}x{size} RGB8 views, found {width}x{height}",
-        size = diffusion::IMAGE_SIZE
-    )]
-    ViewSize { width: u32, height: u32 },
+    #[error("view {index} of the batch: {source}")]
+    SourceView {
+        index: usize,
+        #[source]
+        source: source_view::SourceViewError,
+    },
     #[error("{}: metadata `{}` is not a preprocessing record: {detail}", path.display(), policy::PREPROCESS_KEY)]
     Metadata { path: PathBuf, detail: String },
     #[error("{}: input `image` is {height}x{width}; the policy's input must be square", path.display())]

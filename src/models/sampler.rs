@@ -16,11 +16,15 @@
 //!   Langevin corrector step; the output is the last corrector mean.
 //!   [`PcOrder::ScoreSde`] (score_sde's `get_pc_sampler`): corrector, then predictor; the
 //!   output is the last predictor mean.
-//! - The corrector's step size uses norms per batch item (the reference averages them over the
-//!   batch; per item keeps a sample independent of what it is batched with, and is the same
-//!   for a batch of one).
+//! - The corrector's step size: [`CorrectorNorm::Batch`] (the reference's `langevin_corrector`)
+//!   takes the score's and the noise's norms per item, averages each over the batch and gives
+//!   every item the one step; [`CorrectorNorm::PerView`] gives each item its own, which keeps a
+//!   view independent of what it is batched with. A batch of one is the same either way.
 //! - Noise: standard normals in C order, batch-major: the initial noise, then per step one
 //!   draw for each of the two updates in the order they run (also on the last step).
+
+use schemars::JsonSchema;
+use serde::{Deserialize, Serialize};
 
 use crate::rng::SplitMix64;
 
@@ -99,6 +103,18 @@ impl PcOrder {
     }
 }
 
+/// Whose norms set the Langevin corrector's step size.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize, Serialize, JsonSchema)]
+#[serde(rename_all = "kebab-case")]
+pub enum CorrectorNorm {
+    /// The reference's: per-item norms of the score and the noise averaged over the batch, one
+    /// step for every item (a view depends on what it is batched with).
+    #[default]
+    Batch,
+    /// Each item's own norms and step (a view is the same whatever the batch).
+    PerView,
+}
+
 /// Predictor-corrector settings.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct PcOptions {
@@ -107,10 +123,12 @@ pub struct PcOptions {
     pub eps: f64,
     pub schedule: VeSchedule,
     pub order: PcOrder,
+    pub corrector_norm: CorrectorNorm,
 }
 
 impl Default for PcOptions {
-    /// The reference's settings: 500 steps (1000 network evaluations), SNR 0.075, its order.
+    /// The reference's settings: 500 steps (1000 network evaluations), SNR 0.075, its order,
+    /// its batch-averaged corrector step.
     fn default() -> Self {
         PcOptions {
             steps: 500,
@@ -118,6 +136,7 @@ impl Default for PcOptions {
             eps: 1e-5,
             schedule: VeSchedule::PCNVS,
             order: PcOrder::Reference,
+            corrector_norm: CorrectorNorm::Batch,
         }
     }
 }
@@ -163,31 +182,58 @@ fn predict(x: &mut [f64], score: &[f64], z: &[f64], big_g: f64) -> Vec<f64> {
     mean
 }
 
-/// One Langevin step at `snr`, per batch item, in place; returns x_mean and the step sizes.
+/// The Langevin step size `2 (snr |z| / |score|)^2` of every item: from the item's own norms,
+/// or from their batch means (the reference's `langevin_corrector`).
+fn corrector_steps(
+    score: &[f64],
+    z: &[f64],
+    snr: f64,
+    item_len: usize,
+    norm_of: CorrectorNorm,
+) -> Vec<f64> {
+    let item_len = item_len.max(1);
+    let norms: Vec<(f64, f64)> = score
+        .chunks(item_len)
+        .zip(z.chunks(item_len))
+        .map(|(g, z)| (norm(g), norm(z)))
+        .collect();
+    // A zero score (already at the mode) gives no step, not a division by zero.
+    let step = |(g_norm, z_norm): (f64, f64)| {
+        if g_norm > 0.0 {
+            2.0 * (snr * z_norm / g_norm).powi(2)
+        } else {
+            0.0
+        }
+    };
+    match norm_of {
+        CorrectorNorm::PerView => norms.into_iter().map(step).collect(),
+        CorrectorNorm::Batch => {
+            let items = norms.len().max(1) as f64;
+            let (g_sum, z_sum) = norms
+                .iter()
+                .fold((0.0, 0.0), |(g, z), (gi, zi)| (g + gi, z + zi));
+            vec![step((g_sum / items, z_sum / items)); norms.len()]
+        }
+    }
+}
+
+/// One Langevin step at `snr`, in place; returns x_mean and the step sizes, per item.
 fn correct(
     x: &mut [f64],
     score: &[f64],
     z: &[f64],
     snr: f64,
     item_len: usize,
+    norm_of: CorrectorNorm,
 ) -> (Vec<f64>, Vec<f64>) {
+    let steps = corrector_steps(score, z, snr, item_len, norm_of);
     let mut mean = vec![0.0; x.len()];
-    let mut steps = Vec::with_capacity(x.len() / item_len.max(1));
-    for start in (0..x.len()).step_by(item_len.max(1)) {
-        let range = start..start + item_len;
-        let (g_norm, z_norm) = (norm(&score[range.clone()]), norm(&z[range.clone()]));
-        // A zero score (already at the mode) gives no step, not a division by zero.
-        let step = if g_norm > 0.0 {
-            2.0 * (snr * z_norm / g_norm).powi(2)
-        } else {
-            0.0
-        };
+    for (item, &step) in steps.iter().enumerate() {
         let noise = (2.0 * step).sqrt();
-        for k in range {
+        for k in item * item_len..(item + 1) * item_len {
             mean[k] = x[k] + step * score[k];
             x[k] = mean[k] + noise * z[k];
         }
-        steps.push(step);
     }
     (mean, steps)
 }
@@ -230,7 +276,14 @@ pub fn predictor_corrector<E>(
                     step.predictor_x.clone_from(&x);
                 }
                 Update::Corrector => {
-                    let (mean, sizes) = correct(&mut x, &g, &z, options.snr, item_len);
+                    let (mean, sizes) = correct(
+                        &mut x,
+                        &g,
+                        &z,
+                        options.snr,
+                        item_len,
+                        options.corrector_norm,
+                    );
                     (step.corrector_mean, step.corrector_step) = (mean, sizes);
                     step.corrector_x.clone_from(&x);
                 }
@@ -317,4 +370,24 @@ pub fn euler_ode<E>(
         }
     }
     Ok(x)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_batch_corrector_gives_every_item_the_step_of_the_mean_norms() {
+        // Item 0: |score| 5, |z| 1; item 1: |score| 1, |z| 3.
+        let score = [3.0, 4.0, 1.0, 0.0];
+        let z = [1.0, 0.0, 0.0, 3.0];
+        let per_view = corrector_steps(&score, &z, 0.5, 2, CorrectorNorm::PerView);
+        let want = |g: f64, n: f64| 2.0 * (0.5 * n / g).powi(2);
+        assert_eq!(per_view, vec![want(5.0, 1.0), want(1.0, 3.0)]);
+        let batch = corrector_steps(&score, &z, 0.5, 2, CorrectorNorm::Batch);
+        assert_eq!(batch, vec![want(3.0, 2.0); 2]);
+        // A batch of one is the same either way.
+        let one = |n| corrector_steps(&score[..2], &z[..2], 0.5, 2, n);
+        assert_eq!(one(CorrectorNorm::Batch), one(CorrectorNorm::PerView));
+    }
 }

@@ -21,10 +21,12 @@ use crate::augment::sample::log_name;
 use crate::augment::warp::{self, Plane};
 use crate::frame::{Frame, FrameKind, Image, Perturbation, PixelFormat, SynthesizedView};
 use crate::models::diffusion::{
-    Diffusion, DiffusionOptions, DiffusionPaths, POSE_UNITS_KEY, PoseUnits, Request, SamplerKind,
+    Diffusion, DiffusionOptions, DiffusionPaths, IMAGE_SIZE, POSE_UNITS_KEY, PoseUnits, Request, SamplerKind,
     TrainedPoseUnits,
 };
 use crate::models::runtime::Device;
+use crate::models::sampler::CorrectorNorm;
+use crate::models::source_view::SourceResize;
 use crate::operator::{
     BoxError, Built, NodeContext, Operator, OperatorKind, ParamProblem, PerFrame, PerFrameNode,
     PortSpec,
@@ -92,6 +94,19 @@ pub struct SynthesizeConfig {
     /// diffuse: the corrector's signal-to-noise ratio.
     #[serde(default = "default_snr")]
     pub snr: f64,
+    /// diffuse: whose norms set the Langevin corrector's step (predictor-corrector samplers):
+    /// `batch` (the default, the reference's: the batch's mean norms, one step for all its
+    /// views, so a view depends on its batch) or `per-view` (each view its own, so a view is
+    /// the same whatever `batch`).
+    #[serde(default)]
+    pub corrector_norm: CorrectorNorm,
+    /// diffuse: how a view that is not 256x256 becomes the model's input (the synthesized
+    /// image is 256x256): `reference-bicubic` (the default, the reference's
+    /// `crop_like_dataset`: Pillow bicubic to height 360, the middle 360 columns, bicubic to
+    /// 256) or `centre-bilinear` (the centre square, bilinear, as `decode`'s `crop_square`
+    /// and `resize` make it). A 256x256 view passes unchanged either way.
+    #[serde(default)]
+    pub resize: SourceResize,
     /// diffuse: where the networks run.
     #[serde(default)]
     pub device: Device,
@@ -125,6 +140,8 @@ impl SynthesizeConfig {
             sampler: self.sampler,
             steps: self.steps,
             snr: self.snr,
+            corrector_norm: self.corrector_norm,
+            resize: self.resize,
             device: self.device,
             threads: self.threads,
         };
@@ -547,11 +564,14 @@ impl DiffuseNode {
                     // Invariant: one image came back per perturbed view, in order.
                     let rgb = images.next().expect("an image per perturbed view");
                     let source = &view.source.image;
+                    // The model's view, as the reference writes it: 256x256 whatever the
+                    // source's size (`resize` says how the source was brought to it).
+                    let side = IMAGE_SIZE as u32;
                     let image = Image {
                         origin: source.origin.clone(),
                         frame_id: source.frame_id.clone(),
-                        width: source.width,
-                        height: source.height,
+                        width: side,
+                        height: side,
                         format: PixelFormat::Rgb8,
                         pixels: Bytes::from(rgb),
                         from_recorded: source.from_recorded,

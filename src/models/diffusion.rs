@@ -325,6 +325,50 @@ fn from_model(chw: &[f32]) -> Vec<u8> {
     rgb
 }
 
+/// A batch's network inputs, view after view, and its noise streams.
+struct Inputs {
+    images: Vec<f32>,
+    poses: Vec<f32>,
+    focals: Vec<f32>,
+    rngs: Vec<SplitMix64>,
+}
+
+impl Diffusion {
+    /// Brings every view to the models' input (`resize`), its pose to the model's axes and
+    /// units and its focal length to `focal_y` of the part of the view the input spans.
+    fn inputs(&self, requests: Vec<Request<'_>>) -> Result<Inputs, DiffusionError> {
+        let batch = requests.len();
+        let mut inputs = Inputs {
+            images: Vec::with_capacity(batch * 3 * IMAGE_SIZE * IMAGE_SIZE),
+            poses: Vec::with_capacity(batch * 16),
+            focals: Vec::with_capacity(batch),
+            rngs: Vec::with_capacity(batch),
+        };
+        for (index, r) in requests.into_iter().enumerate() {
+            let k = r.intrinsics;
+            let view = self
+                .resize
+                .apply(r.source_rgb, k.width, k.height)
+                .map_err(|source| DiffusionError::SourceView { index, source })?;
+            if !(r.length_unit.is_finite() && r.length_unit > 0.0) {
+                return Err(DiffusionError::LengthUnit {
+                    unit: r.length_unit,
+                });
+            }
+            to_model(&view.rgb, &mut inputs.images);
+            inputs
+                .poses
+                .extend(model_pose(&r.source_from_target, r.length_unit));
+            inputs.focals.push(focal_y(&Intrinsics {
+                height: view.span_height,
+                ..k
+            }));
+            inputs.rngs.push(r.rng);
+        }
+        Ok(inputs)
+    }
+}
+
 impl Diffusion {
     pub fn open(
         paths: &DiffusionPaths,
@@ -376,29 +420,12 @@ impl Diffusion {
         trace: Option<&mut Vec<PcStep>>,
     ) -> Result<(Vec<Vec<u8>>, Duration), DiffusionError> {
         let batch = requests.len();
-        let mut images = Vec::with_capacity(batch * 3 * IMAGE_SIZE * IMAGE_SIZE);
-        let mut poses = Vec::with_capacity(batch * 16);
-        let mut focals = Vec::with_capacity(batch);
-        let mut rngs = Vec::with_capacity(batch);
-        for (index, r) in requests.into_iter().enumerate() {
-            let k = r.intrinsics;
-            let view = self
-                .resize
-                .apply(r.source_rgb, k.width, k.height)
-                .map_err(|source| DiffusionError::SourceView { index, source })?;
-            if !(r.length_unit.is_finite() && r.length_unit > 0.0) {
-                return Err(DiffusionError::LengthUnit {
-                    unit: r.length_unit,
-                });
-            }
-            to_model(&view.rgb, &mut images);
-            poses.extend(model_pose(&r.source_from_target, r.length_unit));
-            focals.push(focal_y(&Intrinsics {
-                height: view.span_height,
-                ..k
-            }));
-            rngs.push(r.rng);
-        }
+        let Inputs {
+            images,
+            poses,
+            focals,
+            mut rngs,
+        } = self.inputs(requests)?;
         let mut network = Duration::ZERO;
         let started = Instant::now();
         let cond = self.encoder.run(

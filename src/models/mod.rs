@@ -4,9 +4,9 @@
 
 pub mod contract;
 pub mod diffusion;
+pub mod pillow;
 pub mod policy;
 pub mod runtime;
-pub mod pillow;
 pub mod sampler;
 pub mod source_view;
 

@@ -120,7 +120,10 @@ mod tests {
         for (from, to) in [(240, 360), (480, 360), (360, 256), (7, 3)] {
             for w in taps(from, to).weights {
                 let sum: i32 = w.iter().sum();
-                assert!((sum - (1 << PRECISION_BITS)).abs() <= w.len() as i32, "{from}->{to}");
+                assert!(
+                    (sum - (1 << PRECISION_BITS)).abs() <= w.len() as i32,
+                    "{from}->{to}"
+                );
             }
         }
     }
@@ -128,7 +131,11 @@ mod tests {
     #[test]
     fn a_flat_image_stays_flat_and_the_same_size_is_untouched() {
         let flat = vec![77u8; 30 * 20 * 3];
-        assert!(resize_bicubic(&flat, 30, 20, 13, 41).iter().all(|&v| v == 77));
+        assert!(
+            resize_bicubic(&flat, 30, 20, 13, 41)
+                .iter()
+                .all(|&v| v == 77)
+        );
         let ramp: Vec<u8> = (0..30 * 20 * 3).map(|i| (i % 251) as u8).collect();
         assert_eq!(resize_bicubic(&ramp, 30, 20, 30, 20), ramp);
     }

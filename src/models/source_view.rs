@@ -50,7 +50,9 @@ pub enum SourceViewError {
         found: usize,
         expected: usize,
     },
-    #[error("the reference's crop of a {width}x{height} view is empty (columns {start}..{stop} of {resized_width})")]
+    #[error(
+        "the reference's crop of a {width}x{height} view is empty (columns {start}..{stop} of {resized_width})"
+    )]
     EmptyCrop {
         width: u32,
         height: u32,
@@ -104,11 +106,13 @@ impl SourceResize {
                 let side = width.min(height);
                 let (x0, y0) = centred_origin(width, height, side, side);
                 let square = crop_rgb8(rgb, width, x0, y0, side, side);
-                let resized = resize_rgb8(&square, side, side, SIDE as u32, SIDE as u32)
-                    .map_err(|e| SourceViewError::Resize {
-                        width,
-                        height,
-                        detail: e.to_string(),
+                let resized =
+                    resize_rgb8(&square, side, side, SIDE as u32, SIDE as u32).map_err(|e| {
+                        SourceViewError::Resize {
+                            width,
+                            height,
+                            detail: e.to_string(),
+                        }
                     })?;
                 Ok(SourceView {
                     rgb: Cow::Owned(resized),
@@ -189,9 +193,15 @@ mod tests {
             let rgb = ramp(w, h);
             let (w, h) = (w as u32, h as u32);
             let reference = SourceResize::ReferenceBicubic.apply(&rgb, w, h).unwrap();
-            assert_eq!((reference.rgb.len(), reference.span_height), (SIDE * SIDE * 3, h));
+            assert_eq!(
+                (reference.rgb.len(), reference.span_height),
+                (SIDE * SIDE * 3, h)
+            );
             let centre = SourceResize::CentreBilinear.apply(&rgb, w, h).unwrap();
-            assert_eq!((centre.rgb.len(), centre.span_height), (SIDE * SIDE * 3, w.min(h)));
+            assert_eq!(
+                (centre.rgb.len(), centre.span_height),
+                (SIDE * SIDE * 3, w.min(h))
+            );
         }
         let e = SourceResize::ReferenceBicubic
             .apply(&[0u8; 5], 2, 2)

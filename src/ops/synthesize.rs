@@ -21,8 +21,8 @@ use crate::augment::sample::log_name;
 use crate::augment::warp::{self, Plane};
 use crate::frame::{Frame, FrameKind, Image, Perturbation, PixelFormat, SynthesizedView};
 use crate::models::diffusion::{
-    Diffusion, DiffusionOptions, DiffusionPaths, IMAGE_SIZE, POSE_UNITS_KEY, PoseUnits, Request, SamplerKind,
-    TrainedPoseUnits,
+    Diffusion, DiffusionOptions, DiffusionPaths, IMAGE_SIZE, POSE_UNITS_KEY, PoseUnits, Request,
+    SamplerKind, TrainedPoseUnits,
 };
 use crate::models::runtime::Device;
 use crate::models::sampler::CorrectorNorm;

@@ -1,7 +1,8 @@
 //! The diffusion synthesizer through the graph, on the real ONNX Runtime with the exact
 //! stand-in models (encoder: 8x8 block mean; score: exact score of the conditioning latent;
 //! decoder: 8x8 repeat): every synthesized view must come out as decode(encode(source)),
-//! the same whatever the batch size.
+//! the same whatever the batch size with `corrector_norm = "per-view"` (the default, the
+//! reference's batch-averaged step, makes a view depend on its batch: tested here too).
 
 use crate::support;
 
@@ -28,7 +29,7 @@ fn graph_text(
          [nodes.decode]\nop = \"decode\"\ncrop_square = true\nresize = [256, 256]\ninputs.compressed = \"log.images\"\n\
          [nodes.join]\nop = \"pose-join\"\ninputs.images = \"decode.image\"\ninputs.poses = \"log.poses\"\ninputs.calibration = \"log.calibration\"\n\
          [nodes.perturb]\nop = \"perturb-sample\"\npreset = \"stack\"\nevery_n = 10\nsamples = 2\ninputs.posed = \"join.posed\"\n\
-         [nodes.synth]\nop = \"synthesize\"\nsynthesizer = \"diffuse\"\nencoder = \"{m}/latent_encoder.onnx\"\nscore = \"{m}/exact_score_cond.onnx\"\ndecoder = \"{m}/latent_decoder.onnx\"\nsampler = \"{sampler}\"\nsteps = {steps}\nbatch = {batch}\nthreads = 1\ninputs.views = \"perturb.views\"\n\
+         [nodes.synth]\nop = \"synthesize\"\nsynthesizer = \"diffuse\"\nencoder = \"{m}/latent_encoder.onnx\"\nscore = \"{m}/exact_score_cond.onnx\"\ndecoder = \"{m}/latent_decoder.onnx\"\nsampler = \"{sampler}\"\nsteps = {steps}\nbatch = {batch}\ncorrector_norm = \"per-view\"\nthreads = 1\ninputs.views = \"perturb.views\"\n\
          [nodes.label]\nop = \"label\"\nmin_motion = 0.0\nmin_motion_deg = 0.0\ninputs.views = \"synth.images\"\n\
          [nodes.shards]\nop = \"shard-write\"\npath = \"{}\"\nimage = \"png\"\ninputs.samples = \"label.samples\"\n",
         fixture.display(),
@@ -219,5 +220,32 @@ fn a_graph_whose_pose_units_the_score_model_was_not_trained_with_fails_check_nam
     assert_eq!(
         &text[line_start..line_end],
         "pose_units = \"trajectory-scale\""
+    );
+}
+
+#[test]
+fn the_default_batch_corrector_ties_a_view_to_its_batch_and_repeats_byte_for_byte() {
+    let models = support::models_dir();
+    let dir = tempfile::tempdir().unwrap();
+    let text = |batch: usize, out: &str| {
+        graph_text(dir.path(), &models, "predictor-corrector", 6, batch, out)
+            .replace("corrector_norm = \"per-view\"\n", "")
+    };
+    run_graph(dir.path(), &text(3, "a"));
+    run_graph(dir.path(), &text(3, "b"));
+    run_graph(dir.path(), &text(1, "c"));
+    let [a, b, c] = ["a", "b", "c"].map(|o| shard_files(&dir.path().join(o)));
+    assert!(a == b, "the same graph twice gives different shards");
+    // The reference's step is the batch's: three views together are not three views alone.
+    assert!(
+        a != c,
+        "batch 3 and batch 1 agree under corrector_norm = \"batch\""
+    );
+    let bad = text(1, "x").replace("steps = 6", "steps = 6\ncorrector_norm = \"batched\"");
+    let report = graph::validate("d.toml", &bad, &dir.path().join("d.toml"), &[]).unwrap_err();
+    let message = report.render_plain();
+    assert!(
+        message.contains("corrector_norm") && message.contains("per-view"),
+        "{message}"
     );
 }

@@ -3,7 +3,9 @@
 //! at reduced width with seeded random weights (none are published), exported by
 //! `tools/export_reference.py`. Checked: the exporter's self-check, the three models against
 //! dmdflow's contracts, `diffuse` against the reference's own sampler step by step on the same
-//! source image, pose and noise, and `graphs/augment-diffuse.toml` running on the exports.
+//! source image, pose and noise, the reference's own scripts (`generate_inference_json.py`,
+//! `sample-imgs-multi.py`, through tests/python/run_reference_scripts.py) against `diffuse` on
+//! a batch of 320x240 views, and `graphs/augment-diffuse.toml` running on the exports.
 //!
 //! Needs PyTorch in the test venv (tests/requirements-torch.txt). Without `DMD_REFERENCE` the
 //! tests say so loudly and do nothing, except under CI, where they fail.
@@ -20,7 +22,8 @@ use dmdflow::models::diffusion::{
     self, Diffusion, DiffusionOptions, DiffusionPaths, Request, SamplerKind,
 };
 use dmdflow::models::runtime::Device;
-use dmdflow::models::sampler::PcStep;
+use dmdflow::models::sampler::{CorrectorNorm, PcStep};
+use dmdflow::models::source_view::SourceResize;
 use dmdflow::operator::Outcome;
 use dmdflow::rng::SplitMix64;
 use dmdflow::runtime::{RunOptions, run};
@@ -117,6 +120,8 @@ fn the_exporter_checks_itself_and_its_models_meet_contract_v2() {
         sampler: SamplerKind::PredictorCorrector,
         steps: 2,
         snr: 0.075,
+        corrector_norm: CorrectorNorm::default(),
+        resize: SourceResize::default(),
         device: Device::Cpu,
         threads: 2,
     };
@@ -163,6 +168,8 @@ fn diffuse_equals_the_reference_sampler_step_by_step() {
         sampler: SamplerKind::PredictorCorrector,
         steps,
         snr: 0.075,
+        corrector_norm: CorrectorNorm::default(),
+        resize: SourceResize::default(),
         device: Device::Cpu,
         threads: 2,
     };
@@ -325,4 +332,211 @@ fn the_shipped_diffusion_graph_runs_on_the_exported_reference() {
     // labels look 30 frames at 59.94 fps ahead, 5 here, and frame 10 has its t+5.
     assert_eq!(manifest["extra"]["counts"]["synthesized"], 2, "{manifest}");
     assert_eq!(manifest["extra"]["counts"]["real"], 14, "{manifest}");
+}
+
+/// A 320x240 scene that differs per view: gradients, a checker and a disc, so both of the
+/// reference's resizes (up to height 360, down to 256) have edges and slopes to work on.
+fn scene(width: u32, height: u32, index: u32) -> image::RgbImage {
+    image::RgbImage::from_fn(width, height, |x, y| {
+        let (fx, fy) = (f64::from(x), f64::from(y));
+        let checker = ((x / (12 + 4 * index)) + (y / 16)) % 2 == 0;
+        let (cx, cy) = (f64::from(90 + 70 * index), 120.0);
+        let disc = (fx - cx).powi(2) + (fy - cy).powi(2) < 45.0f64.powi(2);
+        let r = (fx * 0.7 + f64::from(index) * 50.0) % 256.0;
+        let g = if disc {
+            230.0
+        } else {
+            (fy * 0.9 + fx * 0.2) % 256.0
+        };
+        let b = if checker {
+            40.0 + 60.0 * f64::from(index)
+        } else {
+            210.0
+        };
+        image::Rgb([r as u8, g as u8, b as u8])
+    })
+}
+
+fn max_and_mean(a: &[u8], b: &[u8]) -> (u8, f64) {
+    assert_eq!(a.len(), b.len());
+    let max = a
+        .iter()
+        .zip(b)
+        .map(|(x, y)| x.abs_diff(*y))
+        .max()
+        .unwrap_or(0);
+    let sum: u64 = a
+        .iter()
+        .zip(b)
+        .map(|(x, y)| u64::from(x.abs_diff(*y)))
+        .sum();
+    (max, sum as f64 / a.len().max(1) as f64)
+}
+
+/// Sampler steps of the script parity: enough that the corrector's batch-averaged step moves
+/// the views (per-view steps decode several levels away at this count).
+const SCRIPT_STEPS: usize = 20;
+
+#[test]
+#[allow(clippy::too_many_lines)] // One parity walk: the scripts, then the same views here.
+fn diffuse_equals_the_reference_scripts_on_a_batch_of_320x240_views() {
+    let Some(reference) =
+        support::reference_checkout("models_reference", "the reference parity tests")
+    else {
+        return;
+    };
+    let dir = exported(&reference);
+    let work = tempfile::tempdir().unwrap();
+    let (width, height, focal_length) = (320u32, 240u32, 210.0);
+    let mut images = Vec::new();
+    for index in 0..3 {
+        let path = work.path().join(format!("source{index}.png"));
+        scene(width, height, index).save(&path).unwrap();
+        images.push(path.display().to_string());
+    }
+    let scripts = work.path().join("scripts");
+    let started = std::time::Instant::now();
+    let mut command = Command::new(support::python());
+    command
+        .arg(root().join("tests/python/run_reference_scripts.py"))
+        .args(["--reference", reference.to_str().unwrap()])
+        .args(["--work", scripts.to_str().unwrap()])
+        .arg("--images")
+        .args(&images)
+        .args(["--focal-length", &focal_length.to_string()])
+        .args(["--mult", "1", "--pose-seed", "3", "--noise-seed", "500"])
+        .args(["--weights-seed", "7", "--steps", &SCRIPT_STEPS.to_string()]);
+    let out = command
+        .output()
+        .expect("run tests/python/run_reference_scripts.py");
+    assert!(
+        out.status.success(),
+        "run_reference_scripts.py failed:\n{}\n{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let scripts_secs = started.elapsed().as_secs_f64();
+    let manifest: Value =
+        serde_json::from_str(&std::fs::read_to_string(scripts.join("manifest.json")).unwrap())
+            .unwrap();
+    // The scripts' checkpoint and the shared export are the same seeded weights.
+    assert_eq!(
+        manifest["weights_seed"],
+        models_json(&dir)["weights"]["random_seed"]
+    );
+    let views = manifest["views"].as_array().unwrap();
+    assert_eq!(views.len(), 3, "3 images, one perturbation each");
+
+    let k = Intrinsics {
+        fx: focal_length,
+        fy: focal_length,
+        cx: f64::from(width) / 2.0,
+        cy: f64::from(height) / 2.0,
+        width,
+        height,
+    };
+    let p = nalgebra::Matrix4::from_diagonal(&nalgebra::Vector4::new(1.0, -1.0, -1.0, 1.0));
+    let mut sources = Vec::new();
+    let mut poses = Vec::new();
+    for view in views {
+        let source = image::open(view["image"].as_str().unwrap())
+            .unwrap()
+            .into_rgb8();
+        assert_eq!(source.dimensions(), (width, height));
+        // The reference's `crop_like_dataset`, against the copy its script wrote.
+        let theirs = image::open(view["cropped"].as_str().unwrap())
+            .unwrap()
+            .into_rgb8();
+        let ours = SourceResize::ReferenceBicubic
+            .apply(source.as_raw(), width, height)
+            .unwrap();
+        let (worst, mean) = max_and_mean(&ours.rgb, theirs.as_raw());
+        eprintln!("crop_like_dataset: max {worst} levels, mean {mean:.4}");
+        assert_eq!(
+            worst, 0,
+            "our crop_like_dataset differs from the reference's"
+        );
+        assert!(
+            (f64::from(diffusion::focal_y(&k)) - view["focal_y"].as_f64().unwrap()).abs() < 1e-7
+        );
+        // data.json's pose is P T P in the model's axes; dmdflow takes T (OpenCV axes).
+        let m: Vec<f64> = view["transformation"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .flat_map(floats)
+            .collect();
+        let opencv = p * nalgebra::Matrix4::from_row_slice(&m) * p;
+        let rotation = nalgebra::Rotation3::from_matrix_unchecked(
+            opencv.fixed_view::<3, 3>(0, 0).into_owned(),
+        );
+        poses.push(Isometry3::from_parts(
+            Translation3::from(opencv.fixed_view::<3, 1>(0, 3).into_owned()),
+            UnitQuaternion::from_rotation_matrix(&rotation),
+        ));
+        sources.push(source);
+    }
+    let distinct = poses
+        .windows(2)
+        .all(|w| (w[0].translation.vector - w[1].translation.vector).norm() > 1e-3);
+    assert!(distinct, "the views' poses should differ: {poses:?}");
+
+    let run = |corrector_norm| {
+        let options = DiffusionOptions {
+            sampler: SamplerKind::PredictorCorrector,
+            steps: SCRIPT_STEPS,
+            snr: 0.075,
+            corrector_norm,
+            resize: SourceResize::default(),
+            device: Device::Cpu,
+            threads: 2,
+        };
+        let mut diffusion = Diffusion::open(&paths(&dir), &options).unwrap();
+        let requests = views
+            .iter()
+            .zip(&sources)
+            .zip(&poses)
+            .map(|((view, source), pose)| Request {
+                source_rgb: source.as_raw(),
+                intrinsics: k,
+                source_from_target: *pose,
+                length_unit: 1.0,
+                rng: SplitMix64::new(view["seed"].as_u64().unwrap()),
+            })
+            .collect();
+        diffusion.synthesize(requests).unwrap().0
+    };
+    let started = std::time::Instant::now();
+    let ours = run(CorrectorNorm::default());
+    let ours_secs = started.elapsed().as_secs_f64();
+    // (Byte-identical repeats under the batch step: models_diffusion, on the graph.)
+    let per_view = run(CorrectorNorm::PerView);
+    let mut report = vec![format!(
+        "{SCRIPT_STEPS} steps, batch {}: the reference's scripts {scripts_secs:.0} s, dmdflow {ours_secs:.0} s",
+        views.len()
+    )];
+    let mut per_view_worst = 0;
+    for (i, view) in views.iter().enumerate() {
+        let theirs = image::open(view["output"].as_str().unwrap())
+            .unwrap()
+            .into_rgb8();
+        let (worst, mean) = max_and_mean(&ours[i], theirs.as_raw());
+        let (pv_worst, pv_mean) = max_and_mean(&per_view[i], theirs.as_raw());
+        per_view_worst = per_view_worst.max(pv_worst);
+        report.push(format!(
+            "view {i}: max {worst} levels, mean {mean:.4}; with corrector_norm = per-view: max {pv_worst}, mean {pv_mean:.3}"
+        ));
+        assert!(
+            worst <= 1,
+            "view {i} off by {worst} levels\n{}",
+            report.join("\n")
+        );
+    }
+    eprintln!("{}", report.join("\n"));
+    // The parity above would also pass if the batch step did not matter.
+    assert!(
+        per_view_worst > 1,
+        "per-view steps decode within a level too: the test no longer sees the batch step\n{}",
+        report.join("\n")
+    );
 }

@@ -339,7 +339,7 @@ fn the_shipped_diffusion_graph_runs_on_the_exported_reference() {
 fn scene(width: u32, height: u32, index: u32) -> image::RgbImage {
     image::RgbImage::from_fn(width, height, |x, y| {
         let (fx, fy) = (f64::from(x), f64::from(y));
-        let checker = ((x / (12 + 4 * index)) + (y / 16)) % 2 == 0;
+        let checker = ((x / (12 + 4 * index)) + (y / 16)).is_multiple_of(2);
         let (cx, cy) = (f64::from(90 + 70 * index), 120.0);
         let disc = (fx - cx).powi(2) + (fy - cy).powi(2) < 45.0f64.powi(2);
         let r = (fx * 0.7 + f64::from(index) * 50.0) % 256.0;

@@ -14,7 +14,8 @@ use serde::{Deserialize, Serialize};
 
 use super::contract::{self, Contract, Dim, TensorSpec};
 use super::runtime::{self, Device};
-use super::sampler::{self, PcOptions, PcOrder, PcStep, VeSchedule};
+use super::sampler::{self, CorrectorNorm, PcOptions, PcOrder, PcStep, VeSchedule};
+use super::source_view::SourceResize;
 use crate::frame::Intrinsics;
 use crate::geometry::opencv_to_opengl;
 use crate::rng::SplitMix64;
@@ -206,7 +207,8 @@ impl Model {
 
 /// One view to synthesize.
 pub struct Request<'a> {
-    /// The source view, RGB8, 256x256.
+    /// The source view, RGB8 of `intrinsics`' size; brought to 256x256 by the options'
+    /// [`SourceResize`].
     pub source_rgb: &'a [u8],
     pub intrinsics: Intrinsics,
     /// The target camera's pose in the source camera (OpenCV axes): `t_from_tilde`.
@@ -232,6 +234,10 @@ pub struct DiffusionOptions {
     pub sampler: SamplerKind,
     pub steps: usize,
     pub snr: f64,
+    /// Whose norms set the predictor-corrector samplers' Langevin step.
+    pub corrector_norm: CorrectorNorm,
+    /// How a view that is not 256x256 becomes the encoder's input.
+    pub resize: SourceResize,
     pub device: Device,
     pub threads: usize,
 }
@@ -246,6 +252,8 @@ pub struct Diffusion {
     sampler: SamplerKind,
     steps: usize,
     snr: f64,
+    corrector_norm: CorrectorNorm,
+    resize: SourceResize,
 }
 
 /// The score model's [`POSE_UNITS_KEY`] and [`POSE_SCALE_KEY`]; a units value that is not a
@@ -317,6 +325,50 @@ fn from_model(chw: &[f32]) -> Vec<u8> {
     rgb
 }
 
+/// A batch's network inputs, view after view, and its noise streams.
+struct Inputs {
+    images: Vec<f32>,
+    poses: Vec<f32>,
+    focals: Vec<f32>,
+    rngs: Vec<SplitMix64>,
+}
+
+impl Diffusion {
+    /// Brings every view to the models' input (`resize`), its pose to the model's axes and
+    /// units and its focal length to `focal_y` of the part of the view the input spans.
+    fn inputs(&self, requests: Vec<Request<'_>>) -> Result<Inputs, DiffusionError> {
+        let batch = requests.len();
+        let mut inputs = Inputs {
+            images: Vec::with_capacity(batch * 3 * IMAGE_SIZE * IMAGE_SIZE),
+            poses: Vec::with_capacity(batch * 16),
+            focals: Vec::with_capacity(batch),
+            rngs: Vec::with_capacity(batch),
+        };
+        for (index, r) in requests.into_iter().enumerate() {
+            let k = r.intrinsics;
+            let view = self
+                .resize
+                .apply(r.source_rgb, k.width, k.height)
+                .map_err(|source| DiffusionError::SourceView { index, source })?;
+            if !(r.length_unit.is_finite() && r.length_unit > 0.0) {
+                return Err(DiffusionError::LengthUnit {
+                    unit: r.length_unit,
+                });
+            }
+            to_model(&view.rgb, &mut inputs.images);
+            inputs
+                .poses
+                .extend(model_pose(&r.source_from_target, r.length_unit));
+            inputs.focals.push(focal_y(&Intrinsics {
+                height: view.span_height,
+                ..k
+            }));
+            inputs.rngs.push(r.rng);
+        }
+        Ok(inputs)
+    }
+}
+
 impl Diffusion {
     pub fn open(
         paths: &DiffusionPaths,
@@ -342,6 +394,8 @@ impl Diffusion {
             sampler: options.sampler,
             steps: options.steps,
             snr: options.snr,
+            corrector_norm: options.corrector_norm,
+            resize: options.resize,
         })
     }
 
@@ -366,27 +420,12 @@ impl Diffusion {
         trace: Option<&mut Vec<PcStep>>,
     ) -> Result<(Vec<Vec<u8>>, Duration), DiffusionError> {
         let batch = requests.len();
-        let mut images = Vec::with_capacity(batch * 3 * IMAGE_SIZE * IMAGE_SIZE);
-        let mut poses = Vec::with_capacity(batch * 16);
-        let mut focals = Vec::with_capacity(batch);
-        let mut rngs = Vec::with_capacity(batch);
-        for r in requests {
-            if r.source_rgb.len() != 3 * IMAGE_SIZE * IMAGE_SIZE {
-                return Err(DiffusionError::ViewSize {
-                    width: r.intrinsics.width,
-                    height: r.intrinsics.height,
-                });
-            }
-            if !(r.length_unit.is_finite() && r.length_unit > 0.0) {
-                return Err(DiffusionError::LengthUnit {
-                    unit: r.length_unit,
-                });
-            }
-            to_model(r.source_rgb, &mut images);
-            poses.extend(model_pose(&r.source_from_target, r.length_unit));
-            focals.push(focal_y(&r.intrinsics));
-            rngs.push(r.rng);
-        }
+        let Inputs {
+            images,
+            poses,
+            focals,
+            mut rngs,
+        } = self.inputs(requests)?;
         let mut network = Duration::ZERO;
         let started = Instant::now();
         let cond = self.encoder.run(
@@ -425,6 +464,7 @@ impl Diffusion {
             steps: self.steps,
             snr: self.snr,
             order,
+            corrector_norm: self.corrector_norm,
             ..PcOptions::default()
         };
         let latent = match self.sampler {

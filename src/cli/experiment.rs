@@ -22,6 +22,7 @@ use serde::Serialize;
 
 use super::exit;
 use super::experiment_report::{self, Timings};
+use super::experiment_stamp::{StageRun, files_digest, run_command};
 use super::experiment_trainer::{self, Trainer};
 use crate::sim::expert::TELEOP;
 use crate::sim::record::{RecordOptions, record};
@@ -266,14 +267,16 @@ pub fn run(args: &ExperimentArgs, quiet: bool) -> anyhow::Result<u8> {
                 let dir = policy_dir(r, n, method, args.trainer);
                 // The policy's hash: a policy trained anew is evaluated anew.
                 let policy = files_digest(&[dir.join("policy.onnx")])?;
-                let command = eval_command(args, &exe, r, &dir, quiet);
-                run_stage(
+                let (command, run_names) = eval_command(args, &exe, r, &dir, quiet);
+                StageRun {
+                    name: "eval",
                     command,
-                    &format!("{policy}{eval_graph}"),
-                    &dir,
-                    "eval",
-                    "eval.json",
-                )?;
+                    run_names,
+                    inputs: format!("{policy}{eval_graph}"),
+                    dir,
+                    output: "eval.json",
+                }
+                .run(&[])?;
             }
         }
     }
@@ -484,16 +487,28 @@ fn train_all(
                     .map(|demo| shard_dir(r, method.synthesizer(), demo))
                     .collect();
                 let dir = policy_dir(r, n, method, args.trainer);
-                let command =
-                    experiment_trainer::command(args, exe, r, &shard_dirs, &dir, method, quiet);
-                let inputs =
-                    experiment_trainer::stamp_inputs(args, manifests_digest(&shard_dirs)?)?;
-                if !stage_done(&command, &inputs, &dir, "train", "policy.onnx") && !trainer_checked
-                {
+                let stage = StageRun {
+                    name: "train",
+                    command: experiment_trainer::command(
+                        args,
+                        exe,
+                        r,
+                        &shard_dirs,
+                        &dir,
+                        method,
+                        quiet,
+                    ),
+                    run_names: Vec::new(),
+                    inputs: experiment_trainer::stamp_inputs(args, manifests_digest(&shard_dirs)?)?,
+                    dir,
+                    output: "policy.onnx",
+                };
+                if !stage.is_done() && !trainer_checked {
                     experiment_trainer::require(args, exe)?;
                     trainer_checked = true;
                 }
-                run_stage(command, &inputs, &dir, "train", "policy.onnx")?;
+                // A policy trained anew makes its old evaluation stale.
+                stage.run(&["eval"])?;
             }
         }
     }
@@ -516,14 +531,15 @@ pub(super) fn policy_dir(r: &Replicate, demos: usize, method: Method, trainer: T
 }
 
 /// The closed-loop evaluation of the policy in `dir`: lockstep, the replicate's held-out
-/// seeds, its own shared-memory services (so evaluations of other runs cannot cross).
+/// seeds, its own shared-memory services (so evaluations of other runs cannot cross), and
+/// the text that names those services (this run's alone, not part of what it computes).
 fn eval_command(
     args: &ExperimentArgs,
     exe: &Path,
     r: &Replicate,
     dir: &Path,
     quiet: bool,
-) -> Command {
+) -> (Command, Vec<String>) {
     let model = dir.join("policy.onnx");
     let service = format!("dmdflow/experiment/{}", std::process::id());
     let camera = format!("{service}/camera");
@@ -566,33 +582,7 @@ fn eval_command(
         .arg(args.start_scale.to_string())
         .arg("--report")
         .arg(dir.join("eval.json"));
-    command
-}
-
-/// The command as a person would type it.
-fn command_line(command: &Command) -> String {
-    std::iter::once(command.get_program())
-        .chain(command.get_args())
-        .map(|a| a.to_string_lossy().into_owned())
-        .collect::<Vec<_>>()
-        .join(" ")
-}
-
-/// Runs `command`; fails naming the stage and the command unless it exits 0.
-fn run_command(mut command: Command, stage: &str) -> anyhow::Result<()> {
-    let line = command_line(&command);
-    eprintln!("[{stage}] {line}");
-    let status = command
-        .status()
-        .with_context(|| format!("{stage}: starting `{line}`"))?;
-    anyhow::ensure!(
-        status.success(),
-        "{stage}: `{line}` exited with {}",
-        status
-            .code()
-            .map_or_else(|| "a signal".to_owned(), |c| format!("code {c}"))
-    );
-    Ok(())
+    (command, vec![service])
 }
 
 /// SHA-256 of every shard folder's manifest, one `hash path` line each: what a policy was
@@ -600,83 +590,4 @@ fn run_command(mut command: Command, stage: &str) -> anyhow::Result<()> {
 fn manifests_digest(shard_dirs: &[PathBuf]) -> anyhow::Result<String> {
     let manifests: Vec<PathBuf> = shard_dirs.iter().map(|d| d.join("manifest.json")).collect();
     files_digest(&manifests)
-}
-
-/// SHA-256 of each file, one `hash path` line each.
-pub(super) fn files_digest(files: &[PathBuf]) -> anyhow::Result<String> {
-    use sha2::{Digest, Sha256};
-    let mut out = String::new();
-    for file in files {
-        let bytes = std::fs::read(file).with_context(|| format!("reading {}", file.display()))?;
-        let hex = crate::output::hex(&Sha256::digest(&bytes));
-        out.push_str(&format!("{hex} {}\n", file.display()));
-    }
-    Ok(out)
-}
-
-/// What a stage's stamp vouches for besides its command line: its inputs' hashes and the
-/// program that ran it (`program::identity`), so a rebuilt dmdflow redoes every stage.
-fn stamp_inputs(inputs: &str) -> String {
-    format!("{inputs}program {}\n", crate::program::identity())
-}
-
-/// Runs a train or eval stage unless `dir` holds its `output` from this very command, these
-/// very `inputs` and this very program (kept beside it in `<stage>-command.txt`, written
-/// after success). A policy trained anew makes its old evaluation stale, so training removes
-/// the eval stamp.
-fn run_stage(
-    command: Command,
-    inputs: &str,
-    dir: &Path,
-    stage: &str,
-    output: &str,
-) -> anyhow::Result<()> {
-    if stage_done(&command, inputs, dir, stage, output) {
-        eprintln!(
-            "[{stage}] done before, kept: {}",
-            dir.join(output).display()
-        );
-        return Ok(());
-    }
-    std::fs::create_dir_all(dir)
-        .with_context(|| format!("cannot create the folder {}", dir.display()))?;
-    if stage == "train" {
-        let stale = dir.join("eval-command.txt");
-        if stale.exists() {
-            std::fs::remove_file(&stale)
-                .with_context(|| format!("removing the stale {}", stale.display()))?;
-        }
-    }
-    let line = command_line(&command);
-    run_command(command, stage)?;
-    let stamp = dir.join(format!("{stage}-command.txt"));
-    std::fs::write(&stamp, format!("{line}\n{}", stamp_inputs(inputs)))
-        .with_context(|| format!("writing {}", stamp.display()))
-}
-
-/// Whether `dir` holds the stage's `output` made by this very command from these `inputs` by
-/// this program.
-fn stage_done(command: &Command, inputs: &str, dir: &Path, stage: &str, output: &str) -> bool {
-    let line = command_line(command);
-    let stamp = dir.join(format!("{stage}-command.txt"));
-    // The eval command names the experiment's process id in its services: not part of what
-    // the stage computes, so left out of the comparison.
-    let key = |s: &str| {
-        s.split(' ')
-            .map(|w| {
-                if w.contains("dmdflow/experiment/") {
-                    "SERVICE"
-                } else {
-                    w
-                }
-            })
-            .collect::<Vec<_>>()
-            .join(" ")
-    };
-    let wanted = format!("{}\n{}", key(&line), stamp_inputs(inputs));
-    dir.join(output).is_file()
-        && std::fs::read_to_string(&stamp).is_ok_and(|done| {
-            let (first, rest) = done.split_once('\n').unwrap_or((done.as_str(), ""));
-            format!("{}\n{rest}", key(first)) == wanted
-        })
 }

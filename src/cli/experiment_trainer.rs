@@ -10,7 +10,8 @@ use anyhow::Context;
 use clap::ValueEnum;
 use serde::Serialize;
 
-use super::experiment::{ExperimentArgs, Method, Replicate, Stage, files_digest};
+use super::experiment::{ExperimentArgs, Method, Replicate, Stage};
+use super::experiment_stamp::files_digest;
 
 /// The trainer of every arm.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum, Serialize)]
@@ -263,9 +264,9 @@ pub fn describe(
         return Ok(serde_json::json!({ "name": args.trainer.name(), "command": "dmdflow train" }));
     }
     let sha256 = |path: &Path| -> anyhow::Result<String> {
-        use sha2::{Digest, Sha256};
-        let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
-        Ok(crate::output::hex(&Sha256::digest(&bytes)))
+        let (hex, _) = crate::output::sha256_file(path)
+            .with_context(|| format!("reading {}", path.display()))?;
+        Ok(hex)
     };
     let script = args.torch_script();
     let weights = match &args.torch_weights {

@@ -3,6 +3,7 @@
 
 mod experiment;
 mod experiment_report;
+mod experiment_stamp;
 mod experiment_trainer;
 mod franka;
 mod live;

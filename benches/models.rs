@@ -12,6 +12,14 @@
 //!
 //! Run: `cargo bench --bench models` (makes the benchmark models with the test venv's Python;
 //! the full-size export needs tests/requirements-torch.txt and takes minutes the first time).
+//!
+//! Options after `--` (tools/gpu_check.sh passes them on a machine with CUDA):
+//! `--device cpu|cuda|tensorrt` runs the policy and the full-size network on that execution
+//! provider (the GPU build of ONNX Runtime through `ORT_DYLIB_PATH`; the small-network
+//! sampler comparison then is left out, it is a CPU figure), `--reference-steps N` sets the
+//! full-size sampler's steps (default 2; the reference samples with 500), `--reference-batch B`
+//! (repeatable) the views per batch it is timed at (default 1), `--policy FILE` times that
+//! policy instead of the bench's random ResNet-18.
 
 #[path = "support/policy_latency.rs"]
 mod policy_latency;
@@ -26,6 +34,72 @@ use dmdflow::runtime::{RunOptions, run};
 use policy_latency::{Latencies, Setup, percentile};
 
 const FRAMES: usize = 60;
+
+/// What the command line after `--` asks for.
+struct Options {
+    device: Device,
+    reference_steps: usize,
+    reference_batches: Vec<usize>,
+    policy: Option<PathBuf>,
+}
+
+impl Options {
+    /// Reads the options; a wrong one ends the bench with a message naming it.
+    fn from_args() -> Options {
+        let mut options = Options {
+            device: Device::Cpu,
+            reference_steps: 2,
+            reference_batches: Vec::new(),
+            policy: None,
+        };
+        // cargo bench passes `--bench` to every bench binary: not ours to read.
+        let mut args = std::env::args().skip(1).filter(|a| a != "--bench");
+        while let Some(flag) = args.next() {
+            let mut value = || {
+                args.next()
+                    .unwrap_or_else(|| fail(&format!("{flag} needs a value")))
+            };
+            match flag.as_str() {
+                "--device" => {
+                    let name = value();
+                    options.device = serde_json::from_value(serde_json::json!(name))
+                        .unwrap_or_else(|_| {
+                            fail(&format!("--device {name}: expected cpu, cuda or tensorrt"))
+                        });
+                }
+                "--reference-steps" => options.reference_steps = count(&flag, &value()),
+                "--reference-batch" => options.reference_batches.push(count(&flag, &value())),
+                "--policy" => options.policy = Some(PathBuf::from(value())),
+                other => fail(&format!(
+                    "unknown option {other} (expected --device, --reference-steps, --reference-batch, --policy)"
+                )),
+            }
+        }
+        if options.reference_batches.is_empty() {
+            options.reference_batches.push(1);
+        }
+        options
+    }
+}
+
+fn count(flag: &str, text: &str) -> usize {
+    match text.parse::<usize>() {
+        Ok(n) if n > 0 => n,
+        _ => fail(&format!("{flag} {text}: expected a whole number above 0")),
+    }
+}
+
+fn fail(message: &str) -> ! {
+    eprintln!("benches/models.rs: {message}");
+    std::process::exit(2)
+}
+
+fn device_name(device: Device) -> String {
+    serde_json::to_value(device)
+        .ok()
+        .and_then(|v| v.as_str().map(str::to_owned))
+        .unwrap_or_else(|| format!("{device:?}"))
+}
 
 fn models() -> PathBuf {
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
@@ -42,8 +116,7 @@ fn models() -> PathBuf {
     out
 }
 
-fn policy_latency(models: &Path, dir: &Path) {
-    let model = models.join("policy_resnet18.onnx");
+fn policy_latency(model: &Path, dir: &Path, device: Device) {
     let setup = Setup {
         width: 224,
         height: 224,
@@ -51,19 +124,22 @@ fn policy_latency(models: &Path, dir: &Path) {
         threads: 2,
         frames: FRAMES,
         warmup: 5,
+        device,
     };
     let Latencies {
         engine_ms: engine,
         direct_ms: direct,
         report,
-    } = policy_latency::measure(&model, dir, &setup);
+    } = policy_latency::measure(model, dir, &setup);
     let node = report
         .nodes
         .iter()
         .find(|n| n.node == "policy")
         .expect("policy node");
     println!(
-        "policy (ResNet-18 + MLP, 224x224, CPU, 2 threads), {} frames at 10 Hz:",
+        "policy ({}, 224x224 frames, {}, 2 threads), {} frames at 10 Hz:",
+        model.display(),
+        device_name(device),
         engine.len()
     );
     println!(
@@ -167,7 +243,7 @@ fn reference_models() -> Option<PathBuf> {
 }
 
 /// Views through the engine against the same views synthesized by calling the models.
-fn reference_diffusion(models: &Path, dir: &Path, steps: usize) {
+fn reference_diffusion(models: &Path, dir: &Path, steps: usize, batch: usize, device: Device) {
     use dmdflow::models::diffusion::{
         Diffusion, DiffusionOptions, DiffusionPaths, Request, SamplerKind,
     };
@@ -179,10 +255,13 @@ fn reference_diffusion(models: &Path, dir: &Path, steps: usize) {
         "[nodes.log]\nop = \"mcap-source\"\npaths = [\"{}\"]\ntopics = [\"/camera/image\", \"/camera/pose\", \"/camera/calibration\"]\n\
          [nodes.decode]\nop = \"decode\"\ncrop_square = true\nresize = [256, 256]\ninputs.compressed = \"log.images\"\n\
          [nodes.join]\nop = \"pose-join\"\ninputs.images = \"decode.image\"\ninputs.poses = \"log.poses\"\ninputs.calibration = \"log.calibration\"\n\
-         [nodes.perturb]\nop = \"perturb-sample\"\npreset = \"stack\"\nevery_n = 50\nsamples = 1\ninclude_real = false\ninputs.posed = \"join.posed\"\n\
-         [nodes.synth]\nop = \"synthesize\"\nsynthesizer = \"diffuse\"\nencoder = \"{m}/encoder.onnx\"\nscore = \"{m}/score.onnx\"\ndecoder = \"{m}/decoder.onnx\"\nsteps = {steps}\nbatch = 1\nthreads = 2\ninputs.views = \"perturb.views\"\n\
+         [nodes.perturb]\nop = \"perturb-sample\"\npreset = \"stack\"\nevery_n = 1000000\nsamples = {views}\ninclude_real = false\ninputs.posed = \"join.posed\"\n\
+         [nodes.synth]\nop = \"synthesize\"\nsynthesizer = \"diffuse\"\nencoder = \"{m}/encoder.onnx\"\nscore = \"{m}/score.onnx\"\ndecoder = \"{m}/decoder.onnx\"\nsteps = {steps}\nbatch = {batch}\nthreads = 2\ndevice = \"{device}\"\ninputs.views = \"perturb.views\"\n\
          [nodes.sink]\nop = \"discard\"\ninputs.frames = \"synth.images\"\n",
         fixture.display(),
+        device = device_name(device),
+        // One source frame (the log's first), two batches of views of it.
+        views = 2 * batch,
     );
     let g = graph::validate("bench.toml", &text, &dir.join("bench.toml"), &[])
         .expect("reference bench graph");
@@ -206,7 +285,7 @@ fn reference_diffusion(models: &Path, dir: &Path, steps: usize) {
         snr: 0.075,
         corrector_norm: CorrectorNorm::default(),
         resize: SourceResize::default(),
-        device: Device::Cpu,
+        device,
         threads: 2,
     };
     let mut diffusion = Diffusion::open(&paths, &options).expect("open the exported models");
@@ -220,19 +299,25 @@ fn reference_diffusion(models: &Path, dir: &Path, steps: usize) {
         height: 256,
     };
     let started = Instant::now();
-    for view in 0..views {
-        let request = Request {
-            source_rgb: &source,
-            intrinsics: k,
-            source_from_target: nalgebra::Isometry3::translation(0.02, -0.01, 0.015),
-            length_unit: 1.0,
-            rng: dmdflow::rng::SplitMix64::new(view as u64),
-        };
-        diffusion.synthesize(vec![request]).expect("synthesize");
+    let mut done = 0;
+    while done < views {
+        let take = batch.min(views - done);
+        let requests = (done..done + take)
+            .map(|view| Request {
+                source_rgb: &source,
+                intrinsics: k,
+                source_from_target: nalgebra::Isometry3::translation(0.02, -0.01, 0.015),
+                length_unit: 1.0,
+                rng: dmdflow::rng::SplitMix64::new(view as u64),
+            })
+            .collect();
+        diffusion.synthesize(requests).expect("synthesize");
+        done += take;
     }
     let direct_secs = started.elapsed().as_secs_f64();
     println!(
-        "reference network (full size, seeded random weights, CPU, 2 threads, batch 1), predictor-corrector {steps} steps ({} score calls per view):",
+        "reference network (full size, seeded random weights, {}, 2 threads, batch {batch}), predictor-corrector {steps} steps ({} score calls per view):",
+        device_name(device),
         2 * steps
     );
     println!(
@@ -251,22 +336,41 @@ fn reference_diffusion(models: &Path, dir: &Path, steps: usize) {
         100.0 * (1.0 - node.timings_secs["network"] / engine_secs)
     );
     println!(
-        "  at the reference's 500 steps that is about {:.1} s per view on this CPU",
+        "  per view: {:.2} s; per batch of {batch}: {:.2} s; at the reference's 500 steps about {:.1} s per view here",
+        engine_secs / views as f64,
+        engine_secs / views.div_ceil(batch) as f64,
         engine_secs / views as f64 * 500.0 / steps as f64
     );
 }
 
 fn main() {
+    let options = Options::from_args();
     let models = models();
     let dir = std::env::temp_dir().join(format!("dmdflow-models-bench-{}", std::process::id()));
     std::fs::create_dir_all(&dir).expect("temp dir");
-    policy_latency(&models, &dir);
-    println!("diffusion synthesizer (score network 67.8 M parameters at 4x32x32, CPU, batch 2):");
-    diffusion(&models, &dir, "euler", 4);
-    diffusion(&models, &dir, "predictor-corrector", 2);
-    diffusion(&models, &dir, "ddim", 4);
+    let policy = options
+        .policy
+        .clone()
+        .unwrap_or_else(|| models.join("policy_resnet18.onnx"));
+    policy_latency(&policy, &dir, options.device);
+    if options.device == Device::Cpu {
+        println!(
+            "diffusion synthesizer (score network 67.8 M parameters at 4x32x32, CPU, batch 2):"
+        );
+        diffusion(&models, &dir, "euler", 4);
+        diffusion(&models, &dir, "predictor-corrector", 2);
+        diffusion(&models, &dir, "ddim", 4);
+    }
     if let Some(reference) = reference_models() {
-        reference_diffusion(&reference, &dir, 2);
+        for &batch in &options.reference_batches {
+            reference_diffusion(
+                &reference,
+                &dir,
+                options.reference_steps,
+                batch,
+                options.device,
+            );
+        }
     }
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -65,6 +65,7 @@ fn latency(model: &Path, dir: &Path) {
         threads: 1,
         frames: FRAMES,
         warmup: 10,
+        device: dmdflow::models::runtime::Device::Cpu,
     };
     let Latencies {
         engine_ms: engine,

@@ -11,7 +11,7 @@ use dmdflow::models::runtime::Device;
 use dmdflow::runtime::{RunOptions, RunReport, run};
 
 /// What is measured: camera frames of `width` x `height` at `rate_hz`, `frames` of them, the
-/// first `warmup` left out, the policy on `threads` ONNX Runtime threads.
+/// first `warmup` left out, the policy on `threads` ONNX Runtime threads of `device`.
 pub struct Setup {
     pub width: u32,
     pub height: u32,
@@ -19,6 +19,7 @@ pub struct Setup {
     pub threads: usize,
     pub frames: usize,
     pub warmup: usize,
+    pub device: Device,
 }
 
 /// Milliseconds per frame, sorted, and the engine run's report.
@@ -42,12 +43,14 @@ pub fn measure(model: &Path, dir: &Path, setup: &Setup) -> Latencies {
         threads,
         frames,
         warmup,
+        device,
     } = *setup;
+    let device_name = serde_json::to_value(device).expect("a device has a name");
     let log = dir.join("actions.jsonl");
     let text = format!(
         "[graph]\nmode = \"online\"\n\
          [nodes.camera]\nop = \"test-pattern\"\ncount = {frames}\nwidth = {width}\nheight = {height}\nrate_hz = {rate_hz:?}\nwall_clock = true\n\
-         [nodes.policy]\nop = \"policy-infer\"\nmodel = \"{}\"\nthreads = {threads}\ninputs.images = \"camera.image\"\n\
+         [nodes.policy]\nop = \"policy-infer\"\nmodel = \"{}\"\nthreads = {threads}\ndevice = {device_name}\ninputs.images = \"camera.image\"\n\
          [nodes.log]\nop = \"frame-log\"\npath = \"{}\"\nwall_clock = true\ninputs.frames = \"policy.actions\"\n",
         model.display(),
         log.display()
@@ -68,7 +71,7 @@ pub fn measure(model: &Path, dir: &Path, setup: &Setup) -> Latencies {
         .collect();
     engine_ms.sort_by(f64::total_cmp);
 
-    let mut policy = Policy::open(model, Device::Cpu, threads).expect("policy");
+    let mut policy = Policy::open(model, device, threads).expect("policy");
     let preprocess = policy.preprocessing().clone();
     let rgb = dmdflow::ops::test_pattern::pattern(width, height, 3);
     let mut direct_ms = Vec::new();

@@ -185,7 +185,8 @@ enum ImportCommand {
         /// The folder the logs go to.
         #[arg(long)]
         out: PathBuf,
-        /// Pinhole intrinsics of the images: FX,FY,CX,CY in pixels.
+        /// Pinhole intrinsics of the images: FX,FY,CX,CY in pixels, as OpenCV calibrates
+        /// them (pixel centres at integers).
         #[arg(long, value_name = "FX,FY,CX,CY")]
         intrinsics: String,
         /// Frame rate, for stamps where the poses have no times (COLMAP, raw_labels.json
@@ -217,6 +218,8 @@ enum ImportCommand {
         /// The MCAP log to write.
         #[arg(long)]
         out: PathBuf,
+        /// Pinhole intrinsics of the images: FX,FY,CX,CY in pixels, as OpenCV calibrates
+        /// them (pixel centres at integers).
         #[arg(long, value_name = "FX,FY,CX,CY")]
         intrinsics: String,
         #[arg(long, default_value_t = 10.0)]

@@ -53,7 +53,10 @@ pub struct TransformMsg {
     pub rotation_xyzw: [f64; 4],
 }
 
-/// Pinhole camera intrinsics, ROS `CameraInfo` conventions (row-major K, R, P).
+/// Pinhole camera intrinsics, ROS `CameraInfo` conventions (row-major K, R, P), pixel centres
+/// at integers as ROS and Foxglove define them: the numbers as the message carries them.
+/// Into dmdflow's pixel coordinates with [`CalibrationMsg::integer_centred`] and
+/// `Intrinsics::from_integer_centred`.
 #[derive(Debug, Clone, PartialEq)]
 pub struct CalibrationMsg {
     pub stamp_nanos: u64,
@@ -86,11 +89,12 @@ impl PoseMsg {
 }
 
 impl CalibrationMsg {
-    /// A distortion-free pinhole calibration (`plumb_bob` with zero coefficients).
+    /// A distortion-free pinhole calibration (`plumb_bob` with zero coefficients). `k` is
+    /// integer-centred as the message is (`Intrinsics::to_integer_centred` for ours).
     pub fn pinhole(
         stamp_nanos: u64,
         frame_id: &str,
-        k: &crate::frame::Intrinsics,
+        k: &crate::frame::IntegerCentred,
     ) -> CalibrationMsg {
         CalibrationMsg {
             stamp_nanos,
@@ -104,6 +108,19 @@ impl CalibrationMsg {
             p: [
                 k.fx, 0.0, k.cx, 0.0, 0.0, k.fy, k.cy, 0.0, 0.0, 0.0, 1.0, 0.0,
             ],
+        }
+    }
+
+    /// The camera matrix K and the image size, as the message carries them (integer-centred).
+    pub fn integer_centred(&self) -> crate::frame::IntegerCentred {
+        let [fx, _, cx, _, fy, cy, ..] = self.k;
+        crate::frame::IntegerCentred {
+            fx,
+            fy,
+            cx,
+            cy,
+            width: self.width,
+            height: self.height,
         }
     }
 }

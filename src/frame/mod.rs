@@ -184,9 +184,15 @@ impl PixelMap {
     }
 }
 
-/// Pinhole intrinsics in pixels, no distortion, OpenCV convention: pixel (i, j) has its centre
-/// at (i + 0.5, j + 0.5) and u = fx * x / z + cx (see `schemas/conventions.md`).
+/// Pinhole intrinsics in pixels, no distortion, OpenCV axes, in dmdflow's pixel coordinates:
+/// the image's top-left corner is the origin, pixel (i, j) has its centre at (i + 0.5, j + 0.5)
+/// and u = fx * x / z + cx (see `schemas/conventions.md`). Calibrations from outside (OpenCV,
+/// ROS, Foxglove, flags and parameters) put pixel centres at integers: they enter through
+/// [`Intrinsics::from_integer_centred`] and leave through [`Intrinsics::to_integer_centred`].
+/// Serialized (sample JSON, frame logs, a recording's metadata) it is written, and read back,
+/// integer-centred as well, so no file dmdflow writes holds our half-pixel convention.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, serde::Deserialize)]
+#[serde(into = "IntegerCentred", from = "IntegerCentred")]
 pub struct Intrinsics {
     pub fx: f64,
     pub fy: f64,
@@ -196,7 +202,60 @@ pub struct Intrinsics {
     pub height: u32,
 }
 
+/// Pinhole intrinsics as every calibration outside dmdflow gives them (OpenCV, ROS
+/// `CameraInfo`, Foxglove `CameraCalibration`): pixel (i, j) has its centre at (i, j). Only
+/// for carrying numbers across a boundary; nothing projects with it.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, serde::Deserialize)]
+pub struct IntegerCentred {
+    pub fx: f64,
+    pub fy: f64,
+    pub cx: f64,
+    pub cy: f64,
+    pub width: u32,
+    pub height: u32,
+}
+
+impl From<IntegerCentred> for Intrinsics {
+    fn from(k: IntegerCentred) -> Intrinsics {
+        Intrinsics::from_integer_centred(k)
+    }
+}
+
+impl From<Intrinsics> for IntegerCentred {
+    fn from(k: Intrinsics) -> IntegerCentred {
+        k.to_integer_centred()
+    }
+}
+
 impl Intrinsics {
+    /// A calibration that puts pixel centres at integers (OpenCV, ROS, Foxglove), in our
+    /// pixel coordinates: the principal point moves by half a pixel
+    /// (`geometry::principal_point_from_integer_centred`), the focal lengths stay.
+    pub fn from_integer_centred(k: IntegerCentred) -> Intrinsics {
+        let [cx, cy] = crate::geometry::principal_point_from_integer_centred([k.cx, k.cy]);
+        Intrinsics {
+            fx: k.fx,
+            fy: k.fy,
+            cx,
+            cy,
+            width: k.width,
+            height: k.height,
+        }
+    }
+
+    /// This camera as integer-centred calibrations (OpenCV, ROS, Foxglove) write it.
+    pub fn to_integer_centred(&self) -> IntegerCentred {
+        let [cx, cy] = crate::geometry::principal_point_to_integer_centred([self.cx, self.cy]);
+        IntegerCentred {
+            fx: self.fx,
+            fy: self.fy,
+            cx,
+            cy,
+            width: self.width,
+            height: self.height,
+        }
+    }
+
     /// 320 x 240 with a focal length of 260 px (about 63 x 50 degrees field of view) and the
     /// principal point in the image centre.
     pub fn default_320x240() -> Self {
@@ -564,3 +623,37 @@ frame_accessors!(
     into_action => Action,
     into_view_pair => ViewPair,
 );
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn an_opencv_calibration_of_a_centred_camera_is_centred_in_our_pixels() {
+        // OpenCV's centre of a 320 x 240 image is (159.5, 119.5): pixel 159's centre is 159.
+        let k = Intrinsics::from_integer_centred(IntegerCentred {
+            fx: 260.0,
+            fy: 250.0,
+            cx: 159.5,
+            cy: 119.5,
+            width: 320,
+            height: 240,
+        });
+        assert_eq!((k.fx, k.fy, k.cx, k.cy), (260.0, 250.0, 160.0, 120.0));
+        // The ray through that point is the optical axis, in our coordinates.
+        assert_eq!(k.ray(160.0, 120.0), Vector3::new(0.0, 0.0, 1.0));
+        assert_eq!(k.to_integer_centred().cx, 159.5);
+    }
+
+    #[test]
+    fn intrinsics_are_written_and_read_integer_centred() {
+        let k = Intrinsics::default_320x240();
+        let json = serde_json::to_value(k).unwrap();
+        assert_eq!(
+            json,
+            serde_json::json!({"fx": 260.0, "fy": 260.0, "cx": 159.5, "cy": 119.5, "width": 320, "height": 240})
+        );
+        let back: Intrinsics = serde_json::from_value(json).unwrap();
+        assert_eq!(back, k);
+    }
+}

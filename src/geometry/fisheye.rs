@@ -23,6 +23,23 @@ pub const FISHEYE_MODELS: [&str; 4] =
     ["equidistant", "kannala_brandt", "kannala-brandt", "fisheye"];
 
 impl KannalaBrandt {
+    /// The camera of an OpenCV fisheye calibration, `k = [fx, fy, cx, cy]` and `d = [k1, k2,
+    /// k3, k4]`: OpenCV puts pixel centres at integers, so the principal point moves into
+    /// ours (`geometry::principal_point_from_integer_centred`). Where `cv::fisheye` would
+    /// rectify with `cx` as calibrated, taking it as ours shifts a GoPro view rectified to
+    /// the reference's 262 px focal length by a third of a pixel.
+    pub fn from_integer_centred(k: [f64; 4], d: [f64; 4]) -> KannalaBrandt {
+        let [fx, fy, cx, cy] = k;
+        let [cx, cy] = super::principal_point_from_integer_centred([cx, cy]);
+        KannalaBrandt {
+            fx,
+            fy,
+            cx,
+            cy,
+            k: d,
+        }
+    }
+
     fn distort_angle(&self, theta: f64) -> f64 {
         let t2 = theta * theta;
         let [k1, k2, k3, k4] = self.k;
@@ -108,6 +125,17 @@ mod tests {
             let back = cam.unproject(u, v).unwrap();
             assert!((back - p).norm() < 1e-9 * p.norm(), "{p:?} -> {back:?}");
         }
+    }
+
+    #[test]
+    fn an_opencv_calibration_moves_the_principal_point_by_half_a_pixel() {
+        // OpenCV puts the axis of this camera at (1354.43, 1011.48) with pixel 0's centre at 0:
+        // 0.5 further from the top-left corner, where our pixel coordinates start.
+        let cv = gopro();
+        let ours = KannalaBrandt::from_integer_centred([cv.fx, cv.fy, cv.cx, cv.cy], cv.k);
+        let [u, v] = ours.project(&Vector3::new(0.0, 0.0, 1.0)).unwrap();
+        assert_eq!([u, v], [cv.cx + 0.5, cv.cy + 0.5]);
+        assert_eq!((ours.fx, ours.fy, ours.k), (cv.fx, cv.fy, cv.k));
     }
 
     #[test]

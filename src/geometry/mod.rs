@@ -125,8 +125,44 @@ pub fn opencv_to_opengl(t: &Isometry3<f64>) -> Isometry3<f64> {
     )
 }
 
+/// A principal point `[cx, cy]` as OpenCV, ROS `CameraInfo`, Foxglove `CameraCalibration` and
+/// every calibration tool write it, moved into dmdflow's pixel coordinates. Those put pixel
+/// (i, j)'s centre at (i, j); dmdflow at (i + 0.5, j + 0.5), the image's top-left corner at
+/// the origin, so crops and resizes scale coordinates without an offset
+/// (`schemas/conventions.md`, "Pixels"). The same camera's principal point therefore lies
+/// half a pixel further from the origin in ours; focal lengths are the same in both. The one
+/// place this shift is written: every calibration that enters converts here (and leaves
+/// through [`principal_point_to_integer_centred`]), exactly once.
+pub fn principal_point_from_integer_centred([cx, cy]: [f64; 2]) -> [f64; 2] {
+    [cx + PIXEL_CENTRE_OFFSET, cy + PIXEL_CENTRE_OFFSET]
+}
+
+/// A principal point in dmdflow's pixel coordinates as integer-centred calibrations (OpenCV,
+/// ROS, Foxglove) write it: the inverse of [`principal_point_from_integer_centred`].
+pub fn principal_point_to_integer_centred([cx, cy]: [f64; 2]) -> [f64; 2] {
+    [cx - PIXEL_CENTRE_OFFSET, cy - PIXEL_CENTRE_OFFSET]
+}
+
+/// Where dmdflow puts a pixel's centre from its top-left corner, in pixels.
+const PIXEL_CENTRE_OFFSET: f64 = 0.5;
+
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn principal_points_move_half_a_pixel_and_back_exactly() {
+        use super::{principal_point_from_integer_centred, principal_point_to_integer_centred};
+        assert_eq!(
+            principal_point_from_integer_centred([159.5, 119.5]),
+            [160.0, 120.0]
+        );
+        // Realistic principal points come back bit for bit: adding and taking away 0.5 is
+        // exact unless the sum crosses a power of two.
+        for c in [[1_354.426_524_597_735_6, 1_011.484_731_001_168_7], [311.25, 0.5]] {
+            let ours = principal_point_from_integer_centred(c);
+            assert_eq!(principal_point_to_integer_centred(ours), c);
+        }
+    }
+
     #[test]
     fn the_opengl_conversion_flips_y_and_z_on_both_sides_and_is_its_own_inverse() {
         let t = Isometry3::from_parts(

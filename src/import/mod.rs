@@ -14,14 +14,14 @@ use nalgebra::Isometry3;
 use crate::codecs::gripper::{GRIPPER_SCHEMA, GRIPPER_SCHEMA_NAME, GRIPPER_TOPIC, GripperStateMsg};
 use crate::codecs::topics::{CALIBRATION_TOPIC, IMAGE_TOPIC, POSE_TOPIC};
 use crate::codecs::{CalibrationMsg, CompressedImageMsg, Message, PoseMsg};
-use crate::frame::Intrinsics;
+use crate::frame::IntegerCentred;
 use crate::geometry::trajectory::TrajectoryError;
 use crate::mcapio::{LogWriter, McapIoError};
 
 /// What every importer needs beyond its files.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ImportOptions {
-    /// `(fx, fy, cx, cy)` in pixels of the images.
+    /// `(fx, fy, cx, cy)` in pixels of the images, pixel centres at integers (OpenCV).
     pub intrinsics: (f64, f64, f64, f64),
     /// Stamps frames `frame / rate_hz` seconds where the files give no time.
     pub rate_hz: f64,
@@ -283,7 +283,9 @@ impl LogBuilder {
         if !self.calibrated {
             let (width, height) = image_size(path, &data)?;
             let (fx, fy, cx, cy) = self.intrinsics;
-            let k = Intrinsics {
+            // `--intrinsics` is a calibration as OpenCV gives it, pixel centres at integers,
+            // and so is the message: written as given, with no conversion to undo.
+            let k = IntegerCentred {
                 fx,
                 fy,
                 cx,

@@ -240,7 +240,12 @@ impl McapSinkNode {
                     self.last_intrinsics = Some(k);
                     messages.push((
                         self.topic("calibration"),
-                        Message::Calibration(CalibrationMsg::pinhole(stamp, &p.image.frame_id, &k)),
+                        // Foxglove's CameraCalibration puts pixel centres at integers.
+                        Message::Calibration(CalibrationMsg::pinhole(
+                            stamp,
+                            &p.image.frame_id,
+                            &k.to_integer_centred(),
+                        )),
                     ));
                 }
                 messages.push(self.image_message(&p.image)?);

@@ -325,18 +325,15 @@ impl At {
     }
 
     fn calibration(&self, m: CalibrationMsg) -> Result<(usize, Frame), BadMessage> {
-        let [fx, _, cx, _, fy, cy, ..] = m.k;
-        if !(fx > 0.0 && fy > 0.0) {
-            return Err(BadMessage::Focal { fx, fy });
+        let recorded = m.integer_centred();
+        if !(recorded.fx > 0.0 && recorded.fy > 0.0) {
+            return Err(BadMessage::Focal {
+                fx: recorded.fx,
+                fy: recorded.fy,
+            });
         }
-        let intrinsics = Intrinsics {
-            fx,
-            fy,
-            cx,
-            cy,
-            width: m.width,
-            height: m.height,
-        };
+        // ROS and Foxglove calibrations put pixel centres at integers; ours at + 0.5.
+        let intrinsics = Intrinsics::from_integer_centred(recorded);
         let c = Calibration {
             origin: self.origin(m.stamp_nanos),
             frame_id: Arc::from(m.frame_id),

@@ -14,7 +14,8 @@ use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
 use crate::frame::{
-    ArmAtFrame, ArmReading, Calibration, Frame, FrameKind, Image, Intrinsics, Pose, PosedImage,
+    ArmAtFrame, ArmReading, Calibration, Frame, FrameKind, Image, IntegerCentred, Intrinsics, Pose,
+    PosedImage,
 };
 use crate::geometry::interpolate;
 use crate::geometry::trajectory::{self, TrajectoryFormat};
@@ -26,7 +27,8 @@ use crate::transport::Emitter;
 pub struct PoseJoin;
 
 /// Intrinsics given as parameters, in pixels of the recorded images (before any crop or
-/// resize by `decode`, which pose-join carries them through).
+/// resize by `decode`, which pose-join carries them through), as OpenCV calibrates them:
+/// pixel centres at integers (`cx = (width - 1) / 2` for a centred principal point).
 #[derive(Debug, Clone, Copy, Deserialize, Serialize, JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct IntrinsicsParams {
@@ -34,6 +36,21 @@ pub struct IntrinsicsParams {
     pub fy: f64,
     pub cx: f64,
     pub cy: f64,
+}
+
+impl IntrinsicsParams {
+    /// The camera in our pixel coordinates (the parameters are integer-centred, as OpenCV's);
+    /// the size comes from the images.
+    fn to_intrinsics(self) -> Intrinsics {
+        Intrinsics::from_integer_centred(IntegerCentred {
+            fx: self.fx,
+            fy: self.fy,
+            cx: self.cx,
+            cy: self.cy,
+            width: 0,
+            height: 0,
+        })
+    }
 }
 
 /// How trajectory-file poses are matched to images.
@@ -232,7 +249,7 @@ impl OperatorKind for PoseJoin {
             gripper,
             max_gap_nanos: (config.max_gap_secs * 1e9) as u64,
             match_by,
-            intrinsics: config.intrinsics.map(|i| (i.fx, i.fy, i.cx, i.cy)),
+            intrinsics: config.intrinsics.map(IntrinsicsParams::to_intrinsics),
             calibration: None,
             calibration_ended: config.intrinsics.is_some(),
             poses,
@@ -431,7 +448,8 @@ struct PoseJoinOperator {
     gripper: GripperStates,
     max_gap_nanos: u64,
     match_by: MatchBy,
-    intrinsics: Option<(f64, f64, f64, f64)>,
+    /// From the `intrinsics` parameter, in our pixel coordinates; size 0 (the images give it).
+    intrinsics: Option<Intrinsics>,
     calibration: Option<Arc<Calibration>>,
     /// No calibration will come (or intrinsics are parameters).
     calibration_ended: bool,
@@ -457,14 +475,7 @@ impl PoseJoinOperator {
             );
         }
         let recorded = match self.intrinsics {
-            Some((fx, fy, cx, cy)) => Intrinsics {
-                fx,
-                fy,
-                cx,
-                cy,
-                width: 0,
-                height: 0,
-            },
+            Some(k) => k,
             None => self.calibration.as_ref()?.intrinsics,
         };
         Some(
@@ -718,7 +729,15 @@ mod tests {
             gripper: GripperStates::None,
             max_gap_nanos: (max_gap_secs * 1e9) as u64,
             match_by: MatchBy::Time,
-            intrinsics: Some((100.0, 100.0, 2.0, 1.0)),
+            intrinsics: Some(
+                IntrinsicsParams {
+                    fx: 100.0,
+                    fy: 100.0,
+                    cx: 1.5,
+                    cy: 0.5,
+                }
+                .to_intrinsics(),
+            ),
             calibration: None,
             calibration_ended: true,
             poses: PoseTable::default(),
@@ -803,6 +822,40 @@ mod tests {
         op.process(POSES, pose(100, 0.0, 0.0), &mut out).unwrap();
         let err = op.process(POSES, pose(50, 0.0, 0.0), &mut out).unwrap_err();
         assert!(err.to_string().contains("must come in time order"), "{err}");
+    }
+
+    #[test]
+    fn the_intrinsics_parameter_is_an_opencv_calibration_with_pixel_centres_at_integers() {
+        // A 4 x 2 image's centre is (1.5, 0.5) in OpenCV's pixel coordinates and (2, 1) in
+        // ours: a parameter taken as it is would put the principal point half a pixel off.
+        let config: PoseJoinConfig =
+            toml::from_str("intrinsics = { fx = 100.0, fy = 90.0, cx = 1.5, cy = 0.5 }").unwrap();
+        let ctx = NodeContext {
+            node: "j".into(),
+            graph_dir: ".".into(),
+            seed: 0,
+            mode: crate::operator::Mode::Offline,
+            connected_inputs: vec!["images", "poses"],
+            graph: Default::default(),
+        };
+        let Ok(Built::Operator(mut op)) = PoseJoin::build(config, &ctx) else {
+            panic!("pose-join builds an operator");
+        };
+        let (mut out, rx, _) = Emitter::capture(2);
+        op.process(POSES, pose(0, 0.0, 0.0), &mut out).unwrap();
+        op.process(POSES, pose(100, 0.0, 0.0), &mut out).unwrap();
+        op.process(IMAGES, image(0, 50), &mut out).unwrap();
+        op.input_ended(POSES, &mut out).unwrap();
+        op.flush(&mut out).unwrap();
+        let posed: Vec<_> = rx[0].try_iter().collect();
+        let [Frame::PosedImage(p)] = &posed[..] else {
+            panic!("one posed image, found {posed:?}");
+        };
+        let k = p.intrinsics;
+        assert_eq!(
+            (k.fx, k.fy, k.cx, k.cy, k.width, k.height),
+            (100.0, 90.0, 2.0, 1.0, 4, 2)
+        );
     }
 
     #[test]

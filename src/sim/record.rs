@@ -71,7 +71,11 @@ pub(crate) fn pose_msg(stamp_nanos: u64, pose: &Isometry3<f64>) -> Message {
 }
 
 pub(crate) fn calibration_msg(stamp_nanos: u64, k: &Intrinsics) -> Message {
-    Message::Calibration(CalibrationMsg::pinhole(stamp_nanos, "camera", k))
+    Message::Calibration(CalibrationMsg::pinhole(
+        stamp_nanos,
+        "camera",
+        &k.to_integer_centred(),
+    ))
 }
 
 /// Runs the episode and renders every frame of it.

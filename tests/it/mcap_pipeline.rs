@@ -74,14 +74,8 @@ fn read_converted(path: &Path) -> (Vec<Frame>, Intrinsics) {
                 );
             }
             Message::Calibration(c) => {
-                k = Some(Intrinsics {
-                    fx: c.k[0],
-                    fy: c.k[4],
-                    cx: c.k[2],
-                    cy: c.k[5],
-                    width: c.width,
-                    height: c.height,
-                });
+                // mcap-sink writes Foxglove's convention, pixel centres at integers.
+                k = Some(Intrinsics::from_integer_centred(c.integer_centred()));
             }
             other => panic!("unexpected {:?}", other.kind()),
         }

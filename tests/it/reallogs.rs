@@ -16,6 +16,7 @@ use dmdflow::augment::rectify::{RectifyMap, rectified_pinhole};
 use dmdflow::codecs::Message;
 use dmdflow::frame::Intrinsics;
 use dmdflow::geometry::fisheye::KannalaBrandt;
+use dmdflow::geometry::principal_point_to_integer_centred;
 use dmdflow::geometry::isometry_from_xyz_quat_xyzw;
 use dmdflow::mcapio::{LogReader, LogWriter, ReadOptions};
 use dmdflow::sim::record::{self, RecordOptions};
@@ -830,6 +831,10 @@ fn imported_fisheye_log(dir: &Path) -> (Scene, PathBuf) {
     reference_layout::write(&frames, &folder, Layout::OrbSlamCsv, &BTreeSet::new());
     let imported = dir.join("imported");
     let d = cam.k.map(|v| v.to_string()).join(",");
+    // `--intrinsics` is the K OpenCV would calibrate for this camera: pixel centres at
+    // integers, so the principal point half a pixel nearer the origin than `cam`'s.
+    let [cx, cy] = principal_point_to_integer_centred([cam.cx, cam.cy]);
+    let k = format!("{},{},{cx},{cy}", cam.fx, cam.fy);
     let run = dmdflow()
         .args(["import", "reference"])
         .arg(&folder)
@@ -838,7 +843,7 @@ fn imported_fisheye_log(dir: &Path) -> (Scene, PathBuf) {
         // `=`: the coefficients start with a minus sign, which would read as a flag.
         .args([
             "--intrinsics",
-            "330,330,480,360",
+            &k,
             &format!("--fisheye={d}"),
             "--min-valid",
             "1",
@@ -872,7 +877,7 @@ fn a_fisheye_log_converts_to_rectified_views_with_their_intrinsics_carried_throu
     let k: Intrinsics = serde_json::from_value(samples[0]["intrinsics"].clone()).unwrap();
     let scale = 128.0 / 360.0;
     assert!(
-        (k.fx - want.fx * scale).abs() < 1e-9 && (k.cx - 64.0).abs() < 1e-9,
+        (k.fx - want.fx * scale).abs() < 1e-9 && (k.cx - want.cx * scale).abs() < 1e-9,
         "{k:?}"
     );
     assert_eq!((k.width, k.height), (128, 128));

@@ -131,7 +131,7 @@ fn interpolated_poses_match_ground_truth_within_tolerance() {
     let text = format!(
         "[nodes.log]\nop = \"mcap-source\"\npaths = [\"{}\"]\n\
          [nodes.dec]\nop = \"decode\"\ninputs.compressed = \"log.images\"\n\
-         [nodes.join]\nop = \"pose-join\"\nmax_gap_secs = 0.25\nintrinsics = {{ fx = 260.0, fy = 260.0, cx = 160.0, cy = 120.0 }}\ninputs.images = \"dec.image\"\ninputs.poses = \"log.poses\"\n\
+         [nodes.join]\nop = \"pose-join\"\nmax_gap_secs = 0.25\nintrinsics = {{ fx = 260.0, fy = 260.0, cx = 159.5, cy = 119.5 }}\ninputs.images = \"dec.image\"\ninputs.poses = \"log.poses\"\n\
          [nodes.out]\nop = \"mcap-sink\"\npath = \"{}\"\ninputs.posed = \"join.posed\"\n",
         log.display(),
         out.display()

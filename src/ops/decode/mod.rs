@@ -49,7 +49,8 @@ pub struct DecodeConfig {
     pub resize: Option<[u32; 2]>,
     pub on_error: OnError,
     /// Rectify fisheye images to a pinhole view (before any crop or resize) with this
-    /// Kannala-Brandt / OpenCV fisheye camera, in pixels of the recorded images.
+    /// Kannala-Brandt / OpenCV fisheye camera, in pixels of the recorded images, as OpenCV
+    /// calibrates it (pixel centres at integers).
     pub fisheye: Option<FisheyeParams>,
     /// Or read the fisheye camera from an MCAP log's `/camera/calibration` (usually the log
     /// being read): K and the four coefficients D with distortion model `equidistant`,
@@ -62,7 +63,8 @@ pub struct DecodeConfig {
     pub rectified_fov_deg: Option<[f64; 2]>,
 }
 
-/// A fisheye camera: `k = [fx, fy, cx, cy]` in pixels and `d = [k1, k2, k3, k4]`.
+/// A fisheye camera as OpenCV's `cv::fisheye` calibrates it: `k = [fx, fy, cx, cy]` in pixels
+/// (pixel centres at integers, OpenCV's convention) and `d = [k1, k2, k3, k4]`.
 #[derive(Debug, Clone, Copy, Deserialize, Serialize, JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct FisheyeParams {

@@ -85,15 +85,9 @@ pub fn rectifier(
             .unwrap_or(REFERENCE_RECTIFIED_FOV_DEG),
     );
     if let Some(f) = config.fisheye {
-        let [fx, fy, cx, cy] = f.k;
         return Ok(Some(Rectifier {
-            fisheye: KannalaBrandt {
-                fx,
-                fy,
-                cx,
-                cy,
-                k: f.d,
-            },
+            // An OpenCV fisheye calibration, pixel centres at integers.
+            fisheye: KannalaBrandt::from_integer_centred(f.k, f.d),
             size: None,
             out,
         }));
@@ -145,18 +139,16 @@ pub fn read_fisheye_calibration(
                 c.d.len()
             )));
         };
-        let [fx, _, cx, _, fy, cy, ..] = c.k;
-        if !(fx > 0.0 && fy > 0.0) {
-            return Err(bad(format!("K has fx = {fx}, fy = {fy}: both must be > 0")));
+        let k = c.integer_centred();
+        if !(k.fx > 0.0 && k.fy > 0.0) {
+            return Err(bad(format!(
+                "K has fx = {}, fy = {}: both must be > 0",
+                k.fx, k.fy
+            )));
         }
+        // The message's K puts pixel centres at integers, as ROS, Foxglove and OpenCV do.
         return Ok((
-            KannalaBrandt {
-                fx,
-                fy,
-                cx,
-                cy,
-                k: [k1, k2, k3, k4],
-            },
+            KannalaBrandt::from_integer_centred([k.fx, k.fy, k.cx, k.cy], [k1, k2, k3, k4]),
             (c.width, c.height),
         ));
     }

@@ -3,22 +3,25 @@
 //! from each of its pixels to where it samples the fisheye image (`geometry::fisheye`).
 //! Pixel coordinates follow `schemas/conventions.md`.
 
-use crate::frame::Intrinsics;
+use crate::frame::{IntegerCentred, Intrinsics};
 use crate::geometry::fisheye::KannalaBrandt;
 
-/// The pinhole camera a fisheye view is rectified to: `width x height` pixels with the
-/// given horizontal and vertical fields of view, principal point at the image centre, the
-/// same optical axis as the fisheye (no rotation).
+/// The pinhole camera a fisheye view is rectified to, the reference's: `width x height`
+/// pixels with the given horizontal and vertical fields of view, the same optical axis as the
+/// fisheye (no rotation), and the principal point the reference gives OpenCV,
+/// `(width / 2, height / 2)` with pixel centres at integers (`FisheyeRectConverter`,
+/// `data/generate_slam_labels.py:79-90`). That is half a pixel right of and below the image's
+/// centre; taken here as the reference wrote it, so our rectified pixels are the reference's.
 pub fn rectified_pinhole(width: u32, height: u32, fov_deg: [f64; 2]) -> Intrinsics {
     let focal = |side: u32, fov: f64| f64::from(side) / 2.0 / (fov.to_radians() / 2.0).tan();
-    Intrinsics {
+    Intrinsics::from_integer_centred(IntegerCentred {
         fx: focal(width, fov_deg[0]),
         fy: focal(height, fov_deg[1]),
         cx: f64::from(width) / 2.0,
         cy: f64::from(height) / 2.0,
         width,
         height,
-    }
+    })
 }
 
 /// Where each pixel of a rectified view samples its fisheye image: computed once per
@@ -91,9 +94,12 @@ mod tests {
 
     #[test]
     fn the_reference_rectified_camera_has_its_focal_length() {
-        // 360 x 360 at 69 degrees: f = 180 / tan(34.5 deg) = 261.9 px, as the reference.
+        // 360 x 360 at 69 degrees: f = 180 / tan(34.5 deg) = 261.9 px, as the reference,
+        // and its principal point (180, 180) with OpenCV's pixel centres: (180.5, 180.5) here.
         let k = rectified_pinhole(360, 360, [69.0, 69.0]);
         assert!((k.fx - 261.901).abs() < 1e-3, "{}", k.fx);
-        assert_eq!((k.cx, k.cy), (180.0, 180.0));
+        assert_eq!((k.cx, k.cy), (180.5, 180.5));
+        let opencv = k.to_integer_centred();
+        assert_eq!((opencv.cx, opencv.cy), (180.0, 180.0));
     }
 }

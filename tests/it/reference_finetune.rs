@@ -27,9 +27,10 @@ use dmdflow::ops::pose_join::{GripperStates, load_gripper_states};
 use nalgebra::Isometry3;
 use serde_json::Value;
 
-/// The fixture: 147 frames at 10 Hz, 320x240, fx = fy = 260.
+/// The fixture: 147 frames at 10 Hz, 320x240, fx = fy = 260, principal point in the centre:
+/// (159.5, 119.5) as its calibration and OpenCV write it, pixel centres at integers.
 const FIXTURE_FRAMES: usize = 147;
-const FIXTURE_INTRINSICS: &str = "260,260,160,120";
+const FIXTURE_INTRINSICS: &str = "260,260,159.5,119.5";
 /// Poses must come back within this (the bound); measured about 1e-15.
 const POSE_TOLERANCE: f64 = 1e-6;
 

@@ -18,8 +18,9 @@ The opposite direction of `dmdflow import reference`. For each log `NAME.mcap` i
     camera_trajectory.csv    the same poses in the ORB-SLAM3/UMI columns, which is what
                              `dmdflow import reference` reads back today
     layout.json              ours: the source log, the topics, the intrinsics at the written
-                             size, the focal length to give the reference's trainer, and how
-                             every frame got its pose
+                             size (pixel centres at integers, as OpenCV and the log's
+                             calibration put them), the focal length to give the reference's
+                             trainer, and how every frame got its pose
 
 Poses are matched to images as dmdflow's `pose-join` does: the pose at the image's stamp, or
 interpolated between the two poses bracketing it (linear in translation, shortest-arc slerp
@@ -329,6 +330,14 @@ def read_log(path, args):
     return log, images, poses, calibration, gripper, gripper_topic
 
 
+def scaled_centre(c, scale):
+    """A principal point, pixel centres at integers as the log's calibration and --intrinsics
+    give it (OpenCV, ROS, Foxglove), of an image resized by `scale`: the resize scales
+    distances from the image's top-left corner, which lies half a pixel before pixel 0's
+    centre, so `c * scale` alone would move the principal point by (scale - 1) / 2 pixels."""
+    return (c + 0.5) * scale - 0.5
+
+
 def export_log(path, args):
     log, images, poses, calibration, gripper, gripper_topic = read_log(path, args)
     name = os.path.splitext(os.path.basename(path))[0]
@@ -359,8 +368,8 @@ def export_log(path, args):
                     width = round(picture.width * args.height / picture.height)
                     scale_x, scale_y = width / picture.width, args.height / picture.height
                     if size is None:
-                        intrinsics.update(fx=calibration["fx"] * scale_x, cx=calibration["cx"] * scale_x,
-                                          fy=calibration["fy"] * scale_y, cy=calibration["cy"] * scale_y)
+                        intrinsics.update(fx=calibration["fx"] * scale_x, cx=scaled_centre(calibration["cx"], scale_x),
+                                          fy=calibration["fy"] * scale_y, cy=scaled_centre(calibration["cy"], scale_y))
                     picture = picture.resize((width, args.height), Image.BICUBIC)
                     jpeg = None
             if jpeg is None:

@@ -266,6 +266,11 @@ fn a_log_exported_to_the_reference_layout_imports_back_with_its_poses_images_and
     assert_eq!(record["poses"]["exact"], n);
     assert_eq!(record["images"]["as_recorded"], n);
     assert_eq!(record["focal_length"], 260.0);
+    // The log's calibration as it is: OpenCV's pixel centres, as the layout's users read it.
+    assert_eq!(
+        (&record["intrinsics"]["cx"], &record["intrinsics"]["cy"]),
+        (&Value::from(159.5), &Value::from(119.5))
+    );
     assert_eq!(
         record["gripper_states"], false,
         "the fixture has no /gripper"
@@ -527,6 +532,13 @@ fn the_reference_fine_tunes_on_an_exported_log_and_the_diffuse_graph_runs_its_ex
     assert_eq!(record["images"]["width"], 480);
     assert_eq!(record["images"]["encoded_jpeg"], n);
     assert_eq!(record["focal_length"], 390.0);
+    // 240 to 360 rows scales distances from the top-left corner, half a pixel before pixel
+    // 0's centre: (159.5 + 0.5) * 1.5 - 0.5, where 159.5 * 1.5 = 239.25 would be a quarter
+    // pixel off.
+    assert_eq!(
+        (&record["intrinsics"]["cx"], &record["intrinsics"]["cy"]),
+        (&Value::from(239.5), &Value::from(179.5))
+    );
     assert_eq!(record["warnings"], Value::Array(Vec::new()));
 
     let run_dir = tmp.path().join("run");

@@ -28,6 +28,7 @@ mod models_diffusion;
 mod models_policy;
 mod models_reference;
 mod models_samplers;
+mod pixel_centres;
 mod pose_files;
 mod reallogs;
 mod recorder_roundtrip;

@@ -157,7 +157,10 @@ mod tests {
         );
         // Realistic principal points come back bit for bit: adding and taking away 0.5 is
         // exact unless the sum crosses a power of two.
-        for c in [[1_354.426_524_597_735_6, 1_011.484_731_001_168_7], [311.25, 0.5]] {
+        for c in [
+            [1_354.426_524_597_735_6, 1_011.484_731_001_168_7],
+            [311.25, 0.5],
+        ] {
             let ours = principal_point_from_integer_centred(c);
             assert_eq!(principal_point_to_integer_centred(ours), c);
         }

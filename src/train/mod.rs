@@ -298,7 +298,13 @@ fn write_model(
         });
     }
     let checked = parity_examples(data);
-    let parity = check_parity(staged.partial_path(), layout, &fitted.params, &checked, preprocess);
+    let parity = check_parity(
+        staged.partial_path(),
+        layout,
+        &fitted.params,
+        &checked,
+        preprocess,
+    );
     let diff = match parity {
         Ok(diff) => diff,
         Err(e) => {
@@ -487,4 +493,3 @@ fn create_dir(dir: &Path) -> Result<(), TrainError> {
         source,
     })
 }
-

@@ -359,6 +359,11 @@ enum Lookup {
     /// Captured before the pose stream began: online, not data loss (the stream starts at
     /// its first pose), filtered and counted.
     BeforeFirstPose,
+    /// Online, the pose stream ended (the run was stopped) within `max_gap_secs` after the
+    /// last pose and before a later one came: the recording's tail, as the images before the
+    /// first pose are its head, filtered and counted. An image further after the last pose
+    /// is loss (`no-pose`): the arm's stream stopped while the camera went on.
+    AfterLastPose,
     Missing(&'static str, String),
 }
 
@@ -397,6 +402,7 @@ impl PoseTable {
             ),
             (None, _) if online => Lookup::BeforeFirstPose,
             (None, _) => Lookup::Missing("no-pose", "before the first pose".to_owned()),
+            (Some((t0, ..)), None) if online && stamp - t0 <= max_gap => Lookup::AfterLastPose,
             (Some((t0, ..)), None) => {
                 Lookup::Missing("no-pose", format!("after the last pose at {t0} ns"))
             }
@@ -532,6 +538,11 @@ impl PoseJoinOperator {
                 Lookup::BeforeFirstPose => {
                     self.pending.pop_front();
                     out.filter("before-first-pose");
+                    continue;
+                }
+                Lookup::AfterLastPose => {
+                    self.pending.pop_front();
+                    out.filter("after-last-pose");
                     continue;
                 }
                 Lookup::Missing(reason, why) => {
@@ -953,5 +964,39 @@ mod tests {
         assert_eq!((a.gripper, b.gripper), (Some(0.0), Some(-1.0)));
         assert_eq!(counters.filtered.lock().unwrap()["before-first-pose"], 1);
         assert!(counters.skipped.lock().unwrap().is_empty());
+    }
+
+    /// A recording stopped by Ctrl-C ends its pose stream with the last camera frame still
+    /// waiting for a later pose: the tail, like the head, is filtered; a frame long after the
+    /// last pose is loss; offline every frame after the last pose is loss.
+    #[test]
+    fn online_images_just_after_the_last_pose_when_the_stream_ends_are_the_tail_not_loss() {
+        let mut op = operator(0.1);
+        op.online = true;
+        let (mut out, rx, counters) = Emitter::capture(2);
+        // Live stamps (wall clock), so the images wait for a later pose rather than being
+        // refused as `stale-poses` at once.
+        let now = crate::clock::wall_clock_nanos() / 1_000_000;
+        op.process(POSES, arm_pose(now, 0.0, 0.08, 0), &mut out)
+            .unwrap();
+        op.process(POSES, arm_pose(now + 10, 0.1, 0.08, 0), &mut out)
+            .unwrap();
+        op.process(IMAGES, image(0, now + 5), &mut out).unwrap();
+        // 80 ms after the last pose, and 400 ms after it.
+        op.process(IMAGES, image(1, now + 90), &mut out).unwrap();
+        op.process(IMAGES, image(2, now + 410), &mut out).unwrap();
+        op.input_ended(POSES, &mut out).unwrap();
+        assert_eq!(rx[POSED].try_iter().count(), 1);
+        assert_eq!(counters.filtered.lock().unwrap()["after-last-pose"], 1);
+        assert_eq!(counters.skipped.lock().unwrap()["no-pose"].count, 1);
+
+        let mut op = operator(0.1);
+        let (mut out, _rx, counters) = Emitter::capture(2);
+        op.process(POSES, arm_pose(100, 0.0, 0.08, 0), &mut out)
+            .unwrap();
+        op.process(IMAGES, image(0, 150), &mut out).unwrap();
+        op.input_ended(POSES, &mut out).unwrap();
+        assert_eq!(counters.skipped.lock().unwrap()["no-pose"].count, 1, "offline");
+        assert!(counters.filtered.lock().unwrap().is_empty());
     }
 }

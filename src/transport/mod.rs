@@ -209,6 +209,21 @@ impl Emitter {
         }
     }
 
+    /// Whether the run is stopping because a node failed: a node that waits on something
+    /// outside the graph (a peer process) gives up.
+    pub fn is_stopping(&self) -> bool {
+        self.failed.load(Ordering::Relaxed)
+    }
+
+    /// Counts `n` frames of output `port` lost before they reached this node (a graph edge's
+    /// overwriting shared-memory queue) as drops of every edge of the port, beside the drops
+    /// of the edges themselves, so the report has one drop count per edge.
+    pub fn count_dropped(&self, port: usize, n: u64) {
+        for edge in self.ports.get(port).into_iter().flatten() {
+            edge.counters.dropped.fetch_add(n, Ordering::Relaxed);
+        }
+    }
+
     /// Stamps every frame this emitter sends (and every item a sink finishes).
     pub fn stamp_frames(&mut self) {
         self.stamping = true;

@@ -8,6 +8,8 @@
 //! crash needs no manual clean-up, and a subscriber can tell that its publisher died
 //! ([`ShmSubscriber::publisher_alive`]). Wire layouts: schemas/live.md.
 
+pub mod edge;
+
 use bytes::Bytes;
 use iceoryx2::prelude::*;
 
@@ -25,6 +27,12 @@ const MAGIC: &[u8; 4] = b"DMDF";
 const VERSION: u32 = 2;
 /// Header flag: the camera pose at capture follows.
 const HAS_POSE: u32 = 1;
+/// Header flag: the stream on this service ended (a graph edge's producer finished); the
+/// sample has no payload. Peers that do not know the flag never see it: only graph edges send it.
+const END_OF_STREAM: u32 = 2;
+/// Where a graph edge's sample says how many bytes of frame description follow its payload
+/// (u64; 0 in every other sample, whose writers zero the whole header).
+const DESCRIPTION_LEN_AT: usize = 120;
 
 /// Samples a subscriber may hold at once (frames in flight in the engine).
 const MAX_BORROWED: usize = 8;
@@ -203,6 +211,17 @@ pub enum ShmError {
         len: usize,
         max: usize,
     },
+    #[error(
+        "graph `{graph}`, edge {edge} (service `{service}`): the peer process has {what} `{found}`, this process expects `{expected}`; run every process of a graph from the same graph file and the same dmdflow build"
+    )]
+    PeerMismatch {
+        graph: String,
+        edge: String,
+        service: String,
+        what: &'static str,
+        expected: String,
+        found: String,
+    },
     #[error("service `{service}`: malformed frame: {detail}")]
     Malformed {
         service: String,
@@ -247,6 +266,8 @@ pub enum MalformedFrame {
     Action { sequence: u64 },
     #[error("frame {sequence}: a pose sample without a pose")]
     PoseSampleWithoutPose { sequence: u64 },
+    #[error("{0}")]
+    Description(edge::DescriptionError),
     #[error("frame {sequence}: a pose sample's payload: {error}")]
     PoseSamplePayload {
         sequence: u64,
@@ -343,13 +364,9 @@ fn port_error(service: &str, action: &'static str, e: impl std::fmt::Display) ->
     }
 }
 
-fn open_service(
-    node: &Node<Service>,
-    name: &str,
-) -> Result<
-    iceoryx2::service::port_factory::publish_subscribe::PortFactory<Service, [u8], ()>,
-    ShmError,
-> {
+type Factory = iceoryx2::service::port_factory::publish_subscribe::PortFactory<Service, [u8], ()>;
+
+fn open_service(node: &Node<Service>, name: &str) -> Result<Factory, ShmError> {
     let service_name = ServiceName::new(name)
         .map_err(|e| port_error(name, "invalid service name", format!("{e:?}")))?;
     node.service_builder(&service_name)

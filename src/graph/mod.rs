@@ -77,7 +77,7 @@ pub struct BulkParams {
     pub output: Option<ParamRef>,
 }
 
-#[derive(Debug)]
+#[derive(Debug, Clone)]
 pub struct NodeDecl {
     pub name: String,
     pub op: &'static OpSpec,
@@ -94,12 +94,69 @@ pub struct NodeDecl {
 pub struct Process {
     pub name: String,
     pub nodes: Vec<usize>,
+    /// How `dmdflow up` supervises it (`[processes.NAME]`).
+    pub supervision: Supervision,
+}
+
+/// What `dmdflow up` does when a process of the graph exits (`schemas/graph-format.md`).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Supervision {
+    pub restart: Restart,
+    /// Restarts allowed in all (after a failure each); then its failure is the run's.
+    pub max_restarts: u64,
+    /// Wait before each restart, doubled after each one.
+    pub backoff_ms: u64,
+    /// How long a started process has to build and start its nodes and open its edges.
+    pub health_timeout_ms: u64,
+}
+
+/// The restart policy of a process.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Restart {
+    /// An exit of the process, whatever its code, is final.
+    Never,
+    /// A failure (an exit code other than 0, or a signal) restarts it, up to `max_restarts`.
+    OnFailure,
+}
+
+impl Default for Supervision {
+    fn default() -> Self {
+        Supervision {
+            restart: Restart::Never,
+            max_restarts: 3,
+            backoff_ms: 200,
+            health_timeout_ms: 30_000,
+        }
+    }
 }
 
 impl Graph {
     /// Whether nodes are placed in more than one process.
     pub fn is_placed(&self) -> bool {
         self.processes.len() > 1
+    }
+
+    /// SHA-256 (hex) of what every process of a placed graph must agree on: the description
+    /// (operators, wiring, parameters after `--set`, seed), where each node runs, each
+    /// edge's policy and capacity, and the dmdflow version. Names the graph's edges between
+    /// processes (`transport::shm::edge`), so two graphs, or one file run with other
+    /// parameters, never share an edge. Supervision settings are left out: they change how
+    /// processes are restarted, not what crosses.
+    pub fn fingerprint(&self) -> String {
+        use sha2::Digest;
+        let placement: Vec<&str> = self
+            .nodes
+            .iter()
+            .map(|n| self.processes[n.process].name.as_str())
+            .collect();
+        let text = serde_json::json!({
+            "dmdflow": env!("CARGO_PKG_VERSION"),
+            "graph": self.describe(),
+            "placement": placement,
+            "edges": self.edges,
+        })
+        .to_string();
+        crate::output::hex(&sha2::Sha256::digest(text.as_bytes()))
     }
 }
 

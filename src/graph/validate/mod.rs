@@ -134,7 +134,7 @@ struct Settings {
     /// Where `[graph]` is, for problems about a setting that is missing.
     table_span: Option<Range<usize>>,
     /// The `[processes.NAME]` tables: each name and where it is.
-    processes: Vec<(String, Option<Range<usize>>)>,
+    processes: Vec<placement::DeclaredProcess>,
 }
 
 impl Validator {

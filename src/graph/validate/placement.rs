@@ -2,11 +2,13 @@
 //! none share the default process. `[processes.NAME]` tables describe processes. Checked here:
 //! names, a declared process no node runs in, an edge between processes whose frame kind has
 //! no shared-memory form, and a cycle through processes (the process graph must be a DAG
-//! even where the node graph is one, so a process's inputs never wait on its own outputs).
+//! even where the node graph is one, so a process's inputs never wait on its own outputs);
+//! and each process's supervision settings for `dmdflow up` (restart policy, restarts,
+//! backoff, health timeout).
 
 use super::*;
 use crate::frame::FrameKind;
-use crate::graph::Process;
+use crate::graph::{Process, Restart, Supervision};
 
 /// The process of nodes that name none.
 pub const DEFAULT_PROCESS: &str = "main";
@@ -21,7 +23,20 @@ pub const CROSSING_KINDS: [FrameKind; 4] = [
 ];
 
 /// Keys a `[processes.NAME]` table may hold.
-const PROCESS_KEYS: [&str; 1] = ["description"];
+const PROCESS_KEYS: [&str; 5] = [
+    "description",
+    "restart",
+    "max_restarts",
+    "backoff_ms",
+    "health_timeout_ms",
+];
+
+/// A `[processes.NAME]` table as declared: its name, where, and its supervision settings.
+pub(super) struct DeclaredProcess {
+    pub name: String,
+    pub span: Option<Range<usize>>,
+    pub supervision: Supervision,
+}
 
 /// A node's `process` setting as written.
 pub(super) struct ProcessSetting {
@@ -65,10 +80,7 @@ impl Validator {
     }
 
     /// The `[processes]` section: each table's name and keys.
-    pub(super) fn declared_processes(
-        &mut self,
-        section: &Node,
-    ) -> Vec<(String, Option<Range<usize>>)> {
+    pub(super) fn declared_processes(&mut self, section: &Node) -> Vec<DeclaredProcess> {
         let Some(table) = self.table(section, "`processes`") else {
             return Vec::new();
         };
@@ -89,9 +101,12 @@ impl Validator {
                 continue;
             }
             let what = format!("process `{}`", name.get_ref());
+            let mut supervision = Supervision::default();
             if let Some(keys) = self.table(body, &what) {
-                for key in keys.keys() {
-                    if !PROCESS_KEYS.contains(&key.get_ref().as_str()) {
+                for (key, value) in keys {
+                    if PROCESS_KEYS.contains(&key.get_ref().as_str()) {
+                        self.supervision_setting(name.get_ref(), key, value, &mut supervision);
+                    } else {
                         self.push(
                             Problem::new(
                                 "unknown-setting",
@@ -108,16 +123,80 @@ impl Validator {
                     }
                 }
             }
-            declared.push((name.get_ref().clone(), span_of(name)));
+            declared.push(DeclaredProcess {
+                name: name.get_ref().clone(),
+                span: span_of(name),
+                supervision,
+            });
         }
         declared
+    }
+
+    /// One supervision setting of process `process` (`description` is free text).
+    fn supervision_setting(
+        &mut self,
+        process: &str,
+        key: &Key,
+        value: &Node,
+        supervision: &mut Supervision,
+    ) {
+        let found = value.get_ref();
+        let bad = |expected: &str| {
+            Problem::new(
+                "setting-type",
+                format!(
+                    "process `{process}`: `{}` expects {expected}, found {}",
+                    key.get_ref(),
+                    found.type_name()
+                ),
+                span_of(value),
+            )
+            .label(format!("expected {expected}"))
+        };
+        // A u64 of milliseconds or restarts; negative numbers are refused, not wrapped.
+        let count = |v: &Value| match v {
+            Value::Integer(n) if *n >= 0 => Some(*n as u64),
+            _ => None,
+        };
+        match (key.get_ref().as_str(), found) {
+            ("description", Value::String(_)) => {}
+            ("description", _) => self.push(bad("a string")),
+            ("restart", Value::String(s)) => match s.as_str() {
+                "never" => supervision.restart = Restart::Never,
+                "on-failure" => supervision.restart = Restart::OnFailure,
+                other => {
+                    let message = format!(
+                        "process `{process}`: `restart` expects \"never\" or \"on-failure\", found \"{other}\""
+                    );
+                    self.push(
+                        Problem::new("setting-type", message, span_of(value))
+                            .label("unknown restart policy")
+                            .help(did_you_mean_value(other, ["never", "on-failure"])),
+                    );
+                }
+            },
+            ("restart", _) => self.push(bad("\"never\" or \"on-failure\"")),
+            ("max_restarts", v) => match count(v) {
+                Some(n) => supervision.max_restarts = n,
+                None => self.push(bad("a non-negative integer")),
+            },
+            ("backoff_ms", v) => match count(v) {
+                Some(n) => supervision.backoff_ms = n,
+                None => self.push(bad("a non-negative integer (milliseconds)")),
+            },
+            ("health_timeout_ms", v) => match count(v) {
+                Some(n) if n > 0 => supervision.health_timeout_ms = n,
+                _ => self.push(bad("a positive integer (milliseconds)")),
+            },
+            _ => {}
+        }
     }
 
     /// The processes and each node's process, checked against the edges.
     pub(super) fn placement(
         &mut self,
         nodes: &[NodeEntry],
-        declared: &[(String, Option<Range<usize>>)],
+        declared: &[DeclaredProcess],
         wires: &[Wire],
         edges: &[Option<EdgeDecl>],
     ) -> (Vec<Process>, Vec<usize>) {
@@ -130,9 +209,14 @@ impl Validator {
             let at = match processes.iter().position(|p| p.name == name) {
                 Some(at) => at,
                 None => {
+                    let supervision = declared
+                        .iter()
+                        .find(|d| d.name == name)
+                        .map_or_else(Supervision::default, |d| d.supervision.clone());
                     processes.push(Process {
                         name: name.to_owned(),
                         nodes: Vec::new(),
+                        supervision,
                     });
                     processes.len() - 1
                 }
@@ -140,7 +224,7 @@ impl Validator {
             processes[at].nodes.push(index);
             node_process.push(at);
         }
-        for (name, span) in declared {
+        for DeclaredProcess { name, span, .. } in declared {
             if !processes.iter().any(|p| &p.name == name) {
                 self.push(
                     Problem::new(
@@ -323,12 +407,56 @@ inputs.frames = "camera.image"
 
     #[test]
     fn a_declared_process_without_nodes_and_a_bad_name_are_refused() {
-        let text = format!("{LIVE}[processes.policy]\ndescription = \"x\"\nrestart = 1\n");
+        let text = format!("{LIVE}[processes.policy]\ndescription = \"x\"\nrestarts = 1\n");
         let problems = check(&text).unwrap_err();
         let codes: Vec<&str> = problems.iter().map(|(c, _)| c.as_str()).collect();
         assert_eq!(codes, ["empty-process", "unknown-setting"], "{problems:?}");
         let bad = LIVE.replace("process = \"guard\"", "process = \"gu ard\"");
         assert_eq!(check(&bad).unwrap_err()[0].0, "bad-process-name");
+    }
+
+    #[test]
+    fn supervision_settings_are_read_and_checked() {
+        let text = format!(
+            "{LIVE}[processes.guard]\nrestart = \"on-failure\"\nmax_restarts = 5\nbackoff_ms = 10\nhealth_timeout_ms = 900\n"
+        );
+        let graph = check(&text).unwrap();
+        let guard = &graph.processes[1].supervision;
+        assert_eq!(
+            (
+                guard.restart,
+                guard.max_restarts,
+                guard.backoff_ms,
+                guard.health_timeout_ms
+            ),
+            (crate::graph::Restart::OnFailure, 5, 10, 900)
+        );
+        assert_eq!(
+            graph.processes[0].supervision,
+            crate::graph::Supervision::default()
+        );
+        let bad = format!(
+            "{LIVE}[processes.guard]\nrestart = \"on-failur\"\nmax_restarts = -1\nhealth_timeout_ms = 0\n"
+        );
+        let problems = check(&bad).unwrap_err();
+        let codes: Vec<&str> = problems.iter().map(|(c, _)| c.as_str()).collect();
+        assert_eq!(codes, ["setting-type"; 3], "{problems:?}");
+        assert!(problems[0].1.contains("\"on-failur\""), "{}", problems[0].1);
+        assert!(
+            problems[1].1.contains("`max_restarts`"),
+            "{}",
+            problems[1].1
+        );
+    }
+
+    #[test]
+    fn the_fingerprint_follows_parameters_and_placement_not_supervision() {
+        let base = check(LIVE).unwrap().fingerprint();
+        assert_eq!(base.len(), 64);
+        let supervised = format!("{LIVE}[processes.guard]\nrestart = \"on-failure\"\n");
+        assert_eq!(check(&supervised).unwrap().fingerprint(), base);
+        let moved = LIVE.replace("process = \"guard\"", "process = \"sink\"");
+        assert_ne!(check(&moved).unwrap().fingerprint(), base);
     }
 
     #[test]

@@ -440,6 +440,7 @@ impl Plan {
             }),
             progress_interval: Duration::from_millis(250),
             stamp_frames: false,
+            on_started: None,
         };
         let result = runtime::run(&graph, run_options);
         let report = match result {

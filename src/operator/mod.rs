@@ -538,6 +538,18 @@ impl OpSpec {
         }
     }
 
+    /// This declaration with other ports: the runtime's proxy of a node in another process
+    /// of the graph has that node's ports and its own behaviour (`runtime::process`).
+    pub fn with_ports(
+        mut self,
+        inputs: &'static [PortSpec],
+        outputs: &'static [PortSpec],
+    ) -> OpSpec {
+        self.inputs = inputs;
+        self.outputs = outputs;
+        self
+    }
+
     /// The JSON Schema of the parameter struct (property names, types, defaults, docs).
     pub fn param_schema(&self) -> schemars::Schema {
         (self.schema)()

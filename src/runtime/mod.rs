@@ -3,6 +3,7 @@
 
 pub mod metrics;
 pub mod parallel;
+pub mod process;
 
 use std::panic::{AssertUnwindSafe, catch_unwind};
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -34,6 +35,8 @@ pub enum RunError {
         op: String,
         source: BoxError,
     },
+    #[error(transparent)]
+    UnknownProcess(#[from] process::UnknownProcess),
     #[error("cannot spawn the thread of node `{node}`: {source}")]
     Spawn {
         node: String,
@@ -65,6 +68,9 @@ pub struct RunOptions {
     /// Stamp every frame at every node (`NodeMetrics::stamps`), for following live frames
     /// stage by stage; off by default, since the stamps grow with the run.
     pub stamp_frames: bool,
+    /// Called once every node is built and started, before any frame moves (`dmdflow up`
+    /// hears from it that the process is healthy).
+    pub on_started: Option<Box<dyn FnOnce() + Send>>,
 }
 
 impl Default for RunOptions {
@@ -74,6 +80,7 @@ impl Default for RunOptions {
             on_progress: None,
             progress_interval: Duration::from_millis(200),
             stamp_frames: false,
+            on_started: None,
         }
     }
 }
@@ -133,8 +140,29 @@ struct NodeDone {
 }
 
 /// Builds every node, starts them all, runs the graph to its end and commits or removes
-/// outputs according to how it ended.
-pub fn run(graph: &Graph, mut options: RunOptions) -> Result<RunReport, RunError> {
+/// outputs according to how it ended. Every node runs here, whatever the placement.
+pub fn run(graph: &Graph, options: RunOptions) -> Result<RunReport, RunError> {
+    run_with(graph, Arc::new(graph.describe()), options)
+}
+
+/// Runs only the nodes `graph` places in `process`; its edges from and to the other
+/// processes go through shared memory (`process`). The nodes see the whole graph's
+/// description, as in one process, so they behave the same.
+pub fn run_process(
+    graph: &Graph,
+    process: &str,
+    options: RunOptions,
+) -> Result<RunReport, RunError> {
+    let part = process::subgraph(graph, process)?;
+    process::set_interrupt(options.interrupt.clone());
+    run_with(&part, Arc::new(graph.describe()), options)
+}
+
+fn run_with(
+    graph: &Graph,
+    description: Arc<serde_json::Value>,
+    mut options: RunOptions,
+) -> Result<RunReport, RunError> {
     let started = Instant::now();
     let shared = Arc::new(Shared {
         interrupt: options.interrupt.clone(),
@@ -143,7 +171,10 @@ pub fn run(graph: &Graph, mut options: RunOptions) -> Result<RunReport, RunError
         interrupt_ends: graph.interrupt_ends,
         failures: Mutex::new(Vec::new()),
     });
-    let built = build_nodes(graph)?;
+    let built = build_nodes(graph, description)?;
+    if let Some(on_started) = options.on_started.take() {
+        on_started();
+    }
     let expected = built
         .iter()
         .map(|b| match b {
@@ -221,8 +252,7 @@ pub fn run(graph: &Graph, mut options: RunOptions) -> Result<RunReport, RunError
 
 /// Builds every node from its declaration, then starts them all (files opened, models
 /// loaded) before any runs.
-fn build_nodes(graph: &Graph) -> Result<Vec<Built>, RunError> {
-    let description = Arc::new(graph.describe());
+fn build_nodes(graph: &Graph, description: Arc<serde_json::Value>) -> Result<Vec<Built>, RunError> {
     let mut built = Vec::with_capacity(graph.nodes.len());
     for (index, node) in graph.nodes.iter().enumerate() {
         let ctx = NodeContext {

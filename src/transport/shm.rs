@@ -222,6 +222,15 @@ pub enum ShmError {
         expected: String,
         found: String,
     },
+    #[error(
+        "graph `{graph}`, edge {edge} (service `{service}`): a live process of another run of this graph already holds its {end}; one run of a graph at a time per machine (stop the other `dmdflow up` or `dmdflow run --process`)"
+    )]
+    EdgeTaken {
+        graph: String,
+        edge: String,
+        service: String,
+        end: &'static str,
+    },
     #[error("service `{service}`: malformed frame: {detail}")]
     Malformed {
         service: String,

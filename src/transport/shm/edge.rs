@@ -98,6 +98,10 @@ fn open_edge_service(node: &Node<Service>, edge: &EdgeService) -> Result<Factory
         .enable_safe_overflow(edge.policy == EdgePolicy::DropOldest)
         .subscriber_max_buffer_size(2)
         .subscriber_max_borrowed_samples(edge.capacity.max(1) + HELD_BEYOND_CAPACITY)
+        // One producer and one consumer per edge: a second run of the graph is refused by
+        // name instead of mixing its frames in (dead ones are reclaimed before this).
+        .max_publishers(1)
+        .max_subscribers(1)
         .open_or_create_with_attributes(&verifier);
     match opened {
         Ok(factory) => Ok(factory),
@@ -146,6 +150,15 @@ fn mismatch(node: &Node<Service>, service_name: &ServiceName, edge: &EdgeService
     }
 }
 
+fn taken(edge: &EdgeService, end: &'static str) -> ShmError {
+    ShmError::EdgeTaken {
+        graph: edge.graph.clone(),
+        edge: edge.edge.clone(),
+        service: edge.service_name(),
+        end,
+    }
+}
+
 /// Whether a frame reached the edge's subscribers.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Delivery {
@@ -178,9 +191,12 @@ impl ShmPublisher {
                     }
                 });
         }
-        let publisher = builder
-            .create()
-            .map_err(|e| port_error(&service, "create the publisher", format!("{e:?}")))?;
+        let publisher = builder.create().map_err(|e| match e {
+            iceoryx2::port::publisher::PublisherCreateError::ExceedsMaxSupportedPublishers => {
+                taken(edge, "publisher")
+            }
+            e => port_error(&service, "create the publisher", format!("{e:?}")),
+        })?;
         Ok(ShmPublisher {
             service,
             // Graph frames have no declared largest size: the slices grow as needed.
@@ -281,7 +297,12 @@ impl ShmSubscriber {
             .subscriber_builder()
             .buffer_size(buffer)
             .create()
-            .map_err(|e| port_error(&service, "create the subscriber", format!("{e:?}")))?;
+            .map_err(|e| match e {
+                iceoryx2::port::subscriber::SubscriberCreateError::ExceedsMaxSupportedSubscribers => {
+                    taken(edge, "subscriber")
+                }
+                e => port_error(&service, "create the subscriber", format!("{e:?}")),
+            })?;
         Ok(ShmSubscriber {
             service,
             subscriber,
@@ -806,6 +827,29 @@ mod tests {
             subscriber.receive_frame().unwrap(),
             Some((_, EdgeSample::End))
         ));
+    }
+
+    #[test]
+    fn a_second_run_of_the_graph_is_refused_by_name() {
+        let edge = edge("twice", EdgePolicy::Block);
+        let _first = ShmPublisher::open_edge(&edge).unwrap();
+        let Err(error) = ShmPublisher::open_edge(&edge) else {
+            panic!("a second producer on one edge must be refused");
+        };
+        assert!(
+            matches!(
+                &error,
+                ShmError::EdgeTaken {
+                    end: "publisher",
+                    ..
+                }
+            ),
+            "{error}"
+        );
+        assert!(
+            error.to_string().contains("camera.image -> twice.frames"),
+            "{error}"
+        );
     }
 
     #[test]

@@ -9,6 +9,7 @@ mod live;
 mod ops_list;
 mod progress;
 mod train;
+mod up;
 
 use std::io::IsTerminal;
 use std::path::PathBuf;
@@ -36,6 +37,8 @@ Exit codes:
        node that removed everything, with a hint); in a bulk run, an input counts as failed
   130  interrupted by Ctrl-C (outputs kept as *.partial; `franka`: the arm held and the
        motion finished)
+`up` exits with the code of the first process that failed for good (128+N for signal N;
+restarts by [processes.NAME]), or 0 when every process exited 0.
 
 Graph files are TOML; see schemas/graph-format.md. `dmdflow ops` lists the operators.";
 
@@ -62,8 +65,14 @@ enum Command {
         #[arg(long = "set", value_name = "NODE.PARAM=VALUE")]
         set: Vec<String>,
     },
-    /// Run a graph, once, or over many inputs with --inputs.
+    /// Run a graph, once, or over many inputs with --inputs; with --process, only the nodes
+    /// placed in one process, joined to the others over shared memory.
     Run(RunArgs),
+    /// Run a placed graph as one supervised process per placement group (`process = "..."`
+    /// on nodes; `[processes.NAME]` sets restart, max_restarts, backoff_ms,
+    /// health_timeout_ms); no child outlives it. Exits 0 when every process exited 0, else
+    /// the failing process's code once its restarts are spent.
+    Up(up::UpArgs),
     /// Merge a bulk run's output folder (every shard reported) into one manifest.json and
     /// index.jsonl over all inputs, in input-name order.
     Merge {
@@ -164,6 +173,11 @@ struct RunArgs {
     /// $SLURM_ARRAY_TASK_ID/N or $JOB_COMPLETION_INDEX/N); merge afterwards.
     #[arg(long, value_name = "I/N", requires = "inputs")]
     shard: Option<crate::bulk::ShardSpec>,
+    /// Run only the nodes placed in this process (`process = "NAME"`; `main` for nodes that
+    /// name none); edges to the graph's other processes go through iceoryx2 shared memory.
+    /// Without it every node runs here, whatever the placement. `dmdflow up` starts these.
+    #[arg(long, value_name = "NAME", conflicts_with = "inputs")]
+    process: Option<String>,
 }
 
 #[derive(Debug, Subcommand)]
@@ -307,6 +321,7 @@ fn dispatch(cli: &Cli) -> anyhow::Result<u8> {
             Some(inputs) => run_bulk_command(args, inputs, quiet),
             None => run_command(args, quiet),
         },
+        Command::Up(args) => up::up(args, quiet),
         Command::Merge { dir } => merge(dir, quiet),
         Command::Import { command } => import(command, quiet),
         Command::Franka(args) => franka::run(args, quiet),
@@ -404,7 +419,17 @@ fn run_command(args: &RunArgs, quiet: bool) -> anyhow::Result<u8> {
         }
     };
     let metrics = args.metrics.as_deref();
-    run(&graph, metrics, args.stamp_frames, quiet)
+    let process = match args.process.as_deref() {
+        Some(name) => match up::child_of_up(&graph, name) {
+            Ok(child) => Some(child),
+            Err(e) => {
+                eprintln!("error: {e}");
+                return Ok(exit::INVALID);
+            }
+        },
+        None => None,
+    };
+    run(&graph, process, metrics, args.stamp_frames, quiet)
 }
 
 /// `dmdflow merge OUT`.
@@ -774,20 +799,27 @@ fn import(command: &ImportCommand, quiet: bool) -> anyhow::Result<u8> {
 
 fn run(
     graph: &graph::Graph,
+    process: Option<up::ProcessRun>,
     metrics: Option<&std::path::Path>,
     stamp_frames: bool,
     quiet: bool,
 ) -> anyhow::Result<u8> {
     let interrupt = interrupt_flag();
     let progress = progress::Display::new(quiet);
-    let options = RunOptions {
+    let mut options = RunOptions {
         interrupt,
         on_progress: progress.callback(),
         stamp_frames,
         ..RunOptions::default()
     };
-    let report = runtime::run(graph, options)
-        .with_context(|| format!("running {}", graph.path.display()))?;
+    let report = match process {
+        Some(process) => {
+            options.on_started = process.ready;
+            runtime::run_process(graph, &process.name, options)
+        }
+        None => runtime::run(graph, options),
+    }
+    .with_context(|| format!("running {}", graph.path.display()))?;
     progress.finish();
 
     if let Some(path) = metrics {

@@ -48,8 +48,9 @@ pub struct Graph {
     pub nodes: Vec<NodeDecl>,
     /// Where the nodes run (`process` on a node; `schemas/graph-format.md`): at least one,
     /// the default process `main` when no node names one. A run setting like `workers`:
-    /// `dmdflow run` runs every node in one process whatever the placement, and `describe`
-    /// leaves it out, so placement never changes what the outputs are made of.
+    /// `dmdflow run` runs every node in one process whatever the placement (`--process NAME`
+    /// and `dmdflow up` run them apart), and `describe` leaves it out, so placement never
+    /// changes what the outputs are made of.
     pub processes: Vec<Process>,
     pub edges: Vec<EdgeDecl>,
     /// Node indices in an order where every producer comes before its consumers.

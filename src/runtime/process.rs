@@ -1,6 +1,7 @@
 //! One process of a placed graph (`dmdflow run GRAPH --process NAME`): the graph cut down to
 //! the nodes placed in NAME, each edge from or to another process replaced by a proxy node
-//! named after the node at the other end and with its ports. A remote producer becomes a
+//! named after the node at the other end and with its ports (one per incoming edge, one per
+//! remote consumer). A remote producer becomes a
 //! source that reads the edge's iceoryx2 service (`transport::shm::edge`); a remote consumer
 //! a sink that publishes on it. So edges, policies, capacities, counters and the report are
 //! the runtime's own, unchanged: the consumer's input keeps its edge's `block` or
@@ -99,10 +100,11 @@ pub fn subgraph(graph: &Graph, process: &str) -> Result<Graph, UnknownProcess> {
             ..graph.nodes[i].clone()
         });
     }
-    // Proxies by remote node, with the edges each serves.
-    let mut sources: Vec<(usize, Vec<ProxyEdge>)> = Vec::new();
-    let mut sinks: Vec<(usize, Vec<ProxyEdge>)> = Vec::new();
-    let mut crossing: Vec<(bool, usize, EdgeDecl)> = Vec::new();
+    // A source proxy per incoming edge (a remote port that feeds two nodes here is two
+    // services, each with its edge's policy, so each proxy's port feeds one edge); a sink
+    // proxy per remote consumer, with the edges into its inputs (each input is one edge).
+    let mut sources: Vec<(usize, ProxyEdge, EdgeDecl)> = Vec::new();
+    let mut sinks: Vec<(usize, Vec<ProxyEdge>, Vec<EdgeDecl>)> = Vec::new();
     let mut edges = Vec::new();
     for edge in &graph.edges {
         let from_here = graph.nodes[edge.from_node].process == here;
@@ -116,57 +118,68 @@ pub fn subgraph(graph: &Graph, process: &str) -> Result<Graph, UnknownProcess> {
             }),
             (false, false) => {}
             (false, true) => {
-                add_proxy_edge(&mut sources, edge.from_node, proxy_edge(edge.from_port));
-                crossing.push((true, edge.from_node, edge.clone()));
+                sources.push((edge.from_node, proxy_edge(edge.from_port), edge.clone()));
             }
-            (true, false) => {
-                add_proxy_edge(&mut sinks, edge.to_node, proxy_edge(edge.to_port));
-                crossing.push((false, edge.to_node, edge.clone()));
-            }
+            (true, false) => match sinks.iter_mut().find(|(r, _, _)| *r == edge.to_node) {
+                Some((_, proxy_edges, sink_edges)) => {
+                    proxy_edges.push(proxy_edge(edge.to_port));
+                    sink_edges.push(edge.clone());
+                }
+                None => sinks.push((
+                    edge.to_node,
+                    vec![proxy_edge(edge.to_port)],
+                    vec![edge.clone()],
+                )),
+            },
         }
     }
-    let mut add_proxy = |remote: usize, proxy_edges: Vec<ProxyEdge>, incoming: bool| {
+    let push_proxy = |nodes: &mut Vec<NodeDecl>,
+                      remote: usize,
+                      proxy_edges: Vec<ProxyEdge>,
+                      incoming: bool|
+     -> usize {
         let node = &graph.nodes[remote];
         let config = ProxyConfig { edges: proxy_edges };
         let params =
             toml::Value::try_from(&config).unwrap_or(toml::Value::Table(Default::default()));
-        let op = proxy_spec(node.op, incoming);
-        index_of[remote] = Some(nodes.len());
         nodes.push(NodeDecl {
             name: node.name.clone(),
-            op,
+            op: proxy_spec(node.op, incoming),
             params,
             workers: None,
             process: 0,
         });
+        nodes.len() - 1
     };
-    let source_nodes: Vec<usize> = sources.iter().map(|(r, _)| *r).collect();
-    let sink_nodes: Vec<usize> = sinks.iter().map(|(r, _)| *r).collect();
-    for (remote, proxy_edges) in sources {
-        add_proxy(remote, proxy_edges, true);
-    }
-    for (remote, proxy_edges) in sinks {
-        add_proxy(remote, proxy_edges, false);
-    }
-    for (_, _, edge) in crossing {
+    // Sources first, then the process's own nodes in graph order, then the sinks.
+    let mut order = Vec::new();
+    for (remote, proxy_edge, edge) in sources {
+        let proxy = push_proxy(&mut nodes, remote, vec![proxy_edge], true);
+        order.push(proxy);
         edges.push(EdgeDecl {
-            from_node: index_of[edge.from_node].unwrap_or_default(),
+            from_node: proxy,
             to_node: index_of[edge.to_node].unwrap_or_default(),
             ..edge
         });
     }
-    // Sources first, then the process's own nodes in graph order, then the sinks.
-    let order = source_nodes
-        .iter()
-        .chain(
-            graph
-                .order
-                .iter()
-                .filter(|&&i| graph.nodes[i].process == here),
-        )
-        .chain(&sink_nodes)
-        .filter_map(|&i| index_of[i])
-        .collect();
+    order.extend(
+        graph
+            .order
+            .iter()
+            .filter(|&&i| graph.nodes[i].process == here)
+            .filter_map(|&i| index_of[i]),
+    );
+    for (remote, proxy_edges, sink_edges) in sinks {
+        let proxy = push_proxy(&mut nodes, remote, proxy_edges, false);
+        order.push(proxy);
+        for edge in sink_edges {
+            edges.push(EdgeDecl {
+                from_node: index_of[edge.from_node].unwrap_or_default(),
+                to_node: proxy,
+                ..edge
+            });
+        }
+    }
     Ok(Graph {
         processes: vec![Process {
             name: process.to_owned(),
@@ -185,13 +198,6 @@ pub fn subgraph(graph: &Graph, process: &str) -> Result<Graph, UnknownProcess> {
         bulk: graph.bulk.clone(),
         described_as: graph.described_as.clone(),
     })
-}
-
-fn add_proxy_edge(proxies: &mut Vec<(usize, Vec<ProxyEdge>)>, remote: usize, edge: ProxyEdge) {
-    match proxies.iter_mut().find(|(r, _)| *r == remote) {
-        Some((_, edges)) => edges.push(edge),
-        None => proxies.push((remote, vec![edge])),
-    }
 }
 
 /// The declaration of a proxy for a node of operator `remote`: its ports, our behaviour.

@@ -29,6 +29,7 @@ mod models_policy;
 mod models_reference;
 mod models_samplers;
 mod pose_files;
+mod procs;
 mod reallogs;
 mod recorder_roundtrip;
 mod reference_finetune;

@@ -1,0 +1,470 @@
+//! One graph, many processes: `dmdflow run --process` and `dmdflow up` with real processes
+//! and real shared memory. The tests here share iceoryx2's files and count them, so they
+//! run one at a time (`SERIAL`), and should not run beside other shared-memory tests.
+
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::Mutex;
+use std::sync::mpsc::{Receiver, RecvTimeoutError};
+use std::time::{Duration, Instant};
+
+static SERIAL: Mutex<()> = Mutex::new(());
+
+fn serial() -> std::sync::MutexGuard<'static, ()> {
+    SERIAL.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+fn dmdflow() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_dmdflow"))
+}
+
+/// An offline graph in two processes: a camera, and two sinks of its images.
+fn offline_graph(dir: &Path) -> PathBuf {
+    let path = dir.join("placed.toml");
+    std::fs::write(
+        &path,
+        r#"
+[graph]
+name = "procs-offline"
+[nodes.camera]
+op = "test-pattern"
+count = 40
+width = 160
+height = 120
+process = "camera"
+[nodes.log]
+op = "frame-log"
+path = "frames.jsonl"
+inputs.frames = "camera.image"
+process = "sink"
+[nodes.mcap]
+op = "mcap-sink"
+path = "frames.mcap"
+image_encoding = "raw"
+inputs.images = "camera.image"
+process = "sink"
+"#,
+    )
+    .unwrap();
+    path
+}
+
+/// An online graph of a camera that runs for `count` frames at `rate_hz` and a sink, both
+/// restarted on failure.
+fn online_graph(dir: &Path, count: u64, rate_hz: f64, max_restarts: u64) -> PathBuf {
+    let path = dir.join("online.toml");
+    std::fs::write(
+        &path,
+        format!(
+            r#"
+[graph]
+name = "procs-online"
+mode = "online"
+[nodes.camera]
+op = "test-pattern"
+count = {count}
+width = 64
+height = 48
+rate_hz = {rate_hz}
+process = "camera"
+[nodes.sink]
+op = "discard"
+inputs.frames = "camera.image"
+process = "sink"
+[processes.camera]
+restart = "on-failure"
+max_restarts = {max_restarts}
+backoff_ms = 0
+[processes.sink]
+restart = "on-failure"
+max_restarts = {max_restarts}
+backoff_ms = 0
+"#
+        ),
+    )
+    .unwrap();
+    path
+}
+
+/// A running `dmdflow up` whose stderr lines arrive on a channel.
+struct Up {
+    child: Child,
+    lines: Receiver<String>,
+    seen: Vec<String>,
+    /// Per line of `seen`, whether a wait already returned it.
+    taken: Vec<bool>,
+}
+
+impl Up {
+    fn start(graph: &Path, sets: &[String]) -> Up {
+        let mut command = dmdflow();
+        command.arg("up").arg(graph);
+        for set in sets {
+            command.arg("--set").arg(set);
+        }
+        let mut child = command
+            .stdout(Stdio::null())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap();
+        let stderr = child.stderr.take().unwrap();
+        let (tx, lines) = std::sync::mpsc::channel();
+        std::thread::Builder::new()
+            .name("up-stderr".into())
+            .spawn(move || {
+                for line in BufReader::new(stderr).lines().map_while(Result::ok) {
+                    if tx.send(line).is_err() {
+                        break;
+                    }
+                }
+            })
+            .unwrap();
+        Up {
+            child,
+            lines,
+            seen: Vec::new(),
+            taken: Vec::new(),
+        }
+    }
+
+    /// The first line starting with `prefix` that no wait returned yet, waiting for it (a
+    /// minute at most: a supervisor that says nothing for that long is stuck).
+    fn wait_for(&mut self, prefix: &str) -> String {
+        let deadline = Instant::now() + Duration::from_secs(60);
+        loop {
+            if let Some(i) =
+                (0..self.seen.len()).find(|&i| !self.taken[i] && self.seen[i].starts_with(prefix))
+            {
+                self.taken[i] = true;
+                return self.seen[i].clone();
+            }
+            let left = deadline.saturating_duration_since(Instant::now());
+            match self.lines.recv_timeout(left) {
+                Ok(line) => {
+                    self.seen.push(line);
+                    self.taken.push(false);
+                }
+                Err(RecvTimeoutError::Timeout | RecvTimeoutError::Disconnected) => {
+                    panic!("no line `{prefix}...`; saw:\n{}", self.seen.join("\n"))
+                }
+            }
+        }
+    }
+
+    /// The pid of process `name` once it says it is up.
+    fn up_pid(&mut self, name: &str) -> u32 {
+        let line = self.wait_for(&format!("up: process `{name}` is up (pid "));
+        pid_in(&line)
+    }
+
+    fn wait(mut self) -> (Option<i32>, Vec<String>) {
+        let status = self.child.wait().unwrap();
+        // The reader thread ends with the pipe (when the last child is gone); take it all.
+        while let Ok(line) = self.lines.recv_timeout(Duration::from_secs(20)) {
+            self.seen.push(line);
+        }
+        (status.code(), std::mem::take(&mut self.seen))
+    }
+}
+
+impl Drop for Up {
+    /// A failing test leaves no supervisor behind (its children die with it).
+    fn drop(&mut self) {
+        if matches!(self.child.try_wait(), Ok(None)) {
+            let _ = self.child.kill();
+            let _ = self.child.wait();
+        }
+    }
+}
+
+fn pid_in(line: &str) -> u32 {
+    let start = line.find("(pid ").expect("a pid") + 5;
+    line[start..]
+        .split(')')
+        .next()
+        .and_then(|n| n.parse().ok())
+        .unwrap_or_else(|| panic!("no pid in `{line}`"))
+}
+
+fn kill(pid: u32, signal: &str) {
+    let status = Command::new("kill")
+        .args([signal, &pid.to_string()])
+        .status()
+        .unwrap();
+    assert!(status.success(), "kill {signal} {pid}");
+}
+
+/// iceoryx2's files: its root folder and its shared-memory segments.
+fn iceoryx2_files() -> usize {
+    fn count(dir: &Path) -> usize {
+        std::fs::read_dir(dir).map_or(0, |entries| {
+            entries
+                .flatten()
+                .map(|e| {
+                    let path = e.path();
+                    if path.is_dir() { count(&path) } else { 1 }
+                })
+                .sum()
+        })
+    }
+    let shm = std::fs::read_dir("/dev/shm").map_or(0, |entries| {
+        entries
+            .flatten()
+            .filter(|e| e.file_name().to_string_lossy().starts_with("iox2_"))
+            .count()
+    });
+    count(Path::new("/tmp/iceoryx2")) + shm
+}
+
+fn open_fds(pid: u32) -> usize {
+    std::fs::read_dir(format!("/proc/{pid}/fd"))
+        .unwrap()
+        .count()
+}
+
+fn alive(pid: u32) -> bool {
+    // A zombie still has its /proc entry; its state says it is gone.
+    std::fs::read_to_string(format!("/proc/{pid}/stat"))
+        .is_ok_and(|stat| !stat.split(") ").nth(1).is_some_and(|s| s.starts_with('Z')))
+}
+
+#[test]
+fn procs_offline_run_and_up_write_the_same_bytes() {
+    let _serial = serial();
+    let dir = tempfile::tempdir().unwrap();
+    let graph = offline_graph(dir.path());
+    let one = dmdflow()
+        .arg("run")
+        .arg(&graph)
+        .args(["--set", "log.path=one.jsonl", "--set", "mcap.path=one.mcap"])
+        .output()
+        .unwrap();
+    assert!(
+        one.status.success(),
+        "{}",
+        String::from_utf8_lossy(&one.stderr)
+    );
+    let sets = [
+        "log.path=up.jsonl".to_owned(),
+        "mcap.path=up.mcap".to_owned(),
+    ];
+    let (code, lines) = Up::start(&graph, &sets).wait();
+    assert_eq!(code, Some(0), "{}", lines.join("\n"));
+    for (a, b) in [("one.jsonl", "up.jsonl"), ("one.mcap", "up.mcap")] {
+        let a = std::fs::read(dir.path().join(a)).unwrap();
+        let b = std::fs::read(dir.path().join(b)).unwrap();
+        assert!(!a.is_empty());
+        assert!(a == b, "{} bytes offline, {} under up", a.len(), b.len());
+    }
+    let lines = std::fs::read_to_string(dir.path().join("up.jsonl")).unwrap();
+    assert_eq!(lines.lines().count(), 40);
+}
+
+#[test]
+fn procs_the_consumer_reads_the_producers_pixels_in_place_and_keeps_the_edge_counters() {
+    let _serial = serial();
+    let dir = tempfile::tempdir().unwrap();
+    let graph = offline_graph(dir.path());
+    // Started by hand, consumer first: a block edge's producer waits for its subscriber.
+    let sink = dmdflow()
+        .arg("run")
+        .arg(&graph)
+        .args(["--process", "sink", "--metrics"])
+        .arg(dir.path().join("sink.json"))
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let camera = dmdflow()
+        .arg("run")
+        .arg(&graph)
+        .args(["--process", "camera", "--metrics"])
+        .arg(dir.path().join("camera.json"))
+        .output()
+        .unwrap();
+    assert!(
+        camera.status.success(),
+        "{}",
+        String::from_utf8_lossy(&camera.stderr)
+    );
+    let sink = sink.wait_with_output().unwrap();
+    assert!(
+        sink.status.success(),
+        "{}",
+        String::from_utf8_lossy(&sink.stderr)
+    );
+    let metrics: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.path().join("sink.json")).unwrap()).unwrap();
+    let nodes = metrics["nodes"].as_array().unwrap();
+    let node = |name: &str| nodes.iter().find(|n| n["node"] == name).unwrap();
+    // The camera is the sink process's proxy of the camera process: same name, same ports.
+    assert_eq!(node("camera")["op"], "from-process");
+    for sink in ["log", "mcap"] {
+        let n = node(sink);
+        assert_eq!(n["items_in"], 40, "{n}");
+        // Every image's pixels lay in a shared-memory sample the process held: not a copy.
+        assert_eq!(n["items_in_shared_memory"], 40, "{n}");
+        let input = &n["inputs"][0];
+        assert_eq!(input["from"], "camera.image");
+        assert_eq!(input["policy"], "block");
+        assert_eq!(input["capacity"], 16);
+        assert_eq!(input["delivered"], 40);
+        assert_eq!(input["dropped"], 0);
+    }
+    // The camera process publishes to proxies of the two sinks.
+    let metrics: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.path().join("camera.json")).unwrap()).unwrap();
+    let ops: Vec<(&str, &str)> = metrics["nodes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|n| (n["node"].as_str().unwrap(), n["op"].as_str().unwrap()))
+        .collect();
+    assert_eq!(
+        ops,
+        [
+            ("camera", "test-pattern"),
+            ("log", "to-process"),
+            ("mcap", "to-process")
+        ]
+    );
+}
+
+#[test]
+fn procs_a_process_started_from_a_changed_graph_is_refused_by_name() {
+    let _serial = serial();
+    let dir = tempfile::tempdir().unwrap();
+    let graph = offline_graph(dir.path());
+    let out = dmdflow()
+        .arg("run")
+        .arg(&graph)
+        .args(["--process", "sink"])
+        .env("DMDFLOW_UP_FINGERPRINT", "0".repeat(64))
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        stderr.contains("graph `procs-offline`")
+            && stderr.contains("(`sink`)")
+            && stderr.contains(&"0".repeat(64)),
+        "{stderr}"
+    );
+    let out = dmdflow()
+        .arg("run")
+        .arg(&graph)
+        .args(["--process", "policy"])
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        stderr.contains("no process `policy`; its processes: camera, sink"),
+        "{stderr}"
+    );
+}
+
+#[test]
+fn procs_a_killed_process_is_restarted_and_none_outlives_a_killed_supervisor() {
+    let _serial = serial();
+    let dir = tempfile::tempdir().unwrap();
+    // Long enough that only the kills below end it.
+    let graph = online_graph(dir.path(), 1_000_000, 100.0, 3);
+    let mut up = Up::start(&graph, &[]);
+    let camera = up.up_pid("camera");
+    up.up_pid("sink");
+    kill(camera, "-9");
+    let line = up.wait_for("up: process `camera` (pid ");
+    assert!(
+        line.contains("was killed by signal 9; restarting in 0 ms (restart 1 of 3)"),
+        "{line}"
+    );
+    let again = up.up_pid("camera");
+    assert_ne!(again, camera);
+    let sink = {
+        // The sink kept running through the camera's death.
+        let started: Vec<&String> = up
+            .seen
+            .iter()
+            .filter(|l| l.starts_with("up: process `sink` is up"))
+            .collect();
+        assert_eq!(started.len(), 1, "{:?}", up.seen);
+        pid_in(started[0])
+    };
+    // kill -9 of the supervisor: its children die with it.
+    kill(up.child.id(), "-9");
+    let (code, lines) = up.wait();
+    assert_eq!(code, None, "killed by a signal");
+    let deadline = Instant::now() + Duration::from_secs(20);
+    while (alive(again) || alive(sink)) && Instant::now() < deadline {
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    assert!(
+        !alive(again) && !alive(sink),
+        "children outlived the supervisor: {}",
+        lines.join("\n")
+    );
+}
+
+/// iceoryx2 files one connection between a publisher and a subscriber may add.
+const CONNECTION_FILES: usize = 2;
+
+/// Cycles of `kill -9` of a random process and its restart; `DMDFLOW_PROCS_CYCLES` sets how
+/// many (the issue's 200 take minutes here; the default keeps CI short).
+#[test]
+fn procs_kill_cycles_leak_no_shared_memory_file_or_descriptor() {
+    let _serial = serial();
+    let cycles: u64 = std::env::var("DMDFLOW_PROCS_CYCLES")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(20);
+    let dir = tempfile::tempdir().unwrap();
+    let graph = online_graph(dir.path(), 1_000_000_000, 200.0, cycles + 1);
+    let before = iceoryx2_files();
+    let mut up = Up::start(&graph, &[]);
+    let mut pids = [up.up_pid("camera"), up.up_pid("sink")];
+    let names = ["camera", "sink"];
+    let supervisor = up.child.id();
+    let mut steady = None;
+    // SplitMix-like steps: which process dies is random but the same every run.
+    let mut state: u64 = 0x9E37_79B9_7F4A_7C15;
+    for cycle in 0..cycles {
+        state = state
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        let victim = (state >> 63) as usize;
+        kill(pids[victim], "-9");
+        let fresh = up.up_pid(names[victim]);
+        assert_ne!(fresh, pids[victim]);
+        pids[victim] = fresh;
+        let now = (open_fds(supervisor), iceoryx2_files());
+        match steady {
+            None => steady = Some(now),
+            Some((fds, files)) => {
+                assert!(
+                    now.0 <= fds,
+                    "cycle {cycle}: the supervisor holds {} descriptors, {fds} after the first cycle",
+                    now.0
+                );
+                // The surviving process connects to the restarted one when it next looks
+                // (a connection's files), so at this moment it may hold one more or fewer;
+                // a leak grows with the cycles.
+                assert!(
+                    now.1 <= files + CONNECTION_FILES,
+                    "cycle {cycle}: {} iceoryx2 files, {files} after the first cycle",
+                    now.1
+                );
+            }
+        }
+    }
+    kill(supervisor, "-INT");
+    let (code, lines) = up.wait();
+    assert_eq!(code, Some(130), "{}", lines.join("\n"));
+    let restarts = lines.iter().filter(|l| l.contains("restarting in")).count() as u64;
+    assert_eq!(restarts, cycles);
+    let after = iceoryx2_files();
+    assert!(
+        after <= before,
+        "{after} iceoryx2 files after {cycles} cycles, {before} before"
+    );
+}

@@ -100,61 +100,12 @@ pub fn subgraph(graph: &Graph, process: &str) -> Result<Graph, UnknownProcess> {
             ..graph.nodes[i].clone()
         });
     }
-    // A source proxy per incoming edge (a remote port that feeds two nodes here is two
-    // services, each with its edge's policy, so each proxy's port feeds one edge); a sink
-    // proxy per remote consumer, with the edges into its inputs (each input is one edge).
-    let mut sources: Vec<(usize, ProxyEdge, EdgeDecl)> = Vec::new();
-    let mut sinks: Vec<(usize, Vec<ProxyEdge>, Vec<EdgeDecl>)> = Vec::new();
-    let mut edges = Vec::new();
-    for edge in &graph.edges {
-        let from_here = graph.nodes[edge.from_node].process == here;
-        let to_here = graph.nodes[edge.to_node].process == here;
-        let proxy_edge = |port| ProxyEdge::of(&edge_service(graph, edge, &fingerprint), port);
-        match (from_here, to_here) {
-            (true, true) => edges.push(EdgeDecl {
-                from_node: index_of[edge.from_node].unwrap_or_default(),
-                to_node: index_of[edge.to_node].unwrap_or_default(),
-                ..edge.clone()
-            }),
-            (false, false) => {}
-            (false, true) => {
-                sources.push((edge.from_node, proxy_edge(edge.from_port), edge.clone()));
-            }
-            (true, false) => match sinks.iter_mut().find(|(r, _, _)| *r == edge.to_node) {
-                Some((_, proxy_edges, sink_edges)) => {
-                    proxy_edges.push(proxy_edge(edge.to_port));
-                    sink_edges.push(edge.clone());
-                }
-                None => sinks.push((
-                    edge.to_node,
-                    vec![proxy_edge(edge.to_port)],
-                    vec![edge.clone()],
-                )),
-            },
-        }
-    }
-    let push_proxy = |nodes: &mut Vec<NodeDecl>,
-                      remote: usize,
-                      proxy_edges: Vec<ProxyEdge>,
-                      incoming: bool|
-     -> usize {
-        let node = &graph.nodes[remote];
-        let config = ProxyConfig { edges: proxy_edges };
-        let params =
-            toml::Value::try_from(&config).unwrap_or(toml::Value::Table(Default::default()));
-        nodes.push(NodeDecl {
-            name: node.name.clone(),
-            op: proxy_spec(node.op, incoming),
-            params,
-            workers: None,
-            process: 0,
-        });
-        nodes.len() - 1
-    };
+    let (mut edges, sources, sinks) = split_edges(graph, here, &index_of, &fingerprint);
     // Sources first, then the process's own nodes in graph order, then the sinks.
     let mut order = Vec::new();
     for (remote, proxy_edge, edge) in sources {
-        let proxy = push_proxy(&mut nodes, remote, vec![proxy_edge], true);
+        nodes.push(proxy_node(graph, remote, vec![proxy_edge], true));
+        let proxy = nodes.len() - 1;
         order.push(proxy);
         edges.push(EdgeDecl {
             from_node: proxy,
@@ -170,7 +121,8 @@ pub fn subgraph(graph: &Graph, process: &str) -> Result<Graph, UnknownProcess> {
             .filter_map(|&i| index_of[i]),
     );
     for (remote, proxy_edges, sink_edges) in sinks {
-        let proxy = push_proxy(&mut nodes, remote, proxy_edges, false);
+        nodes.push(proxy_node(graph, remote, proxy_edges, false));
+        let proxy = nodes.len() - 1;
         order.push(proxy);
         for edge in sink_edges {
             edges.push(EdgeDecl {
@@ -198,6 +150,83 @@ pub fn subgraph(graph: &Graph, process: &str) -> Result<Graph, UnknownProcess> {
         bulk: graph.bulk.clone(),
         described_as: graph.described_as.clone(),
     })
+}
+
+/// Per incoming edge: the remote producer, its proxy's edge, the edge.
+type SourceProxies = Vec<(usize, ProxyEdge, EdgeDecl)>;
+/// Per remote consumer: the node, its proxy's edges, the edges into it.
+type SinkProxies = Vec<(usize, Vec<ProxyEdge>, Vec<EdgeDecl>)>;
+
+/// Edges within the process (renumbered), then those that cross: a source proxy per
+/// incoming edge, a sink proxy per remote consumer with the edges into it.
+#[expect(
+    clippy::type_complexity,
+    reason = "three lists named by the caller's bindings"
+)]
+fn split_edges(
+    graph: &Graph,
+    here: usize,
+    index_of: &[Option<usize>],
+    fingerprint: &str,
+) -> (
+    Vec<EdgeDecl>,
+    Vec<(usize, ProxyEdge, EdgeDecl)>,
+    Vec<(usize, Vec<ProxyEdge>, Vec<EdgeDecl>)>,
+) {
+    // A source proxy per incoming edge (a remote port that feeds two nodes here is two
+    // services, each with its edge's policy, so each proxy's port feeds one edge); a sink
+    // proxy per remote consumer, with the edges into its inputs (each input is one edge).
+    let mut sources: SourceProxies = Vec::new();
+    let mut sinks: SinkProxies = Vec::new();
+    let mut edges = Vec::new();
+    for edge in &graph.edges {
+        let from_here = graph.nodes[edge.from_node].process == here;
+        let to_here = graph.nodes[edge.to_node].process == here;
+        let proxy_edge = |port| ProxyEdge::of(&edge_service(graph, edge, fingerprint), port);
+        match (from_here, to_here) {
+            (true, true) => edges.push(EdgeDecl {
+                from_node: index_of[edge.from_node].unwrap_or_default(),
+                to_node: index_of[edge.to_node].unwrap_or_default(),
+                ..edge.clone()
+            }),
+            (false, false) => {}
+            (false, true) => {
+                sources.push((edge.from_node, proxy_edge(edge.from_port), edge.clone()));
+            }
+            (true, false) => match sinks.iter_mut().find(|(r, _, _)| *r == edge.to_node) {
+                Some((_, proxy_edges, sink_edges)) => {
+                    proxy_edges.push(proxy_edge(edge.to_port));
+                    sink_edges.push(edge.clone());
+                }
+                None => sinks.push((
+                    edge.to_node,
+                    vec![proxy_edge(edge.to_port)],
+                    vec![edge.clone()],
+                )),
+            },
+        }
+    }
+    (edges, sources, sinks)
+}
+
+/// The proxy of node `remote` (another process's), serving `proxy_edges`.
+fn proxy_node(
+    graph: &Graph,
+    remote: usize,
+    proxy_edges: Vec<ProxyEdge>,
+    incoming: bool,
+) -> NodeDecl {
+    let node = &graph.nodes[remote];
+    let config = ProxyConfig { edges: proxy_edges };
+    // Plain strings and numbers: serialising them to TOML cannot fail.
+    let params = toml::Value::try_from(&config).unwrap_or(toml::Value::Table(Default::default()));
+    NodeDecl {
+        name: node.name.clone(),
+        op: proxy_spec(node.op, incoming),
+        params,
+        workers: None,
+        process: 0,
+    }
 }
 
 /// The declaration of a proxy for a node of operator `remote`: its ports, our behaviour.

@@ -212,16 +212,10 @@ pub enum ShmError {
         max: usize,
     },
     #[error(
-        "graph `{graph}`, edge {edge} (service `{service}`): the peer process has {what} `{found}`, this process expects `{expected}`; run every process of a graph from the same graph file and the same dmdflow build"
+        "graph `{}`, edge {} (service `{}`): the peer process has {} `{}`, this process expects `{}`; run every process of a graph from the same graph file and the same dmdflow build",
+        .0.graph, .0.edge, .0.service, .0.what, .0.found, .0.expected
     )]
-    PeerMismatch {
-        graph: String,
-        edge: String,
-        service: String,
-        what: &'static str,
-        expected: String,
-        found: String,
-    },
+    PeerMismatch(Box<edge::PeerMismatch>),
     #[error(
         "graph `{graph}`, edge {edge} (service `{service}`): a live process of another run of this graph already holds its {end}; one run of a graph at a time per machine (stop the other `dmdflow up` or `dmdflow run --process`)"
     )]

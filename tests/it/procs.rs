@@ -6,8 +6,9 @@ use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::sync::Mutex;
-use std::sync::mpsc::{Receiver, RecvTimeoutError};
 use std::time::{Duration, Instant};
+
+use crossbeam_channel::{Receiver, RecvTimeoutError};
 
 static SERIAL: Mutex<()> = Mutex::new(());
 
@@ -109,7 +110,9 @@ impl Up {
             .spawn()
             .unwrap();
         let stderr = child.stderr.take().unwrap();
-        let (tx, lines) = std::sync::mpsc::channel();
+        // Far more lines than a test makes (a few per restart): a full channel would stall
+        // the supervisor on its stderr.
+        let (tx, lines) = crossbeam_channel::bounded(1 << 16);
         std::thread::Builder::new()
             .name("up-stderr".into())
             .spawn(move || {
@@ -406,8 +409,11 @@ fn procs_a_killed_process_is_restarted_and_none_outlives_a_killed_supervisor() {
     );
 }
 
-/// iceoryx2 files one connection between a publisher and a subscriber may add.
-const CONNECTION_FILES: usize = 2;
+/// iceoryx2 files in flux at the moment a restarted process says it is up: the surviving
+/// process connects to it when it next looks (a connection's files), and the dead node's
+/// files (six) go when a process next reclaims. Measured by hand: after each kill settles
+/// the count is back to the same number; a leak grows with the cycles, far past this.
+const FILES_IN_FLUX: usize = 8;
 
 /// Cycles of `kill -9` of a random process and its restart; `DMDFLOW_PROCS_CYCLES` sets how
 /// many (the 200 take minutes here; the default keeps CI short).
@@ -446,11 +452,8 @@ fn procs_kill_cycles_leak_no_shared_memory_file_or_descriptor() {
                     "cycle {cycle}: the supervisor holds {} descriptors, {fds} after the first cycle",
                     now.0
                 );
-                // The surviving process connects to the restarted one when it next looks
-                // (a connection's files), so at this moment it may hold one more or fewer;
-                // a leak grows with the cycles.
                 assert!(
-                    now.1 <= files + CONNECTION_FILES,
+                    now.1 <= files + FILES_IN_FLUX,
                     "cycle {cycle}: {} iceoryx2 files, {files} after the first cycle",
                     now.1
                 );

@@ -130,24 +130,35 @@ fn mismatch(node: &Node<Service>, service_name: &ServiceName, edge: &EdgeService
     for (key, expected) in edge.attributes() {
         let peer = peer_value(key);
         if peer.as_deref() != Some(expected.as_str()) {
-            return ShmError::PeerMismatch {
+            return ShmError::PeerMismatch(Box::new(PeerMismatch {
                 graph: edge.graph.clone(),
                 edge: edge.edge.clone(),
                 service: edge.service_name(),
                 what: key,
                 expected,
                 found: peer.unwrap_or_else(|| "nothing".into()),
-            };
+            }));
         }
     }
-    ShmError::PeerMismatch {
+    ShmError::PeerMismatch(Box::new(PeerMismatch {
         graph: edge.graph.clone(),
         edge: edge.edge.clone(),
         service: edge.service_name(),
         what: "attributes",
         expected: "the same attributes".into(),
         found: "other ones".into(),
-    }
+    }))
+}
+
+/// What differs between this process and the peer on an edge.
+#[derive(Debug)]
+pub struct PeerMismatch {
+    pub graph: String,
+    pub edge: String,
+    pub service: String,
+    pub what: &'static str,
+    pub expected: String,
+    pub found: String,
 }
 
 fn taken(edge: &EdgeService, end: &'static str) -> ShmError {
@@ -509,57 +520,7 @@ fn decode_frame(
         })
     };
     let frame = match kind {
-        KIND_IMAGE => {
-            let format = match header.encoding {
-                ShmEncoding::Rgb8 => PixelFormat::Rgb8,
-                ShmEncoding::Bgr8 => PixelFormat::Bgr8,
-                ShmEncoding::Rgba8 => PixelFormat::Rgba8,
-                ShmEncoding::Mono8 => PixelFormat::Mono8,
-                _ => return Err(wrong_kind("image")),
-            };
-            let expected = super::raw_payload_len(header, format.bytes_per_pixel())?;
-            if payload.len() != expected {
-                return Err(MalformedFrame::RawLength {
-                    sequence: header.sequence,
-                    width: header.width,
-                    height: header.height,
-                    format,
-                    expected,
-                    found: payload.len(),
-                });
-            }
-            let frame_id = Arc::from(r.text("frame id")?);
-            let [offset_x, offset_y, scale_x, scale_y] = r.f64s("pixel map").map_err(wrap)?;
-            let rectified_to = match r.u8("rectification").map_err(wrap)? {
-                0 => None,
-                _ => {
-                    let [fx, fy, cx, cy] = r.f64s("rectification").map_err(wrap)?;
-                    Some(Intrinsics {
-                        fx,
-                        fy,
-                        cx,
-                        cy,
-                        width: r.u64("rectification").map_err(wrap)? as u32,
-                        height: r.u64("rectification").map_err(wrap)? as u32,
-                    })
-                }
-            };
-            Frame::Image(Arc::new(Image {
-                origin,
-                frame_id,
-                width: header.width,
-                height: header.height,
-                format,
-                pixels: payload,
-                from_recorded: PixelMap {
-                    offset_x,
-                    offset_y,
-                    scale_x,
-                    scale_y,
-                },
-                rectified_to,
-            }))
-        }
+        KIND_IMAGE => decode_image(header, payload, origin, &mut r)?,
         KIND_COMPRESSED => {
             let format = match header.encoding {
                 ShmEncoding::Jpeg => ImageFormat::Jpeg,
@@ -637,6 +598,70 @@ fn decode_frame(
         }
     };
     Ok((edge_sequence, frame))
+}
+
+/// An image from its header, its pixels in place, and the rest of its description.
+fn decode_image(
+    header: &ShmHeader,
+    payload: Bytes,
+    origin: FrameOrigin,
+    r: &mut Reader<'_>,
+) -> Result<Frame, MalformedFrame> {
+    let wrap = MalformedFrame::Description;
+    let format = match header.encoding {
+        ShmEncoding::Rgb8 => PixelFormat::Rgb8,
+        ShmEncoding::Bgr8 => PixelFormat::Bgr8,
+        ShmEncoding::Rgba8 => PixelFormat::Rgba8,
+        ShmEncoding::Mono8 => PixelFormat::Mono8,
+        _ => {
+            return Err(wrap(DescriptionError::Kind {
+                found: "image",
+                encoding: header.encoding,
+            }));
+        }
+    };
+    let expected = super::raw_payload_len(header, format.bytes_per_pixel())?;
+    if payload.len() != expected {
+        return Err(MalformedFrame::RawLength {
+            sequence: header.sequence,
+            width: header.width,
+            height: header.height,
+            format,
+            expected,
+            found: payload.len(),
+        });
+    }
+    let frame_id = Arc::from(r.text("frame id")?);
+    let [offset_x, offset_y, scale_x, scale_y] = r.f64s("pixel map").map_err(wrap)?;
+    let rectified_to = match r.u8("rectification").map_err(wrap)? {
+        0 => None,
+        _ => {
+            let [fx, fy, cx, cy] = r.f64s("rectification").map_err(wrap)?;
+            Some(Intrinsics {
+                fx,
+                fy,
+                cx,
+                cy,
+                width: r.u64("rectification").map_err(wrap)? as u32,
+                height: r.u64("rectification").map_err(wrap)? as u32,
+            })
+        }
+    };
+    Ok(Frame::Image(Arc::new(Image {
+        origin,
+        frame_id,
+        width: header.width,
+        height: header.height,
+        format,
+        pixels: payload,
+        from_recorded: PixelMap {
+            offset_x,
+            offset_y,
+            scale_x,
+            scale_y,
+        },
+        rectified_to,
+    })))
 }
 
 /// The pose of exactly these numbers: the quaternion is taken as the sender's unit one, not

@@ -30,6 +30,7 @@ mod models_reference;
 mod models_samplers;
 mod pixel_centres;
 mod pose_files;
+mod procs;
 mod reallogs;
 mod recorder_roundtrip;
 mod reference_finetune;

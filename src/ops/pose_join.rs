@@ -491,47 +491,51 @@ impl PoseJoinOperator {
         )
     }
 
+    /// What the poses say about `image` now: found, wait, or why not, with the live rules
+    /// (a pose after the image must come within the gap, or it never will).
+    fn lookup(&self, image: &Image) -> Lookup {
+        let lookup = match self.match_by {
+            MatchBy::Time => {
+                self.poses
+                    .at_time(image.origin.stamp_nanos, self.max_gap_nanos, self.online)
+            }
+            MatchBy::Index => match self.poses.by_index.get(&image.origin.sequence) {
+                Some(p) => Lookup::Found(*p, None),
+                None => Lookup::Missing(
+                    "no-pose",
+                    format!(
+                        "frame index {} is not in the trajectory (lost or absent)",
+                        image.origin.sequence
+                    ),
+                ),
+            },
+        };
+        let stamp = image.origin.stamp_nanos;
+        let waited = crate::clock::wall_clock_nanos().saturating_sub(stamp);
+        match lookup {
+            // Live, a pose after the image must come within the gap, or it never will;
+            // while none has come at all, the arm's stream has not begun.
+            Lookup::Wait
+                if self.online && waited > self.max_gap_nanos && self.poses.by_time.is_empty() =>
+            {
+                Lookup::BeforeFirstPose
+            }
+            Lookup::Wait if self.online && waited > self.max_gap_nanos => Lookup::Missing(
+                "stale-poses",
+                format!(
+                    "no pose after it {} ms after capture (the newest is at {} ns)",
+                    waited / 1_000_000,
+                    self.poses.by_time.back().map_or(0, |(t, ..)| *t)
+                ),
+            ),
+            other => other,
+        }
+    }
+
     /// Emits every pending image that can be resolved now, in order.
     fn drain(&mut self, out: &mut Emitter) -> Result<(), BoxError> {
         while let Some(image) = self.pending.front() {
-            let lookup = match self.match_by {
-                MatchBy::Time => {
-                    self.poses
-                        .at_time(image.origin.stamp_nanos, self.max_gap_nanos, self.online)
-                }
-                MatchBy::Index => match self.poses.by_index.get(&image.origin.sequence) {
-                    Some(p) => Lookup::Found(*p, None),
-                    None => Lookup::Missing(
-                        "no-pose",
-                        format!(
-                            "frame index {} is not in the trajectory (lost or absent)",
-                            image.origin.sequence
-                        ),
-                    ),
-                },
-            };
-            let stamp = image.origin.stamp_nanos;
-            let waited = crate::clock::wall_clock_nanos().saturating_sub(stamp);
-            let lookup = match lookup {
-                // Live, a pose after the image must come within the gap, or it never will;
-                // while none has come at all, the arm's stream has not begun.
-                Lookup::Wait
-                    if self.online
-                        && waited > self.max_gap_nanos
-                        && self.poses.by_time.is_empty() =>
-                {
-                    Lookup::BeforeFirstPose
-                }
-                Lookup::Wait if self.online && waited > self.max_gap_nanos => Lookup::Missing(
-                    "stale-poses",
-                    format!(
-                        "no pose after it {} ms after capture (the newest is at {} ns)",
-                        waited / 1_000_000,
-                        self.poses.by_time.back().map_or(0, |(t, ..)| *t)
-                    ),
-                ),
-                other => other,
-            };
+            let lookup = self.lookup(image);
             let (world_from_camera, arm) = match lookup {
                 Lookup::Wait => return Ok(()),
                 Lookup::Found(p, arm) => (p, arm),
@@ -996,7 +1000,11 @@ mod tests {
             .unwrap();
         op.process(IMAGES, image(0, 150), &mut out).unwrap();
         op.input_ended(POSES, &mut out).unwrap();
-        assert_eq!(counters.skipped.lock().unwrap()["no-pose"].count, 1, "offline");
+        assert_eq!(
+            counters.skipped.lock().unwrap()["no-pose"].count,
+            1,
+            "offline"
+        );
         assert!(counters.filtered.lock().unwrap().is_empty());
     }
 }

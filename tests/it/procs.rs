@@ -99,7 +99,15 @@ struct Up {
 
 impl Up {
     fn start(graph: &Path, sets: &[String]) -> Up {
+        Up::start_in(graph, sets, None)
+    }
+
+    /// `start`, its processes working in `cwd` (where iceoryx2 reads its config from).
+    fn start_in(graph: &Path, sets: &[String], cwd: Option<&Path>) -> Up {
         let mut command = dmdflow();
+        if let Some(cwd) = cwd {
+            command.current_dir(cwd);
+        }
         command.arg("up").arg(graph);
         for set in sets {
             command.arg("--set").arg(set);
@@ -199,7 +207,67 @@ fn kill(pid: u32, signal: &str) {
 }
 
 /// iceoryx2's files: its root folder and its shared-memory segments.
-fn iceoryx2_files() -> usize {
+/// An iceoryx2 of this test's own: a folder whose `config/iceoryx2.toml` (read by every
+/// process started there: iceoryx2's project-local config) puts its files under a root and
+/// shared-memory names of their own, so tests running beside this one (any test using shared
+/// memory) never add to what it counts.
+struct OwnIceoryx2 {
+    cwd: std::path::PathBuf,
+    root: std::path::PathBuf,
+    prefix: String,
+}
+
+impl OwnIceoryx2 {
+    fn new(dir: &Path) -> OwnIceoryx2 {
+        let cwd = dir.join("iceoryx2-cwd");
+        let root = dir.join("iceoryx2-root");
+        let prefix = format!("dmdt{}_", std::process::id());
+        std::fs::create_dir_all(cwd.join("config")).unwrap();
+        std::fs::write(
+            cwd.join("config/iceoryx2.toml"),
+            format!(
+                "[global]\nroot-path = \"{}/\"\nprefix = \"{prefix}\"\n",
+                root.display()
+            ),
+        )
+        .unwrap();
+        OwnIceoryx2 { cwd, root, prefix }
+    }
+
+    /// Its files: under its root and its shared-memory objects.
+    fn files(&self) -> usize {
+        files_under(&self.root, &self.prefix)
+    }
+
+    /// Their names, for a failure's message.
+    fn list(&self) -> String {
+        let mut names = Vec::new();
+        let mut dirs = vec![self.root.clone()];
+        while let Some(dir) = dirs.pop() {
+            for entry in std::fs::read_dir(&dir).into_iter().flatten().flatten() {
+                if entry.path().is_dir() {
+                    dirs.push(entry.path());
+                } else {
+                    names.push(entry.path().display().to_string());
+                }
+            }
+        }
+        for entry in std::fs::read_dir("/dev/shm")
+            .into_iter()
+            .flatten()
+            .flatten()
+        {
+            let name = entry.file_name().to_string_lossy().into_owned();
+            if name.starts_with(&self.prefix) {
+                names.push(format!("/dev/shm/{name}"));
+            }
+        }
+        names.join("\n")
+    }
+}
+
+/// The iceoryx2 files under `root` and the objects in /dev/shm named with `prefix`.
+fn files_under(root: &Path, prefix: &str) -> usize {
     fn count(dir: &Path) -> usize {
         std::fs::read_dir(dir).map_or(0, |entries| {
             entries
@@ -214,10 +282,16 @@ fn iceoryx2_files() -> usize {
     let shm = std::fs::read_dir("/dev/shm").map_or(0, |entries| {
         entries
             .flatten()
-            .filter(|e| e.file_name().to_string_lossy().starts_with("iox2_"))
+            .filter(|e| {
+                let name = e.file_name().to_string_lossy().into_owned();
+                // iceoryx2's one management segment per root and version, made by the first
+                // node and kept for the next by design (the default one lies in every
+                // machine's /dev/shm that ran iceoryx2): not a process's, so not a leak.
+                name.starts_with(prefix) && !name.ends_with(".global_mgmt")
+            })
             .count()
     });
-    count(Path::new("/tmp/iceoryx2")) + shm
+    count(root) + shm
 }
 
 fn open_fds(pid: u32) -> usize {
@@ -415,19 +489,20 @@ fn procs_a_killed_process_is_restarted_and_none_outlives_a_killed_supervisor() {
 /// the count is back to the same number; a leak grows with the cycles, far past this.
 const FILES_IN_FLUX: usize = 8;
 
-/// Cycles of `kill -9` of a random process and its restart; `DMDFLOW_PROCS_CYCLES` sets how
-/// many (the 200 take minutes here; the default keeps CI short).
+/// Cycles of `kill -9` of a random process and its restart, the 200 unless
+/// `DMDFLOW_PROCS_CYCLES` says otherwise (45 s on this project's 2-core machine).
 #[test]
 fn procs_kill_cycles_leak_no_shared_memory_file_or_descriptor() {
     let _serial = serial();
     let cycles: u64 = std::env::var("DMDFLOW_PROCS_CYCLES")
         .ok()
         .and_then(|v| v.parse().ok())
-        .unwrap_or(20);
+        .unwrap_or(200);
     let dir = tempfile::tempdir().unwrap();
     let graph = online_graph(dir.path(), 1_000_000_000, 200.0, cycles + 1);
-    let before = iceoryx2_files();
-    let mut up = Up::start(&graph, &[]);
+    let iceoryx2 = OwnIceoryx2::new(dir.path());
+    let before = iceoryx2.files();
+    let mut up = Up::start_in(&graph, &[], Some(&iceoryx2.cwd));
     let mut pids = [up.up_pid("camera"), up.up_pid("sink")];
     let names = ["camera", "sink"];
     let supervisor = up.child.id();
@@ -443,7 +518,7 @@ fn procs_kill_cycles_leak_no_shared_memory_file_or_descriptor() {
         let fresh = up.up_pid(names[victim]);
         assert_ne!(fresh, pids[victim]);
         pids[victim] = fresh;
-        let now = (open_fds(supervisor), iceoryx2_files());
+        let now = (open_fds(supervisor), iceoryx2.files());
         match steady {
             None => steady = Some(now),
             Some((fds, files)) => {
@@ -465,9 +540,16 @@ fn procs_kill_cycles_leak_no_shared_memory_file_or_descriptor() {
     assert_eq!(code, Some(130), "{}", lines.join("\n"));
     let restarts = lines.iter().filter(|l| l.contains("restarting in")).count() as u64;
     assert_eq!(restarts, cycles);
-    let after = iceoryx2_files();
+    let after = iceoryx2.files();
     assert!(
         after <= before,
-        "{after} iceoryx2 files after {cycles} cycles, {before} before"
+        "{after} iceoryx2 files after {cycles} cycles, {before} before:\n{}",
+        iceoryx2.list()
+    );
+    assert!(
+        iceoryx2.root.is_dir(),
+        "the processes used the test's own iceoryx2 root {} (its config in {})",
+        iceoryx2.root.display(),
+        iceoryx2.cwd.display()
     );
 }

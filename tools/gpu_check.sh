@@ -167,7 +167,10 @@ stage bench cargo bench --bench models -- --device "$device" --reference-steps "
 {
     echo "cargo bench --bench models -- --device $device --reference-steps $steps --reference-batch 1 --reference-batch 4:"
     echo
-    grep -v '^== \|Compiling\|Finished\|Running' "$out/bench.log" | sed 's/^/    /'
+    # The measurements, from the policy's on: not the build, the models' making or the
+    # exporter's progress lines.
+    awk '/^policy \(/ { keep = 1 } keep && !/\[torch\.onnx\]|UserWarning|rename_mapping/' \
+        "$out/bench.log" | sed 's/^/    /'
     echo
 } >>"$summary"
 

@@ -223,18 +223,7 @@ impl ShmSourceNode {
         let origin = self.origin(&header);
         let raw = |format: PixelFormat| -> Result<Option<(usize, Frame)>, MalformedFrame> {
             // Checked: a damaged header's size must be an error, not an overflow.
-            let expected =
-                crate::transport::shm::raw_payload_len(&header, format.bytes_per_pixel())?;
-            if payload.len() != expected {
-                return Err(MalformedFrame::RawLength {
-                    sequence: header.sequence,
-                    width: header.width,
-                    height: header.height,
-                    format,
-                    expected,
-                    found: payload.len(),
-                });
-            }
+            crate::transport::shm::check_raw_payload(&header, format, payload.len())?;
             let image = Image {
                 origin: origin.clone(),
                 frame_id: Arc::from("camera"),

@@ -359,6 +359,28 @@ pub fn raw_payload_len(
         })
 }
 
+/// Checks that a raw image's payload is as long as the header's size needs in `format`: Err
+/// when the size is zero or cannot be a real image (the product overflows), or when the
+/// payload is another length. The one check of both the hand-made and the graph's edges.
+pub fn check_raw_payload(
+    header: &ShmHeader,
+    format: crate::frame::PixelFormat,
+    found: usize,
+) -> Result<(), MalformedFrame> {
+    let expected = raw_payload_len(header, format.bytes_per_pixel())?;
+    if found != expected {
+        return Err(MalformedFrame::RawLength {
+            sequence: header.sequence,
+            width: header.width,
+            height: header.height,
+            format,
+            expected,
+            found,
+        });
+    }
+    Ok(())
+}
+
 fn port_error(service: &str, action: &'static str, e: impl std::fmt::Display) -> ShmError {
     ShmError::Port {
         service: service.to_owned(),

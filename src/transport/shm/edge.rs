@@ -620,17 +620,7 @@ fn decode_image(
             }));
         }
     };
-    let expected = super::raw_payload_len(header, format.bytes_per_pixel())?;
-    if payload.len() != expected {
-        return Err(MalformedFrame::RawLength {
-            sequence: header.sequence,
-            width: header.width,
-            height: header.height,
-            format,
-            expected,
-            found: payload.len(),
-        });
-    }
+    super::check_raw_payload(header, format, payload.len())?;
     let frame_id = Arc::from(r.text("frame id")?);
     let [offset_x, offset_y, scale_x, scale_y] = r.f64s("pixel map").map_err(wrap)?;
     let rectified_to = match r.u8("rectification").map_err(wrap)? {

@@ -181,9 +181,29 @@ pub struct EvalArgs {
     pub robot: RobotArgs,
 }
 
-/// The engine as a child process running `graph`; killed if still running when dropped.
+/// The engine as a child process running `graph`: `dmdflow run GRAPH`, or `dmdflow up GRAPH`
+/// for a graph placed in several processes (each supervised, restarted by its policy);
+/// killed if still running when dropped (a supervisor's processes die with it).
 struct Engine {
     child: Child,
+    /// The processes `dmdflow up` runs; empty for one `dmdflow run`.
+    processes: Vec<String>,
+}
+
+/// The processes of `graph` (after `set`) when it is placed in more than one; empty when it
+/// is not, or does not load (then `dmdflow run` says why).
+fn placement(graph: &Path, set: &[String]) -> Vec<String> {
+    let overrides: Result<Vec<_>, _> = set
+        .iter()
+        .map(|s| crate::graph::Override::parse(s))
+        .collect();
+    let Ok(overrides) = overrides else {
+        return Vec::new();
+    };
+    match crate::graph::load(graph, &overrides) {
+        Ok(g) if g.is_placed() => g.processes.iter().map(|p| p.name.clone()).collect(),
+        _ => Vec::new(),
+    }
 }
 
 impl Engine {
@@ -191,7 +211,8 @@ impl Engine {
         Engine::start_with(graph, set, &[], None)
     }
 
-    /// `dmdflow run GRAPH` with `run_args` after the graph, under `taskset -c CPUS` if given.
+    /// `dmdflow run GRAPH` (or `up`) with `run_args` after the graph, under `taskset -c CPUS`
+    /// if given.
     fn start_with(
         graph: &Path,
         set: &[String],
@@ -207,7 +228,9 @@ impl Engine {
             }
             None => Command::new(exe),
         };
-        command.arg("run").arg(graph).args(run_args);
+        let processes = placement(graph, set);
+        let how = if processes.is_empty() { "run" } else { "up" };
+        command.arg(how).arg(graph).args(run_args);
         for s in set {
             command.arg("--set").arg(s);
         }
@@ -215,7 +238,18 @@ impl Engine {
             .stdin(Stdio::null())
             .spawn()
             .with_context(|| format!("starting the engine on {}", graph.display()))?;
-        Ok(Engine { child })
+        Ok(Engine { child, processes })
+    }
+
+    /// Where the engine's metrics are, given `--metrics FILE`: one file, or one per process.
+    fn metrics_files(&self, file: &Path) -> Vec<PathBuf> {
+        if self.processes.is_empty() {
+            return vec![file.to_owned()];
+        }
+        self.processes
+            .iter()
+            .map(|p| super::up::process_metrics_path(file, p))
+            .collect()
     }
 
     /// Waits for the engine to end by itself (its source's idle timeout); its exit code.
@@ -474,9 +508,12 @@ pub fn bench_live(args: &BenchLiveArgs) -> anyhow::Result<u8> {
         "loop / inference p50: {:.2}x",
         episode.latency_ms_p50 / inference.p50_ms.max(1e-9)
     );
+    let metrics_files = engine.metrics_files(&metrics);
     engine.wait(Duration::from_secs(30))?;
-    let stages = stage_breakdown(&metrics, &episode.frame_times);
-    let _ = std::fs::remove_file(&metrics);
+    let stages = stage_breakdown(&metrics_files, &episode.frame_times);
+    for file in &metrics_files {
+        let _ = std::fs::remove_file(file);
+    }
     let stages = stages?;
     print_stages(&stages, args.engine_cpus.as_deref());
     if let Some(path) = &args.json {
@@ -508,16 +545,22 @@ struct Stages {
     engine: Latency,
 }
 
-/// The engine's stamps (per node, from its metrics) joined with the robot's per frame.
-fn stage_breakdown(metrics: &Path, frames: &[robot::FrameTimes]) -> anyhow::Result<Stages> {
+/// The engine's stamps (per node, from its metrics: one file, or one per process of a placed
+/// graph, all on the wall clock) joined with the robot's per frame.
+fn stage_breakdown(metrics: &[PathBuf], frames: &[robot::FrameTimes]) -> anyhow::Result<Stages> {
     use std::collections::BTreeMap;
-    let text = std::fs::read_to_string(metrics)
-        .with_context(|| format!("reading the engine's metrics {}", metrics.display()))?;
-    let report: serde_json::Value = serde_json::from_str(&text)
-        .with_context(|| format!("parsing the engine's metrics {}", metrics.display()))?;
-    // Per operator: sequence -> (taken, done) of its first frame of that sequence.
+    let mut nodes = Vec::new();
+    for file in metrics {
+        let text = std::fs::read_to_string(file)
+            .with_context(|| format!("reading the engine's metrics {}", file.display()))?;
+        let report: serde_json::Value = serde_json::from_str(&text)
+            .with_context(|| format!("parsing the engine's metrics {}", file.display()))?;
+        nodes.extend(report["nodes"].as_array().into_iter().flatten().cloned());
+    }
+    // Per operator: sequence -> (taken, done) of its first frame of that sequence (a proxy
+    // of another process's node has its own operator name, so each stage is its own node's).
     let mut by_op: BTreeMap<String, BTreeMap<u64, (Option<u64>, u64)>> = BTreeMap::new();
-    for node in report["nodes"].as_array().into_iter().flatten() {
+    for node in &nodes {
         let op = node["op"].as_str().unwrap_or_default().to_owned();
         let stamps: Vec<crate::transport::Stamp> =
             serde_json::from_value(node["stamps"].clone()).unwrap_or_default();
@@ -581,7 +624,11 @@ fn stage_breakdown(metrics: &Path, frames: &[robot::FrameTimes]) -> anyhow::Resu
     anyhow::ensure!(
         !engine.is_empty(),
         "no frame of the loop has a stamp at every stage in {}",
-        metrics.display()
+        metrics
+            .iter()
+            .map(|m| m.display().to_string())
+            .collect::<Vec<_>>()
+            .join(", ")
     );
     Ok(Stages {
         frames: engine.len(),

@@ -37,6 +37,25 @@ pub struct UpArgs {
     /// process, so they all run the same graph.
     #[arg(long = "set", value_name = "NODE.PARAM=VALUE")]
     set: Vec<String>,
+    /// Each process writes its per-node metrics as JSON to FILE with its name before the
+    /// extension (metrics.json: metrics.camera.json, metrics.policy.json, ...); a restarted
+    /// process writes its own run's.
+    #[arg(long, value_name = "FILE")]
+    metrics: Option<PathBuf>,
+    /// With --metrics: stamp every frame at every node into each process's metrics (wall
+    /// clock, so a frame is followed across processes; `bench live`).
+    #[arg(long, requires = "metrics")]
+    stamp_frames: bool,
+}
+
+/// Where process `process` of `dmdflow up --metrics FILE` writes its metrics.
+pub fn process_metrics_path(file: &std::path::Path, process: &str) -> PathBuf {
+    let stem = file.file_stem().unwrap_or_default().to_string_lossy();
+    let name = match file.extension() {
+        Some(ext) => format!("{stem}.{process}.{}", ext.to_string_lossy()),
+        None => format!("{stem}.{process}"),
+    };
+    file.with_file_name(name)
 }
 
 /// What `run --process` needs: the process, and whom to tell that it started.
@@ -124,6 +143,9 @@ struct Supervised {
     supervision: Supervision,
     restarts: u64,
     state: State,
+    /// The code it finished with: 0, or a finished run's warning (data lost, nothing
+    /// written), which the graph's exit code carries.
+    finished: u8,
 }
 
 /// `dmdflow up GRAPH`.
@@ -148,6 +170,7 @@ pub fn up(args: &UpArgs, quiet: bool) -> anyhow::Result<u8> {
             supervision: process.supervision.clone(),
             restarts: 0,
             state,
+            finished: exit::OK,
         });
     }
     let mut failure: Option<u8> = None;
@@ -167,6 +190,17 @@ pub fn up(args: &UpArgs, quiet: bool) -> anyhow::Result<u8> {
             return Ok(code);
         }
         if processes.iter().all(|p| matches!(p.state, State::Done)) {
+            let warning = processes
+                .iter()
+                .map(|p| p.finished)
+                .find(|&c| c != exit::OK);
+            if let Some(code) = warning {
+                eprintln!(
+                    "up: every process of graph `{}` finished; one reported a warning: exit code {code}",
+                    graph.name
+                );
+                return Ok(code);
+            }
             if !quiet {
                 eprintln!("up: every process of graph `{}` exited 0", graph.name);
             }
@@ -234,6 +268,17 @@ fn watch(
                 p.state = State::Done;
                 return Ok(None);
             }
+            // A run that reached its end, with a warning in its report: finished, not failed
+            // (starting a finished source again would wait for a stream that is over).
+            if code == exit::DATA_LOST || code == exit::NOTHING_WRITTEN {
+                eprintln!(
+                    "up: process `{}` (pid {pid}) finished with code {code} (see its report above); not restarted",
+                    p.name
+                );
+                p.finished = code;
+                p.state = State::Done;
+                return Ok(None);
+            }
             let may_restart = p.supervision.restart == Restart::OnFailure
                 && p.restarts < p.supervision.max_restarts;
             if may_restart {
@@ -287,6 +332,14 @@ fn start(args: &UpArgs, name: &str, fingerprint: &str, quiet: bool) -> anyhow::R
     }
     if quiet {
         command.arg("--quiet");
+    }
+    if let Some(metrics) = &args.metrics {
+        command
+            .arg("--metrics")
+            .arg(process_metrics_path(metrics, name));
+        if args.stamp_frames {
+            command.arg("--stamp-frames");
+        }
     }
     command
         .env(FINGERPRINT_ENV, fingerprint)

@@ -44,7 +44,9 @@ pub struct ActionGuardConfig {
     pub workspace_max: Option<[f64; 3]>,
     /// Online only: an action whose frame was captured longer ago than this holds instead
     /// (late-frame); with no action for this long the guard sends a hold (missing-frame), and
-    /// again every `deadline_ms` while the silence lasts.
+    /// again every `deadline_ms` while the silence lasts. The hold names the newest frame whose
+    /// pose came but whose action did not (so a robot waiting for that frame's answer gets
+    /// one), else the frame of the last action sent.
     #[serde(default = "default_deadline")]
     pub deadline_ms: f64,
 }
@@ -249,6 +251,9 @@ impl OperatorKind for ActionGuard {
             wait_for_poses: ctx.is_connected("poses"),
             poses: BTreeMap::new(),
             newest_pose: None,
+            newest_frame: None,
+            answered_through: None,
+            held_by_watchdog: None,
             poses_ended: false,
             waiting: VecDeque::new(),
             last_sent: Instant::now(),
@@ -265,6 +270,13 @@ struct ActionGuardNode {
     /// Camera poses by frame stamp, kept until the action of that frame has gone.
     poses: BTreeMap<u64, Isometry3<f64>>,
     newest_pose: Option<u64>,
+    /// The frame of the newest pose, for the watchdog to name when its action does not come.
+    newest_frame: Option<FrameOrigin>,
+    /// The stamp of the newest frame that got an answer (an action, a hold, or the watchdog's).
+    answered_through: Option<u64>,
+    /// The stamp of the newest frame the watchdog held because its action did not come (and
+    /// counted as lost): a late action for it is still held, but not counted twice.
+    held_by_watchdog: Option<u64>,
     poses_ended: bool,
     /// Actions and holds in arrival order, waiting for their frame's pose.
     waiting: VecDeque<(usize, Arc<Action>)>,
@@ -273,9 +285,27 @@ struct ActionGuardNode {
 }
 
 impl ActionGuardNode {
+    /// Sends the answer to the frame its origin names.
     fn send(&mut self, action: Action, out: &mut Emitter) -> Result<(), BoxError> {
+        let frame_stamp = action.origin.stamp_nanos;
+        self.answer(action, frame_stamp, out)
+    }
+
+    /// Sends an answer to the frame captured at `frame_stamp` (a watchdog hold carries its
+    /// own send time as its stamp, so the frame's is passed apart).
+    fn answer(
+        &mut self,
+        action: Action,
+        frame_stamp: u64,
+        out: &mut Emitter,
+    ) -> Result<(), BoxError> {
         self.last_sent = Instant::now();
-        self.last_origin = Some(action.origin.clone());
+        self.answered_through = self.answered_through.max(Some(frame_stamp));
+        // The frame's own origin, so a later watchdog hold names it with its capture stamp.
+        self.last_origin = Some(FrameOrigin {
+            stamp_nanos: frame_stamp,
+            ..action.origin.clone()
+        });
         out.emit(0, Frame::Action(Arc::new(action)))?;
         Ok(())
     }
@@ -308,8 +338,10 @@ impl ActionGuardNode {
                 if self.online && age_nanos > self.deadline.as_nanos() as u64 {
                     action = Action::hold(front.origin.clone(), HoldReason::LateFrame);
                 }
-                // Holds made upstream (policy-infer's non-finite outputs) were counted there.
-                if let (Some(reason), None) = (action.hold, front.hold) {
+                // Holds made upstream (policy-infer's non-finite outputs) were counted there;
+                // a frame the watchdog held was counted then.
+                let counted = self.held_by_watchdog.is_some_and(|held| held >= stamp);
+                if let (Some(reason), None, false) = (action.hold, front.hold, counted) {
                     let (log, sequence) = (front.origin.log.clone(), front.origin.sequence);
                     out.skip(reason.name(), || {
                         format!("{log} frame {sequence}: held ({})", reason.name())
@@ -330,7 +362,10 @@ impl Operator for ActionGuardNode {
                 let pose = frame.into_pose()?;
                 let stamp = pose.origin.stamp_nanos;
                 self.poses.insert(stamp, pose.world_from_camera);
-                self.newest_pose = self.newest_pose.max(Some(stamp));
+                if self.newest_pose.is_none_or(|newest| stamp > newest) {
+                    self.newest_pose = Some(stamp);
+                    self.newest_frame = Some(pose.origin.clone());
+                }
             }
             other => return Err(UnknownPort::of::<ActionGuard>(other).into()),
         }
@@ -356,20 +391,49 @@ impl Operator for ActionGuardNode {
     }
 
     fn tick(&mut self, out: &mut Emitter) -> Result<(), BoxError> {
-        if self.last_sent.elapsed() < self.deadline {
-            return Ok(());
-        }
-        // No frame came: hold, stamped now, with the latest frame's name and sequence.
-        let mut origin = self.last_origin.clone().unwrap_or_else(|| FrameOrigin {
-            log: Arc::from("action-guard"),
-            topic: Arc::from("watchdog"),
-            sequence: 0,
-            stamp_nanos: 0,
-        });
-        origin.stamp_nanos = wall_clock_nanos();
-        // Counted, but not as data loss: there was no frame to lose.
-        out.filter("hold-no-frame");
-        self.send(Action::hold(origin, HoldReason::MissingFrame), out)
+        let now = wall_clock_nanos();
+        // The newest frame whose pose came and that has no answer yet: once it is older than
+        // the deadline its action can only be a late-frame hold, so hold now, naming it (a
+        // robot waiting for that frame's answer gets one: a policy that died, a lost frame).
+        let unanswered = self
+            .newest_frame
+            .as_ref()
+            .filter(|f| self.answered_through.is_none_or(|s| f.stamp_nanos > s));
+        let mut origin = match unanswered {
+            Some(frame) => {
+                if now.saturating_sub(frame.stamp_nanos) <= self.deadline.as_nanos() as u64 {
+                    return Ok(());
+                }
+                // The frame's action is lost (or will be late): data lost, as a late one is.
+                let (log, sequence) = (frame.log.clone(), frame.sequence);
+                out.skip(HoldReason::MissingFrame.name(), || {
+                    format!("{log} frame {sequence}: no action within the deadline; held")
+                });
+                self.held_by_watchdog = Some(frame.stamp_nanos);
+                frame.clone()
+            }
+            // No frame waits: a silence of a deadline since the last answer repeats it.
+            None => {
+                if self.last_sent.elapsed() < self.deadline {
+                    return Ok(());
+                }
+                // Counted, but not as data loss: there was no frame to lose.
+                out.filter("hold-no-frame");
+                self.last_origin.clone().unwrap_or_else(|| FrameOrigin {
+                    log: Arc::from("action-guard"),
+                    topic: Arc::from("watchdog"),
+                    sequence: 0,
+                    stamp_nanos: 0,
+                })
+            }
+        };
+        let frame_stamp = origin.stamp_nanos;
+        origin.stamp_nanos = now;
+        self.answer(
+            Action::hold(origin, HoldReason::MissingFrame),
+            frame_stamp,
+            out,
+        )
     }
 }
 
@@ -415,6 +479,98 @@ mod tests {
             5 => f64::MIN_POSITIVE,
             _ => rng.uniform(-0.1, 0.1),
         }
+    }
+
+    fn origin(sequence: u64, stamp_nanos: u64) -> FrameOrigin {
+        FrameOrigin {
+            log: Arc::from("live"),
+            topic: Arc::from("/camera"),
+            sequence,
+            stamp_nanos,
+        }
+    }
+
+    fn pose(sequence: u64, stamp_nanos: u64) -> Frame {
+        Frame::Pose(Arc::new(crate::frame::Pose {
+            origin: origin(sequence, stamp_nanos),
+            world_from_camera: Isometry3::identity(),
+            arm: None,
+        }))
+    }
+
+    /// The sequences and reasons of what the guard sent, in order.
+    fn sent(rx: &crossbeam_channel::Receiver<Frame>) -> Vec<(u64, Option<HoldReason>)> {
+        rx.try_iter()
+            .map(|f| {
+                let a = f.into_action().unwrap();
+                (a.origin.sequence, a.hold)
+            })
+            .collect()
+    }
+
+    #[test]
+    fn the_watchdog_answers_the_newest_frame_whose_action_did_not_come() {
+        let mut node = ActionGuardNode {
+            bounds: Bounds {
+                max_step_m: 0.01,
+                step_m: None,
+                max_rotation_rad: 0.1,
+                workspace: None,
+            },
+            deadline: Duration::from_millis(50),
+            online: true,
+            wait_for_poses: true,
+            poses: BTreeMap::new(),
+            newest_pose: None,
+            newest_frame: None,
+            answered_through: None,
+            held_by_watchdog: None,
+            poses_ended: false,
+            waiting: VecDeque::new(),
+            last_sent: Instant::now(),
+            last_origin: None,
+        };
+        let (mut out, outputs, counters) = Emitter::capture(1);
+        let rx = &outputs[0];
+        // Long silent, then a frame: its action has its deadline to come.
+        std::thread::sleep(Duration::from_millis(60));
+        node.process(POSES, pose(0, wall_clock_nanos()), &mut out)
+            .unwrap();
+        node.tick(&mut out).unwrap();
+        assert_eq!(sent(rx), []);
+        let now = wall_clock_nanos();
+        // Frame 1 gets its action; frame 2's pose comes, its action never does (a policy
+        // process that died): the watchdog's holds name frame 2, which a lockstep robot waits for.
+        node.process(POSES, pose(1, now), &mut out).unwrap();
+        let mut a = action([0.001, 0.0, 0.0], None, None);
+        a.origin = origin(1, now);
+        node.process(ACTIONS, Frame::Action(Arc::new(a)), &mut out)
+            .unwrap();
+        node.process(POSES, pose(2, now + 1), &mut out).unwrap();
+        assert_eq!(sent(rx), [(1, None)]);
+        std::thread::sleep(Duration::from_millis(60));
+        node.tick(&mut out).unwrap();
+        std::thread::sleep(Duration::from_millis(60));
+        node.tick(&mut out).unwrap();
+        let missing = Some(HoldReason::MissingFrame);
+        assert_eq!(sent(rx), [(2, missing), (2, missing)]);
+        // Frame 3 came after those holds, though its capture stamp is older than their send
+        // times: the next hold names it.
+        node.process(POSES, pose(3, now + 2), &mut out).unwrap();
+        std::thread::sleep(Duration::from_millis(60));
+        node.tick(&mut out).unwrap();
+        assert_eq!(sent(rx), [(3, missing)]);
+        // Frame 3's action, late: still a hold, and not counted a second time.
+        let mut late = action([0.001, 0.0, 0.0], None, None);
+        late.origin = origin(3, now + 2);
+        node.process(ACTIONS, Frame::Action(Arc::new(late)), &mut out)
+            .unwrap();
+        assert_eq!(sent(rx), [(3, Some(HoldReason::LateFrame))]);
+        // Frames 2 and 3 lost their actions (data lost); frame 2's repeated hold lost nothing.
+        let skipped = counters.skipped.lock().unwrap();
+        assert_eq!(skipped.keys().collect::<Vec<_>>(), ["missing-frame"]);
+        assert_eq!(skipped["missing-frame"].count, 2);
+        assert_eq!(counters.filtered.lock().unwrap()["hold-no-frame"], 1);
     }
 
     #[test]

@@ -325,7 +325,7 @@ impl OperatorKind for FromProcess {
                     port: e.port,
                     subscriber: None,
                     ended: false,
-                    next_sequence: 0,
+                    next_sequence: None,
                     peer_alive: false,
                 })
                 .collect(),
@@ -341,8 +341,10 @@ struct Incoming {
     subscriber: Option<ShmSubscriber>,
     ended: bool,
     /// The edge sequence the next frame should carry; a higher one means the overwriting
-    /// queue dropped the frames between.
-    next_sequence: u64,
+    /// queue dropped the frames between. None until the first frame: a consumer restarted
+    /// beside a running producer starts from the frame it first sees (the frames before went
+    /// to the consumer that died, which counted them).
+    next_sequence: Option<u64>,
     peer_alive: bool,
 }
 
@@ -372,10 +374,10 @@ impl Source for FromProcessNode {
                     received = true;
                     edge.peer_alive = true;
                     // A lower sequence is a restarted producer counting from 0 again.
-                    if sequence > edge.next_sequence {
-                        out.count_dropped(edge.port, sequence - edge.next_sequence);
+                    if let Some(next) = edge.next_sequence.filter(|&next| sequence > next) {
+                        out.count_dropped(edge.port, sequence - next);
                     }
-                    edge.next_sequence = sequence + 1;
+                    edge.next_sequence = Some(sequence + 1);
                     out.emit(edge.port, frame)?;
                 }
                 Ok(None) => {}
@@ -496,10 +498,30 @@ impl Outgoing {
     }
 }
 
+/// Waits, while the process starts, until the edge's consumer process has opened its end,
+/// so a producer never runs ahead of a consumer that is still starting (loading a model) and
+/// loses its first frames on a `drop-oldest` edge. Processes of a graph do not feed each
+/// other in a cycle (`dmdflow check`), so consumers come up first and nothing waits on
+/// itself; a consumer that never comes is the supervisor's `health_timeout_ms` to judge.
+fn wait_for_consumer(publisher: &ShmPublisher) -> Result<(), BoxError> {
+    while publisher.subscribers() == 0 {
+        if interrupted() {
+            return Err(SendError::Stopping.into());
+        }
+        std::thread::sleep(PEER_CHECK);
+    }
+    Ok(())
+}
+
 impl Operator for ToProcessNode {
     fn start(&mut self) -> Result<(), BoxError> {
         for edge in &mut self.edges {
             edge.publisher = Some(ShmPublisher::open_edge(&edge.service)?);
+        }
+        for edge in &self.edges {
+            if let Some(publisher) = &edge.publisher {
+                wait_for_consumer(publisher)?;
+            }
         }
         Ok(())
     }

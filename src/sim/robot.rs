@@ -153,11 +153,27 @@ pub struct EpisodeReport {
     pub latency_ms_p50: f64,
     pub latency_ms_p99: f64,
     pub latency_ms_max: f64,
+    /// Runs of consecutive frames answered by a hold instead of a move (the policy's action
+    /// did not come in time, came late, or was refused), in order: where an episode went on
+    /// without its policy, a dead policy process for one.
+    pub gaps: Vec<Gap>,
     pub log: Option<PathBuf>,
     /// Per frame, in sequence order: when it was published and its first action sent and
     /// received, on the wall clock, for `bench live`'s stage breakdown (not in the JSON).
     #[serde(skip)]
     pub frame_times: Vec<FrameTimes>,
+}
+
+/// Consecutive frames whose first answer was a hold.
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct Gap {
+    pub first_sequence: u64,
+    pub last_sequence: u64,
+    pub frames: u64,
+    /// Hold reason -> frames.
+    pub reasons: BTreeMap<String, u64>,
+    /// The longest wait of a frame of the gap for its hold, publish to receive (ms).
+    pub answer_ms_max: f64,
 }
 
 /// One frame's publish and its first action's send and receive (wall clock, ns).
@@ -232,6 +248,8 @@ struct Published {
     sent: Instant,
     /// When its action (the first, move or hold) arrived.
     answered_after: Option<Duration>,
+    /// The first action's hold reason, if it was a hold.
+    held: Option<String>,
     /// The same on the wall clock, and the engine's send time of that action.
     times: FrameTimes,
 }
@@ -332,6 +350,7 @@ impl Episode {
             };
             if frame.answered_after.is_none() {
                 frame.answered_after = Some(frame.sent.elapsed());
+                frame.held = record.is_hold().then(|| hold_name(record.hold));
                 frame.times.received_nanos = Some(wall_clock_nanos());
                 frame.times.action_sent_nanos = Some(header.sent_nanos);
             }
@@ -452,6 +471,7 @@ impl Episode {
                 world_from_camera: self.pose,
                 sent: Instant::now(),
                 answered_after: None,
+                held: None,
                 times: FrameTimes {
                     sequence,
                     published_nanos: stamp,
@@ -530,6 +550,7 @@ fn episode(
             latency_ms_p50: 0.0,
             latency_ms_p99: 0.0,
             latency_ms_max: 0.0,
+            gaps: Vec::new(),
             log: log_path,
             frame_times: Vec::new(),
         },
@@ -587,10 +608,44 @@ fn episode(
     report.latency_ms_p50 = quantile(&latencies, 0.5);
     report.latency_ms_p99 = quantile(&latencies, 0.99);
     report.latency_ms_max = latencies.last().copied().unwrap_or(0.0);
+    report.gaps = gaps(&ep.published);
     report.frame_times = ep.published.values().map(|f| f.times).collect();
     report.frame_times.sort_by_key(|t| t.sequence);
     if let Some(log) = ep.log {
         log.commit()?;
     }
     Ok(report)
+}
+
+/// The runs of consecutive frames whose first answer was a hold.
+fn gaps(published: &HashMap<u64, Published>) -> Vec<Gap> {
+    let mut sequences: Vec<u64> = published.keys().copied().collect();
+    sequences.sort_unstable();
+    let mut gaps: Vec<Gap> = Vec::new();
+    let mut open = false;
+    for sequence in sequences {
+        let frame = &published[&sequence];
+        let Some(reason) = frame.held.as_deref() else {
+            open = false;
+            continue;
+        };
+        let answer_ms = frame.answered_after.unwrap_or_default().as_secs_f64() * 1e3;
+        match gaps.last_mut() {
+            Some(gap) if open => {
+                gap.last_sequence = sequence;
+                gap.frames += 1;
+                *gap.reasons.entry(reason.to_owned()).or_default() += 1;
+                gap.answer_ms_max = gap.answer_ms_max.max(answer_ms);
+            }
+            _ => gaps.push(Gap {
+                first_sequence: sequence,
+                last_sequence: sequence,
+                frames: 1,
+                reasons: BTreeMap::from([(reason.to_owned(), 1)]),
+                answer_ms_max: answer_ms,
+            }),
+        }
+        open = true;
+    }
+    gaps
 }

@@ -553,3 +553,174 @@ fn procs_kill_cycles_leak_no_shared_memory_file_or_descriptor() {
         iceoryx2.cwd.display()
     );
 }
+
+/// The next action on `actions` that `wanted` accepts (by its header's frame sequence and
+/// its record), waiting for it up to `limit`.
+fn next_action(
+    actions: &dmdflow::transport::shm::ShmSubscriber,
+    limit: Duration,
+    wanted: impl Fn(&dmdflow::transport::shm::ActionRecord) -> bool,
+) -> u64 {
+    let started = Instant::now();
+    loop {
+        assert!(started.elapsed() < limit, "no such action within {limit:?}");
+        match actions.receive().unwrap() {
+            Some((header, payload)) => {
+                let record = dmdflow::transport::shm::decode_action(&payload).unwrap();
+                if wanted(&record) {
+                    return header.sequence;
+                }
+            }
+            None => std::thread::sleep(Duration::from_micros(200)),
+        }
+    }
+}
+
+/// `dmdflow sim robot` in lockstep for `frames` frames on the services, recorded to `dir`.
+fn lockstep_robot(camera: &str, actions: &str, frames: u64, dir: &Path) -> Child {
+    Command::new(env!("CARGO_BIN_EXE_dmdflow"))
+        .args(["sim", "robot", "--json", "--lockstep"])
+        .args(["--width", "160", "--height", "120", "--seed", "7"])
+        .args(["--camera-service", camera, "--action-service", actions])
+        .args(["--max-steps", &frames.to_string()])
+        .arg("--out")
+        .arg(dir)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap()
+}
+
+/// Frames, and missing-frame holds of frames `first..=last`, in a recorded episode.
+fn images_and_holds_in_log(path: &Path, first: u64, last: u64) -> (u64, u64) {
+    use dmdflow::frame::HoldReason;
+    let log = std::fs::read(path).unwrap();
+    let missing = dmdflow::transport::shm::hold_code(Some(HoldReason::MissingFrame));
+    let (mut images, mut holds) = (0, 0);
+    for message in mcap::MessageStream::new(&log).unwrap().map(|m| m.unwrap()) {
+        match message.channel.topic.as_str() {
+            dmdflow::codecs::topics::IMAGE_TOPIC => images += 1,
+            "/actions" => {
+                let logged: dmdflow::codecs::action_json::LoggedAction =
+                    serde_json::from_slice(&message.data).unwrap();
+                if (first..=last).contains(&logged.sequence) && logged.record.hold == missing {
+                    holds += 1;
+                }
+            }
+            _ => {}
+        }
+    }
+    (images, holds)
+}
+
+/// The shipped live graph in its three processes (camera+decode, policy, guard+sink) under
+/// `dmdflow up`, a lockstep episode of the simulated robot through it, and `kill -9` of the
+/// policy process mid-episode: the guard holds within its deadline, the supervisor restarts
+/// the policy, the episode goes on to its last frame with every frame answered, and the
+/// report and the recorded log name the gap.
+#[test]
+fn procs_the_live_graph_survives_a_killed_policy_process_mid_episode() {
+    let _serial = serial();
+    let dir = tempfile::tempdir().unwrap();
+    // At least a second: lockstep waits for every answer anyway, and a slow call on a loaded
+    // machine must not make a gap of its own.
+    let deadline_ms = crate::support::pace::live_pace().deadline_ms.max(1000.0);
+    let deadline = Duration::from_secs_f64(deadline_ms / 1e3);
+    let id = std::process::id();
+    let camera_service = format!("dmdflow/test/procs-live/camera/{id}");
+    let action_service = format!("dmdflow/test/procs-live/actions/{id}");
+    let model = crate::support::models_dir().join("policy_resnet18.onnx");
+    let graph = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("graphs/live.toml");
+    let mut up = Up::start(
+        &graph,
+        &[
+            format!("camera.service={camera_service}"),
+            format!("robot.service={action_service}"),
+            format!("policy.model={}", model.display()),
+            format!("guard.deadline_ms={deadline_ms}"),
+            // The camera's stream ends a few seconds after the robot's last frame.
+            "camera.idle_secs=3".to_owned(),
+        ],
+    );
+    let first_policy = up.up_pid("policy");
+    up.up_pid("camera");
+    up.up_pid("guard");
+    // A listener beside the robot on the actions service, to kill the policy mid-episode.
+    let actions = dmdflow::transport::shm::ShmSubscriber::open(&action_service).unwrap();
+    let frames = 40u64;
+    let robot = lockstep_robot(&camera_service, &action_service, frames, dir.path());
+    // Kill the policy after its tenth move.
+    let mut last_move = 0;
+    for _ in 0..10 {
+        last_move = next_action(&actions, Duration::from_secs(120), |r| !r.is_hold());
+    }
+    kill(first_policy, "-9");
+    let killed = Instant::now();
+    next_action(&actions, Duration::from_secs(30), |r| r.is_hold());
+    let first_hold = killed.elapsed();
+    // The stated bound is the deadline and a watchdog tick (a quarter deadline): 1.25
+    // deadlines. A machine loaded by a build beside it (the restarted policy loads its model
+    // at the same moment) was measured at up to 1.9; twice the deadline and half a second
+    // still tells a guard that holds from one that leaves the robot waiting.
+    let bound = deadline * 2 + Duration::from_millis(500);
+    assert!(
+        first_hold < bound,
+        "first hold {first_hold:?} after the kill (deadline {deadline:?})"
+    );
+    let restarted = up.wait_for(&format!(
+        "up: process `policy` (pid {first_policy}) was killed by signal 9; restarting"
+    ));
+    let second_policy = up.up_pid("policy");
+    assert_ne!(second_policy, first_policy, "{restarted}");
+
+    let out = robot.wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "robot: {stderr}");
+    let report: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let episode = &report["episodes"][0];
+    assert_eq!(episode["frames"], frames, "{report:#}");
+    // Lockstep: the robot stepped only on an answer, so every frame got one.
+    assert!(episode["actions"].as_u64().unwrap() >= frames, "{report:#}");
+    // The gap of the kill: the first after the last move seen (the frame after it was in
+    // the policy, or about to be, when it died).
+    let gap = episode["gaps"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|g| g["first_sequence"].as_u64().unwrap() > last_move)
+        .unwrap_or_else(|| panic!("no gap after frame {last_move}: {report:#}"));
+    let (first, last) = (
+        gap["first_sequence"].as_u64().unwrap(),
+        gap["last_sequence"].as_u64().unwrap(),
+    );
+    assert!(
+        first <= last_move + 2,
+        "the gap began when the policy died: {report:#}"
+    );
+    assert!(
+        gap["reasons"]["missing-frame"].as_u64().unwrap() >= 1,
+        "{report:#}"
+    );
+    // The restarted policy drove the rest of the episode.
+    assert!(last < frames - 1, "no move after the gap: {report:#}");
+    let answer_ms = gap["answer_ms_max"].as_f64().unwrap();
+    assert!(answer_ms < bound.as_secs_f64() * 1e3, "{report:#}");
+    // The log has every frame and the gap's holds.
+    let (images, holds) =
+        images_and_holds_in_log(&dir.path().join("episode-000.mcap"), first, last);
+    assert_eq!(images, frames, "every frame recorded");
+    assert!(
+        holds >= gap["frames"].as_u64().unwrap(),
+        "the gap's holds are recorded"
+    );
+
+    let (code, lines) = up.wait();
+    let text = lines.join("\n");
+    eprintln!(
+        "policy killed after frame {last_move}; first hold {first_hold:?} later; its gap: {gap}; dmdflow up exited {code:?}"
+    );
+    // What the policy's death cost is counted, not hidden: the guard's missing-frame skips
+    // for the frames whose action never came, so the graph's code is 3 (data lost).
+    assert_eq!(code, Some(3), "{text}");
+    assert!(text.contains("x missing-frame"), "{text}");
+}

@@ -253,8 +253,9 @@ pub trait Source: Send {
         None
     }
 
-    /// Release resources; commit or remove outputs according to the outcome.
-    fn finish(&mut self, _outcome: Outcome) -> Result<Vec<Written>, BoxError> {
+    /// Release resources; commit or remove outputs according to the outcome. Called once,
+    /// after every node stopped; it takes the node, so nothing can use it after.
+    fn finish(self: Box<Self>, _outcome: Outcome) -> Result<Vec<Written>, BoxError> {
         Ok(Vec::new())
     }
 }
@@ -301,8 +302,9 @@ pub trait Operator: Send {
         Ok(())
     }
 
-    /// Release resources; commit or remove outputs according to the outcome.
-    fn finish(&mut self, _outcome: Outcome) -> Result<Vec<Written>, BoxError> {
+    /// Release resources; commit or remove outputs according to the outcome. Called once,
+    /// after every node stopped; it takes the node, so nothing can use it after.
+    fn finish(self: Box<Self>, _outcome: Outcome) -> Result<Vec<Written>, BoxError> {
         Ok(Vec::new())
     }
 }
@@ -334,7 +336,7 @@ pub trait PerFrame: Send + Sync + 'static {
 
 /// The part of a per-frame operator that must see items one at a time in input order (the
 /// file a writer appends to). It runs on the node's own thread.
-pub trait InOrder: Send + 'static {
+pub trait InOrder: Send + Sized + 'static {
     /// What the node's work prepares for it: [`PerFrame::Prepared`] of the work it is built
     /// with ([`PerFrameNode::with_in_order`] ties the two).
     type Prepared: Send + 'static;
@@ -347,8 +349,9 @@ pub trait InOrder: Send + 'static {
     /// Takes what the work made of the next item in input order.
     fn take(&mut self, prepared: Self::Prepared, out: &mut Emitter) -> Result<(), BoxError>;
 
-    /// Release resources; commit or remove outputs according to the outcome.
-    fn finish(&mut self, _outcome: Outcome) -> Result<Vec<Written>, BoxError> {
+    /// Release resources; commit or remove outputs according to the outcome. Called once;
+    /// it takes the part, so nothing can use it after.
+    fn finish(self, _outcome: Outcome) -> Result<Vec<Written>, BoxError> {
         Ok(Vec::new())
     }
 }
@@ -373,7 +376,7 @@ impl<W: PerFrame> Work for W {
 trait Ordered: Send {
     fn start(&mut self) -> Result<(), BoxError>;
     fn take(&mut self, prepared: Prepared, out: &mut Emitter) -> Result<(), BoxError>;
-    fn finish(&mut self, outcome: Outcome) -> Result<Vec<Written>, BoxError>;
+    fn finish(self: Box<Self>, outcome: Outcome) -> Result<Vec<Written>, BoxError>;
 }
 
 /// Work that only emits: what it prepares (`()`) is dropped.
@@ -388,7 +391,7 @@ impl Ordered for Nothing {
         Ok(())
     }
 
-    fn finish(&mut self, _outcome: Outcome) -> Result<Vec<Written>, BoxError> {
+    fn finish(self: Box<Self>, _outcome: Outcome) -> Result<Vec<Written>, BoxError> {
         Ok(Vec::new())
     }
 }
@@ -407,8 +410,8 @@ impl<O: InOrder> Ordered for O {
         InOrder::take(self, *prepared, out)
     }
 
-    fn finish(&mut self, outcome: Outcome) -> Result<Vec<Written>, BoxError> {
-        InOrder::finish(self, outcome)
+    fn finish(self: Box<Self>, outcome: Outcome) -> Result<Vec<Written>, BoxError> {
+        InOrder::finish(*self, outcome)
     }
 }
 
@@ -447,6 +450,11 @@ impl PerFrameNode {
     pub fn take(&mut self, prepared: Prepared, out: &mut Emitter) -> Result<(), BoxError> {
         self.in_order.take(prepared, out)
     }
+
+    /// Finishes the in-order part ([`InOrder::finish`]): the work has nothing to commit.
+    pub fn finish(self, outcome: Outcome) -> Result<Vec<Written>, BoxError> {
+        self.in_order.finish(outcome)
+    }
 }
 
 /// One worker, the node's own thread: the work and the in-order part one item after the
@@ -461,8 +469,8 @@ impl Operator for PerFrameNode {
         self.in_order.take(prepared, out)
     }
 
-    fn finish(&mut self, outcome: Outcome) -> Result<Vec<Written>, BoxError> {
-        self.in_order.finish(outcome)
+    fn finish(self: Box<Self>, outcome: Outcome) -> Result<Vec<Written>, BoxError> {
+        (*self).finish(outcome)
     }
 }
 

@@ -143,7 +143,7 @@ impl Operator for FrameLogSink {
         }
     }
 
-    fn finish(&mut self, outcome: Outcome) -> Result<Vec<Written>, BoxError> {
+    fn finish(mut self: Box<Self>, outcome: Outcome) -> Result<Vec<Written>, BoxError> {
         match self.file.as_mut() {
             Some(file) => Ok(file.finish(outcome)?),
             None => Ok(Vec::new()),

@@ -667,7 +667,7 @@ impl Operator for LeRobotWriteNode {
         self.end_episode()
     }
 
-    fn finish(&mut self, outcome: Outcome) -> Result<Vec<Written>, BoxError> {
+    fn finish(mut self: Box<Self>, outcome: Outcome) -> Result<Vec<Written>, BoxError> {
         let made_by = self.made_by(self.units);
         let (Some((dataset, _)), Some(folder)) = (self.dataset.take(), self.folder.take()) else {
             return match outcome {

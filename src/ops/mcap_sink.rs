@@ -399,7 +399,7 @@ impl Operator for McapSinkNode {
         self.drain()
     }
 
-    fn finish(&mut self, outcome: Outcome) -> Result<Vec<Written>, BoxError> {
+    fn finish(mut self: Box<Self>, outcome: Outcome) -> Result<Vec<Written>, BoxError> {
         let Some(writer) = self.writer.take() else {
             return Ok(Vec::new());
         };

@@ -373,7 +373,7 @@ impl InOrder for ShardWriteNode {
         Ok(())
     }
 
-    fn finish(&mut self, outcome: Outcome) -> Result<Vec<Written>, BoxError> {
+    fn finish(mut self, outcome: Outcome) -> Result<Vec<Written>, BoxError> {
         let extra = self.manifest_extra();
         let Some(target) = self.target.take() else {
             return Ok(Vec::new());

@@ -459,10 +459,10 @@ fn finish_nodes(
     let mut written = Vec::new();
     for &i in &graph.order {
         let node = &graph.nodes[i];
-        let finished = match results[i].built.as_mut() {
+        let finished = match results[i].built.take() {
             Some(Built::Source(s)) => s.finish(outcome),
             Some(Built::Operator(o)) => o.finish(outcome),
-            Some(Built::PerFrame(p)) => crate::operator::Operator::finish(p, outcome),
+            Some(Built::PerFrame(p)) => p.finish(outcome),
             None => Ok(Vec::new()),
         };
         match finished {

@@ -680,7 +680,7 @@ impl Source for GstSourceNode {
     }
 
     fn finish(
-        &mut self,
+        mut self: Box<Self>,
         _outcome: crate::operator::Outcome,
     ) -> Result<Vec<crate::operator::Written>, BoxError> {
         self.stop();
@@ -798,7 +798,9 @@ mod tests {
             Some(sequence),
             "every earlier frame was replaced"
         );
-        camera.finish(crate::operator::Outcome::Complete).unwrap();
+        Box::new(camera)
+            .finish(crate::operator::Outcome::Complete)
+            .unwrap();
     }
 
     #[test]

@@ -1,6 +1,6 @@
 //! What an operator is: its declaration (typed ports and a typed parameter struct, enough to
-//! check a graph without building anything) and its runtime lifecycle (start, process,
-//! flush, finish).
+//! check a graph without building anything) and its runtime lifecycle: built, started (a
+//! node with resources becomes a running node of another type), process, flush, finish.
 
 pub mod params;
 
@@ -238,12 +238,11 @@ impl ParamProblem {
 pub use crate::output::{Outcome, Written};
 
 /// A node with no inputs: reads a log, a device or a generator.
+///
+/// A `Source` is running: what it needs (a file open, a device connected) it already holds,
+/// since a source with resources is built as [`Built::Unstarted`] and exists as a `Source`
+/// only once acquiring them succeeded.
 pub trait Source: Send {
-    /// Acquire resources (open files, connect). Called once, before any node runs.
-    fn start(&mut self) -> Result<(), BoxError> {
-        Ok(())
-    }
-
     /// Emit the next item or items; `Done` when exhausted. The runtime calls it until Done
     /// or until the run is stopped.
     fn produce(&mut self, out: &mut Emitter) -> Result<Produced, BoxError>;
@@ -272,12 +271,10 @@ pub enum Produced {
 /// Items on different input ports arrive in no fixed order relative to each other; an
 /// operator with several inputs must give the same result whatever the interleaving
 /// (buffer by timestamp, for instance).
+///
+/// Like a [`Source`], an `Operator` is running: one with resources (an output file, a model)
+/// is built as [`Built::Unstarted`] and holds them from the moment it exists.
 pub trait Operator: Send {
-    /// Acquire resources (open files, load models). Called once, before any node runs.
-    fn start(&mut self) -> Result<(), BoxError> {
-        Ok(())
-    }
-
     /// Handle one item that arrived on input port `port` (its index in the declaration).
     fn process(&mut self, port: usize, frame: Frame, out: &mut Emitter) -> Result<(), BoxError>;
 
@@ -309,12 +306,62 @@ pub trait Operator: Send {
     }
 }
 
-/// A built node, ready to run.
+/// A node as its operator built it: ready to run, or still to be started.
+///
+/// Building only prepares (and may fail, as `cannot build`); acquiring resources is
+/// starting. A node without resources is built running. A node with resources is built as
+/// [`Built::Unstarted`], a starter that acquires them and hands back the running node, a
+/// type of its own that holds them directly (no `Option` filled in later), so no method of
+/// a running node can find them missing. The runtime starts every node, in graph order,
+/// after all are built and before any runs ([`Built::start`]).
 pub enum Built {
     Source(Box<dyn Source>),
     Operator(Box<dyn Operator>),
     /// A per-frame operator: the runtime may run its work on several workers at once.
     PerFrame(PerFrameNode),
+    /// A node that acquires resources (opens files, loads models, connects) when started.
+    Unstarted(Starter),
+}
+
+/// Acquires a node's resources and hands back the running node; called at most once.
+pub type Starter = Box<dyn FnOnce() -> Result<Running, BoxError> + Send>;
+
+impl Built {
+    /// A node with resources: `start` acquires them and returns the running node.
+    pub fn unstarted(start: impl FnOnce() -> Result<Running, BoxError> + Send + 'static) -> Built {
+        Built::Unstarted(Box::new(start))
+    }
+
+    /// The running node: as built, or what its starter hands back. A failed start drops what
+    /// the starter had acquired (a `.partial` output is removed); nothing else is touched.
+    pub fn start(self) -> Result<Running, BoxError> {
+        Ok(match self {
+            Built::Source(source) => Running::Source(source),
+            Built::Operator(operator) => Running::Operator(operator),
+            Built::PerFrame(node) => Running::PerFrame(node),
+            Built::Unstarted(start) => start()?,
+        })
+    }
+}
+
+/// A started node, as the runtime runs it: it holds whatever it acquired.
+pub enum Running {
+    Source(Box<dyn Source>),
+    Operator(Box<dyn Operator>),
+    /// A per-frame operator: the runtime may run its work on several workers at once.
+    PerFrame(PerFrameNode),
+}
+
+impl Running {
+    /// Releases the node's resources and commits or removes its outputs ([`Source::finish`],
+    /// [`Operator::finish`]).
+    pub fn finish(self, outcome: Outcome) -> Result<Vec<Written>, BoxError> {
+        match self {
+            Running::Source(source) => source.finish(outcome),
+            Running::Operator(operator) => operator.finish(outcome),
+            Running::PerFrame(node) => node.finish(outcome),
+        }
+    }
 }
 
 /// The work of a per-frame operator on one item: it reads `&self` only and carries nothing
@@ -335,16 +382,12 @@ pub trait PerFrame: Send + Sync + 'static {
 }
 
 /// The part of a per-frame operator that must see items one at a time in input order (the
-/// file a writer appends to). It runs on the node's own thread.
+/// file a writer appends to). It runs on the node's own thread. Like an [`Operator`], it is
+/// running: one that writes a file is made with the file open, by the node's starter.
 pub trait InOrder: Send + Sized + 'static {
     /// What the node's work prepares for it: [`PerFrame::Prepared`] of the work it is built
     /// with ([`PerFrameNode::with_in_order`] ties the two).
     type Prepared: Send + 'static;
-
-    /// Acquire resources (open files). Called once, before any node runs.
-    fn start(&mut self) -> Result<(), BoxError> {
-        Ok(())
-    }
 
     /// Takes what the work made of the next item in input order.
     fn take(&mut self, prepared: Self::Prepared, out: &mut Emitter) -> Result<(), BoxError>;
@@ -374,7 +417,6 @@ impl<W: PerFrame> Work for W {
 
 /// An in-order part as the node's thread drives it, whatever its prepared type.
 trait Ordered: Send {
-    fn start(&mut self) -> Result<(), BoxError>;
     fn take(&mut self, prepared: Prepared, out: &mut Emitter) -> Result<(), BoxError>;
     fn finish(self: Box<Self>, outcome: Outcome) -> Result<Vec<Written>, BoxError>;
 }
@@ -383,10 +425,6 @@ trait Ordered: Send {
 struct Nothing;
 
 impl Ordered for Nothing {
-    fn start(&mut self) -> Result<(), BoxError> {
-        Ok(())
-    }
-
     fn take(&mut self, _prepared: Prepared, _out: &mut Emitter) -> Result<(), BoxError> {
         Ok(())
     }
@@ -397,10 +435,6 @@ impl Ordered for Nothing {
 }
 
 impl<O: InOrder> Ordered for O {
-    fn start(&mut self) -> Result<(), BoxError> {
-        InOrder::start(self)
-    }
-
     fn take(&mut self, prepared: Prepared, out: &mut Emitter) -> Result<(), BoxError> {
         // `with_in_order` built this node from work whose `Prepared` is `O::Prepared`, and
         // only that work's results come here: the downcast cannot fail.
@@ -460,10 +494,6 @@ impl PerFrameNode {
 /// One worker, the node's own thread: the work and the in-order part one item after the
 /// other. The runtime runs a per-frame node so when it has one worker, and unit tests use it.
 impl Operator for PerFrameNode {
-    fn start(&mut self) -> Result<(), BoxError> {
-        self.in_order.start()
-    }
-
     fn process(&mut self, port: usize, frame: Frame, out: &mut Emitter) -> Result<(), BoxError> {
         let prepared = self.work.prepare(port, frame, out)?;
         self.in_order.take(prepared, out)

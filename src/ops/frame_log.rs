@@ -9,7 +9,7 @@ use serde_json::json;
 
 use crate::frame::Frame;
 use crate::operator::{
-    BoxError, Built, NodeContext, Operator, OperatorKind, Outcome, PortSpec, Written,
+    BoxError, Built, NodeContext, Operator, OperatorKind, Outcome, PortSpec, Running, Written,
 };
 use crate::output::OutputFile;
 use crate::transport::Emitter;
@@ -36,18 +36,20 @@ impl OperatorKind for FrameLog {
     const OUTPUTS: &'static [PortSpec] = &[];
 
     fn build(config: Self::Config, ctx: &NodeContext) -> Result<Built, BoxError> {
-        Ok(Built::Operator(Box::new(FrameLogSink {
-            path: ctx.resolve(&config.path),
-            wall_clock: config.wall_clock,
-            file: None,
-        })))
+        let path = ctx.resolve(&config.path);
+        Ok(Built::unstarted(move || {
+            Ok(Running::Operator(Box::new(FrameLogSink {
+                file: OutputFile::create(&path)?,
+                wall_clock: config.wall_clock,
+            })))
+        }))
     }
 }
 
+/// A started `frame-log`: its `.partial` file open.
 struct FrameLogSink {
-    path: PathBuf,
+    file: OutputFile,
     wall_clock: bool,
-    file: Option<OutputFile>,
 }
 
 /// The JSON line describing one frame.
@@ -125,11 +127,6 @@ pub fn describe(frame: &Frame) -> serde_json::Value {
 }
 
 impl Operator for FrameLogSink {
-    fn start(&mut self) -> Result<(), BoxError> {
-        self.file = Some(OutputFile::create(&self.path)?);
-        Ok(())
-    }
-
     fn process(&mut self, _port: usize, frame: Frame, _out: &mut Emitter) -> Result<(), BoxError> {
         let mut record = describe(&frame);
         if self.wall_clock {
@@ -137,17 +134,11 @@ impl Operator for FrameLogSink {
         }
         let mut line = record.to_string();
         line.push('\n');
-        match self.file.as_mut() {
-            Some(file) => Ok(file.write_item(line.as_bytes())?),
-            None => Err("frame-log used before start".into()),
-        }
+        Ok(self.file.write_item(line.as_bytes())?)
     }
 
     fn finish(mut self: Box<Self>, outcome: Outcome) -> Result<Vec<Written>, BoxError> {
-        match self.file.as_mut() {
-            Some(file) => Ok(file.finish(outcome)?),
-            None => Ok(Vec::new()),
-        }
+        Ok(self.file.finish(outcome)?)
     }
 }
 
@@ -169,14 +160,21 @@ mod tests {
         }))
     }
 
-    fn built(path: &std::path::Path) -> Box<dyn Operator> {
+    fn started(path: &std::path::Path) -> Box<dyn Operator> {
         let config = FrameLogConfig {
             path: path.to_path_buf(),
             wall_clock: false,
         };
-        match FrameLog::build(config, &test_context("log", vec!["frames"])) {
-            Ok(Built::Operator(sink)) => sink,
-            _ => panic!("frame-log builds an operator"),
+        let built = FrameLog::build(config, &test_context("log", vec!["frames"])).unwrap();
+        let folder = path.parent().unwrap();
+        assert_eq!(
+            std::fs::read_dir(folder).unwrap().count(),
+            0,
+            "building opens nothing"
+        );
+        match built.start() {
+            Ok(Running::Operator(sink)) => sink,
+            _ => panic!("frame-log starts as an operator"),
         }
     }
 
@@ -184,9 +182,8 @@ mod tests {
     fn writes_one_line_per_frame_and_commits_on_complete() {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("frames.jsonl");
-        let mut sink = built(&path);
+        let mut sink = started(&path);
         let (mut out, _, _) = Emitter::capture(0);
-        sink.start().unwrap();
         for sequence in 0..2 {
             sink.process(0, pose_frame(sequence), &mut out).unwrap();
         }
@@ -213,9 +210,8 @@ mod tests {
     fn a_failed_run_leaves_no_file() {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("frames.jsonl");
-        let mut sink = built(&path);
+        let mut sink = started(&path);
         let (mut out, _, _) = Emitter::capture(0);
-        sink.start().unwrap();
         sink.process(0, pose_frame(0), &mut out).unwrap();
         assert!(sink.finish(Outcome::Failed).unwrap().is_empty());
         assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 0);

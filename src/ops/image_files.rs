@@ -10,7 +10,7 @@ use serde::Deserialize;
 
 use crate::frame::{CompressedImage, Frame, FrameKind, FrameOrigin, ImageFormat};
 use crate::operator::{
-    BoxError, Built, NodeContext, OperatorKind, ParamProblem, PortSpec, Produced, Source,
+    BoxError, Built, NodeContext, OperatorKind, ParamProblem, PortSpec, Produced, Running, Source,
 };
 use crate::transport::Emitter;
 
@@ -106,18 +106,20 @@ impl OperatorKind for ImageFiles {
 
     fn build(config: Self::Config, ctx: &NodeContext) -> Result<Built, BoxError> {
         let dir = ctx.resolve(&config.dir);
-        Ok(Built::Source(Box::new(ImageFilesSource {
-            log: Arc::from(dir.display().to_string()),
-            dir,
-            period_nanos: (1e9 / config.rate_hz) as u64,
-            files: Vec::new(),
-            next: 0,
-        })))
+        let period_nanos = (1e9 / config.rate_hz) as u64;
+        Ok(Built::unstarted(move || {
+            Ok(Running::Source(Box::new(ImageFilesSource {
+                files: list_images(&dir)?,
+                log: Arc::from(dir.display().to_string()),
+                period_nanos,
+                next: 0,
+            })))
+        }))
     }
 }
 
+/// A started `image-files`: the folder listed.
 struct ImageFilesSource {
-    dir: PathBuf,
     log: Arc<str>,
     period_nanos: u64,
     files: Vec<(PathBuf, ImageFormat)>,
@@ -125,11 +127,6 @@ struct ImageFilesSource {
 }
 
 impl Source for ImageFilesSource {
-    fn start(&mut self) -> Result<(), BoxError> {
-        self.files = list_images(&self.dir)?;
-        Ok(())
-    }
-
     fn produce(&mut self, out: &mut Emitter) -> Result<Produced, BoxError> {
         let Some((path, format)) = self.files.get(self.next) else {
             return Ok(Produced::Done);

@@ -14,7 +14,8 @@ use crate::codecs::{CalibrationMsg, CompressedImageMsg, Message, PoseMsg, RawIma
 use crate::frame::{Frame, FrameKind, Image, ImageFormat, Intrinsics, PixelFormat};
 use crate::mcapio::LogWriter;
 use crate::operator::{
-    BoxError, Built, NodeContext, Operator, OperatorKind, Outcome, ParamProblem, PortSpec, Written,
+    BoxError, Built, NodeContext, Operator, OperatorKind, Outcome, ParamProblem, PortSpec, Running,
+    Written,
 };
 use crate::transport::Emitter;
 
@@ -99,23 +100,27 @@ impl OperatorKind for McapSink {
     }
 
     fn build(config: Self::Config, ctx: &NodeContext) -> Result<Built, BoxError> {
-        Ok(Built::Operator(Box::new(McapSinkNode {
-            path: ctx.resolve(&config.path),
-            config,
-            writer: None,
-            queues: Default::default(),
-            // Unconnected inputs never deliver: they count as ended from the start.
-            ended: std::array::from_fn(|p| !ctx.is_connected(Self::INPUTS[p].name)),
-            last_intrinsics: None,
-            last_extrinsics: None,
-        })))
+        let path = ctx.resolve(&config.path);
+        // Unconnected inputs never deliver: they count as ended from the start.
+        let ended = std::array::from_fn(|p| !ctx.is_connected(Self::INPUTS[p].name));
+        Ok(Built::unstarted(move || {
+            crate::output::create_parent_dir(&path)?;
+            Ok(Running::Operator(Box::new(McapSinkNode {
+                writer: LogWriter::create(&path)?,
+                config,
+                queues: Default::default(),
+                ended,
+                last_intrinsics: None,
+                last_extrinsics: None,
+            })))
+        }))
     }
 }
 
+/// A started `mcap-sink`: its `.partial` file open.
 struct McapSinkNode {
-    path: PathBuf,
     config: McapSinkConfig,
-    writer: Option<LogWriter>,
+    writer: LogWriter,
     /// Frames waiting, per input, so inputs are merged in time order whatever the thread
     /// timing: the file is the same bytes on every run.
     queues: [VecDeque<Frame>; PORTS],
@@ -151,8 +156,6 @@ pub enum McapSinkError {
         what: &'static str,
         source: image::ImageError,
     },
-    #[error("mcap-sink used before start")]
-    NotStarted,
     #[error("{log} frame {sequence}: gripper state {state} is not 0, 1, -1 or -2")]
     GripperState {
         log: String,
@@ -281,8 +284,7 @@ impl McapSinkNode {
                     a.origin.sequence,
                     &crate::transport::shm::ActionRecord::of(a),
                 );
-                let writer = self.writer.as_mut().ok_or(McapSinkError::NotStarted)?;
-                writer.write_json(
+                self.writer.write_json(
                     action_json::TOPIC,
                     action_json::SCHEMA_NAME,
                     action_json::SCHEMA.as_bytes(),
@@ -296,7 +298,7 @@ impl McapSinkNode {
                     .into());
             }
         }
-        let writer = self.writer.as_mut().ok_or(McapSinkError::NotStarted)?;
+        let writer = &mut self.writer;
         for (topic, message) in messages {
             writer.write(&topic, &message, stamp, stamp)?;
         }
@@ -378,12 +380,6 @@ impl McapSinkNode {
 }
 
 impl Operator for McapSinkNode {
-    fn start(&mut self) -> Result<(), BoxError> {
-        crate::output::create_parent_dir(&self.path)?;
-        self.writer = Some(LogWriter::create(&self.path)?);
-        Ok(())
-    }
-
     fn process(&mut self, port: usize, frame: Frame, _out: &mut Emitter) -> Result<(), BoxError> {
         self.queues[port].push_back(frame);
         self.drain()
@@ -399,10 +395,8 @@ impl Operator for McapSinkNode {
         self.drain()
     }
 
-    fn finish(mut self: Box<Self>, outcome: Outcome) -> Result<Vec<Written>, BoxError> {
-        let Some(writer) = self.writer.take() else {
-            return Ok(Vec::new());
-        };
+    fn finish(self: Box<Self>, outcome: Outcome) -> Result<Vec<Written>, BoxError> {
+        let writer = self.writer;
         let (summary, complete) = match outcome {
             Outcome::Complete => (writer.commit()?, true),
             Outcome::Interrupted => (writer.finish_partial()?, false),

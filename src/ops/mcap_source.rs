@@ -18,7 +18,7 @@ use crate::frame::{
 use crate::geometry::isometry_from_xyz_quat_xyzw;
 use crate::mcapio::{LogReader, McapIoError, ReadMessage, ReadOptions};
 use crate::operator::{
-    BoxError, Built, NodeContext, OperatorKind, ParamProblem, PortSpec, Produced, Source,
+    BoxError, Built, NodeContext, OperatorKind, ParamProblem, PortSpec, Produced, Running, Source,
 };
 use crate::transport::Emitter;
 
@@ -139,14 +139,11 @@ impl OperatorKind for McapSource {
 
     fn build(config: Self::Config, ctx: &NodeContext) -> Result<Built, BoxError> {
         let paths = config.paths.iter().map(|p| ctx.resolve(p)).collect();
-        Ok(Built::Source(Box::new(McapSourceNode {
-            config,
-            paths,
-            next_file: 0,
-            reader: None,
-            log: Arc::from(""),
-            expected: None,
-        })))
+        Ok(Built::unstarted(move || {
+            Ok(Running::Source(Box::new(McapSourceNode::open(
+                config, paths,
+            )?)))
+        }))
     }
 }
 
@@ -163,10 +160,13 @@ pub enum McapSourceError {
     },
 }
 
+/// A started `mcap-source`: every log opened once (so a missing or damaged one fails the
+/// start, and the messages are counted for progress); each is read when its turn comes.
 struct McapSourceNode {
     config: McapSourceConfig,
     paths: Vec<PathBuf>,
     next_file: usize,
+    /// The log being read; None between logs.
     reader: Option<LogReader>,
     log: Arc<str>,
     expected: Option<u64>,
@@ -344,6 +344,22 @@ impl At {
 }
 
 impl McapSourceNode {
+    fn open(config: McapSourceConfig, paths: Vec<PathBuf>) -> Result<Self, McapIoError> {
+        let mut total = Some(0u64);
+        for path in &paths {
+            let reader = LogReader::open(path, &read_options(&config))?;
+            total = total.zip(reader.message_count()).map(|(a, b)| a + b);
+        }
+        Ok(McapSourceNode {
+            config,
+            paths,
+            next_file: 0,
+            reader: None,
+            log: Arc::from(""),
+            expected: total,
+        })
+    }
+
     /// Turns one decoded message into frames, each with its output port.
     fn frames(&self, read: ReadMessage) -> Result<Vec<(usize, Frame)>, BadMessage> {
         let at = At {
@@ -383,16 +399,6 @@ impl McapSourceNode {
 }
 
 impl Source for McapSourceNode {
-    fn start(&mut self) -> Result<(), BoxError> {
-        let mut total = Some(0u64);
-        for path in &self.paths {
-            let reader = LogReader::open(path, &read_options(&self.config))?;
-            total = total.zip(reader.message_count()).map(|(a, b)| a + b);
-        }
-        self.expected = total;
-        Ok(())
-    }
-
     fn produce(&mut self, out: &mut Emitter) -> Result<Produced, BoxError> {
         loop {
             if self.reader.is_none() && !self.open_next()? {

@@ -12,7 +12,7 @@ use crate::frame::{Action, Frame, FrameKind, HoldReason, Image, PixelFormat};
 use crate::models::policy::Policy;
 use crate::models::runtime::Device;
 use crate::operator::{
-    BoxError, Built, NodeContext, Operator, OperatorKind, ParamProblem, PortSpec,
+    BoxError, Built, NodeContext, Operator, OperatorKind, ParamProblem, PortSpec, Running,
 };
 use crate::transport::Emitter;
 
@@ -66,20 +66,23 @@ impl OperatorKind for PolicyInfer {
     }
 
     fn build(config: Self::Config, ctx: &NodeContext) -> Result<Built, BoxError> {
-        Ok(Built::Operator(Box::new(PolicyInferNode {
-            path: ctx.resolve(&config.model),
-            config,
-            policy: None,
-            pending: Vec::new(),
-            input: Vec::new(),
-        })))
+        let path = ctx.resolve(&config.model);
+        Ok(Built::unstarted(move || {
+            let policy = Policy::open(&path, config.device, config.threads)?;
+            Ok(Running::Operator(Box::new(PolicyInferNode {
+                policy,
+                batch: config.batch,
+                pending: Vec::new(),
+                input: Vec::new(),
+            })))
+        }))
     }
 }
 
+/// A started `policy-infer`: the model loaded.
 struct PolicyInferNode {
-    path: PathBuf,
-    config: PolicyInferConfig,
-    policy: Option<Policy>,
+    policy: Policy,
+    batch: usize,
     pending: Vec<Arc<Image>>,
     input: Vec<f32>,
 }
@@ -101,9 +104,7 @@ impl PolicyInferNode {
         if self.pending.is_empty() {
             return Ok(());
         }
-        let Some(policy) = self.policy.as_mut() else {
-            return Err("policy-infer used before start".into());
-        };
+        let policy = &mut self.policy;
         self.input.clear();
         let preprocess = policy.preprocessing();
         for image in &self.pending {
@@ -148,15 +149,6 @@ impl PolicyInferNode {
 }
 
 impl Operator for PolicyInferNode {
-    fn start(&mut self) -> Result<(), BoxError> {
-        self.policy = Some(Policy::open(
-            &self.path,
-            self.config.device,
-            self.config.threads,
-        )?);
-        Ok(())
-    }
-
     fn process(&mut self, _port: usize, frame: Frame, out: &mut Emitter) -> Result<(), BoxError> {
         let image = frame.into_image()?;
         if image.format != PixelFormat::Rgb8 {
@@ -168,7 +160,7 @@ impl Operator for PolicyInferNode {
             .into());
         }
         self.pending.push(image);
-        if self.pending.len() >= self.config.batch {
+        if self.pending.len() >= self.batch {
             self.run_batch(out)?;
         }
         Ok(())

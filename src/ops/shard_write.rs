@@ -5,7 +5,7 @@
 //! per frame, on the node's workers; the files are written in input order.
 
 use std::collections::BTreeMap;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use nalgebra::Isometry3;
@@ -21,7 +21,7 @@ use crate::frame::{Frame, FrameKind, Image, ImageFormat, LabeledSample, ViewPair
 use crate::mcapio::LogWriter;
 use crate::operator::{
     BoxError, Built, InOrder, NodeContext, OperatorKind, Outcome, ParamProblem, PerFrame,
-    PerFrameNode, PortSpec, Written,
+    PerFrameNode, PortSpec, Running, Written,
 };
 use crate::output::PartialDir;
 use crate::transport::Emitter;
@@ -115,18 +115,19 @@ impl OperatorKind for ShardWrite {
     }
 
     fn build(config: Self::Config, ctx: &NodeContext) -> Result<Built, BoxError> {
-        let writer = ShardWriteNode {
-            path: ctx.resolve(&config.path),
-            format: config.format,
-            samples_per_shard: config.samples_per_shard,
-            graph: ctx.graph.clone(),
-            target: None,
-            counts: BTreeMap::new(),
-        };
-        Ok(Built::PerFrame(PerFrameNode::with_in_order(
-            ShardEncoder { config },
-            writer,
-        )))
+        let path = ctx.resolve(&config.path);
+        let graph = ctx.graph.clone();
+        Ok(Built::unstarted(move || {
+            let writer = ShardWriteNode {
+                target: Target::create(&path, config.format, config.samples_per_shard)?,
+                graph,
+                counts: BTreeMap::new(),
+            };
+            Ok(Running::PerFrame(PerFrameNode::with_in_order(
+                ShardEncoder { config },
+                writer,
+            )))
+        }))
     }
 }
 
@@ -145,18 +146,38 @@ enum Target {
     Mcap(Box<LogWriter>),
 }
 
+impl Target {
+    /// Stages the folder (or the log) at `path`; the final name is untouched until commit.
+    fn create(
+        path: &Path,
+        format: ShardFormat,
+        samples_per_shard: usize,
+    ) -> Result<Self, BoxError> {
+        Ok(match format {
+            ShardFormat::Webdataset => {
+                let folder = PartialDir::create(path, SHARD_FOLDER)?;
+                let mut options = ShardOptions::new(folder.partial_path(), samples_per_shard);
+                options.prefix = "shard".into();
+                Target::Shards(Box::new(ShardWriter::create(options)?), folder)
+            }
+            ShardFormat::Mcap => {
+                crate::output::create_parent_dir(path)?;
+                Target::Mcap(Box::new(LogWriter::create(path)?))
+            }
+        })
+    }
+}
+
 /// The per-frame half: a sample's files (images encoded), on any of the node's workers.
 struct ShardEncoder {
     config: ShardWriteConfig,
 }
 
-/// The in-order half: the files appended to the shards (or the log) in input order.
+/// The in-order half: the files appended to the shards (or the log) in input order, made
+/// with its target staged when the node starts.
 struct ShardWriteNode {
-    path: PathBuf,
-    format: ShardFormat,
-    samples_per_shard: usize,
+    target: Target,
     graph: Arc<serde_json::Value>,
-    target: Option<Target>,
     counts: BTreeMap<&'static str, u64>,
 }
 
@@ -344,41 +365,26 @@ impl ShardWriteNode {
 impl InOrder for ShardWriteNode {
     type Prepared = Encoded;
 
-    fn start(&mut self) -> Result<(), BoxError> {
-        self.target = Some(match self.format {
-            ShardFormat::Webdataset => {
-                let folder = PartialDir::create(&self.path, SHARD_FOLDER)?;
-                let mut options = ShardOptions::new(folder.partial_path(), self.samples_per_shard);
-                options.prefix = "shard".into();
-                Target::Shards(Box::new(ShardWriter::create(options)?), folder)
-            }
-            ShardFormat::Mcap => {
-                crate::output::create_parent_dir(&self.path)?;
-                Target::Mcap(Box::new(LogWriter::create(&self.path)?))
-            }
-        });
-        Ok(())
-    }
-
     fn take(&mut self, encoded: Encoded, _out: &mut Emitter) -> Result<(), BoxError> {
-        match (self.target.as_mut(), encoded.item) {
-            (Some(Target::Shards(w, _)), EncodedItem::Shard(sample)) => w.write(&sample)?,
-            (Some(Target::Mcap(w)), EncodedItem::Mcap(Some((sample, jpeg)))) => {
+        match (&mut self.target, encoded.item) {
+            (Target::Shards(w, _), EncodedItem::Shard(sample)) => w.write(&sample)?,
+            (Target::Mcap(w), EncodedItem::Mcap(Some((sample, jpeg)))) => {
                 Self::write_mcap(w, &sample, jpeg)?
             }
-            (Some(Target::Mcap(_)), EncodedItem::Mcap(None)) => {}
-            _ => return Err("shard-write used before start".into()),
+            (Target::Mcap(_), EncodedItem::Mcap(None)) => {}
+            // Invariant: the encoder and the target are made from the same `format`.
+            (Target::Shards(..), EncodedItem::Mcap(_))
+            | (Target::Mcap(_), EncodedItem::Shard(_)) => {
+                return Err("shard-write: an item encoded for the other format".into());
+            }
         }
         *self.counts.entry(encoded.kind).or_insert(0) += 1;
         Ok(())
     }
 
-    fn finish(mut self, outcome: Outcome) -> Result<Vec<Written>, BoxError> {
+    fn finish(self, outcome: Outcome) -> Result<Vec<Written>, BoxError> {
         let extra = self.manifest_extra();
-        let Some(target) = self.target.take() else {
-            return Ok(Vec::new());
-        };
-        match (target, outcome) {
+        match (self.target, outcome) {
             (Target::Shards(w, folder), Outcome::Failed) => {
                 w.abort()?;
                 folder.remove()?;

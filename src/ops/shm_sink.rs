@@ -7,7 +7,7 @@ use serde::Deserialize;
 use crate::clock::wall_clock_nanos;
 use crate::frame::{Frame, FrameKind};
 use crate::operator::{
-    BoxError, Built, NodeContext, Operator, OperatorKind, ParamProblem, PortSpec,
+    BoxError, Built, NodeContext, Operator, OperatorKind, ParamProblem, PortSpec, Running,
 };
 use crate::transport::Emitter;
 use crate::transport::shm::{
@@ -47,30 +47,21 @@ impl OperatorKind for ShmSink {
     }
 
     fn build(config: Self::Config, _ctx: &NodeContext) -> Result<Built, BoxError> {
-        Ok(Built::Operator(Box::new(ShmSinkNode {
-            config,
-            publisher: None,
-        })))
+        Ok(Built::unstarted(move || {
+            let publisher = ShmPublisher::open(&config.service, ACTION_BYTES)?;
+            Ok(Running::Operator(Box::new(ShmSinkNode { publisher })))
+        }))
     }
 }
 
+/// A started `shm-sink`: its service open.
 struct ShmSinkNode {
-    config: ShmSinkConfig,
-    publisher: Option<ShmPublisher>,
+    publisher: ShmPublisher,
 }
 
 impl Operator for ShmSinkNode {
-    fn start(&mut self) -> Result<(), BoxError> {
-        self.publisher = Some(ShmPublisher::open(&self.config.service, ACTION_BYTES)?);
-        Ok(())
-    }
-
     fn process(&mut self, _port: usize, frame: Frame, _out: &mut Emitter) -> Result<(), BoxError> {
         let action = frame.into_action()?;
-        let publisher = self
-            .publisher
-            .as_ref()
-            .ok_or("shm-sink used before start")?;
         let record = ActionRecord::of(&action);
         let header = ShmHeader {
             stamp_nanos: action.origin.stamp_nanos,
@@ -84,7 +75,7 @@ impl Operator for ShmSinkNode {
         };
         let mut bytes = [0u8; ACTION_BYTES];
         encode_action(&record, &mut bytes);
-        publisher.publish(&header, &bytes)?;
+        self.publisher.publish(&header, &bytes)?;
         Ok(())
     }
 }

@@ -18,7 +18,7 @@ use crate::frame::{
     ImageFormat, PixelFormat, PixelMap, Pose,
 };
 use crate::operator::{
-    BoxError, Built, NodeContext, OperatorKind, ParamProblem, PortSpec, Produced, Source,
+    BoxError, Built, NodeContext, OperatorKind, ParamProblem, PortSpec, Produced, Running, Source,
 };
 use crate::transport::Emitter;
 use crate::transport::shm::{
@@ -111,26 +111,31 @@ impl OperatorKind for ShmSource {
     }
 
     fn build(config: Self::Config, ctx: &NodeContext) -> Result<Built, BoxError> {
-        Ok(Built::Source(Box::new(ShmSourceNode {
-            log: Arc::from(format!("shm:{}", config.service)),
-            topic: Arc::from(ctx.node.as_str()),
-            config,
-            subscriber: None,
-            last_frame: None,
-            last_peer_check: None,
-            peer_alive: false,
-            last_sequence: 0,
-            received: 0,
-        })))
+        let topic = Arc::from(ctx.node.as_str());
+        Ok(Built::unstarted(move || {
+            Ok(Running::Source(Box::new(ShmSourceNode {
+                subscriber: ShmSubscriber::open(&config.service)?,
+                last_frame: Instant::now(),
+                log: Arc::from(format!("shm:{}", config.service)),
+                topic,
+                config,
+                last_peer_check: None,
+                peer_alive: false,
+                last_sequence: 0,
+                received: 0,
+            })))
+        }))
     }
 }
 
+/// A started `shm-source`: subscribed to its service.
 struct ShmSourceNode {
     config: ShmSourceConfig,
     log: Arc<str>,
     topic: Arc<str>,
-    subscriber: Option<ShmSubscriber>,
-    last_frame: Option<Instant>,
+    subscriber: ShmSubscriber,
+    /// When the last frame came; before the first, when the node subscribed.
+    last_frame: Instant,
     last_peer_check: Option<Instant>,
     /// Whether a live publisher was seen (and has not died since).
     peer_alive: bool,
@@ -264,24 +269,15 @@ impl ShmSourceNode {
 }
 
 impl Source for ShmSourceNode {
-    fn start(&mut self) -> Result<(), BoxError> {
-        self.subscriber = Some(ShmSubscriber::open(&self.config.service)?);
-        self.last_frame = Some(Instant::now());
-        Ok(())
-    }
-
     fn produce(&mut self, out: &mut Emitter) -> Result<Produced, BoxError> {
         if self.config.max_frames > 0 && self.received >= self.config.max_frames {
             return Ok(Produced::Done);
         }
-        let Some(subscriber) = self.subscriber.as_ref() else {
-            return Err("shm-source used before start".into());
-        };
-        match subscriber.receive() {
+        match self.subscriber.receive() {
             Ok(Some((header, payload))) => {
                 self.received += 1;
                 self.peer_alive = true;
-                self.last_frame = Some(Instant::now());
+                self.last_frame = Instant::now();
                 self.last_sequence = header.sequence;
                 let pose = self.pose(&header, &payload);
                 match self.frame(header, payload) {
@@ -298,7 +294,7 @@ impl Source for ShmSourceNode {
                 }
             }
             Ok(None) => {
-                let idle = self.last_frame.map_or(Duration::ZERO, |t| t.elapsed());
+                let idle = self.last_frame.elapsed();
                 let limit = if self.received == 0 {
                     self.config.first_frame_secs
                 } else {
@@ -312,7 +308,7 @@ impl Source for ShmSourceNode {
                     .is_none_or(|t| t.elapsed() >= PEER_CHECK);
                 if idle >= PEER_CHECK && check_due {
                     self.last_peer_check = Some(Instant::now());
-                    match subscriber.publishers() {
+                    match self.subscriber.publishers() {
                         PublisherState::Died if self.peer_alive => {
                             self.peer_alive = false;
                             let service = self.config.service.clone();

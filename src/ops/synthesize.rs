@@ -29,7 +29,7 @@ use crate::models::sampler::CorrectorNorm;
 use crate::models::source_view::SourceResize;
 use crate::operator::{
     BoxError, Built, NodeContext, Operator, OperatorKind, ParamProblem, PerFrame, PerFrameNode,
-    PortSpec,
+    PortSpec, Running,
 };
 use crate::sim::record::{RecordedScene, RecordedSceneError, SCENE_METADATA};
 use crate::transport::Emitter;
@@ -245,17 +245,16 @@ impl OperatorKind for Synthesize {
 
     fn build(config: Self::Config, ctx: &NodeContext) -> Result<Built, BoxError> {
         if config.synthesizer == Synthesizer::Diffuse {
-            return Ok(Built::Operator(Box::new(DiffuseNode {
-                batch: config.batch,
-                pending: Vec::new(),
-                pose_units: config.pose_units,
-                setup: DiffuseSetup {
-                    config: config.clone(),
-                    ctx: ctx.clone(),
-                },
-                diffusion: None,
-                seed: ctx.seed,
-            })));
+            let ctx = ctx.clone();
+            return Ok(Built::unstarted(move || {
+                Ok(Running::Operator(Box::new(DiffuseNode {
+                    diffusion: config.open_diffusion(&ctx)?,
+                    batch: config.batch,
+                    pending: Vec::new(),
+                    pose_units: config.pose_units,
+                    seed: ctx.seed,
+                })))
+            }));
         }
         let plane = match config.depth {
             Some(d) => PlaneChoice::FacingCamera(d),
@@ -334,11 +333,6 @@ pub enum SynthesizeError {
     },
 }
 
-struct DiffuseSetup {
-    config: SynthesizeConfig,
-    ctx: NodeContext,
-}
-
 /// `warp` and `render`: one view at a time, on any of the node's workers.
 struct ViewMaker {
     plane: PlaneChoice,
@@ -351,13 +345,12 @@ struct ViewMaker {
 
 type Scenes = BTreeMap<Arc<str>, Arc<RecordedScene>>;
 
-/// `diffuse`: views in batches through the networks.
+/// `diffuse`: views in batches through the networks, opened when the node started.
 struct DiffuseNode {
+    diffusion: Diffusion,
     batch: usize,
     pending: Vec<Arc<Perturbation>>,
     pose_units: PoseUnits,
-    setup: DiffuseSetup,
-    diffusion: Option<Diffusion>,
     seed: u64,
 }
 
@@ -518,10 +511,6 @@ impl DiffuseNode {
         if batch.is_empty() {
             return Ok(());
         }
-        let diffusion = self
-            .diffusion
-            .as_mut()
-            .ok_or("synthesize used before start")?;
         let mut requests = Vec::new();
         for view in batch.iter() {
             let Some(t_from_tilde) = view.t_from_tilde else {
@@ -548,7 +537,7 @@ impl DiffuseNode {
         let (images, network) = if requests.is_empty() {
             (Vec::new(), std::time::Duration::ZERO)
         } else {
-            diffusion.synthesize(requests)?
+            self.diffusion.synthesize(requests)?
         };
         out.add_time("network", network);
         let mut images = images.into_iter();
@@ -592,11 +581,6 @@ impl DiffuseNode {
 }
 
 impl Operator for DiffuseNode {
-    fn start(&mut self) -> Result<(), BoxError> {
-        self.diffusion = Some(self.setup.config.open_diffusion(&self.setup.ctx)?);
-        Ok(())
-    }
-
     fn process(&mut self, _port: usize, frame: Frame, out: &mut Emitter) -> Result<(), BoxError> {
         let view = frame.into_perturbation()?;
         self.pending.push(view);

@@ -17,7 +17,7 @@ pub use metrics::{EdgeMetrics, NodeFailure, NodeMetrics, RunReport, RunWarning};
 
 use crate::frame::Frame;
 use crate::graph::Graph;
-use crate::operator::{BoxError, Built, Mode, NodeContext, Outcome, Produced};
+use crate::operator::{BoxError, Mode, NodeContext, Outcome, Produced, Running};
 use crate::transport::{self, EdgeReceiver, Emitter, NodeCounters, SendError};
 
 /// A run that could not start.
@@ -122,7 +122,7 @@ pub fn error_chain(error: &(dyn std::error::Error + 'static)) -> String {
 }
 
 struct NodeRun {
-    built: Built,
+    node: Running,
     /// Workers of a per-frame node (1: on the node's own thread).
     workers: usize,
     emitter: Emitter,
@@ -132,7 +132,8 @@ struct NodeRun {
 
 /// What a node thread hands back: the operator (to finish), and its timing.
 struct NodeDone {
-    built: Option<Built>,
+    /// None once finished, or when its thread died.
+    node: Option<Running>,
     /// Workers the node ran on (1 for all but per-frame nodes).
     workers: usize,
     busy: Duration,
@@ -171,15 +172,15 @@ fn run_with(
         interrupt_ends: graph.interrupt_ends,
         failures: Mutex::new(Vec::new()),
     });
-    let built = build_nodes(graph, description)?;
+    let nodes = build_nodes(graph, description)?;
     if let Some(on_started) = options.on_started.take() {
         on_started();
     }
-    let expected = built
+    let expected = nodes
         .iter()
-        .map(|b| match b {
-            Built::Source(s) => s.expected_items(),
-            Built::Operator(_) | Built::PerFrame(_) => Some(0),
+        .map(|n| match n {
+            Running::Source(s) => s.expected_items(),
+            Running::Operator(_) | Running::PerFrame(_) => Some(0),
         })
         .sum::<Option<u64>>();
     let (wiring, senders, receivers) = Wiring::of(graph);
@@ -187,7 +188,7 @@ fn run_with(
         .map(|i| node_workers(graph, i))
         .collect();
     let mut runs = node_runs(
-        built,
+        nodes,
         &workers,
         senders,
         receivers,
@@ -250,9 +251,14 @@ fn run_with(
     Ok(report)
 }
 
-/// Builds every node from its declaration, then starts them all (files opened, models
-/// loaded) before any runs.
-fn build_nodes(graph: &Graph, description: Arc<serde_json::Value>) -> Result<Vec<Built>, RunError> {
+/// Builds every node from its declaration, then starts them all in graph order (files opened,
+/// models loaded: each unstarted node hands back its running one) before any runs. A start
+/// that fails drops the nodes started before it, which removes their `.partial` outputs and
+/// touches nothing already committed.
+fn build_nodes(
+    graph: &Graph,
+    description: Arc<serde_json::Value>,
+) -> Result<Vec<Running>, RunError> {
     let mut built = Vec::with_capacity(graph.nodes.len());
     for (index, node) in graph.nodes.iter().enumerate() {
         let ctx = NodeContext {
@@ -273,19 +279,16 @@ fn build_nodes(graph: &Graph, description: Arc<serde_json::Value>) -> Result<Vec
             })?;
         built.push(b);
     }
-    for (node, b) in graph.nodes.iter().zip(built.iter_mut()) {
-        let result = match b {
-            Built::Source(s) => s.start(),
-            Built::Operator(o) => o.start(),
-            Built::PerFrame(p) => crate::operator::Operator::start(p),
-        };
-        result.map_err(|source| RunError::Start {
+    let mut started = Vec::with_capacity(built.len());
+    for (node, b) in graph.nodes.iter().zip(built) {
+        let running = b.start().map_err(|source| RunError::Start {
             node: node.name.clone(),
             op: node.op.name.to_owned(),
             source,
         })?;
+        started.push(running);
     }
-    Ok(built)
+    Ok(started)
 }
 
 /// Senders of each node, grouped by output port.
@@ -344,23 +347,23 @@ impl Wiring {
     }
 }
 
-/// Hands each built node its emitter and inputs.
+/// Hands each started node its emitter and inputs.
 fn node_runs(
-    built: Vec<Built>,
+    started: Vec<Running>,
     workers: &[usize],
     senders: Vec<NodeSenders>,
     receivers: Vec<NodeReceivers>,
     counters: &[Arc<NodeCounters>],
     shared: &Shared,
 ) -> Vec<NodeRun> {
-    built
+    started
         .into_iter()
         .zip(senders)
         .zip(receivers)
         .zip(counters)
         .zip(workers)
-        .map(|((((b, ports), inputs), c), w)| NodeRun {
-            built: b,
+        .map(|((((node, ports), inputs), c), w)| NodeRun {
+            node,
             workers: *w,
             emitter: Emitter::new(ports, shared.failed.clone(), c.clone()),
             inputs,
@@ -439,7 +442,7 @@ fn run_nodes(
         .into_iter()
         .map(|h| {
             h.join().unwrap_or(NodeDone {
-                built: None,
+                node: None,
                 workers: 1,
                 busy: Duration::ZERO,
                 blocked: Duration::ZERO,
@@ -459,10 +462,8 @@ fn finish_nodes(
     let mut written = Vec::new();
     for &i in &graph.order {
         let node = &graph.nodes[i];
-        let finished = match results[i].built.take() {
-            Some(Built::Source(s)) => s.finish(outcome),
-            Some(Built::Operator(o)) => o.finish(outcome),
-            Some(Built::PerFrame(p)) => p.finish(outcome),
+        let finished = match results[i].node.take() {
+            Some(running) => running.finish(outcome),
             None => Ok(Vec::new()),
         };
         match finished {
@@ -546,13 +547,15 @@ fn node_metrics(graph: &Graph, wiring: &Wiring, results: &[NodeDone]) -> Vec<Nod
 /// The body of one node's thread.
 fn run_node(name: &str, op: &str, mut run: NodeRun, shared: &Shared) -> NodeDone {
     let mut time = Timing::default();
-    let workers = match &run.built {
-        Built::PerFrame(_) => run.workers.max(1),
+    let workers = match &run.node {
+        Running::PerFrame(_) => run.workers.max(1),
         _ => 1,
     };
-    let result = catch_unwind(AssertUnwindSafe(|| match &mut run.built {
-        Built::Source(source) => source_loop(source.as_mut(), &mut run.emitter, shared, &mut time),
-        Built::PerFrame(node) if workers > 1 => parallel::per_frame_loop(
+    let result = catch_unwind(AssertUnwindSafe(|| match &mut run.node {
+        Running::Source(source) => {
+            source_loop(source.as_mut(), &mut run.emitter, shared, &mut time)
+        }
+        Running::PerFrame(node) if workers > 1 => parallel::per_frame_loop(
             name,
             node,
             workers,
@@ -564,7 +567,7 @@ fn run_node(name: &str, op: &str, mut run: NodeRun, shared: &Shared) -> NodeDone
             shared,
             &mut time,
         ),
-        Built::PerFrame(node) => operator_loop(
+        Running::PerFrame(node) => operator_loop(
             node,
             &mut run.emitter,
             &run.inputs,
@@ -572,7 +575,7 @@ fn run_node(name: &str, op: &str, mut run: NodeRun, shared: &Shared) -> NodeDone
             shared,
             &mut time,
         ),
-        Built::Operator(operator) => operator_loop(
+        Running::Operator(operator) => operator_loop(
             operator.as_mut(),
             &mut run.emitter,
             &run.inputs,
@@ -591,9 +594,9 @@ fn run_node(name: &str, op: &str, mut run: NodeRun, shared: &Shared) -> NodeDone
         shared.fail(name, op, e);
     }
     // Dropping the emitter and receivers here ends this node's edges for its neighbours.
-    let NodeRun { built, .. } = run;
+    let NodeRun { node, .. } = run;
     NodeDone {
-        built: Some(built),
+        node: Some(node),
         workers,
         busy: time.busy.saturating_sub(time.blocked),
         blocked: time.blocked,

@@ -17,7 +17,7 @@ use serde::{Deserialize, Serialize};
 use crate::frame::Frame;
 use crate::graph::{EdgeDecl, Graph, NodeDecl, Process};
 use crate::operator::{
-    BoxError, Built, NodeContext, OpSpec, Operator, OperatorKind, Produced, Source,
+    BoxError, Built, NodeContext, OpSpec, Operator, OperatorKind, Produced, Running, Source,
 };
 use crate::transport::shm::edge::{Delivery, EdgeSample, EdgeService, encode_frame};
 use crate::transport::shm::{PublisherState, ShmPublisher, ShmSubscriber};
@@ -316,29 +316,36 @@ impl OperatorKind for FromProcess {
     const OUTPUTS: &'static [crate::operator::PortSpec] = &[];
 
     fn build(config: ProxyConfig, _ctx: &NodeContext) -> Result<Built, BoxError> {
-        Ok(Built::Source(Box::new(FromProcessNode {
-            edges: config
+        Ok(Built::unstarted(move || {
+            let edges = config
                 .edges
                 .into_iter()
-                .map(|e| Incoming {
-                    service: e.service(),
-                    port: e.port,
-                    subscriber: None,
-                    ended: false,
-                    next_sequence: 0,
-                    peer_alive: false,
+                .map(|e| {
+                    let service = e.service();
+                    Ok(Incoming {
+                        subscriber: ShmSubscriber::open_edge(&service)?,
+                        service,
+                        port: e.port,
+                        ended: false,
+                        next_sequence: 0,
+                        peer_alive: false,
+                    })
                 })
-                .collect(),
-            last_frame: Instant::now(),
-            last_check: Instant::now(),
-        })))
+                .collect::<Result<_, BoxError>>()?;
+            Ok(Running::Source(Box::new(FromProcessNode {
+                edges,
+                last_frame: Instant::now(),
+                last_check: Instant::now(),
+            })))
+        }))
     }
 }
 
+/// An edge from another process, subscribed to since the proxy started.
 struct Incoming {
     service: EdgeService,
     port: usize,
-    subscriber: Option<ShmSubscriber>,
+    subscriber: ShmSubscriber,
     ended: bool,
     /// The edge sequence the next frame should carry; a higher one means the overwriting
     /// queue dropped the frames between.
@@ -353,20 +360,10 @@ struct FromProcessNode {
 }
 
 impl Source for FromProcessNode {
-    fn start(&mut self) -> Result<(), BoxError> {
-        for edge in &mut self.edges {
-            edge.subscriber = Some(ShmSubscriber::open_edge(&edge.service)?);
-        }
-        Ok(())
-    }
-
     fn produce(&mut self, out: &mut Emitter) -> Result<Produced, BoxError> {
         let mut received = false;
         for edge in self.edges.iter_mut().filter(|e| !e.ended) {
-            let Some(subscriber) = edge.subscriber.as_ref() else {
-                return Err("from-process used before start".into());
-            };
-            match subscriber.receive_frame() {
+            match edge.subscriber.receive_frame() {
                 Ok(Some((_, EdgeSample::End))) => edge.ended = true,
                 Ok(Some((sequence, EdgeSample::Frame(frame)))) => {
                     received = true;
@@ -396,10 +393,7 @@ impl Source for FromProcessNode {
         if self.last_frame.elapsed() >= PEER_CHECK && self.last_check.elapsed() >= PEER_CHECK {
             self.last_check = Instant::now();
             for edge in self.edges.iter_mut().filter(|e| !e.ended) {
-                let Some(subscriber) = edge.subscriber.as_ref() else {
-                    continue;
-                };
-                match subscriber.publishers() {
+                match edge.subscriber.publishers() {
                     PublisherState::Died if edge.peer_alive => {
                         edge.peer_alive = false;
                         let what = format!(
@@ -430,25 +424,30 @@ impl OperatorKind for ToProcess {
     const OUTPUTS: &'static [crate::operator::PortSpec] = &[];
 
     fn build(config: ProxyConfig, _ctx: &NodeContext) -> Result<Built, BoxError> {
-        Ok(Built::Operator(Box::new(ToProcessNode {
-            edges: config
+        Ok(Built::unstarted(move || {
+            let edges = config
                 .edges
                 .into_iter()
-                .map(|e| Outgoing {
-                    service: e.service(),
-                    port: e.port,
-                    publisher: None,
-                    sequence: 0,
+                .map(|e| {
+                    let service = e.service();
+                    Ok(Outgoing {
+                        publisher: ShmPublisher::open_edge(&service)?,
+                        service,
+                        port: e.port,
+                        sequence: 0,
+                    })
                 })
-                .collect(),
-        })))
+                .collect::<Result<_, BoxError>>()?;
+            Ok(Running::Operator(Box::new(ToProcessNode { edges })))
+        }))
     }
 }
 
+/// An edge to another process, published on since the proxy started.
 struct Outgoing {
     service: EdgeService,
     port: usize,
-    publisher: Option<ShmPublisher>,
+    publisher: ShmPublisher,
     sequence: u64,
 }
 
@@ -466,9 +465,7 @@ impl Outgoing {
         what: &'static str,
         publish: impl Fn(&ShmPublisher) -> Result<Delivery, crate::transport::shm::ShmError>,
     ) -> Result<(), BoxError> {
-        let Some(publisher) = self.publisher.as_ref() else {
-            return Err("to-process used before start".into());
-        };
+        let publisher = &self.publisher;
         let block = self.service.policy == EdgePolicy::Block;
         loop {
             if out.is_stopping() || interrupted() {
@@ -497,13 +494,6 @@ impl Outgoing {
 }
 
 impl Operator for ToProcessNode {
-    fn start(&mut self) -> Result<(), BoxError> {
-        for edge in &mut self.edges {
-            edge.publisher = Some(ShmPublisher::open_edge(&edge.service)?);
-        }
-        Ok(())
-    }
-
     fn process(&mut self, port: usize, frame: Frame, out: &mut Emitter) -> Result<(), BoxError> {
         let Some(edge) = self.edges.iter_mut().find(|e| e.port == port) else {
             return Err(format!("to-process: no edge on input {port}").into());

@@ -21,7 +21,7 @@ use crate::frame::{
 };
 use crate::operator::{
     BoxError, Built, FilterReason, Mode, NodeContext, OperatorKind, ParamProblem, PortSpec,
-    Produced, Source,
+    Produced, Running, Source,
 };
 pub mod frames;
 
@@ -188,19 +188,15 @@ impl OperatorKind for GstSource {
     }
 
     fn build(config: Self::Config, ctx: &NodeContext) -> Result<Built, BoxError> {
-        Ok(Built::Source(Box::new(GstSourceNode {
+        let plan = GstSourcePlan {
             log: Arc::from(format!("gst:{}", ctx.node)),
             topic: Arc::from(ctx.node.as_str()),
             mode: ctx.mode,
             config,
-            running: None,
-            latest: Arc::new(Latest::default()),
-            last_frame: None,
-            last_sequence: 0,
-            received: 0,
-            superseded_reported: 0,
-            offset: None,
-        })))
+        };
+        Ok(Built::unstarted(move || {
+            Ok(Running::Source(Box::new(plan.play()?)))
+        }))
     }
 }
 
@@ -325,20 +321,31 @@ impl Latest {
     }
 }
 
-struct Running {
+/// The pipeline as it plays.
+struct Playing {
     pipeline: gst::Pipeline,
     appsink: gst_app::AppSink,
     bus: gst::Bus,
 }
 
+/// A `gst-source` until it starts: what playing its pipeline and naming its frames needs.
+struct GstSourcePlan {
+    config: GstSourceConfig,
+    mode: Mode,
+    log: Arc<str>,
+    topic: Arc<str>,
+}
+
+/// A started `gst-source`: its pipeline playing.
 struct GstSourceNode {
     config: GstSourceConfig,
     mode: Mode,
     log: Arc<str>,
     topic: Arc<str>,
-    running: Option<Running>,
+    playing: Playing,
     latest: Arc<Latest>,
-    last_frame: Option<Instant>,
+    /// When the last frame came; before the first, when the pipeline started playing.
+    last_frame: Instant,
     last_sequence: u64,
     received: u64,
     superseded_reported: u64,
@@ -385,19 +392,10 @@ fn read_bus(bus: &gst::Bus) -> BusNews {
     BusNews::Nothing
 }
 
-impl GstSourceNode {
-    /// A hold stamped now, named after the latest frame.
-    fn hold(&self, reason: HoldReason) -> Frame {
-        let origin = FrameOrigin {
-            log: self.log.clone(),
-            topic: self.topic.clone(),
-            sequence: self.last_sequence,
-            stamp_nanos: wall_clock_nanos(),
-        };
-        Frame::Action(Arc::new(Action::hold(origin, reason)))
-    }
-
-    fn play(&mut self) -> Result<(), GstSourceError> {
+impl GstSourcePlan {
+    /// Plays the pipeline: the running source, holding it.
+    fn play(self) -> Result<GstSourceNode, GstSourceError> {
+        let latest = Arc::new(Latest::default());
         let (pipeline, appsink) = open(&self.config.pipeline, self.config.appsink.as_deref())?;
         appsink.set_sync(self.config.sync);
         match self.mode {
@@ -407,8 +405,7 @@ impl GstSourceNode {
                 appsink.set_drop(false);
             }
             Mode::Online => {
-                let latest = self.latest.clone();
-                let ended = self.latest.clone();
+                let (latest, ended) = (latest.clone(), latest.clone());
                 appsink.set_callbacks(
                     gst_app::AppSinkCallbacks::builder()
                         .new_sample(move |sink| {
@@ -441,12 +438,36 @@ impl GstSourceNode {
                 detail: e.to_string(),
             });
         }
-        self.running = Some(Running {
-            pipeline,
-            appsink,
-            bus,
-        });
-        Ok(())
+        Ok(GstSourceNode {
+            config: self.config,
+            mode: self.mode,
+            log: self.log,
+            topic: self.topic,
+            playing: Playing {
+                pipeline,
+                appsink,
+                bus,
+            },
+            latest,
+            last_frame: Instant::now(),
+            last_sequence: 0,
+            received: 0,
+            superseded_reported: 0,
+            offset: None,
+        })
+    }
+}
+
+impl GstSourceNode {
+    /// A hold stamped now, named after the latest frame.
+    fn hold(&self, reason: HoldReason) -> Frame {
+        let origin = FrameOrigin {
+            log: self.log.clone(),
+            topic: self.topic.clone(),
+            sequence: self.last_sequence,
+            stamp_nanos: wall_clock_nanos(),
+        };
+        Frame::Action(Arc::new(Action::hold(origin, reason)))
     }
 
     /// The wall clock's lead over the pipeline clock, read again once a second; a reading
@@ -482,9 +503,7 @@ impl GstSourceNode {
                 .downcast_ref::<gst::ClockTime>()?
                 .to_running_time(pts)
         });
-        let Some(pipeline) = self.running.as_ref().map(|r| r.pipeline.clone()) else {
-            return wall_clock_nanos();
-        };
+        let pipeline = &self.playing.pipeline;
         match (running_time, pipeline.base_time(), pipeline.clock()) {
             (Some(running_time), Some(base), Some(clock)) => {
                 let offset = self.offset(&clock);
@@ -581,8 +600,8 @@ impl GstSourceNode {
     fn next_sample(&mut self, out: &mut Emitter) -> Option<(u64, gst::Sample)> {
         match self.mode {
             Mode::Offline => {
-                let running = self.running.as_ref()?;
-                let sample = running
+                let sample = self
+                    .playing
                     .appsink
                     .try_pull_sample(gst::ClockTime::from_nseconds(POLL.as_nanos() as u64))?;
                 Some((self.received, sample))
@@ -608,32 +627,18 @@ impl GstSourceNode {
 
     fn ended(&self) -> bool {
         match self.mode {
-            Mode::Offline => self.running.as_ref().is_none_or(|r| r.appsink.is_eos()),
+            Mode::Offline => self.playing.appsink.is_eos(),
             Mode::Online => self.latest.eos.load(Ordering::Relaxed),
-        }
-    }
-
-    fn stop(&mut self) {
-        if let Some(running) = self.running.take() {
-            let _ = running.pipeline.set_state(gst::State::Null);
         }
     }
 }
 
 impl Source for GstSourceNode {
-    fn start(&mut self) -> Result<(), BoxError> {
-        self.play()?;
-        self.last_frame = Some(Instant::now());
-        Ok(())
-    }
-
     fn produce(&mut self, out: &mut Emitter) -> Result<Produced, BoxError> {
         if self.config.max_frames > 0 && self.received >= self.config.max_frames {
             return Ok(Produced::Done);
         }
-        let Some(bus) = self.running.as_ref().map(|r| r.bus.clone()) else {
-            return Err("gst-source used before start".into());
-        };
+        let bus = self.playing.bus.clone();
         let mut ended = false;
         match read_bus(&bus) {
             BusNews::Nothing => {}
@@ -641,11 +646,9 @@ impl Source for GstSourceNode {
             BusNews::Failed(e) => return self.fail(e, out),
         }
         if let Some((sequence, sample)) = self.next_sample(out) {
-            let Some(appsink) = self.running.as_ref().map(|r| r.appsink.name().to_string()) else {
-                return Err("gst-source used before start".into());
-            };
+            let appsink = self.playing.appsink.name().to_string();
             self.received += 1;
-            self.last_frame = Some(Instant::now());
+            self.last_frame = Instant::now();
             self.last_sequence = sequence;
             match self.frame(&appsink, &sample, sequence)? {
                 Ok((port, frame)) => out.emit(port, frame)?,
@@ -667,7 +670,7 @@ impl Source for GstSourceNode {
             }
             return Ok(Produced::Done);
         }
-        let idle = self.last_frame.map_or(Duration::ZERO, |t| t.elapsed());
+        let idle = self.last_frame.elapsed();
         let limit = if self.received == 0 {
             self.config.first_frame_secs
         } else {
@@ -678,19 +681,13 @@ impl Source for GstSourceNode {
         }
         Ok(Produced::More)
     }
-
-    fn finish(
-        mut self: Box<Self>,
-        _outcome: crate::operator::Outcome,
-    ) -> Result<Vec<crate::operator::Written>, BoxError> {
-        self.stop();
-        Ok(Vec::new())
-    }
 }
 
+/// The pipeline stops however the node ends: finished (`finish` takes the node), or dropped
+/// unrun because another node failed to start.
 impl Drop for GstSourceNode {
     fn drop(&mut self) {
-        self.stop();
+        let _ = self.playing.pipeline.set_state(gst::State::Null);
     }
 }
 
@@ -733,7 +730,7 @@ mod tests {
         false
     }
 
-    fn node(pipeline: &str, mode: Mode) -> GstSourceNode {
+    fn plan(pipeline: &str, mode: Mode) -> GstSourcePlan {
         let mut ctx = crate::operator::test_context("camera", vec![]);
         ctx.mode = mode;
         let config = GstSourceConfig {
@@ -744,21 +741,14 @@ mod tests {
             first_frame_secs: 0.0,
             max_frames: 0,
         };
-        let Ok(Built::Source(_)) = GstSource::build(config.clone(), &ctx) else {
-            panic!("gst-source builds a source");
+        let Ok(Built::Unstarted(_)) = GstSource::build(config.clone(), &ctx) else {
+            panic!("gst-source builds a source that plays its pipeline when it starts");
         };
-        GstSourceNode {
+        GstSourcePlan {
             config,
             mode,
             log: Arc::from("gst:camera"),
             topic: Arc::from("camera"),
-            running: None,
-            latest: Arc::new(Latest::default()),
-            last_frame: None,
-            last_sequence: 0,
-            received: 0,
-            superseded_reported: 0,
-            offset: None,
         }
     }
 
@@ -768,11 +758,12 @@ mod tests {
         if !gstreamer_or_skip(test, &["videotestsrc", "appsink"]) {
             return;
         }
-        let mut camera = node(
+        let mut camera = plan(
             "videotestsrc is-live=true ! video/x-raw,format=RGB,width=32,height=24,framerate=100/1 ! appsink",
             Mode::Online,
-        );
-        camera.start().unwrap();
+        )
+        .play()
+        .unwrap();
         // Nothing is taken while ten frames arrive: whatever the machine's speed, all but the
         // newest were replaced.
         let waited = Instant::now();
@@ -809,11 +800,12 @@ mod tests {
         if !gstreamer_or_skip(test, &["videotestsrc", "appsink"]) {
             return;
         }
-        let mut camera = node(
+        let mut camera = plan(
             "videotestsrc num-buffers=25 ! video/x-raw,format=GRAY8,width=8,height=6,framerate=30/1 ! appsink",
             Mode::Offline,
-        );
-        camera.start().unwrap();
+        )
+        .play()
+        .unwrap();
         let (mut out, outputs, counters) = Emitter::capture(GstSource::OUTPUTS.len());
         while camera.produce(&mut out).unwrap() == Produced::More {}
         let stamps: Vec<(u64, u64)> = outputs[RAW]

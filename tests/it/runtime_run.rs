@@ -7,7 +7,7 @@ use std::time::Duration;
 
 use dmdflow::graph::{self, Override, validate};
 use dmdflow::operator::Outcome;
-use dmdflow::runtime::{RunOptions, RunReport, run};
+use dmdflow::runtime::{RunError, RunOptions, RunReport, run};
 
 fn fanout_graph(dir: &Path) -> String {
     format!(
@@ -141,6 +141,44 @@ fn a_failing_node_stops_the_run_with_its_name_and_leaves_no_output() {
     assert!(!out.join("frames.jsonl").exists());
     assert!(!out.join("frames.jsonl.partial").exists());
     assert!(report.written.is_empty());
+}
+
+#[test]
+fn a_node_that_cannot_start_stops_the_run_by_name_and_what_started_before_it_leaves_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let kept = dir.path().join("frames.jsonl");
+    std::fs::write(&kept, "an earlier run's line\n").unwrap();
+    // A file where `late`'s folder would be: its output cannot be created.
+    std::fs::write(dir.path().join("blocker"), "").unwrap();
+    let text = format!(
+        "[nodes.src]\nop = \"test-pattern\"\ncount = 5\nwidth = 8\nheight = 8\n\
+         [nodes.early]\nop = \"frame-log\"\npath = \"{}\"\ninputs.frames = \"src.image\"\n\
+         [nodes.late]\nop = \"frame-log\"\npath = \"{}\"\ninputs.frames = \"src.image\"\n",
+        kept.display(),
+        dir.path().join("blocker/frames.jsonl").display()
+    );
+    let g = validate("t.toml", &text, Path::new("t.toml"), &[]).unwrap_or_else(|r| panic!("{r}"));
+    let position = |name: &str| g.nodes.iter().position(|n| n.name == name);
+    assert!(position("early") < position("late"), "`early` starts first");
+    let error = match run(&g, RunOptions::default()) {
+        Err(error) => error,
+        Ok(report) => panic!("the run went ahead: {:?}", report.outcome),
+    };
+    assert!(
+        matches!(&error, RunError::Start { node, .. } if node == "late"),
+        "{error}"
+    );
+    let message = error.to_string();
+    assert!(
+        message.starts_with("node `late` (frame-log): cannot start: "),
+        "{message}"
+    );
+    // `early` had started (its `.partial` open); dropped unrun, it leaves the earlier file be.
+    assert_eq!(
+        std::fs::read_to_string(&kept).unwrap(),
+        "an earlier run's line\n"
+    );
+    assert!(!dir.path().join("frames.jsonl.partial").exists());
 }
 
 #[test]

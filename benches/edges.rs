@@ -277,9 +277,7 @@ fn bare_factory(
 fn bare(s: &Settings) -> PathResult {
     set_log_level(LogLevel::Error);
     let name = format!("dmdflow/bench/edges/bare/{}", std::process::id());
-    let node = NodeBuilder::new()
-        .create::<BareService>()
-        .expect("a node");
+    let node = NodeBuilder::new().create::<BareService>().expect("a node");
     let factory = bare_factory(&node, &name);
     let publisher = factory
         .publisher_builder()
@@ -324,14 +322,9 @@ fn child(mode: &str, service: &str, frames: u64) {
     match mode {
         "bare" => {
             set_log_level(LogLevel::Error);
-            let node = NodeBuilder::new()
-                .create::<BareService>()
-                .expect("a node");
+            let node = NodeBuilder::new().create::<BareService>().expect("a node");
             let factory = bare_factory(&node, service);
-            let subscriber = factory
-                .subscriber_builder()
-                .create()
-                .expect("a subscriber");
+            let subscriber = factory.subscriber_builder().create().expect("a subscriber");
             ready();
             while (received.len() as u64) < frames && started.elapsed() < CONSUMER_LIMIT {
                 match subscriber.receive().expect("receive") {

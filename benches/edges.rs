@@ -5,15 +5,15 @@
 //! - **across processes**: the graph's shared-memory edge as `to-process` and `from-process`
 //!   use it (`ShmPublisher::open_edge` + `publish_frame`, `ShmSubscriber::open_edge` +
 //!   `receive_frame`, the frame decoded with its pixels left in the sample), consumer in a
-//!   child process; once spinning on the queue, once polling as `from-process` does (a
-//!   200 us sleep when nothing waits);
+//!   child process; once spinning on the queue, once waiting as `from-process` does (on the
+//!   edge's iceoryx2 wake-up event, woken by the producer's send);
 //! - **iceoryx2 bare**: its own publish/subscribe of a byte slice, loan, write, send,
 //!   receive, consumer in a child process: the floor the edge is measured against.
 //!
 //! Every path writes the frame's pixels once (into a new buffer in one process, into the
 //! loaned sample across processes). Per frame, on the wall clock (the same clock in both
-//! processes): `write` is the producer's write and send, `hand-over` the send's end to the
-//! consumer holding the frame, `total` the two. Consumers read the first and last pixel in
+//! processes): `write` is the producer's write of the pixels, `hand-over` from just before
+//! the send to the consumer holding the frame, `total` the two. Consumers read the first and last pixel in
 //! place. For scale, dora-rs publishes 889 us for a 4 MB message between two of its nodes
 //! (its own benchmark, on its own machine; not re-measured here).
 //!
@@ -35,8 +35,8 @@ use iceoryx2::prelude::*;
 const WIDTH: u32 = 2048;
 const HEIGHT: u32 = 1024;
 const BYTES: usize = WIDTH as usize * HEIGHT as usize * 3;
-/// What `from-process` sleeps when no frame waits (`runtime::process`).
-const PROXY_POLL: Duration = Duration::from_micros(200);
+/// How long `from-process` waits on its edge's wake-up at a time (`runtime::process`).
+const PROXY_WAIT: Duration = Duration::from_millis(10);
 /// How long a consumer waits for all its frames.
 const CONSUMER_LIMIT: Duration = Duration::from_secs(120);
 
@@ -71,14 +71,15 @@ fn settings(args: &[String]) -> Settings {
     s
 }
 
-/// Per frame: when the producer began writing it and when its send returned.
+/// Per frame: when the producer began writing it and when it sent it (the pixels written).
 struct Sent {
     began: u64,
     sent: u64,
 }
 
-/// Per frame: when the consumer held it.
-type Received = Vec<u64>;
+/// Per frame: when the producer sent it as the sample says (0 where it does not), and when
+/// the consumer held it.
+type Received = Vec<(u64, u64)>;
 
 #[derive(serde::Serialize)]
 struct Summary {
@@ -108,21 +109,14 @@ struct PathResult {
 fn result(path: &'static str, sent: &[Sent], received: &Received) -> PathResult {
     assert_eq!(sent.len(), received.len(), "{path}: frames lost");
     let us = |from: u64, to: u64| to.saturating_sub(from) as f64 / 1e3;
+    // The sample's own send stamp where it carries one (taken inside the edge's publish).
+    let sent_at = |s: &Sent, r: &(u64, u64)| if r.0 > 0 { r.0 } else { s.sent };
+    let pairs = || sent.iter().zip(received);
     PathResult {
         path,
-        write: summary(sent.iter().map(|s| us(s.began, s.sent)).collect()),
-        hand_over: summary(
-            sent.iter()
-                .zip(received)
-                .map(|(s, &r)| us(s.sent, r))
-                .collect(),
-        ),
-        total: summary(
-            sent.iter()
-                .zip(received)
-                .map(|(s, &r)| us(s.began, r))
-                .collect(),
-        ),
+        write: summary(pairs().map(|(s, r)| us(s.began, sent_at(s, r))).collect()),
+        hand_over: summary(pairs().map(|(s, r)| us(sent_at(s, r), r.1)).collect()),
+        total: summary(pairs().map(|(s, r)| us(s.began, r.1)).collect()),
     }
 }
 
@@ -157,18 +151,21 @@ fn in_process(s: &Settings) -> PathResult {
     let (mut emitter, mut receivers, _) = Emitter::capture(1);
     let rx = receivers.remove(0);
     let frames = s.frames;
-    let consumer = std::thread::spawn(move || {
-        let mut received = Vec::new();
-        let mut touched = 0u64;
-        for _ in 0..frames {
-            let frame = rx.recv().expect("a frame");
-            received.push(wall_clock_nanos());
-            let pixels = frame.payload_bytes().expect("pixels");
-            touched += u64::from(pixels[0]) + u64::from(pixels[pixels.len() - 1]);
-        }
-        std::hint::black_box(touched);
-        received
-    });
+    let consumer = std::thread::Builder::new()
+        .name("bench-consumer".into())
+        .spawn(move || {
+            let mut received = Vec::new();
+            let mut touched = 0u64;
+            for _ in 0..frames {
+                let frame = rx.recv().expect("a frame");
+                received.push((0, wall_clock_nanos()));
+                let pixels = frame.payload_bytes().expect("pixels");
+                touched += u64::from(pixels[0]) + u64::from(pixels[pixels.len() - 1]);
+            }
+            std::hint::black_box(touched);
+            received
+        })
+        .expect("start the consumer thread");
     let source = vec![7u8; BYTES];
     let period = Duration::from_secs_f64(1.0 / s.rate_hz);
     let started = Instant::now();
@@ -178,13 +175,10 @@ fn in_process(s: &Settings) -> PathResult {
         let began = wall_clock_nanos();
         let mut pixels = source.clone();
         pixels[0] = i as u8;
-        emitter
-            .emit(0, image(bytes::Bytes::from(pixels), i))
-            .expect("emit");
-        sent.push(Sent {
-            began,
-            sent: wall_clock_nanos(),
-        });
+        let frame = image(bytes::Bytes::from(pixels), i);
+        let at = wall_clock_nanos();
+        emitter.emit(0, frame).expect("emit");
+        sent.push(Sent { began, sent: at });
     }
     let received = consumer.join().expect("the consumer thread");
     result("in one process (runtime edge)", &sent, &received)
@@ -221,14 +215,20 @@ fn received_from(child: std::process::Child) -> Received {
     assert!(out.status.success(), "the consumer failed");
     String::from_utf8_lossy(&out.stdout)
         .split_whitespace()
-        .map(|n| n.parse().expect("a time"))
+        .map(|pair| {
+            let (sent, received) = pair.split_once(':').expect("sent:received");
+            (
+                sent.parse().expect("a time"),
+                received.parse().expect("a time"),
+            )
+        })
         .collect()
 }
 
-/// The graph's shared-memory edge, consumer in a child process spinning (`spin`) or polling
+/// The graph's shared-memory edge, consumer in a child process spinning (`spin`) or waiting
 /// as `from-process` does.
 fn across_processes(s: &Settings, spin: bool) -> PathResult {
-    let mode = if spin { "edge-spin" } else { "edge-poll" };
+    let mode = if spin { "edge-spin" } else { "edge-wait" };
     let service = edge_service(mode);
     let publisher = ShmPublisher::open_edge(&service).expect("open the edge");
     let name = format!("{}|{}|{}", service.graph, service.edge, service.fingerprint);
@@ -246,16 +246,14 @@ fn across_processes(s: &Settings, spin: bool) -> PathResult {
         let began = wall_clock_nanos();
         let wire = encode_frame(&frame, i).expect("an image crosses");
         publisher.publish_frame(&wire).expect("publish");
-        sent.push(Sent {
-            began,
-            sent: wall_clock_nanos(),
-        });
+        // The send time the consumer reads from the sample replaces this one.
+        sent.push(Sent { began, sent: 0 });
     }
     let received = received_from(child);
     let path = if spin {
         "across processes (graph edge, consumer spinning)"
     } else {
-        "across processes (graph edge, consumer polling as from-process)"
+        "across processes (graph edge, consumer waiting as from-process)"
     };
     result(path, &sent, &received)
 }
@@ -298,11 +296,9 @@ fn bare(s: &Settings) -> PathResult {
         let began = wall_clock_nanos();
         let sample = publisher.loan_slice_uninit(BYTES).expect("loan");
         let sample = sample.write_from_slice(&source);
+        let at = wall_clock_nanos();
         sample.send().expect("send");
-        sent.push(Sent {
-            began,
-            sent: wall_clock_nanos(),
-        });
+        sent.push(Sent { began, sent: at });
     }
     let received = received_from(child);
     result("iceoryx2 bare publish/subscribe", &sent, &received)
@@ -314,7 +310,7 @@ fn child(mode: &str, service: &str, frames: u64) {
     let mut received: Received = Vec::new();
     let mut touched = 0u64;
     let started = Instant::now();
-    let mut ready = || {
+    let ready = || {
         let mut out = std::io::stdout();
         writeln!(out, "ready").expect("stdout");
         out.flush().expect("stdout");
@@ -329,7 +325,7 @@ fn child(mode: &str, service: &str, frames: u64) {
             while (received.len() as u64) < frames && started.elapsed() < CONSUMER_LIMIT {
                 match subscriber.receive().expect("receive") {
                     Some(sample) => {
-                        received.push(wall_clock_nanos());
+                        received.push((0, wall_clock_nanos()));
                         let pixels = sample.payload();
                         touched += u64::from(pixels[0]) + u64::from(pixels[pixels.len() - 1]);
                     }
@@ -337,7 +333,7 @@ fn child(mode: &str, service: &str, frames: u64) {
                 }
             }
         }
-        "edge-spin" | "edge-poll" => {
+        "edge-spin" | "edge-wait" => {
             let mut parts = service.split('|');
             let (graph, edge, fingerprint) = (
                 parts.next().unwrap_or_default(),
@@ -354,14 +350,16 @@ fn child(mode: &str, service: &str, frames: u64) {
             let subscriber = ShmSubscriber::open_edge(&service).expect("open the edge");
             ready();
             while (received.len() as u64) < frames && started.elapsed() < CONSUMER_LIMIT {
-                match subscriber.receive_frame().expect("receive") {
-                    Some((_, EdgeSample::Frame(frame))) => {
-                        received.push(wall_clock_nanos());
+                match subscriber.receive_frame_sent().expect("receive") {
+                    Some((_, sent, EdgeSample::Frame(frame))) => {
+                        received.push((sent, wall_clock_nanos()));
                         let pixels = frame.payload_bytes().expect("pixels");
                         touched += u64::from(pixels[0]) + u64::from(pixels[pixels.len() - 1]);
                     }
-                    Some((_, EdgeSample::End)) => break,
-                    None if mode == "edge-poll" => std::thread::sleep(PROXY_POLL),
+                    Some((_, _, EdgeSample::End)) => break,
+                    None if mode == "edge-wait" => {
+                        subscriber.wait_for_frame(PROXY_WAIT).expect("wait")
+                    }
                     None => std::hint::spin_loop(),
                 }
             }
@@ -369,7 +367,7 @@ fn child(mode: &str, service: &str, frames: u64) {
         other => panic!("unknown consumer `{other}`"),
     }
     std::hint::black_box(touched);
-    let text: Vec<String> = received.iter().map(u64::to_string).collect();
+    let text: Vec<String> = received.iter().map(|(s, r)| format!("{s}:{r}")).collect();
     println!("{}", text.join(" "));
 }
 

@@ -26,7 +26,11 @@ use crate::transport::{EdgePolicy, Emitter, SendError};
 /// How often a silent edge looks whether its peer is alive, and a `block` edge without a
 /// subscriber whether one came.
 const PEER_CHECK: Duration = Duration::from_millis(50);
-/// How long a source proxy sleeps when no frame is waiting.
+/// How long a source proxy with one edge waits for its producer's wake-up before it looks
+/// again on its own (whether its peer lives, whether the run stops); a frame wakes it at once.
+const WAIT: Duration = Duration::from_millis(10);
+/// How long a source proxy with several edges sleeps when none has a frame (it cannot wait
+/// on all of their wake-ups at once).
 const POLL: Duration = Duration::from_micros(200);
 
 /// A process the graph does not place any node in.
@@ -409,7 +413,11 @@ impl Source for FromProcessNode {
                 }
             }
         }
-        std::thread::sleep(POLL);
+        let open: Vec<&Incoming> = self.edges.iter().filter(|e| !e.ended).collect();
+        match open.as_slice() {
+            [only] => only.subscriber.wait_for_frame(WAIT)?,
+            _ => std::thread::sleep(POLL),
+        }
         Ok(Produced::More)
     }
 }

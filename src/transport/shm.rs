@@ -428,6 +428,8 @@ pub struct ShmPublisher {
     max_frame_bytes: usize,
     publisher: iceoryx2::port::publisher::Publisher<Service, [u8], ()>,
     factory: iceoryx2::service::port_factory::publish_subscribe::PortFactory<Service, [u8], ()>,
+    /// A graph edge's wake-up for its consumer, notified after each sample sent.
+    wake: Option<iceoryx2::port::notifier::Notifier<Service>>,
     node: Node<Service>,
 }
 
@@ -446,6 +448,7 @@ impl ShmPublisher {
             max_frame_bytes,
             publisher,
             factory,
+            wake: None,
             node,
         })
     }
@@ -589,6 +592,8 @@ pub struct ShmSubscriber {
     service: String,
     subscriber: iceoryx2::port::subscriber::Subscriber<Service, [u8], ()>,
     factory: iceoryx2::service::port_factory::publish_subscribe::PortFactory<Service, [u8], ()>,
+    /// A graph edge's wake-up, waited on while no sample is there.
+    wake: Option<iceoryx2::port::listener::Listener<Service>>,
     node: Node<Service>,
 }
 
@@ -604,6 +609,7 @@ impl ShmSubscriber {
             service: service.to_owned(),
             subscriber,
             factory,
+            wake: None,
             node,
         })
     }

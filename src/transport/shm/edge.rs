@@ -112,6 +112,21 @@ fn open_edge_service(node: &Node<Service>, edge: &EdgeService) -> Result<Factory
     }
 }
 
+/// The edge's wake-up: an iceoryx2 event service beside its samples' (`<service>/wake`), so a
+/// consumer waits for a frame in the kernel instead of polling for it.
+fn open_wake_service(
+    node: &Node<Service>,
+    edge: &EdgeService,
+) -> Result<iceoryx2::service::port_factory::event::PortFactory<Service>, ShmError> {
+    let name = format!("{}/wake", edge.service_name());
+    let service_name = ServiceName::new(&name)
+        .map_err(|e| port_error(&name, "invalid service name", format!("{e:?}")))?;
+    node.service_builder(&service_name)
+        .event()
+        .open_or_create()
+        .map_err(|e| port_error(&name, "open or create the wake-up", format!("{e:?}")))
+}
+
 /// The error for a peer whose attributes differ: the first that differs, both values.
 fn mismatch(node: &Node<Service>, service_name: &ServiceName, edge: &EdgeService) -> ShmError {
     let existing = node
@@ -208,12 +223,17 @@ impl ShmPublisher {
             }
             e => port_error(&service, "create the publisher", format!("{e:?}")),
         })?;
+        let wake = open_wake_service(&node, edge)?
+            .notifier_builder()
+            .create()
+            .map_err(|e| port_error(&service, "create the wake-up notifier", format!("{e:?}")))?;
         Ok(ShmPublisher {
             service,
             // Graph frames have no declared largest size: the slices grow as needed.
             max_frame_bytes: usize::MAX,
             publisher,
             factory,
+            wake: Some(wake),
             node,
         })
     }
@@ -278,7 +298,14 @@ impl ShmPublisher {
         sample: iceoryx2::sample_mut::SampleMut<Service, [u8], ()>,
     ) -> Result<Delivery, ShmError> {
         match sample.send() {
-            Ok(n) => Ok(Delivery::Sent(n)),
+            Ok(n) => {
+                if let Some(wake) = self.wake.as_ref().filter(|_| n > 0) {
+                    // A lost wake-up costs the consumer one wait's timeout, not the frame: it
+                    // looks for samples whenever its wait ends.
+                    let _ = wake.notify();
+                }
+                Ok(Delivery::Sent(n))
+            }
             Err(iceoryx2::port::SendError::UnableToDeliver) => Ok(Delivery::Full),
             Err(e) => Err(port_error(&self.service, "send", format!("{e:?}"))),
         }
@@ -314,17 +341,46 @@ impl ShmSubscriber {
                 }
                 e => port_error(&service, "create the subscriber", format!("{e:?}")),
             })?;
+        let wake = open_wake_service(&node, edge)?
+            .listener_builder()
+            .create()
+            .map_err(|e| port_error(&service, "create the wake-up listener", format!("{e:?}")))?;
         Ok(ShmSubscriber {
             service,
             subscriber,
             factory,
+            wake: Some(wake),
             node,
         })
+    }
+
+    /// Waits up to `timeout` for the edge's producer to send (returns at once if it sent since
+    /// the last wait); then look with [`ShmSubscriber::receive_frame`]. A subscriber of a
+    /// hand-made service, which has no wake-up, sleeps a short poll instead.
+    pub fn wait_for_frame(&self, timeout: Duration) -> Result<(), ShmError> {
+        match &self.wake {
+            Some(wake) => wake
+                .timed_wait(|_| {}, timeout)
+                .map(|_| ())
+                .map_err(|e| port_error(&self.service, "wait for a frame", format!("{e:?}"))),
+            None => {
+                std::thread::sleep(timeout.min(Duration::from_micros(200)));
+                Ok(())
+            }
+        }
     }
 
     /// The next frame of a graph edge if one is waiting, with its edge sequence (for
     /// counting what an overwriting queue dropped); its payload stays in shared memory.
     pub fn receive_frame(&self) -> Result<Option<(u64, EdgeSample)>, ShmError> {
+        Ok(self
+            .receive_frame_sent()?
+            .map(|(sequence, _, sample)| (sequence, sample)))
+    }
+
+    /// [`ShmSubscriber::receive_frame`] with the producer's send time (wall clock, ns: after
+    /// the payload was written, just before the sample went), for timing the hand-over.
+    pub fn receive_frame_sent(&self) -> Result<Option<(u64, u64, EdgeSample)>, ShmError> {
         let Some(sample) = self
             .subscriber
             .receive()
@@ -340,7 +396,7 @@ impl ShmSubscriber {
         let header = ShmHeader::read(bytes).map_err(malformed)?;
         let flags = u32::from_le_bytes([bytes[52], bytes[53], bytes[54], bytes[55]]);
         if flags & END_OF_STREAM != 0 {
-            return Ok(Some((0, EdgeSample::End)));
+            return Ok(Some((0, header.sent_nanos, EdgeSample::End)));
         }
         let mut len_bytes = [0u8; 8];
         len_bytes.copy_from_slice(&bytes[DESCRIPTION_LEN_AT..DESCRIPTION_LEN_AT + 8]);
@@ -360,7 +416,11 @@ impl ShmSubscriber {
         let payload = Bytes::from_owner(SamplePayload::new(sample, payload_len));
         let (edge_sequence, frame) =
             decode_frame(&header, payload, &description).map_err(malformed)?;
-        Ok(Some((edge_sequence, EdgeSample::Frame(frame))))
+        Ok(Some((
+            edge_sequence,
+            header.sent_nanos,
+            EdgeSample::Frame(frame),
+        )))
     }
 }
 

@@ -243,22 +243,12 @@ impl OperatorKind for ActionGuard {
     }
 
     fn build(config: Self::Config, ctx: &NodeContext) -> Result<Built, BoxError> {
-        let online = ctx.mode == Mode::Online;
-        Ok(Built::Operator(Box::new(ActionGuardNode {
-            bounds: Bounds::of(&config),
-            deadline: Duration::from_secs_f64(config.deadline_ms / 1000.0),
-            online,
-            wait_for_poses: ctx.is_connected("poses"),
-            poses: BTreeMap::new(),
-            newest_pose: None,
-            newest_frame: None,
-            answered_through: None,
-            held_by_watchdog: None,
-            poses_ended: false,
-            waiting: VecDeque::new(),
-            last_sent: Instant::now(),
-            last_origin: None,
-        })))
+        Ok(Built::Operator(Box::new(ActionGuardNode::new(
+            Bounds::of(&config),
+            Duration::from_secs_f64(config.deadline_ms / 1000.0),
+            ctx.mode == Mode::Online,
+            ctx.is_connected("poses"),
+        ))))
     }
 }
 
@@ -269,8 +259,8 @@ struct ActionGuardNode {
     wait_for_poses: bool,
     /// Camera poses by frame stamp, kept until the action of that frame has gone.
     poses: BTreeMap<u64, Isometry3<f64>>,
-    newest_pose: Option<u64>,
-    /// The frame of the newest pose, for the watchdog to name when its action does not come.
+    /// The frame of the newest pose (poses arrive in stamp order): a frame older than it will
+    /// get no pose; the watchdog names it when its action does not come.
     newest_frame: Option<FrameOrigin>,
     /// The stamp of the newest frame that got an answer (an action, a hold, or the watchdog's).
     answered_through: Option<u64>,
@@ -285,6 +275,23 @@ struct ActionGuardNode {
 }
 
 impl ActionGuardNode {
+    fn new(bounds: Bounds, deadline: Duration, online: bool, wait_for_poses: bool) -> Self {
+        ActionGuardNode {
+            bounds,
+            deadline,
+            online,
+            wait_for_poses,
+            poses: BTreeMap::new(),
+            newest_frame: None,
+            answered_through: None,
+            held_by_watchdog: None,
+            poses_ended: false,
+            waiting: VecDeque::new(),
+            last_sent: Instant::now(),
+            last_origin: None,
+        }
+    }
+
     /// Sends the answer to the frame its origin names.
     fn send(&mut self, action: Action, out: &mut Emitter) -> Result<(), BoxError> {
         let frame_stamp = action.origin.stamp_nanos;
@@ -319,7 +326,10 @@ impl ActionGuardNode {
             let pose_settled = !self.wait_for_poses
                 || pose.is_some()
                 || self.poses_ended
-                || self.newest_pose.is_some_and(|newest| newest > stamp);
+                || self
+                    .newest_frame
+                    .as_ref()
+                    .is_some_and(|newest| newest.stamp_nanos > stamp);
             if port == ACTIONS && !pose_settled {
                 break;
             }
@@ -362,8 +372,11 @@ impl Operator for ActionGuardNode {
                 let pose = frame.into_pose()?;
                 let stamp = pose.origin.stamp_nanos;
                 self.poses.insert(stamp, pose.world_from_camera);
-                if self.newest_pose.is_none_or(|newest| stamp > newest) {
-                    self.newest_pose = Some(stamp);
+                if self
+                    .newest_frame
+                    .as_ref()
+                    .is_none_or(|newest| stamp > newest.stamp_nanos)
+                {
                     self.newest_frame = Some(pose.origin.clone());
                 }
             }
@@ -510,26 +523,13 @@ mod tests {
 
     #[test]
     fn the_watchdog_answers_the_newest_frame_whose_action_did_not_come() {
-        let mut node = ActionGuardNode {
-            bounds: Bounds {
-                max_step_m: 0.01,
-                step_m: None,
-                max_rotation_rad: 0.1,
-                workspace: None,
-            },
-            deadline: Duration::from_millis(50),
-            online: true,
-            wait_for_poses: true,
-            poses: BTreeMap::new(),
-            newest_pose: None,
-            newest_frame: None,
-            answered_through: None,
-            held_by_watchdog: None,
-            poses_ended: false,
-            waiting: VecDeque::new(),
-            last_sent: Instant::now(),
-            last_origin: None,
+        let bounds = Bounds {
+            max_step_m: 0.01,
+            step_m: None,
+            max_rotation_rad: 0.1,
+            workspace: None,
         };
+        let mut node = ActionGuardNode::new(bounds, Duration::from_millis(50), true, true);
         let (mut out, outputs, counters) = Emitter::capture(1);
         let rx = &outputs[0];
         // Long silent, then a frame: its action has its deadline to come.

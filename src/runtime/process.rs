@@ -413,9 +413,9 @@ impl Source for FromProcessNode {
                 }
             }
         }
-        let open: Vec<&Incoming> = self.edges.iter().filter(|e| !e.ended).collect();
-        match open.as_slice() {
-            [only] => only.subscriber.wait_for_frame(WAIT)?,
+        let mut open = self.edges.iter().filter(|e| !e.ended);
+        match (open.next(), open.next()) {
+            (Some(only), None) => only.subscriber.wait_for_frame(WAIT)?,
             _ => std::thread::sleep(POLL),
         }
         Ok(Produced::More)

@@ -629,13 +629,16 @@ impl ShmSubscriber {
         }
     }
 
+    /// The next sample if one is waiting (a hand-made service's frame, or a graph edge's).
+    fn next_sample(&self) -> Result<Option<iceoryx2::sample::Sample<Service, [u8], ()>>, ShmError> {
+        self.subscriber
+            .receive()
+            .map_err(|e| port_error(&self.service, "receive", format!("{e:?}")))
+    }
+
     /// The next frame if one is waiting: its header and its payload, in shared memory.
     pub fn receive(&self) -> Result<Option<(ShmHeader, Bytes)>, ShmError> {
-        let Some(sample) = self
-            .subscriber
-            .receive()
-            .map_err(|e| port_error(&self.service, "receive", format!("{e:?}")))?
-        else {
+        let Some(sample) = self.next_sample()? else {
             return Ok(None);
         };
         let header = ShmHeader::read(sample.payload()).map_err(|detail| ShmError::Malformed {

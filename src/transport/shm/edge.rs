@@ -381,11 +381,7 @@ impl ShmSubscriber {
     /// [`ShmSubscriber::receive_frame`] with the producer's send time (wall clock, ns: after
     /// the payload was written, just before the sample went), for timing the hand-over.
     pub fn receive_frame_sent(&self) -> Result<Option<(u64, u64, EdgeSample)>, ShmError> {
-        let Some(sample) = self
-            .subscriber
-            .receive()
-            .map_err(|e| port_error(&self.service, "receive", format!("{e:?}")))?
-        else {
+        let Some(sample) = self.next_sample()? else {
             return Ok(None);
         };
         let malformed = |detail| ShmError::Malformed {

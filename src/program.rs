@@ -33,42 +33,52 @@ fn executable_sha256() -> std::io::Result<String> {
     Ok(crate::output::hex(&hasher.finalize()))
 }
 
-/// The source the program was run from, as git sees the working folder: the commit and
-/// whether `src/`, `graphs/` or `Cargo.*` differ from it. None where git or a repository is
-/// missing (a copied binary); the executable's hash is the identity either way.
+/// The source the program was built from, as `build.rs` found the checkout at build time:
+/// the commit, and whether `src/`, `graphs/` or `Cargo.*` differed from it (the executable
+/// was built from uncommitted code). Recorded in the executable, so it names the code that
+/// made it wherever it runs and whatever the checkout did since.
 #[derive(Debug, Clone, PartialEq, Eq, serde::Serialize)]
 pub struct SourceState {
-    pub commit: String,
-    /// Uncommitted changes under src/, graphs/, Cargo.toml or Cargo.lock.
-    pub dirty: bool,
+    /// The commit (hex); None when built outside a git checkout, then `unknown` says why.
+    pub commit: Option<&'static str>,
+    pub dirty: Option<bool>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub unknown: Option<&'static str>,
 }
 
-/// See [`SourceState`]; `dir` is a folder inside the repository.
-pub fn source_state(dir: &std::path::Path) -> Option<SourceState> {
-    let git = |args: &[&str]| {
-        std::process::Command::new("git")
-            .arg("-C")
-            .arg(dir)
-            .args(args)
-            .output()
-            .ok()
-            .filter(|o| o.status.success())
-            .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_owned())
-    };
-    let commit = git(&["rev-parse", "HEAD"])?;
-    let changes = git(&[
-        "status",
-        "--porcelain",
-        "--",
-        "src",
-        "graphs",
-        "Cargo.toml",
-        "Cargo.lock",
-    ])?;
-    Some(SourceState {
-        commit,
-        dirty: !changes.is_empty(),
-    })
+/// See [`SourceState`].
+pub fn built_from() -> SourceState {
+    match option_env!("DMDFLOW_SOURCE_COMMIT") {
+        Some(commit) => SourceState {
+            commit: Some(commit),
+            dirty: Some(option_env!("DMDFLOW_SOURCE_DIRTY") != Some("false")),
+            unknown: None,
+        },
+        None => SourceState {
+            commit: None,
+            dirty: None,
+            unknown: Some(
+                option_env!("DMDFLOW_SOURCE_UNKNOWN").unwrap_or("the build recorded no commit"),
+            ),
+        },
+    }
+}
+
+/// The source in words, for reports: `commit X`, with a note when built from uncommitted
+/// code, or why no commit is known.
+pub fn built_from_text() -> String {
+    let source = built_from();
+    match (source.commit, source.unknown) {
+        (Some(commit), _) => format!(
+            "commit {commit}{}",
+            if source.dirty == Some(false) {
+                ""
+            } else {
+                " with uncommitted changes under src/, graphs/ or Cargo.*"
+            }
+        ),
+        (None, why) => format!("unknown ({})", why.unwrap_or("no commit recorded")),
+    }
 }
 
 #[cfg(test)]
@@ -83,5 +93,26 @@ mod tests {
         assert_eq!(identity(), id);
         let bytes = std::fs::read(std::env::current_exe().unwrap()).unwrap();
         assert_eq!(crate::output::hex(&Sha256::digest(&bytes)), id);
+    }
+
+    /// Built in a checkout (as every test build is), the executable names the commit the
+    /// checkout is at, which a build after each commit keeps true.
+    #[test]
+    fn the_build_records_the_commit_it_was_built_from() {
+        let source = built_from();
+        let head = std::process::Command::new("git")
+            .arg("-C")
+            .arg(env!("CARGO_MANIFEST_DIR"))
+            .args(["rev-parse", "HEAD"])
+            .output()
+            .expect("git");
+        assert!(head.status.success(), "the tests build in a git checkout");
+        let head = String::from_utf8_lossy(&head.stdout).trim().to_owned();
+        assert_eq!(source.commit, Some(head.as_str()), "{source:?}");
+        assert!(
+            source.dirty.is_some() && source.unknown.is_none(),
+            "{source:?}"
+        );
+        assert!(built_from_text().starts_with(&format!("commit {head}")));
     }
 }

@@ -101,7 +101,7 @@ pub fn write(
     }
     let summary = results::summarise(&rows);
     let command = std::env::args().collect::<Vec<_>>().join(" ");
-    let source = crate::program::source_state(Path::new(env!("CARGO_MANIFEST_DIR")));
+    let source = crate::program::built_from();
     let reps: Vec<serde_json::Value> = replicates
         .iter()
         .zip(demos)
@@ -127,7 +127,7 @@ pub fn write(
         "pooled": summary.pooled,
         "comparisons": summary.comparisons,
     });
-    let md = markdown(args, &command, &rows, &summary, source.as_ref());
+    let md = markdown(args, &command, &rows, &summary);
     let write = |name: &str, text: String| {
         let path = out.join(name);
         crate::output::write_atomic(&path, text.as_bytes())
@@ -139,7 +139,13 @@ pub fn write(
     let png = out.join("results.png");
     results::write_chart(&summary.pooled, &png)
         .with_context(|| format!("writing {}", png.display()))?;
-    let timing = serde_json::json!({ "stages": timings, "deadline_misses": misses });
+    // Timings name the code too: a speed is a property of the build that ran.
+    let timing = serde_json::json!({
+        "program_sha256": crate::program::identity(),
+        "source": source,
+        "stages": timings,
+        "deadline_misses": misses,
+    });
     write(
         "timings.json",
         serde_json::to_string_pretty(&timing)? + "\n",
@@ -181,27 +187,8 @@ fn success_rule() -> String {
     )
 }
 
-fn markdown(
-    args: &ExperimentArgs,
-    command: &str,
-    rows: &[ResultRow],
-    summary: &Summary,
-    source: Option<&crate::program::SourceState>,
-) -> String {
-    let source = source.map_or_else(
-        || "unknown (not run inside a git repository)".to_owned(),
-        |s| {
-            format!(
-                "commit {}{}",
-                s.commit,
-                if s.dirty {
-                    " with uncommitted changes under src/, graphs/ or Cargo.*"
-                } else {
-                    ""
-                }
-            )
-        },
-    );
+fn markdown(args: &ExperimentArgs, command: &str, rows: &[ResultRow], summary: &Summary) -> String {
+    let source = crate::program::built_from_text();
     format!(
         "# DMD vs BC in closed loop (simulated push), {} replicates\n\n## Pooled over replicates\n\n{}\n## Paired comparisons (same evaluation seeds)\n\nPer replicate: exact McNemar test on the discordant episodes. Pooled: the exact McNemar test on the discordant episodes summed over replicates (the exact conditional Mantel-Haenszel test for matched pairs, each evaluation seed its own stratum).\n\n{}\n## Per replicate\n\n{}\nSuccess: {}.\n\nCommand: `{command}`\n\nProgram: dmdflow executable SHA-256 {}, {source}.\n\nMachine: {}\n\nEvaluation: {} lockstep episodes per policy and replicate, at most {} frames each, starts at scale {}, execution noise {} m. Training: {}, {} steps, batch {}, input {} px, lr {} for every policy. Seeds: results.json.\n",
         args.replicates,

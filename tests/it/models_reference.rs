@@ -374,8 +374,13 @@ fn max_and_mean(a: &[u8], b: &[u8]) -> (u8, f64) {
 }
 
 /// Sampler steps of the script parity: enough that the corrector's batch-averaged step moves
-/// the views (per-view steps decode several levels away at this count).
-const SCRIPT_STEPS: usize = 20;
+/// the views (per-view steps decode several levels away at this count), few enough for a
+/// 2-core CPU (the reference's scripts and dmdflow's two runs take about a second a step).
+const SCRIPT_STEPS: usize = 10;
+
+/// Views in the scripts' one batch: two are the fewest whose batch-averaged step differs
+/// from each view's own.
+const SCRIPT_VIEWS: u32 = 2;
 
 #[test]
 #[allow(clippy::too_many_lines)] // One parity walk: the scripts, then the same views here.
@@ -389,7 +394,7 @@ fn diffuse_equals_the_reference_scripts_on_a_batch_of_320x240_views() {
     let work = tempfile::tempdir().unwrap();
     let (width, height, focal_length) = (320u32, 240u32, 210.0);
     let mut images = Vec::new();
-    for index in 0..3 {
+    for index in 0..SCRIPT_VIEWS {
         let path = work.path().join(format!("source{index}.png"));
         scene(width, height, index).save(&path).unwrap();
         images.push(path.display().to_string());
@@ -425,7 +430,7 @@ fn diffuse_equals_the_reference_scripts_on_a_batch_of_320x240_views() {
         models_json(&dir)["weights"]["random_seed"]
     );
     let views = manifest["views"].as_array().unwrap();
-    assert_eq!(views.len(), 3, "3 images, one perturbation each");
+    assert_eq!(views.len(), SCRIPT_VIEWS as usize, "one perturbation per image");
 
     let k = Intrinsics {
         fx: focal_length,

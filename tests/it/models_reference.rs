@@ -430,7 +430,11 @@ fn diffuse_equals_the_reference_scripts_on_a_batch_of_320x240_views() {
         models_json(&dir)["weights"]["random_seed"]
     );
     let views = manifest["views"].as_array().unwrap();
-    assert_eq!(views.len(), SCRIPT_VIEWS as usize, "one perturbation per image");
+    assert_eq!(
+        views.len(),
+        SCRIPT_VIEWS as usize,
+        "one perturbation per image"
+    );
 
     let k = Intrinsics {
         fx: focal_length,

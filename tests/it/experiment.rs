@@ -1,7 +1,7 @@
 //! `dmdflow sim experiment`: its stages on their own (record with the demo gate, augment with
 //! warp and render on the push settings), its refusals, and a reduced replicated run end to
 //! end (few demos, training steps and episodes) that checks the pipeline and its
-//! reproducibility (twice from clean and once resumed: the same result bytes), not the
+//! reproducibility (twice from clean, the second interrupted and resumed: the same result bytes), not the
 //! numbers; and the same loop, tinier, with the paper's ResNet-18 trained in PyTorch
 //! (`--trainer torch`; a SKIPPED line without tests/requirements-torch.txt, a failure in CI).
 
@@ -195,8 +195,8 @@ const REDUCED: [&str; 18] = [
 ];
 
 /// The whole loop, reduced: 2 replicates of 1 demo, BC and DMD-warp, a few training steps,
-/// 3 episodes. Run from clean twice and once interrupted after training and resumed: the
-/// results are the same bytes each time.
+/// 3 episodes. Run from clean, rerun over its own folder, and from clean again interrupted
+/// after training and resumed: the results are the same bytes each time.
 #[test]
 fn a_reduced_experiment_gives_the_same_results_from_clean_twice_and_resumed() {
     let dir = tempfile::tempdir().unwrap();
@@ -276,17 +276,18 @@ fn a_reduced_experiment_gives_the_same_results_from_clean_twice_and_resumed() {
         "a retrained policy is the same bytes"
     );
 
-    std::fs::remove_dir_all(&out).unwrap();
-    ok(&experiment(&out, &REDUCED));
-    assert_eq!(result_files(&out), first, "from clean, again");
-
+    // From clean again, interrupted after training and resumed.
     std::fs::remove_dir_all(&out).unwrap();
     let mut until: Vec<&str> = REDUCED.to_vec();
     until.extend(["--until", "train"]);
     ok(&experiment(&out, &until));
     assert!(!out.join("results.json").exists());
     ok(&experiment(&out, &REDUCED));
-    assert_eq!(result_files(&out), first, "resumed after training");
+    assert_eq!(
+        result_files(&out),
+        first,
+        "from clean again, resumed after training"
+    );
     let timings = json(&out.join("timings.json"));
     assert!(timings["stages"]["eval_secs"].as_f64().is_some());
 }
@@ -358,7 +359,7 @@ fn torch_results_name_the_trainer_and_rate_every_arm(out: &Path, files: &[(Strin
         .iter()
         .map(|p| p["method"].as_str().unwrap())
         .collect();
-    assert_eq!(methods, ["bc", "bc-aug", "dmd-warp", "dmd-render"]);
+    assert_eq!(methods, TORCH_ARMS);
     for row in policies {
         let rate = row["success_rate"].as_f64().unwrap();
         assert!((0.0..=1.0).contains(&rate), "{row}");
@@ -371,7 +372,11 @@ fn torch_results_name_the_trainer_and_rate_every_arm(out: &Path, files: &[(Strin
         assert_eq!(report["steps"], 2, "{policy}");
         assert_eq!(report["options"]["seed"], 0, "{policy}");
     }
-    assert_eq!(results["pooled"].as_array().unwrap().len(), 4, "every arm");
+    assert_eq!(
+        results["pooled"].as_array().unwrap().len(),
+        TORCH_ARMS.len(),
+        "every arm"
+    );
     let stamp = std::fs::read_to_string(
         out.join("replicate-1/policies-torch/01-demos-bc/train-command.txt"),
     )
@@ -388,8 +393,14 @@ fn torch_results_name_the_trainer_and_rate_every_arm(out: &Path, files: &[(Strin
     );
 }
 
+/// The arms the PyTorch run trains: between them every option the arms pass the trainer
+/// (`--real-only` on the demos; `--augment-images` on synthesized samples, here the render
+/// synthesizer's). BC + aug and DMD (warp) combine the same options over other folders; the
+/// built-in trainer then trains all four on the same folder.
+const TORCH_ARMS: [&str; 2] = ["bc", "dmd-render"];
+
 /// The whole loop with the paper's ResNet-18 trained in PyTorch, as small as the options go:
-/// one replicate of one demo, every arm, two training steps at 32 px, two short episodes.
+/// one replicate of one demo, two arms, two training steps at 32 px, two short episodes.
 /// Then the built-in trainer on the same folder trains its own policies (none of PyTorch's
 /// is taken for one of its), and PyTorch's are kept on a rerun, giving the same results.
 #[test]
@@ -400,6 +411,7 @@ fn a_tiny_experiment_trained_in_pytorch_names_the_trainer_and_rates_every_arm() 
     };
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("exp");
+    let methods = TORCH_ARMS.join(",");
     let tiny = [
         "--replicates",
         "1",
@@ -419,13 +431,14 @@ fn a_tiny_experiment_trained_in_pytorch_names_the_trainer_and_rates_every_arm() 
         "2",
     ];
     let mut torch: Vec<&str> = tiny.to_vec();
+    torch.extend(["--methods", &methods]);
     torch.extend(["--trainer", "torch", "--python", python.to_str().unwrap()]);
     ok(&experiment(&out, &torch));
     let first = result_files(&out);
 
     torch_results_name_the_trainer_and_rate_every_arm(&out, &first);
 
-    // The built-in trainer trains its own four policies in their own folder.
+    // The built-in trainer trains its own policies, every arm's, in their own folder.
     let mut built_in: Vec<&str> = tiny.to_vec();
     built_in.extend(["--until", "train"]);
     let run = experiment(&out, &built_in);
@@ -444,12 +457,12 @@ fn a_tiny_experiment_trained_in_pytorch_names_the_trainer_and_rates_every_arm() 
     let stderr = String::from_utf8_lossy(&run.stderr);
     assert_eq!(
         stderr.matches("[train] done before, kept").count(),
-        4,
+        TORCH_ARMS.len(),
         "{stderr}"
     );
     assert_eq!(
         stderr.matches("[eval] done before, kept").count(),
-        4,
+        TORCH_ARMS.len(),
         "{stderr}"
     );
     assert_eq!(result_files(&out), first);

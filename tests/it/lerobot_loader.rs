@@ -17,14 +17,7 @@ fn repo() -> PathBuf {
 
 /// The test venv's Python when it can import LeRobot; None (after a SKIPPED line) without torch.
 fn lerobot_python(test: &str) -> Option<PathBuf> {
-    let python = support::python();
-    let has = |module: &str| {
-        Command::new(&python)
-            .args(["-c", &format!("import {module}")])
-            .output()
-            .is_ok_and(|o| o.status.success())
-    };
-    if !has("torch") {
+    if !support::missing_modules(&["torch"]).is_empty() {
         support::skip_or_fail_in_ci(
             test,
             "the test venv has no torch, which LeRobot's loader needs",
@@ -32,12 +25,13 @@ fn lerobot_python(test: &str) -> Option<PathBuf> {
         );
         return None;
     }
+    let missing = support::missing_modules(&["lerobot.datasets.lerobot_dataset", "torchcodec"]);
     assert!(
-        has("lerobot.datasets.lerobot_dataset") && has("torchcodec"),
-        "the test venv has torch but not LeRobot's loader: run\n  \
+        missing.is_empty(),
+        "the test venv has torch but cannot import {missing:?}, LeRobot's loader: run\n  \
          .venv/bin/pip install --no-deps -r tests/requirements-lerobot.txt"
     );
-    Some(python)
+    Some(support::python())
 }
 
 fn write(graph: &str, out: &Path, sets: &[&str]) {

@@ -135,22 +135,57 @@ pub fn python() -> PathBuf {
     python
 }
 
+/// Which of `modules` the test venv's Python cannot import. Each module is tried once per test
+/// run, all that are new in one interpreter: importing torch and its companions costs seconds
+/// of CPU each time, and many tests ask for the same ones.
+pub fn missing_modules(modules: &[&str]) -> Vec<String> {
+    static IMPORTS: std::sync::Mutex<std::collections::BTreeMap<String, bool>> =
+        std::sync::Mutex::new(std::collections::BTreeMap::new());
+    // Held while Python runs, so that tests asking at once wait for one answer.
+    let mut known = IMPORTS
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner);
+    let new: Vec<&str> = modules
+        .iter()
+        .copied()
+        .filter(|m| !known.contains_key(*m))
+        .collect();
+    if !new.is_empty() {
+        let script = r#"
+import importlib, sys
+for m in sys.argv[1:]:
+    try:
+        importlib.import_module(m)
+        print("ok", m)
+    except Exception:
+        print("missing", m)
+"#;
+        let out = Command::new(python())
+            .arg("-c")
+            .arg(script)
+            .args(&new)
+            .output();
+        let said = out.map(|o| String::from_utf8_lossy(&o.stdout).into_owned());
+        for m in &new {
+            let ok = said
+                .as_ref()
+                .is_ok_and(|text| text.lines().any(|l| l == format!("ok {m}")));
+            known.insert((*m).to_owned(), ok);
+        }
+    }
+    modules
+        .iter()
+        .filter(|m| !known[**m])
+        .map(|m| (*m).to_owned())
+        .collect()
+}
+
 /// The test venv's Python when it imports `modules`; None (after a SKIPPED line, a failure
 /// under CI) otherwise.
 pub fn python_with(test: &str, modules: &[&str], remedy: &str) -> Option<PathBuf> {
-    let python = python();
-    let missing: Vec<&str> = modules
-        .iter()
-        .copied()
-        .filter(|m| {
-            !Command::new(&python)
-                .args(["-c", &format!("import {m}")])
-                .output()
-                .is_ok_and(|o| o.status.success())
-        })
-        .collect();
+    let missing = missing_modules(modules);
     if missing.is_empty() {
-        return Some(python);
+        return Some(python());
     }
     skip_or_fail_in_ci(
         test,

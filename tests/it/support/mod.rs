@@ -135,11 +135,11 @@ pub fn python() -> PathBuf {
     python
 }
 
-/// Which of `modules` the test venv's Python cannot import. Each module is tried once per test
-/// run, all that are new in one interpreter: importing torch and its companions costs seconds
-/// of CPU each time, and many tests ask for the same ones.
+/// Which of `modules` the test venv's Python cannot import, each with what Python said. Each
+/// module is tried once per test run, all that are new in one interpreter: importing torch and
+/// its companions costs seconds of CPU each time, and many tests ask for the same ones.
 pub fn missing_modules(modules: &[&str]) -> Vec<String> {
-    static IMPORTS: std::sync::Mutex<std::collections::BTreeMap<String, bool>> =
+    static IMPORTS: std::sync::Mutex<std::collections::BTreeMap<String, Result<(), String>>> =
         std::sync::Mutex::new(std::collections::BTreeMap::new());
     // Held while Python runs, so that tests asking at once wait for one answer.
     let mut known = IMPORTS
@@ -156,27 +156,66 @@ import importlib, sys
 for m in sys.argv[1:]:
     try:
         importlib.import_module(m)
-        print("ok", m)
-    except Exception:
-        print("missing", m)
+        print("ok", m, flush=True)
+    except Exception as e:
+        reason = f"{type(e).__name__}: {e}".replace("\n", " ")
+        print("missing", m, reason, flush=True)
 "#;
-        let out = Command::new(python())
+        let answers = match Command::new(python())
             .arg("-c")
             .arg(script)
             .args(&new)
-            .output();
-        let said = out.map(|o| String::from_utf8_lossy(&o.stdout).into_owned());
-        for m in &new {
-            let ok = said
-                .as_ref()
-                .is_ok_and(|text| text.lines().any(|l| l == format!("ok {m}")));
-            known.insert((*m).to_owned(), ok);
+            .output()
+        {
+            Ok(out) => import_answers(&new, &out),
+            Err(e) => new
+                .iter()
+                .map(|m| {
+                    (
+                        *m,
+                        Err(format!("could not run {}: {e}", python().display())),
+                    )
+                })
+                .collect(),
+        };
+        for (m, answer) in answers {
+            known.insert(m.to_owned(), answer);
         }
     }
     modules
         .iter()
-        .filter(|m| !known[**m])
-        .map(|m| (*m).to_owned())
+        .filter_map(|m| match &known[*m] {
+            Ok(()) => None,
+            Err(reason) => Some(format!("{m} ({reason})")),
+        })
+        .collect()
+}
+
+/// Each module's line of the import script: `ok M`, or `missing M REASON`; a module with no
+/// line (the interpreter died before it) gets the exit status and the end of stderr.
+fn import_answers<'a>(modules: &[&'a str], out: &Output) -> Vec<(&'a str, Result<(), String>)> {
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    let tail: String = stderr.lines().rev().take(3).collect::<Vec<_>>().join(" | ");
+    modules
+        .iter()
+        .map(|m| {
+            let answer = stdout.lines().find_map(|line| {
+                if line == format!("ok {m}") {
+                    Some(Ok(()))
+                } else {
+                    line.strip_prefix(&format!("missing {m} "))
+                        .map(|reason| Err(reason.to_owned()))
+                }
+            });
+            let answer = answer.unwrap_or_else(|| {
+                Err(format!(
+                    "no answer from the interpreter ({}; stderr: {tail})",
+                    out.status
+                ))
+            });
+            (*m, answer)
+        })
         .collect()
 }
 

@@ -422,6 +422,23 @@ pub fn reclaim_stale(node: &Node<Service>) -> u64 {
     node.try_cleanup_dead_nodes().cleanups
 }
 
+/// Whether the registry holds one of `nodes` as dead (its process gone without closing it).
+fn any_node_dead(node: &Node<Service>, nodes: &[iceoryx2::identifiers::UniqueNodeId]) -> bool {
+    let mut dead = false;
+    // A registry that cannot be listed leaves `dead` false: the publishers then read as
+    // closed, and the source's idle limit still ends the stream.
+    let _ = Node::<Service>::list(node.config(), |state| {
+        if let NodeState::Dead(view) = state
+            && nodes.contains(iceoryx2::node::NodeView::id(&view))
+        {
+            dead = true;
+            return CallbackProgression::Stop;
+        }
+        CallbackProgression::Continue
+    });
+    dead
+}
+
 /// The sending end (a camera process, or an engine sink).
 pub struct ShmPublisher {
     service: String,
@@ -619,13 +636,19 @@ impl ShmSubscriber {
     /// and gone after the reclaim died. Costs a scan of the node registry (well under a
     /// millisecond), so call it when frames stop, not per frame.
     pub fn publishers(&self) -> PublisherState {
-        let before = self.factory.dynamic_config().number_of_publishers();
+        let mut nodes = Vec::new();
+        self.factory.dynamic_config().list_publishers(|publisher| {
+            nodes.push(publisher.node_id);
+            CallbackProgression::Continue
+        });
+        // A publisher that closes cleanly between two counts would read as a death; only a
+        // publisher whose node the registry holds as dead counts as one.
+        let died = !nodes.is_empty() && any_node_dead(&self.node, &nodes);
         reclaim_stale(&self.node);
-        let after = self.factory.dynamic_config().number_of_publishers();
-        match (before, after) {
-            (_, 1..) => PublisherState::Alive,
-            (0, 0) => PublisherState::None,
-            (1.., 0) => PublisherState::Died,
+        match self.factory.dynamic_config().number_of_publishers() {
+            1.. => PublisherState::Alive,
+            0 if died => PublisherState::Died,
+            0 => PublisherState::None,
         }
     }
 
@@ -717,6 +740,29 @@ mod tests {
             MalformedFrame::NoMagic
         );
         assert!(ShmHeader::read(&bytes[..10]).is_err());
+    }
+
+    #[test]
+    fn a_publisher_closing_while_it_is_checked_reads_as_closed_never_as_died() {
+        // The check used to count publishers before and after reclaiming dead ones, so a
+        // clean close between the counts read as a death (a lockstep eval lost its last frame
+        // to it on a busy machine). Close publishers while the subscriber checks.
+        let service = format!("dmdflow/test/clean-close/{}", std::process::id());
+        let subscriber = ShmSubscriber::open(&service).unwrap();
+        for round in 0..40 {
+            let publisher = ShmPublisher::open(&service, 64).unwrap();
+            assert_eq!(subscriber.publishers(), PublisherState::Alive, "round {round}");
+            let closer = std::thread::Builder::new()
+                .name("closer".into())
+                .spawn(move || drop(publisher))
+                .unwrap();
+            let mut state = PublisherState::Alive;
+            while state == PublisherState::Alive {
+                state = subscriber.publishers();
+            }
+            closer.join().unwrap();
+            assert_eq!(state, PublisherState::None, "round {round}");
+        }
     }
 
     /// The line of /proc/self/maps whose range holds `address`.

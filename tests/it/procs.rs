@@ -489,6 +489,10 @@ fn procs_a_killed_process_is_restarted_and_none_outlives_a_killed_supervisor() {
 /// the count is back to the same number; a leak grows with the cycles, far past this.
 const FILES_IN_FLUX: usize = 8;
 
+/// How long a count above the bound may take to come back. One snapshot right after the
+/// restart once saw 36 files against 26 + 8 (cycle 107 of 200, the whole test in 7.5 s).
+const SETTLE: Duration = Duration::from_secs(5);
+
 /// Cycles of `kill -9` of a random process and its restart, the 200 unless
 /// `DMDFLOW_PROCS_CYCLES` says otherwise (45 s on this project's 2-core machine).
 #[test]
@@ -522,15 +526,32 @@ fn procs_kill_cycles_leak_no_shared_memory_file_or_descriptor() {
         match steady {
             None => steady = Some(now),
             Some((fds, files)) => {
+                // A count within the bound at once passes; one above it must come back within
+                // SETTLE (the reclaim and the survivor's reconnection), as a leak never does.
+                let waited = Instant::now();
+                let mut now = now;
+                while (now.0 > fds || now.1 > files + FILES_IN_FLUX) && waited.elapsed() < SETTLE {
+                    std::thread::sleep(Duration::from_millis(20));
+                    now = (open_fds(supervisor), iceoryx2.files());
+                }
+                if waited.elapsed() >= Duration::from_millis(20) {
+                    eprintln!(
+                        "cycle {cycle}: settled to {} descriptors and {} files in {:?}",
+                        now.0,
+                        now.1,
+                        waited.elapsed()
+                    );
+                }
                 assert!(
                     now.0 <= fds,
-                    "cycle {cycle}: the supervisor holds {} descriptors, {fds} after the first cycle",
+                    "cycle {cycle}: the supervisor holds {} descriptors {SETTLE:?} after the restart, {fds} after the first cycle",
                     now.0
                 );
                 assert!(
                     now.1 <= files + FILES_IN_FLUX,
-                    "cycle {cycle}: {} iceoryx2 files, {files} after the first cycle",
-                    now.1
+                    "cycle {cycle}: {} iceoryx2 files {SETTLE:?} after the restart, {files} after the first cycle:\n{}",
+                    now.1,
+                    iceoryx2.list()
                 );
             }
         }

@@ -422,12 +422,14 @@ pub fn reclaim_stale(node: &Node<Service>) -> u64 {
     node.try_cleanup_dead_nodes().cleanups
 }
 
-/// Whether the registry holds one of `nodes` as dead (its process gone without closing it).
-fn any_node_dead(node: &Node<Service>, nodes: &[iceoryx2::identifiers::UniqueNodeId]) -> bool {
+/// Whether the registry holds one of `nodes` as dead (its process gone without closing it);
+/// `None` when the registry cannot be listed.
+fn any_node_dead(
+    node: &Node<Service>,
+    nodes: &[iceoryx2::identifiers::UniqueNodeId],
+) -> Option<bool> {
     let mut dead = false;
-    // A registry that cannot be listed leaves `dead` false: the publishers then read as
-    // closed, and the source's idle limit still ends the stream.
-    let _ = Node::<Service>::list(node.config(), |state| {
+    Node::<Service>::list(node.config(), |state| {
         if let NodeState::Dead(view) = state
             && nodes.contains(iceoryx2::node::NodeView::id(&view))
         {
@@ -435,8 +437,9 @@ fn any_node_dead(node: &Node<Service>, nodes: &[iceoryx2::identifiers::UniqueNod
             return CallbackProgression::Stop;
         }
         CallbackProgression::Continue
-    });
-    dead
+    })
+    .ok()?;
+    Some(dead)
 }
 
 /// The sending end (a camera process, or an engine sink).
@@ -632,22 +635,28 @@ impl ShmSubscriber {
     }
 
     /// Whether the publishers are there, left cleanly, or died. A killed publisher stays
-    /// registered until someone reclaims its ports, which this does: publishers present before
-    /// and gone after the reclaim died. Costs a scan of the node registry (well under a
-    /// millisecond), so call it when frames stop, not per frame.
+    /// registered until someone reclaims its ports, which this does; it died when the registry
+    /// held its node as dead before the reclaim. Costs two scans of the node registry (well
+    /// under a millisecond), so call it when frames stop, not per frame.
     pub fn publishers(&self) -> PublisherState {
         let mut nodes = Vec::new();
         self.factory.dynamic_config().list_publishers(|publisher| {
             nodes.push(publisher.node_id);
             CallbackProgression::Continue
         });
-        // A publisher that closes cleanly between two counts would read as a death; only a
-        // publisher whose node the registry holds as dead counts as one.
-        let died = !nodes.is_empty() && any_node_dead(&self.node, &nodes);
+        // Counting publishers before and after the reclaim is not enough: one that closes
+        // cleanly between the counts would read as a death. Where the registry cannot be
+        // listed, that count is the answer still: a clean close reported as a loss is better
+        // than a loss not reported.
+        let dead = if nodes.is_empty() {
+            Some(false)
+        } else {
+            any_node_dead(&self.node, &nodes)
+        };
         reclaim_stale(&self.node);
         match self.factory.dynamic_config().number_of_publishers() {
             1.. => PublisherState::Alive,
-            0 if died => PublisherState::Died,
+            0 if dead.unwrap_or(!nodes.is_empty()) => PublisherState::Died,
             0 => PublisherState::None,
         }
     }
@@ -751,7 +760,11 @@ mod tests {
         let subscriber = ShmSubscriber::open(&service).unwrap();
         for round in 0..40 {
             let publisher = ShmPublisher::open(&service, 64).unwrap();
-            assert_eq!(subscriber.publishers(), PublisherState::Alive, "round {round}");
+            assert_eq!(
+                subscriber.publishers(),
+                PublisherState::Alive,
+                "round {round}"
+            );
             let closer = std::thread::Builder::new()
                 .name("closer".into())
                 .spawn(move || drop(publisher))

@@ -43,52 +43,86 @@ pub enum Device {
     Tensorrt,
 }
 
-/// Candidate library paths, most specific first.
-fn candidates() -> Vec<PathBuf> {
-    let mut out = Vec::new();
-    if let Some(p) = std::env::var_os("ORT_DYLIB_PATH") {
-        out.push(PathBuf::from(p));
+/// Where the library is looked for: `ORT_DYLIB_PATH`, then a `.venv` in the working
+/// directory, beside the executable, or in the source tree, or any folder above them.
+struct Search {
+    /// Candidate library paths, most specific first.
+    files: Vec<PathBuf>,
+    /// The folders whose `.venv/lib/python*` was looked in.
+    roots: Vec<PathBuf>,
+}
+
+impl Search {
+    fn new() -> Search {
+        let mut files = Vec::new();
+        if let Some(p) = std::env::var_os("ORT_DYLIB_PATH") {
+            files.push(PathBuf::from(p));
+        }
+        let mut roots: Vec<PathBuf> = Vec::new();
+        if let Ok(cwd) = std::env::current_dir() {
+            roots.extend(cwd.ancestors().map(Path::to_path_buf));
+        }
+        if let Ok(exe) = std::env::current_exe() {
+            roots.extend(exe.ancestors().skip(1).map(Path::to_path_buf));
+        }
+        roots.push(PathBuf::from(env!("CARGO_MANIFEST_DIR")));
+        let mut seen = std::collections::HashSet::new();
+        roots.retain(|root| seen.insert(root.clone()));
+        for root in &roots {
+            let Ok(entries) = std::fs::read_dir(root.join(".venv/lib")) else {
+                continue;
+            };
+            let mut pythons: Vec<PathBuf> =
+                entries.filter_map(|e| e.ok().map(|e| e.path())).collect();
+            pythons.sort();
+            for python in pythons {
+                files.push(python.join(format!(
+                    "site-packages/onnxruntime/capi/libonnxruntime.so.{ORT_VERSION}"
+                )));
+            }
+        }
+        Search { files, roots }
     }
-    let mut roots: Vec<PathBuf> = Vec::new();
-    if let Ok(cwd) = std::env::current_dir() {
-        roots.extend(cwd.ancestors().map(Path::to_path_buf));
-    }
-    if let Ok(exe) = std::env::current_exe() {
-        roots.extend(exe.ancestors().skip(1).map(Path::to_path_buf));
-    }
-    roots.push(PathBuf::from(env!("CARGO_MANIFEST_DIR")));
-    for root in roots {
-        let lib = root.join(".venv/lib");
-        let Ok(entries) = std::fs::read_dir(&lib) else {
-            continue;
+
+    /// What was looked at, for the error: the candidates, or where a `.venv` was looked for.
+    fn looked(&self) -> String {
+        let env = match std::env::var_os("ORT_DYLIB_PATH") {
+            Some(_) => "",
+            None => "ORT_DYLIB_PATH unset; ",
         };
-        let mut pythons: Vec<PathBuf> = entries.filter_map(|e| e.ok().map(|e| e.path())).collect();
-        pythons.sort();
-        for python in pythons {
-            out.push(python.join(format!(
-                "site-packages/onnxruntime/capi/libonnxruntime.so.{ORT_VERSION}"
-            )));
+        let files: Vec<String> = self
+            .files
+            .iter()
+            .take(6)
+            .map(|p| p.display().to_string())
+            .collect();
+        let roots: Vec<String> = self
+            .roots
+            .iter()
+            .take(6)
+            .map(|p| p.display().to_string())
+            .collect();
+        let more = if self.roots.len() > 6 { ", ..." } else { "" };
+        if files.is_empty() {
+            format!("{env}no .venv/lib/python* in {}{more}", roots.join(", "))
+        } else {
+            format!("{env}{}", files.join(", "))
         }
     }
-    out
 }
 
 /// The process's ONNX Runtime environment, loaded on first use.
 pub fn environment() -> Result<&'static Environment, RuntimeError> {
     static ENV: OnceLock<Result<Environment, RuntimeError>> = OnceLock::new();
     ENV.get_or_init(|| {
-        let candidates = candidates();
-        let path = candidates
+        let search = Search::new();
+        let path = search
+            .files
             .iter()
             .find(|p| p.is_file())
             .cloned()
             .ok_or_else(|| RuntimeError::NotFound {
-                looked: candidates
-                    .iter()
-                    .take(6)
-                    .map(|p| p.display().to_string())
-                    .collect::<Vec<_>>()
-                    .join(", "),
+                looked: search.looked(),
             })?;
         let builder = ort::init_from(&path).map_err(|e| RuntimeError::Load {
             path: path.clone(),
@@ -145,4 +179,34 @@ pub fn open_session(path: &Path, device: Device, threads: usize) -> Result<Sessi
         })?;
     }
     builder.commit_from_file(path).map_err(fail)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn not_finding_a_venv_says_where_it_looked() {
+        let search = Search {
+            files: Vec::new(),
+            roots: vec![
+                PathBuf::from("/work/clone/out"),
+                PathBuf::from("/work/clone"),
+            ],
+        };
+        let looked = search.looked();
+        assert!(
+            looked.ends_with("no .venv/lib/python* in /work/clone/out, /work/clone"),
+            "{looked}"
+        );
+        let search = Search {
+            files: vec![PathBuf::from(
+                "/x/.venv/lib/python3.11/site-packages/onnxruntime/capi/libonnxruntime.so.1.31.1",
+            )],
+            roots: vec![PathBuf::from("/x")],
+        };
+        assert!(search.looked().ends_with(
+            "/x/.venv/lib/python3.11/site-packages/onnxruntime/capi/libonnxruntime.so.1.31.1"
+        ));
+    }
 }

@@ -31,14 +31,9 @@ fn root() -> &'static Path {
     Path::new(env!("CARGO_MANIFEST_DIR"))
 }
 
-fn tmp() -> PathBuf {
-    PathBuf::from(env!("CARGO_TARGET_TMPDIR"))
-}
-
-fn fresh(name: &str) -> PathBuf {
-    let dir = tmp().join(format!("torch-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
+fn fresh(name: &str) -> support::scratch::Scratch {
+    let dir = support::scratch::scratch(&format!("torch-{name}"));
+    std::fs::create_dir_all(&*dir).unwrap();
     dir
 }
 
@@ -75,7 +70,7 @@ fn tool(python: &Path, args: &[&str]) -> Output {
 fn shards() -> &'static Path {
     static DIR: OnceLock<PathBuf> = OnceLock::new();
     DIR.get_or_init(|| {
-        let dir = tmp().join(format!("torch-fixture-shards-{}", std::process::id()));
+        let dir = support::scratch::per_process("torch-fixture-shards");
         let set = format!("shards.path={}", dir.display());
         ok(
             dmdflow(&["--quiet", "run", "graphs/augment.toml", "--set", &set]),
@@ -89,7 +84,7 @@ fn shards() -> &'static Path {
 fn lerobot_samples() -> &'static Path {
     static DIR: OnceLock<PathBuf> = OnceLock::new();
     DIR.get_or_init(|| {
-        let dir = tmp().join(format!("torch-fixture-lerobot-{}", std::process::id()));
+        let dir = support::scratch::per_process("torch-fixture-lerobot");
         let set = format!("dataset.path={}", dir.display());
         ok(
             dmdflow(&["--quiet", "run", "graphs/dmd-lerobot.toml", "--set", &set]),

@@ -3,6 +3,8 @@
 //! bytes, resuming gives what an uninterrupted run gives, `--real-only` leaves the
 //! synthesized views out, and the model passes `dmdflow check` in the live graph.
 
+use crate::support;
+
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 use std::sync::OnceLock;
@@ -29,15 +31,11 @@ fn ok(output: &Output) {
     );
 }
 
-fn tmp() -> PathBuf {
-    PathBuf::from(env!("CARGO_TARGET_TMPDIR"))
-}
-
 /// The fixture augmented once (real and warped views with metric labels toward t+3).
 fn shards() -> &'static Path {
     static DIR: OnceLock<PathBuf> = OnceLock::new();
     DIR.get_or_init(|| {
-        let dir = tmp().join(format!("train-shards-{}", std::process::id()));
+        let dir = support::scratch::per_process("train-shards");
         let set = format!("shards.path={}", dir.display());
         ok(&dmdflow(&[
             "run",
@@ -76,10 +74,8 @@ fn train(out: &Path, extra: &[&str]) -> TrainReport {
     serde_json::from_slice(&report).unwrap()
 }
 
-fn fresh(name: &str) -> PathBuf {
-    let dir = tmp().join(format!("train-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    dir
+fn fresh(name: &str) -> support::scratch::Scratch {
+    support::scratch::scratch(&format!("train-{name}"))
 }
 
 #[test]

@@ -7,6 +7,7 @@
 pub mod franka_sim;
 pub mod pace;
 pub mod reference_layout;
+pub mod scratch;
 
 use std::ops::{Deref, DerefMut};
 use std::path::PathBuf;

@@ -46,6 +46,8 @@ pub enum Device {
 /// Where the library is looked for: `ORT_DYLIB_PATH`, then a `.venv` in the working
 /// directory, beside the executable, or in the source tree, or any folder above them.
 struct Search {
+    /// Whether `ORT_DYLIB_PATH` named a file (the first of `files`).
+    from_env: bool,
     /// Candidate library paths, most specific first.
     files: Vec<PathBuf>,
     /// The folders whose `.venv/lib/python*` was looked in.
@@ -54,10 +56,11 @@ struct Search {
 
 impl Search {
     fn new() -> Search {
-        let mut files = Vec::new();
-        if let Some(p) = std::env::var_os("ORT_DYLIB_PATH") {
-            files.push(PathBuf::from(p));
-        }
+        let mut files: Vec<PathBuf> = std::env::var_os("ORT_DYLIB_PATH")
+            .map(PathBuf::from)
+            .into_iter()
+            .collect();
+        let from_env = !files.is_empty();
         let mut roots: Vec<PathBuf> = Vec::new();
         if let Ok(cwd) = std::env::current_dir() {
             roots.extend(cwd.ancestors().map(Path::to_path_buf));
@@ -81,34 +84,37 @@ impl Search {
                 )));
             }
         }
-        Search { files, roots }
+        Search {
+            from_env,
+            files,
+            roots,
+        }
     }
 
     /// What was looked at, for the error: the candidates, or where a `.venv` was looked for.
     fn looked(&self) -> String {
-        let env = match std::env::var_os("ORT_DYLIB_PATH") {
-            Some(_) => "",
-            None => "ORT_DYLIB_PATH unset; ",
-        };
-        let files: Vec<String> = self
-            .files
-            .iter()
-            .take(6)
-            .map(|p| p.display().to_string())
-            .collect();
-        let roots: Vec<String> = self
-            .roots
-            .iter()
-            .take(6)
-            .map(|p| p.display().to_string())
-            .collect();
-        let more = if self.roots.len() > 6 { ", ..." } else { "" };
-        if files.is_empty() {
-            format!("{env}no .venv/lib/python* in {}{more}", roots.join(", "))
+        let env = if self.from_env {
+            ""
         } else {
-            format!("{env}{}", files.join(", "))
+            "ORT_DYLIB_PATH unset; "
+        };
+        if self.files.is_empty() {
+            format!("{env}no .venv/lib/python* in {}", first_six(&self.roots))
+        } else {
+            format!("{env}{}", first_six(&self.files))
         }
     }
+}
+
+/// Up to six paths, comma-separated, with ", ..." when there are more.
+fn first_six(paths: &[PathBuf]) -> String {
+    let shown: Vec<String> = paths
+        .iter()
+        .take(6)
+        .map(|p| p.display().to_string())
+        .collect();
+    let more = if paths.len() > 6 { ", ..." } else { "" };
+    format!("{}{more}", shown.join(", "))
 }
 
 /// The process's ONNX Runtime environment, loaded on first use.
@@ -188,6 +194,7 @@ mod tests {
     #[test]
     fn not_finding_a_venv_says_where_it_looked() {
         let search = Search {
+            from_env: false,
             files: Vec::new(),
             roots: vec![
                 PathBuf::from("/work/clone/out"),
@@ -195,18 +202,20 @@ mod tests {
             ],
         };
         let looked = search.looked();
-        assert!(
-            looked.ends_with("no .venv/lib/python* in /work/clone/out, /work/clone"),
-            "{looked}"
+        assert_eq!(
+            looked,
+            "ORT_DYLIB_PATH unset; no .venv/lib/python* in /work/clone/out, /work/clone"
         );
         let search = Search {
+            from_env: false,
             files: vec![PathBuf::from(
                 "/x/.venv/lib/python3.11/site-packages/onnxruntime/capi/libonnxruntime.so.1.31.1",
             )],
             roots: vec![PathBuf::from("/x")],
         };
-        assert!(search.looked().ends_with(
-            "/x/.venv/lib/python3.11/site-packages/onnxruntime/capi/libonnxruntime.so.1.31.1"
-        ));
+        assert_eq!(
+            search.looked(),
+            "ORT_DYLIB_PATH unset; /x/.venv/lib/python3.11/site-packages/onnxruntime/capi/libonnxruntime.so.1.31.1"
+        );
     }
 }

@@ -648,15 +648,11 @@ impl ShmSubscriber {
         // cleanly between the counts would read as a death. Where the registry cannot be
         // listed, that count is the answer still: a clean close reported as a loss is better
         // than a loss not reported.
-        let dead = if nodes.is_empty() {
-            Some(false)
-        } else {
-            any_node_dead(&self.node, &nodes)
-        };
+        let died = !nodes.is_empty() && any_node_dead(&self.node, &nodes).unwrap_or(true);
         reclaim_stale(&self.node);
         match self.factory.dynamic_config().number_of_publishers() {
             1.. => PublisherState::Alive,
-            0 if dead.unwrap_or(!nodes.is_empty()) => PublisherState::Died,
+            0 if died => PublisherState::Died,
             0 => PublisherState::None,
         }
     }

@@ -15,6 +15,15 @@ struct OpDoc<'a> {
     inputs: &'a [PortSpec],
     outputs: &'a [PortSpec],
     params: Vec<ParamDoc>,
+    /// The cargo feature the operator needs and whether this build has it.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    needs_feature: Option<FeatureDoc>,
+}
+
+#[derive(Serialize)]
+struct FeatureDoc {
+    feature: &'static str,
+    in_this_build: bool,
 }
 
 fn doc(spec: &OpSpec) -> OpDoc<'_> {
@@ -24,6 +33,10 @@ fn doc(spec: &OpSpec) -> OpDoc<'_> {
         inputs: spec.inputs,
         outputs: spec.outputs,
         params: ParamSchema::new(spec.param_schema()).docs(),
+        needs_feature: spec.needs.map(|n| FeatureDoc {
+            feature: n.feature,
+            in_this_build: n.enabled,
+        }),
     }
 }
 
@@ -51,6 +64,14 @@ pub fn print(name: Option<&str>, json: bool) -> anyhow::Result<u8> {
             println!();
         }
         println!("{}: {}", d.name, d.summary);
+        if let Some(n) = &d.needs_feature {
+            let state = if n.in_this_build {
+                "built in".to_owned()
+            } else {
+                format!("not in this build: `cargo build --release --features {}`", n.feature)
+            };
+            println!("  needs the `{}` cargo feature ({state})", n.feature);
+        }
         for (title, ports) in [("inputs", d.inputs), ("outputs", d.outputs)] {
             if ports.is_empty() {
                 continue;

@@ -518,6 +518,8 @@ pub trait OperatorKind: 'static {
     /// The reasons this operator filters items by (`Emitter::filter`), each with what it
     /// means and what to change when it removes most of a run's input.
     const FILTERS: &'static [FilterReason] = &[];
+    /// The cargo feature the operator's runtime needs, where it links a system library.
+    const NEEDS: Option<BuildFeature> = None;
 
     /// Checks beyond the parameter types (ranges, files that must exist), so that a graph
     /// that passes `dmdflow check` does not fail later for a reason visible now.
@@ -537,12 +539,35 @@ pub struct FilterReason {
 }
 
 /// A type-erased operator declaration, as held by the registry.
+/// A cargo feature an operator needs (it links a system library), and whether this build has
+/// it: an operator without its feature is declared all the same, so graphs using it are
+/// checked and fail with what to do.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct BuildFeature {
+    pub feature: &'static str,
+    pub enabled: bool,
+    /// The Debian packages the feature builds and runs against.
+    pub packages: &'static str,
+}
+
+impl BuildFeature {
+    /// Why `operator` cannot run in this build, and how to get a build where it can.
+    pub fn missing_message(&self, operator: &str) -> String {
+        format!(
+            "`{operator}` needs dmdflow built with the `{feature}` cargo feature, which this build lacks: install the system libraries (Debian: `apt-get install {packages}`) and build with `cargo build --release --features {feature}` (docs/building.md)",
+            feature = self.feature,
+            packages = self.packages,
+        )
+    }
+}
+
 pub struct OpSpec {
     pub name: &'static str,
     pub summary: &'static str,
     pub inputs: &'static [PortSpec],
     pub outputs: &'static [PortSpec],
     pub filters: &'static [FilterReason],
+    pub needs: Option<BuildFeature>,
     schema: fn() -> schemars::Schema,
     check: fn(toml::Value, &NodeContext) -> Result<Vec<ParamProblem>, ParamProblem>,
     build: fn(toml::Value, &NodeContext) -> Result<Built, BoxError>,
@@ -564,6 +589,7 @@ impl OpSpec {
             inputs: K::INPUTS,
             outputs: K::OUTPUTS,
             filters: K::FILTERS,
+            needs: K::NEEDS,
             schema: || schemars::schema_for!(K::Config),
             check: |params, ctx| {
                 let config: K::Config = deserialize_config(params)?;

@@ -309,8 +309,24 @@ fn every_shipped_graph_checks_clean() {
                     overrides.push(graph::Override::parse(&value).unwrap());
                 }
             }
-            if let Err(report) = graph::load(&path, &overrides) {
-                panic!("{}", report.render_plain());
+            let camera = text.contains("op = \"gst-source\"");
+            match graph::load(&path, &overrides) {
+                Ok(_) if camera && !cfg!(feature = "gstreamer") => panic!(
+                    "{} uses gst-source and checked clean in a build without the gstreamer feature",
+                    path.display()
+                ),
+                Ok(_) => {}
+                Err(report) if camera && !cfg!(feature = "gstreamer") => {
+                    let text = report.render_plain();
+                    assert!(
+                        text.contains("the `gstreamer` cargo feature")
+                            && text.contains("libgstreamer1.0-dev")
+                            && text.contains("--features gstreamer"),
+                        "{}: without the feature the check says what to build: {text}",
+                        path.display()
+                    );
+                }
+                Err(report) => panic!("{}", report.render_plain()),
             }
             checked += 1;
         }
@@ -327,4 +343,38 @@ fn the_graph_format_document_example_checks_clean() {
     if let Err(report) = validate("graph-format.md", &text[start..end], &doc, &[]) {
         panic!("{}", report.render_plain());
     }
+}
+
+/// Without the `gstreamer` feature a camera graph fails `dmdflow check` with exit 2, the
+/// node's file:line, the feature and the Debian packages; `dmdflow ops` still lists the
+/// operator and says it is not built in.
+#[cfg(not(feature = "gstreamer"))]
+#[test]
+fn a_camera_graph_without_the_gstreamer_feature_fails_check_with_what_to_build() {
+    let graph = Path::new(env!("CARGO_MANIFEST_DIR")).join("graphs/record-franka.toml");
+    let out = support::dmdflow()
+        .arg("check")
+        .arg(&graph)
+        .output()
+        .unwrap();
+    let text = support::output_text(&out);
+    assert_eq!(out.status.code(), Some(2), "{text}");
+    let camera_line = std::fs::read_to_string(&graph)
+        .unwrap()
+        .lines()
+        .position(|l| l.trim() == "op = \"gst-source\"")
+        .expect("record-franka.toml has a gst-source node");
+    assert!(
+        text.contains("the `gstreamer` cargo feature")
+            && text.contains("apt-get install libgstreamer1.0-dev")
+            && text.contains(&format!("record-franka.toml:{}", camera_line)),
+        "{text}"
+    );
+    let ops = support::dmdflow().args(["ops", "gst-source"]).output().unwrap();
+    let listed = support::output_text(&ops);
+    assert_eq!(ops.status.code(), Some(0), "{listed}");
+    assert!(
+        listed.contains("needs the `gstreamer` cargo feature (not in this build"),
+        "{listed}"
+    );
 }

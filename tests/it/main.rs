@@ -4,16 +4,23 @@
 
 mod support;
 
+// The camera tests play real GStreamer pipelines: built with `--features gstreamer` (CI runs
+// them so); without the feature, graph_check tests that a camera graph fails with what to do.
+
 mod augment_graph;
 mod bulk_run;
 mod cli;
 mod experiment;
+#[cfg(feature = "gstreamer")]
 mod franka_live;
+#[cfg(feature = "gstreamer")]
 mod franka_poses;
+#[cfg(feature = "gstreamer")]
 mod franka_record;
 mod franka_sim;
 mod fuzz;
 mod graph_check;
+#[cfg(feature = "gstreamer")]
 mod gst_camera;
 mod import_reference;
 mod layering;

@@ -63,6 +63,7 @@ pub fn skip_or_fail_in_ci(test: &str, missing: &str, remedy: &str) {
     );
 }
 
+#[cfg(feature = "gstreamer")]
 /// Whether GStreamer starts and has `elements`; a loud skip outside CI when not (`.ci/run`
 /// installs it).
 pub fn gstreamer_or_skip(test: &str, elements: &[&str]) -> bool {
@@ -78,7 +79,7 @@ pub fn gstreamer_or_skip(test: &str, elements: &[&str]) -> bool {
         skip_or_fail_in_ci(
             test,
             &format!("GStreamer lacks {missing:?}"),
-            "install the packages in the README's set-up",
+            "install the packages docs/building.md names",
         );
     }
     missing.is_empty()

@@ -7,7 +7,7 @@ use std::time::Instant;
 
 use dmdflow::graph;
 use dmdflow::models::policy::Policy;
-use dmdflow::models::runtime::Device;
+use dmdflow::models::runtime::{Device, IdleThreads};
 use dmdflow::runtime::{RunOptions, RunReport, run};
 
 /// What is measured: camera frames of `width` x `height` at `rate_hz`, `frames` of them, the
@@ -71,7 +71,7 @@ pub fn measure(model: &Path, dir: &Path, setup: &Setup) -> Latencies {
         .collect();
     engine_ms.sort_by(f64::total_cmp);
 
-    let mut policy = Policy::open(model, device, threads).expect("policy");
+    let mut policy = Policy::open(model, device, threads, IdleThreads::Spin).expect("policy");
     let preprocess = policy.preprocessing().clone();
     let rgb = dmdflow::ops::test_pattern::pattern(width, height, 3);
     let mut direct_ms = Vec::new();

@@ -50,9 +50,12 @@ fn read(
     while !stop.load(Ordering::SeqCst) {
         let sample = match subscriber.receive() {
             Ok(Some(sample)) => sample,
-            // Actions come at 5-30 Hz: a 0.2 ms poll adds at most 0.2 ms of latency.
+            // Waits for the engine's wake-up; a short wait keeps the stop flag looked at.
             Ok(None) => {
-                std::thread::sleep(Duration::from_micros(200));
+                if let Err(e) = subscriber.wait_for_frame(Duration::from_millis(10)) {
+                    report.error = Some(e.to_string());
+                    break;
+                }
                 continue;
             }
             Err(e) => {

@@ -163,7 +163,7 @@ impl Model {
         device: Device,
         threads: usize,
     ) -> Result<Model, DiffusionError> {
-        let session = runtime::open_session(path, device, threads)?;
+        let session = runtime::open_session(path, device, threads, runtime::IdleThreads::Spin)?;
         contract::check(&session, contract, path)?;
         Ok(Model {
             path: path.to_path_buf(),

@@ -151,8 +151,13 @@ pub struct Policy {
 }
 
 impl Policy {
-    pub fn open(path: &Path, device: Device, threads: usize) -> Result<Policy, PolicyError> {
-        let session = runtime::open_session(path, device, threads)?;
+    pub fn open(
+        path: &Path,
+        device: Device,
+        threads: usize,
+        idle: runtime::IdleThreads,
+    ) -> Result<Policy, PolicyError> {
+        let session = runtime::open_session(path, device, threads, idle)?;
         contract::check(&session, &contract::POLICY, path)?;
         let preprocess = read_preprocess(&session, path)?;
         let has = |name: &str| session.outputs().iter().any(|o| o.name() == name);

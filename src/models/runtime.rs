@@ -146,9 +146,27 @@ pub fn environment() -> Result<&'static Environment, RuntimeError> {
     .map_err(Clone::clone)
 }
 
+/// What ONNX Runtime's intra-op threads do between runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum IdleThreads {
+    /// Spin a while for the next piece of work (ONNX Runtime's default): the fastest for a
+    /// model run back to back, offline.
+    Spin,
+    /// Sleep at once: a live policy runs once a frame, and its spinning threads would keep
+    /// the cores from the other stages of the loop. Measured with `dmdflow bench live` on
+    /// the three-process live graph at 30 Hz (2 cores, 2 threads): p99 6.5 ms spinning
+    /// against 2.3 ms with one thread, the one-process graph's 2.2 ms.
+    Sleep,
+}
+
 /// Opens a model on the chosen device with `threads` intra-op threads (0: ONNX Runtime's
 /// default).
-pub fn open_session(path: &Path, device: Device, threads: usize) -> Result<Session, RuntimeError> {
+pub fn open_session(
+    path: &Path,
+    device: Device,
+    threads: usize,
+    idle: IdleThreads,
+) -> Result<Session, RuntimeError> {
     let env = environment()?;
     if !path.is_file() {
         return Err(RuntimeError::Session {
@@ -161,13 +179,15 @@ pub fn open_session(path: &Path, device: Device, threads: usize) -> Result<Sessi
         detail: e.to_string(),
     };
     let mut builder = Session::builder(env).map_err(fail)?;
+    let setting = |e: ort::Error<ort::session::builder::SessionBuilder>| RuntimeError::Session {
+        path: path.to_path_buf(),
+        detail: e.to_string(),
+    };
+    if idle == IdleThreads::Sleep {
+        builder = builder.with_intra_op_spinning(false).map_err(setting)?;
+    }
     if threads > 0 {
-        builder = builder
-            .with_intra_threads(threads)
-            .map_err(|e| RuntimeError::Session {
-                path: path.to_path_buf(),
-                detail: e.to_string(),
-            })?;
+        builder = builder.with_intra_threads(threads).map_err(setting)?;
     }
     let provider = match device {
         Device::Cpu => None,

@@ -10,9 +10,9 @@ use serde::Deserialize;
 
 use crate::frame::{Action, Frame, FrameKind, HoldReason, Image, PixelFormat};
 use crate::models::policy::Policy;
-use crate::models::runtime::Device;
+use crate::models::runtime::{Device, IdleThreads};
 use crate::operator::{
-    BoxError, Built, NodeContext, Operator, OperatorKind, ParamProblem, PortSpec, Running,
+    BoxError, Built, Mode, NodeContext, Operator, OperatorKind, ParamProblem, PortSpec, Running,
 };
 use crate::transport::Emitter;
 
@@ -38,6 +38,15 @@ fn default_batch() -> usize {
     1
 }
 
+/// Online the policy runs once a frame beside the loop's other stages: its threads sleep
+/// between frames instead of spinning on the cores those stages need.
+fn idle_threads(mode: Mode) -> IdleThreads {
+    match mode {
+        Mode::Online => IdleThreads::Sleep,
+        Mode::Offline => IdleThreads::Spin,
+    }
+}
+
 impl OperatorKind for PolicyInfer {
     type Config = PolicyInferConfig;
     const NAME: &'static str = "policy-infer";
@@ -59,7 +68,12 @@ impl OperatorKind for PolicyInfer {
             problems.push(ParamProblem::new("batch", "must be at least 1"));
         }
         // Opening the model here makes a wrong or missing model fail at graph start.
-        if let Err(e) = Policy::open(&ctx.resolve(&config.model), config.device, config.threads) {
+        if let Err(e) = Policy::open(
+            &ctx.resolve(&config.model),
+            config.device,
+            config.threads,
+            idle_threads(ctx.mode),
+        ) {
             problems.push(ParamProblem::new("model", e.to_string()));
         }
         problems
@@ -67,8 +81,9 @@ impl OperatorKind for PolicyInfer {
 
     fn build(config: Self::Config, ctx: &NodeContext) -> Result<Built, BoxError> {
         let path = ctx.resolve(&config.model);
+        let idle = idle_threads(ctx.mode);
         Ok(Built::unstarted(move || {
-            let policy = Policy::open(&path, config.device, config.threads)?;
+            let policy = Policy::open(&path, config.device, config.threads, idle)?;
             Ok(Running::Operator(Box::new(PolicyInferNode {
                 policy,
                 batch: config.batch,

@@ -21,6 +21,7 @@ use crate::operator::{
     BoxError, Built, NodeContext, OperatorKind, ParamProblem, PortSpec, Produced, Running, Source,
 };
 use crate::transport::Emitter;
+use crate::transport::shm::peer_watch::PeerWatch;
 use crate::transport::shm::{
     MalformedFrame, PublisherState, ShmEncoding, ShmHeader, ShmSubscriber, pose_from_wire,
 };
@@ -57,11 +58,9 @@ const RAW: usize = 0;
 const COMPRESSED: usize = 1;
 const POSES: usize = 2;
 const HOLDS: usize = 3;
-/// How often a silent publisher is checked for being alive. The bound on noticing a dead
-/// camera is this plus one poll.
-pub const PEER_CHECK: Duration = Duration::from_millis(50);
-/// How long to sleep when no frame is waiting: short next to a 33 ms frame period.
-const POLL: Duration = Duration::from_micros(200);
+/// How long one wait for the publisher's wake-up lasts before the idle and peer checks run; a
+/// frame ends the wait at once.
+const WAIT: Duration = Duration::from_millis(10);
 
 impl OperatorKind for ShmSource {
     type Config = ShmSourceConfig;
@@ -115,11 +114,10 @@ impl OperatorKind for ShmSource {
         Ok(Built::unstarted(move || {
             Ok(Running::Source(Box::new(ShmSourceNode {
                 subscriber: ShmSubscriber::open(&config.service)?,
-                last_frame: Instant::now(),
+                watch: PeerWatch::new(Instant::now()),
                 log: Arc::from(format!("shm:{}", config.service)),
                 topic,
                 config,
-                last_peer_check: None,
                 peer_alive: false,
                 last_sequence: 0,
                 received: 0,
@@ -134,9 +132,9 @@ struct ShmSourceNode {
     log: Arc<str>,
     topic: Arc<str>,
     subscriber: ShmSubscriber,
-    /// When the last frame came; before the first, when the node subscribed.
-    last_frame: Instant,
-    last_peer_check: Option<Instant>,
+    /// The silence since the last frame (before the first, since the node subscribed), and
+    /// when the publisher is next looked at.
+    watch: PeerWatch,
     /// Whether a live publisher was seen (and has not died since).
     peer_alive: bool,
     last_sequence: u64,
@@ -277,7 +275,7 @@ impl Source for ShmSourceNode {
             Ok(Some((header, payload))) => {
                 self.received += 1;
                 self.peer_alive = true;
-                self.last_frame = Instant::now();
+                self.watch.frame(Instant::now());
                 self.last_sequence = header.sequence;
                 let pose = self.pose(&header, &payload);
                 match self.frame(header, payload) {
@@ -294,7 +292,8 @@ impl Source for ShmSourceNode {
                 }
             }
             Ok(None) => {
-                let idle = self.last_frame.elapsed();
+                let now = Instant::now();
+                let idle = self.watch.silence(now);
                 let limit = if self.received == 0 {
                     self.config.first_frame_secs
                 } else {
@@ -303,11 +302,7 @@ impl Source for ShmSourceNode {
                 if limit > 0.0 && idle.as_secs_f64() > limit {
                     return Ok(Produced::Done);
                 }
-                let check_due = self
-                    .last_peer_check
-                    .is_none_or(|t| t.elapsed() >= PEER_CHECK);
-                if idle >= PEER_CHECK && check_due {
-                    self.last_peer_check = Some(Instant::now());
+                if self.watch.look_due(now) {
                     match self.subscriber.publishers() {
                         PublisherState::Died if self.peer_alive => {
                             self.peer_alive = false;
@@ -323,7 +318,7 @@ impl Source for ShmSourceNode {
                         PublisherState::None | PublisherState::Died => self.peer_alive = false,
                     }
                 }
-                std::thread::sleep(POLL);
+                self.subscriber.wait_for_frame(WAIT)?;
             }
             Err(crate::transport::shm::ShmError::Malformed { detail, .. }) => {
                 self.malformed(detail, out)?

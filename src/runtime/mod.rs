@@ -17,7 +17,7 @@ pub use metrics::{EdgeMetrics, NodeFailure, NodeMetrics, RunReport, RunWarning};
 
 use crate::frame::Frame;
 use crate::graph::Graph;
-use crate::operator::{BoxError, Mode, NodeContext, Outcome, Produced, Running};
+use crate::operator::{BoxError, Built, Mode, NodeContext, Outcome, Produced, Running};
 use crate::transport::{self, EdgeReceiver, Emitter, NodeCounters, SendError};
 
 /// A run that could not start.
@@ -279,16 +279,33 @@ fn build_nodes(
             })?;
         built.push(b);
     }
-    let mut started = Vec::with_capacity(built.len());
-    for (node, b) in graph.nodes.iter().zip(built) {
+    // Consumers start before their producers (the reverse of the topological order), so a
+    // source opens its device or service last: a camera (or a robot waiting for the engine
+    // to subscribe) sends its first frame only once everything downstream is ready for it,
+    // including the other processes a proxy waits for, instead of into a graph still
+    // loading its model.
+    let mut built: Vec<Option<Built>> = built.into_iter().map(Some).collect();
+    let mut started: Vec<Option<Running>> = (0..built.len()).map(|_| None).collect();
+    let start_order = graph
+        .order
+        .iter()
+        .rev()
+        .copied()
+        .chain(0..graph.nodes.len())
+        .collect::<Vec<_>>();
+    for index in start_order {
+        let Some(b) = built[index].take() else {
+            continue;
+        };
+        let node = &graph.nodes[index];
         let running = b.start().map_err(|source| RunError::Start {
             node: node.name.clone(),
             op: node.op.name.to_owned(),
             source,
         })?;
-        started.push(running);
+        started[index] = Some(running);
     }
-    Ok(started)
+    Ok(started.into_iter().flatten().collect())
 }
 
 /// Senders of each node, grouped by output port.
@@ -365,7 +382,8 @@ fn node_runs(
         .map(|((((node, ports), inputs), c), w)| NodeRun {
             node,
             workers: *w,
-            emitter: Emitter::new(ports, shared.failed.clone(), c.clone()),
+            emitter: Emitter::new(ports, shared.failed.clone(), c.clone())
+                .interrupted_by(shared.interrupt.clone()),
             inputs,
             counters: c.clone(),
         })

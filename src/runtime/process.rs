@@ -20,18 +20,17 @@ use crate::operator::{
     BoxError, Built, NodeContext, OpSpec, Operator, OperatorKind, Produced, Running, Source,
 };
 use crate::transport::shm::edge::{Delivery, EdgeSample, EdgeService, encode_frame};
+use crate::transport::shm::peer_watch::PeerWatch;
 use crate::transport::shm::{PublisherState, ShmPublisher, ShmSubscriber};
 use crate::transport::{EdgePolicy, Emitter, SendError};
 
-/// How often a silent edge looks whether its peer is alive, and a `block` edge without a
-/// subscriber whether one came.
+/// How often a `block` edge without a subscriber looks whether one came (a consumer process
+/// starting or restarting).
 const PEER_CHECK: Duration = Duration::from_millis(50);
-/// How long a source proxy with one edge waits for its producer's wake-up before it looks
-/// again on its own (whether its peer lives, whether the run stops); a frame wakes it at once.
+/// How long a source proxy waits for its producers' wake-ups (on all of its edges at once)
+/// before it looks again on its own (whether its peers live, whether the run stops); a frame
+/// wakes it at once.
 const WAIT: Duration = Duration::from_millis(10);
-/// How long a source proxy with several edges sleeps when none has a frame (it cannot wait
-/// on all of their wake-ups at once).
-const POLL: Duration = Duration::from_micros(200);
 
 /// A process the graph does not place any node in.
 #[derive(Debug, thiserror::Error)]
@@ -333,14 +332,11 @@ impl OperatorKind for FromProcess {
                         ended: false,
                         next_sequence: None,
                         peer_alive: false,
+                        watch: PeerWatch::new(Instant::now()),
                     })
                 })
                 .collect::<Result<_, BoxError>>()?;
-            Ok(Running::Source(Box::new(FromProcessNode {
-                edges,
-                last_frame: Instant::now(),
-                last_check: Instant::now(),
-            })))
+            Ok(Running::Source(Box::new(FromProcessNode { edges })))
         }))
     }
 }
@@ -357,12 +353,12 @@ struct Incoming {
     /// to the consumer that died, which counted them).
     next_sequence: Option<u64>,
     peer_alive: bool,
+    /// The edge's silence, and when its producer is next looked at.
+    watch: PeerWatch,
 }
 
 struct FromProcessNode {
     edges: Vec<Incoming>,
-    last_frame: Instant,
-    last_check: Instant,
 }
 
 impl Source for FromProcessNode {
@@ -374,6 +370,7 @@ impl Source for FromProcessNode {
                 Ok(Some((sequence, EdgeSample::Frame(frame)))) => {
                     received = true;
                     edge.peer_alive = true;
+                    edge.watch.frame(Instant::now());
                     // A lower sequence is a restarted producer counting from 0 again.
                     if let Some(next) = edge.next_sequence.filter(|&next| sequence > next) {
                         out.count_dropped(edge.port, sequence - next);
@@ -393,12 +390,11 @@ impl Source for FromProcessNode {
             return Ok(Produced::Done);
         }
         if received {
-            self.last_frame = Instant::now();
             return Ok(Produced::More);
         }
-        if self.last_frame.elapsed() >= PEER_CHECK && self.last_check.elapsed() >= PEER_CHECK {
-            self.last_check = Instant::now();
-            for edge in self.edges.iter_mut().filter(|e| !e.ended) {
+        let now = Instant::now();
+        for edge in self.edges.iter_mut().filter(|e| !e.ended) {
+            if edge.watch.look_due(now) {
                 match edge.subscriber.publishers() {
                     PublisherState::Died if edge.peer_alive => {
                         edge.peer_alive = false;
@@ -413,11 +409,13 @@ impl Source for FromProcessNode {
                 }
             }
         }
-        let mut open = self.edges.iter().filter(|e| !e.ended);
-        match (open.next(), open.next()) {
-            (Some(only), None) => only.subscriber.wait_for_frame(WAIT)?,
-            _ => std::thread::sleep(POLL),
-        }
+        let open: Vec<&ShmSubscriber> = self
+            .edges
+            .iter()
+            .filter(|e| !e.ended)
+            .map(|e| &e.subscriber)
+            .collect();
+        ShmSubscriber::wait_for_any(&open, WAIT)?;
         Ok(Produced::More)
     }
 }
@@ -471,7 +469,8 @@ struct ToProcessNode {
 impl Outgoing {
     /// Sends with the edge's policy: `block` waits for a live subscriber with room (one that
     /// is not there yet, or died and is being restarted); `drop-oldest` sends to whoever is
-    /// there and counts a frame nobody took.
+    /// there and counts a frame nobody took. A frame costs one send: the registry is scanned
+    /// (for a dead subscriber) only when a send found no subscriber or no room for a slice.
     fn send(
         &self,
         out: &mut Emitter,
@@ -484,12 +483,9 @@ impl Outgoing {
             if out.is_stopping() || interrupted() {
                 return Err(SendError::Stopping.into());
             }
-            if block && publisher.subscribers() == 0 {
-                std::thread::sleep(PEER_CHECK);
-                continue;
-            }
             match publish(publisher)? {
-                Delivery::Sent(0) if block => continue,
+                // Nobody to block on: the consumer's process is starting or restarting.
+                Delivery::Sent(0) if block => wait_for_consumer(publisher)?,
                 Delivery::Sent(0) if what == "end" => return Ok(()),
                 Delivery::Sent(0) => {
                     let edge = self.service.edge.clone();
@@ -499,8 +495,11 @@ impl Outgoing {
                     return Ok(());
                 }
                 Delivery::Sent(_) => return Ok(()),
-                // Full for a whole slice: look again whether the subscriber lives, then retry.
-                Delivery::Full => {}
+                // No room for a whole slice: a subscriber that died keeps its full queue until
+                // its port is reclaimed, which this count does; then the next send sees it gone.
+                Delivery::Full => {
+                    publisher.subscribers();
+                }
             }
         }
     }

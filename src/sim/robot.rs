@@ -435,7 +435,7 @@ impl Episode {
                     timeout_secs: options.action_timeout_secs,
                 });
             }
-            std::thread::sleep(Duration::from_micros(200));
+            actions.wait_for_frame(Duration::from_millis(10))?;
         }
     }
 
@@ -453,6 +453,9 @@ impl Episode {
             let jpeg = encode_jpeg(&rgb, options.width, options.height, options.jpeg_quality)?;
             (ShmEncoding::Jpeg, jpeg)
         };
+        // Latency counts from before the publish: the engine, woken by it, may answer before
+        // the publish call has returned here.
+        let sent = Instant::now();
         let stamp = wall_clock_nanos();
         let header = ShmHeader {
             stamp_nanos: stamp,
@@ -469,7 +472,7 @@ impl Episode {
             sequence,
             Published {
                 world_from_camera: self.pose,
-                sent: Instant::now(),
+                sent,
                 answered_after: None,
                 held: None,
                 times: FrameTimes {
@@ -578,7 +581,9 @@ fn episode(
                 if now >= due {
                     break;
                 }
-                std::thread::sleep((due - now).min(Duration::from_micros(500)));
+                // The engine's wake-up ends the wait as an action comes, so it is applied (and
+                // its arrival timed) at once.
+                actions.wait_for_frame(due - now)?;
             }
         }
         if (options.stop_on_success && super::success(&ep.world)) || step == options.max_steps {

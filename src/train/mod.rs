@@ -346,7 +346,13 @@ fn check_parity(
         path: path.to_path_buf(),
         source: Box::new(source),
     };
-    let mut policy = Policy::open(path, OrtDevice::Cpu, 1).map_err(runtime)?;
+    let mut policy = Policy::open(
+        path,
+        OrtDevice::Cpu,
+        1,
+        crate::models::runtime::IdleThreads::Spin,
+    )
+    .map_err(runtime)?;
     let mut worst = 0.0f32;
     for example in examples {
         let mut input = Vec::new();

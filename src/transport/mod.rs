@@ -174,6 +174,8 @@ pub struct Emitter {
     /// recording emitter answers as its node's would).
     connected: Vec<bool>,
     failed: Arc<AtomicBool>,
+    /// The run's Ctrl-C: set while its sources are being ended.
+    interrupt: Arc<AtomicBool>,
     counters: Arc<NodeCounters>,
     blocked: Duration,
     record: Option<Vec<Recorded>>,
@@ -201,6 +203,7 @@ impl Emitter {
             connected: ports.iter().map(|edges| !edges.is_empty()).collect(),
             ports,
             failed,
+            interrupt: Arc::new(AtomicBool::new(false)),
             counters,
             blocked: Duration::ZERO,
             record: None,
@@ -213,6 +216,18 @@ impl Emitter {
     /// outside the graph (a peer process) gives up.
     pub fn is_stopping(&self) -> bool {
         self.failed.load(Ordering::Relaxed)
+    }
+
+    /// This emitter answering to the run's Ctrl-C flag (the runtime hands it every node).
+    pub fn interrupted_by(mut self, interrupt: Arc<AtomicBool>) -> Self {
+        self.interrupt = interrupt;
+        self
+    }
+
+    /// Whether the run was interrupted (Ctrl-C) and its sources are ending: what never
+    /// arrives now is the stream's end, not a loss.
+    pub fn is_interrupted(&self) -> bool {
+        self.interrupt.load(Ordering::Relaxed)
     }
 
     /// Counts `n` frames of output `port` lost before they reached this node (a graph edge's
@@ -274,6 +289,7 @@ impl Emitter {
             ports: Vec::new(),
             connected: self.connected.clone(),
             failed: self.failed.clone(),
+            interrupt: self.interrupt.clone(),
             counters: Arc::new(NodeCounters::default()),
             blocked: Duration::ZERO,
             record: Some(Vec::new()),

@@ -9,6 +9,9 @@
 //! ([`ShmSubscriber::publisher_alive`]). Wire layouts: schemas/live.md.
 
 pub mod edge;
+pub mod peer_watch;
+
+use std::time::Duration;
 
 use bytes::Bytes;
 use iceoryx2::prelude::*;
@@ -415,6 +418,69 @@ fn new_node(name: &str) -> Result<Node<Service>, ShmError> {
     Ok(node)
 }
 
+/// A service's event beside its samples, named `<service>/<what>`: `wake` (the publisher
+/// notifies after each sample, so a subscriber waits in the kernel instead of polling) and a
+/// `block` edge's `room` (its subscriber notifies after taking a sample, so a publisher with
+/// a full queue waits for room instead of retrying).
+type EventFactory = iceoryx2::service::port_factory::event::PortFactory<Service>;
+
+fn open_event(node: &Node<Service>, service: &str, what: &str) -> Result<EventFactory, ShmError> {
+    let name = format!("{service}/{what}");
+    let service_name = ServiceName::new(&name)
+        .map_err(|e| port_error(&name, "invalid service name", format!("{e:?}")))?;
+    node.service_builder(&service_name)
+        .event()
+        .open_or_create()
+        .map_err(|e| port_error(&name, "open or create the event", format!("{e:?}")))
+}
+
+fn wake_notifier(
+    node: &Node<Service>,
+    service: &str,
+) -> Result<iceoryx2::port::notifier::Notifier<Service>, ShmError> {
+    open_event(node, service, "wake")?
+        .notifier_builder()
+        .create()
+        .map_err(|e| port_error(service, "create the wake-up notifier", format!("{e:?}")))
+}
+
+/// The subscriber's end of `<service>/wake`.
+struct Wake {
+    factory: EventFactory,
+    listener: iceoryx2::port::listener::Listener<Service>,
+}
+
+impl Wake {
+    fn open(node: &Node<Service>, service: &str) -> Result<Wake, ShmError> {
+        let factory = open_event(node, service, "wake")?;
+        let listener = factory
+            .listener_builder()
+            .create()
+            .map_err(|e| port_error(service, "create the wake-up listener", format!("{e:?}")))?;
+        Ok(Wake { factory, listener })
+    }
+
+    /// Whether a publisher notifies: ours always do; another program writing this wire
+    /// format may not, and its subscriber then looks again after a short poll.
+    fn notified(&self) -> bool {
+        self.factory.dynamic_config().number_of_notifiers() > 0
+    }
+
+    fn descriptor(&self) -> i32 {
+        // SAFETY: the descriptor is only polled, never closed or read here; the listener owns it.
+        unsafe { self.listener.file_descriptor().native_handle() }
+    }
+
+    /// Takes every pending notification, so the descriptor is quiet until the next one.
+    fn drain(&self) {
+        // Notifications only say "look": a failed read costs a look that finds nothing.
+        let _ = self.listener.try_wait(|_| {});
+    }
+}
+
+/// How long a subscriber whose publisher does not notify sleeps before it looks again.
+const UNNOTIFIED_POLL: Duration = Duration::from_micros(200);
+
 /// Removes the ports and memory of processes that died without closing them (killed, or
 /// crashed), so a restarted process opens its services as if nothing had happened. Returns
 /// how many dead processes were cleaned up.
@@ -448,8 +514,8 @@ pub struct ShmPublisher {
     max_frame_bytes: usize,
     publisher: iceoryx2::port::publisher::Publisher<Service, [u8], ()>,
     factory: iceoryx2::service::port_factory::publish_subscribe::PortFactory<Service, [u8], ()>,
-    /// A graph edge's wake-up for its consumer, notified after each sample sent.
-    wake: Option<iceoryx2::port::notifier::Notifier<Service>>,
+    /// The subscribers' wake-up, notified after each sample sent.
+    wake: iceoryx2::port::notifier::Notifier<Service>,
     node: Node<Service>,
 }
 
@@ -463,20 +529,28 @@ impl ShmPublisher {
             .initial_max_slice_len(HEADER_BYTES + max_frame_bytes)
             .create()
             .map_err(|e| port_error(service, "create the publisher", format!("{e:?}")))?;
+        let wake = wake_notifier(&node, service)?;
         Ok(ShmPublisher {
             service: service.to_owned(),
             max_frame_bytes,
             publisher,
             factory,
-            wake: None,
+            wake,
             node,
         })
     }
 
-    /// Subscribers connected whose processes are alive (dead ones are reclaimed first).
+    /// Subscribers connected whose processes are alive (dead ones are reclaimed first). Scans
+    /// the node registry: for waiting on a consumer, not for every frame.
     pub fn subscribers(&self) -> usize {
         reclaim_stale(&self.node);
         self.factory.dynamic_config().number_of_subscribers()
+    }
+
+    /// Tells the subscribers a sample is there. A lost notification costs a subscriber one
+    /// wait's timeout, not the frame: it looks for samples whenever its wait ends.
+    fn notify(&self) {
+        let _ = self.wake.notify();
     }
 
     /// Writes `payload` once, straight into a loaned shared-memory sample, behind the header,
@@ -508,7 +582,7 @@ impl ShmPublisher {
         // just above, so every byte is initialised.
         let sample = unsafe { sample.assume_init() };
         Ok(WrittenFrame {
-            service: &self.service,
+            publisher: self,
             header: ShmHeader {
                 payload_len: len as u64,
                 ..*header
@@ -520,7 +594,7 @@ impl ShmPublisher {
 
 /// A frame written into shared memory, waiting to be sent.
 pub struct WrittenFrame<'a> {
-    service: &'a str,
+    publisher: &'a ShmPublisher,
     header: ShmHeader,
     sample: iceoryx2::sample_mut::SampleMut<Service, [u8], ()>,
 }
@@ -536,7 +610,8 @@ impl WrittenFrame<'_> {
         header.write(self.sample.payload_mut());
         self.sample
             .send()
-            .map_err(|e| port_error(self.service, "send", format!("{e:?}")))?;
+            .map_err(|e| port_error(&self.publisher.service, "send", format!("{e:?}")))?;
+        self.publisher.notify();
         Ok(())
     }
 }
@@ -612,8 +687,10 @@ pub struct ShmSubscriber {
     service: String,
     subscriber: iceoryx2::port::subscriber::Subscriber<Service, [u8], ()>,
     factory: iceoryx2::service::port_factory::publish_subscribe::PortFactory<Service, [u8], ()>,
-    /// A graph edge's wake-up, waited on while no sample is there.
-    wake: Option<iceoryx2::port::listener::Listener<Service>>,
+    /// The publisher's wake-up, waited on while no sample is there.
+    wake: Wake,
+    /// A `block` edge's room: notified after each sample taken, for a publisher that waits.
+    room: Option<iceoryx2::port::notifier::Notifier<Service>>,
     node: Node<Service>,
 }
 
@@ -625,19 +702,82 @@ impl ShmSubscriber {
             .subscriber_builder()
             .create()
             .map_err(|e| port_error(service, "create the subscriber", format!("{e:?}")))?;
+        let wake = Wake::open(&node, service)?;
         Ok(ShmSubscriber {
             service: service.to_owned(),
             subscriber,
             factory,
-            wake: None,
+            wake,
+            room: None,
             node,
         })
     }
 
+    /// Waits up to `timeout` for the publisher to send (returns at once if it sent since the
+    /// last wait); then look with `receive` or `receive_frame`. Where no publisher notifies
+    /// (another program writing this wire format), sleeps a short poll instead.
+    pub fn wait_for_frame(&self, timeout: Duration) -> Result<(), ShmError> {
+        if !self.wake.notified() {
+            std::thread::sleep(timeout.min(UNNOTIFIED_POLL));
+            return Ok(());
+        }
+        self.wake
+            .listener
+            .timed_wait(|_| {}, timeout)
+            .map(|_| ())
+            .map_err(|e| port_error(&self.service, "wait for a frame", format!("{e:?}")))
+    }
+
+    /// Waits up to `timeout` until any of `subscribers` has been sent a frame, on all of their
+    /// wake-ups at once (poll(2) on the listeners' descriptors, as iceoryx2's WaitSet does).
+    pub fn wait_for_any(subscribers: &[&ShmSubscriber], timeout: Duration) -> Result<(), ShmError> {
+        match subscribers {
+            [] => {
+                std::thread::sleep(timeout);
+                return Ok(());
+            }
+            [only] => return only.wait_for_frame(timeout),
+            _ => {}
+        }
+        if subscribers.iter().any(|s| !s.wake.notified()) {
+            std::thread::sleep(timeout.min(UNNOTIFIED_POLL));
+            return Ok(());
+        }
+        let mut fds: Vec<libc::pollfd> = subscribers
+            .iter()
+            .map(|s| libc::pollfd {
+                fd: s.wake.descriptor(),
+                events: libc::POLLIN,
+                revents: 0,
+            })
+            .collect();
+        // Rounded up, so a short timeout still waits rather than spinning.
+        let millis = timeout.as_micros().div_ceil(1000).min(i32::MAX as u128) as i32;
+        // SAFETY: `fds` is a valid array of `fds.len()` pollfd entries for the whole call.
+        let ready = unsafe { libc::poll(fds.as_mut_ptr(), fds.len() as libc::nfds_t, millis) };
+        if ready < 0 {
+            let error = std::io::Error::last_os_error();
+            if error.kind() != std::io::ErrorKind::Interrupted {
+                return Err(port_error(
+                    &subscribers[0].service,
+                    "wait for a frame on several edges",
+                    error.to_string(),
+                ));
+            }
+        }
+        for (subscriber, fd) in subscribers.iter().zip(&fds) {
+            if fd.revents != 0 {
+                subscriber.wake.drain();
+            }
+        }
+        Ok(())
+    }
+
     /// Whether the publishers are there, left cleanly, or died. A killed publisher stays
     /// registered until someone reclaims its ports, which this does; it died when the registry
-    /// held its node as dead before the reclaim. Costs two scans of the node registry (well
-    /// under a millisecond), so call it when frames stop, not per frame.
+    /// held its node as dead before the reclaim. Costs two scans of the node registry, 13 ms
+    /// median with a placed live graph's nodes (see `peer_watch`), so call it when a stream
+    /// falls silent, as [`peer_watch::PeerWatch`] says, never per frame.
     pub fn publishers(&self) -> PublisherState {
         let mut nodes = Vec::new();
         self.factory.dynamic_config().list_publishers(|publisher| {
@@ -659,9 +799,15 @@ impl ShmSubscriber {
 
     /// The next sample if one is waiting (a hand-made service's frame, or a graph edge's).
     fn next_sample(&self) -> Result<Option<iceoryx2::sample::Sample<Service, [u8], ()>>, ShmError> {
-        self.subscriber
+        let sample = self
+            .subscriber
             .receive()
-            .map_err(|e| port_error(&self.service, "receive", format!("{e:?}")))
+            .map_err(|e| port_error(&self.service, "receive", format!("{e:?}")))?;
+        if let Some(room) = self.room.as_ref().filter(|_| sample.is_some()) {
+            // A lost notification costs the waiting publisher one slice, then it looks again.
+            let _ = room.notify();
+        }
+        Ok(sample)
     }
 
     /// The next frame if one is waiting: its header and its payload, in shared memory.

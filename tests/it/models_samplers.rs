@@ -201,7 +201,8 @@ fn onnx_network<'p>(
     output: &'static str,
     target: Vec<f64>,
 ) -> impl FnMut(&[f64], f64) -> Result<Vec<f64>, String> + use<'p> {
-    let mut session = runtime::open_session(path, Device::Cpu, 1).unwrap();
+    let mut session =
+        runtime::open_session(path, Device::Cpu, 1, runtime::IdleThreads::Spin).unwrap();
     let contract = if level_input == "sigma" {
         &dmdflow::models::contract::VE_SCORE
     } else {

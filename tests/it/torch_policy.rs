@@ -19,7 +19,7 @@ use std::sync::OnceLock;
 use dmdflow::codecs::Message;
 use dmdflow::mcapio::{LogReader, ReadOptions};
 use dmdflow::models::policy::Policy;
-use dmdflow::models::runtime::Device;
+use dmdflow::models::runtime::{Device, IdleThreads};
 use serde_json::Value;
 
 /// |policy-infer - PyTorch| on identical prepared inputs: the two run the same float32 network
@@ -237,7 +237,7 @@ fn worst_difference(engine: &[Value], torch: &Value, heads: &[&str]) -> f64 {
 /// difference, grey levels apart, output difference with the tool's own preprocessing).
 fn engine_against_torch(python: &Path, trained: &Path, dir: &Path) -> (f64, f32, f64) {
     let model = trained.join("policy.onnx");
-    let preprocess = Policy::open(&model, Device::Cpu, 1)
+    let preprocess = Policy::open(&model, Device::Cpu, 1, IdleThreads::Spin)
         .unwrap()
         .preprocessing()
         .clone();
@@ -468,7 +468,7 @@ fn a_lerobot_act_policy_on_one_image_exports_and_matches_lerobots_pipeline() {
         "{summary}"
     );
     check_in_live_graphs(&model);
-    let policy = Policy::open(&model, Device::Cpu, 1).unwrap();
+    let policy = Policy::open(&model, Device::Cpu, 1, IdleThreads::Spin).unwrap();
     assert_eq!(
         (policy.preprocessing().mean, policy.preprocessing().std),
         ([0.0; 3], [1.0; 3]),

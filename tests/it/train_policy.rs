@@ -10,7 +10,7 @@ use std::process::{Command, Output};
 use std::sync::OnceLock;
 
 use dmdflow::models::policy::Policy;
-use dmdflow::models::runtime::Device;
+use dmdflow::models::runtime::{Device, IdleThreads};
 use dmdflow::train::{TrainReport, Trained};
 
 fn dmdflow(args: &[&str]) -> Output {
@@ -102,7 +102,8 @@ fn training_lowers_the_loss_and_the_onnx_model_is_the_trained_network() {
     // Independently of the trainer's own check: the network loaded from its checkpoint and
     // the ONNX model in ONNX Runtime, on frames of the fixture log they were not fed as such.
     let trained = Trained::load(&out).unwrap();
-    let mut policy = Policy::open(&out.join("policy.onnx"), Device::Cpu, 1).unwrap();
+    let mut policy =
+        Policy::open(&out.join("policy.onnx"), Device::Cpu, 1, IdleThreads::Spin).unwrap();
     assert_eq!(
         policy.preprocessing().side,
         32,

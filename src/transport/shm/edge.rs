@@ -19,8 +19,8 @@ use iceoryx2::service::builder::publish_subscribe::{
 
 use super::{
     DESCRIPTION_LEN_AT, END_OF_STREAM, Factory, HEADER_BYTES, MalformedFrame, SamplePayload,
-    Service, ShmEncoding, ShmError, ShmHeader, ShmPublisher, ShmSubscriber, VERSION, new_node,
-    port_error, pose_to_wire,
+    Service, ShmEncoding, ShmError, ShmHeader, ShmPublisher, ShmSubscriber, VERSION, Wake,
+    new_node, open_event, port_error, pose_to_wire, wake_notifier,
 };
 use crate::frame::{
     Action, ArmReading, CompressedImage, Frame, FrameKind, FrameOrigin, GripperReading, Image,
@@ -112,21 +112,6 @@ fn open_edge_service(node: &Node<Service>, edge: &EdgeService) -> Result<Factory
     }
 }
 
-/// The edge's wake-up: an iceoryx2 event service beside its samples' (`<service>/wake`), so a
-/// consumer waits for a frame in the kernel instead of polling for it.
-fn open_wake_service(
-    node: &Node<Service>,
-    edge: &EdgeService,
-) -> Result<iceoryx2::service::port_factory::event::PortFactory<Service>, ShmError> {
-    let name = format!("{}/wake", edge.service_name());
-    let service_name = ServiceName::new(&name)
-        .map_err(|e| port_error(&name, "invalid service name", format!("{e:?}")))?;
-    node.service_builder(&service_name)
-        .event()
-        .open_or_create()
-        .map_err(|e| port_error(&name, "open or create the wake-up", format!("{e:?}")))
-}
-
 /// The error for a peer whose attributes differ: the first that differs, both values.
 fn mismatch(node: &Node<Service>, service_name: &ServiceName, edge: &EdgeService) -> ShmError {
     let existing = node
@@ -206,14 +191,23 @@ impl ShmPublisher {
             .initial_max_slice_len(HEADER_BYTES + INITIAL_SLICE_BYTES)
             .allocation_strategy(AllocationStrategy::PowerOfTwo);
         if edge.policy == EdgePolicy::Block {
+            // A full queue waits on the subscriber's `room` notification (sent after each
+            // sample it takes), never a retry loop; a slice without room hands control back
+            // (`Delivery::Full`) to look whether the subscriber still lives.
+            let room = open_event(&node, &service, "room")?
+                .listener_builder()
+                .create()
+                .map_err(|e| port_error(&service, "create the room listener", format!("{e:?}")))?;
             builder = builder
                 .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
-                .set_backpressure_handler(|info: &BackpressureInfo| {
-                    if info.elapsed_time < BLOCK_SLICE {
-                        std::thread::sleep(Duration::from_micros(100));
-                        BackpressureAction::Retry
-                    } else {
-                        BackpressureAction::DiscardDataAndFail
+                .set_backpressure_handler(move |info: &BackpressureInfo| {
+                    match BLOCK_SLICE.checked_sub(info.elapsed_time) {
+                        Some(left) if !left.is_zero() => {
+                            // Woken early or not at all, the send looks again either way.
+                            let _ = room.timed_wait(|_| {}, left);
+                            BackpressureAction::Retry
+                        }
+                        _ => BackpressureAction::DiscardDataAndFail,
                     }
                 });
         }
@@ -223,17 +217,14 @@ impl ShmPublisher {
             }
             e => port_error(&service, "create the publisher", format!("{e:?}")),
         })?;
-        let wake = open_wake_service(&node, edge)?
-            .notifier_builder()
-            .create()
-            .map_err(|e| port_error(&service, "create the wake-up notifier", format!("{e:?}")))?;
+        let wake = wake_notifier(&node, &service)?;
         Ok(ShmPublisher {
             service,
             // Graph frames have no declared largest size: the slices grow as needed.
             max_frame_bytes: usize::MAX,
             publisher,
             factory,
-            wake: Some(wake),
+            wake,
             node,
         })
     }
@@ -299,10 +290,8 @@ impl ShmPublisher {
     ) -> Result<Delivery, ShmError> {
         match sample.send() {
             Ok(n) => {
-                if let Some(wake) = self.wake.as_ref().filter(|_| n > 0) {
-                    // A lost wake-up costs the consumer one wait's timeout, not the frame: it
-                    // looks for samples whenever its wait ends.
-                    let _ = wake.notify();
+                if n > 0 {
+                    self.notify();
                 }
                 Ok(Delivery::Sent(n))
             }
@@ -341,33 +330,26 @@ impl ShmSubscriber {
                 }
                 e => port_error(&service, "create the subscriber", format!("{e:?}")),
             })?;
-        let wake = open_wake_service(&node, edge)?
-            .listener_builder()
-            .create()
-            .map_err(|e| port_error(&service, "create the wake-up listener", format!("{e:?}")))?;
+        let wake = Wake::open(&node, &service)?;
+        let room = match edge.policy {
+            EdgePolicy::Block => Some(
+                open_event(&node, &service, "room")?
+                    .notifier_builder()
+                    .create()
+                    .map_err(|e| {
+                        port_error(&service, "create the room notifier", format!("{e:?}"))
+                    })?,
+            ),
+            EdgePolicy::DropOldest => None,
+        };
         Ok(ShmSubscriber {
             service,
             subscriber,
             factory,
-            wake: Some(wake),
+            wake,
+            room,
             node,
         })
-    }
-
-    /// Waits up to `timeout` for the edge's producer to send (returns at once if it sent since
-    /// the last wait); then look with [`ShmSubscriber::receive_frame`]. A subscriber of a
-    /// hand-made service, which has no wake-up, sleeps a short poll instead.
-    pub fn wait_for_frame(&self, timeout: Duration) -> Result<(), ShmError> {
-        match &self.wake {
-            Some(wake) => wake
-                .timed_wait(|_| {}, timeout)
-                .map(|_| ())
-                .map_err(|e| port_error(&self.service, "wait for a frame", format!("{e:?}"))),
-            None => {
-                std::thread::sleep(timeout.min(Duration::from_micros(200)));
-                Ok(())
-            }
-        }
     }
 
     /// The next frame of a graph edge if one is waiting, with its edge sequence (for

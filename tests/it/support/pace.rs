@@ -27,10 +27,11 @@ pub fn live_pace() -> LivePace {
     static PACE: std::sync::OnceLock<LivePace> = std::sync::OnceLock::new();
     *PACE.get_or_init(|| {
         use dmdflow::models::policy::Policy;
-        use dmdflow::models::runtime::Device;
+        use dmdflow::models::runtime::{Device, IdleThreads};
         let model = super::models_dir().join("policy_resnet18.onnx");
         // The same two threads graphs/live.toml gives the policy.
-        let mut policy = Policy::open(&model, Device::Cpu, 2).expect("open the test policy");
+        let mut policy =
+            Policy::open(&model, Device::Cpu, 2, IdleThreads::Sleep).expect("open the test policy");
         let side = policy.preprocessing().side as usize;
         let input = vec![0.25_f32; 3 * side * side];
         let mut slowest = Duration::ZERO;

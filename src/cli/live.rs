@@ -206,18 +206,29 @@ fn placement(graph: &Path, set: &[String]) -> Vec<String> {
     }
 }
 
+/// How a placed graph is run: as its processes say (`dmdflow up`), or all in one process
+/// (`dmdflow run`). A graph without processes runs in one either way.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, serde::Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Placement {
+    Placed,
+    OneProcess,
+}
+
 impl Engine {
     fn start(graph: &Path, set: &[String]) -> anyhow::Result<Engine> {
-        Engine::start_with(graph, set, &[], None)
+        Engine::start_with(graph, set, &[], None, Placement::Placed)
     }
 
-    /// `dmdflow run GRAPH` (or `up`) with `run_args` after the graph, under `taskset -c CPUS`
-    /// if given.
+    /// `dmdflow up GRAPH` for a placed graph (`run` for one not placed, or for
+    /// `Placement::OneProcess`) with `run_args` after the graph, under `taskset -c CPUS` if
+    /// given.
     fn start_with(
         graph: &Path,
         set: &[String],
         run_args: &[&std::ffi::OsStr],
         cpus: Option<&str>,
+        placement_wanted: Placement,
     ) -> anyhow::Result<Engine> {
         let exe = std::env::current_exe().context("finding the dmdflow executable")?;
         let mut command = match cpus {
@@ -228,7 +239,10 @@ impl Engine {
             }
             None => Command::new(exe),
         };
-        let processes = placement(graph, set);
+        let processes = match placement_wanted {
+            Placement::Placed => placement(graph, set),
+            Placement::OneProcess => Vec::new(),
+        };
         let how = if processes.is_empty() { "run" } else { "up" };
         command.arg(how).arg(graph).args(run_args);
         for s in set {
@@ -322,9 +336,22 @@ pub struct BenchLiveArgs {
     /// Frames per size for the transport-alone measurement.
     #[arg(long, default_value_t = 500)]
     pub transport_frames: u64,
+    /// Calls of the policy timed alone.
+    #[arg(long, default_value_t = 200)]
+    pub inference_calls: usize,
+    /// The service the simulated camera publishes on (the graph's shm-source `service`).
+    #[arg(long, default_value = "dmdflow/camera")]
+    pub camera_service: String,
+    /// The service actions come back on (the graph's shm-sink `service`).
+    #[arg(long, default_value = "dmdflow/actions")]
+    pub action_service: String,
     /// Write the results as JSON here.
     #[arg(long, value_name = "FILE")]
     pub json: Option<PathBuf>,
+    /// Run a placed graph only this way; by default a placed graph runs both ways, one
+    /// process first, and the cost of placement is printed.
+    #[arg(long, value_enum)]
+    pub placement: Option<Placement>,
     /// Run the engine (and so the policy) under `taskset -c CPUS`; start the bench itself
     /// under `taskset` on other cores to keep the camera apart: `taskset -c 1 dmdflow bench
     /// live --engine-cpus 0 --threads 1`.
@@ -375,7 +402,8 @@ fn transport_latency(bytes: usize, frames: u64) -> anyhow::Result<(Latency, Late
                                 u64::from(payload[0]) + u64::from(payload[payload.len() - 1]);
                             ms.push(now.saturating_sub(header.sent_nanos) as f64 / 1e6);
                         }
-                        None => std::thread::yield_now(),
+                        // As the engine's hops do: woken by the publisher's notification.
+                        None => subscriber.wait_for_frame(Duration::from_millis(10))?,
                     }
                 }
                 std::hint::black_box(touched);
@@ -416,8 +444,14 @@ fn transport_latency(bytes: usize, frames: u64) -> anyhow::Result<(Latency, Late
 }
 
 /// The policy's own inference time on one camera frame, called directly.
-fn inference_latency(model: &Path, threads: usize, frames: u64) -> anyhow::Result<Latency> {
-    let mut policy = Policy::open(model, Device::Cpu, threads).with_context(|| {
+fn inference_latency(model: &Path, threads: usize, frames: usize) -> anyhow::Result<Latency> {
+    let mut policy = Policy::open(
+        model,
+        Device::Cpu,
+        threads,
+        crate::models::runtime::IdleThreads::Sleep,
+    )
+    .with_context(|| {
         format!(
             "opening {} (make it with fixtures/models/make_models.py)",
             model.display()
@@ -462,13 +496,64 @@ pub fn bench_live(args: &BenchLiveArgs) -> anyhow::Result<u8> {
         "the publisher's one write into shared memory: p50 {:.3} ms (64 KiB), {:.3} ms (6 MiB)",
         small_write.p50_ms, large_write.p50_ms
     );
-    let inference = inference_latency(&args.model, args.threads, 200)?;
+    let inference = inference_latency(&args.model, args.threads, args.inference_calls)?;
     println!(
         "policy inference alone (ONNX Runtime, 1 frame, {} threads): p50 {:.2} ms, p99 {:.2} ms, max {:.2} ms",
         args.threads, inference.p50_ms, inference.p99_ms, inference.max_ms
     );
+    let placed = !placement(&args.graph, &args.set).is_empty();
+    let ways: Vec<Placement> = match (args.placement, placed) {
+        (Some(only), _) => vec![only],
+        (None, true) => vec![Placement::OneProcess, Placement::Placed],
+        (None, false) => vec![Placement::OneProcess],
+    };
+    let mut loops = Vec::new();
+    for way in ways {
+        let run = closed_loop(args, way)?;
+        println!(
+            "loop / inference p50: {:.2}x",
+            run.episode.latency_ms_p50 / inference.p50_ms.max(1e-9)
+        );
+        loops.push(run);
+    }
+    if let [one, placed] = loops.as_slice() {
+        print_placement_cost(one, placed);
+    }
+    if let Some(path) = &args.json {
+        let json = serde_json::json!({
+            "transport_64k": small,
+            "transport_6m": large,
+            "transport_ratio_p50": ratio,
+            "write_64k": small_write,
+            "write_6m": large_write,
+            "inference": inference,
+            "rate_hz": args.rate_hz,
+            "loops": loops,
+            "engine_cpus": args.engine_cpus,
+        });
+        std::fs::write(path, serde_json::to_string_pretty(&json)?)
+            .with_context(|| format!("writing {}", path.display()))?;
+    }
+    Ok(exit::OK)
+}
+
+/// One closed loop of `bench live`: the graph run one way against the simulated robot.
+#[derive(Debug, serde::Serialize)]
+struct LoopRun {
+    placement: Placement,
+    #[serde(rename = "loop")]
+    episode: robot::EpisodeReport,
+    /// The engine's CPU time (user + system, every process of it) per frame sent.
+    cpu_ms_per_frame: f64,
+    stages: Stages,
+}
+
+/// The engine started on `args.graph` as `placement` says, the robot's frames through it,
+/// and where the time went.
+fn closed_loop(args: &BenchLiveArgs, placement: Placement) -> anyhow::Result<LoopRun> {
     eprintln!(
-        "closed loop: {} frames at {} Hz through {}",
+        "closed loop ({}): {} frames at {} Hz through {}",
+        placement_name(placement),
         args.frames,
         args.rate_hz,
         args.graph.display()
@@ -482,7 +567,14 @@ pub fn bench_live(args: &BenchLiveArgs) -> anyhow::Result<u8> {
         metrics.as_os_str(),
         std::ffi::OsStr::new("--stamp-frames"),
     ];
-    let engine = Engine::start_with(&args.graph, &set, &run_args, args.engine_cpus.as_deref())?;
+    let cpu_before = children_cpu_ms();
+    let engine = Engine::start_with(
+        &args.graph,
+        &set,
+        &run_args,
+        args.engine_cpus.as_deref(),
+        placement,
+    )?;
     let options = RobotOptions {
         width: args.width,
         height: args.height,
@@ -491,12 +583,15 @@ pub fn bench_live(args: &BenchLiveArgs) -> anyhow::Result<u8> {
         wait_secs: 60.0,
         stop_on_success: false,
         raw_frames: args.raw_frames,
-        ..RobotOptions::new("dmdflow/camera", "dmdflow/actions")
+        ..RobotOptions::new(&args.camera_service, &args.action_service)
     };
     let report = robot::run(&options)?;
-    let episode = &report.episodes[0];
+    let Some(episode) = report.episodes.into_iter().next() else {
+        anyhow::bail!("the simulated robot ran no episode");
+    };
     println!(
-        "frame publish to action receive: p50 {:.2} ms, p99 {:.2} ms, max {:.2} ms over {} frames; {} deadline misses; holds {:?}",
+        "frame publish to action receive ({}): p50 {:.2} ms, p99 {:.2} ms, max {:.2} ms over {} frames; {} deadline misses; holds {:?}",
+        placement_name(placement),
         episode.latency_ms_p50,
         episode.latency_ms_p99,
         episode.latency_ms_max,
@@ -504,34 +599,69 @@ pub fn bench_live(args: &BenchLiveArgs) -> anyhow::Result<u8> {
         episode.deadline_misses,
         episode.holds
     );
-    println!(
-        "loop / inference p50: {:.2}x",
-        episode.latency_ms_p50 / inference.p50_ms.max(1e-9)
-    );
     let metrics_files = engine.metrics_files(&metrics);
     engine.wait(Duration::from_secs(30))?;
+    // The engine and all of its processes have been waited for: their CPU time is counted.
+    let cpu_ms_per_frame = (children_cpu_ms() - cpu_before) / episode.frames.max(1) as f64;
     let stages = stage_breakdown(&metrics_files, &episode.frame_times);
     for file in &metrics_files {
         let _ = std::fs::remove_file(file);
     }
     let stages = stages?;
     print_stages(&stages, args.engine_cpus.as_deref());
-    if let Some(path) = &args.json {
-        let json = serde_json::json!({
-            "transport_64k": small,
-            "transport_6m": large,
-            "transport_ratio_p50": ratio,
-            "write_64k": small_write,
-            "write_6m": large_write,
-            "inference": inference,
-            "loop": episode,
-            "stages": stages,
-            "engine_cpus": args.engine_cpus,
-        });
-        std::fs::write(path, serde_json::to_string_pretty(&json)?)
-            .with_context(|| format!("writing {}", path.display()))?;
+    println!("engine CPU per frame: {cpu_ms_per_frame:.2} ms");
+    Ok(LoopRun {
+        placement,
+        episode,
+        cpu_ms_per_frame,
+        stages,
+    })
+}
+
+fn placement_name(placement: Placement) -> &'static str {
+    match placement {
+        Placement::Placed => "placed in its processes",
+        Placement::OneProcess => "one process",
     }
-    Ok(exit::OK)
+}
+
+/// User and system CPU time of this process's children that have ended and been waited for.
+fn children_cpu_ms() -> f64 {
+    // SAFETY: getrusage writes one rusage into the zeroed struct it is handed.
+    let usage = unsafe {
+        let mut usage: libc::rusage = std::mem::zeroed();
+        libc::getrusage(libc::RUSAGE_CHILDREN, &mut usage);
+        usage
+    };
+    let ms = |t: libc::timeval| t.tv_sec as f64 * 1e3 + t.tv_usec as f64 / 1e3;
+    ms(usage.ru_utime) + ms(usage.ru_stime)
+}
+
+/// What placing the graph in its processes costs against one process, same robot and rate.
+fn print_placement_cost(one: &LoopRun, placed: &LoopRun) {
+    let (a, b) = (&one.episode, &placed.episode);
+    println!("placed against one process:");
+    println!(
+        "  latency p50 {:.2} vs {:.2} ms ({:+.2} ms, {:.2}x), p99 {:.2} vs {:.2} ms ({:+.2} ms, {:.2}x), max {:.2} vs {:.2} ms",
+        b.latency_ms_p50,
+        a.latency_ms_p50,
+        b.latency_ms_p50 - a.latency_ms_p50,
+        b.latency_ms_p50 / a.latency_ms_p50.max(1e-9),
+        b.latency_ms_p99,
+        a.latency_ms_p99,
+        b.latency_ms_p99 - a.latency_ms_p99,
+        b.latency_ms_p99 / a.latency_ms_p99.max(1e-9),
+        b.latency_ms_max,
+        a.latency_ms_max,
+    );
+    println!(
+        "  deadline misses {} vs {}; engine CPU per frame {:.2} vs {:.2} ms ({:.2}x)",
+        b.deadline_misses,
+        a.deadline_misses,
+        placed.cpu_ms_per_frame,
+        one.cpu_ms_per_frame,
+        placed.cpu_ms_per_frame / one.cpu_ms_per_frame.max(1e-9),
+    );
 }
 
 /// Where each frame's time went, per stage, over the frames that got an action.

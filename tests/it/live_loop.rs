@@ -367,3 +367,75 @@ fn killing_the_robot_gives_holds_within_the_bound_and_an_engine_restart_needs_no
     // The dead camera was lost data: exit code 3.
     assert_eq!(status.code(), Some(3));
 }
+
+/// The shipped live graph placed in its three processes misses no more deadlines than in one
+/// process, both run by `dmdflow bench live` in one run with the same policy, robot and pace
+/// (this machine's, measured first). The allowance is one frame in 50, at least one: each run
+/// is one sample of a loaded machine's scheduling, and one late frame in either is noise, not
+/// placement; the placed loop before its hops waited on events missed 86 of 155 at 10 Hz.
+#[test]
+fn the_placed_live_graph_misses_no_more_deadlines_than_one_process() {
+    let s = services("placement");
+    let pace = live_pace();
+    let model = support::models_dir().join("policy_resnet18.onnx");
+    let dir = tempfile::tempdir().unwrap();
+    let json = dir.path().join("bench.json");
+    let frames = 60u64;
+    let idle_secs = f64::max(1.0, 6.0 / pace.rate_hz);
+    let out = Command::new(env!("CARGO_BIN_EXE_dmdflow"))
+        .args(["bench", "live"])
+        .arg("--graph")
+        .arg(repo().join("graphs/live.toml"))
+        .args(["--set", &format!("camera.service={}", s.camera)])
+        .args(["--set", &format!("robot.service={}", s.actions)])
+        .args(["--set", &format!("policy.model={}", model.display())])
+        .args(["--set", &format!("guard.deadline_ms={}", pace.deadline_ms)])
+        .args(["--set", &format!("camera.idle_secs={idle_secs}")])
+        .args([
+            "--camera-service",
+            &s.camera,
+            "--action-service",
+            &s.actions,
+        ])
+        .arg("--model")
+        .arg(&model)
+        .args(["--frames", &frames.to_string()])
+        .args(["--rate-hz", &pace.rate_hz.to_string()])
+        .args(["--transport-frames", "5", "--inference-calls", "5"])
+        .arg("--json")
+        .arg(&json)
+        .stdin(Stdio::null())
+        .output()
+        .unwrap();
+    let text = support::output_text(&out);
+    assert_eq!(out.status.code(), Some(0), "{text}");
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    let loops = report["loops"]
+        .as_array()
+        .expect("loops in the bench's JSON");
+    let by = |placement: &str| {
+        loops
+            .iter()
+            .find(|l| l["placement"] == placement)
+            .unwrap_or_else(|| panic!("no {placement} loop in {report}"))
+    };
+    let (one, placed) = (by("one-process"), by("placed"));
+    for run in [one, placed] {
+        // Every frame was answered: a move, or a hold with its reason.
+        assert_eq!(run["loop"]["frames"], frames, "{text}");
+        assert!(
+            run["loop"]["actions"].as_u64().unwrap() >= frames,
+            "{}: {text}",
+            run["placement"]
+        );
+    }
+    let misses = |run: &serde_json::Value| run["loop"]["deadline_misses"].as_u64().unwrap();
+    let allowance = (frames / 50).max(1);
+    assert!(
+        misses(placed) <= misses(one) + allowance,
+        "placed: {} deadline misses, one process: {} (allowance {allowance}); {text}",
+        misses(placed),
+        misses(one)
+    );
+}

@@ -549,6 +549,13 @@ impl PoseJoinOperator {
                     out.filter("after-last-pose");
                     continue;
                 }
+                // Interrupted, the arm's stream stops being read first: a frame whose pose
+                // after it never came is the stopped recording's tail, not a lost frame.
+                Lookup::Missing("stale-poses", _) if out.is_interrupted() => {
+                    self.pending.pop_front();
+                    out.filter("after-last-pose");
+                    continue;
+                }
                 Lookup::Missing(reason, why) => {
                     let image = self.pending.pop_front().expect("front exists");
                     out.skip(reason, || {

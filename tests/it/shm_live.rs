@@ -100,13 +100,17 @@ fn camera_to_policy_to_robot_over_shared_memory() {
             .name("helper".into())
             .spawn(move || {
                 let mut received = Vec::new();
-                while !stop.load(std::sync::atomic::Ordering::SeqCst) {
+                loop {
+                    // Stopped only once the engine has sent everything: what is waiting is
+                    // still read.
+                    let stopping = stop.load(std::sync::atomic::Ordering::SeqCst);
                     match robot.receive().unwrap() {
                         Some((header, payload)) => {
                             assert_eq!(header.encoding, ShmEncoding::Action);
                             received.push((header, decode_action(&payload).unwrap()));
                         }
-                        None => std::thread::sleep(Duration::from_micros(200)),
+                        None if stopping => break,
+                        None => robot.wait_for_frame(Duration::from_millis(10)).unwrap(),
                     }
                 }
                 received
@@ -153,11 +157,28 @@ fn camera_to_policy_to_robot_over_shared_memory() {
     assert_eq!(report.outcome, Outcome::Complete, "{:?}", report.failure);
     // Zero-copy: every frame reached decode and the policy's input still in the camera
     // process's shared memory (decode passes RGB8 through; only preprocessing makes new data).
-    for name in ["decode", "policy"] {
-        let node = report.nodes.iter().find(|n| n.node == name).unwrap();
-        assert!(node.items_in >= 15, "{name}: {} items", node.items_in);
+    // Every frame is accounted for whatever the machine's speed: taken in, or dropped by the
+    // live edge (newest wins) and counted; on a busy machine the policy takes fewer.
+    let node = |name: &str| report.nodes.iter().find(|n| n.node == name).unwrap();
+    assert_eq!(
+        node("camera").items_out,
+        20,
+        "the camera's 20 frames came in"
+    );
+    for (name, from) in [("decode", "camera"), ("policy", "decode")] {
+        let n = node(name);
+        let dropped: u64 = n.inputs.iter().map(|e| e.dropped).sum();
         assert_eq!(
-            node.items_in_shared_memory, node.items_in,
+            n.items_in + dropped,
+            node(from).items_out,
+            "{name}: {} taken + {dropped} dropped of {}'s {}",
+            n.items_in,
+            from,
+            node(from).items_out
+        );
+        assert!(n.items_in >= 1, "{name} took no frame");
+        assert_eq!(
+            n.items_in_shared_memory, n.items_in,
             "{name}: frames copied on the way"
         );
     }
@@ -171,9 +192,11 @@ fn camera_to_policy_to_robot_over_shared_memory() {
         .collect();
     stop.store(true, std::sync::atomic::Ordering::SeqCst);
     let received = robot.join().unwrap();
-    // At 10 Hz the robot reads every action the engine sends.
-    assert!(
-        received.len() >= 15 && logged.len() >= 15,
+    // The robot reads every action the engine sends: one per frame the policy took.
+    assert_eq!(logged.len() as u64, node("policy").items_in);
+    assert_eq!(
+        received.len(),
+        logged.len(),
         "{} received, {} logged",
         received.len(),
         logged.len()

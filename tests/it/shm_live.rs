@@ -160,21 +160,15 @@ fn camera_to_policy_to_robot_over_shared_memory() {
     // Every frame is accounted for whatever the machine's speed: taken in, or dropped by the
     // live edge (newest wins) and counted; on a busy machine the policy takes fewer.
     let node = |name: &str| report.nodes.iter().find(|n| n.node == name).unwrap();
-    assert_eq!(
-        node("camera").items_out,
-        20,
-        "the camera's 20 frames came in"
-    );
-    for (name, from) in [("decode", "camera"), ("policy", "decode")] {
+    // The camera's 20 frames (its poses go nowhere here), then what decode made of them.
+    for (name, sent) in [("decode", 20), ("policy", node("decode").items_out)] {
         let n = node(name);
         let dropped: u64 = n.inputs.iter().map(|e| e.dropped).sum();
         assert_eq!(
             n.items_in + dropped,
-            node(from).items_out,
-            "{name}: {} taken + {dropped} dropped of {}'s {}",
+            sent,
+            "{name}: {} taken + {dropped} dropped of {sent} sent",
             n.items_in,
-            from,
-            node(from).items_out
         );
         assert!(n.items_in >= 1, "{name} took no frame");
         assert_eq!(

@@ -98,7 +98,7 @@ fn main() {
         .ok()
         .and_then(|v| v.parse().ok())
         .unwrap_or(150);
-    gst::init().expect("GStreamer initialises (see the README's set-up)");
+    gst::init().expect("GStreamer initialises (see docs/building.md)");
     let dir = tempfile::tempdir().expect("a temporary folder");
     let alone = appsink_alone(frames);
     let (graph, superseded) = through_the_graph(frames, dir.path());

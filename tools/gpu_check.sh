@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # The GPU figures of issues #25 and #26, prepared to run on a machine with CUDA, from the
-# repository's root, after the README's set-up:
+# repository's root, after the set-up of docs/testing.md:
 #
 #   1. the machine: the card's name, driver and memory (nvidia-smi), what PyTorch and ONNX
 #      Runtime see;
@@ -84,7 +84,7 @@ for n in "$steps" "$policy_steps" "$mini_epochs"; do
     [[ "$n" =~ ^[1-9][0-9]*$ ]] || fail "steps and epochs are whole numbers above 0, got $n"
 done
 [ -f Cargo.toml ] && [ -f tools/train_policy.py ] || fail "run from the repository's root"
-[ -x "$python" ] || fail "no Python at $python (the README's set-up makes .venv; or give --python)"
+[ -x "$python" ] || fail "no Python at $python (docs/testing.md's set-up makes .venv; or give --python)"
 [ -n "$reference" ] || fail "no reference checkout: give --reference PATH or set DMD_REFERENCE"
 [ -f "$reference/src/scripts/mini_train.py" ] || fail "no reference checkout at $reference (src/scripts/mini_train.py is missing)"
 [ -z "$vqgan" ] || [ -f "$vqgan" ] || fail "--vqgan: no such file $vqgan"

@@ -51,7 +51,7 @@ impl Trainer {
     }
 }
 
-/// Where `--python` points when not given: the test venv of the README's set-up, relative to
+/// Where `--python` points when not given: the test venv of docs/testing.md, relative to
 /// the current folder as `--graphs` is (the experiment runs from the repository's root).
 pub const DEFAULT_PYTHON: &str = ".venv/bin/python";
 /// Where `--torch-script` points when not given, relative to the current folder.
@@ -109,7 +109,7 @@ pub fn check_options(args: &ExperimentArgs) -> anyhow::Result<()> {
     let python = args.python();
     anyhow::ensure!(
         python.is_file(),
-        "--trainer torch runs {} with a Python that has PyTorch, and there is no {} (--python{}, relative to the current folder {cwd}): make the venv as the README's set-up says (.venv with tests/requirements-torch.txt) or name one with --python",
+        "--trainer torch runs {} with a Python that has PyTorch, and there is no {} (--python{}, relative to the current folder {cwd}): make the venv as docs/testing.md says (.venv with tests/requirements-torch.txt) or name one with --python",
         args.torch_script().display(),
         python.display(),
         if args.python.is_none() {

@@ -183,7 +183,7 @@ struct RunArgs {
 
 #[derive(Debug, Subcommand)]
 enum BenchCommand {
-    /// Latency of the live loop (needs the policy model; see the README).
+    /// Latency of the live loop (needs the policy model; see docs/live.md).
     Live(live::BenchLiveArgs),
 }
 

@@ -31,7 +31,7 @@ const OFFLINE_QUEUE: u32 = 4;
 #[derive(Debug, thiserror::Error)]
 pub enum GstSourceError {
     #[error(
-        "GStreamer did not initialise: {detail} (install the GStreamer libraries and plugins, see the README's set-up)"
+        "GStreamer did not initialise: {detail} (install the GStreamer libraries and plugins, see docs/building.md)"
     )]
     Init { detail: String },
     #[error("pipeline `{pipeline}`: {detail}")]
@@ -630,7 +630,7 @@ mod tests {
         use std::io::Write;
         let _ = writeln!(
             std::io::stderr(),
-            "SKIPPED {test}: GStreamer lacks {missing:?}; see the README's set-up"
+            "SKIPPED {test}: GStreamer lacks {missing:?}; see docs/building.md"
         );
         false
     }

@@ -68,7 +68,10 @@ pub fn print(name: Option<&str>, json: bool) -> anyhow::Result<u8> {
             let state = if n.in_this_build {
                 "built in".to_owned()
             } else {
-                format!("not in this build: `cargo build --release --features {}`", n.feature)
+                format!(
+                    "not in this build: `cargo build --release --features {}`",
+                    n.feature
+                )
             };
             println!("  needs the `{}` cargo feature ({state})", n.feature);
         }

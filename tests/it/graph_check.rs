@@ -370,7 +370,10 @@ fn a_camera_graph_without_the_gstreamer_feature_fails_check_with_what_to_build()
             && text.contains(&format!("record-franka.toml:{}", camera_line)),
         "{text}"
     );
-    let ops = support::dmdflow().args(["ops", "gst-source"]).output().unwrap();
+    let ops = support::dmdflow()
+        .args(["ops", "gst-source"])
+        .output()
+        .unwrap();
     let listed = support::output_text(&ops);
     assert_eq!(ops.status.code(), Some(0), "{listed}");
     assert!(

@@ -15,7 +15,7 @@ use serde::Deserialize;
 
 use crate::frame::FrameKind;
 use crate::operator::{
-    BoxError, Built, BuildFeature, FilterReason, NodeContext, OperatorKind, ParamProblem, PortSpec,
+    BoxError, BuildFeature, Built, FilterReason, NodeContext, OperatorKind, ParamProblem, PortSpec,
 };
 pub mod frames;
 #[cfg(feature = "gstreamer")]
@@ -164,8 +164,16 @@ mod tests {
         let problems = GstSource::check(&config("videotestsrc ! appsink"), &ctx);
         assert_eq!(problems.len(), 1, "{problems:?}");
         assert_eq!(problems[0].param, None, "the node as a whole is at fault");
-        for needed in ["`gstreamer` cargo feature", "libgstreamer1.0-dev", "--features gstreamer"] {
-            assert!(problems[0].message.contains(needed), "{}", problems[0].message);
+        for needed in [
+            "`gstreamer` cargo feature",
+            "libgstreamer1.0-dev",
+            "--features gstreamer",
+        ] {
+            assert!(
+                problems[0].message.contains(needed),
+                "{}",
+                problems[0].message
+            );
         }
         let Err(e) = GstSource::build(config("videotestsrc ! appsink"), &ctx) else {
             panic!("gst-source built without GStreamer");
@@ -186,7 +194,10 @@ mod tests {
             .collect();
         assert_eq!(
             named,
-            [Some("idle_secs".to_owned()), Some("first_frame_secs".to_owned())]
+            [
+                Some("idle_secs".to_owned()),
+                Some("first_frame_secs".to_owned())
+            ]
         );
     }
 }

@@ -81,8 +81,10 @@ mod tests {
     fn a_steady_stream_is_never_looked_at_between_its_frames() {
         let start = Instant::now();
         let mut watch = PeerWatch::new(start);
+        watch.frame(start);
+        watch.frame(start + ms(100));
         // 10 Hz: every gap of 100 ms is silence the old 50 ms look scanned in.
-        for frame in 1..=50u64 {
+        for frame in 2..=50u64 {
             let at = start + ms(100 * frame);
             for t in (10..100).step_by(10) {
                 assert!(

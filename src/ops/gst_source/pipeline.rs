@@ -726,7 +726,7 @@ mod tests {
         );
         // The stamps are the buffers' timestamps, 1/30 s apart, not when they were pulled;
         // a fresh reading of the clocks' offset may move them by its bracket, no more.
-        let tolerance = frames::MAX_BRACKET_NANOS as i64 + 1_000;
+        let tolerance = crate::ops::gst_source::frames::MAX_BRACKET_NANOS as i64 + 1_000;
         for pair in stamps.windows(2) {
             let step = pair[1].1 as i64 - pair[0].1 as i64;
             assert!((step - 33_333_333).abs() < tolerance, "step {step} ns");

@@ -2,6 +2,11 @@
 //! reprojecting an image to a perturbed camera, computing action labels, and writing and
 //! previewing training shards. Operators in `ops` wrap these.
 
+/// The operators an augmentation chains after perturb-sample, by name: their declarations
+/// and perturb-sample's plan (`ops::perturb_sample`) read these, so neither names the other.
+pub const SYNTHESIZE_OPERATOR: &str = "synthesize";
+pub const LABEL_OPERATOR: &str = "label";
+
 pub mod label;
 pub mod perturb;
 pub mod preview;

@@ -172,6 +172,29 @@ pub struct EdgeDecl {
 }
 
 impl Graph {
+    /// The wiring operators may plan around when they are built (`operator::wiring`).
+    pub fn wiring(&self) -> crate::operator::wiring::Wiring {
+        use crate::operator::wiring::{WiredNode, Wiring};
+        let nodes = self
+            .nodes
+            .iter()
+            .map(|n| WiredNode {
+                name: n.name.clone(),
+                op: n.op,
+                params: n.params.clone(),
+            })
+            .collect();
+        let edges = self
+            .edges
+            .iter()
+            .filter_map(|e| {
+                let port = self.nodes.get(e.from_node)?.op.outputs.get(e.from_port)?;
+                Some((e.from_node, port.name, e.to_node))
+            })
+            .collect();
+        Wiring::new(nodes, edges)
+    }
+
     /// The folder relative parameter paths resolve against.
     pub fn dir(&self) -> PathBuf {
         graph_dir(&self.path)

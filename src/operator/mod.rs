@@ -3,6 +3,8 @@
 //! node with resources becomes a running node of another type), process, flush, finish.
 
 pub mod params;
+pub mod stream_end;
+pub mod wiring;
 
 use std::path::{Path, PathBuf};
 
@@ -168,8 +170,12 @@ pub struct NodeContext {
     /// Names of this node's input ports that the graph connects.
     pub connected_inputs: Vec<&'static str>,
     /// The whole graph as JSON (name, mode, seed, every node's operator and parameters), for
-    /// operators that record how their output was made; Null while checking.
+    /// operators that record how their output was made in it (a manifest); Null while
+    /// checking. Never read to plan: that is `wiring`.
     pub graph: std::sync::Arc<serde_json::Value>,
+    /// The whole graph's wiring, typed, for an operator that plans around its consumers;
+    /// empty while checking.
+    pub wiring: std::sync::Arc<wiring::Wiring>,
 }
 
 impl NodeContext {
@@ -193,6 +199,7 @@ pub(crate) fn test_context(node: &str, connected_inputs: Vec<&'static str>) -> N
         mode: Mode::Offline,
         connected_inputs,
         graph: Default::default(),
+        wiring: Default::default(),
     }
 }
 

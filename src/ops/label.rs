@@ -11,7 +11,7 @@ use std::sync::Arc;
 use crate::augment::label::{
     DROPPED, LabelRule, Target, rotation_vector, translation_label, view_from_target,
 };
-pub use crate::augment::label::{Dof, LabelConfig, Units};
+pub use crate::augment::label::{Dof, LabelConfig};
 use crate::frame::{Frame, FrameKind, LabeledSample, TranslationUnits};
 use crate::operator::{
     BoxError, Built, FilterReason, NodeContext, OperatorKind, ParamProblem, PerFrame, PerFrameNode,
@@ -36,7 +36,7 @@ pub const FILTERS: &[FilterReason] = &[
 
 impl OperatorKind for Label {
     type Config = LabelConfig;
-    const NAME: &'static str = "label";
+    const NAME: &'static str = crate::augment::LABEL_OPERATOR;
     const SUMMARY: &'static str = "Labels every view with the action toward frame t+k: tilde_from_(t+k) = inv(t_from_tilde) * t_from_(t+k).";
     const INPUTS: &'static [PortSpec] = &[PortSpec::input(
         "views",
@@ -80,17 +80,18 @@ impl OperatorKind for Label {
         }
         let units = config.resolved().units;
         match (units, config.scale_factor) {
-            (Units::FixedScale, None) => problems.push(ParamProblem::new(
+            (TranslationUnits::FixedScale, None) => problems.push(ParamProblem::new(
                 "scale_factor",
                 "units = \"fixed-scale\" needs scale_factor",
             )),
-            (Units::FixedScale, Some(s)) if !(s.is_finite() && s > 0.0) => problems.push(
-                ParamProblem::new("scale_factor", "must be a finite number > 0"),
+            (TranslationUnits::FixedScale, Some(s)) if !(s.is_finite() && s > 0.0) => problems
+                .push(ParamProblem::new(
+                    "scale_factor",
+                    "must be a finite number > 0",
+                )),
+            (units, Some(_)) if units != TranslationUnits::FixedScale => problems.push(
+                ParamProblem::new("scale_factor", "is used only with units = \"fixed-scale\""),
             ),
-            (units, Some(_)) if units != Units::FixedScale => problems.push(ParamProblem::new(
-                "scale_factor",
-                "is used only with units = \"fixed-scale\"",
-            )),
             _ => {}
         }
         if !(config.min_motion >= 0.0 && config.min_motion_deg >= 0.0) {
@@ -130,14 +131,11 @@ impl PerFrame for LabelNode {
         let p = &view.perturbation;
         let t = p.source.image.origin.sequence;
         let label = view_from_target(&t_from_target, p.t_from_tilde.as_ref());
-        let (units, scale) = match self.rule.settings.units {
-            Units::Metric => (TranslationUnits::Metric, 1.0),
-            Units::Unit => (TranslationUnits::Unit, 1.0),
-            Units::TrajectoryScale => (TranslationUnits::TrajectoryScale, p.trajectory.max_step),
-            Units::FixedScale => (
-                TranslationUnits::FixedScale,
-                self.rule.config.scale_factor.unwrap_or(1.0),
-            ),
+        let units = self.rule.settings.units;
+        let scale = match units {
+            TranslationUnits::Metric | TranslationUnits::Unit => 1.0,
+            TranslationUnits::TrajectoryScale => p.trajectory.max_step,
+            TranslationUnits::FixedScale => self.rule.config.scale_factor.unwrap_or(1.0),
         };
         let sample = LabeledSample {
             k,
@@ -151,5 +149,44 @@ impl PerFrame for LabelNode {
         };
         out.emit(0, Frame::LabeledSample(Arc::new(sample)))?;
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn problems(text: &str) -> Vec<(Option<String>, String)> {
+        let config: LabelConfig = toml::from_str(text).unwrap();
+        let ctx = crate::operator::test_context("label", vec!["views"]);
+        Label::check(&config, &ctx)
+            .into_iter()
+            .map(|p| (p.param, p.message))
+            .collect()
+    }
+
+    #[test]
+    fn fixed_scale_units_need_a_positive_scale_factor_and_others_refuse_one() {
+        let needs = problems("k = 3\nunits = \"fixed-scale\"\n");
+        assert_eq!(needs.len(), 1, "{needs:?}");
+        assert_eq!(needs[0].0.as_deref(), Some("scale_factor"));
+        assert!(needs[0].1.contains("needs scale_factor"), "{needs:?}");
+        let bad = problems("k = 3\nunits = \"fixed-scale\"\nscale_factor = -2.0\n");
+        assert_eq!(bad[0].0.as_deref(), Some("scale_factor"), "{bad:?}");
+        let unused = problems("k = 3\nunits = \"unit\"\nscale_factor = 2.0\n");
+        assert!(
+            unused[0].1.contains("only with units = \"fixed-scale\""),
+            "{unused:?}"
+        );
+        assert!(problems("k = 3\nunits = \"fixed-scale\"\nscale_factor = 0.02\n").is_empty());
+    }
+
+    #[test]
+    fn a_stride_of_zero_is_refused() {
+        let found = problems("k = 3\nstride = 0\n");
+        assert!(
+            found.iter().any(|(p, _)| p.as_deref() == Some("stride")),
+            "{found:?}"
+        );
     }
 }

@@ -17,11 +17,12 @@ use crate::augment::perturb::{
 };
 use crate::augment::sample::log_name;
 use crate::augment::trajectory::{FrameClock, max_step_per_frame};
+use crate::augment::{LABEL_OPERATOR, SYNTHESIZE_OPERATOR};
 use crate::frame::{Frame, FrameKind, Perturbation, PosedImage, Trajectory};
+use crate::operator::wiring::Wiring;
 use crate::operator::{
     BoxError, Built, FilterReason, NodeContext, Operator, OperatorKind, ParamProblem, PortSpec,
 };
-use crate::ops::registry;
 use crate::transport::Emitter;
 
 pub struct PerturbSample;
@@ -171,7 +172,7 @@ impl OperatorKind for PerturbSample {
             ranges: config.ranges(),
             config,
             seed: ctx.seed,
-            label: downstream_label(&ctx.graph, &ctx.node),
+            label: downstream_label(&ctx.wiring, &ctx.node),
             log: None,
             frames: Vec::new(),
         })))
@@ -181,33 +182,19 @@ impl OperatorKind for PerturbSample {
 /// The rule of the `label` node every view of `node` ends in, where every consumer of its
 /// views is a `synthesize` node whose images go to `label` nodes only, all with the same
 /// parameters; None otherwise (a view that also goes anywhere else must be emitted).
-fn downstream_label(graph: &serde_json::Value, node: &str) -> Option<LabelRule> {
-    let nodes = graph["nodes"].as_array()?;
-    let consumers = |producer: &str, port: &str| -> Vec<&serde_json::Value> {
-        let wire = format!("{producer}.{port}");
-        nodes
-            .iter()
-            .filter(|n| {
-                n["inputs"]
-                    .as_object()
-                    .is_some_and(|inputs| inputs.values().any(|v| v.as_str() == Some(&wire)))
-            })
-            .collect()
-    };
-    // By name through the registry: an operator never imports another.
-    let synthesize = registry::find("synthesize")?;
-    let synthesizers = consumers(node, PerturbSample::OUTPUTS[0].name);
+fn downstream_label(wiring: &Wiring, node: &str) -> Option<LabelRule> {
+    let synthesizers = wiring.consumers(node, PerturbSample::OUTPUTS[0].name);
     let mut rule: Option<LabelConfig> = None;
     for synth in &synthesizers {
-        if synth["op"].as_str() != Some(synthesize.name) {
+        if synth.op.name != SYNTHESIZE_OPERATOR {
             return None;
         }
-        let labels = consumers(synth["name"].as_str()?, synthesize.outputs.first()?.name);
+        let labels = wiring.consumers(&synth.name, synth.op.outputs.first()?.name);
         for l in &labels {
-            if l["op"].as_str() != Some("label") {
+            if l.op.name != LABEL_OPERATOR {
                 return None;
             }
-            let config: LabelConfig = serde_json::from_value(l["params"].clone()).ok()?;
+            let config: LabelConfig = l.params.clone().try_into().ok()?;
             if rule.as_ref().is_some_and(|r| *r != config) {
                 return None;
             }
@@ -352,5 +339,53 @@ impl Operator for PerturbSampleNode {
 
     fn flush(&mut self, out: &mut Emitter) -> Result<(), BoxError> {
         self.emit_trajectory(out)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::operator::wiring::WiredNode;
+
+    fn node(name: &str, op: &str, params: &str) -> WiredNode {
+        WiredNode {
+            name: name.to_owned(),
+            op: crate::ops::registry::find(op).expect("a registered operator"),
+            params: toml::from_str(params).unwrap(),
+        }
+    }
+
+    /// perturb -> synth -> label, and `extra` more nodes reading the synthesized images.
+    fn wiring(extra: &[(&str, &str)]) -> Wiring {
+        let mut nodes = vec![
+            node("perturb", "perturb-sample", ""),
+            node("synth", SYNTHESIZE_OPERATOR, ""),
+            node("label", LABEL_OPERATOR, "k = 3"),
+        ];
+        let mut edges = vec![(0, "views", 1), (1, "images", 2)];
+        for (name, op) in extra {
+            nodes.push(node(name, op, "path = \"x.jsonl\""));
+            edges.push((1, "images", nodes.len() - 1));
+        }
+        Wiring::new(nodes, edges)
+    }
+
+    #[test]
+    fn views_that_all_end_in_one_label_get_its_rule() {
+        assert!(downstream_label(&wiring(&[]), "perturb").is_some());
+    }
+
+    #[test]
+    fn views_that_also_go_elsewhere_get_no_rule_so_none_is_left_out() {
+        // The synthesized images are also logged: every view must be made.
+        let also_logged = wiring(&[("log", "frame-log")]);
+        assert!(downstream_label(&also_logged, "perturb").is_none());
+    }
+
+    #[test]
+    fn the_augment_graph_s_ports_are_the_ones_the_plan_follows() {
+        assert_eq!(PerturbSample::OUTPUTS[0].name, "views");
+        let synth = crate::ops::registry::find(SYNTHESIZE_OPERATOR).unwrap();
+        assert_eq!(synth.outputs.first().map(|p| p.name), Some("images"));
     }
 }

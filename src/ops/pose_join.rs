@@ -859,6 +859,7 @@ mod tests {
             mode: crate::operator::Mode::Offline,
             connected_inputs: vec!["images", "poses"],
             graph: Default::default(),
+            wiring: Default::default(),
         };
         let Ok(Built::Operator(mut op)) = PoseJoin::build(config, &ctx) else {
             panic!("pose-join builds an operator");
@@ -890,6 +891,7 @@ mod tests {
             mode: crate::operator::Mode::Offline,
             connected_inputs: vec!["images"],
             graph: Default::default(),
+            wiring: Default::default(),
         };
         let problems = PoseJoin::check(&config, &ctx);
         let messages: Vec<&str> = problems.iter().map(|p| p.message.as_str()).collect();

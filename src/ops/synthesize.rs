@@ -189,7 +189,7 @@ fn default_batch() -> usize {
 
 impl OperatorKind for Synthesize {
     type Config = SynthesizeConfig;
-    const NAME: &'static str = "synthesize";
+    const NAME: &'static str = crate::augment::SYNTHESIZE_OPERATOR;
     const SUMMARY: &'static str = "Makes the image of every view: real views pass through, perturbed ones come from the synthesizer (warp, diffuse, or render for simulated logs).";
     const INPUTS: &'static [PortSpec] = &[PortSpec::input(
         "views",

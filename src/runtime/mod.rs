@@ -143,7 +143,8 @@ struct NodeDone {
 /// Builds every node, starts them all, runs the graph to its end and commits or removes
 /// outputs according to how it ended. Every node runs here, whatever the placement.
 pub fn run(graph: &Graph, options: RunOptions) -> Result<RunReport, RunError> {
-    run_with(graph, Arc::new(graph.describe()), options)
+    let planned = Planned::of(graph);
+    run_with(graph, planned, options)
 }
 
 /// Runs only the nodes `graph` places in `process`; its edges from and to the other
@@ -156,12 +157,27 @@ pub fn run_process(
 ) -> Result<RunReport, RunError> {
     let part = process::subgraph(graph, process)?;
     process::set_interrupt(options.interrupt.clone());
-    run_with(&part, Arc::new(graph.describe()), options)
+    run_with(&part, Planned::of(graph), options)
+}
+
+/// What every node is told of the whole graph (of all its processes), made once a run.
+struct Planned {
+    description: Arc<serde_json::Value>,
+    wiring: Arc<crate::operator::wiring::Wiring>,
+}
+
+impl Planned {
+    fn of(graph: &Graph) -> Planned {
+        Planned {
+            description: Arc::new(graph.describe()),
+            wiring: Arc::new(graph.wiring()),
+        }
+    }
 }
 
 fn run_with(
     graph: &Graph,
-    description: Arc<serde_json::Value>,
+    planned: Planned,
     mut options: RunOptions,
 ) -> Result<RunReport, RunError> {
     let started = Instant::now();
@@ -172,7 +188,7 @@ fn run_with(
         interrupt_ends: graph.interrupt_ends,
         failures: Mutex::new(Vec::new()),
     });
-    let nodes = build_nodes(graph, description)?;
+    let nodes = build_nodes(graph, &planned)?;
     if let Some(on_started) = options.on_started.take() {
         on_started();
     }
@@ -255,14 +271,12 @@ fn run_with(
 /// models loaded: each unstarted node hands back its running one) before any runs. A start
 /// that fails drops the nodes started before it, which removes their `.partial` outputs and
 /// touches nothing already committed.
-fn build_nodes(
-    graph: &Graph,
-    description: Arc<serde_json::Value>,
-) -> Result<Vec<Running>, RunError> {
+fn build_nodes(graph: &Graph, planned: &Planned) -> Result<Vec<Running>, RunError> {
     let mut built = Vec::with_capacity(graph.nodes.len());
     for (index, node) in graph.nodes.iter().enumerate() {
         let ctx = NodeContext {
-            graph: description.clone(),
+            graph: planned.description.clone(),
+            wiring: planned.wiring.clone(),
             connected_inputs: graph.connected_inputs(index),
             node: node.name.clone(),
             graph_dir: graph.dir(),

@@ -62,6 +62,7 @@ impl Validator {
                     .map(|w| op.inputs[w.to_port].name)
                     .collect(),
                 graph: Default::default(),
+                wiring: Default::default(),
             };
             let params = self.node_params(name, op, params, &ctx);
             let workers = self.node_workers.get(index).copied().flatten();

@@ -109,23 +109,6 @@ pub enum Dof {
     Full,
 }
 
-/// How translation labels are scaled.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize, Serialize, JsonSchema)]
-#[serde(rename_all = "kebab-case")]
-pub enum Units {
-    /// As the poses give it (metres for metric trajectories).
-    #[default]
-    Metric,
-    /// Normalised to unit length: a direction (the paper, for unknown scale).
-    Unit,
-    /// Divided by the trajectory's step size s (its largest per-frame step). The released
-    /// code does not do this: it keeps raw trajectory units (`metric` here) and only scales
-    /// its perturbations by s.
-    TrajectoryScale,
-    /// Divided by `scale_factor`.
-    FixedScale,
-}
-
 /// Parameters of `label`.
 #[derive(Debug, Clone, PartialEq, Deserialize, JsonSchema)]
 #[serde(deny_unknown_fields)]
@@ -154,7 +137,7 @@ pub struct LabelConfig {
     #[serde(default)]
     pub dof: Option<Dof>,
     #[serde(default)]
-    pub units: Option<Units>,
+    pub units: Option<TranslationUnits>,
     /// The divisor for units = "fixed-scale".
     #[serde(default)]
     pub scale_factor: Option<f64>,
@@ -185,7 +168,7 @@ pub struct LabelPreset {
     pub horizon: Horizon,
     pub real_horizon: Horizon,
     pub dof: Dof,
-    pub units: Units,
+    pub units: TranslationUnits,
 }
 
 /// Push is the paper's: synthesized views k = 3 frames ahead, real views the next frame
@@ -201,19 +184,19 @@ pub fn label_preset(preset: TaskPreset) -> LabelPreset {
             horizon: Horizon::Frames(3),
             real_horizon: Horizon::Frames(1),
             dof: Dof::Translation,
-            units: Units::Unit,
+            units: TranslationUnits::Unit,
         },
         TaskPreset::Stack => LabelPreset {
             horizon: gopro(30.0),
             real_horizon: gopro(10.0),
             dof: Dof::Translation,
-            units: Units::Unit,
+            units: TranslationUnits::Unit,
         },
         TaskPreset::Pour | TaskPreset::Hang => LabelPreset {
             horizon: gopro(30.0),
             real_horizon: gopro(10.0),
             dof: Dof::Full,
-            units: Units::Metric,
+            units: TranslationUnits::Metric,
         },
     }
 }
@@ -225,7 +208,7 @@ impl LabelConfig {
             horizon: Horizon::Frames(3),
             real_horizon: Horizon::Frames(3),
             dof: Dof::Translation,
-            units: Units::Metric,
+            units: TranslationUnits::Metric,
         });
         let steps = |k: u64| Horizon::Frames(k * self.stride);
         let horizon = match (self.k, self.horizon_secs) {

@@ -394,13 +394,23 @@ pub struct SynthesizedView {
     pub valid_fraction: f64,
 }
 
-/// How a translation label is scaled.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+/// How a translation label is scaled: `label`'s `units` parameter and each labelled
+/// sample's, one enum for both.
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, Default, serde::Deserialize, Serialize, schemars::JsonSchema,
+)]
 #[serde(rename_all = "kebab-case")]
 pub enum TranslationUnits {
+    /// As the poses give it (metres for metric trajectories).
+    #[default]
     Metric,
+    /// Normalised to unit length: a direction (the paper, for unknown scale).
     Unit,
+    /// Divided by the trajectory's step size s (its largest per-frame step). The released
+    /// code does not do this: it keeps raw trajectory units (`metric` here) and only scales
+    /// its perturbations by s.
     TrajectoryScale,
+    /// Divided by `scale_factor`.
     FixedScale,
 }
 

@@ -17,6 +17,7 @@ use crate::frame::{
     Action, ArmReading, CompressedImage, Frame, FrameKind, FrameOrigin, HoldReason, Image,
     ImageFormat, PixelFormat, PixelMap, Pose,
 };
+use crate::operator::stream_end::StreamEnd;
 use crate::operator::{
     BoxError, Built, NodeContext, OperatorKind, ParamProblem, PortSpec, Produced, Running, Source,
 };
@@ -44,6 +45,17 @@ pub struct ShmSourceConfig {
     /// End the stream after this many frames; 0 for no limit.
     #[serde(default)]
     pub max_frames: u64,
+}
+
+impl ShmSourceConfig {
+    /// When the stream ends, by the rule every live source shares.
+    pub fn stream_end(&self) -> StreamEnd {
+        StreamEnd {
+            idle_secs: self.idle_secs,
+            first_frame_secs: self.first_frame_secs,
+            max_frames: self.max_frames,
+        }
+    }
 }
 
 fn default_idle() -> f64 {
@@ -98,14 +110,7 @@ impl OperatorKind for ShmSource {
                 "a service name like \"camera/wrist\" (not empty, no leading /)",
             ));
         }
-        for (name, value) in [
-            ("idle_secs", config.idle_secs),
-            ("first_frame_secs", config.first_frame_secs),
-        ] {
-            if !(value.is_finite() && value >= 0.0) {
-                problems.push(ParamProblem::new(name, "must be a finite number >= 0"));
-            }
-        }
+        problems.extend(config.stream_end().problems());
         problems
     }
 
@@ -268,7 +273,7 @@ impl ShmSourceNode {
 
 impl Source for ShmSourceNode {
     fn produce(&mut self, out: &mut Emitter) -> Result<Produced, BoxError> {
-        if self.config.max_frames > 0 && self.received >= self.config.max_frames {
+        if self.config.stream_end().all_taken(self.received) {
             return Ok(Produced::Done);
         }
         match self.subscriber.receive() {
@@ -294,12 +299,11 @@ impl Source for ShmSourceNode {
             Ok(None) => {
                 let now = Instant::now();
                 let idle = self.watch.silence(now);
-                let limit = if self.received == 0 {
-                    self.config.first_frame_secs
-                } else {
-                    self.config.idle_secs
-                };
-                if limit > 0.0 && idle.as_secs_f64() > limit {
+                if self
+                    .config
+                    .stream_end()
+                    .silent_too_long(self.received, idle)
+                {
                     return Ok(Produced::Done);
                 }
                 if self.watch.look_due(now) {

@@ -14,6 +14,7 @@ use schemars::JsonSchema;
 use serde::Deserialize;
 
 use crate::frame::FrameKind;
+use crate::operator::stream_end::StreamEnd;
 use crate::operator::{
     BoxError, BuildFeature, Built, FilterReason, NodeContext, OperatorKind, ParamProblem, PortSpec,
 };
@@ -49,6 +50,17 @@ pub struct GstSourceConfig {
     /// End the stream after this many frames; 0 for no limit.
     #[serde(default)]
     pub max_frames: u64,
+}
+
+impl GstSourceConfig {
+    /// When the stream ends, by the rule every live source shares.
+    pub fn stream_end(&self) -> StreamEnd {
+        StreamEnd {
+            idle_secs: self.idle_secs,
+            first_frame_secs: self.first_frame_secs,
+            max_frames: self.max_frames,
+        }
+    }
 }
 
 fn default_idle() -> f64 {
@@ -98,14 +110,7 @@ impl OperatorKind for GstSource {
 
     fn check(config: &Self::Config, _ctx: &NodeContext) -> Vec<ParamProblem> {
         let mut problems = Vec::new();
-        for (name, value) in [
-            ("idle_secs", config.idle_secs),
-            ("first_frame_secs", config.first_frame_secs),
-        ] {
-            if !(value.is_finite() && value >= 0.0) {
-                problems.push(ParamProblem::new(name, "must be a finite number >= 0"));
-            }
-        }
+        problems.extend(config.stream_end().problems());
         problems.extend(pipeline_problem(config));
         problems
     }

@@ -539,7 +539,7 @@ impl GstSourceNode {
 
 impl Source for GstSourceNode {
     fn produce(&mut self, out: &mut Emitter) -> Result<Produced, BoxError> {
-        if self.config.max_frames > 0 && self.received >= self.config.max_frames {
+        if self.config.stream_end().all_taken(self.received) {
             return Ok(Produced::Done);
         }
         let bus = self.playing.bus.clone();
@@ -575,12 +575,11 @@ impl Source for GstSourceNode {
             return Ok(Produced::Done);
         }
         let idle = self.last_frame.elapsed();
-        let limit = if self.received == 0 {
-            self.config.first_frame_secs
-        } else {
-            self.config.idle_secs
-        };
-        if limit > 0.0 && idle.as_secs_f64() > limit {
+        if self
+            .config
+            .stream_end()
+            .silent_too_long(self.received, idle)
+        {
             return Ok(Produced::Done);
         }
         Ok(Produced::More)

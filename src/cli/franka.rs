@@ -237,7 +237,7 @@ pub fn run(args: &FrankaArgs, quiet: bool) -> anyhow::Result<u8> {
             "poses_dropped": poses_dropped,
             "options": options,
         });
-        std::fs::write(path, serde_json::to_string_pretty(&json)?)
+        crate::output::write_atomic(path, serde_json::to_string_pretty(&json)?.as_bytes())
             .with_context(|| format!("writing the report to {}", path.display()))?;
     }
     print_summary(&report, quiet);
@@ -295,7 +295,7 @@ fn guide(
     let report = result?;
     if let Some(path) = &args.report {
         let json = serde_json::json!({ "guide": report, "poses": publisher, "gripper": gripper });
-        std::fs::write(path, serde_json::to_string_pretty(&json)?)
+        crate::output::write_atomic(path, serde_json::to_string_pretty(&json)?.as_bytes())
             .with_context(|| format!("writing the report to {}", path.display()))?;
     }
     if !quiet {

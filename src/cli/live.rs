@@ -115,7 +115,8 @@ impl RobotArgs {
                 std::fs::create_dir_all(dir)
                     .with_context(|| format!("cannot create the folder {}", dir.display()))?;
             }
-            std::fs::write(path, serde_json::to_string_pretty(report)? + "\n")
+            let text = serde_json::to_string_pretty(report)? + "\n";
+            crate::output::write_atomic(path, text.as_bytes())
                 .with_context(|| format!("writing the report {}", path.display()))?;
         }
         Ok(())
@@ -531,7 +532,7 @@ pub fn bench_live(args: &BenchLiveArgs) -> anyhow::Result<u8> {
             "loops": loops,
             "engine_cpus": args.engine_cpus,
         });
-        std::fs::write(path, serde_json::to_string_pretty(&json)?)
+        crate::output::write_atomic(path, serde_json::to_string_pretty(&json)?.as_bytes())
             .with_context(|| format!("writing {}", path.display()))?;
     }
     Ok(exit::OK)

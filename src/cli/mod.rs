@@ -2,10 +2,8 @@
 //! code. Results go to stdout, diagnostics and progress to stderr.
 
 mod experiment;
-mod experiment_report;
-mod experiment_stamp;
-mod experiment_trainer;
 mod franka;
+mod graph_args;
 mod live;
 mod ops_list;
 mod progress;
@@ -149,17 +147,8 @@ enum Command {
 
 #[derive(Debug, clap::Args)]
 struct RunArgs {
-    file: PathBuf,
-    /// Override a parameter: NODE.PARAM=VALUE (or graph.SETTING=VALUE, e.g. graph.mode=online).
-    #[arg(long = "set", value_name = "NODE.PARAM=VALUE")]
-    set: Vec<String>,
-    /// Write per-node metrics as JSON to this file.
-    #[arg(long, value_name = "FILE")]
-    metrics: Option<PathBuf>,
-    /// With --metrics: stamp every frame at every node (sequence, when taken, when sent on,
-    /// wall clock) into the metrics, to follow live frames stage by stage (`bench live`).
-    #[arg(long, requires = "metrics")]
-    stamp_frames: bool,
+    #[command(flatten)]
+    graph: graph_args::GraphArgs,
     /// Run the graph over every input: a glob ('logs/**/*.mcap', quoted) or @LIST (a file of
     /// paths, one a line). The graph names its input and output parameters in [graph].
     #[arg(long, value_name = "PATTERN|@LIST")]
@@ -390,14 +379,14 @@ fn check(files: &[PathBuf], set: &[String], bulk: bool, quiet: bool) -> anyhow::
 
 /// `dmdflow run GRAPH --inputs ...`: checks the bulk-only arguments, then runs.
 fn run_bulk_command(args: &RunArgs, inputs: &str, quiet: bool) -> anyhow::Result<u8> {
-    let Some(overrides) = parse_overrides(&args.set)? else {
+    let Some(overrides) = parse_overrides(&args.graph.set)? else {
         return Ok(exit::INVALID);
     };
     let Some(out) = args.out.as_deref() else {
         eprintln!("error: --inputs needs --out DIR: the folder every input's output goes to");
         return Ok(exit::INVALID);
     };
-    if args.metrics.is_some() {
+    if args.graph.metrics.is_some() {
         eprintln!("error: --metrics is per run; with --inputs see OUT/bulk-report-shard-*.json");
         return Ok(exit::INVALID);
     }
@@ -407,22 +396,22 @@ fn run_bulk_command(args: &RunArgs, inputs: &str, quiet: bool) -> anyhow::Result
         jobs: args.jobs,
         shard: args.shard.unwrap_or(crate::bulk::ShardSpec::WHOLE),
     };
-    bulk_run(&args.file, overrides, &bulk, quiet)
+    bulk_run(&args.graph.file, overrides, &bulk, quiet)
 }
 
 /// `dmdflow run GRAPH`: one run.
 fn run_command(args: &RunArgs, quiet: bool) -> anyhow::Result<u8> {
-    let Some(overrides) = parse_overrides(&args.set)? else {
+    let Some(overrides) = parse_overrides(&args.graph.set)? else {
         return Ok(exit::INVALID);
     };
-    let graph = match graph::load(&args.file, &overrides) {
+    let graph = match graph::load(&args.graph.file, &overrides) {
         Ok(g) => g,
         Err(report) => {
             print_report(&report);
             return Ok(exit::INVALID);
         }
     };
-    let metrics = args.metrics.as_deref();
+    let metrics = args.graph.metrics.as_deref();
     let process = match args.process.as_deref() {
         Some(name) => match up::child_of_up(&graph, name) {
             Ok(child) => Some(child),
@@ -433,7 +422,7 @@ fn run_command(args: &RunArgs, quiet: bool) -> anyhow::Result<u8> {
         },
         None => None,
     };
-    run(&graph, process, metrics, args.stamp_frames, quiet)
+    run(&graph, process, metrics, args.graph.stamp_frames, quiet)
 }
 
 /// `dmdflow merge OUT`.
@@ -828,7 +817,7 @@ fn run(
 
     if let Some(path) = metrics {
         let json = serde_json::to_string_pretty(&report).context("serializing metrics")?;
-        std::fs::write(path, json)
+        crate::output::write_atomic(path, json.as_bytes())
             .with_context(|| format!("writing metrics to {}", path.display()))?;
     }
     if !quiet {

@@ -40,6 +40,19 @@ pub fn decode_rgb8(data: &[u8], format: ImageFormat) -> Result<Rgb8, ImageDataEr
     }
 }
 
+/// An RGB image (a preview sheet, a plot, a chart) as PNG: the one PNG encoder, as
+/// [`encode`] is for frames.
+pub fn encode_rgb_png(image: &image::RgbImage) -> Result<Vec<u8>, image::ImageError> {
+    encode(
+        image.as_raw(),
+        image.width(),
+        image.height(),
+        ImageFormat::Png,
+        0,
+        false,
+    )
+}
+
 /// The inverse of decoding, for sinks: tightly packed RGB8 (or, with `grey`, 8-bit grey)
 /// pixels to JPEG at `jpeg_quality`, or to PNG.
 pub fn encode(

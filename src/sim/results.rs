@@ -363,9 +363,20 @@ const MARK: [u8; 3] = [0, 0, 0];
 
 /// Draws the pooled success rates as grouped bars (one group per demonstration count, one
 /// bar per method, the pooled 95% interval as a whisker, each replicate's rate as a square
-/// mark) and writes the PNG.
-pub fn write_chart(pooled: &[PooledRow], path: &Path) -> Result<(), image::ImageError> {
-    chart(pooled).save(path)
+/// mark) and writes the PNG through the output commit cycle (complete or absent).
+pub fn write_chart(pooled: &[PooledRow], path: &Path) -> Result<(), ChartError> {
+    let png = crate::codecs::image_data::encode_rgb_png(&chart(pooled))?;
+    crate::output::write_atomic(path, &png)?;
+    Ok(())
+}
+
+/// Why the results chart was not written.
+#[derive(Debug, thiserror::Error)]
+pub enum ChartError {
+    #[error("encoding the chart as PNG: {0}")]
+    Encode(#[from] image::ImageError),
+    #[error(transparent)]
+    Write(#[from] crate::output::OutputError),
 }
 
 /// The chart as an image (see [`write_chart`]).

@@ -97,9 +97,7 @@ pub fn loss_png(curves: &Curves<'_>) -> Result<Vec<u8>, image::ImageError> {
         "val loss",
         VALIDATION_COLOUR,
     );
-    let mut png = Vec::new();
-    img.write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)?;
-    Ok(png)
+    crate::codecs::image_data::encode_rgb_png(&img)
 }
 
 struct Area {

@@ -179,14 +179,13 @@ pub(super) fn draw_sheet(
 
 /// Encodes the sheet as PNG and writes it through the output commit cycle.
 pub(super) fn save_png(sheet: &RgbImage, out: &Path) -> Result<(), PreviewError> {
-    let mut png = io::Cursor::new(Vec::new());
-    sheet
-        .write_to(&mut png, ImageFormat::Png)
-        .map_err(|source| PreviewError::Encode {
+    let png = crate::codecs::image_data::encode_rgb_png(sheet).map_err(|source| {
+        PreviewError::Encode {
             path: out.to_path_buf(),
             source,
-        })?;
-    crate::output::write_atomic(out, png.get_ref())?;
+        }
+    })?;
+    crate::output::write_atomic(out, &png)?;
     Ok(())
 }
 

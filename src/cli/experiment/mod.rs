@@ -4,10 +4,10 @@
 //! demo gate), augments them with DMD (a bulk run of `graphs/experiment-warp.toml` or
 //! `graphs/experiment-render.toml`, the paper's push settings), trains every arm with the same budget
 //! (BC, BC with image augmentation, DMD-warp and DMD-render with it; `dmdflow train`, or the
-//! paper's ResNet-18 in PyTorch with `--trainer torch`: `experiment_trainer`),
+//! paper's ResNet-18 in PyTorch with `--trainer torch`: `trainer`),
 //! evaluates each in closed loop on the replicate's evaluation seeds (`sim eval --lockstep`
 //! on `graphs/sim-eval.toml`), and writes the results with paired statistics
-//! (`experiment_report`). Each stage is an ordinary command (`dmdflow`, or the PyTorch
+//! (`report`). Each stage is an ordinary command (`dmdflow`, or the PyTorch
 //! trainer's `python tools/train_policy.py`) run as a child process,
 //! printed before it runs, so any one can be rerun by hand; a stage whose output exists from
 //! the same command, inputs and program is not redone, so an interrupted run resumes.
@@ -21,9 +21,13 @@ use clap::{Args, ValueEnum};
 use serde::Serialize;
 
 use super::exit;
-use super::experiment_report::{self, Timings};
-use super::experiment_stamp::{StageRun, files_digest, run_command};
-use super::experiment_trainer::{self, Trainer};
+mod report;
+mod stamp;
+mod trainer;
+
+use self::report::Timings;
+use self::stamp::{StageRun, files_digest, run_command};
+use self::trainer::Trainer;
 use crate::sim::expert::TELEOP;
 use crate::sim::record::{RecordOptions, record};
 use crate::sim::{ExpertOptions, StartSpread};
@@ -284,7 +288,7 @@ pub fn run(args: &ExperimentArgs, quiet: bool) -> anyhow::Result<u8> {
     if args.until == Stage::Eval {
         return Ok(exit::OK);
     }
-    experiment_report::write(args, &out, &replicates, &demos, &timings)?;
+    report::write(args, &out, &replicates, &demos, &timings)?;
     Ok(exit::OK)
 }
 
@@ -301,7 +305,7 @@ fn validate(args: &ExperimentArgs) -> anyhow::Result<usize> {
         "--methods needs at least one method"
     );
     anyhow::ensure!(args.replicates > 0, "--replicates must be at least 1");
-    experiment_trainer::check_options(args)?;
+    trainer::check_options(args)?;
     anyhow::ensure!(
         args.episodes > 0 && args.episodes <= SEED_BLOCK,
         "--episodes must be in 1..={SEED_BLOCK} (a replicate's block of seeds), found {}",
@@ -413,7 +417,8 @@ fn record_demos(
         .iter()
         .map(|p| format!("{}\n", p.display()))
         .collect();
-    std::fs::write(&list, text).with_context(|| format!("writing {}", list.display()))?;
+    crate::output::write_atomic(&list, text.as_bytes())
+        .with_context(|| format!("writing {}", list.display()))?;
     Ok(demos)
 }
 
@@ -489,22 +494,14 @@ fn train_all(
                 let dir = policy_dir(r, n, method, args.trainer);
                 let stage = StageRun {
                     name: "train",
-                    command: experiment_trainer::command(
-                        args,
-                        exe,
-                        r,
-                        &shard_dirs,
-                        &dir,
-                        method,
-                        quiet,
-                    ),
+                    command: trainer::command(args, exe, r, &shard_dirs, &dir, method, quiet),
                     run_names: Vec::new(),
-                    inputs: experiment_trainer::stamp_inputs(args, manifests_digest(&shard_dirs)?)?,
+                    inputs: trainer::stamp_inputs(args, manifests_digest(&shard_dirs)?)?,
                     dir,
                     output: "policy.onnx",
                 };
                 if !stage.is_done() && !trainer_checked {
-                    experiment_trainer::require(args, exe)?;
+                    trainer::require(args, exe)?;
                     trainer_checked = true;
                 }
                 // A policy trained anew makes its old evaluation stale.

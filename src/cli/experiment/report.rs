@@ -9,8 +9,8 @@ use std::path::Path;
 use anyhow::Context;
 use serde::Serialize;
 
-use super::experiment::{Demos, ExperimentArgs, Replicate, policy_dir};
-use super::experiment_trainer;
+use super::trainer;
+use super::{Demos, ExperimentArgs, Replicate, policy_dir};
 use crate::sim::expert::TELEOP;
 use crate::sim::results::{self, EpisodeOutcome, ResultRow, Summary};
 
@@ -33,8 +33,8 @@ fn read_evaluation(
     out: &Path,
     r: &Replicate,
     demos: usize,
-    method: super::experiment::Method,
-    trainer: experiment_trainer::Trainer,
+    method: super::Method,
+    trainer: trainer::Trainer,
 ) -> anyhow::Result<Evaluation> {
     let dir = policy_dir(r, demos, method, trainer);
     let path = dir.join("eval.json");
@@ -160,7 +160,7 @@ fn settings(
     policy_dirs: &[std::path::PathBuf],
 ) -> anyhow::Result<serde_json::Value> {
     Ok(serde_json::json!({
-        "trainer": experiment_trainer::describe(args, policy_dirs)?,
+        "trainer": trainer::describe(args, policy_dirs)?,
         "replicates": args.replicates,
         "demos": args.demos,
         "methods": args.methods,
@@ -202,7 +202,7 @@ fn markdown(args: &ExperimentArgs, command: &str, rows: &[ResultRow], summary: &
         args.max_steps,
         args.start_scale,
         args.noise_m,
-        experiment_trainer::words(args),
+        trainer::words(args),
         args.train_steps,
         args.batch,
         args.input_size,

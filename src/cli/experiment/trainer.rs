@@ -10,8 +10,8 @@ use anyhow::Context;
 use clap::ValueEnum;
 use serde::Serialize;
 
-use super::experiment::{ExperimentArgs, Method, Replicate, Stage};
-use super::experiment_stamp::files_digest;
+use super::stamp::files_digest;
+use super::{ExperimentArgs, Method, Replicate, Stage};
 
 /// The trainer of every arm.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum, Serialize)]

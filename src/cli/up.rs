@@ -31,21 +31,9 @@ const STOP_GRACE: Duration = Duration::from_secs(10);
 
 #[derive(Debug, clap::Args)]
 pub struct UpArgs {
-    /// A graph whose nodes name their `process`.
-    file: PathBuf,
-    /// Override a parameter: NODE.PARAM=VALUE (or graph.SETTING=VALUE); passed on to every
-    /// process, so they all run the same graph.
-    #[arg(long = "set", value_name = "NODE.PARAM=VALUE")]
-    set: Vec<String>,
-    /// Each process writes its per-node metrics as JSON to FILE with its name before the
-    /// extension (metrics.json: metrics.camera.json, metrics.policy.json, ...); a restarted
-    /// process writes its own run's.
-    #[arg(long, value_name = "FILE")]
-    metrics: Option<PathBuf>,
-    /// With --metrics: stamp every frame at every node into each process's metrics (wall
-    /// clock, so a frame is followed across processes; `bench live`).
-    #[arg(long, requires = "metrics")]
-    stamp_frames: bool,
+    /// A graph whose nodes name their `process`, and what `run` takes beside it.
+    #[command(flatten)]
+    graph: super::graph_args::GraphArgs,
 }
 
 /// Where process `process` of `dmdflow up --metrics FILE` writes its metrics.
@@ -150,10 +138,10 @@ struct Supervised {
 
 /// `dmdflow up GRAPH`.
 pub fn up(args: &UpArgs, quiet: bool) -> anyhow::Result<u8> {
-    let Some(overrides) = super::parse_overrides(&args.set)? else {
+    let Some(overrides) = super::parse_overrides(&args.graph.set)? else {
         return Ok(exit::INVALID);
     };
-    let graph = match graph::load(&args.file, &overrides) {
+    let graph = match graph::load(&args.graph.file, &overrides) {
         Ok(g) => g,
         Err(report) => {
             super::print_report(&report);
@@ -324,20 +312,20 @@ fn start(args: &UpArgs, name: &str, fingerprint: &str, quiet: bool) -> anyhow::R
     let mut command = Command::new(exe);
     command
         .arg("run")
-        .arg(&args.file)
+        .arg(&args.graph.file)
         .arg("--process")
         .arg(name);
-    for set in &args.set {
+    for set in &args.graph.set {
         command.arg("--set").arg(set);
     }
     if quiet {
         command.arg("--quiet");
     }
-    if let Some(metrics) = &args.metrics {
+    if let Some(metrics) = &args.graph.metrics {
         command
             .arg("--metrics")
             .arg(process_metrics_path(metrics, name));
-        if args.stamp_frames {
+        if args.graph.stamp_frames {
             command.arg("--stamp-frames");
         }
     }

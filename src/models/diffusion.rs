@@ -20,8 +20,9 @@ use crate::frame::Intrinsics;
 use crate::geometry::opencv_to_opengl;
 use crate::rng::SplitMix64;
 
-/// Image side the models take, and the latent grid it maps to.
-pub const IMAGE_SIZE: usize = 256;
+/// Image side the models take (owned by `source_view`, which makes their input views).
+pub use super::source_view::IMAGE_SIZE;
+/// The latent grid the image side maps to.
 pub const LATENT_SIZE: usize = 32;
 pub const LATENT_CHANNELS: usize = 4;
 const LATENT_LEN: usize = LATENT_CHANNELS * LATENT_SIZE * LATENT_SIZE;

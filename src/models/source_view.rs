@@ -12,7 +12,9 @@ use super::pillow;
 use crate::frame::pixels::{centred_origin, crop_rgb8, resize_rgb8};
 
 /// The side of the model's input.
-const SIDE: usize = super::diffusion::IMAGE_SIZE;
+/// Image side the view-synthesis models take: every source view is made this size.
+pub const IMAGE_SIZE: usize = 256;
+const SIDE: usize = IMAGE_SIZE;
 /// The reference brings every view to this height before its square crop.
 const REFERENCE_HEIGHT: usize = 360;
 

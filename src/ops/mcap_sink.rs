@@ -15,7 +15,7 @@ use crate::frame::{Frame, FrameKind, Image, ImageFormat, Intrinsics, PixelFormat
 use crate::mcapio::LogWriter;
 use crate::operator::{
     BoxError, Built, NodeContext, Operator, OperatorKind, Outcome, ParamProblem, PortSpec, Running,
-    Written,
+    UnknownPort, Written,
 };
 use crate::transport::Emitter;
 
@@ -359,21 +359,27 @@ impl McapSinkNode {
     /// allows.
     fn drain(&mut self) -> Result<(), BoxError> {
         loop {
-            let waiting_on_open_input =
-                (0..PORTS).any(|p| self.queues[p].is_empty() && !self.ended[p]);
+            let waiting_on_open_input = self
+                .queues
+                .iter()
+                .zip(&self.ended)
+                .any(|(queue, ended)| queue.is_empty() && !ended);
             if waiting_on_open_input {
                 return Ok(());
             }
-            let next = (0..PORTS)
-                .filter_map(|p| {
-                    self.queues[p]
+            let next = self
+                .queues
+                .iter_mut()
+                .enumerate()
+                .filter_map(|(p, queue)| {
+                    let key = queue
                         .front()
-                        .map(|f| ((f.origin().stamp_nanos, p, f.origin().sequence), p))
+                        .map(|f| (f.origin().stamp_nanos, p, f.origin().sequence))?;
+                    Some((key, queue))
                 })
                 .min_by_key(|(key, _)| *key)
-                .map(|(_, p)| p);
-            let Some(port) = next else { return Ok(()) };
-            let frame = self.queues[port].pop_front().expect("front exists");
+                .and_then(|(_, queue)| queue.pop_front());
+            let Some(frame) = next else { return Ok(()) };
             self.write(&frame)?;
         }
     }
@@ -381,12 +387,18 @@ impl McapSinkNode {
 
 impl Operator for McapSinkNode {
     fn process(&mut self, port: usize, frame: Frame, _out: &mut Emitter) -> Result<(), BoxError> {
-        self.queues[port].push_back(frame);
+        let Some(queue) = self.queues.get_mut(port) else {
+            return Err(UnknownPort::of::<McapSink>(port).into());
+        };
+        queue.push_back(frame);
         self.drain()
     }
 
     fn input_ended(&mut self, port: usize, _out: &mut Emitter) -> Result<(), BoxError> {
-        self.ended[port] = true;
+        let Some(ended) = self.ended.get_mut(port) else {
+            return Err(UnknownPort::of::<McapSink>(port).into());
+        };
+        *ended = true;
         self.drain()
     }
 

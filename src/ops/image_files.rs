@@ -160,3 +160,72 @@ impl Source for ImageFilesSource {
         Some(self.files.len() as u64)
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Files come in file-name order whatever order they were written in, each stamped at
+    /// i / rate_hz, with its bytes as they are on disk; other files are left alone.
+    #[test]
+    fn files_come_in_name_order_stamped_by_the_rate_and_byte_for_byte() {
+        let dir = tempfile::tempdir().unwrap();
+        for (name, bytes) in [
+            ("00002.png", &b"png two"[..]),
+            ("00000.jpg", &b"jpeg zero"[..]),
+            ("00001.JPEG", &b"jpeg one"[..]),
+            ("notes.txt", &b"not an image"[..]),
+        ] {
+            std::fs::write(dir.path().join(name), bytes).unwrap();
+        }
+        let mut ctx = crate::operator::test_context("frames", vec![]);
+        ctx.graph_dir = dir.path().to_path_buf();
+        let config = ImageFilesConfig {
+            dir: PathBuf::from("."),
+            rate_hz: 10.0,
+        };
+        assert!(ImageFiles::check(&config, &ctx).is_empty());
+        let Ok(Running::Source(mut source)) = ImageFiles::build(config, &ctx).unwrap().start()
+        else {
+            panic!("image-files starts as a source");
+        };
+        let (mut out, outputs, _counters) = Emitter::capture(1);
+        while let Produced::More = source.produce(&mut out).unwrap() {}
+        let frames: Vec<(u64, u64, ImageFormat, Vec<u8>)> = outputs[0]
+            .try_iter()
+            .map(|f| match f {
+                Frame::CompressedImage(c) => (
+                    c.origin.sequence,
+                    c.origin.stamp_nanos,
+                    c.format,
+                    c.data.to_vec(),
+                ),
+                other => panic!("a {:?} frame", other.kind()),
+            })
+            .collect();
+        assert_eq!(
+            frames,
+            [
+                (0, 0, ImageFormat::Jpeg, b"jpeg zero".to_vec()),
+                (1, 100_000_000, ImageFormat::Jpeg, b"jpeg one".to_vec()),
+                (2, 200_000_000, ImageFormat::Png, b"png two".to_vec()),
+            ]
+        );
+    }
+
+    #[test]
+    fn a_folder_without_images_and_a_rate_of_zero_are_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut ctx = crate::operator::test_context("frames", vec![]);
+        ctx.graph_dir = dir.path().to_path_buf();
+        let config = ImageFilesConfig {
+            dir: PathBuf::from("."),
+            rate_hz: 0.0,
+        };
+        let params: Vec<Option<String>> = ImageFiles::check(&config, &ctx)
+            .into_iter()
+            .map(|p| p.param)
+            .collect();
+        assert_eq!(params, [Some("rate_hz".to_owned()), Some("dir".to_owned())]);
+    }
+}

@@ -185,3 +185,40 @@ impl Operator for PolicyInferNode {
         self.run_batch(out)
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A model that is not there and a batch of 0 are both found by `dmdflow check`, each
+    /// on its parameter, before any frame moves.
+    #[test]
+    fn a_missing_model_and_a_batch_of_zero_are_refused_on_their_parameters() {
+        let config: PolicyInferConfig =
+            toml::from_str("model = \"no/such/policy.onnx\"\nbatch = 0\n").unwrap();
+        let ctx = crate::operator::test_context("policy", vec!["images"]);
+        let problems = PolicyInfer::check(&config, &ctx);
+        let on = |param: &str| {
+            problems
+                .iter()
+                .find(|p| p.param.as_deref() == Some(param))
+                .map(|p| p.message.clone())
+        };
+        assert!(
+            on("batch").is_some_and(|m| m.contains("at least 1")),
+            "{problems:?}"
+        );
+        // Either the file is named as missing, or ONNX Runtime itself is (no venv here).
+        let model = on("model").unwrap_or_else(|| panic!("no problem on model: {problems:?}"));
+        assert!(
+            model.contains("no/such/policy.onnx") || model.contains("ONNX Runtime"),
+            "{model}"
+        );
+    }
+
+    #[test]
+    fn online_the_policy_threads_sleep_and_offline_they_spin() {
+        assert_eq!(idle_threads(Mode::Online), IdleThreads::Sleep);
+        assert_eq!(idle_threads(Mode::Offline), IdleThreads::Spin);
+    }
+}

@@ -79,3 +79,70 @@ impl Operator for ShmSinkNode {
         Ok(())
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::frame::{Action, FrameOrigin, HoldReason};
+    use crate::transport::shm::{ShmSubscriber, decode_action};
+
+    #[test]
+    fn a_service_name_must_be_given_without_a_leading_slash() {
+        let ctx = crate::operator::test_context("robot", vec!["actions"]);
+        for bad in ["", "/robot/actions"] {
+            let config = ShmSinkConfig {
+                service: bad.to_owned(),
+            };
+            let problems = ShmSink::check(&config, &ctx);
+            assert_eq!(problems.len(), 1, "{bad:?}: {problems:?}");
+            assert_eq!(problems[0].param.as_deref(), Some("service"));
+        }
+        let good = ShmSinkConfig {
+            service: "robot/actions".to_owned(),
+        };
+        assert!(ShmSink::check(&good, &ctx).is_empty());
+    }
+
+    /// An action goes out as the robot reads it: its frame's stamp and sequence in the
+    /// header, the record (a hold with its reason here) as the payload.
+    #[test]
+    fn an_action_reaches_a_subscriber_with_its_frames_stamp_and_hold_reason() {
+        let service = format!("dmdflow/test/shm-sink-unit/{}", std::process::id());
+        let robot = ShmSubscriber::open(&service).unwrap();
+        let ctx = crate::operator::test_context("robot", vec!["actions"]);
+        let config = ShmSinkConfig {
+            service: service.clone(),
+        };
+        let Ok(Running::Operator(mut sink)) = ShmSink::build(config, &ctx).unwrap().start() else {
+            panic!("shm-sink starts as an operator");
+        };
+        let origin = FrameOrigin {
+            log: "shm:camera".into(),
+            topic: "camera".into(),
+            sequence: 41,
+            stamp_nanos: 1_234_567,
+        };
+        let (mut out, _outputs, _counters) = Emitter::capture(0);
+        sink.process(
+            0,
+            Frame::Action(std::sync::Arc::new(Action::hold(
+                origin,
+                HoldReason::MissingFrame,
+            ))),
+            &mut out,
+        )
+        .unwrap();
+        robot
+            .wait_for_frame(std::time::Duration::from_secs(2))
+            .unwrap();
+        let (header, payload) = robot.receive().unwrap().expect("the action arrived");
+        assert_eq!(header.encoding, ShmEncoding::Action);
+        assert_eq!((header.sequence, header.stamp_nanos), (41, 1_234_567));
+        let record = decode_action(&payload).unwrap();
+        assert!(record.is_hold());
+        assert_eq!(
+            crate::transport::shm::hold_reason(record.hold),
+            Some(HoldReason::MissingFrame)
+        );
+    }
+}

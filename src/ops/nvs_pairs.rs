@@ -264,3 +264,27 @@ impl Operator for NvsPairsNode {
         self.emit_trajectory(out)
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn zero_pairs_per_frame_and_zero_epochs_are_refused_on_their_names() {
+        let config: NvsPairsConfig = toml::from_str("pairs_per_frame = 0\nepochs = 0\n").unwrap();
+        let ctx = crate::operator::test_context("pairs", vec!["posed"]);
+        let params: Vec<Option<String>> = NvsPairs::check(&config, &ctx)
+            .into_iter()
+            .map(|p| p.param)
+            .collect();
+        assert_eq!(
+            params,
+            [
+                Some("pairs_per_frame".to_owned()),
+                Some("epochs".to_owned())
+            ]
+        );
+        let defaults: NvsPairsConfig = toml::from_str("").unwrap();
+        assert!(NvsPairs::check(&defaults, &ctx).is_empty());
+    }
+}

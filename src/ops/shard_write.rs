@@ -438,3 +438,45 @@ fn scaled(pose: &Isometry3<f64>, unit: f64) -> Isometry3<f64> {
     pose.translation.vector /= unit;
     pose
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn problems(text: &str, connected: Vec<&'static str>) -> Vec<(Option<String>, String)> {
+        let config: ShardWriteConfig = toml::from_str(text).unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        let mut ctx = crate::operator::test_context("shards", connected);
+        ctx.graph_dir = dir.path().to_path_buf();
+        ShardWrite::check(&config, &ctx)
+            .into_iter()
+            .map(|p| (p.param, p.message))
+            .collect()
+    }
+
+    #[test]
+    fn an_empty_shard_and_a_jpeg_quality_outside_1_to_100_are_refused() {
+        let found = problems(
+            "path = \"out\"\nsamples_per_shard = 0\njpeg_quality = 0\n",
+            vec!["samples"],
+        );
+        let params: Vec<Option<&str>> = found.iter().map(|(p, _)| p.as_deref()).collect();
+        assert_eq!(
+            params,
+            [Some("samples_per_shard"), Some("jpeg_quality")],
+            "{found:?}"
+        );
+        assert!(problems("path = \"out\"\n", vec!["samples"]).is_empty());
+    }
+
+    #[test]
+    fn one_shard_set_holds_one_kind_of_sample() {
+        let found = problems("path = \"out\"\n", vec!["samples", "pairs"]);
+        assert_eq!(found.len(), 1, "{found:?}");
+        assert_eq!(found[0].0, None, "the node as a whole");
+        assert!(
+            found[0].1.contains("either `samples` or `pairs`"),
+            "{found:?}"
+        );
+    }
+}

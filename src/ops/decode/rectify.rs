@@ -186,3 +186,47 @@ impl Rectifier {
         Ok((self.out.width, self.out.height, Bytes::from(out), self.out))
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn params(text: &str) -> Vec<Option<String>> {
+        let config: DecodeConfig = toml::from_str(text).unwrap();
+        let ctx = crate::operator::test_context("decode", vec!["compressed"]);
+        check_rectify(&config, &ctx)
+            .into_iter()
+            .map(|p| p.param)
+            .collect()
+    }
+
+    #[test]
+    fn a_rectified_size_without_a_fisheye_camera_is_refused() {
+        assert_eq!(
+            params("rectified_size = [256, 256]\n"),
+            [Some("rectified_size".to_owned())]
+        );
+    }
+
+    #[test]
+    fn a_fisheye_camera_needs_positive_focal_lengths_and_fields_of_view_under_180() {
+        let bad = "fisheye = { k = [0.0, 300.0, 320.0, 240.0], d = [0.1, 0.0, 0.0, 0.0] }\n\
+                   rectified_fov_deg = [190.0, 90.0]\n";
+        assert_eq!(
+            params(bad),
+            [
+                Some("rectified_fov_deg".to_owned()),
+                Some("fisheye".to_owned())
+            ]
+        );
+        let good = "fisheye = { k = [300.0, 300.0, 320.0, 240.0], d = [0.1, 0.0, 0.0, 0.0] }\n";
+        assert!(params(good).is_empty());
+    }
+
+    #[test]
+    fn the_fisheye_camera_is_given_one_way_only() {
+        let both = "fisheye = { k = [300.0, 300.0, 320.0, 240.0], d = [0.1, 0.0, 0.0, 0.0] }\n\
+                    fisheye_calibration = \"log.mcap\"\n";
+        assert_eq!(params(both), [Some("fisheye".to_owned())]);
+    }
+}

@@ -1,11 +1,25 @@
-//! When a live source's stream ends: after `max_frames` frames, or when no frame has come for
-//! `idle_secs` (before the first, `first_frame_secs`; 0 waits forever). `shm-source` and
-//! `gst-source` take these three parameters under the same names and end their streams by
-//! this one rule.
+//! What the live sources (`shm-source`, `gst-source`) share. When a stream ends: after
+//! `max_frames` frames, or when no frame has come for `idle_secs` (before the first,
+//! `first_frame_secs`; 0 waits forever); both take these three parameters under the same
+//! names and end their streams by this one rule. And the hold they raise for a frame gone
+//! wrong or a camera gone ([`hold_now`]).
 
+use std::sync::Arc;
 use std::time::Duration;
 
 use super::ParamProblem;
+use crate::frame::{Action, Frame, FrameOrigin, HoldReason};
+
+/// A hold stamped now on the wall clock, named after the source's latest frame `sequence`.
+pub fn hold_now(log: &Arc<str>, topic: &Arc<str>, sequence: u64, reason: HoldReason) -> Frame {
+    let origin = FrameOrigin {
+        log: log.clone(),
+        topic: topic.clone(),
+        sequence,
+        stamp_nanos: crate::clock::wall_clock_nanos(),
+    };
+    Frame::Action(Arc::new(Action::hold(origin, reason)))
+}
 
 /// A live source's end-of-stream parameters.
 #[derive(Debug, Clone, Copy, PartialEq)]

@@ -12,10 +12,9 @@ use std::time::{Duration, Instant};
 use schemars::JsonSchema;
 use serde::Deserialize;
 
-use crate::clock::wall_clock_nanos;
 use crate::frame::{
-    Action, ArmReading, CompressedImage, Frame, FrameKind, FrameOrigin, HoldReason, Image,
-    ImageFormat, PixelFormat, PixelMap, Pose,
+    ArmReading, CompressedImage, Frame, FrameKind, FrameOrigin, HoldReason, Image, ImageFormat,
+    PixelFormat, PixelMap, Pose,
 };
 use crate::operator::stream_end::StreamEnd;
 use crate::operator::{
@@ -149,13 +148,7 @@ struct ShmSourceNode {
 impl ShmSourceNode {
     /// A hold stamped now, named after the latest frame.
     fn hold(&self, reason: HoldReason) -> Frame {
-        let origin = FrameOrigin {
-            log: self.log.clone(),
-            topic: self.topic.clone(),
-            sequence: self.last_sequence,
-            stamp_nanos: wall_clock_nanos(),
-        };
-        Frame::Action(Arc::new(Action::hold(origin, reason)))
+        crate::operator::stream_end::hold_now(&self.log, &self.topic, self.last_sequence, reason)
     }
 
     fn malformed(&mut self, detail: MalformedFrame, out: &mut Emitter) -> Result<(), BoxError> {

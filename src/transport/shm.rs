@@ -758,9 +758,10 @@ impl ShmSubscriber {
         if ready < 0 {
             let error = std::io::Error::last_os_error();
             if error.kind() != std::io::ErrorKind::Interrupted {
+                let services: Vec<&str> = subscribers.iter().map(|s| s.service.as_str()).collect();
                 return Err(port_error(
-                    &subscribers[0].service,
-                    "wait for a frame on several edges",
+                    &services.join(", "),
+                    "wait for a frame on any of these services",
                     error.to_string(),
                 ));
             }

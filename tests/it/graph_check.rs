@@ -359,15 +359,16 @@ fn a_camera_graph_without_the_gstreamer_feature_fails_check_with_what_to_build()
         .unwrap();
     let text = support::output_text(&out);
     assert_eq!(out.status.code(), Some(2), "{text}");
-    let camera_line = std::fs::read_to_string(&graph)
+    // The node as a whole is at fault: the diagnostic points at its table's header.
+    let camera_line = 1 + std::fs::read_to_string(&graph)
         .unwrap()
         .lines()
-        .position(|l| l.trim() == "op = \"gst-source\"")
-        .expect("record-franka.toml has a gst-source node");
+        .position(|l| l.trim() == "[nodes.camera]")
+        .expect("record-franka.toml has a camera node");
     assert!(
         text.contains("the `gstreamer` cargo feature")
             && text.contains("apt-get install libgstreamer1.0-dev")
-            && text.contains(&format!("record-franka.toml:{}", camera_line)),
+            && text.contains(&format!("record-franka.toml:{camera_line}")),
         "{text}"
     );
     let ops = support::dmdflow()

@@ -15,7 +15,7 @@ use super::frames::{
 };
 use super::{GstSourceConfig, SUPERSEDED};
 use crate::clock::wall_clock_nanos;
-use crate::frame::{Action, CompressedImage, Frame, FrameOrigin, HoldReason, Image, PixelMap};
+use crate::frame::{CompressedImage, Frame, FrameOrigin, HoldReason, Image, PixelMap};
 use crate::operator::{BoxError, Built, Mode, NodeContext, Produced, Running, Source};
 use crate::transport::Emitter;
 
@@ -365,13 +365,7 @@ impl GstSourcePlan {
 impl GstSourceNode {
     /// A hold stamped now, named after the latest frame.
     fn hold(&self, reason: HoldReason) -> Frame {
-        let origin = FrameOrigin {
-            log: self.log.clone(),
-            topic: self.topic.clone(),
-            sequence: self.last_sequence,
-            stamp_nanos: wall_clock_nanos(),
-        };
-        Frame::Action(Arc::new(Action::hold(origin, reason)))
+        crate::operator::stream_end::hold_now(&self.log, &self.topic, self.last_sequence, reason)
     }
 
     /// The wall clock's lead over the pipeline clock, read again once a second; a reading

@@ -194,9 +194,10 @@ enum ImportCommand {
         #[arg(long, value_name = "FX,FY,CX,CY")]
         intrinsics: String,
         /// Frame rate, for stamps where the poses have no times (COLMAP, raw_labels.json
-        /// alone; the reference's GoPro logs are 59.94).
-        #[arg(long, default_value_t = 10.0)]
-        rate_hz: f64,
+        /// alone; the reference's GoPro logs are 59.94). Such a folder is refused without it
+        /// (exit 2): the task horizons are in seconds, so a guessed rate would change them.
+        #[arg(long)]
+        rate_hz: Option<f64>,
         /// Quality gate: a demonstration with more lost frames (no valid pose) is not
         /// written (the reference's 10).
         #[arg(long, default_value_t = 10)]
@@ -711,12 +712,12 @@ fn import(command: &ImportCommand, quiet: bool) -> anyhow::Result<u8> {
             intrinsics,
             rate_hz,
             ..
-        }
-        | ImportCommand::Tum {
+        } => (intrinsics, *rate_hz),
+        ImportCommand::Tum {
             intrinsics,
             rate_hz,
             ..
-        } => (intrinsics, *rate_hz),
+        } => (intrinsics, Some(*rate_hz)),
     };
     let intrinsics = match import::parse_intrinsics(intrinsics) {
         Ok(k) => k,
@@ -768,6 +769,11 @@ fn import(command: &ImportCommand, quiet: bool) -> anyhow::Result<u8> {
             if s.dropped > 0 {
                 code = code.max(exit::DATA_LOST);
             }
+        }
+        // A folder refused for want of --rate-hz is a usage error: nothing was lost.
+        Err(e @ import::ImportError::RateNeeded { .. }) => {
+            eprintln!("error: {}", runtime::error_chain(&e));
+            code = code.max(exit::INVALID);
         }
         Err(e) => {
             eprintln!("error: {}", runtime::error_chain(&e));

@@ -23,8 +23,10 @@ use crate::mcapio::{LogWriter, McapIoError};
 pub struct ImportOptions {
     /// `(fx, fy, cx, cy)` in pixels of the images, pixel centres at integers (OpenCV).
     pub intrinsics: (f64, f64, f64, f64),
-    /// Stamps frames `frame / rate_hz` seconds where the files give no time.
-    pub rate_hz: f64,
+    /// Stamps frames `frame / rate_hz` seconds where the files give no time. `None`: the
+    /// reference layout refuses a folder whose poses have no times (raw_labels.json alone,
+    /// COLMAP) rather than guess its rate, because the task horizons are set in seconds.
+    pub rate_hz: Option<f64>,
     /// Which demonstrations are good enough to write (reference layout).
     pub gates: DemoGates,
     /// The camera is a fisheye (Kannala-Brandt / OpenCV fisheye) with these four
@@ -115,6 +117,11 @@ pub enum ImportError {
     },
     #[error("--rate-hz must be above 0, found {0}")]
     Rate(f64),
+    #[error(
+        "{}: the poses ({poses_from}) carry no times, so frames are stamped at a frame rate, and none was given: pass --rate-hz (the reference's GoPro logs are 59.94; its stack, pour and hang horizons are set in seconds, so a wrong rate silently changes them)",
+        dir.display()
+    )]
+    RateNeeded { dir: PathBuf, poses_from: String },
     #[error(transparent)]
     Mcap(#[from] Box<McapIoError>),
 }
@@ -251,8 +258,10 @@ struct LogBuilder {
 
 impl LogBuilder {
     fn create(path: &Path, options: &ImportOptions) -> Result<LogBuilder, ImportError> {
-        if !(options.rate_hz > 0.0 && options.rate_hz.is_finite()) {
-            return Err(ImportError::Rate(options.rate_hz));
+        if let Some(rate_hz) = options.rate_hz
+            && !(rate_hz > 0.0 && rate_hz.is_finite())
+        {
+            return Err(ImportError::Rate(rate_hz));
         }
         if let Some(parent) = path.parent()
             && !parent.as_os_str().is_empty()

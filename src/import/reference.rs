@@ -132,7 +132,7 @@ fn folder_poses(dir: &Path, images: &[ImageFile]) -> Result<Poses, ImportError> 
     if !csv.is_file() {
         return Ok(Poses {
             by_frame,
-            from: format!("{RAW_LABELS}, stamped at --rate-hz"),
+            from: RAW_LABELS.to_owned(),
             missing: "no pose in raw_labels.json",
         });
     }
@@ -241,6 +241,19 @@ pub fn import(
             why,
         });
     }
+    // Poses without times (raw_labels.json alone, COLMAP) are stamped at the stated rate;
+    // with none stated the folder is refused before anything is written.
+    let needs_rate = poses.by_frame.values().any(|p| p.stamp_nanos.is_none());
+    let rate_hz = match (needs_rate, options.rate_hz) {
+        (false, _) => None,
+        (true, Some(rate_hz)) => Some(rate_hz),
+        (true, None) => {
+            return Err(ImportError::RateNeeded {
+                dir: dir.to_path_buf(),
+                poses_from: poses.from,
+            });
+        }
+    };
     let out = out_dir.join(format!("{name}.mcap"));
     let mut log = LogBuilder::create(&out, options)?;
     let mut dropped = 0;
@@ -249,9 +262,14 @@ pub fn import(
             dropped += 1;
             continue;
         };
+        // needs_rate above saw every pose, so a pose without a time has a rate here.
         let stamp = pose
             .stamp_nanos
-            .unwrap_or_else(|| stamp_at_rate(image.frame, options.rate_hz));
+            .or_else(|| rate_hz.map(|r| stamp_at_rate(image.frame, r)))
+            .ok_or_else(|| ImportError::RateNeeded {
+                dir: dir.to_path_buf(),
+                poses_from: poses.from.clone(),
+            })?;
         log.image(&image.path, stamp)?;
         log.pose(stamp, &pose.world_from_camera)?;
         if let Some(state) = gripper.get(&image.frame) {
@@ -266,6 +284,9 @@ pub fn import(
     }
     let mut summary = log.commit(dropped, poses.missing)?;
     summary.gates = Some(options.gates);
-    summary.poses_from = Some(poses.from);
+    summary.poses_from = Some(match rate_hz {
+        Some(rate_hz) => format!("{}, stamped at {rate_hz} Hz (--rate-hz)", poses.from),
+        None => poses.from,
+    });
     Ok(summary)
 }

@@ -8,15 +8,16 @@ use super::{ImportError, ImportOptions, ImportSummary, LogBuilder, image_files, 
 use crate::geometry::trajectory::{self, TrajectoryFormat};
 
 /// The stamp an image's name gives: a time in seconds (`1305031102.175304.png`, the TUM
-/// benchmark's naming), else a frame number (`00012.jpg`) at `rate_hz`.
-fn image_stamp(path: &Path, rate_hz: f64) -> Option<u64> {
+/// benchmark's naming), else a frame number (`00012.jpg`) at `rate_hz` (none without one:
+/// `dmdflow import tum` always passes its `--rate-hz`).
+fn image_stamp(path: &Path, rate_hz: Option<f64>) -> Option<u64> {
     let stem = path.file_stem()?.to_str()?;
     if stem.contains('.') {
         let secs: f64 = stem.parse().ok()?;
         return (secs >= 0.0 && secs.is_finite()).then(|| (secs * 1e9).round() as u64);
     }
     let frame = crate::geometry::trajectory::frame_index_from_name(stem)?;
-    Some(stamp_at_rate(frame, rate_hz))
+    Some(stamp_at_rate(frame, rate_hz?))
 }
 
 pub fn import(

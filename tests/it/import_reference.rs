@@ -59,7 +59,12 @@ fn read_imported(log: &Path) -> Imported {
     out
 }
 
+/// Imports at the recorder's 10 Hz (the rate of the logs these folders are made from).
 fn import(dir: &Path, out: &Path) -> std::process::Output {
+    import_with(dir, out, &["--rate-hz", "10"])
+}
+
+fn import_with(dir: &Path, out: &Path, extra: &[&str]) -> std::process::Output {
     dmdflow()
         .args(["import", "reference"])
         .arg(dir)
@@ -68,6 +73,7 @@ fn import(dir: &Path, out: &Path) -> std::process::Output {
         .args(["--intrinsics", "52,52,32,24"])
         // These logs are short: the reference's 60-frame gate is tested in tests/it/reallogs.rs.
         .args(["--min-valid", "1"])
+        .args(extra)
         .output()
         .unwrap()
 }
@@ -182,7 +188,7 @@ fn colmap_folder_imports_with_the_originals_images_and_poses() {
     assert_eq!(got.images.len(), frames.len());
     for (k, f) in frames.iter().enumerate() {
         assert!(got.images[k] == f.jpeg, "frame {k}: JPEG bytes differ");
-        // COLMAP has no times: frames are stamped at --rate-hz (10 Hz by default).
+        // COLMAP has no times: frames are stamped at --rate-hz (10 Hz here).
         assert_eq!(got.stamps[k], k as u64 * 100_000_000);
         // camera_from_world written, inverted on reading: equal to float rounding.
         let (a, b) = (&got.poses[k], &f.world_from_camera);
@@ -248,7 +254,7 @@ fn raw_labels_folder_imports_with_the_originals_poses_and_an_unlabelled_image_is
         "{stdout}"
     );
     assert!(
-        stdout.contains("poses from raw_labels.json, stamped at --rate-hz"),
+        stdout.contains("poses from raw_labels.json, stamped at 10 Hz (--rate-hz)"),
         "{stdout}"
     );
     let got = read_imported(&out.join("demo_r.mcap"));
@@ -259,7 +265,7 @@ fn raw_labels_folder_imports_with_the_originals_poses_and_an_unlabelled_image_is
             got.images[i] == frames[k].jpeg,
             "frame {k}: JPEG bytes differ"
         );
-        // raw_labels.json has no times: frames are stamped at --rate-hz (10 Hz by default),
+        // raw_labels.json has no times: frames are stamped at --rate-hz (10 Hz here),
         // so the lost frame leaves its gap.
         assert_eq!(got.stamps[i], k as u64 * 100_000_000, "frame {k}");
         let (a, b) = (&got.poses[i], &frames[k].world_from_camera);
@@ -360,4 +366,34 @@ fn a_label_without_its_image_and_a_bad_entry_are_errors_naming_the_file_and_key(
         "{stderr}"
     );
     assert!(!stderr.contains("panicked"), "{stderr}");
+}
+
+#[test]
+fn a_folder_whose_poses_have_no_times_is_refused_without_a_rate_and_stamped_at_the_stated_one() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (frames, folder) = raw_labels_folder(tmp.path(), 8, &BTreeSet::new());
+    // No rate: refused as a usage error, naming the flag and the reference's rate, and
+    // nothing is written (a guessed rate would silently change horizons set in seconds).
+    let refused = tmp.path().join("refused");
+    let run = import_with(&folder, &refused, &[]);
+    let stderr = String::from_utf8_lossy(&run.stderr);
+    assert_eq!(run.status.code(), Some(2), "{stderr}");
+    assert!(stderr.contains("demo_r"), "{stderr}");
+    assert!(stderr.contains("pass --rate-hz"), "{stderr}");
+    assert!(stderr.contains("59.94"), "{stderr}");
+    assert!(!refused.join("demo_r.mcap").exists());
+    // The reference's GoPro rate, stated: frame k at k / 59.94 s, said in the summary.
+    let out = tmp.path().join("imported");
+    let run = import_with(&folder, &out, &["--rate-hz", "59.94"]);
+    let stdout = String::from_utf8_lossy(&run.stdout);
+    assert_eq!(run.status.code(), Some(0), "{stdout}{}", String::from_utf8_lossy(&run.stderr));
+    assert!(
+        stdout.contains("poses from raw_labels.json, stamped at 59.94 Hz (--rate-hz)"),
+        "{stdout}"
+    );
+    let got = read_imported(&out.join("demo_r.mcap"));
+    assert_eq!(got.stamps.len(), frames.len());
+    for (k, stamp) in got.stamps.iter().enumerate() {
+        assert_eq!(*stamp, (k as f64 * 1e9 / 59.94).round() as u64, "frame {k}");
+    }
 }

@@ -212,6 +212,8 @@ fn import_reference(dir: &Path, out: &Path) {
         .arg("--out")
         .arg(out)
         .args(["--intrinsics", FIXTURE_INTRINSICS])
+        // The fixture's rate: a raw_labels.json-only layout is stamped at it.
+        .args(["--rate-hz", "10"])
         .output()
         .unwrap();
     assert_eq!(run.status.code(), Some(0), "{}", support::output_text(&run));
@@ -335,7 +337,7 @@ fn a_layout_imported_from_its_raw_labels_alone_has_the_logs_poses_and_gripper_st
     let layout = tmp.path().join("a/push_demo");
     write_gripper_states(&layout, frames.len());
     // The reference's own layout has no csv: the poses come from raw_labels.json alone, the
-    // stamps from --rate-hz (the importer's 10 Hz, the fixture's rate).
+    // stamps from --rate-hz (10 Hz, the fixture's rate).
     std::fs::remove_file(layout.join("camera_trajectory.csv")).unwrap();
     import_reference(&layout, &tmp.path().join("b"));
     let log = tmp.path().join("b/push_demo.mcap");

@@ -86,11 +86,15 @@ mod tests {
             .unwrap()
             .poses[0]
             .stamp_nanos;
-        assert_eq!(image_stamp(Path::new("rgb/1305031102.175304.png"), 10.0), t);
         assert_eq!(
-            image_stamp(Path::new("00012.jpg"), 10.0),
+            image_stamp(Path::new("rgb/1305031102.175304.png"), Some(10.0)),
+            t
+        );
+        assert_eq!(
+            image_stamp(Path::new("00012.jpg"), Some(10.0)),
             Some(1_200_000_000)
         );
-        assert_eq!(image_stamp(Path::new("frame.jpg"), 10.0), None);
+        assert_eq!(image_stamp(Path::new("frame.jpg"), Some(10.0)), None);
+        assert_eq!(image_stamp(Path::new("00012.jpg"), None), None);
     }
 }

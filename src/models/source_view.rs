@@ -9,6 +9,7 @@ use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
 use super::pillow;
+use crate::frame::PixelMap;
 use crate::frame::pixels::{centred_origin, crop_rgb8, resize_rgb8};
 
 /// The side of the model's input.
@@ -79,7 +80,80 @@ fn python_slice(start: i64, stop: i64, len: usize) -> (usize, usize) {
     (s, e.max(s))
 }
 
+/// The reference's crop in the columns of its first resize: the width after the resize to
+/// height 360 and the kept columns `start..stop` of it.
+struct ReferenceColumns {
+    tall_width: usize,
+    start: usize,
+    stop: usize,
+}
+
+/// `crop_like_dataset`'s geometry for a `w` x `h` view, its quirks kept.
+fn reference_columns(w: usize, h: usize) -> ReferenceColumns {
+    let tall_width = if h == REFERENCE_HEIGHT {
+        w
+    } else {
+        // Python's `round`: halves to even.
+        (w as f64 * (REFERENCE_HEIGHT as f64 / h as f64)).round_ties_even() as usize
+    };
+    // It tests the width it was given, not the width after the resize.
+    let (start, stop) = if w == REFERENCE_HEIGHT {
+        (0, tall_width)
+    } else {
+        // `(width - 360) // 2` floors, also below zero.
+        let left = (tall_width as i64 - REFERENCE_HEIGHT as i64).div_euclid(2);
+        python_slice(left, left + REFERENCE_HEIGHT as i64, tall_width)
+    };
+    ReferenceColumns {
+        tall_width,
+        start,
+        stop,
+    }
+}
+
 impl SourceResize {
+    /// Where the model's 256x256 input lies in a `width` x `height` view's pixels, so a
+    /// synthesized view can say how its pixels relate to the recorded image's. Resizes map
+    /// pixel corners to corners (`u_new = u_old * new / old`), as Pillow's and `decode`'s do.
+    pub fn model_pixels(self, width: u32, height: u32) -> PixelMap {
+        let (w, h) = (width as usize, height as usize);
+        let side = SIDE as f64;
+        if (w, h) == (SIDE, SIDE) || w == 0 || h == 0 {
+            return PixelMap::IDENTITY;
+        }
+        match self {
+            SourceResize::ReferenceBicubic => {
+                let c = reference_columns(w, h);
+                let crop_width = (c.stop - c.start).max(1) as f64;
+                let tall = PixelMap {
+                    scale_x: c.tall_width as f64 / w as f64,
+                    scale_y: REFERENCE_HEIGHT as f64 / h as f64,
+                    ..PixelMap::IDENTITY
+                };
+                let crop = PixelMap {
+                    offset_x: c.start as f64,
+                    ..PixelMap::IDENTITY
+                };
+                let to_model = PixelMap {
+                    scale_x: side / crop_width,
+                    scale_y: side / REFERENCE_HEIGHT as f64,
+                    ..PixelMap::IDENTITY
+                };
+                tall.then(crop).then(to_model)
+            }
+            SourceResize::CentreBilinear => {
+                let square = width.min(height);
+                let (x0, y0) = centred_origin(width, height, square, square);
+                PixelMap {
+                    offset_x: f64::from(x0),
+                    offset_y: f64::from(y0),
+                    scale_x: side / f64::from(square),
+                    scale_y: side / f64::from(square),
+                }
+            }
+        }
+    }
+
     /// The model's input from `width` x `height` RGB8 pixels.
     pub fn apply<'a>(
         self,
@@ -128,23 +202,19 @@ impl SourceResize {
 /// `crop_like_dataset`, step for step.
 fn reference_crop(rgb: &[u8], width: u32, height: u32) -> Result<SourceView<'_>, SourceViewError> {
     let (w, h) = (width as usize, height as usize);
-    let (tall, tall_w) = if h == REFERENCE_HEIGHT {
-        (Cow::Borrowed(rgb), w)
+    let ReferenceColumns {
+        tall_width: tall_w,
+        start,
+        stop,
+    } = reference_columns(w, h);
+    let tall = if h == REFERENCE_HEIGHT {
+        Cow::Borrowed(rgb)
     } else {
-        // Python's `round`: halves to even.
-        let new_w = (w as f64 * (REFERENCE_HEIGHT as f64 / h as f64)).round_ties_even() as usize;
-        (
-            Cow::Owned(pillow::resize_bicubic(rgb, w, h, new_w, REFERENCE_HEIGHT)),
-            new_w,
-        )
+        Cow::Owned(pillow::resize_bicubic(rgb, w, h, tall_w, REFERENCE_HEIGHT))
     };
-    // It tests the width it was given, not the width after the resize.
     let (cropped, crop_w) = if w == REFERENCE_HEIGHT {
         (tall, tall_w)
     } else {
-        // `(width - 360) // 2` floors, also below zero.
-        let left = (tall_w as i64 - REFERENCE_HEIGHT as i64).div_euclid(2);
-        let (start, stop) = python_slice(left, left + REFERENCE_HEIGHT as i64, tall_w);
         if start == stop {
             return Err(SourceViewError::EmptyCrop {
                 width,
@@ -177,6 +247,54 @@ mod tests {
 
     fn ramp(w: usize, h: usize) -> Vec<u8> {
         (0..w * h * 3).map(|i| ((i / 3) % w) as u8).collect()
+    }
+
+    /// The centroid (in continuous pixel coordinates) of the pixels brighter than 128.
+    fn bright_centroid(rgb: &[u8], w: usize) -> [f64; 2] {
+        let (mut su, mut sv, mut n) = (0.0, 0.0, 0.0);
+        for (i, px) in rgb.chunks_exact(3).enumerate() {
+            if px[0] > 128 {
+                su += (i % w) as f64 + 0.5;
+                sv += (i / w) as f64 + 0.5;
+                n += 1.0;
+            }
+        }
+        [su / n, sv / n]
+    }
+
+    #[test]
+    fn the_model_pixels_map_says_where_a_source_feature_lands_in_the_models_input() {
+        // A bright 8x8 block on black, placed off centre, in views of several shapes.
+        for (w, h, bu, bv) in [
+            (320, 240, 190, 90),
+            (640, 360, 330, 200),
+            (360, 200, 150, 60),
+        ] {
+            let mut rgb = vec![0u8; w * h * 3];
+            for v in bv..bv + 8 {
+                for u in bu..bu + 8 {
+                    rgb[(v * w + u) * 3..][..3].copy_from_slice(&[255, 255, 255]);
+                }
+            }
+            let centre = [bu as f64 + 4.0, bv as f64 + 4.0];
+            for resize in [SourceResize::ReferenceBicubic, SourceResize::CentreBilinear] {
+                let view = resize.apply(&rgb, w as u32, h as u32).unwrap();
+                let map = resize.model_pixels(w as u32, h as u32);
+                let expected = [
+                    (centre[0] - map.offset_x) * map.scale_x,
+                    (centre[1] - map.offset_y) * map.scale_y,
+                ];
+                let found = bright_centroid(&view.rgb, SIDE);
+                assert!(
+                    (found[0] - expected[0]).abs() < 0.5 && (found[1] - expected[1]).abs() < 0.5,
+                    "{resize:?} {w}x{h}: block at {found:?} in the model's input, the map says {expected:?}"
+                );
+            }
+        }
+        assert_eq!(
+            SourceResize::ReferenceBicubic.model_pixels(256, 256),
+            PixelMap::IDENTITY
+        );
     }
 
     #[test]

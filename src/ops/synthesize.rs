@@ -252,6 +252,7 @@ impl OperatorKind for Synthesize {
                     batch: config.batch,
                     pending: Vec::new(),
                     pose_units: config.pose_units,
+                    resize: config.resize,
                     seed: ctx.seed,
                 })))
             }));
@@ -351,6 +352,9 @@ struct DiffuseNode {
     batch: usize,
     pending: Vec<Arc<Perturbation>>,
     pose_units: PoseUnits,
+    /// How a source view became the model's input: the synthesized view's pixels map back
+    /// through it.
+    resize: SourceResize,
     seed: u64,
 }
 
@@ -563,7 +567,9 @@ impl DiffuseNode {
                         height: side,
                         format: PixelFormat::Rgb8,
                         pixels: Bytes::from(rgb),
-                        from_recorded: source.from_recorded,
+                        from_recorded: source
+                            .from_recorded
+                            .then(self.resize.model_pixels(source.width, source.height)),
                         rectified_to: source.rectified_to,
                     };
                     SynthesizedView {

@@ -806,3 +806,48 @@ fn shard_write_can_write_the_samples_as_an_mcap_log_for_viewing() {
         "{topics:?}"
     );
 }
+
+/// The synthesized and real sample counts a shipped task graph writes on the fixture log.
+fn task_counts(task: &str, out: &Path) -> (u64, u64) {
+    let shards = out.join(task);
+    let run = support::dmdflow()
+        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .args(["--quiet", "run"])
+        .arg(format!("graphs/task-{task}.toml"))
+        .arg("--set")
+        .arg(format!("shards.path={}", shards.display()))
+        .output()
+        .unwrap();
+    assert_eq!(run.status.code(), Some(0), "{}", support::output_text(&run));
+    let manifest: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(shards.join("manifest.json")).unwrap())
+            .unwrap();
+    let counts = &manifest["extra"]["counts"];
+    (
+        counts["synthesized"].as_u64().unwrap(),
+        counts["real"].as_u64().unwrap(),
+    )
+}
+
+#[test]
+fn the_task_graphs_synthesize_as_the_references_readme_recipes() {
+    let tmp = tempfile::tempdir().unwrap();
+    // Push (`--every_x_frame 1 --mult 1`): one view of every frame. Real views label toward
+    // t+1 and synthesized ones toward t+3, so of the fixture's n frames n-1 are real samples
+    // and n-3 synthesized.
+    let (synthesized, real) = task_counts("push", tmp.path());
+    let frames = real + 1;
+    assert_eq!(
+        synthesized,
+        frames - 3,
+        "push: {synthesized} views of {frames} frames"
+    );
+    // Stack, pour, hang (`--every_x_frame 10 --mult 1`): one view of frames 0, 10, 20, ...
+    // where the label's horizon (30 frames at 59.94 fps: 5 at the fixture's 10 Hz) is in
+    // the log.
+    for task in ["stack", "pour", "hang"] {
+        let (synthesized, _) = task_counts(task, tmp.path());
+        let expected = (0..frames).step_by(10).filter(|k| k + 5 < frames).count() as u64;
+        assert_eq!(synthesized, expected, "{task}: views of {frames} frames");
+    }
+}

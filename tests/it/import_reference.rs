@@ -386,7 +386,12 @@ fn a_folder_whose_poses_have_no_times_is_refused_without_a_rate_and_stamped_at_t
     let out = tmp.path().join("imported");
     let run = import_with(&folder, &out, &["--rate-hz", "59.94"]);
     let stdout = String::from_utf8_lossy(&run.stdout);
-    assert_eq!(run.status.code(), Some(0), "{stdout}{}", String::from_utf8_lossy(&run.stderr));
+    assert_eq!(
+        run.status.code(),
+        Some(0),
+        "{stdout}{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
     assert!(
         stdout.contains("poses from raw_labels.json, stamped at 59.94 Hz (--rate-hz)"),
         "{stdout}"

@@ -249,3 +249,80 @@ fn the_default_batch_corrector_ties_a_view_to_its_batch_and_repeats_byte_for_byt
         "{message}"
     );
 }
+
+#[test]
+fn the_shipped_diffusion_graph_hands_the_model_the_references_crop_of_the_recorded_image() {
+    use dmdflow::models::source_view::SourceResize;
+    let models = support::models_dir();
+    let dir = tempfile::tempdir().unwrap();
+    let shards = dir.path().join("shards");
+    let sets = [
+        format!(
+            "synth.encoder={}",
+            models.join("latent_encoder.onnx").display()
+        ),
+        format!(
+            "synth.score={}",
+            models.join("exact_score_cond.onnx").display()
+        ),
+        format!(
+            "synth.decoder={}",
+            models.join("latent_decoder.onnx").display()
+        ),
+        // score_sde's order decodes a predictor mean: within a level of the block means.
+        "synth.sampler=\"corrector-predictor\"".to_owned(),
+        "synth.steps=30".to_owned(),
+        "log.end_nanos=1600000000".to_owned(),
+        "label.min_motion=0.0".to_owned(),
+        "label.min_motion_deg=0.0".to_owned(),
+        "shards.image=\"png\"".to_owned(),
+        format!("shards.path={}", shards.display()),
+    ];
+    let overrides: Vec<graph::Override> = sets
+        .iter()
+        .map(|s| graph::Override::parse(s).unwrap())
+        .collect();
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("graphs/augment-diffuse.toml");
+    let g = graph::load(&path, &overrides).unwrap_or_else(|r| panic!("{}", r.render_plain()));
+    let report = run(&g, RunOptions::default()).unwrap();
+    assert_eq!(report.outcome, Outcome::Complete, "{:?}", report.failure);
+    let files = shard_files(&shards);
+    let mut checked = 0;
+    for (name, data) in &files {
+        let Some(key) = name.strip_suffix("-s0.png") else {
+            continue;
+        };
+        // The real view is the image as recorded (decode resizes nothing) ...
+        let real = image::load_from_memory(&files[&format!("{key}-real.png")])
+            .unwrap()
+            .into_rgb8();
+        assert_eq!(real.dimensions(), (320, 240), "{key}: the real view");
+        let made = image::load_from_memory(data).unwrap().into_rgb8();
+        assert_eq!(made.dimensions(), (256, 256), "{key}: the model's view");
+        // ... and the stand-in models give back the block means of what they were given:
+        // synthesize's own crop of it (the reference's crop_like_dataset, which
+        // tests/it/models_reference.rs checks against the reference's code). For a 320x240
+        // view it covers the region a centre square would, so block means cannot tell bicubic
+        // from bilinear; what is pinned here is that the model's input is made from the
+        // recorded image by synthesize, not from decode's resize.
+        let worst = |resize: SourceResize| {
+            let input = resize.apply(real.as_raw(), 320, 240).unwrap();
+            let input = image::RgbImage::from_raw(256, 256, input.rgb.into_owned()).unwrap();
+            let want = block_mean(&input);
+            made.as_raw()
+                .iter()
+                .zip(&want)
+                .map(|(x, y)| x.abs_diff(*y))
+                .max()
+                .unwrap()
+        };
+        let reference = worst(SourceResize::ReferenceBicubic);
+        assert!(
+            reference <= 1,
+            "{key}: off the reference's crop by {reference}"
+        );
+        checked += 1;
+    }
+    // Frames 0 and 10 of the first 16, one view each (the reference's --mult 1).
+    assert_eq!(checked, 2);
+}

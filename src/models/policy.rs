@@ -175,6 +175,15 @@ impl Policy {
         &self.preprocess
     }
 
+    /// Runs the network once on a grey image and discards the result: ONNX Runtime's first
+    /// run of a session allocates and plans (several periods of a 10 Hz loop on a busy CPU),
+    /// which a live loop pays before its first frame rather than as a missed deadline.
+    pub fn warm_up(&mut self) -> Result<Duration, PolicyError> {
+        let side = self.preprocess.side as usize;
+        let grey = vec![0.0f32; 3 * side * side];
+        self.run(&grey, 1).map(|(_, network)| network)
+    }
+
     /// Runs a batch of preprocessed inputs (`batch` images, concatenated); returns the
     /// predictions and the time spent inside ONNX Runtime.
     pub fn run(

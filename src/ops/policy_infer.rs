@@ -82,8 +82,13 @@ impl OperatorKind for PolicyInfer {
     fn build(config: Self::Config, ctx: &NodeContext) -> Result<Built, BoxError> {
         let path = ctx.resolve(&config.model);
         let idle = idle_threads(ctx.mode);
+        let online = ctx.mode == Mode::Online;
         Ok(Built::unstarted(move || {
-            let policy = Policy::open(&path, config.device, config.threads, idle)?;
+            let mut policy = Policy::open(&path, config.device, config.threads, idle)?;
+            // Online the first frame has a deadline: the session's first run happens here.
+            if online {
+                policy.warm_up()?;
+            }
             Ok(Running::Operator(Box::new(PolicyInferNode {
                 policy,
                 batch: config.batch,

@@ -10,6 +10,7 @@ mod support;
 mod augment_graph;
 mod bulk_run;
 mod cli;
+mod docs_examples;
 mod experiment;
 #[cfg(feature = "gstreamer")]
 mod franka_live;

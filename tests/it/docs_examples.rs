@@ -14,6 +14,7 @@
 
 use crate::support;
 
+use std::os::unix::process::CommandExt;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
@@ -158,7 +159,9 @@ fn run_block(block: &ShellBlock, dir: &Path, bin: &Path) -> Result<Duration, Str
     );
     let log = dir.join("block.log");
     let started = Instant::now();
+    // Its own process group, so a block stopped at the limit takes its children with it.
     let mut child = Command::new("bash")
+        .process_group(0)
         .args(["-e", "-o", "pipefail", "-c", &as_run(&block.script)])
         .current_dir(dir)
         .env("PATH", path)
@@ -172,7 +175,9 @@ fn run_block(block: &ShellBlock, dir: &Path, bin: &Path) -> Result<Duration, Str
             break status;
         }
         if started.elapsed() > BLOCK_LIMIT {
-            let _ = child.kill();
+            let _ = Command::new("kill")
+                .args(["-KILL", "--", &format!("-{}", child.id())])
+                .status();
             let _ = child.wait();
             return Err(format!(
                 "{}: still running after {BLOCK_LIMIT:?}",

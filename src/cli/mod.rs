@@ -1,27 +1,32 @@
 //! The `dmdflow` command line: parses arguments, runs a command, maps the result to an exit
 //! code. Results go to stdout, diagnostics and progress to stderr.
 
+mod bench;
+mod bulk;
+mod check;
+mod console;
 mod experiment;
 mod franka;
 mod graph_args;
+mod import;
+mod inspect;
 mod live;
 mod ops_list;
 mod progress;
+mod run;
 mod train;
 mod up;
 
-use std::io::IsTerminal;
+use self::bench::BenchCommand;
+use self::import::ImportCommand;
+use self::run::RunArgs;
+
 use std::path::PathBuf;
 use std::process::ExitCode;
-use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, Ordering};
 
-use anyhow::Context;
 use clap::{Parser, Subcommand};
 
-use crate::graph::{self, GraphReport, Override};
-use crate::operator::Outcome;
-use crate::runtime::{self, RunOptions};
+use crate::runtime;
 
 pub use crate::exit;
 
@@ -145,93 +150,6 @@ enum Command {
     },
 }
 
-#[derive(Debug, clap::Args)]
-struct RunArgs {
-    #[command(flatten)]
-    graph: graph_args::GraphArgs,
-    /// Run the graph over every input: a glob ('logs/**/*.mcap', quoted) or @LIST (a file of
-    /// paths, one a line). The graph names its input and output parameters in [graph].
-    #[arg(long, value_name = "PATTERN|@LIST")]
-    inputs: Option<String>,
-    /// With --inputs: the folder every input's output goes to (OUT/<input name>).
-    #[arg(long, value_name = "DIR", requires = "inputs")]
-    out: Option<PathBuf>,
-    /// With --inputs: inputs run at the same time.
-    #[arg(long, default_value_t = 1, value_name = "N", requires = "inputs")]
-    jobs: usize,
-    /// With --inputs: run only the I-th of N slices of the sorted inputs (0-based; e.g.
-    /// $SLURM_ARRAY_TASK_ID/N or $JOB_COMPLETION_INDEX/N); merge afterwards.
-    #[arg(long, value_name = "I/N", requires = "inputs")]
-    shard: Option<crate::bulk::ShardSpec>,
-    /// Run only the nodes placed in this process (`process = "NAME"`; `main` for nodes that
-    /// name none); edges to the graph's other processes go through iceoryx2 shared memory.
-    /// Without it every node runs here, whatever the placement. `dmdflow up` starts these.
-    #[arg(long, value_name = "NAME", conflicts_with = "inputs")]
-    process: Option<String>,
-}
-
-#[derive(Debug, Subcommand)]
-enum BenchCommand {
-    /// Latency of the live loop (needs the policy model; see docs/live.md).
-    Live(live::BenchLiveArgs),
-}
-
-#[derive(Debug, Subcommand)]
-enum ImportCommand {
-    /// Reference-layout trajectory folders (images/%05d.jpg; raw_labels.json,
-    /// camera_trajectory.csv or sparse/0/images.txt; optional gripper_state.json): one MCAP log
-    /// each, OUT/<folder>.mcap. raw_labels.json gives the poses where present, stamped from a
-    /// camera_trajectory.csv beside it (which must hold the same poses) or at --rate-hz.
-    Reference {
-        /// Trajectory folders.
-        #[arg(required = true)]
-        dirs: Vec<PathBuf>,
-        /// The folder the logs go to.
-        #[arg(long)]
-        out: PathBuf,
-        /// Pinhole intrinsics of the images: FX,FY,CX,CY in pixels, as OpenCV calibrates
-        /// them (pixel centres at integers).
-        #[arg(long, value_name = "FX,FY,CX,CY")]
-        intrinsics: String,
-        /// Frame rate, for stamps where the poses have no times (COLMAP, raw_labels.json
-        /// alone; the reference's GoPro logs are 59.94). Such a folder is refused without it
-        /// (exit 2): the task horizons are in seconds, so a guessed rate would change them.
-        #[arg(long)]
-        rate_hz: Option<f64>,
-        /// Quality gate: a demonstration with more lost frames (no valid pose) is not
-        /// written (the reference's 10).
-        #[arg(long, default_value_t = 10)]
-        max_lost: u64,
-        /// Quality gate: a demonstration with fewer valid frames is not written (the
-        /// reference's 60).
-        #[arg(long, default_value_t = 60)]
-        min_valid: u64,
-        /// The camera is a fisheye (Kannala-Brandt / OpenCV fisheye, as UMI's GoPro) with
-        /// these coefficients; `--intrinsics` is then its K. The calibration says so, for
-        /// `decode`'s `fisheye_calibration` to rectify the images.
-        #[arg(long, value_name = "K1,K2,K3,K4")]
-        fisheye: Option<String>,
-    },
-    /// A plain image folder with a TUM trajectory (timestamp tx ty tz qx qy qz qw).
-    Tum {
-        /// The image folder: files named by their time in seconds (1305031102.175304.png) or
-        /// by frame number (00012.jpg, stamped at --rate-hz).
-        images: PathBuf,
-        /// The TUM trajectory file.
-        #[arg(long)]
-        trajectory: PathBuf,
-        /// The MCAP log to write.
-        #[arg(long)]
-        out: PathBuf,
-        /// Pinhole intrinsics of the images: FX,FY,CX,CY in pixels, as OpenCV calibrates
-        /// them (pixel centres at integers).
-        #[arg(long, value_name = "FX,FY,CX,CY")]
-        intrinsics: String,
-        #[arg(long, default_value_t = 10.0)]
-        rate_hz: f64,
-    },
-}
-
 #[derive(Debug, Subcommand)]
 enum SimCommand {
     /// The scene as a live robot: publishes camera frames (with the camera pose) over shared
@@ -310,14 +228,11 @@ pub fn main() -> ExitCode {
 fn dispatch(cli: &Cli) -> anyhow::Result<u8> {
     let quiet = cli.quiet;
     match &cli.command {
-        Command::Check { files, set, bulk } => check(files, set, *bulk, quiet),
-        Command::Run(args) => match &args.inputs {
-            Some(inputs) => run_bulk_command(args, inputs, quiet),
-            None => run_command(args, quiet),
-        },
+        Command::Check { files, set, bulk } => check::check(files, set, *bulk, quiet),
+        Command::Run(args) => run::command(args, quiet),
         Command::Up(args) => up::up(args, quiet),
-        Command::Merge { dir } => merge(dir, quiet),
-        Command::Import { command } => import(command, quiet),
+        Command::Merge { dir } => bulk::merge(dir, quiet),
+        Command::Import { command } => import::import(command, quiet),
         Command::Franka(args) => franka::run(args, quiet),
         Command::Train(args) => Ok(train::run(args, quiet)),
         Command::Ops { name, json } => ops_list::print(name.as_deref(), *json),
@@ -334,127 +249,15 @@ fn dispatch(cli: &Cli) -> anyhow::Result<u8> {
                 max_views_per_row: *views,
                 thumb: *thumb,
             };
-            preview(dir, &options, quiet)
+            inspect::preview(dir, &options, quiet)
         }
         Command::Sim { command } => sim(command, quiet),
         Command::Bench {
             command: BenchCommand::Live(args),
         } => live::bench_live(args),
-        Command::Inspect { file, json } => inspect(file, *json),
-        Command::Graph { file, set, .. } => graph_dot(file, set),
+        Command::Inspect { file, json } => inspect::inspect(file, *json),
+        Command::Graph { file, set, .. } => check::graph_dot(file, set),
     }
-}
-
-/// `dmdflow check`: every file, every problem.
-fn check(files: &[PathBuf], set: &[String], bulk: bool, quiet: bool) -> anyhow::Result<u8> {
-    let Some(overrides) = parse_overrides(set)? else {
-        return Ok(exit::INVALID);
-    };
-    let mut code = exit::OK;
-    for file in files {
-        let loaded = if bulk {
-            graph::load_for_bulk(file, &overrides, None)
-        } else {
-            graph::load(file, &overrides)
-        };
-        match loaded {
-            Ok(g) => {
-                if !quiet {
-                    println!(
-                        "{}: ok ({} nodes, {} edges, {})",
-                        file.display(),
-                        g.nodes.len(),
-                        g.edges.len(),
-                        g.mode.name()
-                    );
-                }
-            }
-            Err(report) => {
-                print_report(&report);
-                code = exit::INVALID;
-            }
-        }
-    }
-    Ok(code)
-}
-
-/// `dmdflow run GRAPH --inputs ...`: checks the bulk-only arguments, then runs.
-fn run_bulk_command(args: &RunArgs, inputs: &str, quiet: bool) -> anyhow::Result<u8> {
-    let Some(overrides) = parse_overrides(&args.graph.set)? else {
-        return Ok(exit::INVALID);
-    };
-    let Some(out) = args.out.as_deref() else {
-        eprintln!("error: --inputs needs --out DIR: the folder every input's output goes to");
-        return Ok(exit::INVALID);
-    };
-    if args.graph.metrics.is_some() {
-        eprintln!("error: --metrics is per run; with --inputs see OUT/bulk-report-shard-*.json");
-        return Ok(exit::INVALID);
-    }
-    let bulk = BulkArgs {
-        inputs,
-        out,
-        jobs: args.jobs,
-        shard: args.shard.unwrap_or(crate::bulk::ShardSpec::WHOLE),
-    };
-    bulk_run(&args.graph.file, overrides, &bulk, quiet)
-}
-
-/// `dmdflow run GRAPH`: one run.
-fn run_command(args: &RunArgs, quiet: bool) -> anyhow::Result<u8> {
-    let Some(overrides) = parse_overrides(&args.graph.set)? else {
-        return Ok(exit::INVALID);
-    };
-    let graph = match graph::load(&args.graph.file, &overrides) {
-        Ok(g) => g,
-        Err(report) => {
-            print_report(&report);
-            return Ok(exit::INVALID);
-        }
-    };
-    let metrics = args.graph.metrics.as_deref();
-    let process = match args.process.as_deref() {
-        Some(name) => match up::child_of_up(&graph, name) {
-            Ok(child) => Some(child),
-            Err(e) => {
-                eprintln!("error: {e}");
-                return Ok(exit::INVALID);
-            }
-        },
-        None => None,
-    };
-    run(&graph, process, metrics, args.graph.stamp_frames, quiet)
-}
-
-/// `dmdflow merge OUT`.
-fn merge(dir: &std::path::Path, quiet: bool) -> anyhow::Result<u8> {
-    let summary = crate::bulk::merge(dir)?;
-    print_merge(&summary, quiet);
-    Ok(if summary.missing.is_empty() {
-        exit::OK
-    } else {
-        exit::DATA_LOST
-    })
-}
-
-/// `dmdflow preview DIR --out PNG`.
-fn preview(
-    dir: &std::path::Path,
-    options: &crate::augment::preview::PreviewOptions,
-    quiet: bool,
-) -> anyhow::Result<u8> {
-    let summary = crate::augment::preview::contact_sheet(dir, options)?;
-    if !quiet {
-        println!(
-            "wrote {}: {} rows of {} frames, {}x{} px",
-            summary.out.display(),
-            summary.rows.len(),
-            summary.frames,
-            summary.width,
-            summary.height
-        );
-    }
-    Ok(exit::OK)
 }
 
 /// `dmdflow sim ...`.
@@ -528,373 +331,4 @@ fn sim_record(options: &crate::sim::record::RecordOptions, quiet: bool) -> anyho
         );
     }
     Ok(exit::OK)
-}
-
-/// `dmdflow inspect LOG`.
-fn inspect(file: &std::path::Path, json: bool) -> anyhow::Result<u8> {
-    let report = crate::mcapio::inspect(file)?;
-    if json {
-        println!("{}", serde_json::to_string_pretty(&report)?);
-    } else {
-        let text = report.to_string();
-        print!("{text}");
-        if !text.ends_with('\n') {
-            println!();
-        }
-    }
-    Ok(exit::OK)
-}
-
-/// `dmdflow graph GRAPH --dot`.
-fn graph_dot(file: &std::path::Path, set: &[String]) -> anyhow::Result<u8> {
-    let Some(overrides) = parse_overrides(set)? else {
-        return Ok(exit::INVALID);
-    };
-    match graph::load(file, &overrides) {
-        Ok(g) => {
-            print!("{}", graph::dot::to_dot(&g));
-            Ok(exit::OK)
-        }
-        Err(report) => {
-            print_report(&report);
-            Ok(exit::INVALID)
-        }
-    }
-}
-
-/// None (after printing why) when an override is malformed.
-fn parse_overrides(set: &[String]) -> anyhow::Result<Option<Vec<Override>>> {
-    let mut overrides = Vec::new();
-    for text in set {
-        match Override::parse(text) {
-            Ok(o) => overrides.push(o),
-            Err(e) => {
-                eprintln!("error: --set {e}");
-                return Ok(None);
-            }
-        }
-    }
-    Ok(Some(overrides))
-}
-
-fn print_report(report: &GraphReport) {
-    let stderr = std::io::stderr();
-    if stderr.is_terminal() {
-        eprint!("{}", report.render_fancy(true));
-    } else {
-        eprint!("{}", report.render_plain());
-        eprintln!("{}", report.summary());
-    }
-}
-
-/// Installs the Ctrl-C handler: the first sets the flag, the second exits at once.
-fn interrupt_flag() -> Arc<AtomicBool> {
-    let interrupt = Arc::new(AtomicBool::new(false));
-    {
-        let interrupt = interrupt.clone();
-        // A second Ctrl-C means "now": leave without draining.
-        let result = ctrlc::set_handler(move || {
-            if interrupt.swap(true, Ordering::SeqCst) {
-                eprintln!("\ninterrupted again: exiting without cleaning up");
-                std::process::exit(i32::from(exit::INTERRUPTED));
-            }
-            eprintln!(
-                "\ninterrupted: stopping sources, flushing what is in flight (Ctrl-C again to quit now)"
-            );
-        });
-        if let Err(e) = result {
-            eprintln!("warning: cannot install the Ctrl-C handler: {e}");
-        }
-    }
-    interrupt
-}
-
-struct BulkArgs<'a> {
-    inputs: &'a str,
-    out: &'a std::path::Path,
-    jobs: usize,
-    shard: crate::bulk::ShardSpec,
-}
-
-fn bulk_run(
-    file: &std::path::Path,
-    overrides: Vec<Override>,
-    args: &BulkArgs,
-    quiet: bool,
-) -> anyhow::Result<u8> {
-    let all = match crate::bulk::expand(args.inputs) {
-        Ok(all) => all,
-        Err(e) => {
-            // With no input to put in the placeholder's place, the graph is still checked
-            // as a template, so its own problems are reported beside the inputs'.
-            if let Err(report) = graph::load_for_bulk(file, &overrides, None) {
-                print_report(&report);
-            }
-            eprintln!("error: {e}");
-            return Ok(exit::INVALID);
-        }
-    };
-    let cwd = std::env::current_dir().context("finding the current folder")?;
-    let out_dir = crate::operator::normalize(&cwd.join(args.out));
-    // Checked once as it will run, with an input in place of the file's placeholder.
-    let first = all.first().map(|i| (i.path.as_path(), out_dir.as_path()));
-    let base = match graph::load_for_bulk(file, &overrides, first) {
-        Ok(g) => g,
-        Err(report) => {
-            print_report(&report);
-            return Ok(exit::INVALID);
-        }
-    };
-    let inputs = args.shard.slice(&all);
-    if !quiet {
-        eprintln!(
-            "bulk run of {}: {} of {} inputs (shard {}), {} at a time, into {}",
-            base.name,
-            inputs.len(),
-            all.len(),
-            args.shard,
-            args.jobs.max(1),
-            out_dir.display()
-        );
-    }
-    let options = crate::bulk::BulkOptions {
-        graph_file: file.to_path_buf(),
-        overrides,
-        inputs,
-        shard: args.shard,
-        out_dir: out_dir.clone(),
-        jobs: args.jobs,
-        interrupt: interrupt_flag(),
-        on_progress: progress::bulk_callback(quiet),
-        progress_interval: std::time::Duration::from_millis(500),
-    };
-    let report = crate::bulk::run(&base, options)?;
-    progress::bulk_finish(quiet);
-    let mut code = report.exit_code();
-    if !quiet || code != exit::OK {
-        eprint!("{}", report.render());
-    }
-    // A run that is the whole of the work merges at once; a shard leaves it to `merge`.
-    if args.shard.count == 1 && !report.interrupted {
-        let summary = crate::bulk::merge(&out_dir)?;
-        print_merge(&summary, quiet);
-        if !summary.missing.is_empty() && code == exit::OK {
-            code = exit::DATA_LOST;
-        }
-    } else if !quiet && !report.interrupted {
-        eprintln!(
-            "shard {} done; when every shard has run: dmdflow merge {}",
-            args.shard,
-            out_dir.display()
-        );
-    }
-    Ok(code)
-}
-
-fn print_merge(summary: &crate::bulk::MergeSummary, quiet: bool) {
-    if !quiet {
-        println!(
-            "wrote {}: {} inputs, {} samples",
-            summary.manifest.display(),
-            summary.inputs,
-            summary.samples
-        );
-    }
-    for (input, reason) in &summary.missing {
-        eprintln!("missing from the merge: {input}: {reason}");
-    }
-}
-
-fn import(command: &ImportCommand, quiet: bool) -> anyhow::Result<u8> {
-    use crate::import::{self, ImportOptions};
-    let (intrinsics, rate_hz) = match command {
-        ImportCommand::Reference {
-            intrinsics,
-            rate_hz,
-            ..
-        } => (intrinsics, *rate_hz),
-        ImportCommand::Tum {
-            intrinsics,
-            rate_hz,
-            ..
-        } => (intrinsics, Some(*rate_hz)),
-    };
-    let intrinsics = match import::parse_intrinsics(intrinsics) {
-        Ok(k) => k,
-        Err(e) => {
-            eprintln!("error: --intrinsics {e}");
-            return Ok(exit::INVALID);
-        }
-    };
-    let gates = match command {
-        ImportCommand::Reference {
-            max_lost,
-            min_valid,
-            ..
-        } => import::DemoGates {
-            max_lost_frames: *max_lost,
-            min_valid_frames: *min_valid,
-        },
-        // A TUM trajectory has no lost frames to count; every image in its span is kept.
-        ImportCommand::Tum { .. } => import::DemoGates {
-            max_lost_frames: u64::MAX,
-            min_valid_frames: 0,
-        },
-    };
-    let fisheye = match command {
-        ImportCommand::Reference {
-            fisheye: Some(text),
-            ..
-        } => match import::parse_fisheye(text) {
-            Ok(d) => Some(d),
-            Err(e) => {
-                eprintln!("error: --fisheye {e}");
-                return Ok(exit::INVALID);
-            }
-        },
-        _ => None,
-    };
-    let options = ImportOptions {
-        intrinsics,
-        rate_hz,
-        gates,
-        fisheye,
-    };
-    let mut code = exit::OK;
-    let mut report = |result: Result<import::ImportSummary, import::ImportError>| match result {
-        Ok(s) => {
-            if !quiet {
-                println!("{s}");
-            }
-            if s.dropped > 0 {
-                code = code.max(exit::DATA_LOST);
-            }
-        }
-        // A folder refused for want of --rate-hz is a usage error: nothing was lost.
-        Err(e @ import::ImportError::RateNeeded { .. }) => {
-            eprintln!("error: {}", runtime::error_chain(&e));
-            code = code.max(exit::INVALID);
-        }
-        Err(e) => {
-            eprintln!("error: {}", runtime::error_chain(&e));
-            code = exit::DATA_LOST;
-        }
-    };
-    match command {
-        ImportCommand::Reference { dirs, out, .. } => {
-            for dir in dirs {
-                report(import::reference::import(dir, out, &options));
-            }
-        }
-        ImportCommand::Tum {
-            images,
-            trajectory,
-            out,
-            ..
-        } => report(import::tum::import(images, trajectory, out, &options)),
-    }
-    Ok(code)
-}
-
-fn run(
-    graph: &graph::Graph,
-    process: Option<up::ProcessRun>,
-    metrics: Option<&std::path::Path>,
-    stamp_frames: bool,
-    quiet: bool,
-) -> anyhow::Result<u8> {
-    let interrupt = interrupt_flag();
-    let progress = progress::Display::new(quiet);
-    let mut options = RunOptions {
-        interrupt,
-        on_progress: progress.callback(),
-        stamp_frames,
-        ..RunOptions::default()
-    };
-    let report = match process {
-        Some(process) => {
-            options.on_started = process.ready;
-            runtime::run_process(graph, &process.name, options)
-        }
-        None => runtime::run(graph, options),
-    }
-    .with_context(|| format!("running {}", graph.path.display()))?;
-    progress.finish();
-
-    if let Some(path) = metrics {
-        let json = serde_json::to_string_pretty(&report).context("serializing metrics")?;
-        crate::output::write_atomic(path, json.as_bytes())
-            .with_context(|| format!("writing metrics to {}", path.display()))?;
-    }
-    if !quiet {
-        eprint!("{}", report.render_table());
-    }
-    for w in &report.written {
-        let state = if w.complete { "" } else { " (partial)" };
-        if !quiet || !w.complete {
-            eprintln!(
-                "wrote {}: {} items, {} bytes{state}",
-                w.path.display(),
-                w.items,
-                w.bytes
-            );
-        }
-    }
-    if let Some(failure) = &report.failure {
-        eprintln!(
-            "error: node `{}` ({}) failed: {}",
-            failure.node, failure.op, failure.message
-        );
-        for other in &report.other_failures {
-            eprintln!(
-                "  then node `{}` ({}): {}",
-                other.node, other.op, other.message
-            );
-        }
-        eprintln!("no output of this run was kept");
-        return Ok(exit::ERROR);
-    }
-    // Loud whatever --quiet says: a run that filtered most of its input or wrote nothing
-    // is likely not what was meant.
-    for w in &report.warnings {
-        eprintln!("warning: {}\n  hint: {}", w.message, w.hint);
-    }
-    Ok(match report.outcome {
-        Outcome::Complete if report.wrote_nothing() => {
-            eprintln!(
-                "finished in {:.2} s, but wrote nothing (exit code 4)",
-                report.elapsed_secs
-            );
-            exit::NOTHING_WRITTEN
-        }
-        Outcome::Interrupted => {
-            eprintln!(
-                "interrupted after {:.1} s: outputs kept under *.partial names",
-                report.elapsed_secs
-            );
-            exit::INTERRUPTED
-        }
-        Outcome::Failed => exit::ERROR,
-        Outcome::Complete if report.lost_data() => {
-            eprintln!(
-                "finished in {:.2} s, but data was lost: {} skipped, {} dropped (exit code 3)",
-                report.elapsed_secs,
-                report.skipped_total(),
-                report.dropped_total()
-            );
-            exit::DATA_LOST
-        }
-        Outcome::Complete => {
-            if !quiet {
-                let dropped = report.dropped_total();
-                let note = if dropped > 0 {
-                    format!(" ({dropped} stale frames dropped, online mode)")
-                } else {
-                    String::new()
-                };
-                eprintln!("finished in {:.2} s{note}", report.elapsed_secs);
-            }
-            exit::OK
-        }
-    })
 }

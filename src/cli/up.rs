@@ -138,18 +138,18 @@ struct Supervised {
 
 /// `dmdflow up GRAPH`.
 pub fn up(args: &UpArgs, quiet: bool) -> anyhow::Result<u8> {
-    let Some(overrides) = super::parse_overrides(&args.graph.set)? else {
+    let Some(overrides) = super::console::parse_overrides(&args.graph.set)? else {
         return Ok(exit::INVALID);
     };
     let graph = match graph::load(&args.graph.file, &overrides) {
         Ok(g) => g,
         Err(report) => {
-            super::print_report(&report);
+            super::console::print_report(&report);
             return Ok(exit::INVALID);
         }
     };
     let fingerprint = graph.fingerprint();
-    let interrupt = super::interrupt_flag();
+    let interrupt = super::console::interrupt_flag();
     let mut processes: Vec<Supervised> = Vec::new();
     for process in &graph.processes {
         let state = start(args, &process.name, &fingerprint, quiet)?;

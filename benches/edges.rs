@@ -143,6 +143,7 @@ fn image(pixels: bytes::Bytes, sequence: u64) -> Frame {
         pixels,
         from_recorded: PixelMap::IDENTITY,
         rectified_to: None,
+        encoded: None,
     }))
 }
 

@@ -142,6 +142,10 @@ pub struct Image {
     /// then maps from that camera's pixels, and these intrinsics replace the recorded
     /// (fisheye) calibration.
     pub rectified_to: Option<Intrinsics>,
+    /// The camera's compressed bytes these pixels were decoded from, where `decode` changed
+    /// nothing (no rectification, crop or resize): a recorder writes them as they came instead
+    /// of encoding the pixels again (a generation of JPEG loss and an encode per frame).
+    pub encoded: Option<Arc<CompressedImage>>,
 }
 
 /// A crop-and-scale of pixel coordinates: `u = (u_recorded - offset_x) * scale_x`, same for v.

@@ -32,6 +32,11 @@ pub enum ImageEncoding {
     Png,
     /// foxglove.RawImage, rgb8.
     Raw,
+    /// The camera's own bytes (JPEG or PNG, as the source delivered them) wherever `decode`
+    /// changed no pixel, so a recording loses no generation of quality and spends no encode
+    /// per frame; a frame whose pixels were changed (rectified, cropped, resized) or that came
+    /// raw is encoded as JPEG at `jpeg_quality`.
+    Camera,
 }
 
 /// Parameters of `mcap-sink`.
@@ -164,12 +169,33 @@ pub enum McapSinkError {
     },
 }
 
+/// The foxglove.CompressedImage `format` of compressed bytes.
+fn format_name(format: ImageFormat) -> &'static str {
+    match format {
+        ImageFormat::Jpeg => "jpeg",
+        ImageFormat::Png => "png",
+    }
+}
+
 impl McapSinkNode {
     fn topic(&self, leaf: &str) -> String {
         format!("{}/{leaf}", self.config.topic_prefix.trim_end_matches('/'))
     }
 
     fn image_message(&self, image: &Image) -> Result<(String, Message), McapSinkError> {
+        if self.config.image_encoding == ImageEncoding::Camera
+            && let Some(camera) = &image.encoded
+        {
+            return Ok((
+                self.topic("image"),
+                Message::CompressedImage(CompressedImageMsg {
+                    stamp_nanos: image.origin.stamp_nanos,
+                    frame_id: image.frame_id.to_string(),
+                    format: format_name(camera.format).into(),
+                    data: camera.data.to_vec(),
+                }),
+            ));
+        }
         let rgb = match image.format {
             PixelFormat::Rgb8 => image.pixels.clone(),
             // Decode converts everything to RGB8; other layouts reach here only from a source.
@@ -205,7 +231,7 @@ impl McapSinkNode {
                 };
                 return Ok((self.topic("image_raw"), Message::RawImage(msg)));
             }
-            ImageEncoding::Jpeg => (ImageFormat::Jpeg, "jpeg"),
+            ImageEncoding::Jpeg | ImageEncoding::Camera => (ImageFormat::Jpeg, "jpeg"),
             ImageEncoding::Png => (ImageFormat::Png, "png"),
         };
         let data = encode(
@@ -260,10 +286,7 @@ impl McapSinkNode {
             }
             Frame::Image(i) => messages.push(self.image_message(i)?),
             Frame::CompressedImage(c) => {
-                let format = match c.format {
-                    ImageFormat::Jpeg => "jpeg",
-                    ImageFormat::Png => "png",
-                };
+                let format = format_name(c.format);
                 messages.push((
                     self.topic("image"),
                     Message::CompressedImage(CompressedImageMsg {

@@ -320,6 +320,7 @@ impl At {
             pixels,
             from_recorded: PixelMap::IDENTITY,
             rectified_to: None,
+            encoded: None,
         };
         Ok((RAW, Frame::Image(Arc::new(image))))
     }

@@ -732,6 +732,7 @@ mod tests {
             pixels: bytes::Bytes::from(vec![0; 24]),
             from_recorded: crate::frame::PixelMap::IDENTITY,
             rectified_to: None,
+            encoded: None,
         }))
     }
 

@@ -234,6 +234,7 @@ impl ShmSourceNode {
                 pixels: payload.clone(),
                 from_recorded: PixelMap::IDENTITY,
                 rectified_to: None,
+                encoded: None,
             };
             Ok(Some((RAW, Frame::Image(Arc::new(image)))))
         };

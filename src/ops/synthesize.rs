@@ -411,6 +411,7 @@ fn make_view(view: &Arc<Perturbation>, method: Method) -> Result<SynthesizedView
         pixels: Bytes::from(warped.rgb),
         from_recorded: image.from_recorded,
         rectified_to: image.rectified_to,
+        encoded: None,
     };
     Ok(SynthesizedView {
         perturbation: view.clone(),
@@ -450,6 +451,7 @@ fn render_view(
         pixels: Bytes::from(rgb),
         from_recorded: image.from_recorded,
         rectified_to: image.rectified_to,
+        encoded: None,
     };
     Ok(SynthesizedView {
         perturbation: view.clone(),
@@ -571,6 +573,7 @@ impl DiffuseNode {
                             .from_recorded
                             .then(self.resize.model_pixels(source.width, source.height)),
                         rectified_to: source.rectified_to,
+                        encoded: None,
                     };
                     SynthesizedView {
                         perturbation: view.clone(),
@@ -639,6 +642,7 @@ mod tests {
             pixels: Bytes::from(vec![0u8; 96 * 96 * 3]),
             from_recorded: PixelMap::IDENTITY,
             rectified_to: None,
+            encoded: None,
         };
         let source = Arc::new(PosedImage {
             image: Arc::new(image),

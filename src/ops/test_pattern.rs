@@ -142,6 +142,7 @@ impl Source for TestPatternSource {
             pixels: Bytes::from(pattern(w, h, self.next)),
             from_recorded: PixelMap::IDENTITY,
             rectified_to: None,
+            encoded: None,
         };
         out.emit(0, Frame::Image(Arc::new(image)))?;
         self.next += 1;

@@ -467,6 +467,7 @@ mod tests {
             pixels: bytes::Bytes::from(vec![1, 2, 3, 4, 5, 6]),
             from_recorded: crate::frame::PixelMap::IDENTITY,
             rectified_to: None,
+            encoded: None,
         }))
     }
 

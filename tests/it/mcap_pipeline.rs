@@ -427,3 +427,59 @@ fn inspect_shows_topics_and_whether_they_decode() {
     assert_eq!(image["decodable"], true);
     assert_eq!(image["message_count"], 147);
 }
+
+/// The `/camera/image` JPEGs of a log, in order.
+fn camera_jpegs(log: &Path) -> Vec<Vec<u8>> {
+    let options = ReadOptions {
+        topics: vec!["/camera/image".to_owned()],
+        ..ReadOptions::default()
+    };
+    LogReader::open(log, &options)
+        .unwrap_or_else(|e| panic!("{e}"))
+        .filter_map(|m| match m.unwrap().message.unwrap() {
+            Message::CompressedImage(i) => Some(i.data),
+            _ => None,
+        })
+        .collect()
+}
+
+#[test]
+fn a_recording_keeps_the_cameras_bytes_where_no_pixel_changed_and_encodes_where_one_did() {
+    let dir = tempfile::tempdir().unwrap();
+    let fixture = Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/push_demo.mcap");
+    let record = |name: &str, decode: &str| {
+        let out = dir.path().join(format!("{name}.mcap"));
+        let text = format!(
+            "[graph]\nname = \"keep\"\n\
+             [nodes.log]\nop = \"mcap-source\"\npaths = [\"{}\"]\ntopics = [\"/camera/image\", \"/camera/pose\", \"/camera/calibration\"]\nend_nanos = 2000000000\n\
+             [nodes.dec]\nop = \"decode\"\n{decode}inputs.compressed = \"log.images\"\n\
+             [nodes.join]\nop = \"pose-join\"\ninputs.images = \"dec.image\"\ninputs.poses = \"log.poses\"\ninputs.calibration = \"log.calibration\"\n\
+             [nodes.out]\nop = \"mcap-sink\"\npath = \"{}\"\nimage_encoding = \"camera\"\ninputs.posed = \"join.posed\"\n",
+            fixture.display(),
+            out.display()
+        );
+        let g = graph::validate("k.toml", &text, &dir.path().join("k.toml"), &[])
+            .unwrap_or_else(|r| panic!("{r}"));
+        let report = run(&g, RunOptions::default()).unwrap();
+        assert_eq!(report.outcome, Outcome::Complete, "{:?}", report.failure);
+        camera_jpegs(&out)
+    };
+    let recorded = camera_jpegs(&fixture);
+    // Decoded for the pose join, nothing changed: the camera's very bytes, frame for frame.
+    let kept = record("kept", "");
+    // The frames stamped before end_nanos (2 s at 10 Hz).
+    assert_eq!(kept.len(), 20);
+    for (k, jpeg) in kept.iter().enumerate() {
+        assert!(
+            jpeg == &recorded[k],
+            "frame {k}: the recorded bytes differ from the camera's"
+        );
+    }
+    // Resized: the bytes no longer describe the pixels, so they are encoded anew.
+    let resized = record("resized", "resize = [160, 120]\n");
+    assert_eq!(resized.len(), kept.len());
+    for (k, jpeg) in resized.iter().enumerate() {
+        let image = image::load_from_memory(jpeg).unwrap();
+        assert_eq!((image.width(), image.height()), (160, 120), "frame {k}");
+    }
+}

@@ -258,6 +258,10 @@ impl DecodeOperator {
     }
 
     fn decode(&self, frame: &Frame) -> Result<Image, DecodeError> {
+        let camera_bytes = match frame {
+            Frame::CompressedImage(c) => Some(c.clone()),
+            _ => None,
+        };
         let (origin, frame_id, width, height, rgb, before) = match frame {
             Frame::CompressedImage(c) => {
                 let decoded =
@@ -300,6 +304,8 @@ impl DecodeOperator {
             None => (width, height, rgb, None),
         };
         let (width, height, pixels, map) = self.reshape(origin, width, height, rgb)?;
+        // The camera's bytes still describe these pixels only where nothing changed them.
+        let unchanged = rectified_to.is_none() && map == PixelMap::IDENTITY;
         Ok(Image {
             origin: origin.clone(),
             frame_id,
@@ -312,6 +318,7 @@ impl DecodeOperator {
                 None => before.then(map),
             },
             rectified_to,
+            encoded: camera_bytes.filter(|_| unchanged),
         })
     }
 }
@@ -355,6 +362,7 @@ mod tests {
             ),
             from_recorded: PixelMap::IDENTITY,
             rectified_to: None,
+            encoded: None,
         }
     }
 

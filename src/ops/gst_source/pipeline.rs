@@ -488,6 +488,7 @@ impl GstSourceNode {
                     pixels,
                     from_recorded: PixelMap::IDENTITY,
                     rectified_to: None,
+                    encoded: None,
                 };
                 (RAW, Frame::Image(Arc::new(image)))
             }

@@ -689,6 +689,7 @@ fn decode_image(
             scale_y,
         },
         rectified_to,
+        encoded: None,
     })))
 }
 
@@ -833,6 +834,7 @@ mod tests {
                 scale_y: 0.1 + 0.2,
             },
             rectified_to: Some(Intrinsics::default_320x240()),
+            encoded: None,
         }));
         let turn = nalgebra::UnitQuaternion::from_euler_angles(0.1, 0.2, 0.3);
         let pose = Frame::Pose(Arc::new(Pose {

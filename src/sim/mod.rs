@@ -11,6 +11,7 @@ pub mod expert;
 pub mod paired;
 pub mod record;
 pub mod render;
+pub mod replicate_stats;
 pub mod results;
 /// The seeded RNG moved to the crate root (augment and models draw from it too).
 pub use crate::rng;

@@ -14,6 +14,7 @@ use super::exit;
 use crate::clock::wall_clock_nanos;
 use crate::models::policy::Policy;
 use crate::models::runtime::Device;
+use crate::ops::action_guard;
 use crate::sim::StartSpread;
 use crate::sim::robot::{self, RobotOptions, RobotReport, quantile};
 use crate::transport::shm::{ShmEncoding, ShmHeader, ShmPublisher, ShmSubscriber};
@@ -71,6 +72,11 @@ pub struct RobotArgs {
     /// Start anywhere over the table instead (the puck often out of view).
     #[arg(long, conflicts_with = "start_scale")]
     pub start_anywhere: bool,
+    /// Run every episode its --max-steps frames instead of ending it at the first success
+    /// (the judge): `success` is then the puck within the radius at the end, and each
+    /// episode's `min_puck_to_target_m` still gives the judge's verdict at any radius.
+    #[arg(long)]
+    pub no_stop: bool,
     /// Print the report as JSON.
     #[arg(long)]
     pub json: bool,
@@ -94,6 +100,7 @@ impl RobotArgs {
             out: self.out.clone(),
             wait_secs: self.wait_secs,
             lockstep: self.lockstep,
+            stop_on_success: !self.no_stop,
             action_timeout_secs: self.action_timeout_secs,
             noise_m: self.noise_m,
             start: if self.start_anywhere {
@@ -178,8 +185,73 @@ pub struct EvalArgs {
     /// Override a parameter of the graph: NODE.PARAM=VALUE.
     #[arg(long = "set", value_name = "NODE.PARAM=VALUE")]
     pub set: Vec<String>,
+    /// Evaluate a policy that needs no training instead of the graph's, a floor for the
+    /// trained ones: `constant-push` (always forward along the camera's optical axis) or
+    /// `random` (a uniform direction per frame, from the episode's seed). No engine runs and
+    /// nothing is rendered; the graph's `action-guard` node (with --set) bounds the floor's
+    /// actions as it bounds a policy's, and the episodes, noise and judge are the robot's.
+    #[arg(long, value_enum)]
+    pub floor: Option<FloorArg>,
     #[command(flatten)]
     pub robot: RobotArgs,
+}
+
+/// `sim eval --floor`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum FloorArg {
+    ConstantPush,
+    Random,
+}
+
+/// The bounds of `graph`'s one `action-guard` node, with the `--set`s aimed at it. Read from
+/// the file rather than by loading the graph, which would open its policy's model.
+fn guard_bounds(graph: &Path, set: &[String]) -> anyhow::Result<action_guard::Bounds> {
+    let text = std::fs::read_to_string(graph)
+        .with_context(|| format!("reading the graph {}", graph.display()))?;
+    let table: toml::Table =
+        toml::from_str(&text).with_context(|| format!("{} is not TOML", graph.display()))?;
+    let nodes = table.get("nodes").and_then(toml::Value::as_table);
+    let guards: Vec<(&String, &toml::Value)> = nodes
+        .into_iter()
+        .flatten()
+        .filter(|(_, node)| node.get("op").and_then(toml::Value::as_str) == Some("action-guard"))
+        .collect();
+    let [(name, node)] = guards.as_slice() else {
+        anyhow::bail!(
+            "--floor: {} has {} action-guard nodes, and the floor's actions need exactly one to bound them",
+            graph.display(),
+            guards.len()
+        );
+    };
+    let mut params = node.as_table().cloned().unwrap_or_default();
+    for key in ["op", "inputs", "process", "workers"] {
+        params.remove(key);
+    }
+    for text in set {
+        let o = crate::graph::Override::parse(text)?;
+        if &o.target == *name {
+            params.insert(o.key, o.value);
+        }
+    }
+    let config: action_guard::ActionGuardConfig = toml::Value::Table(params)
+        .try_into()
+        .with_context(|| format!("{}: node {name} (action-guard)", graph.display()))?;
+    Ok(action_guard::Bounds::of(&config))
+}
+
+/// `sim eval --floor`: the floor's episodes through the graph's guard, no engine.
+fn eval_floor(args: &EvalArgs, floor: FloorArg) -> anyhow::Result<u8> {
+    let bounds = guard_bounds(&args.graph, &args.set)?;
+    let floor = match floor {
+        FloorArg::ConstantPush => robot::Floor::ConstantPush,
+        FloorArg::Random => robot::Floor::Random,
+    };
+    let guard = |action: &crate::frame::Action, pose: &nalgebra::Isometry3<f64>| {
+        action_guard::limit(action, Some(pose), &bounds)
+    };
+    let report = robot::run_floor(&args.robot.options(), floor, &guard)?;
+    args.robot.finish(&report)?;
+    Ok(exit::OK)
 }
 
 /// The engine as a child process running `graph`: `dmdflow run GRAPH`, or `dmdflow up GRAPH`
@@ -293,6 +365,9 @@ impl Drop for Engine {
 }
 
 pub fn sim_eval(args: &EvalArgs) -> anyhow::Result<u8> {
+    if let Some(floor) = args.floor {
+        return eval_floor(args, floor);
+    }
     let engine = Engine::start(&args.graph, &args.set)?;
     let report = robot::run(&args.robot.options())?;
     args.robot.finish(&report)?;

@@ -76,7 +76,7 @@ pub struct Bounds {
 }
 
 impl Bounds {
-    fn of(config: &ActionGuardConfig) -> Bounds {
+    pub fn of(config: &ActionGuardConfig) -> Bounds {
         Bounds {
             max_step_m: config.max_step_m,
             step_m: config.step_m,

@@ -26,6 +26,7 @@ use super::{
 use crate::clock::wall_clock_nanos;
 use crate::codecs::action_json::{self, LoggedAction};
 use crate::codecs::{CompressedImageMsg, Message, RawImageMsg};
+use crate::frame::{Action, FrameOrigin};
 use crate::mcapio::LogWriter;
 use crate::transport::shm::{
     ActionRecord, ShmEncoding, ShmHeader, ShmPublisher, ShmSubscriber, decode_action, hold_name,
@@ -147,6 +148,12 @@ pub struct EpisodeReport {
     pub deadline_misses: u64,
     pub success: bool,
     pub puck_to_target_m: f64,
+    /// The smallest puck-to-target distance the judge saw (m): at its check before every
+    /// frame and at the end. A judge of radius r stops an episode with a success exactly when
+    /// this falls below r, and the episode is the same up to that check whether or not it is
+    /// then stopped, so one episode run without the judge (`stop_on_success` off) gives the
+    /// judge's verdict at every radius.
+    pub min_puck_to_target_m: f64,
     /// How far the puck ended from where it started (m): 0 when the policy never touched it.
     pub puck_moved_m: f64,
     /// Frame publish to action receive, over the frames that got an action (ms).
@@ -201,6 +208,9 @@ pub struct RobotReport {
     pub deadline_misses: u64,
     pub frames: u64,
     pub first_seed: u64,
+    /// Whether the judge ended an episode at its first success (else every episode ran its
+    /// `max_steps` frames and `success` is the puck within the radius at the end).
+    pub stop_on_success: bool,
     pub start: StartSpread,
     pub noise_m: f64,
     pub episodes: Vec<EpisodeReport>,
@@ -306,6 +316,7 @@ fn summarize(options: &RobotOptions, episodes: Vec<EpisodeReport>) -> RobotRepor
         deadline_misses: episodes.iter().map(|r| r.deadline_misses).sum(),
         frames: episodes.iter().map(|r| r.frames).sum(),
         first_seed: options.seed,
+        stop_on_success: options.stop_on_success,
         start: options.start,
         noise_m: options.noise_m,
         episodes,
@@ -514,6 +525,79 @@ impl Episode {
     }
 }
 
+impl Episode {
+    /// Episode `index` of `options` at its start: the seed's scene and start pose, the
+    /// episode's noise stream, `log` (recording its frames) if given. Also the puck's start.
+    fn begin(
+        options: &RobotOptions,
+        index: u64,
+        first_sequence: u64,
+        log_path: Option<PathBuf>,
+    ) -> Result<(Episode, [f64; 2]), LiveSimError> {
+        let seed = options.seed + index;
+        let world = Scene::new_push(seed);
+        let puck_start = world.puck.center_xy;
+        // The first pose the expert would start from for this seed, drawn as `options.start`
+        // says.
+        let expert = ExpertOptions {
+            start: options.start,
+            ..ExpertOptions::default()
+        };
+        let start = start_pose(&world, &expert, seed)?;
+        let log = match &log_path {
+            Some(path) => Some(LogWriter::create(path)?),
+            None => None,
+        };
+        let ep = Episode {
+            report: EpisodeReport {
+                seed,
+                frames: 0,
+                actions: 0,
+                moves: 0,
+                holds: BTreeMap::new(),
+                deadline_misses: 0,
+                success: false,
+                puck_to_target_m: world.puck_to_target_m(),
+                min_puck_to_target_m: world.puck_to_target_m(),
+                puck_moved_m: 0.0,
+                latency_ms_p50: 0.0,
+                latency_ms_p99: 0.0,
+                latency_ms_max: 0.0,
+                gaps: Vec::new(),
+                log: log_path,
+                frame_times: Vec::new(),
+            },
+            world,
+            pose: start,
+            published: HashMap::new(),
+            first_sequence,
+            log,
+            noise: SplitMix64::derive(seed, NOISE_STREAM),
+            noise_m: options.noise_m,
+        };
+        Ok((ep, puck_start))
+    }
+
+    /// The judge's check before each frame and at the end: the least distance so far, and
+    /// whether the episode ends here (a success with the judge on, or the last step).
+    fn judge(&mut self, options: &RobotOptions, step: u64) -> bool {
+        self.report.min_puck_to_target_m = self
+            .report
+            .min_puck_to_target_m
+            .min(self.world.puck_to_target_m());
+        (options.stop_on_success && super::success(&self.world)) || step == options.max_steps
+    }
+
+    /// The episode's outcome into its report: success, final distance, how far the puck went.
+    fn conclude(&mut self, puck_start: [f64; 2]) {
+        self.report.success = super::success(&self.world);
+        self.report.puck_to_target_m = self.world.puck_to_target_m();
+        let [x, y] = self.world.puck.center_xy;
+        self.report.puck_moved_m =
+            ((x - puck_start[0]).powi(2) + (y - puck_start[1]).powi(2)).sqrt();
+    }
+}
+
 fn episode(
     options: &RobotOptions,
     index: u64,
@@ -521,50 +605,12 @@ fn episode(
     actions: &ShmSubscriber,
     sequence: &mut u64,
 ) -> Result<EpisodeReport, LiveSimError> {
-    let seed = options.seed + index;
-    let world = Scene::new_push(seed);
-    let puck_start = world.puck.center_xy;
-    // The first pose the expert would start from for this seed, drawn as `options.start` says.
-    let expert = ExpertOptions {
-        start: options.start,
-        ..ExpertOptions::default()
-    };
-    let start = start_pose(&world, &expert, seed)?;
     let k = intrinsics(options.width, options.height);
     let log_path = options
         .out
         .as_ref()
         .map(|dir| dir.join(format!("episode-{index:03}.mcap")));
-    let log = match &log_path {
-        Some(path) => Some(LogWriter::create(path)?),
-        None => None,
-    };
-    let mut ep = Episode {
-        report: EpisodeReport {
-            seed,
-            frames: 0,
-            actions: 0,
-            moves: 0,
-            holds: BTreeMap::new(),
-            deadline_misses: 0,
-            success: false,
-            puck_to_target_m: world.puck_to_target_m(),
-            puck_moved_m: 0.0,
-            latency_ms_p50: 0.0,
-            latency_ms_p99: 0.0,
-            latency_ms_max: 0.0,
-            gaps: Vec::new(),
-            log: log_path,
-            frame_times: Vec::new(),
-        },
-        world,
-        pose: start,
-        published: HashMap::new(),
-        first_sequence: *sequence,
-        log,
-        noise: SplitMix64::derive(seed, NOISE_STREAM),
-        noise_m: options.noise_m,
-    };
+    let (mut ep, puck_start) = Episode::begin(options, index, *sequence, log_path)?;
     let period = Duration::from_secs_f64(1.0 / options.rate_hz);
     let started = Instant::now();
     for step in 0..=options.max_steps {
@@ -586,12 +632,13 @@ fn episode(
                 actions.wait_for_frame(due - now)?;
             }
         }
-        if (options.stop_on_success && super::success(&ep.world)) || step == options.max_steps {
+        if ep.judge(options, step) {
             break;
         }
         ep.publish(options, camera, &k, *sequence)?;
         *sequence += 1;
     }
+    ep.conclude(puck_start);
     let mut report = ep.report;
     // A frame's action is due one period after the frame was sent.
     report.deadline_misses = ep
@@ -599,10 +646,6 @@ fn episode(
         .values()
         .filter(|f| f.answered_after.is_none_or(|after| after > period))
         .count() as u64;
-    report.success = super::success(&ep.world);
-    report.puck_to_target_m = ep.world.puck_to_target_m();
-    let [x, y] = ep.world.puck.center_xy;
-    report.puck_moved_m = ((x - puck_start[0]).powi(2) + (y - puck_start[1]).powi(2)).sqrt();
     let mut latencies: Vec<f64> = ep
         .published
         .values()
@@ -620,6 +663,109 @@ fn episode(
         log.commit()?;
     }
     Ok(report)
+}
+
+/// A policy that needs no training, a floor under the trained arms: its raw output per
+/// frame, before the guard, in the policy's action space (a translation in the camera frame,
+/// which the guard scales to its step).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Floor {
+    /// Always "forward": the camera's optical axis, (0, 0, 1) in camera coordinates: down
+    /// toward the table and ahead along the heading, which at the observable starts faces the
+    /// target past the puck.
+    ConstantPush,
+    /// A direction uniform on the sphere, drawn per frame from the episode's seed (stream 50).
+    Random,
+}
+
+/// RNG stream of the random floor's directions, apart from the scene's, start's and noise's.
+const FLOOR_STREAM: u64 = 50;
+
+impl Floor {
+    pub fn name(self) -> &'static str {
+        match self {
+            Floor::ConstantPush => "constant-push",
+            Floor::Random => "random",
+        }
+    }
+
+    fn translation(self, draws: &mut SplitMix64) -> [f64; 3] {
+        match self {
+            Floor::ConstantPush => [0.0, 0.0, 1.0],
+            Floor::Random => loop {
+                // A normal draw per axis, normalised: uniform on the sphere.
+                let v = Vector3::new(draws.normal(), draws.normal(), draws.normal());
+                if v.norm() > 1e-9 {
+                    let u = v.normalize();
+                    break [u.x, u.y, u.z];
+                }
+            },
+        }
+    }
+}
+
+/// Runs `floor` through the same episodes as [`run`] (the seed's scene and start, the
+/// execution noise, the judge, `max_steps`) without a camera or an engine: each frame's raw
+/// action goes through `guard` (the evaluation graph's action guard, given the frame's
+/// camera pose) and is applied as the robot applies an engine's. Nothing is rendered, so
+/// nothing is recorded (`out` must be None); pacing is lockstep by construction.
+pub fn run_floor(
+    options: &RobotOptions,
+    floor: Floor,
+    guard: &dyn Fn(&Action, &Isometry3<f64>) -> Action,
+) -> Result<RobotReport, LiveSimError> {
+    options.check()?;
+    if options.out.is_some() {
+        return Err(LiveSimError::Option {
+            option: "--out",
+            expected: "no recording: a floor policy renders no frames",
+            found: "a folder".into(),
+        });
+    }
+    let mut reports = Vec::new();
+    let mut sequence = 0u64;
+    for index in 0..options.episodes {
+        let (mut ep, puck_start) = Episode::begin(options, index, sequence, None)?;
+        let mut draws = SplitMix64::derive(ep.report.seed, FLOOR_STREAM);
+        let origin_log: std::sync::Arc<str> = std::sync::Arc::from(floor.name());
+        let topic: std::sync::Arc<str> = std::sync::Arc::from("floor");
+        for step in 0..=options.max_steps {
+            if ep.judge(options, step) {
+                break;
+            }
+            let raw = Action {
+                origin: FrameOrigin {
+                    log: origin_log.clone(),
+                    topic: topic.clone(),
+                    sequence,
+                    stamp_nanos: 0,
+                },
+                translation: floor.translation(&mut draws),
+                rotation: None,
+                gripper: None,
+                hold: None,
+                target: None,
+                limited: Default::default(),
+            };
+            let frame_pose = ep.pose;
+            let record = ActionRecord::of(&guard(&raw, &frame_pose));
+            ep.report.frames += 1;
+            ep.report.actions += 1;
+            sequence += 1;
+            if record.is_hold() {
+                *ep.report.holds.entry(hold_name(record.hold)).or_default() += 1;
+            } else {
+                ep.report.moves += 1;
+                ep.apply(&frame_pose, &record);
+            }
+        }
+        ep.conclude(puck_start);
+        reports.push(ep.report);
+    }
+    let mut options = options.clone();
+    options.lockstep = true;
+    Ok(summarize(&options, reports))
 }
 
 /// The runs of consecutive frames whose first answer was a hold.

@@ -54,6 +54,12 @@ pub enum Method {
     DmdWarp,
     /// DMD with the exact ray-cast synthesizer (the upper bound), with image augmentation.
     DmdRender,
+    /// A floor that needs no training: always forward along the camera's optical axis
+    /// (`sim eval --floor constant-push`), through the same guard, episodes and judge.
+    ConstantPush,
+    /// A floor that needs no training: a uniform direction per frame from the episode's seed
+    /// (`sim eval --floor random`).
+    Random,
 }
 
 impl Method {
@@ -63,16 +69,24 @@ impl Method {
             Method::BcAug => "bc-aug",
             Method::DmdWarp => "dmd-warp",
             Method::DmdRender => "dmd-render",
+            Method::ConstantPush => "constant-push",
+            Method::Random => "random",
         }
     }
 
     /// The synthesizer whose shards the method trains on (BC reads the real samples of the
-    /// warp run: real samples are the same in both).
-    fn synthesizer(self) -> &'static str {
+    /// warp run: real samples are the same in both); None for a floor, which is not trained.
+    fn synthesizer(self) -> Option<&'static str> {
         match self {
-            Method::Bc | Method::BcAug | Method::DmdWarp => "warp",
-            Method::DmdRender => "render",
+            Method::Bc | Method::BcAug | Method::DmdWarp => Some("warp"),
+            Method::DmdRender => Some("render"),
+            Method::ConstantPush | Method::Random => None,
         }
+    }
+
+    /// Whether the method trains a policy (the floors do not).
+    pub(super) fn trained(self) -> bool {
+        self.synthesizer().is_some()
     }
 
     pub(super) fn real_only(self) -> bool {
@@ -91,8 +105,13 @@ pub const SEED_BLOCK: u64 = 100_000;
 /// Options of `sim experiment`.
 #[derive(Debug, Clone, Args)]
 #[command(after_help = "\
-Time on this project's 2-core machine (docs/experiment/README.md): the defaults (3 replicates,
-24 policies) took 30 min with the built-in trainer, about 43 s per policy. With --trainer torch
+Time on this project's 2-core machine (docs/experiment/README.md): the defaults are 30
+replicates of 50 evaluation episodes (the power calculation there), 240 policies. That is an
+estimate, not a measurement: no run was made at these defaults. From the 3-replicate run's
+figures (43 s to train a policy with the built-in trainer, 4.2 ms per closed-loop frame, 20 s
+of record and augment per replicate) and every episode now running its 120 frames (no judge
+stop, so that all radii come from one set of episodes): about 9.5 min per replicate, 4.7
+hours in all. The earlier defaults (3 replicates of 100 episodes, 24 policies) took 30 min. With --trainer torch
 one policy at the defaults (ResNet-18, 1000 steps of 32 at 64 px, 2 threads, 16 demos of
 DMD-warp) took 2422 CPU s (55 min wall, the machine shared): 24 such policies are 8 hours or
 more here, far past 90 minutes. Run the PyTorch arms where a GPU is, or fewer of them here.
@@ -105,21 +124,26 @@ pub struct ExperimentArgs {
     /// results.*, timings.json.
     #[arg(long, default_value = "out/experiment")]
     pub out: PathBuf,
-    /// Independent replicates: disjoint demo, evaluation, training and augmentation seeds.
-    #[arg(long, default_value_t = 3)]
+    /// Independent replicates: disjoint demo, evaluation, training and augmentation seeds. The
+    /// replicate is the unit of the primary test; 30 detects an 18-point difference at
+    /// p < 0.01 with about 80% power (docs/experiment/README.md, "Power").
+    #[arg(long, default_value_t = 30)]
     pub replicates: usize,
     /// Demonstration counts; each trains its policies on the first N kept demos.
     #[arg(long, value_delimiter = ',', default_value = "8,16")]
     pub demos: Vec<usize>,
-    /// Policies per demonstration count.
+    /// Policies per demonstration count. The floors (`constant-push`, `random`) are not
+    /// trained and do not depend on the demos: each is evaluated once per replicate, in
+    /// replicate-R/floors/, and reported beside every demo count.
     #[arg(
         long,
         value_delimiter = ',',
-        default_value = "bc,bc-aug,dmd-warp,dmd-render"
+        default_value = "bc,bc-aug,dmd-warp,dmd-render,constant-push,random"
     )]
     pub methods: Vec<Method>,
-    /// Evaluation episodes per policy (the same seeds for every method of a replicate).
-    #[arg(long, default_value_t = 100)]
+    /// Evaluation episodes per policy (the same seeds for every method of a replicate). Past
+    /// 50 they buy little: the spread between replicates' policies dominates.
+    #[arg(long, default_value_t = 50)]
     pub episodes: u64,
     /// Frames per evaluation episode at most (ends early on success).
     #[arg(long, default_value_t = 120)]
@@ -153,8 +177,9 @@ pub struct ExperimentArgs {
     #[arg(long, default_value_t = 1)]
     pub demo_seed: u64,
     /// Evaluation episode i of replicate r runs seed EVAL_SEED + (r - 1) * 100000 + i; no
-    /// replicate's block may overlap a demo block.
-    #[arg(long, default_value_t = 1_000_000)]
+    /// replicate's block may overlap a demo block. The default leaves room for 99 replicates'
+    /// demo blocks below it (the 3-replicate runs in docs/experiment/ used 1000000).
+    #[arg(long, default_value_t = 10_000_000)]
     pub eval_seed: u64,
     /// Evaluation execution noise per axis and move (m), `sim eval --noise-m`.
     #[arg(long, default_value_t = crate::sim::robot::EXECUTION_NOISE_M)]
@@ -269,14 +294,21 @@ pub fn run(args: &ExperimentArgs, quiet: bool) -> anyhow::Result<u8> {
         for &n in &args.demos {
             for &method in &args.methods {
                 let dir = policy_dir(r, n, method, args.trainer);
-                // The policy's hash: a policy trained anew is evaluated anew.
-                let policy = files_digest(&[dir.join("policy.onnx")])?;
-                let (command, run_names) = eval_command(args, &exe, r, &dir, quiet);
+                let (command, run_names, inputs) = if method.trained() {
+                    // The policy's hash: a policy trained anew is evaluated anew.
+                    let policy = files_digest(&[dir.join("policy.onnx")])?;
+                    let (command, run_names) = eval_command(args, &exe, r, &dir, quiet);
+                    (command, run_names, format!("{policy}{eval_graph}"))
+                } else {
+                    // The same folder at every count: kept after the first.
+                    let command = floor_eval_command(args, &exe, r, &dir, method, quiet);
+                    (command, Vec::new(), eval_graph.clone())
+                };
                 StageRun {
                     name: "eval",
                     command,
                     run_names,
-                    inputs: format!("{policy}{eval_graph}"),
+                    inputs,
                     dir,
                     output: "eval.json",
                 }
@@ -344,7 +376,7 @@ fn replicates(args: &ExperimentArgs, out: &Path) -> Vec<Replicate> {
 fn synthesizers(methods: &[Method]) -> Vec<&'static str> {
     let mut out: Vec<&'static str> = Vec::new();
     for name in ["warp", "render"] {
-        if methods.iter().any(|m| m.synthesizer() == name) {
+        if methods.iter().any(|m| m.synthesizer() == Some(name)) {
             out.push(name);
         }
     }
@@ -487,9 +519,12 @@ fn train_all(
     for (r, kept) in replicates.iter().zip(demos) {
         for &n in &args.demos {
             for &method in &args.methods {
+                let Some(synthesizer) = method.synthesizer() else {
+                    continue;
+                };
                 let shard_dirs: Vec<PathBuf> = kept.paths[..n]
                     .iter()
-                    .map(|demo| shard_dir(r, method.synthesizer(), demo))
+                    .map(|demo| shard_dir(r, synthesizer, demo))
                     .collect();
                 let dir = policy_dir(r, n, method, args.trainer);
                 let stage = StageRun {
@@ -521,7 +556,12 @@ fn shard_dir(r: &Replicate, synthesizer: &str, demo: &Path) -> PathBuf {
     r.dir.join(format!("augment-{synthesizer}")).join(stem)
 }
 
+/// Where a method's policy and evaluation are; a floor's, one per replicate whatever the
+/// count and trainer, in `floors/NAME/`.
 pub(super) fn policy_dir(r: &Replicate, demos: usize, method: Method, trainer: Trainer) -> PathBuf {
+    if !method.trained() {
+        return r.dir.join("floors").join(method.name());
+    }
     r.dir
         .join(trainer.policies_folder())
         .join(format!("{demos:02}-demos-{}", method.name()))
@@ -563,6 +603,7 @@ fn eval_command(
         .arg("--action-service")
         .arg(&actions)
         .arg("--lockstep")
+        .arg("--no-stop")
         .arg("--episodes")
         .arg(args.episodes.to_string())
         .arg("--seed")
@@ -580,6 +621,48 @@ fn eval_command(
         .arg("--report")
         .arg(dir.join("eval.json"));
     (command, vec![service])
+}
+
+/// The floor's evaluation (`sim eval --floor`): the same episodes, noise, judge and guard
+/// (the evaluation graph's) as a trained policy's, with no engine and nothing rendered.
+fn floor_eval_command(
+    args: &ExperimentArgs,
+    exe: &Path,
+    r: &Replicate,
+    dir: &Path,
+    method: Method,
+    quiet: bool,
+) -> Command {
+    let mut command = Command::new(exe);
+    if quiet {
+        command.arg("--quiet");
+    }
+    command
+        .arg("sim")
+        .arg("eval")
+        .arg("--graph")
+        .arg(args.graphs.join("sim-eval.toml"))
+        .arg("--floor")
+        .arg(method.name())
+        .arg("--lockstep")
+        .arg("--no-stop")
+        .arg("--episodes")
+        .arg(args.episodes.to_string())
+        .arg("--seed")
+        .arg(r.eval_seed.to_string())
+        .arg("--max-steps")
+        .arg(args.max_steps.to_string())
+        .arg("--width")
+        .arg(args.width.to_string())
+        .arg("--height")
+        .arg(args.height.to_string())
+        .arg("--noise-m")
+        .arg(args.noise_m.to_string())
+        .arg("--start-scale")
+        .arg(args.start_scale.to_string())
+        .arg("--report")
+        .arg(dir.join("eval.json"));
+    command
 }
 
 /// SHA-256 of every shard folder's manifest, one `hash path` line each: what a policy was

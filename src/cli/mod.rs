@@ -242,8 +242,9 @@ enum SimCommand {
     Eval(live::EvalArgs),
     /// The learning loop end to end, in R replicates: record teleoperator-like expert demos
     /// (successful ones kept), augment them (warp and render), train BC, BC with image
-    /// augmentation and DMD policies with the same budget, evaluate each in lockstep on
-    /// held-out seeds, and write results.md, results.json and results.png with paired tests.
+    /// augmentation and DMD policies with the same budget, evaluate each (and two untrained
+    /// floors) in lockstep on held-out seeds, and write results.md, results.json, results.png
+    /// and training.json with paired tests over replicates.
     Experiment(Box<experiment::ExperimentArgs>),
     /// Record a demonstration (a scripted expert pushing the puck to the target, or play
     /// data) as an MCAP log with JPEG images, ground-truth poses and calibration.

@@ -177,7 +177,7 @@ pub fn t_central_probability(t: f64, df: u64) -> f64 {
     let nu = df as f64;
     let cos2 = nu / (nu + t * t);
     let sin = t / (nu + t * t).sqrt();
-    if df % 2 == 0 {
+    if df.is_multiple_of(2) {
         // sin theta * (1 + 1/2 cos^2 + (1 3)/(2 4) cos^4 + ... up to cos^(df - 2)).
         let (mut term, mut sum) = (1.0, 1.0);
         for k in 1..df / 2 {
@@ -247,10 +247,18 @@ mod tests {
                 below + (equal + 1.0) / 2.0
             })
             .collect();
-        let w: f64 = x.iter().zip(&ranks).filter(|(v, _)| **v > 0.0).map(|(_, r)| r).sum();
+        let w: f64 = x
+            .iter()
+            .zip(&ranks)
+            .filter(|(v, _)| **v > 0.0)
+            .map(|(_, r)| r)
+            .sum();
         let (mut le, mut ge) = (0u64, 0u64);
         for signs in 0u64..1 << n {
-            let s: f64 = (0..n).filter(|i| signs >> i & 1 == 1).map(|i| ranks[i]).sum();
+            let s: f64 = (0..n)
+                .filter(|i| signs >> i & 1 == 1)
+                .map(|i| ranks[i])
+                .sum();
             le += u64::from(s <= w);
             ge += u64::from(s >= w);
         }
@@ -275,13 +283,16 @@ mod tests {
         // All one sign: the smallest p n can give, 2 / 2^n.
         let same: Vec<Difference> = (1..=6).map(|k| d(k, 50)).collect();
         let w = wilcoxon_signed_rank(&same);
-        assert_eq!((w.w_plus, w.p_value, w.min_attainable_p), (21.0, 2.0 / 64.0, 2.0 / 64.0));
+        assert_eq!(
+            (w.w_plus, w.p_value, w.min_attainable_p),
+            (21.0, 2.0 / 64.0, 2.0 / 64.0)
+        );
         // n = 20, the tables' two-sided 0.01 critical value is T = 37 (P(W+ <= 37) < 0.005,
         // P(W+ <= 38) > 0.005); 0.05: T = 52.
         let twenty = |t: i64| -> f64 {
             // Positive ranks making up t from the top: a set of distinct ranks summing to t.
             let mut rest = t;
-            let mut signs = vec![-1i64; 20];
+            let mut signs = [-1i64; 20];
             for k in (1..=20i64).rev() {
                 if k <= rest {
                     signs[(k - 1) as usize] = 1;
@@ -293,8 +304,18 @@ mod tests {
             assert_eq!(w.w_plus, t as f64);
             w.p_value
         };
-        assert!(twenty(37) < 0.01 && twenty(38) > 0.01, "{} {}", twenty(37), twenty(38));
-        assert!(twenty(52) < 0.05 && twenty(53) > 0.05, "{} {}", twenty(52), twenty(53));
+        assert!(
+            twenty(37) < 0.01 && twenty(38) > 0.01,
+            "{} {}",
+            twenty(37),
+            twenty(38)
+        );
+        assert!(
+            twenty(52) < 0.05 && twenty(53) > 0.05,
+            "{} {}",
+            twenty(52),
+            twenty(53)
+        );
     }
 
     #[test]
@@ -317,7 +338,9 @@ mod tests {
 
     #[test]
     fn wilcoxon_with_many_ties_agrees_with_brute_force() {
-        let values = [3, -1, 4, 1, -5, 9, 2, -6, 5, 3, 5, -8, 9, 7, 0, 3, -2, 3, 8, 4];
+        let values = [
+            3, -1, 4, 1, -5, 9, 2, -6, 5, 3, 5, -8, 9, 7, 0, 3, -2, 3, 8, 4,
+        ];
         let x: Vec<Difference> = values.iter().map(|&v| d(v, 25)).collect();
         let f: Vec<f64> = values.iter().map(|&v| v as f64).collect();
         let p = wilcoxon_signed_rank(&x).p_value;

@@ -50,8 +50,14 @@ pub fn at_radii(outcomes: &[EpisodeOutcome]) -> Vec<AtRadius> {
         .iter()
         .map(|&radius_m| AtRadius {
             radius_m,
-            judged: outcomes.iter().filter(|o| o.min_distance_m < radius_m).count() as u64,
-            at_end: outcomes.iter().filter(|o| o.final_distance_m < radius_m).count() as u64,
+            judged: outcomes
+                .iter()
+                .filter(|o| o.min_distance_m < radius_m)
+                .count() as u64,
+            at_end: outcomes
+                .iter()
+                .filter(|o| o.final_distance_m < radius_m)
+                .count() as u64,
         })
         .collect()
 }
@@ -426,7 +432,11 @@ pub fn radii_markdown(pooled: &[PooledRow]) -> String {
     out.push_str(&"|---".repeat(2 + 2 * RADII_M.len()));
     out.push_str("|\n");
     for row in pooled {
-        out.push_str(&format!("| {} | {} |", row.demos, method_label(&row.method)));
+        out.push_str(&format!(
+            "| {} | {} |",
+            row.demos,
+            method_label(&row.method)
+        ));
         let n = row.episodes.max(1) as f64;
         for judged in [true, false] {
             for a in &row.at_radii {
@@ -613,7 +623,12 @@ fn differences(img: &mut RgbImage, pairs: &[ReplicateComparison], top: i64) {
             raster::fill_rect(img, (cx - 1, y_of(hi)), (cx + 1, y_of(lo) + 1), MEAN);
         }
         let my = y_of(c.mean.mean_points);
-        raster::fill_rect(img, (cx - width / 3, my - 1), (cx + width / 3, my + 1), MEAN);
+        raster::fill_rect(
+            img,
+            (cx - width / 3, my - 1),
+            (cx + width / 3, my + 1),
+            MEAN,
+        );
         // Replicates spread across the column, so equal differences stay apart.
         let n = c.differences_points.len().max(1) as i64;
         let spread = (width * 2 / 3).max(8);
@@ -679,12 +694,7 @@ fn bars(img: &mut RgbImage, pooled: &[PooledRow]) {
             let cx = bx + bar / 2;
             raster::fill_rect(img, (cx, y_of(hi)), (cx + 2, y_of(lo) + 1), INK);
             raster::fill_rect(img, (cx - 6, y_of(hi)), (cx + 8, y_of(hi) + 2), INK);
-            raster::fill_rect(
-                img,
-                (cx - 6, y_of(lo) - 1),
-                (cx + 8, y_of(lo) + 1),
-                INK,
-            );
+            raster::fill_rect(img, (cx - 6, y_of(lo) - 1), (cx + 8, y_of(lo) + 1), INK);
             // Replicates side by side across the bar, so equal rates stay apart.
             let n = row.replicate_rates.len().max(1) as i64;
             for (i, rate) in row.replicate_rates.iter().enumerate() {

@@ -716,11 +716,11 @@ pub fn run_floor(
     guard: &dyn Fn(&Action, &Isometry3<f64>) -> Action,
 ) -> Result<RobotReport, LiveSimError> {
     options.check()?;
-    if options.out.is_some() {
+    if let Some(dir) = &options.out {
         return Err(LiveSimError::Option {
             option: "--out",
-            expected: "no recording: a floor policy renders no frames",
-            found: "a folder".into(),
+            expected: "absent with a floor policy (it renders no frames to record)",
+            found: dir.display().to_string(),
         });
     }
     let mut reports = Vec::new();
@@ -799,4 +799,86 @@ fn gaps(published: &HashMap<u64, Published>) -> Vec<Gap> {
         open = true;
     }
     gaps
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The evaluation graph's guard in short: a 1 cm step along the action, its world target.
+    fn step_guard(action: &Action, pose: &Isometry3<f64>) -> Action {
+        let step = Vector3::from(action.translation).normalize() * 0.01;
+        let there = pose * Point3::from(step);
+        Action {
+            translation: [step.x, step.y, step.z],
+            target: Some([there.x, there.y, there.z]),
+            ..action.clone()
+        }
+    }
+
+    fn options(stop_on_success: bool) -> RobotOptions {
+        RobotOptions {
+            seed: 1_000_000,
+            episodes: 24,
+            max_steps: 60,
+            stop_on_success,
+            ..RobotOptions::new("unused/camera", "unused/actions")
+        }
+    }
+
+    /// Stopping at the first success changes nothing before it: the judged episode is the
+    /// judge-free one cut short, so the judge-free run's least distance gives the judge's
+    /// verdict (here at 2 cm; any radius alike).
+    #[test]
+    fn one_judge_free_run_gives_the_judges_verdict() {
+        for floor in [Floor::ConstantPush, Floor::Random] {
+            let free = run_floor(&options(false), floor, &step_guard).unwrap();
+            let again = run_floor(&options(false), floor, &step_guard).unwrap();
+            assert_eq!(
+                serde_json::to_string(&free).unwrap(),
+                serde_json::to_string(&again).unwrap(),
+                "deterministic from the seeds"
+            );
+            assert!(!free.stop_on_success && free.pacing == "lockstep");
+            let judged = run_floor(&options(true), floor, &step_guard).unwrap();
+            for (f, j) in free.episodes.iter().zip(&judged.episodes) {
+                assert_eq!((f.seed, f.frames, f.moves), (j.seed, 60, 60), "{floor:?}");
+                let verdict = f.min_puck_to_target_m < crate::sim::SUCCESS_RADIUS_M;
+                assert_eq!(j.success, verdict, "{floor:?} seed {}", f.seed);
+                if j.success {
+                    assert!(j.frames <= f.frames);
+                    assert!(f.min_puck_to_target_m <= j.puck_to_target_m);
+                } else {
+                    assert_eq!(j.frames, f.frames);
+                    assert_eq!(j.puck_to_target_m, f.puck_to_target_m, "{floor:?}");
+                    assert_eq!(j.min_puck_to_target_m, f.min_puck_to_target_m);
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn the_random_floor_draws_its_directions_from_the_episode_seed() {
+        let mut a = SplitMix64::derive(7, FLOOR_STREAM);
+        let mut b = SplitMix64::derive(7, FLOOR_STREAM);
+        let mut c = SplitMix64::derive(8, FLOOR_STREAM);
+        let first = Floor::Random.translation(&mut a);
+        assert_eq!(first, Floor::Random.translation(&mut b));
+        assert_ne!(first, Floor::Random.translation(&mut c));
+        let norm = first.iter().map(|v| v * v).sum::<f64>().sqrt();
+        assert!((norm - 1.0).abs() < 1e-12, "{norm}");
+        assert_eq!(
+            Floor::ConstantPush.translation(&mut a),
+            [0.0, 0.0, 1.0],
+            "forward along the optical axis, whatever the draws"
+        );
+    }
+
+    #[test]
+    fn a_floor_refuses_to_record() {
+        let mut o = options(true);
+        o.out = Some(PathBuf::from("/nonexistent"));
+        let err = run_floor(&o, Floor::Random, &step_guard).unwrap_err();
+        assert!(err.to_string().contains("--out"), "{err}");
+    }
 }

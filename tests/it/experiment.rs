@@ -194,6 +194,61 @@ const REDUCED: [&str; 18] = [
     "2",
 ];
 
+/// What the reduced run reports beyond the pooled tables: the statistics over replicates
+/// (checked against the per-replicate comparisons they come from) and every trained policy's
+/// training report.
+fn the_replicate_statistics_and_training_reports_are_there(
+    out: &Path,
+    results: &serde_json::Value,
+) {
+    for row in results["policies"].as_array().unwrap() {
+        // No judge stop: every episode ran its 10 frames; the radii come from them.
+        assert_eq!(row["frames"], 30, "{row}");
+        let radii = row["at_radii"].as_array().unwrap();
+        assert_eq!(radii.len(), 3, "{row}");
+        assert_eq!(radii[1]["judged"], row["successes"], "the headline: {row}");
+    }
+    let comparisons = results["comparisons"].as_array().unwrap();
+    // The replicate as the unit: one paired difference per replicate, its mean, interval and
+    // the exact Wilcoxon p, with the pooled McNemar p kept beside it.
+    let by_replicate = results["by_replicate"].as_array().unwrap();
+    assert_eq!(by_replicate.len(), 6, "{by_replicate:?}");
+    assert_eq!(by_replicate[0]["first"], "bc");
+    assert_eq!(by_replicate[0]["second"], "dmd-warp");
+    let pair = &by_replicate[0];
+    let diffs: Vec<f64> = pair["differences_points"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|d| d.as_f64().unwrap())
+        .collect();
+    assert_eq!(diffs.len(), 2, "{pair}");
+    for (d, c) in diffs.iter().zip(comparisons) {
+        assert!(
+            (d - 100.0 * c["difference"].as_f64().unwrap()).abs() < 1e-9,
+            "{pair}"
+        );
+    }
+    assert!((pair["mean_points"].as_f64().unwrap() - (diffs[0] + diffs[1]) / 2.0).abs() < 1e-9);
+    let p = pair["wilcoxon"]["p_value"].as_f64().unwrap();
+    assert!(p >= 0.5, "two replicates cannot give less than 2/4: {pair}");
+    assert_eq!(pair["pooled_mcnemar_p"], comparisons[2]["p_value"]);
+    let md = std::fs::read_to_string(out.join("results.md")).unwrap();
+    assert!(
+        md.contains("## Paired differences over replicates (the primary test)"),
+        "{md}"
+    );
+    // Every policy's training report: a loss per step, and where its full report is.
+    let training = json(&out.join("training.json"));
+    let trained = training["policies"].as_array().unwrap();
+    assert_eq!(trained.len(), 4, "the floors are not trained: {training}");
+    for t in trained {
+        assert_eq!(t["step_loss"].as_array().unwrap().len(), 4, "{t}");
+        assert!(out.join(t["report"].as_str().unwrap()).is_file(), "{t}");
+        assert_eq!(t["final_step_loss"], t["step_loss"][3], "{t}");
+    }
+}
+
 /// The whole loop, reduced: 2 replicates of 1 demo, BC, DMD-warp and the two floors, a few
 /// training steps, 3 episodes of 10 frames. Run from clean, rerun over its own folder, and from clean again interrupted
 /// after training and resumed: the results are the same bytes each time.
@@ -209,11 +264,6 @@ fn a_reduced_experiment_gives_the_same_results_from_clean_twice_and_resumed() {
     assert_eq!(policies.len(), 8, "2 replicates x 4 methods");
     for row in policies {
         assert_eq!(row["episodes"], 3, "{row}");
-        // No judge stop: every episode ran its 10 frames; the radii come from them.
-        assert_eq!(row["frames"], 30, "{row}");
-        let radii = row["at_radii"].as_array().unwrap();
-        assert_eq!(radii.len(), 3, "{row}");
-        assert_eq!(radii[1]["judged"], row["successes"], "the headline: {row}");
         assert_eq!(row["outcomes"].as_array().unwrap().len(), 3, "{row}");
         let rate = row["success_rate"].as_f64().unwrap();
         let [lo, hi] = [
@@ -236,45 +286,25 @@ fn a_reduced_experiment_gives_the_same_results_from_clean_twice_and_resumed() {
     };
     assert_eq!(seeds(&policies[0]), seeds(&policies[1]));
     assert_eq!(seeds(&policies[0])[0], 10_000_000);
-    assert_eq!(seeds(&policies[0]), seeds(&policies[3]), "the random floor too");
+    assert_eq!(
+        seeds(&policies[0]),
+        seeds(&policies[3]),
+        "the random floor too"
+    );
     assert_eq!(seeds(&policies[4])[0], 10_100_000);
-    assert!(out.join("replicate-2/floors/constant-push/eval.json").is_file());
+    assert!(
+        out.join("replicate-2/floors/constant-push/eval.json")
+            .is_file()
+    );
     // A comparison per replicate and a pooled one.
     let comparisons = results["comparisons"].as_array().unwrap();
-    assert_eq!(comparisons.len(), 6 * 3, "6 pairs, each per replicate and pooled");
+    assert_eq!(
+        comparisons.len(),
+        6 * 3,
+        "6 pairs, each per replicate and pooled"
+    );
     assert!(comparisons[2]["replicate"].is_null());
-    // The replicate as the unit: one paired difference per replicate, its mean, interval and
-    // the exact Wilcoxon p, with the pooled McNemar p kept beside it.
-    let by_replicate = results["by_replicate"].as_array().unwrap();
-    assert_eq!(by_replicate.len(), 6, "{by_replicate:?}");
-    assert_eq!(by_replicate[0]["first"], "bc");
-    assert_eq!(by_replicate[0]["second"], "dmd-warp");
-    let pair = &by_replicate[0];
-    let diffs: Vec<f64> = pair["differences_points"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|d| d.as_f64().unwrap())
-        .collect();
-    assert_eq!(diffs.len(), 2, "{pair}");
-    for (d, c) in diffs.iter().zip(comparisons) {
-        assert!((d - 100.0 * c["difference"].as_f64().unwrap()).abs() < 1e-9, "{pair}");
-    }
-    assert!((pair["mean_points"].as_f64().unwrap() - (diffs[0] + diffs[1]) / 2.0).abs() < 1e-9);
-    let p = pair["wilcoxon"]["p_value"].as_f64().unwrap();
-    assert!(p >= 0.5, "two replicates cannot give less than 2/4: {pair}");
-    assert_eq!(pair["pooled_mcnemar_p"], comparisons[2]["p_value"]);
-    let md = std::fs::read_to_string(out.join("results.md")).unwrap();
-    assert!(md.contains("## Paired differences over replicates (the primary test)"), "{md}");
-    // Every policy's training report: a loss per step, and where its full report is.
-    let training = json(&out.join("training.json"));
-    let trained = training["policies"].as_array().unwrap();
-    assert_eq!(trained.len(), 4, "the floors are not trained: {training}");
-    for t in trained {
-        assert_eq!(t["step_loss"].as_array().unwrap().len(), 4, "{t}");
-        assert!(out.join(t["report"].as_str().unwrap()).is_file(), "{t}");
-        assert_eq!(t["final_step_loss"], t["step_loss"][3], "{t}");
-    }
+    the_replicate_statistics_and_training_reports_are_there(&out, &results);
     let exe = std::fs::read(env!("CARGO_BIN_EXE_dmdflow")).unwrap();
     let hash: String = sha2::Sha256::digest(&exe)
         .iter()

@@ -5,9 +5,9 @@
 //! `graphs/experiment-render.toml`, the paper's push settings), trains every arm with the same budget
 //! (BC, BC with image augmentation, DMD-warp and DMD-render with it; `dmdflow train`, or the
 //! paper's ResNet-18 in PyTorch with `--trainer torch`: `trainer`),
-//! evaluates each in closed loop on the replicate's evaluation seeds (`sim eval --lockstep`
-//! on `graphs/sim-eval.toml`), and writes the results with paired statistics
-//! (`report`). Each stage is an ordinary command (`dmdflow`, or the PyTorch
+//! evaluates each in closed loop on the replicate's evaluation seeds (`sim eval --lockstep
+//! --no-stop` on `graphs/sim-eval.toml`), with two untrained floors beside them (`sim eval
+//! --floor`), and writes the results with paired statistics over replicates (`report`). Each stage is an ordinary command (`dmdflow`, or the PyTorch
 //! trainer's `python tools/train_policy.py`) run as a child process,
 //! printed before it runs, so any one can be rerun by hand; a stage whose output exists from
 //! the same command, inputs and program is not redone, so an interrupted run resumes.
@@ -120,8 +120,8 @@ Example (the paper's policy, from torchvision's ImageNet weights on disk):
   dmdflow sim experiment --out out/experiment-torch --trainer torch \\
       --torch-weights resnet18-f37072fd.pth")]
 pub struct ExperimentArgs {
-    /// Everything goes here: replicate-R/{demos, augment-warp, augment-render, policies},
-    /// results.*, timings.json.
+    /// Everything goes here: replicate-R/{demos, augment-warp, augment-render, policies,
+    /// floors}, results.*, training.json, timings.json.
     #[arg(long, default_value = "out/experiment")]
     pub out: PathBuf,
     /// Independent replicates: disjoint demo, evaluation, training and augmentation seeds. The

@@ -1,6 +1,7 @@
 //! The report stage of `sim experiment`: reads every policy's evaluation, pairs the methods
-//! on their seeds (`sim::results`, `sim::paired`) and writes `results.md`, `results.json`,
-//! `results.png` and `timings.json`. The results depend only on what was computed (the same
+//! on their seeds (`sim::results`, `sim::paired`, `sim::replicate_stats`) and writes
+//! `results.md`, `results.json`, `results.png`, `training.json` (every policy's training
+//! report) and `timings.json`. The results depend only on what was computed (the same
 //! program and options give the same bytes, resumed or not); what depends on the machine's
 //! speed (stage times, deadline misses) goes to `timings.json`.
 
@@ -156,8 +157,7 @@ pub fn write(
     write("results.md", md.clone())?;
     write("results.json", serde_json::to_string_pretty(&json)? + "\n")?;
     let png = out.join("results.png");
-    results::write_chart(&summary, &png)
-        .with_context(|| format!("writing {}", png.display()))?;
+    results::write_chart(&summary, &png).with_context(|| format!("writing {}", png.display()))?;
     // Timings name the code too: a speed is a property of the build that ran.
     let timing = serde_json::json!({
         "program_sha256": crate::program::identity(),
@@ -190,7 +190,10 @@ fn training_reports(
         let report: serde_json::Value = serde_json::from_str(&text)
             .with_context(|| format!("{} is not JSON", path.display()))?;
         let step_loss = report["step_loss"].as_array().with_context(|| {
-            format!("{}: no `step_loss` list (not a training report)", path.display())
+            format!(
+                "{}: no `step_loss` list (not a training report)",
+                path.display()
+            )
         })?;
         let epochs: Vec<serde_json::Value> = report["epochs"]
             .as_array()

@@ -149,6 +149,7 @@ pub fn decode(kind: MessageKind, data: &[u8]) -> Result<Message, CodecError> {
                 width: wire.width,
                 height: wire.height,
                 encoding: wire.encoding,
+                is_bigendian: false,
                 step: wire.step,
                 data: base64_field(schema, "data", &wire.data)?,
             }))

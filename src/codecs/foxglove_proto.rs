@@ -163,6 +163,7 @@ pub fn decode(kind: MessageKind, data: &[u8]) -> Result<Message, CodecError> {
                 width: wire.width,
                 height: wire.height,
                 encoding: utf8(schema, "encoding", wire.encoding)?,
+                is_bigendian: false,
                 step: wire.step,
                 data: wire.data,
             }))
@@ -701,6 +702,7 @@ mod tests {
             width: 2,
             height: 1,
             encoding: "mono".into(),
+            is_bigendian: false,
             step: 2,
             data: vec![7, 9],
         });

@@ -131,6 +131,38 @@ fn decode_png(data: &[u8]) -> Result<Rgb8, ImageDataError> {
     finish(u64::from(width), u64::from(height), decoded.into_raw())
 }
 
+/// A 16-bit grey image (a depth PNG): `width * height` values, row-major.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Grey16 {
+    pub width: u32,
+    pub height: u32,
+    pub values: Vec<u16>,
+}
+
+/// Decodes a 16-bit greyscale PNG (as ROS's `compressed_depth_image_transport` and depth
+/// cameras write depth), strictly and size-bounded like colour. Any other colour type or bit
+/// depth is an error: converting 8-bit or colour data to depth would invent units.
+pub fn decode_grey16_png(data: &[u8]) -> Result<Grey16, ImageDataError> {
+    let png = |e: image::ImageError| ImageDataError::Png(e.to_string());
+    let mut reader =
+        image::ImageReader::with_format(std::io::Cursor::new(data), image::ImageFormat::Png);
+    let mut limits = image::Limits::default();
+    limits.max_image_width = Some(MAX_DECODED_SIDE);
+    limits.max_image_height = Some(MAX_DECODED_SIDE);
+    reader.limits(limits);
+    match reader.decode().map_err(png)? {
+        image::DynamicImage::ImageLuma16(grey) => Ok(Grey16 {
+            width: grey.width(),
+            height: grey.height(),
+            values: grey.into_raw(),
+        }),
+        other => Err(ImageDataError::Png(format!(
+            "a depth PNG must be 16-bit greyscale, found {:?}",
+            other.color()
+        ))),
+    }
+}
+
 fn finish(width: u64, height: u64, pixels: Vec<u8>) -> Result<Rgb8, ImageDataError> {
     let limit = u64::from(MAX_DECODED_SIDE);
     if width == 0 || height == 0 || width > limit || height > limit {

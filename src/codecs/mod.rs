@@ -4,6 +4,7 @@
 
 pub mod action_json;
 pub mod action_record;
+pub mod depth;
 pub mod extrinsics;
 pub mod foxglove_json;
 pub mod foxglove_proto;
@@ -30,6 +31,9 @@ pub struct RawImageMsg {
     pub width: u32,
     pub height: u32,
     pub encoding: String,
+    /// Multi-byte pixel words (16UC1, 32FC1) in `data` are big-endian: `sensor_msgs/Image`'s
+    /// `is_bigendian`; `foxglove.RawImage` has no such field and is little-endian.
+    pub is_bigendian: bool,
     pub step: u32,
     pub data: Vec<u8>,
 }
@@ -454,6 +458,7 @@ pub(crate) mod test_fixtures {
                 width: 2,
                 height: 3,
                 encoding: "rgb8".into(),
+                is_bigendian: false,
                 step: 6,
                 data: (0u8..18).collect(),
             }),

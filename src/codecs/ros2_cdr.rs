@@ -224,8 +224,8 @@ pub fn decode(kind: MessageKind, data: &[u8]) -> Result<Message, CodecError> {
             let height = r.u32("height")?;
             let width = r.u32("width")?;
             let encoding = r.string("encoding")?;
-            // is_bigendian describes pixel words inside `data`; we pass data through untouched.
-            let _is_bigendian = r.u8("is_bigendian")?;
+            // Describes the pixel words inside `data` (depth), not the CDR encapsulation.
+            let is_bigendian = r.u8("is_bigendian")? != 0;
             let step = r.u32("step")?;
             Ok(Message::RawImage(RawImageMsg {
                 stamp_nanos,
@@ -233,6 +233,7 @@ pub fn decode(kind: MessageKind, data: &[u8]) -> Result<Message, CodecError> {
                 width,
                 height,
                 encoding,
+                is_bigendian,
                 step,
                 data: r.byte_sequence("data")?,
             }))
@@ -432,7 +433,7 @@ fn encode_with_byte_order(msg: &Message, big_endian: bool) -> Result<Vec<u8>, Co
             w.u32(m.height);
             w.u32(m.width);
             w.string(schema, "encoding", &m.encoding)?;
-            w.u8(0); // is_bigendian: data is passed through as given.
+            w.u8(u8::from(m.is_bigendian));
             w.u32(m.step);
             w.bytes(schema, "data", &m.data)?;
         }

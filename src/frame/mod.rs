@@ -11,7 +11,10 @@ use nalgebra::{Isometry3, Matrix3, Point3, Vector3};
 use serde::Serialize;
 
 pub mod clock;
+pub mod depth;
 pub mod pixels;
+
+pub use depth::DepthImage;
 
 /// The type of a port: what kind of frame travels on an edge.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize)]
@@ -37,10 +40,12 @@ pub enum FrameKind {
     Action,
     /// Two views of a trajectory and their relative pose (view-synthesis fine-tuning).
     ViewPair,
+    /// A depth image: z-depth along the optical axis in metres, 0 where there is no reading.
+    Depth,
 }
 
 impl FrameKind {
-    pub const ALL: [FrameKind; 10] = [
+    pub const ALL: [FrameKind; 11] = [
         FrameKind::CompressedImage,
         FrameKind::Image,
         FrameKind::Pose,
@@ -51,6 +56,7 @@ impl FrameKind {
         FrameKind::LabeledSample,
         FrameKind::Action,
         FrameKind::ViewPair,
+        FrameKind::Depth,
     ];
 
     /// The name used in graph files, diagnostics and `dmdflow ops`.
@@ -66,6 +72,7 @@ impl FrameKind {
             FrameKind::LabeledSample => "labeled-sample",
             FrameKind::Action => "action",
             FrameKind::ViewPair => "view-pair",
+            FrameKind::Depth => "depth",
         }
     }
 }
@@ -345,6 +352,10 @@ pub struct PosedImage {
     /// The arm's extrinsics and gripper width at this frame, where the poses came from the
     /// arm (`dmdflow franka`): what a recording writes beside the pose.
     pub arm: Option<ArmAtFrame>,
+    /// Depth joined to this image by `pose-join` (graphs with a depth stream): registered to
+    /// this camera and carried through decode's crop and resize, so it has `image`'s size and
+    /// pixel grid (`depth.from_recorded == image.from_recorded`).
+    pub depth: Option<Arc<DepthImage>>,
 }
 
 /// The arm at an image's capture time.
@@ -544,6 +555,7 @@ pub enum Frame {
     LabeledSample(Arc<LabeledSample>),
     Action(Arc<Action>),
     ViewPair(Arc<ViewPair>),
+    Depth(Arc<DepthImage>),
 }
 
 impl Frame {
@@ -559,6 +571,7 @@ impl Frame {
             Frame::LabeledSample(_) => FrameKind::LabeledSample,
             Frame::Action(_) => FrameKind::Action,
             Frame::ViewPair(_) => FrameKind::ViewPair,
+            Frame::Depth(_) => FrameKind::Depth,
         }
     }
 
@@ -584,6 +597,7 @@ impl Frame {
             Frame::LabeledSample(f) => &f.view.image.origin,
             Frame::Action(f) => &f.origin,
             Frame::ViewPair(f) => &f.a.image.origin,
+            Frame::Depth(f) => &f.origin,
         }
     }
 
@@ -597,9 +611,11 @@ impl Frame {
             Frame::SynthesizedView(f) => Some(&f.image.pixels),
             Frame::LabeledSample(f) => Some(&f.view.image.pixels),
             Frame::ViewPair(f) => Some(&f.a.image.pixels),
-            Frame::Pose(_) | Frame::Calibration(_) | Frame::Perturbation(_) | Frame::Action(_) => {
-                None
-            }
+            Frame::Pose(_)
+            | Frame::Calibration(_)
+            | Frame::Perturbation(_)
+            | Frame::Action(_)
+            | Frame::Depth(_) => None,
         }
     }
 }
@@ -633,6 +649,16 @@ frame_accessors!(
     into_action => Action,
     into_view_pair => ViewPair,
 );
+
+impl Frame {
+    /// The `Depth` payload, or which kind arrived instead.
+    pub fn into_depth(self) -> Result<Arc<DepthImage>, WrongKind> {
+        match self {
+            Frame::Depth(f) => Ok(f),
+            other => Err(other.wrong_kind(FrameKind::Depth.name())),
+        }
+    }
+}
 
 #[cfg(test)]
 mod tests {

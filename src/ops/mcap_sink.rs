@@ -200,6 +200,7 @@ impl McapSinkNode {
                     width: image.width,
                     height: image.height,
                     encoding: "rgb8".into(),
+                    is_bigendian: false,
                     step: image.width * 3,
                     data: rgb.to_vec(),
                 };

@@ -12,8 +12,8 @@ use crate::codecs::{
     CalibrationMsg, CodecError, CompressedImageMsg, Message, MessageKind, RawImageMsg,
 };
 use crate::frame::{
-    Calibration, CompressedImage, Frame, FrameKind, FrameOrigin, Image, ImageFormat, Intrinsics,
-    PixelFormat, PixelMap, Pose,
+    Calibration, CompressedImage, DepthImage, Frame, FrameKind, FrameOrigin, Image, ImageFormat,
+    Intrinsics, PixelFormat, PixelMap, Pose,
 };
 use crate::geometry::isometry_from_xyz_quat_xyzw;
 use crate::mcapio::{LogReader, McapIoError, ReadMessage, ReadOptions};
@@ -57,16 +57,50 @@ pub struct McapSourceConfig {
     pub camera_frame: Option<String>,
     #[serde(default)]
     pub on_bad_message: OnBadMessage,
+    /// A depth camera's topic (sensor_msgs/Image or foxglove.RawImage in 16UC1, mono16 or
+    /// 32FC1; or sensor_msgs/CompressedImage or foxglove.CompressedImage holding a 16-bit grey
+    /// PNG, also as compressed_depth_image_transport writes it): its messages go to the
+    /// `depth` output in metres instead of `images` or `raw`. RealSense:
+    /// `/camera/camera/aligned_depth_to_color/image_raw`.
+    #[serde(default)]
+    pub depth_topic: Option<String>,
+    /// Metres per unit of 16-bit depth (16UC1, mono16, PNG): 0.001 for millimetres, as
+    /// RealSense and most ROS 2 drivers write. 32FC1 is metres and takes no scale.
+    #[serde(default = "default_depth_scale")]
+    pub depth_scale: f64,
+    /// The depth camera's own calibration topic (sensor_msgs/CameraInfo,
+    /// foxglove.CameraCalibration), where depth is not aligned to the colour camera: it goes
+    /// to the `depth_calibration` output instead of `calibration`.
+    #[serde(default)]
+    pub depth_calibration_topic: Option<String>,
+}
+
+fn default_depth_scale() -> f64 {
+    0.001
 }
 
 const IMAGES: usize = 0;
 const RAW: usize = 1;
 const POSES: usize = 2;
 const CALIBRATION: usize = 3;
+const DEPTH: usize = 4;
+const DEPTH_CALIBRATION: usize = 5;
 
 fn read_options(config: &McapSourceConfig) -> ReadOptions {
+    let mut topics = config.topics.clone();
+    // Listed topics read the depth topics too: naming them is asking for them.
+    if !topics.is_empty() {
+        for extra in [&config.depth_topic, &config.depth_calibration_topic]
+            .into_iter()
+            .flatten()
+        {
+            if !topics.contains(extra) {
+                topics.push(extra.clone());
+            }
+        }
+    }
     ReadOptions {
-        topics: config.topics.clone(),
+        topics,
         start_nanos: config.start_nanos,
         end_nanos: config.end_nanos,
     }
@@ -98,6 +132,16 @@ impl OperatorKind for McapSource {
             FrameKind::Calibration,
             "foxglove.CameraCalibration, sensor_msgs/CameraInfo",
         ),
+        PortSpec::output(
+            "depth",
+            FrameKind::Depth,
+            "depth_topic's images in metres (16UC1/mono16 times depth_scale, 32FC1, 16-bit PNG)",
+        ),
+        PortSpec::output(
+            "depth_calibration",
+            FrameKind::Calibration,
+            "depth_calibration_topic's calibration",
+        ),
     ];
 
     fn check(config: &Self::Config, ctx: &NodeContext) -> Vec<ParamProblem> {
@@ -113,10 +157,29 @@ impl OperatorKind for McapSource {
                 format!("end {e} is not after start {s}"),
             ));
         }
+        if !(config.depth_scale.is_finite() && config.depth_scale > 0.0) {
+            problems.push(ParamProblem::new(
+                "depth_scale",
+                format!("must be a finite number > 0, found {}", config.depth_scale),
+            ));
+        }
+        if config.depth_topic.is_none() && config.depth_calibration_topic.is_some() {
+            problems.push(ParamProblem::new(
+                "depth_calibration_topic",
+                "a depth calibration without a depth_topic has nothing to calibrate",
+            ));
+        }
+        if config.depth_topic.is_none() && ctx.is_connected("depth") {
+            problems.push(ParamProblem::new(
+                "depth_topic",
+                "the `depth` output is connected: name the depth topic",
+            ));
+        }
         for path in &config.paths {
             let path = ctx.resolve(path);
             match LogReader::open(&path, &read_options(config)) {
                 Ok(reader) => {
+                    problems.extend(check_depth_topics(config, &path, &reader.topic_kinds()));
                     let transforms = reader
                         .topic_kinds()
                         .iter()
@@ -145,6 +208,55 @@ impl OperatorKind for McapSource {
             )?)))
         }))
     }
+}
+
+/// A depth topic the log does not have, or one of a kind that cannot be depth.
+fn check_depth_topics(
+    config: &McapSourceConfig,
+    path: &std::path::Path,
+    kinds: &[(Arc<str>, MessageKind)],
+) -> Vec<ParamProblem> {
+    let mut problems = Vec::new();
+    let wanted = [
+        (
+            "depth_topic",
+            &config.depth_topic,
+            &[MessageKind::RawImage, MessageKind::CompressedImage][..],
+        ),
+        (
+            "depth_calibration_topic",
+            &config.depth_calibration_topic,
+            &[MessageKind::Calibration][..],
+        ),
+    ];
+    for (param, topic, accepted) in wanted {
+        let Some(topic) = topic else { continue };
+        let found: Vec<MessageKind> = kinds
+            .iter()
+            .filter(|(t, _)| t.as_ref() == topic)
+            .map(|(_, k)| *k)
+            .collect();
+        if found.is_empty() {
+            let present: Vec<&str> = kinds.iter().map(|(t, _)| t.as_ref()).collect();
+            problems.push(ParamProblem::new(
+                param,
+                format!(
+                    "{} has no topic {topic} with a supported schema (its topics: {})",
+                    path.display(),
+                    present.join(", ")
+                ),
+            ));
+        } else if let Some(k) = found.iter().find(|k| !accepted.contains(k)) {
+            problems.push(ParamProblem::new(
+                param,
+                format!(
+                    "{}: topic {topic} carries {k:?} messages, expected one of {accepted:?}",
+                    path.display()
+                ),
+            ));
+        }
+    }
+    problems
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -228,6 +340,10 @@ pub enum BadMessage {
     Pose,
     #[error("calibration K has fx = {fx}, fy = {fy}; both must be > 0")]
     Focal { fx: f64, fy: f64 },
+    #[error("depth: {0}")]
+    Depth(#[from] crate::codecs::depth::DepthDecodeError),
+    #[error("a {0:?} message on the depth topic is not an image")]
+    DepthKind(MessageKind),
 }
 
 /// One message's place in its log: what every frame made of it carries.
@@ -324,6 +440,38 @@ impl At {
         Ok((RAW, Frame::Image(Arc::new(image))))
     }
 
+    fn depth(&self, message: Message, scale: f64) -> Result<(usize, Frame), BadMessage> {
+        use crate::codecs::depth::{compressed_depth_metres, raw_depth_metres};
+        let (stamp_nanos, frame_id, pixels) = match message {
+            Message::RawImage(m) => {
+                let pixels = raw_depth_metres(
+                    m.width,
+                    m.height,
+                    &m.encoding,
+                    m.is_bigendian,
+                    m.step,
+                    &m.data,
+                    scale,
+                )?;
+                (m.stamp_nanos, m.frame_id, pixels)
+            }
+            Message::CompressedImage(m) => {
+                let pixels = compressed_depth_metres(&m.format, &m.data, scale)?;
+                (m.stamp_nanos, m.frame_id, pixels)
+            }
+            other => return Err(BadMessage::DepthKind(other.kind())),
+        };
+        let depth = DepthImage {
+            origin: self.origin(stamp_nanos),
+            frame_id: Arc::from(frame_id),
+            width: pixels.width,
+            height: pixels.height,
+            metres: pixels.metres.into(),
+            from_recorded: PixelMap::IDENTITY,
+        };
+        Ok((DEPTH, Frame::Depth(Arc::new(depth))))
+    }
+
     fn calibration(&self, m: CalibrationMsg) -> Result<(usize, Frame), BadMessage> {
         let recorded = m.integer_centred();
         if !(recorded.fx > 0.0 && recorded.fy > 0.0) {
@@ -369,6 +517,17 @@ impl McapSourceNode {
             log_time_nanos: read.log_time_nanos,
         };
         let message = read.message?;
+        let on = |topic: &Option<String>| topic.as_deref() == Some(at.topic.as_ref());
+        if on(&self.config.depth_topic) {
+            return Ok(vec![at.depth(message, self.config.depth_scale)?]);
+        }
+        if on(&self.config.depth_calibration_topic) {
+            let Message::Calibration(m) = message else {
+                return Err(BadMessage::DepthKind(message.kind()));
+            };
+            let (_, frame) = at.calibration(m)?;
+            return Ok(vec![(DEPTH_CALIBRATION, frame)]);
+        }
         Ok(match message {
             Message::CompressedImage(m) => vec![at.compressed(m)?],
             Message::RawImage(m) => vec![at.raw(m)?],
@@ -455,6 +614,8 @@ mod tests {
                 (RAW, "raw"),
                 (POSES, "poses"),
                 (CALIBRATION, "calibration"),
+                (DEPTH, "depth"),
+                (DEPTH_CALIBRATION, "depth_calibration"),
             ],
         );
     }
@@ -484,6 +645,7 @@ mod tests {
                 width,
                 height,
                 encoding: "rgb8".into(),
+                is_bigendian: false,
                 step,
                 data: vec![7; len],
             })),

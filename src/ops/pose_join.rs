@@ -14,8 +14,8 @@ use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
 use crate::frame::{
-    ArmAtFrame, ArmReading, Calibration, Frame, FrameKind, Image, IntegerCentred, Intrinsics, Pose,
-    PosedImage,
+    ArmAtFrame, ArmReading, Calibration, DepthImage, Frame, FrameKind, Image, IntegerCentred,
+    Intrinsics, PixelMap, Pose, PosedImage,
 };
 use crate::geometry::interpolate;
 use crate::geometry::trajectory::{self, TrajectoryFormat};
@@ -101,6 +101,38 @@ pub struct PoseJoinConfig {
     /// stopped.
     #[serde(default = "default_history")]
     pub history_secs: f64,
+    /// With the `depth` input: the largest time between an image and the depth frame joined
+    /// to it (the nearest by stamp). An image with none that near is dropped and counted
+    /// (`no-depth`), as one without a pose is.
+    #[serde(default = "default_depth_offset")]
+    pub depth_max_offset_secs: f64,
+    /// With `depth_calibration`: the depth camera's pose in the colour camera
+    /// (`colour_from_depth`, OpenCV axes, metres), for registering depth to the colour camera;
+    /// the identity when omitted (a depth camera at the colour camera's centre).
+    #[serde(default)]
+    pub colour_from_depth: Option<ExtrinsicParams>,
+    /// A depth image whose median reading is further than this (metres) is refused with an
+    /// error: most likely `mcap-source`'s `depth_scale` does not fit the recording (a wrist
+    /// camera sees its scene within a metre or two).
+    #[serde(default = "default_max_median_depth")]
+    pub max_median_depth_m: f64,
+}
+
+/// A rigid transform given as parameters: translation (metres) and a unit quaternion.
+#[derive(Debug, Clone, Copy, Deserialize, Serialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct ExtrinsicParams {
+    pub translation: [f64; 3],
+    /// (x, y, z, w), as ROS and Foxglove write it.
+    pub rotation_xyzw: [f64; 4],
+}
+
+fn default_depth_offset() -> f64 {
+    0.02
+}
+
+fn default_max_median_depth() -> f64 {
+    20.0
 }
 
 fn default_history() -> f64 {
@@ -114,6 +146,8 @@ fn default_max_gap() -> f64 {
 const IMAGES: usize = 0;
 const POSES: usize = 1;
 const CALIBRATION: usize = 2;
+const DEPTH: usize = 3;
+const DEPTH_CALIBRATION: usize = 4;
 /// Output ports.
 const POSED: usize = 0;
 const POSES_OUT: usize = 1;
@@ -135,6 +169,16 @@ impl OperatorKind for PoseJoin {
             "calibration",
             FrameKind::Calibration,
             "camera intrinsics (the first one is used)",
+        ),
+        PortSpec::optional_input(
+            "depth",
+            FrameKind::Depth,
+            "depth images in time order, joined to images by stamp; registered and carried through decode's crop and resize (nearest)",
+        ),
+        PortSpec::optional_input(
+            "depth_calibration",
+            FrameKind::Calibration,
+            "the depth camera's intrinsics where depth is not aligned to the colour camera (the first one is used)",
         ),
     ];
     const OUTPUTS: &'static [PortSpec] = &[
@@ -195,6 +239,7 @@ impl OperatorKind for PoseJoin {
             }),
             _ => {}
         }
+        problems.extend(check_depth(config, ctx));
         if let Some(path) = &config.gripper_states
             && let Err(e) = load_gripper_states(&ctx.resolve(path))
         {
@@ -256,8 +301,51 @@ impl OperatorKind for PoseJoin {
             pending: VecDeque::new(),
             online: ctx.mode == crate::operator::Mode::Online,
             history_nanos: (config.history_secs * 1e9) as u64,
+            depth: DepthJoin::new(&config, ctx)?,
         })))
     }
+}
+
+/// The depth parameters' own checks, and the inputs they need.
+fn check_depth(config: &PoseJoinConfig, ctx: &NodeContext) -> Vec<ParamProblem> {
+    let mut problems = Vec::new();
+    if !(config.depth_max_offset_secs.is_finite() && config.depth_max_offset_secs >= 0.0) {
+        problems.push(ParamProblem::new(
+            "depth_max_offset_secs",
+            "must be a finite number >= 0",
+        ));
+    }
+    if !(config.max_median_depth_m.is_finite() && config.max_median_depth_m > 0.0) {
+        problems.push(ParamProblem::new(
+            "max_median_depth_m",
+            "must be a finite number > 0",
+        ));
+    }
+    if ctx.is_connected("depth_calibration") && !ctx.is_connected("depth") {
+        problems.push(ParamProblem {
+            param: None,
+            message: "`depth_calibration` is connected but `depth` is not".into(),
+        });
+    }
+    if let Some(e) = &config.colour_from_depth {
+        if !ctx.is_connected("depth_calibration") {
+            problems.push(ParamProblem::new(
+                "colour_from_depth",
+                "registering depth needs the depth camera's intrinsics: connect `depth_calibration`",
+            ));
+        }
+        if colour_from_depth(e).is_none() {
+            problems.push(ParamProblem::new(
+                "colour_from_depth",
+                "needs a finite translation and a non-zero, finite quaternion",
+            ));
+        }
+    }
+    problems
+}
+
+fn colour_from_depth(e: &ExtrinsicParams) -> Option<Isometry3<f64>> {
+    crate::geometry::isometry_from_xyz_quat_xyzw(e.translation, e.rotation_xyzw)
 }
 
 /// Gripper states, keyed by what their source knows of a frame.
@@ -337,6 +425,57 @@ pub enum PoseJoinError {
         "no intrinsics for {log} topic {topic}: no calibration message arrived and the node has no `intrinsics` parameter"
     )]
     NoIntrinsics { log: String, topic: String },
+    #[error(
+        "depth at {stamp_nanos} ns (topic {topic}) arrived after one at {latest_nanos} ns: depth must come in time order"
+    )]
+    DepthOutOfOrder {
+        topic: String,
+        stamp_nanos: u64,
+        latest_nanos: u64,
+    },
+    #[error(
+        "node `{node}`: {log} frame {sequence} (topic {topic}, {stamp_nanos} ns) with depth from topic {depth_topic} at {depth_stamp_nanos} ns: {detail}"
+    )]
+    Depth {
+        node: String,
+        log: String,
+        sequence: u64,
+        topic: String,
+        stamp_nanos: u64,
+        depth_topic: String,
+        depth_stamp_nanos: u64,
+        detail: DepthProblem,
+    },
+}
+
+/// Why depth cannot go with an image (an error: every frame of the log would meet it).
+#[derive(Debug, thiserror::Error)]
+pub enum DepthProblem {
+    #[error(transparent)]
+    Map(#[from] crate::frame::depth::DepthMapError),
+    #[error(
+        "the depth image is {depth_w}x{depth_h} and the colour camera {colour_w}x{colour_h}: depth that is not aligned to the colour camera needs the depth camera's calibration (mcap-source's depth_calibration_topic into `depth_calibration`) to be registered"
+    )]
+    SizeMismatch {
+        depth_w: u32,
+        depth_h: u32,
+        colour_w: u32,
+        colour_h: u32,
+    },
+    #[error(
+        "its median reading is {median_m} m, above max_median_depth_m = {max_m} m: is mcap-source's depth_scale right for this recording (0.001 for millimetres)?"
+    )]
+    Implausible { median_m: f32, max_m: f64 },
+    #[error("no depth calibration arrived on `depth_calibration`")]
+    NoDepthCalibration,
+    #[error(
+        "registering depth needs the colour camera's size, which the `intrinsics` parameter does not give once decode has cropped or resized: connect the colour calibration"
+    )]
+    NoColourSize,
+    #[error(
+        "depth with a rectified fisheye colour image is not supported: rectify the depth as well, or join depth to a pinhole camera"
+    )]
+    Fisheye,
 }
 
 #[derive(Default)]
@@ -465,6 +604,196 @@ struct PoseJoinOperator {
     /// Live poses: keep `history_nanos` of them, refuse images whose poses went stale.
     online: bool,
     history_nanos: u64,
+    /// The depth stream and how it joins, where the `depth` input is connected.
+    depth: Option<DepthJoin>,
+}
+
+/// Depth frames waiting to be joined to images, and how they become an image's depth.
+struct DepthJoin {
+    node: String,
+    frames: VecDeque<Arc<DepthImage>>,
+    /// No more depth frames will come.
+    ended: bool,
+    max_offset_nanos: u64,
+    max_median_m: f64,
+    /// Where the depth camera has its own calibration: it (once arrived), whether it can still
+    /// come, and the depth camera's pose in the colour camera.
+    calibrated: bool,
+    calibration: Option<Arc<Calibration>>,
+    calibration_ended: bool,
+    colour_from_depth: Isometry3<f64>,
+}
+
+/// What becomes of an image's depth.
+enum DepthStep {
+    /// The node joins no depth.
+    NotJoined,
+    Joined(DepthImage),
+    Wait,
+    Skip(&'static str, String),
+}
+
+/// What the depth stream says about an image's stamp.
+enum DepthLookup {
+    Found(Arc<DepthImage>),
+    Wait,
+    Missing(String),
+}
+
+impl DepthJoin {
+    fn new(config: &PoseJoinConfig, ctx: &NodeContext) -> Result<Option<DepthJoin>, BoxError> {
+        if !ctx.is_connected("depth") {
+            return Ok(None);
+        }
+        let calibrated = ctx.is_connected("depth_calibration");
+        let colour_from_depth = match &config.colour_from_depth {
+            // Invariant: check() refused extrinsics that make no transform.
+            Some(e) => colour_from_depth(e).ok_or("colour_from_depth is not a transform")?,
+            None => Isometry3::identity(),
+        };
+        Ok(Some(DepthJoin {
+            node: ctx.node.clone(),
+            frames: VecDeque::new(),
+            ended: false,
+            max_offset_nanos: (config.depth_max_offset_secs * 1e9) as u64,
+            max_median_m: config.max_median_depth_m,
+            calibrated,
+            calibration: None,
+            calibration_ended: !calibrated,
+            colour_from_depth,
+        }))
+    }
+
+    fn add(&mut self, depth: Arc<DepthImage>) -> Result<(), PoseJoinError> {
+        let stamp = depth.origin.stamp_nanos;
+        if let Some(latest) = self.frames.back()
+            && stamp < latest.origin.stamp_nanos
+        {
+            return Err(PoseJoinError::DepthOutOfOrder {
+                topic: depth.origin.topic.to_string(),
+                stamp_nanos: stamp,
+                latest_nanos: latest.origin.stamp_nanos,
+            });
+        }
+        self.frames.push_back(depth);
+        Ok(())
+    }
+
+    /// The depth frame nearest `stamp` within the offset, once no nearer one can come (a
+    /// later frame past the window has arrived, or the stream ended); the earlier on a tie.
+    fn lookup(&self, stamp: u64) -> DepthLookup {
+        let window_end = stamp.saturating_add(self.max_offset_nanos);
+        let settled = self.ended
+            || self
+                .frames
+                .back()
+                .is_some_and(|d| d.origin.stamp_nanos > window_end);
+        if !settled {
+            return DepthLookup::Wait;
+        }
+        let nearest = self
+            .frames
+            .iter()
+            .filter(|d| d.origin.stamp_nanos.abs_diff(stamp) <= self.max_offset_nanos)
+            .min_by_key(|d| d.origin.stamp_nanos.abs_diff(stamp));
+        match nearest {
+            Some(d) => DepthLookup::Found(d.clone()),
+            None => {
+                let near = |d: Option<&Arc<DepthImage>>| {
+                    d.map_or("none".to_owned(), |d| {
+                        format!("{} ns", d.origin.stamp_nanos)
+                    })
+                };
+                let after = self
+                    .frames
+                    .partition_point(|d| d.origin.stamp_nanos < stamp);
+                DepthLookup::Missing(format!(
+                    "no depth within {} ms (nearest before: {}, after: {})",
+                    self.max_offset_nanos as f64 / 1e6,
+                    near(after.checked_sub(1).and_then(|i| self.frames.get(i))),
+                    near(self.frames.get(after)),
+                ))
+            }
+        }
+    }
+
+    /// Forgets depth frames no image from `stamp` on can be joined to.
+    fn prune_before(&mut self, stamp: u64) {
+        let oldest = stamp.saturating_sub(self.max_offset_nanos);
+        while self
+            .frames
+            .front()
+            .is_some_and(|d| d.origin.stamp_nanos < oldest)
+        {
+            self.frames.pop_front();
+        }
+    }
+
+    /// The depth of `image` (recorded colour camera `recorded`, None for a rectified fisheye
+    /// image) in its pixels: registered to the colour camera where the depth camera has its
+    /// own calibration, passed through where it is aligned, then resampled through decode's
+    /// crop and resize. `Ok(Err(why))` is a frame to skip (no readings), `Err` a problem
+    /// every frame would meet.
+    fn depth_for(
+        &self,
+        image: &Image,
+        recorded: Option<Intrinsics>,
+        depth: &DepthImage,
+    ) -> Result<Result<DepthImage, String>, DepthProblem> {
+        let recorded = recorded.ok_or(DepthProblem::Fisheye)?;
+        let colour_size = match (recorded.width, recorded.height) {
+            (0, _) | (_, 0) if image.from_recorded == PixelMap::IDENTITY => {
+                Some((image.width, image.height))
+            }
+            (0, _) | (_, 0) => None,
+            size => Some(size),
+        };
+        let aligned = if self.calibrated {
+            let depth_k = self
+                .calibration
+                .as_ref()
+                .ok_or(DepthProblem::NoDepthCalibration)?
+                .intrinsics;
+            let (width, height) = colour_size.ok_or(DepthProblem::NoColourSize)?;
+            let colour_k = Intrinsics {
+                width,
+                height,
+                ..recorded
+            };
+            if depth_k == colour_k && self.colour_from_depth == Isometry3::identity() {
+                depth.clone()
+            } else {
+                depth.registered(&depth_k, &colour_k, &self.colour_from_depth)?
+            }
+        } else {
+            if let Some((colour_w, colour_h)) = colour_size
+                && (colour_w, colour_h) != (depth.width, depth.height)
+            {
+                return Err(DepthProblem::SizeMismatch {
+                    depth_w: depth.width,
+                    depth_h: depth.height,
+                    colour_w,
+                    colour_h,
+                });
+            }
+            depth.clone()
+        };
+        let resampled = aligned.resampled(image.from_recorded, image.width, image.height)?;
+        let readings = resampled.readings();
+        let Some(median_m) = readings.median_m else {
+            return Ok(Err(format!(
+                "its {}x{} depth (topic {}, {} ns) holds no reading (all 0, NaN or out of the colour camera's view)",
+                resampled.width, resampled.height, depth.origin.topic, depth.origin.stamp_nanos
+            )));
+        };
+        if f64::from(median_m) > self.max_median_m {
+            return Err(DepthProblem::Implausible {
+                median_m,
+                max_m: self.max_median_m,
+            });
+        }
+        Ok(Ok(resampled))
+    }
 }
 
 impl PoseJoinOperator {
@@ -489,6 +818,58 @@ impl PoseJoinOperator {
                 .from_recorded
                 .apply(&recorded, image.width, image.height),
         )
+    }
+
+    /// The recorded camera's intrinsics (the parameter's have size 0: the images give it).
+    fn recorded_intrinsics(&self) -> Option<Intrinsics> {
+        match self.intrinsics {
+            Some(k) => Some(k),
+            None => self.calibration.as_ref().map(|c| c.intrinsics),
+        }
+    }
+
+    /// What the depth stream gives `image` now (its pose and intrinsics found).
+    fn depth_of(&self, image: &Image) -> Result<DepthStep, PoseJoinError> {
+        let Some(join) = &self.depth else {
+            return Ok(DepthStep::NotJoined);
+        };
+        if join.calibration.is_none() && !join.calibration_ended {
+            return Ok(DepthStep::Wait);
+        }
+        let stamp = image.origin.stamp_nanos;
+        let found = match join.lookup(stamp) {
+            DepthLookup::Found(d) => d,
+            DepthLookup::Missing(why) => return Ok(DepthStep::Skip("no-depth", why)),
+            DepthLookup::Wait => {
+                let waited = crate::clock::wall_clock_nanos().saturating_sub(stamp);
+                if self.online && waited > self.max_gap_nanos + join.max_offset_nanos {
+                    return Ok(DepthStep::Skip(
+                        "stale-depth",
+                        format!("no depth after it {} ms after capture", waited / 1_000_000),
+                    ));
+                }
+                return Ok(DepthStep::Wait);
+            }
+        };
+        // A rectified fisheye image's camera is decode's, not the recorded one.
+        let recorded = match image.rectified_to {
+            Some(_) => None,
+            None => self.recorded_intrinsics(),
+        };
+        match join.depth_for(image, recorded, &found) {
+            Ok(Ok(depth)) => Ok(DepthStep::Joined(depth)),
+            Ok(Err(why)) => Ok(DepthStep::Skip("bad-depth", why)),
+            Err(detail) => Err(PoseJoinError::Depth {
+                node: join.node.clone(),
+                log: image.origin.log.to_string(),
+                sequence: image.origin.sequence,
+                topic: image.origin.topic.to_string(),
+                stamp_nanos: stamp,
+                depth_topic: found.origin.topic.to_string(),
+                depth_stamp_nanos: found.origin.stamp_nanos,
+                detail,
+            }),
+        }
     }
 
     /// What the poses say about `image` now: found, wait, or why not, with the live rules
@@ -580,9 +961,30 @@ impl PoseJoinOperator {
                 }
                 return Ok(());
             };
+            let depth = match self.depth_of(image)? {
+                DepthStep::Wait => return Ok(()),
+                DepthStep::NotJoined => None,
+                DepthStep::Joined(d) => Some(Arc::new(d)),
+                DepthStep::Skip(reason, why) => {
+                    let image = self.pending.pop_front().expect("front exists");
+                    out.skip(reason, || {
+                        format!(
+                            "{} frame {} (topic {}, {} ns): {why}",
+                            image.origin.log,
+                            image.origin.sequence,
+                            image.origin.topic,
+                            image.origin.stamp_nanos
+                        )
+                    });
+                    continue;
+                }
+            };
             let image = self.pending.pop_front().expect("front exists");
             if self.match_by == MatchBy::Time {
                 self.poses.prune_before(image.origin.stamp_nanos);
+            }
+            if let Some(join) = &mut self.depth {
+                join.prune_before(image.origin.stamp_nanos);
             }
             // Frames taken while the gripper moves (a negative state) stay: the reference
             // leaves them in the trajectory and only synthesizes no views of them
@@ -609,6 +1011,7 @@ impl PoseJoinOperator {
                     intrinsics,
                     gripper,
                     arm,
+                    depth,
                 })),
             )?;
         }
@@ -661,6 +1064,22 @@ impl Operator for PoseJoinOperator {
                     self.calibration = Some(c);
                 }
             }
+            DEPTH | DEPTH_CALIBRATION => {
+                // Invariant: build() made the join wherever `depth` is connected, which
+                // check() requires of `depth_calibration` too.
+                let join = self
+                    .depth
+                    .as_mut()
+                    .ok_or_else(|| UnknownPort::of::<PoseJoin>(port))?;
+                if port == DEPTH {
+                    join.add(frame.into_depth()?)?;
+                } else {
+                    let c = frame.into_calibration()?;
+                    if join.calibration.is_none() {
+                        join.calibration = Some(c);
+                    }
+                }
+            }
             other => return Err(UnknownPort::of::<PoseJoin>(other).into()),
         }
         self.drain(out)
@@ -678,6 +1097,16 @@ impl Operator for PoseJoinOperator {
         match port {
             POSES => self.poses.ended = true,
             CALIBRATION => self.calibration_ended = true,
+            DEPTH => {
+                if let Some(join) = &mut self.depth {
+                    join.ended = true;
+                }
+            }
+            DEPTH_CALIBRATION => {
+                if let Some(join) = &mut self.depth {
+                    join.calibration_ended = true;
+                }
+            }
             _ => {}
         }
         self.drain(out)
@@ -686,6 +1115,10 @@ impl Operator for PoseJoinOperator {
     fn flush(&mut self, out: &mut Emitter) -> Result<(), BoxError> {
         self.poses.ended = true;
         self.calibration_ended = true;
+        if let Some(join) = &mut self.depth {
+            join.ended = true;
+            join.calibration_ended = true;
+        }
         self.drain(out)
     }
 }
@@ -705,6 +1138,8 @@ mod tests {
                 (IMAGES, "images"),
                 (POSES, "poses"),
                 (CALIBRATION, "calibration"),
+                (DEPTH, "depth"),
+                (DEPTH_CALIBRATION, "depth_calibration"),
             ],
         );
         crate::operator::assert_port_indices(
@@ -766,6 +1201,7 @@ mod tests {
             pending: VecDeque::new(),
             online: false,
             history_nanos: 2_000_000_000,
+            depth: None,
         }
     }
 

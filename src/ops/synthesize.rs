@@ -640,6 +640,7 @@ mod tests {
             intrinsics: k,
             gripper: None,
             arm: None,
+            depth: None,
         });
         let trajectory = Arc::new(Trajectory {
             log: Arc::from("scene.mcap"),

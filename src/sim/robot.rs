@@ -495,6 +495,7 @@ impl Episode {
                     width: options.width,
                     height: options.height,
                     encoding: "rgb8".into(),
+                    is_bigendian: false,
                     step: options.width * 3,
                     data: payload,
                 })

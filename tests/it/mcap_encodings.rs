@@ -48,6 +48,7 @@ fn messages() -> Vec<(&'static str, Message)> {
                 width: 2,
                 height: 3,
                 encoding: "bgr8".into(),
+                is_bigendian: false,
                 step: 6,
                 data: (0u8..18).map(|v| v * i as u8).collect(),
             }),

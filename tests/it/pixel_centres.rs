@@ -101,6 +101,7 @@ fn write_log(path: &Path, calibration: CalibrationMsg, rgb: &[u8]) {
             width,
             height,
             encoding: "rgb8".into(),
+            is_bigendian: false,
             step: width * 3,
             data: rgb.to_vec(),
         };

@@ -7,6 +7,7 @@
 pub const SYNTHESIZE_OPERATOR: &str = "synthesize";
 pub const LABEL_OPERATOR: &str = "label";
 
+pub mod depth_warp;
 pub mod label;
 pub mod perturb;
 pub mod preview;

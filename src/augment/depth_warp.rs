@@ -289,10 +289,8 @@ fn rasterise_mesh(rgb: &[u8], lifted: &Lifted, k: &Intrinsics) -> Warped {
                         let px = x as f64;
                         // Barycentric weights of a and b (c gets the rest); sample space has
                         // pixel centres at integers, so (x, y) is the target centre.
-                        let wa =
-                            ((b[0] - px) * (c[1] - py) - (b[1] - py) * (c[0] - px)) * inv_area;
-                        let wb =
-                            ((c[0] - px) * (a[1] - py) - (c[1] - py) * (a[0] - px)) * inv_area;
+                        let wa = ((b[0] - px) * (c[1] - py) - (b[1] - py) * (c[0] - px)) * inv_area;
+                        let wb = ((c[0] - px) * (a[1] - py) - (c[1] - py) * (a[0] - px)) * inv_area;
                         let wc = 1.0 - wa - wb;
                         // A hair of slack so a centre on a shared edge is not lost to rounding.
                         const EDGE: f64 = -1e-9;
@@ -517,7 +515,11 @@ mod tests {
         // columns between the square's new right edge and there were hidden: no source.
         assert_eq!(at(19, 12), [0, 0, 250]);
         for i in 16..18 {
-            assert_eq!(out.valid[12 * w + i], 0, "column {i} was hidden in the source");
+            assert_eq!(
+                out.valid[12 * w + i],
+                0,
+                "column {i} was hidden in the source"
+            );
         }
         // Above the square the wall is whole.
         assert_eq!(at(14, 4), [0, 0, 250]);

@@ -25,6 +25,10 @@ pub struct FrameLogConfig {
     /// Add `logged_at_nanos`, the wall clock when the line was written (for latency).
     #[serde(default)]
     pub wall_clock: bool,
+    /// Write every value (metres) of depth frames and of posed images' depth as
+    /// `depth.metres`: for tests and small logs (a 640x480 depth image is 300k numbers).
+    #[serde(default)]
+    pub depth_values: bool,
 }
 
 impl OperatorKind for FrameLog {
@@ -41,6 +45,7 @@ impl OperatorKind for FrameLog {
             Ok(Running::Operator(Box::new(FrameLogSink {
                 file: OutputFile::create(&path)?,
                 wall_clock: config.wall_clock,
+                depth_values: config.depth_values,
             })))
         }))
     }
@@ -50,10 +55,34 @@ impl OperatorKind for FrameLog {
 struct FrameLogSink {
     file: OutputFile,
     wall_clock: bool,
+    depth_values: bool,
 }
 
-/// The JSON line describing one frame.
+/// A depth image's facts (size, readings, median, pixel map) and, with `values`, its values.
+fn describe_depth(depth: &crate::frame::DepthImage, values: bool) -> serde_json::Value {
+    let readings = depth.readings();
+    let mut line = json!({
+        "topic": &*depth.origin.topic,
+        "stamp_nanos": depth.origin.stamp_nanos,
+        "width": depth.width,
+        "height": depth.height,
+        "readings": readings.count,
+        "median_m": readings.median_m,
+        "from_recorded": depth.from_recorded,
+    });
+    if values {
+        line["metres"] = json!(&depth.metres[..]);
+    }
+    line
+}
+
+/// The JSON line describing one frame (a depth image's facts without its values).
 pub fn describe(frame: &Frame) -> serde_json::Value {
+    describe_with(frame, false)
+}
+
+/// The JSON line describing one frame; `depth_values`: with every depth value.
+fn describe_with(frame: &Frame, depth_values: bool) -> serde_json::Value {
     if let Frame::LabeledSample(sample) = frame {
         let mut line = crate::augment::sample::sample_json(sample);
         line["kind"] = json!(frame.kind().name());
@@ -123,12 +152,20 @@ pub fn describe(frame: &Frame) -> serde_json::Value {
     if let Frame::PosedImage(p) = frame {
         line["gripper"] = json!(p.gripper);
     }
+    let depth = match frame {
+        Frame::Depth(d) => Some(d.as_ref()),
+        Frame::PosedImage(p) => p.depth.as_deref(),
+        _ => None,
+    };
+    if let Some(depth) = depth {
+        line["depth"] = describe_depth(depth, depth_values);
+    }
     line
 }
 
 impl Operator for FrameLogSink {
     fn process(&mut self, _port: usize, frame: Frame, _out: &mut Emitter) -> Result<(), BoxError> {
-        let mut record = describe(&frame);
+        let mut record = describe_with(&frame, self.depth_values);
         if self.wall_clock {
             record["logged_at_nanos"] = json!(crate::clock::wall_clock_nanos());
         }
@@ -164,6 +201,7 @@ mod tests {
         let config = FrameLogConfig {
             path: path.to_path_buf(),
             wall_clock: false,
+            depth_values: false,
         };
         let built = FrameLog::build(config, &test_context("log", vec!["frames"])).unwrap();
         let folder = path.parent().unwrap();

@@ -1,8 +1,9 @@
 //! `synthesize`: makes the image of every view. Real views pass through (the same pixels,
 //! no copy); perturbed views come from a synthesizer: `warp` reprojects the source image to
-//! the perturbed camera through a plane, `diffuse` runs the view-synthesis networks, and
+//! the perturbed camera through a plane, `depth` through each frame's measured depth (RGB-D
+//! logs), `diffuse` runs the view-synthesis networks, and
 //! `render` ray-casts the recorded scene of a simulated log (exact: the upper bound that
-//! isolates the method from synthesis error). `warp` and `render` are per-frame (the runtime
+//! isolates the method from synthesis error). `warp`, `depth` and `render` are per-frame (the runtime
 //! spreads views over the node's workers and keeps their order); `diffuse` batches views
 //! through the networks, which use the cores themselves.
 
@@ -16,6 +17,7 @@ use serde::{Deserialize, Serialize};
 
 use std::path::PathBuf;
 
+use crate::augment::depth_warp;
 use crate::augment::perturb::sample_rng;
 use crate::augment::sample::log_name;
 use crate::augment::warp::{self, Plane};
@@ -49,6 +51,11 @@ pub enum Synthesizer {
     /// metadata, the puck where `/scene/puck` has it at the frame) at the perturbed camera,
     /// at the view's size and intrinsics. Exact; refused for logs without a scene.
     Render,
+    /// Reproject the source image through its own depth (`augment::depth_warp`): a depth
+    /// mesh cut at depth jumps, z-buffered; pixels nothing reaches are invalid. Needs depth
+    /// on every source frame (an RGB-D log: mcap-source's `depth_topic` into pose-join's
+    /// `depth`); a frame without it is an error naming the node, log and frame.
+    Depth,
 }
 
 /// Parameters of `synthesize`.
@@ -190,7 +197,7 @@ fn default_batch() -> usize {
 impl OperatorKind for Synthesize {
     type Config = SynthesizeConfig;
     const NAME: &'static str = crate::augment::SYNTHESIZE_OPERATOR;
-    const SUMMARY: &'static str = "Makes the image of every view: real views pass through, perturbed ones come from the synthesizer (warp, diffuse, or render for simulated logs).";
+    const SUMMARY: &'static str = "Makes the image of every view: real views pass through, perturbed ones come from the synthesizer (warp, diffuse, depth for RGB-D logs, or render for simulated logs).";
     const INPUTS: &'static [PortSpec] = &[PortSpec::input(
         "views",
         FrameKind::Perturbation,
@@ -204,6 +211,19 @@ impl OperatorKind for Synthesize {
 
     fn check(config: &Self::Config, ctx: &NodeContext) -> Vec<ParamProblem> {
         let mut problems = Vec::new();
+        if config.synthesizer == Synthesizer::Depth {
+            for (param, given) in [
+                ("world_plane", config.world_plane.is_some()),
+                ("depth", config.depth.is_some()),
+            ] {
+                if given {
+                    problems.push(ParamProblem::new(
+                        param,
+                        "a plane for warp: synthesizer = \"depth\" uses each frame's measured depth",
+                    ));
+                }
+            }
+        }
         if config.world_plane.is_some() && config.depth.is_some() {
             problems.push(ParamProblem::new(
                 "depth",
@@ -266,7 +286,7 @@ impl OperatorKind for Synthesize {
         };
         Ok(Built::PerFrame(PerFrameNode::new(ViewMaker {
             plane,
-            render: config.synthesizer == Synthesizer::Render,
+            synthesizer: config.synthesizer,
             scenes: RwLock::new(BTreeMap::new()),
             node: ctx.node.clone(),
         })))
@@ -324,6 +344,23 @@ pub enum SynthesizeError {
         source: RecordedSceneError,
     },
     #[error(
+        "node `{node}`: {log} frame {sequence} (stamp {stamp_nanos} ns): synthesizer = \"depth\" needs the frame's depth, and it has none: give mcap-source a depth_topic and connect its `depth` output to pose-join's `depth` input"
+    )]
+    NoDepth {
+        node: String,
+        log: String,
+        sequence: u64,
+        stamp_nanos: u64,
+    },
+    #[error("node `{node}`: {log} frame {sequence}: synthesizer = \"depth\": {source}")]
+    DepthWarp {
+        node: String,
+        log: String,
+        sequence: u64,
+        #[source]
+        source: crate::augment::depth_warp::DepthWarpError,
+    },
+    #[error(
         "{log} frame {sequence}: synthesizer = \"render\" needs the puck's pose at the frame's stamp {stamp_nanos} ns on /scene/puck, found none"
     )]
     NoPuck {
@@ -336,7 +373,8 @@ pub enum SynthesizeError {
 /// `warp` and `render`: one view at a time, on any of the node's workers.
 struct ViewMaker {
     plane: PlaneChoice,
-    render: bool,
+    /// Warp, render or depth (diffuse is `DiffuseNode`).
+    synthesizer: Synthesizer,
     /// Render: the recorded scene of every log seen so far, by the log's path; workers read
     /// it together, the first view of a new log loads its scene alone.
     scenes: RwLock<Scenes>,
@@ -359,6 +397,8 @@ struct DiffuseNode {
 enum Method<'a> {
     Warp(PlaneChoice),
     Render(&'a BTreeMap<Arc<str>, Arc<RecordedScene>>),
+    /// Through the frame's depth; the node's name for the error of a frame without one.
+    Depth(&'a str),
 }
 
 /// Keeps the diffusion noise apart from the perturbation draws of the same (log, frame, index).
@@ -375,12 +415,13 @@ fn make_view(view: &Arc<Perturbation>, method: Method) -> Result<SynthesizedView
             valid_fraction: 1.0,
         });
     };
+    let image = &source.image;
+    let k = source.intrinsics;
     let plane = match method {
         Method::Warp(plane) => plane,
         Method::Render(scenes) => return render_view(view, &t_from_tilde, scenes),
+        Method::Depth(node) => return depth_view(view, &t_from_tilde, node),
     };
-    let image = &source.image;
-    let k = source.intrinsics;
     if image.format != PixelFormat::Rgb8 || image.width != k.width || image.height != k.height {
         return Err(SynthesizeError::Shape {
             log: image.origin.log.to_string(),
@@ -397,6 +438,13 @@ fn make_view(view: &Arc<Perturbation>, method: Method) -> Result<SynthesizedView
         PlaneChoice::FacingCamera(d) => Plane::fronto_parallel(d),
     };
     let warped = warp::warp(&image.pixels, &k, &t_from_tilde, &plane_in_t);
+    Ok(warped_view(view, warped))
+}
+
+/// A view from a reprojection (warp or depth): its pixels at the source's size and pixel
+/// geometry, the mask from what the reprojection reached.
+fn warped_view(view: &Arc<Perturbation>, warped: warp::Warped) -> SynthesizedView {
+    let image = &view.source.image;
     let total = warped.valid.len().max(1);
     let out = Image {
         origin: image.origin.clone(),
@@ -408,12 +456,44 @@ fn make_view(view: &Arc<Perturbation>, method: Method) -> Result<SynthesizedView
         from_recorded: image.from_recorded,
         rectified_to: image.rectified_to,
     };
-    Ok(SynthesizedView {
+    SynthesizedView {
         perturbation: view.clone(),
         image: Arc::new(out),
         valid_mask: Some(Bytes::from(warped.valid)),
         valid_fraction: warped.valid_count as f64 / total as f64,
-    })
+    }
+}
+
+/// Depth: the source image reprojected through its own depth (pose-join made it the image's
+/// size, in its pixels).
+fn depth_view(
+    view: &Arc<Perturbation>,
+    t_from_tilde: &nalgebra::Isometry3<f64>,
+    node: &str,
+) -> Result<SynthesizedView, SynthesizeError> {
+    let source = &view.source;
+    let origin = &source.image.origin;
+    let Some(depth) = &source.depth else {
+        return Err(SynthesizeError::NoDepth {
+            node: node.to_owned(),
+            log: origin.log.to_string(),
+            sequence: origin.sequence,
+            stamp_nanos: origin.stamp_nanos,
+        });
+    };
+    let warped = depth_warp::reproject(
+        &source.image.pixels,
+        &depth.metres,
+        &source.intrinsics,
+        t_from_tilde,
+    )
+    .map_err(|source| SynthesizeError::DepthWarp {
+        node: node.to_owned(),
+        log: origin.log.to_string(),
+        sequence: origin.sequence,
+        source,
+    })?;
+    Ok(warped_view(view, warped))
 }
 
 /// Render: the recorded world at the source frame (the puck where it was then), seen from
@@ -492,12 +572,14 @@ impl PerFrame for ViewMaker {
 
     fn process(&self, _port: usize, frame: Frame, out: &mut Emitter) -> Result<(), BoxError> {
         let view = frame.into_perturbation()?;
-        let made = if self.render {
-            self.load_scene(&view.source.image.origin.log)?;
-            let scenes = self.scenes.read().unwrap_or_else(PoisonError::into_inner);
-            make_view(&view, Method::Render(&scenes))?
-        } else {
-            make_view(&view, Method::Warp(self.plane))?
+        let made = match self.synthesizer {
+            Synthesizer::Render => {
+                self.load_scene(&view.source.image.origin.log)?;
+                let scenes = self.scenes.read().unwrap_or_else(PoisonError::into_inner);
+                make_view(&view, Method::Render(&scenes))?
+            }
+            Synthesizer::Depth => make_view(&view, Method::Depth(&self.node))?,
+            Synthesizer::Warp | Synthesizer::Diffuse => make_view(&view, Method::Warp(self.plane))?,
         };
         out.emit(0, Frame::SynthesizedView(Arc::new(made)))?;
         Ok(())

@@ -27,6 +27,7 @@ mod layering;
 mod lerobot_dataset;
 mod lerobot_loader;
 mod live_loop;
+mod mcap_depth;
 mod mcap_encodings;
 mod mcap_pipeline;
 mod mcap_python_reader;

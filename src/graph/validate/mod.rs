@@ -176,6 +176,7 @@ impl Validator {
         let bulk = self.bulk_settings(&nodes, &settings);
         let edges = self.resolve_wires(&nodes, &wires, &settings);
         self.unconnected_inputs(&nodes, &wires);
+        self.depth_reaches_depth_synthesizers(&nodes, &edges);
         let order = self.topological_order(&nodes, &wires, &edges);
         let (processes, node_process) = self.placement(&nodes, &settings.processes, &wires, &edges);
 

@@ -149,6 +149,65 @@ impl Validator {
         }
     }
 
+    /// A `synthesize` node with `synthesizer = "depth"` reprojects through each view's depth,
+    /// so depth frames must reach it: some edge upstream of it carries depth (an
+    /// `mcap-source`'s `depth` output into `pose-join`). Known from the wiring alone, so
+    /// `check` refuses the graph instead of the run failing at its first view.
+    pub(super) fn depth_reaches_depth_synthesizers(
+        &mut self,
+        nodes: &[NodeEntry],
+        edges: &[Option<EdgeDecl>],
+    ) {
+        let edges: Vec<&EdgeDecl> = edges.iter().flatten().collect();
+        for (index, (name, op, params)) in nodes.iter().enumerate() {
+            let is_synthesize = op.is_some_and(|op| op.name == crate::augment::SYNTHESIZE_OPERATOR);
+            let Some(synthesizer) = params.iter().find(|(k, _)| k.get_ref() == "synthesizer")
+            else {
+                continue;
+            };
+            let depth = matches!(synthesizer.1.get_ref(), Value::String(s) if s == "depth");
+            if !(is_synthesize && depth) {
+                continue;
+            }
+            let mut seen = vec![false; nodes.len()];
+            let mut stack = vec![index];
+            let mut carries_depth = false;
+            while let Some(n) = stack.pop() {
+                for e in edges.iter().filter(|e| e.to_node == n) {
+                    let port = nodes
+                        .get(e.from_node)
+                        .and_then(|(_, op, _)| (*op)?.outputs.get(e.from_port));
+                    carries_depth |= port.is_some_and(|p| {
+                        p.port_type == PortType::Kind(crate::frame::FrameKind::Depth)
+                    });
+                    if let Some(s) = seen.get_mut(e.from_node)
+                        && !*s
+                    {
+                        *s = true;
+                        stack.push(e.from_node);
+                    }
+                }
+            }
+            if !carries_depth {
+                self.push(
+                    Problem::new(
+                        "no-depth",
+                        format!(
+                            "node `{}`: synthesizer = \"depth\" needs depth on its views, and no depth stream reaches it",
+                            name.get_ref()
+                        ),
+                        span_of(synthesizer.1),
+                    )
+                    .label("no depth upstream")
+                    .node(name.get_ref())
+                    .help(Some(
+                        "give the mcap-source a depth_topic and connect its `depth` output to pose-join's `depth` input (graphs/augment-depth.toml)".into(),
+                    )),
+                );
+            }
+        }
+    }
+
     /// Kahn's algorithm; a cycle is reported once, at the wire that closes it.
     pub(super) fn topological_order(
         &mut self,

@@ -60,6 +60,12 @@ fn reading(metres: f32) -> f32 {
     }
 }
 
+/// 16-bit units in metres: the product in f64, rounded once to f32 (1500 mm is 1.5 m, where
+/// an f32 product would give 1.5000001).
+fn scaled(units: u16, scale: f64) -> f32 {
+    reading((f64::from(units) * scale) as f32)
+}
+
 /// Raw depth (`sensor_msgs/Image`, `foxglove.RawImage`) to metres. `scale` is the metres per
 /// unit of 16-bit encodings; 32FC1 is metres already and takes no scale.
 pub fn raw_depth_metres(
@@ -91,7 +97,6 @@ pub fn raw_depth_metres(
             found: data.len(),
         });
     }
-    let scale = scale as f32;
     let mut metres = Vec::with_capacity(width as usize * height as usize);
     // Checked above: `height` rows of `step >= row` bytes are there.
     for r in data.chunks(step).take(height as usize) {
@@ -104,7 +109,7 @@ pub fn raw_depth_metres(
                 } else {
                     u16::from_le_bytes(b)
                 };
-                reading(f32::from(units) * scale)
+                scaled(units, scale)
             }));
         } else {
             metres.extend(r.chunks_exact(4).map(|b| {
@@ -152,14 +157,13 @@ pub fn compressed_depth_metres(
         data
     };
     let grey = decode_grey16_png(png)?;
-    let scale = scale as f32;
     Ok(DepthPixels {
         width: grey.width,
         height: grey.height,
         metres: grey
             .values
             .iter()
-            .map(|&units| reading(f32::from(units) * scale))
+            .map(|&units| scaled(units, scale))
             .collect(),
     })
 }
@@ -209,7 +213,8 @@ mod tests {
 
     fn png16(width: u32, height: u32, values: &[u16]) -> Vec<u8> {
         use image::ImageEncoder;
-        let bytes: Vec<u8> = values.iter().flat_map(|v| v.to_be_bytes()).collect();
+        // The image crate takes 16-bit samples in native byte order (and writes PNG's big-endian).
+        let bytes: Vec<u8> = values.iter().flat_map(|v| v.to_ne_bytes()).collect();
         let mut out = Vec::new();
         image::codecs::png::PngEncoder::new(&mut out)
             .write_image(&bytes, width, height, image::ExtendedColorType::L16)

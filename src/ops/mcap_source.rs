@@ -668,4 +668,24 @@ mod tests {
         assert_eq!(image.pixels.len(), 12);
         assert_eq!(image.origin.stamp_nanos, 5, "no header stamp: the log time");
     }
+
+    #[test]
+    fn the_depth_topic_goes_to_the_depth_output_in_metres_and_bad_depth_is_named() {
+        let mut n = node();
+        n.config.depth_topic = Some("/raw".into());
+        let mut m = raw(2, 1, 4, 4);
+        if let Ok(Message::RawImage(r)) = &mut m.message {
+            r.encoding = "16UC1".into();
+            r.data = vec![0xE8, 0x03, 0x00, 0x00];
+        }
+        let frames = n.frames(m).unwrap();
+        let [(DEPTH, Frame::Depth(d))] = &frames[..] else {
+            panic!("{frames:?}")
+        };
+        assert_eq!(&d.metres[..], &[1.0, 0.0]);
+        assert_eq!((d.width, d.height, d.origin.stamp_nanos), (2, 1, 5));
+        // rgb8 on the depth topic is not depth.
+        let e = n.frames(raw(2, 2, 6, 12)).unwrap_err().to_string();
+        assert!(e.contains("depth encoding `rgb8`"), "{e}");
+    }
 }

@@ -1452,4 +1452,136 @@ mod tests {
         );
         assert!(counters.filtered.lock().unwrap().is_empty());
     }
+
+    fn depth(stamp_ms: u64, metres: f32) -> Frame {
+        Frame::Depth(Arc::new(DepthImage {
+            origin: FrameOrigin {
+                log: "log.mcap".into(),
+                topic: "/depth".into(),
+                sequence: 0,
+                stamp_nanos: stamp_ms * 1_000_000,
+            },
+            frame_id: "depth".into(),
+            width: 4,
+            height: 2,
+            metres: vec![metres; 8].into(),
+            from_recorded: PixelMap::IDENTITY,
+        }))
+    }
+
+    /// The test operator joining depth within 5 ms.
+    fn depth_operator() -> PoseJoinOperator {
+        let mut op = operator(0.5);
+        op.depth = Some(DepthJoin {
+            node: "join".into(),
+            frames: VecDeque::new(),
+            ended: false,
+            max_offset_nanos: 5_000_000,
+            max_median_m: 20.0,
+            calibrated: false,
+            calibration: None,
+            calibration_ended: true,
+            colour_from_depth: Isometry3::identity(),
+        });
+        op
+    }
+
+    fn joined_depth(rx: &crossbeam_channel::Receiver<Frame>) -> Vec<Option<f32>> {
+        rx.try_iter()
+            .map(|f| match f {
+                Frame::PosedImage(p) => p.depth.as_ref().map(|d| d.metres[0]),
+                other => panic!("{other:?}"),
+            })
+            .collect()
+    }
+
+    #[test]
+    fn depth_joins_the_nearest_frame_within_the_offset_once_no_nearer_can_come() {
+        let mut op = depth_operator();
+        let (mut out, rx, counters) = Emitter::capture(2);
+        op.process(POSES, pose(0, 0.0, 0.0), &mut out).unwrap();
+        op.process(POSES, pose(200, 0.0, 0.0), &mut out).unwrap();
+        op.process(IMAGES, image(0, 100), &mut out).unwrap();
+        op.process(IMAGES, image(1, 150), &mut out).unwrap();
+        op.process(DEPTH, depth(97, 1.0), &mut out).unwrap();
+        op.process(DEPTH, depth(104, 2.0), &mut out).unwrap();
+        assert!(
+            rx[0].try_iter().next().is_none(),
+            "a nearer depth frame may still come"
+        );
+        // 106 ms is past 100 + 5, so no nearer frame can come: 97 ms (3 ms off) wins over
+        // 104 ms (4 ms off).
+        op.process(DEPTH, depth(106, 3.0), &mut out).unwrap();
+        assert_eq!(joined_depth(&rx[0]), vec![Some(1.0)]);
+        // Frame 1 at 150 ms has none within 5 ms: a counted skip once the stream ends.
+        op.input_ended(DEPTH, &mut out).unwrap();
+        op.flush(&mut out).unwrap();
+        assert!(rx[0].try_iter().next().is_none());
+        let skipped = counters.skipped.lock().unwrap();
+        assert_eq!(skipped["no-depth"].count, 1);
+        assert!(
+            skipped["no-depth"].first.contains("frame 1")
+                && skipped["no-depth"]
+                    .first
+                    .contains("nearest before: 106000000 ns"),
+            "{}",
+            skipped["no-depth"].first
+        );
+    }
+
+    #[test]
+    fn blank_depth_is_a_counted_skip_and_an_absurd_median_an_error() {
+        let mut op = depth_operator();
+        let (mut out, rx, counters) = Emitter::capture(2);
+        op.process(POSES, pose(0, 0.0, 0.0), &mut out).unwrap();
+        op.process(POSES, pose(300, 0.0, 0.0), &mut out).unwrap();
+        op.process(DEPTH, depth(100, 0.0), &mut out).unwrap();
+        op.process(DEPTH, depth(200, 30.0), &mut out).unwrap();
+        op.process(IMAGES, image(0, 100), &mut out).unwrap();
+        assert!(rx[0].try_iter().next().is_none());
+        assert!(
+            counters.skipped.lock().unwrap()["bad-depth"]
+                .first
+                .contains("holds no reading")
+        );
+        op.input_ended(DEPTH, &mut out).unwrap();
+        let e = op
+            .process(IMAGES, image(1, 200), &mut out)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("node `join`")
+                && e.contains("log.mcap frame 1")
+                && e.contains("median reading is 30 m")
+                && e.contains("depth_scale"),
+            "{e}"
+        );
+        let e = op.process(DEPTH, depth(150, 1.0), &mut out).unwrap_err();
+        assert!(
+            e.to_string().contains("depth must come in time order"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn depth_of_another_size_without_its_calibration_is_an_error_naming_both_sizes() {
+        let mut op = depth_operator();
+        let (mut out, _rx, _) = Emitter::capture(2);
+        op.process(POSES, pose(0, 0.0, 0.0), &mut out).unwrap();
+        op.process(POSES, pose(300, 0.0, 0.0), &mut out).unwrap();
+        let mut small = (*depth(100, 1.0).into_depth().unwrap()).clone();
+        small.width = 2;
+        small.metres = vec![1.0; 4].into();
+        op.process(DEPTH, Frame::Depth(Arc::new(small)), &mut out)
+            .unwrap();
+        op.input_ended(DEPTH, &mut out).unwrap();
+        let e = op
+            .process(IMAGES, image(0, 100), &mut out)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("the depth image is 2x2 and the colour camera 4x2"),
+            "{e}"
+        );
+    }
 }

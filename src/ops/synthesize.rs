@@ -846,4 +846,43 @@ mod tests {
         let made = make_view(&real, Method::Render(&BTreeMap::new())).expect("passes");
         assert!(Arc::ptr_eq(&made.image, &real.source.image));
     }
+
+    #[test]
+    fn depth_views_reproject_through_the_frames_depth_and_a_frame_without_is_an_error() {
+        let t_from_tilde = Isometry3::translation(0.01, 0.0, 0.0);
+        let (v, _) = view(Some(t_from_tilde), [0.0, 0.0]);
+        let e = make_view(&v, Method::Depth("synth"))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.starts_with("node `synth`: scene.mcap frame 0 (stamp 500 ns): synthesizer = \"depth\" needs the frame's depth"),
+            "{e}"
+        );
+        // With depth: exactly what the reprojection core makes, its mask the view's.
+        let mut source = (*v.source).clone();
+        let image = source.image.clone();
+        source.depth = Some(Arc::new(crate::frame::DepthImage {
+            origin: image.origin.clone(),
+            frame_id: image.frame_id.clone(),
+            width: 96,
+            height: 96,
+            metres: vec![0.5f32; 96 * 96].into(),
+            from_recorded: PixelMap::IDENTITY,
+        }));
+        let with_depth = Arc::new(Perturbation {
+            source: Arc::new(source),
+            ..(*v).clone()
+        });
+        let made = make_view(&with_depth, Method::Depth("synth")).unwrap();
+        let core = depth_warp::reproject(
+            &image.pixels,
+            &[0.5f32; 96 * 96],
+            &with_depth.source.intrinsics,
+            &t_from_tilde,
+        )
+        .unwrap();
+        assert_eq!(made.image.pixels.as_ref(), core.rgb.as_slice());
+        assert_eq!(made.valid_mask.as_deref(), Some(core.valid.as_slice()));
+        assert!(made.valid_fraction > 0.8 && made.valid_fraction < 1.0);
+    }
 }

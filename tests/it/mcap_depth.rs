@@ -59,9 +59,10 @@ fn mm(width: usize, i: usize, j: usize) -> u16 {
     }
 }
 
-/// What 16-bit depth becomes at 0.001 m per unit, computed as the engine does it.
+/// What 16-bit depth becomes at 0.001 m per unit: millimetres times 0.001 in f64, rounded
+/// once to f32.
 fn metres_16(i: usize, j: usize) -> f32 {
-    f32::from(mm(W, i, j)) * 0.001f64 as f32
+    (f64::from(mm(W, i, j)) * 0.001) as f32
 }
 
 /// The script's 32FC1 depth: millimetres over 1000 in f32.
@@ -291,7 +292,7 @@ fn mcap_depth_of_its_own_size_is_registered_with_its_calibration_and_refused_wit
     let want = expected(
         |u, v| {
             if u % 2 == 1 && v % 2 == 1 {
-                f32::from(mm(4, u / 2, v / 2)) * 0.001f64 as f32
+                (f64::from(mm(4, u / 2, v / 2)) * 0.001) as f32
             } else {
                 0.0
             }

@@ -204,6 +204,27 @@ impl<'a> CdrReader<'a> {
     }
 }
 
+/// `sensor_msgs/msg/Image`'s fields after the encapsulation.
+fn raw_image(r: &mut CdrReader) -> Result<Message, CodecError> {
+    let (stamp_nanos, frame_id) = r.header()?;
+    let height = r.u32("height")?;
+    let width = r.u32("width")?;
+    let encoding = r.string("encoding")?;
+    // Describes the pixel words inside `data` (depth), not the CDR encapsulation.
+    let is_bigendian = r.u8("is_bigendian")? != 0;
+    let step = r.u32("step")?;
+    Ok(Message::RawImage(RawImageMsg {
+        stamp_nanos,
+        frame_id,
+        width,
+        height,
+        encoding,
+        is_bigendian,
+        step,
+        data: r.byte_sequence("data")?,
+    }))
+}
+
 /// Decodes a CDR payload of the ROS 2 message type that corresponds to `kind`. Bytes after the
 /// last field are ignored (writers may leave alignment padding there).
 pub fn decode(kind: MessageKind, data: &[u8]) -> Result<Message, CodecError> {
@@ -219,25 +240,7 @@ pub fn decode(kind: MessageKind, data: &[u8]) -> Result<Message, CodecError> {
                 data: r.byte_sequence("data")?,
             }))
         }
-        MessageKind::RawImage => {
-            let (stamp_nanos, frame_id) = r.header()?;
-            let height = r.u32("height")?;
-            let width = r.u32("width")?;
-            let encoding = r.string("encoding")?;
-            // Describes the pixel words inside `data` (depth), not the CDR encapsulation.
-            let is_bigendian = r.u8("is_bigendian")? != 0;
-            let step = r.u32("step")?;
-            Ok(Message::RawImage(RawImageMsg {
-                stamp_nanos,
-                frame_id,
-                width,
-                height,
-                encoding,
-                is_bigendian,
-                step,
-                data: r.byte_sequence("data")?,
-            }))
-        }
+        MessageKind::RawImage => raw_image(&mut r),
         MessageKind::Pose => {
             let (stamp_nanos, frame_id) = r.header()?;
             Ok(Message::Pose(PoseMsg {

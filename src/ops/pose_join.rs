@@ -438,13 +438,14 @@ pub enum PoseJoinError {
     )]
     Depth {
         node: String,
-        log: String,
+        log: Arc<str>,
         sequence: u64,
-        topic: String,
+        topic: Arc<str>,
         stamp_nanos: u64,
-        depth_topic: String,
+        depth_topic: Arc<str>,
         depth_stamp_nanos: u64,
-        detail: DepthProblem,
+        /// Boxed: it keeps every `Result` of this error small.
+        detail: Box<DepthProblem>,
     },
 }
 
@@ -861,13 +862,13 @@ impl PoseJoinOperator {
             Ok(Err(why)) => Ok(DepthStep::Skip("bad-depth", why)),
             Err(detail) => Err(PoseJoinError::Depth {
                 node: join.node.clone(),
-                log: image.origin.log.to_string(),
+                log: image.origin.log.clone(),
                 sequence: image.origin.sequence,
-                topic: image.origin.topic.to_string(),
+                topic: image.origin.topic.clone(),
                 stamp_nanos: stamp,
-                depth_topic: found.origin.topic.to_string(),
+                depth_topic: found.origin.topic.clone(),
                 depth_stamp_nanos: found.origin.stamp_nanos,
-                detail,
+                detail: Box::new(detail),
             }),
         }
     }

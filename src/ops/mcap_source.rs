@@ -1,5 +1,6 @@
 //! `mcap-source`: reads MCAP logs through their summary index, chunk by chunk in log-time
-//! order, and emits images, raw images, camera poses and calibration on typed outputs.
+//! order, and emits images, raw images, camera poses and calibration on typed outputs, and a
+//! depth camera's images (in metres) and calibration where `depth_topic` names them.
 
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -109,7 +110,7 @@ fn read_options(config: &McapSourceConfig) -> ReadOptions {
 impl OperatorKind for McapSource {
     type Config = McapSourceConfig;
     const NAME: &'static str = "mcap-source";
-    const SUMMARY: &'static str = "Reads MCAP logs (indexed, chunk by chunk, in log-time order) into images, poses and calibration.";
+    const SUMMARY: &'static str = "Reads MCAP logs (indexed, chunk by chunk, in log-time order) into images, poses, calibration and depth.";
     const INPUTS: &'static [PortSpec] = &[];
     const OUTPUTS: &'static [PortSpec] = &[
         PortSpec::output(

@@ -14,6 +14,7 @@ use super::exit;
 use crate::clock::wall_clock_nanos;
 use crate::models::policy::Policy;
 use crate::models::runtime::Device;
+use crate::sim::SceneKind;
 use crate::sim::StartSpread;
 use crate::sim::robot::{self, RobotOptions, RobotReport, quantile};
 use crate::transport::shm::{ShmEncoding, ShmHeader, ShmPublisher, ShmSubscriber};
@@ -71,6 +72,10 @@ pub struct RobotArgs {
     /// Start anywhere over the table instead (the puck often out of view).
     #[arg(long, conflicts_with = "start_scale")]
     pub start_anywhere: bool,
+    /// The world: push-flat (the 2 cm puck on the table) or push-3d (a 4-6 cm box to push
+    /// and 2-4 static objects 5-15 cm tall beside its path; schemas/sim.md).
+    #[arg(long, value_enum, default_value_t = SceneKind::PushFlat)]
+    pub scene: SceneKind,
     /// Print the report as JSON.
     #[arg(long)]
     pub json: bool,
@@ -96,6 +101,7 @@ impl RobotArgs {
             lockstep: self.lockstep,
             action_timeout_secs: self.action_timeout_secs,
             noise_m: self.noise_m,
+            scene: self.scene,
             start: if self.start_anywhere {
                 StartSpread::Anywhere
             } else {

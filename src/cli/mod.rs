@@ -122,8 +122,9 @@ enum Command {
         #[command(subcommand)]
         command: SimCommand,
     },
-    /// Measure the live path: frame publish to action receive through a live graph and the
-    /// simulated robot, the policy's inference alone, and the transport for 64 KiB and 6 MiB.
+    /// Measure the live path (frame publish to action receive through a live graph and the
+    /// simulated robot, the policy's inference alone, the transport for 64 KiB and 6 MiB), or
+    /// the synthesizers against the exact render (`bench depth-warp`).
     Bench {
         #[command(subcommand)]
         command: BenchCommand,
@@ -174,6 +175,24 @@ struct RunArgs {
 enum BenchCommand {
     /// Latency of the live loop (needs the policy model; see docs/live.md).
     Live(live::BenchLiveArgs),
+    /// The plane warp and the depth reprojection (exact and RealSense-like depth) against the
+    /// exact render at the experiment's push perturbations, on push-flat and push-3d: PSNR,
+    /// valid fraction, the pushed object's position error and time per view (docs/benchmarks.md).
+    DepthWarp(DepthWarpBenchArgs),
+}
+
+#[derive(Debug, clap::Args)]
+struct DepthWarpBenchArgs {
+    /// Episode seeds 0..SEEDS, one expert demo each.
+    #[arg(long, default_value_t = 20)]
+    seeds: u64,
+    #[arg(long, default_value_t = 320)]
+    width: u32,
+    #[arg(long, default_value_t = 240)]
+    height: u32,
+    /// Also run the forward splat beside the mesh (the comparison that chose the mesh).
+    #[arg(long)]
+    splat: bool,
 }
 
 #[derive(Debug, Subcommand)]
@@ -271,6 +290,14 @@ enum SimCommand {
         /// target in view. Without it the start is anywhere over the table (schemas/sim.md).
         #[arg(long, value_name = "SCALE")]
         start_scale: Option<f64>,
+        /// The world: push-flat (the 2 cm puck on the table) or push-3d (a 4-6 cm box to
+        /// push and 2-4 static objects 5-15 cm tall beside its path; schemas/sim.md).
+        #[arg(long, value_enum, default_value_t = crate::sim::SceneKind::PushFlat)]
+        scene: crate::sim::SceneKind,
+        /// Also write each frame's depth on /camera/depth (16UC1 millimetres, 0 for no
+        /// reading, aligned to the colour image; schemas/conventions.md, "Depth").
+        #[arg(long)]
+        depth: bool,
     },
     /// Publish the scene's camera frames over iceoryx2 shared memory at a set rate, as a live
     /// camera process does (RGB8, the expert's episode, stamped with the wall clock).
@@ -336,6 +363,9 @@ fn dispatch(cli: &Cli) -> anyhow::Result<u8> {
             preview(dir, &options, quiet)
         }
         Command::Sim { command } => sim(command, quiet),
+        Command::Bench {
+            command: BenchCommand::DepthWarp(args),
+        } => bench_depth_warp(args),
         Command::Bench {
             command: BenchCommand::Live(args),
         } => live::bench_live(args),
@@ -489,6 +519,8 @@ fn sim(command: &SimCommand, quiet: bool) -> anyhow::Result<u8> {
             rate_hz,
             play_steps,
             start_scale,
+            scene,
+            depth,
         } => {
             let options = crate::sim::record::RecordOptions {
                 out: out.clone(),
@@ -504,10 +536,37 @@ fn sim(command: &SimCommand, quiet: bool) -> anyhow::Result<u8> {
                     }),
                     ..crate::sim::ExpertOptions::default()
                 },
+                scene: *scene,
+                depth: *depth,
             };
             sim_record(&options, quiet)
         }
     }
+}
+
+/// `dmdflow bench depth-warp`: one table per scene and depth source, on stdout.
+fn bench_depth_warp(args: &DepthWarpBenchArgs) -> anyhow::Result<u8> {
+    use crate::augment::depth_warp::Method;
+    use crate::sim::synth_check::{CheckOptions, DepthSource, Synth, check, table_markdown};
+    let mut synths = vec![Synth::Warp, Synth::Depth(Method::Mesh)];
+    if args.splat {
+        synths.push(Synth::Depth(Method::Splat));
+    }
+    for scene in [crate::sim::SceneKind::Push3d, crate::sim::SceneKind::PushFlat] {
+        for depth in [DepthSource::Exact, DepthSource::RealSense] {
+            let options = CheckOptions {
+                scene,
+                seeds: (0..args.seeds).collect(),
+                width: args.width,
+                height: args.height,
+                depth,
+                synths: synths.clone(),
+            };
+            let results = check(&options)?;
+            println!("{}", table_markdown(&options, &results));
+        }
+    }
+    Ok(exit::OK)
 }
 
 /// `dmdflow sim record`.

@@ -16,6 +16,7 @@ pub mod results;
 pub use crate::rng;
 pub mod robot;
 pub mod scene;
+pub mod synth_check;
 
 pub use crate::rng::SplitMix64;
 pub use dynamics::{
@@ -23,8 +24,9 @@ pub use dynamics::{
 };
 pub use error::{LiveSimError, SimError};
 pub use expert::{Demo, DemoFrame, ExpertOptions, StartSpread, play_demo, push_demo, start_pose};
-pub use render::{SKY_COLOUR, encode_jpeg, render, table_colour};
+pub use render::{SKY_COLOUR, encode_jpeg, render, render_with_depth, table_colour};
 pub use scene::{
-    Intrinsics, PUCK_COLOUR, Puck, Scene, TARGET_COLOUR, TableTexture, camera_pose,
+    Footprint, Intrinsics, PUCK_COLOUR, Puck, PuckShape, Scene, SceneKind, StaticObject,
+    TARGET_COLOUR, TableTexture, camera_pose,
     camera_rotation, table_homography_b_from_a,
 };

@@ -1,7 +1,8 @@
 //! `dmdflow sim record`: renders an expert (or play) episode of the push scene and writes it
 //! as an MCAP log with JPEG images, ground-truth camera poses, calibration and the puck's
-//! pose, in Foxglove schemas. The scene itself goes into the log's metadata so any other
-//! camera pose can be rendered later as ground truth.
+//! pose, in Foxglove schemas, and on request the aligned depth of every frame. The scene
+//! itself goes into the log's metadata so any other camera pose can be rendered later as
+//! ground truth.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -10,13 +11,16 @@ use nalgebra::{Isometry3, Translation3, UnitQuaternion};
 use serde::Serialize;
 
 use super::{
-    Demo, ExpertOptions, Intrinsics, Scene, SimError, encode_jpeg, play_demo, push_demo, render,
+    Demo, ExpertOptions, Intrinsics, Scene, SceneKind, SimError, encode_jpeg, play_demo,
+    push_demo, render_with_depth,
 };
-use crate::codecs::{CalibrationMsg, CompressedImageMsg, Message, PoseMsg};
+use crate::codecs::{CalibrationMsg, CompressedImageMsg, Message, PoseMsg, RawImageMsg};
 use crate::mcapio::{LogWriter, McapIoError};
 
 /// Topics the recorder writes (and the fixture graphs read).
-pub use crate::codecs::topics::{CALIBRATION_TOPIC, IMAGE_TOPIC, POSE_TOPIC, PUCK_TOPIC};
+pub use crate::codecs::topics::{
+    CALIBRATION_TOPIC, DEPTH_TOPIC, IMAGE_TOPIC, POSE_TOPIC, PUCK_TOPIC,
+};
 /// Metadata record holding the scene as JSON.
 pub const SCENE_METADATA: &str = "dmdflow.scene";
 
@@ -33,6 +37,13 @@ pub struct RecordOptions {
     /// Random motion around the puck for this many steps instead of an expert push.
     pub play_steps: Option<usize>,
     pub expert: ExpertOptions,
+    /// The world of the episode. Left out of the recorded options when flat, as `depth` is
+    /// when off, so logs recorded before either existed stay byte-identical.
+    #[serde(skip_serializing_if = "SceneKind::is_flat")]
+    pub scene: SceneKind,
+    /// Also write each frame's depth on [`DEPTH_TOPIC`] (see [`depth_image_msg`]).
+    #[serde(skip_serializing_if = "std::ops::Not::not")]
+    pub depth: bool,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -78,9 +89,31 @@ pub(crate) fn calibration_msg(stamp_nanos: u64, k: &Intrinsics) -> Message {
     ))
 }
 
+/// Depth as `/camera/depth` carries it, the way a RealSense writes it: `foxglove.RawImage`,
+/// `16UC1`, little-endian u16 millimetres (rounded), 0 for no reading (the sky, and anything
+/// past the 65.535 m a u16 holds), `step = width * 2`, stamped and framed as the colour image
+/// and sharing its calibration. `depth_m` is z along the optical axis (m), 0.0 for none.
+pub fn depth_image_msg(stamp_nanos: u64, k: &Intrinsics, depth_m: &[f32]) -> Message {
+    let mut data = Vec::with_capacity(depth_m.len() * 2);
+    for &z in depth_m {
+        let mm = f64::from(z) * 1000.0 + 0.5;
+        let v = if z > 0.0 && mm < 65536.0 { mm as u16 } else { 0 };
+        data.extend_from_slice(&v.to_le_bytes());
+    }
+    Message::RawImage(RawImageMsg {
+        stamp_nanos,
+        frame_id: "camera".into(),
+        width: k.width,
+        height: k.height,
+        encoding: "16UC1".into(),
+        step: k.width * 2,
+        data,
+    })
+}
+
 /// Runs the episode and renders every frame of it.
 pub fn episode(options: &RecordOptions) -> Result<(Scene, Demo), RecordError> {
-    let scene = Scene::new_push(options.seed);
+    let scene = Scene::new(options.scene, options.seed);
     let demo = match options.play_steps {
         Some(steps) => play_demo(&scene, &options.expert, options.seed, steps)?,
         None => push_demo(&scene, &options.expert, options.seed)?,
@@ -130,9 +163,14 @@ pub fn record(options: &RecordOptions) -> Result<RecordSummary, RecordError> {
     let mut world = scene.clone();
     for frame in &demo.frames {
         world.puck.center_xy = frame.puck_xy;
-        let rgb = render(&world, &frame.world_from_camera, &k);
+        let (rgb, depth) = render_with_depth(&world, &frame.world_from_camera, &k);
         let jpeg = encode_jpeg(&rgb, w, h, options.jpeg_quality)?;
         let t = frame.stamp_nanos;
+        if options.depth {
+            writer
+                .write(DEPTH_TOPIC, &depth_image_msg(t, &k, &depth), t, t)
+                .map_err(Box::new)?;
+        }
         let image = Message::CompressedImage(CompressedImageMsg {
             stamp_nanos: t,
             frame_id: "camera".into(),

@@ -1,8 +1,11 @@
-//! Ray-cast renderer for the push scene (table texture, target mark, puck) and a JPEG helper.
+//! Ray-cast renderer for the push scenes (table texture, target mark, puck or box, static
+//! objects), with the z-depth of every pixel on request, and a JPEG helper.
 //!
 //! One ray per pixel centre (see the pixel convention in `scene`), nearest hit among the puck
-//! (top disc and side of an upright cylinder) and the table plane z = 0; rays that hit neither
-//! get [`SKY_COLOUR`]. The table texture is a pure function of world (x, y), so a point on the
+//! (an upright cylinder, or in push-3d an axis-aligned box), the static objects (boxes and
+//! cylinders) and the table plane z = 0, so occlusion is exact; rays that hit nothing get
+//! [`SKY_COLOUR`] (and depth 0.0, no reading). Faces are lit by a fixed directional light, so a
+//! face has the same colour from every view. The table texture is a pure function of world (x, y), so a point on the
 //! table has the same colour in every view, which is what makes plane-homography warps of one
 //! rendered view agree with a fresh render from another pose. The arithmetic is IEEE basic
 //! operations, `sqrt` and `floor` only, so frames are byte-identical on every machine.
@@ -13,7 +16,7 @@ use crate::frame::ImageFormat;
 use nalgebra::Isometry3;
 
 use super::SimError;
-use super::scene::{Intrinsics, OCTAVES, Scene, TARGET_COLOUR};
+use super::scene::{Footprint, Intrinsics, OCTAVES, PuckShape, Scene, StaticObject, TARGET_COLOUR};
 use crate::rng::mix64;
 
 /// Colour of rays that hit nothing (pointing above the horizon).
@@ -224,6 +227,28 @@ pub fn render(
     world_from_camera: &Isometry3<f64>,
     intrinsics: &Intrinsics,
 ) -> Vec<u8> {
+    render_pinhole(scene, world_from_camera, intrinsics, None)
+}
+
+/// Renders colour as [`render`] does and, in the same pass, the depth of every pixel's hit:
+/// z along the optical axis in the camera frame (m, OpenCV z, not the ray's length), 0.0
+/// where the ray hits nothing (sky: no reading), row-major, one value per pixel.
+pub fn render_with_depth(
+    scene: &Scene,
+    world_from_camera: &Isometry3<f64>,
+    intrinsics: &Intrinsics,
+) -> (Vec<u8>, Vec<f32>) {
+    let mut depth = vec![0.0f32; intrinsics.width as usize * intrinsics.height as usize];
+    let rgb = render_pinhole(scene, world_from_camera, intrinsics, Some(&mut depth));
+    (rgb, depth)
+}
+
+fn render_pinhole(
+    scene: &Scene,
+    world_from_camera: &Isometry3<f64>,
+    intrinsics: &Intrinsics,
+    depth: Option<&mut [f32]>,
+) -> Vec<u8> {
     let inv_fx = 1.0 / intrinsics.fx;
     let inv_fy = 1.0 / intrinsics.fy;
     render_rays(
@@ -236,6 +261,7 @@ pub fn render(
                 (f64::from(j) + 0.5 - intrinsics.cy) * inv_fy,
             ])
         },
+        depth,
     )
 }
 
@@ -247,19 +273,122 @@ pub fn render_fisheye(
     fisheye: &crate::geometry::fisheye::KannalaBrandt,
     (width, height): (u32, u32),
 ) -> Vec<u8> {
-    render_rays(scene, world_from_camera, (width, height), |i, j| {
-        let ray = fisheye.unproject(f64::from(i) + 0.5, f64::from(j) + 0.5)?;
-        Some([ray.x, ray.y])
-    })
+    render_rays(
+        scene,
+        world_from_camera,
+        (width, height),
+        |i, j| {
+            let ray = fisheye.unproject(f64::from(i) + 0.5, f64::from(j) + 0.5)?;
+            Some([ray.x, ray.y])
+        },
+        None,
+    )
+}
+
+/// Shade of an upright side face with horizontal unit normal (nx, ny) under the fixed light:
+/// a pure function of the face, so a face has one colour from every view.
+#[inline(always)]
+fn side_shade(nx: f64, ny: f64) -> f64 {
+    let lambert = (nx * LIGHT_XY[0] + ny * LIGHT_XY[1]).max(0.0);
+    0.55 + 0.45 * lambert
+}
+
+/// Nearest hit (ray parameter t > 0 and the face's shade, 1 for the top) of the ray
+/// `o + t d` with an upright cylinder standing on the table. The camera is above the table;
+/// from inside the cylinder nothing of it is drawn.
+#[inline(always)]
+fn hit_cylinder(
+    o: &[f64; 3],
+    d: &[f64; 3],
+    center: [f64; 2],
+    radius: f64,
+    height: f64,
+) -> Option<(f64, f64)> {
+    let r2 = radius * radius;
+    let (ox, oy) = (o[0] - center[0], o[1] - center[1]);
+    // Top disc (z = height), seen from above.
+    if d[2] < 0.0 && o[2] > height {
+        let t = (height - o[2]) / d[2];
+        let x = ox + t * d[0];
+        let y = oy + t * d[1];
+        if x * x + y * y <= r2 {
+            return Some((t, 1.0));
+        }
+    }
+    // Side, entering intersection only (the camera is outside the cylinder).
+    if ox * ox + oy * oy > r2 {
+        let qa = d[0] * d[0] + d[1] * d[1];
+        let qb = ox * d[0] + oy * d[1];
+        let qc = ox * ox + oy * oy - r2;
+        let disc = qb * qb - qa * qc;
+        if qa > 0.0 && qb < 0.0 && disc >= 0.0 {
+            let t = (-qb - disc.sqrt()) / qa;
+            let z = o[2] + t * d[2];
+            if t > 0.0 && (0.0..=height).contains(&z) {
+                let nx = (ox + t * d[0]) / radius;
+                let ny = (oy + t * d[1]) / radius;
+                return Some((t, side_shade(nx, ny)));
+            }
+        }
+    }
+    None
+}
+
+/// Nearest hit of the ray `o + t d` with a box standing on the table, faces along the world
+/// axes (slabs: the ray is inside the box between its latest entry and earliest exit). The
+/// shade is the entered face's: 1 for the top, [`side_shade`] for a side.
+#[inline(always)]
+fn hit_box(
+    o: &[f64; 3],
+    d: &[f64; 3],
+    center: [f64; 2],
+    half_xy: [f64; 2],
+    height: f64,
+) -> Option<(f64, f64)> {
+    let lo = [center[0] - half_xy[0], center[1] - half_xy[1], 0.0];
+    let hi = [center[0] + half_xy[0], center[1] + half_xy[1], height];
+    let mut enter = f64::NEG_INFINITY;
+    let mut exit = f64::INFINITY;
+    let mut face = 2;
+    for axis in 0..3 {
+        if d[axis] == 0.0 {
+            if o[axis] < lo[axis] || o[axis] > hi[axis] {
+                return None;
+            }
+            continue;
+        }
+        let inv = 1.0 / d[axis];
+        let t1 = (lo[axis] - o[axis]) * inv;
+        let t2 = (hi[axis] - o[axis]) * inv;
+        let (near, far) = if t1 < t2 { (t1, t2) } else { (t2, t1) };
+        if near > enter {
+            enter = near;
+            face = axis;
+        }
+        exit = exit.min(far);
+    }
+    if !(enter <= exit && enter > 0.0) {
+        return None;
+    }
+    let shade = match face {
+        // The ray enters the face whose outward normal points back along it.
+        0 => side_shade(if d[0] > 0.0 { -1.0 } else { 1.0 }, 0.0),
+        1 => side_shade(0.0, if d[1] > 0.0 { -1.0 } else { 1.0 }),
+        _ => 1.0,
+    };
+    Some((enter, shade))
 }
 
 /// Renders with a camera given by the ray through each pixel: `ray(i, j)` is the
 /// camera-frame direction `(a, b, 1)` of pixel (i, j), or none for a pixel that sees nothing.
+/// With `depth`, also writes each pixel's hit z (the ray parameter of `(a, b, 1)` is z) or
+/// 0.0 for none.
 fn render_rays(
     scene: &Scene,
     world_from_camera: &Isometry3<f64>,
     (width, height): (u32, u32),
     ray: impl Fn(u32, u32) -> Option<[f64; 2]>,
+    mut depth: Option<&mut [f32]>,
 ) -> Vec<u8> {
     let w = width as usize;
     let h = height as usize;
@@ -269,13 +398,14 @@ fn render_rays(
     let col = |i: usize| [rot[(0, i)], rot[(1, i)], rot[(2, i)]];
     let (c0, c1, c2) = (col(0), col(1), col(2));
     let o = world_from_camera.translation.vector;
+    let origin = [o.x, o.y, o.z];
     let puck = &scene.puck;
-    let (pcx, pcy) = (puck.center_xy[0], puck.center_xy[1]);
-    let r2 = puck.radius * puck.radius;
-    // Camera position relative to the puck axis: constant for the frame.
-    let (ox, oy) = (o.x - pcx, o.y - pcy);
-    let outside_puck = ox * ox + oy * oy > r2;
     let puck_rgb = puck.colour.map(|c| c as f64 / 255.0);
+    let obstacles: Vec<(&StaticObject, [f64; 3])> = scene
+        .obstacles
+        .iter()
+        .map(|s| (s, s.colour.map(|c| c as f64 / 255.0)))
+        .collect();
 
     let mut cache = [CellCache::new(); OCTAVES];
     for (j, row) in out.chunks_exact_mut(w * 3).enumerate() {
@@ -285,7 +415,8 @@ fn render_rays(
                 continue;
             };
             // World ray direction R * (a, b, 1), not normalised: every hit below is found as
-            // a ray parameter t of this same direction, so the scale cancels.
+            // a ray parameter t of this same direction, so the scale cancels, and t is the
+            // hit's z in the camera frame.
             let d = [
                 c2[0] + b * c1[0] + a * c0[0],
                 c2[1] + b * c1[1] + a * c0[1],
@@ -294,41 +425,48 @@ fn render_rays(
             let mut best_t = f64::INFINITY;
             let mut rgb = None;
 
-            // Puck top disc (z = height), seen from above.
-            if d[2] < 0.0 && o.z > puck.height {
-                let t = (puck.height - o.z) / d[2];
-                let x = ox + t * d[0];
-                let y = oy + t * d[1];
-                if x * x + y * y <= r2 {
-                    best_t = t;
-                    rgb = Some(puck_rgb);
+            let puck_hit = match puck.shape {
+                PuckShape::Cylinder => {
+                    hit_cylinder(&origin, &d, puck.center_xy, puck.radius, puck.height)
                 }
+                PuckShape::Box => hit_box(
+                    &origin,
+                    &d,
+                    puck.center_xy,
+                    [puck.radius, puck.radius],
+                    puck.height,
+                ),
+            };
+            if let Some((t, shade)) = puck_hit {
+                best_t = t;
+                rgb = Some(puck_rgb.map(|c| c * shade));
             }
-            // Puck side, entering intersection only (the camera is outside the cylinder).
-            if rgb.is_none() && outside_puck {
-                let qa = d[0] * d[0] + d[1] * d[1];
-                let qb = ox * d[0] + oy * d[1];
-                let qc = ox * ox + oy * oy - r2;
-                let disc = qb * qb - qa * qc;
-                if qa > 0.0 && qb < 0.0 && disc >= 0.0 {
-                    let t = (-qb - disc.sqrt()) / qa;
-                    let z = o.z + t * d[2];
-                    if t > 0.0 && (0.0..=puck.height).contains(&z) {
-                        let nx = (ox + t * d[0]) / puck.radius;
-                        let ny = (oy + t * d[1]) / puck.radius;
-                        let lambert = (nx * LIGHT_XY[0] + ny * LIGHT_XY[1]).max(0.0);
-                        let s = 0.55 + 0.45 * lambert;
-                        best_t = t;
-                        rgb = Some(puck_rgb.map(|c| c * s));
+            for (object, colour) in &obstacles {
+                let hit = match object.footprint {
+                    Footprint::Box { half_xy } => {
+                        hit_box(&origin, &d, object.center_xy, half_xy, object.height)
                     }
+                    Footprint::Cylinder { radius } => {
+                        hit_cylinder(&origin, &d, object.center_xy, radius, object.height)
+                    }
+                };
+                if let Some((t, shade)) = hit
+                    && t < best_t
+                {
+                    best_t = t;
+                    rgb = Some(colour.map(|c| c * shade));
                 }
             }
             // Table plane z = 0.
             if d[2] < 0.0 && o.z > 0.0 {
                 let t = -o.z / d[2];
                 if t < best_t {
+                    best_t = t;
                     rgb = Some(shader.colour(o.x + t * d[0], o.y + t * d[1], &mut cache));
                 }
+            }
+            if let Some(depth) = depth.as_deref_mut() {
+                depth[j * w + i] = if rgb.is_some() { best_t as f32 } else { 0.0 };
             }
             match rgb {
                 Some(c) => {
@@ -581,6 +719,66 @@ mod tests {
             encode_jpeg(&img, k.width, k.height, 0),
             Err(SimError::JpegQuality { quality: 0 })
         ));
+    }
+
+    #[test]
+    fn depth_is_z_along_the_optical_axis_of_the_nearest_hit() {
+        let k = Intrinsics::default();
+        let s = plane_only_scene(2);
+        let pose = camera_pose(&Point3::new(0.01, -0.02, 0.3), 0.4, 1.0);
+        let (rgb, depth) = render_with_depth(&s, &pose, &k);
+        assert_eq!(rgb, render(&s, &pose, &k), "colour is the plain render's");
+        let camera_from_world = pose.inverse();
+        let mut sky = 0;
+        for j in (0..k.height).step_by(7) {
+            for i in (0..k.width).step_by(7) {
+                let z = depth[(j * k.width + i) as usize];
+                // The table point on this pixel's ray, by plane intersection in the world.
+                let ray = pose.rotation * k.ray(f64::from(i) + 0.5, f64::from(j) + 0.5);
+                if ray.z >= 0.0 {
+                    assert_eq!(z, 0.0, "sky has no reading");
+                    sky += 1;
+                    continue;
+                }
+                let hit = pose.translation.vector + ray * (-pose.translation.vector.z / ray.z);
+                let expected = (camera_from_world * Point3::from(hit)).z;
+                assert!((f64::from(z) - expected).abs() < 1e-6 * expected, "({i}, {j})");
+            }
+        }
+        assert_eq!(sky, 0, "this camera sees only table");
+    }
+
+    #[test]
+    fn push_3d_objects_occlude_by_nearest_hit() {
+        use crate::sim::scene::{Footprint, PuckShape, StaticObject};
+        let k = Intrinsics::default();
+        let mut s = Scene::new_push(0);
+        s.puck.center_xy = [0.2, 0.0];
+        s.puck.shape = PuckShape::Box;
+        s.puck.height = 0.05;
+        // Camera on the x axis looking along +x, slightly down: the box straight ahead.
+        let pose = camera_pose(&Point3::new(0.0, 0.0, 0.1), 0.0, 0.3);
+        let puck_px = k.project(&(pose.inverse() * Point3::new(0.2 - 0.03, 0.0, 0.025)))
+            .expect("in front");
+        let (i, j) = (puck_px[0] as usize, puck_px[1] as usize);
+        let (rgb, depth) = render_with_depth(&s, &pose, &k);
+        let seen = pixel(&rgb, &k, i, j);
+        // The box's near face is -x, which the light (0.6, 0.8) leaves unlit: 0.55 x red.
+        assert_eq!(seen, PUCK_COLOUR.map(|c| (c as f64 / 255.0 * 0.55 * 255.0 + 0.5) as u8));
+        let z_face = f64::from(depth[j * k.width as usize + i]);
+        // The near face is the plane x = 0.17; the pixel's ray meets it at camera z below.
+        assert!(z_face > 0.16 && z_face < 0.2, "{z_face}");
+        // A tall cylinder between camera and box hides it, and is nearer.
+        s.obstacles.push(StaticObject {
+            footprint: Footprint::Cylinder { radius: 0.03 },
+            center_xy: [0.1, 0.0],
+            height: 0.15,
+            colour: [45, 90, 200],
+        });
+        let (rgb, depth) = render_with_depth(&s, &pose, &k);
+        let hidden = pixel(&rgb, &k, i, j);
+        assert!(hidden[2] > hidden[0], "blue cylinder in front: {hidden:?}");
+        assert!(f64::from(depth[j * k.width as usize + i]) < 0.1);
     }
 
     #[test]

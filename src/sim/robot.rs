@@ -23,6 +23,7 @@ use super::record::{
 use super::{
     ExpertOptions, LiveSimError, Scene, SplitMix64, StartSpread, encode_jpeg, render, start_pose,
 };
+use super::scene::SceneKind;
 use crate::clock::wall_clock_nanos;
 use crate::codecs::action_json::{self, LoggedAction};
 use crate::codecs::{CompressedImageMsg, Message, RawImageMsg};
@@ -64,6 +65,8 @@ pub struct RobotOptions {
     /// Execution noise: every move lands off its commanded camera position by a Gaussian
     /// of this standard deviation per axis (m), drawn from the episode's seed.
     pub noise_m: f64,
+    /// The world every episode runs in.
+    pub scene: SceneKind,
 }
 
 impl RobotOptions {
@@ -90,6 +93,7 @@ impl RobotOptions {
                 scale: EVAL_START_SCALE,
             },
             noise_m: EXECUTION_NOISE_M,
+            scene: SceneKind::PushFlat,
         }
     }
 
@@ -203,6 +207,9 @@ pub struct RobotReport {
     pub first_seed: u64,
     pub start: StartSpread,
     pub noise_m: f64,
+    /// Left out for the flat scene, so reports read as before it had a choice.
+    #[serde(skip_serializing_if = "SceneKind::is_flat")]
+    pub scene: SceneKind,
     pub episodes: Vec<EpisodeReport>,
 }
 
@@ -308,6 +315,7 @@ fn summarize(options: &RobotOptions, episodes: Vec<EpisodeReport>) -> RobotRepor
         first_seed: options.seed,
         start: options.start,
         noise_m: options.noise_m,
+        scene: options.scene,
         episodes,
     }
 }
@@ -522,7 +530,7 @@ fn episode(
     sequence: &mut u64,
 ) -> Result<EpisodeReport, LiveSimError> {
     let seed = options.seed + index;
-    let world = Scene::new_push(seed);
+    let world = Scene::new(options.scene, seed);
     let puck_start = world.puck.center_xy;
     // The first pose the expert would start from for this seed, drawn as `options.start` says.
     let expert = ExpertOptions {

@@ -1,4 +1,6 @@
-//! The synthetic push world: table, puck, target mark, camera model and the plane homography.
+//! The synthetic push world: table, puck, target mark, camera model and the plane homography;
+//! in the push-3d scene also a box as the pushed object and static boxes and cylinders beside
+//! the push path (schemas/sim.md, "The push-3d scene").
 //!
 //! # Conventions
 //!
@@ -59,13 +61,96 @@ impl TableTexture {
     }
 }
 
-/// The pushed object: an upright cylinder standing on the table.
+/// Which push world an episode runs in. Serialized as `push-flat` / `push-3d`; a scene
+/// recorded before push-3d existed has no `kind` and reads as flat.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
+pub enum SceneKind {
+    /// The puck (a 2 cm cylinder) on the textured table, nothing else.
+    #[default]
+    #[serde(rename = "push-flat")]
+    #[value(name = "push-flat")]
+    PushFlat,
+    /// A 4-6 cm box as the pushed object and 2-4 static objects 5-15 cm tall off its path.
+    #[serde(rename = "push-3d")]
+    #[value(name = "push-3d")]
+    Push3d,
+}
+
+impl SceneKind {
+    pub fn is_flat(&self) -> bool {
+        *self == SceneKind::PushFlat
+    }
+
+    /// The name the CLI and the logs use.
+    pub fn name(&self) -> &'static str {
+        match self {
+            SceneKind::PushFlat => "push-flat",
+            SceneKind::Push3d => "push-3d",
+        }
+    }
+}
+
+/// Outline of the pushed object. The contact model (`dynamics`) treats both as the disc of
+/// `Puck::radius`: for the box that is its inscribed circle, exact for a push square on a
+/// face and up to 1.2 cm inside a corner. The fingertip is never drawn, so only the box's
+/// track, not the contact point, is seen.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum PuckShape {
+    /// An upright cylinder of `radius`.
+    #[default]
+    Cylinder,
+    /// A box with a square footprint of half-side `radius`, its faces along the world axes
+    /// (the quasi-static contact never rotates it).
+    Box,
+}
+
+impl PuckShape {
+    pub fn is_cylinder(&self) -> bool {
+        *self == PuckShape::Cylinder
+    }
+}
+
+/// The pushed object, standing on the table.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Puck {
     pub center_xy: [f64; 2],
     pub radius: f64,
     pub height: f64,
-    /// sRGB colour of the top face; the side is this colour shaded.
+    /// sRGB colour of the top face; the sides are this colour shaded.
+    pub colour: [u8; 3],
+    /// Left out of flat scenes, so their logs stay the bytes they were.
+    #[serde(default, skip_serializing_if = "PuckShape::is_cylinder")]
+    pub shape: PuckShape,
+}
+
+/// Footprint of a static object.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Footprint {
+    /// A box with faces along the world axes, half-sides in x and y (m).
+    Box { half_xy: [f64; 2] },
+    /// An upright cylinder (m).
+    Cylinder { radius: f64 },
+}
+
+impl Footprint {
+    /// Radius of the smallest circle about the centre that holds the footprint (m).
+    pub fn bounding_radius(&self) -> f64 {
+        match *self {
+            Footprint::Box { half_xy: [a, b] } => (a * a + b * b).sqrt(),
+            Footprint::Cylinder { radius } => radius,
+        }
+    }
+}
+
+/// A static object standing on the table: drawn (and occluding), never moved.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct StaticObject {
+    pub footprint: Footprint,
+    pub center_xy: [f64; 2],
+    pub height: f64,
+    /// sRGB colour of the top face; the sides are this colour shaded.
     pub colour: [u8; 3],
 }
 
@@ -85,7 +170,40 @@ pub struct Scene {
     /// Outer radius of the target ring (m); the ring is 0.01 m wide and a 0.008 m dot marks the
     /// centre.
     pub target_radius: f64,
+    /// Left out of flat scenes (and absent from logs recorded before push-3d), as is
+    /// `obstacles`.
+    #[serde(default, skip_serializing_if = "SceneKind::is_flat")]
+    pub kind: SceneKind,
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub obstacles: Vec<StaticObject>,
 }
+
+/// RNG stream of the push-3d additions (box height, static objects), apart from the layout's
+/// (1) and the texture's (2), so a push-3d scene has the flat scene's puck, target and table.
+pub const PUSH_3D_STREAM: u64 = 3;
+/// Height range of the pushed box in push-3d (m).
+pub const BOX_HEIGHT_RANGE_M: (f64, f64) = (0.04, 0.06);
+/// Height range of the static objects (m).
+pub const OBSTACLE_HEIGHT_RANGE_M: (f64, f64) = (0.05, 0.15);
+/// Range of a static object's half-side or radius (m).
+pub const OBSTACLE_HALF_RANGE_M: (f64, f64) = (0.015, 0.04);
+/// No static object comes within this distance of the push corridor (the segment from the
+/// expert's pre-push pose behind the puck to past the target, see [`Scene::push_corridor`]):
+/// the box's half-width, the teleoperator's sideways aim error and the camera's sideways
+/// reach, with room to spare (m).
+pub const CORRIDOR_CLEARANCE_M: f64 = 0.07;
+/// Static objects in view are what push-3d is for: each is placed within this distance
+/// beyond the clearance, beside the corridor (m).
+pub const OBSTACLE_SPREAD_M: f64 = 0.10;
+/// Colours of the static objects: blue, yellow, purple, cyan, off-white; none is the box's
+/// red, the target's green or the table's warm grey.
+pub const OBSTACLE_COLOURS: [[u8; 3]; 5] = [
+    [45, 90, 200],
+    [225, 190, 40],
+    [130, 60, 170],
+    [40, 170, 190],
+    [225, 222, 210],
+];
 
 impl Scene {
     /// A push task drawn from `seed`: the puck centre uniform in the inner 0.4 m square, the
@@ -124,10 +242,120 @@ impl Scene {
                 radius: PUCK_RADIUS_M,
                 height: PUCK_HEIGHT_M,
                 colour: PUCK_COLOUR,
+                shape: PuckShape::Cylinder,
             },
             target_xy,
             target_radius: TARGET_RADIUS_M,
+            kind: SceneKind::PushFlat,
+            obstacles: Vec::new(),
         }
+    }
+
+    /// The task of `seed` in the world `kind` names: [`Scene::new_push`] for flat;
+    /// [`Scene::new_push_3d`] for push-3d.
+    pub fn new(kind: SceneKind, seed: u64) -> Scene {
+        match kind {
+            SceneKind::PushFlat => Scene::new_push(seed),
+            SceneKind::Push3d => Scene::new_push_3d(seed),
+        }
+    }
+
+    /// The push-3d task of `seed`: the flat task's puck position and target (rounded, see
+    /// below) and table, the puck
+    /// a box of half-side [`PUCK_RADIUS_M`] and height in [`BOX_HEIGHT_RANGE_M`], and 2 to 4
+    /// static boxes or cylinders beside the push corridor, clear of it by
+    /// [`CORRIDOR_CLEARANCE_M`], of each other by 1 cm, inside the table square.
+    ///
+    /// Every length of the scene that reaches the renderer from the log's JSON (the puck's
+    /// start and the target, the box height, the static objects) is rounded to [`ROUND_TRIP_M`], so it reads back
+    /// as the same f64 and the `render` synthesizer redraws the recorded frames exactly.
+    pub fn new_push_3d(seed: u64) -> Scene {
+        let mut scene = Scene::new_push(seed);
+        let mut rng = SplitMix64::derive(seed, PUSH_3D_STREAM);
+        scene.kind = SceneKind::Push3d;
+        scene.target_xy = scene.target_xy.map(round_trip);
+        scene.puck.center_xy = scene.puck.center_xy.map(round_trip);
+        scene.puck.shape = PuckShape::Box;
+        scene.puck.height = round_trip(rng.uniform(BOX_HEIGHT_RANGE_M.0, BOX_HEIGHT_RANGE_M.1));
+        let count = 2 + (rng.next_u64() % 3) as usize;
+        let (a, b) = scene.push_corridor();
+        let (ux, uy) = {
+            let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
+            let len = (dx * dx + dy * dy).sqrt().max(1e-12);
+            (dx / len, dy / len)
+        };
+        let (lo, hi) = OBSTACLE_HALF_RANGE_M;
+        // Rejection sampling with a cap keeps it total; the table has room for four objects
+        // beside any corridor, so the cap is never what ends it in practice (tested below).
+        for _ in 0..2000 {
+            if scene.obstacles.len() == count {
+                break;
+            }
+            let footprint = if rng.next_u64() % 2 == 0 {
+                Footprint::Box {
+                    half_xy: [round_trip(rng.uniform(lo, hi)), round_trip(rng.uniform(lo, hi))],
+                }
+            } else {
+                Footprint::Cylinder {
+                    radius: round_trip(rng.uniform(lo, hi)),
+                }
+            };
+            let height = round_trip(rng.uniform(OBSTACLE_HEIGHT_RANGE_M.0, OBSTACLE_HEIGHT_RANGE_M.1));
+            let colour = OBSTACLE_COLOURS[(rng.next_u64() % OBSTACLE_COLOURS.len() as u64) as usize];
+            // A point along the corridor (a little past either end), then out to one side.
+            let along = rng.uniform(-0.1, 1.1);
+            let side = if rng.next_u64() % 2 == 0 { 1.0 } else { -1.0 };
+            let rho = footprint.bounding_radius();
+            let out = CORRIDOR_CLEARANCE_M + rho + rng.uniform(0.0, OBSTACLE_SPREAD_M);
+            let c = [
+                round_trip(a[0] + along * (b[0] - a[0]) - side * uy * out),
+                round_trip(a[1] + along * (b[1] - a[1]) + side * ux * out),
+            ];
+            let candidate = StaticObject {
+                footprint,
+                center_xy: c,
+                height,
+                colour,
+            };
+            if scene.obstacle_fits(&candidate) {
+                scene.obstacles.push(candidate);
+            }
+        }
+        scene
+    }
+
+    /// The segment the push sweeps (world x, y, m): from behind the puck, where the expert's
+    /// camera comes down (0.15 m back along the push line: the fingertip's stand-off plus the
+    /// camera's 5 cm behind it, with margin), to 5 cm past the target centre.
+    pub fn push_corridor(&self) -> ([f64; 2], [f64; 2]) {
+        let p = self.puck.center_xy;
+        let t = self.target_xy;
+        let (dx, dy) = (t[0] - p[0], t[1] - p[1]);
+        let len = (dx * dx + dy * dy).sqrt();
+        let (ux, uy) = if len > 1e-12 {
+            (dx / len, dy / len)
+        } else {
+            (1.0, 0.0)
+        };
+        (
+            [p[0] - 0.15 * ux, p[1] - 0.15 * uy],
+            [t[0] + 0.05 * ux, t[1] + 0.05 * uy],
+        )
+    }
+
+    /// Whether a static object clears the corridor, the other static objects and the table's
+    /// edge.
+    pub fn obstacle_fits(&self, o: &StaticObject) -> bool {
+        let rho = o.footprint.bounding_radius();
+        let c = o.center_xy;
+        let inside = c[0].abs() + rho <= TABLE_HALF_EXTENT_M && c[1].abs() + rho <= TABLE_HALF_EXTENT_M;
+        let (a, b) = self.push_corridor();
+        let clear = distance_to_segment(c, a, b) >= CORRIDOR_CLEARANCE_M + rho;
+        let apart = self.obstacles.iter().all(|other| {
+            let (dx, dy) = (other.center_xy[0] - c[0], other.center_xy[1] - c[1]);
+            (dx * dx + dy * dy).sqrt() >= rho + other.footprint.bounding_radius() + 0.01
+        });
+        inside && clear && apart
     }
 
     /// Distance from the puck centre to the target centre (m).
@@ -136,6 +364,30 @@ impl Scene {
         let dy = self.target_xy[1] - self.puck.center_xy[1];
         (dx * dx + dy * dy).sqrt()
     }
+}
+
+/// The grid push-3d's lengths are rounded to (m): 0.01 mm, far below a pixel.
+pub const ROUND_TRIP_M: f64 = 1e-5;
+
+/// `x` rounded to [`ROUND_TRIP_M`]. Such a value prints in a few digits and JSON parsing
+/// (`serde_json` builds a short decimal as one correctly rounded division) gives back the
+/// same f64, which a 17-digit value does not promise without `float_roundtrip`.
+fn round_trip(x: f64) -> f64 {
+    (x * 1e5).round() / 1e5
+}
+
+/// Distance from point `p` to the segment from `a` to `b` (2D, m).
+pub fn distance_to_segment(p: [f64; 2], a: [f64; 2], b: [f64; 2]) -> f64 {
+    let (abx, aby) = (b[0] - a[0], b[1] - a[1]);
+    let (apx, apy) = (p[0] - a[0], p[1] - a[1]);
+    let len2 = abx * abx + aby * aby;
+    let s = if len2 > 0.0 {
+        ((apx * abx + apy * aby) / len2).clamp(0.0, 1.0)
+    } else {
+        0.0
+    };
+    let (dx, dy) = (apx - s * abx, apy - s * aby);
+    (dx * dx + dy * dy).sqrt()
 }
 
 /// Rotation `world_from_camera` of a roll-free camera: optical axis (camera z) with heading
@@ -204,6 +456,56 @@ mod tests {
         }
         assert_eq!(Scene::new_push(5), Scene::new_push(5));
         assert_ne!(Scene::new_push(5), Scene::new_push(6));
+    }
+
+    #[test]
+    fn push_3d_scenes_keep_their_objects_off_the_push_path() {
+        for seed in 0..300 {
+            let s = Scene::new_push_3d(seed);
+            let flat = Scene::new_push(seed);
+            assert!((s.puck.center_xy[0] - flat.puck.center_xy[0]).abs() <= ROUND_TRIP_M);
+            assert!((s.puck.center_xy[1] - flat.puck.center_xy[1]).abs() <= ROUND_TRIP_M);
+            assert!((s.target_xy[0] - flat.target_xy[0]).abs() <= ROUND_TRIP_M);
+            assert!((s.target_xy[1] - flat.target_xy[1]).abs() <= ROUND_TRIP_M);
+            assert_eq!(s.table, flat.table);
+            assert_eq!(s.puck.shape, PuckShape::Box);
+            assert!((0.04..=0.06).contains(&s.puck.height), "seed {seed}");
+            assert!((2..=4).contains(&s.obstacles.len()), "seed {seed}: {}", s.obstacles.len());
+            let (a, b) = s.push_corridor();
+            for (n, o) in s.obstacles.iter().enumerate() {
+                assert!((0.05..=0.15).contains(&o.height));
+                let rho = o.footprint.bounding_radius();
+                assert!(distance_to_segment(o.center_xy, a, b) >= CORRIDOR_CLEARANCE_M + rho);
+                assert!(o.center_xy[0].abs() + rho <= TABLE_HALF_EXTENT_M);
+                assert!(o.center_xy[1].abs() + rho <= TABLE_HALF_EXTENT_M);
+                for other in &s.obstacles[..n] {
+                    let d = ((o.center_xy[0] - other.center_xy[0]).powi(2)
+                        + (o.center_xy[1] - other.center_xy[1]).powi(2))
+                    .sqrt();
+                    assert!(d >= rho + other.footprint.bounding_radius(), "seed {seed}");
+                }
+            }
+        }
+        assert_eq!(Scene::new_push_3d(7), Scene::new_push_3d(7));
+        assert_eq!(Scene::new(SceneKind::PushFlat, 7), Scene::new_push(7));
+    }
+
+    #[test]
+    fn flat_scenes_serialize_as_before_and_old_scenes_read_as_flat() {
+        let flat = serde_json::to_string(&Scene::new_push(3)).expect("serializes");
+        assert!(!flat.contains("kind") && !flat.contains("obstacles") && !flat.contains("shape"));
+        let back: Scene = serde_json::from_str(&flat).expect("reads");
+        assert_eq!((back.kind, back.obstacles.len()), (SceneKind::PushFlat, 0));
+        assert_eq!(back.puck.shape, PuckShape::Cylinder);
+        let three = Scene::new_push_3d(3);
+        let json = serde_json::to_string(&three).expect("serializes");
+        assert!(json.contains("\"kind\":\"push-3d\""), "{json}");
+        // Byte-exact redraws need the scene back bit for bit.
+        for seed in 0..50 {
+            let three = Scene::new_push_3d(seed);
+            let json = serde_json::to_string(&three).expect("serializes");
+            assert_eq!(serde_json::from_str::<Scene>(&json).expect("reads"), three);
+        }
     }
 
     #[test]

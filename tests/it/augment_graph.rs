@@ -29,6 +29,8 @@ fn record_log(dir: &Path, seed: u64) -> (PathBuf, Scene, Vec<dmdflow::sim::DemoF
         jpeg_quality: 95,
         play_steps: None,
         expert: ExpertOptions::default(),
+        scene: Default::default(),
+        depth: false,
     };
     record::record(&options).unwrap();
     let (scene, demo) = record::episode(&options).unwrap();

@@ -44,6 +44,7 @@ mod reference_finetune;
 mod runtime_run;
 mod shard_python_reader;
 mod shm_live;
+mod sim_depth_warp;
 mod sim_loop;
 mod torch_policy;
 mod train_policy;

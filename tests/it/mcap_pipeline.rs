@@ -31,6 +31,8 @@ fn record_log(dir: &Path, seed: u64) -> PathBuf {
         jpeg_quality: 95,
         play_steps: None,
         expert: ExpertOptions::default(),
+        scene: Default::default(),
+        depth: false,
     };
     record::record(&options).unwrap();
     out
@@ -187,6 +189,8 @@ fn the_shipped_fixture_is_the_recorder_output_for_its_seed() {
         jpeg_quality: 90,
         play_steps: None,
         expert: ExpertOptions::default(),
+        scene: Default::default(),
+        depth: false,
     };
     record::record(&options).unwrap();
     let fixture = Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/push_demo.mcap");

@@ -40,6 +40,8 @@ fn record_at(dir: &Path, name: &str, rate_hz: f64) -> (PathBuf, Vec<DemoFrame>) 
             rate_hz,
             ..ExpertOptions::default()
         },
+        scene: Default::default(),
+        depth: false,
     };
     record::record(&options).unwrap();
     let (_, demo) = record::episode(&options).unwrap();
@@ -746,6 +748,8 @@ fn a_rectified_fisheye_rendering_matches_the_pinhole_rendering_of_the_scene() {
         jpeg_quality: 90,
         play_steps: None,
         expert: ExpertOptions::default(),
+        scene: Default::default(),
+        depth: false,
     })
     .unwrap();
     let cam = fisheye();
@@ -810,6 +814,8 @@ fn imported_fisheye_log(dir: &Path) -> (Scene, PathBuf) {
         jpeg_quality: 95,
         play_steps: None,
         expert: ExpertOptions::default(),
+        scene: Default::default(),
+        depth: false,
     };
     let (scene, demo) = record::episode(&options).unwrap();
     let cam = fisheye();

@@ -22,6 +22,8 @@ fn options(out: PathBuf, seed: u64) -> RecordOptions {
         jpeg_quality: 95,
         play_steps: None,
         expert: ExpertOptions::default(),
+        scene: Default::default(),
+        depth: false,
     }
 }
 

@@ -162,6 +162,10 @@ pub struct ExperimentArgs {
     /// Evaluation start spread relative to the demos' (`sim eval --start-scale`).
     #[arg(long, default_value_t = crate::sim::robot::EVAL_START_SCALE)]
     pub start_scale: f64,
+    /// The world of demos and evaluation (`sim record --scene`, `sim eval --scene`). Give
+    /// each scene its own `--out`: recorded demos are kept by file name.
+    #[arg(long, value_enum, default_value_t = crate::sim::SceneKind::PushFlat)]
+    pub scene: crate::sim::SceneKind,
     /// Camera image size of demos and evaluation. The policy sees a 64 px square either way;
     /// a closed-loop frame at 160x120 took 10.5 ms against 17 ms at 320x240 (rendering, JPEG
     /// and decode; measured), which keeps three replicates inside the time budget.
@@ -435,6 +439,8 @@ fn demo_options(args: &ExperimentArgs, out: &Path, seed: u64) -> RecordOptions {
             teleop: Some(TELEOP),
             ..ExpertOptions::default()
         },
+        scene: args.scene,
+        depth: false,
     }
 }
 
@@ -577,6 +583,8 @@ fn eval_command(
         .arg(args.noise_m.to_string())
         .arg("--start-scale")
         .arg(args.start_scale.to_string())
+        .arg("--scene")
+        .arg(args.scene.name())
         .arg("--report")
         .arg(dir.join("eval.json"));
     (command, vec![service])

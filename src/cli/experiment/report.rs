@@ -172,6 +172,7 @@ fn settings(
         "lr": args.lr(),
         "eval_noise_m": args.noise_m,
         "eval_start_scale": args.start_scale,
+        "scene": args.scene.name(),
         "demo_start_scale": 1.0,
         "teleop": TELEOP,
         "augment_set": args.augment_set,

@@ -10,7 +10,7 @@
 //! what [`reproject`] runs; [`reproject_splat`] stays for the comparison (the numbers are in
 //! [`Method`]'s doc).
 
-use nalgebra::{Isometry3, Point3};
+use nalgebra::Isometry3;
 
 use crate::augment::warp::Warped;
 use crate::frame::Intrinsics;
@@ -186,8 +186,16 @@ const NEAR_M: f64 = 1e-6;
 fn lift(depth: &[f32], k: &Intrinsics, t_from_tilde: &Isometry3<f64>) -> Lifted {
     let (w, h) = (k.width as usize, k.height as usize);
     let tilde_from_t = t_from_tilde.inverse();
-    let r = tilde_from_t.rotation.to_rotation_matrix().into_inner();
-    let tr = tilde_from_t.translation.vector;
+    // Plain arrays in the per-pixel loop: the same products nalgebra would form, without
+    // its generic indexing in builds that leave dependencies unoptimised.
+    let m = tilde_from_t.rotation.to_rotation_matrix().into_inner();
+    let r = [
+        [m[(0, 0)], m[(0, 1)], m[(0, 2)]],
+        [m[(1, 0)], m[(1, 1)], m[(1, 2)]],
+        [m[(2, 0)], m[(2, 1)], m[(2, 2)]],
+    ];
+    let tv = tilde_from_t.translation.vector;
+    let tr = [tv.x, tv.y, tv.z];
     let (inv_fx, inv_fy) = (1.0 / k.fx, 1.0 / k.fy);
     let mut points = vec![[0.0; 3]; w * h];
     let mut ok = vec![false; w * h];
@@ -204,16 +212,20 @@ fn lift(depth: &[f32], k: &Intrinsics, t_from_tilde: &Isometry3<f64>) -> Lifted 
             source_z[p] = z;
             let a = (i as f64 + 0.5 - k.cx) * inv_fx;
             // X_t = z (a, b, 1); X_tilde = R X_t + t.
-            let x = Point3::new(a * z, b * z, z);
-            let xt = r * x.coords + tr;
-            if xt.z <= NEAR_M {
+            let x = [a * z, b * z, z];
+            let xt = [
+                r[0][0] * x[0] + r[0][1] * x[1] + r[0][2] * x[2] + tr[0],
+                r[1][0] * x[0] + r[1][1] * x[1] + r[1][2] * x[2] + tr[1],
+                r[2][0] * x[0] + r[2][1] * x[1] + r[2][2] * x[2] + tr[2],
+            ];
+            if xt[2] <= NEAR_M {
                 continue;
             }
-            let inv_z = 1.0 / xt.z;
+            let inv_z = 1.0 / xt[2];
             points[p] = [
-                k.fx * xt.x * inv_z + k.cx - 0.5,
-                k.fy * xt.y * inv_z + k.cy - 0.5,
-                xt.z,
+                k.fx * xt[0] * inv_z + k.cx - 0.5,
+                k.fy * xt[1] * inv_z + k.cy - 0.5,
+                xt[2],
             ];
             ok[p] = true;
         }
@@ -250,7 +262,9 @@ fn floor_i64(x: f64) -> i64 {
 /// The mesh: each 2 x 2 block of source pixel centres is two triangles, drawn where all three
 /// corners have readings on one surface. A target pixel centre inside a triangle (edges
 /// included, so neighbouring triangles leave no crack) takes the barycentric blend of the
-/// corners' colours and depth, if nearer than what is there.
+/// corners' colours and depth, if nearer than what is there. Blocks are visited as a whole:
+/// at the small perturbations DMD makes, a block's bounding box holds about one target pixel
+/// centre, so one box for both triangles halves the set-up.
 fn rasterise_mesh(rgb: &[u8], lifted: &Lifted, k: &Intrinsics) -> Warped {
     let (w, h) = (k.width as usize, k.height as usize);
     let mut out = vec![0u8; w * h * 3];
@@ -262,54 +276,46 @@ fn rasterise_mesh(rgb: &[u8], lifted: &Lifted, k: &Intrinsics) -> Warped {
             let p10 = p00 + 1;
             let p01 = p00 + w;
             let p11 = p01 + 1;
-            for tri in [[p00, p10, p01], [p10, p11, p01]] {
-                if !(lifted.ok[tri[0]] && lifted.ok[tri[1]] && lifted.ok[tri[2]]) {
-                    continue;
+            let drawable = |tri: [usize; 3]| {
+                lifted.ok[tri[0]]
+                    && lifted.ok[tri[1]]
+                    && lifted.ok[tri[2]]
+                    && continuous(tri.map(|p| lifted.source_z[p]))
+            };
+            let upper = [p00, p10, p01];
+            let lower = [p10, p11, p01];
+            let tris = [drawable(upper), drawable(lower)];
+            if !tris[0] && !tris[1] {
+                continue;
+            }
+            // The box of the corners the drawable triangles use.
+            let (mut lo_x, mut hi_x, mut lo_y, mut hi_y) =
+                (f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY);
+            for (tri, draw) in [upper, lower].iter().zip(tris) {
+                if draw {
+                    for &p in tri {
+                        let [x, y, _] = lifted.points[p];
+                        lo_x = lo_x.min(x);
+                        hi_x = hi_x.max(x);
+                        lo_y = lo_y.min(y);
+                        hi_y = hi_y.max(y);
+                    }
                 }
-                let sz = tri.map(|p| lifted.source_z[p]);
-                if !continuous(sz) {
-                    continue;
-                }
-                let [a, b, c] = tri.map(|p| lifted.points[p]);
-                // Twice the signed area; the orientation flips only if the view mirrors,
-                // which a rigid move of a camera in front of the surface cannot do, but
-                // either sign is handled.
-                let area = (b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0]);
-                if area.abs() < 1e-12 {
-                    continue;
-                }
-                let inv_area = 1.0 / area;
-                let x0 = ceil_i64(a[0].min(b[0]).min(c[0])).max(0);
-                let x1 = floor_i64(a[0].max(b[0]).max(c[0])).min(max_x);
-                let y0 = ceil_i64(a[1].min(b[1]).min(c[1])).max(0);
-                let y1 = floor_i64(a[1].max(b[1]).max(c[1])).min(max_y);
-                for y in y0..=y1 {
-                    let py = y as f64;
-                    for x in x0..=x1 {
-                        let px = x as f64;
-                        // Barycentric weights of a and b (c gets the rest); sample space has
-                        // pixel centres at integers, so (x, y) is the target centre.
-                        let wa =
-                            ((b[0] - px) * (c[1] - py) - (b[1] - py) * (c[0] - px)) * inv_area;
-                        let wb =
-                            ((c[0] - px) * (a[1] - py) - (c[1] - py) * (a[0] - px)) * inv_area;
-                        let wc = 1.0 - wa - wb;
-                        // A hair of slack so a centre on a shared edge is not lost to rounding.
-                        const EDGE: f64 = -1e-9;
-                        if wa < EDGE || wb < EDGE || wc < EDGE {
-                            continue;
-                        }
-                        let q = y as usize * w + x as usize;
-                        let z = wa * a[2] + wb * b[2] + wc * c[2];
-                        if z >= zbuf[q] {
-                            continue;
-                        }
-                        zbuf[q] = z;
-                        for ch in 0..3 {
-                            let v = wa * f64::from(rgb[tri[0] * 3 + ch])
-                                + wb * f64::from(rgb[tri[1] * 3 + ch])
-                                + wc * f64::from(rgb[tri[2] * 3 + ch]);
-                            out[q * 3 + ch] = (v + 0.5).clamp(0.0, 255.0) as u8;
+            }
+            let x0 = ceil_i64(lo_x).max(0);
+            let x1 = floor_i64(hi_x).min(max_x);
+            let y0 = ceil_i64(lo_y).max(0);
+            let y1 = floor_i64(hi_y).min(max_y);
+            if x0 > x1 || y0 > y1 {
+                continue;
+            }
+            for y in y0..=y1 {
+                for x in x0..=x1 {
+                    let q = y as usize * w + x as usize;
+                    for (tri, draw) in [upper, lower].iter().zip(tris) {
+                        if draw && shade(rgb, lifted, *tri, x as f64, y as f64, q, &mut out, &mut zbuf)
+                        {
+                            break;
                         }
                     }
                 }
@@ -317,6 +323,50 @@ fn rasterise_mesh(rgb: &[u8], lifted: &Lifted, k: &Intrinsics) -> Warped {
         }
     }
     finish(out, &zbuf)
+}
+
+/// Draws target pixel `q` (centre at sample-space (px, py)) from triangle `tri` if its centre
+/// is inside (edges included) and nearer than what is there; whether it was inside.
+#[inline(always)]
+#[allow(clippy::too_many_arguments, reason = "the hot loop's state, kept in registers")]
+fn shade(
+    rgb: &[u8],
+    lifted: &Lifted,
+    tri: [usize; 3],
+    px: f64,
+    py: f64,
+    q: usize,
+    out: &mut [u8],
+    zbuf: &mut [f64],
+) -> bool {
+    let [a, b, c] = tri.map(|p| lifted.points[p]);
+    // Twice the signed area; the orientation flips only if the view mirrors, which a rigid
+    // move of a camera in front of the surface cannot do, but either sign is handled.
+    let area = (b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0]);
+    if area.abs() < 1e-12 {
+        return false;
+    }
+    let inv_area = 1.0 / area;
+    // Barycentric weights of a and b (c gets the rest).
+    let wa = ((b[0] - px) * (c[1] - py) - (b[1] - py) * (c[0] - px)) * inv_area;
+    let wb = ((c[0] - px) * (a[1] - py) - (c[1] - py) * (a[0] - px)) * inv_area;
+    let wc = 1.0 - wa - wb;
+    // A hair of slack so a centre on a shared edge is not lost to rounding.
+    const EDGE: f64 = -1e-9;
+    if wa < EDGE || wb < EDGE || wc < EDGE {
+        return false;
+    }
+    let z = wa * a[2] + wb * b[2] + wc * c[2];
+    if z < zbuf[q] {
+        zbuf[q] = z;
+        for ch in 0..3 {
+            let v = wa * f64::from(rgb[tri[0] * 3 + ch])
+                + wb * f64::from(rgb[tri[1] * 3 + ch])
+                + wc * f64::from(rgb[tri[2] * 3 + ch]);
+            out[q * 3 + ch] = (v + 0.5).clamp(0.0, 255.0) as u8;
+        }
+    }
+    true
 }
 
 /// Validity from a z-buffer: covered where something was drawn.

@@ -291,7 +291,7 @@ impl Scene {
             if scene.obstacles.len() == count {
                 break;
             }
-            let footprint = if rng.next_u64() % 2 == 0 {
+            let footprint = if rng.next_u64().is_multiple_of(2) {
                 Footprint::Box {
                     half_xy: [round_trip(rng.uniform(lo, hi)), round_trip(rng.uniform(lo, hi))],
                 }
@@ -304,7 +304,7 @@ impl Scene {
             let colour = OBSTACLE_COLOURS[(rng.next_u64() % OBSTACLE_COLOURS.len() as u64) as usize];
             // A point along the corridor (a little past either end), then out to one side.
             let along = rng.uniform(-0.1, 1.1);
-            let side = if rng.next_u64() % 2 == 0 { 1.0 } else { -1.0 };
+            let side = if rng.next_u64().is_multiple_of(2) { 1.0 } else { -1.0 };
             let rho = footprint.bounding_radius();
             let out = CORRIDOR_CLEARANCE_M + rho + rng.uniform(0.0, OBSTACLE_SPREAD_M);
             let c = [

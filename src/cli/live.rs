@@ -15,6 +15,7 @@ use crate::clock::wall_clock_nanos;
 use crate::models::policy::Policy;
 use crate::models::runtime::Device;
 use crate::ops::action_guard;
+use crate::sim::SceneKind;
 use crate::sim::StartSpread;
 use crate::sim::robot::{self, RobotOptions, RobotReport, quantile};
 use crate::transport::shm::{ShmEncoding, ShmHeader, ShmPublisher, ShmSubscriber};
@@ -77,6 +78,10 @@ pub struct RobotArgs {
     /// episode's `min_puck_to_target_m` still gives the judge's verdict at any radius.
     #[arg(long)]
     pub no_stop: bool,
+    /// The world: push-flat (the 2 cm puck on the table) or push-3d (a 4-6 cm box to push
+    /// and 2-4 static objects 5-15 cm tall beside its path; schemas/sim.md).
+    #[arg(long, value_enum, default_value_t = SceneKind::PushFlat)]
+    pub scene: SceneKind,
     /// Print the report as JSON.
     #[arg(long)]
     pub json: bool,
@@ -103,6 +108,7 @@ impl RobotArgs {
             stop_on_success: !self.no_stop,
             action_timeout_secs: self.action_timeout_secs,
             noise_m: self.noise_m,
+            scene: self.scene,
             start: if self.start_anywhere {
                 StartSpread::Anywhere
             } else {

@@ -127,8 +127,9 @@ enum Command {
         #[command(subcommand)]
         command: SimCommand,
     },
-    /// Measure the live path: frame publish to action receive through a live graph and the
-    /// simulated robot, the policy's inference alone, and the transport for 64 KiB and 6 MiB.
+    /// Measure the live path (frame publish to action receive through a live graph and the
+    /// simulated robot, the policy's inference alone, the transport for 64 KiB and 6 MiB), or
+    /// the synthesizers against the exact render (`bench depth-warp`).
     Bench {
         #[command(subcommand)]
         command: BenchCommand,
@@ -191,6 +192,14 @@ enum SimCommand {
         /// target in view. Without it the start is anywhere over the table (schemas/sim.md).
         #[arg(long, value_name = "SCALE")]
         start_scale: Option<f64>,
+        /// The world: push-flat (the 2 cm puck on the table) or push-3d (a 4-6 cm box to
+        /// push and 2-4 static objects 5-15 cm tall beside its path; schemas/sim.md).
+        #[arg(long, value_enum, default_value_t = crate::sim::SceneKind::PushFlat)]
+        scene: crate::sim::SceneKind,
+        /// Also write each frame's depth on /camera/depth (16UC1 millimetres, 0 for no
+        /// reading, aligned to the colour image; schemas/conventions.md, "Depth").
+        #[arg(long)]
+        depth: bool,
     },
     /// Publish the scene's camera frames over iceoryx2 shared memory at a set rate, as a live
     /// camera process does (RGB8, the expert's episode, stamped with the wall clock).
@@ -254,6 +263,9 @@ fn dispatch(cli: &Cli) -> anyhow::Result<u8> {
         }
         Command::Sim { command } => sim(command, quiet),
         Command::Bench {
+            command: BenchCommand::DepthWarp(args),
+        } => bench::depth_warp(args),
+        Command::Bench {
             command: BenchCommand::Live(args),
         } => live::bench_live(args),
         Command::Inspect { file, json } => inspect::inspect(file, *json),
@@ -294,6 +306,8 @@ fn sim(command: &SimCommand, quiet: bool) -> anyhow::Result<u8> {
             rate_hz,
             play_steps,
             start_scale,
+            scene,
+            depth,
         } => {
             let options = crate::sim::record::RecordOptions {
                 out: out.clone(),
@@ -309,6 +323,8 @@ fn sim(command: &SimCommand, quiet: bool) -> anyhow::Result<u8> {
                     }),
                     ..crate::sim::ExpertOptions::default()
                 },
+                scene: *scene,
+                depth: *depth,
             };
             sim_record(&options, quiet)
         }

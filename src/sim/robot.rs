@@ -20,6 +20,7 @@ use serde::Serialize;
 use super::record::{
     CALIBRATION_TOPIC, IMAGE_TOPIC, POSE_TOPIC, calibration_msg, intrinsics, pose_msg,
 };
+use super::scene::SceneKind;
 use super::{
     ExpertOptions, LiveSimError, Scene, SplitMix64, StartSpread, encode_jpeg, render, start_pose,
 };
@@ -65,6 +66,8 @@ pub struct RobotOptions {
     /// Execution noise: every move lands off its commanded camera position by a Gaussian
     /// of this standard deviation per axis (m), drawn from the episode's seed.
     pub noise_m: f64,
+    /// The world every episode runs in.
+    pub scene: SceneKind,
 }
 
 impl RobotOptions {
@@ -91,6 +94,7 @@ impl RobotOptions {
                 scale: EVAL_START_SCALE,
             },
             noise_m: EXECUTION_NOISE_M,
+            scene: SceneKind::PushFlat,
         }
     }
 
@@ -213,6 +217,9 @@ pub struct RobotReport {
     pub stop_on_success: bool,
     pub start: StartSpread,
     pub noise_m: f64,
+    /// Left out for the flat scene, so reports read as before it had a choice.
+    #[serde(skip_serializing_if = "SceneKind::is_flat")]
+    pub scene: SceneKind,
     pub episodes: Vec<EpisodeReport>,
 }
 
@@ -319,6 +326,7 @@ fn summarize(options: &RobotOptions, episodes: Vec<EpisodeReport>) -> RobotRepor
         stop_on_success: options.stop_on_success,
         start: options.start,
         noise_m: options.noise_m,
+        scene: options.scene,
         episodes,
     }
 }
@@ -506,6 +514,7 @@ impl Episode {
                     width: options.width,
                     height: options.height,
                     encoding: "rgb8".into(),
+                    is_bigendian: false,
                     step: options.width * 3,
                     data: payload,
                 })
@@ -535,7 +544,7 @@ impl Episode {
         log_path: Option<PathBuf>,
     ) -> Result<(Episode, [f64; 2]), LiveSimError> {
         let seed = options.seed + index;
-        let world = Scene::new_push(seed);
+        let world = Scene::new(options.scene, seed);
         let puck_start = world.puck.center_xy;
         // The first pose the expert would start from for this seed, drawn as `options.start`
         // says.

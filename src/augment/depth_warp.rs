@@ -289,8 +289,12 @@ fn rasterise_mesh(rgb: &[u8], lifted: &Lifted, k: &Intrinsics) -> Warped {
                 continue;
             }
             // The box of the corners the drawable triangles use.
-            let (mut lo_x, mut hi_x, mut lo_y, mut hi_y) =
-                (f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY);
+            let (mut lo_x, mut hi_x, mut lo_y, mut hi_y) = (
+                f64::INFINITY,
+                f64::NEG_INFINITY,
+                f64::INFINITY,
+                f64::NEG_INFINITY,
+            );
             for (tri, draw) in [upper, lower].iter().zip(tris) {
                 if draw {
                     for &p in tri {
@@ -313,7 +317,10 @@ fn rasterise_mesh(rgb: &[u8], lifted: &Lifted, k: &Intrinsics) -> Warped {
                 for x in x0..=x1 {
                     let q = y as usize * w + x as usize;
                     for (tri, draw) in [upper, lower].iter().zip(tris) {
-                        if draw && shade(rgb, lifted, *tri, x as f64, y as f64, q, &mut out, &mut zbuf)
+                        if draw
+                            && shade(
+                                rgb, lifted, *tri, x as f64, y as f64, q, &mut out, &mut zbuf,
+                            )
                         {
                             break;
                         }
@@ -328,7 +335,10 @@ fn rasterise_mesh(rgb: &[u8], lifted: &Lifted, k: &Intrinsics) -> Warped {
 /// Draws target pixel `q` (centre at sample-space (px, py)) from triangle `tri` if its centre
 /// is inside (edges included) and nearer than what is there; whether it was inside.
 #[inline(always)]
-#[allow(clippy::too_many_arguments, reason = "the hot loop's state, kept in registers")]
+#[expect(
+    clippy::too_many_arguments,
+    reason = "the hot loop's state, kept in registers"
+)]
 fn shade(
     rgb: &[u8],
     lifted: &Lifted,
@@ -567,7 +577,11 @@ mod tests {
         // columns between the square's new right edge and there were hidden: no source.
         assert_eq!(at(19, 12), [0, 0, 250]);
         for i in 16..18 {
-            assert_eq!(out.valid[12 * w + i], 0, "column {i} was hidden in the source");
+            assert_eq!(
+                out.valid[12 * w + i],
+                0,
+                "column {i} was hidden in the source"
+            );
         }
         // Above the square the wall is whole.
         assert_eq!(at(14, 4), [0, 0, 250]);

@@ -552,7 +552,10 @@ fn bench_depth_warp(args: &DepthWarpBenchArgs) -> anyhow::Result<u8> {
     if args.splat {
         synths.push(Synth::Depth(Method::Splat));
     }
-    for scene in [crate::sim::SceneKind::Push3d, crate::sim::SceneKind::PushFlat] {
+    for scene in [
+        crate::sim::SceneKind::Push3d,
+        crate::sim::SceneKind::PushFlat,
+    ] {
         for depth in [DepthSource::Exact, DepthSource::RealSense] {
             let options = CheckOptions {
                 scene,

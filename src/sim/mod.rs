@@ -27,6 +27,5 @@ pub use expert::{Demo, DemoFrame, ExpertOptions, StartSpread, play_demo, push_de
 pub use render::{SKY_COLOUR, encode_jpeg, render, render_with_depth, table_colour};
 pub use scene::{
     Footprint, Intrinsics, PUCK_COLOUR, Puck, PuckShape, Scene, SceneKind, StaticObject,
-    TARGET_COLOUR, TableTexture, camera_pose,
-    camera_rotation, table_homography_b_from_a,
+    TARGET_COLOUR, TableTexture, camera_pose, camera_rotation, table_homography_b_from_a,
 };

@@ -11,8 +11,8 @@ use nalgebra::{Isometry3, Translation3, UnitQuaternion};
 use serde::Serialize;
 
 use super::{
-    Demo, ExpertOptions, Intrinsics, Scene, SceneKind, SimError, encode_jpeg, play_demo,
-    push_demo, render_with_depth,
+    Demo, ExpertOptions, Intrinsics, Scene, SceneKind, SimError, encode_jpeg, play_demo, push_demo,
+    render_with_depth,
 };
 use crate::codecs::{CalibrationMsg, CompressedImageMsg, Message, PoseMsg, RawImageMsg};
 use crate::mcapio::{LogWriter, McapIoError};
@@ -97,7 +97,11 @@ pub fn depth_image_msg(stamp_nanos: u64, k: &Intrinsics, depth_m: &[f32]) -> Mes
     let mut data = Vec::with_capacity(depth_m.len() * 2);
     for &z in depth_m {
         let mm = f64::from(z) * 1000.0 + 0.5;
-        let v = if z > 0.0 && mm < 65536.0 { mm as u16 } else { 0 };
+        let v = if z > 0.0 && mm < 65536.0 {
+            mm as u16
+        } else {
+            0
+        };
         data.extend_from_slice(&v.to_le_bytes());
     }
     Message::RawImage(RawImageMsg {

@@ -742,7 +742,10 @@ mod tests {
                 }
                 let hit = pose.translation.vector + ray * (-pose.translation.vector.z / ray.z);
                 let expected = (camera_from_world * Point3::from(hit)).z;
-                assert!((f64::from(z) - expected).abs() < 1e-6 * expected, "({i}, {j})");
+                assert!(
+                    (f64::from(z) - expected).abs() < 1e-6 * expected,
+                    "({i}, {j})"
+                );
             }
         }
         assert_eq!(sky, 0, "this camera sees only table");
@@ -758,13 +761,17 @@ mod tests {
         s.puck.height = 0.05;
         // Camera on the x axis looking along +x, slightly down: the box straight ahead.
         let pose = camera_pose(&Point3::new(0.0, 0.0, 0.1), 0.0, 0.3);
-        let puck_px = k.project(&(pose.inverse() * Point3::new(0.2 - 0.03, 0.0, 0.025)))
+        let puck_px = k
+            .project(&(pose.inverse() * Point3::new(0.2 - 0.03, 0.0, 0.025)))
             .expect("in front");
         let (i, j) = (puck_px[0] as usize, puck_px[1] as usize);
         let (rgb, depth) = render_with_depth(&s, &pose, &k);
         let seen = pixel(&rgb, &k, i, j);
         // The box's near face is -x, which the light (0.6, 0.8) leaves unlit: 0.55 x red.
-        assert_eq!(seen, PUCK_COLOUR.map(|c| (c as f64 / 255.0 * 0.55 * 255.0 + 0.5) as u8));
+        assert_eq!(
+            seen,
+            PUCK_COLOUR.map(|c| (c as f64 / 255.0 * 0.55 * 255.0 + 0.5) as u8)
+        );
         let z_face = f64::from(depth[j * k.width as usize + i]);
         // The near face is the plane x = 0.17; the pixel's ray meets it at camera z below.
         assert!(z_face > 0.16 && z_face < 0.2, "{z_face}");

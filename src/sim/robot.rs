@@ -20,10 +20,10 @@ use serde::Serialize;
 use super::record::{
     CALIBRATION_TOPIC, IMAGE_TOPIC, POSE_TOPIC, calibration_msg, intrinsics, pose_msg,
 };
+use super::scene::SceneKind;
 use super::{
     ExpertOptions, LiveSimError, Scene, SplitMix64, StartSpread, encode_jpeg, render, start_pose,
 };
-use super::scene::SceneKind;
 use crate::clock::wall_clock_nanos;
 use crate::codecs::action_json::{self, LoggedAction};
 use crate::codecs::{CompressedImageMsg, Message, RawImageMsg};

@@ -291,20 +291,29 @@ impl Scene {
             if scene.obstacles.len() == count {
                 break;
             }
-            let footprint = if rng.next_u64() % 2 == 0 {
+            let footprint = if rng.next_u64().is_multiple_of(2) {
                 Footprint::Box {
-                    half_xy: [round_trip(rng.uniform(lo, hi)), round_trip(rng.uniform(lo, hi))],
+                    half_xy: [
+                        round_trip(rng.uniform(lo, hi)),
+                        round_trip(rng.uniform(lo, hi)),
+                    ],
                 }
             } else {
                 Footprint::Cylinder {
                     radius: round_trip(rng.uniform(lo, hi)),
                 }
             };
-            let height = round_trip(rng.uniform(OBSTACLE_HEIGHT_RANGE_M.0, OBSTACLE_HEIGHT_RANGE_M.1));
-            let colour = OBSTACLE_COLOURS[(rng.next_u64() % OBSTACLE_COLOURS.len() as u64) as usize];
+            let height =
+                round_trip(rng.uniform(OBSTACLE_HEIGHT_RANGE_M.0, OBSTACLE_HEIGHT_RANGE_M.1));
+            let colour =
+                OBSTACLE_COLOURS[(rng.next_u64() % OBSTACLE_COLOURS.len() as u64) as usize];
             // A point along the corridor (a little past either end), then out to one side.
             let along = rng.uniform(-0.1, 1.1);
-            let side = if rng.next_u64() % 2 == 0 { 1.0 } else { -1.0 };
+            let side = if rng.next_u64().is_multiple_of(2) {
+                1.0
+            } else {
+                -1.0
+            };
             let rho = footprint.bounding_radius();
             let out = CORRIDOR_CLEARANCE_M + rho + rng.uniform(0.0, OBSTACLE_SPREAD_M);
             let c = [
@@ -348,7 +357,8 @@ impl Scene {
     pub fn obstacle_fits(&self, o: &StaticObject) -> bool {
         let rho = o.footprint.bounding_radius();
         let c = o.center_xy;
-        let inside = c[0].abs() + rho <= TABLE_HALF_EXTENT_M && c[1].abs() + rho <= TABLE_HALF_EXTENT_M;
+        let inside =
+            c[0].abs() + rho <= TABLE_HALF_EXTENT_M && c[1].abs() + rho <= TABLE_HALF_EXTENT_M;
         let (a, b) = self.push_corridor();
         let clear = distance_to_segment(c, a, b) >= CORRIDOR_CLEARANCE_M + rho;
         let apart = self.obstacles.iter().all(|other| {
@@ -470,7 +480,11 @@ mod tests {
             assert_eq!(s.table, flat.table);
             assert_eq!(s.puck.shape, PuckShape::Box);
             assert!((0.04..=0.06).contains(&s.puck.height), "seed {seed}");
-            assert!((2..=4).contains(&s.obstacles.len()), "seed {seed}: {}", s.obstacles.len());
+            assert!(
+                (2..=4).contains(&s.obstacles.len()),
+                "seed {seed}: {}",
+                s.obstacles.len()
+            );
             let (a, b) = s.push_corridor();
             for (n, o) in s.obstacles.iter().enumerate() {
                 assert!((0.05..=0.15).contains(&o.height));

@@ -105,12 +105,20 @@ impl SynthResult {
     }
 
     pub fn median_object_error_px(&self) -> f64 {
-        median(self.views.iter().filter_map(|v| v.object_error_px).collect())
+        median(
+            self.views
+                .iter()
+                .filter_map(|v| v.object_error_px)
+                .collect(),
+        )
     }
 
     /// Views with an object error (both show the object).
     pub fn object_views(&self) -> usize {
-        self.views.iter().filter(|v| v.object_error_px.is_some()).count()
+        self.views
+            .iter()
+            .filter(|v| v.object_error_px.is_some())
+            .count()
     }
 }
 
@@ -146,7 +154,12 @@ fn quantile(mut values: Vec<f64>, q: f64) -> f64 {
 /// A depth image as a stereo depth camera of the RealSense kind delivers it: z rounded to
 /// 1 mm, 0 within [`EDGE_HOLE_PX`] of a depth edge, and [`DROPOUT_FRACTION`] of the pixels 0
 /// at random (from `rng`). Sky (0) stays 0.
-pub fn realsense_like(depth: &[f32], width: usize, height: usize, rng: &mut SplitMix64) -> Vec<f32> {
+pub fn realsense_like(
+    depth: &[f32],
+    width: usize,
+    height: usize,
+    rng: &mut SplitMix64,
+) -> Vec<f32> {
     let at = |i: usize, j: usize| depth[j * width + i];
     let mut edge = vec![false; width * height];
     for j in 0..height {
@@ -278,8 +291,7 @@ pub fn check(options: &CheckOptions) -> Result<Vec<SynthResult>, CheckError> {
             let depth = match options.depth {
                 DepthSource::Exact => exact_depth,
                 DepthSource::RealSense => {
-                    let mut rng =
-                        SplitMix64::derive(mix64(seed) ^ index as u64, NOISE_STREAM);
+                    let mut rng = SplitMix64::derive(mix64(seed) ^ index as u64, NOISE_STREAM);
                     realsense_like(&exact_depth, w, h, &mut rng)
                 }
             };
@@ -363,7 +375,10 @@ mod tests {
         }
         let mut rng = SplitMix64::derive(1, NOISE_STREAM);
         let out = realsense_like(&depth, w, h, &mut rng);
-        assert_eq!(out, realsense_like(&depth, w, h, &mut SplitMix64::derive(1, NOISE_STREAM)));
+        assert_eq!(
+            out,
+            realsense_like(&depth, w, h, &mut SplitMix64::derive(1, NOISE_STREAM))
+        );
         // Along the step's edge (either side, 2 px) there is no reading.
         for j in 12..18 {
             for i in 8..=12 {
@@ -371,7 +386,10 @@ mod tests {
             }
         }
         // Far from edges: 1 mm steps, except the dropouts.
-        let far: Vec<f32> = (0..w).map(|i| out[2 * w + i]).chain((0..w).map(|i| out[27 * w + i])).collect();
+        let far: Vec<f32> = (0..w)
+            .map(|i| out[2 * w + i])
+            .chain((0..w).map(|i| out[27 * w + i]))
+            .collect();
         let kept = far.iter().filter(|&&z| z != 0.0).count();
         assert!(kept >= far.len() - 3);
         assert!(far.iter().all(|&z| z == 0.0 || z == 0.3));
@@ -389,7 +407,10 @@ mod tests {
             .chain([crate::sim::TARGET_COLOUR, crate::sim::SKY_COLOUR].iter())
         {
             assert!(!is_object(other), "{other:?}");
-            assert!(!is_object(&other.map(|c| (f64::from(c) * 0.55) as u8)), "{other:?}");
+            assert!(
+                !is_object(&other.map(|c| (f64::from(c) * 0.55) as u8)),
+                "{other:?}"
+            );
         }
         let scene = Scene::new_push(3);
         for x in 0..50 {

@@ -28,7 +28,10 @@ fn sim_push_3d_log_with_depth_reads_back_as_rendered() {
     let (scene, demo) = record::episode(&options).unwrap();
     assert_eq!(scene, Scene::new_push_3d(3));
     let recorded = RecordedScene::read(&options.out).unwrap().unwrap();
-    assert_eq!(recorded.scene, scene, "the metadata holds the whole push-3d scene");
+    assert_eq!(
+        recorded.scene, scene,
+        "the metadata holds the whole push-3d scene"
+    );
     let k = record::intrinsics(160, 120);
     let mut depths = Vec::new();
     let mut image_stamps = Vec::new();
@@ -49,7 +52,10 @@ fn sim_push_3d_log_with_depth_reads_back_as_rendered() {
     }
     assert_eq!(depths.len(), summary.frames);
     for ((frame, msg), stamp) in demo.frames.iter().zip(&depths).zip(&image_stamps) {
-        assert_eq!(msg.stamp_nanos, *stamp, "depth is stamped as its colour image");
+        assert_eq!(
+            msg.stamp_nanos, *stamp,
+            "depth is stamped as its colour image"
+        );
         assert_eq!(
             (msg.width, msg.height, msg.step, msg.encoding.as_str()),
             (160, 120, 320, "16UC1")
@@ -72,7 +78,11 @@ fn sim_push_3d_log_with_depth_reads_back_as_rendered() {
     let mut world = scene.clone();
     world.puck.center_xy = last.puck_xy;
     assert_eq!(
-        render(&recorded.at(last.stamp_nanos).unwrap(), &last.world_from_camera, &k),
+        render(
+            &recorded.at(last.stamp_nanos).unwrap(),
+            &last.world_from_camera,
+            &k
+        ),
         render(&world, &last.world_from_camera, &k)
     );
     // A flat log carries no depth unless asked, and no push-3d fields.
@@ -105,10 +115,18 @@ fn sim_the_expert_pushes_the_box_home_on_most_push_3d_seeds() {
     // "Most", fixed before looking: at least 17 of 20 for the script, 15 of 20 for the
     // experiment's teleoperated demos (the demo gate retries those).
     let script = (0..20)
-        .filter(|&s| push_demo(&Scene::new_push_3d(s), &ExpertOptions::default(), s).unwrap().success)
+        .filter(|&s| {
+            push_demo(&Scene::new_push_3d(s), &ExpertOptions::default(), s)
+                .unwrap()
+                .success
+        })
         .count();
     let teleop = (0..20)
-        .filter(|&s| push_demo(&Scene::new_push_3d(s), &demo_options(), s).unwrap().success)
+        .filter(|&s| {
+            push_demo(&Scene::new_push_3d(s), &demo_options(), s)
+                .unwrap()
+                .success
+        })
         .count();
     assert!(script >= 17, "script {script}/20");
     assert!(teleop >= 15, "teleoperated {teleop}/20");
@@ -132,10 +150,16 @@ fn sim_depth_reprojection_beats_the_plane_warp_where_the_scene_is_not_a_plane() 
     let three = run(SceneKind::Push3d);
     let (warp3, depth3) = (three[0].median_psnr_db(), three[1].median_psnr_db());
     assert!(depth3 >= 30.0, "push-3d depth {depth3:.2} dB");
-    assert!(depth3 >= warp3 + 6.0, "push-3d depth {depth3:.2} dB, warp {warp3:.2} dB");
+    assert!(
+        depth3 >= warp3 + 6.0,
+        "push-3d depth {depth3:.2} dB, warp {warp3:.2} dB"
+    );
     let flat = run(SceneKind::PushFlat);
     let (warpf, depthf) = (flat[0].median_psnr_db(), flat[1].median_psnr_db());
-    assert!(depthf >= warpf, "push-flat depth {depthf:.2} dB, warp {warpf:.2} dB");
+    assert!(
+        depthf >= warpf,
+        "push-flat depth {depthf:.2} dB, warp {warpf:.2} dB"
+    );
     // The pushed object lands where the exact render has it.
     assert!(three[1].median_object_error_px() < three[0].median_object_error_px());
 }

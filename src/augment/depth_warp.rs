@@ -62,8 +62,14 @@ pub enum DepthWarpError {
     ImplausibleScale { median_m: f32 },
 }
 
-/// How source pixels are moved into the perturbed camera. Both are kept until they are
-/// measured against the sim's exact renders; [`reproject`] runs the mesh meanwhile.
+/// How source pixels are moved into the perturbed camera.
+///
+/// Measured against the sim's exact renders at the experiment's push perturbations (seeds
+/// 0-19, 320x240, exact depth; docs/benchmarks.md, "Depth reprojection"): median PSNR over
+/// valid pixels 38.6 dB mesh against 34.7 dB splat on push-3d, 42.6 against 37.1 on
+/// push-flat (the plane warp: 30.8 and 37.4), the pushed object's centroid off by 0.18
+/// against 0.39 px; the splat keeps 1-2 points more valid pixels and is 5-15% faster (the
+/// mesh 1.2-1.3x the warp's time). So [`reproject`] runs the mesh.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Method {
     /// Triangles between neighbouring pixel centres, cut at depth jumps; what [`reproject`]

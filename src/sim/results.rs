@@ -73,7 +73,7 @@ pub struct ResultRow {
     pub replicate: usize,
     /// Demonstrations the policy was trained from.
     pub demos: usize,
-    /// `bc`, `bc-aug`, `dmd-warp` or `dmd-render`.
+    /// `bc`, `bc-aug`, `dmd-warp`, `dmd-render`, `dmd-depth`, or a floor.
     pub method: String,
     pub episodes: u64,
     pub successes: u64,
@@ -345,6 +345,7 @@ pub fn method_label(method: &str) -> &str {
         "bc-aug" => "BC + aug",
         "dmd-warp" => "DMD (warp)",
         "dmd-render" => "DMD (render)",
+        "dmd-depth" => "DMD (depth)",
         "constant-push" => "constant push (floor)",
         "random" => "random (floor)",
         other => other,
@@ -518,11 +519,12 @@ pub fn p_text(p: f64) -> String {
 }
 
 /// Bar colours per method, in the chart's order.
-const METHOD_COLOURS: [(&str, [u8; 3]); 6] = [
+const METHOD_COLOURS: [(&str, [u8; 3]); 7] = [
     ("bc", [120, 120, 120]),
     ("bc-aug", [170, 170, 170]),
     ("dmd-warp", [52, 114, 196]),
     ("dmd-render", [222, 124, 38]),
+    ("dmd-depth", [40, 160, 170]),
     ("constant-push", [96, 160, 96]),
     ("random", [170, 110, 170]),
 ];
@@ -576,6 +578,7 @@ pub fn method_code(method: &str) -> String {
         "bc-aug" => "BA".to_owned(),
         "dmd-warp" => "DW".to_owned(),
         "dmd-render" => "DR".to_owned(),
+        "dmd-depth" => "DD".to_owned(),
         "constant-push" => "CP".to_owned(),
         "random" => "RA".to_owned(),
         other => other.to_uppercase(),

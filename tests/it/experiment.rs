@@ -536,3 +536,65 @@ fn a_tiny_experiment_trained_in_pytorch_names_the_trainer_and_rates_every_arm() 
     );
     assert_eq!(result_files(&out), first);
 }
+
+#[test]
+fn the_depth_arm_runs_on_push_3d_from_demos_recorded_with_depth() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("exp");
+    let args = [
+        "--scene",
+        "push-3d",
+        "--replicates",
+        "1",
+        "--demos",
+        "1",
+        "--methods",
+        "dmd-warp,dmd-depth",
+        "--episodes",
+        "2",
+        "--max-steps",
+        "10",
+        "--train-steps",
+        "4",
+        "--batch",
+        "4",
+        "--input-size",
+        "32",
+    ];
+    ok(&experiment(&out, &args));
+    let results = json(&out.join("results.json"));
+    assert_eq!(results["settings"]["scene"], "push-3d");
+    let methods: Vec<&str> = results["policies"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|p| p["method"].as_str().unwrap())
+        .collect();
+    assert_eq!(methods, ["dmd-warp", "dmd-depth"]);
+    // The depth arm synthesized from the demos' own depth: its shards exist beside warp's,
+    // the same real samples, its views made through /camera/depth.
+    let replicate = out.join("replicate-1");
+    let demo = std::fs::read_dir(replicate.join("demos"))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .find(|p| p.extension().is_some_and(|e| e == "mcap"))
+        .expect("a kept demo");
+    let inspect = Command::new(env!("CARGO_BIN_EXE_dmdflow"))
+        .arg("inspect")
+        .arg(&demo)
+        .output()
+        .unwrap();
+    assert!(
+        String::from_utf8_lossy(&inspect.stdout).contains("/camera/depth"),
+        "{}",
+        String::from_utf8_lossy(&inspect.stdout)
+    );
+    let stem = demo.file_stem().unwrap().to_string_lossy().into_owned();
+    let (warp_real, warp_views) = counts(&replicate.join("augment-warp").join(&stem));
+    let (depth_real, depth_views) = counts(&replicate.join("augment-depth").join(&stem));
+    assert_eq!(depth_real, warp_real);
+    assert!(
+        depth_views > 0 && depth_views <= warp_views,
+        "{depth_views} of {warp_views}"
+    );
+}

@@ -487,3 +487,27 @@ fn a_recording_keeps_the_cameras_bytes_where_no_pixel_changed_and_encodes_where_
         assert_eq!((image.width(), image.height()), (160, 120), "frame {k}");
     }
 }
+
+#[test]
+fn the_shipped_rgbd_sim_fixture_is_the_recorder_output_for_its_settings() {
+    // fixtures/README.md says how it was made; this keeps that true.
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("push3d_depth_demo.mcap");
+    let options = RecordOptions {
+        out: out.clone(),
+        seed: 0,
+        width: 160,
+        height: 120,
+        jpeg_quality: 90,
+        play_steps: Some(20),
+        expert: ExpertOptions::default(),
+        scene: dmdflow::sim::SceneKind::Push3d,
+        depth: true,
+    };
+    record::record(&options).unwrap();
+    let fixture = Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/push3d_depth_demo.mcap");
+    assert!(
+        std::fs::read(&fixture).unwrap() == std::fs::read(&out).unwrap(),
+        "fixtures/push3d_depth_demo.mcap is stale: remake it as fixtures/README.md says"
+    );
+}

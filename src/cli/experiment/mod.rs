@@ -1,9 +1,10 @@
 //! `dmdflow sim experiment`: the learning loop end to end, replicated. For each of R
 //! replicates (disjoint demo, evaluation, training and augmentation seeds) it records
 //! teleoperator-like demonstrations of the scripted expert and keeps the successful ones (the
-//! demo gate), augments them with DMD (a bulk run of `graphs/experiment-warp.toml` or
-//! `graphs/experiment-render.toml`, the paper's push settings), trains every arm with the same budget
-//! (BC, BC with image augmentation, DMD-warp and DMD-render with it; `dmdflow train`, or the
+//! demo gate), augments them with DMD (a bulk run of `graphs/experiment-warp.toml`,
+//! `graphs/experiment-render.toml` or `graphs/experiment-depth.toml`, the paper's push
+//! settings), trains every arm with the same budget (BC, BC with image augmentation, DMD-warp,
+//! DMD-render and DMD-depth with it; `dmdflow train`, or the
 //! paper's ResNet-18 in PyTorch with `--trainer torch`: `trainer`),
 //! evaluates each in closed loop on the replicate's evaluation seeds (`sim eval --lockstep
 //! --no-stop` on `graphs/sim-eval.toml`), with two untrained floors beside them (`sim eval
@@ -54,6 +55,9 @@ pub enum Method {
     DmdWarp,
     /// DMD with the exact ray-cast synthesizer (the upper bound), with image augmentation.
     DmdRender,
+    /// DMD with the depth synthesizer (each pixel through the demo camera's depth, z-buffered;
+    /// the demos are then recorded with `/camera/depth`), with image augmentation.
+    DmdDepth,
     /// A floor that needs no training: always forward along the camera's optical axis
     /// (`sim eval --floor constant-push`), through the same guard, episodes and judge.
     ConstantPush,
@@ -69,6 +73,7 @@ impl Method {
             Method::BcAug => "bc-aug",
             Method::DmdWarp => "dmd-warp",
             Method::DmdRender => "dmd-render",
+            Method::DmdDepth => "dmd-depth",
             Method::ConstantPush => "constant-push",
             Method::Random => "random",
         }
@@ -80,6 +85,7 @@ impl Method {
         match self {
             Method::Bc | Method::BcAug | Method::DmdWarp => Some("warp"),
             Method::DmdRender => Some("render"),
+            Method::DmdDepth => Some("depth"),
             Method::ConstantPush | Method::Random => None,
         }
     }
@@ -202,7 +208,8 @@ pub struct ExperimentArgs {
     /// `perturb.samples=4`), as `run --set` does.
     #[arg(long = "augment-set", value_name = "NODE.PARAM=VALUE")]
     pub augment_set: Vec<String>,
-    /// The folder holding experiment-warp.toml, experiment-render.toml and sim-eval.toml.
+    /// The folder holding experiment-warp.toml, experiment-render.toml, experiment-depth.toml
+    /// and sim-eval.toml.
     #[arg(long, default_value = "graphs")]
     pub graphs: PathBuf,
     /// Stop after this stage.
@@ -379,7 +386,7 @@ fn replicates(args: &ExperimentArgs, out: &Path) -> Vec<Replicate> {
 /// The synthesizers the methods need, each once, warp first.
 fn synthesizers(methods: &[Method]) -> Vec<&'static str> {
     let mut out: Vec<&'static str> = Vec::new();
-    for name in ["warp", "render"] {
+    for name in ["warp", "render", "depth"] {
         if methods.iter().any(|m| m.synthesizer() == Some(name)) {
             out.push(name);
         }
@@ -472,7 +479,8 @@ fn demo_options(args: &ExperimentArgs, out: &Path, seed: u64) -> RecordOptions {
             ..ExpertOptions::default()
         },
         scene: args.scene,
-        depth: false,
+        // Only the depth arm reads it; the other arms' demos stay the logs they always were.
+        depth: args.methods.contains(&Method::DmdDepth),
     }
 }
 

@@ -50,7 +50,8 @@ pub struct TrainArgs {
     /// Share of source frames (with their synthesized views) held out for validation.
     #[arg(long, default_value_t = 0.1, value_name = "FRACTION")]
     val_fraction: f64,
-    /// Worker threads for the gradients; 0 = every core (the model does not depend on it).
+    /// Worker threads for the gradients, each taking whole chunks of 8 samples of a batch
+    /// (so more than --batch / 8 do not help); 0 = every core (the model does not depend on it).
     #[arg(long, default_value_t = 0, value_name = "N")]
     threads: usize,
     /// Standard image augmentation, drawn afresh for every sample of every step from --seed:

@@ -1,6 +1,7 @@
-//! The training loop: seeded shuffles, batches whose gradient is the fixed-order sum of
-//! per-sample gradients (computed on worker threads, so the thread count changes the speed
-//! and never the result), Adam, validation and a checkpoint at every epoch's end.
+//! The training loop: seeded shuffles, batches cut into chunks of a fixed size whose
+//! gradients (each one batched pass over its samples, on a worker thread) are summed in
+//! batch order, so the thread count changes the speed and never the result; Adam,
+//! validation and a checkpoint at every epoch's end.
 
 use std::time::Instant;
 
@@ -12,9 +13,13 @@ use super::{CHECKPOINT_DIR, EpochRecord, TrainError, TrainOptions};
 use crate::models::policy::Preprocess;
 use crate::rng::SplitMix64;
 
-/// Samples whose gradients one worker sums before handing the sum back; the batch's gradient
-/// is the sum of these partial sums in batch order.
-const GROUP: usize = 4;
+/// Samples one forward and backward pass carries together (the last chunk of a batch may be
+/// smaller). Fixed here, never from the thread count: which samples share a chunk sets the
+/// order of the sums inside its GEMMs, so it is part of the result; the threads only decide
+/// which worker computes which chunk. 8 keeps every GEMM's smallest side at 16 or more at
+/// 64 px (the last map's 4 x 4 positions times 8 samples is 128 columns) and gives each of
+/// the default batch's 4 chunks to a worker of its own on up to 4 cores.
+const CHUNK: usize = 8;
 const BETA1: f32 = 0.9;
 const BETA2: f32 = 0.999;
 const EPSILON: f32 = 1e-8;
@@ -93,6 +98,93 @@ fn prepared(
     (image, targets)
 }
 
+/// The normalised images of `examples` one after the other (each augmented when `augment`,
+/// the run's seed and the step, is given; `first` is the first example's position in its
+/// batch) and their labels.
+fn prepared_chunk(
+    examples: &[&Example],
+    first: usize,
+    layout: &Layout,
+    preprocess: &Preprocess,
+    augment: Option<(u64, u64)>,
+    images: &mut Vec<f32>,
+) -> Vec<Targets> {
+    images.clear();
+    let mut targets = Vec::with_capacity(examples.len());
+    for (j, example) in examples.iter().enumerate() {
+        let draw = augment.map(|(seed, step)| Draw {
+            seed,
+            step,
+            position: first + j,
+        });
+        let (image, t) = prepared(example, layout, preprocess, draw);
+        images.extend_from_slice(&image);
+        targets.push(t);
+    }
+    targets
+}
+
+/// What one worker thread keeps from step to step.
+#[derive(Default)]
+struct Worker {
+    network: network::Workspace,
+    images: Vec<f32>,
+}
+
+/// Runs `work(chunk, slot, worker)` for every slot on up to `threads` threads: worker `w`
+/// takes slots `w`, `w + workers`, ... in turn, so which thread fills a slot (and what its
+/// workspace held before) does not change what it computes.
+fn on_workers<S: Send>(
+    threads: usize,
+    slots: &mut [S],
+    workers: &mut Vec<Worker>,
+    work: impl Fn(usize, &mut S, &mut Worker) + Sync,
+) -> Result<(), TrainError> {
+    let count = threads.min(slots.len()).max(1);
+    if workers.len() < count {
+        workers.resize_with(count, Worker::default);
+    }
+    if count == 1 {
+        for (i, slot) in slots.iter_mut().enumerate() {
+            work(i, slot, &mut workers[0]);
+        }
+        return Ok(());
+    }
+    std::thread::scope(|scope| -> Result<(), TrainError> {
+        let mut shares: Vec<Vec<(usize, &mut S)>> = (0..count).map(|_| Vec::new()).collect();
+        for (i, slot) in slots.iter_mut().enumerate() {
+            shares[i % count].push((i, slot));
+        }
+        let mut handles = Vec::new();
+        for (w, (share, worker)) in shares.into_iter().zip(workers.iter_mut()).enumerate() {
+            let work = &work;
+            let handle = std::thread::Builder::new()
+                .name(format!("train-{w}"))
+                .spawn_scoped(scope, move || {
+                    for (i, slot) in share {
+                        work(i, slot, worker);
+                    }
+                })
+                .map_err(TrainError::Thread)?;
+            handles.push(handle);
+        }
+        for handle in handles {
+            // A worker panics only on a bug; carry the panic on rather than hide it.
+            if let Err(panic) = handle.join() {
+                std::panic::resume_unwind(panic);
+            }
+        }
+        Ok(())
+    })
+}
+
+/// A chunk's gradient and summed loss.
+#[derive(Default)]
+struct Partial {
+    grad: Vec<f32>,
+    loss: f64,
+}
+
 /// The batch's mean loss; `grad` becomes its gradient. `augment` is the seed and step of the
 /// batch's augmentation draws, when the run augments.
 #[expect(
@@ -106,63 +198,50 @@ fn batch_gradient(
     preprocess: &Preprocess,
     augment: Option<(u64, u64)>,
     threads: usize,
-    partials: &mut Vec<Vec<f32>>,
+    state: &mut StepState,
     grad: &mut [f32],
 ) -> Result<f64, TrainError> {
-    let groups: Vec<&[&Example]> = batch.chunks(GROUP).collect();
-    partials.resize_with(groups.len(), || vec![0.0; layout.parameters]);
-    let mut losses = vec![0.0f64; groups.len()];
-    let workers = threads.min(groups.len()).max(1);
-    let work = |index: usize, partial: &mut Vec<f32>| -> f64 {
-        partial.fill(0.0);
-        let mut loss = 0.0;
-        for (j, example) in groups[index].iter().enumerate() {
-            let draw = augment.map(|(seed, step)| Draw {
-                seed,
-                step,
-                position: index * GROUP + j,
-            });
-            let (image, targets) = prepared(example, layout, preprocess, draw);
-            loss += network::gradient(layout, params, &image, &targets, batch.len(), partial);
-        }
-        loss
-    };
-    std::thread::scope(|scope| -> Result<(), TrainError> {
-        // Worker w takes groups w, w + workers, ...: which thread computes a group does not
-        // change what it computes.
-        let mut slots: Vec<Vec<(usize, &mut Vec<f32>, &mut f64)>> =
-            (0..workers).map(|_| Vec::new()).collect();
-        for (i, (partial, loss)) in partials.iter_mut().zip(losses.iter_mut()).enumerate() {
-            slots[i % workers].push((i, partial, loss));
-        }
-        let mut handles = Vec::new();
-        for (w, slot) in slots.into_iter().enumerate() {
-            let work = &work;
-            let handle = std::thread::Builder::new()
-                .name(format!("train-{w}"))
-                .spawn_scoped(scope, move || {
-                    for (i, partial, loss) in slot {
-                        *loss = work(i, partial);
-                    }
-                })
-                .map_err(TrainError::Thread)?;
-            handles.push(handle);
-        }
-        for handle in handles {
-            // A worker panics only on a bug; carry the panic on rather than hide it.
-            if let Err(panic) = handle.join() {
-                std::panic::resume_unwind(panic);
-            }
-        }
-        Ok(())
+    let chunks: Vec<&[&Example]> = batch.chunks(CHUNK).collect();
+    state.partials.resize_with(chunks.len(), Partial::default);
+    let partials = &mut state.partials[..chunks.len()];
+    on_workers(threads, partials, &mut state.workers, |index, partial, worker| {
+        let targets = prepared_chunk(
+            chunks[index],
+            index * CHUNK,
+            layout,
+            preprocess,
+            augment,
+            &mut worker.images,
+        );
+        partial.grad.clear();
+        partial.grad.resize(layout.parameters, 0.0);
+        partial.loss = network::chunk_gradient(
+            layout,
+            params,
+            &worker.images,
+            &targets,
+            batch.len(),
+            &mut worker.network,
+            &mut partial.grad,
+        );
     })?;
+    // The chunks' sums in batch order: the same additions whatever the thread count.
     grad.fill(0.0);
-    for partial in partials.iter().take(groups.len()) {
-        for (g, p) in grad.iter_mut().zip(partial) {
+    let mut loss = 0.0;
+    for partial in partials.iter() {
+        for (g, p) in grad.iter_mut().zip(&partial.grad) {
             *g += p;
         }
+        loss += partial.loss;
     }
-    Ok(losses.iter().sum::<f64>() / batch.len() as f64)
+    Ok(loss / batch.len() as f64)
+}
+
+/// The buffers the loop reuses from step to step.
+#[derive(Default)]
+struct StepState {
+    partials: Vec<Partial>,
+    workers: Vec<Worker>,
 }
 
 /// A seeded Fisher-Yates permutation of `0..n` for one epoch.
@@ -176,24 +255,34 @@ fn permutation(n: usize, seed: u64, epoch: u64) -> Vec<usize> {
     order
 }
 
-/// The per-sample mean loss over `examples`, or `None` when there are none.
+/// The per-sample mean loss over `examples`, or `None` when there are none: chunk by chunk
+/// on the workers, the chunks' sums added in order.
 fn mean_loss(
     layout: &Layout,
     params: &[f32],
     examples: &[Example],
     preprocess: &Preprocess,
-) -> Option<f64> {
+    threads: usize,
+    workers: &mut Vec<Worker>,
+) -> Result<Option<f64>, TrainError> {
     if examples.is_empty() {
-        return None;
+        return Ok(None);
     }
-    let total: f64 = examples
-        .iter()
-        .map(|e| {
-            let (image, targets) = prepared(e, layout, preprocess, None);
-            network::loss(layout, params, &image, &targets)
-        })
-        .sum();
-    Some(total / examples.len() as f64)
+    let all: Vec<&Example> = examples.iter().collect();
+    let chunks: Vec<&[&Example]> = all.chunks(CHUNK).collect();
+    let mut sums = vec![0.0f64; chunks.len()];
+    on_workers(threads, &mut sums, workers, |index, sum, worker| {
+        let targets = prepared_chunk(
+            chunks[index],
+            index * CHUNK,
+            layout,
+            preprocess,
+            None,
+            &mut worker.images,
+        );
+        *sum = network::chunk_loss(layout, params, &worker.images, &targets, &mut worker.network);
+    })?;
+    Ok(Some(sums.iter().sum::<f64>() / examples.len() as f64))
 }
 
 /// Trains until the step budget is spent, from scratch or from the checkpoint.
@@ -238,7 +327,7 @@ pub fn fit(
     let started = Instant::now();
     let mut samples_this_run = 0usize;
     let mut grad = vec![0.0f32; layout.parameters];
-    let mut partials = Vec::new();
+    let mut step_state = StepState::default();
     let mut epoch = state.epochs.last().map_or(0, |e| e.epoch + 1);
     while state.step < total_steps {
         let epoch_started = Instant::now();
@@ -258,7 +347,7 @@ pub fn fit(
                     .augment_images
                     .then_some((options.seed, state.step + 1)),
                 threads,
-                &mut partials,
+                &mut step_state,
                 &mut grad,
             )?;
             if !loss.is_finite() || grad.iter().any(|g| !g.is_finite()) {
@@ -279,7 +368,14 @@ pub fn fit(
             epoch,
             step: state.step,
             train_loss: loss_sum / seen.max(1) as f64,
-            val_loss: mean_loss(layout, &params, &data.validation, preprocess),
+            val_loss: mean_loss(
+                layout,
+                &params,
+                &data.validation,
+                preprocess,
+                threads,
+                &mut step_state.workers,
+            )?,
             samples_per_second: seen as f64 / epoch_started.elapsed().as_secs_f64().max(1e-9),
         };
         progress.epoch(&record);

@@ -12,8 +12,9 @@
 //!
 //! The output folder (`--out`): `policy.onnx`, `report.json`, `loss.png` and `checkpoint/`
 //! (written at every epoch's end; `--resume` continues from it). Same shards, options and
-//! seed give the same model bytes, whatever the thread count: each sample's gradient is
-//! computed alone and the batch's are summed in a fixed order.
+//! seed give the same model bytes, whatever the thread count: a batch is cut into chunks of
+//! a fixed size, each chunk's gradient is one batched pass computed on one thread, and the
+//! chunks' gradients are summed in batch order.
 
 pub mod augment;
 pub mod checkpoint;
@@ -70,7 +71,8 @@ pub struct TrainOptions {
     /// per sample and step from `seed`.
     #[serde(default)]
     pub augment_images: bool,
-    /// Worker threads for the gradients; 0 = every core. The result does not depend on it.
+    /// Worker threads for the gradients (each computes whole chunks of a batch); 0 = every
+    /// core. The result does not depend on it.
     pub threads: usize,
     /// Continue from `out/checkpoint` instead of starting afresh.
     pub resume: bool,

@@ -5,9 +5,14 @@
 //! always; rotation and gripper when the shards have them), as the method describes.
 //!
 //! Every parameter lives in one flat `f32` vector (`Layout` says where each tensor is), so
-//! the optimiser, the checkpoint and the ONNX writer each see one slice. Convolutions run as
-//! im2col + `matrixmultiply::sgemm`; a sample's gradient never depends on the other samples
-//! of its batch or on the thread that computed it (see `gradient`).
+//! the optimiser, the checkpoint and the ONNX writer each see one slice. The passes run over
+//! a chunk of samples at once: each convolution is one im2col + `matrixmultiply::sgemm` over
+//! the chunk's samples (activations kept `[channel][sample][y][x]`), each dense layer one
+//! GEMM, and a weight's gradient is one GEMM whose sum runs over the chunk's samples and
+//! positions. `matrixmultiply` is single-threaded here and sums in an order fixed by the
+//! shapes, so a chunk's gradient depends on its samples and on nothing else: the caller
+//! (`fit`) fixes the chunks and the order their gradients are summed in (see
+//! `chunk_gradient`).
 
 use serde::{Deserialize, Serialize};
 
@@ -241,28 +246,51 @@ fn gemm(
     }
 }
 
-/// Calls `f(column_index, input_index)` for every tap of the convolution that lands inside
-/// the input (padding taps read zero and are skipped): im2col and its adjoint share it.
-fn for_each_tap(conv: &Conv, mut f: impl FnMut(usize, usize)) {
+/// The output columns `ox` of a stride-2 convolution whose tap `kx` lands inside a row of
+/// `side` inputs: `0 <= ox * STRIDE + kx - pad < side`.
+fn valid_taps(conv: &Conv, kx: usize) -> std::ops::Range<usize> {
+    let (side, pad, stride) = (conv.side as isize, conv.pad as isize, STRIDE as isize);
+    let offset = kx as isize - pad;
+    // The first ox with ox * stride + offset >= 0, and one past the last below `side`.
+    let first = (-offset).max(0).div_euclid(stride) + isize::from((-offset).max(0) % stride != 0);
+    let end = (side - 1 - offset).div_euclid(stride) + 1;
+    let out = conv.out_side() as isize;
+    let (first, end) = (first.clamp(0, out), end.clamp(0, out));
+    first as usize..end.max(first) as usize
+}
+
+/// Calls `f(column_row, input_row, taps, kx)` for every row of the chunk's im2col matrix
+/// that reads a row of the input: `column_row` and `input_row` are the two rows' offsets,
+/// `taps` the output columns `ox` that land inside the input, each reading input column
+/// `ox * STRIDE + kx - pad`. Padding taps read zero and are skipped; im2col and its adjoint
+/// share it. The input is `[channel][sample][y][x]`, the matrix
+/// `[channel * k * k][sample][oy][ox]`.
+fn for_each_row(
+    conv: &Conv,
+    count: usize,
+    mut f: impl FnMut(usize, usize, std::ops::Range<usize>, usize),
+) {
     let (side, out, k) = (conv.side, conv.out_side(), conv.kernel);
     let positions = out * out;
+    let columns = count * positions;
     for c in 0..conv.input {
         for ky in 0..k {
             for kx in 0..k {
-                let row = ((c * k + ky) * k + kx) * positions;
-                for oy in 0..out {
-                    let iy = (oy * STRIDE + ky) as isize - conv.pad as isize;
-                    if iy < 0 || iy >= side as isize {
-                        continue;
-                    }
-                    for ox in 0..out {
-                        let ix = (ox * STRIDE + kx) as isize - conv.pad as isize;
-                        if ix >= 0 && ix < side as isize {
-                            f(
-                                row + oy * out + ox,
-                                (c * side + iy as usize) * side + ix as usize,
-                            );
+                let taps = valid_taps(conv, kx);
+                let row = ((c * k + ky) * k + kx) * columns;
+                for b in 0..count {
+                    let plane = (c * count + b) * side * side;
+                    for oy in 0..out {
+                        let iy = (oy * STRIDE + ky) as isize - conv.pad as isize;
+                        if iy < 0 || iy >= side as isize {
+                            continue;
                         }
+                        f(
+                            row + b * positions + oy * out,
+                            plane + iy as usize * side,
+                            taps.clone(),
+                            kx,
+                        );
                     }
                 }
             }
@@ -270,55 +298,79 @@ fn for_each_tap(conv: &Conv, mut f: impl FnMut(usize, usize)) {
     }
 }
 
-fn im2col(conv: &Conv, x: &[f32], cols: &mut Vec<f32>) {
-    cols.clear();
-    cols.resize(conv.patch() * conv.out_side() * conv.out_side(), 0.0);
-    for_each_tap(conv, |col, input| cols[col] = x[input]);
-}
-
-fn col2im(conv: &Conv, dcols: &[f32], dx: &mut [f32]) {
-    dx.fill(0.0);
-    for_each_tap(conv, |col, input| dx[input] += dcols[col]);
-}
-
-fn conv_forward(conv: &Conv, params: &[f32], x: &[f32], cols: &mut Vec<f32>) -> Vec<f32> {
-    im2col(conv, x, cols);
+fn im2col(conv: &Conv, count: usize, x: &[f32], cols: &mut Vec<f32>) {
     let positions = conv.out_side() * conv.out_side();
+    cols.clear();
+    cols.resize(conv.patch() * count * positions, 0.0);
+    let pad = conv.pad;
+    for_each_row(conv, count, |col, input, taps, kx| {
+        for ox in taps {
+            cols[col + ox] = x[input + ox * STRIDE + kx - pad];
+        }
+    });
+}
+
+fn col2im(conv: &Conv, count: usize, dcols: &[f32], dx: &mut Vec<f32>) {
+    dx.clear();
+    dx.resize(conv.input * count * conv.side * conv.side, 0.0);
+    let pad = conv.pad;
+    for_each_row(conv, count, |col, input, taps, kx| {
+        for ox in taps {
+            dx[input + ox * STRIDE + kx - pad] += dcols[col + ox];
+        }
+    });
+}
+
+/// `y[out][sample][pos] = relu(W cols + b)` over the chunk; `cols` keeps the im2col matrix.
+fn conv_forward(
+    conv: &Conv,
+    params: &[f32],
+    count: usize,
+    x: &[f32],
+    cols: &mut Vec<f32>,
+    y: &mut Vec<f32>,
+) {
+    im2col(conv, count, x, cols);
+    let columns = count * conv.out_side() * conv.out_side();
     let patch = conv.patch();
-    let mut y = vec![0.0f32; conv.output * positions];
-    for (o, row) in y.chunks_exact_mut(positions).enumerate() {
-        row.fill(params[conv.bias + o]);
+    y.clear();
+    for o in 0..conv.output {
+        y.resize((o + 1) * columns, params[conv.bias + o]);
     }
     let w = &params[conv.weight..conv.weight + conv.output * patch];
     gemm(
         conv.output,
         patch,
-        positions,
+        columns,
         w,
         (patch as isize, 1),
         cols,
-        (positions as isize, 1),
-        &mut y,
+        (columns as isize, 1),
+        y,
         true,
     );
-    y
+    relu(y);
 }
 
-fn dense_forward(layer: &Dense, params: &[f32], x: &[f32]) -> Vec<f32> {
-    let mut y = params[layer.bias..layer.bias + layer.output].to_vec();
+/// `y[sample][out] = x[sample][in] W^T + b` over the chunk.
+fn dense_forward(layer: &Dense, params: &[f32], count: usize, x: &[f32], y: &mut Vec<f32>) {
+    let bias = &params[layer.bias..layer.bias + layer.output];
+    y.clear();
+    for _ in 0..count {
+        y.extend_from_slice(bias);
+    }
     let w = &params[layer.weight..layer.weight + layer.input * layer.output];
     gemm(
-        layer.output,
+        count,
         layer.input,
-        1,
-        w,
-        (layer.input as isize, 1),
+        layer.output,
         x,
-        (1, 1),
-        &mut y,
+        (layer.input as isize, 1),
+        w,
+        (1, layer.input as isize),
+        y,
         true,
     );
-    y
 }
 
 fn relu(v: &mut [f32]) {
@@ -331,94 +383,104 @@ fn sigmoid(x: f32) -> f32 {
     1.0 / (1.0 + (-x).exp())
 }
 
-/// What the forward pass keeps for the backward pass.
-struct Trace {
+/// The buffers of one chunk's forward and backward passes, reused from chunk to chunk (every
+/// value read is written first in the same pass, so what a previous chunk left in them
+/// never reaches a result).
+#[derive(Debug, Default)]
+pub struct Workspace {
+    count: usize,
+    /// The images, `[channel][sample][y][x]`.
+    input: Vec<f32>,
     /// im2col matrix of each convolution's input.
     cols: Vec<Vec<f32>>,
-    /// Each convolution's output after its ReLU.
+    /// Each convolution's output after its ReLU, `[channel][sample][y][x]`.
     conv_out: Vec<Vec<f32>>,
+    /// The last feature map flattened per sample, `[sample][channel * y * x]`.
+    features: Vec<f32>,
+    /// `[sample][TRUNK_FEATURES]` after the ReLU.
     trunk_out: Vec<f32>,
+    /// Per head: `[sample][HEAD_HIDDEN]` after the ReLU, and `[sample][width]`.
     head_hidden: Vec<Vec<f32>>,
+    head_out: Vec<Vec<f32>>,
+    // Gradients of the backward pass.
+    d_hidden: Vec<f32>,
+    d_from_head: Vec<f32>,
+    d_trunk: Vec<f32>,
+    d_features: Vec<f32>,
+    d_map: Vec<f32>,
+    d_cols: Vec<f32>,
+}
+
+impl Workspace {
+    /// Sample `b`'s outputs, head by head.
+    fn outputs(&self, layout: &Layout, b: usize) -> Outputs {
+        layout
+            .heads
+            .iter()
+            .zip(&self.head_out)
+            .map(|((head, _, _), y)| y[b * head.width()..(b + 1) * head.width()].to_vec())
+            .collect()
+    }
 }
 
 /// The outputs of one sample, head by head in the layout's order (gripper after its sigmoid).
 pub type Outputs = Vec<Vec<f32>>;
 
-fn forward_traced(layout: &Layout, params: &[f32], image: &[f32]) -> (Outputs, Trace) {
-    let mut trace = Trace {
-        cols: Vec::new(),
-        conv_out: Vec::new(),
-        trunk_out: Vec::new(),
-        head_hidden: Vec::new(),
-    };
-    let mut x = image.to_vec();
-    for conv in &layout.convs {
-        let mut cols = Vec::new();
-        let mut y = conv_forward(conv, params, &x, &mut cols);
-        relu(&mut y);
-        trace.cols.push(cols);
-        trace.conv_out.push(y.clone());
-        x = y;
+/// The forward pass over a chunk of `images` (each a normalised `[3, side, side]`, one after
+/// the other), keeping in `ws` what the backward pass needs.
+fn forward_chunk(layout: &Layout, params: &[f32], images: &[f32], ws: &mut Workspace) {
+    let plane = layout.side * layout.side;
+    let count = images.len() / (3 * plane);
+    ws.count = count;
+    // [sample][channel][pixel] -> [channel][sample][pixel]
+    ws.input.clear();
+    ws.input.resize(images.len(), 0.0);
+    for (b, image) in images.chunks_exact(3 * plane).enumerate() {
+        for (c, channel) in image.chunks_exact(plane).enumerate() {
+            let at = (c * count + b) * plane;
+            ws.input[at..at + plane].copy_from_slice(channel);
+        }
     }
-    let mut trunk = dense_forward(&layout.trunk, params, &x);
-    relu(&mut trunk);
-    let mut outputs = Vec::new();
-    for (head, hidden, out) in &layout.heads {
-        let mut h = dense_forward(hidden, params, &trunk);
-        relu(&mut h);
-        let mut y = dense_forward(out, params, &h);
+    let layers = layout.convs.len();
+    ws.cols.resize_with(layers, Vec::new);
+    ws.conv_out.resize_with(layers, Vec::new);
+    for (i, conv) in layout.convs.iter().enumerate() {
+        let (done, rest) = ws.conv_out.split_at_mut(i);
+        let x = if i == 0 { &ws.input } else { &done[i - 1] };
+        conv_forward(conv, params, count, x, &mut ws.cols[i], &mut rest[0]);
+    }
+    // [channel][sample][pos] -> [sample][channel * pos]
+    let last = &layout.convs[layers - 1];
+    let positions = last.out_side() * last.out_side();
+    let map = &ws.conv_out[layers - 1];
+    ws.features.clear();
+    for b in 0..count {
+        for c in 0..last.output {
+            let at = (c * count + b) * positions;
+            ws.features.extend_from_slice(&map[at..at + positions]);
+        }
+    }
+    dense_forward(&layout.trunk, params, count, &ws.features, &mut ws.trunk_out);
+    relu(&mut ws.trunk_out);
+    ws.head_hidden.resize_with(layout.heads.len(), Vec::new);
+    ws.head_out.resize_with(layout.heads.len(), Vec::new);
+    for (i, (head, hidden, out)) in layout.heads.iter().enumerate() {
+        let h = &mut ws.head_hidden[i];
+        dense_forward(hidden, params, count, &ws.trunk_out, h);
+        relu(h);
+        let y = &mut ws.head_out[i];
+        dense_forward(out, params, count, h, y);
         if *head == Head::Gripper {
             y.iter_mut().for_each(|v| *v = sigmoid(*v));
         }
-        trace.head_hidden.push(h);
-        outputs.push(y);
     }
-    trace.trunk_out = trunk;
-    (outputs, trace)
 }
 
 /// The network's outputs for one normalised `[3, side, side]` image.
 pub fn forward(layout: &Layout, params: &[f32], image: &[f32]) -> Outputs {
-    forward_traced(layout, params, image).0
-}
-
-/// `grad += d loss / d params` for one sample, where `d_outputs` is the loss's gradient with
-/// respect to each head's output (after the gripper's sigmoid).
-fn backward(
-    layout: &Layout,
-    params: &[f32],
-    image: &[f32],
-    outputs: &Outputs,
-    trace: &Trace,
-    d_outputs: &Outputs,
-    grad: &mut [f32],
-) {
-    let mut d_trunk = vec![0.0f32; TRUNK_FEATURES];
-    for (i, (head, hidden, out)) in layout.heads.iter().enumerate() {
-        let mut dy = d_outputs[i].clone();
-        if *head == Head::Gripper {
-            for (d, p) in dy.iter_mut().zip(&outputs[i]) {
-                *d *= p * (1.0 - p);
-            }
-        }
-        let h = &trace.head_hidden[i];
-        let mut dh = dense_backward(out, params, h, &dy, grad);
-        relu_backward(&mut dh, h);
-        let dt = dense_backward(hidden, params, &trace.trunk_out, &dh, grad);
-        d_trunk.iter_mut().zip(dt).for_each(|(a, b)| *a += b);
-    }
-    relu_backward(&mut d_trunk, &trace.trunk_out);
-    let last = trace.conv_out.len() - 1;
-    let mut dx = dense_backward(&layout.trunk, params, &trace.conv_out[last], &d_trunk, grad);
-    for (i, conv) in layout.convs.iter().enumerate().rev() {
-        relu_backward(&mut dx, &trace.conv_out[i]);
-        let input: &[f32] = if i == 0 {
-            image
-        } else {
-            &trace.conv_out[i - 1]
-        };
-        dx = conv_backward(conv, params, input.len(), &trace.cols[i], &dx, grad, i > 0);
-    }
+    let mut ws = Workspace::default();
+    forward_chunk(layout, params, image, &mut ws);
+    ws.outputs(layout, 0)
 }
 
 fn relu_backward(d: &mut [f32], activated: &[f32]) {
@@ -429,130 +491,252 @@ fn relu_backward(d: &mut [f32], activated: &[f32]) {
     }
 }
 
-/// Accumulates the layer's weight and bias gradients; returns the input's gradient.
+/// Accumulates the layer's weight and bias gradients over the chunk (`x: [sample][in]`,
+/// `dy: [sample][out]`); writes the input's gradient `[sample][in]` into `dx` when given.
 fn dense_backward(
     layer: &Dense,
     params: &[f32],
+    count: usize,
     x: &[f32],
     dy: &[f32],
     grad: &mut [f32],
-) -> Vec<f32> {
+    dx: Option<&mut Vec<f32>>,
+) {
     let (n_in, n_out) = (layer.input, layer.output);
     let gw = &mut grad[layer.weight..layer.weight + n_in * n_out];
-    // dW[out, in] += dy[out] x[in]
-    gemm(n_out, 1, n_in, dy, (1, 1), x, (n_in as isize, 1), gw, true);
-    for (g, d) in grad[layer.bias..layer.bias + n_out].iter_mut().zip(dy) {
-        *g += d;
-    }
-    let w = &params[layer.weight..layer.weight + n_in * n_out];
-    let mut dx = vec![0.0f32; n_in];
-    // dx[in] = W^T[in, out] dy[out]
+    // dW[out, in] += dy^T[out, sample] x[sample, in]
     gemm(
-        n_in,
         n_out,
-        1,
-        w,
-        (1, n_in as isize),
+        count,
+        n_in,
         dy,
-        (1, 1),
-        &mut dx,
-        false,
-    );
-    dx
-}
-
-fn conv_backward(
-    conv: &Conv,
-    params: &[f32],
-    input_len: usize,
-    cols: &[f32],
-    dy: &[f32],
-    grad: &mut [f32],
-    need_input: bool,
-) -> Vec<f32> {
-    let positions = conv.out_side() * conv.out_side();
-    let patch = conv.patch();
-    let gw = &mut grad[conv.weight..conv.weight + conv.output * patch];
-    // dW[out, patch] += dy[out, pos] cols^T[pos, patch]
-    gemm(
-        conv.output,
-        positions,
-        patch,
-        dy,
-        (positions as isize, 1),
-        cols,
-        (1, positions as isize),
+        (1, n_out as isize),
+        x,
+        (n_in as isize, 1),
         gw,
         true,
     );
-    for (o, g) in grad[conv.bias..conv.bias + conv.output]
+    let gb = &mut grad[layer.bias..layer.bias + n_out];
+    for row in dy.chunks_exact(n_out) {
+        gb.iter_mut().zip(row).for_each(|(g, d)| *g += d);
+    }
+    if let Some(dx) = dx {
+        let w = &params[layer.weight..layer.weight + n_in * n_out];
+        dx.clear();
+        dx.resize(count * n_in, 0.0);
+        // dx[sample, in] = dy[sample, out] W[out, in]
+        gemm(
+            count,
+            n_out,
+            n_in,
+            dy,
+            (n_out as isize, 1),
+            w,
+            (n_in as isize, 1),
+            dx,
+            false,
+        );
+    }
+}
+
+/// Accumulates the convolution's weight and bias gradients over the chunk (`dy` the output's
+/// gradient, `[channel][sample][pos]`); writes the input's gradient into `dx` when given.
+#[expect(
+    clippy::too_many_arguments,
+    reason = "the layer, its chunk's buffers and the gradient, passed once per layer"
+)]
+fn conv_backward(
+    conv: &Conv,
+    params: &[f32],
+    count: usize,
+    cols: &[f32],
+    dy: &[f32],
+    grad: &mut [f32],
+    d_cols: &mut Vec<f32>,
+    dx: Option<&mut Vec<f32>>,
+) {
+    let columns = count * conv.out_side() * conv.out_side();
+    let patch = conv.patch();
+    let gw = &mut grad[conv.weight..conv.weight + conv.output * patch];
+    // dW[out, patch] += dy[out, col] cols^T[col, patch]: the sum over the chunk's samples
+    // and positions in one product.
+    gemm(
+        conv.output,
+        columns,
+        patch,
+        dy,
+        (columns as isize, 1),
+        cols,
+        (1, columns as isize),
+        gw,
+        true,
+    );
+    for (g, row) in grad[conv.bias..conv.bias + conv.output]
         .iter_mut()
-        .enumerate()
+        .zip(dy.chunks_exact(columns))
     {
-        *g += dy[o * positions..(o + 1) * positions].iter().sum::<f32>();
+        *g += row.iter().sum::<f32>();
     }
-    if !need_input {
-        return Vec::new();
-    }
+    let Some(dx) = dx else { return };
     let w = &params[conv.weight..conv.weight + conv.output * patch];
-    let mut dcols = vec![0.0f32; patch * positions];
-    // dcols[patch, pos] = W^T[patch, out] dy[out, pos]
+    d_cols.clear();
+    d_cols.resize(patch * columns, 0.0);
+    // dcols[patch, col] = W^T[patch, out] dy[out, col]
     gemm(
         patch,
         conv.output,
-        positions,
+        columns,
         w,
         (1, patch as isize),
         dy,
-        (positions as isize, 1),
-        &mut dcols,
+        (columns as isize, 1),
+        d_cols,
         false,
     );
-    let mut dx = vec![0.0f32; input_len];
-    col2im(conv, &dcols, &mut dx);
-    dx
+    col2im(conv, count, d_cols, dx);
+}
+
+/// `grad += d loss / d params` for the chunk `forward_chunk` left in `ws`, where `d_outputs`
+/// holds the loss's gradient per head, `[sample][width]` (after the gripper's sigmoid).
+fn backward_chunk(
+    layout: &Layout,
+    params: &[f32],
+    d_outputs: &mut [Vec<f32>],
+    ws: &mut Workspace,
+    grad: &mut [f32],
+) {
+    let count = ws.count;
+    for (i, (head, hidden, out)) in layout.heads.iter().enumerate() {
+        let dy = &mut d_outputs[i];
+        if *head == Head::Gripper {
+            for (d, p) in dy.iter_mut().zip(&ws.head_out[i]) {
+                *d *= p * (1.0 - p);
+            }
+        }
+        let h = &ws.head_hidden[i];
+        dense_backward(out, params, count, h, dy, grad, Some(&mut ws.d_hidden));
+        relu_backward(&mut ws.d_hidden, h);
+        let target = if i == 0 {
+            &mut ws.d_trunk
+        } else {
+            &mut ws.d_from_head
+        };
+        dense_backward(
+            hidden,
+            params,
+            count,
+            &ws.trunk_out,
+            &ws.d_hidden,
+            grad,
+            Some(target),
+        );
+        if i > 0 {
+            ws.d_trunk
+                .iter_mut()
+                .zip(&ws.d_from_head)
+                .for_each(|(a, b)| *a += b);
+        }
+    }
+    relu_backward(&mut ws.d_trunk, &ws.trunk_out);
+    dense_backward(
+        &layout.trunk,
+        params,
+        count,
+        &ws.features,
+        &ws.d_trunk,
+        grad,
+        Some(&mut ws.d_features),
+    );
+    // [sample][channel * pos] -> [channel][sample][pos]
+    let layers = layout.convs.len();
+    let last = &layout.convs[layers - 1];
+    let positions = last.out_side() * last.out_side();
+    ws.d_map.clear();
+    ws.d_map.resize(ws.d_features.len(), 0.0);
+    for (b, sample) in ws.d_features.chunks_exact(last.output * positions).enumerate() {
+        for (c, channel) in sample.chunks_exact(positions).enumerate() {
+            let at = (c * count + b) * positions;
+            ws.d_map[at..at + positions].copy_from_slice(channel);
+        }
+    }
+    for (i, conv) in layout.convs.iter().enumerate().rev() {
+        relu_backward(&mut ws.d_map, &ws.conv_out[i]);
+        let dy = std::mem::take(&mut ws.d_map);
+        // The input's gradient goes into the features' buffer, free since the trunk's pass.
+        let dx = (i > 0).then_some(&mut ws.d_features);
+        conv_backward(
+            conv,
+            params,
+            count,
+            &ws.cols[i],
+            &dy,
+            grad,
+            &mut ws.d_cols,
+            dx,
+        );
+        ws.d_map = dy;
+        std::mem::swap(&mut ws.d_map, &mut ws.d_features);
+    }
 }
 
 /// One sample's labels, head by head in the layout's order.
 pub type Targets = Vec<Vec<f32>>;
 
 /// The L1 loss of one sample's outputs (sum over heads of the mean absolute error over the
-/// head's components) and its gradient, scaled by `1 / batch` so the batch's loss is a mean.
-fn l1(outputs: &Outputs, targets: &Targets, batch: usize) -> (f64, Outputs) {
+/// head's components) and its gradient, scaled by `1 / batch` so the batch's loss is a mean,
+/// appended head by head to `grads`.
+fn l1(outputs: &Outputs, targets: &Targets, batch: usize, grads: &mut [Vec<f32>]) -> f64 {
     let mut loss = 0.0f64;
-    let mut grads = Vec::new();
-    for (y, t) in outputs.iter().zip(targets) {
+    for ((y, t), g) in outputs.iter().zip(targets).zip(grads) {
         let n = y.len() as f32;
-        let mut g = Vec::with_capacity(y.len());
         for (a, b) in y.iter().zip(t) {
             let d = a - b;
             loss += f64::from(d.abs() / n);
             // The subgradient at 0 is 0.
             g.push(d.signum() * f32::from(d != 0.0) / (n * batch as f32));
         }
-        grads.push(g);
     }
-    (loss, grads)
-}
-
-/// A sample's loss and its gradient, added into `grad`.
-pub fn gradient(
-    layout: &Layout,
-    params: &[f32],
-    image: &[f32],
-    targets: &Targets,
-    batch: usize,
-    grad: &mut [f32],
-) -> f64 {
-    let (outputs, trace) = forward_traced(layout, params, image);
-    let (loss, d_outputs) = l1(&outputs, targets, batch);
-    backward(layout, params, image, &outputs, &trace, &d_outputs, grad);
     loss
 }
 
-/// The loss of one sample without its gradient.
-pub fn loss(layout: &Layout, params: &[f32], image: &[f32], targets: &Targets) -> f64 {
-    l1(&forward(layout, params, image), targets, 1).0
+/// The summed loss of a chunk of samples (`images` one after the other, `targets` one per
+/// image), its gradient added into `grad`, each sample's share scaled by `1 / batch`. One
+/// pass over the chunk: each layer is one GEMM over all its samples, so the result depends
+/// on which samples share the chunk (the order the sums run in) and on nothing else.
+pub fn chunk_gradient(
+    layout: &Layout,
+    params: &[f32],
+    images: &[f32],
+    targets: &[Targets],
+    batch: usize,
+    ws: &mut Workspace,
+    grad: &mut [f32],
+) -> f64 {
+    forward_chunk(layout, params, images, ws);
+    let mut d_outputs = vec![Vec::new(); layout.heads.len()];
+    let mut loss = 0.0;
+    for (b, t) in targets.iter().enumerate() {
+        loss += l1(&ws.outputs(layout, b), t, batch, &mut d_outputs);
+    }
+    backward_chunk(layout, params, &mut d_outputs, ws, grad);
+    loss
+}
+
+/// The summed loss of a chunk of samples without its gradient.
+pub fn chunk_loss(
+    layout: &Layout,
+    params: &[f32],
+    images: &[f32],
+    targets: &[Targets],
+    ws: &mut Workspace,
+) -> f64 {
+    forward_chunk(layout, params, images, ws);
+    let mut unused = vec![Vec::new(); layout.heads.len()];
+    targets
+        .iter()
+        .enumerate()
+        .map(|(b, t)| l1(&ws.outputs(layout, b), t, 1, &mut unused))
+        .sum()
 }
 
 #[cfg(test)]
@@ -576,19 +760,37 @@ mod tests {
         (image, targets)
     }
 
-    /// Every parameter tensor's analytic gradient against central differences in f64 terms:
-    /// the backward pass is the forward pass's derivative.
-    #[test]
-    fn gradients_match_finite_differences() {
-        let heads = Heads {
+    /// A chunk of `count` samples: the images one after the other, the labels.
+    fn chunk(layout: &Layout, count: usize, seed: u64) -> (Vec<f32>, Vec<Targets>) {
+        let mut images = Vec::new();
+        let mut targets = Vec::new();
+        for b in 0..count {
+            let (image, t) = sample(layout, seed + b as u64);
+            images.extend(image);
+            targets.push(t);
+        }
+        (images, targets)
+    }
+
+    fn all_heads() -> Heads {
+        Heads {
             rotation: true,
             gripper: true,
-        };
-        let layout = Layout::new(16, heads);
+        }
+    }
+
+    /// Every parameter tensor's analytic gradient over a chunk of three samples against
+    /// central differences of the chunk's mean loss in f64 terms: the backward pass is the
+    /// forward pass's derivative, samples kept apart where the layers interleave them.
+    #[test]
+    fn gradients_match_finite_differences() {
+        let layout = Layout::new(16, all_heads());
         let params = layout.init(3);
-        let (image, targets) = sample(&layout, 9);
+        let (images, targets) = chunk(&layout, 3, 9);
+        let mut ws = Workspace::default();
         let mut grad = vec![0.0f32; layout.parameters];
-        gradient(&layout, &params, &image, &targets, 1, &mut grad);
+        chunk_gradient(&layout, &params, &images, &targets, 3, &mut ws, &mut grad);
+        let mut loss = |p: &[f32]| chunk_loss(&layout, p, &images, &targets, &mut ws) / 3.0;
         // A few parameters of every tensor.
         let mut probes = Vec::new();
         for c in &layout.convs {
@@ -598,6 +800,7 @@ mod tests {
         for (_, hidden, out) in &layout.heads {
             probes.extend([hidden.weight + 5, hidden.bias, out.weight + 1, out.bias]);
         }
+        let base = loss(&params);
         let mut checked = 0;
         for &p in &probes {
             let eps = 1e-3f32;
@@ -605,15 +808,13 @@ mod tests {
             plus[p] += eps;
             let mut minus = params.clone();
             minus[p] -= eps;
-            let numeric = (loss(&layout, &plus, &image, &targets)
-                - loss(&layout, &minus, &image, &targets))
-                / (2.0 * f64::from(eps));
+            let (up, down) = (loss(&plus), loss(&minus));
+            let numeric = (up - down) / (2.0 * f64::from(eps));
             let analytic = f64::from(grad[p]);
             // L1 and ReLU kinks make a difference quotient wrong where one is crossed; skip
             // the (rare) probes whose two one-sided slopes disagree.
-            let base = loss(&layout, &params, &image, &targets);
-            let right = (loss(&layout, &plus, &image, &targets) - base) / f64::from(eps);
-            let left = (base - loss(&layout, &minus, &image, &targets)) / f64::from(eps);
+            let right = (up - base) / f64::from(eps);
+            let left = (base - down) / f64::from(eps);
             if (right - left).abs() > 0.02 * (right.abs() + left.abs()) + 1e-4 {
                 continue;
             }
@@ -628,6 +829,67 @@ mod tests {
             "only {checked} of {} probes checked",
             probes.len()
         );
+    }
+
+    /// A chunk's outputs and gradient are its samples' own, each computed alone, up to the
+    /// order the sums run in: no sample leaks into another's place in the interleaved
+    /// buffers, at an input size whose last feature map is not square-one.
+    #[test]
+    fn a_chunk_is_the_sum_of_its_samples() {
+        let layout = Layout::new(40, all_heads());
+        let params = layout.init(5);
+        let count = 5;
+        let (images, targets) = chunk(&layout, count, 21);
+        let mut ws = Workspace::default();
+        let mut together = vec![0.0f32; layout.parameters];
+        let loss = chunk_gradient(&layout, &params, &images, &targets, 4, &mut ws, &mut together);
+        let mut alone = vec![0.0f32; layout.parameters];
+        let mut alone_loss = 0.0;
+        let size = images.len() / count;
+        for (b, (image, t)) in images.chunks_exact(size).zip(&targets).enumerate() {
+            let outputs = forward(&layout, &params, image);
+            forward_chunk(&layout, &params, &images, &mut ws);
+            for (x, y) in outputs.iter().flatten().zip(ws.outputs(&layout, b).iter().flatten()) {
+                assert!((x - y).abs() <= 1e-5, "sample {b}: alone {x}, in the chunk {y}");
+            }
+            alone_loss += chunk_gradient(
+                &layout,
+                &params,
+                image,
+                std::slice::from_ref(t),
+                4,
+                &mut Workspace::default(),
+                &mut alone,
+            );
+        }
+        assert!((loss - alone_loss).abs() <= 1e-5 * alone_loss, "{loss} vs {alone_loss}");
+        let scale = alone.iter().fold(0.0f32, |m, g| m.max(g.abs()));
+        assert!(scale > 0.0);
+        for (i, (a, b)) in together.iter().zip(&alone).enumerate() {
+            assert!(
+                (a - b).abs() <= 1e-4 * scale,
+                "parameter {i}: chunk {a}, samples alone {b} (largest {scale})"
+            );
+        }
+    }
+
+    /// A workspace reused after a larger chunk gives the bytes a fresh one gives: nothing a
+    /// previous chunk left behind is read.
+    #[test]
+    fn a_reused_workspace_changes_nothing() {
+        let layout = Layout::new(24, all_heads());
+        let params = layout.init(8);
+        let (big, big_targets) = chunk(&layout, 6, 40);
+        let (small, small_targets) = chunk(&layout, 2, 70);
+        let run = |ws: &mut Workspace| {
+            let mut grad = vec![0.0f32; layout.parameters];
+            let loss = chunk_gradient(&layout, &params, &small, &small_targets, 2, ws, &mut grad);
+            (loss.to_bits(), grad.iter().map(|g| g.to_bits()).collect::<Vec<_>>())
+        };
+        let mut reused = Workspace::default();
+        let mut scratch = vec![0.0f32; layout.parameters];
+        chunk_gradient(&layout, &params, &big, &big_targets, 6, &mut reused, &mut scratch);
+        assert!(run(&mut reused) == run(&mut Workspace::default()));
     }
 
     #[test]

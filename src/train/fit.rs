@@ -204,27 +204,32 @@ fn batch_gradient(
     let chunks: Vec<&[&Example]> = batch.chunks(CHUNK).collect();
     state.partials.resize_with(chunks.len(), Partial::default);
     let partials = &mut state.partials[..chunks.len()];
-    on_workers(threads, partials, &mut state.workers, |index, partial, worker| {
-        let targets = prepared_chunk(
-            chunks[index],
-            index * CHUNK,
-            layout,
-            preprocess,
-            augment,
-            &mut worker.images,
-        );
-        partial.grad.clear();
-        partial.grad.resize(layout.parameters, 0.0);
-        partial.loss = network::chunk_gradient(
-            layout,
-            params,
-            &worker.images,
-            &targets,
-            batch.len(),
-            &mut worker.network,
-            &mut partial.grad,
-        );
-    })?;
+    on_workers(
+        threads,
+        partials,
+        &mut state.workers,
+        |index, partial, worker| {
+            let targets = prepared_chunk(
+                chunks[index],
+                index * CHUNK,
+                layout,
+                preprocess,
+                augment,
+                &mut worker.images,
+            );
+            partial.grad.clear();
+            partial.grad.resize(layout.parameters, 0.0);
+            partial.loss = network::chunk_gradient(
+                layout,
+                params,
+                &worker.images,
+                &targets,
+                batch.len(),
+                &mut worker.network,
+                &mut partial.grad,
+            );
+        },
+    )?;
     // The chunks' sums in batch order: the same additions whatever the thread count.
     grad.fill(0.0);
     let mut loss = 0.0;
@@ -280,7 +285,13 @@ fn mean_loss(
             None,
             &mut worker.images,
         );
-        *sum = network::chunk_loss(layout, params, &worker.images, &targets, &mut worker.network);
+        *sum = network::chunk_loss(
+            layout,
+            params,
+            &worker.images,
+            &targets,
+            &mut worker.network,
+        );
     })?;
     Ok(Some(sums.iter().sum::<f64>() / examples.len() as f64))
 }
@@ -454,6 +465,79 @@ impl Progress {
     fn finish(&self) {
         if let Some(bar) = &self.bar {
             bar.finish_and_clear();
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::train::dataset::Kind;
+    use crate::train::network::Heads;
+
+    fn examples(side: usize, n: usize) -> Vec<Example> {
+        let mut rng = SplitMix64::new(11);
+        (0..n)
+            .map(|i| Example {
+                key: format!("sample-{i}"),
+                kind: Kind::Real,
+                pixels: (0..3 * side * side).map(|_| rng.next_u64() as u8).collect(),
+                translation: [0.01 * i as f32, -0.02, 0.03],
+                rotation: Some([0.1, 0.0, -0.1]),
+                gripper: Some((i % 2) as f32),
+            })
+            .collect()
+    }
+
+    /// The gradient and loss of a batch, as bits, for 1 to 5 threads: a batch of 21 is
+    /// chunks of 8, 8 and 5, so the threads share them evenly, unevenly and with threads to
+    /// spare; with augmentation, so the per-position draws are covered too. And the
+    /// validation loss over the same examples.
+    #[test]
+    fn the_thread_count_changes_no_bit_of_a_batch_gradient_or_a_validation_loss() {
+        let side = 24;
+        let layout = Layout::new(
+            side,
+            Heads {
+                rotation: true,
+                gripper: true,
+            },
+        );
+        let params = layout.init(4);
+        let preprocess = Preprocess::imagenet(side as u32);
+        let data = examples(side, 21);
+        let batch: Vec<&Example> = data.iter().collect();
+        let run = |threads: usize| {
+            let mut state = StepState::default();
+            let mut grad = vec![0.0f32; layout.parameters];
+            let loss = batch_gradient(
+                &layout,
+                &params,
+                &batch,
+                &preprocess,
+                Some((9, 3)),
+                threads,
+                &mut state,
+                &mut grad,
+            )
+            .unwrap();
+            let val = mean_loss(
+                &layout,
+                &params,
+                &data,
+                &preprocess,
+                threads,
+                &mut state.workers,
+            )
+            .unwrap()
+            .unwrap();
+            let bits: Vec<u32> = grad.iter().map(|g| g.to_bits()).collect();
+            (loss.to_bits(), val.to_bits(), bits)
+        };
+        let one = run(1);
+        assert!(one.2.iter().any(|&b| b != 0), "a gradient at all");
+        for threads in 2..=5 {
+            assert!(run(threads) == one, "{threads} threads differ from 1");
         }
     }
 }

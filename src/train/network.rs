@@ -259,16 +259,16 @@ fn valid_taps(conv: &Conv, kx: usize) -> std::ops::Range<usize> {
     first as usize..end.max(first) as usize
 }
 
-/// Calls `f(column_row, input_row, taps, kx)` for every row of the chunk's im2col matrix
-/// that reads a row of the input: `column_row` and `input_row` are the two rows' offsets,
-/// `taps` the output columns `ox` that land inside the input, each reading input column
-/// `ox * STRIDE + kx - pad`. Padding taps read zero and are skipped; im2col and its adjoint
-/// share it. The input is `[channel][sample][y][x]`, the matrix
-/// `[channel * k * k][sample][oy][ox]`.
+/// Calls `f(column_row, input_row, taps, first)` for every row of the chunk's im2col matrix,
+/// `[channel * k * k][sample][oy][ox]`, over an input `[channel][sample][y][x]`:
+/// `column_row` is the row's offset in the matrix; `input_row` is the offset of the input
+/// row it reads, or `None` where the row lies in the padding; `taps` are the output columns
+/// `ox` that land inside that input row, output column `taps.start + i` reading input column
+/// `first + i * STRIDE`. im2col and its adjoint share it.
 fn for_each_row(
     conv: &Conv,
     count: usize,
-    mut f: impl FnMut(usize, usize, std::ops::Range<usize>, usize),
+    mut f: impl FnMut(usize, Option<usize>, std::ops::Range<usize>, usize),
 ) {
     let (side, out, k) = (conv.side, conv.out_side(), conv.kernel);
     let positions = out * out;
@@ -277,20 +277,17 @@ fn for_each_row(
         for ky in 0..k {
             for kx in 0..k {
                 let taps = valid_taps(conv, kx);
+                // `valid_taps` makes taps.start * STRIDE + kx >= pad where taps is not empty.
+                let first = (taps.start * STRIDE + kx).saturating_sub(conv.pad);
                 let row = ((c * k + ky) * k + kx) * columns;
                 for b in 0..count {
                     let plane = (c * count + b) * side * side;
                     for oy in 0..out {
                         let iy = (oy * STRIDE + ky) as isize - conv.pad as isize;
-                        if iy < 0 || iy >= side as isize {
-                            continue;
-                        }
-                        f(
-                            row + b * positions + oy * out,
-                            plane + iy as usize * side,
-                            taps.clone(),
-                            kx,
-                        );
+                        let input = (0..side as isize)
+                            .contains(&iy)
+                            .then(|| plane + iy as usize * side);
+                        f(row + b * positions + oy * out, input, taps.clone(), first);
                     }
                 }
             }
@@ -298,30 +295,45 @@ fn for_each_row(
     }
 }
 
+/// The chunk's im2col matrix; padding taps read zero. Every element is written, so `cols`
+/// needs no clearing.
 fn im2col(conv: &Conv, count: usize, x: &[f32], cols: &mut Vec<f32>) {
-    let positions = conv.out_side() * conv.out_side();
-    cols.clear();
-    cols.resize(conv.patch() * count * positions, 0.0);
-    let pad = conv.pad;
-    for_each_row(conv, count, |col, input, taps, kx| {
-        for ox in taps {
-            cols[col + ox] = x[input + ox * STRIDE + kx - pad];
+    let out = conv.out_side();
+    cols.resize(conv.patch() * count * out * out, 0.0);
+    let side = conv.side;
+    for_each_row(conv, count, |col, input, taps, first| {
+        let dst = &mut cols[col..col + out];
+        let Some(input) = input.filter(|_| !taps.is_empty()) else {
+            dst.fill(0.0);
+            return;
+        };
+        let src = &x[input + first..input + side];
+        dst[..taps.start].fill(0.0);
+        dst[taps.end..].fill(0.0);
+        for (d, s) in dst[taps].iter_mut().zip(src.iter().step_by(STRIDE)) {
+            *d = *s;
         }
     });
 }
 
+/// The adjoint of `im2col`: every tap's gradient added into the input position it read.
 fn col2im(conv: &Conv, count: usize, dcols: &[f32], dx: &mut Vec<f32>) {
     dx.clear();
     dx.resize(conv.input * count * conv.side * conv.side, 0.0);
-    let pad = conv.pad;
-    for_each_row(conv, count, |col, input, taps, kx| {
-        for ox in taps {
-            dx[input + ox * STRIDE + kx - pad] += dcols[col + ox];
+    let side = conv.side;
+    for_each_row(conv, count, |col, input, taps, first| {
+        let Some(input) = input.filter(|_| !taps.is_empty()) else {
+            return;
+        };
+        let src = &dcols[col + taps.start..col + taps.end];
+        let dst = &mut dx[input + first..input + side];
+        for (d, s) in dst.iter_mut().step_by(STRIDE).zip(src) {
+            *d += s;
         }
     });
 }
 
-/// `y[out][sample][pos] = relu(W cols + b)` over the chunk; `cols` keeps the im2col matrix.
+/// `y[out][sample][pos] = relu(W cols + b)` over the chunk; `cols` holds the im2col matrix.
 fn conv_forward(
     conv: &Conv,
     params: &[f32],
@@ -391,8 +403,8 @@ pub struct Workspace {
     count: usize,
     /// The images, `[channel][sample][y][x]`.
     input: Vec<f32>,
-    /// im2col matrix of each convolution's input.
-    cols: Vec<Vec<f32>>,
+    /// The im2col matrix of the convolution being run.
+    cols: Vec<f32>,
     /// Each convolution's output after its ReLU, `[channel][sample][y][x]`.
     conv_out: Vec<Vec<f32>>,
     /// The last feature map flattened per sample, `[sample][channel * y * x]`.
@@ -408,7 +420,7 @@ pub struct Workspace {
     d_trunk: Vec<f32>,
     d_features: Vec<f32>,
     d_map: Vec<f32>,
-    d_cols: Vec<f32>,
+    scratch: Transposed,
 }
 
 impl Workspace {
@@ -442,12 +454,11 @@ fn forward_chunk(layout: &Layout, params: &[f32], images: &[f32], ws: &mut Works
         }
     }
     let layers = layout.convs.len();
-    ws.cols.resize_with(layers, Vec::new);
     ws.conv_out.resize_with(layers, Vec::new);
     for (i, conv) in layout.convs.iter().enumerate() {
         let (done, rest) = ws.conv_out.split_at_mut(i);
         let x = if i == 0 { &ws.input } else { &done[i - 1] };
-        conv_forward(conv, params, count, x, &mut ws.cols[i], &mut rest[0]);
+        conv_forward(conv, params, count, x, &mut ws.cols, &mut rest[0]);
     }
     // [channel][sample][pos] -> [sample][channel * pos]
     let last = &layout.convs[layers - 1];
@@ -460,7 +471,13 @@ fn forward_chunk(layout: &Layout, params: &[f32], images: &[f32], ws: &mut Works
             ws.features.extend_from_slice(&map[at..at + positions]);
         }
     }
-    dense_forward(&layout.trunk, params, count, &ws.features, &mut ws.trunk_out);
+    dense_forward(
+        &layout.trunk,
+        params,
+        count,
+        &ws.features,
+        &mut ws.trunk_out,
+    );
     relu(&mut ws.trunk_out);
     ws.head_hidden.resize_with(layout.heads.len(), Vec::new);
     ws.head_out.resize_with(layout.heads.len(), Vec::new);
@@ -549,28 +566,40 @@ fn conv_backward(
     conv: &Conv,
     params: &[f32],
     count: usize,
-    cols: &[f32],
+    x: &[f32],
     dy: &[f32],
     grad: &mut [f32],
-    d_cols: &mut Vec<f32>,
+    scratch: &mut Transposed,
     dx: Option<&mut Vec<f32>>,
 ) {
     let columns = count * conv.out_side() * conv.out_side();
     let patch = conv.patch();
-    let gw = &mut grad[conv.weight..conv.weight + conv.output * patch];
-    // dW[out, patch] += dy[out, col] cols^T[col, patch]: the sum over the chunk's samples
-    // and positions in one product.
+    // dW[out, patch] = dy[out, col] cols^T[col, patch]: the sum over the chunk's samples
+    // and positions in one product. matrixmultiply copies its operands into panels, quickly
+    // only along a unit stride (`m` of A, `n` of B) and for whole panels of 16; so both go
+    // in column-major, `dy^T[col][out]` and `cols^T[col][patch]` with the patch padded to a
+    // multiple of 16 (the padding's zeros give the padded columns of `t.dw`, dropped).
+    let t = &mut *scratch;
+    let padded = patch.next_multiple_of(16);
+    transpose(dy, conv.output, columns, conv.output, &mut t.dy);
+    im2row(conv, count, x, padded, &mut t.cols);
+    t.dw.clear();
+    t.dw.resize(conv.output * padded, 0.0);
     gemm(
         conv.output,
         columns,
-        patch,
-        dy,
-        (columns as isize, 1),
-        cols,
-        (1, columns as isize),
-        gw,
-        true,
+        padded,
+        &t.dy,
+        (1, conv.output as isize),
+        &t.cols,
+        (padded as isize, 1),
+        &mut t.dw,
+        false,
     );
+    let gw = &mut grad[conv.weight..conv.weight + conv.output * patch];
+    for (g, d) in gw.chunks_exact_mut(patch).zip(t.dw.chunks_exact(padded)) {
+        g.iter_mut().zip(d).for_each(|(g, d)| *g += d);
+    }
     for (g, row) in grad[conv.bias..conv.bias + conv.output]
         .iter_mut()
         .zip(dy.chunks_exact(columns))
@@ -579,6 +608,7 @@ fn conv_backward(
     }
     let Some(dx) = dx else { return };
     let w = &params[conv.weight..conv.weight + conv.output * patch];
+    let d_cols = &mut scratch.d_cols;
     d_cols.clear();
     d_cols.resize(patch * columns, 0.0);
     // dcols[patch, col] = W^T[patch, out] dy[out, col]
@@ -594,6 +624,61 @@ fn conv_backward(
         false,
     );
     col2im(conv, count, d_cols, dx);
+}
+
+/// `dst[c * stride + r] = src[r * cols + c]` for `src: [rows][cols]`; `dst` is `[cols][stride]`
+/// with `stride >= rows`, the columns past `rows` zero.
+fn transpose(src: &[f32], rows: usize, cols: usize, stride: usize, dst: &mut Vec<f32>) {
+    dst.clear();
+    dst.resize(cols * stride, 0.0);
+    for (r, row) in src.chunks_exact(cols).take(rows).enumerate() {
+        for (c, v) in row.iter().enumerate() {
+            dst[c * stride + r] = *v;
+        }
+    }
+}
+
+/// The chunk's im2col matrix transposed, `[sample][oy][ox][patch]`, each row padded with
+/// zeros to `stride`: read from the input directly (a transpose of `im2col`'s matrix reads
+/// rows thousands of floats apart, which collide in the cache).
+fn im2row(conv: &Conv, count: usize, x: &[f32], stride: usize, rows: &mut Vec<f32>) {
+    let (side, out, k, pad) = (conv.side, conv.out_side(), conv.kernel, conv.pad);
+    let patch = conv.patch();
+    // Every element is written below (padding taps and columns as zeros): no clearing.
+    rows.resize(count * out * out * stride, 0.0);
+    for (j, row) in rows.chunks_exact_mut(stride).enumerate() {
+        let (b, oy, ox) = (j / (out * out), j / out % out, j % out);
+        let (taps, padding) = row.split_at_mut(patch);
+        padding.fill(0.0);
+        for (c, channel) in taps.chunks_exact_mut(k * k).enumerate() {
+            let plane = (c * count + b) * side * side;
+            for (ky, line_taps) in channel.chunks_exact_mut(k).enumerate() {
+                let iy = (oy * STRIDE + ky) as isize - pad as isize;
+                if iy < 0 || iy >= side as isize {
+                    line_taps.fill(0.0);
+                    continue;
+                }
+                let line = &x[plane + iy as usize * side..plane + (iy as usize + 1) * side];
+                for (kx, t) in line_taps.iter_mut().enumerate() {
+                    let ix = (ox * STRIDE + kx) as isize - pad as isize;
+                    *t = if ix >= 0 && ix < side as isize {
+                        line[ix as usize]
+                    } else {
+                        0.0
+                    };
+                }
+            }
+        }
+    }
+}
+
+/// The backward pass's copies of a convolution's operands in the layouts its GEMMs read fast.
+#[derive(Debug, Default)]
+struct Transposed {
+    dy: Vec<f32>,
+    cols: Vec<f32>,
+    dw: Vec<f32>,
+    d_cols: Vec<f32>,
 }
 
 /// `grad += d loss / d params` for the chunk `forward_chunk` left in `ws`, where `d_outputs`
@@ -653,7 +738,11 @@ fn backward_chunk(
     let positions = last.out_side() * last.out_side();
     ws.d_map.clear();
     ws.d_map.resize(ws.d_features.len(), 0.0);
-    for (b, sample) in ws.d_features.chunks_exact(last.output * positions).enumerate() {
+    for (b, sample) in ws
+        .d_features
+        .chunks_exact(last.output * positions)
+        .enumerate()
+    {
         for (c, channel) in sample.chunks_exact(positions).enumerate() {
             let at = (c * count + b) * positions;
             ws.d_map[at..at + positions].copy_from_slice(channel);
@@ -664,16 +753,12 @@ fn backward_chunk(
         let dy = std::mem::take(&mut ws.d_map);
         // The input's gradient goes into the features' buffer, free since the trunk's pass.
         let dx = (i > 0).then_some(&mut ws.d_features);
-        conv_backward(
-            conv,
-            params,
-            count,
-            &ws.cols[i],
-            &dy,
-            grad,
-            &mut ws.d_cols,
-            dx,
-        );
+        let x = if i == 0 {
+            &ws.input
+        } else {
+            &ws.conv_out[i - 1]
+        };
+        conv_backward(conv, params, count, x, &dy, grad, &mut ws.scratch, dx);
         ws.d_map = dy;
         std::mem::swap(&mut ws.d_map, &mut ws.d_features);
     }
@@ -842,15 +927,30 @@ mod tests {
         let (images, targets) = chunk(&layout, count, 21);
         let mut ws = Workspace::default();
         let mut together = vec![0.0f32; layout.parameters];
-        let loss = chunk_gradient(&layout, &params, &images, &targets, 4, &mut ws, &mut together);
+        let loss = chunk_gradient(
+            &layout,
+            &params,
+            &images,
+            &targets,
+            4,
+            &mut ws,
+            &mut together,
+        );
         let mut alone = vec![0.0f32; layout.parameters];
         let mut alone_loss = 0.0;
         let size = images.len() / count;
         for (b, (image, t)) in images.chunks_exact(size).zip(&targets).enumerate() {
             let outputs = forward(&layout, &params, image);
             forward_chunk(&layout, &params, &images, &mut ws);
-            for (x, y) in outputs.iter().flatten().zip(ws.outputs(&layout, b).iter().flatten()) {
-                assert!((x - y).abs() <= 1e-5, "sample {b}: alone {x}, in the chunk {y}");
+            for (x, y) in outputs
+                .iter()
+                .flatten()
+                .zip(ws.outputs(&layout, b).iter().flatten())
+            {
+                assert!(
+                    (x - y).abs() <= 1e-5,
+                    "sample {b}: alone {x}, in the chunk {y}"
+                );
             }
             alone_loss += chunk_gradient(
                 &layout,
@@ -862,7 +962,10 @@ mod tests {
                 &mut alone,
             );
         }
-        assert!((loss - alone_loss).abs() <= 1e-5 * alone_loss, "{loss} vs {alone_loss}");
+        assert!(
+            (loss - alone_loss).abs() <= 1e-5 * alone_loss,
+            "{loss} vs {alone_loss}"
+        );
         let scale = alone.iter().fold(0.0f32, |m, g| m.max(g.abs()));
         assert!(scale > 0.0);
         for (i, (a, b)) in together.iter().zip(&alone).enumerate() {
@@ -884,11 +987,22 @@ mod tests {
         let run = |ws: &mut Workspace| {
             let mut grad = vec![0.0f32; layout.parameters];
             let loss = chunk_gradient(&layout, &params, &small, &small_targets, 2, ws, &mut grad);
-            (loss.to_bits(), grad.iter().map(|g| g.to_bits()).collect::<Vec<_>>())
+            (
+                loss.to_bits(),
+                grad.iter().map(|g| g.to_bits()).collect::<Vec<_>>(),
+            )
         };
         let mut reused = Workspace::default();
         let mut scratch = vec![0.0f32; layout.parameters];
-        chunk_gradient(&layout, &params, &big, &big_targets, 6, &mut reused, &mut scratch);
+        chunk_gradient(
+            &layout,
+            &params,
+            &big,
+            &big_targets,
+            6,
+            &mut reused,
+            &mut scratch,
+        );
         assert!(run(&mut reused) == run(&mut Workspace::default()));
     }
 

@@ -49,6 +49,10 @@ fn shards() -> &'static Path {
 }
 
 fn train(out: &Path, extra: &[&str]) -> TrainReport {
+    train_on_threads(out, "1", extra)
+}
+
+fn train_on_threads(out: &Path, threads: &str, extra: &[&str]) -> TrainReport {
     let shards = shards().to_str().unwrap().to_owned();
     let out_arg = out.to_str().unwrap().to_owned();
     let mut args = vec![
@@ -63,7 +67,7 @@ fn train(out: &Path, extra: &[&str]) -> TrainReport {
         "--lr",
         "1e-3",
         "--threads",
-        "1",
+        threads,
         "--seed",
         "7",
         "--quiet",
@@ -162,6 +166,57 @@ fn same_shards_seed_and_threads_give_the_same_model_bytes_and_resume_continues_e
         bytes(&a) == bytes(&straight),
         "resumed training differs from uninterrupted training"
     );
+}
+
+/// The hard property of the trainer: 1, 2 and 3 worker threads write the same bytes (model,
+/// checkpoint, every loss in the report). A batch of 20 is chunks of 8, 8 and 4, so two
+/// threads share the chunks unevenly and three have one each; augmentation and the
+/// validation pass run too.
+#[test]
+fn the_thread_count_changes_no_byte_of_the_model_the_checkpoint_or_the_losses() {
+    let extra = ["--epochs", "2", "--batch", "20", "--augment-images"];
+    let runs: Vec<(support::scratch::Scratch, TrainReport)> = ["1", "2", "3"]
+        .into_iter()
+        .map(|threads| {
+            let out = fresh(&format!("threads-{threads}"));
+            let report = train_on_threads(&out, threads, &extra);
+            (out, report)
+        })
+        .collect();
+    let files = [
+        "policy.onnx",
+        "checkpoint/params.f32",
+        "checkpoint/adam_m.f32",
+        "checkpoint/adam_v.f32",
+    ];
+    let (first, first_report) = &runs[0];
+    assert!(first_report.epochs.iter().all(|e| e.val_loss.is_some()));
+    for (out, report) in &runs[1..] {
+        assert_eq!(report.threads, report.options.threads);
+        for file in files {
+            let (a, b) = (
+                std::fs::read(first.join(file)).unwrap(),
+                std::fs::read(out.join(file)).unwrap(),
+            );
+            assert!(
+                a == b,
+                "{file}: 1 thread and {} threads differ",
+                report.threads
+            );
+        }
+        let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        assert_eq!(
+            bits(&first_report.step_loss),
+            bits(&report.step_loss),
+            "step losses, {} threads",
+            report.threads
+        );
+        for (a, b) in first_report.epochs.iter().zip(&report.epochs) {
+            assert_eq!(a.train_loss.to_bits(), b.train_loss.to_bits());
+            assert_eq!(a.val_loss.map(f64::to_bits), b.val_loss.map(f64::to_bits));
+        }
+        assert_eq!(first_report.model.sha256, report.model.sha256);
+    }
 }
 
 #[test]

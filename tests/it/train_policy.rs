@@ -169,12 +169,13 @@ fn same_shards_seed_and_threads_give_the_same_model_bytes_and_resume_continues_e
 }
 
 /// The hard property of the trainer: 1, 2 and 3 worker threads write the same bytes (model,
-/// checkpoint, every loss in the report). A batch of 20 is chunks of 8, 8 and 4, so two
-/// threads share the chunks unevenly and three have one each; augmentation and the
-/// validation pass run too.
+/// checkpoint, every loss in the report). A batch of 16 is two chunks of 8: one thread takes
+/// both, two take one each, three leave one idle; an epoch's last batch is smaller.
+/// Augmentation and the validation pass run too. (The unit test in `train::fit` holds a
+/// batch of chunks 8, 8 and 5 to the same for 1 to 5 threads.)
 #[test]
 fn the_thread_count_changes_no_byte_of_the_model_the_checkpoint_or_the_losses() {
-    let extra = ["--epochs", "2", "--batch", "20", "--augment-images"];
+    let extra = ["--epochs", "2", "--augment-images"];
     let runs: Vec<(support::scratch::Scratch, TrainReport)> = ["1", "2", "3"]
         .into_iter()
         .map(|threads| {

@@ -35,9 +35,10 @@ fn shards(dir: &Path) -> PathBuf {
     out
 }
 
-/// The network's own forward + backward + Adam-free gradient sum on one in-memory sample,
-/// repeated, on one thread: the arithmetic alone, per core.
+/// The network's own forward + backward + Adam-free gradient sum on one in-memory chunk of
+/// 8 samples (the trainer's chunk), repeated, on one thread: the arithmetic alone, per core.
 fn bare_gradients(samples: usize) -> f64 {
+    const CHUNK: usize = 8;
     let heads = Heads {
         rotation: false,
         gripper: false,
@@ -45,16 +46,26 @@ fn bare_gradients(samples: usize) -> f64 {
     let layout = Layout::new(SIDE as usize, heads);
     let params = layout.init(0);
     let side = SIDE as usize;
-    let image: Vec<f32> = (0..3 * side * side)
+    let images: Vec<f32> = (0..CHUNK * 3 * side * side)
         .map(|i| ((i % 255) as f32) / 127.0 - 1.0)
         .collect();
-    let targets = vec![vec![0.1f32, -0.2, 0.3]];
+    let targets = vec![vec![vec![0.1f32, -0.2, 0.3]]; CHUNK];
     let mut grad = vec![0.0f32; layout.parameters];
+    let mut workspace = network::Workspace::default();
+    let chunks = samples.div_ceil(CHUNK);
     let started = Instant::now();
-    for _ in 0..samples {
-        network::gradient(&layout, &params, &image, &targets, BATCH, &mut grad);
+    for _ in 0..chunks {
+        network::chunk_gradient(
+            &layout,
+            &params,
+            &images,
+            &targets,
+            BATCH,
+            &mut workspace,
+            &mut grad,
+        );
     }
-    samples as f64 / started.elapsed().as_secs_f64()
+    (chunks * CHUNK) as f64 / started.elapsed().as_secs_f64()
 }
 
 fn latency(model: &Path, dir: &Path) {
@@ -129,7 +140,7 @@ fn main() {
         report.samples_per_second
     );
     println!(
-        "  the network's gradient alone, one sample held in memory, one core:      {bare_one_core:.0} samples/s"
+        "  the network's gradient alone, a chunk of 8 held in memory, one core:    {bare_one_core:.0} samples/s"
     );
     println!(
         "  loop / ({THREADS} x one-core gradient): {:.2}; whole run / that: {:.2}",

@@ -16,9 +16,10 @@ use crate::rng::SplitMix64;
 /// Samples one forward and backward pass carries together (the last chunk of a batch may be
 /// smaller). Fixed here, never from the thread count: which samples share a chunk sets the
 /// order of the sums inside its GEMMs, so it is part of the result; the threads only decide
-/// which worker computes which chunk. 8 keeps every GEMM's smallest side at 16 or more at
-/// 64 px (the last map's 4 x 4 positions times 8 samples is 128 columns) and gives each of
-/// the default batch's 4 chunks to a worker of its own on up to 4 cores.
+/// which worker computes which chunk. 8 gives the default batch of 32 four chunks (a worker
+/// each on up to 4 cores) and the last convolution's GEMM 128 columns at 64 px; 4 and 16
+/// ran at the same rate per CPU-second here (one thread, 64 px, 2026-12-25, a loaded
+/// machine: within its noise of about 15%).
 const CHUNK: usize = 8;
 const BETA1: f32 = 0.9;
 const BETA2: f32 = 0.999;
@@ -375,18 +376,13 @@ pub fn fit(
             samples_this_run += batch.len();
             progress.step(state.step, loss, samples_this_run, started);
         }
+        let (validation, workers) = (&data.validation, &mut step_state.workers);
+        let val_loss = mean_loss(layout, &params, validation, preprocess, threads, workers)?;
         let record = EpochRecord {
             epoch,
             step: state.step,
             train_loss: loss_sum / seen.max(1) as f64,
-            val_loss: mean_loss(
-                layout,
-                &params,
-                &data.validation,
-                preprocess,
-                threads,
-                &mut step_state.workers,
-            )?,
+            val_loss,
             samples_per_second: seen as f64 / epoch_started.elapsed().as_secs_f64().max(1e-9),
         };
         progress.epoch(&record);

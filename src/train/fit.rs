@@ -1,6 +1,7 @@
-//! The training loop: seeded shuffles, batches whose gradient is the fixed-order sum of
-//! per-sample gradients (computed on worker threads, so the thread count changes the speed
-//! and never the result), Adam, validation and a checkpoint at every epoch's end.
+//! The training loop: seeded shuffles, batches cut into chunks of a fixed size whose
+//! gradients (each one batched pass over its samples, on a worker thread) are summed in
+//! batch order, so the thread count changes the speed and never the result; Adam,
+//! validation and a checkpoint at every epoch's end.
 
 use std::time::Instant;
 
@@ -12,9 +13,14 @@ use super::{CHECKPOINT_DIR, EpochRecord, TrainError, TrainOptions};
 use crate::models::policy::Preprocess;
 use crate::rng::SplitMix64;
 
-/// Samples whose gradients one worker sums before handing the sum back; the batch's gradient
-/// is the sum of these partial sums in batch order.
-const GROUP: usize = 4;
+/// Samples one forward and backward pass carries together (the last chunk of a batch may be
+/// smaller). Fixed here, never from the thread count: which samples share a chunk sets the
+/// order of the sums inside its GEMMs, so it is part of the result; the threads only decide
+/// which worker computes which chunk. 8 gives the default batch of 32 four chunks (a worker
+/// each on up to 4 cores) and the last convolution's GEMM 128 columns at 64 px; 4 and 16
+/// ran at the same rate per CPU-second here (one thread, 64 px, 2026-12-25, a loaded
+/// machine: within its noise of about 15%).
+const CHUNK: usize = 8;
 const BETA1: f32 = 0.9;
 const BETA2: f32 = 0.999;
 const EPSILON: f32 = 1e-8;
@@ -93,6 +99,93 @@ fn prepared(
     (image, targets)
 }
 
+/// The normalised images of `examples` one after the other (each augmented when `augment`,
+/// the run's seed and the step, is given; `first` is the first example's position in its
+/// batch) and their labels.
+fn prepared_chunk(
+    examples: &[&Example],
+    first: usize,
+    layout: &Layout,
+    preprocess: &Preprocess,
+    augment: Option<(u64, u64)>,
+    images: &mut Vec<f32>,
+) -> Vec<Targets> {
+    images.clear();
+    let mut targets = Vec::with_capacity(examples.len());
+    for (j, example) in examples.iter().enumerate() {
+        let draw = augment.map(|(seed, step)| Draw {
+            seed,
+            step,
+            position: first + j,
+        });
+        let (image, t) = prepared(example, layout, preprocess, draw);
+        images.extend_from_slice(&image);
+        targets.push(t);
+    }
+    targets
+}
+
+/// What one worker thread keeps from step to step.
+#[derive(Default)]
+struct Worker {
+    network: network::Workspace,
+    images: Vec<f32>,
+}
+
+/// Runs `work(chunk, slot, worker)` for every slot on up to `threads` threads: worker `w`
+/// takes slots `w`, `w + workers`, ... in turn, so which thread fills a slot (and what its
+/// workspace held before) does not change what it computes.
+fn on_workers<S: Send>(
+    threads: usize,
+    slots: &mut [S],
+    workers: &mut Vec<Worker>,
+    work: impl Fn(usize, &mut S, &mut Worker) + Sync,
+) -> Result<(), TrainError> {
+    let count = threads.min(slots.len()).max(1);
+    if workers.len() < count {
+        workers.resize_with(count, Worker::default);
+    }
+    if count == 1 {
+        for (i, slot) in slots.iter_mut().enumerate() {
+            work(i, slot, &mut workers[0]);
+        }
+        return Ok(());
+    }
+    std::thread::scope(|scope| -> Result<(), TrainError> {
+        let mut shares: Vec<Vec<(usize, &mut S)>> = (0..count).map(|_| Vec::new()).collect();
+        for (i, slot) in slots.iter_mut().enumerate() {
+            shares[i % count].push((i, slot));
+        }
+        let mut handles = Vec::new();
+        for (w, (share, worker)) in shares.into_iter().zip(workers.iter_mut()).enumerate() {
+            let work = &work;
+            let handle = std::thread::Builder::new()
+                .name(format!("train-{w}"))
+                .spawn_scoped(scope, move || {
+                    for (i, slot) in share {
+                        work(i, slot, worker);
+                    }
+                })
+                .map_err(TrainError::Thread)?;
+            handles.push(handle);
+        }
+        for handle in handles {
+            // A worker panics only on a bug; carry the panic on rather than hide it.
+            if let Err(panic) = handle.join() {
+                std::panic::resume_unwind(panic);
+            }
+        }
+        Ok(())
+    })
+}
+
+/// A chunk's gradient and summed loss.
+#[derive(Default)]
+struct Partial {
+    grad: Vec<f32>,
+    loss: f64,
+}
+
 /// The batch's mean loss; `grad` becomes its gradient. `augment` is the seed and step of the
 /// batch's augmentation draws, when the run augments.
 #[expect(
@@ -106,63 +199,55 @@ fn batch_gradient(
     preprocess: &Preprocess,
     augment: Option<(u64, u64)>,
     threads: usize,
-    partials: &mut Vec<Vec<f32>>,
+    state: &mut StepState,
     grad: &mut [f32],
 ) -> Result<f64, TrainError> {
-    let groups: Vec<&[&Example]> = batch.chunks(GROUP).collect();
-    partials.resize_with(groups.len(), || vec![0.0; layout.parameters]);
-    let mut losses = vec![0.0f64; groups.len()];
-    let workers = threads.min(groups.len()).max(1);
-    let work = |index: usize, partial: &mut Vec<f32>| -> f64 {
-        partial.fill(0.0);
-        let mut loss = 0.0;
-        for (j, example) in groups[index].iter().enumerate() {
-            let draw = augment.map(|(seed, step)| Draw {
-                seed,
-                step,
-                position: index * GROUP + j,
-            });
-            let (image, targets) = prepared(example, layout, preprocess, draw);
-            loss += network::gradient(layout, params, &image, &targets, batch.len(), partial);
-        }
-        loss
-    };
-    std::thread::scope(|scope| -> Result<(), TrainError> {
-        // Worker w takes groups w, w + workers, ...: which thread computes a group does not
-        // change what it computes.
-        let mut slots: Vec<Vec<(usize, &mut Vec<f32>, &mut f64)>> =
-            (0..workers).map(|_| Vec::new()).collect();
-        for (i, (partial, loss)) in partials.iter_mut().zip(losses.iter_mut()).enumerate() {
-            slots[i % workers].push((i, partial, loss));
-        }
-        let mut handles = Vec::new();
-        for (w, slot) in slots.into_iter().enumerate() {
-            let work = &work;
-            let handle = std::thread::Builder::new()
-                .name(format!("train-{w}"))
-                .spawn_scoped(scope, move || {
-                    for (i, partial, loss) in slot {
-                        *loss = work(i, partial);
-                    }
-                })
-                .map_err(TrainError::Thread)?;
-            handles.push(handle);
-        }
-        for handle in handles {
-            // A worker panics only on a bug; carry the panic on rather than hide it.
-            if let Err(panic) = handle.join() {
-                std::panic::resume_unwind(panic);
-            }
-        }
-        Ok(())
-    })?;
+    let chunks: Vec<&[&Example]> = batch.chunks(CHUNK).collect();
+    state.partials.resize_with(chunks.len(), Partial::default);
+    let partials = &mut state.partials[..chunks.len()];
+    on_workers(
+        threads,
+        partials,
+        &mut state.workers,
+        |index, partial, worker| {
+            let targets = prepared_chunk(
+                chunks[index],
+                index * CHUNK,
+                layout,
+                preprocess,
+                augment,
+                &mut worker.images,
+            );
+            partial.grad.clear();
+            partial.grad.resize(layout.parameters, 0.0);
+            partial.loss = network::chunk_gradient(
+                layout,
+                params,
+                &worker.images,
+                &targets,
+                batch.len(),
+                &mut worker.network,
+                &mut partial.grad,
+            );
+        },
+    )?;
+    // The chunks' sums in batch order: the same additions whatever the thread count.
     grad.fill(0.0);
-    for partial in partials.iter().take(groups.len()) {
-        for (g, p) in grad.iter_mut().zip(partial) {
+    let mut loss = 0.0;
+    for partial in partials.iter() {
+        for (g, p) in grad.iter_mut().zip(&partial.grad) {
             *g += p;
         }
+        loss += partial.loss;
     }
-    Ok(losses.iter().sum::<f64>() / batch.len() as f64)
+    Ok(loss / batch.len() as f64)
+}
+
+/// The buffers the loop reuses from step to step.
+#[derive(Default)]
+struct StepState {
+    partials: Vec<Partial>,
+    workers: Vec<Worker>,
 }
 
 /// A seeded Fisher-Yates permutation of `0..n` for one epoch.
@@ -176,24 +261,40 @@ fn permutation(n: usize, seed: u64, epoch: u64) -> Vec<usize> {
     order
 }
 
-/// The per-sample mean loss over `examples`, or `None` when there are none.
+/// The per-sample mean loss over `examples`, or `None` when there are none: chunk by chunk
+/// on the workers, the chunks' sums added in order.
 fn mean_loss(
     layout: &Layout,
     params: &[f32],
     examples: &[Example],
     preprocess: &Preprocess,
-) -> Option<f64> {
+    threads: usize,
+    workers: &mut Vec<Worker>,
+) -> Result<Option<f64>, TrainError> {
     if examples.is_empty() {
-        return None;
+        return Ok(None);
     }
-    let total: f64 = examples
-        .iter()
-        .map(|e| {
-            let (image, targets) = prepared(e, layout, preprocess, None);
-            network::loss(layout, params, &image, &targets)
-        })
-        .sum();
-    Some(total / examples.len() as f64)
+    let all: Vec<&Example> = examples.iter().collect();
+    let chunks: Vec<&[&Example]> = all.chunks(CHUNK).collect();
+    let mut sums = vec![0.0f64; chunks.len()];
+    on_workers(threads, &mut sums, workers, |index, sum, worker| {
+        let targets = prepared_chunk(
+            chunks[index],
+            index * CHUNK,
+            layout,
+            preprocess,
+            None,
+            &mut worker.images,
+        );
+        *sum = network::chunk_loss(
+            layout,
+            params,
+            &worker.images,
+            &targets,
+            &mut worker.network,
+        );
+    })?;
+    Ok(Some(sums.iter().sum::<f64>() / examples.len() as f64))
 }
 
 /// Trains until the step budget is spent, from scratch or from the checkpoint.
@@ -238,7 +339,7 @@ pub fn fit(
     let started = Instant::now();
     let mut samples_this_run = 0usize;
     let mut grad = vec![0.0f32; layout.parameters];
-    let mut partials = Vec::new();
+    let mut step_state = StepState::default();
     let mut epoch = state.epochs.last().map_or(0, |e| e.epoch + 1);
     while state.step < total_steps {
         let epoch_started = Instant::now();
@@ -258,7 +359,7 @@ pub fn fit(
                     .augment_images
                     .then_some((options.seed, state.step + 1)),
                 threads,
-                &mut partials,
+                &mut step_state,
                 &mut grad,
             )?;
             if !loss.is_finite() || grad.iter().any(|g| !g.is_finite()) {
@@ -275,11 +376,13 @@ pub fn fit(
             samples_this_run += batch.len();
             progress.step(state.step, loss, samples_this_run, started);
         }
+        let (validation, workers) = (&data.validation, &mut step_state.workers);
+        let val_loss = mean_loss(layout, &params, validation, preprocess, threads, workers)?;
         let record = EpochRecord {
             epoch,
             step: state.step,
             train_loss: loss_sum / seen.max(1) as f64,
-            val_loss: mean_loss(layout, &params, &data.validation, preprocess),
+            val_loss,
             samples_per_second: seen as f64 / epoch_started.elapsed().as_secs_f64().max(1e-9),
         };
         progress.epoch(&record);
@@ -358,6 +461,79 @@ impl Progress {
     fn finish(&self) {
         if let Some(bar) = &self.bar {
             bar.finish_and_clear();
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::train::dataset::Kind;
+    use crate::train::network::Heads;
+
+    fn examples(side: usize, n: usize) -> Vec<Example> {
+        let mut rng = SplitMix64::new(11);
+        (0..n)
+            .map(|i| Example {
+                key: format!("sample-{i}"),
+                kind: Kind::Real,
+                pixels: (0..3 * side * side).map(|_| rng.next_u64() as u8).collect(),
+                translation: [0.01 * i as f32, -0.02, 0.03],
+                rotation: Some([0.1, 0.0, -0.1]),
+                gripper: Some((i % 2) as f32),
+            })
+            .collect()
+    }
+
+    /// The gradient and loss of a batch, as bits, for 1 to 5 threads: a batch of 21 is
+    /// chunks of 8, 8 and 5, so the threads share them evenly, unevenly and with threads to
+    /// spare; with augmentation, so the per-position draws are covered too. And the
+    /// validation loss over the same examples.
+    #[test]
+    fn the_thread_count_changes_no_bit_of_a_batch_gradient_or_a_validation_loss() {
+        let side = 24;
+        let layout = Layout::new(
+            side,
+            Heads {
+                rotation: true,
+                gripper: true,
+            },
+        );
+        let params = layout.init(4);
+        let preprocess = Preprocess::imagenet(side as u32);
+        let data = examples(side, 21);
+        let batch: Vec<&Example> = data.iter().collect();
+        let run = |threads: usize| {
+            let mut state = StepState::default();
+            let mut grad = vec![0.0f32; layout.parameters];
+            let loss = batch_gradient(
+                &layout,
+                &params,
+                &batch,
+                &preprocess,
+                Some((9, 3)),
+                threads,
+                &mut state,
+                &mut grad,
+            )
+            .unwrap();
+            let val = mean_loss(
+                &layout,
+                &params,
+                &data,
+                &preprocess,
+                threads,
+                &mut state.workers,
+            )
+            .unwrap()
+            .unwrap();
+            let bits: Vec<u32> = grad.iter().map(|g| g.to_bits()).collect();
+            (loss.to_bits(), val.to_bits(), bits)
+        };
+        let one = run(1);
+        assert!(one.2.iter().any(|&b| b != 0), "a gradient at all");
+        for threads in 2..=5 {
+            assert!(run(threads) == one, "{threads} threads differ from 1");
         }
     }
 }

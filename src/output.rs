@@ -4,7 +4,8 @@
 //! a rerun after a kill, sees a whole file under its final name or none.
 //!
 //! Every writer goes through [`PartialFile`]: the MCAP writer, the shard writer, `frame-log`
-//! (through [`OutputFile`]), bulk markers and reports ([`write_atomic`]) and the merge.
+//! (through [`OutputFile`]), bulk markers and reports ([`write_atomic`]) and the merge; a
+//! file whole under a working name takes its earned one through [`commit_as`].
 //! Folders have the same cycle in [`PartialDir`] (`NAME.partial/`): `shard-write`'s shard
 //! folder, `lerobot-write`'s dataset and the bulk merge's `lerobot/`.
 
@@ -130,6 +131,20 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<Closed, OutputError> {
     file.write_all(bytes)
         .map_err(io_error("write", file.partial_path()))?;
     file.commit()
+}
+
+/// Gives a file that is already whole (committed by its own writer) the name only known once
+/// it is done, the one of two it earns: the experiment's demo gate keeps a recorded demo or
+/// rejects it by what the recorder reports. One rename, so a reader sees the file under one
+/// name or the other, never both or half; an existing file there is not replaced.
+pub fn commit_as(finished: &Path, name: &Path) -> Result<(), OutputError> {
+    if name.exists() {
+        return Err(OutputError::Exists {
+            path: name.to_path_buf(),
+        });
+    }
+    create_parent_dir(name)?;
+    std::fs::rename(finished, name).map_err(io_error("rename", finished))
 }
 
 /// What a closed file left on disk.
@@ -671,5 +686,21 @@ mod tests {
         write_atomic(&path, b"{}").unwrap();
         assert_eq!(std::fs::read(&path).unwrap(), b"{}");
         assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 1);
+    }
+
+    #[test]
+    fn commit_as_moves_a_whole_file_to_its_earned_name_and_never_over_another() {
+        let dir = tempfile::tempdir().unwrap();
+        let working = dir.path().join("unchecked-1.mcap");
+        write_atomic(&working, b"log").unwrap();
+        let kept = dir.path().join("kept/demo-1.mcap");
+        commit_as(&working, &kept).unwrap();
+        assert_eq!(std::fs::read(&kept).unwrap(), b"log");
+        assert!(!working.exists());
+        write_atomic(&working, b"other").unwrap();
+        let refused = commit_as(&working, &kept).unwrap_err();
+        assert!(matches!(refused, OutputError::Exists { .. }), "{refused}");
+        assert_eq!(std::fs::read(&kept).unwrap(), b"log");
+        assert_eq!(std::fs::read(&working).unwrap(), b"other");
     }
 }

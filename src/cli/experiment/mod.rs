@@ -425,8 +425,8 @@ fn record_demos(
             let unchecked = dir.join(format!("unchecked-{seed:06}.mcap"));
             let summary = record(&demo_options(args, &unchecked, seed))?;
             let to = if summary.success { &kept } else { &rejected };
-            std::fs::rename(&unchecked, to)
-                .with_context(|| format!("moving {} to {}", unchecked.display(), to.display()))?;
+            crate::output::commit_as(&unchecked, to)
+                .with_context(|| format!("keeping the demo of seed {seed}"))?;
             if !quiet {
                 println!(
                     "replicate {}: demo seed {seed}, {} frames, {}",

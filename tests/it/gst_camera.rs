@@ -356,3 +356,75 @@ fn a_stalled_camera_ends_the_stream_after_idle_secs() {
     let logged_at = lines[0]["logged_at_nanos"].as_u64().unwrap();
     assert!(stamp <= logged_at, "{stamp} > {logged_at}");
 }
+
+#[test]
+fn a_recording_keeps_the_jpeg_bytes_the_pipeline_made() {
+    let test = "a_recording_keeps_the_jpeg_bytes_the_pipeline_made";
+    if !support::gstreamer_or_skip(test, &["videotestsrc", "jpegenc", "multifilesink"]) {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let head = "videotestsrc num-buffers=12 pattern=ball ! \
+                video/x-raw,width=320,height=240,framerate=30/1 ! jpegenc quality=80";
+    let expected = pipeline_buffers(head, &dir.path().join("reference"));
+    let out = dir.path().join("recorded.mcap");
+    // Decoded on the way (as the recording graph decodes for its pose join), written with
+    // the camera's own bytes.
+    let report = run_graph(&format!(
+        "[graph]\nmode = \"offline\"\n\
+         [nodes.camera]\nop = \"gst-source\"\npipeline = {}\n\
+         [nodes.decode]\nop = \"decode\"\ninputs.compressed = \"camera.compressed\"\n\
+         [nodes.log]\nop = \"mcap-sink\"\npath = {}\nimage_encoding = \"camera\"\ninputs.images = \"decode.image\"\n",
+        toml_string(&format!("{head} ! appsink")),
+        toml_string(&out.display().to_string()),
+    ));
+    assert_eq!(report.outcome, Outcome::Complete, "{:?}", report.failure);
+    let got = logged(&out);
+    assert_eq!(got.compressed.len(), expected.len());
+    for (k, ((_, bytes), want)) in got.compressed.iter().zip(&expected).enumerate() {
+        assert!(
+            bytes == want,
+            "frame {k}: the recorded JPEG is not the pipeline's"
+        );
+    }
+}
+
+#[test]
+fn a_recording_that_loses_frames_to_a_faster_camera_says_so_as_data_lost() {
+    let test = "a_recording_that_loses_frames_to_a_faster_camera_says_so_as_data_lost";
+    if !support::gstreamer_or_skip(test, &["videotestsrc", "jpegenc"]) {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("recorded.mcap");
+    // Not live: the source makes its 45 frames as fast as it can, faster than decode takes
+    // 640x480 JPEGs on most machines; online the newest wins and a recording counts the rest.
+    // The edges block, as graphs/record-franka.toml's do, so no frame is lost after the camera.
+    let frames = 45;
+    let report = run_graph(&format!(
+        "[graph]\nmode = \"online\"\n\
+         [nodes.camera]\nop = \"gst-source\"\nkeep_every_frame = true\npipeline = {}\n\
+         [nodes.decode]\nop = \"decode\"\ninputs.compressed = {{ from = \"camera.compressed\", policy = \"block\", capacity = 64 }}\n\
+         [nodes.log]\nop = \"mcap-sink\"\npath = {}\nimage_encoding = \"camera\"\ninputs.images = {{ from = \"decode.image\", policy = \"block\", capacity = 64 }}\n",
+        toml_string(&format!(
+            "videotestsrc num-buffers={frames} ! video/x-raw,width=640,height=480 ! jpegenc ! appsink"
+        )),
+        toml_string(&out.display().to_string()),
+    ));
+    assert_eq!(report.outcome, Outcome::Complete, "{:?}", report.failure);
+    let camera = report.nodes.iter().find(|n| n.node == "camera").unwrap();
+    let lost = camera.skipped.get("superseded").map_or(0, |s| s.count);
+    let recorded = logged(&out).compressed.len() as u64;
+    // Every frame is either in the log or counted as lost, never filtered away quietly.
+    assert_eq!(recorded + lost, frames, "{recorded} recorded, {lost} lost");
+    assert!(
+        !camera.filtered.contains_key("superseded"),
+        "{:?}",
+        camera.filtered
+    );
+    assert_eq!(
+        report.lost_data(),
+        lost > 0,
+        "exit 3 exactly when frames were lost"
+    );
+}

@@ -3,7 +3,8 @@
 //! go out as compressed images, raw RGB/BGR/RGBA/GRAY8 as images, the kinds `shm-source`
 //! emits, each stamped with its capture time on the wall clock (the buffer's timestamp
 //! through the pipeline's clock and base time, not the time it was taken). Online the newest
-//! frame wins and the ones it replaced are counted; offline every frame comes, in order.
+//! frame wins and the ones it replaced are counted (filtered, or with `keep_every_frame`, as
+//! a recording sets it, skipped: frames lost, exit 3); offline every frame comes, in order.
 //!
 //! GStreamer is linked only with the `gstreamer` cargo feature (off by default, so the offline
 //! job builds on a machine without the system's GStreamer): without it the operator is still
@@ -50,6 +51,11 @@ pub struct GstSourceConfig {
     /// End the stream after this many frames; 0 for no limit.
     #[serde(default)]
     pub max_frames: u64,
+    /// Every frame matters (a recording): online, a frame replaced before the graph took it
+    /// is then a frame lost, counted as a skip (`superseded`, exit 3, said in the report),
+    /// not filtered. Off (live control), the newest frame winning is the point.
+    #[serde(default)]
+    pub keep_every_frame: bool,
 }
 
 impl GstSourceConfig {
@@ -157,6 +163,7 @@ mod tests {
             idle_secs: 2.0,
             first_frame_secs: 30.0,
             max_frames: 0,
+            keep_every_frame: false,
         }
     }
 

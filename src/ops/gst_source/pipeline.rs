@@ -507,8 +507,19 @@ impl GstSourceNode {
             }
             Mode::Online => {
                 let (index, sample, superseded) = self.latest.take(POLL)?;
-                for _ in self.superseded_reported..superseded {
-                    out.filter(SUPERSEDED);
+                let lost = superseded - self.superseded_reported;
+                if self.config.keep_every_frame && lost > 0 {
+                    for _ in 0..lost {
+                        out.skip(SUPERSEDED, || {
+                            format!(
+                                "{lost} camera frame(s) replaced before frame {index} was taken: the recording lost them (the graph is slower than the camera, or the source is not live)"
+                            )
+                        });
+                    }
+                } else {
+                    for _ in 0..lost {
+                        out.filter(SUPERSEDED);
+                    }
                 }
                 self.superseded_reported = superseded;
                 Some((index, sample))
@@ -639,6 +650,7 @@ mod tests {
             idle_secs: 0.0,
             first_frame_secs: 0.0,
             max_frames: 0,
+            keep_every_frame: false,
         };
         let Ok(Built::Unstarted(_)) = GstSource::build(config.clone(), &ctx) else {
             panic!("gst-source builds a source that plays its pipeline when it starts");

@@ -549,7 +549,7 @@ fn the_depth_arm_runs_on_push_3d_from_demos_recorded_with_depth() {
         "--demos",
         "1",
         "--methods",
-        "dmd-warp,dmd-depth",
+        "dmd-warp,dmd-depth,constant-push",
         "--episodes",
         "2",
         "--max-steps",
@@ -570,7 +570,13 @@ fn the_depth_arm_runs_on_push_3d_from_demos_recorded_with_depth() {
         .iter()
         .map(|p| p["method"].as_str().unwrap())
         .collect();
-    assert_eq!(methods, ["dmd-warp", "dmd-depth"]);
+    assert_eq!(methods, ["dmd-warp", "dmd-depth", "constant-push"]);
+    // Every arm, the untrained floor too, is evaluated in the experiment's scene.
+    for row in results["policies"].as_array().unwrap() {
+        let policy = out.join(row["policy"].as_str().unwrap());
+        let eval = json(&policy.with_file_name("eval.json"));
+        assert_eq!(eval["scene"], "push-3d", "{}", row["method"]);
+    }
     // The depth arm synthesized from the demos' own depth: its shards exist beside warp's,
     // the same real samples, its views made through /camera/depth.
     let replicate = out.join("replicate-1");

@@ -616,26 +616,8 @@ fn eval_command(
         .arg(&camera)
         .arg("--action-service")
         .arg(&actions)
-        .arg("--lockstep")
-        .arg("--no-stop")
-        .arg("--episodes")
-        .arg(args.episodes.to_string())
-        .arg("--seed")
-        .arg(r.eval_seed.to_string())
-        .arg("--max-steps")
-        .arg(args.max_steps.to_string())
-        .arg("--width")
-        .arg(args.width.to_string())
-        .arg("--height")
-        .arg(args.height.to_string())
-        .arg("--noise-m")
-        .arg(args.noise_m.to_string())
-        .arg("--start-scale")
-        .arg(args.start_scale.to_string())
-        .arg("--scene")
-        .arg(args.scene.name())
-        .arg("--report")
-        .arg(dir.join("eval.json"));
+        .arg("--lockstep");
+    episode_args(&mut command, args, r, dir);
     (command, vec![service])
 }
 
@@ -660,7 +642,16 @@ fn floor_eval_command(
         .arg(args.graphs.join("sim-eval.toml"))
         .arg("--floor")
         .arg(method.name())
-        .arg("--lockstep")
+        .arg("--lockstep");
+    episode_args(&mut command, args, r, dir);
+    command
+}
+
+/// The episodes every arm is evaluated on, trained or floor: the replicate's seeds, the
+/// world (scene, image size, start spread, execution noise) and judge-free episodes run to
+/// their last frame; the report into the arm's folder.
+fn episode_args(command: &mut Command, args: &ExperimentArgs, r: &Replicate, dir: &Path) {
+    command
         .arg("--no-stop")
         .arg("--episodes")
         .arg(args.episodes.to_string())
@@ -676,9 +667,10 @@ fn floor_eval_command(
         .arg(args.noise_m.to_string())
         .arg("--start-scale")
         .arg(args.start_scale.to_string())
+        .arg("--scene")
+        .arg(args.scene.name())
         .arg("--report")
         .arg(dir.join("eval.json"));
-    command
 }
 
 /// SHA-256 of every shard folder's manifest, one `hash path` line each: what a policy was

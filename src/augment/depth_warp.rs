@@ -466,25 +466,9 @@ fn splat(rgb: &[u8], lifted: &Lifted, k: &Intrinsics) -> Warped {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::augment::warp::test_view::{gradient, k};
     use crate::augment::warp::{Plane, psnr, warp};
     use nalgebra::{Translation3, UnitQuaternion, Vector3};
-
-    fn k() -> Intrinsics {
-        Intrinsics {
-            fx: 50.0,
-            fy: 50.0,
-            cx: 16.0,
-            cy: 12.0,
-            width: 32,
-            height: 24,
-        }
-    }
-
-    fn gradient() -> Vec<u8> {
-        (0..24)
-            .flat_map(|v| (0..32).flat_map(move |u| [u as u8 * 8, v as u8 * 10, 100]))
-            .collect()
-    }
 
     fn moved(x: f64, y: f64, z: f64) -> Isometry3<f64> {
         Isometry3::from_parts(Translation3::new(x, y, z), UnitQuaternion::identity())

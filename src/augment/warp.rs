@@ -139,12 +139,13 @@ pub fn psnr(a: &[u8], b: &[u8], mask: &[bool]) -> f64 {
     }
 }
 
+/// A small camera and a source image with detail everywhere, for the synthesizers' tests.
 #[cfg(test)]
-mod tests {
-    use super::*;
-    use nalgebra::{Translation3, UnitQuaternion};
+pub(crate) mod test_view {
+    use crate::frame::Intrinsics;
 
-    fn k() -> Intrinsics {
+    /// 32x24 pixels, principal point in the middle.
+    pub(crate) fn k() -> Intrinsics {
         Intrinsics {
             fx: 50.0,
             fy: 50.0,
@@ -155,11 +156,19 @@ mod tests {
         }
     }
 
-    fn gradient() -> Vec<u8> {
+    /// RGB8 of [`k`]'s size: red along u, green along v.
+    pub(crate) fn gradient() -> Vec<u8> {
         (0..24)
             .flat_map(|v| (0..32).flat_map(move |u| [u as u8 * 8, v as u8 * 10, 100]))
             .collect()
     }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::test_view::{gradient, k};
+    use super::*;
+    use nalgebra::{Translation3, UnitQuaternion};
 
     #[test]
     fn the_identity_perturbation_reproduces_the_source() {

@@ -118,15 +118,22 @@ fn ends_with_eoi(data: &[u8]) -> bool {
     data[..end].ends_with(&[0xFF, 0xD9])
 }
 
-fn decode_png(data: &[u8]) -> Result<Rgb8, ImageDataError> {
-    let png = |e: image::ImageError| ImageDataError::Png(e.to_string());
+/// A PNG decoded as it is stored, refusing sides above [`MAX_DECODED_SIDE`] before any
+/// pixel is allocated.
+fn decode_png_bounded(data: &[u8]) -> Result<image::DynamicImage, ImageDataError> {
     let mut reader =
         image::ImageReader::with_format(std::io::Cursor::new(data), image::ImageFormat::Png);
     let mut limits = image::Limits::default();
     limits.max_image_width = Some(MAX_DECODED_SIDE);
     limits.max_image_height = Some(MAX_DECODED_SIDE);
     reader.limits(limits);
-    let decoded = reader.decode().map_err(png)?.into_rgb8();
+    reader
+        .decode()
+        .map_err(|e| ImageDataError::Png(e.to_string()))
+}
+
+fn decode_png(data: &[u8]) -> Result<Rgb8, ImageDataError> {
+    let decoded = decode_png_bounded(data)?.into_rgb8();
     let (width, height) = decoded.dimensions();
     finish(u64::from(width), u64::from(height), decoded.into_raw())
 }
@@ -143,14 +150,7 @@ pub struct Grey16 {
 /// cameras write depth), strictly and size-bounded like colour. Any other colour type or bit
 /// depth is an error: converting 8-bit or colour data to depth would invent units.
 pub fn decode_grey16_png(data: &[u8]) -> Result<Grey16, ImageDataError> {
-    let png = |e: image::ImageError| ImageDataError::Png(e.to_string());
-    let mut reader =
-        image::ImageReader::with_format(std::io::Cursor::new(data), image::ImageFormat::Png);
-    let mut limits = image::Limits::default();
-    limits.max_image_width = Some(MAX_DECODED_SIDE);
-    limits.max_image_height = Some(MAX_DECODED_SIDE);
-    reader.limits(limits);
-    match reader.decode().map_err(png)? {
+    match decode_png_bounded(data)? {
         image::DynamicImage::ImageLuma16(grey) => Ok(Grey16 {
             width: grey.width(),
             height: grey.height(),

@@ -829,6 +829,23 @@ impl PoseJoinOperator {
         }
     }
 
+    /// Drops the oldest waiting image, counted as a skip for `reason` with its facts.
+    fn skip_front(&mut self, out: &mut Emitter, reason: &'static str, why: String) {
+        // Called only once the front image has been looked at: the queue is not empty.
+        let Some(image) = self.pending.pop_front() else {
+            return;
+        };
+        out.skip(reason, || {
+            format!(
+                "{} frame {} (topic {}, {} ns): {why}",
+                image.origin.log,
+                image.origin.sequence,
+                image.origin.topic,
+                image.origin.stamp_nanos
+            )
+        });
+    }
+
     /// What the depth stream gives `image` now (its pose and intrinsics found).
     fn depth_of(&self, image: &Image) -> Result<DepthStep, PoseJoinError> {
         let Some(join) = &self.depth else {
@@ -939,16 +956,7 @@ impl PoseJoinOperator {
                     continue;
                 }
                 Lookup::Missing(reason, why) => {
-                    let image = self.pending.pop_front().expect("front exists");
-                    out.skip(reason, || {
-                        format!(
-                            "{} frame {} (topic {}, {} ns): {why}",
-                            image.origin.log,
-                            image.origin.sequence,
-                            image.origin.topic,
-                            image.origin.stamp_nanos
-                        )
-                    });
+                    self.skip_front(out, reason, why);
                     continue;
                 }
             };
@@ -967,16 +975,7 @@ impl PoseJoinOperator {
                 DepthStep::NotJoined => None,
                 DepthStep::Joined(d) => Some(Arc::new(d)),
                 DepthStep::Skip(reason, why) => {
-                    let image = self.pending.pop_front().expect("front exists");
-                    out.skip(reason, || {
-                        format!(
-                            "{} frame {} (topic {}, {} ns): {why}",
-                            image.origin.log,
-                            image.origin.sequence,
-                            image.origin.topic,
-                            image.origin.stamp_nanos
-                        )
-                    });
+                    self.skip_front(out, reason, why);
                     continue;
                 }
             };

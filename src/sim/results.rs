@@ -563,6 +563,24 @@ pub enum ChartError {
     Write(#[from] crate::output::OutputError),
 }
 
+/// A panel's value axis: a gridline and label at each tick (value, row), the zero line in ink,
+/// and the axis itself down the left edge.
+fn value_axis(
+    img: &mut RgbImage,
+    (x0, x1): (i64, i64),
+    (y_top, y_bottom): (i64, i64),
+    ticks: &[(i32, i64)],
+) {
+    for &(value, y) in ticks {
+        let colour = if value == 0 { INK } else { GRID };
+        raster::fill_rect(img, (x0, y), (x1, y + 1), colour);
+        let label = value.to_string();
+        let lx = x0 - 8 - raster::text_width(&label, 2);
+        raster::text(img, (lx, y - 7), &label, 2, INK);
+    }
+    raster::fill_rect(img, (x0, y_top), (x0 + 1, y_bottom), INK);
+}
+
 /// The chart as an image (see [`write_chart`]).
 pub fn chart(summary: &Summary) -> RgbImage {
     let mut img = RgbImage::from_pixel(WIDTH, HEIGHT + DIFF_HEIGHT, Rgb([255, 255, 255]));
@@ -593,15 +611,8 @@ fn differences(img: &mut RgbImage, pairs: &[ReplicateComparison], top: i64) {
         let f = (points.clamp(-100.0, 100.0) + 100.0) / 200.0;
         y_bottom - ((y_bottom - y_top) as f64 * f) as i64
     };
-    for pct in [-100, -50, 0, 50, 100] {
-        let y = y_of(f64::from(pct));
-        let colour = if pct == 0 { INK } else { GRID };
-        raster::fill_rect(img, (x0, y), (x1, y + 1), colour);
-        let label = pct.to_string();
-        let lx = x0 - 8 - raster::text_width(&label, 2);
-        raster::text(img, (lx, y - 7), &label, 2, INK);
-    }
-    raster::fill_rect(img, (x0, y_top), (x0 + 1, y_bottom), INK);
+    let ticks = [-100, -50, 0, 50, 100].map(|pct| (pct, y_of(f64::from(pct))));
+    value_axis(img, (x0, x1), (y_top, y_bottom), &ticks);
     raster::text(
         img,
         (x0, top + 12),
@@ -655,15 +666,8 @@ fn bars(img: &mut RgbImage, pooled: &[PooledRow]) {
     let (x0, x1) = (LEFT, i64::from(WIDTH) - RIGHT);
     let (y_top, y_bottom) = (TOP, i64::from(HEIGHT) - BOTTOM);
     let y_of = |rate: f64| y_bottom - ((y_bottom - y_top) as f64 * rate.clamp(0.0, 1.0)) as i64;
-    for pct in [0, 25, 50, 75, 100] {
-        let y = y_of(f64::from(pct) / 100.0);
-        let colour = if pct == 0 { INK } else { GRID };
-        raster::fill_rect(img, (x0, y), (x1, y + 1), colour);
-        let label = pct.to_string();
-        let lx = x0 - 8 - raster::text_width(&label, 2);
-        raster::text(img, (lx, y - 7), &label, 2, INK);
-    }
-    raster::fill_rect(img, (x0, y_top), (x0 + 1, y_bottom), INK);
+    let ticks = [0, 25, 50, 75, 100].map(|pct| (pct, y_of(f64::from(pct) / 100.0)));
+    value_axis(img, (x0, x1), (y_top, y_bottom), &ticks);
     raster::text(
         img,
         (x0, 14),

@@ -595,15 +595,8 @@ fn eval_command(
     let service = format!("dmdflow/experiment/{}", std::process::id());
     let camera = format!("{service}/camera");
     let actions = format!("{service}/actions");
-    let mut command = Command::new(exe);
-    if quiet {
-        command.arg("--quiet");
-    }
+    let mut command = sim_eval(args, exe, quiet);
     command
-        .arg("sim")
-        .arg("eval")
-        .arg("--graph")
-        .arg(args.graphs.join("sim-eval.toml"))
         .arg("--set")
         .arg(format!("policy.model={}", model.display()))
         .arg("--set")
@@ -615,8 +608,7 @@ fn eval_command(
         .arg("--camera-service")
         .arg(&camera)
         .arg("--action-service")
-        .arg(&actions)
-        .arg("--lockstep");
+        .arg(&actions);
     episode_args(&mut command, args, r, dir);
     (command, vec![service])
 }
@@ -631,6 +623,14 @@ fn floor_eval_command(
     method: Method,
     quiet: bool,
 ) -> Command {
+    let mut command = sim_eval(args, exe, quiet);
+    command.arg("--floor").arg(method.name());
+    episode_args(&mut command, args, r, dir);
+    command
+}
+
+/// `dmdflow sim eval` on the experiment's evaluation graph.
+fn sim_eval(args: &ExperimentArgs, exe: &Path, quiet: bool) -> Command {
     let mut command = Command::new(exe);
     if quiet {
         command.arg("--quiet");
@@ -639,19 +639,16 @@ fn floor_eval_command(
         .arg("sim")
         .arg("eval")
         .arg("--graph")
-        .arg(args.graphs.join("sim-eval.toml"))
-        .arg("--floor")
-        .arg(method.name())
-        .arg("--lockstep");
-    episode_args(&mut command, args, r, dir);
+        .arg(args.graphs.join("sim-eval.toml"));
     command
 }
 
-/// The episodes every arm is evaluated on, trained or floor: the replicate's seeds, the
-/// world (scene, image size, start spread, execution noise) and judge-free episodes run to
-/// their last frame; the report into the arm's folder.
+/// The episodes every arm is evaluated on, trained or floor: lockstep, the replicate's
+/// seeds, the world (scene, image size, start spread, execution noise) and judge-free
+/// episodes run to their last frame; the report into the arm's folder.
 fn episode_args(command: &mut Command, args: &ExperimentArgs, r: &Replicate, dir: &Path) {
     command
+        .arg("--lockstep")
         .arg("--no-stop")
         .arg("--episodes")
         .arg(args.episodes.to_string())
